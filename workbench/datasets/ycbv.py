@@ -1,0 +1,296 @@
+"""YCB-Video reader: a root with data/<video>/<frame>-{color,depth,label}.png, -meta.mat, -box.txt,
+models/<class>/points.xyz (+ textured_simple.obj), classes.txt and keyframe.txt.
+
+Facts used (checked on the real frames in tests): depth in uint16 / `factor_depth` metres,
+`poses[:, :, i]` is T_co of class `cls_indexes[i]` (1-based into classes.txt), and
+`rotation_translation_matrix` is T_cw (world->camera), so the camera pose is its inverse.
+
+With a ground-truth TUM trajectory (row i = frame i + 1) the sequence runs the video's whole
+length; frames without images then carry ground truth only, and objects (static in YCB-Video)
+are "detected" wherever at least half their model points project into the image.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Iterator
+
+import cv2
+import numpy as np
+import scipy.io
+
+from workbench.datasets.base import DatasetError, OdometryNoise
+from workbench.datasets.tum import read_tum
+from workbench.geometry import inv, transform_points
+from workbench.objects import ModelError, load_models
+from workbench.records import CameraIntrinsics, Detection, Frame, SkippedFrame
+
+log = logging.getLogger("workbench.ycbv")
+
+YCB_INTRINSICS = CameraIntrinsics(1066.778, 1067.487, 312.9869, 241.3109, 640, 480)
+
+# ORB-SLAM3 RGB-D odometry against the ground truth of video 0050, frame to frame: median
+# rotation error 1.6e-3 rad, translation RMS 1.5e-3 m; rounded up, as a filter would be tuned.
+ORBSLAM3_NOISE = OdometryNoise(rotation=0.003, translation=0.005)
+
+
+class FrameError(ValueError):
+    """One frame's files are unusable; the run skips it."""
+
+
+def is_ycbv_root(path: Path) -> bool:
+    return (path / "data").is_dir() and (path / "classes.txt").is_file()
+
+
+def read_classes(path: Path) -> list[str]:
+    try:
+        names = [ln.strip() for ln in path.read_text().splitlines() if ln.strip()]
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot read class list ({exc.strerror})") from None
+    if not names:
+        raise DatasetError(f"{path}: class list is empty")
+    return names
+
+
+def _read_image(path: Path, flags: int) -> np.ndarray:
+    if not path.is_file():
+        raise FrameError(f"{path.name} is missing")
+    img = cv2.imread(str(path), flags)
+    if img is None:
+        raise FrameError(f"{path.name} is not a readable image (corrupt or truncated)")
+    return img
+
+
+def read_meta(path: Path, n_classes: int) -> dict:
+    if not path.is_file():
+        raise FrameError(f"{path.name} is missing")
+    try:
+        meta = scipy.io.loadmat(str(path))
+    except Exception as exc:
+        raise FrameError(f"{path.name} is not a readable .mat file ({type(exc).__name__})") from None
+    for key in ("cls_indexes", "poses"):
+        if key not in meta:
+            raise FrameError(f"{path.name} has no '{key}'")
+    cls = np.asarray(meta["cls_indexes"]).astype(int).ravel()
+    poses = np.asarray(meta["poses"], dtype=np.float64)
+    if poses.ndim == 2:
+        poses = poses[:, :, None]
+    if poses.shape[:2] != (3, 4) or poses.shape[2] != len(cls):
+        raise FrameError(f"{path.name}: 'poses' has shape {poses.shape}, expected 3x4x{len(cls)} for {len(cls)} classes")
+    if np.any(cls < 1) or np.any(cls > n_classes):
+        raise FrameError(f"{path.name}: class index out of 1..{n_classes} in 'cls_indexes'")
+    if not np.all(np.isfinite(poses)):
+        raise FrameError(f"{path.name}: 'poses' has NaN or infinite values")
+    out = {"cls_indexes": cls, "poses": poses}
+    if "rotation_translation_matrix" in meta:
+        rt = np.asarray(meta["rotation_translation_matrix"], dtype=np.float64)
+        if rt.shape != (3, 4) or not np.all(np.isfinite(rt)):
+            raise FrameError(f"{path.name}: 'rotation_translation_matrix' is not a finite 3x4 matrix")
+        out["T_cw"] = np.vstack([rt, [0, 0, 0, 1]])
+    if "factor_depth" in meta:
+        out["factor_depth"] = float(np.asarray(meta["factor_depth"]).ravel()[0])
+    if "intrinsic_matrix" in meta:
+        out["K"] = np.asarray(meta["intrinsic_matrix"], dtype=np.float64)
+    return out
+
+
+def read_boxes(path: Path, classes: list[str], width: int, height: int, warnings: list[str]) -> list[Detection]:
+    """Detections of a -box.txt; unknown classes and empty or outside boxes are dropped with a warning."""
+    if not path.is_file():
+        raise FrameError(f"{path.name} is missing")
+    dets = []
+    for lineno, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
+        parts = line.split()
+        if not parts:
+            continue
+        if len(parts) != 5:
+            warnings.append(f"{path.name}:{lineno}: expected 'class x1 y1 x2 y2', dropped")
+            continue
+        name = parts[0]
+        if name not in classes:
+            warnings.append(f"{path.name}:{lineno}: unknown class {name!r}, dropped")
+            continue
+        try:
+            x1, y1, x2, y2 = (float(v) for v in parts[1:])
+        except ValueError:
+            warnings.append(f"{path.name}:{lineno}: box is not 4 numbers, dropped")
+            continue
+        if not np.all(np.isfinite([x1, y1, x2, y2])):
+            warnings.append(f"{path.name}:{lineno}: box has NaN values, dropped")
+            continue
+        cx1, cy1 = min(max(x1, 0.0), width), min(max(y1, 0.0), height)
+        cx2, cy2 = min(max(x2, 0.0), width), min(max(y2, 0.0), height)
+        if cx2 - cx1 < 1.0 or cy2 - cy1 < 1.0:
+            warnings.append(f"{path.name}:{lineno}: box of {name} is empty or outside the {width}x{height} image, dropped")
+            continue
+        if (cx1, cy1, cx2, cy2) != (x1, y1, x2, y2):
+            warnings.append(f"{path.name}:{lineno}: box of {name} clipped to the image")
+        dets.append(Detection(name, (cx1, cy1, cx2, cy2)))
+    return dets
+
+
+class YcbvDataset:
+    name = "ycbv"
+
+    def __init__(
+        self,
+        root: Path,
+        video: str | None = None,
+        trajectory: Path | None = None,
+        odometry: Path | None = None,
+        frames: int | None = None,
+        load_images: bool = True,
+        min_in_view: float = 0.5,
+    ):
+        self.root = root = Path(root)
+        if not root.exists():
+            raise DatasetError(f"{root}: path does not exist")
+        if not is_ycbv_root(root):
+            raise DatasetError(f"{root}: not a YCB-Video root (expected data/ and classes.txt inside)")
+        self.classes = read_classes(root / "classes.txt")
+        videos = sorted(p.name for p in (root / "data").iterdir() if p.is_dir())
+        if video is None:
+            if len(videos) != 1:
+                raise DatasetError(f"{root}: choose a video with --video ({', '.join(videos) or 'none found'})")
+            video = videos[0]
+        video = str(video)
+        self.video = video
+        self.dir = root / "data" / video
+        if not self.dir.is_dir():
+            raise DatasetError(f"{self.dir}: video {video} not found; this root has {', '.join(videos) or 'no videos'}")
+        self.name = f"ycbv/{video}"
+        self.load_images = load_images
+        self.min_in_view = min_in_view
+        self.image_ids = sorted(int(p.name.split("-")[0]) for p in self.dir.glob("*-color.png") if p.name.split("-")[0].isdigit())
+        self.trajectory = None
+        if trajectory is not None:
+            self.traj_stamps, self.trajectory = read_tum(Path(trajectory))
+        if self.trajectory is None and not self.image_ids:
+            raise DatasetError(f"{self.dir}: no *-color.png frames (and no --trajectory to run without images)")
+        # Frame k of the sequence is file id k + 1 with a trajectory, else the k-th annotated image.
+        self.ids = list(range(1, len(self.trajectory) + 1)) if self.trajectory is not None else self.image_ids
+        if frames is not None:
+            self.ids = self.ids[: max(0, int(frames))]
+        self.odometry = None
+        self.odometry_noise = ORBSLAM3_NOISE
+        if odometry is not None:
+            _, self.odometry = read_tum(Path(odometry))
+            if len(self.odometry) < len(self.ids):
+                raise DatasetError(
+                    f"{odometry}: has {len(self.odometry)} poses but the sequence has {len(self.ids)} frames "
+                    "(one odometry pose per frame is needed; use --frames to run fewer)"
+                )
+        self._scan_annotations()
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def _meta_path(self, fid: int) -> Path:
+        return self.dir / f"{fid:06d}-meta.mat"
+
+    def _scan_annotations(self) -> None:
+        """Intrinsics, the classes in the video, and static object world poses from the metas."""
+        self.intrinsics = YCB_INTRINSICS
+        self.factor_depth = 10000.0
+        self.gt_landmarks: dict[str, np.ndarray] = {}
+        present: list[str] = []
+        found_k = False
+        for fid in self.image_ids:
+            try:
+                meta = read_meta(self._meta_path(fid), len(self.classes))
+            except FrameError as exc:
+                log.warning("%s: %s", self.dir, exc)
+                continue
+            if not found_k and "K" in meta:
+                K = meta["K"]
+                self.intrinsics = CameraIntrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2], 640, 480)
+                self.factor_depth = meta.get("factor_depth", self.factor_depth)
+                found_k = True
+            T_wc = self._camera_pose(fid, meta)
+            for ci, i in zip(meta["cls_indexes"], range(len(meta["cls_indexes"]))):
+                name = self.classes[ci - 1]
+                if name not in present:
+                    present.append(name)
+                if T_wc is not None and name not in self.gt_landmarks:
+                    self.gt_landmarks[name] = T_wc @ np.vstack([meta["poses"][:, :, i], [0, 0, 0, 1]])
+        if not present:
+            raise DatasetError(f"{self.dir}: no readable -meta.mat, so no objects are known for video {self.video}")
+        try:
+            self.models = load_models(self.root / "models", present, load_mesh=False)
+        except ModelError as exc:
+            raise DatasetError(str(exc)) from None
+
+    def _camera_pose(self, fid: int, meta: dict | None) -> np.ndarray | None:
+        if meta is not None and "T_cw" in meta:
+            return inv(meta["T_cw"])
+        if self.trajectory is not None and fid - 1 < len(self.trajectory):
+            return self.trajectory[fid - 1]
+        return None
+
+    def _frame(self, k: int, fid: int) -> Frame:
+        frame = Frame(index=k, timestamp=self._timestamp(k, fid), source=f"{self.dir}/{fid:06d}")
+        warnings = frame.warnings
+        if self.odometry is not None:
+            frame.odometry_pose = self.odometry[k]
+        has_image = fid in self.image_ids
+        meta = read_meta(self._meta_path(fid), len(self.classes)) if has_image else None
+        frame.gt_camera_pose = self._camera_pose(fid, meta)
+        W, H = self.intrinsics.width, self.intrinsics.height
+        if has_image:
+            if self.load_images:
+                bgr = _read_image(self.dir / f"{fid:06d}-color.png", cv2.IMREAD_COLOR)
+                if bgr.shape[:2] != (H, W):
+                    raise FrameError(f"{fid:06d}-color.png is {bgr.shape[1]}x{bgr.shape[0]}, expected {W}x{H}")
+                frame.rgb = np.ascontiguousarray(bgr[:, :, ::-1])
+                d = _read_image(self.dir / f"{fid:06d}-depth.png", cv2.IMREAD_UNCHANGED)
+                if d.shape[:2] != (H, W) or d.ndim != 2:
+                    raise FrameError(f"{fid:06d}-depth.png is {d.shape[1]}x{d.shape[0]}, expected a {W}x{H} single-channel image")
+                frame.depth = d.astype(np.float32) / float(meta.get("factor_depth", self.factor_depth))
+                lab_path = self.dir / f"{fid:06d}-label.png"
+                if lab_path.is_file():
+                    lab = _read_image(lab_path, cv2.IMREAD_UNCHANGED)
+                    if lab.shape[:2] == (H, W):
+                        frame.label = lab
+                    else:
+                        warnings.append(f"{lab_path.name}: wrong size, ignored")
+            for ci, i in zip(meta["cls_indexes"], range(len(meta["cls_indexes"]))):
+                frame.gt_object_poses[self.classes[ci - 1]] = np.vstack([meta["poses"][:, :, i], [0, 0, 0, 1]])
+            frame.detections = [
+                d for d in read_boxes(self.dir / f"{fid:06d}-box.txt", self.classes, W, H, warnings) if d.object in self.models
+            ]
+        elif frame.gt_camera_pose is not None:
+            T_cw = inv(frame.gt_camera_pose)
+            for name, T_wo in self.gt_landmarks.items():
+                T_co = T_cw @ T_wo
+                frame.gt_object_poses[name] = T_co
+                det = self._in_view(name, T_co)
+                if det is not None:
+                    frame.detections.append(det)
+        return frame
+
+    def _in_view(self, name: str, T_co: np.ndarray) -> Detection | None:
+        K = self.intrinsics
+        pc = transform_points(T_co, self.models[name].points)
+        front = pc[:, 2] > 0.05
+        if not front.any():
+            return None
+        uv = K.project(pc[front])
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < K.width) & (uv[:, 1] >= 0) & (uv[:, 1] < K.height)
+        frac = inside.sum() / len(pc)
+        if frac < self.min_in_view:
+            return None
+        (x1, y1), (x2, y2) = uv[inside].min(axis=0), uv[inside].max(axis=0)
+        return Detection(name, (float(x1), float(y1), float(x2), float(y2)), visibility=float(frac))
+
+    def _timestamp(self, k: int, fid: int) -> float:
+        if self.trajectory is not None and fid - 1 < len(self.traj_stamps):
+            return float(self.traj_stamps[fid - 1])
+        return (fid - 1) / 10.0
+
+    def __iter__(self) -> Iterator[Frame | SkippedFrame]:
+        for k, fid in enumerate(self.ids):
+            try:
+                yield self._frame(k, fid)
+            except FrameError as exc:
+                yield SkippedFrame(k, f"{self.dir}/{fid:06d}", str(exc))

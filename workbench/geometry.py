@@ -1,0 +1,141 @@
+"""Rotation and SE(3) helpers: the one place for the project's conventions.
+
+Conventions (used everywhere in the workbench):
+- Quaternions are (w, x, y, z) with w >= 0, unit norm, as in the paper. scipy uses
+  (x, y, z, w); convert only through `quat_to_matrix` / `matrix_to_quat`.
+- Poses are 4x4 homogeneous float64 matrices. `T_ab` maps points from frame b to frame a,
+  so `T_wc` is the camera pose in the world and `T_co` the object pose in the camera
+  (the front ends' hypotheses and YCB-Video's `poses` are camera->object, T_co).
+- Cameras follow OpenCV: x right, y down, z forward.
+- Tangent vectors of SE(3) are ordered (rotation, translation), as in gtsam.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+class QuaternionError(ValueError):
+    """A quaternion that cannot be a rotation (NaN, infinite or zero norm)."""
+
+
+def _check_quat(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=np.float64)
+    if q.shape[-1] != 4:
+        raise QuaternionError(f"quaternion must have 4 components (w, x, y, z), got shape {q.shape}")
+    if not np.all(np.isfinite(q)):
+        raise QuaternionError("quaternion has NaN or infinite components")
+    norm = np.linalg.norm(q, axis=-1)
+    if np.any(norm < 1e-8):
+        raise QuaternionError("quaternion has zero norm")
+    return q / norm[..., None]
+
+
+def canonical_quat(q: np.ndarray) -> np.ndarray:
+    """Unit quaternion(s) (w, x, y, z) with w >= 0 (q and -q are the same rotation)."""
+    q = _check_quat(q)
+    sign = np.where(q[..., :1] < 0, -1.0, 1.0)
+    return q * sign
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(w, x, y, z) -> 3x3 rotation matrix (also batched: (..., 4) -> (..., 3, 3))."""
+    q = _check_quat(q)
+    return Rotation.from_quat(q[..., [1, 2, 3, 0]]).as_matrix()
+
+
+def matrix_to_quat(R: np.ndarray) -> np.ndarray:
+    """3x3 rotation matrix -> (w, x, y, z) with w >= 0 (batched over leading axes)."""
+    xyzw = Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_quat()
+    return canonical_quat(xyzw[..., [3, 0, 1, 2]])
+
+
+def make_pose(R: np.ndarray | None = None, t: np.ndarray | None = None) -> np.ndarray:
+    T = np.eye(4)
+    if R is not None:
+        T[:3, :3] = R
+    if t is not None:
+        T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
+    return T
+
+
+def pose_from_quat(q_wxyz: np.ndarray, t: np.ndarray) -> np.ndarray:
+    return make_pose(quat_to_matrix(q_wxyz), t)
+
+
+def pose_to_quat_t(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return matrix_to_quat(T[:3, :3]), np.array(T[:3, 3], dtype=np.float64)
+
+
+def inv(T: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid transform (batched over leading axes)."""
+    T = np.asarray(T, dtype=np.float64)
+    out = np.zeros_like(T)
+    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
+    out[..., :3, :3] = Rt
+    out[..., :3, 3] = -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3])
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 transform to (M, 3) points."""
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    """Geodesic angle between two rotations, in degrees."""
+    c = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+
+def chordal_distance(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    """Frobenius norm ||Ra - Rb||_F, the paper's landmark rotation metric (0 .. 2*sqrt(2))."""
+    return float(np.linalg.norm(np.asarray(Ra) - np.asarray(Rb)))
+
+
+def project_to_so3(M: np.ndarray) -> np.ndarray:
+    """Closest rotation to a 3x3 matrix in the Frobenius norm (SVD, det = +1)."""
+    U, _, Vt = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def chordal_mean_rotation(Rs: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Chordal L2 mean of rotations (K, 3, 3): the weighted mean matrix projected onto SO(3)."""
+    Rs = np.asarray(Rs, dtype=np.float64)
+    w = np.full(len(Rs), 1.0 / len(Rs)) if weights is None else np.asarray(weights) / np.sum(weights)
+    return project_to_so3(np.einsum("k,kij->ij", w, Rs))
+
+
+def average_poses(Ts: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Mean pose: chordal mean of the rotations, (weighted) mean of the translations."""
+    Ts = np.asarray(Ts, dtype=np.float64)
+    w = np.full(len(Ts), 1.0 / len(Ts)) if weights is None else np.asarray(weights) / np.sum(weights)
+    return make_pose(chordal_mean_rotation(Ts[:, :3, :3], w), np.einsum("k,ki->i", w, Ts[:, :3, 3]))
+
+
+def rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
+    axis = np.asarray(axis, dtype=np.float64)
+    return Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix()
+
+
+def exp_so3(omega: np.ndarray) -> np.ndarray:
+    return Rotation.from_rotvec(np.asarray(omega, dtype=np.float64)).as_matrix()
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+    """Camera pose T_wc (OpenCV axes) at `eye` looking at `target` with world `up`."""
+    z = np.asarray(target, float) - np.asarray(eye, float)
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-9:
+        x = np.cross(z, np.array([1.0, 0.0, 0.0]))
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return make_pose(np.stack([x, y, z], axis=1), eye)
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    return Rotation.random(random_state=rng).as_matrix()

@@ -1,0 +1,216 @@
+"""Object models: the built-in ambiguous shapes, YCB-Video model folders, symmetry descriptions."""
+
+from __future__ import annotations
+
+import dataclasses
+import zlib
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from scipy.spatial import ConvexHull
+from scipy.spatial.distance import pdist
+
+from workbench.geometry import rotation_about
+from workbench.records import ObjectModel, Symmetry
+
+# The PoseCNN protocol's ADD-S set for YCB-Video (the BOP list also counts the can, mug and marker).
+POSECNN_SYMMETRIC = ("024_bowl", "036_wood_block", "051_large_clamp", "052_extra_large_clamp", "061_foam_brick")
+
+N_MODEL_POINTS = 2620  # as YCB-Video's points.xyz
+
+
+class ModelError(ValueError):
+    pass
+
+
+def _flip(axis) -> tuple[tuple[float, ...], ...]:
+    R = rotation_about(np.asarray(axis, float), np.pi)
+    R[np.abs(R) < 1e-12] = 0.0
+    return tuple(tuple(float(v) for v in row) for row in R)
+
+
+def diameter_of(points: np.ndarray) -> float:
+    pts = points
+    if len(points) > 50:
+        try:
+            pts = points[ConvexHull(points).vertices]
+        except Exception:  # flat or degenerate point sets: fall back to all points
+            pts = points
+    return float(pdist(pts).max()) if len(pts) > 1 else 0.0
+
+
+def sample_points(mesh: trimesh.Trimesh, count: int = N_MODEL_POINTS, seed: int = 0) -> np.ndarray:
+    pts, _ = trimesh.sample.sample_surface_even(mesh, count, seed=seed)
+    if len(pts) < count:  # even sampling may return fewer; top up with plain sampling
+        extra, _ = trimesh.sample.sample_surface(mesh, count - len(pts), seed=seed + 1)
+        pts = np.vstack([pts, extra])
+    return np.asarray(pts, dtype=np.float64)
+
+
+# --- built-in shapes (YCB-like sizes in metres; the scene scales them up) ------------------
+
+
+def _revolve(profile_rz: list[tuple[float, float]], sections: int = 48) -> trimesh.Trimesh:
+    return trimesh.creation.revolve(np.asarray(profile_rz, dtype=np.float64), sections=sections)
+
+
+def _mug_mesh() -> trimesh.Trimesh:
+    r, h, wall = 0.042, 0.10, 0.006
+    body = _revolve([(0, -h / 2), (r, -h / 2), (r, h / 2), (r - wall, h / 2), (r - wall, -h / 2 + wall), (0, -h / 2 + wall)])
+    handle = trimesh.creation.torus(major_radius=0.028, minor_radius=0.008, major_sections=32, minor_sections=12)
+    handle.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))  # ring in the x-z plane
+    handle.apply_translation([r + 0.012, 0, 0])
+    return trimesh.util.concatenate([body, handle])
+
+
+def _can_mesh() -> trimesh.Trimesh:
+    return trimesh.creation.cylinder(radius=0.034, height=0.10, sections=48)
+
+
+def _box_mesh() -> trimesh.Trimesh:
+    return trimesh.creation.box(extents=[0.16, 0.06, 0.21])
+
+
+def _bowl_mesh() -> trimesh.Trimesh:
+    prof = [(0.0, -0.028)]
+    for a in np.linspace(0, np.pi / 2, 10):
+        prof.append((0.03 + 0.05 * np.sin(a), -0.028 + 0.055 * (1 - np.cos(a))))
+    for a in np.linspace(np.pi / 2, 0, 10):
+        prof.append((0.03 + 0.044 * np.sin(a), -0.022 + 0.049 * (1 - np.cos(a))))
+    prof.append((0.0, -0.022))
+    return _revolve(prof)
+
+
+def _clamp_mesh() -> trimesh.Trimesh:
+    # A bar along x with a jaw block at +x, symmetric under a flip about x except a thin knob on
+    # +z: seen from either side it looks the same (the mirror ambiguity of YCB's clamps).
+    bar = trimesh.creation.box(extents=[0.20, 0.03, 0.025])
+    jaw = trimesh.creation.box(extents=[0.04, 0.11, 0.025])
+    jaw.apply_translation([0.08, 0, 0])
+    knob = trimesh.creation.box(extents=[0.03, 0.02, 0.008])
+    knob.apply_translation([-0.06, 0, 0.0165])
+    return trimesh.util.concatenate([bar, jaw, knob])
+
+
+BUILTIN_COLORS = {
+    "mug": (200, 60, 50),
+    "can": (60, 120, 200),
+    "box": (220, 180, 60),
+    "bowl": (80, 170, 90),
+    "clamp": (160, 90, 200),
+}
+
+BUILTIN_SYMMETRIES = {
+    "mug": Symmetry(axis=(0.0, 0.0, 1.0), feature=(1.0, 0.0, 0.0)),
+    "can": Symmetry(axis=(0.0, 0.0, 1.0), adds=True),
+    "box": Symmetry(discrete=(_flip([1, 0, 0]), _flip([0, 1, 0]), _flip([0, 0, 1])), adds=True),
+    "bowl": Symmetry(axis=(0.0, 0.0, 1.0), adds=True),
+    "clamp": Symmetry(discrete=(_flip([1, 0, 0]),), adds=True),
+}
+
+_BUILTIN_MESHES = {"mug": _mug_mesh, "can": _can_mesh, "box": _box_mesh, "bowl": _bowl_mesh, "clamp": _clamp_mesh}
+BUILTIN_NAMES = tuple(_BUILTIN_MESHES)
+
+
+def builtin_model(name: str, scale: float = 1.0, seed: int = 0) -> ObjectModel:
+    if name not in _BUILTIN_MESHES:
+        raise ModelError(f"unknown built-in object {name!r}; choose from {', '.join(BUILTIN_NAMES)}")
+    mesh = _BUILTIN_MESHES[name]()
+    mesh.apply_scale(scale)
+    pts = sample_points(mesh, seed=seed)
+    return ObjectModel(name, pts, mesh, diameter_of(pts), BUILTIN_SYMMETRIES[name], BUILTIN_COLORS[name])
+
+
+def builtin_models(scale: float = 1.0) -> dict[str, ObjectModel]:
+    return {n: builtin_model(n, scale) for n in BUILTIN_NAMES}
+
+
+def scaled(model: ObjectModel, scale: float) -> ObjectModel:
+    mesh = None
+    if model.mesh is not None:
+        mesh = model.mesh.copy()
+        mesh.apply_scale(scale)
+    return dataclasses.replace(model, points=model.points * scale, mesh=mesh, diameter=model.diameter * scale)
+
+
+# --- YCB-Video models --------------------------------------------------------------------
+
+# Symmetry of the YCB-Video classes in their model frames (checked on points.xyz: the cans,
+# bowl and mug have their axis along z, the marker along y; boxes are flipped about their axes;
+# the clamps about their long axis, y).
+_Z, _Y = (0.0, 0.0, 1.0), (0.0, 1.0, 0.0)
+_BOX_FLIPS = (_flip([1, 0, 0]), _flip([0, 1, 0]), _flip([0, 0, 1]))
+YCB_SYMMETRIES = {
+    "002_master_chef_can": Symmetry(axis=_Z),
+    "003_cracker_box": Symmetry(discrete=_BOX_FLIPS),
+    "004_sugar_box": Symmetry(discrete=_BOX_FLIPS),
+    "005_tomato_soup_can": Symmetry(axis=_Z),
+    "007_tuna_fish_can": Symmetry(axis=_Z),
+    "008_pudding_box": Symmetry(discrete=_BOX_FLIPS),
+    "009_gelatin_box": Symmetry(discrete=_BOX_FLIPS),
+    "024_bowl": Symmetry(axis=_Z, adds=True),
+    "025_mug": Symmetry(axis=_Z, feature=(1.0, 0.0, 0.0)),
+    "036_wood_block": Symmetry(discrete=_BOX_FLIPS, adds=True),
+    "040_large_marker": Symmetry(axis=_Y),
+    "051_large_clamp": Symmetry(discrete=(_flip([0, 1, 0]),), adds=True),
+    "052_extra_large_clamp": Symmetry(discrete=(_flip([0, 1, 0]),), adds=True),
+    "061_foam_brick": Symmetry(discrete=_BOX_FLIPS, adds=True),
+}
+
+
+def symmetry_for(name: str) -> Symmetry:
+    if name in BUILTIN_SYMMETRIES:
+        return BUILTIN_SYMMETRIES[name]
+    return YCB_SYMMETRIES.get(name, Symmetry(adds=name in POSECNN_SYMMETRIC))
+
+
+def _feature_direction(points: np.ndarray, axis: np.ndarray) -> tuple[float, float, float]:
+    """Direction (normal to the axis) of the points farthest from it: the mug's handle."""
+    radial = points - np.outer(points @ axis, axis)
+    far = radial[np.argsort(np.linalg.norm(radial, axis=1))[-50:]].mean(axis=0)
+    far /= np.linalg.norm(far)
+    return tuple(float(v) for v in far)
+
+
+def _color_for(name: str) -> tuple[int, int, int]:
+    rng = np.random.default_rng(zlib.crc32(name.encode()))  # stable across runs, unlike hash()
+    return tuple(int(v) for v in rng.integers(60, 230, 3))
+
+
+def load_model_folder(folder: Path, name: str | None = None, load_mesh: bool = True) -> ObjectModel:
+    """One YCB-Video model folder: points.xyz (required) and textured_simple.obj (optional)."""
+    folder = Path(folder)
+    name = name or folder.name
+    pts_file = folder / "points.xyz"
+    if not pts_file.is_file():
+        raise ModelError(f"{pts_file}: model points file is missing")
+    try:
+        pts = np.loadtxt(pts_file, dtype=np.float64, ndmin=2)[:, :3]
+    except Exception as exc:
+        raise ModelError(f"{pts_file}: cannot read model points ({exc})") from None
+    if len(pts) == 0 or not np.all(np.isfinite(pts)):
+        raise ModelError(f"{pts_file}: empty or non-finite model points")
+    mesh = None
+    mesh_file = folder / "textured_simple.obj"
+    if load_mesh and mesh_file.is_file():
+        try:
+            loaded = trimesh.load(mesh_file, force="mesh", process=False, skip_materials=True)
+            mesh = loaded if isinstance(loaded, trimesh.Trimesh) and len(loaded.faces) else None
+        except Exception as exc:
+            raise ModelError(f"{mesh_file}: cannot read mesh ({exc})") from None
+    sym = symmetry_for(name)
+    if sym.feature is not None and sym.axis is not None:
+        sym = dataclasses.replace(sym, feature=_feature_direction(pts, np.asarray(sym.axis)))
+    color = BUILTIN_COLORS.get(name) or _color_for(name)
+    return ObjectModel(name, pts, mesh, diameter_of(pts), sym, color)
+
+
+def load_models(models_dir: Path, names: list[str] | None = None, load_mesh: bool = True) -> dict[str, ObjectModel]:
+    models_dir = Path(models_dir)
+    if not models_dir.is_dir():
+        raise ModelError(f"{models_dir}: models folder does not exist")
+    names = names if names is not None else sorted(p.name for p in models_dir.iterdir() if (p / "points.xyz").is_file())
+    if not names:
+        raise ModelError(f"{models_dir}: no model folders with points.xyz")
+    return {n: load_model_folder(models_dir / n, n, load_mesh) for n in names}
