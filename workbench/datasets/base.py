@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Iterator, Protocol
 
 import numpy as np
@@ -32,16 +32,8 @@ class Dataset(Protocol):
     classes: list[str]  # class index i (1-based, as in label images) is classes[i - 1]
     odometry_noise: OdometryNoise
     gt_landmarks: dict[str, np.ndarray]  # static object world poses T_wo, where known
+    has_odometry: bool  # frames carry odometry_pose
 
     def __len__(self) -> int: ...
 
     def __iter__(self) -> Iterator[Frame | SkippedFrame]: ...
-
-
-@dataclass
-class SequenceInfo:
-    """What a run reports about its input (goes into summary.json)."""
-
-    name: str
-    frames: int
-    extra: dict = field(default_factory=dict)

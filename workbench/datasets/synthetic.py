@@ -67,6 +67,7 @@ class SyntheticDataset:
     """Iterates Frames of the built-in scene. Same config and seed, same sequence."""
 
     name = "synthetic"
+    has_odometry = True
 
     def __init__(self, config: SyntheticConfig | None = None):
         self.cfg = cfg = config or SyntheticConfig()

@@ -186,6 +186,10 @@ class YcbvDataset:
     def __len__(self) -> int:
         return len(self.ids)
 
+    @property
+    def has_odometry(self) -> bool:
+        return self.odometry is not None
+
     def _meta_path(self, fid: int) -> Path:
         return self.dir / f"{fid:06d}-meta.mat"
 

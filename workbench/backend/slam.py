@@ -1,0 +1,155 @@
+"""Incremental object SLAM on iSAM2: a Pose3 per camera frame and per object landmark.
+
+One `ObjectSlam` per back end. Each frame adds its camera (initialised by odometry), an odometry
+between-factor, and one factor per object observation chosen by a `Strategy`
+(`workbench.backend.strategies`); then one iSAM2 update, so per-frame (online) estimates exist
+beside the final smoothed one.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import gtsam
+import numpy as np
+
+from workbench.records import Frame, PoseHypotheses
+
+log = logging.getLogger("workbench.backend")
+
+X = gtsam.symbol_shorthand.X  # cameras
+L = gtsam.symbol_shorthand.L  # object landmarks
+
+
+@dataclass
+class SlamParams:
+    # Observation covariance: rotation in radians; translation relative to the object's diameter
+    # (scale-free: the same setting serves the x5 built-in scene and real YCB-Video objects).
+    rotation_sigma: float = 0.1
+    translation_sigma_rel: float = 0.05
+    prior_sigma: float = 1e-4
+    # Component switches reach iSAM2 only through relinearisation: relinearise every update
+    # (skip 1) any variable that moved more than the threshold, so a changed argmax takes effect.
+    relinearize_threshold: float = 0.05
+    relinearize_skip: int = 1
+    final_iterations: int = 3  # extra iSAM2 updates at the end for the final smoothed estimate
+
+
+class Strategy(Protocol):
+    """Turns one observation (N hypotheses) into a factor and a landmark initial value."""
+
+    name: str
+
+    def observation_factor(self, key_camera: int, key_object: int, hyps: PoseHypotheses, frame: Frame) -> gtsam.NonlinearFactor | None: ...
+
+    def initial_relative_pose(self, hyps: PoseHypotheses, frame: Frame) -> np.ndarray | None: ...
+
+
+@dataclass
+class StepResult:
+    seconds: float
+    camera: np.ndarray  # online T_wc of this frame
+    factors_added: int
+    new_landmarks: list[str] = field(default_factory=list)
+
+
+class ObjectSlam:
+    def __init__(self, strategy: Strategy, odometry_sigmas: np.ndarray, params: SlamParams | None = None):
+        self.strategy = strategy
+        self.params = p = params or SlamParams()
+        ip = gtsam.ISAM2Params()
+        ip.setRelinearizeThreshold(p.relinearize_threshold)
+        ip.relinearizeSkip = p.relinearize_skip
+        self.isam = gtsam.ISAM2(ip)
+        self.odometry_noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(odometry_sigmas, dtype=np.float64))
+        self.prior_noise = gtsam.noiseModel.Isotropic.Sigma(6, p.prior_sigma)
+        self.frame_indices: list[int] = []  # dataset frame index of camera key X(i)
+        self.timestamps: list[float] = []
+        self.online_cameras: list[np.ndarray] = []
+        self.online_landmarks: list[dict[str, np.ndarray]] = []
+        self.landmark_keys: dict[str, int] = {}
+        self.observations: list[tuple[int, str]] = []  # (camera index, object) per factor added
+        self._last_odometry: np.ndarray | None = None
+        self._last_camera: np.ndarray | None = None
+        self._estimate: gtsam.Values | None = None
+        self.seconds: list[float] = []
+
+    @property
+    def name(self) -> str:
+        return self.strategy.name
+
+    def step(self, frame: Frame, hypotheses: list[PoseHypotheses], first_pose: np.ndarray | None = None) -> StepResult:
+        t0 = time.perf_counter()
+        i = len(self.frame_indices)
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        xi = X(i)
+        if i == 0:
+            T_wc = np.eye(4) if first_pose is None else np.asarray(first_pose)
+            graph.add(gtsam.PriorFactorPose3(xi, gtsam.Pose3(T_wc), self.prior_noise))
+        else:
+            rel = self._odometry_between(frame)
+            graph.add(gtsam.BetweenFactorPose3(X(i - 1), xi, gtsam.Pose3(rel), self.odometry_noise))
+            T_wc = self._last_camera @ rel
+        values.insert(xi, gtsam.Pose3(T_wc))
+        new_landmarks = []
+        n_obs = 0
+        for hyps in hypotheses:
+            key = self.landmark_keys.get(hyps.object)
+            is_new = key is None
+            if is_new:
+                init = self.strategy.initial_relative_pose(hyps, frame)
+                if init is None:
+                    continue
+                key = L(len(self.landmark_keys))
+            factor = self.strategy.observation_factor(xi, key, hyps, frame)
+            if factor is None:
+                continue
+            if is_new:
+                self.landmark_keys[hyps.object] = key
+                values.insert(key, gtsam.Pose3(T_wc @ init))
+                new_landmarks.append(hyps.object)
+            graph.add(factor)
+            self.observations.append((i, hyps.object))
+            n_obs += 1
+        self.isam.update(graph, values)
+        est = self.isam.calculateEstimatePose3(xi)
+        cam = est.matrix()
+        self._last_camera = cam
+        self._last_odometry = frame.odometry_pose
+        self.frame_indices.append(frame.index)
+        self.timestamps.append(frame.timestamp if frame.timestamp is not None else float(frame.index))
+        self.online_cameras.append(cam)
+        self.online_landmarks.append({n: self.isam.calculateEstimatePose3(k).matrix() for n, k in self.landmark_keys.items()})
+        dt = time.perf_counter() - t0
+        self.seconds.append(dt)
+        self._estimate = None
+        return StepResult(dt, cam, n_obs, new_landmarks)
+
+    def _odometry_between(self, frame: Frame) -> np.ndarray:
+        if frame.odometry_pose is None or self._last_odometry is None:
+            # No odometry: a weak "camera stays put" factor would be wrong for a moving camera;
+            # callers must give odometry (process checks this up front).
+            raise ValueError(f"{frame.source}: no odometry pose for this frame")
+        return np.linalg.inv(self._last_odometry) @ frame.odometry_pose
+
+    def finish(self) -> None:
+        for _ in range(self.params.final_iterations):
+            self.isam.update()
+        self._estimate = self.isam.calculateEstimate()
+
+    def estimate(self) -> gtsam.Values:
+        if self._estimate is None:
+            self._estimate = self.isam.calculateEstimate()
+        return self._estimate
+
+    def cameras(self) -> np.ndarray:
+        est = self.estimate()
+        return np.stack([est.atPose3(X(i)).matrix() for i in range(len(self.frame_indices))])
+
+    def landmarks(self) -> dict[str, np.ndarray]:
+        est = self.estimate()
+        return {n: est.atPose3(k).matrix() for n, k in self.landmark_keys.items()}

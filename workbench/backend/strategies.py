@@ -1,0 +1,175 @@
+"""Back ends by name: the max-mixture method and the paper's baselines, on the same interface.
+
+Every strategy sees the same hypotheses; they differ only in the factor they add per observation:
+- max-mixture: one max-mixture factor over all N hypotheses (the method);
+- averaging: a Gaussian factor on the mean hypothesis (chordal mean rotation, mean translation);
+- random: a Gaussian factor on one hypothesis drawn uniformly (seeded) — a single-hypothesis system;
+- single: a Gaussian factor on the first branch;
+- oracle: a Gaussian factor on the hypothesis closest to the ground truth (an upper bound);
+- odometry: no object factors.
+"""
+
+from __future__ import annotations
+
+import zlib
+
+import gtsam
+import numpy as np
+
+from workbench.backend.maxmix import MaxMixture, NullHypothesis, max_mixture_factor
+from workbench.backend.slam import ObjectSlam, SlamParams
+from workbench.geometry import average_poses, inv
+from workbench.metrics import add_error
+from workbench.records import Frame, ObjectModel, PoseHypotheses
+
+BACKENDS = ("max-mixture", "averaging", "random", "single", "oracle", "odometry")
+
+
+class _Base:
+    name = ""
+
+    def __init__(self, models: dict[str, ObjectModel], params: SlamParams, seed: int = 0):
+        self.models = models
+        self.params = params
+        self.seed = seed
+
+    def covariance(self, obj: str) -> np.ndarray:
+        d = self.models[obj].diameter if obj in self.models else 1.0
+        s = np.array([self.params.rotation_sigma] * 3 + [self.params.translation_sigma_rel * max(d, 1e-3)] * 3)
+        return np.diag(s**2)
+
+    def noise(self, obj: str) -> gtsam.noiseModel.Base:
+        return gtsam.noiseModel.Gaussian.Covariance(self.covariance(obj))
+
+    def choose(self, hyps: PoseHypotheses, frame: Frame) -> np.ndarray | None:
+        """The single measurement a Gaussian baseline uses."""
+        raise NotImplementedError
+
+    def observation_factor(self, kc: int, ko: int, hyps: PoseHypotheses, frame: Frame):
+        z = self.choose(hyps, frame)
+        if z is None:
+            return None
+        return gtsam.BetweenFactorPose3(kc, ko, gtsam.Pose3(z), self.noise(hyps.object))
+
+    def initial_relative_pose(self, hyps: PoseHypotheses, frame: Frame) -> np.ndarray | None:
+        return self.choose(hyps, frame)
+
+
+class Averaging(_Base):
+    name = "averaging"
+
+    def choose(self, hyps, frame):
+        return average_poses(hyps.poses, hyps.weights)
+
+
+class Random(_Base):
+    name = "random"
+
+    def choose(self, hyps, frame):
+        # Seeded per (run seed, frame, object), so a choice does not depend on what else was seen.
+        rng = np.random.default_rng([self.seed, frame.index, zlib.crc32(hyps.object.encode())])
+        return hyps.poses[rng.integers(hyps.n)]
+
+
+class Single(_Base):
+    name = "single"
+
+    def choose(self, hyps, frame):
+        return hyps.poses[0]
+
+
+class Oracle(_Base):
+    name = "oracle"
+
+    def choose(self, hyps, frame):
+        gt = frame.gt_object_poses.get(hyps.object)
+        if gt is None or hyps.object not in self.models:
+            return None
+        pts = self.models[hyps.object].points
+        return hyps.poses[int(np.argmin([add_error(T, gt, pts) for T in hyps.poses]))]
+
+
+class OdometryOnly(_Base):
+    name = "odometry"
+
+    def observation_factor(self, kc, ko, hyps, frame):
+        return None
+
+    def initial_relative_pose(self, hyps, frame):
+        return None
+
+
+class MaxMixtureStrategy(_Base):
+    name = "max-mixture"
+
+    def __init__(self, models, params, seed=0, null: NullHypothesis | None = None):
+        super().__init__(models, params, seed)
+        self.null = null
+        self.mixtures: list[tuple[int, str, MaxMixture]] = []  # (frame index, object, mixture)
+
+    def observation_factor(self, kc, ko, hyps, frame):
+        mix = MaxMixture(
+            hyps.poses,
+            self.covariance(hyps.object),
+            hyps.weights,
+            null=self.null,
+            null_measurement=average_poses(hyps.poses) if self.null else None,
+        )
+        self.mixtures.append((frame.index, hyps.object, mix))
+        return max_mixture_factor(kc, ko, mix)
+
+    def initial_relative_pose(self, hyps, frame):
+        # A new landmark starts at one hypothesis of its first observation: the most likely one
+        # when the front end gives weights, else the translation medoid. Spurious hypotheses mostly
+        # err in position while the near-truth and symmetric ones share the object's centre, so
+        # the medoid starts the landmark where it is; a wrong orientation is then corrected by
+        # component switches as later views disagree with it.
+        if hyps.weights is not None and np.ptp(hyps.weights) > 1e-9:
+            return hyps.poses[int(np.argmax(hyps.weights))]
+        return hyps.poses[medoid_index(hyps.poses)]
+
+
+def medoid_index(poses: np.ndarray) -> int:
+    t = poses[:, :3, 3]
+    return int(np.argmin(np.linalg.norm(t[:, None] - t[None], axis=2).sum(axis=1)))
+
+
+_STRATEGIES = {
+    "max-mixture": MaxMixtureStrategy,
+    "averaging": Averaging,
+    "random": Random,
+    "single": Single,
+    "oracle": Oracle,
+    "odometry": OdometryOnly,
+}
+
+
+def make_backend(
+    name: str,
+    models: dict[str, ObjectModel],
+    odometry_sigmas: np.ndarray,
+    params: SlamParams | None = None,
+    seed: int = 0,
+    null: NullHypothesis | None = None,
+) -> ObjectSlam:
+    if name not in _STRATEGIES:
+        raise ValueError(f"unknown back end {name!r}; choose from {', '.join(BACKENDS)}")
+    params = params or SlamParams()
+    cls = _STRATEGIES[name]
+    strategy = cls(models, params, seed, null) if cls is MaxMixtureStrategy else cls(models, params, seed)
+    return ObjectSlam(strategy, odometry_sigmas, params)
+
+
+def active_components(slam: ObjectSlam) -> list[tuple[int, str, int]]:
+    """(frame index, object, active component) for each max-mixture observation at the final estimate."""
+    strat = slam.strategy
+    if not isinstance(strat, MaxMixtureStrategy):
+        return []
+    cams = slam.cameras()
+    lms = slam.landmarks()
+    pos = {f: i for i, f in enumerate(slam.frame_indices)}
+    out = []
+    for f, obj, mix in strat.mixtures:
+        h = gtsam.Pose3(inv(cams[pos[f]]) @ lms[obj])
+        out.append((f, obj, mix.select(h)))
+    return out

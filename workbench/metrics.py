@@ -1,0 +1,95 @@
+"""Pose metrics: ADD / ADD-S and their AUC (PoseCNN protocol), APE / RPE through evo, landmark errors."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from workbench.geometry import chordal_distance, inv, rotation_angle_deg, transform_points
+
+
+def add_error(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray) -> float:
+    """ADD: mean distance between model points moved by the estimated and the true pose."""
+    return float(np.linalg.norm(transform_points(T_est, points) - transform_points(T_gt, points), axis=1).mean())
+
+
+def adds_error(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray) -> float:
+    """ADD-S: mean distance from each true-pose point to the closest estimated-pose point."""
+    est = transform_points(T_est, points)
+    gt = transform_points(T_gt, points)
+    d, _ = cKDTree(est).query(gt, k=1)
+    return float(d.mean())
+
+
+def auc(errors: np.ndarray, max_threshold: float = 0.1) -> float:
+    """Area under the accuracy-vs-threshold curve up to `max_threshold`, scaled to 0..100.
+
+    PoseCNN protocol: errors above the threshold (and missed detections, given as inf/NaN) are
+    failures. The curve is a step function, integrated exactly (VOC-style, no fixed step).
+    """
+    e = np.asarray(errors, dtype=np.float64).ravel()
+    n = len(e)
+    if n == 0:
+        return float("nan")
+    e = np.where(np.isfinite(e), e, np.inf)
+    e = np.sort(e[e <= max_threshold])
+    # accuracy(t) = #(e <= t) / n; integral over [0, T] = sum over sorted e_i of (T - e_i) / n.
+    return float(100.0 * np.sum(max_threshold - e) / (n * max_threshold))
+
+
+def pose_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
+    """(rotation error in degrees, translation error in metres) of one pose."""
+    return rotation_angle_deg(T_est[:3, :3], T_gt[:3, :3]), float(np.linalg.norm(T_est[:3, 3] - T_gt[:3, 3]))
+
+
+def trajectory_metrics(stamps: np.ndarray, est: np.ndarray, gt: np.ndarray) -> dict[str, float]:
+    """APE (translation RMSE, rotation mean) and RPE (translation RMSE, 1 frame) with evo.
+
+    No alignment: every back end and the ground truth share the first camera's frame (the first
+    camera is anchored at its ground-truth pose), which is what an online system must deliver.
+    """
+    from evo.core import metrics
+    from evo.core.trajectory import PoseTrajectory3D
+
+    t_est = PoseTrajectory3D(poses_se3=list(est), timestamps=np.asarray(stamps, float))
+    t_gt = PoseTrajectory3D(poses_se3=list(gt), timestamps=np.asarray(stamps, float))
+    ape_t = metrics.APE(metrics.PoseRelation.translation_part)
+    ape_t.process_data((t_gt, t_est))
+    ape_r = metrics.APE(metrics.PoseRelation.rotation_angle_deg)
+    ape_r.process_data((t_gt, t_est))
+    rpe_t = metrics.RPE(metrics.PoseRelation.translation_part, delta=1, delta_unit=metrics.Unit.frames, all_pairs=False)
+    rpe_t.process_data((t_gt, t_est))
+    return {
+        "ape_translation_rmse_m": float(ape_t.get_statistic(metrics.StatisticsType.rmse)),
+        "ape_rotation_mean_deg": float(ape_r.get_statistic(metrics.StatisticsType.mean)),
+        "rpe_translation_rmse_m": float(rpe_t.get_statistic(metrics.StatisticsType.rmse)),
+    }
+
+
+def landmark_errors(est: dict[str, np.ndarray], gt: dict[str, np.ndarray]) -> dict[str, tuple[float, float]]:
+    """Per landmark: (translation error m, chordal distance ||R_est - R_gt||_F)."""
+    return {
+        n: (float(np.linalg.norm(T[:3, 3] - gt[n][:3, 3])), chordal_distance(T[:3, :3], gt[n][:3, :3]))
+        for n, T in est.items()
+        if n in gt
+    }
+
+
+def landmark_summary(est: dict[str, np.ndarray], gt: dict[str, np.ndarray]) -> dict[str, float | None]:
+    errs = landmark_errors(est, gt)
+    if not errs:
+        return {"landmark_translation_mean_m": None, "landmark_chordal_mean": None}
+    v = np.array(list(errs.values()))
+    return {"landmark_translation_mean_m": float(v[:, 0].mean()), "landmark_chordal_mean": float(v[:, 1].mean())}
+
+
+def per_frame_camera_errors(est: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation (deg) and translation (m) error of each camera pose."""
+    rel = np.einsum("nij,njk->nik", inv(gt), est)
+    c = (np.trace(rel[:, :3, :3], axis1=1, axis2=2) - 1) / 2
+    return np.degrees(np.arccos(np.clip(c, -1, 1))), np.linalg.norm(est[:, :3, 3] - gt[:, :3, 3], axis=1)
+
+
+def running_average(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float64)
+    return np.cumsum(x) / np.arange(1, len(x) + 1)

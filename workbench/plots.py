@@ -1,0 +1,74 @@
+"""The paper's figures for a run: running camera errors (Fig. 6), landmark error over time (Fig. 8),
+top view of trajectories and objects (Fig. 7). Matplotlib, headless."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def _color(name: str):
+    from workbench.record import BACKEND_COLORS
+
+    return tuple(c / 255 for c in BACKEND_COLORS.get(name, (0, 0, 0)))
+
+
+def running_errors(path: Path, frames: np.ndarray, series: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
+    """series: backend -> (running mean rotation error deg, running mean translation error m)."""
+    fig, (a, b) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    for name, (rot, trans) in series.items():
+        a.plot(frames, rot, label=name, color=_color(name))
+        b.plot(frames, trans, label=name, color=_color(name))
+    a.set_ylabel("rotation error, running mean (deg)")
+    b.set_ylabel("translation error, running mean (m)")
+    b.set_xlabel("frame")
+    for ax in (a, b):
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    a.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def landmark_errors(path: Path, frames: np.ndarray, series: dict[str, np.ndarray]) -> None:
+    """series: backend -> mean landmark translation error (m) of the online estimate per frame."""
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for name, err in series.items():
+        ax.plot(frames, err, label=name, color=_color(name))
+    ax.set_xlabel("frame")
+    ax.set_ylabel("mean landmark translation error (m)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def top_view(path: Path, trajectories: dict[str, np.ndarray], objects_gt: dict[str, np.ndarray], objects_est: dict[str, dict[str, np.ndarray]]) -> None:
+    """trajectories: name -> (N, 3) positions (include 'ground_truth'); objects: name -> T_wo."""
+    gt = trajectories.get("ground_truth", next(iter(trajectories.values())))
+    # The two axes along which the ground-truth path spreads most form the "top" view.
+    axes = np.argsort(np.ptp(gt, axis=0))[::-1][:2]
+    fig, ax = plt.subplots(figsize=(7, 7))
+    for name, p in trajectories.items():
+        ax.plot(p[:, axes[0]], p[:, axes[1]], label=name, color=_color(name), lw=2.2 if name == "ground_truth" else 1.2)
+    for name, T in objects_gt.items():
+        ax.scatter(T[axes[0], 3], T[axes[1], 3], marker="*", s=120, color="k")
+        ax.annotate(name, (T[axes[0], 3], T[axes[1], 3]), fontsize=7)
+    for backend, objs in objects_est.items():
+        for T in objs.values():
+            ax.scatter(T[axes[0], 3], T[axes[1], 3], marker="o", s=18, color=_color(backend))
+    ax.set_aspect("equal")
+    ax.set_xlabel("xyz"[axes[0]] + " (m)")
+    ax.set_ylabel("xyz"[axes[1]] + " (m)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,115 @@
+"""python -m workbench.process DATASET — run front end + back ends over a dataset, write a run folder.
+
+DATASET is `synthetic` (the built-in scene) or a YCB-Video root (with --video). Writes
+OUT/NAME/{recording.rrd, summary.json, trajectories/, plots/}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from workbench.backend.strategies import BACKENDS
+
+
+def build_parser() -> argparse.ArgumentParser:
+    import rerun as rr
+
+    p = argparse.ArgumentParser(prog="python -m workbench.process", description=__doc__.split("\n")[0])
+    p.add_argument("dataset", help="'synthetic' or the path of a YCB-Video root")
+    p.add_argument("--video", help="YCB-Video video id, e.g. 0050")
+    p.add_argument("--trajectory", type=Path, help="ground-truth camera trajectory (TUM) to run the video's whole length")
+    p.add_argument("--odometry", type=Path, help="odometry trajectory (TUM, one pose per frame), e.g. ORB-SLAM3's")
+    p.add_argument("--models", type=Path, help="synthetic: use these YCB-Video models instead of the built-in shapes")
+    p.add_argument("--frames", type=int, help="number of frames (synthetic default 300)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("recordings"), help="parent folder of the run folder (default recordings/)")
+    p.add_argument("--name", help="run folder name (default: derived from the dataset and seed)")
+    p.add_argument("--frontend", choices=["simulated"], default="simulated", help="hypothesis source (default: the ambiguity simulator)")
+    p.add_argument("--backend", action="append", choices=BACKENDS, help="back end to run (repeatable; default: all)")
+    p.add_argument("--hypotheses", type=int, default=5, help="N hypotheses per object (simulator)")
+    p.add_argument("--inclusion-rate", type=float, default=0.9, help="simulator: P(a near-truth hypothesis is included)")
+    p.add_argument("--null-hypothesis", action="store_true", help="max-mixture: add a wide 'all hypotheses wrong' component")
+    p.add_argument("--no-record", action="store_true", help="do not write recording.rrd")
+    p.add_argument("--no-images", action="store_true", help="do not render / read images (faster; back ends only)")
+    p.add_argument("--no-plots", action="store_true")
+    rr.script_add_args(p)  # --connect/--serve/--save as in Rerun's examples
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    logging.getLogger("evo").setLevel(logging.WARNING)  # evo logs every file it writes
+    # Heavy imports after argument parsing, so --help is fast.
+    from workbench.backend.maxmix import NullHypothesis
+    from workbench.datasets import DatasetError, open_dataset
+    from workbench.frontends.simulated import SimulatorConfig
+    from workbench.pipeline import RunConfig, run
+
+    try:
+        ds = open_dataset(
+            args.dataset,
+            video=args.video,
+            trajectory=args.trajectory,
+            odometry=args.odometry,
+            frames=args.frames,
+            seed=args.seed,
+            models=args.models,
+            images=not args.no_images,
+        )
+    except DatasetError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    name = args.name or (ds.name.replace("/", "-") + (f"-seed{args.seed}" if args.dataset == "synthetic" else ""))
+    sinks = _extra_sinks(args)
+    cfg = RunConfig(
+        out=args.out,
+        name=name,
+        backends=tuple(args.backend) if args.backend else BACKENDS,
+        seed=args.seed,
+        simulator=SimulatorConfig(n=args.hypotheses, inclusion_rate=args.inclusion_rate, seed=args.seed),
+        null_hypothesis=NullHypothesis() if args.null_hypothesis else None,
+        record=not args.no_record,
+        extra_sinks=sinks,
+        plots=not args.no_plots,
+    )
+    print(f"{ds.name}: {len(ds)} frames, front end: {args.frontend}, back ends: {', '.join(cfg.backends)} -> {cfg.out / cfg.name}")
+    try:
+        result = run(ds, cfg)
+    except DatasetError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    _print_summary(result.summary)
+    print(f"wrote {result.folder}/ (open the recording with: rerun {result.folder / 'recording.rrd'})")
+    return 130 if result.interrupted else 0
+
+
+def _extra_sinks(args) -> tuple:
+    import rerun as rr
+
+    sinks = []
+    if getattr(args, "connect", False):
+        sinks.append(rr.GrpcSink(args.url) if getattr(args, "url", None) else rr.GrpcSink())
+    if getattr(args, "serve", False) or getattr(args, "serve_web", False):
+        sinks.append(rr.GrpcServerSink())
+    return tuple(sinks)
+
+
+def _print_summary(summary: dict) -> None:
+    rows = summary["backends"]
+    if not rows:
+        return
+    cols = ["ape_translation_rmse_m", "ape_rotation_mean_deg", "rpe_translation_rmse_m", "landmark_translation_mean_m", "landmark_chordal_mean", "seconds_per_frame"]
+    short = ["APE t (m)", "APE R (deg)", "RPE t (m)", "lm t (m)", "lm chordal", "s/frame"]
+    print(f"{'back end':<12}" + "".join(f"{s:>12}" for s in short))
+    for name, m in rows.items():
+        print(f"{name:<12}" + "".join(f"{m[c]:>12.4f}" if m[c] is not None else f"{'-':>12}" for c in cols))
+    if summary["skipped_frames"]["count"]:
+        print(f"skipped {summary['skipped_frames']['count']} frames (reasons in summary.json)")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
