@@ -54,7 +54,7 @@ def top_view(path: Path, trajectories: dict[str, np.ndarray], objects_gt: dict[s
     """trajectories: name -> (N, 3) positions (include 'ground_truth'); objects: name -> T_wo."""
     gt = trajectories.get("ground_truth", next(iter(trajectories.values())))
     # The two axes along which the ground-truth path spreads most form the "top" view.
-    axes = np.argsort(np.ptp(gt, axis=0))[::-1][:2]
+    axes = np.sort(np.argsort(np.ptp(gt, axis=0))[::-1][:2])
     fig, ax = plt.subplots(figsize=(7, 7))
     for name, p in trajectories.items():
         ax.plot(p[:, axes[0]], p[:, axes[1]], label=name, color=_color(name), lw=2.2 if name == "ground_truth" else 1.2)

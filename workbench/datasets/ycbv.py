@@ -208,7 +208,8 @@ class YcbvDataset:
                 continue
             if not found_k and "K" in meta:
                 K = meta["K"]
-                self.intrinsics = CameraIntrinsics(K[0, 0], K[1, 1], K[0, 2], K[1, 2], 640, 480)
+                w, h = self._image_size(fid)
+                self.intrinsics = CameraIntrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), w, h)
                 self.factor_depth = meta.get("factor_depth", self.factor_depth)
                 found_k = True
             T_wc = self._camera_pose(fid, meta)
@@ -224,6 +225,10 @@ class YcbvDataset:
             self.models = load_models(self.root / "models", present, load_mesh=False)
         except ModelError as exc:
             raise DatasetError(str(exc)) from None
+
+    def _image_size(self, fid: int) -> tuple[int, int]:
+        img = cv2.imread(str(self.dir / f"{fid:06d}-color.png"), cv2.IMREAD_UNCHANGED)
+        return (img.shape[1], img.shape[0]) if img is not None else (YCB_INTRINSICS.width, YCB_INTRINSICS.height)
 
     def _camera_pose(self, fid: int, meta: dict | None) -> np.ndarray | None:
         if meta is not None and "T_cw" in meta:

@@ -1,0 +1,64 @@
+import numpy as np
+import pytest
+
+from workbench.geometry import make_pose, rotation_about
+from workbench.metrics import add_error, adds_error
+from workbench.objects import BUILTIN_NAMES, builtin_model, load_model_folder, load_models, ModelError
+
+
+def test_builtin_models_are_scaled_and_have_points():
+    for name in BUILTIN_NAMES:
+        m1 = builtin_model(name, 1.0)
+        m5 = builtin_model(name, 5.0)
+        assert m1.points.shape == (2620, 3)
+        assert 0.08 < m1.diameter < 0.35  # YCB-like sizes before scaling
+        assert m5.diameter == pytest.approx(5 * m1.diameter, rel=0.05)
+
+
+@pytest.mark.parametrize("name", ["box", "clamp"])
+def test_discrete_symmetries_map_the_object_onto_itself(name):
+    m = builtin_model(name)
+    for R in m.symmetry.discrete_rotations():
+        S = make_pose(R)
+        adds = adds_error(S, np.eye(4), m.points)
+        add = add_error(S, np.eye(4), m.points)
+        assert adds < 0.05 * m.diameter, "symmetric pose must look the same (small ADD-S)"
+        assert add > 0.2 * m.diameter, "but it is a different pose (large ADD)"
+
+
+@pytest.mark.parametrize("name", ["can", "bowl"])
+def test_continuous_symmetry(name):
+    m = builtin_model(name)
+    S = make_pose(rotation_about(m.symmetry.axis, 1.3))
+    assert adds_error(S, np.eye(4), m.points) < 0.03 * m.diameter
+
+
+def test_mug_handle_breaks_the_symmetry():
+    from scipy.spatial import cKDTree
+
+    m = builtin_model("mug")
+    rotated = m.points @ rotation_about(m.symmetry.axis, np.pi).T
+    d, _ = cKDTree(rotated).query(m.points)
+    assert d.max() > 0.1 * m.diameter  # the handle's points find no partner: not symmetric
+    assert np.median(d) < 0.02 * m.diameter  # while the body is
+
+
+def test_ycb_models_load(ycbv_root):
+    models = load_models(ycbv_root / "models", ["025_mug", "024_bowl", "051_large_clamp"])
+    mug = models["025_mug"]
+    assert mug.points.shape[1] == 3 and len(mug.points) >= 2620
+    assert 0.1 < mug.diameter < 0.2
+    assert mug.mesh is not None and len(mug.mesh.faces) > 10000
+    # the mug's handle direction is found from its points: far from the axis
+    f = np.asarray(mug.symmetry.feature)
+    assert abs(np.linalg.norm(f) - 1) < 1e-9 and abs(f[2]) < 0.2
+    assert models["051_large_clamp"].symmetry.adds and models["024_bowl"].symmetry.axis is not None
+
+
+def test_missing_model_folder_is_a_clear_error(tmp_path):
+    with pytest.raises(ModelError, match="points.xyz"):
+        load_model_folder(tmp_path / "nothing")
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "points.xyz").write_text("1 2 x\n")
+    with pytest.raises(ModelError, match="cannot read"):
+        load_model_folder(tmp_path / "bad")

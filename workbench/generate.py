@@ -1,0 +1,100 @@
+"""python -m workbench.generate synthetic --out DIR — write the built-in scene in YCB-Video's layout.
+
+DIR/data/0000/<frame>-{color,depth,label}.png, -meta.mat, -box.txt; DIR/models/<class>/points.xyz
+and textured_simple.obj; classes.txt; keyframe.txt; trajectories/ground_truth/0000.txt and
+trajectories/odometry/0000.txt (TUM). `workbench.datasets.ycbv` reads it back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import scipy.io
+from tqdm import tqdm
+
+from workbench.datasets.base import DatasetError
+from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
+from workbench.datasets.tum import write_tum
+from workbench.geometry import inv
+
+VIDEO = "0000"
+DEPTH_FACTOR = 1000.0  # millimetres: the scene is metres across, beyond uint16 at YCB's 1/10000 m
+
+
+def write_models(ds: SyntheticDataset, root: Path) -> None:
+    for name, model in ds.models.items():
+        d = root / "models" / name
+        d.mkdir(parents=True, exist_ok=True)
+        np.savetxt(d / "points.xyz", model.points, fmt="%.6f")
+        if model.mesh is not None:
+            model.mesh.export(d / "textured_simple.obj")
+    (root / "classes.txt").write_text("\n".join(ds.classes) + "\n")
+
+
+def write_frame(ds: SyntheticDataset, frame, root: Path) -> None:
+    d = root / "data" / VIDEO
+    fid = f"{frame.index + 1:06d}"
+    cv2.imwrite(str(d / f"{fid}-color.png"), frame.rgb[:, :, ::-1])
+    cv2.imwrite(str(d / f"{fid}-depth.png"), np.clip(np.rint(frame.depth * DEPTH_FACTOR), 0, 65535).astype(np.uint16))
+    cv2.imwrite(str(d / f"{fid}-label.png"), frame.label.astype(np.uint8))
+    names = [det.object for det in frame.detections]
+    cls = np.array([[ds.classes.index(n) + 1] for n in names], dtype=np.uint8).reshape(-1, 1)
+    poses = np.stack([frame.gt_object_poses[n][:3] for n in names], axis=2) if names else np.zeros((3, 4, 0))
+    scipy.io.savemat(
+        d / f"{fid}-meta.mat",
+        {
+            "cls_indexes": cls,
+            "poses": poses,
+            "intrinsic_matrix": ds.intrinsics.K,
+            "factor_depth": np.array([[DEPTH_FACTOR]]),
+            "rotation_translation_matrix": inv(frame.gt_camera_pose)[:3],
+        },
+    )
+    with open(d / f"{fid}-box.txt", "w") as f:
+        for det in frame.detections:
+            f.write(f"{det.object} {det.box[0]:.2f} {det.box[1]:.2f} {det.box[2]:.2f} {det.box[3]:.2f}\n")
+
+
+def generate(config: SyntheticConfig, root: Path, progress: bool = True) -> SyntheticDataset:
+    config.render = True
+    ds = SyntheticDataset(config)
+    root = Path(root)
+    (root / "data" / VIDEO).mkdir(parents=True, exist_ok=True)
+    write_models(ds, root)
+    stamps, poses = [], []
+    for frame in tqdm(ds, total=len(ds), desc="generate", unit="frame", disable=not progress):
+        write_frame(ds, frame, root)
+        stamps.append(frame.timestamp)
+        poses.append(frame.gt_camera_pose)
+    (root / "keyframe.txt").write_text("".join(f"{VIDEO}/{k + 1:06d}\n" for k in range(len(ds))))
+    write_tum(root / "trajectories" / "ground_truth" / f"{VIDEO}.txt", np.array(stamps), np.stack(poses))
+    write_tum(root / "trajectories" / "odometry" / f"{VIDEO}.txt", np.array(stamps), ds.odometry_poses)
+    return ds
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m workbench.generate", description=__doc__.split("\n")[0])
+    p.add_argument("scene", choices=["synthetic"])
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--frames", type=int, default=SyntheticConfig.frames)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--models", type=Path, help="real YCB-Video models instead of the built-in shapes")
+    args = p.parse_args(argv)
+    import logging
+
+    logging.getLogger("evo").setLevel(logging.WARNING)
+    try:
+        generate(SyntheticConfig(frames=args.frames, seed=args.seed, models_dir=args.models), args.out)
+    except DatasetError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.out} (read it with: python -m workbench.process {args.out} --video {VIDEO})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
