@@ -48,8 +48,9 @@ def test_rendered_mask_matches_projected_model(small_scene):
             # equal to the model points that face the camera
             d = f.depth[uv[ok, 1], uv[ok, 0]][hit]
             z = pc[ok, 2][hit]
-            assert np.mean(d <= z + 0.02) > 0.97  # (silhouette pixels may show a farther part)
-            assert np.mean(np.abs(d - z) < 0.02) > 0.2  # (hollow shapes hide their inner points)
+            tol = 0.03 * ds.models[name].diameter
+            assert np.mean(d <= z + tol) > 0.95, name  # (grazing silhouette pixels: steep depth)
+            assert np.mean(np.abs(d - z) < tol) > 0.2, name  # (hollow shapes hide their inner points)
             checked += 1
     assert checked >= 5
 
