@@ -1,4 +1,5 @@
 import numpy as np
+from scipy.spatial import cKDTree
 
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.datasets.tum import relative_motions
@@ -44,13 +45,16 @@ def test_rendered_mask_matches_projected_model(small_scene):
             ok = (uv[:, 0] >= 0) & (uv[:, 0] < 640) & (uv[:, 1] >= 0) & (uv[:, 1] < 480)
             hit = f.label[uv[ok, 1], uv[ok, 0]] == i + 1
             assert hit.mean() > 0.9, f"{name} frame {k}: only {hit.mean():.2f} of its points on its mask"
-            # rendered depth is the object's own front surface: never behind a model point, and
-            # equal to the model points that face the camera
-            d = f.depth[uv[ok, 1], uv[ok, 0]][hit]
-            z = pc[ok, 2][hit]
-            tol = 0.03 * ds.models[name].diameter
-            assert np.mean(d <= z + tol) > 0.95, name  # (grazing silhouette pixels: steep depth)
-            assert np.mean(np.abs(d - z) < tol) > 0.2, name  # (hollow shapes hide their inner points)
+            # the rendered depth inside the mask, back-projected and moved into the object
+            # frame, lies on the model's surface
+            v, u = np.nonzero(f.label == i + 1)
+            z = f.depth[v, u]
+            K = ds.intrinsics
+            pts_c = np.stack([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z], axis=1)
+            pts_o = transform_points(inv(T_co), pts_c)
+            dist, _ = cKDTree(ds.models[name].points).query(pts_o)
+            diam = ds.models[name].diameter
+            assert np.median(dist) < 0.02 * diam and np.percentile(dist, 95) < 0.05 * diam, name
             checked += 1
     assert checked >= 5
 

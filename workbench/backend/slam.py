@@ -28,8 +28,12 @@ L = gtsam.symbol_shorthand.L  # object landmarks
 class SlamParams:
     # Observation covariance: rotation in radians; translation relative to the object's diameter
     # (scale-free: the same setting serves the x5 built-in scene and real YCB-Video objects).
-    rotation_sigma: float = 0.1
-    translation_sigma_rel: float = 0.05
+    # The rotation sigma is deliberately looser than a good hypothesis's error: a camera metres
+    # away turns a few degrees of object rotation into decimetres of camera position, so a tight
+    # rotation term lets rotation noise drag the trajectory (tuned on seeds 10-11, not the
+    # benchmark's seeds; see benchmarks/README.md).
+    rotation_sigma: float = 0.2
+    translation_sigma_rel: float = 0.03
     prior_sigma: float = 1e-4
     # Component switches reach iSAM2 only through relinearisation: relinearise every update
     # (skip 1) any variable that moved more than the threshold, so a changed argmax takes effect.

@@ -27,7 +27,7 @@ class SimulatorConfig:
     translation_noise_rel: float = 0.02  # x object diameter
     spurious_fraction: float = 0.3  # of the wrong hypotheses of an ambiguous view
     spurious_rotation_deg: float = 40.0
-    spurious_translation_rel: float = 0.3  # x object diameter, along the viewing ray (x0.4 across)
+    spurious_translation_rel: float = 0.5  # x object diameter, along the viewing ray (x0.4 across): RGB-only depth errs most
     seed: int = 0
 
 

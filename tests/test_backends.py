@@ -1,0 +1,90 @@
+import json
+
+import numpy as np
+import pytest
+
+from workbench.backend.strategies import BACKENDS, active_components, make_backend
+from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
+from workbench.frontends.simulated import SimulatedFrontend
+from workbench.metrics import trajectory_metrics
+from workbench.pipeline import SUMMARY_KEYS, RunConfig, run
+
+
+def _run_all(frames, seed, names):
+    ds = SyntheticDataset(SyntheticConfig(frames=frames, seed=seed, render=False))
+    fe = SimulatedFrontend(ds.models)
+    bes = {n: make_backend(n, ds.models, ds.odometry_noise.sigmas(), seed=seed) for n in names}
+    gt, st = [], []
+    for f in ds:
+        h = fe(f)
+        for b in bes.values():
+            b.step(f, h, first_pose=ds.camera_poses[0])
+        gt.append(f.gt_camera_pose)
+        st.append(f.timestamp)
+    for b in bes.values():
+        b.finish()
+    return ds, bes, {n: trajectory_metrics(np.array(st), b.cameras(), np.stack(gt)) for n, b in bes.items()}
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_max_mixture_beats_random_and_averaging(seed):
+    _, bes, m = _run_all(300, seed, ["max-mixture", "averaging", "random", "odometry"])
+    ape = {n: v["ape_translation_rmse_m"] for n, v in m.items()}
+    assert ape["max-mixture"] < 0.7 * ape["averaging"], ape
+    assert ape["max-mixture"] < 0.5 * ape["random"], ape
+    assert ape["max-mixture"] < 0.1 * ape["odometry"], ape
+    # the max-mixture used more than one branch: ambiguity was resolved, not ignored
+    act = active_components(bes["max-mixture"])
+    assert len(act) > 500 and len({a for _, _, a in act}) == 5
+
+
+def test_random_is_seeded_and_single_uses_branch_zero():
+    _, a, ma = _run_all(30, 5, ["random", "single"])
+    _, b, mb = _run_all(30, 5, ["random", "single"])
+    assert ma == mb
+    assert not np.allclose(a["random"].cameras(), a["single"].cameras())
+
+
+def test_run_folder_summary_matches_evo_on_tum_files(tmp_path):
+    from evo.core import metrics
+    from evo.tools import file_interface
+
+    ds = SyntheticDataset(SyntheticConfig(frames=40, seed=2, render=False))
+    res = run(ds, RunConfig(out=tmp_path, name="r", record=False, progress=False))
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert summary["dataset"] == "synthetic" and summary["frames"] == 40 and summary["seed"] == 0
+    assert set(summary["backends"]) == set(BACKENDS)
+    gt = file_interface.read_tum_trajectory_file(str(tmp_path / "r/trajectories/ground_truth.tum"))
+    for name, vals in summary["backends"].items():
+        assert set(vals) == set(SUMMARY_KEYS)
+        est = file_interface.read_tum_trajectory_file(str(tmp_path / f"r/trajectories/{name}.tum"))
+        ape = metrics.APE(metrics.PoseRelation.translation_part)
+        ape.process_data((gt, est))
+        assert vals["ape_translation_rmse_m"] == pytest.approx(ape.get_statistic(metrics.StatisticsType.rmse), rel=1e-4, abs=1e-6)
+        rpe = metrics.RPE(metrics.PoseRelation.translation_part, delta=1, delta_unit=metrics.Unit.frames)
+        rpe.process_data((gt, est))
+        assert vals["rpe_translation_rmse_m"] == pytest.approx(rpe.get_statistic(metrics.StatisticsType.rmse), rel=1e-4, abs=1e-6)
+    for p in ("camera_error_running_mean.png", "landmark_error.png", "top_view.png"):
+        assert (tmp_path / "r" / "plots" / p).stat().st_size > 10_000
+    assert summary["backends"]["odometry"]["landmark_translation_mean_m"] is None
+    assert res.summary == summary
+
+
+def test_evo_command_line_agrees(tmp_path):
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    ds = SyntheticDataset(SyntheticConfig(frames=30, seed=1, render=False))
+    run(ds, RunConfig(out=tmp_path, name="r", backends=("max-mixture",), record=False, plots=False, progress=False))
+    evo_ape = Path(sys.executable).parent / "evo_ape"
+    if not evo_ape.exists():
+        evo_ape = shutil.which("evo_ape")
+    out = subprocess.run(
+        [str(evo_ape), "tum", str(tmp_path / "r/trajectories/ground_truth.tum"), str(tmp_path / "r/trajectories/max-mixture.tum"), "--no_warnings"],
+        capture_output=True, text=True, check=True,
+    ).stdout
+    rmse = float(next(line.split()[1] for line in out.splitlines() if line.strip().startswith("rmse")))
+    summary = json.loads((tmp_path / "r/summary.json").read_text())
+    assert rmse == pytest.approx(summary["backends"]["max-mixture"]["ape_translation_rmse_m"], rel=1e-3)
