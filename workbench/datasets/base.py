@@ -7,7 +7,8 @@ from typing import Iterator, Protocol
 
 import numpy as np
 
-from workbench.records import CameraIntrinsics, Frame, ObjectModel, SkippedFrame
+from workbench.geometry import transform_points
+from workbench.records import CameraIntrinsics, Detection, Frame, ObjectModel, SkippedFrame
 
 
 class DatasetError(RuntimeError):
@@ -37,3 +38,19 @@ class Dataset(Protocol):
     def __len__(self) -> int: ...
 
     def __iter__(self) -> Iterator[Frame | SkippedFrame]: ...
+
+
+def in_view_detection(K: CameraIntrinsics, name: str, points: np.ndarray, T_co: np.ndarray, min_fraction: float) -> Detection | None:
+    """A detection for frames without images: the object counts as seen where at least
+    `min_fraction` of its model points lie in front of the camera and inside the image."""
+    pc = transform_points(T_co, points)
+    front = pc[:, 2] > 0.05
+    if front.sum() < min_fraction * len(pc):
+        return None
+    uv = K.project(pc[front])
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < K.width) & (uv[:, 1] >= 0) & (uv[:, 1] < K.height)
+    frac = float(inside.sum() / len(pc))
+    if frac < min_fraction:
+        return None
+    (x1, y1), (x2, y2) = uv[inside].min(axis=0), uv[inside].max(axis=0)
+    return Detection(name, (float(x1), float(y1), float(x2), float(y2)), visibility=frac)

@@ -20,9 +20,9 @@ import cv2
 import numpy as np
 import scipy.io
 
-from workbench.datasets.base import DatasetError, OdometryNoise
+from workbench.datasets.base import DatasetError, OdometryNoise, in_view_detection
 from workbench.datasets.tum import read_tum
-from workbench.geometry import inv, transform_points
+from workbench.geometry import inv
 from workbench.objects import ModelError, load_models
 from workbench.records import CameraIntrinsics, Detection, Frame, SkippedFrame
 
@@ -273,24 +273,10 @@ class YcbvDataset:
             for name, T_wo in self.gt_landmarks.items():
                 T_co = T_cw @ T_wo
                 frame.gt_object_poses[name] = T_co
-                det = self._in_view(name, T_co)
+                det = in_view_detection(self.intrinsics, name, self.models[name].points, T_co, self.min_in_view)
                 if det is not None:
                     frame.detections.append(det)
         return frame
-
-    def _in_view(self, name: str, T_co: np.ndarray) -> Detection | None:
-        K = self.intrinsics
-        pc = transform_points(T_co, self.models[name].points)
-        front = pc[:, 2] > 0.05
-        if not front.any():
-            return None
-        uv = K.project(pc[front])
-        inside = (uv[:, 0] >= 0) & (uv[:, 0] < K.width) & (uv[:, 1] >= 0) & (uv[:, 1] < K.height)
-        frac = inside.sum() / len(pc)
-        if frac < self.min_in_view:
-            return None
-        (x1, y1), (x2, y2) = uv[inside].min(axis=0), uv[inside].max(axis=0)
-        return Detection(name, (float(x1), float(y1), float(x2), float(y2)), visibility=float(frac))
 
     def _timestamp(self, k: int, fid: int) -> float:
         if self.trajectory is not None and fid - 1 < len(self.traj_stamps):

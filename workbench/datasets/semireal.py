@@ -1,0 +1,99 @@
+"""Semi-real sequences: a real YCB-Video camera trajectory with its real ORB-SLAM3 odometry, and
+YCB-Video objects placed where that camera looks.
+
+`../shared` carries trajectories and odometry for many videos but annotations for few; this
+reader gives every such video a static scene: the centre is the point closest to all the
+cameras' optical axes (the table-top the video circles), "up" is the cameras' mean up vector,
+and the objects stand on that plane around the centre. Objects are detected wherever at least
+half their model points project into the image (no images: back-end runs only).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from workbench.datasets.base import DatasetError, in_view_detection
+from workbench.datasets.synthetic import YCB_STAND_INS
+from workbench.datasets.tum import read_tum
+from workbench.datasets.ycbv import ORBSLAM3_NOISE, YCB_INTRINSICS
+from workbench.geometry import inv, make_pose, rotation_about
+from workbench.objects import load_models
+from workbench.records import Frame, SkippedFrame
+
+
+def scene_centre(poses: np.ndarray) -> np.ndarray:
+    """Least-squares point closest to every camera's optical axis."""
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for T in poses:
+        d = T[:3, 2]
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        b += P @ T[:3, 3]
+    return np.linalg.solve(A, b)
+
+
+class SemiRealDataset:
+    has_odometry = True
+
+    def __init__(
+        self,
+        trajectory: Path,
+        odometry: Path,
+        models_dir: Path,
+        seed: int = 0,
+        objects: tuple[str, ...] = tuple(YCB_STAND_INS.values()),
+        frames: int | None = None,
+        spread: float = 0.18,
+        min_in_view: float = 0.5,
+    ):
+        self.name = f"semireal/{Path(trajectory).stem}"
+        self.stamps, self.poses = read_tum(Path(trajectory))
+        _, self.odometry = read_tum(Path(odometry))
+        if len(self.odometry) < len(self.poses):
+            raise DatasetError(f"{odometry}: has {len(self.odometry)} poses for {len(self.poses)} frames")
+        if frames is not None:
+            self.stamps, self.poses = self.stamps[:frames], self.poses[:frames]
+        self.intrinsics = YCB_INTRINSICS
+        self.odometry_noise = ORBSLAM3_NOISE
+        self.models = load_models(Path(models_dir), list(objects), load_mesh=False)
+        self.classes = list(self.models)
+        self.min_in_view = min_in_view
+        self.gt_landmarks = self._place(np.random.default_rng(seed), spread)
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    def _place(self, rng: np.random.Generator, spread: float) -> dict[str, np.ndarray]:
+        centre = scene_centre(self.poses)
+        up = -np.mean(self.poses[:, :3, 1], axis=0)  # camera y points down
+        up /= np.linalg.norm(up)
+        # a rotation taking z to "up", so objects (z-up in their frames) stand on the table
+        v = np.cross([0, 0, 1.0], up)
+        R_up = np.eye(3) if np.linalg.norm(v) < 1e-9 else rotation_about(v, np.arccos(np.clip(up[2], -1, 1)))
+        out = {}
+        n = len(self.models)
+        for i, (name, m) in enumerate(self.models.items()):
+            a = 2 * np.pi * i / n + rng.uniform(-0.3, 0.3)
+            r = spread * rng.uniform(0.5, 1.0)
+            R = R_up @ rotation_about([0, 0, 1], rng.uniform(0, 2 * np.pi))
+            t = centre + R_up @ np.array([r * np.cos(a), r * np.sin(a), 0.0])
+            t = t - R @ np.array([0, 0, m.points[:, 2].min()])  # lowest point on the plane
+            out[name] = make_pose(R, t)
+        return out
+
+    def __iter__(self) -> Iterator[Frame | SkippedFrame]:
+        K = self.intrinsics
+        for k, T_wc in enumerate(self.poses):
+            f = Frame(index=k, timestamp=float(self.stamps[k]), gt_camera_pose=T_wc, odometry_pose=self.odometry[k], source=f"{self.name} frame {k}")
+            T_cw = inv(T_wc)
+            for name, T_wo in self.gt_landmarks.items():
+                T_co = T_cw @ T_wo
+                f.gt_object_poses[name] = T_co
+                det = in_view_detection(K, name, self.models[name].points, T_co, self.min_in_view)
+                if det is not None:
+                    f.detections.append(det)
+            yield f
