@@ -195,9 +195,13 @@ def _summary(dataset, config, backends, frames_done, stamps, gt_poses, skipped, 
     }
     for name, slam in backends.items():
         m: dict = {k: None for k in SUMMARY_KEYS}
-        if have_gt and len(frames_done) >= 2:
-            m.update(trajectory_metrics(np.array(stamps), slam.cameras(), np.stack(gt_poses)))
-        m.update(landmark_summary(slam.landmarks(), dataset.gt_landmarks))
+        try:
+            if have_gt and len(frames_done) >= 2:
+                m.update(trajectory_metrics(np.array(stamps), slam.cameras(), np.stack(gt_poses)))
+            m.update(landmark_summary(slam.landmarks(), dataset.gt_landmarks))
+        except Exception as exc:  # a metric must not cost the run its other outputs
+            log.error("%s: metrics failed (%s: %s); the trajectories are still written", name, type(exc).__name__, exc)
+            m["error"] = f"{type(exc).__name__}: {exc}"
         m["seconds_per_frame"] = float(np.mean(slam.seconds)) if slam.seconds else None
         out["backends"][name] = m
     return out

@@ -22,7 +22,7 @@ import scipy.io
 
 from workbench.datasets.base import DatasetError, OdometryNoise, in_view_detection
 from workbench.datasets.tum import read_tum
-from workbench.geometry import inv
+from workbench.geometry import inv, make_pose, project_to_so3
 from workbench.objects import ModelError, load_models
 from workbench.records import CameraIntrinsics, Detection, Frame, SkippedFrame
 
@@ -62,6 +62,12 @@ def _read_image(path: Path, flags: int) -> np.ndarray:
     return img
 
 
+def _rigid(T34: np.ndarray) -> np.ndarray:
+    """4x4 pose from a 3x4 [R | t] whose R is stored with few digits: re-orthonormalised, so
+    that Lie-group code (gtsam, evo) accepts it (changes R by ~1e-6)."""
+    return make_pose(project_to_so3(T34[:3, :3]), T34[:3, 3])
+
+
 def read_meta(path: Path, n_classes: int) -> dict:
     if not path.is_file():
         raise FrameError(f"{path.name} is missing")
@@ -82,12 +88,12 @@ def read_meta(path: Path, n_classes: int) -> dict:
         raise FrameError(f"{path.name}: class index out of 1..{n_classes} in 'cls_indexes'")
     if not np.all(np.isfinite(poses)):
         raise FrameError(f"{path.name}: 'poses' has NaN or infinite values")
-    out = {"cls_indexes": cls, "poses": poses}
+    out = {"cls_indexes": cls, "poses": [_rigid(poses[:, :, i]) for i in range(len(cls))]}
     if "rotation_translation_matrix" in meta:
         rt = np.asarray(meta["rotation_translation_matrix"], dtype=np.float64)
         if rt.shape != (3, 4) or not np.all(np.isfinite(rt)):
             raise FrameError(f"{path.name}: 'rotation_translation_matrix' is not a finite 3x4 matrix")
-        out["T_cw"] = np.vstack([rt, [0, 0, 0, 1]])
+        out["T_cw"] = _rigid(rt)
     if "factor_depth" in meta:
         out["factor_depth"] = float(np.asarray(meta["factor_depth"]).ravel()[0])
     if "intrinsic_matrix" in meta:
@@ -218,7 +224,7 @@ class YcbvDataset:
                 if name not in present:
                     present.append(name)
                 if T_wc is not None and name not in self.gt_landmarks:
-                    self.gt_landmarks[name] = T_wc @ np.vstack([meta["poses"][:, :, i], [0, 0, 0, 1]])
+                    self.gt_landmarks[name] = T_wc @ meta["poses"][i]
         if not present:
             raise DatasetError(f"{self.dir}: no readable -meta.mat, so no objects are known for video {self.video}")
         try:
@@ -264,7 +270,7 @@ class YcbvDataset:
                     else:
                         warnings.append(f"{lab_path.name}: wrong size, ignored")
             for ci, i in zip(meta["cls_indexes"], range(len(meta["cls_indexes"]))):
-                frame.gt_object_poses[self.classes[ci - 1]] = np.vstack([meta["poses"][:, :, i], [0, 0, 0, 1]])
+                frame.gt_object_poses[self.classes[ci - 1]] = meta["poses"][i]
             frame.detections = [
                 d for d in read_boxes(self.dir / f"{fid:06d}-box.txt", self.classes, W, H, warnings) if d.object in self.models
             ]
