@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from workbench.backend.strategies import BACKENDS, active_components, make_backend
+from workbench.backend.strategies import BACKENDS, make_backend
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.frontends.simulated import SimulatedFrontend
 from workbench.metrics import trajectory_metrics
@@ -34,8 +34,8 @@ def test_max_mixture_beats_random_and_averaging(seed):
     assert ape["max-mixture"] < 0.5 * ape["random"], ape
     assert ape["max-mixture"] < 0.1 * ape["odometry"], ape
     # the max-mixture used more than one branch: ambiguity was resolved, not ignored
-    act = active_components(bes["max-mixture"])
-    assert len(act) > 500 and len({a for _, _, a in act}) == 5
+    act = bes["max-mixture"].final_active()
+    assert len(act) > 500 and set(act) == {0, 1, 2, 3, 4}
 
 
 def test_random_is_seeded_and_single_uses_branch_zero():

@@ -13,11 +13,13 @@ def add_error(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray) -> float:
     return float(np.linalg.norm(transform_points(T_est, points) - transform_points(T_gt, points), axis=1).mean())
 
 
-def adds_error(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray) -> float:
-    """ADD-S: mean distance from each true-pose point to the closest estimated-pose point."""
-    est = transform_points(T_est, points)
-    gt = transform_points(T_gt, points)
-    d, _ = cKDTree(est).query(gt, k=1)
+def adds_error(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray, tree: cKDTree | None = None) -> float:
+    """ADD-S: mean distance from each true-pose point to the closest estimated-pose point.
+
+    Computed in the estimate's object frame, so a KD-tree of the model points (`tree`) can be
+    built once per model and reused."""
+    gt_in_est = transform_points(inv(T_est) @ T_gt, points)
+    d, _ = (tree if tree is not None else cKDTree(points)).query(gt_in_est, k=1)
     return float(d.mean())
 
 

@@ -1,6 +1,7 @@
 """One run: dataset -> front end -> back ends (side by side) -> metrics, run folder, recording.
 
-The run folder OUT/NAME/ holds recording.rrd, summary.json, trajectories/*.tum and plots/*.png.
+The run folder OUT/NAME/ holds recording.rrd, summary.json, hypotheses.parquet, frames.parquet,
+trajectories/*.tum and plots/*.png.
 `process` (the CLI), the tests and the benchmarks all call `run()`.
 """
 
@@ -16,15 +17,18 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from workbench import plots
+from workbench import plots, record
 from workbench.backend.maxmix import NullHypothesis
 from workbench.backend.slam import ObjectSlam, SlamParams
 from workbench.backend.strategies import BACKENDS, make_backend
-from workbench.datasets.base import Dataset
+from workbench.datasets.base import Dataset, DatasetError
 from workbench.datasets.tum import write_tum
+from workbench.frontends.file import FileFrontend, HypothesisFileError
 from workbench.frontends.simulated import SimulatedFrontend, SimulatorConfig
 from workbench.metrics import landmark_errors, landmark_summary, per_frame_camera_errors, running_average, trajectory_metrics
-from workbench.records import Frame, SkippedFrame
+from workbench.records import Frame, PoseHypotheses, SkippedFrame
+from workbench.refine import IcpParams, refine_hypotheses
+from workbench.stats import HypothesisTable, write_tables
 
 log = logging.getLogger("workbench")
 
@@ -44,11 +48,16 @@ class RunConfig:
     name: str = "run"
     backends: tuple[str, ...] = BACKENDS
     seed: int = 0
+    frontend: str = "simulated"  # or "file" (hypotheses_file)
+    hypotheses_file: Path | None = None
     simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
     slam: SlamParams = field(default_factory=SlamParams)
     null_hypothesis: NullHypothesis | None = None
+    icp: IcpParams | None = None  # refine hypotheses against depth before the back ends
     record: bool = True
     extra_sinks: tuple = ()
+    trajectory_every: int = 10  # log the whole optimised trajectory every this many frames
+    tables: bool = True
     plots: bool = True
     progress: bool = True
 
@@ -88,10 +97,21 @@ class _Interrupt:
             signal.signal(signal.SIGINT, self._old)
 
 
+def make_frontend(dataset: Dataset, config: RunConfig):
+    if config.frontend == "file":
+        if config.hypotheses_file is None:
+            raise DatasetError("--frontend file needs --hypotheses FILE")
+        try:
+            return FileFrontend(config.hypotheses_file, set(dataset.models))
+        except HypothesisFileError as exc:
+            raise DatasetError(str(exc)) from None
+    return SimulatedFrontend(dataset.models, config.simulator)
+
+
 def run(dataset: Dataset, config: RunConfig) -> RunResult:
     folder = Path(config.out) / config.name
     folder.mkdir(parents=True, exist_ok=True)
-    frontend = SimulatedFrontend(dataset.models, config.simulator)
+    frontend = make_frontend(dataset, config)
     backends_wanted = list(config.backends) if dataset.has_odometry else []
     if config.backends and not dataset.has_odometry:
         log.warning("no odometry for %s: the back ends need --odometry FILE; recording the frames only", dataset.name)
@@ -101,12 +121,15 @@ def run(dataset: Dataset, config: RunConfig) -> RunResult:
     }
     rec = None
     if config.record:
-        from workbench import record
-
-        rec = record.open_recording(folder / "recording.rrd", list(backends), config.extra_sinks)
+        image_backend = "max-mixture" if "max-mixture" in backends else next(iter(backends), None)
+        rec = record.Recorder(folder / "recording.rrd", list(backends), config.extra_sinks, image_backend)
         record.log_models(rec, dataset.models)
+        record.log_text(rec, f"{dataset.name}: front end {frontend.name}, back ends {', '.join(backends) or 'none'}")
+    table = HypothesisTable(dataset.models)
     first_pose = None
     gt_poses: list[np.ndarray | None] = []
+    odo_poses: list[np.ndarray] = []  # the odometry, anchored at the first camera (for display)
+    first_odometry = None
     frames_done: list[int] = []
     stamps: list[float] = []
     skipped: list[SkippedFrame] = []
@@ -125,15 +148,27 @@ def run(dataset: Dataset, config: RunConfig) -> RunResult:
             frame: Frame = item
             for w in frame.warnings:
                 tqdm.write(f"warning: {frame.source}: {w}")
+                if rec is not None:
+                    record.log_text(rec, f"{frame.source}: {w}", "WARN")
             if first_pose is None:
                 first_pose = frame.gt_camera_pose if frame.gt_camera_pose is not None else np.eye(4)
-            hyps = frontend(frame)
-            cams = {name: slam.step(frame, hyps, first_pose).camera for name, slam in backends.items()}
+            raw = frontend(frame)
+            hyps, icp = raw, None
+            if config.icp is not None:
+                hyps, icp = _refine(dataset, frame, raw, config.icp)
+            table.add(frame, hyps, icp)
+            n_switch = {n: len(s.switch_events) for n, s in backends.items()}
+            for slam in backends.values():
+                slam.step(frame, hyps, first_pose)
             frames_done.append(frame.index)
             stamps.append(frame.timestamp if frame.timestamp is not None else float(frame.index))
             gt_poses.append(frame.gt_camera_pose)
+            if frame.odometry_pose is not None:
+                if first_odometry is None:
+                    first_odometry = np.linalg.inv(frame.odometry_pose)
+                odo_poses.append(first_pose @ first_odometry @ frame.odometry_pose)
             if rec is not None:
-                _log_frame(rec, dataset, frame, cams, gt_poses, backends)
+                _log_frame(rec, dataset, frame, raw, hyps, icp is not None, backends, n_switch, gt_poses, odo_poses, config)
             if intr.stop:
                 interrupted = True
                 break
@@ -141,18 +176,38 @@ def run(dataset: Dataset, config: RunConfig) -> RunResult:
     wall = time.perf_counter() - t_start
     for slam in backends.values():
         slam.finish()
-    summary = _summary(dataset, config, backends, frames_done, stamps, gt_poses, skipped, wall, interrupted)
-    _write_outputs(folder, dataset, config, backends, stamps, gt_poses, first_pose, summary)
+    summary = _summary(dataset, config, frontend.name, backends, frames_done, stamps, gt_poses, skipped, wall, interrupted)
+    _write_outputs(folder, dataset, config, backends, stamps, gt_poses, summary)
+    if config.tables:
+        write_tables(folder, table.frame(), backends, gt_poses, dataset.gt_landmarks)
     if rec is not None:
         _log_final(rec, dataset, backends)
-        rec.flush()
-        rec.disconnect()
+        rec.close()
+        if record.optimize_recording(folder / "recording.rrd") is None:
+            log.warning("could not optimise %s (kept as written, larger)", folder / "recording.rrd")
     return RunResult(folder, summary, backends, frames_done, skipped, interrupted)
 
 
-def _log_frame(rec, dataset: Dataset, frame: Frame, cams: dict[str, np.ndarray], gt_poses: list, backends) -> None:
-    from workbench import record
+def _refine(dataset: Dataset, frame: Frame, hyps: list[PoseHypotheses], params: IcpParams):
+    out, res = [], {}
+    for h in hyps:
+        model = dataset.models.get(h.object)
+        if model is None or frame.depth is None:
+            out.append(h)
+            continue
+        label = dataset.classes.index(h.object) + 1 if h.object in dataset.classes else None
+        refined, results = refine_hypotheses(frame, h, model, dataset.intrinsics, label, params)
+        out.append(refined)
+        res[h.object] = results
+    return out, res
 
+
+def _status(slam: ObjectSlam, frame_index: int) -> dict[str, int | None]:
+    """Active branch of each observation this frame, right after the update."""
+    return {r.object: r.active_online for r in reversed(slam.records) if r.frame == frame_index} if slam.records else {}
+
+
+def _log_frame(rec, dataset, frame, raw, hyps, refined, backends, n_switch, gt_poses, odo_poses, config) -> None:
     record.set_frame_time(rec, frame)
     record.log_camera(rec, dataset.intrinsics, frame.gt_camera_pose)
     if frame.rgb is not None:
@@ -161,33 +216,50 @@ def _log_frame(rec, dataset: Dataset, frame: Frame, cams: dict[str, np.ndarray],
         record.log_depth(rec, frame.depth)
     record.log_detections(rec, frame, dataset.models)
     record.log_ground_truth_objects(rec, frame)
-    known = [T for T in gt_poses if T is not None]
     if frame.gt_camera_pose is not None:
-        record.log_path(rec, "world/ground_truth/trajectory", np.array([T[:3, 3] for T in known]), record.BACKEND_COLORS["ground_truth"])
-    for name, T in cams.items():
-        record.log_estimate_camera(rec, name, T)
-        slam = backends[name]
-        record.log_path(rec, f"world/{name}/trajectory", np.array([C[:3, 3] for C in slam.online_cameras]), record.BACKEND_COLORS.get(name, (0, 0, 0)))
+        record.log_hypotheses(rec, "world/ground_truth/camera/hypotheses_frontend", raw, dataset.models, None, record.BEFORE_ICP if refined else None)
+    every = len(gt_poses) % config.trajectory_every == 0
+    if every and frame.gt_camera_pose is not None:
+        record.log_path(rec, "world/ground_truth/trajectory", np.array([T[:3, 3] for T in gt_poses if T is not None]), record.BACKEND_COLORS["ground_truth"])
+    if every and odo_poses:
+        record.log_path(rec, "world/odometry_input/trajectory", np.array([T[:3, 3] for T in odo_poses]), record.BACKEND_COLORS["odometry_input"])
+    for name, slam in backends.items():
+        cam = slam.online_cameras[-1]
+        record.log_estimate_camera(rec, name, cam)
+        status = _status(slam, frame.index)
+        record.log_active(rec, name, status)
+        if slam.strategy.switches:  # per-branch status exists for max-mixture only
+            record.log_hypotheses(rec, f"world/{name}/camera/hypotheses", hyps, dataset.models, status)
+        if name == rec.image_backend:
+            record.log_hypotheses_2d(rec, name, hyps, dataset.models, dataset.intrinsics, status)
+        lms = slam.online_landmarks[-1]
+        record.log_landmarks(rec, name, lms, dataset.models)
+        if every:
+            record.log_path(rec, f"world/{name}/trajectory", np.array([C[:3, 3] for C in slam.online_cameras]), record.BACKEND_COLORS.get(name, (0, 0, 0)))
+        for f_now, r, old, new in slam.switch_events[n_switch[name] :]:
+            record.log_text(rec, f"{name}: {r.object} seen at frame {r.frame} switched from branch {old} to {new}")
+        rot = trans = None
         if frame.gt_camera_pose is not None:
-            rot, trans = per_frame_camera_errors(T[None], frame.gt_camera_pose[None])
-            record.log_errors(rec, name, float(rot[0]), float(trans[0]))
+            r_, t_ = per_frame_camera_errors(cam[None], frame.gt_camera_pose[None])
+            rot, trans = float(r_[0]), float(t_[0])
+        le = landmark_errors(lms, dataset.gt_landmarks)
+        record.log_errors(rec, name, rot, trans, float(np.mean([e[0] for e in le.values()])) if le else None)
 
 
 def _log_final(rec, dataset: Dataset, backends: dict[str, ObjectSlam]) -> None:
-    from workbench import record
-
     for name, slam in backends.items():
-        record.log_path(rec, f"world/{name}/final_trajectory", slam.cameras()[:, :3, 3], record.BACKEND_COLORS.get(name, (0, 0, 0)))
-        record.log_landmarks(rec, name, slam.landmarks(), dataset.models)
+        record.log_path(rec, f"world/{name}/trajectory", slam.cameras()[:, :3, 3], record.BACKEND_COLORS.get(name, (0, 0, 0)))
+        record.log_landmarks(rec, name, slam.landmarks(), dataset.models, final=True)
 
 
-def _summary(dataset, config, backends, frames_done, stamps, gt_poses, skipped, wall, interrupted) -> dict:
+def _summary(dataset, config, frontend_name, backends, frames_done, stamps, gt_poses, skipped, wall, interrupted) -> dict:
     have_gt = len(gt_poses) > 0 and all(T is not None for T in gt_poses)
     out: dict = {
         "dataset": dataset.name,
         "frames": len(frames_done),
         "seed": config.seed,
-        "frontend": "simulated",
+        "frontend": frontend_name,
+        "icp": config.icp is not None,
         "interrupted": interrupted,
         "wall_seconds": wall,
         "skipped_frames": {"count": len(skipped), "reasons": [str(s) for s in skipped]},
@@ -207,7 +279,7 @@ def _summary(dataset, config, backends, frames_done, stamps, gt_poses, skipped, 
     return out
 
 
-def _write_outputs(folder: Path, dataset, config, backends, stamps, gt_poses, first_pose, summary) -> None:
+def _write_outputs(folder: Path, dataset, config, backends, stamps, gt_poses, summary) -> None:
     (folder / "summary.json").write_text(json.dumps(summary, indent=2))
     if not stamps:
         return

@@ -27,9 +27,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("recordings"), help="parent folder of the run folder (default recordings/)")
     p.add_argument("--name", help="run folder name (default: derived from the dataset and seed)")
-    p.add_argument("--frontend", choices=["simulated"], default="simulated", help="hypothesis source (default: the ambiguity simulator)")
+    p.add_argument("--frontend", choices=["simulated", "file"], default="simulated", help="hypothesis source (default: the ambiguity simulator)")
+    p.add_argument("--hypotheses", dest="hypotheses_file", type=Path, help="--frontend file: table (parquet/CSV) of frame, object, hypothesis, qw..qz, tx..tz[, weight]")
+    p.add_argument("--icp", action="store_true", help="refine every hypothesis against the depth image (open3d ICP) before the back ends")
     p.add_argument("--backend", action="append", choices=BACKENDS, help="back end to run (repeatable; default: all)")
-    p.add_argument("--hypotheses", type=int, default=5, help="N hypotheses per object (simulator)")
+    p.add_argument("-n", "--num-hypotheses", type=int, default=5, help="N hypotheses per object (simulator)")
     p.add_argument("--inclusion-rate", type=float, default=0.9, help="simulator: P(a near-truth hypothesis is included)")
     p.add_argument("--null-hypothesis", action="store_true", help="max-mixture: add a wide 'all hypotheses wrong' component")
     p.add_argument("--no-record", action="store_true", help="do not write recording.rrd")
@@ -48,6 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     from workbench.datasets import DatasetError, open_dataset
     from workbench.frontends.simulated import SimulatorConfig
     from workbench.pipeline import RunConfig, run
+    from workbench.refine import IcpParams
 
     try:
         ds = open_dataset(
@@ -70,13 +73,16 @@ def main(argv: list[str] | None = None) -> int:
         name=name,
         backends=tuple(args.backend) if args.backend else BACKENDS,
         seed=args.seed,
-        simulator=SimulatorConfig(n=args.hypotheses, inclusion_rate=args.inclusion_rate, seed=args.seed),
+        frontend=args.frontend,
+        hypotheses_file=args.hypotheses_file,
+        simulator=SimulatorConfig(n=args.num_hypotheses, inclusion_rate=args.inclusion_rate, seed=args.seed),
+        icp=IcpParams() if args.icp else None,
         null_hypothesis=NullHypothesis() if args.null_hypothesis else None,
         record=not args.no_record,
         extra_sinks=sinks,
         plots=not args.no_plots,
     )
-    print(f"{ds.name}: {len(ds)} frames, front end: {args.frontend}, back ends: {', '.join(cfg.backends)} -> {cfg.out / cfg.name}")
+    print(f"{ds.name}: {len(ds)} frames, front end: {args.frontend}{' + ICP' if args.icp else ''}, back ends: {', '.join(cfg.backends)} -> {cfg.out / cfg.name}")
     try:
         result = run(ds, cfg)
     except DatasetError as exc:

@@ -1,14 +1,22 @@
-"""Rerun logging: the blueprint and one small `log_*` function per entity. Reads results, computes nothing.
+"""Rerun logging: the blueprint and one small `log_*` function per entity. Reads results, computes nothing
+beyond placing points for display.
 
+Timelines: `frame` (sequence) and `time` (the dataset's timestamps, where it has them).
 Entity tree:
-  world/ground_truth/camera            ground-truth camera pose; .../image: pinhole, RGB (JPEG), depth, boxes
-  world/ground_truth/objects/<name>    ground-truth object poses with their model points
-  world/ground_truth/trajectory        ground-truth camera path so far
-  world/odometry/trajectory            the odometry path (anchored at the first camera)
-  world/<backend>/camera               the back end's online camera estimate after each update
-  world/<backend>/trajectory           its online path; .../final_trajectory, .../landmarks/<name> at the end
-  errors/<backend>/{rotation_deg,translation_m}   per-frame camera errors
-  log                                  text log (skipped frames, warnings)
+  world/ground_truth/camera                    ground-truth camera pose
+  world/ground_truth/camera/image              pinhole; rgb (JPEG), depth, boxes (class labels)
+  world/ground_truth/camera/image/hypotheses/<backend>/<obj>   hypotheses projected on the image, coloured by status
+  world/ground_truth/objects/<obj>             ground-truth object poses and model points
+  world/ground_truth/trajectory                ground-truth camera path
+  world/odometry_input/trajectory              the odometry given to the back ends, anchored at the first camera
+  world/frontend/hypotheses/<obj>/<j>          front-end hypotheses (before ICP) placed by the ground-truth camera
+  world/<backend>/camera                       the back end's online camera estimate after each update
+  world/<backend>/camera/hypotheses/<obj>/<j>  hypotheses placed by that estimate; colour = status, label = branch
+  world/<backend>/landmarks/<obj>              online landmark estimates; final/ the smoothed result at the end
+  world/<backend>/trajectory                   the whole optimised trajectory (every few frames and at the end)
+  active/<backend>/<obj>                       active component (branch index) of each new observation
+  errors/<backend>/{rotation_deg,translation_m,landmark_m}   per-frame errors against ground truth
+  log                                          text log: skipped frames, warnings, component switches
 """
 
 from __future__ import annotations
@@ -20,112 +28,13 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from workbench.records import CameraIntrinsics, Frame, ObjectModel
+from workbench.records import CameraIntrinsics, Frame, ObjectModel, PoseHypotheses
 
 APP_ID = "workbench"
 IMAGE = "world/ground_truth/camera/image"
-
-
-def blueprint(backends: list[str]) -> rrb.Blueprint:
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial3DView(name="3D", origin="world"),
-            rrb.Vertical(
-                rrb.Spatial2DView(name="Image", origin=IMAGE),
-                rrb.TimeSeriesView(name="Camera error", origin="errors"),
-                rrb.TextLogView(name="Log", origin="log"),
-            ),
-            column_shares=[3, 2],
-        ),
-        collapse_panels=True,
-    )
-
-
-def open_recording(path: Path, backends: list[str], extra_sinks: tuple = (), recording_id: str | None = None) -> rr.RecordingStream:
-    rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    rec.set_sinks(rr.FileSink(str(path)), *extra_sinks)
-    rec.send_blueprint(blueprint(backends))
-    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    return rec
-
-
-def set_frame_time(rec: rr.RecordingStream, frame: Frame) -> None:
-    rec.set_time("frame", sequence=frame.index)
-    if frame.timestamp is not None:
-        rec.set_time("time", duration=float(frame.timestamp))
-
-
-def _transform(T: np.ndarray) -> rr.Transform3D:
-    return rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3])
-
-
-def log_models(rec: rr.RecordingStream, models: dict[str, ObjectModel]) -> None:
-    for name, m in models.items():
-        pts = m.points[:: max(1, len(m.points) // 1000)]
-        rec.log(f"world/ground_truth/objects/{name}/points", rr.Points3D(pts, colors=m.color, radii=0.004 * max(m.diameter, 0.1)), static=True)
-
-
-def log_camera(rec: rr.RecordingStream, K: CameraIntrinsics, T_wc: np.ndarray | None) -> None:
-    rec.log(IMAGE, rr.Pinhole(image_from_camera=K.K, resolution=[K.width, K.height], camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.5))
-    if T_wc is not None:
-        rec.log("world/ground_truth/camera", _transform(T_wc))
-
-
-def log_image(rec: rr.RecordingStream, rgb: np.ndarray, quality: int = 85) -> None:
-    ok, buf = cv2.imencode(".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, quality])
-    if ok:
-        rec.log(f"{IMAGE}/rgb", rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg"))
-
-
-def log_depth(rec: rr.RecordingStream, depth: np.ndarray) -> None:
-    # Millimetre uint16 keeps the recording small; 0 = no reading.
-    rec.log(f"{IMAGE}/depth", rr.DepthImage(np.clip(depth * 1000.0, 0, 65535).astype(np.uint16), meter=1000.0))
-
-
-def log_detections(rec: rr.RecordingStream, frame: Frame, models: dict[str, ObjectModel]) -> None:
-    if not frame.detections:
-        rec.log(f"{IMAGE}/boxes", rr.Clear(recursive=False))
-        return
-    boxes = np.array([d.box for d in frame.detections], dtype=np.float32)
-    colors = [models[d.object].color if d.object in models else (255, 255, 255) for d in frame.detections]
-    rec.log(f"{IMAGE}/boxes", rr.Boxes2D(array=boxes, array_format=rr.Box2DFormat.XYXY, labels=[d.object for d in frame.detections], colors=colors))
-
-
-def log_ground_truth_objects(rec: rr.RecordingStream, frame: Frame) -> None:
-    if frame.gt_camera_pose is None:
-        return
-    for name, T_co in frame.gt_object_poses.items():
-        rec.log(f"world/ground_truth/objects/{name}", _transform(frame.gt_camera_pose @ T_co))
-
-
-def log_path(rec: rr.RecordingStream, entity: str, positions: np.ndarray, color: tuple[int, int, int]) -> None:
-    if len(positions) >= 2:
-        rec.log(entity, rr.LineStrips3D([positions], colors=[color]))
-
-
-def log_estimate_camera(rec: rr.RecordingStream, backend: str, T_wc: np.ndarray) -> None:
-    rec.log(f"world/{backend}/camera", _transform(T_wc))
-
-
-def log_errors(rec: rr.RecordingStream, backend: str, rot_deg: float, trans_m: float) -> None:
-    rec.log(f"errors/{backend}/rotation_deg", rr.Scalars(rot_deg))
-    rec.log(f"errors/{backend}/translation_m", rr.Scalars(trans_m))
-
-
-def log_landmarks(rec: rr.RecordingStream, backend: str, landmarks: dict[str, np.ndarray], models: dict[str, ObjectModel]) -> None:
-    for name, T in landmarks.items():
-        rec.log(f"world/{backend}/landmarks/{name}", _transform(T))
-        if name in models:
-            m = models[name]
-            pts = m.points[:: max(1, len(m.points) // 500)]
-            rec.log(f"world/{backend}/landmarks/{name}/points", rr.Points3D(pts, colors=m.color, radii=0.003 * max(m.diameter, 0.1)), static=True)
-
-
-def log_text(rec: rr.RecordingStream, text: str, level: str = "INFO") -> None:
-    rec.log("log", rr.TextLog(text, level=level))
-
-
+ACTIVE = (40, 220, 60)
+INACTIVE = (150, 150, 150)
+BEFORE_ICP = (250, 160, 40)
 BACKEND_COLORS = {
     "max-mixture": (230, 60, 60),
     "averaging": (60, 130, 230),
@@ -134,4 +43,215 @@ BACKEND_COLORS = {
     "oracle": (60, 180, 90),
     "odometry": (120, 120, 120),
     "ground_truth": (20, 20, 20),
+    "odometry_input": (170, 170, 170),
 }
+
+
+def blueprint(backends: list[str], image_backend: str | None) -> rrb.Blueprint:
+    image_contents = ["$origin/rgb", "$origin/boxes"] + ([f"$origin/hypotheses/{image_backend}/**"] if image_backend else [])
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(name="3D", origin="world"),
+            rrb.Vertical(
+                rrb.Spatial2DView(name="Image + hypotheses", origin=IMAGE, contents=image_contents),
+                rrb.TimeSeriesView(name="Camera error", origin="errors"),
+                rrb.TimeSeriesView(name="Active component", origin="active"),
+                rrb.TextLogView(name="Log", origin="log"),
+                row_shares=[3, 2, 2, 2],
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+class Recorder:
+    """A recording stream plus what has been logged statically (model points per entity)."""
+
+    def __init__(self, path: Path, backends: list[str], extra_sinks: tuple = (), image_backend: str | None = None, points_per_hypothesis: int = 100, points_2d: int = 40):
+        self.rec = rr.RecordingStream(APP_ID)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.rec.set_sinks(rr.FileSink(str(path)), *extra_sinks)
+        self.rec.send_blueprint(blueprint(backends, image_backend))
+        self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self.n_points = points_per_hypothesis
+        self.n_points_2d = points_2d
+        self.image_backend = image_backend
+        self._static: set[str] = set()
+        self._shown: dict[str, set[str]] = {}  # entity prefix -> objects shown in the last frame
+
+    def close(self) -> None:
+        self.rec.flush()
+        self.rec.disconnect()
+
+
+    def subset(self, model: ObjectModel) -> np.ndarray:
+        return model.points[:: max(1, len(model.points) // self.n_points)]
+
+    def static_points(self, entity: str, model: ObjectModel, label: str, color=None) -> None:
+        if entity in self._static:
+            return
+        self._static.add(entity)
+        r = 0.006 * max(model.diameter, 0.05)
+        self.rec.log(entity, rr.Points3D(self.subset(model), radii=r, colors=color or model.color, labels=[label], show_labels=False), static=True)
+
+    def clear_missing(self, prefix: str, present: set[str]) -> None:
+        """Clear the objects logged under prefix in the last frame but absent now."""
+        for obj in self._shown.get(prefix, set()) - present:
+            self.rec.log(f"{prefix}/{obj}", rr.Clear(recursive=True))
+        self._shown[prefix] = set(present)
+
+
+def _transform(T: np.ndarray) -> rr.Transform3D:
+    return rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3])
+
+
+def set_frame_time(r: Recorder, frame: Frame) -> None:
+    r.rec.set_time("frame", sequence=frame.index)
+    if frame.timestamp is not None:
+        r.rec.set_time("time", duration=float(frame.timestamp))
+
+
+def log_models(r: Recorder, models: dict[str, ObjectModel]) -> None:
+    for name, m in models.items():
+        r.static_points(f"world/ground_truth/objects/{name}/points", m, name)
+
+
+def log_camera(r: Recorder, K: CameraIntrinsics, T_wc: np.ndarray | None) -> None:
+    if "pinhole" not in r._static:
+        r._static.add("pinhole")
+        r.rec.log(IMAGE, rr.Pinhole(image_from_camera=K.K, resolution=[K.width, K.height], camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.5), static=True)
+    if T_wc is not None:
+        r.rec.log("world/ground_truth/camera", _transform(T_wc))
+
+
+def log_image(r: Recorder, rgb: np.ndarray, quality: int = 80) -> None:
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if ok:
+        r.rec.log(f"{IMAGE}/rgb", rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg"))
+
+
+def log_depth(r: Recorder, depth: np.ndarray, step: int = 2) -> None:
+    """Depth as a 16-bit PNG in millimetres, every `step`-th pixel (keeps recordings small)."""
+    d = np.clip(np.rint(depth[::step, ::step] * 1000.0), 0, 65535).astype(np.uint16)
+    ok, buf = cv2.imencode(".png", d)
+    if ok:
+        r.rec.log(f"{IMAGE}/depth", rr.EncodedDepthImage(blob=buf.tobytes(), media_type="image/png", meter=1000.0 / step))
+
+
+def log_detections(r: Recorder, frame: Frame, models: dict[str, ObjectModel]) -> None:
+    if not frame.detections:
+        r.rec.log(f"{IMAGE}/boxes", rr.Clear(recursive=False))
+        return
+    boxes = np.array([d.box for d in frame.detections], dtype=np.float32)
+    colors = [models[d.object].color if d.object in models else (255, 255, 255) for d in frame.detections]
+    r.rec.log(f"{IMAGE}/boxes", rr.Boxes2D(array=boxes, array_format=rr.Box2DFormat.XYXY, labels=[d.object for d in frame.detections], colors=colors))
+
+
+def log_ground_truth_objects(r: Recorder, frame: Frame) -> None:
+    if frame.gt_camera_pose is None:
+        return
+    for name, T_co in frame.gt_object_poses.items():
+        r.rec.log(f"world/ground_truth/objects/{name}", _transform(frame.gt_camera_pose @ T_co))
+
+
+def log_path(r: Recorder, entity: str, positions: np.ndarray, color: tuple[int, int, int]) -> None:
+    if len(positions) >= 2:
+        r.rec.log(entity, rr.LineStrips3D([positions], colors=[color], radii=0.01))
+
+
+def log_estimate_camera(r: Recorder, backend: str, T_wc: np.ndarray) -> None:
+    r.rec.log(f"world/{backend}/camera", _transform(T_wc))
+
+
+def log_hypotheses(r: Recorder, prefix: str, hyps: list[PoseHypotheses], models: dict[str, ObjectModel], status: dict[str, int | None] | None, color=None) -> None:
+    """Each hypothesis as the model's points under `prefix/<obj>/<j>` (camera frame of prefix's parent).
+    status: object -> active branch (green) for back ends that have one; others grey."""
+    present = set()
+    for h in hyps:
+        if h.object not in models:
+            continue
+        present.add(h.object)
+        m = models[h.object]
+        act = None if status is None else status.get(h.object)
+        for j, T in enumerate(h.poses):
+            ent = f"{prefix}/{h.object}/{j}"
+            r.static_points(f"{ent}/points", m, f"{h.object} #{j}", None)
+            r.rec.log(ent, _transform(T))
+            c = color or (ACTIVE if act == j else INACTIVE)
+            r.rec.log(f"{ent}/points", rr.Points3D.from_fields(colors=[c]))
+    r.clear_missing(prefix, present)
+
+
+def log_hypotheses_2d(r: Recorder, backend: str, hyps: list[PoseHypotheses], models: dict[str, ObjectModel], K: CameraIntrinsics, status: dict[str, int | None]) -> None:
+    """Hypotheses projected onto the image; the active branch green, the others grey."""
+    prefix = f"{IMAGE}/hypotheses/{backend}"
+    present = set()
+    for h in hyps:
+        if h.object not in models:
+            continue
+        m = models[h.object]
+        pts = m.points[:: max(1, len(m.points) // r.n_points_2d)]
+        uv, col, lab = [], [], []
+        act = status.get(h.object)
+        for j, T in enumerate(h.poses):
+            pc = pts @ T[:3, :3].T + T[:3, 3]
+            pc = pc[pc[:, 2] > 1e-3]
+            uv.append(K.project(pc))
+            col.append(np.tile(ACTIVE if act == j else INACTIVE, (len(pc), 1)))
+            lab.append(np.full(len(pc), j))
+        if not uv:
+            continue
+        present.add(h.object)
+        r.rec.log(f"{prefix}/{h.object}", rr.Points2D(np.vstack(uv), colors=np.vstack(col).astype(np.uint8), class_ids=np.concatenate(lab), radii=1.0))
+    r.clear_missing(prefix, present)
+
+
+def log_active(r: Recorder, backend: str, status: dict[str, int | None]) -> None:
+    for obj, j in status.items():
+        if j is not None:
+            r.rec.log(f"active/{backend}/{obj}", rr.Scalars(float(j)))
+
+
+def log_landmarks(r: Recorder, backend: str, landmarks: dict[str, np.ndarray], models: dict[str, ObjectModel], final: bool = False) -> None:
+    base = f"world/{backend}/{'final/' if final else ''}landmarks"
+    for name, T in landmarks.items():
+        r.rec.log(f"{base}/{name}", _transform(T))
+        if name in models:
+            r.static_points(f"{base}/{name}/points", models[name], f"{backend} {name}", BACKEND_COLORS.get(backend))
+
+
+def log_errors(r: Recorder, backend: str, rot_deg: float | None, trans_m: float | None, landmark_m: float | None) -> None:
+    for key, v in (("rotation_deg", rot_deg), ("translation_m", trans_m), ("landmark_m", landmark_m)):
+        if v is not None and np.isfinite(v):
+            r.rec.log(f"errors/{backend}/{key}", rr.Scalars(float(v)))
+
+
+def log_text(r: Recorder, text: str, level: str = "INFO") -> None:
+    r.rec.log("log", rr.TextLog(text, level=level))
+
+
+def optimize_recording(path: Path) -> tuple[int, int] | None:
+    """Compact a finished recording in place with `rerun rrd optimize` (merges the many small
+    per-frame chunks: ~4x smaller). The original stays where optimisation fails. Returns the
+    sizes before and after, or None."""
+    import shutil
+    import subprocess
+    import sys
+
+    exe = Path(sys.executable).parent / "rerun"
+    exe = str(exe) if exe.exists() else shutil.which("rerun")
+    if exe is None:
+        return None
+    tmp = path.with_suffix(".optimizing.rrd")
+    try:
+        p = subprocess.run([exe, "rrd", "optimize", str(path), "-o", str(tmp)], capture_output=True, text=True, timeout=3600)
+        if p.returncode != 0 or not tmp.is_file() or tmp.stat().st_size == 0:
+            tmp.unlink(missing_ok=True)
+            return None
+        before, after = path.stat().st_size, tmp.stat().st_size
+        tmp.replace(path)  # atomic: a reader sees the old or the new file, never half of one
+        return before, after
+    except (OSError, subprocess.SubprocessError):
+        tmp.unlink(missing_ok=True)
+        return None

@@ -16,6 +16,8 @@ from typing import Protocol
 import gtsam
 import numpy as np
 
+from workbench.backend.maxmix import MaxMixture
+from workbench.geometry import inv
 from workbench.records import Frame, PoseHypotheses
 
 log = logging.getLogger("workbench.backend")
@@ -40,14 +42,37 @@ class SlamParams:
     relinearize_threshold: float = 0.05
     relinearize_skip: int = 1
     final_iterations: int = 3  # extra iSAM2 updates at the end for the final smoothed estimate
+    switch_window: int = 30  # re-check this many earlier observations of each object seen, per frame
+
+
+@dataclass
+class Observation:
+    """What a strategy made of one object's hypotheses in one frame."""
+
+    factor: gtsam.NonlinearFactor
+    mixture: MaxMixture  # the hypotheses as components (the factor itself for max-mixture)
+    chosen: int | None = None  # the branch a single-hypothesis baseline used; None: all / a mean
+
+
+@dataclass
+class ObservationRecord:
+    frame: int  # dataset frame index
+    camera: int  # camera index in this back end (key X(camera))
+    object: str
+    hypotheses: PoseHypotheses
+    mixture: MaxMixture
+    chosen: int | None
+    active_online: int | None = None  # active component right after this frame's update
+    active_now: int | None = None  # at the latest re-check (switch detection)
 
 
 class Strategy(Protocol):
     """Turns one observation (N hypotheses) into a factor and a landmark initial value."""
 
     name: str
+    switches: bool  # whether its active component can change (max-mixture)
 
-    def observation_factor(self, key_camera: int, key_object: int, hyps: PoseHypotheses, frame: Frame) -> gtsam.NonlinearFactor | None: ...
+    def observation(self, key_camera: int, key_object: int, hyps: PoseHypotheses, frame: Frame) -> Observation | None: ...
 
     def initial_relative_pose(self, hyps: PoseHypotheses, frame: Frame) -> np.ndarray | None: ...
 
@@ -75,7 +100,9 @@ class ObjectSlam:
         self.online_cameras: list[np.ndarray] = []
         self.online_landmarks: list[dict[str, np.ndarray]] = []
         self.landmark_keys: dict[str, int] = {}
-        self.observations: list[tuple[int, str]] = []  # (camera index, object) per factor added
+        self.records: list[ObservationRecord] = []  # one per object factor added
+        self.switch_events: list[tuple[int, ObservationRecord, int, int]] = []  # (frame, record, old, new)
+        self._by_object: dict[str, list[ObservationRecord]] = {}
         self._last_odometry: np.ndarray | None = None
         self._last_camera: np.ndarray | None = None
         self._estimate: gtsam.Values | None = None
@@ -109,15 +136,15 @@ class ObjectSlam:
                 if init is None:
                     continue
                 key = L(len(self.landmark_keys))
-            factor = self.strategy.observation_factor(xi, key, hyps, frame)
-            if factor is None:
+            obs = self.strategy.observation(xi, key, hyps, frame)
+            if obs is None:
                 continue
             if is_new:
                 self.landmark_keys[hyps.object] = key
                 values.insert(key, gtsam.Pose3(T_wc @ init))
                 new_landmarks.append(hyps.object)
-            graph.add(factor)
-            self.observations.append((i, hyps.object))
+            graph.add(obs.factor)
+            self.records.append(ObservationRecord(frame.index, i, hyps.object, hyps, obs.mixture, obs.chosen))
             n_obs += 1
         self.isam.update(graph, values)
         est = self.isam.calculateEstimatePose3(xi)
@@ -131,7 +158,36 @@ class ObjectSlam:
         dt = time.perf_counter() - t0
         self.seconds.append(dt)
         self._estimate = None
+        lms = self.online_landmarks[-1]
+        new = self.records[len(self.records) - n_obs :]
+        if self.strategy.switches:
+            self._recheck(frame.index, {r.object for r in new}, lms)
+        for rec in new:
+            rec.active_online = rec.active_now = self.active(rec, cam, lms[rec.object])
+            self._by_object.setdefault(rec.object, []).append(rec)
         return StepResult(dt, cam, n_obs, new_landmarks)
+
+    def _recheck(self, frame_index: int, objects: set[str], lms: dict[str, np.ndarray]) -> None:
+        """Re-evaluate recent observations of the objects seen now: a changed active component
+        is a switch (recorded in switch_events). Analysis only; not part of the timed update."""
+        for obj in objects:
+            for rec in self._by_object.get(obj, [])[-self.params.switch_window :]:
+                cam = self.isam.calculateEstimatePose3(X(rec.camera)).matrix()
+                now = self.active(rec, cam, lms[obj])
+                if now != rec.active_now:
+                    self.switch_events.append((frame_index, rec, rec.active_now, now))
+                    rec.active_now = now
+
+    def active(self, rec: ObservationRecord, T_wc: np.ndarray, T_wo: np.ndarray) -> int | None:
+        """The component in use for an observation at these estimates."""
+        if not self.strategy.switches:
+            return rec.chosen
+        return rec.mixture.select(gtsam.Pose3(inv(T_wc) @ T_wo))
+
+    def final_active(self) -> list[int | None]:
+        """Active component of every observation at the final estimate (same order as records)."""
+        cams, lms = self.cameras(), self.landmarks()
+        return [self.active(r, cams[r.camera], lms[r.object]) for r in self.records]
 
     def _odometry_between(self, frame: Frame) -> np.ndarray:
         if frame.odometry_pose is None or self._last_odometry is None:

@@ -17,8 +17,8 @@ import gtsam
 import numpy as np
 
 from workbench.backend.maxmix import MaxMixture, NullHypothesis, max_mixture_factor
-from workbench.backend.slam import ObjectSlam, SlamParams
-from workbench.geometry import average_poses, inv
+from workbench.backend.slam import ObjectSlam, Observation, SlamParams
+from workbench.geometry import average_poses
 from workbench.metrics import add_error
 from workbench.records import Frame, ObjectModel, PoseHypotheses
 
@@ -27,6 +27,7 @@ BACKENDS = ("max-mixture", "averaging", "random", "single", "oracle", "odometry"
 
 class _Base:
     name = ""
+    switches = False
 
     def __init__(self, models: dict[str, ObjectModel], params: SlamParams, seed: int = 0):
         self.models = models
@@ -41,25 +42,35 @@ class _Base:
     def noise(self, obj: str) -> gtsam.noiseModel.Base:
         return gtsam.noiseModel.Gaussian.Covariance(self.covariance(obj))
 
-    def choose(self, hyps: PoseHypotheses, frame: Frame) -> np.ndarray | None:
-        """The single measurement a Gaussian baseline uses."""
+    def choose(self, hyps: PoseHypotheses, frame: Frame) -> int | None:
+        """The branch a single-hypothesis baseline uses (None: no factor)."""
         raise NotImplementedError
 
-    def observation_factor(self, kc: int, ko: int, hyps: PoseHypotheses, frame: Frame):
-        z = self.choose(hyps, frame)
-        if z is None:
+    def measurement(self, hyps: PoseHypotheses, frame: Frame) -> tuple[np.ndarray, int | None] | None:
+        j = self.choose(hyps, frame)
+        return None if j is None else (hyps.poses[j], j)
+
+    def mixture(self, hyps: PoseHypotheses) -> MaxMixture:
+        return MaxMixture(hyps.poses, self.covariance(hyps.object), hyps.weights)
+
+    def observation(self, kc: int, ko: int, hyps: PoseHypotheses, frame: Frame) -> Observation | None:
+        m = self.measurement(hyps, frame)
+        if m is None:
             return None
-        return gtsam.BetweenFactorPose3(kc, ko, gtsam.Pose3(z), self.noise(hyps.object))
+        z, chosen = m
+        factor = gtsam.BetweenFactorPose3(kc, ko, gtsam.Pose3(z), self.noise(hyps.object))
+        return Observation(factor, self.mixture(hyps), chosen)
 
     def initial_relative_pose(self, hyps: PoseHypotheses, frame: Frame) -> np.ndarray | None:
-        return self.choose(hyps, frame)
+        m = self.measurement(hyps, frame)
+        return None if m is None else m[0]
 
 
 class Averaging(_Base):
     name = "averaging"
 
-    def choose(self, hyps, frame):
-        return average_poses(hyps.poses, hyps.weights)
+    def measurement(self, hyps, frame):
+        return average_poses(hyps.poses, hyps.weights), None
 
 
 class Random(_Base):
@@ -68,14 +79,14 @@ class Random(_Base):
     def choose(self, hyps, frame):
         # Seeded per (run seed, frame, object), so a choice does not depend on what else was seen.
         rng = np.random.default_rng([self.seed, frame.index, zlib.crc32(hyps.object.encode())])
-        return hyps.poses[rng.integers(hyps.n)]
+        return int(rng.integers(hyps.n))
 
 
 class Single(_Base):
     name = "single"
 
     def choose(self, hyps, frame):
-        return hyps.poses[0]
+        return 0
 
 
 class Oracle(_Base):
@@ -86,13 +97,13 @@ class Oracle(_Base):
         if gt is None or hyps.object not in self.models:
             return None
         pts = self.models[hyps.object].points
-        return hyps.poses[int(np.argmin([add_error(T, gt, pts) for T in hyps.poses]))]
+        return int(np.argmin([add_error(T, gt, pts) for T in hyps.poses]))
 
 
 class OdometryOnly(_Base):
     name = "odometry"
 
-    def observation_factor(self, kc, ko, hyps, frame):
+    def observation(self, kc, ko, hyps, frame):
         return None
 
     def initial_relative_pose(self, hyps, frame):
@@ -101,22 +112,24 @@ class OdometryOnly(_Base):
 
 class MaxMixtureStrategy(_Base):
     name = "max-mixture"
+    switches = True
 
     def __init__(self, models, params, seed=0, null: NullHypothesis | None = None):
         super().__init__(models, params, seed)
         self.null = null
-        self.mixtures: list[tuple[int, str, MaxMixture]] = []  # (frame index, object, mixture)
 
-    def observation_factor(self, kc, ko, hyps, frame):
-        mix = MaxMixture(
+    def mixture(self, hyps):
+        return MaxMixture(
             hyps.poses,
             self.covariance(hyps.object),
             hyps.weights,
             null=self.null,
-            null_measurement=average_poses(hyps.poses) if self.null else None,
+            null_measurement=average_poses(hyps.poses, hyps.weights) if self.null else None,
         )
-        self.mixtures.append((frame.index, hyps.object, mix))
-        return max_mixture_factor(kc, ko, mix)
+
+    def observation(self, kc, ko, hyps, frame):
+        mix = self.mixture(hyps)
+        return Observation(max_mixture_factor(kc, ko, mix), mix)
 
     def initial_relative_pose(self, hyps, frame):
         # A new landmark starts at one hypothesis of its first observation: the most likely one
@@ -158,18 +171,3 @@ def make_backend(
     cls = _STRATEGIES[name]
     strategy = cls(models, params, seed, null) if cls is MaxMixtureStrategy else cls(models, params, seed)
     return ObjectSlam(strategy, odometry_sigmas, params)
-
-
-def active_components(slam: ObjectSlam) -> list[tuple[int, str, int]]:
-    """(frame index, object, active component) for each max-mixture observation at the final estimate."""
-    strat = slam.strategy
-    if not isinstance(strat, MaxMixtureStrategy):
-        return []
-    cams = slam.cameras()
-    lms = slam.landmarks()
-    pos = {f: i for i, f in enumerate(slam.frame_indices)}
-    out = []
-    for f, obj, mix in strat.mixtures:
-        h = gtsam.Pose3(inv(cams[pos[f]]) @ lms[obj])
-        out.append((f, obj, mix.select(h)))
-    return out

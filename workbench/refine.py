@@ -1,0 +1,86 @@
+"""ICP refinement of pose hypotheses against the depth image (open3d).
+
+Each hypothesis is registered point-to-point: the object's depth points (inside its label mask,
+or its box where there is no mask) are the source, the model points placed by the hypothesis
+the target. Scene points all lie on the model's surface, so matching them to the full model is
+right even though the camera sees one side only. The correspondence distance is capped at
+`max_distance_rel` x the object's diameter, so ICP polishes a hypothesis but does not jump to
+another basin: it cannot undo an ambiguity, only sharpen each branch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from workbench.geometry import inv, transform_points
+from workbench.records import CameraIntrinsics, Frame, ObjectModel, PoseHypotheses
+
+
+@dataclass
+class IcpParams:
+    max_distance_rel: float = 0.1  # x object diameter
+    max_iterations: int = 30
+    max_points: int = 2000  # depth points used (random subset)
+    min_points: int = 50  # fewer than this: leave the hypothesis as it is
+
+
+@dataclass
+class IcpResult:
+    pose: np.ndarray  # refined T_co
+    fitness: float  # fraction of depth points with a model point within the max distance
+    inlier_rmse: float  # metres
+    points: int  # depth points used
+
+
+def object_depth_points(frame: Frame, name: str, label_value: int | None, K: CameraIntrinsics, max_points: int, seed: int = 0) -> np.ndarray:
+    """Camera-frame 3D points of the object's pixels with a depth reading."""
+    if frame.depth is None:
+        return np.zeros((0, 3))
+    if frame.label is not None and label_value is not None and np.any(frame.label == label_value):
+        mask = frame.label == label_value
+    else:
+        det = frame.detection(name)
+        if det is None:
+            return np.zeros((0, 3))
+        x1, y1, x2, y2 = (int(round(v)) for v in det.box)
+        mask = np.zeros(frame.depth.shape, dtype=bool)
+        mask[max(y1, 0) : max(y2, 0), max(x1, 0) : max(x2, 0)] = True
+    mask &= frame.depth > 0
+    v, u = np.nonzero(mask)
+    if len(u) > max_points:
+        keep = np.random.default_rng(seed).choice(len(u), max_points, replace=False)
+        u, v = u[keep], v[keep]
+    z = frame.depth[v, u].astype(np.float64)
+    return np.stack([(u - K.cx) * z / K.fx, (v - K.cy) * z / K.fy, z], axis=1)
+
+
+def refine_hypotheses(
+    frame: Frame,
+    hyps: PoseHypotheses,
+    model: ObjectModel,
+    K: CameraIntrinsics,
+    label_value: int | None = None,
+    params: IcpParams | None = None,
+) -> tuple[PoseHypotheses, list[IcpResult]]:
+    import open3d as o3d
+
+    p = params or IcpParams()
+    scene = object_depth_points(frame, hyps.object, label_value, K, p.max_points, seed=frame.index)
+    if len(scene) < p.min_points:
+        res = [IcpResult(T.copy(), 0.0, float("nan"), len(scene)) for T in hyps.poses]
+        return hyps, res
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scene))
+    reg = o3d.pipelines.registration
+    crit = reg.ICPConvergenceCriteria(max_iteration=p.max_iterations)
+    max_d = p.max_distance_rel * max(model.diameter, 1e-3)
+    out, results = [], []
+    for T in hyps.poses:
+        tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(transform_points(T, model.points)))
+        r = reg.registration_icp(src, tgt, max_d, np.eye(4), reg.TransformationEstimationPointToPoint(), crit)
+        # r.transformation maps the scene onto the model placed at T: the object is at inv(M) @ T.
+        refined = inv(np.asarray(r.transformation)) @ T
+        out.append(refined)
+        results.append(IcpResult(refined, float(r.fitness), float(r.inlier_rmse), len(scene)))
+    return PoseHypotheses(hyps.object, np.stack(out), hyps.weights), results
