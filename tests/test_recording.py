@@ -1,0 +1,192 @@
+"""Recordings, tables, ICP, external hypotheses and the notebook (issue: workbench recordings)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+
+from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
+from workbench.pipeline import RunConfig, run
+
+N_FRAMES = 25
+
+
+@pytest.fixture(scope="module")
+def run_folder(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rec")
+    ds = SyntheticDataset(SyntheticConfig(frames=N_FRAMES, seed=1))
+    res = run(ds, RunConfig(out=out, name="r", progress=False))
+    return res
+
+
+def _store(path):
+    from rerun.chunk import RrdReader
+
+    return RrdReader(str(path)).stream().collect()
+
+
+def _table(store, contents):
+    return pl.from_arrow(store.reader(index="frame", contents=contents).to_arrow_table())
+
+
+def test_recording_entities_and_frames(run_folder):
+    path = run_folder.folder / "recording.rrd"
+    assert subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(path)], capture_output=True).returncode == 0
+    store = _store(path)
+    img = _table(store, "/world/ground_truth/camera/image/**")
+    cols = " ".join(img.columns)
+    for part in ("image/rgb:EncodedImage", "image/depth:EncodedDepthImage", "image/boxes:Boxes2D:labels", "hypotheses/max-mixture/"):
+        assert part in cols, part
+    assert img["frame"].n_unique() == N_FRAMES
+    hyp3d = _table(store, "/world/max-mixture/camera/hypotheses/**")
+    assert any(c.endswith(":Transform3D:translation") for c in hyp3d.columns)
+    assert len({c.split("/")[5] for c in hyp3d.columns if c.startswith("/world/")}) == 5  # all five objects
+    for backend in run_folder.backends:
+        errs = _table(store, f"/errors/{backend}/**")
+        assert errs.height == N_FRAMES, backend
+    logs = pl.from_arrow(store.reader(index="log_time", contents="/log").to_arrow_table())
+    text = logs[next(c for c in logs.columns if c.endswith("TextLog:text"))].to_list()
+    assert any("front end simulated" in str(v) for v in text)
+    assert any("switched from branch" in str(v) for v in text)  # component switches are logged
+
+
+def test_logged_active_index_equals_parquet(run_folder):
+    store = _store(run_folder.folder / "recording.rrd")
+    hyp = pl.read_parquet(run_folder.folder / "hypotheses.parquet")
+    mm = hyp.filter((pl.col("backend") == "max-mixture") & pl.col("active_online"))
+    checked = 0
+    for obj in ("mug", "can", "box", "bowl", "clamp"):
+        t = _table(store, f"/active/max-mixture/{obj}")
+        col = next(c for c in t.columns if c.endswith("Scalars:scalars"))
+        logged = {int(f): int(v[0]) for f, v in zip(t["frame"], t[col]) if v is not None}
+        table = dict(mm.filter(pl.col("object") == obj).select("frame", "hypothesis").iter_rows())
+        assert logged == table and len(logged) > 0, obj
+        checked += len(logged)
+    assert checked > 40
+
+
+def test_hypotheses_and_frames_tables(run_folder):
+    hyp = pl.read_parquet(run_folder.folder / "hypotheses.parquet")
+    need = ["frame", "object", "hypothesis", "qw", "qx", "qy", "qz", "tx", "ty", "tz", "add_m", "adds_m", "rotation_error_deg",
+            "active_online", "active_final", "mahalanobis", "icp_fitness", "icp_rmse_m", "backend"]  # fmt: skip
+    assert all(c in hyp.columns for c in need)
+    n_obs = sum(len(r.hypotheses.poses) for r in run_folder.backends["max-mixture"].records)
+    assert hyp.filter(pl.col("backend") == "max-mixture").height == n_obs
+    assert hyp["backend"].n_unique() == 6
+    q = hyp.select("qw", "qx", "qy", "qz").to_numpy()
+    assert np.all(q[:, 0] >= 0) and np.allclose(np.linalg.norm(q, axis=1), 1)
+    assert hyp["add_m"].null_count() == 0 and hyp["icp_fitness"].null_count() == hyp.height
+    # exactly one active branch per observation for max-mixture; none for averaging / odometry
+    per = hyp.filter(pl.col("backend") == "max-mixture").group_by("frame", "object").agg(pl.col("active_final").sum(), pl.col("active_online").sum())
+    assert (per["active_final"] == 1).all() and (per["active_online"] == 1).all()
+    assert hyp.filter(pl.col("backend") == "averaging")["active_final"].null_count() == hyp.filter(pl.col("backend") == "averaging").height
+    # the final active branch is the one nearest the final estimate in Mahalanobis distance
+    mm = hyp.filter(pl.col("backend") == "max-mixture")
+    nearest = mm.sort("mahalanobis").group_by("frame", "object").first()
+    assert (nearest["active_final"]).mean() > 0.95  # equal weights: only the log-det term differs (none here)
+    frames = pl.read_parquet(run_folder.folder / "frames.parquet")
+    assert frames.height == N_FRAMES * 6 and frames["translation_error_m"].null_count() == 0
+
+
+def test_external_hypotheses_reproduce_a_run(run_folder, tmp_path):
+    hyp = pl.read_parquet(run_folder.folder / "hypotheses.parquet").filter(pl.col("backend") == "max-mixture")
+    f = tmp_path / "h.csv"
+    hyp.select("frame", "object", "hypothesis", "qw", "qx", "qy", "qz", "tx", "ty", "tz", "weight").write_csv(f)
+    ds = SyntheticDataset(SyntheticConfig(frames=N_FRAMES, seed=1, render=False))
+    res = run(ds, RunConfig(out=tmp_path, name="f", backends=("max-mixture",), frontend="file", hypotheses_file=f, record=False, plots=False, progress=False))
+    assert res.summary["frontend"] == "file"
+    a = res.summary["backends"]["max-mixture"]["ape_translation_rmse_m"]
+    b = run_folder.summary["backends"]["max-mixture"]["ape_translation_rmse_m"]
+    assert a == pytest.approx(b, rel=1e-3)
+
+
+def test_bad_hypotheses_files(tmp_path):
+    from workbench.frontends.file import HypothesisFileError, read_hypotheses
+
+    base = {"frame": [0, 0, 0, 0, 1], "object": ["mug"] * 5, "hypothesis": [0, 1, 2, 3, 0],
+            "qw": [1.0, float("nan"), 0.0, 2.0, 1.0], "qx": [0.0, 0, 0, 0, 0], "qy": [0.0] * 5, "qz": [0.0] * 5,
+            "tx": [0.0] * 5, "ty": [0.0] * 5, "tz": [1.0] * 5}  # fmt: skip
+    p = tmp_path / "h.parquet"
+    pl.DataFrame(base).write_parquet(p)
+    by_frame, counts = read_hypotheses(p, {"mug"})
+    assert counts["dropped_nan"] == 1 and counts["dropped_zero_norm"] == 1 and counts["normalised"] == 1
+    assert by_frame[0][0].n == 2 and np.allclose(by_frame[0][0].poses[1][:3, :3], np.eye(3))
+    pl.DataFrame(base | {"object": ["mug", "mug", "mug", "mug", "teapot"]}).write_parquet(p)
+    by_frame, counts = read_hypotheses(p, {"mug"})
+    assert counts["dropped_unknown_object"] == 1 and 1 not in by_frame
+    pl.DataFrame(base | {"qx": ["a", "b", "c", "d", "e"]}).write_parquet(p)
+    with pytest.raises(HypothesisFileError, match="'qx' must be numeric"):
+        read_hypotheses(p)
+    pl.DataFrame({k: v for k, v in base.items() if k != "tz"}).write_parquet(p)
+    with pytest.raises(HypothesisFileError, match="missing column.*tz"):
+        read_hypotheses(p)
+    (tmp_path / "x.csv").write_text("garbage\x00\x01")
+    with pytest.raises(HypothesisFileError, match="x.csv"):
+        read_hypotheses(tmp_path / "x.csv")
+
+
+def test_icp_refines_on_rendered_depth():
+    from workbench.frontends.simulated import SimulatedFrontend, SimulatorConfig
+    from workbench.metrics import add_error
+    from workbench.refine import refine_hypotheses
+
+    ds = SyntheticDataset(SyntheticConfig(frames=10, seed=0))
+    fe = SimulatedFrontend(ds.models, SimulatorConfig(inclusion_rate=1.0, rotation_noise_deg=4, translation_noise_rel=0.04))
+    before, after = [], []
+    for f in (ds.frame(0), ds.frame(5)):
+        for h in fe(f):
+            gt, pts = f.gt_object_poses[h.object], ds.models[h.object].points
+            r, res = refine_hypotheses(f, h, ds.models[h.object], ds.intrinsics, ds.classes.index(h.object) + 1)
+            assert len(res) == h.n and all(0 <= x.fitness <= 1 for x in res)
+            before.append(min(add_error(T, gt, pts) for T in h.poses))
+            after.append(min(add_error(T, gt, pts) for T in r.poses))
+    assert np.mean(after) < 0.7 * np.mean(before), (np.mean(before), np.mean(after))
+
+
+def test_icp_improves_best_hypothesis_on_real_frames(ycbv_root):
+    from workbench.datasets.ycbv import YcbvDataset
+    from workbench.frontends.simulated import SimulatedFrontend
+    from workbench.metrics import add_error
+    from workbench.refine import refine_hypotheses
+
+    before, after = [], []
+    for video in ("0002", "0050"):
+        ds = YcbvDataset(ycbv_root, video, frames=3)
+        fe = SimulatedFrontend(ds.models)
+        for f in ds:
+            for h in fe(f):
+                gt, pts = f.gt_object_poses[h.object], ds.models[h.object].points
+                r, _ = refine_hypotheses(f, h, ds.models[h.object], ds.intrinsics, ds.classes.index(h.object) + 1)
+                before.append(min(add_error(T, gt, pts) for T in h.poses))
+                after.append(min(add_error(T, gt, pts) for T in r.poses))
+    assert len(before) >= 20 and np.mean(after) < 0.8 * np.mean(before), (np.mean(before), np.mean(after))
+
+
+def test_icp_run_records_fitness(tmp_path):
+    ds = SyntheticDataset(SyntheticConfig(frames=6, seed=2))
+    res = run(ds, RunConfig(out=tmp_path, name="i", backends=("max-mixture",), icp=__import__("workbench.refine", fromlist=["IcpParams"]).IcpParams(), plots=False, progress=False))
+    hyp = pl.read_parquet(res.folder / "hypotheses.parquet")
+    assert res.summary["icp"] and hyp["icp_fitness"].null_count() == 0 and (hyp["icp_fitness"] > 0.5).mean() > 0.5
+    store = _store(res.folder / "recording.rrd")
+    assert any("hypotheses_frontend" in c for c in _table(store, "/world/ground_truth/camera/hypotheses_frontend/**").columns)
+
+
+def test_notebook_runs_on_a_fresh_run(run_folder):
+    import nbformat
+    from nbclient import NotebookClient
+
+    root = Path(__file__).resolve().parents[1]
+    nb = nbformat.read(root / "notebooks" / "ambiguity_failures.ipynb", as_version=4)
+    os.environ["RUN_FOLDER"] = str(run_folder.folder)
+    try:
+        NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(root / "notebooks")}}).execute()
+    finally:
+        os.environ.pop("RUN_FOLDER", None)
+    text = "\n".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.outputs)
+    assert "observations switched" in text and "frames to open" in text and "frames:" in text
+    assert (run_folder.folder / "plots" / "notebook_branches.png").stat().st_size > 5000
