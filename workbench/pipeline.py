@@ -48,8 +48,10 @@ class RunConfig:
     name: str = "run"
     backends: tuple[str, ...] = BACKENDS
     seed: int = 0
-    frontend: str = "simulated"  # or "file" (hypotheses_file)
+    frontend: str = "simulated"  # or "file" (hypotheses_file) or "mhpe" (weights)
     hypotheses_file: Path | None = None
+    weights: Path | None = None  # MHPE checkpoint; given, the front end is MHPE
+    expect_n: int | None = None  # refuse a checkpoint with another N
     simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
     slam: SlamParams = field(default_factory=SlamParams)
     null_hypothesis: NullHypothesis | None = None
@@ -98,6 +100,20 @@ class _Interrupt:
 
 
 def make_frontend(dataset: Dataset, config: RunConfig):
+    if config.frontend == "mhpe" or config.weights is not None:
+        from workbench.frontends.mhpe.frontend import MHPEFrontend
+        from workbench.frontends.mhpe.model import CheckpointError
+
+        if config.weights is None:
+            raise DatasetError("--frontend mhpe needs --weights CKPT (train one with python -m workbench.train)")
+        try:
+            fe = MHPEFrontend(config.weights, dataset.intrinsics, expect_n=config.expect_n)
+        except CheckpointError as exc:
+            raise DatasetError(str(exc)) from None
+        missing = sorted(set(dataset.models) - set(fe.classes))
+        if missing:
+            log.warning("%s: the checkpoint knows no %s; those objects get no hypotheses", config.weights, ", ".join(missing))
+        return fe
     if config.frontend == "file":
         if config.hypotheses_file is None:
             raise DatasetError("--frontend file needs --hypotheses FILE")
@@ -179,7 +195,7 @@ def run(dataset: Dataset, config: RunConfig) -> RunResult:
     summary = _summary(dataset, config, frontend.name, backends, frames_done, stamps, gt_poses, skipped, wall, interrupted)
     _write_outputs(folder, dataset, config, backends, stamps, gt_poses, summary)
     if config.tables:
-        write_tables(folder, table.frame(), backends, gt_poses, dataset.gt_landmarks)
+        write_tables(folder, table, backends, gt_poses, dataset.gt_landmarks)
     if rec is not None:
         _log_final(rec, dataset, backends)
         rec.close()
@@ -260,6 +276,7 @@ def _summary(dataset, config, frontend_name, backends, frames_done, stamps, gt_p
         "seed": config.seed,
         "frontend": frontend_name,
         "icp": config.icp is not None,
+        "weights": str(config.weights) if config.weights is not None else None,
         "interrupted": interrupted,
         "wall_seconds": wall,
         "skipped_frames": {"count": len(skipped), "reasons": [str(s) for s in skipped]},

@@ -27,11 +27,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("recordings"), help="parent folder of the run folder (default recordings/)")
     p.add_argument("--name", help="run folder name (default: derived from the dataset and seed)")
-    p.add_argument("--frontend", choices=["simulated", "file"], default="simulated", help="hypothesis source (default: the ambiguity simulator)")
+    p.add_argument("--frontend", choices=["simulated", "file", "mhpe"], default=None, help="hypothesis source (default: mhpe with --weights, else the ambiguity simulator)")
+    p.add_argument("--weights", type=Path, help="MHPE checkpoint (python -m workbench.train); implies --frontend mhpe")
     p.add_argument("--hypotheses", dest="hypotheses_file", type=Path, help="--frontend file: table (parquet/CSV) of frame, object, hypothesis, qw..qz, tx..tz[, weight]")
     p.add_argument("--icp", action="store_true", help="refine every hypothesis against the depth image (open3d ICP) before the back ends")
     p.add_argument("--backend", action="append", choices=BACKENDS, help="back end to run (repeatable; default: all)")
-    p.add_argument("-n", "--num-hypotheses", type=int, default=5, help="N hypotheses per object (simulator)")
+    p.add_argument("-n", "--num-hypotheses", type=int, default=None, help="N hypotheses per object (simulator, default 5; with --weights: the N the checkpoint must have)")
     p.add_argument("--inclusion-rate", type=float, default=0.9, help="simulator: P(a near-truth hypothesis is included)")
     p.add_argument("--null-hypothesis", action="store_true", help="max-mixture: add a wide 'all hypotheses wrong' component")
     p.add_argument("--no-record", action="store_true", help="do not write recording.rrd")
@@ -43,6 +44,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.frontend is None:
+        args.frontend = "mhpe" if args.weights is not None else "simulated"
+    elif args.weights is not None and args.frontend != "mhpe":
+        print(f"error: --weights is for --frontend mhpe, not {args.frontend}", file=sys.stderr)
+        return 2
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     logging.getLogger("evo").setLevel(logging.WARNING)  # evo logs every file it writes
     # Heavy imports after argument parsing, so --help is fast.
@@ -75,7 +81,9 @@ def main(argv: list[str] | None = None) -> int:
         seed=args.seed,
         frontend=args.frontend,
         hypotheses_file=args.hypotheses_file,
-        simulator=SimulatorConfig(n=args.num_hypotheses, inclusion_rate=args.inclusion_rate, seed=args.seed),
+        weights=args.weights,
+        simulator=SimulatorConfig(n=args.num_hypotheses or 5, inclusion_rate=args.inclusion_rate, seed=args.seed),
+        expect_n=args.num_hypotheses,
         icp=IcpParams() if args.icp else None,
         null_hypothesis=NullHypothesis() if args.null_hypothesis else None,
         record=not args.no_record,

@@ -1,5 +1,7 @@
 """Per-hypothesis and per-frame tables (polars -> parquet) for notebooks.
 
+annotations.parquet: every (frame, object) with ground truth and a detection, and whether the front
+  end gave it hypotheses (a miss counts as a failure in evaluation).
 hypotheses.parquet: one row per frame x object x hypothesis x back end; columns
   frame, object, hypothesis, qw, qx, qy, qz, tx, ty, tz (camera frame, after ICP where --icp),
   weight, add_m, adds_m, rotation_error_deg (against ground truth; null where unknown),
@@ -69,12 +71,17 @@ class PoseQuality:
 class HypothesisTable:
     models: dict[str, ObjectModel]
     rows: list[dict] = field(default_factory=list)
+    annotations: list[dict] = field(default_factory=list)  # (frame, object) with ground truth: misses count
 
     def __post_init__(self) -> None:
         self.quality = PoseQuality(self.models)
 
     def add(self, frame: Frame, hyps: list[PoseHypotheses], icp: dict[str, list] | None = None) -> list[dict]:
         """Rows of one frame's hypotheses (front-end part); returns them (for incremental writing)."""
+        seen = {h.object for h in hyps}
+        for d in frame.detections:
+            if d.object in frame.gt_object_poses:
+                self.annotations.append({"frame": frame.index, "object": d.object, "has_hypotheses": d.object in seen})
         new = []
         for h in hyps:
             gt = frame.gt_object_poses.get(h.object)
@@ -153,6 +160,11 @@ def frames_table(backends: dict[str, ObjectSlam], gt_poses: list[np.ndarray | No
     return pl.DataFrame(rows, schema=schema)
 
 
-def write_tables(folder: Path, front: pl.DataFrame, backends: dict[str, ObjectSlam], gt_poses, gt_landmarks) -> None:
+def write_tables(folder: Path, table: HypothesisTable, backends: dict[str, ObjectSlam], gt_poses, gt_landmarks) -> None:
+    pl.DataFrame(table.annotations, schema={"frame": pl.Int64, "object": pl.String, "has_hypotheses": pl.Boolean}).write_parquet(folder / "annotations.parquet")
+    front = table.frame()
+    if not backends:  # no back end ran: the front end's rows alone
+        front.with_columns(pl.lit(None, pl.String).alias("backend")).write_parquet(folder / "hypotheses.parquet")
+        return
     hypotheses_table(front, backends).sort(["backend", "frame", "object", "hypothesis"]).write_parquet(folder / "hypotheses.parquet")
     frames_table(backends, gt_poses, gt_landmarks).write_parquet(folder / "frames.parquet")

@@ -181,11 +181,14 @@ class SyntheticDataset:
         return self._renderer
 
     def frame(self, k: int) -> Frame:
-        T_wc = self.camera_poses[k]
+        return self.view(k, self.camera_poses[k], odometry_pose=self.odometry_poses[k])
+
+    def view(self, k: int, T_wc: np.ndarray, odometry_pose: np.ndarray | None = None, lighting: dict | None = None) -> Frame:
+        """The scene from any camera pose; lighting: Renderer.render's background, light_dir_c, ambient."""
         K = self.intrinsics
         rgb = depth = label = None
         if self.cfg.render:
-            rgb, depth, label = self._renderer_().render(T_wc)
+            rgb, depth, label = self._renderer_().render(T_wc, **(lighting or {}))
         detections = []
         gt_objects = {}
         for i, name in enumerate(self.models):
@@ -214,9 +217,9 @@ class SyntheticDataset:
             depth=depth,
             label=label,
             detections=detections,
-            gt_camera_pose=T_wc.copy(),
+            gt_camera_pose=np.array(T_wc, dtype=np.float64),
             gt_object_poses=gt_objects,
-            odometry_pose=self.odometry_poses[k].copy(),
+            odometry_pose=None if odometry_pose is None else odometry_pose.copy(),
             source=f"synthetic seed {self.cfg.seed} frame {k}",
         )
 

@@ -1,0 +1,69 @@
+"""Render time, default run time per frame, recording overhead and recording size.
+
+    .venv/bin/python benchmarks/run_speed.py [--frames 300] [--repeats 3]
+
+Runs the default job (built-in scene, all back ends, simulated front end) with and without the
+recording, alternating, `repeats` times each; prints medians and the ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.backends import machine  # noqa: E402
+from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
+from workbench.pipeline import RunConfig, run  # noqa: E402
+
+OUT = ROOT / "benchmarks" / "out"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args()
+    logging.getLogger("evo").setLevel(logging.WARNING)
+    print(f"machine: {machine()}")
+    ds = SyntheticDataset(SyntheticConfig(frames=args.frames))
+    r = ds._renderer_()
+    for k in range(5):  # warm-up
+        r.render(ds.camera_poses[k])
+    t = []
+    for k in range(100):
+        t0 = time.perf_counter()
+        r.render(ds.camera_poses[k % len(ds)])
+        t.append(time.perf_counter() - t0)
+    print(f"render RGB + depth + labels, 640x480: median {1000 * np.median(t):.1f} ms per frame")
+    t = []
+    for k in range(50):
+        t0 = time.perf_counter()
+        ds.frame(k % len(ds))
+        t.append(time.perf_counter() - t0)
+    print(f"whole built-in frame (render + visibility + boxes): median {1000 * np.median(t):.1f} ms")
+    rec_s, norec_s, sizes = [], [], []
+    for i in range(args.repeats):
+        for record in (True, False):
+            ds = SyntheticDataset(SyntheticConfig(frames=args.frames))
+            t0 = time.perf_counter()
+            res = run(ds, RunConfig(out=OUT / "runs", name=f"speed-{record}", record=record, progress=False))
+            dt = time.perf_counter() - t0
+            (rec_s if record else norec_s).append(dt / args.frames)
+            if record:
+                sizes.append((res.folder / "recording.rrd").stat().st_size / args.frames / 1024)
+        print(f"repeat {i}: with recording {1000 * rec_s[-1]:.0f} ms/frame, without {1000 * norec_s[-1]:.0f} ms/frame, {sizes[-1]:.1f} KB/frame")
+    print(f"default run ({args.frames} frames, 6 back ends): median {1000 * np.median(rec_s):.0f} ms per frame with the recording, "
+          f"{1000 * np.median(norec_s):.0f} ms without; overhead ratio {np.median(rec_s) / np.median(norec_s):.2f}; "
+          f"recording {np.median(sizes):.1f} KB per frame")
+
+
+if __name__ == "__main__":
+    main()

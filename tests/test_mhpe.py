@@ -1,0 +1,201 @@
+"""MHPE network, winner-takes-all loss, training, inference in process, AUC (issue: MHPE)."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from workbench.frontends.mhpe.loss import hypothesis_errors, wta_loss
+from workbench.frontends.mhpe.model import (
+    CheckpointError,
+    MHPEConfig,
+    MHPENet,
+    PretrainedWeightsMissing,
+    load_checkpoint,
+    quat_to_rotmat,
+    save_checkpoint,
+)
+from workbench.geometry import quat_to_matrix
+from workbench.metrics import auc
+
+CLASSES = ["mug", "can", "box", "bowl", "clamp"]
+
+
+def _net(n=5, scale=0.25):
+    torch.manual_seed(0)
+    return MHPENet(MHPEConfig(n, CLASSES, [0.7, 0.6, 1.3, 0.8, 1.1], image_scale=scale))
+
+
+def _inputs(r=3):
+    img = torch.rand(2, 3, 240, 320)
+    boxes = torch.tensor([[10, 20, 120, 140], [150, 60, 300, 230], [5, 5, 60, 90]], dtype=torch.float32)[:r]
+    bidx = torch.tensor([0, 0, 1])[:r]
+    cls = torch.tensor([0, 2, 4])[:r]
+    K = torch.tensor([[260.0, 260.0, 160.0, 120.0]] * r)
+    return img, boxes, bidx, cls, K
+
+
+def test_shapes_unit_quaternions_and_w_nonnegative():
+    for n in (5, 1):
+        q, t = _net(n)(*_inputs())
+        assert q.shape == (3, n, 4) and t.shape == (3, n, 3)
+        assert torch.all(q[..., 0] >= 0)
+        assert torch.allclose(q.norm(dim=-1), torch.ones(3, n), atol=1e-5)
+        assert torch.all(t[..., 2] > 0)  # in front of the camera
+
+
+def test_quaternion_convention_matches_geometry():
+    q = torch.nn.functional.normalize(torch.randn(10, 4), dim=-1)
+    for qi, R in zip(q, quat_to_rotmat(q)):
+        assert np.allclose(R.numpy(), quat_to_matrix(qi.double().numpy()), atol=1e-5)
+
+
+def test_wta_sends_gradient_only_to_the_winner():
+    torch.manual_seed(1)
+    q = torch.nn.functional.normalize(torch.randn(4, 5, 4), dim=-1).requires_grad_()
+    t = torch.randn(4, 5, 3).requires_grad_()
+    R = quat_to_rotmat(torch.nn.functional.normalize(torch.randn(4, 4), dim=-1)).detach()
+    tg = torch.randn(4, 3)
+    pts = torch.randn(4, 50, 3)
+    loss, winner, err = wta_loss(q, t, R, tg, pts)
+    loss.backward()
+    assert torch.allclose(loss, err.min(dim=1).values.mean())
+    for i in range(4):
+        for j in range(5):
+            has = t.grad[i, j].abs().sum() > 0
+            assert bool(has) == (j == int(winner[i])), (i, j)
+
+
+def test_adds_is_below_add_for_a_symmetric_flip():
+    pts = torch.tensor([[x, y, 0.0] for x in (-1.0, 1.0) for y in (-0.5, 0.5)])[None]
+    R_flip = torch.diag(torch.tensor([-1.0, -1.0, 1.0]))  # 180 degrees about z: a symmetry of this box
+    q = torch.tensor([[[0.0, 0.0, 0.0, 1.0]]])  # rotation by pi about z
+    t = torch.zeros(1, 1, 3)
+    add = hypothesis_errors(q, t, torch.eye(3)[None], torch.zeros(1, 3), pts)
+    adds = hypothesis_errors(q, t, torch.eye(3)[None], torch.zeros(1, 3), pts, torch.tensor([True]))
+    assert add.item() > 1.0 and adds.item() < 1e-6
+    assert torch.allclose(quat_to_rotmat(q)[0, 0], R_flip, atol=1e-6)
+
+
+def test_tiny_batch_overfits_to_small_add():
+    from workbench.frontends.mhpe.data import RandomScenes
+    from workbench.train import class_tensors, collate
+
+    src = RandomScenes(seed=3)
+    sample = next(src.samples(1))
+    points, sym, diam = class_tensors(src.models, src.classes, 200)
+    torch.manual_seed(0)
+    net = MHPENet(MHPEConfig(5, src.classes, diam, image_scale=0.125))  # tiny input: fast on a CPU
+    opt = torch.optim.Adam(net.parameters(), lr=3e-4)
+    batch = collate([sample], src.classes, points, torch.zeros_like(sym), "cpu")
+    losses = []
+    for _ in range(80):
+        imgs, boxes, bidx, cls, K, R, t, pts, sy = batch
+        q, tr = net(imgs, boxes, bidx, cls, K)
+        loss, _, _ = wta_loss(q, tr, R, t, pts)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    mean_d = float(np.mean([src.models[c].diameter for c in sample.names]))
+    best_late = min(losses[-30:])
+    assert best_late < 0.15 * mean_d and best_late < 0.2 * losses[0], (losses[0], best_late, mean_d)
+
+
+def test_checkpoint_round_trip_and_errors(tmp_path):
+    net = _net(3)
+    save_checkpoint(tmp_path / "a.ckpt", net, epoch=2)
+    m, state = load_checkpoint(tmp_path / "a.ckpt")
+    assert state["epoch"] == 2 and m.config.n_hypotheses == 3
+    x = _inputs()
+    net.eval(), m.eval()
+    with torch.no_grad():
+        assert torch.allclose(net(*x)[0], m(*x)[0])
+    with pytest.raises(CheckpointError, match="N = 3 hypotheses, expected N = 5"):
+        load_checkpoint(tmp_path / "a.ckpt", expect_n=5)
+    (tmp_path / "bad.ckpt").write_bytes(b"junk")
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load_checkpoint(tmp_path / "bad.ckpt")
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path / "none.ckpt")
+
+
+def test_pretrained_without_cached_weights_says_what_to_do(monkeypatch, tmp_path):
+    monkeypatch.setattr(torch.hub, "get_dir", lambda: str(tmp_path))
+    with pytest.raises(PretrainedWeightsMissing, match="resnet34-b627a593.pth"):
+        MHPENet(MHPEConfig(5, CLASSES, [1.0] * 5), pretrained=True)
+
+
+def test_auc_hand_computed():
+    # accuracy(t) = #(e <= t) / n on [0, 0.1]: e = 0 and 0.05 count, 0.2 and a miss never do:
+    # area = (0.1 - 0 + 0.1 - 0.05) / 4 = 0.0375 -> 37.5 % of 0.1
+    assert auc([0.0, 0.05, 0.2, np.inf]) == pytest.approx(37.5)
+    assert auc([0.0, 0.0]) == pytest.approx(100.0)
+    assert auc([0.1]) == pytest.approx(0.0)
+    assert auc([0.025], max_threshold=0.05) == pytest.approx(50.0)
+    assert auc([np.nan, 0.02]) == pytest.approx(40.0)
+
+
+def test_train_resume_and_process_with_mhpe(tmp_path):
+    from workbench.train import TrainConfig, train
+
+    cfg = TrainConfig("synthetic", str(tmp_path / "ck"), 5, epochs=2, samples_per_epoch=4, batch=4, image_scale=0.25)
+    cfg.epochs = 1
+    ck = train(cfg, progress=False)
+    cfg.epochs = 2
+    ck = train(cfg, resume=True, progress=False)
+    _, state = load_checkpoint(ck)
+    assert state["epoch"] == 2 and len(state["train_config"]["history"]) == 2
+    p = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--frames", 6, "--weights", ck, "--out", tmp_path, "--name", "m", "--backend", "max-mixture"][:0]
+                       or [sys.executable, "-m", "workbench.process", "synthetic", "--frames", "6", "--weights", str(ck), "--out", str(tmp_path), "--name", "m", "--backend", "max-mixture"],
+                       capture_output=True, text=True)  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert "front end: mhpe" in p.stdout
+    summary = json.loads((tmp_path / "m/summary.json").read_text())
+    assert summary["frontend"] == "mhpe" and summary["weights"] == str(ck)
+    e = subprocess.run([sys.executable, "-m", "workbench.evaluate", str(tmp_path / "m")], capture_output=True, text=True)
+    assert e.returncode == 0, e.stderr
+    ev = json.loads((tmp_path / "m/evaluation.json").read_text())
+    assert set(ev["add_auc"]) == set(CLASSES) | {"All"} and set(ev["per_branch"]) == {str(j) for j in range(5)}
+    bad = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--frames", "3", "--weights", str(ck), "-n", "1", "--out", str(tmp_path)], capture_output=True, text=True)
+    assert bad.returncode == 2 and "expected N = 1" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_mhpe_on_real_ycbv_frames(tmp_path, ycbv_root):
+    from workbench.datasets.ycbv import read_classes
+    from workbench.objects import load_models
+
+    classes = read_classes(ycbv_root / "classes.txt")
+    models = load_models(ycbv_root / "models", classes, load_mesh=False)
+    save_checkpoint(tmp_path / "y.ckpt", MHPENet(MHPEConfig(5, classes, [models[c].diameter for c in classes], image_scale=0.5)))
+    tr = ycbv_root / "trajectories"
+    p = subprocess.run([sys.executable, "-m", "workbench.process", str(ycbv_root), "--video", "0050", "--frames", "4", "--weights", str(tmp_path / "y.ckpt"),
+                        "--odometry", str(tr / "orbslam3_odometry/0050.txt"), "--out", str(tmp_path), "--name", "y", "--backend", "max-mixture"],
+                       capture_output=True, text=True)  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    import polars as pl
+
+    hyp = pl.read_parquet(tmp_path / "y/hypotheses.parquet")
+    assert hyp.height == 4 * 5 * 5 and hyp["add_m"].null_count() == 0  # 4 frames x 5 objects x 5 branches
+
+
+def test_auc_on_a_run_matches_hand_computation(tmp_path):
+    import polars as pl
+
+    from workbench.evaluate import evaluate
+
+    rows = []
+    # frame 0: mug branches at 0.0 / 0.05 (best 0.0); frame 1: mug best 0.2 (fails); frame 2: mug missed
+    for f, errs in ((0, [0.05, 0.0]), (1, [0.2, 0.3])):
+        for j, e in enumerate(errs):
+            rows.append({"frame": f, "object": "mug", "hypothesis": j, "add_m": e, "adds_m": e / 2, "backend": "max-mixture"})
+    pl.DataFrame(rows).write_parquet(tmp_path / "hypotheses.parquet")
+    pl.DataFrame({"frame": [0, 1, 2], "object": ["mug"] * 3, "has_hypotheses": [True, True, False]}).write_parquet(tmp_path / "annotations.parquet")
+    r = evaluate(tmp_path)
+    assert r["add_auc"]["mug"] == pytest.approx(100 / 3)  # (0.1 - 0) / 0.1 over 3 objects
+    assert r["adds_auc"]["All"] == pytest.approx(100 / 3)
+    assert r["first_branch"]["add_auc"]["mug"] == pytest.approx(100 * 0.05 / 0.1 / 3)
+    assert r["per_branch"]["1"]["add_auc"]["mug"] == pytest.approx(100 / 3)
