@@ -75,3 +75,12 @@ def test_scene_with_real_ycb_models(ycbv_root):
     assert set(ds.models) == {"025_mug", "005_tomato_soup_can", "003_cracker_box", "024_bowl", "051_large_clamp"}
     f = ds.frame(0)
     assert f.detections and (f.label > 0).sum() > 500
+
+
+def test_rendering_then_importing_torchvision_does_not_crash():
+    import subprocess
+    import sys
+
+    code = "from workbench.datasets.synthetic import *; d = SyntheticDataset(SyntheticConfig(frames=2)); d.frame(0); import torchvision; print('ok')"
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0 and "ok" in p.stdout, (p.returncode, p.stderr[-500:])

@@ -28,7 +28,7 @@ from workbench.frontends.simulated import SimulatedFrontend, SimulatorConfig
 from workbench.metrics import landmark_errors, landmark_summary, per_frame_camera_errors, running_average, trajectory_metrics
 from workbench.records import Frame, PoseHypotheses, SkippedFrame
 from workbench.refine import IcpParams, refine_hypotheses
-from workbench.stats import HypothesisTable, write_tables
+from workbench.stats import HypothesisTable, write_part, write_tables
 
 log = logging.getLogger("workbench")
 
@@ -57,7 +57,8 @@ class RunConfig:
     null_hypothesis: NullHypothesis | None = None
     icp: IcpParams | None = None  # refine hypotheses against depth before the back ends
     record: bool = True
-    extra_sinks: tuple = ()
+    connect_url: str | None = None  # also stream to a viewer ("" = the default address)
+    serve: bool = False  # also serve the recording over gRPC
     trajectory_every: int = 10  # log the whole optimised trajectory every this many frames
     tables: bool = True
     plots: bool = True
@@ -138,7 +139,7 @@ def run(dataset: Dataset, config: RunConfig) -> RunResult:
     rec = None
     if config.record:
         image_backend = "max-mixture" if "max-mixture" in backends else next(iter(backends), None)
-        rec = record.Recorder(folder / "recording.rrd", list(backends), config.extra_sinks, image_backend)
+        rec = record.Recorder(folder / "recording.rrd", list(backends), config.connect_url, config.serve, image_backend)
         record.log_models(rec, dataset.models)
         record.log_text(rec, f"{dataset.name}: front end {frontend.name}, back ends {', '.join(backends) or 'none'}")
     table = HypothesisTable(dataset.models)
@@ -149,6 +150,7 @@ def run(dataset: Dataset, config: RunConfig) -> RunResult:
     frames_done: list[int] = []
     stamps: list[float] = []
     skipped: list[SkippedFrame] = []
+    warnings: list[str] = []
     interrupted = False
     t_start = time.perf_counter()
     bar = tqdm(total=len(dataset), desc=dataset.name, unit="frame", disable=not config.progress, dynamic_ncols=True)
@@ -163,6 +165,7 @@ def run(dataset: Dataset, config: RunConfig) -> RunResult:
                 continue
             frame: Frame = item
             for w in frame.warnings:
+                warnings.append(f"{frame.source}: {w}")
                 tqdm.write(f"warning: {frame.source}: {w}")
                 if rec is not None:
                     record.log_text(rec, f"{frame.source}: {w}", "WARN")
@@ -172,7 +175,7 @@ def run(dataset: Dataset, config: RunConfig) -> RunResult:
             hyps, icp = raw, None
             if config.icp is not None:
                 hyps, icp = _refine(dataset, frame, raw, config.icp)
-            table.add(frame, hyps, icp)
+            rows = table.add(frame, hyps, icp)
             n_switch = {n: len(s.switch_events) for n, s in backends.items()}
             for slam in backends.values():
                 slam.step(frame, hyps, first_pose)
@@ -185,6 +188,9 @@ def run(dataset: Dataset, config: RunConfig) -> RunResult:
                 odo_poses.append(first_pose @ first_odometry @ frame.odometry_pose)
             if rec is not None:
                 _log_frame(rec, dataset, frame, raw, hyps, icp is not None, backends, n_switch, gt_poses, odo_poses, config)
+                rec.rec.flush()  # on disk before the next frame starts: a killed run keeps it
+            if config.tables:
+                write_part(folder, frame.index, rows, backends, frame.gt_camera_pose)
             if intr.stop:
                 interrupted = True
                 break
@@ -192,7 +198,7 @@ def run(dataset: Dataset, config: RunConfig) -> RunResult:
     wall = time.perf_counter() - t_start
     for slam in backends.values():
         slam.finish()
-    summary = _summary(dataset, config, frontend.name, backends, frames_done, stamps, gt_poses, skipped, wall, interrupted)
+    summary = _summary(dataset, config, frontend, backends, frames_done, stamps, gt_poses, skipped, wall, interrupted, warnings)
     _write_outputs(folder, dataset, config, backends, stamps, gt_poses, summary)
     if config.tables:
         write_tables(folder, table, backends, gt_poses, dataset.gt_landmarks)
@@ -268,18 +274,21 @@ def _log_final(rec, dataset: Dataset, backends: dict[str, ObjectSlam]) -> None:
         record.log_landmarks(rec, name, slam.landmarks(), dataset.models, final=True)
 
 
-def _summary(dataset, config, frontend_name, backends, frames_done, stamps, gt_poses, skipped, wall, interrupted) -> dict:
+def _summary(dataset, config, frontend, backends, frames_done, stamps, gt_poses, skipped, wall, interrupted, warnings) -> dict:
     have_gt = len(gt_poses) > 0 and all(T is not None for T in gt_poses)
     out: dict = {
         "dataset": dataset.name,
         "frames": len(frames_done),
         "seed": config.seed,
-        "frontend": frontend_name,
+        "frontend": frontend.name,
         "icp": config.icp is not None,
         "weights": str(config.weights) if config.weights is not None else None,
+        "hypotheses_file": getattr(frontend, "counts", None),
         "interrupted": interrupted,
         "wall_seconds": wall,
         "skipped_frames": {"count": len(skipped), "reasons": [str(s) for s in skipped]},
+        "warnings": warnings,
+        "numerical_faults": {n: s.faults for n, s in backends.items() if s.faults},
         "backends": {},
     }
     for name, slam in backends.items():

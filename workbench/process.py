@@ -73,7 +73,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     name = args.name or (ds.name.replace("/", "-") + (f"-seed{args.seed}" if args.dataset == "synthetic" else ""))
-    sinks = _extra_sinks(args)
     cfg = RunConfig(
         out=args.out,
         name=name,
@@ -87,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
         icp=IcpParams() if args.icp else None,
         null_hypothesis=NullHypothesis() if args.null_hypothesis else None,
         record=not args.no_record,
-        extra_sinks=sinks,
+        connect_url=(getattr(args, "url", None) or "") if getattr(args, "connect", False) else None,
+        serve=bool(getattr(args, "serve", False) or getattr(args, "serve_web", False)),
         plots=not args.no_plots,
     )
     print(f"{ds.name}: {len(ds)} frames, front end: {args.frontend}{' + ICP' if args.icp else ''}, back ends: {', '.join(cfg.backends)} -> {cfg.out / cfg.name}")
@@ -98,18 +98,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     _print_summary(result.summary)
     print(f"wrote {result.folder}/ (open the recording with: rerun {result.folder / 'recording.rrd'})")
-    return 130 if result.interrupted else 0
-
-
-def _extra_sinks(args) -> tuple:
-    import rerun as rr
-
-    sinks = []
-    if getattr(args, "connect", False):
-        sinks.append(rr.GrpcSink(args.url) if getattr(args, "url", None) else rr.GrpcSink())
-    if getattr(args, "serve", False) or getattr(args, "serve_web", False):
-        sinks.append(rr.GrpcServerSink())
-    return tuple(sinks)
+    if result.interrupted:
+        print(f"interrupted after {result.summary['frames']} frames: the results of those frames are written")
+    return 0
 
 
 def _print_summary(summary: dict) -> None:

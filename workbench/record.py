@@ -65,14 +65,79 @@ def blueprint(backends: list[str], image_backend: str | None) -> rrb.Blueprint:
     )
 
 
-class Recorder:
-    """A recording stream plus what has been logged statically (model points per entity)."""
+class RecordingProcess:
+    """A RecordingStream that lives in a child process, fed through a pipe.
 
-    def __init__(self, path: Path, backends: list[str], extra_sinks: tuple = (), image_backend: str | None = None, points_per_hypothesis: int = 100, points_2d: int = 40):
-        self.rec = rr.RecordingStream(APP_ID)
+    Why: a .rrd file is only valid (`rerun rrd verify`) once its writer closes it. If the run is
+    killed (SIGKILL), the pipe's write end closes, the child reads everything already sent,
+    closes the file properly and exits: the recording keeps every frame sent before the kill.
+    The child ignores SIGINT so that Ctrl-C reaches only the run (which finishes its frame).
+    """
+
+    def __init__(self, path: Path, backends: list[str], image_backend: str | None, connect_url: str | None = None, serve: bool = False):
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")  # a clean interpreter: no torch, EGL or gtsam state copied
+        r, self._w = ctx.Pipe(duplex=False)
+        self._proc = ctx.Process(target=_writer_main, args=(r, str(path), backends, image_backend, connect_url, serve), daemon=False, name="rrd-writer")
+        self._proc.start()
+        r.close()
+
+    def log(self, entity: str, archetype, static: bool = False) -> None:
+        self._w.send(("log", entity, archetype, static))
+
+    def set_time(self, timeline: str, **kw) -> None:
+        self._w.send(("time", timeline, kw))
+
+    def flush(self) -> None:
+        self._w.send(("flush",))
+
+    def close(self, timeout: float = 600) -> None:
+        try:
+            self._w.send(("close",))
+            self._w.close()
+        except OSError:
+            pass
+        self._proc.join(timeout)
+
+
+def _writer_main(conn, path: str, backends: list[str], image_backend: str | None, connect_url: str | None, serve: bool) -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    rec = rr.RecordingStream(APP_ID)
+    sinks = [rr.FileSink(path)]
+    if connect_url is not None:
+        sinks.append(rr.GrpcSink(connect_url) if connect_url else rr.GrpcSink())
+    if serve:
+        sinks.append(rr.GrpcServerSink())
+    rec.set_sinks(*sinks)
+    rec.send_blueprint(blueprint(backends, image_backend))
+    try:
+        while True:
+            msg = conn.recv()
+            kind = msg[0]
+            if kind == "log":
+                rec.log(msg[1], msg[2], static=msg[3])
+            elif kind == "time":
+                rec.set_time(msg[1], **msg[2])
+            elif kind == "flush":
+                rec.flush()
+            elif kind == "close":
+                break
+    except (EOFError, OSError):
+        pass  # the run ended without closing (killed): keep what arrived
+    finally:
+        rec.flush()
+        rec.disconnect()
+
+
+class Recorder:
+    """The recording (in its writer process) plus what has been logged statically."""
+
+    def __init__(self, path: Path, backends: list[str], connect_url: str | None = None, serve: bool = False, image_backend: str | None = None, points_per_hypothesis: int = 100, points_2d: int = 40):
         path.parent.mkdir(parents=True, exist_ok=True)
-        self.rec.set_sinks(rr.FileSink(str(path)), *extra_sinks)
-        self.rec.send_blueprint(blueprint(backends, image_backend))
+        self.rec = RecordingProcess(path, backends, image_backend, connect_url, serve)
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self.n_points = points_per_hypothesis
         self.n_points_2d = points_2d
@@ -81,9 +146,7 @@ class Recorder:
         self._shown: dict[str, set[str]] = {}  # entity prefix -> objects shown in the last frame
 
     def close(self) -> None:
-        self.rec.flush()
-        self.rec.disconnect()
-
+        self.rec.close()
 
     def subset(self, model: ObjectModel) -> np.ndarray:
         return model.points[:: max(1, len(model.points) // self.n_points)]

@@ -160,6 +160,31 @@ def frames_table(backends: dict[str, ObjectSlam], gt_poses: list[np.ndarray | No
     return pl.DataFrame(rows, schema=schema)
 
 
+def write_part(folder: Path, frame_index: int, rows: list[dict], backends: dict[str, ObjectSlam], gt_pose: np.ndarray | None) -> None:
+    """This frame's rows, written as soon as the frame is done (a killed run keeps them): the
+    front-end columns and, per back end, active_online; active_final and mahalanobis need the
+    final estimate and come with the full table at the end."""
+    parts = folder / "parts"
+    parts.mkdir(exist_ok=True)
+    front = pl.DataFrame(rows, schema=HYPOTHESIS_SCHEMA)
+    out = []
+    for name, slam in backends.items():
+        act = {r.object: r.active_online for r in slam.records if r.frame == frame_index} if slam.frame_indices and slam.frame_indices[-1] == frame_index else {}
+        out.append(front.with_columns(
+            pl.lit(name).alias("backend"),
+            pl.struct("object", "hypothesis").map_elements(lambda x, a=act: None if a.get(x["object"]) is None else a[x["object"]] == x["hypothesis"], return_dtype=pl.Boolean).alias("active_online"),
+        ))  # fmt: skip
+    tmp = parts / f".hypotheses-{frame_index:06d}.parquet"
+    (pl.concat(out) if out else front).write_parquet(tmp)
+    tmp.replace(parts / f"hypotheses-{frame_index:06d}.parquet")  # whole files only
+
+
+def read_parts(folder: Path) -> pl.DataFrame | None:
+    """The per-frame parts of a run that did not finish (None if there are none)."""
+    files = sorted((Path(folder) / "parts").glob("hypotheses-*.parquet"))
+    return pl.concat([pl.read_parquet(f) for f in files], how="diagonal") if files else None
+
+
 def write_tables(folder: Path, table: HypothesisTable, backends: dict[str, ObjectSlam], gt_poses, gt_landmarks) -> None:
     pl.DataFrame(table.annotations, schema={"frame": pl.Int64, "object": pl.String, "has_hypotheses": pl.Boolean}).write_parquet(folder / "annotations.parquet")
     front = table.frame()
@@ -168,3 +193,7 @@ def write_tables(folder: Path, table: HypothesisTable, backends: dict[str, Objec
         return
     hypotheses_table(front, backends).sort(["backend", "frame", "object", "hypothesis"]).write_parquet(folder / "hypotheses.parquet")
     frames_table(backends, gt_poses, gt_landmarks).write_parquet(folder / "frames.parquet")
+    for f in (folder / "parts").glob("*hypotheses-*.parquet"):  # the full table supersedes the parts
+        f.unlink()
+    if (folder / "parts").is_dir():
+        (folder / "parts").rmdir()

@@ -77,6 +77,21 @@ class Strategy(Protocol):
     def initial_relative_pose(self, hyps: PoseHypotheses, frame: Frame) -> np.ndarray | None: ...
 
 
+def _constrains_landmark(factor, key_camera: int, T_wc: np.ndarray, key_object: int, T_wo: np.ndarray) -> bool:
+    """Does the factor alone fix the landmark in all 6 directions (full-rank Jacobian block)?"""
+    v = gtsam.Values()
+    v.insert(key_camera, gtsam.Pose3(T_wc))
+    v.insert(key_object, gtsam.Pose3(T_wo))
+    try:
+        A, _ = factor.linearize(v).jacobian()
+    except RuntimeError:
+        return False
+    keys = list(factor.keys())
+    j = keys.index(key_object)
+    block = A[:, 6 * j : 6 * j + 6]
+    return bool(np.all(np.isfinite(block))) and np.linalg.matrix_rank(block, tol=1e-9) == 6
+
+
 @dataclass
 class StepResult:
     seconds: float
@@ -107,6 +122,8 @@ class ObjectSlam:
         self._last_camera: np.ndarray | None = None
         self._estimate: gtsam.Values | None = None
         self.seconds: list[float] = []
+        self._all = gtsam.NonlinearFactorGraph()  # every factor in the system, to rebuild after a fault
+        self.faults: list[str] = []  # numerical problems met and recovered from (for the summary)
 
     @property
     def name(self) -> str:
@@ -127,7 +144,7 @@ class ObjectSlam:
             T_wc = self._last_camera @ rel
         values.insert(xi, gtsam.Pose3(T_wc))
         new_landmarks = []
-        n_obs = 0
+        obs_factors: list[tuple[gtsam.NonlinearFactor, ObservationRecord, bool]] = []
         for hyps in hypotheses:
             key = self.landmark_keys.get(hyps.object)
             is_new = key is None
@@ -140,13 +157,28 @@ class ObjectSlam:
             if obs is None:
                 continue
             if is_new:
+                T_wo = T_wc @ init
+                if not _constrains_landmark(obs.factor, xi, T_wc, key, T_wo):
+                    # A first view that fixes the landmark in fewer than 6 directions would make
+                    # the system indeterminate: wait for a better first observation.
+                    self.faults.append(f"frame {frame.index}: {hyps.object}: first observation does not constrain the landmark; delayed")
+                    log.warning("%s: %s", self.name, self.faults[-1])
+                    continue
                 self.landmark_keys[hyps.object] = key
-                values.insert(key, gtsam.Pose3(T_wc @ init))
+                values.insert(key, gtsam.Pose3(T_wo))
                 new_landmarks.append(hyps.object)
+            rec = ObservationRecord(frame.index, i, hyps.object, hyps, obs.mixture, obs.chosen)
+            obs_factors.append((obs.factor, rec, is_new))
             graph.add(obs.factor)
-            self.records.append(ObservationRecord(frame.index, i, hyps.object, hyps, obs.mixture, obs.chosen))
-            n_obs += 1
-        self.isam.update(graph, values)
+        try:
+            self.isam.update(graph, values)
+        except RuntimeError as exc:  # e.g. gtsam's IndeterminantLinearSystemException
+            graph, values, obs_factors = self._recover(frame, graph, values, obs_factors, new_landmarks, exc)
+            new_landmarks = []
+        for f in range(graph.size()):
+            self._all.add(graph.at(f))
+        self.records.extend(r for _, r, _ in obs_factors)
+        n_obs = len(obs_factors)
         est = self.isam.calculateEstimatePose3(xi)
         cam = est.matrix()
         self._last_camera = cam
@@ -188,6 +220,33 @@ class ObjectSlam:
         """Active component of every observation at the final estimate (same order as records)."""
         cams, lms = self.cameras(), self.landmarks()
         return [self.active(r, cams[r.camera], lms[r.object]) for r in self.records]
+
+    def _recover(self, frame, graph, values, obs_factors, new_landmarks, exc):
+        """The update threw: rebuild iSAM2 from every earlier factor plus this frame's camera and
+        odometry only (its object observations are dropped; new landmarks wait for a later view)."""
+        msg = f"frame {frame.index}: iSAM2 update failed ({type(exc).__name__}: {str(exc).strip().splitlines()[0][:120]}); rebuilt without this frame's object observations"
+        self.faults.append(msg)
+        log.warning("%s: %s", self.name, msg)
+        for name in new_landmarks:
+            del self.landmark_keys[name]
+        i = len(self.frame_indices)
+        keep = gtsam.NonlinearFactorGraph()
+        keep.add(graph.at(0))  # this frame's prior or odometry factor; object factors follow it
+        init = gtsam.Values()
+        for k, T in enumerate(self.online_cameras):
+            init.insert(X(k), gtsam.Pose3(T))
+        init.insert(X(i), values.atPose3(X(i)))
+        last = self.online_landmarks[-1] if self.online_landmarks else {}
+        for name, key in self.landmark_keys.items():
+            init.insert(key, gtsam.Pose3(last[name]))
+        full = gtsam.NonlinearFactorGraph(self._all)
+        full.push_back(keep)
+        ip = gtsam.ISAM2Params()
+        ip.setRelinearizeThreshold(self.params.relinearize_threshold)
+        ip.relinearizeSkip = self.params.relinearize_skip
+        self.isam = gtsam.ISAM2(ip)
+        self.isam.update(full, init)  # raises if even this fails: then the input itself is broken
+        return keep, gtsam.Values(), []
 
     def _odometry_between(self, frame: Frame) -> np.ndarray:
         if frame.odometry_pose is None or self._last_odometry is None:

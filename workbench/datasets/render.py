@@ -50,6 +50,16 @@ class RenderError(RuntimeError):
     pass
 
 
+def _load_triton_first() -> None:
+    """Mesa's llvmpipe and triton (pulled in by torch/torchvision) bundle different LLVMs:
+    importing triton after an EGL context exists segfaults the process (torch 2.14.1, triton
+    3.8, Mesa 22.3). Loaded first, both live side by side."""
+    import importlib.util
+
+    if importlib.util.find_spec("triton") is not None:
+        import triton  # noqa: F401
+
+
 def _projection(K: CameraIntrinsics, near: float, far: float) -> np.ndarray:
     # Straight from OpenCV camera coordinates (x right, y down, z forward) to clip space with
     # w = z. Image row v maps to NDC y = 2(v + 0.5)/h - 1, so the framebuffer's first row read
@@ -69,6 +79,7 @@ class Renderer:
     """Renders a set of meshes (each with a world pose, colour and integer label) from a camera."""
 
     def __init__(self, intrinsics: CameraIntrinsics, near: float = 0.05, far: float = 100.0):
+        _load_triton_first()
         try:
             import moderngl
 

@@ -1,0 +1,157 @@
+"""Bad-input corpus, numerical faults, kill safety, determinism (issue: hardening)."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import polars as pl
+import pytest
+
+from corpus import CASES, make_base, run_case
+from workbench.backend.strategies import make_backend
+from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
+from workbench.frontends.simulated import SimulatedFrontend
+from workbench.pipeline import RunConfig, run
+
+RERUN = str(Path(sys.executable).parent / "rerun")
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory):
+    return make_base(tmp_path_factory.mktemp("corpus") / "base")
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
+def test_bad_input_corpus(case, base, tmp_path):
+    r = run_case(case, base, tmp_path)
+    assert r["outcome"] != "crash", r
+    assert r["outcome"] == case.expect, r
+    assert r["handled"], r
+
+
+def test_degenerate_first_observation_is_delayed():
+    ds = SyntheticDataset(SyntheticConfig(frames=12, seed=0, render=False))
+    slam = make_backend("max-mixture", ds.models, ds.odometry_noise.sigmas())
+    strat = slam.strategy
+    real = strat.observation
+
+    def degenerate_once(kc, ko, hyps, frame):
+        obs = real(kc, ko, hyps, frame)
+        if frame.index < 3 and hyps.object == "mug":
+            # an error that does not depend on the landmark: it would leave it indeterminate
+            obs.factor = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [kc, ko], lambda this, v, H: (H.__setitem__(0, np.zeros((1, 6))), H.__setitem__(1, np.zeros((1, 6))))[0] if H is not None else np.zeros(1))
+        return obs
+
+    strat.observation = degenerate_once
+    fe = SimulatedFrontend(ds.models)
+    for f in ds:
+        slam.step(f, fe(f), ds.camera_poses[0])
+    slam.finish()
+    assert any("mug" in m and "delayed" in m for m in slam.faults)
+    assert "mug" in slam.landmarks()  # initialised later from a proper view
+    first_mug = min(r.frame for r in slam.records if r.object == "mug")
+    assert first_mug >= 3
+
+
+def test_isam2_exception_is_caught_and_recovered(monkeypatch):
+    ds = SyntheticDataset(SyntheticConfig(frames=30, seed=0, render=False))
+    slam = make_backend("max-mixture", ds.models, ds.odometry_noise.sigmas())
+    fe = SimulatedFrontend(ds.models)
+    frames = list(ds)
+    for f in frames[:10]:
+        slam.step(f, fe(f), ds.camera_poses[0])
+    real_update = slam.isam.update
+    calls = {"n": 0}
+
+    def failing(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise RuntimeError("Indeterminant linear system detected while working near variable 7566047373982433280 (Symbol: l0).")
+        return real_update(*a, **k)
+
+    monkeypatch.setattr(slam, "isam", type("Wrapped", (), {"update": staticmethod(failing), "__getattr__": lambda s, n: getattr(real_update.__self__, n)})())
+    for f in frames[10:]:
+        slam.step(f, fe(f), ds.camera_poses[0])
+    slam.finish()
+    assert len(slam.faults) == 1 and "iSAM2 update failed" in slam.faults[0] and "frame 10" in slam.faults[0]
+    err = np.linalg.norm(slam.cameras()[-1][:3, 3] - ds.camera_poses[-1][:3, 3])
+    assert err < 0.3 and len(slam.frame_indices) == 30
+
+
+def _process(*args):
+    return subprocess.Popen([sys.executable, "-m", "workbench.process", *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_parts(folder: Path, n: int, proc, timeout=300):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if len(list((folder / "parts").glob("hypotheses-*.parquet"))) >= n:
+            return
+        assert proc.poll() is None, proc.communicate()
+        time.sleep(0.2)
+    raise TimeoutError
+
+
+def _recorded_frames(path: Path) -> set[int]:
+    from rerun.chunk import RrdReader
+
+    store = RrdReader(str(path)).stream().collect()
+    t = pl.from_arrow(store.reader(index="frame", contents="/errors/max-mixture/**").to_arrow_table())
+    return set(t["frame"].to_list())
+
+
+def test_sigkill_keeps_a_valid_recording_and_the_tables_so_far(tmp_path):
+    p = _process("synthetic", "--frames", 400, "--out", tmp_path, "--name", "k", "--backend", "max-mixture")
+    folder = tmp_path / "k"
+    _wait_parts(folder, 15, p)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    done = sorted(int(f.stem.split("-")[1]) for f in (folder / "parts").glob("hypotheses-*.parquet"))
+    assert done == list(range(len(done))) and len(done) >= 15
+    v = subprocess.run([RERUN, "rrd", "verify", str(folder / "recording.rrd")], capture_output=True, text=True)
+    assert v.returncode == 0, v.stderr
+    rec = _recorded_frames(folder / "recording.rrd")
+    assert set(done) <= rec, f"frames finished but not in the recording: {sorted(set(done) - rec)}"
+    from workbench.stats import read_parts
+
+    parts = read_parts(folder)
+    assert parts["frame"].n_unique() == len(done) and parts.filter(pl.col("active_online")).height > 0
+    (tmp_path / "kill.json").write_text(json.dumps({"finished": len(done), "recorded": len(rec & set(done))}))
+
+
+def test_sigint_finishes_the_frame_and_writes_everything(tmp_path):
+    p = _process("synthetic", "--frames", 400, "--out", tmp_path, "--name", "i", "--backend", "max-mixture", "--backend", "random")
+    folder = tmp_path / "i"
+    _wait_parts(folder, 10, p)
+    p.send_signal(signal.SIGINT)
+    out, err = p.communicate(timeout=300)
+    assert p.returncode == 0, err
+    assert "interrupted" in out and "Traceback" not in err
+    s = json.loads((folder / "summary.json").read_text())
+    assert s["interrupted"] and 10 <= s["frames"] < 400
+    hyp = pl.read_parquet(folder / "hypotheses.parquet")
+    assert hyp["frame"].n_unique() == s["frames"] and not (folder / "parts").exists()
+    assert subprocess.run([RERUN, "rrd", "verify", str(folder / "recording.rrd")], capture_output=True).returncode == 0
+    assert len(_recorded_frames(folder / "recording.rrd")) == s["frames"]
+    assert (folder / "trajectories" / "max-mixture.tum").is_file()
+
+
+def test_same_seed_same_numbers_and_tables(tmp_path):
+    res = []
+    for name in ("a", "b"):
+        ds = SyntheticDataset(SyntheticConfig(frames=30, seed=4))
+        res.append(run(ds, RunConfig(out=tmp_path, name=name, seed=4, record=False, plots=False, progress=False)))
+    strip = lambda s: {b: {k: v for k, v in m.items() if k != "seconds_per_frame"} for b, m in s["backends"].items()}  # noqa: E731
+    assert strip(res[0].summary) == strip(res[1].summary)
+    for t in ("hypotheses.parquet", "frames.parquet"):
+        a = pl.read_parquet(tmp_path / "a" / t).drop("seconds", strict=False)
+        b = pl.read_parquet(tmp_path / "b" / t).drop("seconds", strict=False)
+        assert a.equals(b), t
+    ds = SyntheticDataset(SyntheticConfig(frames=30, seed=5))
+    other = run(ds, RunConfig(out=tmp_path, name="c", seed=5, record=False, plots=False, progress=False))
+    assert strip(other.summary) != strip(res[0].summary)
