@@ -67,20 +67,20 @@ class MaxMixture:
     def null_index(self) -> int | None:
         return self.n_hypotheses if len(self.measurements) > self.n_hypotheses else None
 
+    def whitened(self, h: gtsam.Pose3) -> list[np.ndarray]:
+        """Each component's whitened residual L_j Local(Z_j, h)."""
+        return [self.sqrt_info[j] @ z.localCoordinates(h) for j, z in enumerate(self.measurements)]
+
     def scores(self, h: gtsam.Pose3) -> np.ndarray:
         """Negative log-likelihood (up to a constant) of each component at relative pose h."""
-        out = np.empty(len(self.measurements))
-        for j, z in enumerate(self.measurements):
-            r = self.sqrt_info[j] @ z.localCoordinates(h)
-            out[j] = 0.5 * float(r @ r) + self.log_norm[j]
-        return out
+        return np.array([0.5 * float(r @ r) for r in self.whitened(h)]) + self.log_norm
 
     def select(self, h: gtsam.Pose3) -> int:
         return int(np.argmin(self.scores(h)))
 
     def mahalanobis(self, h: gtsam.Pose3) -> np.ndarray:
         """Mahalanobis distance of h to each component."""
-        return np.array([np.linalg.norm(self.sqrt_info[j] @ z.localCoordinates(h)) for j, z in enumerate(self.measurements)])
+        return np.array([np.linalg.norm(r) for r in self.whitened(h)])
 
 
 def max_mixture_factor(key_camera: int, key_object: int, mixture: MaxMixture) -> gtsam.CustomFactor:
