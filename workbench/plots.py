@@ -21,9 +21,10 @@ def _color(name: str):
 def running_errors(path: Path, frames: np.ndarray, series: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:
     """series: backend -> (running mean rotation error deg, running mean translation error m)."""
     fig, (a, b) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
+    # The first camera is anchored at the ground truth (error 0): left out of the log-scale plot.
     for name, (rot, trans) in series.items():
-        a.plot(frames, rot, label=name, color=_color(name))
-        b.plot(frames, trans, label=name, color=_color(name))
+        a.plot(frames[1:], rot[1:], label=name, color=_color(name))
+        b.plot(frames[1:], trans[1:], label=name, color=_color(name))
     a.set_ylabel("rotation error, running mean (deg)")
     b.set_ylabel("translation error, running mean (m)")
     b.set_xlabel("frame")
