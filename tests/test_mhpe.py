@@ -199,3 +199,13 @@ def test_auc_on_a_run_matches_hand_computation(tmp_path):
     assert r["adds_auc"]["All"] == pytest.approx(100 / 3)
     assert r["first_branch"]["add_auc"]["mug"] == pytest.approx(100 * 0.05 / 0.1 / 3)
     assert r["per_branch"]["1"]["add_auc"]["mug"] == pytest.approx(100 / 3)
+
+
+def test_training_on_real_ycbv_frames(tmp_path, ycbv_root):
+    from workbench.train import TrainConfig, train
+
+    cfg = TrainConfig(str(ycbv_root), str(tmp_path / "y"), 5, epochs=1, samples_per_epoch=2, batch=2, image_scale=0.25)
+    ck = train(cfg, progress=False)
+    model, state = load_checkpoint(ck)
+    assert len(model.config.classes) == 21 and state["train_config"]["history"][0]["loss"] > 0
+    assert sum(state["train_config"]["history"][0]["wins"]) >= 2  # every object of the batch had a winner

@@ -24,7 +24,7 @@ class TrainConfig:
     out: str = "checkpoints/mhpe"
     n_hypotheses: int = 5
     epochs: int = 100
-    samples_per_epoch: int = 512  # images per epoch (built-in scene: freshly rendered)
+    samples_per_epoch: int = 512  # images per epoch (built-in scene: freshly rendered; YCB-Video: a shuffled subset)
     batch: int = 8  # images per step (all their boxes together)
     lr: float = 1e-4
     seed: int = 0
@@ -111,7 +111,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Path
         if fixed is None:
             samples = list(source.samples(cfg.samples_per_epoch, offset=epoch * cfg.samples_per_epoch * 4))
         else:
-            samples = [fixed[i] for i in rng.permutation(len(fixed))]
+            samples = [fixed[i] for i in rng.permutation(len(fixed))[: cfg.samples_per_epoch]]
         steps = range(0, len(samples), cfg.batch)
         bar = tqdm(steps, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="step", disable=not progress, dynamic_ncols=True)
         losses, wins = [], np.zeros(cfg.n_hypotheses, dtype=int)

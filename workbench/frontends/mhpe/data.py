@@ -89,7 +89,7 @@ def ycbv_samples(root: Path, classes: list[str] | None = None) -> tuple[list[Sam
     for v in videos:
         ds = YcbvDataset(root, v)
         models.update(ds.models)
-        names = names or [c for c in ds.classes]
+        names = names or list(ds.classes)
         for f in ds:
             if isinstance(f, Frame):
                 s = sample_from_frame(f, ds.intrinsics, names)
