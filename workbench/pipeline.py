@@ -57,6 +57,7 @@ class RunConfig:
     null_hypothesis: NullHypothesis | None = None
     icp: IcpParams | None = None  # refine hypotheses against depth before the back ends
     record: bool = True
+    recording_path: Path | None = None  # default: OUT/NAME/recording.rrd (Rerun's --save)
     connect_url: str | None = None  # also stream to a viewer ("" = the default address)
     serve: bool = False  # also serve the recording over gRPC
     trajectory_every: int = 10  # log the whole optimised trajectory every this many frames
@@ -139,7 +140,8 @@ def run(dataset: Dataset, config: RunConfig) -> RunResult:
     rec = None
     if config.record:
         image_backend = "max-mixture" if "max-mixture" in backends else next(iter(backends), None)
-        rec = record.Recorder(folder / "recording.rrd", list(backends), config.connect_url, config.serve, image_backend)
+        rec_path = Path(config.recording_path) if config.recording_path else folder / "recording.rrd"
+        rec = record.Recorder(rec_path, list(backends), config.connect_url, config.serve, image_backend)
         record.log_models(rec, dataset.models)
         record.log_text(rec, f"{dataset.name}: front end {frontend.name}, back ends {', '.join(backends) or 'none'}")
     table = HypothesisTable(dataset.models)
@@ -205,8 +207,8 @@ def run(dataset: Dataset, config: RunConfig) -> RunResult:
     if rec is not None:
         _log_final(rec, dataset, backends)
         rec.close()
-        if record.optimize_recording(folder / "recording.rrd") is None:
-            log.warning("could not optimise %s (kept as written, larger)", folder / "recording.rrd")
+        if record.optimize_recording(rec_path) is None:
+            log.warning("could not optimise %s (kept as written, larger)", rec_path)
     return RunResult(folder, summary, backends, frames_done, skipped, interrupted)
 
 

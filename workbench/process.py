@@ -44,6 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if getattr(args, "stdout", False):
+        print("error: --stdout is not supported: the recording goes to the run folder (or to --save PATH)", file=sys.stderr)
+        return 2
     if args.frontend is None:
         args.frontend = "mhpe" if args.weights is not None else "simulated"
     elif args.weights is not None and args.frontend != "mhpe":
@@ -86,6 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         icp=IcpParams() if args.icp else None,
         null_hypothesis=NullHypothesis() if args.null_hypothesis else None,
         record=not args.no_record,
+        recording_path=getattr(args, "save", None),
         connect_url=(getattr(args, "url", None) or "") if getattr(args, "connect", False) else None,
         serve=bool(getattr(args, "serve", False) or getattr(args, "serve_web", False)),
         plots=not args.no_plots,
@@ -97,7 +101,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     _print_summary(result.summary)
-    print(f"wrote {result.folder}/ (open the recording with: rerun {result.folder / 'recording.rrd'})")
+    rrd = cfg.recording_path or result.folder / "recording.rrd"
+    if cfg.record:
+        print(f"wrote {result.folder}/ (open the recording with: rerun {rrd})")
+    else:
+        print(f"wrote {result.folder}/")
     if result.interrupted:
         print(f"interrupted after {result.summary['frames']} frames: the results of those frames are written")
     return 0
