@@ -43,7 +43,7 @@ def test_default_run_writes_folder_and_recording(tmp_path):
     df = pl.from_arrow(store.reader(index="frame", contents="/world/ground_truth/camera/**").to_arrow_table())
     assert df["frame"].n_unique() == 15
     cols = " ".join(df.columns)
-    for part in ("image/rgb:EncodedImage", "image/depth:EncodedDepthImage", "image/boxes:Boxes2D", "camera:Transform3D"):
+    for part in ("image/rgb:EncodedImage", "depth/depth:EncodedDepthImage", "image/boxes:Boxes2D", "camera:Transform3D"):
         assert part in cols, part
     assert "Pinhole" in str(store.summary())  # logged once, static
     # the logged per-frame error of a back end equals the one recomputed from its online estimate

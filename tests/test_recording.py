@@ -40,8 +40,10 @@ def test_recording_entities_and_frames(run_folder):
     store = _store(path)
     img = _table(store, "/world/ground_truth/camera/image/**")
     cols = " ".join(img.columns)
-    for part in ("image/rgb:EncodedImage", "image/depth:EncodedDepthImage", "image/boxes:Boxes2D:labels", "hypotheses/max-mixture/"):
+    for part in ("image/rgb:EncodedImage", "image/boxes:Boxes2D:labels", "hypotheses/max-mixture/"):
         assert part in cols, part
+    depth = _table(store, "/world/ground_truth/camera/depth/**")
+    assert any(c.endswith("depth:EncodedDepthImage:blob") for c in depth.columns) and depth["frame"].n_unique() == N_FRAMES
     assert img["frame"].n_unique() == N_FRAMES
     hyp3d = _table(store, "/world/max-mixture/camera/hypotheses/**")
     assert any(c.endswith(":Transform3D:translation") for c in hyp3d.columns)
@@ -190,3 +192,22 @@ def test_notebook_runs_on_a_fresh_run(run_folder):
     text = "\n".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.outputs)
     assert "observations switched" in text and "frames to open" in text and "frames:" in text
     assert (run_folder.folder / "plots" / "notebook_branches.png").stat().st_size > 5000
+
+
+def test_recorded_arrow_types_are_the_sdk_types(run_folder):
+    """Data that crosses the writer process keeps Rerun's exact Arrow types (a pickled pyarrow
+    array loses nested non-null flags, and the viewer then draws nothing)."""
+    import pyarrow as pa
+    import rerun as rr
+    from rerun.chunk import RrdReader
+
+    store = RrdReader(str(run_folder.folder / "recording.rrd")).stream().collect()
+    t = store.reader(index="frame", contents="/world/max-mixture/trajectory").to_arrow_table()
+    col = next(c for c in t.column_names if c.endswith("LineStrips3D:strips"))
+    want = rr.LineStrips3D([np.zeros((2, 3), np.float32)]).as_component_batches()[0].as_arrow_array().type
+    assert t.schema.field(col).type.value_type.equals(want, check_metadata=False) or str(want) in str(t.schema.field(col).type), (t.schema.field(col).type, want)
+    pts = store.reader(index="frame", contents="/world/ground_truth/camera/image/hypotheses/max-mixture/**").to_arrow_table()
+    pcol = next(c for c in pts.column_names if c.endswith("Points2D:positions"))
+    want_p = rr.Points2D(np.zeros((2, 2), np.float32)).as_component_batches()[0].as_arrow_array().type
+    assert str(want_p) in str(pts.schema.field(pcol).type), (pts.schema.field(pcol).type, want_p)
+    assert "not null" in str(want_p)

@@ -237,7 +237,7 @@ def _log_frame(rec, dataset, frame, raw, hyps, refined, backends, n_switch, gt_p
     if frame.rgb is not None:
         record.log_image(rec, frame.rgb)
     if frame.depth is not None:
-        record.log_depth(rec, frame.depth)
+        record.log_depth(rec, frame.depth, dataset.intrinsics)
     record.log_detections(rec, frame, dataset.models)
     record.log_ground_truth_objects(rec, frame)
     if frame.gt_camera_pose is not None:

@@ -4,7 +4,8 @@ beyond placing points for display.
 Timelines: `frame` (sequence) and `time` (the dataset's timestamps, where it has them).
 Entity tree:
   world/ground_truth/camera                    ground-truth camera pose
-  world/ground_truth/camera/image              pinhole; rgb (JPEG), depth, boxes (class labels)
+  world/ground_truth/camera/image              pinhole; rgb (JPEG), boxes (class labels)
+  world/ground_truth/camera/depth              half-resolution pinhole; depth (16-bit PNG, mm)
   world/ground_truth/camera/image/hypotheses/<backend>/<obj>   hypotheses projected on the image, coloured by status
   world/ground_truth/objects/<obj>             ground-truth object poses and model points
   world/ground_truth/trajectory                ground-truth camera path
@@ -32,6 +33,7 @@ from workbench.records import CameraIntrinsics, Frame, ObjectModel, PoseHypothes
 
 APP_ID = "workbench"
 IMAGE = "world/ground_truth/camera/image"
+DEPTH = "world/ground_truth/camera/depth"
 ACTIVE = (40, 220, 60)
 INACTIVE = (150, 150, 150)
 BEFORE_ICP = (250, 160, 40)
@@ -48,12 +50,11 @@ BACKEND_COLORS = {
 
 
 def blueprint(backends: list[str], image_backend: str | None) -> rrb.Blueprint:
-    image_contents = ["$origin/rgb", "$origin/boxes"] + ([f"$origin/hypotheses/{image_backend}/**"] if image_backend else [])
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial3DView(name="3D", origin="world"),
             rrb.Vertical(
-                rrb.Spatial2DView(name="Image + hypotheses", origin=IMAGE, contents=image_contents),
+                rrb.Spatial2DView(name="Image + hypotheses", origin=IMAGE),
                 rrb.TimeSeriesView(name="Camera error", origin="errors"),
                 rrb.TimeSeriesView(name="Active component", origin="active"),
                 rrb.TextLogView(name="Log", origin="log"),
@@ -84,7 +85,7 @@ class RecordingProcess:
         r.close()
 
     def log(self, entity: str, archetype, static: bool = False) -> None:
-        self._w.send(("log", entity, archetype, static))
+        self._w.send(("log", entity, _encode(archetype), static))
 
     def set_time(self, timeline: str, **kw) -> None:
         self._w.send(("time", timeline, kw))
@@ -99,6 +100,42 @@ class RecordingProcess:
         except OSError:
             pass
         self._proc.join(timeout)
+
+
+# Archetypes cross the pipe as their component batches in Arrow IPC: pickling pyarrow arrays drops
+# the nullability of nested fields, and the viewer then refuses e.g. Points3D positions (seen with
+# rerun-sdk 0.41 / pyarrow 26: nothing drawn, no error in the SDK).
+def _encode(archetype) -> list[tuple[str, str | None, str | None, bytes]]:
+    import pyarrow as pa
+
+    out = []
+    for c in archetype.as_component_batches():
+        d = c.component_descriptor()
+        rb = pa.record_batch([c.as_arrow_array()], names=["v"])
+        sink = pa.BufferOutputStream()
+        with pa.ipc.new_stream(sink, rb.schema) as w:
+            w.write_batch(rb)
+        out.append((d.component, d.archetype, d.component_type, sink.getvalue().to_pybytes()))
+    return out
+
+
+class _Batch:
+    def __init__(self, array) -> None:
+        self._array = array
+
+    def as_arrow_array(self):
+        return self._array
+
+
+def _decode(encoded: list[tuple[str, str | None, str | None, bytes]]) -> list:
+    import pyarrow as pa
+    from rerun._baseclasses import ComponentDescriptor, DescribedComponentBatch
+
+    out = []
+    for component, archetype, component_type, data in encoded:
+        arr = pa.ipc.open_stream(data).read_next_batch().column(0)
+        out.append(DescribedComponentBatch(_Batch(arr), ComponentDescriptor(component, archetype=archetype, component_type=component_type)))
+    return out
 
 
 def _writer_main(conn, path: str, backends: list[str], image_backend: str | None, connect_url: str | None, serve: bool) -> None:
@@ -118,7 +155,7 @@ def _writer_main(conn, path: str, backends: list[str], image_backend: str | None
             msg = conn.recv()
             kind = msg[0]
             if kind == "log":
-                rec.log(msg[1], msg[2], static=msg[3])
+                rec.log(msg[1], _decode(msg[2]), static=msg[3])
             elif kind == "time":
                 rec.set_time(msg[1], **msg[2])
             elif kind == "flush":
@@ -194,12 +231,18 @@ def log_image(r: Recorder, rgb: np.ndarray, quality: int = 80) -> None:
         r.rec.log(f"{IMAGE}/rgb", rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg"))
 
 
-def log_depth(r: Recorder, depth: np.ndarray, step: int = 2) -> None:
-    """Depth as a 16-bit PNG in millimetres, every `step`-th pixel (keeps recordings small)."""
+def log_depth(r: Recorder, depth: np.ndarray, K: CameraIntrinsics, step: int = 2) -> None:
+    """Depth as a 16-bit PNG in millimetres, every `step`-th pixel (keeps recordings small), under
+    its own pinhole of that resolution so that the 3D view back-projects it correctly."""
+    if "depth_pinhole" not in r._static:
+        r._static.add("depth_pinhole")
+        Kd = K.K.copy()
+        Kd[:2] /= step
+        r.rec.log(DEPTH, rr.Pinhole(image_from_camera=Kd, resolution=[K.width // step, K.height // step], camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.3), static=True)
     d = np.clip(np.rint(depth[::step, ::step] * 1000.0), 0, 65535).astype(np.uint16)
     ok, buf = cv2.imencode(".png", d)
     if ok:
-        r.rec.log(f"{IMAGE}/depth", rr.EncodedDepthImage(blob=buf.tobytes(), media_type="image/png", meter=1000.0 / step))
+        r.rec.log(f"{DEPTH}/depth", rr.EncodedDepthImage(blob=buf.tobytes(), media_type="image/png", meter=1000.0))
 
 
 def log_detections(r: Recorder, frame: Frame, models: dict[str, ObjectModel]) -> None:
@@ -208,7 +251,7 @@ def log_detections(r: Recorder, frame: Frame, models: dict[str, ObjectModel]) ->
         return
     boxes = np.array([d.box for d in frame.detections], dtype=np.float32)
     colors = [models[d.object].color if d.object in models else (255, 255, 255) for d in frame.detections]
-    r.rec.log(f"{IMAGE}/boxes", rr.Boxes2D(array=boxes, array_format=rr.Box2DFormat.XYXY, labels=[d.object for d in frame.detections], colors=colors))
+    r.rec.log(f"{IMAGE}/boxes", rr.Boxes2D(array=boxes, array_format=rr.Box2DFormat.XYXY, labels=[d.object for d in frame.detections], colors=colors, radii=rr.Radius.ui_points(1.5)))
 
 
 def log_ground_truth_objects(r: Recorder, frame: Frame) -> None:
@@ -220,7 +263,8 @@ def log_ground_truth_objects(r: Recorder, frame: Frame) -> None:
 
 def log_path(r: Recorder, entity: str, positions: np.ndarray, color: tuple[int, int, int]) -> None:
     if len(positions) >= 2:
-        r.rec.log(entity, rr.LineStrips3D([positions], colors=[color], radii=0.01))
+        # float32: the viewer rejects float64 line strips
+        r.rec.log(entity, rr.LineStrips3D([np.asarray(positions, dtype=np.float32)], colors=[color], radii=rr.Radius.ui_points(1.5)))
 
 
 def log_estimate_camera(r: Recorder, backend: str, T_wc: np.ndarray) -> None:
@@ -266,7 +310,7 @@ def log_hypotheses_2d(r: Recorder, backend: str, hyps: list[PoseHypotheses], mod
         if not uv:
             continue
         present.add(h.object)
-        r.rec.log(f"{prefix}/{h.object}", rr.Points2D(np.vstack(uv), colors=np.vstack(col).astype(np.uint8), class_ids=np.concatenate(lab), radii=1.0))
+        r.rec.log(f"{prefix}/{h.object}", rr.Points2D(np.vstack(uv).astype(np.float32), colors=np.vstack(col).astype(np.uint8), class_ids=np.concatenate(lab), radii=rr.Radius.ui_points(2.0)))
     r.clear_missing(prefix, present)
 
 
