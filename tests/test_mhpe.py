@@ -209,3 +209,19 @@ def test_training_on_real_ycbv_frames(tmp_path, ycbv_root):
     model, state = load_checkpoint(ck)
     assert len(model.config.classes) == 21 and state["train_config"]["history"][0]["loss"] > 0
     assert sum(state["train_config"]["history"][0]["wins"]) >= 2  # every object of the batch had a winner
+
+
+def test_fast_inference_mode_agrees_with_fp32(tmp_path):
+    from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
+    from workbench.frontends.mhpe.frontend import MHPEFrontend
+
+    save_checkpoint(tmp_path / "f.ckpt", _net(5, 0.5))
+    ds = SyntheticDataset(SyntheticConfig(frames=2))
+    f = ds.frame(0)
+    slow = MHPEFrontend(tmp_path / "f.ckpt", ds.intrinsics, fast=False)(f)
+    fast_fe = MHPEFrontend(tmp_path / "f.ckpt", ds.intrinsics, fast=True)
+    fast = fast_fe(f)
+    assert [h.object for h in slow] == [h.object for h in fast] and len(slow) >= 3
+    for a, b in zip(slow, fast):
+        assert np.abs(a.poses[:, :3, :3] - b.poses[:, :3, :3]).max() < 0.1
+        assert (np.linalg.norm(a.poses[:, :3, 3] - b.poses[:, :3, 3], axis=1) / np.linalg.norm(a.poses[:, :3, 3], axis=1)).max() < 0.02
