@@ -22,6 +22,7 @@ Entity tree:
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import cv2
@@ -83,17 +84,37 @@ class RecordingProcess:
         self._proc = ctx.Process(target=_writer_main, args=(r, str(path), backends, image_backend, connect_url, serve), daemon=False, name="rrd-writer")
         self._proc.start()
         r.close()
+        self.dead = False
+        self._buffer: list = []
 
+    def _send(self, msg) -> None:
+        if self.dead:
+            return
+        try:
+            self._w.send(msg)
+        except (BrokenPipeError, OSError):
+            # The writer died (e.g. a script without `if __name__ == "__main__":` cannot spawn it):
+            # say so once and let the run go on without its recording rather than lose the run.
+            self.dead = True
+            logging.getLogger("workbench.record").error(
+                "the recording writer process stopped (exit code %s); the run goes on without recording.rrd", self._proc.exitcode
+            )
+
+    # Messages are buffered and cross the pipe once per flush (once per frame): one write instead
+    # of ~150; a frame is on its way to the file when the run moves on to the next one.
     def log(self, entity: str, archetype, static: bool = False) -> None:
-        self._w.send(("log", entity, _encode(archetype), static))
+        self._buffer.append(("log", entity, _encode(archetype), static))
 
     def set_time(self, timeline: str, **kw) -> None:
-        self._w.send(("time", timeline, kw))
+        self._buffer.append(("time", timeline, kw))
 
     def flush(self) -> None:
-        self._w.send(("flush",))
+        self._buffer.append(("flush",))
+        batch, self._buffer = self._buffer, []
+        self._send(("batch", batch))
 
     def close(self, timeout: float = 600) -> None:
+        self.flush()
         try:
             self._w.send(("close",))
             self._w.close()
@@ -153,15 +174,16 @@ def _writer_main(conn, path: str, backends: list[str], image_backend: str | None
     try:
         while True:
             msg = conn.recv()
-            kind = msg[0]
-            if kind == "log":
-                rec.log(msg[1], _decode(msg[2]), static=msg[3])
-            elif kind == "time":
-                rec.set_time(msg[1], **msg[2])
-            elif kind == "flush":
-                rec.flush()
-            elif kind == "close":
+            if msg[0] == "close":
                 break
+            for m in msg[1] if msg[0] == "batch" else [msg]:
+                kind = m[0]
+                if kind == "log":
+                    rec.log(m[1], _decode(m[2]), static=m[3])
+                elif kind == "time":
+                    rec.set_time(m[1], **m[2])
+                elif kind == "flush":
+                    rec.flush()
     except (EOFError, OSError):
         pass  # the run ended without closing (killed): keep what arrived
     finally:
