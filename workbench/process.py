@@ -54,6 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     logging.getLogger("evo").setLevel(logging.WARNING)  # evo logs every file it writes
+    logging.getLogger("numexpr").setLevel(logging.WARNING)
     # Heavy imports after argument parsing, so --help is fast.
     from workbench.backend.maxmix import NullHypothesis
     from workbench.datasets import DatasetError, open_dataset
