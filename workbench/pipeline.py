@@ -192,7 +192,7 @@ def run(dataset: Dataset, config: RunConfig) -> RunResult:
                 _log_frame(rec, dataset, frame, raw, hyps, icp is not None, backends, n_switch, gt_poses, odo_poses, config)
                 rec.rec.flush()  # on disk before the next frame starts: a killed run keeps it
             if config.tables:
-                write_part(folder, frame.index, rows, backends, frame.gt_camera_pose)
+                write_part(folder, frame.index, rows, backends)
             if intr.stop:
                 interrupted = True
                 break
@@ -228,7 +228,7 @@ def _refine(dataset: Dataset, frame: Frame, hyps: list[PoseHypotheses], params: 
 
 def _status(slam: ObjectSlam, frame_index: int) -> dict[str, int | None]:
     """Active branch of each observation this frame, right after the update."""
-    return {r.object: r.active_online for r in reversed(slam.records) if r.frame == frame_index} if slam.records else {}
+    return {r.object: r.active_online for r in slam.records_of_frame(frame_index)}
 
 
 def _log_frame(rec, dataset, frame, raw, hyps, refined, backends, n_switch, gt_poses, odo_poses, config) -> None:

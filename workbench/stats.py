@@ -160,7 +160,7 @@ def frames_table(backends: dict[str, ObjectSlam], gt_poses: list[np.ndarray | No
     return pl.DataFrame(rows, schema=schema)
 
 
-def write_part(folder: Path, frame_index: int, rows: list[dict], backends: dict[str, ObjectSlam], gt_pose: np.ndarray | None) -> None:
+def write_part(folder: Path, frame_index: int, rows: list[dict], backends: dict[str, ObjectSlam]) -> None:
     """This frame's rows, written as soon as the frame is done (a killed run keeps them): the
     front-end columns and, per back end, active_online; active_final and mahalanobis need the
     final estimate and come with the full table at the end."""
@@ -169,7 +169,7 @@ def write_part(folder: Path, frame_index: int, rows: list[dict], backends: dict[
     front = pl.DataFrame(rows, schema=HYPOTHESIS_SCHEMA)
     out = []
     for name, slam in backends.items():
-        act = {r.object: r.active_online for r in slam.records if r.frame == frame_index} if slam.frame_indices and slam.frame_indices[-1] == frame_index else {}
+        act = {r.object: r.active_online for r in slam.records_of_frame(frame_index)}
         out.append(front.with_columns(
             pl.lit(name).alias("backend"),
             pl.struct("object", "hypothesis").map_elements(lambda x, a=act: None if a.get(x["object"]) is None else a[x["object"]] == x["hypothesis"], return_dtype=pl.Boolean).alias("active_online"),

@@ -210,6 +210,15 @@ class ObjectSlam:
                     self.switch_events.append((frame_index, rec, rec.active_now, now))
                     rec.active_now = now
 
+    def records_of_frame(self, frame_index: int) -> list[ObservationRecord]:
+        """This frame's observations (records are in frame order: walk back from the end)."""
+        out = []
+        for r in reversed(self.records):
+            if r.frame != frame_index:
+                break
+            out.append(r)
+        return out[::-1]
+
     def active(self, rec: ObservationRecord, T_wc: np.ndarray, T_wo: np.ndarray) -> int | None:
         """The component in use for an observation at these estimates."""
         if not self.strategy.switches:
