@@ -34,7 +34,7 @@ def main() -> None:
     logging.getLogger("evo").setLevel(logging.WARNING)
     print(f"machine: {machine()}")
     ds = SyntheticDataset(SyntheticConfig(frames=args.frames))
-    r = ds._renderer_()
+    r = ds.renderer()
     for k in range(5):  # warm-up
         r.render(ds.camera_poses[k])
     t = []

@@ -70,11 +70,14 @@ def _other_n_checkpoint(scratch: Path) -> list[str]:
     return ["--weights", str(p), "-n", "5"]
 
 
-def _bad_tum_line(root: Path, scratch: Path) -> list[str]:
-    f = root / "trajectories/odometry/0000.txt"
+def _set_line(f: Path, index: int, text: str) -> None:
     lines = f.read_text().splitlines()
-    lines[2] = "0.2 1.0 2.0"
+    lines[index] = text
     f.write_text("\n".join(lines) + "\n")
+
+
+def _bad_tum_line(root: Path, scratch: Path) -> list[str]:
+    _set_line(root / "trajectories/odometry/0000.txt", 2, "0.2 1.0 2.0")
     return _tr(root)
 
 
@@ -85,10 +88,7 @@ def _short_tum(root: Path, scratch: Path) -> list[str]:
 
 
 def _nan_tum(root: Path, scratch: Path) -> list[str]:
-    f = root / "trajectories/ground_truth/0000.txt"
-    lines = f.read_text().splitlines()
-    lines[1] = "0.1 nan 0 0 0 0 0 1"
-    f.write_text("\n".join(lines) + "\n")
+    _set_line(root / "trajectories/ground_truth/0000.txt", 1, "0.1 nan 0 0 0 0 0 1")
     return _tr(root)
 
 

@@ -141,7 +141,7 @@ def run(dataset: Dataset, config: RunConfig) -> RunResult:
     if config.record:
         image_backend = "max-mixture" if "max-mixture" in backends else next(iter(backends), None)
         rec_path = Path(config.recording_path) if config.recording_path else folder / "recording.rrd"
-        rec = record.Recorder(rec_path, list(backends), config.connect_url, config.serve, image_backend)
+        rec = record.Recorder(rec_path, config.connect_url, config.serve, image_backend)
         record.log_models(rec, dataset.models)
         record.log_text(rec, f"{dataset.name}: front end {frontend.name}, back ends {', '.join(backends) or 'none'}")
     table = HypothesisTable(dataset.models)

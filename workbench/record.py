@@ -50,7 +50,7 @@ BACKEND_COLORS = {
 }
 
 
-def blueprint(backends: list[str], image_backend: str | None) -> rrb.Blueprint:
+def blueprint() -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial3DView(name="3D", origin="world"),
@@ -76,12 +76,12 @@ class RecordingProcess:
     The child ignores SIGINT so that Ctrl-C reaches only the run (which finishes its frame).
     """
 
-    def __init__(self, path: Path, backends: list[str], image_backend: str | None, connect_url: str | None = None, serve: bool = False):
+    def __init__(self, path: Path, connect_url: str | None = None, serve: bool = False):
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")  # a clean interpreter: no torch, EGL or gtsam state copied
         r, self._w = ctx.Pipe(duplex=False)
-        self._proc = ctx.Process(target=_writer_main, args=(r, str(path), backends, image_backend, connect_url, serve), daemon=False, name="rrd-writer")
+        self._proc = ctx.Process(target=_writer_main, args=(r, str(path), connect_url, serve), daemon=False, name="rrd-writer")
         self._proc.start()
         r.close()
         self.dead = False
@@ -159,7 +159,7 @@ def _decode(encoded: list[tuple[str, str | None, str | None, bytes]]) -> list:
     return out
 
 
-def _writer_main(conn, path: str, backends: list[str], image_backend: str | None, connect_url: str | None, serve: bool) -> None:
+def _writer_main(conn, path: str, connect_url: str | None, serve: bool) -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -170,7 +170,7 @@ def _writer_main(conn, path: str, backends: list[str], image_backend: str | None
     if serve:
         sinks.append(rr.GrpcServerSink())
     rec.set_sinks(*sinks)
-    rec.send_blueprint(blueprint(backends, image_backend))
+    rec.send_blueprint(blueprint())
     try:
         while True:
             msg = conn.recv()
@@ -194,9 +194,9 @@ def _writer_main(conn, path: str, backends: list[str], image_backend: str | None
 class Recorder:
     """The recording (in its writer process) plus what has been logged statically."""
 
-    def __init__(self, path: Path, backends: list[str], connect_url: str | None = None, serve: bool = False, image_backend: str | None = None, points_per_hypothesis: int = 100, points_2d: int = 40):
+    def __init__(self, path: Path, connect_url: str | None = None, serve: bool = False, image_backend: str | None = None, points_per_hypothesis: int = 100, points_2d: int = 40):
         path.parent.mkdir(parents=True, exist_ok=True)
-        self.rec = RecordingProcess(path, backends, image_backend, connect_url, serve)
+        self.rec = RecordingProcess(path, connect_url, serve)
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self.n_points = points_per_hypothesis
         self.n_points_2d = points_2d

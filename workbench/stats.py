@@ -170,10 +170,8 @@ def write_part(folder: Path, frame_index: int, rows: list[dict], backends: dict[
     out = []
     for name, slam in backends.items():
         act = {r.object: r.active_online for r in slam.records_of_frame(frame_index)}
-        out.append(front.with_columns(
-            pl.lit(name).alias("backend"),
-            pl.struct("object", "hypothesis").map_elements(lambda x, a=act: None if a.get(x["object"]) is None else a[x["object"]] == x["hypothesis"], return_dtype=pl.Boolean).alias("active_online"),
-        ))  # fmt: skip
+        flags = [None if act.get(r["object"]) is None else act[r["object"]] == r["hypothesis"] for r in rows]
+        out.append(front.with_columns(pl.lit(name).alias("backend"), pl.Series("active_online", flags, dtype=pl.Boolean)))
     tmp = parts / f".hypotheses-{frame_index:06d}.parquet"
     (pl.concat(out) if out else front).write_parquet(tmp)
     tmp.replace(parts / f"hypotheses-{frame_index:06d}.parquet")  # whole files only

@@ -12,7 +12,7 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("dataset", help="'synthetic' or a YCB-Video root")
     d = TrainConfig()
     p.add_argument("--out", default=d.out, help="checkpoint folder (keep it out of git; default checkpoints/mhpe)")
-    p.add_argument("-n", "--num-hypotheses", type=int, default=d.n_hypotheses, help="N (paper 5; 1 = single-hypothesis baseline)")
+    p.add_argument("-n", "--num-hypotheses", dest="n_hypotheses", type=int, default=d.n_hypotheses, help="N (paper 5; 1 = single-hypothesis baseline)")
     for name in ("epochs", "samples_per_epoch", "batch", "seed", "points", "threads"):
         p.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(d, name))
     for name in ("lr", "image_scale", "relax"):
@@ -148,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--adds-symmetric", action="store_true", help="ADD-S loss for the classes treated as symmetric")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.ckpt")
     a = p.parse_args(argv)
-    cfg = TrainConfig(a.dataset, a.out, a.num_hypotheses, a.epochs, a.samples_per_epoch, a.batch, a.lr, a.seed, a.image_scale, a.pretrained, a.relax, a.adds_symmetric, a.points, a.threads)
+    cfg = TrainConfig(**{f.name: getattr(a, f.name) for f in fields(TrainConfig)})
     from workbench.frontends.mhpe.model import CheckpointError, PretrainedWeightsMissing
 
     try:

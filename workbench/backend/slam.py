@@ -144,7 +144,7 @@ class ObjectSlam:
             T_wc = self._last_camera @ rel
         values.insert(xi, gtsam.Pose3(T_wc))
         new_landmarks = []
-        obs_factors: list[tuple[gtsam.NonlinearFactor, ObservationRecord, bool]] = []
+        new_records: list[ObservationRecord] = []
         for hyps in hypotheses:
             key = self.landmark_keys.get(hyps.object)
             is_new = key is None
@@ -167,18 +167,17 @@ class ObjectSlam:
                 self.landmark_keys[hyps.object] = key
                 values.insert(key, gtsam.Pose3(T_wo))
                 new_landmarks.append(hyps.object)
-            rec = ObservationRecord(frame.index, i, hyps.object, hyps, obs.mixture, obs.chosen)
-            obs_factors.append((obs.factor, rec, is_new))
+            new_records.append(ObservationRecord(frame.index, i, hyps.object, hyps, obs.mixture, obs.chosen))
             graph.add(obs.factor)
         try:
             self.isam.update(graph, values)
         except RuntimeError as exc:  # e.g. gtsam's IndeterminantLinearSystemException
-            graph, values, obs_factors = self._recover(frame, graph, values, obs_factors, new_landmarks, exc)
-            new_landmarks = []
+            graph = self._recover(frame, graph, values, new_landmarks, exc)
+            new_records, new_landmarks = [], []
         for f in range(graph.size()):
             self._all.add(graph.at(f))
-        self.records.extend(r for _, r, _ in obs_factors)
-        n_obs = len(obs_factors)
+        self.records.extend(new_records)
+        n_obs = len(new_records)
         est = self.isam.calculateEstimatePose3(xi)
         cam = est.matrix()
         self._last_camera = cam
@@ -230,7 +229,7 @@ class ObjectSlam:
         cams, lms = self.cameras(), self.landmarks()
         return [self.active(r, cams[r.camera], lms[r.object]) for r in self.records]
 
-    def _recover(self, frame, graph, values, obs_factors, new_landmarks, exc):
+    def _recover(self, frame, graph, values, new_landmarks, exc) -> gtsam.NonlinearFactorGraph:
         """The update threw: rebuild iSAM2 from every earlier factor plus this frame's camera and
         odometry only (its object observations are dropped; new landmarks wait for a later view)."""
         msg = f"frame {frame.index}: iSAM2 update failed ({type(exc).__name__}: {str(exc).strip().splitlines()[0][:120]}); rebuilt without this frame's object observations"
@@ -255,7 +254,7 @@ class ObjectSlam:
         ip.relinearizeSkip = self.params.relinearize_skip
         self.isam = gtsam.ISAM2(ip)
         self.isam.update(full, init)  # raises if even this fails: then the input itself is broken
-        return keep, gtsam.Values(), []
+        return keep
 
     def _odometry_between(self, frame: Frame) -> np.ndarray:
         if frame.odometry_pose is None or self._last_odometry is None:

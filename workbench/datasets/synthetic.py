@@ -171,7 +171,7 @@ class SyntheticDataset:
         hidden = _ray_hits_box(T_wc[:3, 3], pw, self.occluder_lo, self.occluder_hi)
         return float(np.mean(inside & ~hidden))
 
-    def _renderer_(self):
+    def renderer(self):
         if self._renderer is None:
             from workbench.datasets.render import Renderer
 
@@ -188,7 +188,7 @@ class SyntheticDataset:
         K = self.intrinsics
         rgb = depth = label = None
         if self.cfg.render:
-            rgb, depth, label = self._renderer_().render(T_wc, **(lighting or {}))
+            rgb, depth, label = self.renderer().render(T_wc, **(lighting or {}))
         detections = []
         gt_objects = {}
         for i, name in enumerate(self.models):

@@ -75,7 +75,7 @@ class RandomScenes:
                     made += 1
                     if made >= count:
                         break
-            ds._renderer_().release()
+            ds.renderer().release()
             scene += 1
 
 
