@@ -1,12 +1,12 @@
-"""MHPE experiment: N = 5 vs N = 1 with the same budget on the built-in scene, evaluated on
-held-out renders (other seeds): per-object ADD / ADD-S AUC of the best of N, and how many
-branches ever win (hypothesis diversity).
+"""MHPE experiment: N = 5 vs N = 1 with the same budget (the shipped recipe: RGB-D crops,
+ResNet-18), evaluated through the front end on held-out renders (scene stream 2000, never
+trained on): per-object best-of-N ADD / ADD-S AUC at the scene-scaled 0.5 m, and how often each
+branch wins. Also scores the shipped model the same way.
 
-    .venv/bin/python benchmarks/mhpe.py [--minutes 20] [--threads 1]
+    .venv/bin/python benchmarks/mhpe.py [--epochs 6] [--samples-per-epoch 10000] [--eval-views 120]
 
-Each model trains for the same number of steps (chosen so one run fits --minutes on this CPU);
-checkpoints go to benchmarks/out/mhpe-n{N}/ (not in git). The AUC is reported at PoseCNN's
-0.1 m and at 0.5 m, its equivalent in the x5-scaled built-in scene.
+Both models train on the same crop cache (that of checkpoints/shipped where it exists, else one
+rendered here); checkpoints go to benchmarks/out/mhpe-n{N}/ (not in git).
 """
 
 from __future__ import annotations
@@ -23,70 +23,80 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.backends import machine  # noqa: E402
-from workbench.train import TrainConfig, train  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "out"
 AMBIGUOUS = ("mug", "can", "clamp")
+EVAL_STREAM = 2000
 
 
-def held_out_errors(ckpt: Path, n_samples: int, seed: int = 1000):
-    import torch
-
+def held_out(weights: Path, views: int) -> dict:
+    """Best-of-N ADD / ADD-S per object of a model on `views` held-out renders, through the front end."""
     from workbench.frontends.mhpe.data import RandomScenes
-    from workbench.frontends.mhpe.loss import hypothesis_errors
-    from workbench.frontends.mhpe.model import load_checkpoint
-    from workbench.train import class_tensors, collate
+    from workbench.frontends.mhpe.frontend import MHPEFrontend
+    from workbench.geometry import make_pose
+    from workbench.metrics import add_error, adds_error, auc
+    from workbench.records import Detection, Frame
 
-    model, _ = load_checkpoint(ckpt)
-    model.eval()
-    src = RandomScenes(seed)
-    points, sym, _ = class_tensors(src.models, src.classes, 1000, seed)
-    add, adds, names = [], [], []
-    with torch.inference_mode():
-        for s in src.samples(n_samples):
-            imgs, boxes, bidx, cls, K, R, t, pts, _ = collate([s], src.classes, points, sym, "cpu")
-            q, tr = model(imgs, boxes, bidx, cls, K)
-            add.append(hypothesis_errors(q, tr, R, t, pts).numpy())
-            adds.append(hypothesis_errors(q, tr, R, t, pts, torch.ones(len(cls), dtype=torch.bool)).numpy())
-            names += s.names
-    return np.concatenate(add), np.concatenate(adds), names
+    src = RandomScenes(EVAL_STREAM)
+    fe = MHPEFrontend(weights, src.intrinsics)
+    rows = []
+    for s in src.samples(views):
+        frame = Frame(0, rgb=s.image, depth=s.depth, detections=[Detection(n, tuple(map(float, b))) for n, b in zip(s.names, s.boxes)])
+        hyps = {h.object: h for h in fe(frame)}
+        for i, name in enumerate(s.names):
+            gt, pts = make_pose(s.R[i], s.t[i]), src.models[name].points
+            add = [add_error(T, gt, pts) for T in hyps[name].poses]
+            adds = [adds_error(T, gt, pts) for T in hyps[name].poses]
+            w = hyps[name].weights_or_equal()
+            rows.append((name, min(add), min(adds), int(np.argmin(add)), float(add[int(np.argmax(w))])))
+    th = 0.5
+    names = np.array([r[0] for r in rows])
+    res = {"per_object": {}, "branch_wins": np.bincount([r[3] for r in rows], minlength=fe.model.config.n_hypotheses).tolist()}
+    for obj in sorted(set(names)) + ["All"]:
+        m = names == obj if obj != "All" else np.ones(len(rows), bool)
+        sel = [r for r, k in zip(rows, m) if k]
+        res["per_object"][obj] = {
+            "add_auc": auc([r[1] for r in sel], th), "adds_auc": auc([r[2] for r in sel], th),
+            "top_weight_add_auc": auc([r[4] for r in sel], th), "median_best_add_m": float(np.median([r[1] for r in sel])), "count": len(sel),
+        }  # fmt: skip
+    return res
 
 
 def main() -> None:
-    from workbench.metrics import auc
+    from workbench.frontends.mhpe.frontend import SHIPPED_WEIGHTS
+    from workbench.train import TrainConfig, train
 
     ap = argparse.ArgumentParser()
-    ap.add_argument("--steps", type=int, default=360, help="training steps per model (same for both)")
-    ap.add_argument("--batch", type=int, default=8)
-    ap.add_argument("--lr", type=float, default=3e-4)
-    ap.add_argument("--threads", type=int, default=0)
-    ap.add_argument("--eval-samples", type=int, default=120)
+    ap.add_argument("--epochs", type=int, default=6)
+    ap.add_argument("--samples-per-epoch", type=int, default=10000)
+    ap.add_argument("--eval-views", type=int, default=120)
+    ap.add_argument("--cache-from", type=Path, default=ROOT / "checkpoints" / "shipped", help="a training folder whose crop cache to reuse")
+    ap.add_argument("--cache-views", type=int, default=16000)
     args = ap.parse_args()
     print(f"machine: {machine()}")
-    epochs = 6
-    spe = args.steps * args.batch // epochs
-    report = {"machine": machine(), "steps": args.steps, "batch": args.batch, "lr": args.lr, "epochs": epochs, "samples_per_epoch": spe, "models": {}}
+    report = {"machine": machine(), "epochs": args.epochs, "samples_per_epoch": args.samples_per_epoch, "eval_stream": EVAL_STREAM, "threshold_m": 0.5, "models": {}}
+    if SHIPPED_WEIGHTS.is_file():
+        report["models"]["shipped"] = held_out(SHIPPED_WEIGHTS, args.eval_views)
     for n in (5, 1):
-        cfg = TrainConfig("synthetic", str(OUT / f"mhpe-n{n}"), n, epochs, spe, args.batch, args.lr, seed=0, threads=args.threads)
+        out = OUT / f"mhpe-n{n}"
+        out.mkdir(parents=True, exist_ok=True)
+        src_cache = args.cache_from / "cache"
+        if src_cache.is_dir() and not (out / "cache").exists():
+            (out / "cache").symlink_to(src_cache.resolve())
+        cfg = TrainConfig("synthetic", str(out), n, args.epochs, args.samples_per_epoch, 64, 5e-4, "cosine", seed=7, trunk="resnet18",
+                          depth=True, cache_views=args.cache_views, eval_views=0, loss_scale="diameter")  # fmt: skip
         t0 = time.perf_counter()
-        ckpt = train(cfg, resume=False, progress=False)
-        minutes = (time.perf_counter() - t0) / 60
-        add, adds, names = held_out_errors(ckpt, args.eval_samples)
-        names = np.array(names)
-        res = {"train_minutes": minutes, "per_object": {}, "branch_wins_held_out": np.bincount(add.argmin(1), minlength=n).tolist()}
-        for obj in sorted(set(names)) + ["All"]:
-            m = names == obj if obj != "All" else np.ones(len(names), bool)
-            res["per_object"][obj] = {
-                f"add_auc_{th}": auc(add[m].min(1), th) for th in (0.1, 0.5)
-            } | {f"adds_auc_{th}": auc(adds[m].min(1), th) for th in (0.1, 0.5)} | {"mean_best_add_m": float(add[m].min(1).mean()), "count": int(m.sum())}
-        report["models"][n] = res
-        print(f"N = {n}: trained {minutes:.1f} min; held-out branch wins {res['branch_wins_held_out']}")
+        train(cfg, resume=False, progress=False)
+        res = held_out(out / "model.pt", args.eval_views)
+        res["train_minutes"] = (time.perf_counter() - t0) / 60
+        report["models"][f"n{n}"] = res
+    for key, res in report["models"].items():
+        print(f"{key}: held-out branch wins {res['branch_wins']}" + (f", trained {res['train_minutes']:.1f} min" if "train_minutes" in res else ""))
         for obj, v in res["per_object"].items():
-            print(f"  {obj:<6} best-of-{n} ADD AUC {v['add_auc_0.1']:5.1f} (0.1 m) {v['add_auc_0.5']:5.1f} (0.5 m); ADD-S AUC {v['adds_auc_0.1']:5.1f} / {v['adds_auc_0.5']:5.1f}; mean best ADD {v['mean_best_add_m']:.3f} m")
-    d = {o: report["models"][5]["per_object"][o]["add_auc_0.5"] - report["models"][1]["per_object"][o]["add_auc_0.5"] for o in AMBIGUOUS if o in report["models"][5]["per_object"]}
-    report["gain_ambiguous_add_auc_0.5"] = d
-    print("best-of-5 minus N=1, ADD AUC at 0.5 m, ambiguous objects:", {k: round(v, 1) for k, v in d.items()})
-    OUT.mkdir(parents=True, exist_ok=True)
+            print(f"  {obj:<6} best ADD AUC {v['add_auc']:5.1f}  ADD-S AUC {v['adds_auc']:5.1f}  top-weight ADD AUC {v['top_weight_add_auc']:5.1f}  median best ADD {v['median_best_add_m']:.3f} m  ({v['count']})")
+    d = {o: report["models"]["n5"]["per_object"][o]["add_auc"] - report["models"]["n1"]["per_object"][o]["add_auc"] for o in AMBIGUOUS}
+    report["gain_ambiguous_add_auc"] = d
+    print("best-of-5 minus N = 1, ADD AUC at 0.5 m, same budget:", {k: round(v, 1) for k, v in d.items()})
     (OUT / "mhpe.json").write_text(json.dumps(report, indent=2))
 
 

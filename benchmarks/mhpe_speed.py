@@ -1,13 +1,18 @@
-"""MHPE inference speed at 640x480 with 5 boxes on this CPU: the full model (N = 5 heads) vs the
-bare ResNet-34 trunk in the same run, fp32 and faster modes (inference mode, channels-last, bf16
-autocast, torch.compile), each checked against fp32 outputs.
+"""MHPE speed on this CPU, each fast mode checked against fp32 in the same run.
 
-    .venv/bin/python benchmarks/mhpe_speed.py [--repeats 15] [--compile]
+    .venv/bin/python benchmarks/mhpe_speed.py [--repeats 15] [--train-steps 6]
+
+Inference: the shipped model (RGB-D crops, ResNet-18) on a real rendered frame of the default
+run (640x480, its detections), and the paper's whole-image ResNet-34 at 640x480 for reference:
+fp32 vs bf16 autocast + channels-last, frames per second and the largest output differences.
+Training: steps of the shipped recipe (batch 64 crops, Adam) in fp32 and bf16 + channels-last,
+alternating: crops per second, and the loss and gradients of one fixed batch in both modes.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import sys
 import time
 from pathlib import Path
@@ -31,85 +36,94 @@ def median_seconds(fn, repeats: int) -> float:
     return float(np.median(t))
 
 
+def inference(args) -> None:
+    import torch
+
+    from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
+    from workbench.frontends.mhpe.frontend import SHIPPED_WEIGHTS, MHPEFrontend
+    from workbench.frontends.mhpe.model import MHPEConfig, MHPENet, save_checkpoint
+
+    ds = SyntheticDataset(SyntheticConfig(frames=300))
+    frame = ds.frame(150)
+    print(f"frame 150 of the default run: {len(frame.detections)} detections")
+    slow = MHPEFrontend(SHIPPED_WEIGHTS, ds.intrinsics, fast=False)
+    fast = MHPEFrontend(SHIPPED_WEIGHTS, ds.intrinsics, fast=True)
+    t_slow = median_seconds(lambda: slow(frame), args.repeats)
+    t_fast = median_seconds(lambda: fast(frame), args.repeats)
+    a, b = slow(frame), fast(frame)
+    dR = max(float(np.abs(x.poses[:, :3, :3] - y.poses[:, :3, :3]).max()) for x, y in zip(a, b))
+    dt = max(float(np.linalg.norm(x.poses[:, :3, 3] - y.poses[:, :3, 3], axis=1).max()) for x, y in zip(a, b))
+    print(f"shipped model (front end, whole frame): fp32 {1 / t_slow:.1f} fps, bf16 + channels-last {1 / t_fast:.1f} fps "
+          f"({t_slow / t_fast:.2f}x; bf16: {fast.bf16}); max |dR| {dR:.4f}, max |dt| {dt * 1000:.1f} mm")
+
+    paper = MHPENet(MHPEConfig(5, ds.classes, [m.diameter for m in ds.models.values()], trunk="resnet34", input="image")).eval()
+    tmp = ROOT / "benchmarks" / "out" / "paper-image-model.ckpt"
+    save_checkpoint(tmp, paper)
+    ps, pf = MHPEFrontend(tmp, ds.intrinsics, fast=False), MHPEFrontend(tmp, ds.intrinsics, fast=True)
+    t_ps = median_seconds(lambda: ps(frame), max(3, args.repeats // 3))
+    t_pf = median_seconds(lambda: pf(frame), max(3, args.repeats // 3))
+    print(f"paper layout (ResNet-34 over the 640x480 image, RoI Align 7x7): fp32 {1 / t_ps:.1f} fps, bf16 + channels-last {1 / t_pf:.1f} fps")
+    tmp.unlink()
+
+
+def training(args) -> None:
+    import torch
+
+    from workbench.frontends.mhpe.data import RandomScenes, crops_of_samples
+    from workbench.frontends.mhpe.loss import weight_loss, wta_loss
+    from workbench.frontends.mhpe.model import MHPEConfig, MHPENet
+    from workbench.train import class_tensors, crop_batch
+
+    src = RandomScenes(3)
+    cache = crops_of_samples(list(src.samples(24)), 96, 0.05, np.random.default_rng(0))
+    points, _, diam = class_tensors(src.models, src.classes, 500)
+    idx = np.arange(64) % len(cache["cls"])
+    torch.manual_seed(0)
+    base = MHPENet(MHPEConfig(5, src.classes, diam, trunk="resnet18", input="crop", depth=True, allocentric=True, weight_branch=True)).train()
+    models = {"fp32": copy.deepcopy(base), "bf16 + channels-last": copy.deepcopy(base).to(memory_format=torch.channels_last)}
+    opts = {k: torch.optim.Adam(m.parameters(), 5e-4) for k, m in models.items()}
+    dt = torch.tensor(diam)
+
+    def step(mode, update=True):
+        m = models[mode]
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode != "fp32"):
+            rgb, depth, box, size, cls, K, R, t = crop_batch(cache, idx, "cpu")
+            q, tr, logits = m.forward_crops(rgb, depth, box, size, cls, K)
+        loss, winner, _ = wta_loss(q.float(), tr.float(), R, t, points[cls], None, 0.0, dt[cls])
+        total = loss + weight_loss(logits, winner)
+        opts[mode].zero_grad()
+        total.backward()
+        if update:
+            opts[mode].step()
+        return float(loss), torch.cat([p.grad.flatten().float() for p in m.parameters() if p.grad is not None])
+
+    # one fixed batch, same weights: loss and gradients of both modes
+    l32, g32 = step("fp32", update=False)
+    l16, g16 = step("bf16 + channels-last", update=False)
+    cos = float(torch.nn.functional.cosine_similarity(g32, g16, dim=0))
+    print(f"fixed batch: loss fp32 {l32:.5f}, bf16 {l16:.5f} (rel. diff {abs(l16 - l32) / l32:.2e}); gradient cosine {cos:.4f}, norm ratio {float(g16.norm() / g32.norm()):.4f}")
+    times = {k: [] for k in models}
+    for _ in range(args.train_steps):  # alternating, so both see the same machine load
+        for k in models:
+            t0 = time.perf_counter()
+            step(k)
+            times[k].append(time.perf_counter() - t0)
+    med = {k: float(np.median(v[1:])) for k, v in times.items()}
+    for k, v in med.items():
+        print(f"training step (64 crops 96x96, RGB-D, ResNet-18, Adam), {k}: {v:.3f} s = {64 / v:.0f} crops/s")
+    print(f"bf16 + channels-last over fp32: {med['fp32'] / med['bf16 + channels-last']:.2f}x")
+
+
 def main() -> None:
     import torch
 
-    from workbench.frontends.mhpe.model import MHPEConfig, MHPENet
-
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=15)
-    ap.add_argument("--compile", action="store_true", help="also try torch.compile (slow to compile)")
+    ap.add_argument("--train-steps", type=int, default=6)
     args = ap.parse_args()
     print(f"machine: {machine()}, torch {torch.__version__}, {torch.get_num_threads()} threads")
-    torch.manual_seed(0)
-    img = torch.rand(1, 3, 480, 640)
-    boxes = torch.tensor([[50, 60, 200, 220], [300, 100, 420, 300], [450, 200, 620, 400], [100, 300, 260, 470], [250, 20, 330, 120]], dtype=torch.float32)
-    bidx = torch.zeros(5, dtype=torch.long)
-    cls = torch.arange(5)
-    K = torch.tensor([[525.0, 525.0, 319.5, 239.5]] * 5)
-    rows = []
-    for scale in (1.0, 0.5):
-        net = MHPENet(MHPEConfig(5, ["a", "b", "c", "d", "e"], [1.0] * 5, image_scale=scale)).eval()
-        with torch.inference_mode():
-            q_ref, t_ref = net(img, boxes, bidx, cls, K)
-
-        def full(m=net, x=img):
-            with torch.inference_mode():
-                return m(x, boxes, bidx, cls, K)
-
-        def trunk(m=net, x=img):
-            with torch.inference_mode():
-                return m.features(x)
-
-        def no_grad_full(m=net):
-            with torch.no_grad():
-                return m(img, boxes, bidx, cls, K)
-
-        t_full = median_seconds(full, args.repeats)
-        t_trunk = median_seconds(trunk, args.repeats)
-        t_ng = median_seconds(no_grad_full, args.repeats)
-        rows.append((scale, "fp32 no_grad", t_ng, None))
-        rows.append((scale, "fp32 inference_mode", t_full, None))
-        print(f"input scale {scale}: full model {1 / t_full:.2f} fps, bare trunk {1 / t_trunk:.2f} fps, heads + RoI Align cost {100 * (t_full / t_trunk - 1):.1f} % over the trunk")
-        cl = MHPENet(MHPEConfig(5, ["a", "b", "c", "d", "e"], [1.0] * 5, image_scale=scale)).eval()
-        cl.load_state_dict(net.state_dict())
-        cl = cl.to(memory_format=torch.channels_last)
-        img_cl = img.contiguous(memory_format=torch.channels_last)
-
-        def channels_last(m=cl):
-            with torch.inference_mode():
-                return m(img_cl, boxes, bidx, cls, K)
-
-        def bf16(m=net):
-            with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
-                return m(img, boxes, bidx, cls, K)
-
-        def bf16_cl(m=cl):
-            with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
-                return m(img_cl, boxes, bidx, cls, K)
-
-        modes = [("fp32 channels-last", channels_last), ("bf16 autocast", bf16), ("bf16 autocast + channels-last", bf16_cl)]
-        if args.compile:
-            comp = torch.compile(net)
-
-            def compiled(m=comp):
-                with torch.inference_mode():
-                    return m(img, boxes, bidx, cls, K)
-
-            modes.append(("fp32 torch.compile", compiled))
-        for name, fn in modes:
-            try:
-                t = median_seconds(fn, args.repeats)
-                q, tr = fn()
-                dq = float((q.float() - q_ref).abs().max())
-                dt = float(((tr.float() - t_ref).norm(dim=-1) / t_ref.norm(dim=-1)).max())
-                rows.append((scale, name, t, (dq, dt)))
-            except Exception as exc:  # a mode this CPU or build lacks
-                print(f"  {name}: not available ({type(exc).__name__}: {str(exc)[:80]})")
-    print(f"\n{'scale':>6} {'mode':<32}{'fps':>8}{'max |dq|':>10}{'max rel dt':>12}")
-    for scale, name, t, err in rows:
-        e = f"{err[0]:>10.4f}{err[1]:>12.4f}" if err else f"{'(ref)':>10}{'':>12}"
-        print(f"{scale:>6} {name:<32}{1 / t:>8.2f}{e}")
+    inference(args)
+    training(args)
 
 
 if __name__ == "__main__":

@@ -40,7 +40,8 @@ def _inputs(r=3):
 
 def test_shapes_unit_quaternions_and_w_nonnegative():
     for n in (5, 1):
-        q, t = _net(n)(*_inputs())
+        q, t, logits = _net(n)(*_inputs())
+        assert logits is None  # no weight branch asked for
         assert q.shape == (3, n, 4) and t.shape == (3, n, 3)
         assert torch.all(q[..., 0] >= 0)
         assert torch.allclose(q.norm(dim=-1), torch.ones(3, n), atol=1e-5)
@@ -93,8 +94,8 @@ def test_tiny_batch_overfits_to_small_add():
     batch = collate([sample], src.classes, points, torch.zeros_like(sym), "cpu")
     losses = []
     for _ in range(80):
-        imgs, boxes, bidx, cls, K, R, t, pts, sy = batch
-        q, tr = net(imgs, boxes, bidx, cls, K)
+        imgs, boxes, bidx, cls, K, R, t, pts, sy, _depth = batch
+        q, tr, _ = net(imgs, boxes, bidx, cls, K)
         loss, _, _ = wta_loss(q, tr, R, t, pts)
         opt.zero_grad()
         loss.backward()
@@ -142,20 +143,23 @@ def test_auc_hand_computed():
 def test_train_resume_and_process_with_mhpe(tmp_path):
     from workbench.train import TrainConfig, train
 
-    cfg = TrainConfig("synthetic", str(tmp_path / "ck"), 5, epochs=2, samples_per_epoch=4, batch=4, image_scale=0.25)
+    cfg = TrainConfig("synthetic", str(tmp_path / "ck"), 5, epochs=2, samples_per_epoch=8, batch=4, trunk="resnet18", depth=True, cache_views=6, eval_views=2)
     cfg.epochs = 1
     ck = train(cfg, progress=False)
     cfg.epochs = 2
     ck = train(cfg, resume=True, progress=False)
     _, state = load_checkpoint(ck)
-    assert state["epoch"] == 2 and len(state["train_config"]["history"]) == 2
+    hist = state["train_config"]["history"]
+    assert state["epoch"] == 2 and len(hist) == 2 and all(0 <= h["held_out"]["add_auc"] <= 100 for h in hist)
+    assert (tmp_path / "ck/model.pt").is_file() and (tmp_path / "ck/cache/train-seed0/shard-0000.npz").is_file()
     p = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--frames", 6, "--weights", ck, "--out", tmp_path, "--name", "m", "--backend", "max-mixture"][:0]
                        or [sys.executable, "-m", "workbench.process", "synthetic", "--frames", "6", "--weights", str(ck), "--out", str(tmp_path), "--name", "m", "--backend", "max-mixture"],
                        capture_output=True, text=True)  # fmt: skip
     assert p.returncode == 0, p.stderr
-    assert "front end: mhpe" in p.stdout
+    assert "front end: MHPE resnet18 crop+depth N=5" in p.stdout
     summary = json.loads((tmp_path / "m/summary.json").read_text())
     assert summary["frontend"] == "mhpe" and summary["weights"] == str(ck)
+    assert summary["frontend_model"]["hypothesis_weights"] == "learned" and not summary["frontend_model"]["shipped"]
     e = subprocess.run([sys.executable, "-m", "workbench.evaluate", str(tmp_path / "m")], capture_output=True, text=True)
     assert e.returncode == 0, e.stderr
     ev = json.loads((tmp_path / "m/evaluation.json").read_text())
@@ -170,7 +174,7 @@ def test_mhpe_on_real_ycbv_frames(tmp_path, ycbv_root):
 
     classes = read_classes(ycbv_root / "classes.txt")
     models = load_models(ycbv_root / "models", classes, load_mesh=False)
-    save_checkpoint(tmp_path / "y.ckpt", MHPENet(MHPEConfig(5, classes, [models[c].diameter for c in classes], image_scale=0.5)))
+    save_checkpoint(tmp_path / "y.ckpt", MHPENet(MHPEConfig(5, classes, [models[c].diameter for c in classes], trunk="resnet18", input="crop", depth=True, weight_branch=True)))
     tr = ycbv_root / "trajectories"
     p = subprocess.run([sys.executable, "-m", "workbench.process", str(ycbv_root), "--video", "0050", "--frames", "4", "--weights", str(tmp_path / "y.ckpt"),
                         "--odometry", str(tr / "orbslam3_odometry/0050.txt"), "--out", str(tmp_path), "--name", "y", "--backend", "max-mixture"],
@@ -204,11 +208,12 @@ def test_auc_on_a_run_matches_hand_computation(tmp_path):
 def test_training_on_real_ycbv_frames(tmp_path, ycbv_root):
     from workbench.train import TrainConfig, train
 
-    cfg = TrainConfig(str(ycbv_root), str(tmp_path / "y"), 5, epochs=1, samples_per_epoch=2, batch=2, image_scale=0.25)
-    ck = train(cfg, progress=False)
-    model, state = load_checkpoint(ck)
-    assert len(model.config.classes) == 21 and state["train_config"]["history"][0]["loss"] > 0
-    assert sum(state["train_config"]["history"][0]["wins"]) >= 2  # every object of the batch had a winner
+    for inp, items in (("image", 2), ("crop", 8)):  # the paper's whole-image input, and crops
+        cfg = TrainConfig(str(ycbv_root), str(tmp_path / inp), 5, epochs=1, samples_per_epoch=items, batch=items, image_scale=0.25, input=inp, trunk="resnet18")
+        ck = train(cfg, progress=False)
+        model, state = load_checkpoint(ck)
+        assert len(model.config.classes) == 21 and state["train_config"]["history"][0]["loss"] > 0
+        assert sum(state["train_config"]["history"][0]["wins"]) >= items  # every object of the batch had a winner
 
 
 def test_fast_inference_mode_agrees_with_fp32(tmp_path):

@@ -53,7 +53,7 @@ def test_recording_entities_and_frames(run_folder):
         assert errs.height == N_FRAMES, backend
     logs = pl.from_arrow(store.reader(index="log_time", contents="/log").to_arrow_table())
     text = logs[next(c for c in logs.columns if c.endswith("TextLog:text"))].to_list()
-    assert any("front end simulated" in str(v) for v in text)
+    assert any("front end ambiguity simulator" in str(v) for v in text)
     assert any("switched from branch" in str(v) for v in text)  # component switches are logged
 
 

@@ -23,6 +23,14 @@ def adds_error(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray, tree: cK
     return float(d.mean())
 
 
+POSECNN_THRESHOLD_M = 0.1  # PoseCNN's AUC threshold, for YCB-sized objects
+
+
+def scaled_threshold(object_scale: float = 1.0) -> float:
+    """PoseCNN's threshold for objects `object_scale` x YCB size (the built-in scene: x5 -> 0.5 m)."""
+    return POSECNN_THRESHOLD_M * float(object_scale)
+
+
 def auc(errors: np.ndarray, max_threshold: float = 0.1) -> float:
     """Area under the accuracy-vs-threshold curve up to `max_threshold`, scaled to 0..100.
 

@@ -50,7 +50,8 @@ class RunConfig:
     seed: int = 0
     frontend: str = "simulated"  # or "file" (hypotheses_file) or "mhpe" (weights)
     hypotheses_file: Path | None = None
-    weights: Path | None = None  # MHPE checkpoint; given, the front end is MHPE
+    weights: Path | None = None  # MHPE checkpoint or weights file; given, the front end is MHPE
+    equal_weights: bool = False  # MHPE: ignore the learned hypothesis weights
     expect_n: int | None = None  # refuse a checkpoint with another N
     simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
     slam: SlamParams = field(default_factory=SlamParams)
@@ -109,7 +110,7 @@ def make_frontend(dataset: Dataset, config: RunConfig):
         if config.weights is None:
             raise DatasetError("--frontend mhpe needs --weights CKPT (train one with python -m workbench.train)")
         try:
-            fe = MHPEFrontend(config.weights, dataset.intrinsics, expect_n=config.expect_n)
+            fe = MHPEFrontend(config.weights, dataset.intrinsics, expect_n=config.expect_n, equal_weights=config.equal_weights)
         except CheckpointError as exc:
             raise DatasetError(str(exc)) from None
         missing = sorted(set(dataset.models) - set(fe.classes))
@@ -126,10 +127,13 @@ def make_frontend(dataset: Dataset, config: RunConfig):
     return SimulatedFrontend(dataset.models, config.simulator)
 
 
-def run(dataset: Dataset, config: RunConfig) -> RunResult:
+def run(dataset: Dataset, config: RunConfig, announce=None) -> RunResult:
+    """announce(frontend): called once the front end is built (the CLI prints what runs)."""
     folder = Path(config.out) / config.name
     folder.mkdir(parents=True, exist_ok=True)
     frontend = make_frontend(dataset, config)
+    if announce is not None:
+        announce(frontend)
     backends_wanted = list(config.backends) if dataset.has_odometry else []
     if config.backends and not dataset.has_odometry:
         log.warning("no odometry for %s: the back ends need --odometry FILE; recording the frames only", dataset.name)
@@ -143,7 +147,7 @@ def run(dataset: Dataset, config: RunConfig) -> RunResult:
         rec_path = Path(config.recording_path) if config.recording_path else folder / "recording.rrd"
         rec = record.Recorder(rec_path, config.connect_url, config.serve, image_backend)
         record.log_models(rec, dataset.models)
-        record.log_text(rec, f"{dataset.name}: front end {frontend.name}, back ends {', '.join(backends) or 'none'}")
+        record.log_text(rec, f"{dataset.name}: front end {frontend}, back ends {', '.join(backends) or 'none'}")
     table = HypothesisTable(dataset.models)
     first_pose = None
     gt_poses: list[np.ndarray | None] = []
@@ -282,9 +286,11 @@ def _summary(dataset, config, frontend, backends, frames_done, stamps, gt_poses,
         "dataset": dataset.name,
         "frames": len(frames_done),
         "seed": config.seed,
+        "object_scale": float(getattr(dataset, "object_scale", 1.0)),
         "frontend": frontend.name,
         "icp": config.icp is not None,
         "weights": str(config.weights) if config.weights is not None else None,
+        "frontend_model": frontend.describe() if hasattr(frontend, "describe") else None,
         "hypotheses_file": getattr(frontend, "counts", None),
         "interrupted": interrupted,
         "wall_seconds": wall,

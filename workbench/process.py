@@ -27,8 +27,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("recordings"), help="parent folder of the run folder (default recordings/)")
     p.add_argument("--name", help="run folder name (default: derived from the dataset and seed)")
-    p.add_argument("--frontend", choices=["simulated", "file", "mhpe"], default=None, help="hypothesis source (default: mhpe with --weights, else the ambiguity simulator)")
-    p.add_argument("--weights", type=Path, help="MHPE checkpoint (python -m workbench.train); implies --frontend mhpe")
+    p.add_argument("--frontend", choices=["mhpe", "simulated", "file"], default=None,
+                   help="hypothesis source (default: mhpe, with the shipped model on the built-in scene; the ambiguity simulator for YCB-Video roots)")
+    p.add_argument("--weights", type=Path, help="MHPE checkpoint or weights file (python -m workbench.train); implies --frontend mhpe")
+    p.add_argument("--equal-weights", action="store_true", help="mhpe: give every hypothesis the same weight (ignore the learned weight branch)")
     p.add_argument("--hypotheses", dest="hypotheses_file", type=Path, help="--frontend file: table (parquet/CSV) of frame, object, hypothesis, qw..qz, tx..tz[, weight]")
     p.add_argument("--icp", action="store_true", help="refine every hypothesis against the depth image (open3d ICP) before the back ends")
     p.add_argument("--backend", action="append", choices=BACKENDS, help="back end to run (repeatable; default: all)")
@@ -47,11 +49,22 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "stdout", False):
         print("error: --stdout is not supported: the recording goes to the run folder (or to --save PATH)", file=sys.stderr)
         return 2
-    if args.frontend is None:
-        args.frontend = "mhpe" if args.weights is not None else "simulated"
-    elif args.weights is not None and args.frontend != "mhpe":
+    if args.weights is not None and args.frontend not in (None, "mhpe"):
         print(f"error: --weights is for --frontend mhpe, not {args.frontend}", file=sys.stderr)
         return 2
+    frontend_note = None
+    if args.frontend is None:
+        args.frontend, frontend_note = default_frontend(args)
+    if args.frontend == "mhpe" and args.weights is None:
+        from workbench.frontends.mhpe.frontend import SHIPPED_WEIGHTS
+
+        if args.dataset != "synthetic" or args.models is not None:
+            print("error: the shipped MHPE model knows the built-in scene's shapes only: pass --weights CKPT trained on this dataset's classes, or --frontend simulated", file=sys.stderr)
+            return 2
+        if not SHIPPED_WEIGHTS.is_file():
+            print(f"error: the shipped MHPE model {SHIPPED_WEIGHTS} is missing (a broken install?): reinstall, or pass --weights / --frontend simulated", file=sys.stderr)
+            return 2
+        args.weights = SHIPPED_WEIGHTS
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     logging.getLogger("evo").setLevel(logging.WARNING)  # evo logs every file it writes
     logging.getLogger("numexpr").setLevel(logging.WARNING)
@@ -85,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
         frontend=args.frontend,
         hypotheses_file=args.hypotheses_file,
         weights=args.weights,
+        equal_weights=args.equal_weights,
         simulator=SimulatorConfig(n=args.num_hypotheses or 5, inclusion_rate=args.inclusion_rate, seed=args.seed),
         expect_n=args.num_hypotheses,
         icp=IcpParams() if args.icp else None,
@@ -95,9 +109,11 @@ def main(argv: list[str] | None = None) -> int:
         serve=bool(getattr(args, "serve", False) or getattr(args, "serve_web", False)),
         plots=not args.no_plots,
     )
-    print(f"{ds.name}: {len(ds)} frames, front end: {args.frontend}{' + ICP' if args.icp else ''}, back ends: {', '.join(cfg.backends)} -> {cfg.out / cfg.name}")
+    if frontend_note:
+        print(frontend_note)
     try:
-        result = run(ds, cfg)
+        result = run(ds, cfg, announce=lambda fe: print(
+            f"{ds.name}: {len(ds)} frames, front end: {fe}{' + ICP' if args.icp else ''}, back ends: {', '.join(cfg.backends)} -> {cfg.out / cfg.name}"))
     except DatasetError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -110,6 +126,19 @@ def main(argv: list[str] | None = None) -> int:
     if result.interrupted:
         print(f"interrupted after {result.summary['frames']} frames: the results of those frames are written")
     return 0
+
+
+def default_frontend(args) -> tuple[str, str | None]:
+    """MHPE where a model of the dataset's classes ships (the built-in shapes), else the simulator, saying why."""
+    if args.hypotheses_file is not None:
+        return "file", None
+    if args.weights is not None:
+        return "mhpe", None
+    if args.dataset == "synthetic" and args.models is None:
+        return "mhpe", None
+    what = "the built-in scene with --models" if args.dataset == "synthetic" else "a YCB-Video root"
+    return "simulated", (f"front end: the ambiguity simulator, since no MHPE model of {what}'s classes ships "
+                         "(train one with python -m workbench.train and pass --weights, or say --frontend simulated to silence this)")
 
 
 def _print_summary(summary: dict) -> None:

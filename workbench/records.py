@@ -113,8 +113,11 @@ class PoseHypotheses:
         self.poses = np.asarray(self.poses, dtype=np.float64).reshape(-1, 4, 4)
         if self.weights is not None:
             w = np.asarray(self.weights, dtype=np.float64).reshape(-1)
-            if len(w) != len(self.poses) or np.any(~np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
-                raise ValueError(f"{self.object}: weights must be {len(self.poses)} finite values >= 0")
+            if len(w) != len(self.poses) or np.any(~np.isfinite(w)) or np.any(w <= 0):
+                raise ValueError(
+                    f"{self.object}: hypothesis weights must be {len(self.poses)} finite values > 0, got {np.round(w, 6).tolist()} "
+                    "(a weight of 0 would make the max-mixture's -log w infinite: leave that hypothesis out instead)"
+                )
             self.weights = w / w.sum()
 
     @property

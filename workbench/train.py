@@ -1,15 +1,24 @@
 """python -m workbench.train DATASET — train the MHPE network with the winner-takes-all ADD loss.
 
-DATASET is `synthetic` (fresh random renders of the built-in scene every epoch) or a YCB-Video
-root. Paper schedule: Adam, lr 1e-4, x0.1 at half the epochs, 100 epochs, batch 64; all of it is
-configurable (a CPU needs a smaller budget: see benchmarks/README.md). Writes OUT/last.ckpt
-after every epoch (model config, optimiser and scheduler state, history), so --resume continues.
+DATASET is `synthetic` (random renders of the built-in scene) or a YCB-Video root.
+
+Two inputs (see workbench/frontends/mhpe/model.py): `--input crop` (default) trains on
+object-centred crops; on the built-in scene they are rendered once into a seeded on-disk cache
+(OUT/cache/, reused over epochs and by --resume) so the renderer stays off the optimiser's cores.
+`--input image` is the paper's whole-image trunk, trained on fresh full frames.
+
+Paper schedule: Adam, lr 1e-4, x0.1 at half the epochs, 100 epochs, batch 64; all of it is
+configurable (`--schedule cosine` decays smoothly instead). After every epoch it writes
+OUT/last.ckpt (model, optimiser and scheduler state, history; --resume continues from it), the
+held-out best-of-N ADD, and at the end OUT/model.pt (weights only, fp16) or --export PATH.
+Use `nice` to train beside other work.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from dataclasses import asdict, dataclass, fields
@@ -17,23 +26,36 @@ from pathlib import Path
 
 import numpy as np
 
-
 @dataclass
 class TrainConfig:
     dataset: str = "synthetic"
     out: str = "checkpoints/mhpe"
     n_hypotheses: int = 5
     epochs: int = 100
-    samples_per_epoch: int = 512  # images per epoch (built-in scene: freshly rendered; YCB-Video: a shuffled subset)
-    batch: int = 8  # images per step (all their boxes together)
+    samples_per_epoch: int = 512  # crops (crop input) or images (image input) per epoch
+    batch: int = 8  # crops (crop input) or images (image input) per step
     lr: float = 1e-4
+    schedule: str = "step"  # "step": x0.1 at half the epochs (the paper's); "cosine": to lr/100
     seed: int = 0
-    image_scale: float = 0.5
+    trunk: str = "resnet34"
+    input: str = "crop"
+    crop_size: int = 96
+    image_scale: float = 0.5  # image input only
+    depth: bool = False  # RGB-D input and depth prior (beyond the paper)
+    allocentric: bool = True
+    weight_branch: bool = True
+    cache_views: int = 2000  # built-in scene, crop input: rendered views in the cache
+    jitter: float = 0.05  # detector-like box noise on the training crops
+    eval_views: int = 120  # held-out views scored after every epoch (seed eval_seed)
+    eval_seed: int = 1000
+    render_workers: int = 1
     pretrained: bool = False
     relax: float = 0.0
     adds_symmetric: bool = False  # ADD-S for classes marked symmetric (ADD otherwise)
+    loss_scale: str = "none"  # "diameter": errors in object diameters (classes weigh alike)
     points: int = 500  # model points per object in the loss
     threads: int = 0  # torch threads (0: default)
+    fast: bool = True  # bf16 autocast + channels-last where the CPU has AMX / AVX-512 bf16
 
 
 def collate(samples, classes, points, symmetric, device):
@@ -46,9 +68,13 @@ def collate(samples, classes, points, symmetric, device):
     K = torch.from_numpy(np.concatenate([np.tile(s.K, (len(s.boxes), 1)) for s in samples])).float()
     R = torch.from_numpy(np.concatenate([s.R for s in samples])).float()
     t = torch.from_numpy(np.concatenate([s.t for s in samples])).float()
+    depth = None
+    if all(s.depth is not None for s in samples):
+        depth = torch.from_numpy(np.stack([np.asarray(s.depth, np.float32) for s in samples]))
     pts = points[cls]
     sym = symmetric[cls]
-    return [x.to(device) for x in (imgs, boxes, bidx, cls, K, R, t, pts, sym)]
+    out = [x.to(device) for x in (imgs, boxes, bidx, cls, K, R, t, pts, sym)]
+    return out + [depth.to(device) if depth is not None else None]
 
 
 def class_tensors(models, classes, n_points, seed=0):
@@ -65,22 +91,103 @@ def class_tensors(models, classes, n_points, seed=0):
     return torch.tensor(np.stack(pts), dtype=torch.float32), torch.tensor(sym), diam
 
 
-def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Path:
+def crop_batch(cache: dict, idx: np.ndarray, device, augment: np.random.Generator | None = None):
+    """Tensors of cached crops `idx`: rgb (R, 3, S, S) in [0, 1], depth (R, S, S) metres, box, size, cls, K, R, t."""
+    import torch
+
+    rgb = torch.from_numpy(cache["rgb"][idx]).permute(0, 3, 1, 2).float().div(255.0)
+    if augment is not None:  # lighting / white-balance jitter per crop
+        r = len(idx)
+        gain = torch.from_numpy(augment.uniform(0.75, 1.25, (r, 1, 1, 1)) * augment.uniform(0.92, 1.08, (r, 3, 1, 1))).float()
+        bias = torch.from_numpy(augment.uniform(-0.06, 0.06, (r, 1, 1, 1))).float()
+        rgb = (rgb * gain + bias).clamp(0, 1)
+    depth = torch.from_numpy(cache["depth_mm"][idx].astype(np.float32) / 1000.0)
+    rest = [torch.from_numpy(cache[k][idx]) for k in ("box", "size", "cls", "K", "R", "t")]
+    rest[2] = rest[2].long()
+    return [x.to(device) for x in [rgb, depth, *rest]]
+
+
+def threshold_for(dataset: str) -> float:
+    """PoseCNN's 0.1 m AUC threshold, scaled to the dataset's objects (built-in scene: x5)."""
+    from workbench.datasets.synthetic import SyntheticConfig
+    from workbench.metrics import scaled_threshold
+
+    return scaled_threshold(SyntheticConfig().scale if dataset == "synthetic" else 1.0)
+
+
+def held_out_scores(model, cache, points, sym_all, threshold, device, fast) -> dict:
+    """Best-of-N ADD / ADD-S of the model on held-out crops: median, AUC at `threshold`, per class."""
+    import torch
+
+    from workbench.frontends.mhpe.loss import hypothesis_errors
+    from workbench.metrics import auc
+
+    was = model.training
+    model.eval()
+    add, adds, win_w = [], [], []
+    with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=fast):
+        for i in range(0, len(cache["cls"]), 128):
+            idx = np.arange(i, min(i + 128, len(cache["cls"])))
+            rgb, depth, box, size, cls, K, R, t = crop_batch(cache, idx, device)
+            q, tr, logits = model.forward_crops(rgb, depth, box, size, cls, K)
+            e = hypothesis_errors(q.float(), tr.float(), R, t, points[cls])
+            es = hypothesis_errors(q.float(), tr.float(), R, t, points[cls], torch.ones(len(cls), dtype=torch.bool))
+            add.append(e.cpu().numpy())
+            adds.append(es.cpu().numpy())
+            if logits is not None:  # how often the highest weight is on the best hypothesis
+                win_w.append((logits.argmax(1) == e.argmin(1)).cpu().numpy())
+    model.train(was)
+    add, adds = np.concatenate(add), np.concatenate(adds)
+    out = {
+        "median_best_add_m": float(np.median(add.min(1))),
+        "add_auc": auc(add.min(1), threshold),
+        "adds_auc": auc(adds.min(1), threshold),
+        "n1_branch_add_auc": max(auc(add[:, j], threshold) for j in range(add.shape[1])),
+        "threshold_m": threshold,
+    }
+    if win_w:
+        out["weight_top1_is_best"] = float(np.concatenate(win_w).mean())
+    return out
+
+
+def _schedule(opt, cfg: TrainConfig, steps_per_epoch: int):
+    import torch
+
+    if cfg.schedule == "cosine":
+        total = max(1, cfg.epochs * steps_per_epoch)
+        warm = min(200, total // 10)
+        f = lambda s: (s + 1) / warm if s < warm else 0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * min(1.0, (s - warm) / max(1, total - warm))))  # noqa: E731
+        return torch.optim.lr_scheduler.LambdaLR(opt, f), "step"
+    if cfg.schedule == "step":
+        return torch.optim.lr_scheduler.StepLR(opt, step_size=max(1, cfg.epochs // 2), gamma=0.1), "epoch"
+    raise ValueError(f"unknown schedule {cfg.schedule!r}; choose step or cosine")
+
+
+def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, export: Path | None = None) -> Path:
     import torch
     from tqdm import tqdm
 
-    from workbench.frontends.mhpe.data import RandomScenes, ycbv_samples
-    from workbench.frontends.mhpe.loss import wta_loss
-    from workbench.frontends.mhpe.model import MHPEConfig, MHPENet, load_checkpoint, save_checkpoint
+    from workbench.frontends.mhpe.data import RandomScenes, build_crop_cache, crops_of_samples, ycbv_samples
+    from workbench.frontends.mhpe.frontend import cpu_has_bf16
+    from workbench.frontends.mhpe.loss import weight_loss, wta_loss
+    from workbench.frontends.mhpe.model import MHPEConfig, MHPENet, export_weights, load_checkpoint, save_checkpoint
 
     torch.manual_seed(cfg.seed)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     device = "cuda" if torch.cuda.is_available() else "cpu"
+    fast = cfg.fast and device == "cpu" and cpu_has_bf16()
+    out = Path(cfg.out)
+    crop = cfg.input == "crop"
+    cache = held = None
     if cfg.dataset == "synthetic":
         source = RandomScenes(cfg.seed)
         classes, models = source.classes, source.models
         fixed = None
+        if crop:
+            cache = build_crop_cache(out / "cache" / f"train-seed{cfg.seed}", cfg.seed, cfg.cache_views, cfg.crop_size, cfg.jitter, cfg.render_workers, progress)
+            if cfg.eval_views:
+                held = build_crop_cache(out / "cache" / f"heldout-seed{cfg.eval_seed}", cfg.eval_seed, cfg.eval_views, cfg.crop_size, 0.0, 1, progress)
     else:
         fixed, classes, models = ycbv_samples(Path(cfg.dataset))
         from workbench.objects import load_models
@@ -88,49 +195,95 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> Path
         models = {**load_models(Path(cfg.dataset) / "models", classes, load_mesh=False), **models}
         if not fixed:
             raise SystemExit(f"error: {cfg.dataset}: no annotated frames to train on")
+        if crop:  # the root's frames are few: their crops live in memory, boxes jittered once
+            cache = crops_of_samples(fixed, cfg.crop_size, cfg.jitter, np.random.default_rng(cfg.seed))
     points, symmetric, diameters = class_tensors(models, classes, cfg.points, cfg.seed)
-    out = Path(cfg.out)
+    points = points.to(device)
+    diam_t = torch.tensor(diameters, device=device)
     ckpt = out / "last.ckpt"
     start, history = 0, []
+    mcfg = MHPEConfig(cfg.n_hypotheses, classes, diameters, image_scale=cfg.image_scale, trunk=cfg.trunk, input=cfg.input,
+                      crop_size=cfg.crop_size, depth=cfg.depth, allocentric=cfg.allocentric, weight_branch=cfg.weight_branch)
+    state = None
     if resume and ckpt.is_file():
         model, state = load_checkpoint(ckpt, expect_n=cfg.n_hypotheses)
+        if model.config != mcfg:
+            raise SystemExit(f"error: {ckpt} was trained with another model config; train into another --out or drop --resume")
         start, history = state["epoch"], state["train_config"].get("history", [])
     else:
-        model = MHPENet(MHPEConfig(cfg.n_hypotheses, classes, diameters, image_scale=cfg.image_scale), pretrained=cfg.pretrained)
+        model = MHPENet(mcfg, pretrained=cfg.pretrained)
     model.to(device).train()
+    if fast:
+        model = model.to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=max(1, cfg.epochs // 2), gamma=0.1)
-    if resume and ckpt.is_file():
+    n_items = cfg.samples_per_epoch
+    steps_per_epoch = -(-n_items // cfg.batch)
+    sched, sched_unit = _schedule(opt, cfg, steps_per_epoch)
+    if state is not None:
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
-    sym = symmetric if cfg.adds_symmetric else torch.zeros_like(symmetric)
+    sym = (symmetric if cfg.adds_symmetric else torch.zeros_like(symmetric)).to(device)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
+    threshold = threshold_for(cfg.dataset)
+    unit = "crop" if crop else "image"
     for epoch in range(start, cfg.epochs):
         rng = np.random.default_rng([cfg.seed, epoch])
-        if fixed is None:
-            samples = list(source.samples(cfg.samples_per_epoch, offset=epoch * cfg.samples_per_epoch * 4))
+        if crop:
+            order = rng.choice(len(cache["cls"]), min(n_items, len(cache["cls"])), replace=n_items > len(cache["cls"]))
+            if n_items > len(order):
+                order = np.concatenate([order, rng.choice(len(cache["cls"]), n_items - len(order))])
+        elif fixed is None:
+            samples = list(source.samples(n_items, offset=epoch * n_items * 4))
         else:
-            samples = [fixed[i] for i in rng.permutation(len(fixed))[: cfg.samples_per_epoch]]
-        steps = range(0, len(samples), cfg.batch)
-        bar = tqdm(steps, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit="step", disable=not progress, dynamic_ncols=True)
-        losses, wins = [], np.zeros(cfg.n_hypotheses, dtype=int)
+            samples = [fixed[i] for i in rng.permutation(len(fixed))[:n_items]]
+        bar = tqdm(total=n_items, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit=unit, disable=not progress, dynamic_ncols=True, mininterval=5)
+        losses, wlosses, wins = [], [], np.zeros(cfg.n_hypotheses, dtype=int)
         t0 = time.perf_counter()
-        for i in bar:
-            imgs, boxes, bidx, cls, K, R, t, pts, sy = collate(samples[i : i + cfg.batch], classes, points, sym, device)
-            q, tr = model(imgs, boxes, bidx, cls, K)
-            loss, winner, _ = wta_loss(q, tr, R, t, pts, sy, cfg.relax)
+        for i in range(0, n_items, cfg.batch):
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=fast):
+                if crop:
+                    rgb, depth, boxes, size, cls, K, R, t = crop_batch(cache, order[i : i + cfg.batch], device, rng)
+                    q, tr, logits = model.forward_crops(rgb, depth, boxes, size, cls, K)
+                    sy, pts, count = sym[cls], points[cls], len(cls)
+                else:
+                    imgs, boxes, bidx, cls, K, R, t, pts, sy, depth = collate(samples[i : i + cfg.batch], classes, points, sym, device)
+                    q, tr, logits = model(imgs, boxes, bidx, cls, K, depth)
+                    count = len(imgs)
+            scale = diam_t[cls] if cfg.loss_scale == "diameter" else None
+            loss, winner, _ = wta_loss(q.float(), tr.float(), R, t, pts, sy, cfg.relax, scale)
+            total = loss
+            if logits is not None:
+                wl = weight_loss(logits, winner)
+                total = loss + wl
+                wlosses.append(wl.item())
             opt.zero_grad()
-            loss.backward()
+            total.backward()
             opt.step()
+            if sched_unit == "step":
+                sched.step()
             losses.append(loss.item())
             wins += np.bincount(winner.cpu().numpy(), minlength=cfg.n_hypotheses)
-            bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}", lr=f"{sched.get_last_lr()[0]:.0e}")
-        sched.step()
-        history.append({"epoch": epoch + 1, "loss": float(np.mean(losses)), "wins": wins.tolist(), "seconds": time.perf_counter() - t0})
+            bar.update(count)
+            bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}", lr=f"{opt.param_groups[0]['lr']:.1e}", refresh=False)
+        bar.close()
+        if sched_unit == "epoch":
+            sched.step()
+        secs = time.perf_counter() - t0
+        entry = {"epoch": epoch + 1, "loss": float(np.mean(losses)), "wins": wins.tolist(), "seconds": secs, f"{unit}s_per_second": n_items / secs}
+        if wlosses:
+            entry["weight_loss"] = float(np.mean(wlosses))
+        if held is not None:
+            entry["held_out"] = held_out_scores(model, held, points, sym, threshold, device, fast)
+        history.append(entry)
         save_checkpoint(ckpt, model, opt, sched, epoch + 1, {**asdict(cfg), "history": history})
+        (out / "history.json").write_text(json.dumps(history, indent=2))
         if progress:
-            tqdm.write(f"epoch {epoch + 1}: mean ADD loss {history[-1]['loss']:.4f} m, branch wins {wins.tolist()}, {history[-1]['seconds']:.0f} s")
+            ho = entry.get("held_out")
+            extra = f", held-out median best ADD {ho['median_best_add_m']:.3f} m, ADD AUC {ho['add_auc']:.1f} / ADD-S AUC {ho['adds_auc']:.1f} at {threshold:g} m" if ho else ""
+            tqdm.write(f"epoch {epoch + 1}: loss {entry['loss']:.4f}, branch wins {wins.tolist()}{extra}, {secs:.0f} s ({entry[f'{unit}s_per_second']:.1f} {unit}s/s)")
+    target = Path(export) if export else out / "model.pt"
+    export_weights(target, model.cpu().to(memory_format=torch.contiguous_format), {"train_config": asdict(cfg), "history": history})
     return ckpt
 
 
@@ -140,23 +293,32 @@ def main(argv: list[str] | None = None) -> int:
     d = TrainConfig()
     p.add_argument("--out", default=d.out, help="checkpoint folder (keep it out of git; default checkpoints/mhpe)")
     p.add_argument("-n", "--num-hypotheses", dest="n_hypotheses", type=int, default=d.n_hypotheses, help="N (paper 5; 1 = single-hypothesis baseline)")
-    for name in ("epochs", "samples_per_epoch", "batch", "seed", "points", "threads"):
+    for name in ("epochs", "samples_per_epoch", "batch", "seed", "points", "threads", "crop_size", "cache_views", "eval_views", "eval_seed", "render_workers"):
         p.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(d, name))
-    for name in ("lr", "image_scale", "relax"):
+    for name in ("lr", "image_scale", "relax", "jitter"):
         p.add_argument(f"--{name.replace('_', '-')}", type=float, default=getattr(d, name))
+    p.add_argument("--schedule", choices=["step", "cosine"], default=d.schedule)
+    p.add_argument("--trunk", choices=["resnet34", "resnet18"], default=d.trunk, help="resnet34: the paper's")
+    p.add_argument("--input", choices=["crop", "image"], default=d.input, help="object-centred crops (default) or the paper's whole-image trunk")
+    p.add_argument("--loss-scale", choices=["none", "diameter"], default=d.loss_scale)
+    p.add_argument("--depth", action="store_true", help="RGB-D: depth crop as input and depth prior for the translation (beyond the paper)")
+    p.add_argument("--no-allocentric", dest="allocentric", action="store_false", help="predict rotations in the camera frame directly")
+    p.add_argument("--no-weight-branch", dest="weight_branch", action="store_false", help="no learned hypothesis weights")
+    p.add_argument("--no-fast", dest="fast", action="store_false", help="fp32 even where bf16 autocast is available")
     p.add_argument("--pretrained", action="store_true", help="start the trunk from torchvision's ImageNet weights (must be in the local torch cache)")
     p.add_argument("--adds-symmetric", action="store_true", help="ADD-S loss for the classes treated as symmetric")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.ckpt")
+    p.add_argument("--export", type=Path, help="write the final weights-only fp16 model here (default OUT/model.pt)")
     a = p.parse_args(argv)
     cfg = TrainConfig(**{f.name: getattr(a, f.name) for f in fields(TrainConfig)})
     from workbench.frontends.mhpe.model import CheckpointError, PretrainedWeightsMissing
 
     try:
-        ckpt = train(cfg, resume=a.resume)
-    except (PretrainedWeightsMissing, CheckpointError) as exc:
+        ckpt = train(cfg, resume=a.resume, export=a.export)
+    except (PretrainedWeightsMissing, CheckpointError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(f"wrote {ckpt} (use it with: python -m workbench.process synthetic --weights {ckpt})")
+    print(f"wrote {ckpt} and {a.export or Path(cfg.out) / 'model.pt'} (use it with: python -m workbench.process synthetic --weights {a.export or Path(cfg.out) / 'model.pt'})")
     return 0
 
 

@@ -93,6 +93,11 @@ class SyntheticDataset:
     def __len__(self) -> int:
         return self.cfg.frames
 
+    @property
+    def object_scale(self) -> float:
+        """The objects' size over YCB size (metric thresholds scale with it)."""
+        return self.cfg.scale
+
     # --- scene --------------------------------------------------------------------------
 
     def _make_models(self) -> dict[str, ObjectModel]:

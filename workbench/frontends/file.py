@@ -3,7 +3,7 @@ hypotheses.parquet: frame, object, hypothesis, qw, qx, qy, qz, tx, ty, tz (camer
 metres) and an optional weight.
 
 Rows that cannot be a pose (NaN, zero-norm quaternion, unknown object) are dropped and counted;
-non-unit quaternions are normalised (counted too); a missing column or a column of the wrong
+non-unit quaternions are normalised (counted too); a weight of 0 or below, a missing column or a column of the wrong
 type stops the run with a message naming it.
 """
 
@@ -61,14 +61,21 @@ def read_hypotheses(path: Path, known_objects: set[str] | None = None) -> tuple[
         unknown = ~df["object"].is_in(list(known_objects)).to_numpy()
         counts["dropped_unknown_object"] = int((keep & unknown).sum())
         keep &= ~unknown
-    w = df["weight"].to_numpy().astype(np.float64) if "weight" in df.columns else None
-    if w is not None:
-        bad = keep & (~np.isfinite(w) | (w < 0))
-        counts["dropped_bad_weight"] = int(bad.sum())
-        keep &= ~bad
     frames = df["frame"].to_numpy()
     objects = df["object"].to_list()
     hyp_idx = df["hypothesis"].to_numpy()
+    w = df["weight"].to_numpy().astype(np.float64) if "weight" in df.columns else None
+    if w is not None:
+        nonpos = keep & np.isfinite(w) & (w <= 0)
+        if nonpos.any():
+            i = int(np.nonzero(nonpos)[0][0])
+            raise HypothesisFileError(
+                f"{path}: row {i + 1} (frame {frames[i]}, object {objects[i]!r}, hypothesis {hyp_idx[i]}) has weight {w[i]:g}: "
+                f"weights must be > 0 ({int(nonpos.sum())} such rows; drop a hypothesis instead of giving it weight 0)"
+            )
+        bad = keep & ~np.isfinite(w)
+        counts["dropped_bad_weight"] = int(bad.sum())
+        keep &= ~bad
     groups: dict[tuple[int, str], list[int]] = {}
     for i in np.nonzero(keep)[0]:
         groups.setdefault((int(frames[i]), objects[i]), []).append(int(i))
@@ -77,8 +84,6 @@ def read_hypotheses(path: Path, known_objects: set[str] | None = None) -> tuple[
         idx = sorted(idx, key=lambda i: hyp_idx[i])
         poses = np.stack([pose_from_quat(vals[i, :4], vals[i, 4:]) for i in idx])
         weights = None if w is None else w[idx]
-        if weights is not None and weights.sum() <= 0:
-            weights = None
         out.setdefault(f, []).append(PoseHypotheses(obj, poses, weights))
     dropped = {k: v for k, v in counts.items() if k != "rows" and v}
     if dropped:
@@ -92,6 +97,9 @@ class FileFrontend:
     def __init__(self, path: Path, known_objects: set[str] | None = None):
         self.path = Path(path)
         self.by_frame, self.counts = read_hypotheses(self.path, known_objects)
+
+    def __str__(self) -> str:
+        return f"hypotheses file {self.path}"
 
     def __call__(self, frame: Frame) -> list[PoseHypotheses]:
         return self.by_frame.get(frame.index, [])

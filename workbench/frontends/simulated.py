@@ -64,6 +64,9 @@ class SimulatedFrontend:
         self.models = models
         self.cfg = config or SimulatorConfig()
 
+    def __str__(self) -> str:
+        return f"ambiguity simulator (from the ground truth; N = {self.cfg.n}, inclusion rate {self.cfg.inclusion_rate:g})"
+
     def __call__(self, frame: Frame) -> list[PoseHypotheses]:
         out = []
         for det in frame.detections:

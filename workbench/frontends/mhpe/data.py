@@ -28,6 +28,7 @@ class Sample:
     t: np.ndarray  # (R, 3)
     K: np.ndarray  # (4,) fx fy cx cy
     names: list[str]
+    depth: np.ndarray | None = None  # (H, W) float32 metres, 0 = no reading
 
 
 def sample_from_frame(frame: Frame, K: CameraIntrinsics, classes: list[str]) -> Sample | None:
@@ -37,8 +38,17 @@ def sample_from_frame(frame: Frame, K: CameraIntrinsics, classes: list[str]) -> 
     T = np.stack([frame.gt_object_poses[d.object] for d in dets])
     return Sample(
         frame.rgb, np.array([d.box for d in dets], dtype=np.float32), np.array([classes.index(d.object) for d in dets]),
-        T[:, :3, :3], T[:, :3, 3], np.array([K.fx, K.fy, K.cx, K.cy], dtype=np.float32), [d.object for d in dets],
+        T[:, :3, :3], T[:, :3, 3], np.array([K.fx, K.fy, K.cx, K.cy], dtype=np.float32), [d.object for d in dets], frame.depth,
     )  # fmt: skip
+
+
+def scene_seed(stream: int, scene: int) -> int:
+    """The layout seed of scene `scene` of stream `stream`: 2^30 + stream * 2^20 + scene, so
+    training and evaluation streams never share a scene with each other or with a run of
+    `process synthetic --seed S` (S < 2^30)."""
+    if not 0 <= scene < 1 << 20 or not 0 <= stream < 1 << 10:
+        raise ValueError(f"scene {scene} of stream {stream}: out of range")
+    return (1 << 30) + (stream << 20) + scene
 
 
 class RandomScenes:
@@ -59,7 +69,7 @@ class RandomScenes:
         scene = offset // self.views_per_scene
         while made < count:
             rng = np.random.default_rng([self.seed, scene])
-            ds = SyntheticDataset(SyntheticConfig(frames=2, seed=int(rng.integers(1 << 30)), models_dir=self.models_dir))
+            ds = SyntheticDataset(SyntheticConfig(frames=2, seed=scene_seed(self.seed, scene), models_dir=self.models_dir))
             for _ in range(self.views_per_scene):
                 r, az, h = rng.uniform(3.5, 9.0), rng.uniform(0, 2 * np.pi), rng.uniform(0.4, 3.5)
                 eye = np.array([r * np.cos(az), r * np.sin(az), h])
@@ -96,3 +106,107 @@ def ycbv_samples(root: Path, classes: list[str] | None = None) -> tuple[list[Sam
                 if s is not None:
                     out.append(s)
     return out, names, models
+
+
+# --- a seeded on-disk cache of object crops (what the crop models train on) -----------------
+# Rendering costs ~20 ms a view here, a training step on 64 crops ~0.3 s: rendered once into
+# shards and reused over epochs, the renderer stays off the optimiser's cores.
+
+CROP_FIELDS = ("rgb", "depth_mm", "box", "cls", "R", "t", "K", "size")
+VIEWS_PER_SHARD = 400  # a multiple of RandomScenes.views_per_scene: shards never share a scene
+
+
+def jitter_boxes(boxes: np.ndarray, rng: np.random.Generator, amount: float, width: int, height: int) -> np.ndarray:
+    """Detector-like box noise: centre shifted by N(0, amount) box sizes, sides scaled by exp(N(0, 1.5 amount))."""
+    if amount <= 0:
+        return boxes.copy()
+    c = (boxes[:, :2] + boxes[:, 2:]) / 2
+    wh = boxes[:, 2:] - boxes[:, :2]
+    c = c + rng.normal(0, amount, c.shape) * wh
+    wh = wh * np.exp(rng.normal(0, 1.5 * amount, wh.shape))
+    out = np.concatenate([c - wh / 2, c + wh / 2], axis=1)
+    out[:, [0, 2]] = out[:, [0, 2]].clip(0, width)
+    out[:, [1, 3]] = out[:, [1, 3]].clip(0, height)
+    bad = (out[:, 2] - out[:, 0] < 2) | (out[:, 3] - out[:, 1] < 2)
+    out[bad] = boxes[bad]
+    return out.astype(np.float32)
+
+
+def crops_of_sample(s: Sample, crop_size: int, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """uint8 RGB crops (R, S, S, 3) and uint16 depth crops in mm (R, S, S), cut exactly as
+    the network cuts them at inference (object_crops)."""
+    import torch
+
+    from workbench.frontends.mhpe.model import object_crops
+
+    img = torch.from_numpy(s.image).permute(2, 0, 1)[None].float().div(255.0)
+    depth = torch.from_numpy(np.asarray(s.depth, dtype=np.float32))[None] if s.depth is not None else None
+    with torch.inference_mode():
+        rgb, d = object_crops(img, torch.from_numpy(boxes), torch.zeros(len(boxes), dtype=torch.long), crop_size, depth)
+    rgb = (rgb.permute(0, 2, 3, 1).numpy() * 255.0).round().clip(0, 255).astype(np.uint8)
+    dmm = np.zeros(rgb.shape[:3], np.uint16) if d is None else (d.numpy() * 1000.0).round().clip(0, 65535).astype(np.uint16)
+    return rgb, dmm
+
+
+def crops_of_samples(samples, crop_size: int, jitter: float, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """All crops of `samples` as the arrays of a crop cache (boxes jittered by `jitter`)."""
+    parts: dict[str, list] = {k: [] for k in CROP_FIELDS}
+    for s in samples:
+        h, w = s.image.shape[:2]
+        boxes = jitter_boxes(s.boxes, rng, jitter, w, h)
+        rgb, dmm = crops_of_sample(s, crop_size, boxes)
+        for k, v in zip(CROP_FIELDS, (rgb, dmm, boxes, s.classes.astype(np.int16), s.R.astype(np.float32), s.t.astype(np.float32),
+                                      np.tile(s.K, (len(boxes), 1)), np.tile([w, h], (len(boxes), 1)).astype(np.float32))):
+            parts[k].append(v)
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def _render_shard(args) -> str:
+    folder, seed, shard, views, crop_size, jitter = args
+    path = Path(folder) / f"shard-{shard:04d}.npz"
+    if path.is_file():
+        return str(path)
+    src = RandomScenes(seed)
+    arrays = crops_of_samples(src.samples(views, offset=shard * VIEWS_PER_SHARD), crop_size, jitter, np.random.default_rng([seed, shard, 7]))
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    tmp.replace(path)  # a killed build leaves no half shard: rerunning continues
+    return str(path)
+
+
+def build_crop_cache(folder: Path, seed: int, views: int, crop_size: int, jitter: float, workers: int = 1, progress: bool = True) -> dict[str, np.ndarray]:
+    """Render `views` random views (seed `seed`) into crop shards under `folder` (kept: a later
+    call with the same arguments only loads them) and return all crops as arrays."""
+    import json
+
+    from tqdm import tqdm
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    meta = {"seed": seed, "views": views, "crop_size": crop_size, "jitter": jitter, "views_per_shard": VIEWS_PER_SHARD}
+    mpath = folder / "cache.json"
+    if mpath.is_file() and json.loads(mpath.read_text()) != meta:
+        raise ValueError(f"{folder}: holds a crop cache made with other settings ({mpath.read_text().strip()}); use another folder or delete it")
+    mpath.write_text(json.dumps(meta))
+    n_shards = -(-views // VIEWS_PER_SHARD)
+    jobs = [(str(folder), seed, i, min(VIEWS_PER_SHARD, views - i * VIEWS_PER_SHARD), crop_size, jitter) for i in range(n_shards)]
+    todo = [j for j in jobs if not (folder / f"shard-{j[2]:04d}.npz").is_file()]
+    if todo:
+        bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc=f"rendering crops ({folder.name})", unit="shard", disable=not progress, dynamic_ncols=True)
+        if workers > 1:
+            import multiprocessing as mp
+
+            with mp.get_context("spawn").Pool(workers) as pool:  # spawn: each renderer gets a fresh EGL context
+                for _ in pool.imap_unordered(_render_shard, todo):
+                    bar.update(1)
+        else:
+            for j in todo:
+                _render_shard(j)
+                bar.update(1)
+        bar.close()
+    arrays: dict[str, list] = {k: [] for k in CROP_FIELDS}
+    for j in jobs:
+        with np.load(folder / f"shard-{j[2]:04d}.npz") as z:
+            for k in CROP_FIELDS:
+                arrays[k].append(z[k])
+    return {k: np.concatenate(v) for k, v in arrays.items()}

@@ -1,8 +1,9 @@
 """MHPE inference as a front end: all boxes of a frame in one forward pass; hypotheses in the
-camera frame go to the back end unchanged."""
+camera frame go to the back end unchanged, with the weight branch's softmax as their weights."""
 
 from __future__ import annotations
 
+import hashlib
 import logging
 from pathlib import Path
 
@@ -13,11 +14,25 @@ from workbench.records import CameraIntrinsics, Frame, PoseHypotheses
 
 log = logging.getLogger("workbench.mhpe")
 
+# The model that ships with the package: N = 5, the built-in scene's five shapes, RGB-D crops
+# (how it was trained: README, "The shipped model").
+SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "mhpe-builtin.pt"
+MIN_WEIGHT = 1e-6  # softmax can underflow; the back ends need every weight > 0
+
+
+def file_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:12]
+
 
 class MHPEFrontend:
     name = "mhpe"
 
-    def __init__(self, weights: Path, intrinsics: CameraIntrinsics, device: str | None = None, expect_n: int | None = None, fast: bool = True):
+    def __init__(self, weights: Path, intrinsics: CameraIntrinsics, device: str | None = None, expect_n: int | None = None,
+                 fast: bool = True, equal_weights: bool = False):
         import torch
 
         from workbench.frontends.mhpe.model import load_checkpoint
@@ -28,13 +43,37 @@ class MHPEFrontend:
         self.model.to(self.device).eval()
         # bf16 autocast + channels-last: 4x faster on a CPU with AMX / AVX-512 bf16, quaternions
         # within 0.03 and translations within 1e-4 (relative) of fp32 (benchmarks/mhpe_speed.py).
-        self.bf16 = fast and self.device == "cpu" and _cpu_has_bf16()
+        self.bf16 = fast and self.device == "cpu" and cpu_has_bf16()
         if self.bf16:
             self.model = self.model.to(memory_format=torch.channels_last)
         self.classes = self.model.config.classes
         self.K = intrinsics
         self.weights = Path(weights)
+        self.equal_weights = equal_weights or not self.model.config.weight_branch
+        self.digest = file_digest(self.weights)
         self._warned: set[str] = set()
+
+    def describe(self) -> dict:
+        c = self.model.config
+        return {
+            "weights": str(self.weights),
+            "sha256": self.digest,
+            "shipped": self.weights.resolve() == SHIPPED_WEIGHTS,
+            "trunk": c.trunk,
+            "input": c.input + ("+depth" if c.depth else ""),
+            "n_hypotheses": c.n_hypotheses,
+            "classes": list(c.classes),
+            "hypothesis_weights": "equal" if self.equal_weights else "learned",
+        }
+
+    def __str__(self) -> str:
+        d = self.describe()
+        return f"MHPE {d['trunk']} {d['input']} N={d['n_hypotheses']} ({'shipped model' if d['shipped'] else self.weights}, sha256 {d['sha256']}, {d['hypothesis_weights']} weights)"
+
+    def _warn_once(self, key: str, msg: str, *args) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
+            log.warning(msg, *args)
 
     def __call__(self, frame: Frame) -> list[PoseHypotheses]:
         if frame.rgb is None:
@@ -43,12 +82,18 @@ class MHPEFrontend:
         for d in frame.detections:
             if d.object in self.classes:
                 dets.append(d)
-            elif d.object not in self._warned:
-                self._warned.add(d.object)
-                log.warning("%s: class %r is not among the checkpoint's classes; its detections are skipped", self.weights, d.object)
+            else:
+                self._warn_once(d.object, "%s: class %r is not among the model's classes; its detections are skipped", self.weights, d.object)
         if not dets:
             return []
         torch = self.torch
+        depth = None
+        if self.model.config.depth:
+            if frame.depth is None:
+                self._warn_once("depth", "%s: an RGB-D model, and %s has no depth image: depth falls back to the box-size prior (less accurate)", self.weights, frame.source)
+                depth = torch.zeros(1, *frame.rgb.shape[:2], device=self.device)
+            else:
+                depth = torch.from_numpy(np.asarray(frame.depth, dtype=np.float32))[None].to(self.device)
         with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
             img = torch.from_numpy(np.ascontiguousarray(frame.rgb)).permute(2, 0, 1)[None].float().div(255.0).to(self.device)
             if self.bf16:
@@ -57,17 +102,20 @@ class MHPEFrontend:
             bidx = torch.zeros(len(dets), dtype=torch.long, device=self.device)
             cls = torch.tensor([self.classes.index(d.object) for d in dets], dtype=torch.long, device=self.device)
             K = torch.tensor([[self.K.fx, self.K.fy, self.K.cx, self.K.cy]] * len(dets), dtype=torch.float32, device=self.device)
-            q, t = self.model(img, boxes, bidx, cls, K)
+            q, t, logits = self.model(img, boxes, bidx, cls, K, depth)
         q, t = q.double().cpu().numpy(), t.double().cpu().numpy()
         q /= np.linalg.norm(q, axis=-1, keepdims=True)  # bf16 rounding
+        w = None
+        if not self.equal_weights and logits is not None:
+            w = torch.softmax(logits.float(), dim=1).double().cpu().numpy().clip(MIN_WEIGHT, None)
         out = []
         for i, d in enumerate(dets):
             poses = np.stack([make_pose(quat_to_matrix(q[i, j]), t[i, j]) for j in range(q.shape[1])])
-            out.append(PoseHypotheses(d.object, poses))
+            out.append(PoseHypotheses(d.object, poses, None if w is None else w[i]))
         return out
 
 
-def _cpu_has_bf16() -> bool:
+def cpu_has_bf16() -> bool:
     try:
         flags = Path("/proc/cpuinfo").read_text()
     except OSError:

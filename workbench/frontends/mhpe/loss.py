@@ -27,13 +27,19 @@ def hypothesis_errors(q: torch.Tensor, t: torch.Tensor, R_gt: torch.Tensor, t_gt
     return err
 
 
-def wta_loss(q, t, R_gt, t_gt, points, symmetric=None, relax: float = 0.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(loss, winner index (R,), errors (R, N)). relax > 0 gives the losers that share of the
-    gradient (relaxed WTA, beyond the paper; 0 = the paper's pure WTA)."""
+def wta_loss(q, t, R_gt, t_gt, points, symmetric=None, relax: float = 0.0, scale: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(loss, winner index (R,), errors (R, N) in metres). relax > 0 gives the losers that share
+    of the gradient (relaxed WTA, beyond the paper; 0 = the paper's pure WTA). scale (R,):
+    divide each object's errors by it (e.g. its diameter, so small and large objects weigh alike)."""
     err = hypothesis_errors(q, t, R_gt, t_gt, points, symmetric)
-    winner = err.detach().argmin(dim=1)
-    best = err.gather(1, winner[:, None]).squeeze(1)
-    loss = best.mean()
-    if relax > 0 and err.shape[1] > 1:
-        loss = (1 - relax) * loss + relax * err.mean()
+    e = err / scale[:, None] if scale is not None else err
+    winner = e.detach().argmin(dim=1)
+    loss = e.gather(1, winner[:, None]).squeeze(1).mean()
+    if relax > 0 and e.shape[1] > 1:
+        loss = (1 - relax) * loss + relax * e.mean()
     return loss, winner, err
+
+
+def weight_loss(logits: torch.Tensor, winner: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy of the weight branch towards the winner-takes-all winner."""
+    return torch.nn.functional.cross_entropy(logits.float(), winner)

@@ -1,20 +1,37 @@
 """MHPE: multi-hypothesis pose estimation network (Fu et al., IROS 2021).
 
-ResNet-34 without its average pooling and classifier -> RoI Align over the frame's boxes ->
-MLP 512-512 shared, then a rotation branch (256 -> 4N) and a translation branch (256 -> 3N).
-Rotation outputs are (w, x, y, z) per hypothesis with Softplus on w (w >= 0), then normalised.
+Paper layout (`input="image"`): ResNet-34 without its average pooling and classifier over the
+whole image -> RoI Align of each box on the stride-32 features -> MLP 512-512 shared, then a
+rotation branch (256 -> 4N) and a translation branch (256 -> 3N). Rotation outputs are
+(w, x, y, z) per hypothesis with Softplus on w (w >= 0), then normalised.
 
-Translation from a RoI crop alone is ill-posed: the crop hides where in the image the box was
-and how large it was. The head therefore also gets the box's normalised geometry (centre and
-size over image size, and focal length over image size) and the class (one-hot), and its three
-translation outputs per hypothesis are decoded in a scale-free way: the projected centre as an
-offset from the box centre in box units, and the depth as a log-factor on the depth at which an
-object of the class's diameter would fill the box (z_ref = f * diameter / box size).
+Object-centred crops (`input="crop"`, what the shipped model uses): RoI Align on the
+full-resolution image into a `crop_size` square around each box, then the trunk (still without
+pooling) per crop. The built-in scene's median box is ~70 px, one cell of the stride-32 map at
+the paper's input, so RoI Align on the features saw almost no shape; the crop keeps it. The
+first layer of the head then takes 512 x (crop_size / 32)^2 features instead of the paper's
+512 x 7 x 7 (12.8 M parameters in that one layer), which also keeps the model under 50 MB.
+
+Beyond the paper, as options:
+- `depth=True` (RGB-D): the depth crop, relative to the median depth inside the box and in units
+  of the object's diameter, is a fourth input channel, and the depth is decoded around that
+  median instead of around the box-size prior.
+- `allocentric=True`: the rotation branch predicts the rotation relative to the ray through the
+  box centre (what a crop shows), turned into the camera frame here.
+- `weight_branch=True`: a third branch gives N logits per object; softmax = each hypothesis's
+  weight (the paper's future work). It reads the shared features detached, so its
+  cross-entropy loss sends no gradient into the pose branches or the trunk.
+
+Translation decoding is scale-free: the projected centre as an offset from the box centre in
+box units, and the depth as a log-factor on z_ref = f * diameter / box size (RGB) or as an
+offset in diameters from the median depth in the box (RGB-D). The head also gets the box's
+normalised geometry and the class (one-hot).
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+import pickle
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import torch
@@ -25,6 +42,10 @@ from torchvision.ops import roi_align
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+TRUNKS = ("resnet34", "resnet18")
+CROP_CONTEXT = 1.2  # crop side = this x the box's longer side
+CHECKPOINT_FORMAT = "workbench-mhpe-2"
+WEIGHTS_FORMAT = "workbench-mhpe-weights-2"
 
 
 @dataclass
@@ -32,30 +53,81 @@ class MHPEConfig:
     n_hypotheses: int = 5
     classes: list[str] = field(default_factory=list)
     diameters: list[float] = field(default_factory=list)  # metres, per class (translation decoding)
-    roi_size: int = 7
-    image_scale: float = 1.0  # images are resized by this before the trunk (speed)
+    roi_size: int = 7  # image input: RoI Align output on the feature map
+    image_scale: float = 1.0  # image input: images are resized by this before the trunk (speed)
+    trunk: str = "resnet34"
+    input: str = "image"  # "image" (the paper's) or "crop"
+    crop_size: int = 96
+    depth: bool = False
+    allocentric: bool = False
+    weight_branch: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "MHPEConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise CheckpointError(f"model config has unknown fields {sorted(unknown)} (written by a newer workbench?)")
+        return cls(**d)
 
 
 class PretrainedWeightsMissing(RuntimeError):
     pass
 
 
-def resnet34_trunk(pretrained: bool) -> nn.Sequential:
+class CheckpointError(ValueError):
+    pass
+
+
+def make_trunk(name: str, pretrained: bool, in_channels: int = 3) -> nn.Sequential:
+    if name not in TRUNKS:
+        raise ValueError(f"unknown trunk {name!r}; choose from {', '.join(TRUNKS)}")
     weights = None
     if pretrained:
-        weights = torchvision.models.ResNet34_Weights.IMAGENET1K_V1
+        weights = {"resnet34": torchvision.models.ResNet34_Weights, "resnet18": torchvision.models.ResNet18_Weights}[name].IMAGENET1K_V1
         cache = Path(torch.hub.get_dir()) / "checkpoints" / Path(weights.url).name
         if not cache.is_file():
             raise PretrainedWeightsMissing(
-                f"--pretrained needs torchvision's ImageNet ResNet-34 weights at {cache}, and nothing can be "
-                "downloaded here: copy resnet34-b627a593.pth there from a machine with internet, or train "
+                f"--pretrained needs torchvision's ImageNet {name} weights at {cache}, and nothing can be "
+                f"downloaded here: copy {cache.name} there from a machine with internet, or train "
                 "without --pretrained (random initialisation)"
             )
-    net = torchvision.models.resnet34(weights=weights)
-    return nn.Sequential(net.conv1, net.bn1, net.relu, net.maxpool, net.layer1, net.layer2, net.layer3, net.layer4)
+    net = getattr(torchvision.models, name)(weights=weights)
+    conv1 = net.conv1
+    if in_channels != 3:
+        conv1 = nn.Conv2d(in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False)
+        with torch.no_grad():  # keep the RGB filters (pretrained or not); the extra channels start at zero
+            conv1.weight.zero_()
+            conv1.weight[:, :3] = net.conv1.weight
+    return nn.Sequential(conv1, net.bn1, net.relu, net.maxpool, net.layer1, net.layer2, net.layer3, net.layer4)
+
+
+def _mlp(i: int, o: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(i, 256), nn.ReLU(inplace=True), nn.Linear(256, o))
+
+
+def crop_boxes(boxes: torch.Tensor) -> torch.Tensor:
+    """The square crop around each box (x1 y1 x2 y2), CROP_CONTEXT x its longer side."""
+    c = (boxes[:, :2] + boxes[:, 2:]) / 2
+    half = (boxes[:, 2:] - boxes[:, :2]).max(dim=1).values.clamp(min=1.0)[:, None] * (CROP_CONTEXT / 2)
+    return torch.cat([c - half, c + half], dim=1)
+
+
+def object_crops(images: torch.Tensor, boxes: torch.Tensor, batch_index: torch.Tensor, size: int, depth: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Object-centred crops: images (B, 3, H, W) in [0, 1] -> (R, 3, S, S); depth (B, H, W)
+    metres (0 = none) -> (R, S, S) metres, or None. Invalid depth is left out of the bilinear
+    mix (a crop pixel with mostly invalid neighbours reads 0)."""
+    rois = torch.cat([batch_index.to(boxes.dtype)[:, None], crop_boxes(boxes)], dim=1)
+    rgb = roi_align(images, rois, output_size=size, spatial_scale=1.0, sampling_ratio=1, aligned=True)
+    if depth is None:
+        return rgb, None
+    valid = (depth > 0).to(depth.dtype)[:, None]
+    num = roi_align(depth[:, None] * valid, rois, output_size=size, spatial_scale=1.0, sampling_ratio=1, aligned=True)
+    den = roi_align(valid, rois, output_size=size, spatial_scale=1.0, sampling_ratio=1, aligned=True)
+    return rgb, torch.where(den > 0.5, num / den.clamp(min=1e-6), torch.zeros_like(num))[:, 0]
 
 
 class MHPENet(nn.Module):
@@ -63,57 +135,127 @@ class MHPENet(nn.Module):
 
     def __init__(self, config: MHPEConfig, pretrained: bool = False):
         super().__init__()
+        if config.input not in ("image", "crop"):
+            raise ValueError(f"unknown input {config.input!r}; choose image or crop")
+        if config.depth and config.input != "crop":
+            raise ValueError("depth input needs input='crop'")
         self.config = config
         n, k = config.n_hypotheses, len(config.classes)
-        self.trunk = resnet34_trunk(pretrained)
+        self.trunk = make_trunk(config.trunk, pretrained, 4 if config.depth else 3)
+        cells = config.roi_size**2 if config.input == "image" else (-(-config.crop_size // self.STRIDE)) ** 2
         geo = 6 + k  # box centre (2), size (2), focal / image size (2), class one-hot
-        self.shared = nn.Sequential(nn.Linear(512 * config.roi_size**2 + geo, 512), nn.ReLU(inplace=True), nn.Linear(512, 512), nn.ReLU(inplace=True))
-        self.rot = nn.Sequential(nn.Linear(512, 256), nn.ReLU(inplace=True), nn.Linear(256, 4 * n))
-        self.trans = nn.Sequential(nn.Linear(512, 256), nn.ReLU(inplace=True), nn.Linear(256, 3 * n))
-        # The translation branch starts at the prior (box centre, depth z_ref): zero last layer.
+        self.shared = nn.Sequential(nn.Linear(512 * cells + geo, 512), nn.ReLU(inplace=True), nn.Linear(512, 512), nn.ReLU(inplace=True))
+        self.rot = _mlp(512, 4 * n)
+        self.trans = _mlp(512, 3 * n)
+        self.weight = _mlp(512, n) if config.weight_branch else None
+        # The translation branch starts at the prior (box centre, reference depth): zero last layer.
         nn.init.zeros_(self.trans[-1].weight)
         nn.init.zeros_(self.trans[-1].bias)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1))
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1))
         self.register_buffer("diameters", torch.tensor(config.diameters or [1.0] * k, dtype=torch.float32))
 
-    def features(self, images: torch.Tensor) -> torch.Tensor:
-        """images: (B, 3, H, W) float in [0, 1]."""
-        x = (images - self.mean) / self.std
-        if self.config.image_scale != 1.0:
-            x = F.interpolate(x, scale_factor=self.config.image_scale, mode="bilinear", align_corners=False)
-        return self.trunk(x)
+    def crop(self, images, boxes, batch_index, depth=None):
+        return object_crops(images, boxes, batch_index, self.config.crop_size, depth)
 
-    def forward(self, images: torch.Tensor, boxes: torch.Tensor, batch_index: torch.Tensor, class_index: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    @staticmethod
+    def box_depth(depth_crops: torch.Tensor) -> torch.Tensor:
+        """Median valid depth in the middle of each box (half its side; the crop holds the box
+        at 1/CROP_CONTEXT of its side), NaN where there is none."""
+        S = depth_crops.shape[-1]
+        m = int(round(S * (1 - 0.5 / CROP_CONTEXT) / 2))
+        core = depth_crops[:, m : S - m, m : S - m].flatten(1)
+        core = torch.where(core > 0, core, torch.full_like(core, float("nan")))
+        return core.nanmedian(dim=1).values
+
+    # --- forward ------------------------------------------------------------------------
+
+    def forward(self, images, boxes, batch_index, class_index, K, depth=None):
         """All boxes of a batch in one pass.
 
-        boxes (R, 4) x1 y1 x2 y2 in pixels of the original images; batch_index (R,) image of each
-        box; class_index (R,); K (R, 4) fx fy cx cy of each box's image.
-        Returns unit quaternions (R, N, 4) (w >= 0) and translations (R, N, 3), camera frame, metres.
+        images (B, 3, H, W) float in [0, 1]; boxes (R, 4) x1 y1 x2 y2 in pixels of the images;
+        batch_index (R,) image of each box; class_index (R,); K (R, 4) fx fy cx cy of each box's
+        image; depth (B, H, W) metres (0 = no reading), for depth models.
+        Returns unit quaternions (R, N, 4) (w >= 0), translations (R, N, 3) in the camera frame,
+        metres, and weight logits (R, N) (None without the weight branch).
         """
         H, W = images.shape[-2:]
-        feat = self.features(images)
-        scale = self.config.image_scale / self.STRIDE
-        rois = torch.cat([batch_index.to(boxes.dtype)[:, None], boxes], dim=1)
-        pooled = roi_align(feat, rois, output_size=self.config.roi_size, spatial_scale=scale, sampling_ratio=2, aligned=True)
+        size = torch.tensor([W, H], dtype=boxes.dtype, device=boxes.device)
+        if self.config.input == "image":
+            x = (images - self.mean) / self.std
+            if self.config.image_scale != 1.0:
+                x = F.interpolate(x, scale_factor=self.config.image_scale, mode="bilinear", align_corners=False)
+            feat = self.trunk(x)
+            rois = torch.cat([batch_index.to(boxes.dtype)[:, None], boxes], dim=1)
+            pooled = roi_align(feat, rois, output_size=self.config.roi_size, spatial_scale=self.config.image_scale / self.STRIDE, sampling_ratio=2, aligned=True)
+            return self.head(pooled.flatten(1), boxes, size, class_index, K, None)
+        if self.config.depth and depth is None:
+            raise ValueError("this MHPE model takes RGB-D input: pass the frame's depth")
+        rgb, d = self.crop(images, boxes, batch_index, depth if self.config.depth else None)
+        return self.forward_crops(rgb, d, boxes, size, class_index, K)
+
+    def forward_crops(self, rgb, depth_crops, boxes, size, class_index, K):
+        """From crops (R, 3, S, S) in [0, 1] and depth crops (R, S, S) metres (depth models)."""
+        x = (rgb - self.mean) / self.std
+        z_box = None
+        if self.config.depth:
+            z_box = self.box_depth(depth_crops)
+            diam = self.diameters[class_index]
+            rel = (depth_crops - torch.nan_to_num(z_box, nan=0.0)[:, None, None]) / diam[:, None, None]
+            rel = torch.where((depth_crops > 0) & torch.isfinite(z_box)[:, None, None], rel.clamp(-3.0, 3.0), torch.zeros_like(rel))
+            x = torch.cat([x, rel[:, None].to(x.dtype)], dim=1)
+        if self.trunk[0].weight.is_contiguous(memory_format=torch.channels_last):  # the model was moved to channels-last
+            x = x.contiguous(memory_format=torch.channels_last)
+        return self.head(self.trunk(x).flatten(1), boxes, size, class_index, K, z_box)
+
+    def head(self, feat, boxes, size, class_index, K, z_box):
         wh = (boxes[:, 2:] - boxes[:, :2]).clamp(min=1.0)
         centre = (boxes[:, :2] + boxes[:, 2:]) / 2
-        size = torch.tensor([W, H], dtype=boxes.dtype, device=boxes.device)
-        onehot = F.one_hot(class_index, len(self.config.classes)).to(boxes.dtype)
-        geo = torch.cat([centre / size, wh / size, K[:, :2] / size, onehot], dim=1)
-        h = self.shared(torch.cat([pooled.flatten(1), geo], dim=1))
+        onehot = F.one_hot(class_index, len(self.config.classes)).to(feat.dtype)
+        geo = torch.cat([centre / size, wh / size, K[:, :2] / size], dim=1).to(feat.dtype)
+        h = self.shared(torch.cat([feat, geo, onehot], dim=1))
         n = self.config.n_hypotheses
-        q = self.rot(h).view(-1, n, 4)
+        q = self.rot(h).float().view(-1, n, 4)
         q = torch.cat([F.softplus(q[..., :1]), q[..., 1:]], dim=-1)
         q = q / q.norm(dim=-1, keepdim=True).clamp(min=1e-8)
-        d = self.trans(h).view(-1, n, 3)
+        d = self.trans(h).float().view(-1, n, 3)
+        centre, wh, K = centre.float(), wh.float(), K.float()
         u = centre[:, None, 0] + wh[:, None, 0] * d[..., 0]
         v = centre[:, None, 1] + wh[:, None, 1] * d[..., 1]
-        z_ref = K[:, None, 0] * self.diameters[class_index][:, None] / wh.max(dim=1).values[:, None]
-        z = z_ref * torch.exp(4.0 * torch.tanh(d[..., 2] / 4.0))  # a soft bound: a hard clamp stops the gradient
+        diam = self.diameters[class_index][:, None]
+        z = K[:, None, 0] * diam / wh.max(dim=1).values[:, None] * torch.exp(4.0 * torch.tanh(d[..., 2] / 4.0))  # soft bound: a clamp stops the gradient
+        if z_box is not None:
+            z_depth = z_box.float()[:, None] + diam * 2.0 * torch.tanh(d[..., 2] / 2.0)
+            z = torch.where(torch.isfinite(z_box)[:, None], z_depth, z)  # no depth in the box: the box-size prior
         x = (u - K[:, None, 2]) * z / K[:, None, 0]
         y = (v - K[:, None, 3]) * z / K[:, None, 1]
-        return q, torch.stack([x, y, z], dim=-1)
+        if self.config.allocentric:
+            ray = torch.stack([(centre[:, 0] - K[:, 2]) / K[:, 0], (centre[:, 1] - K[:, 3]) / K[:, 1], torch.ones_like(centre[:, 0])], dim=1)
+            q = quat_multiply(ray_quaternion(ray)[:, None].expand_as(q), q)
+            q = q * torch.where(q[..., :1] < 0, -1.0, 1.0)  # same rotation, w >= 0
+        logits = self.weight(h.detach()).float() if self.weight is not None else None
+        return q, torch.stack([x, y, z], dim=-1), logits
+
+
+def ray_quaternion(ray: torch.Tensor) -> torch.Tensor:
+    """(R, 3) directions -> (R, 4) unit quaternions (w, x, y, z) of the shortest rotation taking
+    the optical axis (0, 0, 1) onto each direction."""
+    r = F.normalize(ray, dim=-1)
+    # half-way vector trick: q = (1 + z.r, z x r), normalised; z x r = (-r_y, r_x, 0)
+    q = torch.stack([1.0 + r[:, 2], -r[:, 1], r[:, 0], torch.zeros_like(r[:, 0])], dim=1)
+    return F.normalize(q, dim=-1)
+
+
+def quat_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product of (..., 4) quaternions (w, x, y, z)."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ], dim=-1)  # fmt: skip
 
 
 def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
@@ -129,40 +271,65 @@ def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
     ).view(*q.shape[:-1], 3, 3)  # fmt: skip
 
 
-def save_checkpoint(path: Path, model: MHPENet, optimizer=None, scheduler=None, epoch: int = 0, train_config: dict | None = None) -> None:
+# --- files ------------------------------------------------------------------------------
+# Checkpoints (training state) and weights files (a model alone) hold only tensors and plain
+# Python values, and are read with torch.load(weights_only=True): a file that would unpickle
+# anything else (e.g. run code) is refused.
+
+
+def _atomic_save(obj: dict, path: Path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    state = {
-        "format": "workbench-mhpe-1",
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(obj, tmp)
+    tmp.replace(path)  # a crash mid-save never leaves a half-written file
+
+
+def save_checkpoint(path: Path, model: MHPENet, optimizer=None, scheduler=None, epoch: int = 0, train_config: dict | None = None) -> None:
+    _atomic_save({
+        "format": CHECKPOINT_FORMAT,
         "model_config": model.config.to_dict(),
         "model": model.state_dict(),
         "epoch": epoch,
         "train_config": train_config or {},
         "optimizer": optimizer.state_dict() if optimizer is not None else None,
         "scheduler": scheduler.state_dict() if scheduler is not None else None,
-    }
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(state, tmp)
-    tmp.replace(path)  # a crash mid-save never leaves a half-written checkpoint
+    }, path)  # fmt: skip
 
 
-class CheckpointError(ValueError):
-    pass
+def export_weights(path: Path, model: MHPENet, provenance: dict, dtype: torch.dtype = torch.float16) -> None:
+    """The model alone (no optimiser state), floating tensors in `dtype`: what ships."""
+    state = {k: (v.to(dtype) if v.is_floating_point() and k not in ("diameters",) else v) for k, v in model.state_dict().items()}
+    _atomic_save({"format": WEIGHTS_FORMAT, "model_config": model.config.to_dict(), "model": state, "provenance": provenance}, path)
 
 
-def load_checkpoint(path: Path, map_location: str = "cpu", expect_n: int | None = None) -> tuple[MHPENet, dict]:
+def read_model_file(path: Path, map_location: str = "cpu") -> dict:
+    """A checkpoint or weights file as a dict, read weights-only."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint does not exist (train one with python -m workbench.train)")
     try:
-        state = torch.load(path, map_location=map_location, weights_only=False)
+        state = torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as exc:
+        first = str(exc).strip().splitlines()
+        why = next((ln for ln in first if "Unsupported" in ln or "global" in ln.lower()), first[0] if first else type(exc).__name__)
+        raise CheckpointError(f"{path}: refused: the file holds Python objects beyond tensors and plain values, and loading it could run code ({why.strip()[:160]})") from None
     except Exception as exc:
         raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__})") from None
-    if not isinstance(state, dict) or state.get("format") != "workbench-mhpe-1":
-        raise CheckpointError(f"{path}: not a workbench MHPE checkpoint")
-    cfg = MHPEConfig(**state["model_config"])
+    if not isinstance(state, dict) or state.get("format") not in (CHECKPOINT_FORMAT, WEIGHTS_FORMAT):
+        raise CheckpointError(f"{path}: not a workbench MHPE checkpoint or weights file (format {state.get('format') if isinstance(state, dict) else None!r})")
+    return state
+
+
+def load_checkpoint(path: Path, map_location: str = "cpu", expect_n: int | None = None) -> tuple[MHPENet, dict]:
+    """A model from a training checkpoint or a weights file (weights-only loading)."""
+    state = read_model_file(path, map_location)
+    cfg = MHPEConfig.from_dict(state["model_config"])
     if expect_n is not None and cfg.n_hypotheses != expect_n:
         raise CheckpointError(f"{path}: checkpoint has N = {cfg.n_hypotheses} hypotheses, expected N = {expect_n}")
     model = MHPENet(cfg)
-    model.load_state_dict(state["model"])
+    try:
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state["model"].items()})
+    except RuntimeError as exc:
+        raise CheckpointError(f"{path}: weights do not fit the model config ({str(exc).splitlines()[0]})") from None
     return model, state
