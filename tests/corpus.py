@@ -96,6 +96,38 @@ def _write(path: Path, text: str) -> None:
     path.write_text(text)
 
 
+def _depth_8bit(root: Path, scratch: Path) -> list[str]:
+    import cv2
+
+    p = _d(root) / "000003-depth.png"
+    d = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(p), (d // 256).astype(np.uint8))  # the classic export mistake: 8-bit depth
+    return _tr(root)
+
+
+def _dup_stamp(root: Path, scratch: Path) -> list[str]:
+    f = root / "trajectories/odometry/0000.txt"
+    lines = f.read_text().splitlines()
+    parts = lines[3].split()
+    parts[0] = lines[2].split()[0]
+    lines[3] = " ".join(parts)
+    f.write_text("\n".join(lines) + "\n")
+    return _tr(root)
+
+
+def _nan_points(root: Path, scratch: Path) -> list[str]:
+    f = root / "models/mug/points.xyz"
+    lines = f.read_text().splitlines()
+    lines[5] = "nan 0 0"
+    f.write_text("\n".join(lines) + "\n")
+    return _tr(root)
+
+
+def _out_file(root: Path, scratch: Path) -> list[str]:
+    (scratch / "afile").write_text("not a folder")
+    return _tr(root) + ["--out", str(scratch / "afile")]
+
+
 CASES = [
     Case("truncated color PNG", "skip", "000002-color.png is not a readable image", lambda r, s: (_truncate(_d(r) / "000002-color.png"), _tr(r))[1]),
     Case("empty (0-byte) color PNG", "skip", "000003-color.png is not a readable image", lambda r, s: ((_d(r) / "000003-color.png").write_bytes(b""), _tr(r))[1]),
@@ -123,6 +155,23 @@ CASES = [
     Case("hypotheses with wrong column types", "error", "'tz' must be numeric", lambda r, s: _tr(r) + _hyp_file(s, lambda d: d.with_columns(pl.col("tz").cast(pl.String)))),
     Case("hypotheses file that does not exist", "error", "hypotheses file does not exist", lambda r, s: _tr(r) + ["--frontend", "file", "--hypotheses", str(s / "none.parquet")]),
     Case("checkpoint of another N", "error", "expected N = 5", lambda r, s: _tr(r) + _other_n_checkpoint(s)),
+    # round two: silent corruption, output faults, resource bounds
+    Case("8-bit depth PNG", "skip", "expected a 16-bit depth PNG", _depth_8bit),
+    Case("depth scale off (factor_depth 10 for mm data)", "warn", "check the depth scale", lambda r, s: (_meta(r, 2, lambda m: m | {"factor_depth": np.array([[10.0]])}), _tr(r))[1]),
+    Case("colour image of the wrong size", "skip", "expected 640x480", lambda r, s: (__import__("cv2").imwrite(str(_d(r) / "000005-color.png"), np.zeros((100, 120, 3), np.uint8)), _tr(r))[1]),
+    Case("degenerate intrinsics (fx = 0)", "skip", "positive focal lengths", lambda r, s: (_meta(r, 4, lambda m: m | {"intrinsic_matrix": np.diag([0.0, 500.0, 1.0])}), _tr(r))[1]),
+    Case("rotation that is not a rotation in meta.mat", "skip", "not a rotation matrix", lambda r, s: (_meta(r, 3, lambda m: m | {"poses": m["poses"] * 2.0}), _tr(r))[1]),
+    Case("model points with NaN", "error", "points.xyz: model points must be", _nan_points),
+    Case("odometry with a duplicated timestamp", "error", "timestamps must increase", _dup_stamp),
+    Case("hypothesis weight of 0", "error", "weights must be > 0", lambda r, s: _tr(r) + _hyp_file(s, lambda d: d.with_columns(pl.lit(1.0).alias("weight")).pipe(lambda x: _with_row(x, weight=0.0)))),
+    Case("hypotheses with a duplicated key", "error", "rows share a key", lambda r, s: _tr(r) + _hyp_file(s, lambda d: pl.concat([d, d[:1]]))),
+    Case("hypotheses behind the camera", "warn", "behind_camera", lambda r, s: _tr(r) + _hyp_file(s, lambda d: _with_row(d, tz=-4.0))),
+    Case("hypotheses far outside the image", "warn", "outside_image", lambda r, s: _tr(r) + _hyp_file(s, lambda d: _with_row(d, tx=500.0))),
+    Case("--out is a file", "error", "is a file, not a folder", _out_file),
+    Case("--out not writable", "error", "cannot write to", lambda r, s: _tr(r) + ["--out", "/proc/workbench-out"]),
+    Case("-n 0", "error", "-n 0: the number of hypotheses", lambda r, s: _tr(r) + ["-n", "0"]),
+    Case("-n 1000", "error", "-n 1000: the number of hypotheses", lambda r, s: _tr(r) + ["-n", "1000"]),
+    Case("--frames far beyond the video", "ok", "", lambda r, s: ["--frames", "100000", "--odometry", str(r / "trajectories/odometry/0000.txt")]),
 ]
 
 
@@ -143,7 +192,8 @@ def run_case(case: Case, base: Path, work: Path) -> dict:
     shutil.copytree(base, root)
     scratch.mkdir()
     extra = case.damage(root, scratch)
-    args = [str(root), "--video", V, *extra, "--out", str(work / "out"), "--name", "r", "--backend", "max-mixture", "--no-record", "--no-plots"]
+    out_args = [] if "--out" in extra else ["--out", str(work / "out")]
+    args = [str(root), "--video", V, *extra, *out_args, "--name", "r", "--backend", "max-mixture", "--no-record", "--no-plots"]
     if "--video" in extra:
         args.remove("--video"), args.remove(V)
     err, out = io.StringIO(), io.StringIO()
@@ -164,6 +214,7 @@ def run_case(case: Case, base: Path, work: Path) -> dict:
     elif code == 0 and summary is not None:
         reasons = " ".join(summary["skipped_frames"]["reasons"])
         counts = {k: v for k, v in (summary.get("hypotheses_file") or {}).items() if v and k != "rows"}
+        counts |= {k: v for k, v in (summary.get("hypotheses_dropped") or {}).items() if v}
         warns = " ".join(summary.get("warnings", [])) + " " + json.dumps(counts)
         if summary["skipped_frames"]["count"]:
             outcome, detail = "skip", reasons

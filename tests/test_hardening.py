@@ -155,3 +155,35 @@ def test_same_seed_same_numbers_and_tables(tmp_path):
     ds = SyntheticDataset(SyntheticConfig(frames=30, seed=5))
     other = run(ds, RunConfig(out=tmp_path, name="c", seed=5, record=False, plots=False, progress=False))
     assert strip(other.summary) != strip(res[0].summary)
+
+
+def test_a_filling_disk_stops_the_run_cleanly_and_keeps_what_was_written(tmp_path):
+    """A per-file size limit (`ulimit -f`, 6 MB) that the recording reaches mid-run: the run stops
+    with one clear line and exit code 3, and everything of the frames it finished reads back."""
+    cmd = (f"ulimit -f 6000; exec {sys.executable} -m workbench.process synthetic --frames 150 --frontend simulated "
+           f"--backend max-mixture --out {tmp_path} --name r")  # fmt: skip
+    p = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 3, p.stderr[-2000:]
+    err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
+    assert len(err) == 1 and "stopped after" in err[0] and "ulimit -f" in err[0], p.stderr[-2000:]
+    folder = tmp_path / "r"
+    summary = json.loads((folder / "summary.json").read_text())
+    done = summary["frames"]
+    assert 5 <= done < 150 and "size limit" in summary["stopped"]
+    assert subprocess.run([RERUN, "rrd", "verify", str(folder / "recording.rrd")], capture_output=True).returncode == 0
+    from rerun.chunk import RrdReader
+
+    store = RrdReader(str(folder / "recording.rrd")).stream().collect()
+    img = pl.from_arrow(store.reader(index="frame", contents="/world/ground_truth/camera/image/**").to_arrow_table())
+    assert img["frame"].n_unique() == done  # frames recovered = frames written
+    hyp = pl.read_parquet(folder / "hypotheses.parquet")
+    assert hyp["frame"].n_unique() == done and (folder / "trajectories/max-mixture.tum").is_file()
+
+
+def test_output_folder_problems_are_one_line_errors_before_any_work(tmp_path):
+    (tmp_path / "f").write_text("x")
+    for out, msg in ((tmp_path / "f", "is a file, not a folder"), (Path("/proc/workbench-test"), "cannot write to")):
+        t0 = time.perf_counter()
+        p = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--frames", "300", "--out", str(out)], capture_output=True, text=True)
+        assert p.returncode == 2 and msg in p.stderr and len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr, p.stderr
+        assert time.perf_counter() - t0 < 30  # refused up front, not after 300 frames

@@ -15,8 +15,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from workbench.errors import InputError
 
-class QuaternionError(ValueError):
+
+class QuaternionError(InputError):
     """A quaternion that cannot be a rotation (NaN, infinite or zero norm)."""
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import warnings
 import zlib
 from pathlib import Path
 
@@ -11,6 +12,7 @@ import trimesh
 from scipy.spatial import ConvexHull
 from scipy.spatial.distance import pdist
 
+from workbench.errors import InputError
 from workbench.geometry import rotation_about
 from workbench.records import ObjectModel, Symmetry
 
@@ -20,7 +22,7 @@ POSECNN_SYMMETRIC = ("024_bowl", "036_wood_block", "051_large_clamp", "052_extra
 N_MODEL_POINTS = 2620  # as YCB-Video's points.xyz
 
 
-class ModelError(ValueError):
+class ModelError(InputError):
     pass
 
 
@@ -186,11 +188,14 @@ def load_model_folder(folder: Path, name: str | None = None, load_mesh: bool = T
     if not pts_file.is_file():
         raise ModelError(f"{pts_file}: model points file is missing")
     try:
-        pts = np.loadtxt(pts_file, dtype=np.float64, ndmin=2)[:, :3]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # an empty file: reported below
+            pts = np.loadtxt(pts_file, dtype=np.float64, ndmin=2)
     except Exception as exc:
-        raise ModelError(f"{pts_file}: cannot read model points ({exc})") from None
-    if len(pts) == 0 or not np.all(np.isfinite(pts)):
-        raise ModelError(f"{pts_file}: empty or non-finite model points")
+        raise ModelError(f"{pts_file}: cannot read model points ({str(exc)[:120]})") from None
+    if pts.shape[0] == 0 or pts.shape[1] < 3 or not np.all(np.isfinite(pts[:, :3])) or np.abs(pts[:, :3]).max() > 1e3:
+        raise ModelError(f"{pts_file}: model points must be rows of 3 finite coordinates in metres (empty, NaN, too few columns or absurd values)")
+    pts = pts[:, :3]
     mesh = None
     mesh_file = folder / "textured_simple.obj"
     if load_mesh and mesh_file.is_file():

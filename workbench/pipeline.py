@@ -25,7 +25,9 @@ from workbench.datasets.base import Dataset, DatasetError
 from workbench.datasets.tum import write_tum
 from workbench.frontends.file import FileFrontend, HypothesisFileError
 from workbench.frontends.simulated import SimulatedFrontend, SimulatorConfig
+from workbench.errors import OutputError
 from workbench.metrics import landmark_errors, landmark_summary, per_frame_camera_errors, running_average, trajectory_metrics
+from workbench.outputs import OutputGuard, check_output_folder, is_disk_full
 from workbench.records import Frame, PoseHypotheses, SkippedFrame
 from workbench.refine import IcpParams, refine_hypotheses
 from workbench.stats import HypothesisTable, write_part, write_tables
@@ -75,6 +77,7 @@ class RunResult:
     frames: list[int]
     skipped: list[SkippedFrame]
     interrupted: bool = False
+    stopped: str | None = None  # why the run stopped early for its outputs (disk full), if it did
 
 
 class _Interrupt:
@@ -121,7 +124,7 @@ def make_frontend(dataset: Dataset, config: RunConfig):
         if config.hypotheses_file is None:
             raise DatasetError("--frontend file needs --hypotheses FILE")
         try:
-            return FileFrontend(config.hypotheses_file, set(dataset.models))
+            return FileFrontend(config.hypotheses_file, set(dataset.models), len(dataset))
         except HypothesisFileError as exc:
             raise DatasetError(str(exc)) from None
     return SimulatedFrontend(dataset.models, config.simulator)
@@ -129,8 +132,7 @@ def make_frontend(dataset: Dataset, config: RunConfig):
 
 def run(dataset: Dataset, config: RunConfig, announce=None) -> RunResult:
     """announce(frontend): called once the front end is built (the CLI prints what runs)."""
-    folder = Path(config.out) / config.name
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = check_output_folder(config.out, config.name)
     frontend = make_frontend(dataset, config)
     if announce is not None:
         announce(frontend)
@@ -148,6 +150,9 @@ def run(dataset: Dataset, config: RunConfig, announce=None) -> RunResult:
         rec = record.Recorder(rec_path, config.connect_url, config.serve, image_backend)
         record.log_models(rec, dataset.models)
         record.log_text(rec, f"{dataset.name}: front end {frontend}, back ends {', '.join(backends) or 'none'}")
+    guard = OutputGuard(folder, rec_path if rec is not None else None)
+    dropped = {"behind_camera": 0, "outside_image": 0, "too_far": 0}
+    stopped = None
     table = HypothesisTable(dataset.models)
     first_pose = None
     gt_poses: list[np.ndarray | None] = []
@@ -177,7 +182,7 @@ def run(dataset: Dataset, config: RunConfig, announce=None) -> RunResult:
                     record.log_text(rec, f"{frame.source}: {w}", "WARN")
             if first_pose is None:
                 first_pose = frame.gt_camera_pose if frame.gt_camera_pose is not None else np.eye(4)
-            raw = frontend(frame)
+            raw = screen_hypotheses(frontend(frame), dataset.intrinsics, dataset.models, dropped)
             hyps, icp = raw, None
             if config.icp is not None:
                 hyps, icp = _refine(dataset, frame, raw, config.icp)
@@ -192,11 +197,21 @@ def run(dataset: Dataset, config: RunConfig, announce=None) -> RunResult:
                 if first_odometry is None:
                     first_odometry = np.linalg.inv(frame.odometry_pose)
                 odo_poses.append(first_pose @ first_odometry @ frame.odometry_pose)
-            if rec is not None:
-                _log_frame(rec, dataset, frame, raw, hyps, icp is not None, backends, n_switch, gt_poses, odo_poses, config)
-                rec.rec.flush()  # on disk before the next frame starts: a killed run keeps it
-            if config.tables:
-                write_part(folder, frame.index, rows, backends)
+            part = None
+            try:
+                if rec is not None:
+                    _log_frame(rec, dataset, frame, raw, hyps, icp is not None, backends, n_switch, gt_poses, odo_poses, config)
+                    rec.rec.flush()  # on disk before the next frame starts: a killed run keeps it
+                if config.tables:
+                    part = write_part(folder, frame.index, rows, backends)
+            except OSError as exc:
+                if not is_disk_full(exc):
+                    raise OutputError(f"writing the outputs of frame {frame.index} under {folder} failed ({exc.strerror or exc})") from None
+                stopped = f"writing frame {frame.index} failed: {exc.strerror or exc}"
+            stopped = stopped or guard.frame_done(part)
+            if stopped:
+                tqdm.write(f"stopping after frame {frame.index}: {stopped}")
+                break
             if intr.stop:
                 interrupted = True
                 break
@@ -205,15 +220,51 @@ def run(dataset: Dataset, config: RunConfig, announce=None) -> RunResult:
     for slam in backends.values():
         slam.finish()
     summary = _summary(dataset, config, frontend, backends, frames_done, stamps, gt_poses, skipped, wall, interrupted, warnings)
-    _write_outputs(folder, dataset, config, backends, stamps, gt_poses, summary)
-    if config.tables:
-        write_tables(folder, table, backends, gt_poses, dataset.gt_landmarks)
+    summary["stopped"] = stopped
+    summary["hypotheses_dropped"] = dropped
+    try:
+        _write_outputs(folder, dataset, config, backends, stamps, gt_poses, summary)
+        if config.tables:
+            write_tables(folder, table, backends, gt_poses, dataset.gt_landmarks)
+    except OSError as exc:
+        if rec is not None:
+            rec.close()
+        raise OutputError(f"writing the final outputs under {folder} failed ({exc.strerror or exc}); the recording and the per-frame "
+                          f"table parts of the {len(frames_done)} finished frames are kept") from None
     if rec is not None:
         _log_final(rec, dataset, backends)
         rec.close()
-        if record.optimize_recording(rec_path) is None:
+        if stopped is None and record.optimize_recording(rec_path) is None:
             log.warning("could not optimise %s (kept as written, larger)", rec_path)
-    return RunResult(folder, summary, backends, frames_done, skipped, interrupted)
+    return RunResult(folder, summary, backends, frames_done, skipped, interrupted, stopped)
+
+
+FAR_DIAMETERS = 1000.0  # a hypothesis this many object diameters away is not an estimate of a visible object
+
+
+def screen_hypotheses(hyps: list[PoseHypotheses], K, models, dropped: dict[str, int]) -> list[PoseHypotheses]:
+    """Drop hypotheses no camera could have seen: centre behind the camera, projecting more than
+    an image width/height outside the image, or absurdly far; count them in `dropped` (summary.json)."""
+    out = []
+    for h in hyps:
+        t = h.poses[:, :3, 3]
+        z = t[:, 2]
+        behind = ~(z > 0.05)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = K.fx * t[:, 0] / z + K.cx
+            v = K.fy * t[:, 1] / z + K.cy
+        outside = ~behind & ((u < -K.width) | (u > 2 * K.width) | (v < -K.height) | (v > 2 * K.height))
+        diam = models[h.object].diameter if h.object in models else 1.0
+        far = ~behind & ~outside & (np.linalg.norm(t, axis=1) > FAR_DIAMETERS * max(diam, 1e-3))
+        keep = ~(behind | outside | far)
+        dropped["behind_camera"] += int(behind.sum())
+        dropped["outside_image"] += int(outside.sum())
+        dropped["too_far"] += int(far.sum())
+        if keep.all():
+            out.append(h)
+        elif keep.any():
+            out.append(PoseHypotheses(h.object, h.poses[keep], None if h.weights is None else h.weights[keep]))
+    return out
 
 
 def _refine(dataset: Dataset, frame: Frame, hyps: list[PoseHypotheses], params: IcpParams):

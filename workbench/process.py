@@ -52,6 +52,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.weights is not None and args.frontend not in (None, "mhpe"):
         print(f"error: --weights is for --frontend mhpe, not {args.frontend}", file=sys.stderr)
         return 2
+    problem = check_limits(args)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
+    from workbench.errors import OutputError
+    from workbench.outputs import check_output_folder
+
+    try:
+        check_output_folder(args.out, "")  # before any work: the run folder itself is checked by run()
+    except OutputError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     frontend_note = None
     if args.frontend is None:
         args.frontend, frontend_note = default_frontend(args)
@@ -71,6 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     # Heavy imports after argument parsing, so --help is fast.
     from workbench.backend.maxmix import NullHypothesis
     from workbench.datasets import DatasetError, open_dataset
+    from workbench.errors import WorkbenchError
     from workbench.frontends.simulated import SimulatorConfig
     from workbench.pipeline import RunConfig, run
     from workbench.refine import IcpParams
@@ -111,10 +124,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     if frontend_note:
         print(frontend_note)
+    if args.frames is not None and len(ds) < args.frames:
+        print(f"note: --frames {args.frames}, but {ds.name} has {len(ds)} frames: running all {len(ds)}")
     try:
         result = run(ds, cfg, announce=lambda fe: print(
             f"{ds.name}: {len(ds)} frames, front end: {fe}{' + ICP' if args.icp else ''}, back ends: {', '.join(cfg.backends)} -> {cfg.out / cfg.name}"))
-    except DatasetError as exc:
+    except (DatasetError, WorkbenchError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     _print_summary(result.summary)
@@ -125,7 +140,29 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {result.folder}/")
     if result.interrupted:
         print(f"interrupted after {result.summary['frames']} frames: the results of those frames are written")
+    if result.stopped:
+        print(f"error: stopped after {result.summary['frames']} frames: {result.stopped}; the results of those frames are written and readable", file=sys.stderr)
+        return 3
     return 0
+
+
+MAX_HYPOTHESES = 64  # a max-mixture of more components per observation costs more than it can tell
+MAX_SYNTHETIC_FRAMES = 1_000_000  # the built-in scene keeps its whole trajectory in memory (~130 MB at this length)
+
+
+def check_limits(args) -> str | None:
+    """Arguments that cannot give a sensible run, said before any work."""
+    n = args.num_hypotheses
+    if n is not None and not 1 <= n <= MAX_HYPOTHESES:
+        return f"-n {n}: the number of hypotheses per object must be 1 to {MAX_HYPOTHESES}"
+    if args.frames is not None:
+        if args.frames < 2:
+            return f"--frames {args.frames}: a run needs at least 2 frames"
+        if args.dataset == "synthetic" and args.frames > MAX_SYNTHETIC_FRAMES:
+            return f"--frames {args.frames}: the built-in scene runs at most {MAX_SYNTHETIC_FRAMES:,} frames"
+    if not 0.0 <= args.inclusion_rate <= 1.0:
+        return f"--inclusion-rate {args.inclusion_rate}: a probability, 0 to 1"
+    return None
 
 
 def default_frontend(args) -> tuple[str, str | None]:

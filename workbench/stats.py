@@ -160,7 +160,7 @@ def frames_table(backends: dict[str, ObjectSlam], gt_poses: list[np.ndarray | No
     return pl.DataFrame(rows, schema=schema)
 
 
-def write_part(folder: Path, frame_index: int, rows: list[dict], backends: dict[str, ObjectSlam]) -> None:
+def write_part(folder: Path, frame_index: int, rows: list[dict], backends: dict[str, ObjectSlam]) -> Path:
     """This frame's rows, written as soon as the frame is done (a killed run keeps them): the
     front-end columns and, per back end, active_online; active_final and mahalanobis need the
     final estimate and come with the full table at the end."""
@@ -174,7 +174,9 @@ def write_part(folder: Path, frame_index: int, rows: list[dict], backends: dict[
         out.append(front.with_columns(pl.lit(name).alias("backend"), pl.Series("active_online", flags, dtype=pl.Boolean)))
     tmp = parts / f".hypotheses-{frame_index:06d}.parquet"
     (pl.concat(out) if out else front).write_parquet(tmp)
-    tmp.replace(parts / f"hypotheses-{frame_index:06d}.parquet")  # whole files only
+    final = parts / f"hypotheses-{frame_index:06d}.parquet"
+    tmp.replace(final)  # whole files only
+    return final
 
 
 def read_parts(folder: Path) -> pl.DataFrame | None:

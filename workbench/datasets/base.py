@@ -7,11 +7,12 @@ from typing import Iterator, Protocol
 
 import numpy as np
 
+from workbench.errors import WorkbenchError
 from workbench.geometry import transform_points
 from workbench.records import CameraIntrinsics, Detection, Frame, ObjectModel, SkippedFrame
 
 
-class DatasetError(RuntimeError):
+class DatasetError(WorkbenchError, RuntimeError):
     """A problem that stops the run (not a dataset, missing video, unreadable model, ...)."""
 
 

@@ -18,10 +18,11 @@ from typing import Iterator
 
 import cv2
 import numpy as np
-import scipy.io
 
 from workbench.datasets.base import DatasetError, OdometryNoise, in_view_detection
+from workbench.datasets.matfile import MatFileError, loadmat
 from workbench.datasets.tum import read_tum
+from workbench.errors import InputError
 from workbench.geometry import inv, make_pose, project_to_so3
 from workbench.objects import ModelError, load_models
 from workbench.records import CameraIntrinsics, Detection, Frame, SkippedFrame
@@ -35,7 +36,7 @@ YCB_INTRINSICS = CameraIntrinsics(1066.778, 1067.487, 312.9869, 241.3109, 640, 4
 ORBSLAM3_NOISE = OdometryNoise(rotation=0.003, translation=0.005)
 
 
-class FrameError(ValueError):
+class FrameError(InputError):
     """One frame's files are unusable; the run skips it."""
 
 
@@ -62,42 +63,102 @@ def _read_image(path: Path, flags: int) -> np.ndarray:
     return img
 
 
+DEPTH_PLAUSIBLE_M = (0.05, 20.0)  # an RGB-D camera's range; a median outside it is a scale problem
+
+
+def read_color(path: Path, width: int, height: int) -> np.ndarray:
+    """RGB uint8 (H, W, 3) of a colour PNG that must be width x height."""
+    bgr = _read_image(path, cv2.IMREAD_COLOR)
+    if bgr.shape[:2] != (height, width):
+        raise FrameError(f"{path.name} is {bgr.shape[1]}x{bgr.shape[0]}, expected {width}x{height} (the camera intrinsics' image size)")
+    return np.ascontiguousarray(bgr[:, :, ::-1])
+
+
+def read_depth(path: Path, width: int, height: int, factor: float) -> tuple[np.ndarray, list[str]]:
+    """Depth in metres (float32, 0 = no reading) of a 16-bit depth PNG, and warnings.
+
+    An 8-bit depth image (a common export mistake) would be off by a factor of ~256 and is refused;
+    a plausible-looking file whose median depth lies outside DEPTH_PLAUSIBLE_M is read with a warning.
+    """
+    if not (np.isfinite(factor) and factor > 0):
+        raise FrameError(f"{path.name}: depth factor {factor} is not a positive number (meta.mat 'factor_depth')")
+    d = _read_image(path, cv2.IMREAD_UNCHANGED)
+    if d.ndim != 2 or d.shape != (height, width):
+        raise FrameError(f"{path.name} is {d.shape[1]}x{d.shape[0]}{'' if d.ndim == 2 else f'x{d.shape[2]}'}, expected a {width}x{height} single-channel image")
+    if d.dtype != np.uint16:
+        raise FrameError(f"{path.name} is {d.dtype} ({d.dtype.itemsize * 8}-bit), expected a 16-bit depth PNG (uint16 / factor_depth = metres): re-save it as 16-bit")
+    depth = d.astype(np.float32) / np.float32(factor)
+    warnings = []
+    valid = depth[depth > 0]
+    if valid.size:
+        med = float(np.median(valid))
+        if not DEPTH_PLAUSIBLE_M[0] <= med <= DEPTH_PLAUSIBLE_M[1]:
+            warnings.append(f"{path.name}: median depth {med:.3g} m is outside {DEPTH_PLAUSIBLE_M[0]}-{DEPTH_PLAUSIBLE_M[1]} m: check the depth scale (factor_depth {factor:g})")
+    return depth, warnings
+
+
 def _rigid(T34: np.ndarray) -> np.ndarray:
     """4x4 pose from a 3x4 [R | t] whose R is stored with few digits: re-orthonormalised, so
-    that Lie-group code (gtsam, evo) accepts it (changes R by ~1e-6)."""
-    return make_pose(project_to_so3(T34[:3, :3]), T34[:3, 3])
+    that Lie-group code (gtsam, evo) accepts it (changes R by ~1e-6). A matrix far from any
+    rotation is refused, not projected."""
+    R = T34[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0:
+        raise np.linalg.LinAlgError("not a rotation")
+    return make_pose(project_to_so3(R), T34[:3, 3])
+
+
+def _numeric(meta: dict, key: str, path: Path) -> np.ndarray:
+    a = np.asarray(meta[key])
+    if a.dtype.kind not in "fiub":
+        raise FrameError(f"{path.name}: '{key}' is not numeric (found {a.dtype})")
+    return a.astype(np.float64)
+
+
+META_KEYS = ["cls_indexes", "poses", "factor_depth", "intrinsic_matrix", "rotation_translation_matrix"]
 
 
 def read_meta(path: Path, n_classes: int) -> dict:
     if not path.is_file():
         raise FrameError(f"{path.name} is missing")
     try:
-        meta = scipy.io.loadmat(str(path))
-    except Exception as exc:
-        raise FrameError(f"{path.name} is not a readable .mat file ({type(exc).__name__})") from None
+        meta = loadmat(path, META_KEYS)  # in a helper process: scipy segfaults on some damaged files
+    except MatFileError as exc:
+        raise FrameError(str(exc)) from None
     for key in ("cls_indexes", "poses"):
         if key not in meta:
             raise FrameError(f"{path.name} has no '{key}'")
-    cls = np.asarray(meta["cls_indexes"]).astype(int).ravel()
-    poses = np.asarray(meta["poses"], dtype=np.float64)
+    cls_f = _numeric(meta, "cls_indexes", path).ravel()
+    if not np.all(np.isfinite(cls_f)) or np.any(cls_f != np.round(cls_f)):
+        raise FrameError(f"{path.name}: 'cls_indexes' must hold whole numbers")
+    cls = cls_f.astype(int)
+    poses = _numeric(meta, "poses", path)
     if poses.ndim == 2:
         poses = poses[:, :, None]
-    if poses.shape[:2] != (3, 4) or poses.shape[2] != len(cls):
+    if poses.ndim != 3 or poses.shape[:2] != (3, 4) or poses.shape[2] != len(cls):
         raise FrameError(f"{path.name}: 'poses' has shape {poses.shape}, expected 3x4x{len(cls)} for {len(cls)} classes")
     if np.any(cls < 1) or np.any(cls > n_classes):
         raise FrameError(f"{path.name}: class index out of 1..{n_classes} in 'cls_indexes'")
-    if not np.all(np.isfinite(poses)):
-        raise FrameError(f"{path.name}: 'poses' has NaN or infinite values")
-    out = {"cls_indexes": cls, "poses": [_rigid(poses[:, :, i]) for i in range(len(cls))]}
-    if "rotation_translation_matrix" in meta:
-        rt = np.asarray(meta["rotation_translation_matrix"], dtype=np.float64)
-        if rt.shape != (3, 4) or not np.all(np.isfinite(rt)):
-            raise FrameError(f"{path.name}: 'rotation_translation_matrix' is not a finite 3x4 matrix")
-        out["T_cw"] = _rigid(rt)
+    if not np.all(np.isfinite(poses)) or np.abs(poses).max(initial=0) > 1e6:
+        raise FrameError(f"{path.name}: 'poses' has NaN, infinite or absurd values")
+    try:
+        out = {"cls_indexes": cls, "poses": [_rigid(poses[:, :, i]) for i in range(len(cls))]}
+        if "rotation_translation_matrix" in meta:
+            rt = _numeric(meta, "rotation_translation_matrix", path)
+            if rt.shape != (3, 4) or not np.all(np.isfinite(rt)) or np.abs(rt).max() > 1e6:
+                raise FrameError(f"{path.name}: 'rotation_translation_matrix' is not a finite 3x4 matrix")
+            out["T_cw"] = _rigid(rt)
+    except np.linalg.LinAlgError:
+        raise FrameError(f"{path.name}: a rotation in 'poses' or 'rotation_translation_matrix' is not a rotation matrix") from None
     if "factor_depth" in meta:
-        out["factor_depth"] = float(np.asarray(meta["factor_depth"]).ravel()[0])
+        f = _numeric(meta, "factor_depth", path).ravel()
+        if f.size != 1 or not np.isfinite(f[0]) or f[0] <= 0:
+            raise FrameError(f"{path.name}: 'factor_depth' must be one positive number, found {f[:3].tolist()}")
+        out["factor_depth"] = float(f[0])
     if "intrinsic_matrix" in meta:
-        out["K"] = np.asarray(meta["intrinsic_matrix"], dtype=np.float64)
+        K = _numeric(meta, "intrinsic_matrix", path)
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+            raise FrameError(f"{path.name}: 'intrinsic_matrix' is not a 3x3 camera matrix with positive focal lengths")
+        out["K"] = K
     return out
 
 
@@ -254,14 +315,9 @@ class YcbvDataset:
         W, H = self.intrinsics.width, self.intrinsics.height
         if has_image:
             if self.load_images:
-                bgr = _read_image(self.dir / f"{fid:06d}-color.png", cv2.IMREAD_COLOR)
-                if bgr.shape[:2] != (H, W):
-                    raise FrameError(f"{fid:06d}-color.png is {bgr.shape[1]}x{bgr.shape[0]}, expected {W}x{H}")
-                frame.rgb = np.ascontiguousarray(bgr[:, :, ::-1])
-                d = _read_image(self.dir / f"{fid:06d}-depth.png", cv2.IMREAD_UNCHANGED)
-                if d.shape[:2] != (H, W) or d.ndim != 2:
-                    raise FrameError(f"{fid:06d}-depth.png is {d.shape[1]}x{d.shape[0]}, expected a {W}x{H} single-channel image")
-                frame.depth = d.astype(np.float32) / float(meta.get("factor_depth", self.factor_depth))
+                frame.rgb = read_color(self.dir / f"{fid:06d}-color.png", W, H)
+                frame.depth, w = read_depth(self.dir / f"{fid:06d}-depth.png", W, H, float(meta.get("factor_depth", self.factor_depth)))
+                warnings.extend(w)
                 lab_path = self.dir / f"{fid:06d}-label.png"
                 if lab_path.is_file():
                     lab = _read_image(lab_path, cv2.IMREAD_UNCHANGED)

@@ -2,7 +2,9 @@
 hypotheses.parquet: frame, object, hypothesis, qw, qx, qy, qz, tx, ty, tz (camera->object,
 metres) and an optional weight.
 
-Rows that cannot be a pose (NaN, zero-norm quaternion, unknown object) are dropped and counted;
+Rows that cannot be a pose (NaN, zero-norm quaternion, unknown object, a missing key) are dropped
+and counted; a table with a `backend` column (a run's own hypotheses.parquet) is read for one back
+end; two rows with the same (frame, object, hypothesis) are an error;
 non-unit quaternions are normalised (counted too); a weight of 0 or below, a missing column or a column of the wrong
 type stops the run with a message naming it.
 """
@@ -15,7 +17,8 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from workbench.geometry import pose_from_quat
+from workbench.errors import InputError
+from workbench.geometry import quat_to_matrix
 from workbench.records import Frame, PoseHypotheses
 
 log = logging.getLogger("workbench.frontends.file")
@@ -24,18 +27,25 @@ REQUIRED = ("frame", "object", "hypothesis", "qw", "qx", "qy", "qz", "tx", "ty",
 NUMERIC = ("qw", "qx", "qy", "qz", "tx", "ty", "tz")
 
 
-class HypothesisFileError(ValueError):
+class HypothesisFileError(InputError):
     pass
 
 
-def read_hypotheses(path: Path, known_objects: set[str] | None = None) -> tuple[dict[int, list[PoseHypotheses]], dict[str, int]]:
-    """{frame: [PoseHypotheses]} and counts of what was dropped or fixed."""
+def read_hypotheses(path: Path, known_objects: set[str] | None = None, n_frames: int | None = None) -> tuple[dict[int, list[PoseHypotheses]], dict[str, int]]:
+    """{frame: [PoseHypotheses]} and counts of what was dropped or fixed. With `n_frames`, rows
+    of frames outside 0..n_frames-1 are skipped (and counted) before any pose is built, so a
+    huge table costs memory for the frames the run uses only."""
     path = Path(path)
     if not path.is_file():
         raise HypothesisFileError(f"{path}: hypotheses file does not exist")
     try:
-        df = pl.read_parquet(path) if path.suffix == ".parquet" else pl.read_csv(path, infer_schema_length=None)
-    except Exception as exc:
+        if path.suffix == ".parquet":  # pyarrow: polars' reader panics (Rust) on some damaged files
+            import pyarrow.parquet as pq
+
+            df = pl.from_arrow(pq.read_table(path))
+        else:
+            df = pl.read_csv(path, infer_schema_length=None)
+    except (Exception, pl.exceptions.PanicException) as exc:
         raise HypothesisFileError(f"{path}: cannot read as {'parquet' if path.suffix == '.parquet' else 'CSV'} ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
     missing = [c for c in REQUIRED if c not in df.columns]
     if missing:
@@ -48,22 +58,43 @@ def read_hypotheses(path: Path, known_objects: set[str] | None = None) -> tuple[
             raise HypothesisFileError(f"{path}: column '{c}' must be numeric, found {df.schema[c]}")
     if df.schema["object"] != pl.String:
         df = df.with_columns(pl.col("object").cast(pl.String))
-    counts = {"rows": df.height, "dropped_nan": 0, "dropped_zero_norm": 0, "dropped_unknown_object": 0, "normalised": 0, "dropped_bad_weight": 0}
-    vals = df.select(NUMERIC).to_numpy().astype(np.float64)
-    finite = np.all(np.isfinite(vals), axis=1)
-    qn = np.linalg.norm(np.where(np.isfinite(vals[:, :4]), vals[:, :4], 0.0), axis=1)
+    if "backend" in df.columns:
+        # a run's own hypotheses.parquet repeats the front end's hypotheses once per back end: read one copy
+        names = sorted(str(b) for b in df["backend"].drop_nulls().unique().to_list())
+        if names:
+            df = df.filter(pl.col("backend").cast(pl.String) == names[0])
+    dup = df.filter(pl.struct("frame", "object", "hypothesis").is_duplicated() & pl.col("frame").is_not_null())
+    if dup.height:
+        r = dup.row(0, named=True)
+        raise HypothesisFileError(
+            f"{path}: {dup.height} rows share a key, e.g. frame {r['frame']}, object {r['object']!r}, hypothesis {r['hypothesis']} "
+            "(each (frame, object, hypothesis) must appear once)"
+        )
+    counts = {"rows": df.height, "outside_run": 0}
+    if n_frames is not None:
+        inside = df.filter(pl.col("frame").is_null() | pl.col("frame").is_between(0, n_frames - 1))
+        counts["outside_run"] = df.height - inside.height
+        df = inside
+    counts |= {"dropped_nan": 0, "dropped_zero_norm": 0, "dropped_unknown_object": 0, "normalised": 0, "dropped_bad_weight": 0, "dropped_missing_key": 0}
+    vals = df.select(NUMERIC).cast(pl.Float64).to_numpy().astype(np.float64)
+    missing_key = df.select(pl.any_horizontal(pl.col("frame", "hypothesis", "object").is_null())).to_series().to_numpy()
+    finite = np.all(np.isfinite(vals), axis=1) & (np.abs(vals).max(axis=1, initial=0) < 1e12)  # beyond: overflow, not a pose
+    q = np.where(finite[:, None], vals[:, :4], 0.0)
+    qn = np.linalg.norm(q, axis=1)
     zero = finite & (qn < 1e-8)
-    counts["dropped_nan"] = int((~finite).sum())
-    counts["dropped_zero_norm"] = int(zero.sum())
-    counts["normalised"] = int((finite & ~zero & (np.abs(qn - 1) > 1e-3)).sum())
-    keep = finite & ~zero
+    counts["dropped_missing_key"] = int(missing_key.sum())
+    counts["dropped_nan"] = int((~finite & ~missing_key).sum())
+    counts["dropped_zero_norm"] = int((zero & ~missing_key).sum())
+    counts["normalised"] = int((finite & ~zero & ~missing_key & (np.abs(qn - 1) > 1e-3)).sum())
+    keep = finite & ~zero & ~missing_key
+    vals[keep, :4] /= qn[keep, None]
     if known_objects is not None:
-        unknown = ~df["object"].is_in(list(known_objects)).to_numpy()
+        unknown = ~df["object"].is_in(list(known_objects)).fill_null(False).to_numpy().astype(bool)
         counts["dropped_unknown_object"] = int((keep & unknown).sum())
         keep &= ~unknown
-    frames = df["frame"].to_numpy()
-    objects = df["object"].to_list()
-    hyp_idx = df["hypothesis"].to_numpy()
+    frames = df["frame"].fill_null(-1).to_numpy()
+    objects = df["object"].fill_null("").to_list()
+    hyp_idx = df["hypothesis"].fill_null(-1).to_numpy()
     w = df["weight"].to_numpy().astype(np.float64) if "weight" in df.columns else None
     if w is not None:
         nonpos = keep & np.isfinite(w) & (w <= 0)
@@ -73,19 +104,27 @@ def read_hypotheses(path: Path, known_objects: set[str] | None = None) -> tuple[
                 f"{path}: row {i + 1} (frame {frames[i]}, object {objects[i]!r}, hypothesis {hyp_idx[i]}) has weight {w[i]:g}: "
                 f"weights must be > 0 ({int(nonpos.sum())} such rows; drop a hypothesis instead of giving it weight 0)"
             )
-        bad = keep & ~np.isfinite(w)
+        bad = keep & ~(np.isfinite(w) & (w < 1e12))
         counts["dropped_bad_weight"] = int(bad.sum())
         keep &= ~bad
-    groups: dict[tuple[int, str], list[int]] = {}
-    for i in np.nonzero(keep)[0]:
-        groups.setdefault((int(frames[i]), objects[i]), []).append(int(i))
+    idx = np.nonzero(keep)[0]
+    obj_arr = np.array(objects, dtype=object)[idx]
+    codes = {o: i for i, o in enumerate(sorted(set(obj_arr.tolist())))}
+    ocode = np.array([codes[o] for o in obj_arr], dtype=np.int64)
+    order = np.lexsort((hyp_idx[idx], ocode, frames[idx]))  # by frame, object, hypothesis
+    idx, ocode = idx[order], ocode[order]
+    poses = np.tile(np.eye(4), (len(idx), 1, 1))
+    if len(idx):
+        poses[:, :3, :3] = quat_to_matrix(vals[idx, :4])
+        poses[:, :3, 3] = vals[idx, 4:]
+    key_f = frames[idx]
+    starts = np.nonzero(np.r_[True, (key_f[1:] != key_f[:-1]) | (ocode[1:] != ocode[:-1])])[0] if len(idx) else np.array([], int)
+    ends = np.r_[starts[1:], len(idx)]
     out: dict[int, list[PoseHypotheses]] = {}
-    for (f, obj), idx in sorted(groups.items()):
-        idx = sorted(idx, key=lambda i: hyp_idx[i])
-        poses = np.stack([pose_from_quat(vals[i, :4], vals[i, 4:]) for i in idx])
-        weights = None if w is None else w[idx]
-        out.setdefault(f, []).append(PoseHypotheses(obj, poses, weights))
-    dropped = {k: v for k, v in counts.items() if k != "rows" and v}
+    for a0, b0 in zip(starts, ends):
+        weights = None if w is None else w[idx[a0:b0]]
+        out.setdefault(int(key_f[a0]), []).append(PoseHypotheses(objects[idx[a0]], poses[a0:b0], weights))
+    dropped = {k: v for k, v in counts.items() if k not in ("rows", "outside_run") and v}
     if dropped:
         log.warning("%s: %s", path, ", ".join(f"{k.replace('_', ' ')}: {v}" for k, v in dropped.items()))
     return out, counts
@@ -94,9 +133,9 @@ def read_hypotheses(path: Path, known_objects: set[str] | None = None) -> tuple[
 class FileFrontend:
     name = "file"
 
-    def __init__(self, path: Path, known_objects: set[str] | None = None):
+    def __init__(self, path: Path, known_objects: set[str] | None = None, n_frames: int | None = None):
         self.path = Path(path)
-        self.by_frame, self.counts = read_hypotheses(self.path, known_objects)
+        self.by_frame, self.counts = read_hypotheses(self.path, known_objects, n_frames)
 
     def __str__(self) -> str:
         return f"hypotheses file {self.path}"

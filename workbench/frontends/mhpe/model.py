@@ -36,6 +36,8 @@ from pathlib import Path
 
 import torch
 import torch.nn as nn
+
+from workbench.errors import InputError
 import torch.nn.functional as F
 import torchvision
 from torchvision.ops import roi_align
@@ -66,19 +68,46 @@ class MHPEConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "MHPEConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
+    def from_dict(cls, d: dict, source: str = "model config") -> "MHPEConfig":
+        """A config read from a file, each field checked (a file is input, not trusted code)."""
+        if not isinstance(d, dict):
+            raise CheckpointError(f"{source}: model config is not a dictionary")
+        unknown = set(d) - {f.name for f in fields(cls)}
         if unknown:
-            raise CheckpointError(f"model config has unknown fields {sorted(unknown)} (written by a newer workbench?)")
-        return cls(**d)
+            raise CheckpointError(f"{source}: model config has unknown fields {sorted(map(str, unknown))} (written by a newer workbench?)")
+        cfg = cls(**d)
+        bad = []
+        for f in fields(cls):
+            v, default = getattr(cfg, f.name), getattr(cls(), f.name)
+            if isinstance(default, bool):
+                ok = isinstance(v, bool)
+            elif isinstance(default, (int, float)):
+                ok = isinstance(v, (int, float)) and not isinstance(v, bool) and v == v and abs(v) < 1e6 and (isinstance(v, int) or not isinstance(default, int))
+            elif isinstance(default, list):
+                ok = isinstance(v, list)
+            else:
+                ok = isinstance(v, type(default))
+            if not ok:
+                bad.append(f"{f.name}={v!r}")
+        if not bad:
+            if cfg.n_hypotheses < 1 or cfg.crop_size < 32 or cfg.roi_size < 1 or not cfg.image_scale > 0:
+                bad.append("n_hypotheses, crop_size, roi_size or image_scale out of range")
+            if not all(isinstance(c, str) for c in cfg.classes) or len(cfg.classes) == 0:
+                bad.append("classes must be a non-empty list of names")
+            elif len(cfg.diameters) != len(cfg.classes) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and 0 < x < 1e3 for x in cfg.diameters):
+                bad.append("diameters must be one positive number per class")
+            if cfg.trunk not in TRUNKS or cfg.input not in ("image", "crop"):
+                bad.append(f"trunk {cfg.trunk!r} / input {cfg.input!r} unknown")
+        if bad:
+            raise CheckpointError(f"{source}: invalid model config ({'; '.join(bad)[:200]})")
+        return cfg
 
 
 class PretrainedWeightsMissing(RuntimeError):
     pass
 
 
-class CheckpointError(ValueError):
+class CheckpointError(InputError):
     pass
 
 
@@ -316,7 +345,7 @@ def read_model_file(path: Path, map_location: str = "cpu") -> dict:
         raise CheckpointError(f"{path}: refused: the file holds Python objects beyond tensors and plain values, and loading it could run code ({why.strip()[:160]})") from None
     except Exception as exc:
         raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__})") from None
-    if not isinstance(state, dict) or state.get("format") not in (CHECKPOINT_FORMAT, WEIGHTS_FORMAT):
+    if not isinstance(state, dict) or state.get("format") not in (CHECKPOINT_FORMAT, WEIGHTS_FORMAT) or not isinstance(state.get("model"), dict):
         raise CheckpointError(f"{path}: not a workbench MHPE checkpoint or weights file (format {state.get('format') if isinstance(state, dict) else None!r})")
     return state
 
@@ -324,12 +353,12 @@ def read_model_file(path: Path, map_location: str = "cpu") -> dict:
 def load_checkpoint(path: Path, map_location: str = "cpu", expect_n: int | None = None) -> tuple[MHPENet, dict]:
     """A model from a training checkpoint or a weights file (weights-only loading)."""
     state = read_model_file(path, map_location)
-    cfg = MHPEConfig.from_dict(state["model_config"])
+    cfg = MHPEConfig.from_dict(state.get("model_config"), str(path))
     if expect_n is not None and cfg.n_hypotheses != expect_n:
         raise CheckpointError(f"{path}: checkpoint has N = {cfg.n_hypotheses} hypotheses, expected N = {expect_n}")
     model = MHPENet(cfg)
     try:
         model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in state["model"].items()})
-    except RuntimeError as exc:
+    except (RuntimeError, AttributeError, TypeError) as exc:
         raise CheckpointError(f"{path}: weights do not fit the model config ({str(exc).splitlines()[0]})") from None
     return model, state

@@ -1,0 +1,338 @@
+"""Property-based fuzzing of every reader of user files (hypothesis library).
+
+Property, for every reader: an input either loads to valid records or raises the workbench's own
+error type (workbench.errors.WorkbenchError) with a message naming the file. Any other exception
+is a crash. Used by tests/test_fuzz.py (a bounded number of examples per reader) and by
+benchmarks/fuzz.py (a larger run, with counts).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from hypothesis import strategies as st
+
+from workbench.errors import WorkbenchError
+
+W, H = 64, 48  # small images: the readers' checks do not depend on the size
+CLASSES = ["mug", "can", "box"]
+NASTY_FLOATS = [math.nan, math.inf, -math.inf, 1e308, -1e308, 1e-320, 0.0, -0.0, 1e20, -7.5]
+NASTY_TEXT = ["", " ", "nan", "inf", "-inf", "1e999", "0x10", "１２", "é", "🦆", "\x00", "\t", ",", "'", '"', "NULL", "-", "1,5", "9" * 400]
+
+
+# --- byte- and line-level damage ----------------------------------------------------------
+
+@st.composite
+def damaged_bytes(draw, data: bytes) -> bytes:
+    """Truncated, bytes flipped, bytes inserted, or untouched."""
+    kind = draw(st.sampled_from(["none", "truncate", "flip", "insert", "empty"]))
+    if kind == "none" or not data:
+        return data
+    if kind == "empty":
+        return b""
+    if kind == "truncate":
+        return data[: draw(st.integers(0, len(data) - 1))]
+    b = bytearray(data)
+    if kind == "flip":
+        for _ in range(draw(st.integers(1, 8))):
+            i = draw(st.integers(0, len(b) - 1))
+            b[i] = draw(st.integers(0, 255))
+        return bytes(b)
+    i = draw(st.integers(0, len(b)))
+    return bytes(b[:i]) + draw(st.binary(min_size=1, max_size=64)) + bytes(b[i:])
+
+
+@st.composite
+def damaged_lines(draw, lines: list[str]) -> str:
+    """Lines replaced by nasty tokens, fields dropped or added, lines duplicated, shuffled."""
+    lines = list(lines)
+    for _ in range(draw(st.integers(0, 4))):
+        op = draw(st.sampled_from(["token", "drop_field", "add_field", "dup", "swap", "blank", "unicode"]))
+        i = draw(st.integers(0, len(lines) - 1))
+        parts = lines[i].split()
+        if op == "token" and parts:
+            parts[draw(st.integers(0, len(parts) - 1))] = draw(st.sampled_from(NASTY_TEXT + [repr(f) for f in NASTY_FLOATS]))
+            lines[i] = " ".join(parts)
+        elif op == "drop_field" and parts:
+            del parts[draw(st.integers(0, len(parts) - 1))]
+            lines[i] = " ".join(parts)
+        elif op == "add_field":
+            lines[i] = lines[i] + " " + draw(st.sampled_from(NASTY_TEXT + ["1.0"]))
+        elif op == "dup":
+            lines.insert(i, lines[i])
+        elif op == "swap" and len(lines) > 1:
+            j = draw(st.integers(0, len(lines) - 1))
+            lines[i], lines[j] = lines[j], lines[i]
+        elif op == "blank":
+            lines[i] = ""
+        elif op == "unicode":
+            lines[i] = draw(st.text(max_size=40))
+    return "\n".join(lines) + "\n"
+
+
+# --- readers, their valid inputs, and what "valid records" means ---------------------------
+
+@dataclass
+class Reader:
+    name: str
+    filename: str
+    strategy: Callable[[], st.SearchStrategy]  # -> bytes to write to `filename`
+    load: Callable[[Path], object]
+    check: Callable[[object], None]  # asserts the loaded records are valid
+
+
+def _rigid_ok(T: np.ndarray) -> None:
+    assert T.shape == (4, 4) and np.all(np.isfinite(T)), T
+    R = T[:3, :3]
+    assert np.allclose(R @ R.T, np.eye(3), atol=1e-5) and abs(np.linalg.det(R) - 1) < 1e-5
+
+
+def _tum_lines() -> list[str]:
+    return [f"{0.1 * k:.1f} {k} 0 1.5 0 0 {math.sin(k / 10):.6f} {math.cos(k / 10):.6f}" for k in range(6)]
+
+
+def _tum_load(p: Path):
+    from workbench.datasets.tum import read_tum
+
+    return read_tum(p)
+
+
+def _tum_check(r) -> None:
+    stamps, poses = r
+    assert len(stamps) == len(poses) >= 1 and np.all(np.isfinite(stamps)) and np.all(np.diff(stamps) > 0)
+    for T in poses:
+        _rigid_ok(T)
+
+
+def _box_lines() -> list[str]:
+    return ["mug 3 4 30 40", "can 10.5 2 60 47", "box 0 0 64 48"]
+
+
+def _box_load(p: Path):
+    from workbench.datasets.ycbv import read_boxes
+
+    warnings: list[str] = []
+    return read_boxes(p, CLASSES, W, H, warnings), warnings
+
+
+def _box_check(r) -> None:
+    dets, warnings = r
+    for d in dets:
+        x1, y1, x2, y2 = d.box
+        assert d.object in CLASSES and np.all(np.isfinite(d.box)) and 0 <= x1 < x2 <= W and 0 <= y1 < y2 <= H, d
+    assert all(isinstance(w, str) for w in warnings)
+
+
+@st.composite
+def _hyp_table(draw, fmt: str):
+    import polars as pl
+
+    rows = [{"frame": f, "object": o, "hypothesis": j, "qw": 1.0, "qx": 0.0, "qy": 0.0, "qz": 0.0, "tx": 0.1 * j, "ty": 0.0, "tz": 3.0, "weight": 1.0 + j}
+            for f in range(2) for o in ("mug", "can") for j in range(3)]  # fmt: skip
+    df = pl.DataFrame(rows)
+    for _ in range(draw(st.integers(0, 4))):
+        op = draw(st.sampled_from(["value", "drop_col", "add_col", "str_col", "dup_row", "name", "int_col", "null"]))
+        col = draw(st.sampled_from(df.columns)) if df.columns else None
+        i = draw(st.integers(0, max(0, df.height - 1)))
+        if op == "value" and col and df.height and df.schema[col].is_numeric():
+            v = draw(st.sampled_from(NASTY_FLOATS))
+            df = df.with_columns(pl.when(pl.int_range(pl.len()) == i).then(pl.lit(v)).otherwise(pl.col(col).cast(pl.Float64)).alias(col))
+        elif op == "drop_col" and col:
+            df = df.drop(col)
+        elif op == "add_col":
+            df = df.with_columns(pl.lit(draw(st.sampled_from(NASTY_TEXT))).alias(draw(st.sampled_from(["extra", "backend", "é", ""]))))
+        elif op == "str_col" and col:
+            df = df.with_columns(pl.col(col).cast(pl.String))
+        elif op == "int_col" and col and df.schema[col].is_numeric():
+            df = df.with_columns(pl.col(col).cast(pl.Float64, strict=False).fill_nan(0).cast(pl.Int64, strict=False))
+        elif op == "dup_row" and df.height:
+            df = pl.concat([df, df[i : i + 1]])
+        elif op == "name" and "object" in df.columns and df.height:
+            df = df.with_columns(pl.when(pl.int_range(pl.len()) == i).then(pl.lit(draw(st.text(max_size=12)))).otherwise(pl.col("object").cast(pl.String)).alias("object"))
+        elif op == "null" and col and df.height:
+            df = df.with_columns(pl.when(pl.int_range(pl.len()) == i).then(None).otherwise(pl.col(col)).alias(col))
+    buf = io.BytesIO()
+    (df.write_parquet if fmt == "parquet" else df.write_csv)(buf)
+    return draw(damaged_bytes(buf.getvalue()))
+
+
+def _hyp_load(p: Path):
+    from workbench.frontends.file import read_hypotheses
+
+    return read_hypotheses(p, {"mug", "can"})
+
+
+def _hyp_check(r) -> None:
+    by_frame, counts = r
+    for hyps in by_frame.values():
+        for h in hyps:
+            assert h.n >= 1
+            for T in h.poses:
+                _rigid_ok(T)
+            if h.weights is not None:
+                assert np.all(np.isfinite(h.weights)) and np.all(h.weights > 0) and abs(h.weights.sum() - 1) < 1e-9
+    assert all(isinstance(v, int) and v >= 0 for v in counts.values())
+
+
+@st.composite
+def _meta_bytes(draw):
+    import scipy.io
+
+    T = np.zeros((3, 4, 2))
+    T[:, :3, 0] = T[:, :3, 1] = np.eye(3)
+    T[2, 3, :] = 1.0
+    m = {"cls_indexes": np.array([[1], [3]]), "poses": T, "factor_depth": np.array([[10000.0]]), "intrinsic_matrix": np.array([[500.0, 0, 32], [0, 500.0, 24], [0, 0, 1]]),
+         "rotation_translation_matrix": np.hstack([np.eye(3), np.zeros((3, 1))])}  # fmt: skip
+    for _ in range(draw(st.integers(0, 3))):
+        key = draw(st.sampled_from(sorted(m)))
+        op = draw(st.sampled_from(["drop", "nan", "string", "shape", "huge", "neg"]))
+        if op == "drop":
+            m.pop(key, None)
+        elif key in m and op == "string":
+            m[key] = np.array(draw(st.sampled_from(NASTY_TEXT[1:])) or "x")
+        elif key in m and op == "shape":
+            m[key] = np.asarray(m[key]).ravel()[: draw(st.integers(0, 6))]
+        elif key in m and np.asarray(m[key]).dtype.kind in "fiu":
+            a = np.asarray(m[key], dtype=float).copy()
+            if a.size:
+                a.flat[draw(st.integers(0, a.size - 1))] = {"nan": math.nan, "huge": 1e300, "neg": -3.0}[op]
+            m[key] = a
+    buf = io.BytesIO()
+    scipy.io.savemat(buf, m)
+    return draw(damaged_bytes(buf.getvalue()))
+
+
+def _meta_load(p: Path):
+    from workbench.datasets.ycbv import read_meta
+
+    return read_meta(p, len(CLASSES))
+
+
+def _meta_check(m) -> None:
+    assert len(m["cls_indexes"]) == len(m["poses"]) and all(1 <= c <= len(CLASSES) for c in m["cls_indexes"])
+    for T in m["poses"] + ([m["T_cw"]] if "T_cw" in m else []):
+        _rigid_ok(T)
+    if "factor_depth" in m:
+        assert np.isfinite(m["factor_depth"]) and m["factor_depth"] > 0
+    if "K" in m:
+        K = m["K"]
+        assert K.shape == (3, 3) and np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0
+
+
+@st.composite
+def _png(draw, kind: str):
+    import cv2
+
+    dtype = draw(st.sampled_from([np.uint16, np.uint8])) if kind == "depth" else np.uint8
+    shape = draw(st.sampled_from([(H, W), (H, W, 3), (H // 2, W), (H, W, 4)])) if draw(st.booleans()) else ((H, W) if kind == "depth" else (H, W, 3))
+    img = np.random.default_rng(draw(st.integers(0, 99))).integers(0, 4000 if dtype == np.uint16 else 255, shape).astype(dtype)
+    ok, enc = cv2.imencode(".png", img)
+    return draw(damaged_bytes(enc.tobytes()))
+
+
+def _color_load(p: Path):
+    from workbench.datasets.ycbv import read_color
+
+    return read_color(p, W, H)
+
+
+def _color_check(img) -> None:
+    assert img.shape == (H, W, 3) and img.dtype == np.uint8
+
+
+def _depth_load(p: Path):
+    from workbench.datasets.ycbv import read_depth
+
+    return read_depth(p, W, H, 10000.0)
+
+
+def _depth_check(r) -> None:
+    d, warnings = r
+    assert d.shape == (H, W) and d.dtype == np.float32 and np.all(np.isfinite(d)) and np.all(d >= 0)
+
+
+def _xyz_lines() -> list[str]:
+    return [f"{x:.4f} {y:.4f} {z:.4f}" for x, y, z in np.random.default_rng(0).normal(0, 0.05, (8, 3))]
+
+
+def _xyz_load(p: Path):
+    from workbench.objects import load_model_folder
+
+    folder = p.parent / "obj"
+    folder.mkdir(exist_ok=True)
+    p.replace(folder / "points.xyz")
+    return load_model_folder(folder, "mug", load_mesh=False)
+
+
+def _xyz_check(m) -> None:
+    assert len(m.points) >= 1 and np.all(np.isfinite(m.points)) and m.points.shape[1] == 3 and np.isfinite(m.diameter)
+
+
+@st.composite
+def _ckpt_bytes(draw):
+    import torch
+
+    cfg = {"n_hypotheses": 5, "classes": ["mug"], "diameters": [0.5], "trunk": "resnet18", "input": "crop", "crop_size": 96, "depth": True, "allocentric": True, "weight_branch": True}
+    for _ in range(draw(st.integers(0, 3))):
+        k = draw(st.sampled_from(sorted(cfg) + ["unknown_field"]))
+        cfg[k] = draw(st.sampled_from([None, "x", -1, 0, 1e9, [], {}, True, 2.5, ["a", 3]]))
+    state = {"format": draw(st.sampled_from(["workbench-mhpe-weights-2", "workbench-mhpe-2", "other", 3])), "model_config": cfg, "model": {"w": torch.zeros(2)}}
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    return draw(damaged_bytes(buf.getvalue()))
+
+
+def _ckpt_load(p: Path):
+    from workbench.frontends.mhpe.model import MHPEConfig, read_model_file
+
+    state = read_model_file(p)
+    return MHPEConfig.from_dict(state.get("model_config"), str(p))
+
+
+def _ckpt_check(cfg) -> None:
+    assert isinstance(cfg.n_hypotheses, int) and cfg.n_hypotheses >= 1 and all(isinstance(c, str) for c in cfg.classes)
+    assert len(cfg.diameters) == len(cfg.classes) and all(d > 0 for d in cfg.diameters)
+
+
+READERS = [
+    Reader("TUM trajectory", "traj.txt", lambda: damaged_lines(_tum_lines()).map(str.encode).flatmap(damaged_bytes), _tum_load, _tum_check),
+    Reader("YCB-Video -box.txt", "000001-box.txt", lambda: damaged_lines(_box_lines()).map(str.encode).flatmap(damaged_bytes), _box_load, _box_check),
+    Reader("hypotheses CSV", "hyps.csv", lambda: _hyp_table("csv"), _hyp_load, _hyp_check),
+    Reader("hypotheses parquet", "hyps.parquet", lambda: _hyp_table("parquet"), _hyp_load, _hyp_check),
+    Reader("YCB-Video -meta.mat", "000001-meta.mat", _meta_bytes, _meta_load, _meta_check),
+    Reader("colour PNG", "000001-color.png", lambda: _png("color"), _color_load, _color_check),
+    Reader("depth PNG", "000001-depth.png", lambda: _png("depth"), _depth_load, _depth_check),
+    Reader("model points.xyz", "points.xyz", lambda: damaged_lines(_xyz_lines()).map(str.encode).flatmap(damaged_bytes), _xyz_load, _xyz_check),
+    Reader("MHPE weights file", "model.pt", _ckpt_bytes, _ckpt_load, _ckpt_check),
+]
+
+
+class Crash(AssertionError):
+    pass
+
+
+def try_input(reader: Reader, data: bytes) -> str:
+    """'loaded' or 'refused'; raises Crash on any other exception or an invalid result."""
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / reader.filename
+        p.write_bytes(data)
+        try:
+            result = reader.load(p)
+        except WorkbenchError as exc:
+            msg = str(exc)
+            if p.name not in msg:
+                raise Crash(f"{reader.name}: error does not name the file: {msg!r}") from None
+            return "refused"
+        except Exception as exc:
+            raise Crash(f"{reader.name}: {type(exc).__name__}: {exc}") from exc
+        try:
+            reader.check(result)
+        except AssertionError as exc:
+            raise Crash(f"{reader.name}: loaded invalid records: {exc}") from None
+        return "loaded"
