@@ -2,8 +2,10 @@
 
     .venv/bin/python benchmarks/run_speed.py [--frames 300] [--repeats 3]
 
-Runs the default job (built-in scene, all back ends, simulated front end) with and without the
-recording, alternating, `repeats` times each; prints medians and the ratio.
+Runs the default job (built-in scene, the shipped MHPE front end, all back ends) with and without
+the recording, alternating, `repeats` times each; prints medians and the ratio. Then times the
+README's command itself, `python -m workbench.process synthetic`, start to exit (imports, run,
+outputs, recording optimisation), `repeats` times.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.backends import machine  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
+from workbench.frontends.mhpe.frontend import SHIPPED_WEIGHTS  # noqa: E402
 from workbench.pipeline import RunConfig, run  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "out"
@@ -30,6 +33,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--frontend", choices=["mhpe", "simulated"], default="mhpe")
     args = ap.parse_args()
     logging.getLogger("evo").setLevel(logging.WARNING)
     print(f"machine: {machine()}")
@@ -54,7 +58,8 @@ def main() -> None:
         for record in (True, False):
             ds = SyntheticDataset(SyntheticConfig(frames=args.frames))
             t0 = time.perf_counter()
-            res = run(ds, RunConfig(out=OUT / "runs", name=f"speed-{record}", record=record, progress=False))
+            res = run(ds, RunConfig(out=OUT / "runs", name=f"speed-{record}", record=record, progress=False, frontend=args.frontend,
+                                    weights=SHIPPED_WEIGHTS if args.frontend == "mhpe" else None))
             dt = time.perf_counter() - t0
             (rec_s if record else norec_s).append(dt / args.frames)
             if record:
@@ -63,6 +68,15 @@ def main() -> None:
     print(f"default run ({args.frames} frames, 6 back ends): median {1000 * np.median(rec_s):.0f} ms per frame with the recording, "
           f"{1000 * np.median(norec_s):.0f} ms without; overhead ratio {np.median(rec_s) / np.median(norec_s):.2f}; "
           f"recording {np.median(sizes):.1f} KB per frame")
+    if args.frames == 300 and args.frontend == "mhpe":
+        import subprocess
+
+        wall = []
+        for i in range(args.repeats):
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--out", str(OUT / "runs"), "--name", "cli"], check=True, capture_output=True, cwd=ROOT)
+            wall.append(time.perf_counter() - t0)
+        print(f"`python -m workbench.process synthetic` (the default job), start to exit: median {np.median(wall):.1f} s ({', '.join(f'{w:.1f}' for w in wall)})")
 
 
 if __name__ == "__main__":

@@ -317,11 +317,17 @@ class Crash(AssertionError):
     pass
 
 
+SLOW_S = 10.0  # an input that takes longer than this to load or refuse counts as a hang
+
+
 def try_input(reader: Reader, data: bytes) -> str:
-    """'loaded' or 'refused'; raises Crash on any other exception or an invalid result."""
+    """'loaded' or 'refused'; raises Crash on any other exception, an invalid result or a hang."""
+    import time
+
     with tempfile.TemporaryDirectory() as d:
         p = Path(d) / reader.filename
         p.write_bytes(data)
+        t0 = time.perf_counter()
         try:
             result = reader.load(p)
         except WorkbenchError as exc:
@@ -331,6 +337,9 @@ def try_input(reader: Reader, data: bytes) -> str:
             return "refused"
         except Exception as exc:
             raise Crash(f"{reader.name}: {type(exc).__name__}: {exc}") from exc
+        finally:
+            if time.perf_counter() - t0 > SLOW_S:
+                raise Crash(f"{reader.name}: took {time.perf_counter() - t0:.0f} s on a {len(data)}-byte input (a hang)")
         try:
             reader.check(result)
         except AssertionError as exc:

@@ -187,3 +187,22 @@ def test_output_folder_problems_are_one_line_errors_before_any_work(tmp_path):
         p = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--frames", "300", "--out", str(out)], capture_output=True, text=True)
         assert p.returncode == 2 and msg in p.stderr and len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr, p.stderr
         assert time.perf_counter() - t0 < 30  # refused up front, not after 300 frames
+
+
+def test_a_full_disk_stops_the_run_cleanly(tmp_path):
+    """A real small filesystem (a 12 MB tmpfs) that fills up mid-run."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=12m", "tmpfs", str(disk)], capture_output=True).returncode != 0:
+        pytest.skip("cannot mount a tmpfs here (needs root); the ulimit -f test covers the per-file limit")
+    try:
+        p = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--frames", "200", "--frontend", "simulated", "--backend", "max-mixture",
+                            "--out", str(disk), "--name", "r"], capture_output=True, text=True, timeout=600)  # fmt: skip
+        assert p.returncode == 3 and "the disk is nearly full" in p.stderr, p.stderr[-2000:]
+        folder = disk / "r"
+        done = json.loads((folder / "summary.json").read_text())["frames"]
+        assert 5 <= done < 200
+        assert subprocess.run([RERUN, "rrd", "verify", str(folder / "recording.rrd")], capture_output=True).returncode == 0
+        assert pl.read_parquet(folder / "hypotheses.parquet")["frame"].n_unique() == done
+    finally:
+        subprocess.run(["umount", str(disk)], capture_output=True)
