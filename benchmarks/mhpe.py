@@ -1,5 +1,5 @@
 """MHPE experiment: N = 5 vs N = 1 with the same budget (the shipped recipe: RGB-D crops,
-ResNet-18), evaluated through the front end on held-out renders (scene stream 2000, never
+ResNet-18), evaluated through the front end on held-out renders (scene stream 1001, never
 trained on): per-object best-of-N ADD / ADD-S AUC at the scene-scaled 0.5 m, and how often each
 branch wins. Also scores the shipped model the same way.
 
@@ -26,7 +26,7 @@ from benchmarks.backends import machine  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "out"
 AMBIGUOUS = ("mug", "can", "clamp")
-EVAL_STREAM = 2000
+EVAL_STREAM = 1001  # not the training stream (7) nor the per-epoch held-out stream (1000)
 
 
 def held_out(weights: Path, views: int) -> dict:

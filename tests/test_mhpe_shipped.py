@@ -13,7 +13,7 @@ from workbench.frontends.mhpe.loss import weight_loss, wta_loss
 from workbench.frontends.mhpe.model import CheckpointError, MHPEConfig, MHPENet, export_weights, load_checkpoint, read_model_file, save_checkpoint
 
 CLASSES = ["mug", "can", "box", "bowl", "clamp"]
-HELD_OUT_SEED = 2000  # neither the training stream (7), its per-epoch held-out stream (1000) nor a run seed
+HELD_OUT_SEED = 1001  # neither the training stream (7), its per-epoch held-out stream (1000) nor a run seed
 
 
 def _crop_net(**kw):

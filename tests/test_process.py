@@ -37,7 +37,7 @@ def test_default_run_writes_folder_and_recording(tmp_path):
     assert p.returncode == 0, p.stderr
     folder = tmp_path / "run"
     summary = json.loads((folder / "summary.json").read_text())
-    assert summary["frames"] == 15 and summary["frontend"] == "simulated"
+    assert summary["frames"] == 15 and summary["frontend"] == "mhpe"  # the shipped model, by default
     assert "max-mixture" in p.stdout and "recording.rrd" in p.stdout
     store = _read_recording(folder / "recording.rrd")
     df = pl.from_arrow(store.reader(index="frame", contents="/world/ground_truth/camera/**").to_arrow_table())

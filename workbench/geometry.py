@@ -28,9 +28,13 @@ def _check_quat(q: np.ndarray) -> np.ndarray:
         raise QuaternionError(f"quaternion must have 4 components (w, x, y, z), got shape {q.shape}")
     if not np.all(np.isfinite(q)):
         raise QuaternionError("quaternion has NaN or infinite components")
-    norm = np.linalg.norm(q, axis=-1)
+    with np.errstate(over="ignore"):
+        norm = np.linalg.norm(q, axis=-1)
     if np.any(norm < 1e-8):
         raise QuaternionError("quaternion has zero norm")
+    if not np.all(np.isfinite(norm)):  # components near the float limit: the norm overflows
+        q = q / np.max(np.abs(q), axis=-1, keepdims=True)
+        norm = np.linalg.norm(q, axis=-1)
     return q / norm[..., None]
 
 

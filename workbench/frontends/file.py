@@ -42,9 +42,18 @@ def read_hypotheses(path: Path, known_objects: set[str] | None = None, n_frames:
         if path.suffix == ".parquet":  # pyarrow: polars' reader panics (Rust) on some damaged files
             import pyarrow.parquet as pq
 
-            df = pl.from_arrow(pq.read_table(path))
+            total = pq.ParquetFile(path).metadata.num_rows
+            table = None
+            if n_frames is not None:  # only the run's frames leave the file (bounded memory for huge tables)
+                try:
+                    table = pq.read_table(path, filters=[("frame", ">=", 0), ("frame", "<", n_frames)])
+                except Exception:
+                    table = None  # no integer frame column: read it all, the checks below say what is wrong
+            df = pl.from_arrow(table if table is not None else pq.read_table(path))
+            pushed_down = total - df.height if table is not None else 0
         else:
             df = pl.read_csv(path, infer_schema_length=None)
+            pushed_down = 0
     except (Exception, pl.exceptions.PanicException) as exc:
         raise HypothesisFileError(f"{path}: cannot read as {'parquet' if path.suffix == '.parquet' else 'CSV'} ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
     missing = [c for c in REQUIRED if c not in df.columns]
@@ -70,10 +79,10 @@ def read_hypotheses(path: Path, known_objects: set[str] | None = None, n_frames:
             f"{path}: {dup.height} rows share a key, e.g. frame {r['frame']}, object {r['object']!r}, hypothesis {r['hypothesis']} "
             "(each (frame, object, hypothesis) must appear once)"
         )
-    counts = {"rows": df.height, "outside_run": 0}
+    counts = {"rows": df.height + pushed_down, "outside_run": pushed_down}
     if n_frames is not None:
         inside = df.filter(pl.col("frame").is_null() | pl.col("frame").is_between(0, n_frames - 1))
-        counts["outside_run"] = df.height - inside.height
+        counts["outside_run"] += df.height - inside.height
         df = inside
     counts |= {"dropped_nan": 0, "dropped_zero_norm": 0, "dropped_unknown_object": 0, "normalised": 0, "dropped_bad_weight": 0, "dropped_missing_key": 0}
     vals = df.select(NUMERIC).cast(pl.Float64).to_numpy().astype(np.float64)

@@ -47,7 +47,7 @@ def scene_seed(stream: int, scene: int) -> int:
     training and evaluation streams never share a scene with each other or with a run of
     `process synthetic --seed S` (S < 2^30)."""
     if not 0 <= scene < 1 << 20 or not 0 <= stream < 1 << 10:
-        raise ValueError(f"scene {scene} of stream {stream}: out of range")
+        raise ValueError(f"scene {scene} of stream {stream}: streams are 0-1023 and scenes 0-{(1 << 20) - 1}")
     return (1 << 30) + (stream << 20) + scene
 
 
