@@ -32,6 +32,14 @@ class HypothesisFileError(InputError):
 
 
 def read_hypotheses(path: Path, known_objects: set[str] | None = None, n_frames: int | None = None) -> tuple[dict[int, list[PoseHypotheses]], dict[str, int]]:
+    """See _read_hypotheses; a panic in the table library (Rust) on odd data becomes an error naming the file."""
+    try:
+        return _read_hypotheses(Path(path), known_objects, n_frames)
+    except pl.exceptions.PanicException as exc:
+        raise HypothesisFileError(f"{path}: the table could not be read ({str(exc).splitlines()[0][:100]})") from None
+
+
+def _read_hypotheses(path: Path, known_objects: set[str] | None, n_frames: int | None) -> tuple[dict[int, list[PoseHypotheses]], dict[str, int]]:
     """{frame: [PoseHypotheses]} and counts of what was dropped or fixed. With `n_frames`, rows
     of frames outside 0..n_frames-1 are skipped (and counted) before any pose is built, so a
     huge table costs memory for the frames the run uses only."""
@@ -52,7 +60,7 @@ def read_hypotheses(path: Path, known_objects: set[str] | None = None, n_frames:
             df = pl.from_arrow(table if table is not None else pq.read_table(path))
             pushed_down = total - df.height if table is not None else 0
         else:
-            df = pl.read_csv(path, infer_schema_length=None)
+            df = pl.read_csv(path, infer_schema_length=None, encoding="utf8-lossy")  # bad UTF-8 in names: replaced, not a panic later
             pushed_down = 0
     except (Exception, pl.exceptions.PanicException) as exc:
         raise HypothesisFileError(f"{path}: cannot read as {'parquet' if path.suffix == '.parquet' else 'CSV'} ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
