@@ -202,4 +202,4 @@ def test_shipped_weights_are_accurate_on_held_out_renders():
     assert len(best) >= 50 and med < MEDIAN_BEST_ADD_BOUND_M, med
 
 
-MEDIAN_BEST_ADD_BOUND_M = 0.15  # the x5 scene's objects are 0.5-1.3 m across
+MEDIAN_BEST_ADD_BOUND_M = 0.08  # measured 0.029 m on 438 held-out objects; untrained: ~0.4 m (objects 0.5-1.3 m across)
