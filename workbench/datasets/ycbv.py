@@ -128,7 +128,7 @@ def read_meta(path: Path, n_classes: int) -> dict:
         if key not in meta:
             raise FrameError(f"{path.name} has no '{key}'")
     cls_f = _numeric(meta, "cls_indexes", path).ravel()
-    if not np.all(np.isfinite(cls_f)) or np.any(cls_f != np.round(cls_f)):
+    if not np.all(np.isfinite(cls_f)) or np.any(cls_f != np.round(cls_f)) or np.abs(cls_f).max(initial=0) > 1e6:
         raise FrameError(f"{path.name}: 'cls_indexes' must hold whole numbers")
     cls = cls_f.astype(int)
     poses = _numeric(meta, "poses", path)
