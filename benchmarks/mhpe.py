@@ -31,17 +31,16 @@ EVAL_STREAM = 1001  # not the training stream (7) nor the per-epoch held-out str
 
 def held_out(weights: Path, views: int) -> dict:
     """Best-of-N ADD / ADD-S per object of a model on `views` held-out renders, through the front end."""
-    from workbench.frontends.mhpe.data import RandomScenes
+    from workbench.frontends.mhpe.data import RandomScenes, frame_of_sample
     from workbench.frontends.mhpe.frontend import MHPEFrontend
     from workbench.geometry import make_pose
     from workbench.metrics import add_error, adds_error, auc
-    from workbench.records import Detection, Frame
 
     src = RandomScenes(EVAL_STREAM)
     fe = MHPEFrontend(weights, src.intrinsics)
     rows = []
     for s in src.samples(views):
-        frame = Frame(0, rgb=s.image, depth=s.depth, detections=[Detection(n, tuple(map(float, b))) for n, b in zip(s.names, s.boxes)])
+        frame = frame_of_sample(s)
         hyps = {h.object: h for h in fe(frame)}
         for i, name in enumerate(s.names):
             gt, pts = make_pose(s.R[i], s.t[i]), src.models[name].points

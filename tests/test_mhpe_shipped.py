@@ -180,11 +180,10 @@ def test_ycbv_root_defaults_to_the_simulator_and_says_why(tmp_path, ycbv_root):
 
 def test_shipped_weights_are_accurate_on_held_out_renders():
     """20 renders of scenes the model never saw: a real accuracy check of the shipped file."""
-    from workbench.frontends.mhpe.data import RandomScenes
+    from workbench.frontends.mhpe.data import RandomScenes, frame_of_sample
     from workbench.frontends.mhpe.frontend import MHPEFrontend
     from workbench.geometry import make_pose
     from workbench.metrics import add_error
-    from workbench.records import Detection, Frame
 
     assert SHIPPED_WEIGHTS.stat().st_size <= 50 * 1024 * 1024
     state = read_model_file(SHIPPED_WEIGHTS)  # weights-only
@@ -193,7 +192,7 @@ def test_shipped_weights_are_accurate_on_held_out_renders():
     fe = MHPEFrontend(SHIPPED_WEIGHTS, src.intrinsics)
     best = []
     for s in src.samples(20):
-        frame = Frame(0, rgb=s.image, depth=s.depth, detections=[Detection(n, tuple(map(float, b))) for n, b in zip(s.names, s.boxes)])
+        frame = frame_of_sample(s)
         hyps = {h.object: h for h in fe(frame)}
         for i, name in enumerate(s.names):
             gt = make_pose(s.R[i], s.t[i])

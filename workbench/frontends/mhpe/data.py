@@ -16,7 +16,7 @@ import numpy as np
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.geometry import look_at
 from workbench.objects import BUILTIN_NAMES
-from workbench.records import CameraIntrinsics, Frame, ObjectModel
+from workbench.records import CameraIntrinsics, Detection, Frame, ObjectModel
 
 
 @dataclass
@@ -29,6 +29,11 @@ class Sample:
     K: np.ndarray  # (4,) fx fy cx cy
     names: list[str]
     depth: np.ndarray | None = None  # (H, W) float32 metres, 0 = no reading
+
+
+def frame_of_sample(s: Sample, index: int = 0) -> Frame:
+    """A Frame that shows a front end what a Sample holds (image, depth, boxes), without its truth."""
+    return Frame(index, rgb=s.image, depth=s.depth, detections=[Detection(n, tuple(map(float, b))) for n, b in zip(s.names, s.boxes)])
 
 
 def sample_from_frame(frame: Frame, K: CameraIntrinsics, classes: list[str]) -> Sample | None:

@@ -96,7 +96,7 @@ class MHPEFrontend:
                 depth = torch.from_numpy(np.asarray(frame.depth, dtype=np.float32))[None].to(self.device)
         with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
             img = torch.from_numpy(np.ascontiguousarray(frame.rgb)).permute(2, 0, 1)[None].float().div(255.0).to(self.device)
-            if self.bf16:
+            if self.bf16 and self.model.config.input == "image":  # crop models convert their crops instead
                 img = img.contiguous(memory_format=torch.channels_last)
             boxes = torch.tensor([d.box for d in dets], dtype=torch.float32, device=self.device)
             bidx = torch.zeros(len(dets), dtype=torch.long, device=self.device)
