@@ -24,7 +24,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from workbench.backend.strategies import BACKENDS  # noqa: E402
+from workbench.backend.strategies import DEFAULT_BACKENDS as BACKENDS  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
 from workbench.pipeline import SUMMARY_KEYS, RunConfig, run  # noqa: E402
 

@@ -29,7 +29,7 @@ WEIGHTED = ("max-mixture", "averaging", "single")
 
 
 def main() -> None:
-    from workbench.backend.strategies import BACKENDS
+    from workbench.backend.strategies import DEFAULT_BACKENDS as BACKENDS
     from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
     from workbench.frontends.mhpe.frontend import SHIPPED_WEIGHTS
     from workbench.pipeline import RunConfig, run

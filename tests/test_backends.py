@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from workbench.backend.strategies import BACKENDS, make_backend
+from workbench.backend.strategies import DEFAULT_BACKENDS, make_backend
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.frontends.simulated import SimulatedFrontend
 from workbench.metrics import trajectory_metrics
@@ -53,7 +53,7 @@ def test_run_folder_summary_matches_evo_on_tum_files(tmp_path):
     res = run(ds, RunConfig(out=tmp_path, name="r", record=False, progress=False))
     summary = json.loads((tmp_path / "r" / "summary.json").read_text())
     assert summary["dataset"] == "synthetic" and summary["frames"] == 40 and summary["seed"] == 0
-    assert set(summary["backends"]) == set(BACKENDS)
+    assert set(summary["backends"]) == set(DEFAULT_BACKENDS)
     gt = file_interface.read_tum_trajectory_file(str(tmp_path / "r/trajectories/ground_truth.tum"))
     for name, vals in summary["backends"].items():
         assert set(vals) == set(SUMMARY_KEYS)

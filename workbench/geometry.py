@@ -101,6 +101,30 @@ def chordal_distance(Ra: np.ndarray, Rb: np.ndarray) -> float:
     return float(np.linalg.norm(np.asarray(Ra) - np.asarray(Rb)))
 
 
+def symmetric_chordal_distance(R_est: np.ndarray, R_gt: np.ndarray, discrete=(), axis=None) -> float:
+    """min over the symmetry group of ||R_est - R_gt S||_F: S = D R_axis(theta), D in {I} u
+    `discrete` (object-frame rotations), theta free when `axis` is given (continuous symmetry).
+
+    ||A - B||_F^2 = 6 - 2 tr(A^T B); with C = R_est^T R_gt D and a unit axis a,
+    tr(C R_a(theta)) = a'Ca + cos(theta) (tr C - a'Ca) + sin(theta) tr(C [a]x), whose maximum over
+    theta is a'Ca + sqrt(p^2 + q^2): closed form, no sampling."""
+    R_est = np.asarray(R_est, dtype=np.float64)
+    R_gt = np.asarray(R_gt, dtype=np.float64)
+    best = -np.inf
+    for D in [np.eye(3), *[np.asarray(d, dtype=np.float64) for d in discrete]]:
+        C = R_est.T @ R_gt @ D
+        if axis is None:
+            tr = float(np.trace(C))
+        else:
+            a = np.asarray(axis, dtype=np.float64)
+            a = a / np.linalg.norm(a)
+            ax = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+            aca = float(a @ C @ a)
+            tr = aca + float(np.hypot(np.trace(C) - aca, np.trace(C @ ax)))
+        best = max(best, tr)
+    return float(np.sqrt(max(6.0 - 2.0 * best, 0.0)))
+
+
 def project_to_so3(M: np.ndarray) -> np.ndarray:
     """Closest rotation to a 3x3 matrix in the Frobenius norm (SVD, det = +1)."""
     U, _, Vt = np.linalg.svd(M)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from workbench.geometry import chordal_distance, inv, rotation_angle_deg, transform_points
+from workbench.geometry import chordal_distance, inv, rotation_angle_deg, symmetric_chordal_distance, transform_points
 
 
 def add_error(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray) -> float:
@@ -85,12 +85,27 @@ def landmark_errors(est: dict[str, np.ndarray], gt: dict[str, np.ndarray]) -> di
     }
 
 
-def landmark_summary(est: dict[str, np.ndarray], gt: dict[str, np.ndarray]) -> dict[str, float | None]:
+def symmetric_landmark_error(T_est: np.ndarray, T_gt: np.ndarray, symmetry) -> float:
+    """Chordal distance up to the object's symmetries (a `Symmetry`): its discrete rotations and
+    its axis. An axis broken by a feature (the mug's handle) is not a symmetry of the object, so
+    it does not count here."""
+    axis = symmetry.axis if symmetry is not None and symmetry.feature is None else None
+    discrete = symmetry.discrete_rotations() if symmetry is not None else ()
+    return symmetric_chordal_distance(T_est[:3, :3], T_gt[:3, :3], discrete, axis)
+
+
+def landmark_summary(est: dict[str, np.ndarray], gt: dict[str, np.ndarray], models: dict | None = None) -> dict[str, float | None]:
+    """Mean landmark translation error, the paper's chordal distance, and (with models) the
+    chordal distance up to each object's symmetries."""
     errs = landmark_errors(est, gt)
     if not errs:
-        return {"landmark_translation_mean_m": None, "landmark_chordal_mean": None}
+        return {"landmark_translation_mean_m": None, "landmark_chordal_mean": None, "landmark_chordal_sym_mean": None}
     v = np.array(list(errs.values()))
-    return {"landmark_translation_mean_m": float(v[:, 0].mean()), "landmark_chordal_mean": float(v[:, 1].mean())}
+    out = {"landmark_translation_mean_m": float(v[:, 0].mean()), "landmark_chordal_mean": float(v[:, 1].mean()), "landmark_chordal_sym_mean": None}
+    if models is not None:
+        sym = [symmetric_landmark_error(est[n], gt[n], models[n].symmetry if n in models else None) for n in errs]
+        out["landmark_chordal_sym_mean"] = float(np.mean(sym))
+    return out
 
 
 def per_frame_camera_errors(est: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

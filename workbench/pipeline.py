@@ -20,7 +20,7 @@ from tqdm import tqdm
 from workbench import plots, record
 from workbench.backend.maxmix import NullHypothesis
 from workbench.backend.slam import ObjectSlam, SlamParams
-from workbench.backend.strategies import BACKENDS, make_backend
+from workbench.backend.strategies import DEFAULT_BACKENDS, make_backend
 from workbench.datasets.base import Dataset, DatasetError
 from workbench.datasets.tum import write_tum
 from workbench.frontends.file import FileFrontend, HypothesisFileError
@@ -40,6 +40,7 @@ SUMMARY_KEYS = (
     "rpe_translation_rmse_m",
     "landmark_translation_mean_m",
     "landmark_chordal_mean",
+    "landmark_chordal_sym_mean",
     "seconds_per_frame",
 )
 
@@ -48,7 +49,7 @@ SUMMARY_KEYS = (
 class RunConfig:
     out: Path = Path("recordings")
     name: str = "run"
-    backends: tuple[str, ...] = BACKENDS
+    backends: tuple[str, ...] = DEFAULT_BACKENDS
     seed: int = 0
     frontend: str = "simulated"  # or "file" (hypotheses_file) or "mhpe" (weights)
     hypotheses_file: Path | None = None
@@ -186,7 +187,7 @@ def run(dataset: Dataset, config: RunConfig, announce=None) -> RunResult:
             hyps, icp = raw, None
             if config.icp is not None:
                 hyps, icp = _refine(dataset, frame, raw, config.icp)
-            rows = table.add(frame, hyps, icp)
+            rows = table.add(frame, hyps, icp) if config.tables else None  # ADD-S of every hypothesis: costly
             n_switch = {n: len(s.switch_events) for n, s in backends.items()}
             for slam in backends.values():
                 slam.step(frame, hyps, first_pose)
@@ -355,7 +356,7 @@ def _summary(dataset, config, frontend, backends, frames_done, stamps, gt_poses,
         try:
             if have_gt and len(frames_done) >= 2:
                 m.update(trajectory_metrics(np.array(stamps), slam.cameras(), np.stack(gt_poses)))
-            m.update(landmark_summary(slam.landmarks(), dataset.gt_landmarks))
+            m.update(landmark_summary(slam.landmarks(), dataset.gt_landmarks, dataset.models))
         except Exception as exc:  # a metric must not cost the run its other outputs
             log.error("%s: metrics failed (%s: %s); the trajectories are still written", name, type(exc).__name__, exc)
             m["error"] = f"{type(exc).__name__}: {exc}"

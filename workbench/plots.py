@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
-def _color(name: str):
+def color(name: str):
     from workbench.record import BACKEND_COLORS
 
     return tuple(c / 255 for c in BACKEND_COLORS.get(name, (0, 0, 0)))
@@ -23,8 +23,8 @@ def running_errors(path: Path, frames: np.ndarray, series: dict[str, tuple[np.nd
     fig, (a, b) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
     # The first camera is anchored at the ground truth (error 0): left out of the log-scale plot.
     for name, (rot, trans) in series.items():
-        a.plot(frames[1:], rot[1:], label=name, color=_color(name))
-        b.plot(frames[1:], trans[1:], label=name, color=_color(name))
+        a.plot(frames[1:], rot[1:], label=name, color=color(name))
+        b.plot(frames[1:], trans[1:], label=name, color=color(name))
     a.set_ylabel("rotation error, running mean (deg)")
     b.set_ylabel("translation error, running mean (m)")
     b.set_xlabel("frame")
@@ -41,7 +41,7 @@ def landmark_errors(path: Path, frames: np.ndarray, series: dict[str, np.ndarray
     """series: backend -> mean landmark translation error (m) of the online estimate per frame."""
     fig, ax = plt.subplots(figsize=(8, 3.5))
     for name, err in series.items():
-        ax.plot(frames, err, label=name, color=_color(name))
+        ax.plot(frames, err, label=name, color=color(name))
     ax.set_xlabel("frame")
     ax.set_ylabel("mean landmark translation error (m)")
     ax.grid(alpha=0.3)
@@ -58,13 +58,13 @@ def top_view(path: Path, trajectories: dict[str, np.ndarray], objects_gt: dict[s
     axes = np.sort(np.argsort(np.ptp(gt, axis=0))[::-1][:2])
     fig, ax = plt.subplots(figsize=(7, 7))
     for name, p in trajectories.items():
-        ax.plot(p[:, axes[0]], p[:, axes[1]], label=name, color=_color(name), lw=2.2 if name == "ground_truth" else 1.2)
+        ax.plot(p[:, axes[0]], p[:, axes[1]], label=name, color=color(name), lw=2.2 if name == "ground_truth" else 1.2)
     for name, T in objects_gt.items():
         ax.scatter(T[axes[0], 3], T[axes[1], 3], marker="*", s=120, color="k")
         ax.annotate(name, (T[axes[0], 3], T[axes[1], 3]), fontsize=7)
     for backend, objs in objects_est.items():
         for T in objs.values():
-            ax.scatter(T[axes[0], 3], T[axes[1], 3], marker="o", s=18, color=_color(backend))
+            ax.scatter(T[axes[0], 3], T[axes[1], 3], marker="o", s=18, color=color(backend))
     ax.set_aspect("equal")
     ax.set_xlabel("xyz"[axes[0]] + " (m)")
     ax.set_ylabel("xyz"[axes[1]] + " (m)")

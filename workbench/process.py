@@ -11,7 +11,8 @@ import logging
 import sys
 from pathlib import Path
 
-from workbench.backend.strategies import BACKENDS
+from workbench.backend.slam import SlamParams
+from workbench.backend.strategies import BACKENDS, DEFAULT_BACKENDS
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -33,10 +34,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--equal-weights", action="store_true", help="mhpe: give every hypothesis the same weight (ignore the learned weight branch)")
     p.add_argument("--hypotheses", dest="hypotheses_file", type=Path, help="--frontend file: table (parquet/CSV) of frame, object, hypothesis, qw..qz, tx..tz[, weight]")
     p.add_argument("--icp", action="store_true", help="refine every hypothesis against the depth image (open3d ICP) before the back ends")
-    p.add_argument("--backend", action="append", choices=BACKENDS, help="back end to run (repeatable; default: all)")
+    p.add_argument("--backend", action="append", choices=BACKENDS, help="back end to run (repeatable; default: all but hybrid)")
     p.add_argument("-n", "--num-hypotheses", type=int, default=None, help="N hypotheses per object (simulator, default 5; with --weights: the N the checkpoint must have)")
     p.add_argument("--inclusion-rate", type=float, default=0.9, help="simulator: P(a near-truth hypothesis is included)")
-    p.add_argument("--null-hypothesis", action="store_true", help="max-mixture: add a wide 'all hypotheses wrong' component")
+    p.add_argument("--null-hypothesis", action="store_true", help="max-mixture and hybrid: add a wide 'all hypotheses wrong' component")
+    p.add_argument("--hybrid-leaves", type=int, default=SlamParams.hybrid_leaves,
+                   help=f"hybrid: joint mode assignments kept after each update (default {SlamParams.hybrid_leaves})")
     p.add_argument("--no-record", action="store_true", help="do not write recording.rrd")
     p.add_argument("--no-images", action="store_true", help="do not render / read images (faster; back ends only)")
     p.add_argument("--no-plots", action="store_true")
@@ -106,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = RunConfig(
         out=args.out,
         name=name,
-        backends=tuple(args.backend) if args.backend else BACKENDS,
+        backends=tuple(args.backend) if args.backend else DEFAULT_BACKENDS,
         seed=args.seed,
         frontend=args.frontend,
         hypotheses_file=args.hypotheses_file,
@@ -116,6 +119,7 @@ def main(argv: list[str] | None = None) -> int:
         expect_n=args.num_hypotheses,
         icp=IcpParams() if args.icp else None,
         null_hypothesis=NullHypothesis() if args.null_hypothesis else None,
+        slam=SlamParams(hybrid_leaves=args.hybrid_leaves),
         record=not args.no_record,
         recording_path=getattr(args, "save", None),
         connect_url=(getattr(args, "url", None) or "") if getattr(args, "connect", False) else None,
@@ -147,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 MAX_HYPOTHESES = 64  # a max-mixture of more components per observation costs more than it can tell
+MAX_HYBRID_LEAVES = 1000
 MAX_SYNTHETIC_FRAMES = 1_000_000  # the built-in scene keeps its whole trajectory in memory (~130 MB at this length)
 
 
@@ -162,6 +167,8 @@ def check_limits(args) -> str | None:
             return f"--frames {args.frames}: the built-in scene runs at most {MAX_SYNTHETIC_FRAMES:,} frames"
     if not 0.0 <= args.inclusion_rate <= 1.0:
         return f"--inclusion-rate {args.inclusion_rate}: a probability, 0 to 1"
+    if not 1 <= args.hybrid_leaves <= MAX_HYBRID_LEAVES:
+        return f"--hybrid-leaves {args.hybrid_leaves}: 1 to {MAX_HYBRID_LEAVES} (each update's cost grows with it)"
     return None
 
 
@@ -182,8 +189,8 @@ def _print_summary(summary: dict) -> None:
     rows = summary["backends"]
     if not rows:
         return
-    cols = ["ape_translation_rmse_m", "ape_rotation_mean_deg", "rpe_translation_rmse_m", "landmark_translation_mean_m", "landmark_chordal_mean", "seconds_per_frame"]
-    short = ["APE t (m)", "APE R (deg)", "RPE t (m)", "lm t (m)", "lm chordal", "s/frame"]
+    cols = ["ape_translation_rmse_m", "ape_rotation_mean_deg", "rpe_translation_rmse_m", "landmark_translation_mean_m", "landmark_chordal_mean", "landmark_chordal_sym_mean", "seconds_per_frame"]
+    short = ["APE t (m)", "APE R (deg)", "RPE t (m)", "lm t (m)", "lm chordal", "lm sym", "s/frame"]
     print(f"{'back end':<12}" + "".join(f"{s:>12}" for s in short))
     for name, m in rows.items():
         print(f"{name:<12}" + "".join(f"{m[c]:>12.4f}" if m[c] is not None else f"{'-':>12}" for c in cols))

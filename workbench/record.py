@@ -45,6 +45,7 @@ BACKEND_COLORS = {
     "single": (150, 80, 200),
     "oracle": (60, 180, 90),
     "odometry": (120, 120, 120),
+    "hybrid": (230, 90, 190),
     "ground_truth": (20, 20, 20),
     "odometry_input": (170, 170, 170),
 }

@@ -43,6 +43,12 @@ class SlamParams:
     relinearize_skip: int = 1
     final_iterations: int = 3  # extra iSAM2 updates at the end for the final smoothed estimate
     switch_window: int = 30  # re-check this many earlier observations of each object seen, per frame
+    # hybrid back end (workbench.backend.hybrid): leaves kept per update, marginal above which a
+    # mode is fixed, frames between relinearisations, views of a new landmark added together
+    hybrid_leaves: int = 5
+    hybrid_init_views: int = 3
+    hybrid_fix_threshold: float = 0.99
+    hybrid_relinearize_every: int = 10
 
 
 @dataclass
@@ -64,6 +70,7 @@ class ObservationRecord:
     chosen: int | None
     active_online: int | None = None  # active component right after this frame's update
     active_now: int | None = None  # at the latest re-check (switch detection)
+    mode_key: int | None = None  # hybrid back end: the observation's discrete key
 
 
 class Strategy(Protocol):

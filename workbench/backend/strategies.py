@@ -5,6 +5,8 @@ Every strategy sees the same hypotheses; they differ only in the factor they add
 - averaging: a Gaussian factor on the mean hypothesis (chordal mean rotation, mean translation);
 - random: a Gaussian factor on one hypothesis drawn uniformly (seeded) — a single-hypothesis system;
 - single: a Gaussian factor on the first branch;
+- hybrid: the max-mixture's components as the modes of a hybrid factor, solved by GTSAM's
+  HybridSmoother (`workbench.backend.hybrid`): inference over the discrete choice itself;
 - oracle: a Gaussian factor on the hypothesis closest to the ground truth (an upper bound);
 - odometry: no object factors.
 """
@@ -22,7 +24,10 @@ from workbench.geometry import average_poses
 from workbench.metrics import add_error
 from workbench.records import Frame, ObjectModel, PoseHypotheses
 
-BACKENDS = ("max-mixture", "averaging", "random", "single", "oracle", "odometry")
+BACKENDS = ("max-mixture", "averaging", "random", "single", "oracle", "odometry", "hybrid")
+# What a run uses unless told: the paper's method and baselines. hybrid costs ~4x max-mixture
+# per frame; ask for it with --backend hybrid.
+DEFAULT_BACKENDS = BACKENDS[:-1]
 
 
 class _Base:
@@ -142,6 +147,16 @@ class MaxMixtureStrategy(_Base):
         return hyps.poses[medoid_index(hyps.poses)]
 
 
+class HybridStrategy(MaxMixtureStrategy):
+    """The same components (and null component) and landmark start as max-mixture; the factor
+    is built by `HybridSlam`."""
+
+    name = "hybrid"
+
+    def observation(self, kc, ko, hyps, frame):
+        raise NotImplementedError("hybrid observations are built by workbench.backend.hybrid.HybridSlam")
+
+
 def medoid_index(poses: np.ndarray) -> int:
     t = poses[:, :3, 3]
     return int(np.argmin(np.linalg.norm(t[:, None] - t[None], axis=2).sum(axis=1)))
@@ -154,6 +169,7 @@ _STRATEGIES = {
     "single": Single,
     "oracle": Oracle,
     "odometry": OdometryOnly,
+    "hybrid": HybridStrategy,
 }
 
 
@@ -169,5 +185,9 @@ def make_backend(
         raise ValueError(f"unknown back end {name!r}; choose from {', '.join(BACKENDS)}")
     params = params or SlamParams()
     cls = _STRATEGIES[name]
-    strategy = cls(models, params, seed, null) if cls is MaxMixtureStrategy else cls(models, params, seed)
+    strategy = cls(models, params, seed, null) if issubclass(cls, MaxMixtureStrategy) else cls(models, params, seed)
+    if cls is HybridStrategy:
+        from workbench.backend.hybrid import HybridSlam
+
+        return HybridSlam(strategy, odometry_sigmas, params)
     return ObjectSlam(strategy, odometry_sigmas, params)

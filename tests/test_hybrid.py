@@ -1,0 +1,106 @@
+"""The hybrid back end: one discrete mode per observation, solved by GTSAM's HybridSmoother."""
+
+import json
+
+import numpy as np
+import polars as pl
+import pytest
+
+from workbench.backend.maxmix import NullHypothesis
+from workbench.backend.strategies import make_backend
+from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
+from workbench.frontends.simulated import SimulatedFrontend, SimulatorConfig
+from workbench.metrics import trajectory_metrics
+from workbench.pipeline import SUMMARY_KEYS, RunConfig, run
+from workbench.records import PoseHypotheses
+
+# Every wrong hypothesis spurious (no symmetric look-alikes) and the near-truth one always there:
+# each observation has exactly one right mode, the oracle's.
+UNAMBIGUOUS = SimulatorConfig(inclusion_rate=1.0, spurious_fraction=1.0, seed=4)
+
+
+def _run(frames, seed, names, sim, null=None, mutate=None):
+    ds = SyntheticDataset(SyntheticConfig(frames=frames, seed=seed, render=False))
+    fe = SimulatedFrontend(ds.models, sim)
+    bes = {n: make_backend(n, ds.models, ds.odometry_noise.sigmas(), seed=seed, null=null) for n in names}
+    gt, st = [], []
+    for f in ds:
+        h = fe(f)
+        if mutate is not None:
+            h = mutate(f, h)
+        for b in bes.values():
+            b.step(f, h, first_pose=ds.camera_poses[0])
+        gt.append(f.gt_camera_pose)
+        st.append(f.timestamp)
+    for b in bes.values():
+        b.finish()
+    return bes, {n: trajectory_metrics(np.array(st), b.cameras(), np.stack(gt))["ape_translation_rmse_m"] for n, b in bes.items()}
+
+
+@pytest.fixture(scope="module")
+def unambiguous():
+    return _run(60, 3, ["hybrid", "max-mixture", "oracle", "odometry"], UNAMBIGUOUS)
+
+
+def test_hybrid_picks_the_true_mode(unambiguous):
+    bes, ape = unambiguous
+    hyb, oracle = bes["hybrid"], bes["oracle"]
+    truth = [r.chosen for r in oracle.records]
+    modes = hyb.final_active()
+    assert len(modes) == len(truth) > 200
+    right = np.mean([m == t for m, t in zip(modes, truth)])
+    assert right > 0.97, right
+    assert ape["hybrid"] < 1.2 * ape["oracle"] and ape["hybrid"] < 0.1 * ape["odometry"], ape
+
+
+def test_hybrid_matches_max_mixture_where_modes_are_unambiguous(unambiguous):
+    bes, ape = unambiguous
+    same = np.mean([a == b for a, b in zip(bes["hybrid"].final_active(), bes["max-mixture"].final_active())])
+    assert same > 0.97, same
+    assert ape["hybrid"] == pytest.approx(ape["max-mixture"], rel=0.2), ape
+
+
+def test_hybrid_null_mode_takes_hypotheses_that_are_all_wrong():
+    # every 4th view of the can (not its first) gets five hypotheses 3 diameters off: with the
+    # null component the hybrid explains them by the null mode (index N) instead of bending the map
+    def corrupt(frame, hyps):
+        out = []
+        for h in hyps:
+            if h.object == "can" and frame.index % 4 == 2:
+                P = h.poses.copy()
+                P[:, :3, 3] += np.array([0.0, 0.0, 3 * 0.5])
+                h = PoseHypotheses(h.object, P)
+            out.append(h)
+        return out
+
+    bes, ape = _run(60, 3, ["hybrid"], UNAMBIGUOUS, null=NullHypothesis(), mutate=corrupt)
+    hyb = bes["hybrid"]
+    modes = hyb.final_active()
+    bad = [m for r, m in zip(hyb.records, modes) if r.object == "can" and r.frame % 4 == 2]
+    good = [m for r, m in zip(hyb.records, modes) if not (r.object == "can" and r.frame % 4 == 2)]
+    assert len(bad) > 5 and np.mean([m == 5 for m in bad]) > 0.9, bad
+    assert np.mean([m == 5 for m in good]) < 0.05
+
+
+def test_hybrid_in_a_run_writes_every_output(tmp_path):
+    ds = SyntheticDataset(SyntheticConfig(frames=25, seed=1))
+    res = run(ds, RunConfig(out=tmp_path, name="r", backends=("max-mixture", "hybrid"), frontend="simulated", progress=False))
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert set(summary["backends"]["hybrid"]) == set(SUMMARY_KEYS)
+    assert summary["backends"]["hybrid"]["ape_translation_rmse_m"] < 0.2
+    assert (tmp_path / "r" / "trajectories" / "hybrid.tum").read_text().count("\n") == 25
+    hyp = pl.read_parquet(tmp_path / "r" / "hypotheses.parquet").filter(pl.col("backend") == "hybrid")
+    per_obs = hyp.group_by("frame", "object").agg(pl.col("active_final").sum().alias("n"), pl.col("active_online").sum().alias("m"))
+    assert per_obs.height > 50 and (per_obs["n"] == 1).all() and (per_obs["m"] == 1).all()  # one chosen mode each
+    modes = res.backends["hybrid"].final_active()
+    chosen = hyp.filter(pl.col("active_final")).sort("frame", "object")["hypothesis"].to_list()
+    recs = sorted(zip(((r.frame, r.object) for r in res.backends["hybrid"].records), modes))
+    assert chosen == [m for _, m in recs]
+
+    from rerun.chunk import RrdReader
+
+    store = RrdReader(str(tmp_path / "r" / "recording.rrd")).stream().collect()
+    t = pl.from_arrow(store.reader(index="frame", contents="/errors/hybrid/**").to_arrow_table())
+    assert t.height == 25
+    h3 = pl.from_arrow(store.reader(index="frame", contents="/world/hybrid/camera/hypotheses/**").to_arrow_table())
+    assert any(c.endswith(":Transform3D:translation") for c in h3.columns)
