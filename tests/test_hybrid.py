@@ -19,6 +19,11 @@ from workbench.records import PoseHypotheses
 UNAMBIGUOUS = SimulatorConfig(inclusion_rate=1.0, spurious_fraction=1.0, seed=4)
 
 
+def _modes(slam) -> dict:
+    """(frame, object) -> final mode; records of different back ends need not be in the same order."""
+    return {(r.frame, r.object): m for r, m in zip(slam.records, slam.final_active())}
+
+
 def _run(frames, seed, names, sim, null=None, mutate=None):
     ds = SyntheticDataset(SyntheticConfig(frames=frames, seed=seed, render=False))
     fe = SimulatedFrontend(ds.models, sim)
@@ -44,18 +49,18 @@ def unambiguous():
 
 def test_hybrid_picks_the_true_mode(unambiguous):
     bes, ape = unambiguous
-    hyb, oracle = bes["hybrid"], bes["oracle"]
-    truth = [r.chosen for r in oracle.records]
-    modes = hyb.final_active()
-    assert len(modes) == len(truth) > 200
-    right = np.mean([m == t for m, t in zip(modes, truth)])
+    truth = {(r.frame, r.object): r.chosen for r in bes["oracle"].records}
+    modes = _modes(bes["hybrid"])
+    assert modes.keys() == truth.keys() and len(modes) > 200
+    right = np.mean([modes[k] == truth[k] for k in truth])
     assert right > 0.97, right
     assert ape["hybrid"] < 1.2 * ape["oracle"] and ape["hybrid"] < 0.1 * ape["odometry"], ape
 
 
 def test_hybrid_matches_max_mixture_where_modes_are_unambiguous(unambiguous):
     bes, ape = unambiguous
-    same = np.mean([a == b for a, b in zip(bes["hybrid"].final_active(), bes["max-mixture"].final_active())])
+    hyb, mm = _modes(bes["hybrid"]), _modes(bes["max-mixture"])
+    same = np.mean([hyb[k] == mm[k] for k in mm])
     assert same > 0.97, same
     assert ape["hybrid"] == pytest.approx(ape["max-mixture"], rel=0.2), ape
 

@@ -27,9 +27,13 @@ def sqrt_information(cov: np.ndarray) -> np.ndarray:
 
 @dataclass
 class NullHypothesis:
-    """An extra wide component meaning 'all N hypotheses are wrong' (beyond the paper; off by default)."""
+    """An extra wide component meaning 'all N hypotheses are wrong' (beyond the paper; off by default).
 
-    weight: float = 0.02
+    Tuned on seeds 10-11 of the built-in scene over inclusion rates 0.9-0.1 and a harsh front end
+    (benchmarks/degradation.py --tune): the weight and width that kept max-mixture closest to
+    odometry alone at its worst condition."""
+
+    weight: float = 0.005
     sigma_scale: float = 30.0  # its covariance is the components' scaled by sigma_scale**2
 
 

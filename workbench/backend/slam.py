@@ -46,7 +46,7 @@ class SlamParams:
     # hybrid back end (workbench.backend.hybrid): leaves kept per update, marginal above which a
     # mode is fixed, frames between relinearisations, views of a new landmark added together
     hybrid_leaves: int = 5
-    hybrid_init_views: int = 3
+    hybrid_init_views: int = 5  # 5 vs 3 vs 8 tuned on seeds 10-11 (benchmarks/README.md)
     hybrid_fix_threshold: float = 0.99
     hybrid_relinearize_every: int = 10
 
