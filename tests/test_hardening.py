@@ -101,7 +101,7 @@ def _recorded_frames(path: Path) -> set[int]:
     from rerun.chunk import RrdReader
 
     store = RrdReader(str(path)).stream().collect()
-    t = pl.from_arrow(store.reader(index="frame", contents="/errors/max-mixture/**").to_arrow_table())
+    t = pl.from_arrow(store.reader(index="frame", contents="/errors/camera_translation_m/max-mixture").to_arrow_table())
     return set(t["frame"].to_list())
 
 

@@ -105,7 +105,7 @@ def test_hybrid_in_a_run_writes_every_output(tmp_path):
     from rerun.chunk import RrdReader
 
     store = RrdReader(str(tmp_path / "r" / "recording.rrd")).stream().collect()
-    t = pl.from_arrow(store.reader(index="frame", contents="/errors/hybrid/**").to_arrow_table())
+    t = pl.from_arrow(store.reader(index="frame", contents="/errors/camera_translation_m/hybrid").to_arrow_table())
     assert t.height == 25
     h3 = pl.from_arrow(store.reader(index="frame", contents="/world/hybrid/camera/hypotheses/**").to_arrow_table())
     assert any(c.endswith(":Transform3D:translation") for c in h3.columns)

@@ -47,7 +47,7 @@ def test_default_run_writes_folder_and_recording(tmp_path):
         assert part in cols, part
     assert "Pinhole" in str(store.summary())  # logged once, static
     # the logged per-frame error of a back end equals the one recomputed from its online estimate
-    err = pl.from_arrow(store.reader(index="frame", contents="/errors/max-mixture/**").to_arrow_table())
+    err = pl.from_arrow(store.reader(index="frame", contents="/errors/camera_translation_m/max-mixture").to_arrow_table())
     assert err.height == 15
     verify = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(folder / "recording.rrd")], capture_output=True, text=True)
     assert verify.returncode == 0, verify.stderr

@@ -49,7 +49,7 @@ def test_recording_entities_and_frames(run_folder):
     assert any(c.endswith(":Transform3D:translation") for c in hyp3d.columns)
     assert len({c.split("/")[5] for c in hyp3d.columns if c.startswith("/world/")}) == 5  # all five objects
     for backend in run_folder.backends:
-        errs = _table(store, f"/errors/{backend}/**")
+        errs = _table(store, f"/errors/camera_translation_m/{backend}")
         assert errs.height == N_FRAMES, backend
     logs = pl.from_arrow(store.reader(index="log_time", contents="/log").to_arrow_table())
     text = logs[next(c for c in logs.columns if c.endswith("TextLog:text"))].to_list()

@@ -148,7 +148,8 @@ def run(dataset: Dataset, config: RunConfig, announce=None) -> RunResult:
     if config.record:
         image_backend = "max-mixture" if "max-mixture" in backends else next(iter(backends), None)
         rec_path = Path(config.recording_path) if config.recording_path else folder / "recording.rrd"
-        rec = record.Recorder(rec_path, config.connect_url, config.serve, image_backend)
+        rec = record.Recorder(rec_path, config.connect_url, config.serve, image_backend, backends=tuple(backends), show_frontend=config.icp is not None,
+                              objects=[T[:3, 3].tolist() for T in dataset.gt_landmarks.values()] or None)
         record.log_models(rec, dataset.models)
         record.log_text(rec, f"{dataset.name}: front end {frontend}, back ends {', '.join(backends) or 'none'}")
     guard = OutputGuard(folder, rec_path if rec is not None else None)
@@ -307,7 +308,7 @@ def _log_frame(rec, dataset, frame, raw, hyps, refined, backends, n_switch, gt_p
         cam = slam.online_cameras[-1]
         record.log_estimate_camera(rec, name, cam)
         status = _status(slam, frame.index)
-        record.log_active(rec, name, status)
+        record.log_active(rec, name, status, dataset.models)
         if slam.strategy.switches:  # per-branch status exists for max-mixture only
             record.log_hypotheses(rec, f"world/{name}/camera/hypotheses", hyps, dataset.models, status)
         if name == rec.image_backend:
@@ -317,7 +318,7 @@ def _log_frame(rec, dataset, frame, raw, hyps, refined, backends, n_switch, gt_p
         if every:
             record.log_path(rec, f"world/{name}/trajectory", np.array([C[:3, 3] for C in slam.online_cameras]), record.BACKEND_COLORS.get(name, (0, 0, 0)))
         for f_now, r, old, new in slam.switch_events[n_switch[name] :]:
-            record.log_text(rec, f"{name}: {r.object} seen at frame {r.frame} switched from branch {old} to {new}")
+            record.log_text(rec, f"frame {f_now}: {name}: {r.object} (observed at frame {r.frame}) switched from branch {old} to {new}")
         rot = trans = None
         if frame.gt_camera_pose is not None:
             r_, t_ = per_frame_camera_errors(cam[None], frame.gt_camera_pose[None])

@@ -15,8 +15,8 @@ Entity tree:
   world/<backend>/camera/hypotheses/<obj>/<j>  hypotheses placed by that estimate; colour = status, label = branch
   world/<backend>/landmarks/<obj>              online landmark estimates; final/ the smoothed result at the end
   world/<backend>/trajectory                   the whole optimised trajectory (every few frames and at the end)
-  active/<backend>/<obj>                       active component (branch index) of each new observation
-  errors/<backend>/{rotation_deg,translation_m,landmark_m}   per-frame errors against ground truth
+  active/<backend>/<obj>                       active component (branch index) of each new observation, as points
+  errors/{camera_translation_m,camera_rotation_deg,landmark_m}/<backend>   per-frame errors against ground truth
   log                                          text log: skipped frames, warnings, component switches
 """
 
@@ -51,19 +51,38 @@ BACKEND_COLORS = {
 }
 
 
-def blueprint() -> rrb.Blueprint:
+ERROR_SERIES = (("camera_translation_m", "Camera translation error (m)"), ("camera_rotation_deg", "Camera rotation error (°)"),
+                ("landmark_m", "Landmark translation error (m)"))
+
+
+def blueprint(backends: tuple[str, ...] = (), focus: str | None = None, show_frontend: bool = False, objects: list | None = None) -> rrb.Blueprint:
+    """The default layout, built for "where did ambiguity break the run?": the 3D view shows the
+    objects, hypotheses and trajectories of the back end in focus (the others and the depth cloud
+    are in the tree, hidden: one click shows them), the image with the hypotheses projected, the
+    errors one quantity per plot, the focus back end's active branch per object as points, the
+    log, on the `frame` timeline, paused. objects: world positions of the objects (ground-truth
+    landmarks), where the 3D eye looks."""
+    hidden = {DEPTH: rrb.EntityBehavior(visible=False)}
+    hidden |= {f"world/{b}": rrb.EntityBehavior(visible=False) for b in backends if b != focus}
+    if not show_frontend:  # the front end's hypotheses before ICP: only worth showing with --icp
+        hidden["world/ground_truth/camera/hypotheses_frontend"] = rrb.EntityBehavior(visible=False)
+    eye = None
+    if objects:
+        c = np.mean(objects, axis=0)
+        d = max(2.5 * float(np.max(np.linalg.norm(np.asarray(objects) - c, axis=1))), 1.0)
+        eye = rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=(c + np.array([d, -d, 0.8 * d])).tolist(), look_target=c.tolist(), eye_up=[0.0, 0.0, 1.0])
+    plots = [rrb.TimeSeriesView(name=title, origin=f"errors/{key}") for key, title in ERROR_SERIES]
+    right = [rrb.Spatial2DView(name="Image + hypotheses", origin=IMAGE), *plots]
+    if focus is not None:
+        right.append(rrb.TimeSeriesView(name=f"Active branch per object ({focus})", origin=f"active/{focus}"))
+    right.append(rrb.TextLogView(name="Log", origin="log"))
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(name="3D", origin="world"),
-            rrb.Vertical(
-                rrb.Spatial2DView(name="Image + hypotheses", origin=IMAGE),
-                rrb.TimeSeriesView(name="Camera error", origin="errors"),
-                rrb.TimeSeriesView(name="Active component", origin="active"),
-                rrb.TextLogView(name="Log", origin="log"),
-                row_shares=[3, 2, 2, 2],
-            ),
+            rrb.Spatial3DView(name=f"3D: objects, hypotheses, {focus or 'estimates'}", origin="world", overrides=hidden, eye_controls=eye),
+            rrb.Vertical(*right, row_shares=[4] + [2] * (len(right) - 2) + [2]),
             column_shares=[3, 2],
         ),
+        rrb.TimePanel(timeline="frame", play_state="paused", state="collapsed"),
         collapse_panels=True,
     )
 
@@ -77,12 +96,12 @@ class RecordingProcess:
     The child ignores SIGINT so that Ctrl-C reaches only the run (which finishes its frame).
     """
 
-    def __init__(self, path: Path, connect_url: str | None = None, serve: bool = False):
+    def __init__(self, path: Path, connect_url: str | None = None, serve: bool = False, layout: dict | None = None):
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")  # a clean interpreter: no torch, EGL or gtsam state copied
         r, self._w = ctx.Pipe(duplex=False)
-        self._proc = ctx.Process(target=_writer_main, args=(r, str(path), connect_url, serve), daemon=False, name="rrd-writer")
+        self._proc = ctx.Process(target=_writer_main, args=(r, str(path), connect_url, serve, layout or {}), daemon=False, name="rrd-writer")
         self._proc.start()
         r.close()
         self.dead = False
@@ -160,7 +179,7 @@ def _decode(encoded: list[tuple[str, str | None, str | None, bytes]]) -> list:
     return out
 
 
-def _writer_main(conn, path: str, connect_url: str | None, serve: bool) -> None:
+def _writer_main(conn, path: str, connect_url: str | None, serve: bool, layout: dict) -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -171,7 +190,7 @@ def _writer_main(conn, path: str, connect_url: str | None, serve: bool) -> None:
     if serve:
         sinks.append(rr.GrpcServerSink())
     rec.set_sinks(*sinks)
-    rec.send_blueprint(blueprint())
+    rec.send_blueprint(blueprint(**layout))
     try:
         while True:
             msg = conn.recv()
@@ -195,9 +214,11 @@ def _writer_main(conn, path: str, connect_url: str | None, serve: bool) -> None:
 class Recorder:
     """The recording (in its writer process) plus what has been logged statically."""
 
-    def __init__(self, path: Path, connect_url: str | None = None, serve: bool = False, image_backend: str | None = None, points_per_hypothesis: int = 100, points_2d: int = 40):
+    def __init__(self, path: Path, connect_url: str | None = None, serve: bool = False, image_backend: str | None = None, points_per_hypothesis: int = 100, points_2d: int = 40,
+                 backends: tuple[str, ...] = (), show_frontend: bool = False, objects: list | None = None):  # fmt: skip
         path.parent.mkdir(parents=True, exist_ok=True)
-        self.rec = RecordingProcess(path, connect_url, serve)
+        layout = {"backends": tuple(backends), "focus": image_backend, "show_frontend": show_frontend, "objects": objects}
+        self.rec = RecordingProcess(path, connect_url, serve, layout)
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self.n_points = points_per_hypothesis
         self.n_points_2d = points_2d
@@ -337,10 +358,18 @@ def log_hypotheses_2d(r: Recorder, backend: str, hyps: list[PoseHypotheses], mod
     r.clear_missing(prefix, present)
 
 
-def log_active(r: Recorder, backend: str, status: dict[str, int | None]) -> None:
+def log_active(r: Recorder, backend: str, status: dict[str, int | None], models: dict[str, ObjectModel]) -> None:
+    """The active branch of each observation as one point per frame (a line would join branches
+    that are not neighbours); a switch shows as a jump between rows."""
     for obj, j in status.items():
-        if j is not None:
-            r.rec.log(f"active/{backend}/{obj}", rr.Scalars(float(j)))
+        if j is None:
+            continue
+        ent = f"active/{backend}/{obj}"
+        if ent not in r._static:
+            r._static.add(ent)
+            color = models[obj].color if obj in models else (200, 200, 200)
+            r.rec.log(ent, rr.SeriesPoints(colors=[color], names=[obj], markers=["circle"], marker_sizes=[3.0]), static=True)
+        r.rec.log(ent, rr.Scalars(float(j)))
 
 
 def log_landmarks(r: Recorder, backend: str, landmarks: dict[str, np.ndarray], models: dict[str, ObjectModel], final: bool = False) -> None:
@@ -352,9 +381,15 @@ def log_landmarks(r: Recorder, backend: str, landmarks: dict[str, np.ndarray], m
 
 
 def log_errors(r: Recorder, backend: str, rot_deg: float | None, trans_m: float | None, landmark_m: float | None) -> None:
-    for key, v in (("rotation_deg", rot_deg), ("translation_m", trans_m), ("landmark_m", landmark_m)):
-        if v is not None and np.isfinite(v):
-            r.rec.log(f"errors/{backend}/{key}", rr.Scalars(float(v)))
+    """One plot per quantity (units differ), one series per back end in its 3D colour."""
+    for key, v in (("camera_rotation_deg", rot_deg), ("camera_translation_m", trans_m), ("landmark_m", landmark_m)):
+        if v is None or not np.isfinite(v):
+            continue
+        ent = f"errors/{key}/{backend}"
+        if ent not in r._static:
+            r._static.add(ent)
+            r.rec.log(ent, rr.SeriesLines(colors=[BACKEND_COLORS.get(backend, (0, 0, 0))], names=[backend], widths=[1.5]), static=True)
+        r.rec.log(ent, rr.Scalars(float(v)))
 
 
 def log_text(r: Recorder, text: str, level: str = "INFO") -> None:
