@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
 # Installs everything the workbench needs on Debian (bookworm, Python 3.11): the Mesa EGL
-# libraries for headless rendering, libusb (open3d-cpu 0.20 links it), a virtual environment in .venv, the package and its pinned
+# libraries for headless rendering, libusb (open3d-cpu 0.20 links it), chromium (the tests open recordings in
+# Rerun's web viewer: tests/browser.py), a virtual environment in .venv, the package and its pinned
 # dependencies. Safe to run again.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SUDO=""
 [ "$(id -u)" = 0 ] || SUDO=sudo
 need=()
-for p in libegl1 libegl-mesa0 libgl1-mesa-dri libusb-1.0-0 python3-venv; do
+for p in libegl1 libegl-mesa0 libgl1-mesa-dri libusb-1.0-0 python3-venv chromium; do
   dpkg -s "$p" >/dev/null 2>&1 || need+=("$p")
 done
 if [ ${#need[@]} -gt 0 ]; then

@@ -232,12 +232,14 @@ class Recorder:
     def subset(self, model: ObjectModel) -> np.ndarray:
         return model.points[:: max(1, len(model.points) // self.n_points)]
 
-    def static_points(self, entity: str, model: ObjectModel, label: str, color=None) -> None:
+    def static_points(self, entity: str, model: ObjectModel, label: str, color=None, radius=None, colored: bool = True) -> None:
+        """colored=False: the colour is logged per frame (static data would shadow it)."""
         if entity in self._static:
             return
         self._static.add(entity)
-        r = 0.006 * max(model.diameter, 0.05)
-        self.rec.log(entity, rr.Points3D(self.subset(model), radii=r, colors=color or model.color, labels=[label], show_labels=False), static=True)
+        r = 0.006 * max(model.diameter, 0.05) if radius is None else radius
+        colors = (color or model.color) if colored else None
+        self.rec.log(entity, rr.Points3D(self.subset(model), radii=r, colors=colors, labels=[label], show_labels=False), static=True)
 
     def clear_missing(self, prefix: str, present: set[str]) -> None:
         """Clear the objects logged under prefix in the last frame but absent now."""
@@ -327,7 +329,8 @@ def log_hypotheses(r: Recorder, prefix: str, hyps: list[PoseHypotheses], models:
         act = None if status is None else status.get(h.object)
         for j, T in enumerate(h.poses):
             ent = f"{prefix}/{h.object}/{j}"
-            r.static_points(f"{ent}/points", m, f"{h.object} #{j}", None)
+            # screen-size points: a hypothesis stays visible from a camera metres away
+            r.static_points(f"{ent}/points", m, f"{h.object} #{j}", None, rr.Radius.ui_points(2.5), colored=False)
             r.rec.log(ent, _transform(T))
             c = color or (ACTIVE if act == j else INACTIVE)
             r.rec.log(f"{ent}/points", rr.Points3D.from_fields(colors=[c]))

@@ -1,0 +1,59 @@
+"""The default layout in a real browser: Rerun's web viewer in headless Chromium draws the
+hypotheses in the image and 3D views and the error series (tests/browser.py measures the pixels)."""
+
+import pickle
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import browser  # noqa: E402
+
+from workbench import record  # noqa: E402
+from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
+from workbench.pipeline import RunConfig, run  # noqa: E402
+
+pytestmark = pytest.mark.skipif(browser.available() is not None, reason=f"no browser check: {browser.available()}")
+
+# What a correct recording draws at frame 0 (measured: ~800, ~340, ~260, ~1,600 pixels).
+MIN_PIXELS = {"3d_active": 200, "image_active": 100, "image_inactive": 100, "translation_error_series": 500}
+
+
+def _shoot(tmp_path, name):
+    ds = SyntheticDataset(SyntheticConfig(frames=25, seed=1))
+    res = run(ds, RunConfig(out=tmp_path, name=name, frontend="simulated", progress=False, plots=False))
+    png = tmp_path / f"{name}.png"
+    console = browser.screenshot(res.folder / "recording.rrd", png)
+    return browser.drawn(png), console
+
+
+def test_viewer_draws_hypotheses_and_errors(tmp_path):
+    got, console = _shoot(tmp_path, "ok")
+    assert not any("Rerun has crashed" in ln for ln in console)
+    for key, least in MIN_PIXELS.items():
+        assert got[key] >= least, (key, got)
+
+
+def test_check_fails_when_arrays_lose_their_nested_non_null_flags(tmp_path, monkeypatch):
+    # The bug found in review: pyarrow arrays that went through pickle lose the nullability of
+    # nested fields; the viewer then draws no Points3D / Points2D, and nothing reports an error.
+    encode = record._encode
+
+    def pickled(archetype):
+        import pyarrow as pa
+
+        out = []
+        for component, arch, ctype, data in encode(archetype):
+            arr = pickle.loads(pickle.dumps(pa.ipc.open_stream(data).read_next_batch().column(0)))
+            rb = pa.record_batch([arr], names=["v"])
+            sink = pa.BufferOutputStream()
+            with pa.ipc.new_stream(sink, rb.schema) as w:
+                w.write_batch(rb)
+            out.append((component, arch, ctype, sink.getvalue().to_pybytes()))
+        return out
+
+    monkeypatch.setattr(record, "_encode", pickled)
+    got, _ = _shoot(tmp_path, "broken")
+    assert got["3d_active"] < MIN_PIXELS["3d_active"] and got["image_active"] < MIN_PIXELS["image_active"], got
