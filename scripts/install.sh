@@ -8,13 +8,19 @@ cd "$(dirname "$0")/.."
 SUDO=""
 [ "$(id -u)" = 0 ] || SUDO=sudo
 need=()
-for p in libegl1 libegl-mesa0 libgl1-mesa-dri libusb-1.0-0 python3-venv chromium; do
+for p in libegl1 libegl-mesa0 libgl1-mesa-dri libusb-1.0-0 python3-venv; do
   dpkg -s "$p" >/dev/null 2>&1 || need+=("$p")
 done
 if [ ${#need[@]} -gt 0 ]; then
   echo "installing system packages: ${need[*]}"
   $SUDO apt-get update -qq
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need[@]}" >/dev/null
+fi
+# The browser test's chromium: wanted, not required (without it that test skips and says why).
+if ! dpkg -s chromium >/dev/null 2>&1; then
+  echo "installing chromium (for the real-browser test of recordings)"
+  { $SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq chromium >/dev/null; } \
+    || echo "warning: chromium could not be installed; tests/test_browser.py will skip"
 fi
 PY=${PYTHON:-python3}
 "$PY" -c 'import sys; assert sys.version_info >= (3, 11), "Python >= 3.11 is needed, found " + sys.version.split()[0]'

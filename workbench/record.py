@@ -10,7 +10,7 @@ Entity tree:
   world/ground_truth/objects/<obj>             ground-truth object poses and model points
   world/ground_truth/trajectory                ground-truth camera path
   world/odometry_input/trajectory              the odometry given to the back ends, anchored at the first camera
-  world/frontend/hypotheses/<obj>/<j>          front-end hypotheses (before ICP) placed by the ground-truth camera
+  world/ground_truth/camera/hypotheses_frontend/<obj>/<j>   front-end hypotheses placed by the ground-truth camera (hidden unless --icp)
   world/<backend>/camera                       the back end's online camera estimate after each update
   world/<backend>/camera/hypotheses/<obj>/<j>  hypotheses placed by that estimate; colour = status, label = branch
   world/<backend>/landmarks/<obj>              online landmark estimates; final/ the smoothed result at the end
