@@ -3,27 +3,15 @@ import json
 import numpy as np
 import pytest
 
-from workbench.backend.strategies import DEFAULT_BACKENDS, make_backend
+from slam_runs import run_backends
+
+from workbench.backend.strategies import DEFAULT_BACKENDS
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
-from workbench.frontends.simulated import SimulatedFrontend
-from workbench.metrics import trajectory_metrics
 from workbench.pipeline import SUMMARY_KEYS, RunConfig, run
 
 
 def _run_all(frames, seed, names):
-    ds = SyntheticDataset(SyntheticConfig(frames=frames, seed=seed, render=False))
-    fe = SimulatedFrontend(ds.models)
-    bes = {n: make_backend(n, ds.models, ds.odometry_noise.sigmas(), seed=seed) for n in names}
-    gt, st = [], []
-    for f in ds:
-        h = fe(f)
-        for b in bes.values():
-            b.step(f, h, first_pose=ds.camera_poses[0])
-        gt.append(f.gt_camera_pose)
-        st.append(f.timestamp)
-    for b in bes.values():
-        b.finish()
-    return ds, bes, {n: trajectory_metrics(np.array(st), b.cameras(), np.stack(gt)) for n, b in bes.items()}
+    return run_backends(frames, seed, names)
 
 
 @pytest.mark.parametrize("seed", [0, 1])

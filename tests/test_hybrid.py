@@ -5,12 +5,11 @@ import json
 import numpy as np
 import polars as pl
 import pytest
+from slam_runs import run_backends
 
 from workbench.backend.maxmix import NullHypothesis
-from workbench.backend.strategies import make_backend
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
-from workbench.frontends.simulated import SimulatedFrontend, SimulatorConfig
-from workbench.metrics import trajectory_metrics
+from workbench.frontends.simulated import SimulatorConfig
 from workbench.pipeline import SUMMARY_KEYS, RunConfig, run
 from workbench.records import PoseHypotheses
 
@@ -25,21 +24,8 @@ def _modes(slam) -> dict:
 
 
 def _run(frames, seed, names, sim, null=None, mutate=None):
-    ds = SyntheticDataset(SyntheticConfig(frames=frames, seed=seed, render=False))
-    fe = SimulatedFrontend(ds.models, sim)
-    bes = {n: make_backend(n, ds.models, ds.odometry_noise.sigmas(), seed=seed, null=null) for n in names}
-    gt, st = [], []
-    for f in ds:
-        h = fe(f)
-        if mutate is not None:
-            h = mutate(f, h)
-        for b in bes.values():
-            b.step(f, h, first_pose=ds.camera_poses[0])
-        gt.append(f.gt_camera_pose)
-        st.append(f.timestamp)
-    for b in bes.values():
-        b.finish()
-    return bes, {n: trajectory_metrics(np.array(st), b.cameras(), np.stack(gt))["ape_translation_rmse_m"] for n, b in bes.items()}
+    _, bes, m = run_backends(frames, seed, names, sim, null, mutate)
+    return bes, {n: v["ape_translation_rmse_m"] for n, v in m.items()}
 
 
 @pytest.fixture(scope="module")

@@ -123,14 +123,10 @@ class HybridSlam(ObjectSlam):
         xi = X(i)
         graph = gtsam.HybridNonlinearFactorGraph()
         values = gtsam.Values()
-        if i == 0:
-            T_wc = np.eye(4) if first_pose is None else np.asarray(first_pose)
-            graph.add(gtsam.PriorFactorPose3(xi, gtsam.Pose3(T_wc), self.prior_noise))
-        else:
-            rel = self._odometry_between(frame)
-            graph.add(gtsam.BetweenFactorPose3(X(i - 1), xi, gtsam.Pose3(rel), self.odometry_noise))
+        factor, T_wc = self._camera_factor(frame, first_pose)
+        graph.add(factor)
+        if i > 0:
             values.insert(X(i - 1), self._lin(X(i - 1)))  # the smoother linearises new factors at these
-            T_wc = self._last_camera @ rel
         values.insert(xi, gtsam.Pose3(T_wc))
         self._update(graph, values)
         new_records: list[ObservationRecord] = []
@@ -162,14 +158,7 @@ class HybridSlam(ObjectSlam):
         self.records.extend(new_records)
         if late:  # held-back views of an earlier frame: keep the records in frame order
             self.records.sort(key=lambda r: r.camera)
-        cam = self._values.atPose3(xi).matrix()
-        self._last_camera = cam
-        self._last_odometry = frame.odometry_pose
-        self.frame_indices.append(frame.index)
-        self.timestamps.append(frame.timestamp if frame.timestamp is not None else float(frame.index))
-        self.online_cameras.append(cam)
-        self.online_landmarks.append({n: self._values.atPose3(k).matrix() for n, k in self.landmark_keys.items()})
-        self.seconds.append(time.perf_counter() - t0)
+        self._frame_done(frame, self._values.atPose3(xi).matrix(), {n: self._values.atPose3(k).matrix() for n, k in self.landmark_keys.items()}, t0)
         self._recheck(frame.index, {r.object for r in new_records}, self.online_landmarks[-1])
         for rec in new_records:
             rec.active_online = rec.active_now = self._mpe.get(rec.mode_key)

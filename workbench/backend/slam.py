@@ -142,13 +142,8 @@ class ObjectSlam:
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         xi = X(i)
-        if i == 0:
-            T_wc = np.eye(4) if first_pose is None else np.asarray(first_pose)
-            graph.add(gtsam.PriorFactorPose3(xi, gtsam.Pose3(T_wc), self.prior_noise))
-        else:
-            rel = self._odometry_between(frame)
-            graph.add(gtsam.BetweenFactorPose3(X(i - 1), xi, gtsam.Pose3(rel), self.odometry_noise))
-            T_wc = self._last_camera @ rel
+        factor, T_wc = self._camera_factor(frame, first_pose)
+        graph.add(factor)
         values.insert(xi, gtsam.Pose3(T_wc))
         new_landmarks = []
         new_records: list[ObservationRecord] = []
@@ -185,16 +180,9 @@ class ObjectSlam:
             self._all.add(graph.at(f))
         self.records.extend(new_records)
         n_obs = len(new_records)
-        est = self.isam.calculateEstimatePose3(xi)
-        cam = est.matrix()
-        self._last_camera = cam
-        self._last_odometry = frame.odometry_pose
-        self.frame_indices.append(frame.index)
-        self.timestamps.append(frame.timestamp if frame.timestamp is not None else float(frame.index))
-        self.online_cameras.append(cam)
-        self.online_landmarks.append({n: self.isam.calculateEstimatePose3(k).matrix() for n, k in self.landmark_keys.items()})
-        dt = time.perf_counter() - t0
-        self.seconds.append(dt)
+        cam = self.isam.calculateEstimatePose3(xi).matrix()
+        self._frame_done(frame, cam, {n: self.isam.calculateEstimatePose3(k).matrix() for n, k in self.landmark_keys.items()}, t0)
+        dt = self.seconds[-1]
         self._estimate = None
         lms = self.online_landmarks[-1]
         new = self.records[len(self.records) - n_obs :]
@@ -204,6 +192,25 @@ class ObjectSlam:
             rec.active_online = rec.active_now = self.active(rec, cam, lms[rec.object])
             self._by_object.setdefault(rec.object, []).append(rec)
         return StepResult(dt, cam, n_obs, new_landmarks)
+
+    def _camera_factor(self, frame: Frame, first_pose: np.ndarray | None) -> tuple[gtsam.NonlinearFactor, np.ndarray]:
+        """This frame's camera factor (a prior on the first, else odometry) and its predicted pose."""
+        i = len(self.frame_indices)
+        if i == 0:
+            T_wc = np.eye(4) if first_pose is None else np.asarray(first_pose)
+            return gtsam.PriorFactorPose3(X(0), gtsam.Pose3(T_wc), self.prior_noise), T_wc
+        rel = self._odometry_between(frame)
+        return gtsam.BetweenFactorPose3(X(i - 1), X(i), gtsam.Pose3(rel), self.odometry_noise), self._last_camera @ rel
+
+    def _frame_done(self, frame: Frame, camera: np.ndarray, landmarks: dict[str, np.ndarray], t0: float) -> None:
+        """Book-keeping after a frame's update: its online estimates and time."""
+        self._last_camera = camera
+        self._last_odometry = frame.odometry_pose
+        self.frame_indices.append(frame.index)
+        self.timestamps.append(frame.timestamp if frame.timestamp is not None else float(frame.index))
+        self.online_cameras.append(camera)
+        self.online_landmarks.append(landmarks)
+        self.seconds.append(time.perf_counter() - t0)
 
     def _recheck(self, frame_index: int, objects: set[str], lms: dict[str, np.ndarray]) -> None:
         """Re-evaluate recent observations of the objects seen now: a changed active component
