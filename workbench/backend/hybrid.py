@@ -62,7 +62,6 @@ class HybridSlam(ObjectSlam):
         super().__init__(strategy, odometry_sigmas, params)
         self.isam = None  # not used: the smoother below holds the system
         self._smoother = self._new_smoother()
-        self._graph_size = 0
         self._values = gtsam.Values()  # current estimate
         self._committed: dict[int, int] = {}  # mode key -> committed mode
         self._mpe: dict[int, int] = {}  # mode key -> mode in the latest MPE (committed ones included)
