@@ -47,11 +47,7 @@ def test_check_fails_when_arrays_lose_their_nested_non_null_flags(tmp_path, monk
         out = []
         for component, arch, ctype, data in encode(archetype):
             arr = pickle.loads(pickle.dumps(pa.ipc.open_stream(data).read_next_batch().column(0)))
-            rb = pa.record_batch([arr], names=["v"])
-            sink = pa.BufferOutputStream()
-            with pa.ipc.new_stream(sink, rb.schema) as w:
-                w.write_batch(rb)
-            out.append((component, arch, ctype, sink.getvalue().to_pybytes()))
+            out.append((component, arch, ctype, record._ipc_bytes(arr)))
         return out
 
     monkeypatch.setattr(record, "_encode", pickled)

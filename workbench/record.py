@@ -146,17 +146,21 @@ class RecordingProcess:
 # Archetypes cross the pipe as their component batches in Arrow IPC: pickling pyarrow arrays drops
 # the nullability of nested fields, and the viewer then refuses e.g. Points3D positions (seen with
 # rerun-sdk 0.41 / pyarrow 26: nothing drawn, no error in the SDK).
-def _encode(archetype) -> list[tuple[str, str | None, str | None, bytes]]:
+def _ipc_bytes(array) -> bytes:
     import pyarrow as pa
 
+    rb = pa.record_batch([array], names=["v"])
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, rb.schema) as w:
+        w.write_batch(rb)
+    return sink.getvalue().to_pybytes()
+
+
+def _encode(archetype) -> list[tuple[str, str | None, str | None, bytes]]:
     out = []
     for c in archetype.as_component_batches():
         d = c.component_descriptor()
-        rb = pa.record_batch([c.as_arrow_array()], names=["v"])
-        sink = pa.BufferOutputStream()
-        with pa.ipc.new_stream(sink, rb.schema) as w:
-            w.write_batch(rb)
-        out.append((d.component, d.archetype, d.component_type, sink.getvalue().to_pybytes()))
+        out.append((d.component, d.archetype, d.component_type, _ipc_bytes(c.as_arrow_array())))
     return out
 
 

@@ -138,8 +138,6 @@ class HybridSlam(ObjectSlam):
             # A new landmark's first view cannot tell its modes apart (any mode fits a free
             # landmark exactly), so committing it alone would be a coin toss: hold its views back
             # until it has been seen in hybrid_init_views frames, then add them together.
-            if self.strategy.initial_relative_pose(hyps, frame) is None:
-                continue
             pending = self._pending.setdefault(hyps.object, [])
             pending.append((frame, i, hyps))
             if len(pending) >= self.params.hybrid_init_views:

@@ -25,8 +25,8 @@ from workbench.metrics import add_error
 from workbench.records import Frame, ObjectModel, PoseHypotheses
 
 BACKENDS = ("max-mixture", "averaging", "random", "single", "oracle", "odometry", "hybrid")
-# What a run uses unless told: the paper's method and baselines. hybrid costs ~4x max-mixture
-# per frame; ask for it with --backend hybrid.
+# What a run uses unless told: the paper's method and baselines. hybrid costs ~2.6x max-mixture
+# per frame (benchmarks/hybrid.py); ask for it with --backend hybrid.
 DEFAULT_BACKENDS = BACKENDS[:-1]
 
 
