@@ -24,7 +24,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from workbench.backend.strategies import DEFAULT_BACKENDS as BACKENDS  # noqa: E402
+from workbench.backend import default_backends  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
 from workbench.pipeline import SUMMARY_KEYS, RunConfig, run  # noqa: E402
 
@@ -42,8 +42,8 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
 
 
-def run_all(ds, name: str, seed: int, backends=BACKENDS) -> dict:
-    res = run(ds, RunConfig(out=OUT / "runs", name=name, backends=tuple(backends), seed=seed, record=False, plots=False, progress=False))
+def run_all(ds, name: str, seed: int, backends=None) -> dict:
+    res = run(ds, RunConfig(out=OUT / "runs", name=name, backends=tuple(backends or default_backends()), seed=seed, record=False, plots=False, progress=False))
     out = {b: dict(m) for b, m in res.summary["backends"].items()}
     for b, slam in res.backends.items():
         out[b]["median_seconds_per_frame"] = float(np.median(slam.seconds))

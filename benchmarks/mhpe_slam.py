@@ -29,7 +29,7 @@ WEIGHTED = ("max-mixture", "averaging", "single")
 
 
 def main() -> None:
-    from workbench.backend.strategies import DEFAULT_BACKENDS as BACKENDS
+    from workbench.backend import default_backends
     from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
     from workbench.frontends.mhpe.frontend import SHIPPED_WEIGHTS
     from workbench.pipeline import RunConfig, run
@@ -43,7 +43,7 @@ def main() -> None:
     report = {"machine": machine(), "frames": args.frames, "seeds": args.seeds, "runs": {}}
     for seed in args.seeds:
         row = {}
-        for mode, backends, equal in (("learned", BACKENDS, False), ("equal", WEIGHTED, True)):
+        for mode, backends, equal in (("learned", default_backends(), False), ("equal", WEIGHTED, True)):
             ds = SyntheticDataset(SyntheticConfig(frames=args.frames, seed=seed))
             cfg = RunConfig(out=OUT / "runs", name=f"mhpe-slam-s{seed}-{mode}", backends=tuple(backends), seed=seed, frontend="mhpe",
                             weights=SHIPPED_WEIGHTS, equal_weights=equal, record=False, plots=False, progress=False)  # fmt: skip

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Installs everything the workbench needs on Debian (bookworm, Python 3.11): the Mesa EGL
-# libraries for headless rendering, libusb (open3d-cpu 0.20 links it), chromium (the tests open recordings in
-# Rerun's web viewer: tests/browser.py), a virtual environment in .venv, the package and its pinned
+# libraries for headless rendering, libusb (open3d-cpu 0.20 links it), chromium and Mesa's Vulkan driver (the
+# tests open recordings in Rerun's web and native viewers), a virtual environment in .venv, the package and its pinned
 # dependencies. Safe to run again.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -16,11 +16,17 @@ if [ ${#need[@]} -gt 0 ]; then
   $SUDO apt-get update -qq
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${need[@]}" >/dev/null
 fi
-# The browser test's chromium: wanted, not required (without it that test skips and says why).
-if ! dpkg -s chromium >/dev/null 2>&1; then
-  echo "installing chromium (for the real-browser test of recordings)"
-  { $SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq chromium >/dev/null; } \
-    || echo "warning: chromium could not be installed; tests/test_browser.py will skip"
+# The browser test's chromium and the Vulkan software driver a headless Rerun viewer renders with
+# (python -m workbench.failures --open, its test, the README's screenshots): wanted, not required
+# (without them those tests skip and say why).
+want=()
+for p in chromium mesa-vulkan-drivers libvulkan1; do
+  dpkg -s "$p" >/dev/null 2>&1 || want+=("$p")
+done
+if [ ${#want[@]} -gt 0 ]; then
+  echo "installing ${want[*]} (for the viewer tests of recordings)"
+  { $SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${want[@]}" >/dev/null; } \
+    || echo "warning: ${want[*]} could not be installed; tests/test_browser.py and tests/test_failures.py will skip their viewer checks"
 fi
 PY=${PYTHON:-python3}
 "$PY" -c 'import sys; assert sys.version_info >= (3, 11), "Python >= 3.11 is needed, found " + sys.version.split()[0]'

@@ -4,7 +4,7 @@
 
 The recording is served over HTTP (with CORS) to the web viewer that `rerun --serve-web` serves;
 Chromium draws WebGL2 through SwiftShader (~30 s on 2 cores). `drawn()` counts pixels of the
-colours the recording uses, per view of the default layout (`workbench.record.blueprint`).
+colours the recording uses, per view of the default layout (`workbench.rrd.blueprint`).
 Needs Debian's `chromium` and the `playwright` package (the `test` extra); never downloads a browser.
 """
 
@@ -109,14 +109,15 @@ def drawn(png: Path) -> dict[str, int]:
     and image views, the inactive branches (grey) in the image view, the back ends' error series."""
     import cv2
 
-    from workbench.record import ACTIVE, BACKEND_COLORS, INACTIVE
+    from workbench.backend import color_of
+    from workbench.rrd import ACTIVE, INACTIVE
 
     img = cv2.imread(str(png), cv2.IMREAD_COLOR)[:, :, ::-1]
     return {
         "3d_active": count_color(img, "3d", ACTIVE),
         "image_active": count_color(img, "image", ACTIVE),
         "image_inactive": count_color(img, "image", INACTIVE, tol=12),
-        "translation_error_series": sum(count_color(img, "translation_error", BACKEND_COLORS[b]) for b in ("max-mixture", "averaging", "random", "odometry")),
+        "translation_error_series": sum(count_color(img, "translation_error", color_of(b)) for b in ("max-mixture", "averaging", "random", "odometry")),
     }
 
 

@@ -5,7 +5,7 @@ import pytest
 
 from slam_runs import run_backends
 
-from workbench.backend.strategies import DEFAULT_BACKENDS
+from workbench.backend import default_backends
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.pipeline import SUMMARY_KEYS, RunConfig, run
 
@@ -41,7 +41,7 @@ def test_run_folder_summary_matches_evo_on_tum_files(tmp_path):
     res = run(ds, RunConfig(out=tmp_path, name="r", record=False, progress=False))
     summary = json.loads((tmp_path / "r" / "summary.json").read_text())
     assert summary["dataset"] == "synthetic" and summary["frames"] == 40 and summary["seed"] == 0
-    assert set(summary["backends"]) == set(DEFAULT_BACKENDS)
+    assert set(summary["backends"]) == set(default_backends())
     gt = file_interface.read_tum_trajectory_file(str(tmp_path / "r/trajectories/ground_truth.tum"))
     for name, vals in summary["backends"].items():
         assert set(vals) == set(SUMMARY_KEYS)

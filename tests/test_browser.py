@@ -11,7 +11,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import browser  # noqa: E402
 
-from workbench import record  # noqa: E402
+from workbench import rrd  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
 from workbench.pipeline import RunConfig, run  # noqa: E402
 
@@ -21,9 +21,9 @@ pytestmark = pytest.mark.skipif(browser.available() is not None, reason=f"no bro
 MIN_PIXELS = {"3d_active": 200, "image_active": 100, "image_inactive": 100, "translation_error_series": 500}
 
 
-def _shoot(tmp_path, name):
+def _shoot(tmp_path, name, in_process=False):
     ds = SyntheticDataset(SyntheticConfig(frames=25, seed=1))
-    res = run(ds, RunConfig(out=tmp_path, name=name, frontend="simulated", progress=False, plots=False))
+    res = run(ds, RunConfig(out=tmp_path, name=name, frontend="simulated", progress=False, plots=False, record_in_process=in_process))
     png = tmp_path / f"{name}.png"
     console = browser.screenshot(res.folder / "recording.rrd", png)
     return browser.drawn(png), console
@@ -39,17 +39,25 @@ def test_viewer_draws_hypotheses_and_errors(tmp_path):
 def test_check_fails_when_arrays_lose_their_nested_non_null_flags(tmp_path, monkeypatch):
     # The bug found in review: pyarrow arrays that went through pickle lose the nullability of
     # nested fields; the viewer then draws no Points3D / Points2D, and nothing reports an error.
-    encode = record._encode
+    # The writer builds its archetypes itself now (nothing crosses a pickle), so the bug is made
+    # on purpose: every logged batch goes through pickle, in a writer inside this process.
+    from rerun._baseclasses import ComponentDescriptor, DescribedComponentBatch
 
-    def pickled(archetype):
-        import pyarrow as pa
+    class Batch:
+        def __init__(self, array):
+            self.array = array
 
-        out = []
-        for component, arch, ctype, data in encode(archetype):
-            arr = pickle.loads(pickle.dumps(pa.ipc.open_stream(data).read_next_batch().column(0)))
-            out.append((component, arch, ctype, record._ipc_bytes(arr)))
-        return out
+        def as_arrow_array(self):
+            return self.array
 
-    monkeypatch.setattr(record, "_encode", pickled)
-    got, _ = _shoot(tmp_path, "broken")
+    def pickled(rec, entity, archetype, static=False):
+        batches = []
+        for c in archetype.as_component_batches():
+            d = c.component_descriptor()
+            arr = pickle.loads(pickle.dumps(c.as_arrow_array()))
+            batches.append(DescribedComponentBatch(Batch(arr), ComponentDescriptor(d.component, archetype=d.archetype, component_type=d.component_type)))
+        rec.log(entity, batches, static=static)
+
+    monkeypatch.setattr(rrd, "_emit", pickled)
+    got, _ = _shoot(tmp_path, "broken", in_process=True)
     assert got["3d_active"] < MIN_PIXELS["3d_active"] and got["image_active"] < MIN_PIXELS["image_active"], got

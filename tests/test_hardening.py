@@ -119,8 +119,8 @@ def test_sigkill_keeps_a_valid_recording_and_the_tables_so_far(tmp_path):
     assert set(done) <= rec, f"frames finished but not in the recording: {sorted(set(done) - rec)}"
     from workbench.stats import read_parts
 
-    parts = read_parts(folder)
-    assert parts["frame"].n_unique() == len(done) and parts.filter(pl.col("active_online")).height > 0
+    parts, choices = read_parts(folder), read_parts(folder, "choices")
+    assert parts["frame"].n_unique() == len(done) and choices.filter(pl.col("active_online"))["frame"].n_unique() == len(done)
     (tmp_path / "kill.json").write_text(json.dumps({"finished": len(done), "recorded": len(rec & set(done))}))
 
 

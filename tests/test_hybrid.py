@@ -12,6 +12,7 @@ from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.frontends.simulated import SimulatorConfig
 from workbench.pipeline import SUMMARY_KEYS, RunConfig, run
 from workbench.records import PoseHypotheses
+from workbench.stats import backend_view
 
 # Every wrong hypothesis spurious (no symmetric look-alikes) and the near-truth one always there:
 # each observation has exactly one right mode, the oracle's.
@@ -80,7 +81,7 @@ def test_hybrid_in_a_run_writes_every_output(tmp_path):
     assert set(summary["backends"]["hybrid"]) == set(SUMMARY_KEYS)
     assert summary["backends"]["hybrid"]["ape_translation_rmse_m"] < 0.2
     assert (tmp_path / "r" / "trajectories" / "hybrid.tum").read_text().count("\n") == 25
-    hyp = pl.read_parquet(tmp_path / "r" / "hypotheses.parquet").filter(pl.col("backend") == "hybrid")
+    hyp = backend_view(tmp_path / "r", "hybrid")
     per_obs = hyp.group_by("frame", "object").agg(pl.col("active_final").sum().alias("n"), pl.col("active_online").sum().alias("m"))
     assert per_obs.height > 50 and (per_obs["n"] == 1).all() and (per_obs["m"] == 1).all()  # one chosen mode each
     modes = res.backends["hybrid"].final_active()

@@ -135,7 +135,7 @@ def test_process_synthetic_runs_the_shipped_mhpe_by_default(default_run):
     import polars as pl
 
     hyp = pl.read_parquet(folder / "hypotheses.parquet")
-    w = hyp.filter(pl.col("backend") == "max-mixture").group_by("frame", "object").agg(pl.col("weight").sum(), pl.col("weight").std().alias("sd"))
+    w = hyp.group_by("frame", "object").agg(pl.col("weight").sum(), pl.col("weight").std().alias("sd"))
     assert np.allclose(w["weight"].to_numpy(), 1.0) and float(w["sd"].max()) > 0.01  # learned, not equal
     # the recording says which model made the hypotheses
     from rerun.chunk import RrdReader
@@ -174,7 +174,7 @@ def test_ycbv_root_defaults_to_the_simulator_and_says_why(tmp_path, ycbv_root):
     p = subprocess.run([sys.executable, "-m", "workbench.process", str(ycbv_root), "--video", "0050", "--frames", "2", "--odometry", str(tr / "orbslam3_odometry/0050.txt"),
                         "--out", str(tmp_path), "--name", "y", "--backend", "max-mixture", "--no-record"], capture_output=True, text=True)  # fmt: skip
     assert p.returncode == 0, p.stderr
-    assert "front end: the ambiguity simulator, since no MHPE model of a YCB-Video root's classes ships" in p.stdout
+    assert "front end: the ambiguity simulator, since no MHPE model of this dataset's classes ships" in p.stdout
     assert json.loads((tmp_path / "y/summary.json").read_text())["frontend"] == "simulated"
 
 

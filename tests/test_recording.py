@@ -12,6 +12,7 @@ import pytest
 
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.pipeline import RunConfig, run
+from workbench.stats import backend_view
 
 N_FRAMES = 25
 
@@ -59,8 +60,7 @@ def test_recording_entities_and_frames(run_folder):
 
 def test_logged_active_index_equals_parquet(run_folder):
     store = _store(run_folder.folder / "recording.rrd")
-    hyp = pl.read_parquet(run_folder.folder / "hypotheses.parquet")
-    mm = hyp.filter((pl.col("backend") == "max-mixture") & pl.col("active_online"))
+    mm = backend_view(run_folder.folder, "max-mixture").filter(pl.col("active_online"))
     checked = 0
     for obj in ("mug", "can", "box", "bowl", "clamp"):
         t = _table(store, f"/active/max-mixture/{obj}")
@@ -74,29 +74,62 @@ def test_logged_active_index_equals_parquet(run_folder):
 
 def test_hypotheses_and_frames_tables(run_folder):
     hyp = pl.read_parquet(run_folder.folder / "hypotheses.parquet")
-    need = ["frame", "object", "hypothesis", "qw", "qx", "qy", "qz", "tx", "ty", "tz", "add_m", "adds_m", "rotation_error_deg",
-            "active_online", "active_final", "mahalanobis", "icp_fitness", "icp_rmse_m", "backend"]  # fmt: skip
-    assert all(c in hyp.columns for c in need)
+    need = ["frame", "image_id", "object", "hypothesis", "qw", "qx", "qy", "qz", "tx", "ty", "tz", "weight", "add_m", "adds_m", "add_s_m",
+            "rotation_error_deg", "icp_fitness", "icp_rmse_m"]  # fmt: skip
+    assert hyp.columns == need
+    # one row per hypothesis (not one per back end): keys are unique
     n_obs = sum(len(r.hypotheses.poses) for r in run_folder.backends["max-mixture"].records)
-    assert hyp.filter(pl.col("backend") == "max-mixture").height == n_obs
-    assert hyp["backend"].n_unique() == 6
+    assert hyp.height == n_obs and not hyp.select("frame", "object", "hypothesis").is_duplicated().any()
     q = hyp.select("qw", "qx", "qy", "qz").to_numpy()
     assert np.all(q[:, 0] >= 0) and np.allclose(np.linalg.norm(q, axis=1), 1)
     assert hyp["add_m"].null_count() == 0 and hyp["icp_fitness"].null_count() == hyp.height
-    # exactly one active branch per observation for max-mixture; none for averaging / odometry
-    per = hyp.filter(pl.col("backend") == "max-mixture").group_by("frame", "object").agg(pl.col("active_final").sum(), pl.col("active_online").sum())
+    ch = pl.read_parquet(run_folder.folder / "choices.parquet")
+    assert ch.columns == ["backend", "frame", "object", "hypothesis", "active_online", "active_final", "mahalanobis"]
+    assert set(ch["backend"]) == {"max-mixture", "averaging", "random", "single", "oracle"}  # odometry makes no choices
+    assert (ch["hypothesis"] >= 0).all()  # no null component in this run
+    # exactly one active branch per observation for max-mixture; none for averaging
+    mm = backend_view(run_folder.folder, "max-mixture")
+    assert mm.height == hyp.height
+    per = mm.group_by("frame", "object").agg(pl.col("active_final").sum(), pl.col("active_online").sum())
     assert (per["active_final"] == 1).all() and (per["active_online"] == 1).all()
-    assert hyp.filter(pl.col("backend") == "averaging")["active_final"].null_count() == hyp.filter(pl.col("backend") == "averaging").height
+    av = backend_view(run_folder.folder, "averaging")
+    assert av["active_final"].null_count() == av.height
     # the final active branch is the one nearest the final estimate in Mahalanobis distance
-    mm = hyp.filter(pl.col("backend") == "max-mixture")
     nearest = mm.sort("mahalanobis").group_by("frame", "object").first()
     assert (nearest["active_final"]).mean() > 0.95  # equal weights: only the log-det term differs (none here)
     frames = pl.read_parquet(run_folder.folder / "frames.parquet")
     assert frames.height == N_FRAMES * 6 and frames["translation_error_m"].null_count() == 0
+    # the per-frame errors are the recording's (computed once)
+    store = _store(run_folder.folder / "recording.rrd")
+    t = _table(store, "/errors/camera_translation_m/max-mixture")
+    col = next(c for c in t.columns if c.endswith("Scalars:scalars"))
+    logged = {int(f): float(v[0]) for f, v in zip(t["frame"], t[col])}
+    table = dict(frames.filter(pl.col("backend") == "max-mixture").select("frame", "translation_error_m").iter_rows())
+    assert logged == pytest.approx(table)
+
+
+def test_null_component_shows_in_the_tables(tmp_path):
+    from workbench.backend.maxmix import NullHypothesis
+    from workbench.frontends.simulated import SimulatorConfig
+    from workbench.stats import NULL_COMPONENT, null_choices
+
+    ds = SyntheticDataset(SyntheticConfig(frames=20, seed=3, render=False))
+    cfg = RunConfig(out=tmp_path, name="n", backends=("max-mixture",), null_hypothesis=NullHypothesis(), record=False, plots=False, progress=False,
+                    simulator=SimulatorConfig(inclusion_rate=0.0, seed=3))  # every hypothesis wrong: the null component must win often
+    res = run(ds, cfg)
+    ch = pl.read_parquet(res.folder / "choices.parquet")
+    per = ch.group_by("frame", "object").agg(pl.col("hypothesis").max().alias("last"), pl.col("hypothesis").min().alias("first"), pl.len())
+    assert (per["first"] == NULL_COMPONENT).all()  # every observation has its null row
+    nulls = null_choices(res.folder, "max-mixture")
+    online_null = sum(r.active_online == r.mixture.null_index for r in res.backends["max-mixture"].records)
+    assert online_null > 0 and nulls.filter(pl.col("active_online")).height == online_null
+    # where the null component is active, no hypothesis row is
+    view = backend_view(res.folder, "max-mixture").join(nulls.filter(pl.col("active_final")).select("frame", "object"), on=["frame", "object"])
+    assert view.height > 0 and not view["active_final"].any()
 
 
 def test_external_hypotheses_reproduce_a_run(run_folder, tmp_path):
-    hyp = pl.read_parquet(run_folder.folder / "hypotheses.parquet").filter(pl.col("backend") == "max-mixture")
+    hyp = pl.read_parquet(run_folder.folder / "hypotheses.parquet")
     f = tmp_path / "h.csv"
     hyp.select("frame", "object", "hypothesis", "qw", "qx", "qy", "qz", "tx", "ty", "tz", "weight").write_csv(f)
     ds = SyntheticDataset(SyntheticConfig(frames=N_FRAMES, seed=1, render=False))
@@ -105,6 +138,11 @@ def test_external_hypotheses_reproduce_a_run(run_folder, tmp_path):
     a = res.summary["backends"]["max-mixture"]["ape_translation_rmse_m"]
     b = run_folder.summary["backends"]["max-mixture"]["ape_translation_rmse_m"]
     assert a == pytest.approx(b, rel=1e-3)
+    # the run's own table, as it is (keyed on image_id): N stays 5, not 5 x the number of back ends
+    res = run(ds, RunConfig(out=tmp_path, name="g", backends=("max-mixture",), frontend="file", hypotheses_file=run_folder.folder / "hypotheses.parquet",
+                            record=False, plots=False, progress=False))  # fmt: skip
+    assert {r.hypotheses.n for r in res.backends["max-mixture"].records} == {5}
+    assert res.summary["backends"]["max-mixture"]["ape_translation_rmse_m"] == pytest.approx(b, rel=1e-3)
 
 
 def test_bad_hypotheses_files(tmp_path):
@@ -191,6 +229,7 @@ def test_notebook_runs_on_a_fresh_run(run_folder):
         os.environ.pop("RUN_FOLDER", None)
     text = "\n".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.outputs)
     assert "observations switched" in text and "frames to open" in text and "frames:" in text
+    assert f"python -m workbench.failures {run_folder.folder} --open" in text  # each failure says how to open it
     assert (run_folder.folder / "plots" / "notebook_branches.png").stat().st_size > 5000
 
 

@@ -1,8 +1,13 @@
-"""python -m workbench.generate synthetic --out DIR — write the built-in scene in YCB-Video's layout.
+"""python -m workbench.generate synthetic --out DIR [--format ycbv|bop] — write the built-in scene.
 
-DIR/data/0000/<frame>-{color,depth,label}.png, -meta.mat, -box.txt; DIR/models/<class>/points.xyz
-and textured_simple.obj; classes.txt; keyframe.txt; trajectories/ground_truth/0000.txt and
-trajectories/odometry/0000.txt (TUM). `workbench.datasets.ycbv` reads it back.
+--format ycbv (default), YCB-Video's layout: DIR/data/0000/<frame>-{color,depth,label}.png,
+-meta.mat, -box.txt; DIR/models/<class>/points.xyz and textured_simple.obj; classes.txt;
+keyframe.txt; trajectories/ground_truth/0000.txt and trajectories/odometry/0000.txt (TUM).
+`workbench.datasets.ycbv` reads it back.
+
+--format bop, a BOP dataset (mm, as BOP is): scene 000000 of split test, models/, models_eval/,
+classes.txt and trajectories/odometry/000000.txt (TUM, BOP has no odometry field), written by
+`workbench.datasets.bop.write_bop_dataset`; `workbench.datasets.bop.BopDataset` reads it back.
 """
 
 from __future__ import annotations
@@ -16,12 +21,13 @@ import numpy as np
 import scipy.io
 from tqdm import tqdm
 
-from workbench.datasets.base import DatasetError
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.datasets.tum import write_tum
+from workbench.errors import WorkbenchError
 from workbench.geometry import inv
 
 VIDEO = "0000"
+BOP_SCENE = 0
 DEPTH_FACTOR = 1000.0  # millimetres: the scene is metres across, beyond uint16 at YCB's 1/10000 m
 
 
@@ -76,10 +82,20 @@ def generate(config: SyntheticConfig, root: Path, progress: bool = True) -> Synt
     return ds
 
 
+def generate_bop(config: SyntheticConfig, root: Path, progress: bool = True) -> SyntheticDataset:
+    from workbench.datasets.bop import write_bop_dataset
+
+    config.render = True
+    ds = SyntheticDataset(config)
+    write_bop_dataset(ds, Path(root), scene=BOP_SCENE, progress=progress)
+    return ds
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m workbench.generate", description=__doc__.split("\n")[0])
     p.add_argument("scene", choices=["synthetic"])
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--format", choices=["ycbv", "bop"], default="ycbv", help="YCB-Video's layout (default) or a BOP dataset")
     p.add_argument("--frames", type=int, default=SyntheticConfig.frames)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--models", type=Path, help="real YCB-Video models instead of the built-in shapes")
@@ -87,12 +103,20 @@ def main(argv: list[str] | None = None) -> int:
     import logging
 
     logging.getLogger("evo").setLevel(logging.WARNING)
+    config = SyntheticConfig(frames=args.frames, seed=args.seed, models_dir=args.models)
     try:
-        generate(SyntheticConfig(frames=args.frames, seed=args.seed, models_dir=args.models), args.out)
-    except DatasetError as exc:
+        if args.format == "bop":
+            generate_bop(config, args.out)
+        else:
+            generate(config, args.out)
+    except WorkbenchError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(f"wrote {args.out} (read it with: python -m workbench.process {args.out} --video {VIDEO})")
+    if args.format == "bop":
+        odometry = args.out / "trajectories" / "odometry" / f"{BOP_SCENE:06d}.txt"
+        print(f"wrote {args.out} (read it with: python -m workbench.process {args.out} --scene {BOP_SCENE} --odometry {odometry})")
+    else:
+        print(f"wrote {args.out} (read it with: python -m workbench.process {args.out} --video {VIDEO})")
     return 0
 
 

@@ -70,10 +70,6 @@ def pose_from_quat(q_wxyz: np.ndarray, t: np.ndarray) -> np.ndarray:
     return make_pose(quat_to_matrix(q_wxyz), t)
 
 
-def pose_to_quat_t(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    return matrix_to_quat(T[:3, :3]), np.array(T[:3, 3], dtype=np.float64)
-
-
 def inv(T: np.ndarray) -> np.ndarray:
     """Inverse of a rigid transform (batched over leading axes)."""
     T = np.asarray(T, dtype=np.float64)
@@ -165,7 +161,3 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0,
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     return make_pose(np.stack([x, y, z], axis=1), eye)
-
-
-def random_rotation(rng: np.random.Generator) -> np.ndarray:
-    return Rotation.random(random_state=rng).as_matrix()

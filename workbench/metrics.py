@@ -6,6 +6,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from workbench.geometry import chordal_distance, inv, rotation_angle_deg, symmetric_chordal_distance, transform_points
+from workbench.records import FrameErrors
 
 
 def add_error(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray) -> float:
@@ -47,9 +48,6 @@ def auc(errors: np.ndarray, max_threshold: float = 0.1) -> float:
     return float(100.0 * np.sum(max_threshold - e) / (n * max_threshold))
 
 
-def pose_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
-    """(rotation error in degrees, translation error in metres) of one pose."""
-    return rotation_angle_deg(T_est[:3, :3], T_gt[:3, :3]), float(np.linalg.norm(T_est[:3, 3] - T_gt[:3, 3]))
 
 
 def trajectory_metrics(stamps: np.ndarray, est: np.ndarray, gt: np.ndarray) -> dict[str, float]:
@@ -118,3 +116,16 @@ def per_frame_camera_errors(est: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray
 def running_average(x: np.ndarray) -> np.ndarray:
     x = np.asarray(x, dtype=np.float64)
     return np.cumsum(x) / np.arange(1, len(x) + 1)
+
+
+def frame_errors(camera: np.ndarray, landmarks: dict[str, np.ndarray], gt_camera: np.ndarray | None, gt_landmarks: dict[str, np.ndarray]) -> FrameErrors:
+    """One back end's errors at one frame: the only place they are computed (the recording, the
+    frames table and the plots read them)."""
+    out = FrameErrors()
+    if gt_camera is not None:
+        r, t = per_frame_camera_errors(camera[None], gt_camera[None])
+        out.camera_rotation_deg, out.camera_translation_m = float(r[0]), float(t[0])
+    le = landmark_errors(landmarks, gt_landmarks)
+    if le:
+        out.landmark_m = float(np.mean([e[0] for e in le.values()]))
+    return out

@@ -1,8 +1,8 @@
 """One run: dataset -> front end -> back ends (side by side) -> metrics, run folder, recording.
 
-The run folder OUT/NAME/ holds recording.rrd, summary.json, hypotheses.parquet, frames.parquet,
-trajectories/*.tum and plots/*.png.
-`process` (the CLI), the tests and the benchmarks all call `run()`.
+The run folder's files are named in `workbench.layout`. `process` (the CLI), the tests and the
+benchmarks all call `run()`; a frame's results travel as one `FrameResult` that the tables and the
+recorder read.
 """
 
 from __future__ import annotations
@@ -13,24 +13,29 @@ import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
-from workbench import plots, record
+from workbench import plots, rrd
+from workbench.backend import TRAJECTORY_COLORS, color_of, default_backends
 from workbench.backend.maxmix import NullHypothesis
 from workbench.backend.slam import ObjectSlam, SlamParams
-from workbench.backend.strategies import DEFAULT_BACKENDS, make_backend
+from workbench.backend.strategies import make_backend
 from workbench.datasets.base import Dataset, DatasetError
+from workbench.datasets.bop import BopResultsStream, bop_obj_ids, bop_result_rows, bop_scene_id
 from workbench.datasets.tum import write_tum
-from workbench.frontends.file import FileFrontend, HypothesisFileError
-from workbench.frontends.simulated import SimulatedFrontend, SimulatorConfig
 from workbench.errors import OutputError
-from workbench.metrics import landmark_errors, landmark_summary, per_frame_camera_errors, running_average, trajectory_metrics
+from workbench.frontends import FRONTENDS
+from workbench.frontends.simulated import SimulatorConfig
+from workbench.layout import RunFolder
+from workbench.metrics import frame_errors, landmark_summary, running_average, trajectory_metrics
 from workbench.outputs import OutputGuard, check_output_folder, is_disk_full
-from workbench.records import Frame, PoseHypotheses, SkippedFrame
+from workbench.records import Frame, FrameErrors, FrameResult, PoseHypotheses, SkippedFrame
 from workbench.refine import IcpParams, refine_hypotheses
-from workbench.stats import HypothesisTable, write_part, write_tables
+from workbench.registry import UnknownName
+from workbench.stats import RunTables, write_part, write_tables
 
 log = logging.getLogger("workbench")
 
@@ -49,9 +54,9 @@ SUMMARY_KEYS = (
 class RunConfig:
     out: Path = Path("recordings")
     name: str = "run"
-    backends: tuple[str, ...] = DEFAULT_BACKENDS
+    backends: tuple[str, ...] = field(default_factory=default_backends)
     seed: int = 0
-    frontend: str = "simulated"  # or "file" (hypotheses_file) or "mhpe" (weights)
+    frontend: str = "simulated"  # a name in workbench.frontends.FRONTENDS; weights given: mhpe
     hypotheses_file: Path | None = None
     weights: Path | None = None  # MHPE checkpoint or weights file; given, the front end is MHPE
     equal_weights: bool = False  # MHPE: ignore the learned hypothesis weights
@@ -64,6 +69,7 @@ class RunConfig:
     recording_path: Path | None = None  # default: OUT/NAME/recording.rrd (Rerun's --save)
     connect_url: str | None = None  # also stream to a viewer ("" = the default address)
     serve: bool = False  # also serve the recording over gRPC
+    record_in_process: bool = False  # log in this process (no writer process: no kill safety; tests)
     trajectory_every: int = 10  # log the whole optimised trajectory every this many frames
     tables: bool = True
     plots: bool = True
@@ -107,138 +113,167 @@ class _Interrupt:
 
 
 def make_frontend(dataset: Dataset, config: RunConfig):
-    if config.frontend == "mhpe" or config.weights is not None:
-        from workbench.frontends.mhpe.frontend import MHPEFrontend
-        from workbench.frontends.mhpe.model import CheckpointError
-
-        if config.weights is None:
-            raise DatasetError("--frontend mhpe needs --weights CKPT (train one with python -m workbench.train)")
-        try:
-            fe = MHPEFrontend(config.weights, dataset.intrinsics, expect_n=config.expect_n, equal_weights=config.equal_weights)
-        except CheckpointError as exc:
-            raise DatasetError(str(exc)) from None
-        missing = sorted(set(dataset.models) - set(fe.classes))
-        if missing:
-            log.warning("%s: the checkpoint knows no %s; those objects get no hypotheses", config.weights, ", ".join(missing))
-        return fe
-    if config.frontend == "file":
-        if config.hypotheses_file is None:
-            raise DatasetError("--frontend file needs --hypotheses FILE")
-        try:
-            return FileFrontend(config.hypotheses_file, set(dataset.models), len(dataset))
-        except HypothesisFileError as exc:
-            raise DatasetError(str(exc)) from None
-    return SimulatedFrontend(dataset.models, config.simulator)
+    """The registered front end `config.frontend` (MHPE where weights are given)."""
+    name = "mhpe" if config.weights is not None else config.frontend
+    try:
+        return FRONTENDS.get(name).make(dataset, config)
+    except UnknownName as exc:
+        raise DatasetError(str(exc)) from None
 
 
-def run(dataset: Dataset, config: RunConfig, announce=None) -> RunResult:
-    """announce(frontend): called once the front end is built (the CLI prints what runs)."""
+@dataclass
+class RunState:
+    """What a run carries from frame to frame."""
+
+    dataset: Dataset
+    config: RunConfig
+    folder: Path
+    frontend: Any
+    backends: dict[str, ObjectSlam]
+    recorder: rrd.Recorder | None
+    recording_path: Path | None
+    tables: RunTables
+    bop: BopResultsStream  # bop_results.csv, frame by frame
+    bop_ids: dict[str, int]
+    bop_scene: int
+    dropped: dict[str, int] = field(default_factory=lambda: {"behind_camera": 0, "outside_image": 0, "too_far": 0})
+    first_pose: np.ndarray | None = None
+    first_odometry: np.ndarray | None = None
+    frames_done: list[int] = field(default_factory=list)
+    stamps: list[float] = field(default_factory=list)
+    gt_poses: list[np.ndarray | None] = field(default_factory=list)
+    errors: dict[str, list[FrameErrors]] = field(default_factory=dict)  # back end -> per frame
+    skipped: list[SkippedFrame] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    interrupted: bool = False
+    stopped: str | None = None
+    wall: float = 0.0
+
+    def note(self, text: str, level: str = "WARN") -> None:
+        tqdm.write(text if level != "WARN" or text.startswith("skipped") else f"warning: {text}")
+        if self.recorder is not None:
+            self.recorder.log_text(text, level)
+
+
+def _start(dataset: Dataset, config: RunConfig, announce) -> RunState:
     folder = check_output_folder(config.out, config.name)
     frontend = make_frontend(dataset, config)
     if announce is not None:
         announce(frontend)
-    backends_wanted = list(config.backends) if dataset.has_odometry else []
+    wanted = list(config.backends) if dataset.has_odometry else []
     if config.backends and not dataset.has_odometry:
         log.warning("no odometry for %s: the back ends need --odometry FILE; recording the frames only", dataset.name)
-    backends = {
-        b: make_backend(b, dataset.models, dataset.odometry_noise.sigmas(), config.slam, config.seed, config.null_hypothesis)
-        for b in backends_wanted
-    }
-    rec = None
+    backends = {b: make_backend(b, dataset.models, dataset.odometry_noise.sigmas(), config.slam, config.seed, config.null_hypothesis) for b in wanted}
+    recorder = rec_path = None
     if config.record:
-        image_backend = "max-mixture" if "max-mixture" in backends else next(iter(backends), None)
-        rec_path = Path(config.recording_path) if config.recording_path else folder / "recording.rrd"
-        rec = record.Recorder(rec_path, config.connect_url, config.serve, image_backend, backends=tuple(backends), show_frontend=config.icp is not None,
-                              objects=[T[:3, 3].tolist() for T in dataset.gt_landmarks.values()] or None)
-        record.log_models(rec, dataset.models)
-        record.log_text(rec, f"{dataset.name}: front end {frontend}, back ends {', '.join(backends) or 'none'}")
-    guard = OutputGuard(folder, rec_path if rec is not None else None)
-    dropped = {"behind_camera": 0, "outside_image": 0, "too_far": 0}
-    stopped = None
-    table = HypothesisTable(dataset.models)
-    first_pose = None
-    gt_poses: list[np.ndarray | None] = []
-    odo_poses: list[np.ndarray] = []  # the odometry, anchored at the first camera (for display)
-    first_odometry = None
-    frames_done: list[int] = []
-    stamps: list[float] = []
-    skipped: list[SkippedFrame] = []
-    warnings: list[str] = []
-    interrupted = False
+        rec_path = Path(config.recording_path) if config.recording_path else RunFolder(folder).recording
+        names = tuple(backends)
+        layout = rrd.Layout(
+            backends=names,
+            focus="max-mixture" if "max-mixture" in backends else next(iter(backends), None),
+            colors={n: color_of(n) for n in (*names, *TRAJECTORY_COLORS)},
+            show_frontend=config.icp is not None,
+            objects=[T[:3, 3].tolist() for T in dataset.gt_landmarks.values()] or None,
+            models=rrd.layout_models(dataset.models),
+            intrinsics=dataset.intrinsics,
+            trajectory_every=config.trajectory_every,
+        )
+        recorder = rrd.Recorder(rec_path, layout, config.connect_url, config.serve, in_process=config.record_in_process)
+        recorder.log_text(f"{dataset.name}: front end {frontend}, back ends {', '.join(backends) or 'none'}")
+    bop = BopResultsStream(RunFolder(folder).bop_results)
+    return RunState(dataset, config, folder, frontend, backends, recorder, rec_path, RunTables(dataset.models), bop, bop_obj_ids(dataset), bop_scene_id(dataset),
+                    errors={b: [] for b in backends})  # fmt: skip
+
+
+def process_frame(state: RunState, frame: Frame) -> FrameResult:
+    """One frame through the front end, ICP and every back end; errors computed once, here."""
+    ds, config = state.dataset, state.config
+    if state.first_pose is None:
+        state.first_pose = frame.gt_camera_pose if frame.gt_camera_pose is not None else np.eye(4)
+    K = frame.intrinsics or ds.intrinsics
+    raw = screen_hypotheses(state.frontend(frame), K, ds.models, state.dropped)
+    hyps, icp = raw, None
+    if config.icp is not None:
+        hyps, icp = _refine(ds, frame, raw, config.icp)
+    steps = {}
+    for name, slam in state.backends.items():
+        step = slam.step(frame, hyps, state.first_pose)
+        step.errors = frame_errors(step.camera, step.landmarks, frame.gt_camera_pose, ds.gt_landmarks)
+        state.errors[name].append(step.errors)
+        steps[name] = step
+    odo = None
+    if frame.odometry_pose is not None:
+        if state.first_odometry is None:
+            state.first_odometry = np.linalg.inv(frame.odometry_pose)
+        odo = state.first_pose @ state.first_odometry @ frame.odometry_pose
+    state.frames_done.append(frame.index)
+    state.stamps.append(frame.timestamp if frame.timestamp is not None else float(frame.index))
+    state.gt_poses.append(frame.gt_camera_pose)
+    return FrameResult(frame, raw, hyps, icp, steps, odo)
+
+
+def run(dataset: Dataset, config: RunConfig, announce=None) -> RunResult:
+    """announce(frontend): called once the front end is built (the CLI prints what runs)."""
+    state = _start(dataset, config, announce)
+    guard = OutputGuard(state.folder, state.recording_path)
     t_start = time.perf_counter()
     bar = tqdm(total=len(dataset), desc=dataset.name, unit="frame", disable=not config.progress, dynamic_ncols=True)
     with _Interrupt() as intr:
         for item in dataset:
             bar.update(1)
             if isinstance(item, SkippedFrame):
-                skipped.append(item)
-                tqdm.write(f"skipped {item}")
-                if rec is not None:
-                    record.log_text(rec, f"skipped {item}", "WARN")
+                state.skipped.append(item)
+                state.note(f"skipped {item}")
                 continue
-            frame: Frame = item
-            for w in frame.warnings:
-                warnings.append(f"{frame.source}: {w}")
-                tqdm.write(f"warning: {frame.source}: {w}")
-                if rec is not None:
-                    record.log_text(rec, f"{frame.source}: {w}", "WARN")
-            if first_pose is None:
-                first_pose = frame.gt_camera_pose if frame.gt_camera_pose is not None else np.eye(4)
-            raw = screen_hypotheses(frontend(frame), dataset.intrinsics, dataset.models, dropped)
-            hyps, icp = raw, None
-            if config.icp is not None:
-                hyps, icp = _refine(dataset, frame, raw, config.icp)
-            rows = table.add(frame, hyps, icp) if config.tables else None  # ADD-S of every hypothesis: costly
-            n_switch = {n: len(s.switch_events) for n, s in backends.items()}
-            for slam in backends.values():
-                slam.step(frame, hyps, first_pose)
-            frames_done.append(frame.index)
-            stamps.append(frame.timestamp if frame.timestamp is not None else float(frame.index))
-            gt_poses.append(frame.gt_camera_pose)
-            if frame.odometry_pose is not None:
-                if first_odometry is None:
-                    first_odometry = np.linalg.inv(frame.odometry_pose)
-                odo_poses.append(first_pose @ first_odometry @ frame.odometry_pose)
+            for w in item.warnings:
+                state.warnings.append(f"{item.source}: {w}")
+                state.note(f"{item.source}: {w}")
+            res = process_frame(state, item)
             part = None
             try:
-                if rec is not None:
-                    _log_frame(rec, dataset, frame, raw, hyps, icp is not None, backends, n_switch, gt_poses, odo_poses, config)
-                    rec.rec.flush()  # on disk before the next frame starts: a killed run keeps it
-                if config.tables:
-                    part = write_part(folder, frame.index, rows, backends)
+                if state.recorder is not None:
+                    state.recorder.log_frame(res)  # on its way to the file before the next frame starts: a killed run keeps it
+                if config.tables:  # ADD-S of every hypothesis: costly
+                    part = write_part(state.folder, item.index, *state.tables.add(res))
+                state.bop.add(bop_result_rows(state.bop_scene, item.image_id, [h for h in res.hypotheses if h.object in state.bop_ids], state.bop_ids))
             except OSError as exc:
                 if not is_disk_full(exc):
-                    raise OutputError(f"writing the outputs of frame {frame.index} under {folder} failed ({exc.strerror or exc})") from None
-                stopped = f"writing frame {frame.index} failed: {exc.strerror or exc}"
-            stopped = stopped or guard.frame_done(part)
-            if stopped:
-                tqdm.write(f"stopping after frame {frame.index}: {stopped}")
+                    raise OutputError(f"writing the outputs of frame {item.index} under {state.folder} failed ({exc.strerror or exc})") from None
+                state.stopped = f"writing frame {item.index} failed: {exc.strerror or exc}"
+            state.stopped = state.stopped or guard.frame_done(part)
+            if state.stopped:
+                tqdm.write(f"stopping after frame {item.index}: {state.stopped}")
                 break
             if intr.stop:
-                interrupted = True
+                state.interrupted = True
                 break
     bar.close()
-    wall = time.perf_counter() - t_start
-    for slam in backends.values():
+    state.wall = time.perf_counter() - t_start
+    return _finish(state)
+
+
+def _finish(state: RunState) -> RunResult:
+    """Final estimates, summary, tables, trajectories, plots; close the recording."""
+    state.bop.close()
+    for slam in state.backends.values():
         slam.finish()
-    summary = _summary(dataset, config, frontend, backends, frames_done, stamps, gt_poses, skipped, wall, interrupted, warnings)
-    summary["stopped"] = stopped
-    summary["hypotheses_dropped"] = dropped
+    summary = _summary(state)
+    rec = state.recorder
     try:
-        _write_outputs(folder, dataset, config, backends, stamps, gt_poses, summary)
-        if config.tables:
-            write_tables(folder, table, backends, gt_poses, dataset.gt_landmarks)
+        _write_outputs(state, summary)
+        if state.config.tables:
+            write_tables(state.folder, state.tables, state.backends)
     except OSError as exc:
         if rec is not None:
             rec.close()
-        raise OutputError(f"writing the final outputs under {folder} failed ({exc.strerror or exc}); the recording and the per-frame "
-                          f"table parts of the {len(frames_done)} finished frames are kept") from None
+        raise OutputError(f"writing the final outputs under {state.folder} failed ({exc.strerror or exc}); the recording and the per-frame "
+                          f"table parts of the {len(state.frames_done)} finished frames are kept") from None
     if rec is not None:
-        _log_final(rec, dataset, backends)
+        rec.log_final({n: s.cameras()[:, :3, 3] for n, s in state.backends.items()}, {n: s.landmarks() for n, s in state.backends.items()})
         rec.close()
-        if stopped is None and record.optimize_recording(rec_path) is None:
-            log.warning("could not optimise %s (kept as written, larger)", rec_path)
-    return RunResult(folder, summary, backends, frames_done, skipped, interrupted, stopped)
+        if state.stopped is None and rrd.optimize_recording(state.recording_path) is None:
+            log.warning("could not optimise %s (kept as written, larger)", state.recording_path)
+    return RunResult(state.folder, summary, state.backends, state.frames_done, state.skipped, state.interrupted, state.stopped)
 
 
 FAR_DIAMETERS = 1000.0  # a hypothesis this many object diameters away is not an estimate of a visible object
@@ -277,87 +312,43 @@ def _refine(dataset: Dataset, frame: Frame, hyps: list[PoseHypotheses], params: 
             out.append(h)
             continue
         label = dataset.classes.index(h.object) + 1 if h.object in dataset.classes else None
-        refined, results = refine_hypotheses(frame, h, model, dataset.intrinsics, label, params)
+        refined, results = refine_hypotheses(frame, h, model, frame.intrinsics or dataset.intrinsics, label, params)
         out.append(refined)
         res[h.object] = results
     return out, res
 
 
-def _status(slam: ObjectSlam, frame_index: int) -> dict[str, int | None]:
-    """Active branch of each observation this frame, right after the update."""
-    return {r.object: r.active_online for r in slam.records_of_frame(frame_index)}
-
-
-def _log_frame(rec, dataset, frame, raw, hyps, refined, backends, n_switch, gt_poses, odo_poses, config) -> None:
-    record.set_frame_time(rec, frame)
-    record.log_camera(rec, dataset.intrinsics, frame.gt_camera_pose)
-    if frame.rgb is not None:
-        record.log_image(rec, frame.rgb)
-    if frame.depth is not None:
-        record.log_depth(rec, frame.depth, dataset.intrinsics)
-    record.log_detections(rec, frame, dataset.models)
-    record.log_ground_truth_objects(rec, frame)
-    if frame.gt_camera_pose is not None:
-        record.log_hypotheses(rec, "world/ground_truth/camera/hypotheses_frontend", raw, dataset.models, None, record.BEFORE_ICP if refined else None)
-    every = len(gt_poses) % config.trajectory_every == 0
-    if every and frame.gt_camera_pose is not None:
-        record.log_path(rec, "world/ground_truth/trajectory", np.array([T[:3, 3] for T in gt_poses if T is not None]), record.BACKEND_COLORS["ground_truth"])
-    if every and odo_poses:
-        record.log_path(rec, "world/odometry_input/trajectory", np.array([T[:3, 3] for T in odo_poses]), record.BACKEND_COLORS["odometry_input"])
-    for name, slam in backends.items():
-        cam = slam.online_cameras[-1]
-        record.log_estimate_camera(rec, name, cam)
-        status = _status(slam, frame.index)
-        record.log_active(rec, name, status, dataset.models)
-        if slam.strategy.switches:  # per-branch status exists for max-mixture only
-            record.log_hypotheses(rec, f"world/{name}/camera/hypotheses", hyps, dataset.models, status)
-        if name == rec.image_backend:
-            record.log_hypotheses_2d(rec, name, hyps, dataset.models, dataset.intrinsics, status)
-        lms = slam.online_landmarks[-1]
-        record.log_landmarks(rec, name, lms, dataset.models)
-        if every:
-            record.log_path(rec, f"world/{name}/trajectory", np.array([C[:3, 3] for C in slam.online_cameras]), record.BACKEND_COLORS.get(name, (0, 0, 0)))
-        for f_now, r, old, new in slam.switch_events[n_switch[name] :]:
-            record.log_text(rec, f"frame {f_now}: {name}: {r.object} (observed at frame {r.frame}) switched from branch {old} to {new}")
-        rot = trans = None
-        if frame.gt_camera_pose is not None:
-            r_, t_ = per_frame_camera_errors(cam[None], frame.gt_camera_pose[None])
-            rot, trans = float(r_[0]), float(t_[0])
-        le = landmark_errors(lms, dataset.gt_landmarks)
-        record.log_errors(rec, name, rot, trans, float(np.mean([e[0] for e in le.values()])) if le else None)
-
-
-def _log_final(rec, dataset: Dataset, backends: dict[str, ObjectSlam]) -> None:
-    for name, slam in backends.items():
-        record.log_path(rec, f"world/{name}/trajectory", slam.cameras()[:, :3, 3], record.BACKEND_COLORS.get(name, (0, 0, 0)))
-        record.log_landmarks(rec, name, slam.landmarks(), dataset.models, final=True)
-
-
-def _summary(dataset, config, frontend, backends, frames_done, stamps, gt_poses, skipped, wall, interrupted, warnings) -> dict:
+def _summary(state: RunState) -> dict:
+    ds, config, backends = state.dataset, state.config, state.backends
+    gt_poses = state.gt_poses
     have_gt = len(gt_poses) > 0 and all(T is not None for T in gt_poses)
+    fe = state.frontend
     out: dict = {
-        "dataset": dataset.name,
-        "frames": len(frames_done),
+        "dataset": ds.name,
+        "frames": len(state.frames_done),
         "seed": config.seed,
-        "object_scale": float(getattr(dataset, "object_scale", 1.0)),
-        "frontend": frontend.name,
+        "object_scale": float(getattr(ds, "object_scale", 1.0)),
+        "frontend": fe.name,
         "icp": config.icp is not None,
         "weights": str(config.weights) if config.weights is not None else None,
-        "frontend_model": frontend.describe() if hasattr(frontend, "describe") else None,
-        "hypotheses_file": getattr(frontend, "counts", None),
-        "interrupted": interrupted,
-        "wall_seconds": wall,
-        "skipped_frames": {"count": len(skipped), "reasons": [str(s) for s in skipped]},
-        "warnings": warnings,
+        "frontend_model": fe.describe() if hasattr(fe, "describe") else None,
+        "hypotheses_file": getattr(fe, "counts", None),
+        "odometry_source": getattr(ds, "odometry_source", "file" if ds.has_odometry else None),
+        "interrupted": state.interrupted,
+        "stopped": state.stopped,
+        "wall_seconds": state.wall,
+        "skipped_frames": {"count": len(state.skipped), "reasons": [str(s) for s in state.skipped]},
+        "warnings": state.warnings,
+        "hypotheses_dropped": state.dropped,
         "numerical_faults": {n: s.faults for n, s in backends.items() if s.faults},
         "backends": {},
     }
     for name, slam in backends.items():
         m: dict = {k: None for k in SUMMARY_KEYS}
         try:
-            if have_gt and len(frames_done) >= 2:
-                m.update(trajectory_metrics(np.array(stamps), slam.cameras(), np.stack(gt_poses)))
-            m.update(landmark_summary(slam.landmarks(), dataset.gt_landmarks, dataset.models))
+            if have_gt and len(state.frames_done) >= 2:
+                m.update(trajectory_metrics(np.array(state.stamps), slam.cameras(), np.stack(gt_poses)))
+            m.update(landmark_summary(slam.landmarks(), ds.gt_landmarks, ds.models))
         except Exception as exc:  # a metric must not cost the run its other outputs
             log.error("%s: metrics failed (%s: %s); the trajectories are still written", name, type(exc).__name__, exc)
             m["error"] = f"{type(exc).__name__}: {exc}"
@@ -366,32 +357,27 @@ def _summary(dataset, config, frontend, backends, frames_done, stamps, gt_poses,
     return out
 
 
-def _write_outputs(folder: Path, dataset, config, backends, stamps, gt_poses, summary) -> None:
-    (folder / "summary.json").write_text(json.dumps(summary, indent=2))
-    if not stamps:
+def _write_outputs(state: RunState, summary: dict) -> None:
+    run, backends, config = RunFolder(state.folder), state.backends, state.config
+    run.summary.write_text(json.dumps(summary, indent=2))
+    if not state.stamps:
         return
-    st = np.array(stamps)
-    traj = folder / "trajectories"
-    have_gt = all(T is not None for T in gt_poses)
+    st = np.array(state.stamps)
+    have_gt = all(T is not None for T in state.gt_poses)
     if have_gt:
-        write_tum(traj / "ground_truth.tum", st, np.stack(gt_poses))
+        write_tum(run.trajectory("ground_truth"), st, np.stack(state.gt_poses))
     for name, slam in backends.items():
-        write_tum(traj / f"{name}.tum", st, slam.cameras())
-    if not (config.plots and have_gt and backends and len(stamps) >= 2):
+        write_tum(run.trajectory(name), st, slam.cameras())
+    if not (config.plots and have_gt and backends and len(st) >= 2):
         return
-    pdir = folder / "plots"
-    pdir.mkdir(exist_ok=True)
-    gt = np.stack(gt_poses)
-    frames = np.array(backends[next(iter(backends))].frame_indices)
-    run_err, lm_err = {}, {}
-    for name, slam in backends.items():
-        rot, trans = per_frame_camera_errors(np.stack(slam.online_cameras), gt)
-        run_err[name] = (running_average(rot), running_average(trans))
-        lm_err[name] = np.array([
-            np.mean([e[0] for e in landmark_errors(lms, dataset.gt_landmarks).values()]) if lms else np.nan
-            for lms in slam.online_landmarks
-        ])
-    plots.running_errors(pdir / "camera_error_running_mean.png", frames, run_err)
-    plots.landmark_errors(pdir / "landmark_error.png", frames, lm_err)
+    run.plots.mkdir(exist_ok=True)
+    frames = np.array(state.frames_done)
+    nan = lambda v: np.nan if v is None else v  # noqa: E731
+    run_err = {n: (running_average([nan(e.camera_rotation_deg) for e in es]), running_average([nan(e.camera_translation_m) for e in es]))
+               for n, es in state.errors.items()}  # fmt: skip
+    lm_err = {n: np.array([nan(e.landmark_m) for e in es]) for n, es in state.errors.items()}
+    plots.running_errors(run.plots / "camera_error_running_mean.png", frames, run_err)
+    plots.landmark_errors(run.plots / "landmark_error.png", frames, lm_err)
+    gt = np.stack(state.gt_poses)
     trajs = {"ground_truth": gt[:, :3, 3]} | {n: s.cameras()[:, :3, 3] for n, s in backends.items()}
-    plots.top_view(pdir / "top_view.png", trajs, dataset.gt_landmarks, {n: s.landmarks() for n, s in backends.items() if n != "odometry"})
+    plots.top_view(run.plots / "top_view.png", trajs, state.dataset.gt_landmarks, {n: s.landmarks() for n, s in backends.items() if n != "odometry"})

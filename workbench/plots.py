@@ -13,9 +13,9 @@ import numpy as np  # noqa: E402
 
 
 def color(name: str):
-    from workbench.record import BACKEND_COLORS
+    from workbench.backend import color_of
 
-    return tuple(c / 255 for c in BACKEND_COLORS.get(name, (0, 0, 0)))
+    return tuple(c / 255 for c in color_of(name))
 
 
 def running_errors(path: Path, frames: np.ndarray, series: dict[str, tuple[np.ndarray, np.ndarray]]) -> None:

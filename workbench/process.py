@@ -1,7 +1,8 @@
 """python -m workbench.process DATASET — run front end + back ends over a dataset, write a run folder.
 
-DATASET is `synthetic` (the built-in scene) or a YCB-Video root (with --video). Writes
-OUT/NAME/{recording.rrd, summary.json, trajectories/, plots/}.
+DATASET is `synthetic` (the built-in scene), a YCB-Video root (with --video) or a BOP dataset root
+(with --scene); formats, front ends and back ends come from their registries (`--plugin MODULE`
+adds more). Writes the run folder OUT/NAME/ (see `workbench.layout`).
 """
 
 from __future__ import annotations
@@ -11,16 +12,30 @@ import logging
 import sys
 from pathlib import Path
 
+from workbench.backend import BACKENDS, default_backends
 from workbench.backend.slam import SlamParams
-from workbench.backend.strategies import BACKENDS, DEFAULT_BACKENDS
+from workbench.datasets import DATASETS
+from workbench.frontends import FRONTENDS
+from workbench.registry import load_plugins
+
+
+def _plugins(argv: list[str] | None) -> None:
+    """--plugin MODULE, imported before the parser is built so its names are among the choices."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--plugin", action="append", default=[])
+    load_plugins(pre.parse_known_args(argv)[0].plugin)
 
 
 def build_parser() -> argparse.ArgumentParser:
     import rerun as rr
 
     p = argparse.ArgumentParser(prog="python -m workbench.process", description=__doc__.split("\n")[0])
-    p.add_argument("dataset", help="'synthetic' or the path of a YCB-Video root")
+    p.add_argument("dataset", help="'synthetic', or the path of a dataset root (" + "; ".join(f"{n}: {f.help}" for n, f in DATASETS.items()) + ")")
+    p.add_argument("--plugin", action="append", default=[], metavar="MODULE", help="import MODULE first (it registers a dataset format, front end or back end)")
+    p.add_argument("--format", choices=DATASETS.names(), help="dataset format (default: recognised from DATASET)")
     p.add_argument("--video", help="YCB-Video video id, e.g. 0050")
+    p.add_argument("--scene", type=int, help="BOP scene id, e.g. 48")
+    p.add_argument("--split", default="test", help="BOP split folder (default test)")
     p.add_argument("--trajectory", type=Path, help="ground-truth camera trajectory (TUM) to run the video's whole length")
     p.add_argument("--odometry", type=Path, help="odometry trajectory (TUM, one pose per frame), e.g. ORB-SLAM3's")
     p.add_argument("--models", type=Path, help="synthetic: use these YCB-Video models instead of the built-in shapes")
@@ -28,14 +43,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("recordings"), help="parent folder of the run folder (default recordings/)")
     p.add_argument("--name", help="run folder name (default: derived from the dataset and seed)")
-    p.add_argument("--frontend", choices=["mhpe", "simulated", "file"], default=None,
-                   help="hypothesis source (default: mhpe, with the shipped model on the built-in scene; the ambiguity simulator for YCB-Video roots)")
+    p.add_argument("--frontend", choices=FRONTENDS.names(), default=None,
+                   help="hypothesis source (default: mhpe, with the shipped model on the built-in scene; the ambiguity simulator elsewhere): "
+                        + "; ".join(f"{n}: {s.help}" for n, s in FRONTENDS.items()))
     p.add_argument("--weights", type=Path, help="MHPE checkpoint or weights file (python -m workbench.train); implies --frontend mhpe")
     p.add_argument("--equal-weights", action="store_true", help="mhpe: give every hypothesis the same weight (ignore the learned weight branch)")
-    p.add_argument("--hypotheses", dest="hypotheses_file", type=Path, help="--frontend file: table (parquet/CSV) of frame, object, hypothesis, qw..qz, tx..tz[, weight]")
+    p.add_argument("--hypotheses", dest="hypotheses_file", type=Path,
+                   help="--frontend file: table (parquet/CSV) of frame, object, hypothesis, qw..qz, tx..tz[, weight]; --frontend bop: a BOP results CSV")
     p.add_argument("--icp", action="store_true", help="refine every hypothesis against the depth image (open3d ICP) before the back ends")
-    p.add_argument("--backend", action="append", choices=BACKENDS, help="back end to run (repeatable; default: all but hybrid)")
-    p.add_argument("-n", "--num-hypotheses", type=int, default=None, help="N hypotheses per object (simulator, default 5; with --weights: the N the checkpoint must have)")
+    p.add_argument("--backend", action="append", choices=BACKENDS.names(),
+                   help="back end to run (repeatable; default: " + ", ".join(default_backends()) + ")")
+    p.add_argument("-n", "--num-hypotheses", type=int, default=None, help="N hypotheses per object (simulator and bop: default 5, bop keeps the top N by score; with --weights: the N the checkpoint must have)")
     p.add_argument("--inclusion-rate", type=float, default=0.9, help="simulator: P(a near-truth hypothesis is included)")
     p.add_argument("--null-hypothesis", action="store_true", help="max-mixture and hybrid: add a wide 'all hypotheses wrong' component")
     p.add_argument("--hybrid-leaves", type=int, default=SlamParams.hybrid_leaves,
@@ -48,6 +66,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from workbench.errors import WorkbenchError
+
+    try:
+        _plugins(argv)
+    except WorkbenchError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     args = build_parser().parse_args(argv)
     if getattr(args, "stdout", False):
         print("error: --stdout is not supported: the recording goes to the run folder (or to --save PATH)", file=sys.stderr)
@@ -85,31 +110,23 @@ def main(argv: list[str] | None = None) -> int:
     logging.getLogger("numexpr").setLevel(logging.WARNING)
     # Heavy imports after argument parsing, so --help is fast.
     from workbench.backend.maxmix import NullHypothesis
-    from workbench.datasets import DatasetError, open_dataset
-    from workbench.errors import WorkbenchError
+    from workbench.datasets import DatasetError, DatasetOptions, open_dataset
     from workbench.frontends.simulated import SimulatorConfig
     from workbench.pipeline import RunConfig, run
     from workbench.refine import IcpParams
 
     try:
-        ds = open_dataset(
-            args.dataset,
-            video=args.video,
-            trajectory=args.trajectory,
-            odometry=args.odometry,
-            frames=args.frames,
-            seed=args.seed,
-            models=args.models,
-            images=not args.no_images,
-        )
-    except DatasetError as exc:
+        opts = DatasetOptions(video=args.video, scene=args.scene, split=args.split, trajectory=args.trajectory, odometry=args.odometry,
+                              frames=args.frames, seed=args.seed, models=args.models, images=not args.no_images)
+        ds = open_dataset(args.dataset, opts, format=args.format)
+    except WorkbenchError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     name = args.name or (ds.name.replace("/", "-") + (f"-seed{args.seed}" if args.dataset == "synthetic" else ""))
     cfg = RunConfig(
         out=args.out,
         name=name,
-        backends=tuple(args.backend) if args.backend else DEFAULT_BACKENDS,
+        backends=tuple(args.backend) if args.backend else default_backends(),
         seed=args.seed,
         frontend=args.frontend,
         hypotheses_file=args.hypotheses_file,
@@ -175,14 +192,22 @@ def check_limits(args) -> str | None:
 def default_frontend(args) -> tuple[str, str | None]:
     """MHPE where a model of the dataset's classes ships (the built-in shapes), else the simulator, saying why."""
     if args.hypotheses_file is not None:
-        return "file", None
+        return ("bop" if _is_bop_csv(args.hypotheses_file) else "file"), None
     if args.weights is not None:
         return "mhpe", None
     if args.dataset == "synthetic" and args.models is None:
         return "mhpe", None
-    what = "the built-in scene with --models" if args.dataset == "synthetic" else "a YCB-Video root"
+    what = "the built-in scene with --models" if args.dataset == "synthetic" else "this dataset"
     return "simulated", (f"front end: the ambiguity simulator, since no MHPE model of {what}'s classes ships "
                          "(train one with python -m workbench.train and pass --weights, or say --frontend simulated to silence this)")
+
+
+def _is_bop_csv(path: Path) -> bool:
+    try:
+        with open(path, encoding="utf8", errors="replace") as f:
+            return f.readline().replace(" ", "").startswith("scene_id,im_id,obj_id")
+    except OSError:
+        return False  # the front end says what is wrong with the file
 
 
 def _print_summary(summary: dict) -> None:

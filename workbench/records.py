@@ -38,6 +38,8 @@ class Symmetry:
     axis: continuous rotational symmetry about this axis (can, bowl), or None.
     discrete: rotations (3x3) that map the object onto itself or a look-alike (box flips,
         the clamp's mirror pose); the identity is not listed.
+    discrete_offsets: the translation (metres, object frame) that goes with each discrete
+        rotation (BOP's `symmetries_discrete` are 4x4: x -> R x + t); empty = all zero.
     feature: for objects that are symmetric about `axis` except for one feature (the mug's
         handle): the feature's direction. The object is unambiguous when the feature faces
         the camera and ambiguous about `axis` when it is hidden.
@@ -48,6 +50,7 @@ class Symmetry:
 
     axis: tuple[float, float, float] | None = None
     discrete: tuple[tuple[tuple[float, ...], ...], ...] = ()
+    discrete_offsets: tuple[tuple[float, float, float], ...] = ()
     feature: tuple[float, float, float] | None = None
     feature_hidden_cos: float = -0.5
     adds: bool = False
@@ -58,6 +61,17 @@ class Symmetry:
 
     def discrete_rotations(self) -> list[np.ndarray]:
         return [np.array(R, dtype=np.float64) for R in self.discrete]
+
+    def discrete_transforms(self) -> list[np.ndarray]:
+        """The discrete symmetries as 4x4 transforms of the object frame (identity not included)."""
+        out = []
+        for k, R in enumerate(self.discrete_rotations()):
+            T = np.eye(4)
+            T[:3, :3] = R
+            if k < len(self.discrete_offsets):
+                T[:3, 3] = self.discrete_offsets[k]
+            out.append(T)
+        return out
 
 
 @dataclass
@@ -75,17 +89,12 @@ class Detection:
     object: str  # class name
     box: tuple[float, float, float, float]  # x1, y1, x2, y2 in pixels
     visibility: float | None = None  # visible fraction of the object, where known
-    score: float = 1.0
-
-    @property
-    def area(self) -> float:
-        x1, y1, x2, y2 = self.box
-        return max(0.0, x2 - x1) * max(0.0, y2 - y1)
 
 
 @dataclass
 class Frame:
-    index: int  # 0-based position in the sequence
+    index: int  # 0-based position in this run's sequence
+    image_id: int | None = None  # the dataset's own, stable frame id (YCB-Video file number, BOP im_id); None = index
     timestamp: float | None = None  # seconds, where the dataset has them
     rgb: np.ndarray | None = None  # (H, W, 3) uint8
     depth: np.ndarray | None = None  # (H, W) float32 metres, 0 = no reading
@@ -96,6 +105,12 @@ class Frame:
     odometry_pose: np.ndarray | None = None  # camera pose in the odometry's own frame
     source: str = ""  # file or frame id, for messages
     warnings: list[str] = field(default_factory=list)  # problems the reader worked around
+    intrinsics: CameraIntrinsics | None = None  # this frame's camera (BOP: per image); None = the dataset's
+    mask_visible: dict[str, np.ndarray] | None = None  # object -> (H, W) bool visible mask, where the dataset has them
+
+    def __post_init__(self) -> None:
+        if self.image_id is None:
+            self.image_id = self.index
 
     def detection(self, name: str) -> Detection | None:
         return next((d for d in self.detections if d.object == name), None)
@@ -138,3 +153,49 @@ class SkippedFrame:
 
     def __str__(self) -> str:
         return f"frame {self.index} ({self.source}): {self.reason}"
+
+
+@dataclass
+class FrameErrors:
+    """One back end's errors at one frame against ground truth (None where it is unknown)."""
+
+    camera_rotation_deg: float | None = None
+    camera_translation_m: float | None = None
+    landmark_m: float | None = None  # mean translation error over the landmarks with ground truth
+
+
+@dataclass
+class SwitchEvent:
+    """An earlier observation whose active component changed at frame `frame`."""
+
+    frame: int
+    object: str
+    observed_at: int  # the frame of the observation
+    old: int | None
+    new: int | None
+
+
+@dataclass
+class BackendStep:
+    """What one back end made of one frame, right after its update."""
+
+    camera: np.ndarray  # online T_wc
+    landmarks: dict[str, np.ndarray]  # online T_wo
+    active: dict[str, int | None]  # this frame's observations: object -> component in use (None: no choice, e.g. averaging)
+    null_index: dict[str, int | None]  # object -> index of the null component, where the observation has one
+    has_branches: bool  # whether its choice can change (max-mixture, hybrid)
+    switches: list[SwitchEvent]
+    errors: FrameErrors
+    seconds: float
+
+
+@dataclass
+class FrameResult:
+    """One frame's trip through the run: what the metrics, the tables and the recorder read."""
+
+    frame: Frame
+    frontend: list[PoseHypotheses]  # the front end's hypotheses (screened; before ICP)
+    hypotheses: list[PoseHypotheses]  # what the back ends used (after ICP where on)
+    icp: dict[str, list] | None  # object -> ICP results per hypothesis, with --icp
+    steps: dict[str, BackendStep]
+    odometry_camera: np.ndarray | None = None  # the odometry input, anchored at the first camera (display)

@@ -1,11 +1,18 @@
-"""Per-hypothesis and per-frame tables (polars -> parquet) for notebooks.
+"""Per-hypothesis and per-frame tables (polars -> parquet) for notebooks; file names in `workbench.layout`.
 
 annotations.parquet: every (frame, object) with ground truth and a detection, and whether the front
   end gave it hypotheses (a miss counts as a failure in evaluation).
-hypotheses.parquet: one row per frame x object x hypothesis x back end; columns
-  frame, object, hypothesis, qw, qx, qy, qz, tx, ty, tz (camera frame, after ICP where --icp),
-  weight, add_m, adds_m, rotation_error_deg (against ground truth; null where unknown),
-  icp_fitness, icp_rmse_m (null without --icp), backend, active_online, active_final, mahalanobis.
+hypotheses.parquet: one row per frame x object x hypothesis, the front end's: frame (the run's
+  position), image_id (the dataset's own id), object, hypothesis, qw, qx, qy, qz, tx, ty, tz (camera
+  frame, after ICP where --icp), weight, add_m, adds_m, add_s_m (ADD-S for the objects whose metric
+  it is, else ADD), rotation_error_deg (against ground truth; null where unknown), icp_fitness,
+  icp_rmse_m (null without --icp).
+choices.parquet: what each back end made of each observation: one row per back end x frame x object
+  x component: hypothesis (NULL_COMPONENT = -1 for the null component of --null-hypothesis),
+  active_online (the component in use right after the frame's update), active_final (at the final
+  estimate), mahalanobis (to the final estimate). A back end that picks no component (averaging)
+  has null active_* columns; one without object factors (odometry) has no rows. `backend_view`
+  joins it to the hypotheses.
 frames.parquet: one row per frame and back end: camera errors, landmark error, time taken.
 """
 
@@ -21,11 +28,16 @@ from scipy.spatial import cKDTree
 
 from workbench.backend.slam import ObjectSlam
 from workbench.geometry import inv, matrix_to_quat, rotation_angle_deg
-from workbench.metrics import add_error, adds_error, landmark_errors, per_frame_camera_errors
-from workbench.records import Frame, ObjectModel, PoseHypotheses
+from workbench.layout import RunFolder
+from workbench.metrics import add_error, adds_error
+from workbench.records import FrameErrors, FrameResult, ObjectModel
+
+NULL_COMPONENT = -1  # the `hypothesis` of the null component's row in choices.parquet
+KEY = ["frame", "object", "hypothesis"]
 
 HYPOTHESIS_SCHEMA = {
     "frame": pl.Int64,
+    "image_id": pl.Int64,
     "object": pl.String,
     "hypothesis": pl.Int64,
     "qw": pl.Float64,
@@ -38,18 +50,30 @@ HYPOTHESIS_SCHEMA = {
     "weight": pl.Float64,
     "add_m": pl.Float64,
     "adds_m": pl.Float64,
+    "add_s_m": pl.Float64,
     "rotation_error_deg": pl.Float64,
     "icp_fitness": pl.Float64,
     "icp_rmse_m": pl.Float64,
 }
-BACKEND_SCHEMA = {
+CHOICE_SCHEMA = {
+    "backend": pl.String,
     "frame": pl.Int64,
     "object": pl.String,
     "hypothesis": pl.Int64,
-    "backend": pl.String,
     "active_online": pl.Boolean,
     "active_final": pl.Boolean,
     "mahalanobis": pl.Float64,
+}
+FRAME_SCHEMA = {
+    "frame": pl.Int64,
+    "image_id": pl.Int64,
+    "backend": pl.String,
+    "timestamp": pl.Float64,
+    "rotation_error_deg": pl.Float64,
+    "translation_error_m": pl.Float64,
+    "landmark_translation_error_m": pl.Float64,
+    "observations": pl.Int64,
+    "seconds": pl.Float64,
 }
 
 
@@ -67,133 +91,135 @@ class PoseQuality:
         return add_error(T_est, T_gt, pts), adds_error(T_est, T_gt, pts, self._trees[name]), rotation_angle_deg(T_est[:3, :3], T_gt[:3, :3])
 
 
+def _online_choices(res: FrameResult) -> list[dict]:
+    """Each back end's component per hypothesis (and null component) of this frame's observations."""
+    rows = []
+    for name, step in res.steps.items():
+        for h in res.hypotheses:
+            if h.object not in step.active:
+                continue  # no factor for this object (odometry, a delayed first view)
+            act, null = step.active[h.object], step.null_index.get(h.object)
+            comps = list(range(h.n)) + ([NULL_COMPONENT] if null is not None else [])
+            for j in comps:
+                idx = null if j == NULL_COMPONENT else j
+                rows.append({"backend": name, "frame": res.frame.index, "object": h.object, "hypothesis": j,
+                             "active_online": None if act is None else act == idx})  # fmt: skip
+    return rows
+
+
 @dataclass
-class HypothesisTable:
+class RunTables:
+    """The run's tables, filled frame by frame from FrameResults."""
+
     models: dict[str, ObjectModel]
     rows: list[dict] = field(default_factory=list)
     annotations: list[dict] = field(default_factory=list)  # (frame, object) with ground truth: misses count
+    frames: list[dict] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.quality = PoseQuality(self.models)
 
-    def add(self, frame: Frame, hyps: list[PoseHypotheses], icp: dict[str, list] | None = None) -> list[dict]:
-        """Rows of one frame's hypotheses (front-end part); returns them (for incremental writing)."""
-        seen = {h.object for h in hyps}
+    def add(self, res: FrameResult) -> tuple[list[dict], list[dict]]:
+        """One frame's rows; returns its hypothesis and choice rows (for the per-frame part)."""
+        frame = res.frame
+        seen = {h.object for h in res.hypotheses}
         for d in frame.detections:
             if d.object in frame.gt_object_poses:
                 self.annotations.append({"frame": frame.index, "object": d.object, "has_hypotheses": d.object in seen})
         new = []
-        for h in hyps:
+        for h in res.hypotheses:
             gt = frame.gt_object_poses.get(h.object)
             w = h.weights_or_equal()
+            icp = (res.icp or {}).get(h.object)
             for j, T in enumerate(h.poses):
                 q = matrix_to_quat(T[:3, :3])
-                add = adds = rot = None
+                add = adds = add_s = rot = None
                 if gt is not None and h.object in self.models:
                     add, adds, rot = self.quality(h.object, T, gt)
-                res = (icp or {}).get(h.object)
+                    add_s = adds if self.models[h.object].symmetry.adds else add
                 new.append({
-                    "frame": frame.index, "object": h.object, "hypothesis": j,
+                    "frame": frame.index, "image_id": frame.image_id, "object": h.object, "hypothesis": j,
                     "qw": q[0], "qx": q[1], "qy": q[2], "qz": q[3],
                     "tx": T[0, 3], "ty": T[1, 3], "tz": T[2, 3], "weight": float(w[j]),
-                    "add_m": add, "adds_m": adds, "rotation_error_deg": rot,
-                    "icp_fitness": res[j].fitness if res else None,
-                    "icp_rmse_m": res[j].inlier_rmse if res else None,
+                    "add_m": add, "adds_m": adds, "add_s_m": add_s, "rotation_error_deg": rot,
+                    "icp_fitness": icp[j].fitness if icp else None,
+                    "icp_rmse_m": icp[j].inlier_rmse if icp else None,
                 })  # fmt: skip
         self.rows.extend(new)
-        return new
+        choices = _online_choices(res)  # for the per-frame part; the full table is built from the back ends at the end
+        for name, step in res.steps.items():
+            e: FrameErrors = step.errors
+            self.frames.append({
+                "frame": frame.index, "image_id": frame.image_id, "backend": name,
+                "timestamp": frame.timestamp if frame.timestamp is not None else float(frame.index),
+                "rotation_error_deg": e.camera_rotation_deg, "translation_error_m": e.camera_translation_m,
+                "landmark_translation_error_m": e.landmark_m, "observations": len(step.active),
+                "seconds": step.seconds,
+            })  # fmt: skip
+        return new, choices
 
-    def frame(self) -> pl.DataFrame:
-        return pl.DataFrame(self.rows, schema=HYPOTHESIS_SCHEMA)
 
-
-def backend_rows(slam: ObjectSlam) -> pl.DataFrame:
-    """active_online / active_final / mahalanobis (to the final estimate) per hypothesis."""
+def final_choices(slam: ObjectSlam) -> list[dict]:
+    """Every observation's components with active_online (as recorded: a view the hybrid back end
+    held back gets it when it is added), active_final and mahalanobis (to the final estimate)."""
     cams, lms = slam.cameras(), slam.landmarks()
-    final = slam.final_active()
     rows = []
-    for rec, fin in zip(slam.records, final):
-        h = gtsam.Pose3(inv(cams[rec.camera]) @ lms[rec.object])
-        maha = rec.mixture.mahalanobis(h)
-        for j in range(rec.hypotheses.n):
-            rows.append({
-                "frame": rec.frame, "object": rec.object, "hypothesis": j, "backend": slam.name,
-                "active_online": None if rec.active_online is None else rec.active_online == j,
-                "active_final": None if fin is None else fin == j,
-                "mahalanobis": float(maha[j]),
-            })  # fmt: skip
-    return pl.DataFrame(rows, schema=BACKEND_SCHEMA)
+    for rec, fin in zip(slam.records, slam.final_active()):
+        maha = rec.mixture.mahalanobis(gtsam.Pose3(inv(cams[rec.camera]) @ lms[rec.object]))
+        null = rec.mixture.null_index
+        for j in list(range(rec.hypotheses.n)) + ([NULL_COMPONENT] if null is not None else []):
+            idx = null if j == NULL_COMPONENT else j
+            rows.append({"backend": slam.name, "frame": rec.frame, "object": rec.object, "hypothesis": j,
+                         "active_online": None if rec.active_online is None else rec.active_online == idx,
+                         "active_final": None if fin is None else fin == idx, "mahalanobis": float(maha[idx])})  # fmt: skip
+    return rows
 
 
-def hypotheses_table(front: pl.DataFrame, backends: dict[str, ObjectSlam]) -> pl.DataFrame:
-    """Every front-end row for every back end, with that back end's columns (null where it did
-    not use the observation, e.g. odometry)."""
-    names = pl.DataFrame({"backend": list(backends)}, schema={"backend": pl.String})
-    base = front.join(names, how="cross")
-    per = [backend_rows(s) for s in backends.values()]
-    bk = pl.concat(per) if per else pl.DataFrame(schema=BACKEND_SCHEMA)
-    return base.join(bk, on=["frame", "object", "hypothesis", "backend"], how="left")
+def write_part(folder: Path, frame_index: int, rows: list[dict], choices: list[dict]) -> Path:
+    """This frame's rows, written as soon as the frame is done (a killed run keeps them):
+    hypotheses and each back end's active_online; active_final and mahalanobis need the final
+    estimate and come with the full tables at the end."""
+    run = RunFolder(folder)
+    run.parts.mkdir(exist_ok=True)
+    for table, df in (("choices", pl.DataFrame(choices, schema={k: CHOICE_SCHEMA[k] for k in ("backend", "frame", "object", "hypothesis", "active_online")})),
+                      ("hypotheses", pl.DataFrame(rows, schema=HYPOTHESIS_SCHEMA))):  # fmt: skip
+        tmp = run.part(table, frame_index, tmp=True)
+        df.write_parquet(tmp)
+        tmp.replace(run.part(table, frame_index))  # whole files only; hypotheses last: its presence marks a complete frame
+    return run.part("hypotheses", frame_index)
 
 
-def frames_table(backends: dict[str, ObjectSlam], gt_poses: list[np.ndarray | None], gt_landmarks: dict[str, np.ndarray]) -> pl.DataFrame:
-    rows = []
-    for name, slam in backends.items():
-        est = np.stack(slam.online_cameras) if slam.online_cameras else np.zeros((0, 4, 4))
-        have = [g is not None for g in gt_poses]
-        rot = trans = [None] * len(est)
-        if len(est) and all(have):
-            r, t = per_frame_camera_errors(est, np.stack(gt_poses))
-            rot, trans = r.tolist(), t.tolist()
-        n_obs: dict[int, int] = {}
-        for rec in slam.records:
-            n_obs[rec.frame] = n_obs.get(rec.frame, 0) + 1
-        for i, f in enumerate(slam.frame_indices):
-            le = landmark_errors(slam.online_landmarks[i], gt_landmarks)
-            rows.append({
-                "frame": f, "backend": name, "timestamp": slam.timestamps[i],
-                "rotation_error_deg": rot[i], "translation_error_m": trans[i],
-                "landmark_translation_error_m": float(np.mean([e[0] for e in le.values()])) if le else None,
-                "observations": n_obs.get(f, 0), "seconds": slam.seconds[i],
-            })  # fmt: skip
-    schema = {"frame": pl.Int64, "backend": pl.String, "timestamp": pl.Float64, "rotation_error_deg": pl.Float64,
-              "translation_error_m": pl.Float64, "landmark_translation_error_m": pl.Float64, "observations": pl.Int64, "seconds": pl.Float64}  # fmt: skip
-    return pl.DataFrame(rows, schema=schema)
-
-
-def write_part(folder: Path, frame_index: int, rows: list[dict], backends: dict[str, ObjectSlam]) -> Path:
-    """This frame's rows, written as soon as the frame is done (a killed run keeps them): the
-    front-end columns and, per back end, active_online; active_final and mahalanobis need the
-    final estimate and come with the full table at the end."""
-    parts = folder / "parts"
-    parts.mkdir(exist_ok=True)
-    front = pl.DataFrame(rows, schema=HYPOTHESIS_SCHEMA)
-    out = []
-    for name, slam in backends.items():
-        act = {r.object: r.active_online for r in slam.records_of_frame(frame_index)}
-        flags = [None if act.get(r["object"]) is None else act[r["object"]] == r["hypothesis"] for r in rows]
-        out.append(front.with_columns(pl.lit(name).alias("backend"), pl.Series("active_online", flags, dtype=pl.Boolean)))
-    tmp = parts / f".hypotheses-{frame_index:06d}.parquet"
-    (pl.concat(out) if out else front).write_parquet(tmp)
-    final = parts / f"hypotheses-{frame_index:06d}.parquet"
-    tmp.replace(final)  # whole files only
-    return final
-
-
-def read_parts(folder: Path) -> pl.DataFrame | None:
-    """The per-frame parts of a run that did not finish (None if there are none)."""
-    files = sorted((Path(folder) / "parts").glob("hypotheses-*.parquet"))
+def read_parts(folder: Path, table: str = "hypotheses") -> pl.DataFrame | None:
+    """The per-frame parts (`hypotheses` or `choices`) of a run that did not finish (None if there are none)."""
+    files = sorted(RunFolder(folder).parts.glob(f"{table}-*.parquet"))
     return pl.concat([pl.read_parquet(f) for f in files], how="diagonal") if files else None
 
 
-def write_tables(folder: Path, table: HypothesisTable, backends: dict[str, ObjectSlam], gt_poses, gt_landmarks) -> None:
-    pl.DataFrame(table.annotations, schema={"frame": pl.Int64, "object": pl.String, "has_hypotheses": pl.Boolean}).write_parquet(folder / "annotations.parquet")
-    front = table.frame()
-    if not backends:  # no back end ran: the front end's rows alone
-        front.with_columns(pl.lit(None, pl.String).alias("backend")).write_parquet(folder / "hypotheses.parquet")
-        return
-    hypotheses_table(front, backends).sort(["backend", "frame", "object", "hypothesis"]).write_parquet(folder / "hypotheses.parquet")
-    frames_table(backends, gt_poses, gt_landmarks).write_parquet(folder / "frames.parquet")
-    for f in (folder / "parts").glob("*hypotheses-*.parquet"):  # the full table supersedes the parts
+def write_tables(folder: Path, tables: RunTables, backends: dict[str, ObjectSlam]) -> None:
+    run = RunFolder(folder)
+    pl.DataFrame(tables.annotations, schema={"frame": pl.Int64, "object": pl.String, "has_hypotheses": pl.Boolean}).write_parquet(run.annotations)
+    pl.DataFrame(tables.rows, schema=HYPOTHESIS_SCHEMA).sort(KEY).write_parquet(run.hypotheses)
+    choices = pl.DataFrame([r for s in backends.values() for r in final_choices(s)], schema=CHOICE_SCHEMA)
+    choices.sort(["backend", *KEY]).write_parquet(run.choices)
+    pl.DataFrame(tables.frames, schema=FRAME_SCHEMA).write_parquet(run.frames)
+    for f in run.parts.glob("*.parquet"):  # the full tables supersede the parts
         f.unlink()
-    if (folder / "parts").is_dir():
-        (folder / "parts").rmdir()
+    if run.parts.is_dir():
+        run.parts.rmdir()
+
+
+def backend_view(folder: Path, backend: str) -> pl.DataFrame:
+    """One back end's view of a run: every hypothesis row with that back end's active_online,
+    active_final and mahalanobis (null where it did not use the observation). The null
+    component's rows are left out; `null_choices` has them."""
+    run = RunFolder(folder)
+    ch = pl.scan_parquet(run.choices).filter((pl.col("backend") == backend) & (pl.col("hypothesis") != NULL_COMPONENT)).drop("backend")
+    return pl.scan_parquet(run.hypotheses).join(ch, on=KEY, how="left").sort(KEY).collect()
+
+
+def null_choices(folder: Path, backend: str | None = None) -> pl.DataFrame:
+    """Observations where a back end's null component ("every hypothesis is wrong") was active."""
+    q = pl.scan_parquet(RunFolder(folder).choices).filter(pl.col("hypothesis") == NULL_COMPONENT)
+    if backend is not None:
+        q = q.filter(pl.col("backend") == backend)
+    return q.filter(pl.col("active_online") | pl.col("active_final")).collect()

@@ -1,0 +1,54 @@
+"""Back ends by name. The built-ins register themselves in `workbench.backend.strategies`; an
+extension registers a `BackendSpec` whose `make` builds an `ObjectSlam` (or a subclass) from a
+`BackendContext`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Callable
+
+from workbench.registry import Registry
+
+if TYPE_CHECKING:
+    from workbench.backend.slam import ObjectSlam
+
+
+@dataclass
+class BackendContext:
+    """What every back end is built from."""
+
+    models: dict  # name -> ObjectModel
+    odometry_sigmas: Any  # (6,) per-frame odometry sigmas: rotation (rad) x3, translation (m) x3
+    params: Any  # workbench.backend.slam.SlamParams
+    seed: int = 0
+    null: Any = None  # workbench.backend.maxmix.NullHypothesis or None
+
+
+@dataclass(frozen=True)
+class BackendSpec:
+    make: Callable[[BackendContext], "ObjectSlam"]
+    color: tuple[int, int, int]  # its colour in the recording and the plots
+    default: bool = True  # run unless --backend says otherwise
+    help: str = ""
+
+
+BACKENDS: Registry[BackendSpec] = Registry("back end", "workbench.backends", builtins=("workbench.backend.strategies",))
+
+
+def default_backends() -> tuple[str, ...]:
+    return tuple(n for n, s in BACKENDS.items() if s.default)
+
+
+TRAJECTORY_COLORS = {"ground_truth": (20, 20, 20), "odometry_input": (170, 170, 170)}
+
+
+def color_of(name: str) -> tuple[int, int, int]:
+    """A back end's (or the ground truth's) colour in the recording and the plots."""
+    if name in TRAJECTORY_COLORS:
+        return TRAJECTORY_COLORS[name]
+    if name in BACKENDS:
+        return BACKENDS.get(name).color
+    import zlib
+
+    h = zlib.crc32(name.encode())  # an unregistered name: a stable colour of its own
+    return (h & 0xFF, (h >> 8) & 0xFF, (h >> 16) & 0xFF)

@@ -116,7 +116,7 @@ class HybridSlam(ObjectSlam):
     def _lin(self, key: int) -> gtsam.Pose3:
         return self._smoother.linearizationPoint().atPose3(key)
 
-    def step(self, frame: Frame, hypotheses: list[PoseHypotheses], first_pose: np.ndarray | None = None):
+    def _update_frame(self, frame: Frame, hypotheses: list[PoseHypotheses], first_pose: np.ndarray | None) -> None:
         t0 = time.perf_counter()
         i = len(self.frame_indices)
         xi = X(i)

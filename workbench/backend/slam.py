@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Protocol
 
 import gtsam
@@ -18,7 +18,7 @@ import numpy as np
 
 from workbench.backend.maxmix import MaxMixture
 from workbench.geometry import inv
-from workbench.records import Frame, PoseHypotheses
+from workbench.records import BackendStep, Frame, FrameErrors, PoseHypotheses, SwitchEvent
 
 log = logging.getLogger("workbench.backend")
 
@@ -99,14 +99,6 @@ def _constrains_landmark(factor, key_camera: int, T_wc: np.ndarray, key_object: 
     return bool(np.all(np.isfinite(block))) and np.linalg.matrix_rank(block, tol=1e-9) == 6
 
 
-@dataclass
-class StepResult:
-    seconds: float
-    camera: np.ndarray  # online T_wc of this frame
-    factors_added: int
-    new_landmarks: list[str] = field(default_factory=list)
-
-
 class ObjectSlam:
     def __init__(self, strategy: Strategy, odometry_sigmas: np.ndarray, params: SlamParams | None = None):
         self.strategy = strategy
@@ -136,7 +128,24 @@ class ObjectSlam:
     def name(self) -> str:
         return self.strategy.name
 
-    def step(self, frame: Frame, hypotheses: list[PoseHypotheses], first_pose: np.ndarray | None = None) -> StepResult:
+    def step(self, frame: Frame, hypotheses: list[PoseHypotheses], first_pose: np.ndarray | None = None) -> BackendStep:
+        """Add one frame (its camera, odometry and object observations), update, and say what
+        came of it (errors are the caller's: they need the ground truth)."""
+        n_switch = len(self.switch_events)
+        self._update_frame(frame, hypotheses, first_pose)
+        recs = self.records_of_frame(frame.index)
+        return BackendStep(
+            camera=self.online_cameras[-1],
+            landmarks=self.online_landmarks[-1],
+            active={r.object: r.active_online for r in recs},
+            null_index={r.object: r.mixture.null_index for r in recs},
+            has_branches=self.strategy.switches,
+            switches=[SwitchEvent(f, r.object, r.frame, old, new) for f, r, old, new in self.switch_events[n_switch:]],
+            errors=FrameErrors(),
+            seconds=self.seconds[-1],
+        )
+
+    def _update_frame(self, frame: Frame, hypotheses: list[PoseHypotheses], first_pose: np.ndarray | None) -> None:
         t0 = time.perf_counter()
         i = len(self.frame_indices)
         graph = gtsam.NonlinearFactorGraph()
@@ -182,7 +191,6 @@ class ObjectSlam:
         n_obs = len(new_records)
         cam = self.isam.calculateEstimatePose3(xi).matrix()
         self._frame_done(frame, cam, {n: self.isam.calculateEstimatePose3(k).matrix() for n, k in self.landmark_keys.items()}, t0)
-        dt = self.seconds[-1]
         self._estimate = None
         lms = self.online_landmarks[-1]
         new = self.records[len(self.records) - n_obs :]
@@ -191,7 +199,6 @@ class ObjectSlam:
         for rec in new:
             rec.active_online = rec.active_now = self.active(rec, cam, lms[rec.object])
             self._by_object.setdefault(rec.object, []).append(rec)
-        return StepResult(dt, cam, n_obs, new_landmarks)
 
     def _camera_factor(self, frame: Frame, first_pose: np.ndarray | None) -> tuple[gtsam.NonlinearFactor, np.ndarray]:
         """This frame's camera factor (a prior on the first, else odometry) and its predicted pose."""

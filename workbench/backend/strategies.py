@@ -18,19 +18,18 @@ import zlib
 import gtsam
 import numpy as np
 
+from workbench.backend import BACKENDS, BackendContext, BackendSpec, default_backends
 from workbench.backend.maxmix import MaxMixture, NullHypothesis, max_mixture_factor
 from workbench.backend.slam import ObjectSlam, Observation, SlamParams
 from workbench.geometry import average_poses
 from workbench.metrics import add_error
 from workbench.records import Frame, ObjectModel, PoseHypotheses
 
-BACKENDS = ("max-mixture", "averaging", "random", "single", "oracle", "odometry", "hybrid")
-# What a run uses unless told: the paper's method and baselines. hybrid costs ~2.6x max-mixture
-# per frame (benchmarks/hybrid.py); ask for it with --backend hybrid.
-DEFAULT_BACKENDS = BACKENDS[:-1]
 
+class GaussianStrategy:
+    """One Gaussian between-factor per observation on the hypothesis `choose` picks (or the pose
+    `measurement` returns): subclass it for a single-hypothesis back end (see README "Extending")."""
 
-class _Base:
     name = ""
     switches = False
 
@@ -71,14 +70,18 @@ class _Base:
         return None if m is None else m[0]
 
 
-class Averaging(_Base):
+class Averaging(GaussianStrategy):
+    """A Gaussian factor on the mean hypothesis (chordal mean rotation, mean translation)."""
+
     name = "averaging"
 
     def measurement(self, hyps, frame):
         return average_poses(hyps.poses, hyps.weights), None
 
 
-class Random(_Base):
+class Random(GaussianStrategy):
+    """A Gaussian factor on one hypothesis drawn uniformly (seeded)."""
+
     name = "random"
 
     def choose(self, hyps, frame):
@@ -87,14 +90,18 @@ class Random(_Base):
         return int(rng.integers(hyps.n))
 
 
-class Single(_Base):
+class Single(GaussianStrategy):
+    """A Gaussian factor on the first branch."""
+
     name = "single"
 
     def choose(self, hyps, frame):
         return 0
 
 
-class Oracle(_Base):
+class Oracle(GaussianStrategy):
+    """A Gaussian factor on the hypothesis closest to the ground truth (an upper bound)."""
+
     name = "oracle"
 
     def choose(self, hyps, frame):
@@ -105,7 +112,9 @@ class Oracle(_Base):
         return int(np.argmin([add_error(T, gt, pts) for T in hyps.poses]))
 
 
-class OdometryOnly(_Base):
+class OdometryOnly(GaussianStrategy):
+    """Odometry only, no object factors."""
+
     name = "odometry"
 
     def observation(self, kc, ko, hyps, frame):
@@ -115,7 +124,9 @@ class OdometryOnly(_Base):
         return None
 
 
-class MaxMixtureStrategy(_Base):
+class MaxMixtureStrategy(GaussianStrategy):
+    """One max-mixture factor over all N hypotheses (the paper's method)."""
+
     name = "max-mixture"
     switches = True
 
@@ -148,8 +159,10 @@ class MaxMixtureStrategy(_Base):
 
 
 class HybridStrategy(MaxMixtureStrategy):
-    """The same components (and null component) and landmark start as max-mixture; the factor
-    is built by `HybridSlam`."""
+    """Max-mixture's components as the modes of a hybrid factor, solved by GTSAM's HybridSmoother.
+
+    The same components (and null component) and landmark start as max-mixture; the factor is
+    built by `HybridSlam`."""
 
     name = "hybrid"
 
@@ -162,15 +175,25 @@ def medoid_index(poses: np.ndarray) -> int:
     return int(np.argmin(np.linalg.norm(t[:, None] - t[None], axis=2).sum(axis=1)))
 
 
-_STRATEGIES = {
-    "max-mixture": MaxMixtureStrategy,
-    "averaging": Averaging,
-    "random": Random,
-    "single": Single,
-    "oracle": Oracle,
-    "odometry": OdometryOnly,
-    "hybrid": HybridStrategy,
-}
+def _strategy_backend(cls):
+    def make(ctx: BackendContext) -> ObjectSlam:
+        strategy = cls(ctx.models, ctx.params, ctx.seed, ctx.null) if issubclass(cls, MaxMixtureStrategy) else cls(ctx.models, ctx.params, ctx.seed)
+        return ObjectSlam(strategy, ctx.odometry_sigmas, ctx.params)
+
+    return make
+
+
+def _hybrid(ctx: BackendContext) -> ObjectSlam:
+    from workbench.backend.hybrid import HybridSlam
+
+    return HybridSlam(HybridStrategy(ctx.models, ctx.params, ctx.seed, ctx.null), ctx.odometry_sigmas, ctx.params)
+
+
+for _cls, _color in ((MaxMixtureStrategy, (230, 60, 60)), (Averaging, (60, 130, 230)), (Random, (240, 170, 40)), (Single, (150, 80, 200)),
+                     (Oracle, (60, 180, 90)), (OdometryOnly, (120, 120, 120))):  # fmt: skip
+    BACKENDS.register(_cls.name, BackendSpec(_strategy_backend(_cls), _color, help=(_cls.__doc__ or "").strip().split("\n")[0]))
+# hybrid costs ~2.6x max-mixture per frame (benchmarks/hybrid.py): run it with --backend hybrid
+BACKENDS.register("hybrid", BackendSpec(_hybrid, (230, 90, 190), default=False, help=HybridStrategy.__doc__.strip().split("\n")[0]))
 
 
 def make_backend(
@@ -181,13 +204,8 @@ def make_backend(
     seed: int = 0,
     null: NullHypothesis | None = None,
 ) -> ObjectSlam:
-    if name not in _STRATEGIES:
-        raise ValueError(f"unknown back end {name!r}; choose from {', '.join(BACKENDS)}")
-    params = params or SlamParams()
-    cls = _STRATEGIES[name]
-    strategy = cls(models, params, seed, null) if issubclass(cls, MaxMixtureStrategy) else cls(models, params, seed)
-    if cls is HybridStrategy:
-        from workbench.backend.hybrid import HybridSlam
+    """The registered back end `name` (an unknown name is an error listing the known ones)."""
+    return BACKENDS.get(name).make(BackendContext(models, odometry_sigmas, params or SlamParams(), seed, null))
 
-        return HybridSlam(strategy, odometry_sigmas, params)
-    return ObjectSlam(strategy, odometry_sigmas, params)
+
+__all__ = ["BACKENDS", "GaussianStrategy", "MaxMixtureStrategy", "default_backends", "make_backend"]

@@ -1,40 +1,73 @@
-"""Dataset readers, each yielding Frames (or SkippedFrame records for unusable frames)."""
+"""Dataset formats, each yielding Frames (or SkippedFrame records for unusable frames).
+
+`DATASETS` maps a format name to how it is recognised and opened; `open_dataset` picks the first
+format that recognises the spec (or the one named). A new format: a module with a Dataset class
+(see `workbench.datasets.base.Dataset`) and one `DATASETS.register(...)` line.
+"""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 from workbench.datasets.base import Dataset, DatasetError, OdometryNoise
+from workbench.registry import Registry, lazy
 
 
-def open_dataset(
-    spec: str,
-    *,
-    video: str | None = None,
-    trajectory: Path | None = None,
-    odometry: Path | None = None,
-    frames: int | None = None,
-    seed: int = 0,
-    models: Path | None = None,
-    images: bool = True,
-) -> Dataset:
-    """`synthetic` (the built-in scene) or the path of a YCB-Video root. images=False skips
-    rendering / reading images (back-end benchmarks)."""
-    if spec == "synthetic":
-        from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
+@dataclass
+class DatasetOptions:
+    """What a run asks of a dataset; each format uses what applies to it."""
 
-        cfg = SyntheticConfig(seed=seed, models_dir=models, render=images)
-        if frames is not None:
-            cfg.frames = frames
-        return SyntheticDataset(cfg)
-    from workbench.datasets.ycbv import YcbvDataset, is_ycbv_root
-
-    root = Path(spec)
-    if not root.exists():
-        raise DatasetError(f"{spec}: no such dataset (give 'synthetic' or the path of a YCB-Video root)")
-    if not is_ycbv_root(root):
-        raise DatasetError(f"{spec}: not a dataset: expected 'synthetic' or a YCB-Video root with data/ and classes.txt")
-    return YcbvDataset(root, video, trajectory=trajectory, odometry=odometry, frames=frames, load_images=images)
+    video: str | None = None  # YCB-Video video id
+    scene: int | None = None  # BOP scene id
+    split: str = "test"  # BOP split folder
+    trajectory: Path | None = None  # ground-truth camera trajectory (TUM)
+    odometry: Path | None = None  # odometry trajectory (TUM), one pose per frame
+    frames: int | None = None  # at most this many frames
+    seed: int = 0  # the built-in scene
+    models: Path | None = None  # the built-in scene with real YCB-Video models
+    images: bool = True  # False: no rendering / image reading (back-end benchmarks)
 
 
-__all__ = ["Dataset", "DatasetError", "OdometryNoise", "open_dataset"]
+@dataclass(frozen=True)
+class DatasetFormat:
+    detect: Callable[[str], bool]  # does this spec (a name or a path) belong to the format?
+    open: Callable[[str, DatasetOptions], Dataset]
+    help: str = ""
+
+
+DATASETS: Registry[DatasetFormat] = Registry("dataset format", "workbench.datasets")
+
+
+def open_dataset(spec: str, options: DatasetOptions | None = None, *, format: str | None = None, **kw) -> Dataset:
+    """Open `spec` with the named format, or the first registered format that recognises it.
+    Options come as a DatasetOptions or as its fields (`open_dataset(root, video="0050")`)."""
+    opts = options or DatasetOptions(**kw)
+    if format is not None:
+        return DATASETS.get(format).open(spec, opts)
+    for _, fmt in DATASETS.items():
+        if fmt.detect(spec):
+            return fmt.open(spec, opts)
+    if spec != "synthetic" and not Path(spec).exists():
+        raise DatasetError(f"{spec}: no such dataset (give 'synthetic' or the path of a dataset root)")
+    known = "; ".join(f"{n}: {f.help}" for n, f in DATASETS.items())
+    raise DatasetError(f"{spec}: not a dataset of a known format ({known})")
+
+
+def _is_path(check: str, attr: str) -> Callable[[str], bool]:
+    def detect(spec: str) -> bool:
+        p = Path(spec)
+        return p.is_dir() and lazy(check, attr)(p)
+
+    return detect
+
+
+DATASETS.register("synthetic", DatasetFormat(lambda s: s == "synthetic", lazy("workbench.datasets.synthetic", "open_synthetic"),
+                                             "the built-in scene ('synthetic')"))
+DATASETS.register("ycbv", DatasetFormat(_is_path("workbench.datasets.ycbv", "is_ycbv_root"), lazy("workbench.datasets.ycbv", "open_ycbv"),
+                                        "a YCB-Video root with data/ and classes.txt (--video)"))
+DATASETS.register("bop", DatasetFormat(_is_path("workbench.datasets.bop", "is_bop_root"), lazy("workbench.datasets.bop", "open_bop"),
+                                       "a BOP dataset root with camera.json and a split folder (--scene, --split)"))
+
+__all__ = ["DATASETS", "Dataset", "DatasetError", "DatasetFormat", "DatasetOptions", "OdometryNoise", "open_dataset"]

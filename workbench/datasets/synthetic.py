@@ -226,8 +226,17 @@ class SyntheticDataset:
             gt_object_poses=gt_objects,
             odometry_pose=None if odometry_pose is None else odometry_pose.copy(),
             source=f"synthetic seed {self.cfg.seed} frame {k}",
+            intrinsics=K,
         )
 
     def __iter__(self) -> Iterator[Frame | SkippedFrame]:
         for k in range(len(self)):
             yield self.frame(k)
+
+
+def open_synthetic(spec: str, opts) -> SyntheticDataset:
+    """The `synthetic` dataset format (workbench.datasets.DATASETS)."""
+    cfg = SyntheticConfig(seed=opts.seed, models_dir=opts.models, render=opts.images)
+    if opts.frames is not None:
+        cfg.frames = opts.frames
+    return SyntheticDataset(cfg)

@@ -305,7 +305,7 @@ class YcbvDataset:
         return None
 
     def _frame(self, k: int, fid: int) -> Frame:
-        frame = Frame(index=k, timestamp=self._timestamp(k, fid), source=f"{self.dir}/{fid:06d}")
+        frame = Frame(index=k, image_id=fid, timestamp=self._timestamp(k, fid), source=f"{self.dir}/{fid:06d}", intrinsics=self.intrinsics)
         warnings = frame.warnings
         if self.odometry is not None:
             frame.odometry_pose = self.odometry[k]
@@ -351,3 +351,8 @@ class YcbvDataset:
                 yield self._frame(k, fid)
             except FrameError as exc:
                 yield SkippedFrame(k, f"{self.dir}/{fid:06d}", str(exc))
+
+
+def open_ycbv(spec: str, opts) -> YcbvDataset:
+    """The `ycbv` dataset format (workbench.datasets.DATASETS)."""
+    return YcbvDataset(Path(spec), opts.video, trajectory=opts.trajectory, odometry=opts.odometry, frames=opts.frames, load_images=opts.images)

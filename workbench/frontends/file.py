@@ -1,6 +1,7 @@
 """External hypotheses: any network's output, as a table (parquet or CSV) with the columns of
 hypotheses.parquet: frame, object, hypothesis, qw, qx, qy, qz, tx, ty, tz (camera->object,
-metres) and an optional weight.
+metres) and an optional weight. A table with an `image_id` column (a run's own hypotheses.parquet)
+is keyed on it, the dataset's stable frame id, rather than on the run's frame position.
 
 Rows that cannot be a pose (NaN, zero-norm quaternion, unknown object, a missing key) are dropped
 and counted; a table with a `backend` column (a run's own hypotheses.parquet) is read for one back
@@ -50,9 +51,10 @@ def _read_hypotheses(path: Path, known_objects: set[str] | None, n_frames: int |
         if path.suffix == ".parquet":  # pyarrow: polars' reader panics (Rust) on some damaged files
             import pyarrow.parquet as pq
 
-            total = pq.ParquetFile(path).metadata.num_rows
+            pf = pq.ParquetFile(path)
+            total = pf.metadata.num_rows
             table = None
-            if n_frames is not None:  # only the run's frames leave the file (bounded memory for huge tables)
+            if n_frames is not None and "image_id" not in pf.schema_arrow.names:  # only the run's frames leave the file (bounded memory for huge tables)
                 try:
                     table = pq.read_table(path, filters=[("frame", ">=", 0), ("frame", "<", n_frames)])
                 except Exception:
@@ -64,6 +66,9 @@ def _read_hypotheses(path: Path, known_objects: set[str] | None, n_frames: int |
             pushed_down = 0
     except (Exception, pl.exceptions.PanicException) as exc:
         raise HypothesisFileError(f"{path}: cannot read as {'parquet' if path.suffix == '.parquet' else 'CSV'} ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
+    if "image_id" in df.columns:  # keyed on the dataset's own ids: the run positions may differ
+        df = df.drop("frame", strict=False).rename({"image_id": "frame"})
+        n_frames = None
     missing = [c for c in REQUIRED if c not in df.columns]
     if missing:
         raise HypothesisFileError(f"{path}: missing column(s) {', '.join(missing)} (need {', '.join(REQUIRED)}[, weight])")
@@ -152,10 +157,34 @@ class FileFrontend:
 
     def __init__(self, path: Path, known_objects: set[str] | None = None, n_frames: int | None = None):
         self.path = Path(path)
+        self.by_image_id = _has_column(self.path, "image_id")
         self.by_frame, self.counts = read_hypotheses(self.path, known_objects, n_frames)
 
     def __str__(self) -> str:
         return f"hypotheses file {self.path}"
 
     def __call__(self, frame: Frame) -> list[PoseHypotheses]:
-        return self.by_frame.get(frame.index, [])
+        return self.by_frame.get(frame.image_id if self.by_image_id else frame.index, [])
+
+
+def _has_column(path: Path, name: str) -> bool:
+    try:
+        if path.suffix == ".parquet":
+            import pyarrow.parquet as pq
+
+            return name in pq.ParquetFile(path).schema_arrow.names
+        with open(path, encoding="utf8", errors="replace") as f:
+            return name in [c.strip().strip('"') for c in f.readline().split(",")]
+    except Exception:
+        return False  # unreadable: read_hypotheses says why
+
+
+def make_file_frontend(dataset, config) -> FileFrontend:
+    from workbench.datasets.base import DatasetError
+
+    if config.hypotheses_file is None:
+        raise DatasetError("--frontend file needs --hypotheses FILE")
+    try:
+        return FileFrontend(config.hypotheses_file, set(dataset.models), len(dataset))
+    except HypothesisFileError as exc:
+        raise DatasetError(str(exc)) from None

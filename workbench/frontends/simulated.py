@@ -112,3 +112,7 @@ class SimulatedFrontend:
         ray = T_co[:3, 3] / np.linalg.norm(T_co[:3, 3])
         t = T_co[:3, 3] + ray * rng.normal(0, cfg.spurious_translation_rel * d) + rng.normal(0, 0.4 * cfg.spurious_translation_rel * d, 3)
         return make_pose(R, t)
+
+
+def make_simulated_frontend(dataset, config) -> SimulatedFrontend:
+    return SimulatedFrontend(dataset.models, config.simulator)

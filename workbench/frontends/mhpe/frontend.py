@@ -121,3 +121,19 @@ def cpu_has_bf16() -> bool:
     except OSError:
         return False
     return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def make_mhpe_frontend(dataset, config) -> MHPEFrontend:
+    from workbench.datasets.base import DatasetError
+    from workbench.frontends.mhpe.model import CheckpointError
+
+    if config.weights is None:
+        raise DatasetError("--frontend mhpe needs --weights CKPT (train one with python -m workbench.train)")
+    try:
+        fe = MHPEFrontend(config.weights, dataset.intrinsics, expect_n=config.expect_n, equal_weights=config.equal_weights)
+    except CheckpointError as exc:
+        raise DatasetError(str(exc)) from None
+    missing = sorted(set(dataset.models) - set(fe.classes))
+    if missing:
+        log.warning("%s: the checkpoint knows no %s; those objects get no hypotheses", config.weights, ", ".join(missing))
+    return fe

@@ -1,0 +1,58 @@
+"""A toy extension from outside the package (tests/test_extending.py): one module, one registration
+line per kind, as README "Extending" says."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from workbench.backend import BACKENDS, BackendSpec
+from workbench.backend.slam import ObjectSlam
+from workbench.backend.strategies import GaussianStrategy
+from workbench.datasets import DATASETS, DatasetFormat
+from workbench.frontends import FRONTENDS, FrontendSpec
+from workbench.records import Frame, PoseHypotheses
+
+
+class HeaviestStrategy(GaussianStrategy):
+    """A Gaussian factor on the hypothesis with the largest weight."""
+
+    name = "heaviest"
+
+    def choose(self, hyps: PoseHypotheses, frame: Frame) -> int | None:
+        return int(np.argmax(hyps.weights_or_equal()))
+
+
+class TruthPlusDecoys:
+    """The ground-truth pose, weighted 0.6, plus two decoys 0.3 m off (a perfect but ambiguous detector)."""
+
+    name = "truth-plus-decoys"
+
+    def __init__(self, dataset):
+        self.models = dataset.models
+
+    def __call__(self, frame: Frame) -> list[PoseHypotheses]:
+        out = []
+        for name, T in frame.gt_object_poses.items():
+            if frame.detection(name) is None or name not in self.models:
+                continue
+            decoys = [T.copy(), T.copy()]
+            decoys[0][:3, 3] += [0.3, 0, 0]
+            decoys[1][:3, 3] += [0, 0.3, 0]
+            out.append(PoseHypotheses(name, np.stack([T, *decoys]), np.array([0.6, 0.2, 0.2])))
+        return out
+
+
+BACKENDS.register("heaviest", BackendSpec(lambda ctx: ObjectSlam(HeaviestStrategy(ctx.models, ctx.params, ctx.seed), ctx.odometry_sigmas, ctx.params), (10, 200, 200)))
+FRONTENDS.register("truth-plus-decoys", FrontendSpec(lambda dataset, config: TruthPlusDecoys(dataset)))
+
+
+def open_tiny(spec: str, opts):
+    """A dataset format: `tiny` is the built-in scene's first 20 frames, unrendered."""
+    from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
+
+    ds = SyntheticDataset(SyntheticConfig(frames=20, seed=opts.seed, render=False))
+    ds.name = "tiny"
+    return ds
+
+
+DATASETS.register("tiny", DatasetFormat(lambda spec: spec == "tiny", open_tiny, "the built-in scene's first 20 frames, unrendered"))

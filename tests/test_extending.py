@@ -1,0 +1,52 @@
+"""README "Extending" is true: a dataset format, a front end and a back end registered from a module
+outside the package run through the CLI like the built-ins (issue: one-file extensions)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import polars as pl
+import pytest
+
+from workbench.backend.strategies import make_backend
+from workbench.datasets import open_dataset
+from workbench.errors import WorkbenchError
+
+PLUGINS = Path(__file__).resolve().parent / "plugins"
+
+
+def _cli(*args):
+    env = dict(os.environ, PYTHONPATH=f"{PLUGINS}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
+    return subprocess.run([sys.executable, "-m", "workbench.process", *map(str, args)], capture_output=True, text=True, env=env, timeout=600)
+
+
+def test_plugin_dataset_frontend_and_backend_run_like_built_ins(tmp_path):
+    p = _cli("tiny", "--plugin", "toy_plugin", "--frontend", "truth-plus-decoys", "--backend", "heaviest", "--backend", "averaging",
+             "--backend", "max-mixture", "--out", tmp_path, "--name", "toy", "--no-plots")  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    run = tmp_path / "toy"
+    s = json.loads((run / "summary.json").read_text())
+    assert s["dataset"] == "tiny" and s["frames"] == 20 and s["frontend"] == "truth-plus-decoys"
+    ape = {b: m["ape_translation_rmse_m"] for b, m in s["backends"].items()}
+    # the heaviest hypothesis is the truth: as good as max-mixture, far better than averaging in the decoys
+    assert ape["heaviest"] < 0.5 * ape["averaging"] and ape["heaviest"] < 1.2 * ape["max-mixture"] + 0.01, ape
+    ch = pl.read_parquet(run / "choices.parquet").filter(pl.col("backend") == "heaviest")
+    assert ch.height > 0 and ch.filter(pl.col("active_online"))["hypothesis"].unique().to_list() == [0]
+    from rerun.chunk import RrdReader
+
+    store = RrdReader(str(run / "recording.rrd")).stream().collect()
+    cam = pl.from_arrow(store.reader(index="frame", contents="/world/heaviest/camera").to_arrow_table())
+    assert cam["frame"].n_unique() == 20
+
+
+def test_unknown_names_list_the_known_ones(tmp_path):
+    with pytest.raises(WorkbenchError, match="unknown back end 'nope'; known: max-mixture, averaging"):
+        make_backend("nope", {}, [0.01] * 6)
+    with pytest.raises(WorkbenchError, match="unknown dataset format 'nope'; known: synthetic, ycbv, bop"):
+        open_dataset("synthetic", format="nope")
+    p = _cli("synthetic", "--frontend", "nope", "--out", tmp_path)
+    assert p.returncode == 2 and "invalid choice: 'nope'" in p.stderr and "mhpe" in p.stderr
+    p = _cli("synthetic", "--plugin", "no_such_module", "--out", tmp_path)
+    assert p.returncode == 2 and "--plugin no_such_module: cannot import it" in p.stderr

@@ -1,0 +1,46 @@
+"""The run folder: every file a run writes, named in this one place.
+
+OUT/NAME/
+  recording.rrd            the Rerun recording (python -m workbench.process --save PATH puts it elsewhere)
+  summary.json             metrics per back end, the run's settings and counts
+  hypotheses.parquet       one row per front-end hypothesis (workbench.stats)
+  choices.parquet          one row per back end x hypothesis (and null component) of each observation
+  frames.parquet           one row per back end x frame: errors and time
+  annotations.parquet      every (frame, object) with ground truth and a detection
+  bop_results.csv          every hypothesis in the BOP results format (scores = weights)
+  evaluation.json          written by python -m workbench.evaluate
+  trajectories/<name>.tum  ground truth and each back end's final trajectory
+  plots/*.png
+  parts/                   per-frame table parts while the run goes on (superseded by the tables)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class RunFolder:
+    root: Path
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "root", Path(self.root))
+
+    recording = property(lambda self: self.root / "recording.rrd")
+    summary = property(lambda self: self.root / "summary.json")
+    hypotheses = property(lambda self: self.root / "hypotheses.parquet")
+    choices = property(lambda self: self.root / "choices.parquet")
+    frames = property(lambda self: self.root / "frames.parquet")
+    annotations = property(lambda self: self.root / "annotations.parquet")
+    bop_results = property(lambda self: self.root / "bop_results.csv")
+    evaluation = property(lambda self: self.root / "evaluation.json")
+    trajectories = property(lambda self: self.root / "trajectories")
+    plots = property(lambda self: self.root / "plots")
+    parts = property(lambda self: self.root / "parts")
+
+    def trajectory(self, name: str) -> Path:
+        return self.trajectories / f"{name}.tum"
+
+    def part(self, table: str, frame: int, tmp: bool = False) -> Path:
+        return self.parts / f"{'.' if tmp else ''}{table}-{frame:06d}.parquet"
