@@ -7,8 +7,15 @@ failures. The threshold is PoseCNN's 0.1 m scaled to the dataset's objects: 0.1 
 0.5 m for the built-in scene (its objects are YCB-sized shapes x5); --threshold overrides. Reported for the best hypothesis of each set (the paper's Table I), for every branch,
 and for the first branch. ADD(-S) uses ADD-S for the symmetric classes (PoseCNN's five for
 YCB-Video; the built-in scene's can, box, bowl and clamp) and ADD for the rest.
+Beside them the BOP 2019 challenge's MSSD and MSPD average recall (workbench.bop_metrics), best
+of each set, per branch and first branch: they need the true poses, the models and the camera,
+which the run folder does not hold, so the run's dataset is rebuilt without images: the built-in
+scene from summary.json (dataset, seed, frames), anything else from --dataset (and --models,
+--trajectory as the run was made). The rebuilt ground truth must reproduce the table's add_m, or
+MSSD/MSPD are not reported (bop.unavailable says why; an error where the dataset was given).
 Writes RUN_FOLDER/evaluation.json (threshold_m; add_auc, adds_auc, add_s_auc: class -> AUC of the
-best hypothesis; per_branch; first_branch).
+best hypothesis; mssd_recall, mspd_recall: class -> average recall 0-1 of the best hypothesis;
+bop: thresholds, symmetry counts, unavailable; per_branch and first_branch with the same keys).
 """
 
 from __future__ import annotations
@@ -16,31 +23,146 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import polars as pl
 
-from workbench.metrics import auc, scaled_threshold
+from workbench.bop_metrics import MSPD_THRESHOLDS_PX, MSSD_THRESHOLD_FRACTIONS, mspd_batch, mspd_recall, mssd_batch, mssd_recall, symmetry_transformations
+from workbench.datasets import Dataset, open_dataset
+from workbench.errors import WorkbenchError
+from workbench.geometry import make_pose, quat_to_matrix
+from workbench.metrics import add_error, auc, scaled_threshold
 from workbench.objects import symmetry_for
+from workbench.records import CameraIntrinsics, ObjectModel, SkippedFrame
+
+POSE_COLUMNS = ("qw", "qx", "qy", "qz", "tx", "ty", "tz")
+REBUILD_HINT = "give the run's --dataset, --models and --trajectory; an interrupted built-in run cannot be rebuilt"
 
 
-def error_table(hyp: pl.DataFrame, annotations: pl.DataFrame) -> tuple[pl.DataFrame, int]:
-    """One row per annotated (frame, object) and branch j (null error: no hypothesis = miss)."""
+def front_end_rows(hyp: pl.DataFrame) -> pl.DataFrame:
+    """One copy of each hypothesis: the table repeats them per back end where it has a `backend` column."""
+    if "backend" not in hyp.columns:
+        return hyp
     backends = hyp["backend"].unique().drop_nulls().to_list()
-    if backends:
-        hyp = hyp.filter(pl.col("backend") == sorted(backends)[0])  # the front end's columns are the same in every copy
+    return hyp.filter(pl.col("backend") == sorted(backends)[0]) if backends else hyp  # the front end's columns are the same in every copy
+
+
+def error_table(hyp: pl.DataFrame, annotations: pl.DataFrame, extra: tuple[str, ...] = ()) -> tuple[pl.DataFrame, int]:
+    """One row per annotated (frame, object) and branch j (null error: no hypothesis = miss);
+    `extra`: more per-hypothesis error columns to carry."""
+    hyp = front_end_rows(hyp)
     n = int(hyp["hypothesis"].max()) + 1 if hyp.height else 1
     grid = annotations.select("frame", "object").unique().join(pl.DataFrame({"hypothesis": list(range(n))}), how="cross")
-    return grid.join(hyp.select("frame", "object", "hypothesis", "add_m", "adds_m"), on=["frame", "object", "hypothesis"], how="left"), n
+    cols = ["frame", "object", "hypothesis", "add_m", "adds_m", *extra]
+    return grid.join(hyp.select(cols), on=["frame", "object", "hypothesis"], how="left"), n
+
+
+def _by_class(df: pl.DataFrame, score: Callable[[pl.DataFrame], float]) -> dict[str, float]:
+    out = {obj: score(g) for (obj,), g in sorted(df.group_by("object"), key=lambda x: x[0][0])}
+    out["All"] = score(df)
+    return out
 
 
 def _auc_by_class(df: pl.DataFrame, col: str, threshold: float) -> dict[str, float]:
-    out = {}
-    for (obj,), g in sorted(df.group_by("object"), key=lambda x: x[0][0]):
-        out[obj] = auc(g[col].fill_null(np.inf).to_numpy(), threshold)
-    out["All"] = auc(df[col].fill_null(np.inf).to_numpy(), threshold)
-    return out
+    return _by_class(df, lambda g: auc(g[col].fill_null(np.inf).to_numpy(), threshold))
+
+
+def _recall_by_class(df: pl.DataFrame) -> dict[str, dict[str, float]]:
+    """MSSD and MSPD average recall per class and pooled; each pair at its object's diameter and its frame's image width."""
+    return {
+        "mssd_recall": _by_class(df, lambda g: mssd_recall(g["mssd_m"].fill_null(np.inf).to_numpy(), g["diameter_m"].to_numpy())),
+        "mspd_recall": _by_class(df, lambda g: mspd_recall(g["mspd_px"].fill_null(np.inf).to_numpy(), g["image_width"].to_numpy())),
+    }
+
+
+@dataclass
+class GroundTruth:
+    """What MSSD / MSPD need beyond the run folder."""
+
+    poses: dict[tuple[int, str], np.ndarray]  # (frame, object) -> true T_co
+    cameras: dict[int, CameraIntrinsics]  # frame -> its camera
+    models: dict[str, ObjectModel]
+    source: str  # where it came from, for messages
+
+
+def ground_truth(dataset: Dataset, frames: set[int], source: str) -> GroundTruth:
+    """The true object poses and the camera of the given frames of a dataset (read in order, up to the last one)."""
+    poses: dict[tuple[int, str], np.ndarray] = {}
+    cameras: dict[int, CameraIntrinsics] = {}
+    last = max(frames, default=-1)
+    for item in dataset:
+        if item.index > last:
+            break
+        if item.index in frames and not isinstance(item, SkippedFrame):
+            poses.update({(item.index, o): T for o, T in item.gt_object_poses.items()})
+            cameras[item.index] = item.intrinsics or dataset.intrinsics
+    return GroundTruth(poses, cameras, dataset.models, source)
+
+
+def run_ground_truth(folder: Path, frames: set[int], dataset: str | None = None, models: Path | None = None, trajectory: Path | None = None) -> GroundTruth:
+    """The run's ground truth, from its dataset rebuilt without images: summary.json gives the
+    dataset's name (with the YCB-Video video, the BOP split and scene), seed and length; `dataset`
+    (the root, or 'synthetic'), `models` (synthetic --models) and `trajectory` (--trajectory) what
+    it does not record."""
+    summary_file = Path(folder) / "summary.json"
+    try:
+        summary = json.loads(summary_file.read_text())
+        name, seed = str(summary["dataset"]), int(summary["seed"])
+        length = int(summary["frames"]) + int(summary["skipped_frames"]["count"])  # a skipped frame still has its index
+    except OSError:
+        raise FileNotFoundError(f"{summary_file} is missing: it names the dataset whose ground truth MSSD / MSPD need") from None
+    except (ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{summary_file}: not a run summary ({type(exc).__name__}: {exc})") from None
+    spec = dataset or ("synthetic" if name == "synthetic" else None)
+    if spec is None:
+        raise ValueError(f"{summary_file}: the run's dataset is {name}: give its root with --dataset to score MSSD / MSPD")
+    where: dict = {}  # which part of the dataset the run read, from its name
+    if name.startswith("ycbv/"):
+        where["video"] = name.split("/", 1)[1]
+    elif name.startswith("bop/"):  # bop/ROOT_NAME/SPLIT/SCENE
+        where["split"], scene = name.split("/")[-2:]
+        where["scene"] = int(scene)
+    ds = open_dataset(spec, trajectory=trajectory, frames=length, seed=seed, models=models, images=False, **where)
+    return ground_truth(ds, frames, f"{spec} rebuilt from {summary_file} (seed {seed}, {length} frames)")
+
+
+def bop_errors(hyp: pl.DataFrame, annotations: pl.DataFrame, gt: GroundTruth) -> pl.DataFrame:
+    """mssd_m and mspd_px of every hypothesis (columns POSE_COLUMNS) of an annotated object.
+    Refuses a ground truth that is not the run's: the ADD it gives every hypothesis must be the table's add_m."""
+    keys = annotations.select("frame", "object").unique()
+    lost = [(f, o) for f, o in keys.iter_rows() if (f, o) not in gt.poses or o not in gt.models]
+    if lost:
+        raise ValueError(f"{gt.source} has no true pose or model of {lost[0][1]} in frame {lost[0][0]} ({len(lost)} annotated objects): "
+                         f"not the run's dataset ({REBUILD_HINT})")
+    rows = front_end_rows(hyp).join(keys, on=["frame", "object"], how="semi").sort("frame", "object", "hypothesis")
+    frames, objects = rows["frame"].to_list(), rows["object"].to_list()
+    R_all = quat_to_matrix(rows.select("qw", "qx", "qy", "qz").to_numpy())
+    t_all = rows.select("tx", "ty", "tz").to_numpy()
+    table_add = rows["add_m"].cast(pl.Float64).fill_null(np.nan).to_numpy()
+    syms = {name: symmetry_transformations(m.symmetry, m.diameter) for name, m in gt.models.items()}
+    mssd_m, mspd_px = np.empty(rows.height), np.empty(rows.height)
+    starts = [i for i in range(rows.height) if i == 0 or (frames[i], objects[i]) != (frames[i - 1], objects[i - 1])]
+    for a, b in zip(starts, starts[1:] + [rows.height]):  # one hypothesis set: one truth against its N estimates
+        frame, obj = frames[a], objects[a]
+        T_gt, model, R, t = gt.poses[(frame, obj)], gt.models[obj], R_all[a:b], t_all[a:b]
+        add = np.array([add_error(make_pose(Rj, tj), T_gt, model.points) for Rj, tj in zip(R, t)])
+        if not np.all(np.abs(add - table_add[a:b]) <= 1e-6 * model.diameter):
+            raise ValueError(f"{gt.source} gives {obj} in frame {frame} ADD {np.round(add, 6).tolist()} m, hypotheses.parquet's add_m "
+                             f"{np.round(table_add[a:b], 6).tolist()} m: not the run's dataset, models or frames ({REBUILD_HINT})")
+        mssd_m[a:b] = mssd_batch(R, t, T_gt[:3, :3], T_gt[:3, 3], model.points, syms[obj])
+        mspd_px[a:b] = mspd_batch(R, t, T_gt[:3, :3], T_gt[:3, 3], gt.cameras[frame].K, model.points, syms[obj])
+    return rows.select("frame", "object", "hypothesis").with_columns(pl.Series("mssd_m", mssd_m), pl.Series("mspd_px", mspd_px))
+
+
+def with_bop_scales(errs: pl.DataFrame, gt: GroundTruth) -> pl.DataFrame:
+    """Each row's MSSD scale (its object's diameter) and MSPD scale (its frame's image width)."""
+    return errs.with_columns(
+        pl.col("object").replace_strict({o: m.diameter for o, m in gt.models.items()}, return_dtype=pl.Float64).alias("diameter_m"),
+        pl.col("frame").replace_strict({f: K.width for f, K in gt.cameras.items()}, return_dtype=pl.Int64).alias("image_width"),
+    )
 
 
 def default_threshold(folder: Path) -> float:
@@ -52,7 +174,10 @@ def default_threshold(folder: Path) -> float:
     return scaled_threshold(scale)
 
 
-def evaluate(folder: Path, threshold: float | None = None) -> dict:
+def evaluate(folder: Path, threshold: float | None = None, dataset: str | None = None, models: Path | None = None, trajectory: Path | None = None) -> dict:
+    """The run's scores (see the module docstring). dataset / models / trajectory: as the run was
+    made (`process` arguments), to rebuild its ground truth for MSSD / MSPD; given, a ground
+    truth that cannot be rebuilt or is not the run's is an error, not a note."""
     folder = Path(folder)
     for f in ("hypotheses.parquet", "annotations.parquet"):
         if not (folder / f).is_file():
@@ -64,10 +189,24 @@ def evaluate(folder: Path, threshold: float | None = None) -> dict:
     threshold = default_threshold(folder) if threshold is None else float(threshold)
     if not threshold > 0:
         raise ValueError(f"threshold must be > 0 m, got {threshold}")
-    errs, n = error_table(hyp, ann)
+    gt, unavailable = None, None
+    try:
+        missing = [c for c in POSE_COLUMNS if c not in hyp.columns]
+        if missing:
+            raise ValueError(f"{folder / 'hypotheses.parquet'} has no pose columns {', '.join(missing)}")
+        gt = run_ground_truth(folder, set(ann["frame"].unique().to_list()), dataset, models, trajectory)
+        errs, n = error_table(hyp.join(bop_errors(hyp, ann, gt), on=["frame", "object", "hypothesis"], how="left"), ann, ("mssd_m", "mspd_px"))
+        errs = with_bop_scales(errs, gt)
+    except (OSError, ValueError, WorkbenchError) as exc:
+        if dataset is not None or models is not None or trajectory is not None:
+            raise
+        gt, unavailable = None, str(exc)  # the ADD / ADD-S scores do not need it
+        errs, n = error_table(hyp, ann)
     sym = pl.col("object").map_elements(lambda o: symmetry_for(o).adds, return_dtype=pl.Boolean)
     errs = errs.with_columns(pl.when(sym).then(pl.col("adds_m")).otherwise(pl.col("add_m")).alias("add_s_m"))
-    best = errs.group_by("frame", "object").agg(pl.col("add_m").min(), pl.col("adds_m").min(), pl.col("add_s_m").min())
+    bop_cols = [pl.col("mssd_m").min(), pl.col("mspd_px").min(), pl.col("diameter_m").first(), pl.col("image_width").first()] if gt is not None else []
+    best = errs.group_by("frame", "object").agg(pl.col("add_m").min(), pl.col("adds_m").min(), pl.col("add_s_m").min(), *bop_cols)
+    no_bop = {"mssd_recall": None, "mspd_recall": None}
     result = {
         "run": str(folder),
         "threshold_m": threshold,
@@ -76,12 +215,24 @@ def evaluate(folder: Path, threshold: float | None = None) -> dict:
         "add_auc": _auc_by_class(best, "add_m", threshold),
         "adds_auc": _auc_by_class(best, "adds_m", threshold),
         "add_s_auc": _auc_by_class(best, "add_s_m", threshold),
+        **(_recall_by_class(best) if gt is not None else no_bop),
+        "bop": {
+            "mssd_thresholds_x_diameter": MSSD_THRESHOLD_FRACTIONS.tolist(),
+            "mspd_thresholds_px_at_640": MSPD_THRESHOLDS_PX.tolist(),  # x image width / 640
+            "symmetries": {o: len(symmetry_transformations(m.symmetry, m.diameter)) for o, m in sorted(gt.models.items())} if gt is not None else None,
+            "ground_truth": gt.source if gt is not None else None,
+            "unavailable": unavailable,
+        },
         "per_branch": {},
         "symmetric_classes_for_add_s": sorted(o for o in ann["object"].unique().to_list() if symmetry_for(o).adds),
     }
     for j in range(n):
         b = errs.filter(pl.col("hypothesis") == j)
-        result["per_branch"][str(j)] = {"add_auc": _auc_by_class(b, "add_m", threshold), "adds_auc": _auc_by_class(b, "adds_m", threshold)}
+        result["per_branch"][str(j)] = {
+            "add_auc": _auc_by_class(b, "add_m", threshold),
+            "adds_auc": _auc_by_class(b, "adds_m", threshold),
+            **(_recall_by_class(b) if gt is not None else no_bop),
+        }
     result["first_branch"] = result["per_branch"]["0"]
     winners = errs.drop_nulls("add_m").sort("add_m").group_by("frame", "object").first()["hypothesis"].value_counts().sort("hypothesis")
     result["branch_wins"] = {str(int(h)): int(c) for h, c in winners.iter_rows()}
@@ -91,10 +242,17 @@ def evaluate(folder: Path, threshold: float | None = None) -> dict:
 def print_table(r: dict) -> None:
     classes = [c for c in r["add_auc"] if c != "All"] + ["All"]
     print(f"{r['objects']} annotated objects, N = {r['n_hypotheses']} (AUC 0-100, threshold {r['threshold_m']:g} m)")
-    print(f"{'class':<24}{'ADD best':>10}{'ADD-S best':>12}{'ADD(-S)':>10}{'ADD 1st':>10}{'ADD-S 1st':>11}")
+    bop = r["mssd_recall"] is not None
+    head = f"{'class':<24}{'ADD best':>10}{'ADD-S best':>12}{'ADD(-S)':>10}{'ADD 1st':>10}{'ADD-S 1st':>11}"
+    print(head + (f"{'MSSD best':>11}{'MSPD best':>11}{'MSSD 1st':>10}{'MSPD 1st':>10}" if bop else ""))
     for c in classes:
         f = r["first_branch"]
-        print(f"{c:<24}{r['add_auc'][c]:>10.1f}{r['adds_auc'][c]:>12.1f}{r['add_s_auc'][c]:>10.1f}{f['add_auc'][c]:>10.1f}{f['adds_auc'][c]:>11.1f}")
+        line = f"{c:<24}{r['add_auc'][c]:>10.1f}{r['adds_auc'][c]:>12.1f}{r['add_s_auc'][c]:>10.1f}{f['add_auc'][c]:>10.1f}{f['adds_auc'][c]:>11.1f}"
+        print(line + (f"{r['mssd_recall'][c]:>11.3f}{r['mspd_recall'][c]:>11.3f}{f['mssd_recall'][c]:>10.3f}{f['mspd_recall'][c]:>10.3f}" if bop else ""))
+    if bop:
+        print("MSSD / MSPD: BOP 2019 average recall 0-1 (thresholds 0.05-0.5 x diameter, 5-50 px x width / 640)")
+    else:
+        print(f"MSSD / MSPD not scored: {r['bop']['unavailable']}")
     print("per-branch ADD AUC (All):", ", ".join(f"#{j} {v['add_auc']['All']:.1f}" for j, v in r["per_branch"].items()))
     print("branch closest to the truth:", r["branch_wins"])
 
@@ -103,10 +261,13 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m workbench.evaluate", description=__doc__.split("\n")[0])
     p.add_argument("run", type=Path, help="a run folder (recordings/NAME)")
     p.add_argument("--threshold", type=float, help="AUC threshold in metres (default: 0.1 m x the run's object scale: 0.5 m on the built-in scene)")
+    p.add_argument("--dataset", help="MSSD / MSPD: the run's dataset, 'synthetic' or a YCB-Video or BOP root (default: summary.json's, where it is the built-in scene)")
+    p.add_argument("--models", type=Path, help="MSSD / MSPD: the models the built-in scene ran with (process --models)")
+    p.add_argument("--trajectory", type=Path, help="MSSD / MSPD: the ground-truth trajectory a YCB-Video run used (process --trajectory)")
     a = p.parse_args(argv)
     try:
-        r = evaluate(a.run, a.threshold)
-    except (FileNotFoundError, ValueError) as exc:
+        r = evaluate(a.run, a.threshold, a.dataset, a.models, a.trajectory)
+    except (FileNotFoundError, ValueError, WorkbenchError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print_table(r)
