@@ -65,7 +65,7 @@ def test_isam2_exception_is_caught_and_recovered(monkeypatch):
     frames = list(ds)
     for f in frames[:10]:
         slam.step(f, fe(f), ds.camera_poses[0])
-    real_update = slam.isam.update
+    real_update = slam.solver.isam.update
     calls = {"n": 0}
 
     def failing(*a, **k):
@@ -74,7 +74,7 @@ def test_isam2_exception_is_caught_and_recovered(monkeypatch):
             raise RuntimeError("Indeterminant linear system detected while working near variable 7566047373982433280 (Symbol: l0).")
         return real_update(*a, **k)
 
-    monkeypatch.setattr(slam, "isam", type("Wrapped", (), {"update": staticmethod(failing), "__getattr__": lambda s, n: getattr(real_update.__self__, n)})())
+    monkeypatch.setattr(slam.solver, "isam", type("Wrapped", (), {"update": staticmethod(failing), "__getattr__": lambda s, n: getattr(real_update.__self__, n)})())
     for f in frames[10:]:
         slam.step(f, fe(f), ds.camera_poses[0])
     slam.finish()

@@ -162,7 +162,7 @@ def _start(dataset: Dataset, config: RunConfig, announce) -> RunState:
         announce(frontend)
     wanted = list(config.backends) if dataset.has_odometry else []
     if config.backends and not dataset.has_odometry:
-        log.warning("no odometry for %s: the back ends need --odometry FILE; recording the frames only", dataset.name)
+        log.warning("no odometry for %s: the back ends need --odometry FILE (or RGB-D frames for RGB-D odometry); recording the frames only", dataset.name)
     backends = {b: make_backend(b, dataset.models, dataset.odometry_noise.sigmas(), config.slam, config.seed, config.null_hypothesis) for b in wanted}
     recorder = rec_path = None
     if config.record:
@@ -330,10 +330,13 @@ def _summary(state: RunState) -> dict:
         "object_scale": float(getattr(ds, "object_scale", 1.0)),
         "frontend": fe.name,
         "icp": config.icp is not None,
+        "smoother": {"kind": config.slam.smoother, "lag_seconds": config.slam.lag if config.slam.smoother == "fixed-lag" else None,
+                     "keyframe_every": config.slam.keyframe_every},
         "weights": str(config.weights) if config.weights is not None else None,
         "frontend_model": fe.describe() if hasattr(fe, "describe") else None,
         "hypotheses_file": getattr(fe, "counts", None),
         "odometry_source": getattr(ds, "odometry_source", "file" if ds.has_odometry else None),
+        "odometry": ds.summary() if hasattr(ds, "odometry_source") and hasattr(ds, "summary") else None,
         "interrupted": state.interrupted,
         "stopped": state.stopped,
         "wall_seconds": state.wall,

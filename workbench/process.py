@@ -38,6 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default="test", help="BOP split folder (default test)")
     p.add_argument("--trajectory", type=Path, help="ground-truth camera trajectory (TUM) to run the video's whole length")
     p.add_argument("--odometry", type=Path, help="odometry trajectory (TUM, one pose per frame), e.g. ORB-SLAM3's")
+    p.add_argument("--no-rgbd-odometry", action="store_true", help="without --odometry, do not estimate odometry from the RGB-D frames (open3d): record the frames only")
     p.add_argument("--models", type=Path, help="synthetic: use these YCB-Video models instead of the built-in shapes")
     p.add_argument("--frames", type=int, help="number of frames (synthetic default 300)")
     p.add_argument("--seed", type=int, default=0)
@@ -58,6 +59,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--null-hypothesis", action="store_true", help="max-mixture and hybrid: add a wide 'all hypotheses wrong' component")
     p.add_argument("--hybrid-leaves", type=int, default=SlamParams.hybrid_leaves,
                    help=f"hybrid: joint mode assignments kept after each update (default {SlamParams.hybrid_leaves})")
+    p.add_argument("--smoother", choices=["isam2", "fixed-lag"], default="isam2",
+                   help="isam2: full smoothing (default, the paper's); fixed-lag: bounded cost per frame for long sequences")
+    p.add_argument("--lag", type=float, default=SlamParams.lag, help=f"--smoother fixed-lag: the window, seconds (default {SlamParams.lag:g})")
+    p.add_argument("--keyframe-every", type=int, default=1, metavar="K", help="object observations from every K-th frame only (default 1: every frame)")
     p.add_argument("--no-record", action="store_true", help="do not write recording.rrd")
     p.add_argument("--no-images", action="store_true", help="do not render / read images (faster; back ends only)")
     p.add_argument("--no-plots", action="store_true")
@@ -122,6 +127,11 @@ def main(argv: list[str] | None = None) -> int:
     except WorkbenchError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if not ds.has_odometry and not args.no_rgbd_odometry and not args.no_images:
+        from workbench.odometry import with_rgbd_odometry
+
+        ds = with_rgbd_odometry(ds)
+        print(f"odometry: none given for {ds.name}: frame-to-frame RGB-D odometry (open3d) from its frames; --odometry FILE to give one")
     name = args.name or (ds.name.replace("/", "-") + (f"-seed{args.seed}" if args.dataset == "synthetic" else ""))
     cfg = RunConfig(
         out=args.out,
@@ -136,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
         expect_n=args.num_hypotheses,
         icp=IcpParams() if args.icp else None,
         null_hypothesis=NullHypothesis() if args.null_hypothesis else None,
-        slam=SlamParams(hybrid_leaves=args.hybrid_leaves),
+        slam=SlamParams(hybrid_leaves=args.hybrid_leaves, smoother=args.smoother, lag=args.lag, keyframe_every=args.keyframe_every),
         record=not args.no_record,
         recording_path=getattr(args, "save", None),
         connect_url=(getattr(args, "url", None) or "") if getattr(args, "connect", False) else None,
@@ -184,6 +194,12 @@ def check_limits(args) -> str | None:
             return f"--frames {args.frames}: the built-in scene runs at most {MAX_SYNTHETIC_FRAMES:,} frames"
     if not 0.0 <= args.inclusion_rate <= 1.0:
         return f"--inclusion-rate {args.inclusion_rate}: a probability, 0 to 1"
+    if args.lag <= 0:
+        return f"--lag {args.lag}: the fixed-lag window must be > 0 seconds"
+    if args.keyframe_every < 1:
+        return f"--keyframe-every {args.keyframe_every}: 1 or more"
+    if args.smoother == "fixed-lag" and args.backend and "hybrid" in args.backend:
+        return "--smoother fixed-lag: the hybrid back end has its own smoother (GTSAM's HybridSmoother); run it without --smoother"
     if not 1 <= args.hybrid_leaves <= MAX_HYBRID_LEAVES:
         return f"--hybrid-leaves {args.hybrid_leaves}: 1 to {MAX_HYBRID_LEAVES} (each update's cost grows with it)"
     return None

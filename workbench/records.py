@@ -103,6 +103,7 @@ class Frame:
     gt_camera_pose: np.ndarray | None = None  # T_wc
     gt_object_poses: dict[str, np.ndarray] = field(default_factory=dict)  # name -> T_co
     odometry_pose: np.ndarray | None = None  # camera pose in the odometry's own frame
+    odometry_covariance: np.ndarray | None = None  # 6x6 covariance (rotation, translation) of the motion from the previous frame; None: the dataset's fixed noise
     source: str = ""  # file or frame id, for messages
     warnings: list[str] = field(default_factory=list)  # problems the reader worked around
     intrinsics: CameraIntrinsics | None = None  # this frame's camera (BOP: per image); None = the dataset's

@@ -109,10 +109,10 @@ def _online_choices(res: FrameResult) -> list[dict]:
 
 @dataclass
 class RunTables:
-    """The run's tables, filled frame by frame from FrameResults."""
+    """The run's tables, filled frame by frame from FrameResults. The hypothesis rows are not kept
+    in memory (a long run has millions): each frame's part on disk is the only copy until the end."""
 
     models: dict[str, ObjectModel]
-    rows: list[dict] = field(default_factory=list)
     annotations: list[dict] = field(default_factory=list)  # (frame, object) with ground truth: misses count
     frames: list[dict] = field(default_factory=list)
 
@@ -145,7 +145,6 @@ class RunTables:
                     "icp_fitness": icp[j].fitness if icp else None,
                     "icp_rmse_m": icp[j].inlier_rmse if icp else None,
                 })  # fmt: skip
-        self.rows.extend(new)
         choices = _online_choices(res)  # for the per-frame part; the full table is built from the back ends at the end
         for name, step in res.steps.items():
             e: FrameErrors = step.errors
@@ -198,7 +197,9 @@ def read_parts(folder: Path, table: str = "hypotheses") -> pl.DataFrame | None:
 def write_tables(folder: Path, tables: RunTables, backends: dict[str, ObjectSlam]) -> None:
     run = RunFolder(folder)
     pl.DataFrame(tables.annotations, schema={"frame": pl.Int64, "object": pl.String, "has_hypotheses": pl.Boolean}).write_parquet(run.annotations)
-    pl.DataFrame(tables.rows, schema=HYPOTHESIS_SCHEMA).sort(KEY).write_parquet(run.hypotheses)
+    parts = sorted(run.parts.glob("hypotheses-*.parquet"))
+    hyp = pl.scan_parquet(parts).collect() if parts else pl.DataFrame(schema=HYPOTHESIS_SCHEMA)
+    hyp.sort(KEY).write_parquet(run.hypotheses)
     choices = pl.DataFrame([r for s in backends.values() for r in final_choices(s)], schema=CHOICE_SCHEMA)
     choices.sort(["backend", *KEY]).write_parquet(run.choices)
     pl.DataFrame(tables.frames, schema=FRAME_SCHEMA).write_parquet(run.frames)

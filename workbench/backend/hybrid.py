@@ -60,7 +60,7 @@ class HybridSlam(ObjectSlam):
 
     def __init__(self, strategy, odometry_sigmas: np.ndarray, params: SlamParams | None = None):
         super().__init__(strategy, odometry_sigmas, params)
-        self.isam = None  # not used: the smoother below holds the system
+        self.solver = None  # not used: the smoother below holds the system
         self._smoother = self._new_smoother()
         self._values = gtsam.Values()  # current estimate
         self._committed: dict[int, int] = {}  # mode key -> committed mode

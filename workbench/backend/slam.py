@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -49,6 +50,93 @@ class SlamParams:
     hybrid_init_views: int = 5  # 5 vs 3 vs 8 tuned on seeds 10-11 (benchmarks/README.md)
     hybrid_fix_threshold: float = 0.99
     hybrid_relinearize_every: int = 10
+    # bounded cost for long sequences: "isam2" (full smoothing, the paper's) or "fixed-lag"
+    # (gtsam.IncrementalFixedLagSmoother over the last `lag` seconds; landmarks are kept)
+    smoother: str = "isam2"
+    lag: float = 10.0
+    keyframe_every: int = 1  # object observations from every k-th frame only (1: every frame)
+
+
+def isam2_params(p: SlamParams) -> gtsam.ISAM2Params:
+    ip = gtsam.ISAM2Params()
+    ip.setRelinearizeThreshold(p.relinearize_threshold)
+    ip.relinearizeSkip = p.relinearize_skip
+    if p.smoother == "fixed-lag":
+        # Cholesky met "Indeterminant linear system" on long chains inside the fixed-lag
+        # smoother (marginal factors); QR does not (STACK-NOTES, gtsam 4.3.0)
+        ip.setFactorization("QR")
+    return ip
+
+
+class Isam2Solver:
+    """Full smoothing: every camera and landmark stays in the system (the paper's back end)."""
+
+    def __init__(self, params: SlamParams):
+        self.params = params
+        self.isam = gtsam.ISAM2(isam2_params(params))
+
+    def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamp: float, landmarks: list[int]) -> None:
+        self.isam.update(graph, values)
+
+    def pose(self, key: int) -> np.ndarray:
+        return self.isam.calculateEstimatePose3(key).matrix()
+
+    def iterate(self) -> None:
+        self.isam.update()
+
+    def estimate(self) -> gtsam.Values:
+        return self.isam.calculateEstimate()
+
+    def rebuild(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
+        self.isam = gtsam.ISAM2(isam2_params(self.params))
+        self.isam.update(graph, values)  # raises if even this fails: then the input itself is broken
+
+
+class FixedLagSolver:
+    """gtsam.IncrementalFixedLagSmoother over the last `lag` seconds: cameras older than that are
+    marginalised (their last estimate is kept for the trajectory); every landmark is re-stamped at
+    each update so it stays in the window and later observations can still use it (objects are
+    few: the window holds lag x rate cameras plus the landmarks, whatever the sequence's length)."""
+
+    def __init__(self, params: SlamParams):
+        self.params = params
+        self.smoother = gtsam.IncrementalFixedLagSmoother(params.lag, isam2_params(params))
+        self.gone: dict[int, np.ndarray] = {}  # marginalised key -> its estimate when it left the window
+        self._stamps: deque[tuple[float, int]] = deque()  # (stamp, key) of the keys that will leave, oldest first
+
+    def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamp: float, landmarks: list[int]) -> None:
+        # keys this update will marginalise: keep their estimate first (it is gone afterwards)
+        while self._stamps and self._stamps[0][0] < stamp - self.params.lag:
+            _, k = self._stamps.popleft()
+            self.gone[k] = self.smoother.calculateEstimatePose3(k).matrix()
+        fresh = [k for k in values.keys() if k not in landmarks]
+        stamps = {k: stamp for k in values.keys()} | {k: stamp for k in landmarks}
+        self.smoother.update(graph, values, stamps)
+        self._stamps.extend((stamp, k) for k in fresh)
+
+    def pose(self, key: int) -> np.ndarray:
+        g = self.gone.get(key)
+        return g if g is not None else self.smoother.calculateEstimatePose3(key).matrix()
+
+    def iterate(self) -> None:
+        self.smoother.update()
+
+    def estimate(self) -> gtsam.Values:
+        v = self.smoother.calculateEstimate()
+        for k, T in self.gone.items():
+            v.insert(k, gtsam.Pose3(T))
+        return v
+
+    def rebuild(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
+        raise RuntimeError("the fixed-lag smoother cannot be rebuilt from marginalised factors")
+
+
+def make_solver(params: SlamParams):
+    if params.smoother == "fixed-lag":
+        return FixedLagSolver(params)
+    if params.smoother != "isam2":
+        raise ValueError(f"unknown smoother {params.smoother!r}; known: isam2, fixed-lag")
+    return Isam2Solver(params)
 
 
 @dataclass
@@ -103,10 +191,7 @@ class ObjectSlam:
     def __init__(self, strategy: Strategy, odometry_sigmas: np.ndarray, params: SlamParams | None = None):
         self.strategy = strategy
         self.params = p = params or SlamParams()
-        ip = gtsam.ISAM2Params()
-        ip.setRelinearizeThreshold(p.relinearize_threshold)
-        ip.relinearizeSkip = p.relinearize_skip
-        self.isam = gtsam.ISAM2(ip)
+        self.solver = make_solver(p)
         self.odometry_noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(odometry_sigmas, dtype=np.float64))
         self.prior_noise = gtsam.noiseModel.Isotropic.Sigma(6, p.prior_sigma)
         self.frame_indices: list[int] = []  # dataset frame index of camera key X(i)
@@ -156,6 +241,8 @@ class ObjectSlam:
         values.insert(xi, gtsam.Pose3(T_wc))
         new_landmarks = []
         new_records: list[ObservationRecord] = []
+        if i % self.params.keyframe_every:
+            hypotheses = []  # not a keyframe: odometry only
         for hyps in hypotheses:
             key = self.landmark_keys.get(hyps.object)
             is_new = key is None
@@ -180,17 +267,19 @@ class ObjectSlam:
                 new_landmarks.append(hyps.object)
             new_records.append(ObservationRecord(frame.index, i, hyps.object, hyps, obs.mixture, obs.chosen))
             graph.add(obs.factor)
+        stamp = frame.timestamp if frame.timestamp is not None else float(frame.index)
         try:
-            self.isam.update(graph, values)
+            self.solver.update(graph, values, stamp, list(self.landmark_keys.values()))
         except RuntimeError as exc:  # e.g. gtsam's IndeterminantLinearSystemException
-            graph = self._recover(frame, graph, values, new_landmarks, exc)
+            graph = self._recover(frame, graph, values, new_landmarks, exc, stamp)
             new_records, new_landmarks = [], []
-        for f in range(graph.size()):
-            self._all.add(graph.at(f))
+        if isinstance(self.solver, Isam2Solver):  # the fixed-lag smoother cannot be rebuilt: keep nothing (bounded memory)
+            for f in range(graph.size()):
+                self._all.add(graph.at(f))
         self.records.extend(new_records)
         n_obs = len(new_records)
-        cam = self.isam.calculateEstimatePose3(xi).matrix()
-        self._frame_done(frame, cam, {n: self.isam.calculateEstimatePose3(k).matrix() for n, k in self.landmark_keys.items()}, t0)
+        cam = self.solver.pose(xi)
+        self._frame_done(frame, cam, {n: self.solver.pose(k) for n, k in self.landmark_keys.items()}, t0)
         self._estimate = None
         lms = self.online_landmarks[-1]
         new = self.records[len(self.records) - n_obs :]
@@ -207,7 +296,10 @@ class ObjectSlam:
             T_wc = np.eye(4) if first_pose is None else np.asarray(first_pose)
             return gtsam.PriorFactorPose3(X(0), gtsam.Pose3(T_wc), self.prior_noise), T_wc
         rel = self._odometry_between(frame)
-        return gtsam.BetweenFactorPose3(X(i - 1), X(i), gtsam.Pose3(rel), self.odometry_noise), self._last_camera @ rel
+        noise = self.odometry_noise
+        if frame.odometry_covariance is not None:  # measured per frame (RGB-D odometry)
+            noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(frame.odometry_covariance, dtype=np.float64))
+        return gtsam.BetweenFactorPose3(X(i - 1), X(i), gtsam.Pose3(rel), noise), self._last_camera @ rel
 
     def _frame_done(self, frame: Frame, camera: np.ndarray, landmarks: dict[str, np.ndarray], t0: float) -> None:
         """Book-keeping after a frame's update: its online estimates and time."""
@@ -224,7 +316,7 @@ class ObjectSlam:
         is a switch (recorded in switch_events). Analysis only; not part of the timed update."""
         for obj in objects:
             for rec in self._by_object.get(obj, [])[-self.params.switch_window :]:
-                cam = self.isam.calculateEstimatePose3(X(rec.camera)).matrix()
+                cam = self.solver.pose(X(rec.camera))
                 now = self.active(rec, cam, lms[obj])
                 if now != rec.active_now:
                     self.switch_events.append((frame_index, rec, rec.active_now, now))
@@ -250,7 +342,7 @@ class ObjectSlam:
         cams, lms = self.cameras(), self.landmarks()
         return [self.active(r, cams[r.camera], lms[r.object]) for r in self.records]
 
-    def _recover(self, frame, graph, values, new_landmarks, exc) -> gtsam.NonlinearFactorGraph:
+    def _recover(self, frame, graph, values, new_landmarks, exc, stamp) -> gtsam.NonlinearFactorGraph:
         """The update threw: rebuild iSAM2 from every earlier factor plus this frame's camera and
         odometry only (its object observations are dropped; new landmarks wait for a later view)."""
         msg = f"frame {frame.index}: iSAM2 update failed ({type(exc).__name__}: {str(exc).strip().splitlines()[0][:120]}); rebuilt without this frame's object observations"
@@ -270,11 +362,12 @@ class ObjectSlam:
             init.insert(key, gtsam.Pose3(last[name]))
         full = gtsam.NonlinearFactorGraph(self._all)
         full.push_back(keep)
-        ip = gtsam.ISAM2Params()
-        ip.setRelinearizeThreshold(self.params.relinearize_threshold)
-        ip.relinearizeSkip = self.params.relinearize_skip
-        self.isam = gtsam.ISAM2(ip)
-        self.isam.update(full, init)  # raises if even this fails: then the input itself is broken
+        if isinstance(self.solver, FixedLagSolver):  # no history to rebuild from: add the camera alone
+            only = gtsam.Values()
+            only.insert(X(i), values.atPose3(X(i)))
+            self.solver.update(keep, only, stamp, list(self.landmark_keys.values()))
+            return keep
+        self.solver.rebuild(full, init)
         return keep
 
     def _odometry_between(self, frame: Frame) -> np.ndarray:
@@ -286,12 +379,12 @@ class ObjectSlam:
 
     def finish(self) -> None:
         for _ in range(self.params.final_iterations):
-            self.isam.update()
-        self._estimate = self.isam.calculateEstimate()
+            self.solver.iterate()
+        self._estimate = self.solver.estimate()
 
     def estimate(self) -> gtsam.Values:
         if self._estimate is None:
-            self._estimate = self.isam.calculateEstimate()
+            self._estimate = self.solver.estimate()
         return self._estimate
 
     def cameras(self) -> np.ndarray:

@@ -1,0 +1,99 @@
+"""Long sequences: bounded back-end cost with the fixed-lag smoother, keyframes, and memory.
+
+    .venv/bin/python benchmarks/long_runs.py                # everything (about an hour on 2 cores)
+    .venv/bin/python benchmarks/long_runs.py --quick        # 300 / 1,000 frames, one seed: a smoke check
+
+1. Per-frame back-end time (max-mixture, median over the last 200 frames) at 1k and 10k frames:
+   full iSAM2 and the fixed-lag smoother (--lag seconds).
+2. Translation APE on the built-in scene at 3,100 frames, seeds 0-2: full iSAM2, fixed-lag, and
+   full iSAM2 with object factors at every k-th frame only (keyframes), with time per frame.
+3. Peak resident memory of a whole run (`python -m workbench.process synthetic --frontend simulated
+   --no-images --no-record`, every default back end) at 1k and 10k frames, full and fixed-lag.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.backends import machine  # noqa: E402
+from workbench.backend.slam import SlamParams  # noqa: E402
+from workbench.backend.strategies import make_backend  # noqa: E402
+from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
+from workbench.frontends.simulated import SimulatedFrontend  # noqa: E402
+from workbench.metrics import trajectory_metrics  # noqa: E402
+
+OUT = ROOT / "benchmarks" / "out"
+
+
+def run_backend(frames: int, seed: int, params: SlamParams) -> tuple[float, float, float]:
+    """(APE m, median ms/frame over the last 200 frames, mean ms/frame) of max-mixture."""
+    ds = SyntheticDataset(SyntheticConfig(frames=frames, seed=seed, render=False))
+    fe = SimulatedFrontend(ds.models)
+    slam = make_backend("max-mixture", ds.models, ds.odometry_noise.sigmas(), params)
+    for f in ds:
+        slam.step(f, fe(f), ds.camera_poses[0])
+    slam.finish()
+    ape = trajectory_metrics(np.arange(frames) / ds.cfg.fps, slam.cameras(), ds.camera_poses[:frames])["ape_translation_rmse_m"]
+    return ape, 1000 * float(np.median(slam.seconds[-200:])), 1000 * float(np.mean(slam.seconds))
+
+
+def peak_rss_mb(frames: int, smoother: str, lag: float) -> float:
+    """Peak resident memory (MB) of one whole run in a fresh process."""
+    code = ("import resource, sys; from workbench.process import main; rc = main(sys.argv[1:]); "
+            "print('PEAK', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(rc)")  # fmt: skip
+    args = ["synthetic", "--frames", str(frames), "--frontend", "simulated", "--no-images", "--no-record", "--no-plots",
+            "--smoother", smoother, "--lag", str(lag), "--out", str(OUT / "runs"), "--name", f"mem-{smoother}-{frames}"]  # fmt: skip
+    p = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, cwd=ROOT)
+    if p.returncode != 0:
+        raise RuntimeError(p.stderr[-2000:])
+    return int(next(ln.split()[1] for ln in p.stdout.splitlines() if ln.startswith("PEAK"))) / 1024  # ru_maxrss: KB on Linux
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--lag", type=float, default=3.0, help="fixed-lag window, seconds (the built-in scene runs at 10 fps)")
+    ap.add_argument("--skip", nargs="*", default=[], choices=["scaling", "ape", "memory"])
+    a = ap.parse_args()
+    short, long, ape_frames, seeds = (300, 1000, 600, [0]) if a.quick else (1000, 10000, 3100, [0, 1, 2])
+    print(f"machine: {machine()}; {time.strftime('%Y-%m-%d')}")
+    res: dict = {"lag_seconds": a.lag}
+    fl = SlamParams(smoother="fixed-lag", lag=a.lag)
+    if "scaling" not in a.skip:
+        res["scaling"] = {}
+        for name, p in (("fixed-lag", fl), ("isam2", SlamParams())):
+            t = {n: run_backend(n, 0, p)[1] for n in (short, long)}
+            res["scaling"][name] = t
+            print(f"{name:<10} back-end ms/frame (median of the last 200): {t[short]:.2f} at {short} frames, {t[long]:.2f} at {long}: ratio {t[long] / t[short]:.2f}")
+    if "ape" not in a.skip:
+        variants = {"isam2": SlamParams(), "fixed-lag": fl, "isam2 keyframes/3": SlamParams(keyframe_every=3), "fixed-lag keyframes/3": SlamParams(smoother="fixed-lag", lag=a.lag, keyframe_every=3)}
+        res["ape"] = {}
+        for name, p in variants.items():
+            runs = [run_backend(ape_frames, s, p) for s in seeds]
+            res["ape"][name] = {"ape": [r[0] for r in runs], "ms_mean": [r[2] for r in runs]}
+        base = np.median(res["ape"]["isam2"]["ape"])
+        for name, r in res["ape"].items():
+            print(f"{name:<22} APE median {np.median(r['ape']):.4f} m ({', '.join(f'{x:.4f}' for x in r['ape'])}), {np.median(r['ape']) / base:.2f}x full iSAM2; "
+                  f"mean {np.median(r['ms_mean']):.2f} ms/frame ({ape_frames} frames)")
+    if "memory" not in a.skip:
+        res["memory_mb"] = {}
+        for smoother in ("fixed-lag", "isam2"):
+            m = {n: peak_rss_mb(n, smoother, a.lag) for n in (short, long)}
+            res["memory_mb"][smoother] = m
+            print(f"peak RSS of a whole run ({smoother}): {m[short]:.0f} MB at {short} frames, {m[long]:.0f} MB at {long}: ratio {m[long] / m[short]:.2f}")
+    OUT.mkdir(parents=True, exist_ok=True)
+    (OUT / "long_runs.json").write_text(json.dumps(res, indent=2))
+
+
+if __name__ == "__main__":
+    main()
