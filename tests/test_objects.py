@@ -62,3 +62,27 @@ def test_missing_model_folder_is_a_clear_error(tmp_path):
     (tmp_path / "bad" / "points.xyz").write_text("1 2 x\n")
     with pytest.raises(ModelError, match="cannot read"):
         load_model_folder(tmp_path / "bad")
+
+
+def test_models_load_from_ply_obj_or_points(tmp_path):
+    import trimesh
+
+    from workbench.objects import load_model_folder, load_models
+
+    mesh = trimesh.creation.box(extents=[0.1, 0.2, 0.3])
+    for name, fname in (("a", "model.ply"), ("b", "textured_simple.obj")):
+        (tmp_path / name).mkdir()
+        mesh.export(tmp_path / name / fname)
+    (tmp_path / "c").mkdir()
+    np.savetxt(tmp_path / "c" / "points.xyz", mesh.vertices)
+    models = load_models(tmp_path)
+    assert sorted(models) == ["a", "b", "c"]
+    diag = float(np.linalg.norm([0.1, 0.2, 0.3]))
+    for name in ("a", "b"):  # sampled on the surface: every point on the box, the diameter its diagonal
+        pts = models[name].points
+        assert len(pts) == 2620 and np.all(np.abs(pts).max(axis=0) <= np.array([0.05, 0.1, 0.15]) + 1e-6)  # OBJ keeps 8 digits
+        assert models[name].diameter == pytest.approx(diag, rel=0.02)
+    assert models["c"].diameter == pytest.approx(diag) and models["c"].mesh is None
+    (tmp_path / "d").mkdir()
+    with pytest.raises(Exception, match="neither points.xyz nor a mesh"):
+        load_model_folder(tmp_path / "d")

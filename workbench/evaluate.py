@@ -34,6 +34,7 @@ from workbench.bop_metrics import MSPD_THRESHOLDS_PX, MSSD_THRESHOLD_FRACTIONS, 
 from workbench.datasets import Dataset, open_dataset
 from workbench.errors import WorkbenchError
 from workbench.geometry import make_pose, quat_to_matrix
+from workbench.layout import RunFolder
 from workbench.metrics import add_error, auc, scaled_threshold
 from workbench.objects import symmetry_for
 from workbench.records import CameraIntrinsics, ObjectModel, SkippedFrame
@@ -107,7 +108,7 @@ def run_ground_truth(folder: Path, frames: set[int], dataset: str | None = None,
     dataset's name (with the YCB-Video video, the BOP split and scene), seed and length; `dataset`
     (the root, or 'synthetic'), `models` (synthetic --models) and `trajectory` (--trajectory) what
     it does not record."""
-    summary_file = Path(folder) / "summary.json"
+    summary_file = RunFolder(folder).summary
     try:
         summary = json.loads(summary_file.read_text())
         name, seed = str(summary["dataset"]), int(summary["seed"])
@@ -168,7 +169,7 @@ def with_bop_scales(errs: pl.DataFrame, gt: GroundTruth) -> pl.DataFrame:
 def default_threshold(folder: Path) -> float:
     """PoseCNN's 0.1 m times the run's object scale (summary.json `object_scale`; 1 where absent)."""
     try:
-        scale = float(json.loads((Path(folder) / "summary.json").read_text()).get("object_scale") or 1.0)
+        scale = float(json.loads(RunFolder(folder).summary.read_text()).get("object_scale") or 1.0)
     except (OSError, ValueError):
         scale = 1.0
     return scaled_threshold(scale)
@@ -179,11 +180,12 @@ def evaluate(folder: Path, threshold: float | None = None, dataset: str | None =
     made (`process` arguments), to rebuild its ground truth for MSSD / MSPD; given, a ground
     truth that cannot be rebuilt or is not the run's is an error, not a note."""
     folder = Path(folder)
-    for f in ("hypotheses.parquet", "annotations.parquet"):
-        if not (folder / f).is_file():
-            raise FileNotFoundError(f"{folder / f} is missing: evaluate a run folder written by python -m workbench.process")
-    hyp = pl.read_parquet(folder / "hypotheses.parquet")
-    ann = pl.read_parquet(folder / "annotations.parquet")
+    run = RunFolder(folder)
+    for f in (run.hypotheses, run.annotations):
+        if not f.is_file():
+            raise FileNotFoundError(f"{f} is missing: evaluate a run folder written by python -m workbench.process")
+    hyp = pl.read_parquet(run.hypotheses)
+    ann = pl.read_parquet(run.annotations)
     if hyp.filter(pl.col("add_m").is_not_null()).height == 0:
         raise ValueError(f"{folder}: no hypothesis has a ground-truth error (a dataset without ground truth cannot be evaluated)")
     threshold = default_threshold(folder) if threshold is None else float(threshold)
@@ -271,8 +273,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print_table(r)
-    (a.run / "evaluation.json").write_text(json.dumps(r, indent=2))
-    print(f"wrote {a.run / 'evaluation.json'}")
+    RunFolder(a.run).evaluation.write_text(json.dumps(r, indent=2))
+    print(f"wrote {RunFolder(a.run).evaluation}")
     return 0
 
 

@@ -167,7 +167,7 @@ def symmetry_for(name: str) -> Symmetry:
     return YCB_SYMMETRIES.get(name, Symmetry(adds=name in POSECNN_SYMMETRIC))
 
 
-def _feature_direction(points: np.ndarray, axis: np.ndarray) -> tuple[float, float, float]:
+def feature_direction(points: np.ndarray, axis: np.ndarray) -> tuple[float, float, float]:
     """Direction (normal to the axis) of the points farthest from it: the mug's handle."""
     radial = points - np.outer(points @ axis, axis)
     far = radial[np.argsort(np.linalg.norm(radial, axis=1))[-50:]].mean(axis=0)
@@ -175,39 +175,75 @@ def _feature_direction(points: np.ndarray, axis: np.ndarray) -> tuple[float, flo
     return tuple(float(v) for v in far)
 
 
-def _color_for(name: str) -> tuple[int, int, int]:
+def color_for(name: str) -> tuple[int, int, int]:
     rng = np.random.default_rng(zlib.crc32(name.encode()))  # stable across runs, unlike hash()
     return tuple(int(v) for v in rng.integers(60, 230, 3))
 
 
+MESH_FILES = ("textured_simple.obj", "textured.obj", "*.ply", "*.obj")  # a model folder's mesh, first match
+
+
+def _mesh_file(folder: Path) -> Path | None:
+    for pattern in MESH_FILES:
+        hits = sorted(folder.glob(pattern))
+        if hits:
+            return hits[0]
+    return None
+
+
+def load_mesh_file(path: Path) -> trimesh.Trimesh:
+    """A PLY or OBJ mesh (metres), read with trimesh; a ModelError naming the file otherwise."""
+    try:
+        loaded = trimesh.load(path, force="mesh", process=False, skip_materials=True)
+    except Exception as exc:
+        raise ModelError(f"{path}: cannot read mesh ({str(exc)[:120]})") from None
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.vertices) == 0:
+        raise ModelError(f"{path}: no mesh in the file")
+    if not np.all(np.isfinite(loaded.vertices)) or np.abs(loaded.vertices).max() > 1e3:
+        raise ModelError(f"{path}: vertices must be finite coordinates in metres (a model in millimetres? BOP models are read by workbench.datasets.bop)")
+    return loaded
+
+
+def model_points(mesh: trimesh.Trimesh, count: int = N_MODEL_POINTS) -> np.ndarray:
+    """The metric point set of a mesh: points sampled evenly on its surface (a point cloud's own vertices)."""
+    if len(mesh.faces) == 0:
+        v = np.asarray(mesh.vertices, dtype=np.float64)
+        return v[:: max(1, len(v) // count)]
+    return sample_points(mesh, count)
+
+
 def load_model_folder(folder: Path, name: str | None = None, load_mesh: bool = True) -> ObjectModel:
-    """One YCB-Video model folder: points.xyz (required) and textured_simple.obj (optional)."""
+    """One model folder: points.xyz (YCB-Video's metric point set) and/or a mesh (textured_simple.obj,
+    or any PLY / OBJ in it); without points.xyz the points are sampled on the mesh."""
     folder = Path(folder)
     name = name or folder.name
     pts_file = folder / "points.xyz"
-    if not pts_file.is_file():
-        raise ModelError(f"{pts_file}: model points file is missing")
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # an empty file: reported below
-            pts = np.loadtxt(pts_file, dtype=np.float64, ndmin=2)
-    except Exception as exc:
-        raise ModelError(f"{pts_file}: cannot read model points ({str(exc)[:120]})") from None
-    if pts.shape[0] == 0 or pts.shape[1] < 3 or not np.all(np.isfinite(pts[:, :3])) or np.abs(pts[:, :3]).max() > 1e3:
-        raise ModelError(f"{pts_file}: model points must be rows of 3 finite coordinates in metres (empty, NaN, too few columns or absurd values)")
-    pts = pts[:, :3]
+    mesh_file = _mesh_file(folder)
+    if not pts_file.is_file() and mesh_file is None:
+        raise ModelError(f"{folder}: no model: neither points.xyz nor a mesh ({', '.join(MESH_FILES)})")
     mesh = None
-    mesh_file = folder / "textured_simple.obj"
-    if load_mesh and mesh_file.is_file():
+    if mesh_file is not None and (load_mesh or not pts_file.is_file()):
+        mesh = load_mesh_file(mesh_file)
+    if pts_file.is_file():
         try:
-            loaded = trimesh.load(mesh_file, force="mesh", process=False, skip_materials=True)
-            mesh = loaded if isinstance(loaded, trimesh.Trimesh) and len(loaded.faces) else None
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # an empty file: reported below
+                pts = np.loadtxt(pts_file, dtype=np.float64, ndmin=2)
         except Exception as exc:
-            raise ModelError(f"{mesh_file}: cannot read mesh ({exc})") from None
+            raise ModelError(f"{pts_file}: cannot read model points ({str(exc)[:120]})") from None
+        if pts.shape[0] == 0 or pts.shape[1] < 3 or not np.all(np.isfinite(pts[:, :3])) or np.abs(pts[:, :3]).max() > 1e3:
+            raise ModelError(f"{pts_file}: model points must be rows of 3 finite coordinates in metres (empty, NaN, too few columns or absurd values)")
+        pts = pts[:, :3]
+    else:
+        pts = model_points(mesh)
+    if mesh is not None and len(mesh.faces) == 0:
+        mesh = None  # a point cloud: no surface to render
+    if not load_mesh:
+        mesh = None
     sym = symmetry_for(name)
     if sym.feature is not None and sym.axis is not None:
-        sym = dataclasses.replace(sym, feature=_feature_direction(pts, np.asarray(sym.axis)))
-    color = BUILTIN_COLORS.get(name) or _color_for(name)
+        sym = dataclasses.replace(sym, feature=feature_direction(pts, np.asarray(sym.axis)))
+    color = BUILTIN_COLORS.get(name) or color_for(name)
     return ObjectModel(name, pts, mesh, diameter_of(pts), sym, color)
 
 
@@ -215,7 +251,7 @@ def load_models(models_dir: Path, names: list[str] | None = None, load_mesh: boo
     models_dir = Path(models_dir)
     if not models_dir.is_dir():
         raise ModelError(f"{models_dir}: models folder does not exist")
-    names = names if names is not None else sorted(p.name for p in models_dir.iterdir() if (p / "points.xyz").is_file())
+    names = names if names is not None else sorted(p.name for p in models_dir.iterdir() if p.is_dir() and ((p / "points.xyz").is_file() or _mesh_file(p)))
     if not names:
-        raise ModelError(f"{models_dir}: no model folders with points.xyz")
+        raise ModelError(f"{models_dir}: no model folders (with points.xyz or a PLY / OBJ mesh)")
     return {n: load_model_folder(models_dir / n, n, load_mesh) for n in names}

@@ -16,6 +16,7 @@ from workbench.backend import BACKENDS, default_backends
 from workbench.backend.slam import SlamParams
 from workbench.datasets import DATASETS
 from workbench.frontends import FRONTENDS
+from workbench.layout import RunFolder
 from workbench.registry import load_plugins
 
 
@@ -164,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     _print_summary(result.summary)
-    rrd = cfg.recording_path or result.folder / "recording.rrd"
+    rrd = cfg.recording_path or RunFolder(result.folder).recording
     if cfg.record:
         print(f"wrote {result.folder}/ (open the recording with: rerun {rrd})")
     else:

@@ -45,8 +45,8 @@ from workbench.objects import (
     BUILTIN_SYMMETRIES,
     POSECNN_SYMMETRIC,
     YCB_SYMMETRIES,
-    _color_for,
-    _feature_direction,
+    color_for,
+    feature_direction,
     diameter_of,
     sample_points,
     symmetry_for,
@@ -778,9 +778,9 @@ class BopDataset:
         else:
             sym = by_name  # models_info.json states no symmetries at all: by name, where the name is known
         if sym.feature is not None and sym.axis is not None:
-            sym = dataclasses.replace(sym, feature=_feature_direction(points, np.asarray(sym.axis)))
+            sym = dataclasses.replace(sym, feature=feature_direction(points, np.asarray(sym.axis)))
         diameter = info.diameter if info is not None else diameter_of(points)
-        return ObjectModel(name, points, mesh, diameter, sym, BUILTIN_COLORS.get(name) or _color_for(name))
+        return ObjectModel(name, points, mesh, diameter, sym, BUILTIN_COLORS.get(name) or color_for(name))
 
     def _camera_pose(self, im_id: int) -> np.ndarray | None:
         cam = self.cameras[im_id]
