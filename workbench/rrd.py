@@ -281,10 +281,14 @@ class _Writer:
         rec.send_blueprint(blueprint(layout.backends, layout.focus, layout.show_frontend, layout.objects))
         _emit(rec, "world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         for name, m in layout.models.items():
-            self._static_points(f"world/ground_truth/objects/{name}/points", name, m["color"], 0.006 * max(m["diameter"], 0.05))
+            self._static_points(f"world/ground_truth/objects/{name}/points", name, m["color"], self._model_radius(name))
         for key, _ in ERROR_SERIES:
             for b in layout.backends:
                 _emit(rec, f"errors/{key}/{b}", rr.SeriesLines(colors=[self._c(b)], names=[b], widths=[1.5]), static=True)
+
+    def _model_radius(self, obj: str) -> float:
+        """Model points (ground truth, landmark estimates) in world units: small beside the hypotheses."""
+        return 0.006 * max(self.layout.models[obj]["diameter"], 0.05) if obj in self.layout.models else 0.01
 
     def _c(self, name: str) -> tuple[int, int, int]:
         return tuple(self.layout.colors.get(name, (0, 0, 0)))
@@ -337,7 +341,7 @@ class _Writer:
                 self._hypotheses_2d(name, m["hypotheses"], K, s["active"])
             for obj, T in s["landmarks"].items():
                 self._pose_on_change(f"world/{name}/landmarks/{obj}", T)
-                self._static_points(f"world/{name}/landmarks/{obj}/points", obj, self._c(name))
+                self._static_points(f"world/{name}/landmarks/{obj}/points", obj, self._c(name), self._model_radius(obj))
             for f_now, obj, at, old, new in s["switches"]:
                 _emit(rec, "log", rr.TextLog(f"frame {f_now}: {name}: {obj} (observed at frame {at}) switched from branch {old} to {new}", level="INFO"))
             for (key, _), v in zip(ERROR_SERIES, s["errors"]):
@@ -356,7 +360,7 @@ class _Writer:
         for name, lms in landmarks.items():
             for obj, T in lms.items():
                 self._pose(f"world/{name}/final/landmarks/{obj}", T)
-                self._static_points(f"world/{name}/final/landmarks/{obj}/points", obj, self._c(name))
+                self._static_points(f"world/{name}/final/landmarks/{obj}/points", obj, self._c(name), self._model_radius(obj))
 
     # -- entities -------------------------------------------------------------------------
     def _pose(self, entity: str, T: np.ndarray) -> None:
