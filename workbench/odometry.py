@@ -16,6 +16,7 @@ Open3D's conventions, checked numerically (tests/test_rgbd_odometry.py, open3d 0
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, field
 from typing import Iterator, Literal
@@ -25,6 +26,8 @@ import numpy as np
 from workbench.datasets.base import Dataset, OdometryNoise
 from workbench.geometry import inv, make_pose, project_to_so3
 from workbench.records import CameraIntrinsics, Frame, SkippedFrame
+
+log = logging.getLogger("workbench.odometry")
 
 ODOMETRY_SOURCE = "rgbd-open3d"
 
@@ -264,6 +267,9 @@ class RgbdOdometryDataset:
                 ref, ref_pose = frame, pose
             frame.odometry_pose, frame.odometry_covariance = pose, cov
             yield frame
+        if self.steps and self.failed_steps > 0.2 * self.steps:
+            log.warning("%s: RGB-D odometry failed on %d of %d steps (each kept the last motion, with a wide covariance); first: %s",
+                        self.name, self.failed_steps, self.steps, self.failures[0].reason)
 
 
 def with_rgbd_odometry(dataset: Dataset, params: RgbdOdometryParams | None = None) -> RgbdOdometryDataset:

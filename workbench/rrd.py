@@ -280,8 +280,8 @@ class _Writer:
         self.time: float | None = None
         rec.send_blueprint(blueprint(layout.backends, layout.focus, layout.show_frontend, layout.objects))
         _emit(rec, "world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-        for name, m in layout.models.items():
-            self._static_points(f"world/ground_truth/objects/{name}/points", name, m["color"], self._model_radius(name))
+        for name in layout.models:  # the ground truth's colour, as its trajectory: estimates wear their back end's
+            self._static_points(f"world/ground_truth/objects/{name}/points", name, self._c("ground_truth"), self._model_radius(name))
         for key, _ in ERROR_SERIES:
             for b in layout.backends:
                 _emit(rec, f"errors/{key}/{b}", rr.SeriesLines(colors=[self._c(b)], names=[b], widths=[1.5]), static=True)

@@ -39,7 +39,8 @@ def default_backends() -> tuple[str, ...]:
     return tuple(n for n, s in BACKENDS.items() if s.default)
 
 
-TRAJECTORY_COLORS = {"ground_truth": (20, 20, 20), "odometry_input": (170, 170, 170)}
+# ground truth in cyan: visible on the viewer's dark and light backgrounds, apart from every back end
+TRAJECTORY_COLORS = {"ground_truth": (0, 205, 215), "odometry_input": (170, 170, 170)}
 
 
 def color_of(name: str) -> tuple[int, int, int]:
