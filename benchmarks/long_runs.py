@@ -8,7 +8,8 @@
 2. Translation APE on the built-in scene at 3,100 frames, seeds 0-2: full iSAM2, fixed-lag, and
    full iSAM2 with object factors at every k-th frame only (keyframes), with time per frame.
 3. Peak resident memory of a whole run (`python -m workbench.process synthetic --frontend simulated
-   --no-images --no-record`, every default back end) at 1k and 10k frames, full and fixed-lag.
+   --no-images --no-record --backend max-mixture --backend averaging`, tables on) at 1k and 10k
+   frames, fixed-lag (and full iSAM2 at 1k and 3.1k: at 10k it takes most of an hour).
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ def peak_rss_mb(frames: int, smoother: str, lag: float) -> float:
     """Peak resident memory (MB) of one whole run in a fresh process."""
     code = ("import resource, sys; from workbench.process import main; rc = main(sys.argv[1:]); "
             "print('PEAK', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(rc)")  # fmt: skip
-    args = ["synthetic", "--frames", str(frames), "--frontend", "simulated", "--no-images", "--no-record", "--no-plots",
+    args = ["synthetic", "--frames", str(frames), "--frontend", "simulated", "--no-images", "--no-record", "--no-plots", "--backend", "max-mixture", "--backend", "averaging",
             "--smoother", smoother, "--lag", str(lag), "--out", str(OUT / "runs"), "--name", f"mem-{smoother}-{frames}"]  # fmt: skip
     p = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, cwd=ROOT)
     if p.returncode != 0:
@@ -87,10 +88,10 @@ def main() -> None:
                   f"mean {np.median(r['ms_mean']):.2f} ms/frame ({ape_frames} frames)")
     if "memory" not in a.skip:
         res["memory_mb"] = {}
-        for smoother in ("fixed-lag", "isam2"):
-            m = {n: peak_rss_mb(n, smoother, a.lag) for n in (short, long)}
+        for smoother, (n1, n2) in (("fixed-lag", (short, long)), ("isam2", (short, ape_frames))):
+            m = {n: peak_rss_mb(n, smoother, a.lag) for n in (n1, n2)}
             res["memory_mb"][smoother] = m
-            print(f"peak RSS of a whole run ({smoother}): {m[short]:.0f} MB at {short} frames, {m[long]:.0f} MB at {long}: ratio {m[long] / m[short]:.2f}")
+            print(f"peak RSS of a whole run ({smoother}): {m[n1]:.0f} MB at {n1} frames, {m[n2]:.0f} MB at {n2}: ratio {m[n2] / m[n1]:.2f}")
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / "long_runs.json").write_text(json.dumps(res, indent=2))
 
