@@ -181,7 +181,7 @@ def write_part(folder: Path, frame_index: int, rows: list[dict], choices: list[d
     run = RunFolder(folder)
     run.parts.mkdir(exist_ok=True)
     for table, df in (("choices", pl.DataFrame(choices, schema={k: CHOICE_SCHEMA[k] for k in ("backend", "frame", "object", "hypothesis", "active_online")})),
-                      ("hypotheses", pl.DataFrame(rows, schema=HYPOTHESIS_SCHEMA))):  # fmt: skip
+                      ("hypotheses", pl.DataFrame(rows, schema=HYPOTHESIS_SCHEMA).sort(KEY))):  # fmt: skip
         tmp = run.part(table, frame_index, tmp=True)
         df.write_parquet(tmp)
         tmp.replace(run.part(table, frame_index))  # whole files only; hypotheses last: its presence marks a complete frame
@@ -197,9 +197,11 @@ def read_parts(folder: Path, table: str = "hypotheses") -> pl.DataFrame | None:
 def write_tables(folder: Path, tables: RunTables, backends: dict[str, ObjectSlam]) -> None:
     run = RunFolder(folder)
     pl.DataFrame(tables.annotations, schema={"frame": pl.Int64, "object": pl.String, "has_hypotheses": pl.Boolean}).write_parquet(run.annotations)
-    parts = sorted(run.parts.glob("hypotheses-*.parquet"))
-    hyp = pl.scan_parquet(parts).collect() if parts else pl.DataFrame(schema=HYPOTHESIS_SCHEMA)
-    hyp.sort(KEY).write_parquet(run.hypotheses)
+    parts = sorted(run.parts.glob("hypotheses-*.parquet"))  # frame order; each part sorted by object, hypothesis
+    if parts:  # streamed: a long run's table never sits in memory whole
+        pl.scan_parquet(parts).sink_parquet(run.hypotheses)
+    else:
+        pl.DataFrame(schema=HYPOTHESIS_SCHEMA).write_parquet(run.hypotheses)
     choices = pl.DataFrame([r for s in backends.values() for r in final_choices(s)], schema=CHOICE_SCHEMA)
     choices.sort(["backend", *KEY]).write_parquet(run.choices)
     pl.DataFrame(tables.frames, schema=FRAME_SCHEMA).write_parquet(run.frames)
