@@ -130,7 +130,7 @@ def plan(argv: list[str] | None) -> Batch:
         raise BatchError(f"--workers {args.workers}: at least 1")
     dataset = args.dataset.resolve()  # absolute: the runs need not share the batch's working directory
     try:
-        process._plugins(rest)  # a plugin's names must be among the choices of process's parser
+        process.load_cli_plugins(rest)  # a plugin's names must be among the choices of process's parser
     except WorkbenchError as exc:
         raise BatchError(str(exc)) from None
     try:

@@ -20,7 +20,7 @@ from workbench.layout import RunFolder
 from workbench.registry import load_plugins
 
 
-def _plugins(argv: list[str] | None) -> None:
+def load_cli_plugins(argv: list[str] | None) -> None:
     """--plugin MODULE, imported before the parser is built so its names are among the choices."""
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--plugin", action="append", default=[])
@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     from workbench.errors import WorkbenchError
 
     try:
-        _plugins(argv)
+        load_cli_plugins(argv)
     except WorkbenchError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

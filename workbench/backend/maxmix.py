@@ -20,6 +20,20 @@ import gtsam
 import numpy as np
 
 
+_SQRT_INFO: dict[bytes, np.ndarray] = {}
+
+
+def _shared_sqrt_information(cov: np.ndarray) -> np.ndarray:
+    key = np.ascontiguousarray(cov, dtype=np.float64).tobytes()
+    L = _SQRT_INFO.get(key)
+    if L is None:
+        if len(_SQRT_INFO) > 10_000:  # per-observation covariances (not this project's): do not hoard
+            _SQRT_INFO.clear()
+        L = _SQRT_INFO[key] = sqrt_information(cov)
+        L.setflags(write=False)  # shared: nobody may change it in place
+    return L
+
+
 def sqrt_information(cov: np.ndarray) -> np.ndarray:
     """Upper-triangular L with L^T L = cov^-1."""
     return np.linalg.cholesky(np.linalg.inv(cov)).T
@@ -62,7 +76,9 @@ class MaxMixture:
         if np.any(w <= 0):
             raise ValueError("max-mixture weights must be > 0")
         self.measurements = [gtsam.Pose3(z) for z in Z]
-        self.sqrt_info = np.stack([sqrt_information(c) for c in covs])
+        # one shared (6, 6) array per distinct covariance: every observation of an object has the
+        # same, and a long run holds millions of components (a copy each was 1.3 KB per record)
+        self.sqrt_info = [_shared_sqrt_information(c) for c in covs]
         logdet = np.array([np.linalg.slogdet(c)[1] for c in covs])
         self.log_norm = -np.log(w) + 0.5 * logdet
         self.norm_rows = np.sqrt(2.0 * (self.log_norm - self.log_norm.min()))
