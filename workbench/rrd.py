@@ -15,7 +15,7 @@ Entity tree:
   world/ground_truth/objects/<obj>             ground-truth object poses and model points
   world/ground_truth/trajectory                ground-truth camera path
   world/odometry_input/trajectory              the odometry given to the back ends, anchored at the first camera
-  world/ground_truth/camera/hypotheses_frontend/<obj>/<j>   front-end hypotheses placed by the ground-truth camera (hidden unless --icp)
+  world/ground_truth/camera/hypotheses_frontend/<obj>/<j>   with --icp: the front end's hypotheses before ICP, placed by the ground-truth camera
   world/<backend>/camera                       the back end's online camera estimate after each update
   world/<backend>/camera/hypotheses/<obj>/<j>  hypotheses placed by that estimate; colour = status, label = branch
   world/<backend>/landmarks/<obj>              online landmark estimates; final/ the smoothed result at the end
@@ -48,7 +48,7 @@ ERROR_SERIES = (("camera_translation_m", "Camera translation error (m)"), ("came
 log = logging.getLogger("workbench.rrd")
 
 
-def blueprint(backends: tuple[str, ...] = (), focus: str | None = None, show_frontend: bool = False, objects: list | None = None):
+def blueprint(backends: tuple[str, ...] = (), focus: str | None = None, objects: list | None = None):
     """The default layout, built for "where did ambiguity break the run?": the 3D view shows the
     objects, hypotheses and trajectories of the back end in focus (the others and the depth cloud
     are in the tree, hidden: one click shows them), the image with the hypotheses projected, the
@@ -59,8 +59,6 @@ def blueprint(backends: tuple[str, ...] = (), focus: str | None = None, show_fro
 
     hidden = {DEPTH: rrb.EntityBehavior(visible=False)}
     hidden |= {f"world/{b}": rrb.EntityBehavior(visible=False) for b in backends if b != focus}
-    if not show_frontend:  # the front end's hypotheses before ICP: only worth showing with --icp
-        hidden["world/ground_truth/camera/hypotheses_frontend"] = rrb.EntityBehavior(visible=False)
     eye = None
     if objects:
         c = np.mean(objects, axis=0)
@@ -89,7 +87,7 @@ class Layout:
     backends: tuple[str, ...] = ()
     focus: str | None = None  # the back end shown in 3D and projected on the image
     colors: dict[str, tuple[int, int, int]] = field(default_factory=dict)  # back end / trajectory -> colour
-    show_frontend: bool = False
+    show_frontend: bool = False  # log the front end's hypotheses before ICP too (with --icp)
     objects: list | None = None  # ground-truth landmark positions (the 3D eye)
     models: dict[str, dict] = field(default_factory=dict)  # name -> points (3D subset), points_2d, color, diameter
     intrinsics: CameraIntrinsics | None = None
@@ -278,7 +276,7 @@ class _Writer:
         self._last_send = time.monotonic()
         self.frame = 0
         self.time: float | None = None
-        rec.send_blueprint(blueprint(layout.backends, layout.focus, layout.show_frontend, layout.objects))
+        rec.send_blueprint(blueprint(layout.backends, layout.focus, layout.objects))
         _emit(rec, "world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         for name in layout.models:  # the ground truth's colour, as its trajectory: estimates wear their back end's
             self._static_points(f"world/ground_truth/objects/{name}/points", name, self._c("ground_truth"), self._model_radius(name))
@@ -327,7 +325,8 @@ class _Writer:
         for name, T in m["gt_objects"].items():
             self._pose_on_change(f"world/ground_truth/objects/{name}", T)
         if gt is not None:
-            self._hypotheses_3d("world/ground_truth/camera/hypotheses_frontend", m["frontend"], None, BEFORE_ICP if m["refined"] else None)
+            if L.show_frontend:  # the front end's hypotheses before ICP: the back ends' copy shows them otherwise
+                self._hypotheses_3d("world/ground_truth/camera/hypotheses_frontend", m["frontend"], None, BEFORE_ICP)
             self._path("ground_truth", gt)
         if m["odometry_camera"] is not None:
             self._path("odometry_input", m["odometry_camera"])
