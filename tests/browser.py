@@ -46,7 +46,7 @@ def available() -> str | None:
     return None
 
 
-def _free_port() -> int:
+def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
@@ -66,9 +66,9 @@ def screenshot(recording: Path, out: Path, wait_s: float = 35.0) -> list[str]:
     from playwright.sync_api import sync_playwright
 
     recording = Path(recording).resolve()
-    httpd = socketserver.TCPServer(("127.0.0.1", _free_port()), functools.partial(_Cors, directory=str(recording.parent)))
+    httpd = socketserver.TCPServer(("127.0.0.1", free_port()), functools.partial(_Cors, directory=str(recording.parent)))
     threading.Thread(target=httpd.serve_forever, daemon=True).start()
-    web, grpc = _free_port(), _free_port()
+    web, grpc = free_port(), free_port()
     rerun = Path(sys.executable).parent / "rerun"
     srv = subprocess.Popen([str(rerun), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web), "--port", str(grpc)],
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip

@@ -6,9 +6,10 @@ from __future__ import annotations
 import contextlib
 import glob
 import os
-import socket
 import sys
 from pathlib import Path
+
+from browser import free_port  # tests/ is on the path: pytest puts it there, and it is this script's folder
 
 
 def available() -> str | None:
@@ -20,12 +21,6 @@ def available() -> str | None:
     return None
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @contextlib.contextmanager
 def headless_viewer():
     """Yields (client, url) of a fresh headless viewer; quits it afterwards."""
@@ -33,7 +28,7 @@ def headless_viewer():
 
     old = os.environ.get("WGPU_BACKEND")
     os.environ["WGPU_BACKEND"] = "vulkan"
-    port = _free_port()
+    port = free_port()
     try:
         client = ViewerClient.spawn(headless=True, port=port, executable_path=str(Path(sys.executable).parent / "rerun"), hide_welcome_screen=True)
     finally:
