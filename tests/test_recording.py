@@ -1,6 +1,5 @@
 """Recordings, tables, ICP, external hypotheses and the notebook (issue: workbench recordings)."""
 
-import json
 import os
 import subprocess
 import sys
@@ -236,7 +235,6 @@ def test_notebook_runs_on_a_fresh_run(run_folder):
 def test_recorded_arrow_types_are_the_sdk_types(run_folder):
     """Data that crosses the writer process keeps Rerun's exact Arrow types (a pickled pyarrow
     array loses nested non-null flags, and the viewer then draws nothing)."""
-    import pyarrow as pa
     import rerun as rr
     from rerun.chunk import RrdReader
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from workbench.geometry import chordal_distance, inv, rotation_angle_deg, symmetric_chordal_distance, transform_points
+from workbench.geometry import chordal_distance, inv, symmetric_chordal_distance, transform_points
 from workbench.records import FrameErrors
 
 

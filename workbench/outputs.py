@@ -10,7 +10,6 @@ stays readable (the recording closes properly, the tables are written) and says 
 from __future__ import annotations
 
 import errno
-import os
 import resource
 import shutil
 from pathlib import Path
