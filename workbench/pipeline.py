@@ -149,10 +149,11 @@ class RunState:
     stopped: str | None = None
     wall: float = 0.0
 
-    def note(self, text: str, level: str = "WARN") -> None:
-        tqdm.write(text if level != "WARN" or text.startswith("skipped") else f"warning: {text}")
+    def note(self, text: str, console: str) -> None:
+        """A warning for the console (as `console` says it) and the recording's log."""
+        tqdm.write(console)
         if self.recorder is not None:
-            self.recorder.log_text(text, level)
+            self.recorder.log_text(text, "WARN")
 
 
 def _start(dataset: Dataset, config: RunConfig, announce) -> RunState:
@@ -223,11 +224,11 @@ def run(dataset: Dataset, config: RunConfig, announce=None) -> RunResult:
             bar.update(1)
             if isinstance(item, SkippedFrame):
                 state.skipped.append(item)
-                state.note(f"skipped {item}")
+                state.note(f"skipped {item}", f"skipped {item}")
                 continue
             for w in item.warnings:
                 state.warnings.append(f"{item.source}: {w}")
-                state.note(f"{item.source}: {w}")
+                state.note(f"{item.source}: {w}", f"warning: {item.source}: {w}")
             res = process_frame(state, item)
             part = None
             try:

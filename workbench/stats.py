@@ -91,6 +91,11 @@ class PoseQuality:
         return add_error(T_est, T_gt, pts), adds_error(T_est, T_gt, pts, self._trees[name]), rotation_angle_deg(T_est[:3, :3], T_gt[:3, :3])
 
 
+def _components(n: int, null: int | None) -> list[tuple[int, int]]:
+    """(table `hypothesis`, component index) of an observation's N hypotheses and its null component."""
+    return [(j, j) for j in range(n)] + ([(NULL_COMPONENT, null)] if null is not None else [])
+
+
 def _online_choices(res: FrameResult) -> list[dict]:
     """Each back end's component per hypothesis (and null component) of this frame's observations."""
     rows = []
@@ -98,10 +103,8 @@ def _online_choices(res: FrameResult) -> list[dict]:
         for h in res.hypotheses:
             if h.object not in step.active:
                 continue  # no factor for this object (odometry, a delayed first view)
-            act, null = step.active[h.object], step.null_index.get(h.object)
-            comps = list(range(h.n)) + ([NULL_COMPONENT] if null is not None else [])
-            for j in comps:
-                idx = null if j == NULL_COMPONENT else j
+            act = step.active[h.object]
+            for j, idx in _components(h.n, step.null_index.get(h.object)):
                 rows.append({"backend": name, "frame": res.frame.index, "object": h.object, "hypothesis": j,
                              "active_online": None if act is None else act == idx})  # fmt: skip
     return rows
@@ -165,9 +168,7 @@ def final_choices(slam: ObjectSlam) -> list[dict]:
     rows = []
     for rec, fin in zip(slam.records, slam.final_active()):
         maha = rec.mixture.mahalanobis(gtsam.Pose3(inv(cams[rec.camera]) @ lms[rec.object]))
-        null = rec.mixture.null_index
-        for j in list(range(rec.hypotheses.n)) + ([NULL_COMPONENT] if null is not None else []):
-            idx = null if j == NULL_COMPONENT else j
+        for j, idx in _components(rec.hypotheses.n, rec.mixture.null_index):
             rows.append({"backend": slam.name, "frame": rec.frame, "object": rec.object, "hypothesis": j,
                          "active_online": None if rec.active_online is None else rec.active_online == idx,
                          "active_final": None if fin is None else fin == idx, "mahalanobis": float(maha[idx])})  # fmt: skip

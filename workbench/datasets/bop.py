@@ -28,7 +28,7 @@ import logging
 from dataclasses import dataclass, field
 from itertools import islice
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any, Callable, Iterable, Iterator
 
 import cv2
 import numpy as np
@@ -283,25 +283,26 @@ def write_scene_camera(path: Path, cameras: dict[int, BopCamera]) -> None:
 # --- scene_gt.json, scene_gt_info.json ------------------------------------------------------
 
 
-def _instances(path: Path, im_id: int, value: Any) -> list:
-    if not isinstance(value, list):
-        raise DatasetError(f"{path}: image {im_id}: expected a list of instances, found {type(value).__name__}")
-    return value
-
-
-def read_scene_gt(path: Path) -> dict[int, list[BopGt]]:
+def _read_instances(path: Path, parse: Callable[[dict], Any]) -> dict[int, list]:
+    """A per-image list of instances (scene_gt.json, scene_gt_info.json), each entry parsed by
+    `parse` (which raises ValueError); an error names the file, image and instance."""
     path = Path(path)
     out = {}
     for im_id, items in _by_id(path, _load_json(path), "image").items():
-        gts = []
-        for k, e in enumerate(_instances(path, im_id, items)):
+        if not isinstance(items, list):
+            raise DatasetError(f"{path}: image {im_id}: expected a list of instances, found {type(items).__name__}")
+        parsed = []
+        for k, e in enumerate(items):
             try:
-                e = _entry(e)
-                gts.append(BopGt(_whole(e, "obj_id", 1, MAX_OBJ_ID), _pose_mm(e, "cam_R_m2c", "cam_t_m2c")))
+                parsed.append(parse(_entry(e)))
             except ValueError as exc:
                 raise DatasetError(f"{path}: image {im_id}, instance {k}: {exc}") from None
-        out[im_id] = gts
+        out[im_id] = parsed
     return out
+
+
+def read_scene_gt(path: Path) -> dict[int, list[BopGt]]:
+    return _read_instances(path, lambda e: BopGt(_whole(e, "obj_id", 1, MAX_OBJ_ID), _pose_mm(e, "cam_R_m2c", "cam_t_m2c")))
 
 
 def write_scene_gt(path: Path, scene_gt: dict[int, list[BopGt]]) -> None:
@@ -316,24 +317,17 @@ def _box(e: Any, key: str) -> tuple[int, int, int, int]:
     return tuple(int(v) for v in a)
 
 
+def _parse_gt_info(e: dict) -> BopGtInfo:
+    # bbox_obj and the pixel counts are informative only: older files may lack them
+    count = {c: _whole(e, c, -1) if c in e else -1 for c in ("px_count_all", "px_count_valid", "px_count_visib")}
+    frac = _number(e, "visib_fract")
+    if not 0.0 <= frac <= 1.0:
+        raise ValueError(f"'visib_fract' must lie in 0..1, found {frac}")
+    return BopGtInfo(_box(e, "bbox_obj") if "bbox_obj" in e else NO_BOX, _box(e, "bbox_visib"), **count, visib_fract=frac)
+
+
 def read_scene_gt_info(path: Path) -> dict[int, list[BopGtInfo]]:
-    path = Path(path)
-    out = {}
-    for im_id, items in _by_id(path, _load_json(path), "image").items():
-        infos = []
-        for k, e in enumerate(_instances(path, im_id, items)):
-            try:
-                e = _entry(e)
-                # bbox_obj and the pixel counts are informative only: older files may lack them
-                count = {c: _whole(e, c, -1) if c in e else -1 for c in ("px_count_all", "px_count_valid", "px_count_visib")}
-                frac = _number(e, "visib_fract")
-                if not 0.0 <= frac <= 1.0:
-                    raise ValueError(f"'visib_fract' must lie in 0..1, found {frac}")
-                infos.append(BopGtInfo(_box(e, "bbox_obj") if "bbox_obj" in e else NO_BOX, _box(e, "bbox_visib"), **count, visib_fract=frac))
-            except ValueError as exc:
-                raise DatasetError(f"{path}: image {im_id}, instance {k}: {exc}") from None
-        out[im_id] = infos
-    return out
+    return _read_instances(path, _parse_gt_info)
 
 
 def write_scene_gt_info(path: Path, scene_gt_info: dict[int, list[BopGtInfo]]) -> None:
