@@ -12,6 +12,7 @@ OUT/NAME/
   trajectories/<name>.tum  ground truth and each back end's final trajectory
   plots/*.png
   parts/                   per-frame table parts while the run goes on (superseded by the tables)
+  parts/archive-<backend>/ a fixed-lag back end's retired observations until the final tables
 """
 
 from __future__ import annotations
@@ -41,6 +42,9 @@ class RunFolder:
 
     def trajectory(self, name: str) -> Path:
         return self.trajectories / f"{name}.tum"
+
+    def archive(self, backend: str) -> Path:
+        return self.parts / f"archive-{backend}"
 
     def part(self, table: str, frame: int, tmp: bool = False) -> Path:
         return self.parts / f"{'.' if tmp else ''}{table}-{frame:06d}.parquet"

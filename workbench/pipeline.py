@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
 import signal
 import time
 from dataclasses import dataclass, field
@@ -20,6 +21,7 @@ from tqdm import tqdm
 
 from workbench import plots, rrd
 from workbench.backend import TRAJECTORY_COLORS, color_of, default_backends
+from workbench.backend.archive import ObservationArchive
 from workbench.backend.maxmix import NullHypothesis
 from workbench.backend.slam import ObjectSlam, SlamParams
 from workbench.backend.strategies import make_backend
@@ -158,6 +160,11 @@ class RunState:
 
 def _start(dataset: Dataset, config: RunConfig, announce) -> RunState:
     folder = check_output_folder(config.out, config.name)
+    stale = RunFolder(folder).parts
+    if stale.is_dir():  # an earlier run into this folder that did not finish: its parts would join this run's tables
+        n = sum(f.is_file() for f in stale.rglob("*"))
+        shutil.rmtree(stale)
+        log.warning("%s: removed %d table parts left by an earlier run that did not finish", stale, n)
     frontend = make_frontend(dataset, config)
     if announce is not None:
         announce(frontend)
@@ -165,6 +172,8 @@ def _start(dataset: Dataset, config: RunConfig, announce) -> RunState:
     if config.backends and not dataset.has_odometry:
         log.warning("no odometry for %s: the back ends need --odometry FILE (or RGB-D frames for RGB-D odometry); recording the frames only", dataset.name)
     backends = {b: make_backend(b, dataset.models, dataset.odometry_noise.sigmas(), config.slam, config.seed, config.null_hypothesis) for b in wanted}
+    for name, slam in backends.items():  # fixed-lag: retired observations wait on disk for the final tables
+        slam.archive = ObservationArchive(RunFolder(folder).archive(name), keep=config.tables)
     recorder = rec_path = None
     if config.record:
         rec_path = Path(config.recording_path) if config.recording_path else RunFolder(folder).recording

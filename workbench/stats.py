@@ -161,18 +161,35 @@ class RunTables:
         return new, choices
 
 
-def final_choices(slam: ObjectSlam) -> list[dict]:
+def final_choices(slam: ObjectSlam, chunk: int = 20_000) -> pl.DataFrame:
     """Every observation's components with active_online (as recorded: a view the hybrid back end
-    held back gets it when it is added), active_final and mahalanobis (to the final estimate)."""
+    held back gets it when it is added), active_final and mahalanobis (to the final estimate).
+    Built in column chunks: a long run has millions of rows (a dict each was ~0.6 KB)."""
     cams, lms = slam.cameras(), slam.landmarks()
-    rows = []
-    for rec, fin in zip(slam.records, slam.final_active()):
+    frames: list[pl.DataFrame] = []
+    cols: dict[str, list] = {k: [] for k in CHOICE_SCHEMA if k != "backend"}
+
+    def flush() -> None:
+        if cols["frame"]:
+            frames.append(pl.DataFrame(cols, schema={k: CHOICE_SCHEMA[k] for k in cols}))
+            for v in cols.values():
+                v.clear()
+
+    for rec in slam.observations():
+        fin = slam.active(rec, cams[rec.camera], lms[rec.object])
         maha = rec.mixture.mahalanobis(gtsam.Pose3(inv(cams[rec.camera]) @ lms[rec.object]))
-        for j, idx in _components(rec.hypotheses.n, rec.mixture.null_index):
-            rows.append({"backend": slam.name, "frame": rec.frame, "object": rec.object, "hypothesis": j,
-                         "active_online": None if rec.active_online is None else rec.active_online == idx,
-                         "active_final": None if fin is None else fin == idx, "mahalanobis": float(maha[idx])})  # fmt: skip
-    return rows
+        for j, idx in _components(rec.mixture.n_hypotheses, rec.mixture.null_index):
+            cols["frame"].append(rec.frame)
+            cols["object"].append(rec.object)
+            cols["hypothesis"].append(j)
+            cols["active_online"].append(None if rec.active_online is None else rec.active_online == idx)
+            cols["active_final"].append(None if fin is None else fin == idx)
+            cols["mahalanobis"].append(float(maha[idx]))
+        if len(cols["frame"]) >= chunk:
+            flush()
+    flush()
+    out = pl.concat(frames) if frames else pl.DataFrame(schema={k: CHOICE_SCHEMA[k] for k in cols})
+    return out.select(pl.lit(slam.name, dtype=pl.String).alias("backend"), pl.all())
 
 
 def write_part(folder: Path, frame_index: int, rows: list[dict], choices: list[dict]) -> Path:
@@ -195,17 +212,36 @@ def read_parts(folder: Path, table: str = "hypotheses") -> pl.DataFrame | None:
     return pl.concat([pl.read_parquet(f) for f in files], how="diagonal") if files else None
 
 
+def _merge(parts: list[Path], dest: Path, batch: int = 500) -> None:
+    """Concatenate parquet files in order, streamed. In batches: one scan over 10k files held
+    ~130 MB of their metadata (a 10k-frame run's peak); batches of 500 hold a few MB."""
+    if len(parts) <= batch:
+        pl.scan_parquet(parts).sink_parquet(dest)
+        return
+    segments = []
+    try:
+        for i in range(0, len(parts), batch):
+            segments.append(dest.with_name(f".{dest.stem}-{i // batch:05d}.parquet"))
+            pl.scan_parquet(parts[i : i + batch]).sink_parquet(segments[-1])
+        pl.scan_parquet(segments).sink_parquet(dest)
+    finally:
+        for f in segments:
+            f.unlink(missing_ok=True)
+
+
 def write_tables(folder: Path, tables: RunTables, backends: dict[str, ObjectSlam]) -> None:
     run = RunFolder(folder)
     pl.DataFrame(tables.annotations, schema={"frame": pl.Int64, "object": pl.String, "has_hypotheses": pl.Boolean}).write_parquet(run.annotations)
     parts = sorted(run.parts.glob("hypotheses-*.parquet"))  # frame order; each part sorted by object, hypothesis
     if parts:  # streamed: a long run's table never sits in memory whole
-        pl.scan_parquet(parts).sink_parquet(run.hypotheses)
+        _merge(parts, run.hypotheses)
     else:
         pl.DataFrame(schema=HYPOTHESIS_SCHEMA).write_parquet(run.hypotheses)
-    choices = pl.DataFrame([r for s in backends.values() for r in final_choices(s)], schema=CHOICE_SCHEMA)
-    choices.sort(["backend", *KEY]).write_parquet(run.choices)
+    choices = [final_choices(s) for s in backends.values()]
+    (pl.concat(choices) if choices else pl.DataFrame(schema=CHOICE_SCHEMA)).sort(["backend", *KEY]).write_parquet(run.choices)
     pl.DataFrame(tables.frames, schema=FRAME_SCHEMA).write_parquet(run.frames)
+    for s in backends.values():
+        s.archive.remove_files()
     for f in run.parts.glob("*.parquet"):  # the full tables supersede the parts
         f.unlink()
     if run.parts.is_dir():

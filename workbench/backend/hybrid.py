@@ -37,7 +37,7 @@ import numpy as np
 from workbench.backend.maxmix import MaxMixture
 from workbench.backend.slam import L, ObjectSlam, ObservationRecord, SlamParams, X
 from workbench.backend.strategies import medoid_index
-from workbench.records import Frame, PoseHypotheses
+from workbench.records import Frame, PoseHypotheses, SwitchEvent
 
 log = logging.getLogger("workbench.backend")
 
@@ -191,7 +191,7 @@ class HybridSlam(ObjectSlam):
         if T_wo is not None:
             self.landmark_keys[hyps.object] = key
         self._n_modes += 1
-        rec = ObservationRecord(frame.index, i, hyps.object, hyps, mix, None)
+        rec = ObservationRecord(frame.index, i, hyps.object, mix, None)
         rec.mode_key = mk
         return rec
 
@@ -217,7 +217,7 @@ class HybridSlam(ObjectSlam):
             for rec in self._by_object.get(obj, [])[-self.params.switch_window :]:
                 now = self._mpe.get(rec.mode_key)
                 if now != rec.active_now:
-                    self.switch_events.append((frame_index, rec, rec.active_now, now))
+                    self.switch_events.append(SwitchEvent(frame_index, rec.object, rec.frame, rec.active_now, now))
                     rec.active_now = now
 
     def active(self, rec: ObservationRecord, T_wc=None, T_wo=None) -> int | None:

@@ -83,6 +83,17 @@ class MaxMixture:
         self.log_norm = -np.log(w) + 0.5 * logdet
         self.norm_rows = np.sqrt(2.0 * (self.log_norm - self.log_norm.min()))
 
+    @classmethod
+    def from_arrays(cls, measurements: np.ndarray, sqrt_info: list[np.ndarray], log_norm: np.ndarray, n_hypotheses: int) -> MaxMixture:
+        """A mixture rebuilt from its stored parts (workbench.backend.archive), nothing recomputed."""
+        m = cls.__new__(cls)
+        m.n_hypotheses = n_hypotheses
+        m.measurements = [gtsam.Pose3(z) for z in measurements]
+        m.sqrt_info = list(sqrt_info)
+        m.log_norm = np.asarray(log_norm, dtype=np.float64)
+        m.norm_rows = np.sqrt(2.0 * (m.log_norm - m.log_norm.min()))
+        return m
+
     @property
     def null_index(self) -> int | None:
         return self.n_hypotheses if len(self.measurements) > self.n_hypotheses else None

@@ -11,12 +11,14 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Protocol
 
 import gtsam
 import numpy as np
 
+from workbench.backend.archive import ObservationArchive
 from workbench.backend.maxmix import MaxMixture
 from workbench.geometry import inv
 from workbench.records import BackendStep, Frame, FrameErrors, PoseHypotheses, SwitchEvent
@@ -153,8 +155,7 @@ class ObservationRecord:
     frame: int  # dataset frame index
     camera: int  # camera index in this back end (key X(camera))
     object: str
-    hypotheses: PoseHypotheses
-    mixture: MaxMixture
+    mixture: MaxMixture  # its components: the N hypotheses (and the null component)
     chosen: int | None
     active_online: int | None = None  # active component right after this frame's update
     active_now: int | None = None  # at the latest re-check (switch detection)
@@ -196,11 +197,15 @@ class ObjectSlam:
         self.prior_noise = gtsam.noiseModel.Isotropic.Sigma(6, p.prior_sigma)
         self.frame_indices: list[int] = []  # dataset frame index of camera key X(i)
         self.timestamps: list[float] = []
+        # per-frame (online) estimates; a fixed-lag back end keeps the latest only (bounded memory)
         self.online_cameras: list[np.ndarray] = []
         self.online_landmarks: list[dict[str, np.ndarray]] = []
         self.landmark_keys: dict[str, int] = {}
-        self.records: list[ObservationRecord] = []  # one per object factor added
-        self.switch_events: list[tuple[int, ObservationRecord, int, int]] = []  # (frame, record, old, new)
+        self.records: list[ObservationRecord] = []  # the live observations (one per object factor added)
+        # fixed-lag: observations whose camera was marginalised and that left the switch window
+        self.archive = ObservationArchive()
+        self._leaving: list[ObservationRecord] = []  # out of the switch window, camera still in the lag
+        self.switch_events: list[SwitchEvent] = []  # since the last step()
         self._by_object: dict[str, list[ObservationRecord]] = {}
         self._last_odometry: np.ndarray | None = None
         self._last_camera: np.ndarray | None = None
@@ -216,16 +221,18 @@ class ObjectSlam:
     def step(self, frame: Frame, hypotheses: list[PoseHypotheses], first_pose: np.ndarray | None = None) -> BackendStep:
         """Add one frame (its camera, odometry and object observations), update, and say what
         came of it (errors are the caller's: they need the ground truth)."""
-        n_switch = len(self.switch_events)
+        self.switch_events = []
         self._update_frame(frame, hypotheses, first_pose)
         recs = self.records_of_frame(frame.index)
+        if isinstance(self.solver, FixedLagSolver):
+            self._retire()
         return BackendStep(
             camera=self.online_cameras[-1],
             landmarks=self.online_landmarks[-1],
             active={r.object: r.active_online for r in recs},
             null_index={r.object: r.mixture.null_index for r in recs},
             has_branches=self.strategy.switches,
-            switches=[SwitchEvent(f, r.object, r.frame, old, new) for f, r, old, new in self.switch_events[n_switch:]],
+            switches=self.switch_events,
             errors=FrameErrors(),
             seconds=self.seconds[-1],
         )
@@ -265,7 +272,7 @@ class ObjectSlam:
                 self.landmark_keys[hyps.object] = key
                 values.insert(key, gtsam.Pose3(T_wo))
                 new_landmarks.append(hyps.object)
-            new_records.append(ObservationRecord(frame.index, i, hyps.object, hyps, obs.mixture, obs.chosen))
+            new_records.append(ObservationRecord(frame.index, i, hyps.object, obs.mixture, obs.chosen))
             graph.add(obs.factor)
         stamp = frame.timestamp if frame.timestamp is not None else float(frame.index)
         try:
@@ -307,8 +314,12 @@ class ObjectSlam:
         self._last_odometry = frame.odometry_pose
         self.frame_indices.append(frame.index)
         self.timestamps.append(frame.timestamp if frame.timestamp is not None else float(frame.index))
-        self.online_cameras.append(camera)
-        self.online_landmarks.append(landmarks)
+        if isinstance(self.solver, FixedLagSolver):
+            self.online_cameras[-1:] = [camera]
+            self.online_landmarks[-1:] = [landmarks]
+        else:
+            self.online_cameras.append(camera)
+            self.online_landmarks.append(landmarks)
         self.seconds.append(time.perf_counter() - t0)
 
     def _recheck(self, frame_index: int, objects: set[str], lms: dict[str, np.ndarray]) -> None:
@@ -319,8 +330,31 @@ class ObjectSlam:
                 cam = self.solver.pose(X(rec.camera))
                 now = self.active(rec, cam, lms[obj])
                 if now != rec.active_now:
-                    self.switch_events.append((frame_index, rec, rec.active_now, now))
+                    self.switch_events.append(SwitchEvent(frame_index, rec.object, rec.frame, rec.active_now, now))
                     rec.active_now = now
+
+    def _retire(self) -> None:
+        """Fixed-lag: move the observations nothing will re-check any more (camera marginalised,
+        older than the object's switch window) from the live records to the archive."""
+        for obj, recs in self._by_object.items():
+            if len(recs) > self.params.switch_window:
+                self._leaving.extend(recs[: -self.params.switch_window])
+                del recs[: -self.params.switch_window]
+        gone = self.solver.gone
+        done = [r for r in self._leaving if X(r.camera) in gone]
+        if not done:
+            return
+        for r in done:
+            self.archive.add(r.frame, r.camera, r.object, r.mixture, r.chosen, r.active_online)
+        ids = {id(r) for r in done}
+        self._leaving = [r for r in self._leaving if id(r) not in ids]
+        self.records = [r for r in self.records if id(r) not in ids]
+
+    def observations(self) -> Iterator[ObservationRecord]:
+        """Every observation, archived ones (rebuilt one at a time) first, then the live records."""
+        for frame, camera, obj, mix, chosen, online in self.archive:
+            yield ObservationRecord(frame, camera, obj, mix, chosen, online, online)
+        yield from self.records
 
     def records_of_frame(self, frame_index: int) -> list[ObservationRecord]:
         """This frame's observations (records are in frame order: walk back from the end)."""
@@ -338,9 +372,9 @@ class ObjectSlam:
         return rec.mixture.select(gtsam.Pose3(inv(T_wc) @ T_wo))
 
     def final_active(self) -> list[int | None]:
-        """Active component of every observation at the final estimate (same order as records)."""
+        """Active component of every observation at the final estimate (same order as observations())."""
         cams, lms = self.cameras(), self.landmarks()
-        return [self.active(r, cams[r.camera], lms[r.object]) for r in self.records]
+        return [self.active(r, cams[r.camera], lms[r.object]) for r in self.observations()]
 
     def _recover(self, frame, graph, values, new_landmarks, exc, stamp) -> gtsam.NonlinearFactorGraph:
         """The update threw: rebuild iSAM2 from every earlier factor plus this frame's camera and
@@ -353,6 +387,11 @@ class ObjectSlam:
         i = len(self.frame_indices)
         keep = gtsam.NonlinearFactorGraph()
         keep.add(graph.at(0))  # this frame's prior or odometry factor; object factors follow it
+        if isinstance(self.solver, FixedLagSolver):  # no history to rebuild from: add the camera alone
+            only = gtsam.Values()
+            only.insert(X(i), values.atPose3(X(i)))
+            self.solver.update(keep, only, stamp, list(self.landmark_keys.values()))
+            return keep
         init = gtsam.Values()
         for k, T in enumerate(self.online_cameras):
             init.insert(X(k), gtsam.Pose3(T))
@@ -362,11 +401,6 @@ class ObjectSlam:
             init.insert(key, gtsam.Pose3(last[name]))
         full = gtsam.NonlinearFactorGraph(self._all)
         full.push_back(keep)
-        if isinstance(self.solver, FixedLagSolver):  # no history to rebuild from: add the camera alone
-            only = gtsam.Values()
-            only.insert(X(i), values.atPose3(X(i)))
-            self.solver.update(keep, only, stamp, list(self.landmark_keys.values()))
-            return keep
         self.solver.rebuild(full, init)
         return keep
 
