@@ -115,6 +115,19 @@ def test_a_broken_video_fails_alone_and_a_rerun_resumes(root, tmp_path, capfd):
     assert sorted(merged["video"].unique()) == ["0000", "0001"]
 
 
+def test_a_rerun_with_other_options_runs_the_videos_again(root, tmp_path, capfd):
+    odo = ["--odometry", str(root / "trajectories/odometry")]
+    rc, _, err = _batch(capfd, root, tmp_path, *odo, "--backend", "averaging")
+    assert rc == 0, err
+    rc, _, err = _batch(capfd, root, tmp_path, *odo, "--backend", "max-mixture")
+    assert rc == 0, err
+    assert "already done" not in err and "0000: done with other options (was: --backend averaging" in err and "0001 done" in err
+    for v in ("0000", "0001"):
+        assert list(json.loads((tmp_path / "b" / v / "summary.json").read_text())["backends"]) == ["max-mixture"]
+    rc, _, err = _batch(capfd, root, tmp_path, *odo, "--backend", "max-mixture")
+    assert rc == 0 and "0000: already done" in err and "0001: already done" in err, err
+
+
 def test_a_finished_batch_is_skipped_and_merged_again(batch, root, tmp_path, capfd):
     folder, _, _ = batch
     copy = tmp_path / "b"

@@ -5,7 +5,8 @@ One Ray task per video (YCB-Video root: --videos 0048-0059, 0048,0050 or all; BO
 OUT/NAME --name V [options]` runs, into OUT/NAME/<video>/ (its output in OUT/NAME/<video>/batch.log).
 Every option the batch does not know goes to each video's run; `--trajectories DIR` and
 `--odometry DIR` hold one <video>.txt per video. A video whose run folder is complete is skipped,
-so rerunning the same command resumes a batch. Then the merged outputs:
+so rerunning the same command resumes a batch; one finished with other options (its batch.json)
+runs again. Then the merged outputs:
 
   OUT/NAME/tables/<table>/video=<id>/part.parquet   hypotheses, choices, frames, annotations of every
                                                      video (hive-partitioned; the files carry `video` too)
@@ -41,6 +42,7 @@ from workbench.pipeline import SUMMARY_KEYS
 
 TABLES = ("hypotheses", "choices", "frames", "annotations")
 LOG = "batch.log"  # in each video's run folder: everything its run printed
+OPTIONS = "batch.json"  # in each video's run folder: the process options the batch ran it with
 MERGED = "tables"
 SUMMARY_JSON = "dataset_summary.json"
 SUMMARY_PARQUET = "dataset_summary.parquet"
@@ -231,6 +233,18 @@ def incomplete(folder: Path) -> str | None:
         return f"the run stopped early: {summary['stopped']}"
     missing = [t for t in TABLES if not getattr(run, t).is_file()]
     return f"no {', '.join(f'{t}.parquet' for t in missing)}" if missing else None
+
+
+def other_options(folder: Path, options: list[str]) -> str | None:
+    """How the options a finished video ran with differ from `options` (None: the same, or not
+    known: a run folder made by `process` itself counts as done)."""
+    try:
+        before = json.loads((folder / OPTIONS).read_text())["options"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if before == options:
+        return None
+    return f"was: {shlex.join(before) or 'none'}; now: {shlex.join(options) or 'none'}"
 
 
 @contextmanager
@@ -474,10 +488,16 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     todo = []
     for v in batch.videos:
-        if incomplete(batch.folder / v) is None:
+        changed = other_options(batch.folder / v, batch.options)
+        if incomplete(batch.folder / v) is None and changed is None:
             print(f"{v}: already done ({batch.folder / v / 'summary.json'}), skipped; delete {batch.folder / v} to run it again", file=sys.stderr)
         else:
+            if changed is not None and incomplete(batch.folder / v) is None:
+                print(f"{v}: done with other options ({changed}); running it again with these", file=sys.stderr)
             todo.append(v)
+    for v in todo:
+        (batch.folder / v).mkdir(parents=True, exist_ok=True)
+        (batch.folder / v / OPTIONS).write_text(json.dumps({"options": batch.options}, indent=1))
     outcomes: list[VideoOutcome] = []
     interrupted = False
     if todo:
