@@ -53,12 +53,12 @@ def disagreements(ds, res) -> dict:
         if a_h == a_m or a_h is None or a_m is None:
             continue
         out["differ"] += 1
-        n = r.hypotheses.n
+        n = r.mixture.n_hypotheses
         if a_h >= n or a_m >= n:  # one of them took the null component
             out["real"] += 1
             continue
         model = ds.models[r.object]
-        P = r.hypotheses.poses
+        P = [z.matrix() for z in r.mixture.measurements]  # the hypotheses (and the null component)
         if adds_error(P[a_h], P[a_m], model.points) < 0.1 * model.diameter:
             out["look_alike"] += 1
             continue

@@ -77,7 +77,9 @@ def main() -> None:
             res["scaling"][name] = t
             print(f"{name:<10} back-end ms/frame (median of the last 200): {t[short]:.2f} at {short} frames, {t[long]:.2f} at {long}: ratio {t[long] / t[short]:.2f}")
     if "ape" not in a.skip:
-        variants = {"isam2": SlamParams(), "fixed-lag": fl, "isam2 keyframes/3": SlamParams(keyframe_every=3), "fixed-lag keyframes/3": SlamParams(smoother="fixed-lag", lag=a.lag, keyframe_every=3)}
+        variants = {"isam2": SlamParams(), "fixed-lag": fl, "isam2 keyframes/3": SlamParams(keyframe_every=3), "fixed-lag keyframes/3": SlamParams(smoother="fixed-lag", lag=a.lag, keyframe_every=3),
+                    # GTSAM's own defaults: relinearise variables moved > 0.1, at every 10th update only
+                    "isam2 relinearise 0.1 / 10": SlamParams(relinearize_threshold=0.1, relinearize_skip=10)}  # fmt: skip
         res["ape"] = {}
         for name, p in variants.items():
             runs = [run_backend(ape_frames, s, p) for s in seeds]

@@ -77,7 +77,7 @@ def test_hypotheses_and_frames_tables(run_folder):
             "rotation_error_deg", "icp_fitness", "icp_rmse_m"]  # fmt: skip
     assert hyp.columns == need
     # one row per hypothesis (not one per back end): keys are unique
-    n_obs = sum(len(r.hypotheses.poses) for r in run_folder.backends["max-mixture"].records)
+    n_obs = sum(r.mixture.n_hypotheses for r in run_folder.backends["max-mixture"].observations())
     assert hyp.height == n_obs and not hyp.select("frame", "object", "hypothesis").is_duplicated().any()
     q = hyp.select("qw", "qx", "qy", "qz").to_numpy()
     assert np.all(q[:, 0] >= 0) and np.allclose(np.linalg.norm(q, axis=1), 1)
@@ -140,7 +140,7 @@ def test_external_hypotheses_reproduce_a_run(run_folder, tmp_path):
     # the run's own table, as it is (keyed on image_id): N stays 5, not 5 x the number of back ends
     res = run(ds, RunConfig(out=tmp_path, name="g", backends=("max-mixture",), frontend="file", hypotheses_file=run_folder.folder / "hypotheses.parquet",
                             record=False, plots=False, progress=False))  # fmt: skip
-    assert {r.hypotheses.n for r in res.backends["max-mixture"].records} == {5}
+    assert {r.mixture.n_hypotheses for r in res.backends["max-mixture"].observations()} == {5}
     assert res.summary["backends"]["max-mixture"]["ape_translation_rmse_m"] == pytest.approx(b, rel=1e-3)
 
 

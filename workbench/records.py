@@ -156,7 +156,7 @@ class SkippedFrame:
         return f"frame {self.index} ({self.source}): {self.reason}"
 
 
-@dataclass
+@dataclass(slots=True)  # one per frame and back end, kept for the whole run
 class FrameErrors:
     """One back end's errors at one frame against ground truth (None where it is unknown)."""
 

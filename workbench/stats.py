@@ -75,6 +75,7 @@ FRAME_SCHEMA = {
     "observations": pl.Int64,
     "seconds": pl.Float64,
 }
+ANNOTATION_SCHEMA = {"frame": pl.Int64, "object": pl.String, "has_hypotheses": pl.Boolean}
 
 
 class PoseQuality:
@@ -110,14 +111,36 @@ def _online_choices(res: FrameResult) -> list[dict]:
     return rows
 
 
+class Rows:
+    """Table rows added one at a time, held as polars chunks of `chunk` rows (a dict per row was
+    ~0.6 KB: a long run's frames table alone grew a 10k-frame run by tens of MB)."""
+
+    def __init__(self, schema: dict, chunk: int = 2000):
+        self.schema, self.chunk = schema, chunk
+        self._chunks: list[pl.DataFrame] = []
+        self._rows: list[dict] = []
+
+    def append(self, row: dict) -> None:
+        self._rows.append(row)
+        if len(self._rows) >= self.chunk:
+            self._chunks.append(pl.DataFrame(self._rows, schema=self.schema))
+            self._rows = []
+
+    def __len__(self) -> int:
+        return sum(c.height for c in self._chunks) + len(self._rows)
+
+    def frame(self) -> pl.DataFrame:
+        return pl.concat([*self._chunks, pl.DataFrame(self._rows, schema=self.schema)])
+
+
 @dataclass
 class RunTables:
     """The run's tables, filled frame by frame from FrameResults. The hypothesis rows are not kept
     in memory (a long run has millions): each frame's part on disk is the only copy until the end."""
 
     models: dict[str, ObjectModel]
-    annotations: list[dict] = field(default_factory=list)  # (frame, object) with ground truth: misses count
-    frames: list[dict] = field(default_factory=list)
+    annotations: Rows = field(default_factory=lambda: Rows(ANNOTATION_SCHEMA))  # (frame, object) with ground truth: misses count
+    frames: Rows = field(default_factory=lambda: Rows(FRAME_SCHEMA))
 
     def __post_init__(self) -> None:
         self.quality = PoseQuality(self.models)
@@ -231,7 +254,7 @@ def _merge(parts: list[Path], dest: Path, batch: int = 500) -> None:
 
 def write_tables(folder: Path, tables: RunTables, backends: dict[str, ObjectSlam]) -> None:
     run = RunFolder(folder)
-    pl.DataFrame(tables.annotations, schema={"frame": pl.Int64, "object": pl.String, "has_hypotheses": pl.Boolean}).write_parquet(run.annotations)
+    tables.annotations.frame().write_parquet(run.annotations)
     parts = sorted(run.parts.glob("hypotheses-*.parquet"))  # frame order; each part sorted by object, hypothesis
     if parts:  # streamed: a long run's table never sits in memory whole
         _merge(parts, run.hypotheses)
@@ -239,7 +262,7 @@ def write_tables(folder: Path, tables: RunTables, backends: dict[str, ObjectSlam
         pl.DataFrame(schema=HYPOTHESIS_SCHEMA).write_parquet(run.hypotheses)
     choices = [final_choices(s) for s in backends.values()]
     (pl.concat(choices) if choices else pl.DataFrame(schema=CHOICE_SCHEMA)).sort(["backend", *KEY]).write_parquet(run.choices)
-    pl.DataFrame(tables.frames, schema=FRAME_SCHEMA).write_parquet(run.frames)
+    tables.frames.frame().write_parquet(run.frames)
     for s in backends.values():
         s.archive.remove_files()
     for f in run.parts.glob("*.parquet"):  # the full tables supersede the parts
