@@ -488,11 +488,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     todo = []
     for v in batch.videos:
-        changed = other_options(batch.folder / v, batch.options)
-        if incomplete(batch.folder / v) is None and changed is None:
+        done, changed = incomplete(batch.folder / v) is None, other_options(batch.folder / v, batch.options)
+        if done and changed is None:
             print(f"{v}: already done ({batch.folder / v / 'summary.json'}), skipped; delete {batch.folder / v} to run it again", file=sys.stderr)
         else:
-            if changed is not None and incomplete(batch.folder / v) is None:
+            if done:
                 print(f"{v}: done with other options ({changed}); running it again with these", file=sys.stderr)
             todo.append(v)
     for v in todo:

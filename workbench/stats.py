@@ -126,9 +126,6 @@ class Rows:
             self._chunks.append(pl.DataFrame(self._rows, schema=self.schema))
             self._rows = []
 
-    def __len__(self) -> int:
-        return sum(c.height for c in self._chunks) + len(self._rows)
-
     def frame(self) -> pl.DataFrame:
         return pl.concat([*self._chunks, pl.DataFrame(self._rows, schema=self.schema)])
 
@@ -236,8 +233,8 @@ def read_parts(folder: Path, table: str = "hypotheses") -> pl.DataFrame | None:
 
 
 def _merge(parts: list[Path], dest: Path, batch: int = 500) -> None:
-    """Concatenate parquet files in order, streamed. In batches: one scan over 10k files held
-    ~130 MB of their metadata (a 10k-frame run's peak); batches of 500 hold a few MB."""
+    """Concatenate parquet files in order, streamed. In batches: one scan over 10k files took
+    ~130 MB more than polars' own ~40 MB (a 10k-frame run's peak); 500 at a time take no more."""
     if len(parts) <= batch:
         pl.scan_parquet(parts).sink_parquet(dest)
         return
