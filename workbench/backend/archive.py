@@ -18,7 +18,7 @@ import numpy as np
 
 from workbench.backend.maxmix import MaxMixture
 
-NONE = -1  # "no component" (chosen / active_online / null index) in the int columns
+NONE = -1  # "no component" (chosen / active_online) in the int columns
 
 
 def _opt(v: int | None) -> int:
@@ -37,13 +37,13 @@ class ObservationArchive:
         self.objects: list[str] = []
         self._object_index: dict[str, int] = {}
         self._sqrt: list[np.ndarray] = []  # the distinct square-root informations (few: one per object and width)
-        self._sqrt_index: dict[bytes, int] = {}
+        self._sqrt_index: dict[int, int] = {}  # id() of an array in _sqrt (kept alive there) -> its index
         self._files: list[Path] = []
         self._count = 0
         self._reset()
 
     def _reset(self) -> None:
-        self._rows: list[tuple[int, int, int, int, int, int, int]] = []  # frame, camera, object, n, null, chosen, active_online
+        self._rows: list[tuple[int, int, int, int, int, int]] = []  # frame, camera, object, n, chosen, active_online
         self._poses: list[np.ndarray] = []  # (K, 4, 4) per observation
         self._log_norm: list[np.ndarray] = []
         self._sqrt_of: list[list[int]] = []
@@ -58,7 +58,7 @@ class ObservationArchive:
         o = self._object_index.setdefault(obj, len(self.objects))
         if o == len(self.objects):
             self.objects.append(obj)
-        self._rows.append((frame, camera, o, mixture.n_hypotheses, _opt(mixture.null_index), _opt(chosen), _opt(active_online)))
+        self._rows.append((frame, camera, o, mixture.n_hypotheses, _opt(chosen), _opt(active_online)))  # a null component: one more than n
         self._poses.append(np.stack([z.matrix() for z in mixture.measurements]))
         self._log_norm.append(mixture.log_norm)
         self._sqrt_of.append([self._sqrt_id(L) for L in mixture.sqrt_info])
@@ -66,17 +66,17 @@ class ObservationArchive:
             self._spill()
 
     def _sqrt_id(self, L: np.ndarray) -> int:
-        key = L.tobytes()
-        i = self._sqrt_index.get(key)
+        # MaxMixture already shares one array per distinct covariance: its identity is the key
+        i = self._sqrt_index.get(id(L))
         if i is None:
-            i = self._sqrt_index[key] = len(self._sqrt)
+            i = self._sqrt_index[id(L)] = len(self._sqrt)
             self._sqrt.append(L)
         return i
 
     def _pack(self) -> dict[str, np.ndarray]:
         sizes = np.array([len(p) for p in self._poses], dtype=np.int64)
         return {
-            "rows": np.array(self._rows, dtype=np.int64).reshape(-1, 7),
+            "rows": np.array(self._rows, dtype=np.int64).reshape(-1, 6),
             "offsets": np.concatenate([[0], np.cumsum(sizes)]),
             "poses": np.concatenate(self._poses) if self._poses else np.zeros((0, 4, 4)),
             "log_norm": np.concatenate(self._log_norm) if self._log_norm else np.zeros(0),
@@ -104,7 +104,7 @@ class ObservationArchive:
         the order they were added (one chunk in memory at a time)."""
         for c in self.chunks():
             off = c["offsets"]
-            for i, (frame, camera, o, n, _null, chosen, online) in enumerate(c["rows"].tolist()):
+            for i, (frame, camera, o, n, chosen, online) in enumerate(c["rows"].tolist()):
                 a, b = off[i], off[i + 1]
                 mix = MaxMixture.from_arrays(c["poses"][a:b], [self._sqrt[s] for s in c["sqrt_of"][a:b]], c["log_norm"][a:b], n)
                 yield frame, camera, self.objects[o], mix, _back(chosen), _back(online)
