@@ -209,7 +209,8 @@ def test_training_on_real_ycbv_frames(tmp_path, ycbv_root):
     from workbench.train import TrainConfig, train
 
     for inp, items in (("image", 2), ("crop", 8)):  # the paper's whole-image input, and crops
-        cfg = TrainConfig(str(ycbv_root), str(tmp_path / inp), 5, epochs=1, samples_per_epoch=items, batch=items, image_scale=0.25, input=inp, trunk="resnet18")
+        cfg = TrainConfig(str(ycbv_root), str(tmp_path / inp), 5, epochs=1, samples_per_epoch=items, batch=items, image_scale=0.25, input=inp, trunk="resnet18",
+                          real_frames=True)  # fmt: skip
         ck = train(cfg, progress=False)
         model, state = load_checkpoint(ck)
         assert len(model.config.classes) == 21 and state["train_config"]["history"][0]["loss"] > 0
@@ -230,3 +231,35 @@ def test_fast_inference_mode_agrees_with_fp32(tmp_path):
     for a, b in zip(slow, fast):
         assert np.abs(a.poses[:, :3, :3] - b.poses[:, :3, :3]).max() < 0.1
         assert (np.linalg.norm(a.poses[:, :3, 3] - b.poses[:, :3, 3], axis=1) / np.linalg.norm(a.poses[:, :3, 3], axis=1)).max() < 0.02
+
+
+def test_train_from_a_folder_of_two_meshes_and_run_it_as_weights(tmp_path):
+    """`python -m workbench.train FOLDER` renders random RGB-D scenes of the meshes in FOLDER (names =
+    classes) and its model runs through process with --weights: hypotheses for exactly those classes."""
+    from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
+
+    models = SyntheticDataset(SyntheticConfig(frames=2, render=False)).models  # the built-in scene's meshes, x5
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    models["mug"].mesh.export(meshes / "mug.ply")
+    models["box"].mesh.export(meshes / "box.obj")
+    p = subprocess.run([sys.executable, "-m", "workbench.train", str(meshes), "--out", str(tmp_path / "ck"), "--epochs", "1", "--samples-per-epoch", "8",
+                        "--batch", "4", "--trunk", "resnet18", "--depth", "--cache-views", "6", "--eval-views", "2"], capture_output=True, text=True)  # fmt: skip
+    assert p.returncode == 0, p.stderr[-2000:]
+    model, state = load_checkpoint(tmp_path / "ck/model.pt")
+    assert sorted(model.config.classes) == ["box", "mug"] and model.config.depth
+    assert model.config.diameters[model.config.classes.index("mug")] == pytest.approx(models["mug"].diameter, rel=0.05)
+    hist = state["provenance"]["history"]  # a weights file keeps how it was trained
+    assert len(hist) == 1 and hist[0]["loss"] > 0 and sum(hist[0]["wins"]) >= 8  # every crop of the epoch had a WTA winner
+    cache = np.load(tmp_path / "ck/cache/train-seed0/shard-0000.npz")
+    assert len(cache["cls"]) >= 6 and set(cache["cls"].tolist()) <= {0, 1}  # crops of the two meshes, rendered with depth
+    assert (cache["depth_mm"] > 0).mean() > 0.3
+    run = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--frames", "4", "--weights", str(tmp_path / "ck/model.pt"), "--out", str(tmp_path),
+                          "--name", "w", "--backend", "max-mixture", "--no-record", "--no-plots"], capture_output=True, text=True)  # fmt: skip
+    assert run.returncode == 0, run.stderr[-2000:]
+    import polars as pl
+
+    hyp = pl.read_parquet(tmp_path / "w/hypotheses.parquet")
+    assert set(hyp["object"].unique().to_list()) == {"mug", "box"} and hyp.group_by("frame", "object").len()["len"].unique().to_list() == [5]
+    assert hyp["add_m"].is_finite().all()
+    assert "knows no" in run.stderr  # the other built-in shapes get no hypotheses, and the run says so

@@ -1,6 +1,9 @@
 """python -m workbench.train DATASET — train the MHPE network with the winner-takes-all ADD loss.
 
-DATASET is `synthetic` (random renders of the built-in scene) or a YCB-Video root.
+MODELS is `synthetic` (random renders of the built-in scene) or a set of object meshes: a
+YCB-Video root, a BOP root (models/obj_*.ply + models_info.json) or a folder of PLY / OBJ files,
+rendered in random cluttered RGB-D scenes (workbench/frontends/mhpe/scenes.py). Only the meshes are
+used; `--real-frames` trains on a YCB-Video root's annotated frames instead.
 
 Two inputs (see workbench/frontends/mhpe/model.py): `--input crop` (default) trains on
 object-centred crops; on the built-in scene they are rendered once into a seeded on-disk cache
@@ -56,6 +59,7 @@ class TrainConfig:
     points: int = 500  # model points per object in the loss
     threads: int = 0  # torch threads (0: default)
     fast: bool = True  # bf16 autocast + channels-last where the CPU has AMX / AVX-512 bf16
+    real_frames: bool = False  # a YCB-Video root: train on its annotated frames, not on renders of its meshes
 
 
 def collate(samples, classes, points, symmetric, device):
@@ -188,6 +192,16 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, export:
             cache = build_crop_cache(out / "cache" / f"train-seed{cfg.seed}", cfg.seed, cfg.cache_views, cfg.crop_size, cfg.jitter, cfg.render_workers, progress)
             if cfg.eval_views:
                 held = build_crop_cache(out / "cache" / f"heldout-seed{cfg.eval_seed}", cfg.eval_seed, cfg.eval_views, cfg.crop_size, 0.0, 1, progress)
+    elif not cfg.real_frames:
+        from workbench.frontends.mhpe.scenes import load_training_models
+
+        classes, models = load_training_models(Path(cfg.dataset))
+        fixed = None
+        if not crop:
+            raise ValueError("renders of meshes train the crop input only (--input crop)")
+        cache = build_crop_cache(out / "cache" / f"train-seed{cfg.seed}", cfg.seed, cfg.cache_views, cfg.crop_size, cfg.jitter, cfg.render_workers, progress, Path(cfg.dataset))
+        if cfg.eval_views:
+            held = build_crop_cache(out / "cache" / f"heldout-seed{cfg.eval_seed}", cfg.eval_seed, cfg.eval_views, cfg.crop_size, 0.0, 1, progress, Path(cfg.dataset))
     else:
         fixed, classes, models = ycbv_samples(Path(cfg.dataset))
         from workbench.objects import load_models
@@ -289,7 +303,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, export:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m workbench.train", description=__doc__.split("\n")[0])
-    p.add_argument("dataset", help="'synthetic' or a YCB-Video root")
+    p.add_argument("dataset", metavar="MODELS", help="'synthetic', or object meshes: a YCB-Video root, a BOP root or a folder of PLY / OBJ files")
     d = TrainConfig()
     p.add_argument("--out", default=d.out, help="checkpoint folder (keep it out of git; default checkpoints/mhpe)")
     p.add_argument("-n", "--num-hypotheses", dest="n_hypotheses", type=int, default=d.n_hypotheses, help="N (paper 5; 1 = single-hypothesis baseline)")
@@ -307,6 +321,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-fast", dest="fast", action="store_false", help="fp32 even where bf16 autocast is available")
     p.add_argument("--pretrained", action="store_true", help="start the trunk from torchvision's ImageNet weights (must be in the local torch cache)")
     p.add_argument("--adds-symmetric", action="store_true", help="ADD-S loss for the classes treated as symmetric")
+    p.add_argument("--real-frames", action="store_true", help="a YCB-Video root: train on its annotated frames instead of renders of its meshes")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.ckpt")
     p.add_argument("--export", type=Path, help="write the final weights-only fp16 model here (default OUT/model.pt)")
     a = p.parse_args(argv)
@@ -318,7 +333,8 @@ def main(argv: list[str] | None = None) -> int:
     except (PretrainedWeightsMissing, CheckpointError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(f"wrote {ckpt} and {a.export or Path(cfg.out) / 'model.pt'} (use it with: python -m workbench.process synthetic --weights {a.export or Path(cfg.out) / 'model.pt'})")
+    model_file = a.export or Path(cfg.out) / "model.pt"
+    print(f"wrote {ckpt} and {model_file} (use it with: python -m workbench.process DATASET --weights {model_file})")
     return 0
 
 

@@ -597,6 +597,46 @@ def bop_obj_ids(dataset: Dataset) -> dict[str, int]:
 # --- the dataset ----------------------------------------------------------------------------
 
 
+def load_bop_model(root: Path, obj_id: int, name: str, models_info: dict[int, BopModelInfo]) -> ObjectModel:
+    """One model of a BOP root (metres): its PLY, the eval points where models_eval/ has them, and
+    the symmetries of models_info.json (by name where the file states none at all)."""
+    where = f"{root / 'models' / 'models_info.json'}: object {obj_id} ({name})"
+    verts, mesh = read_model_ply(root / "models" / f"obj_{obj_id:06d}.ply")
+    eval_ply = root / "models_eval" / f"obj_{obj_id:06d}.ply"
+    if eval_ply.is_file():  # the toolkit's error computation uses these ("uniformly" resampled)
+        points = read_model_ply(eval_ply)[0]
+    else:
+        points = verts if mesh is None else sample_points(mesh)
+    info = models_info.get(obj_id)
+    known = name in BUILTIN_SYMMETRIES or name in YCB_SYMMETRIES or name in POSECNN_SYMMETRIC
+    by_name = symmetry_for(name)
+    if any(i.symmetries_discrete or i.symmetries_continuous for i in models_info.values()):
+        sym = symmetry_from_info(info, where) if info is not None else Symmetry()
+        # BOP has no feature or metric choice: those follow the name where it is one the workbench knows
+        sym = dataclasses.replace(sym, adds=by_name.adds if known else sym.is_ambiguous)
+        if by_name.feature is not None and by_name.axis is not None and sym.axis is not None and abs(np.dot(sym.axis, by_name.axis)) > 1 - 1e-6:
+            sym = dataclasses.replace(sym, feature=by_name.feature, feature_hidden_cos=by_name.feature_hidden_cos)
+    else:
+        sym = by_name  # models_info.json states no symmetries at all: by name, where the name is known
+    if sym.feature is not None and sym.axis is not None:
+        sym = dataclasses.replace(sym, feature=feature_direction(points, np.asarray(sym.axis)))
+    diameter = info.diameter if info is not None else diameter_of(points)
+    return ObjectModel(name, points, mesh, diameter, sym, BUILTIN_COLORS.get(name) or color_for(name))
+
+
+def load_bop_models(root: Path) -> dict[str, ObjectModel]:
+    """Every model of a BOP root (models_info.json's objects, else every models/obj_*.ply), named by
+    classes.txt where the root has one (as the dataset reader names them)."""
+    root = Path(root)
+    infos_path = root / "models" / "models_info.json"
+    infos = read_models_info(infos_path) if infos_path.is_file() else {}
+    ids = sorted(infos) or sorted(int(p.stem[4:]) for p in (root / "models").glob("obj_*.ply") if p.stem[4:].isdigit())
+    if not ids:
+        raise DatasetError(f"{root / 'models'}: no models (models_info.json or obj_XXXXXX.ply)")
+    names = read_classes(root / "classes.txt") if (root / "classes.txt").is_file() else []
+    return {(nm := names[i - 1] if i <= len(names) else f"obj_{i:06d}"): load_bop_model(root, i, nm, infos) for i in ids}
+
+
 def scene_dir(root: Path, split: str, scene: int) -> Path:
     return Path(root) / split / f"{int(scene):06d}"
 
@@ -752,29 +792,7 @@ class BopDataset:
         return self._position[im_id] if self.tum_first_im_id is None else im_id - self.tum_first_im_id
 
     def _model(self, obj_id: int) -> ObjectModel:
-        name = self.obj_names[obj_id]
-        where = f"{self.root / 'models' / 'models_info.json'}: object {obj_id} ({name})"
-        verts, mesh = read_model_ply(self.root / "models" / f"obj_{obj_id:06d}.ply")
-        eval_ply = self.root / "models_eval" / f"obj_{obj_id:06d}.ply"
-        if eval_ply.is_file():  # the toolkit's error computation uses these ("uniformly" resampled)
-            points = read_model_ply(eval_ply)[0]
-        else:
-            points = verts if mesh is None else sample_points(mesh)
-        info = self.models_info.get(obj_id)
-        known = name in BUILTIN_SYMMETRIES or name in YCB_SYMMETRIES or name in POSECNN_SYMMETRIC
-        by_name = symmetry_for(name)
-        if any(i.symmetries_discrete or i.symmetries_continuous for i in self.models_info.values()):
-            sym = symmetry_from_info(info, where) if info is not None else Symmetry()
-            # BOP has no feature or metric choice: those follow the name where it is one the workbench knows
-            sym = dataclasses.replace(sym, adds=by_name.adds if known else sym.is_ambiguous)
-            if by_name.feature is not None and by_name.axis is not None and sym.axis is not None and abs(np.dot(sym.axis, by_name.axis)) > 1 - 1e-6:
-                sym = dataclasses.replace(sym, feature=by_name.feature, feature_hidden_cos=by_name.feature_hidden_cos)
-        else:
-            sym = by_name  # models_info.json states no symmetries at all: by name, where the name is known
-        if sym.feature is not None and sym.axis is not None:
-            sym = dataclasses.replace(sym, feature=feature_direction(points, np.asarray(sym.axis)))
-        diameter = info.diameter if info is not None else diameter_of(points)
-        return ObjectModel(name, points, mesh, diameter, sym, BUILTIN_COLORS.get(name) or color_for(name))
+        return load_bop_model(self.root, obj_id, self.obj_names[obj_id], self.models_info)
 
     def _camera_pose(self, im_id: int) -> np.ndarray | None:
         cam = self.cameras[im_id]

@@ -16,12 +16,15 @@ uniform mat4 mvp;
 uniform mat4 model_view;
 in vec3 in_pos;
 in vec3 in_normal;
+in vec3 in_color;
 out vec3 v_normal;
+out vec3 v_color;
 out float v_depth;
 void main() {
     vec4 pc = model_view * vec4(in_pos, 1.0);
     v_normal = mat3(model_view) * in_normal;
     v_depth = pc.z;
+    v_color = in_color;
     gl_Position = mvp * vec4(in_pos, 1.0);
 }
 """
@@ -32,6 +35,7 @@ uniform float label;
 uniform vec3 light_dir;
 uniform float ambient;
 in vec3 v_normal;
+in vec3 v_color;
 in float v_depth;
 layout(location = 0) out vec4 out_color;
 layout(location = 1) out float out_depth;
@@ -39,7 +43,7 @@ layout(location = 2) out float out_label;
 void main() {
     vec3 n = normalize(v_normal);
     float lambert = abs(dot(n, light_dir));  // two-sided: open meshes still shade
-    out_color = vec4(color * (ambient + (1.0 - ambient) * lambert), 1.0);
+    out_color = vec4(color * v_color * (ambient + (1.0 - ambient) * lambert), 1.0);
     out_depth = v_depth;
     out_label = label;
 }
@@ -102,16 +106,25 @@ class Renderer:
             depth_attachment=self.ctx.depth_renderbuffer(size),
         )
         self.P = _projection(intrinsics, near, far)
-        self._meshes: list[tuple[object, np.ndarray, tuple, int]] = []
+        self._meshes: list[tuple[object, np.ndarray, tuple, int, object]] = []
 
-    def add_mesh(self, mesh, pose_w: np.ndarray, color: tuple[int, int, int], label: int) -> None:
-        """Add a static mesh (trimesh) at world pose `pose_w` (T_wo); label 0 is background."""
+    def add_mesh(self, mesh, pose_w: np.ndarray, color: tuple[int, int, int], label: int, vertex_colors: np.ndarray | None = None) -> None:
+        """Add a static mesh (trimesh) at world pose `pose_w` (T_wo); label 0 is background.
+        `vertex_colors` (3 per face, in face order, [0, 1]) multiply `color`: a pattern on the mesh."""
         tri = np.asarray(mesh.vertices, dtype=np.float32)[np.asarray(mesh.faces)].reshape(-1, 3)
         nrm = np.repeat(np.asarray(mesh.face_normals, dtype=np.float32), 3, axis=0)
-        data = np.hstack([tri, nrm]).astype("f4")
+        col = np.ones_like(tri) if vertex_colors is None else np.asarray(vertex_colors, dtype=np.float32).reshape(-1, 3)
+        data = np.hstack([tri, nrm, col]).astype("f4")
         vbo = self.ctx.buffer(data.tobytes())
-        vao = self.ctx.vertex_array(self.prog, [(vbo, "3f 3f", "in_pos", "in_normal")])
-        self._meshes.append((vao, np.asarray(pose_w, dtype=np.float64), tuple(c / 255.0 for c in color), int(label)))
+        vao = self.ctx.vertex_array(self.prog, [(vbo, "3f 3f 3f", "in_pos", "in_normal", "in_color")])
+        self._meshes.append((vao, np.asarray(pose_w, dtype=np.float64), tuple(c / 255.0 for c in color), int(label), vbo))
+
+    def clear(self) -> None:
+        """Drop every mesh (the context and framebuffer stay: cheaper than a new Renderer per scene)."""
+        for vao, *_, vbo in self._meshes:
+            vao.release()
+            vbo.release()
+        self._meshes.clear()
 
     def render(
         self,
@@ -130,7 +143,7 @@ class Renderer:
         ld = np.asarray(light_dir_c, dtype=np.float64)
         self.prog["light_dir"].value = tuple(-(ld / np.linalg.norm(ld)))
         self.prog["ambient"].value = float(ambient)
-        for vao, T_wo, color, label in self._meshes:
+        for vao, T_wo, color, label, _ in self._meshes:
             mv = T_cw @ T_wo
             self.prog["model_view"].write(mv.T.astype("f4").tobytes())
             self.prog["mvp"].write((self.P @ mv).T.astype("f4").tobytes())

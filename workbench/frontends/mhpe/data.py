@@ -167,11 +167,17 @@ def crops_of_samples(samples, crop_size: int, jitter: float, rng: np.random.Gene
 
 
 def _render_shard(args) -> str:
-    folder, seed, shard, views, crop_size, jitter = args
+    folder, seed, shard, views, crop_size, jitter, models = args
     path = Path(folder) / f"shard-{shard:04d}.npz"
     if path.is_file():
         return str(path)
-    src = RandomScenes(seed)
+    if models is None:
+        src = RandomScenes(seed)
+    else:  # random scenes of a set of meshes (workbench.frontends.mhpe.scenes)
+        from workbench.frontends.mhpe.scenes import MeshScenes, load_training_models
+
+        classes, loaded = load_training_models(Path(models))
+        src = MeshScenes(loaded, classes, seed)
     arrays = crops_of_samples(src.samples(views, offset=shard * VIEWS_PER_SHARD), crop_size, jitter, np.random.default_rng([seed, shard, 7]))
     tmp = path.with_name(path.stem + ".tmp.npz")
     np.savez(tmp, **arrays)
@@ -179,9 +185,12 @@ def _render_shard(args) -> str:
     return str(path)
 
 
-def build_crop_cache(folder: Path, seed: int, views: int, crop_size: int, jitter: float, workers: int = 1, progress: bool = True) -> dict[str, np.ndarray]:
+def build_crop_cache(folder: Path, seed: int, views: int, crop_size: int, jitter: float, workers: int = 1, progress: bool = True,
+                     models: Path | None = None) -> dict[str, np.ndarray]:  # fmt: skip
     """Render `views` random views (seed `seed`) into crop shards under `folder` (kept: a later
-    call with the same arguments only loads them) and return all crops as arrays."""
+    call with the same arguments only loads them) and return all crops as arrays. Views of the
+    built-in scene, or of random scenes of the meshes at `models` (a YCB-Video or BOP root, a folder
+    of PLY / OBJ files)."""
     import json
 
     from tqdm import tqdm
@@ -189,12 +198,14 @@ def build_crop_cache(folder: Path, seed: int, views: int, crop_size: int, jitter
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     meta = {"seed": seed, "views": views, "crop_size": crop_size, "jitter": jitter, "views_per_shard": VIEWS_PER_SHARD}
+    if models is not None:
+        meta["models"] = str(Path(models).resolve())
     mpath = folder / "cache.json"
     if mpath.is_file() and json.loads(mpath.read_text()) != meta:
         raise ValueError(f"{folder}: holds a crop cache made with other settings ({mpath.read_text().strip()}); use another folder or delete it")
     mpath.write_text(json.dumps(meta))
     n_shards = -(-views // VIEWS_PER_SHARD)
-    jobs = [(str(folder), seed, i, min(VIEWS_PER_SHARD, views - i * VIEWS_PER_SHARD), crop_size, jitter) for i in range(n_shards)]
+    jobs = [(str(folder), seed, i, min(VIEWS_PER_SHARD, views - i * VIEWS_PER_SHARD), crop_size, jitter, meta.get("models")) for i in range(n_shards)]
     todo = [j for j in jobs if not (folder / f"shard-{j[2]:04d}.npz").is_file()]
     if todo:
         bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc=f"rendering crops ({folder.name})", unit="shard", disable=not progress, dynamic_ncols=True)

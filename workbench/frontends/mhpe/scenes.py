@@ -1,0 +1,349 @@
+"""Random RGB-D training scenes of any set of object meshes (YCB-Video, BOP, a folder of PLY / OBJ).
+
+Only the meshes are used: no real image, pose or depth statistic of any dataset enters a render,
+so every real frame stays a measurement. What a render randomises, and why:
+- a table plane with 3-7 of the objects on it, standing, lying or tumbled (poses over the whole
+  view sphere), a few untextured distractor boxes and cylinders: clutter and occlusion;
+- the camera on a hemisphere around the table, 0.4-1.5 m away (YCB-Video's range), looking at a
+  jittered point;
+- colours: the YCB-Video meshes carry none (19 of 21 have no texture map), so each object gets a
+  random base colour and a random procedural pattern (smooth patches in its own frame, like print
+  on a box) — the network must read shape and depth, not one colour;
+- lighting (direction, ambient), background (a random smooth texture), sensor noise and blur;
+- depth like a structured-light camera (YCB-Video's Asus Xtion): axial noise growing with z^2,
+  disparity quantisation, a shadow band beside depth edges (projector baseline), invalid pixels on
+  edges, random holes and dropouts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import trimesh
+
+from workbench.objects import ModelError
+from workbench.geometry import look_at, make_pose
+from workbench.records import CameraIntrinsics, ObjectModel
+
+# YCB-Video's camera: what the shipped YCB-Video model is trained for.
+YCB_CAMERA = CameraIntrinsics(1066.778, 1067.487, 312.9869, 241.3109, 640, 480)
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    objects: tuple[int, int] = (3, 7)  # objects per scene (fewer where the set is smaller)
+    distance: tuple[float, float] = (0.4, 1.5)  # camera to the look-at point, metres
+    elevation_deg: tuple[float, float] = (8.0, 85.0)
+    table_radius: float = 0.3  # objects are placed within this disc
+    p_lying: float = 0.35  # an object lies on a random side
+    p_tumbled: float = 0.2  # an object has a uniformly random rotation (rests on others / floats)
+    distractors: tuple[int, int] = (0, 4)
+    min_pixels: int = 250  # visible pixels for an object to get a box
+    views_per_scene: int = 8
+
+
+def load_training_models(path: Path) -> tuple[list[str], dict[str, ObjectModel]]:
+    """The meshes of a YCB-Video root (models/<class>/, classes.txt), a BOP root (models/obj_*.ply
+    + models_info.json), a folder of model folders, or a folder of PLY / OBJ files (names = stems)."""
+    path = Path(path)
+    from workbench.datasets.bop import is_bop_root, load_bop_models
+    from workbench.objects import load_mesh_file, load_model_folder, load_models
+
+    if is_bop_root(path):
+        models = load_bop_models(path)
+        return list(models), models
+    if (path / "models").is_dir() and (path / "classes.txt").is_file():  # a YCB-Video root
+        from workbench.datasets.ycbv import read_classes
+
+        classes = read_classes(path / "classes.txt")
+        return classes, load_models(path / "models", classes)
+    if not path.is_dir():
+        raise ModelError(f"{path}: not a folder of models (a YCB-Video root, a BOP root, or a folder of PLY / OBJ files)")
+    files = sorted(p for p in path.iterdir() if p.suffix.lower() in (".ply", ".obj") and p.is_file())
+    if files:
+        models = {}
+        for f in files:
+            mesh = load_mesh_file(f)
+            models[f.stem] = _model_of_mesh(f.stem, mesh)
+        return list(models), models
+    models = load_models(path)
+    return list(models), models
+
+
+def _model_of_mesh(name: str, mesh: trimesh.Trimesh) -> ObjectModel:
+    import dataclasses
+
+    from workbench.objects import BUILTIN_COLORS, color_for, diameter_of, feature_direction, model_points, symmetry_for
+
+    pts = model_points(mesh)
+    sym = symmetry_for(name)
+    if sym.feature is not None and sym.axis is not None:
+        sym = dataclasses.replace(sym, feature=feature_direction(pts, np.asarray(sym.axis)))
+    return ObjectModel(name, pts, mesh, diameter_of(pts), sym, BUILTIN_COLORS.get(name) or color_for(name))
+
+
+def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])  # fmt: skip
+
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def _hsv_colors(rng: np.random.Generator, n: int) -> np.ndarray:
+    """n random colours in [0, 1], spread in hue, saturation and value (greys and darks included)."""
+    import colorsys
+
+    out = []
+    for _ in range(n):
+        h, s, v = rng.uniform(), rng.uniform(0, 1) ** 0.7, rng.uniform(0.15, 1.0)
+        out.append(colorsys.hsv_to_rgb(h, s, v))
+    return np.asarray(out)
+
+
+def pattern_colors(rng: np.random.Generator, points: np.ndarray, scale: float) -> np.ndarray:
+    """Per-point colours (M, 3) in [0, 1]: 2-4 random colours in smooth patches over the object's
+    frame (random plane waves), or one flat colour."""
+    k = int(rng.integers(1, 5))
+    palette = _hsv_colors(rng, k)
+    if k == 1:
+        return np.broadcast_to(palette[0], points.shape).copy()
+    field = np.zeros((len(points), k))
+    for j in range(k):
+        for _ in range(3):
+            d = rng.normal(size=3)
+            d /= np.linalg.norm(d)
+            freq = rng.uniform(1.0, 8.0) / scale
+            field[:, j] += np.sin(points @ d * 2 * np.pi * freq + rng.uniform(0, 2 * np.pi))
+    sharp = rng.uniform(2.0, 12.0)
+    w = np.exp(sharp * (field - field.max(axis=1, keepdims=True)))
+    w /= w.sum(axis=1, keepdims=True)
+    return w @ palette
+
+
+def smooth_texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """A random background (H, W, 3) uint8: upscaled coloured noise at a random scale, with stripes or blobs."""
+    import cv2
+
+    cells = int(rng.integers(2, 40))
+    small = rng.uniform(0, 255, (cells, max(2, int(cells * w / h)), 3)).astype(np.float32)
+    img = cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC if rng.uniform() < 0.5 else cv2.INTER_NEAREST)
+    if rng.uniform() < 0.5:
+        fine = cv2.resize(rng.uniform(-60, 60, (h // 4, w // 4, 3)).astype(np.float32), (w, h))
+        img = img + fine
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def sensor_depth(depth: np.ndarray, rng: np.random.Generator, K: CameraIntrinsics) -> np.ndarray:
+    """A structured-light camera's view of a perfect depth image (metres, 0 = none)."""
+    import cv2
+
+    d = depth.astype(np.float32).copy()
+    valid = d > 0
+    # lateral jitter: the depth map is a few tenths of a pixel off the colour image
+    h, w = d.shape
+    if rng.uniform() < 0.7:
+        gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+        amp = rng.uniform(0.2, 1.0)
+        nx = cv2.resize(rng.normal(0, amp, (h // 16, w // 16)).astype(np.float32), (w, h))
+        ny = cv2.resize(rng.normal(0, amp, (h // 16, w // 16)).astype(np.float32), (w, h))
+        d = cv2.remap(d, gx + nx, gy + ny, interpolation=cv2.INTER_NEAREST)
+        valid = d > 0
+    # projector shadow: pixels beside a depth step, on the baseline's side, see no pattern
+    step = rng.uniform(0.01, 0.04)
+    shift = int(rng.integers(1, 7))
+    near_left = np.zeros_like(valid)
+    for s in range(1, shift + 1):
+        left = np.zeros_like(d)
+        left[:, s:] = d[:, :-s]
+        near_left |= (left > 0) & (d - left > step)
+    d[near_left] = 0
+    # edges: invalid on a random-width band around discontinuities
+    gy_, gx_ = np.gradient(d)
+    edge = (np.abs(gx_) + np.abs(gy_)) > rng.uniform(0.01, 0.05)
+    if rng.uniform() < 0.8:
+        k = int(rng.integers(1, 4))
+        edge = cv2.dilate(edge.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+        d[edge & (rng.uniform(size=d.shape) < rng.uniform(0.3, 1.0))] = 0
+    # axial noise (Nguyen et al. 2012 for the Kinect: 1.2 mm + 1.9 mm (z - 0.4)^2) and quantisation
+    z = d[d > 0]
+    sigma = (0.0012 + 0.0019 * (z - 0.4) ** 2) * rng.uniform(0.5, 2.5)
+    z = z + rng.normal(size=z.shape).astype(np.float32) * sigma
+    q = 2.85e-3 * z**2 * rng.uniform(0.3, 1.0)  # disparity steps grow with z^2
+    d[d > 0] = np.round(z / q) * q
+    # holes: random blobs of no reading
+    for _ in range(int(rng.integers(0, 8))):
+        c = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+        axes = (int(rng.integers(2, 30)), int(rng.integers(2, 30)))
+        hole = np.zeros((h, w), np.uint8)
+        cv2.ellipse(hole, c, axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
+        d[hole > 0] = 0
+    # sparse dropout
+    d[rng.uniform(size=d.shape) < rng.uniform(0, 0.02)] = 0
+    return np.where(np.isfinite(d) & (d > 0), d, 0).astype(np.float32)
+
+
+def _distractor(rng: np.random.Generator, scale: float) -> trimesh.Trimesh:
+    s = rng.uniform(0.3, 1.2, 3) * scale
+    if rng.uniform() < 0.5:
+        return trimesh.creation.box(extents=s)
+    return trimesh.creation.cylinder(radius=s[0] / 2, height=s[2], sections=24)
+
+
+class MeshScenes:
+    """Endless, seeded stream of random RGB-D views of random scenes of `models` (Samples)."""
+
+    def __init__(self, models: dict[str, ObjectModel], classes: list[str] | None = None, seed: int = 0,
+                 intrinsics: CameraIntrinsics = YCB_CAMERA, config: SceneConfig = SceneConfig()):  # fmt: skip
+        self.models = models
+        self.classes = list(classes or models)
+        missing = [c for c in self.classes if models[c].mesh is None]
+        if missing:
+            raise ModelError(f"no mesh to render for {', '.join(missing[:5])}: training renders need PLY / OBJ meshes, not point sets")
+        self.seed, self.intrinsics, self.cfg = seed, intrinsics, config
+        # distances and the table are for objects up to ~0.3 m across (YCB-Video's); larger ones
+        # (the built-in scene's x5 shapes) push the camera and the objects apart in proportion
+        self.scale = max(1.0, float(np.median([models[c].diameter for c in self.classes])) / 0.3)
+        self.views_per_scene = config.views_per_scene
+        self._renderer = None
+        self._points = {c: np.unique(np.asarray(models[c].mesh.vertices, np.float64), axis=0) for c in self.classes}
+        self._corners = {c: np.asarray(models[c].mesh.vertices, np.float64)[np.asarray(models[c].mesh.faces)].reshape(-1, 3) for c in self.classes}
+
+    def renderer(self):
+        if self._renderer is None:
+            from workbench.datasets.render import Renderer
+
+            self._renderer = Renderer(self.intrinsics, near=0.05, far=20.0 * self.scale)
+        return self._renderer
+
+    def _layout(self, rng: np.random.Generator):
+        """Object poses on the table (z-up world, table at z = 0): list of (class, T_wo)."""
+        cfg = self.cfg
+        lo, hi = cfg.objects
+        k = int(rng.integers(min(lo, len(self.classes)), min(hi, len(self.classes)) + 1))
+        chosen = rng.choice(len(self.classes), k, replace=False)
+        placed, out = [], []
+        for ci in chosen:
+            name = self.classes[ci]
+            m = self.models[name]
+            u = rng.uniform()
+            if u < cfg.p_tumbled:
+                R = _random_rotation(rng)
+            elif u < cfg.p_tumbled + cfg.p_lying:
+                axis = [np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0.0]]), np.array([[0, 0, 1], [0, 1, 0], [-1, 0, 0.0]])][int(rng.integers(2))]
+                R = _rot_z(rng.uniform(0, 2 * np.pi)) @ axis @ (np.diag([1, 1, 1.0]) if rng.uniform() < 0.5 else np.diag([1, -1, -1.0]))
+            else:
+                R = _rot_z(rng.uniform(0, 2 * np.pi)) @ (np.eye(3) if rng.uniform() < 0.85 else np.diag([1, -1, -1.0]))
+            r = 0.5 * m.diameter
+            for _ in range(20):  # rejection: objects may touch and hide each other, not intersect much
+                xy = rng.uniform(-cfg.table_radius, cfg.table_radius, 2) * self.scale
+                if all(np.linalg.norm(xy - p) > 0.6 * (r + q) for p, q in placed):
+                    break
+            placed.append((xy, r))
+            zmin = (self._corners[name] @ R.T)[:, 2].min()
+            lift = 0.0 if u >= cfg.p_tumbled else rng.uniform(0, 0.5 * m.diameter)
+            out.append((name, make_pose(R, np.array([xy[0], xy[1], -zmin + lift]))))
+        return out
+
+    def samples(self, count: int, offset: int = 0) -> Iterator:
+        """`count` Samples; the same (seed, offset) gives the same samples."""
+        from workbench.frontends.mhpe.data import Sample
+
+        K = self.intrinsics
+        made, scene = 0, offset // self.views_per_scene
+        r = self.renderer()
+        while made < count:
+            rng = np.random.default_rng([self.seed, scene, 11])
+            layout = self._layout(rng)
+            r.clear()
+            table = trimesh.creation.box(extents=(3.0 * self.scale, 3.0 * self.scale, 0.02))
+            r.add_mesh(table, make_pose(np.eye(3), np.array([0, 0, -0.0101])), (255, 255, 255), 0,
+                       vertex_colors=pattern_colors(rng, _tri(table), 0.5 * self.scale))  # fmt: skip
+            for _ in range(int(rng.integers(*self.cfg.distractors) if self.cfg.distractors[1] > 0 else 0)):
+                dm = _distractor(rng, 0.12 * self.scale)
+                xy = rng.uniform(-1.6 * self.cfg.table_radius, 1.6 * self.cfg.table_radius, 2) * self.scale
+                zmin = np.asarray(dm.vertices)[:, 2].min()
+                r.add_mesh(dm, make_pose(_rot_z(rng.uniform(0, 6.3)), np.array([xy[0], xy[1], -zmin])), (255, 255, 255), 0,
+                           vertex_colors=pattern_colors(rng, _tri(dm), 0.1 * self.scale))  # fmt: skip
+            for label, (name, T_wo) in enumerate(layout, start=1):
+                m = self.models[name]
+                r.add_mesh(m.mesh, T_wo, (255, 255, 255), label, vertex_colors=pattern_colors(rng, self._corners[name], m.diameter))
+            for _ in range(self.views_per_scene):
+                dist = rng.uniform(*self.cfg.distance) * self.scale
+                el = np.deg2rad(rng.uniform(*self.cfg.elevation_deg))
+                az = rng.uniform(0, 2 * np.pi)
+                target = np.array([*rng.uniform(-0.6, 0.6, 2) * self.cfg.table_radius, rng.uniform(0.0, 0.1)]) * self.scale
+                eye = target + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+                T_wc = look_at(eye, target)
+                T_wc = T_wc @ make_pose(_rot_z(rng.normal(0, 0.15)), np.zeros(3))  # camera roll
+                light = rng.normal(size=3) + np.array([0, 0, 1.5])
+                rgb, depth, lab = r.render(T_wc, background=(0, 0, 0), light_dir_c=light, ambient=float(rng.uniform(0.2, 0.7)))
+                rgb = _photometric(rgb, lab, depth, rng)
+                T_cw = np.linalg.inv(T_wc)
+                boxes, cls, Rs, ts, names = [], [], [], [], []
+                for label, (name, T_wo) in enumerate(layout, start=1):
+                    ys, xs = np.nonzero(lab == label)
+                    if len(xs) < self.cfg.min_pixels:
+                        continue
+                    T_co = T_cw @ T_wo
+                    # the whole object's projected box (YCB-Video's -box.txt and BOP's bbox_obj are
+                    # amodal: an occluded object keeps its full box), clipped to the image
+                    pc = self._points[name] @ T_co[:3, :3].T + T_co[:3, 3]
+                    uv = K.project(pc[pc[:, 2] > 0.05])
+                    x1, y1 = np.clip(uv.min(axis=0), 0, [K.width, K.height])
+                    x2, y2 = np.clip(uv.max(axis=0), 0, [K.width, K.height])
+                    if x2 - x1 < 8 or y2 - y1 < 8:
+                        continue
+                    if rng.uniform() < 0.3:  # BOP readers give the visible box (bbox_visib): learn both
+                        x1, y1, x2, y2 = xs.min(), ys.min(), xs.max() + 1, ys.max() + 1
+                    boxes.append([x1, y1, x2, y2])
+                    cls.append(self.classes.index(name))
+                    Rs.append(T_co[:3, :3])
+                    ts.append(T_co[:3, 3])
+                    names.append(name)
+                if not boxes:
+                    continue
+                d = sensor_depth(depth, rng, K)
+                yield Sample(rgb, np.asarray(boxes, np.float32), np.asarray(cls), np.asarray(Rs), np.asarray(ts),
+                             np.array([K.fx, K.fy, K.cx, K.cy], np.float32), names, d)  # fmt: skip
+                made += 1
+                if made >= count:
+                    break
+            scene += 1
+
+    def release(self) -> None:
+        if self._renderer is not None:
+            self._renderer.release()
+            self._renderer = None
+
+
+def _tri(mesh: trimesh.Trimesh) -> np.ndarray:
+    return np.asarray(mesh.vertices, np.float64)[np.asarray(mesh.faces)].reshape(-1, 3)
+
+
+def _photometric(rgb: np.ndarray, label: np.ndarray, depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Background texture where nothing was rendered, then sensor noise, blur and colour cast."""
+    import cv2
+
+    h, w = rgb.shape[:2]
+    img = rgb.astype(np.float32)
+    empty = depth <= 0
+    if empty.any():
+        img[empty] = smooth_texture(rng, h, w)[empty]
+    img *= rng.uniform(0.8, 1.2, 3)[None, None]
+    if rng.uniform() < 0.6:
+        s = rng.uniform(0.3, 1.3)
+        img = cv2.GaussianBlur(img, (0, 0), s)
+    img += rng.normal(0, rng.uniform(1, 8), img.shape).astype(np.float32)
+    return np.clip(img, 0, 255).astype(np.uint8)
