@@ -162,3 +162,99 @@ class Renderer:
 
     def release(self) -> None:
         self.ctx.release()
+
+
+# --- what a real camera and real objects add to a perfect render (training scenes, semi-real sequences) ---
+
+
+def _hsv_colors(rng: np.random.Generator, n: int) -> np.ndarray:
+    """n random colours in [0, 1], spread in hue, saturation and value (greys and darks included)."""
+    import colorsys
+
+    out = []
+    for _ in range(n):
+        h, s, v = rng.uniform(), rng.uniform(0, 1) ** 0.7, rng.uniform(0.15, 1.0)
+        out.append(colorsys.hsv_to_rgb(h, s, v))
+    return np.asarray(out)
+
+
+def pattern_colors(rng: np.random.Generator, points: np.ndarray, scale: float) -> np.ndarray:
+    """Per-point colours (M, 3) in [0, 1]: 2-4 random colours in smooth patches over the object's
+    frame (random plane waves), or one flat colour."""
+    k = int(rng.integers(1, 5))
+    palette = _hsv_colors(rng, k)
+    if k == 1:
+        return np.broadcast_to(palette[0], points.shape).copy()
+    field = np.zeros((len(points), k))
+    for j in range(k):
+        for _ in range(3):
+            d = rng.normal(size=3)
+            d /= np.linalg.norm(d)
+            freq = rng.uniform(1.0, 8.0) / scale
+            field[:, j] += np.sin(points @ d * 2 * np.pi * freq + rng.uniform(0, 2 * np.pi))
+    sharp = rng.uniform(2.0, 12.0)
+    w = np.exp(sharp * (field - field.max(axis=1, keepdims=True)))
+    w /= w.sum(axis=1, keepdims=True)
+    return w @ palette
+
+
+def smooth_texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """A random background (H, W, 3) uint8: upscaled coloured noise at a random scale, with stripes or blobs."""
+    import cv2
+
+    cells = int(rng.integers(2, 40))
+    small = rng.uniform(0, 255, (cells, max(2, int(cells * w / h)), 3)).astype(np.float32)
+    img = cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC if rng.uniform() < 0.5 else cv2.INTER_NEAREST)
+    if rng.uniform() < 0.5:
+        fine = cv2.resize(rng.uniform(-60, 60, (h // 4, w // 4, 3)).astype(np.float32), (w, h))
+        img = img + fine
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def sensor_depth(depth: np.ndarray, rng: np.random.Generator, K: CameraIntrinsics) -> np.ndarray:
+    """A structured-light camera's view of a perfect depth image (metres, 0 = none)."""
+    import cv2
+
+    d = depth.astype(np.float32).copy()
+    valid = d > 0
+    # lateral jitter: the depth map is a few tenths of a pixel off the colour image
+    h, w = d.shape
+    if rng.uniform() < 0.7:
+        gx, gy = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+        amp = rng.uniform(0.2, 1.0)
+        nx = cv2.resize(rng.normal(0, amp, (h // 16, w // 16)).astype(np.float32), (w, h))
+        ny = cv2.resize(rng.normal(0, amp, (h // 16, w // 16)).astype(np.float32), (w, h))
+        d = cv2.remap(d, gx + nx, gy + ny, interpolation=cv2.INTER_NEAREST)
+        valid = d > 0
+    # projector shadow: pixels beside a depth step, on the baseline's side, see no pattern
+    step = rng.uniform(0.01, 0.04)
+    shift = int(rng.integers(1, 7))
+    near_left = np.zeros_like(valid)
+    for s in range(1, shift + 1):
+        left = np.zeros_like(d)
+        left[:, s:] = d[:, :-s]
+        near_left |= (left > 0) & (d - left > step)
+    d[near_left] = 0
+    # edges: invalid on a random-width band around discontinuities
+    gy_, gx_ = np.gradient(d)
+    edge = (np.abs(gx_) + np.abs(gy_)) > rng.uniform(0.01, 0.05)
+    if rng.uniform() < 0.8:
+        k = int(rng.integers(1, 4))
+        edge = cv2.dilate(edge.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+        d[edge & (rng.uniform(size=d.shape) < rng.uniform(0.3, 1.0))] = 0
+    # axial noise (Nguyen et al. 2012 for the Kinect: 1.2 mm + 1.9 mm (z - 0.4)^2) and quantisation
+    z = d[d > 0]
+    sigma = (0.0012 + 0.0019 * (z - 0.4) ** 2) * rng.uniform(0.5, 2.5)
+    z = z + rng.normal(size=z.shape).astype(np.float32) * sigma
+    q = 2.85e-3 * z**2 * rng.uniform(0.3, 1.0)  # disparity steps grow with z^2
+    d[d > 0] = np.round(z / q) * q
+    # holes: random blobs of no reading
+    for _ in range(int(rng.integers(0, 8))):
+        c = (int(rng.integers(0, w)), int(rng.integers(0, h)))
+        axes = (int(rng.integers(2, 30)), int(rng.integers(2, 30)))
+        hole = np.zeros((h, w), np.uint8)
+        cv2.ellipse(hole, c, axes, float(rng.uniform(0, 180)), 0, 360, 1, -1)
+        d[hole > 0] = 0
+    # sparse dropout
+    d[rng.uniform(size=d.shape) < rng.uniform(0, 0.02)] = 0
+    return np.where(np.isfinite(d) & (d > 0), d, 0).astype(np.float32)
