@@ -86,3 +86,33 @@ def test_models_load_from_ply_obj_or_points(tmp_path):
     (tmp_path / "d").mkdir()
     with pytest.raises(Exception, match="neither points.xyz nor a mesh"):
         load_model_folder(tmp_path / "d")
+
+
+@pytest.mark.parametrize("name", ["clamp", "box", "mug"])
+def test_model_offset_registers_a_recentred_rotated_copy_and_rejects_another_object(name):
+    """A dataset's copy of a training mesh in another frame (as BOP's ycbv models are YCB-Video's,
+    re-centred) is registered onto the trained points. A shifted copy comes back within 1 % of
+    its diameter at every point; a rotated one onto the same surface (exactly where the shape has no symmetry, up to
+    a symmetry where it has: the box's flips, the clamp's mirror pose); the same frame gives the
+    identity; another object gives None."""
+    from scipy.spatial import cKDTree
+
+    from workbench.objects import model_offset, sample_points
+
+    m = builtin_model(name)
+    trained = sample_points(m.mesh, 512, seed=1)
+    dense = sample_points(m.mesh, 4000, seed=2)
+    surface = cKDTree(sample_points(m.mesh, 40000, seed=3))  # fine enough that a flipped copy of `dense` lies on it
+    shift = make_pose(None, np.array([0.01, -0.02, 0.005]))
+    turn = make_pose(rotation_about(np.array([0.0, 0.0, 1.0]), 2.0) @ rotation_about(np.array([1.0, 0.0, 0.0]), 0.7), np.array([0.03, 0.0, -0.01]))
+    for T_true, exact in ((shift, True), (turn, name == "mug")):
+        copy = dense @ T_true[:3, :3].T + T_true[:3, 3]  # x_copy = T_true x_trained
+        T, fit = model_offset(trained, copy, m.diameter)
+        back = copy @ T[:3, :3].T + T[:3, 3]
+        assert fit < 0.02 and surface.query(back)[0].mean() < 0.005 * m.diameter
+        if exact:
+            assert np.abs(back - dense).max() < 0.01 * m.diameter
+    same, _ = model_offset(trained, dense, m.diameter)
+    assert np.array_equal(same, np.eye(4))
+    other = builtin_model("bowl")
+    assert model_offset(trained, sample_points(other.mesh, 4000), m.diameter) is None

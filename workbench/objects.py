@@ -255,3 +255,61 @@ def load_models(models_dir: Path, names: list[str] | None = None, load_mesh: boo
     if not names:
         raise ModelError(f"{models_dir}: no model folders (with points.xyz or a PLY / OBJ mesh)")
     return {n: load_model_folder(models_dir / n, n, load_mesh) for n in names}
+
+
+def _axis_rotations() -> list[np.ndarray]:
+    """The 24 rotations that map the coordinate axes onto each other (identity first)."""
+    import itertools
+
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1, -1), repeat=3):
+            R = np.zeros((3, 3))
+            R[range(3), perm] = signs
+            if np.linalg.det(R) > 0:
+                out.append(R)
+    out.sort(key=lambda R: -np.trace(R))
+    return out
+
+
+def model_offset(trained: np.ndarray, model: np.ndarray, diameter: float, iterations: int = 40) -> tuple[np.ndarray, float] | None:
+    """The rigid offset T (4x4) that takes a dataset's model frame to the frame a network was
+    trained in (x_trained = T x_model), and how well it fits: the mean distance (in diameters)
+    from the trained points, moved, to the model's points. Found by ICP of the trained points
+    onto the model from the 24 axis-aligned starts. Another dataset's copy of the same mesh (BOP's
+    ycbv models are YCB-Video's, re-centred, in mm) fits to about 1 % of its diameter with a
+    sparse model (points.xyz), better with points sampled densely on its mesh; None where nothing
+    fits within 2 % or the sizes differ (another object)."""
+    from scipy.spatial import cKDTree
+
+    if abs(diameter_of(model) / diameter - 1) > 0.05:
+        return None
+    tree = cKDTree(model)
+    src = trained[:: max(1, len(trained) // 600)]
+    cs, cm = src.mean(axis=0), model.mean(axis=0)
+    same = float(tree.query(src)[0].mean() / diameter)
+    best = None
+    starts = [(np.eye(3), np.zeros(3))] if same < 0.02 else [(R0, cm - R0 @ cs) for R0 in _axis_rotations()]  # already aligned: only check it
+    for R, t in starts:  # x_model = R x_trained + t
+        for _ in range(iterations):
+            moved = src @ R.T + t
+            _, idx = tree.query(moved)
+            tgt = model[idx]
+            mu_s, mu_t = moved.mean(axis=0), tgt.mean(axis=0)
+            U, _, Vt = np.linalg.svd((moved - mu_s).T @ (tgt - mu_t))
+            D = np.diag([1, 1, np.sign(np.linalg.det(Vt.T @ U.T))])
+            dR = Vt.T @ D @ U.T
+            R, t = dR @ R, dR @ (t - mu_s) + mu_t
+        fit = float(tree.query(src @ R.T + t)[0].mean() / diameter)
+        if best is None or fit < best[2] * 0.8:  # another start must fit clearly better than the identity's
+            best = (R, t, fit)
+        if best[2] < 0.005:
+            break
+    if best is None or best[2] > 0.02:
+        return None
+    R, t, fit = best
+    if same <= 1.1 * fit:  # the same frame (ICP on a sparse model wanders by a few mm): keep it exact
+        return np.eye(4), same
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R.T, -R.T @ t
+    return T, fit

@@ -297,7 +297,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, export:
             extra = f", held-out median best ADD {ho['median_best_add_m']:.3f} m, ADD AUC {ho['add_auc']:.1f} / ADD-S AUC {ho['adds_auc']:.1f} at {threshold:g} m" if ho else ""
             tqdm.write(f"epoch {epoch + 1}: loss {entry['loss']:.4f}, branch wins {wins.tolist()}{extra}, {secs:.0f} s ({entry[f'{unit}s_per_second']:.1f} {unit}s/s)")
     target = Path(export) if export else out / "model.pt"
-    export_weights(target, model.cpu().to(memory_format=torch.contiguous_format), {"train_config": asdict(cfg), "history": history})
+    from workbench.objects import sample_points
+
+    class_pts = torch.tensor(np.stack([sample_points(models[c].mesh, 512, seed=cfg.seed) if models[c].mesh is not None else models[c].points[:: max(1, len(models[c].points) // 512)][:512]
+                                       for c in classes]), dtype=torch.float32) if all(models[c].mesh is not None or len(models[c].points) >= 512 for c in classes) else None  # fmt: skip
+    export_weights(target, model.cpu().to(memory_format=torch.contiguous_format), {"train_config": asdict(cfg), "history": history}, class_points=class_pts)
     return ckpt
 
 

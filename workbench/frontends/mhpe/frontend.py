@@ -17,6 +17,8 @@ log = logging.getLogger("workbench.mhpe")
 # The model that ships with the package: N = 5, the built-in scene's five shapes, RGB-D crops
 # (how it was trained: README, "The shipped model").
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "mhpe-builtin.pt"
+# The 21 YCB-Video objects, trained on renders of their meshes only (README, "The shipped models").
+SHIPPED_YCBV_WEIGHTS = SHIPPED_WEIGHTS.with_name("mhpe-ycbv.pt")
 MIN_WEIGHT = 1e-6  # softmax can underflow; the back ends need every weight > 0
 
 
@@ -35,7 +37,7 @@ class MHPEFrontend:
                  fast: bool = True, equal_weights: bool = False):
         import torch
 
-        from workbench.frontends.mhpe.model import load_checkpoint
+        from workbench.frontends.mhpe.model import class_points_of, load_checkpoint
 
         self.torch = torch
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
@@ -52,18 +54,23 @@ class MHPEFrontend:
         self.equal_weights = equal_weights or not self.model.config.weight_branch
         self.digest = file_digest(self.weights)
         self._warned: set[str] = set()
+        self.class_points = class_points_of(state, self.model.config)  # the training meshes' points (newer files)
+        self.offsets: dict[str, np.ndarray] = {}  # class -> T (trained frame <- dataset model frame), where they differ
+        self.skipped_classes: dict[str, str] = {}  # class -> why its detections get no hypotheses
 
     def describe(self) -> dict:
         c = self.model.config
         return {
             "weights": str(self.weights),
             "sha256": self.digest,
-            "shipped": self.weights.resolve() == SHIPPED_WEIGHTS,
+            "shipped": self.weights.resolve() in (SHIPPED_WEIGHTS, SHIPPED_YCBV_WEIGHTS),
             "trunk": c.trunk,
             "input": c.input + ("+depth" if c.depth else ""),
             "n_hypotheses": c.n_hypotheses,
             "classes": list(c.classes),
             "hypothesis_weights": "equal" if self.equal_weights else "learned",
+            "model_offsets": sorted(self.offsets),  # classes whose dataset model sits in another frame (registered)
+            "skipped_classes": dict(self.skipped_classes),
         }
 
     def __str__(self) -> str:
@@ -80,6 +87,8 @@ class MHPEFrontend:
             return []
         dets = []
         for d in frame.detections:
+            if d.object in self.skipped_classes:
+                continue
             if d.object in self.classes:
                 dets.append(d)
             else:
@@ -111,6 +120,8 @@ class MHPEFrontend:
         out = []
         for i, d in enumerate(dets):
             poses = np.stack([make_pose(quat_to_matrix(q[i, j]), t[i, j]) for j in range(q.shape[1])])
+            if d.object in self.offsets:  # the network's pose is of its training mesh's frame
+                poses = poses @ self.offsets[d.object]
             out.append(PoseHypotheses(d.object, poses, None if w is None else w[i]))
         return out
 
@@ -136,4 +147,27 @@ def make_mhpe_frontend(dataset, config) -> MHPEFrontend:
     missing = sorted(set(dataset.models) - set(fe.classes))
     if missing:
         log.warning("%s: the checkpoint knows no %s; those objects get no hypotheses", config.weights, ", ".join(missing))
+    register_models(fe, dataset.models)
     return fe
+
+
+def register_models(fe: MHPEFrontend, models: dict) -> None:
+    """Where the weights carry their training meshes' points: each dataset model of a known class
+    registered onto them, so hypotheses come out in the dataset's model frame (BOP's ycbv models
+    are YCB-Video's, re-centred); a model that fits none is another object, and is skipped."""
+    from workbench.objects import model_offset, sample_points
+
+    if fe.class_points is None:
+        return
+    diam = dict(zip(fe.classes, fe.model.config.diameters))
+    for name in sorted(set(models) & set(fe.classes)):
+        m = models[name]
+        dense = sample_points(m.mesh, 4000) if m.mesh is not None else m.points
+        found = model_offset(fe.class_points[name], dense, diam[name])
+        if found is None:
+            fe.skipped_classes[name] = "the dataset's model does not match the mesh the network was trained on (size or shape)"
+            log.warning("%s: %s: %s; its detections get no hypotheses", fe.weights, name, fe.skipped_classes[name])
+        elif not np.allclose(found[0], np.eye(4)):
+            fe.offsets[name] = found[0]
+    if fe.offsets:
+        log.info("%s: %d dataset models sit in other frames than the network's training meshes: registered (%s)", fe.weights, len(fe.offsets), ", ".join(sorted(fe.offsets)))

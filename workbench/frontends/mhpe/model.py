@@ -326,10 +326,23 @@ def save_checkpoint(path: Path, model: MHPENet, optimizer=None, scheduler=None, 
     }, path)  # fmt: skip
 
 
-def export_weights(path: Path, model: MHPENet, provenance: dict, dtype: torch.dtype = torch.float16) -> None:
-    """The model alone (no optimiser state), floating tensors in `dtype`: what ships."""
+def export_weights(path: Path, model: MHPENet, provenance: dict, dtype: torch.dtype = torch.float16, class_points: torch.Tensor | None = None) -> None:
+    """The model alone (no optimiser state), floating tensors in `dtype`: what ships. `class_points`
+    (K, P, 3) metres: points of each class's training mesh, so a dataset whose models sit in
+    another frame can be registered onto them (workbench.objects.model_offset)."""
     state = {k: (v.to(dtype) if v.is_floating_point() and k not in ("diameters",) else v) for k, v in model.state_dict().items()}
-    _atomic_save({"format": WEIGHTS_FORMAT, "model_config": model.config.to_dict(), "model": state, "provenance": provenance}, path)
+    out = {"format": WEIGHTS_FORMAT, "model_config": model.config.to_dict(), "model": state, "provenance": provenance}
+    if class_points is not None:
+        out["class_points"] = class_points.float()
+    _atomic_save(out, path)
+
+
+def class_points_of(state: dict, config: MHPEConfig) -> dict[str, "np.ndarray"] | None:
+    """The training meshes' points per class that a weights file carries (None for older files)."""
+    pts = state.get("class_points")
+    if not isinstance(pts, torch.Tensor) or pts.ndim != 3 or pts.shape[0] != len(config.classes) or pts.shape[2] != 3:
+        return None
+    return {c: pts[i].double().numpy() for i, c in enumerate(config.classes)}
 
 
 def read_model_file(path: Path, map_location: str = "cpu") -> dict:
