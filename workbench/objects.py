@@ -16,6 +16,15 @@ from workbench.errors import InputError
 from workbench.geometry import rotation_about
 from workbench.records import ObjectModel, Symmetry
 
+# YCB-Video's 21 classes in its own order (classes.txt of the YCB_Video_toolbox); BOP's ycbv numbers
+# its objects obj_000001 ... obj_000021 in this order.
+YCBV_CLASSES = (
+    "002_master_chef_can", "003_cracker_box", "004_sugar_box", "005_tomato_soup_can", "006_mustard_bottle", "007_tuna_fish_can",
+    "008_pudding_box", "009_gelatin_box", "010_potted_meat_can", "011_banana", "019_pitcher_base", "021_bleach_cleanser", "024_bowl",
+    "025_mug", "035_power_drill", "036_wood_block", "037_scissors", "040_large_marker", "051_large_clamp", "052_extra_large_clamp",
+    "061_foam_brick",
+)  # fmt: skip
+
 # The PoseCNN protocol's ADD-S set for YCB-Video (the BOP list also counts the can, mug and marker).
 POSECNN_SYMMETRIC = ("024_bowl", "036_wood_block", "051_large_clamp", "052_extra_large_clamp", "061_foam_brick")
 

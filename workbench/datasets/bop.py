@@ -45,6 +45,7 @@ from workbench.objects import (
     BUILTIN_SYMMETRIES,
     POSECNN_SYMMETRIC,
     YCB_SYMMETRIES,
+    YCBV_CLASSES,
     color_for,
     feature_direction,
     diameter_of,
@@ -624,6 +625,15 @@ def load_bop_model(root: Path, obj_id: int, name: str, models_info: dict[int, Bo
     return ObjectModel(name, points, mesh, diameter, sym, BUILTIN_COLORS.get(name) or color_for(name))
 
 
+def bop_class_names(root: Path) -> list[str]:
+    """Object names of a BOP root: its classes.txt (line i names obj_id i); for BOP's own ycbv
+    (a root named ycbv without one) YCB-Video's class list, which its obj ids follow; else none."""
+    root = Path(root)
+    if (root / "classes.txt").is_file():
+        return read_classes(root / "classes.txt")
+    return list(YCBV_CLASSES) if root.resolve().name == "ycbv" else []
+
+
 def load_bop_models(root: Path) -> dict[str, ObjectModel]:
     """Every model of a BOP root (models_info.json's objects, else every models/obj_*.ply), named by
     classes.txt where the root has one (as the dataset reader names them)."""
@@ -633,7 +643,7 @@ def load_bop_models(root: Path) -> dict[str, ObjectModel]:
     ids = sorted(infos) or sorted(int(p.stem[4:]) for p in (root / "models").glob("obj_*.ply") if p.stem[4:].isdigit())
     if not ids:
         raise DatasetError(f"{root / 'models'}: no models (models_info.json or obj_XXXXXX.ply)")
-    names = read_classes(root / "classes.txt") if (root / "classes.txt").is_file() else []
+    names = bop_class_names(root)
     return {(nm := names[i - 1] if i <= len(names) else f"obj_{i:06d}"): load_bop_model(root, i, nm, infos) for i in ids}
 
 
@@ -727,11 +737,13 @@ class BopDataset:
         ids = present or sorted(self.models_info)
         if not ids:
             raise DatasetError(f"{self.dir}: no objects: scene_gt.json annotates none and {infos_path} lists none")
-        names = read_classes(root / "classes.txt") if (root / "classes.txt").is_file() else []
+        names = bop_class_names(root)
         n = max(len(names), max(ids), max(self.models_info, default=0))
         self.classes = [names[i - 1] if i <= len(names) else f"obj_{i:06d}" for i in range(1, n + 1)]
         if len(set(self.classes)) != len(self.classes):
             raise DatasetError(f"{root / 'classes.txt'}: names must be unique (line i names obj_id i)")
+        if len(names) and max(ids) > len(names):
+            log.warning("%s: obj_id %d has no name (the class list has %d): named obj_XXXXXX", root, max(ids), len(names))
         self.obj_names = {i: self.classes[i - 1] for i in range(1, n + 1)}
         self.obj_ids = {name: i for i, name in self.obj_names.items()}
         self.models = {self.obj_names[i]: self._model(i) for i in ids}
