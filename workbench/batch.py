@@ -14,6 +14,16 @@ runs again. Then the merged outputs:
                                                      pipeline.SUMMARY_KEYS, and their median and mean
 
 `merge(OUT/NAME)` rebuilds them from the run folders there.
+
+One run per video folder, even across batches: each video's run holds its folder's lock
+(workbench.runlock) from before it looks at the folder until its last output, so a video that
+another batch (or a `process`) is running is reported as in use, and not run twice; one that
+another batch finished meanwhile is not run again. The merge holds OUT/NAME/merge.lock and every
+video's lock while it reads, and refuses while any video of the folder is running: of two batches
+over the same videos, the one that finishes last merges everything. Exit codes: 0 all done and
+merged, 1 a video failed, 2 the batch cannot start, 3 nothing failed but some videos were in use by
+another run and the merged outputs do not hold them (not merged, or left out): run the same
+command again once that run has finished, 130 interrupted.
 """
 
 from __future__ import annotations
@@ -29,7 +39,7 @@ import sys
 import time
 import traceback
 from collections import deque
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator, TextIO
@@ -37,6 +47,8 @@ from typing import Iterator, TextIO
 import numpy as np
 import polars as pl
 
+from workbench import runlock
+from workbench.errors import WorkbenchError
 from workbench.layout import RunFolder
 from workbench.pipeline import SUMMARY_KEYS
 
@@ -46,6 +58,8 @@ OPTIONS = "batch.json"  # in each video's run folder: the process options the ba
 MERGED = "tables"
 SUMMARY_JSON = "dataset_summary.json"
 SUMMARY_PARQUET = "dataset_summary.parquet"
+MERGE_LOCK = "merge.lock"  # held by a merge; shared, for a moment, by a video's run taking its lock
+MERGE_WAIT_S = 600.0  # a merge reads and writes tables only: minutes at the most
 STATISTICS = ("median", "mean")  # the `video` of the summary's rows over all videos
 # process options the batch sets per video (an abbreviation of the batch's own, e.g. --odo, lands here too)
 PER_VIDEO = {"video": "give --videos", "scene": "give --scenes", "trajectory": "give --trajectories DIR (one <video>.txt each)",
@@ -56,6 +70,14 @@ OBJECT_STORE_BYTES = 256 * 1024 * 1024  # only small results travel; Ray's defau
 
 class BatchError(Exception):
     """The batch cannot start (said before any work)."""
+
+
+class MergeRefused(WorkbenchError):
+    """A video of the batch folder is still running (or another merge holds the folder)."""
+
+    def __init__(self, message: str, busy: dict[str, str]):
+        super().__init__(message)
+        self.busy = busy  # video -> who holds it
 
 
 @dataclass
@@ -86,7 +108,7 @@ class Batch:
 @dataclass
 class VideoOutcome:
     video: str
-    status: str  # "done" or "failed"
+    status: str  # "done", "failed", "in use" (by another run: not run here) or "skipped" (another run finished it meanwhile)
     seconds: float = 0.0
     error: str | None = None
     log: Path | None = None
@@ -100,7 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m workbench.batch", description=__doc__.split("\n")[0], allow_abbrev=False,
                                 epilog="Every other option is passed to each video's run: see python -m workbench.process --help "
                                        "(--video, --scene, --trajectory, --odometry FILE, --out, --name are set per video; "
-                                       "--save, --connect, --serve, --stdout cannot be shared by many runs).")  # fmt: skip
+                                       "--save, --connect, --serve, --stdout cannot be shared by many runs). A video another run is writing is not run (reported in use); "
+                                       "the merge refuses while a video of the folder runs: exit code 3 when such videos are not in the merged outputs (1: a video failed).")  # fmt: skip
     p.add_argument("dataset", type=Path, help="a YCB-Video root (with --videos) or a BOP dataset root (with --scenes)")
     which = p.add_mutually_exclusive_group(required=True)
     which.add_argument("--videos", help="YCB-Video videos: 0048-0059, 0048,0050, 0048-0050,0055 or all")
@@ -123,7 +146,6 @@ def plan(argv: list[str] | None) -> Batch:
     """The batch's videos and each run's options, all checked before any work."""
     from workbench import process
     from workbench.outputs import check_output_folder
-    from workbench.errors import WorkbenchError
 
     args, rest = build_parser().parse_known_args(argv)
     if args.threads < 1:
@@ -271,12 +293,37 @@ def _last_error(log: Path) -> str | None:
     return lines[-1] if lines else None
 
 
-def run_video(video: str, argv: list[str], folder: str, threads: int, torch_threads: bool) -> VideoOutcome:
-    """One video's `process` run, its output in FOLDER/batch.log (the Ray task's body)."""
+def video_lock(video: str, folder: Path, batch_folder: Path) -> runlock.FolderLock:
+    """The video's run folder lock, taken while no merge goes on (a merge holds every video's lock
+    for its whole length: a run refused by it would be reported in use for nothing)."""
+    merge_lock = Path(batch_folder) / MERGE_LOCK
+    with runlock.holding(merge_lock, None, runlock.in_use_message(batch_folder, "a merge has held it for too long"), shared=True, wait_s=MERGE_WAIT_S):
+        return runlock.acquire(RunFolder(folder).lock, f"python -m workbench.batch, video {video} of {batch_folder}",
+                               runlock.in_use_message(folder, "not run by this batch"), wait_for_writer=True)
+
+
+def run_video(video: str, argv: list[str], folder: str, threads: int, torch_threads: bool, options: list[str], batch_folder: str) -> VideoOutcome:
+    """One video's `process` run, its output in FOLDER/batch.log (the Ray task's body), under the
+    video folder's lock for the whole of it: a video another run holds comes back "in use", one
+    finished meanwhile (by another batch) with these options "skipped"."""
     run = Path(folder)
-    run.mkdir(parents=True, exist_ok=True)
-    log = run / LOG
     t0 = time.perf_counter()
+    try:
+        lock = video_lock(video, run, Path(batch_folder))
+    except runlock.FolderInUse as exc:
+        return VideoOutcome(video, "in use", time.perf_counter() - t0, f"in use by {exc.holder.describe()}")
+    try:
+        # looked at again under the lock: the batch's own look came before another batch could finish it
+        if incomplete(run) is None and other_options(run, options) is None:
+            return VideoOutcome(video, "skipped", time.perf_counter() - t0, None, run / LOG)
+        (run / OPTIONS).write_text(json.dumps({"options": options}, indent=1))
+        return _run_process(video, argv, run, threads, torch_threads, t0)
+    finally:
+        runlock.release(lock)
+
+
+def _run_process(video: str, argv: list[str], run: Path, threads: int, torch_threads: bool, t0: float) -> VideoOutcome:
+    log = run / LOG
     crash = None
     with open(log, "w", encoding="utf8") as f, _output_to(f):
         print("python -m workbench.process " + shlex.join(argv), flush=True)
@@ -341,13 +388,15 @@ class Progress:
     slots: int
     done: int = 0
     failed: int = 0
+    in_use: int = 0
     seconds: list[float] = field(default_factory=list)
 
     def line(self, running: int, queued: int, news: str) -> None:
         left = ""
         if self.seconds and running + queued:
             left = f", ~{_duration(np.mean(self.seconds) * math.ceil((running + queued) / self.slots))} left"
-        print(f"[batch] {self.done}/{self.total} done, {running} running, {self.failed} failed, {queued} queued{left} | {news}", file=sys.stderr, flush=True)
+        elsewhere = f", {self.in_use} in use by another run" if self.in_use else ""
+        print(f"[batch] {self.done}/{self.total} done, {running} running, {self.failed} failed{elsewhere}, {queued} queued{left} | {news}", file=sys.stderr, flush=True)
 
 
 def run_videos(batch: Batch, videos: list[str], slots: int, heartbeat_s: float = 60.0) -> Iterator[VideoOutcome]:
@@ -365,7 +414,7 @@ def run_videos(batch: Batch, videos: list[str], slots: int, heartbeat_s: float =
     def fill() -> None:
         while queue and len(running) < slots:
             v = queue.popleft()
-            running[task.remote(v, batch.argv(v), str(batch.folder / v), batch.threads, batch.torch)] = (v, time.monotonic())
+            running[task.remote(v, batch.argv(v), str(batch.folder / v), batch.threads, batch.torch, batch.options, str(batch.folder))] = (v, time.monotonic())
 
     fill()
     while running:
@@ -382,6 +431,16 @@ def run_videos(batch: Batch, videos: list[str], slots: int, heartbeat_s: float =
                 what = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
                 out = VideoOutcome(v, "failed", time.monotonic() - t0, f"the Ray task died ({type(exc).__name__}: {what})", batch.folder / v / LOG)
             fill()  # before the line: it counts the next video as running
+            if out.status == "in use":
+                progress.in_use += 1
+                progress.line(len(running), len(queue), f"{v}: {out.error}: not run by this batch")
+                yield out
+                continue
+            if out.status == "skipped":
+                progress.done += 1
+                progress.line(len(running), len(queue), f"{v}: finished by another run meanwhile, with these options: not run again")
+                yield out
+                continue
             progress.seconds.append(out.seconds)
             if out.status == "done":
                 progress.done += 1
@@ -439,10 +498,37 @@ def summary_frame(summary: dict) -> pl.DataFrame:
     return pl.DataFrame(rows, schema=schema)
 
 
+def _video_folders(folder: Path) -> list[Path]:
+    """The folders of `folder` a run has started in (a run takes its run.lock before anything else)."""
+    return [p for p in sorted(folder.iterdir()) if p.is_dir() and p.name != MERGED and not p.name.startswith(".")
+            and (RunFolder(p).lock.is_file() or (p / LOG).is_file() or RunFolder(p).summary.is_file())]  # fmt: skip
+
+
 def merge(folder: Path) -> dict | None:
     """Rebuild the merged tables and the dataset summary from the finished run folders in `folder`
-    (a batch folder OUT/NAME); returns the summary (with `left_out`: video -> why), None if no run is finished."""
+    (a batch folder OUT/NAME); returns the summary (with `left_out`: video -> why), None if no run is finished.
+    Holds FOLDER/merge.lock and every video folder's lock while it reads: MergeRefused (the merged
+    outputs left as they were) while a video of the folder is running."""
     folder = Path(folder)
+    with ExitStack() as held:
+        try:
+            held.enter_context(runlock.holding(folder / MERGE_LOCK, f"merge of {folder} ({runlock.this_command()})",
+                                               runlock.in_use_message(folder, "another merge of it is going"), wait_s=MERGE_WAIT_S))
+        except runlock.FolderInUse as exc:
+            raise MergeRefused(f"not merged: {exc}", {}) from None
+        busy = {}
+        for p in _video_folders(folder):
+            try:
+                held.enter_context(runlock.holding(RunFolder(p).lock, f"merge of {folder} ({runlock.this_command()})", runlock.in_use_message(p, "")))
+            except runlock.FolderInUse as exc:
+                busy[p.name] = exc.holder.describe()
+        if busy:
+            raise MergeRefused(f"{folder}: not merged while a video of it is running ({'; '.join(f'{v}: in use by {h}' for v, h in busy.items())}); "
+                               "the merged outputs are left as they were: the batch running it merges when it finishes, or merge again then", busy)
+        return _merge_runs(folder)
+
+
+def _merge_runs(folder: Path) -> dict | None:
     runs, left_out = _runs(folder)
     if not runs:
         return None
@@ -486,8 +572,17 @@ def main(argv: list[str] | None = None) -> int:
     except BatchError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    todo = []
+    todo, in_use = [], {}  # in_use: video -> who holds it
     for v in batch.videos:
+        try:
+            holder = runlock.running(batch.folder / v)
+        except WorkbenchError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        if holder is not None:  # its run task checks again, under the lock; this only spares starting it
+            in_use[v] = f"in use by {holder.describe()}"
+            print(f"{v}: {in_use[v]}: not run by this batch", file=sys.stderr)
+            continue
         done, changed = incomplete(batch.folder / v) is None, other_options(batch.folder / v, batch.options)
         if done and changed is None:
             print(f"{v}: already done ({batch.folder / v / 'summary.json'}), skipped; delete {batch.folder / v} to run it again", file=sys.stderr)
@@ -495,9 +590,6 @@ def main(argv: list[str] | None = None) -> int:
             if done:
                 print(f"{v}: done with other options ({changed}); running it again with these", file=sys.stderr)
             todo.append(v)
-    for v in todo:
-        (batch.folder / v).mkdir(parents=True, exist_ok=True)
-        (batch.folder / v / OPTIONS).write_text(json.dumps({"options": batch.options}, indent=1))
     outcomes: list[VideoOutcome] = []
     interrupted = False
     if todo:
@@ -520,8 +612,16 @@ def main(argv: list[str] | None = None) -> int:
             print("\ninterrupted: the unfinished videos are left incomplete; run the same command again to resume", file=sys.stderr)
         print(f"[batch] {_videos(sum(o.status == 'done' for o in outcomes))} run in {_duration(time.perf_counter() - t0)}", file=sys.stderr)
     failed = [o for o in outcomes if o.status == "failed"]
-    summary = merge(batch.folder)
-    if summary is None:
+    in_use |= {o.video: o.error for o in outcomes if o.status == "in use"}
+    try:
+        summary = merge(batch.folder)
+    except MergeRefused as exc:
+        summary, refused = None, exc
+    else:
+        refused = None
+    if refused is not None:
+        print(str(refused), file=sys.stderr)
+    elif summary is None:
         print(f"no finished run in {batch.folder}: nothing merged", file=sys.stderr)
     else:
         print(format_summary(summary))
@@ -530,11 +630,17 @@ def main(argv: list[str] | None = None) -> int:
         for v, why in summary["left_out"].items():
             if v not in {o.video for o in failed}:  # those are listed below, with their errors
                 print(f"left out of the merged outputs: {v} ({why})", file=sys.stderr)
+    # in use by another run, and not (yet) in the merged outputs: that run's batch merges them, or this command run again
+    missing = [v for v in in_use if summary is None or v not in summary["videos"]]
+    if missing or refused is not None:
+        which = f"{', '.join(missing)} {'was' if len(missing) == 1 else 'were'} in use by another run, not run by this batch, and not merged" if missing else \
+                "the merged outputs were not written"
+        print(f"incomplete: {which}; run the same command again once the other run has finished, to merge everything", file=sys.stderr)
     if failed:
         print(f"error: {len(failed)} of {len(batch.videos)} videos failed (the others are written); fix them and run the same command again:", file=sys.stderr)
         for o in failed:
             print(f"  {o.video}: {o.error} (log: {o.log})", file=sys.stderr)
-    return 130 if interrupted else 1 if failed else 0
+    return 130 if interrupted else 1 if failed else 3 if missing or refused is not None else 0
 
 
 def generate_videos(root: Path, seeds: list[int], frames: int) -> list[str]:

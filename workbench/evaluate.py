@@ -16,6 +16,8 @@ MSSD/MSPD are not reported (bop.unavailable says why; an error where the dataset
 Writes RUN_FOLDER/evaluation.json (threshold_m; add_auc, adds_auc, add_s_auc: class -> AUC of the
 best hypothesis; mssd_recall, mspd_recall: class -> average recall 0-1 of the best hypothesis;
 bop: thresholds, symmetry counts, unavailable; per_branch and first_branch with the same keys).
+A folder whose run is still going (its run.lock held, workbench.runlock) is refused, exit code 2:
+its tables are written when the run ends.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from typing import Callable
 import numpy as np
 import polars as pl
 
+from workbench import runlock
 from workbench.bop_metrics import MSPD_THRESHOLDS_PX, MSSD_THRESHOLD_FRACTIONS, mspd_batch, mspd_recall, mssd_batch, mssd_recall, symmetry_transformations
 from workbench.datasets import Dataset, open_dataset
 from workbench.errors import WorkbenchError
@@ -180,6 +183,7 @@ def evaluate(folder: Path, threshold: float | None = None, dataset: str | None =
     made (`process` arguments), to rebuild its ground truth for MSSD / MSPD; given, a ground
     truth that cannot be rebuilt or is not the run's is an error, not a note."""
     folder = Path(folder)
+    runlock.refuse_if_running(folder, "evaluate")  # its tables are written at its end: now they are another run's or none
     run = RunFolder(folder)
     for f in (run.hypotheses, run.annotations):
         if not f.is_file():
@@ -261,7 +265,7 @@ def print_table(r: dict) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m workbench.evaluate", description=__doc__.split("\n")[0])
-    p.add_argument("run", type=Path, help="a run folder (recordings/NAME)")
+    p.add_argument("run", type=Path, help="a finished run folder (recordings/NAME); one whose run is still going is refused")
     p.add_argument("--threshold", type=float, help="AUC threshold in metres (default: 0.1 m x the run's object scale: 0.5 m on the built-in scene)")
     p.add_argument("--dataset", help="MSSD / MSPD: the run's dataset, 'synthetic' or a YCB-Video or BOP root (default: summary.json's, where it is the built-in scene)")
     p.add_argument("--models", type=Path, help="MSSD / MSPD: the models the built-in scene ran with (process --models)")

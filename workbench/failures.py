@@ -11,6 +11,8 @@ each with the command that opens the recording at that frame:
 opens (or reuses) a Rerun viewer, loads the run's recording and moves its time cursor to FRAME on
 the `frame` timeline, paused (rerun.experimental.ViewerClient, rerun-sdk 0.41). The web viewer's
 `#when=frame@N` URL fragment did not move the cursor for a served .rrd in 0.41, so no URL is offered.
+A folder whose run is still going (its run.lock held, workbench.runlock) is refused, exit code 2:
+its tables and its recording are complete only when the run ends.
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ from pathlib import Path
 
 import polars as pl
 
+from workbench import runlock
+from workbench.errors import WorkbenchError
 from workbench.layout import RunFolder
 from workbench.stats import backend_view, null_choices
 
@@ -48,6 +52,7 @@ class Failures:
 
 
 def find_failures(folder: Path, backend: str = "max-mixture", adds_ok_m: float | None = None) -> Failures:
+    runlock.refuse_if_running(folder, "failures")  # the tables are written at the run's end
     run = RunFolder(folder)
     for f in (run.hypotheses, run.choices, run.summary):
         if not f.is_file():
@@ -83,6 +88,7 @@ def open_in_viewer(folder: Path, frame: int, url: str | None = None):
     viewer started with `rerun`), else a new one spawned here. Returns the ViewerClient."""
     from rerun.experimental import ViewerClient
 
+    runlock.refuse_if_running(folder, "failures --open")  # a recording is readable once its writer has closed it
     rrd = RunFolder(folder).recording
     if not rrd.is_file():
         raise FileNotFoundError(f"{rrd}: no recording in this run folder (was it run with --no-record or --save elsewhere?)")
@@ -119,7 +125,7 @@ def report(f: Failures, folder: Path, limit: int = 20) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m workbench.failures", description=__doc__.split("\n")[0])
-    p.add_argument("run", type=Path, help="a run folder written by python -m workbench.process")
+    p.add_argument("run", type=Path, help="a finished run folder written by python -m workbench.process; one whose run is still going is refused")
     p.add_argument("--backend", default="max-mixture", help="the back end whose choices to judge (default max-mixture)")
     p.add_argument("--adds-ok", type=float, help="ADD(-S) within which a hypothesis counts as close, metres (default 0.02 x the run's object scale)")
     p.add_argument("--limit", type=int, default=20, help="rows shown per list (default 20)")
@@ -132,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"viewer at frame {a.open} of {RunFolder(a.run).recording}")
             return 0
         print(report(find_failures(a.run, a.backend, a.adds_ok), a.run, a.limit))
-    except (FileNotFoundError, ValueError) as exc:
+    except (FileNotFoundError, ValueError, WorkbenchError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except Exception as exc:  # the viewer could not start or be reached (no display, wrong --url)

@@ -1,6 +1,8 @@
 """The run folder: every file a run writes, named in this one place.
 
 OUT/NAME/
+  run.lock                 locked (flock) by the run writing the folder and its recording writer: one run
+                           per folder (workbench.runlock); it names the last holder and stays after the run
   recording.rrd            the Rerun recording (python -m workbench.process --save PATH puts it elsewhere)
   summary.json             metrics per back end, the run's settings and counts
   hypotheses.parquet       one row per front-end hypothesis (workbench.stats)
@@ -28,6 +30,7 @@ class RunFolder:
     def __post_init__(self) -> None:
         object.__setattr__(self, "root", Path(self.root))
 
+    lock = property(lambda self: self.root / "run.lock")
     recording = property(lambda self: self.root / "recording.rrd")
     summary = property(lambda self: self.root / "summary.json")
     hypotheses = property(lambda self: self.root / "hypotheses.parquet")

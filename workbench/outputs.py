@@ -10,6 +10,7 @@ stays readable (the recording closes properly, the tables are written) and says 
 from __future__ import annotations
 
 import errno
+import os
 import resource
 import shutil
 from pathlib import Path
@@ -30,7 +31,7 @@ def check_output_folder(out: Path, name: str) -> Path:
             raise OutputError(f"--out: {p} is a file, not a folder: give a folder for the run outputs")
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        probe = folder / ".write-test"
+        probe = folder / f".write-test-{os.getpid()}"  # per process: two runs starting at once must not remove each other's
         probe.write_bytes(b"x")
         probe.unlink()
     except OSError as exc:

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from workbench import plots, rrd
+from workbench import plots, rrd, runlock
 from workbench.backend import TRAJECTORY_COLORS, color_of, default_backends
 from workbench.backend.archive import ObservationArchive
 from workbench.backend.maxmix import NullHypothesis
@@ -158,10 +158,9 @@ class RunState:
             self.recorder.log_text(text, "WARN")
 
 
-def _start(dataset: Dataset, config: RunConfig, announce) -> RunState:
-    folder = check_output_folder(config.out, config.name)
+def _start(dataset: Dataset, config: RunConfig, announce, folder: Path, lock: runlock.FolderLock) -> RunState:
     stale = RunFolder(folder).parts
-    if stale.is_dir():  # an earlier run into this folder that did not finish: its parts would join this run's tables
+    if stale.is_dir():  # an earlier run into this folder that did not finish (the lock says it is gone): its parts would join this run's tables
         n = sum(f.is_file() for f in stale.rglob("*"))
         shutil.rmtree(stale)
         log.warning("%s: removed %d table parts left by an earlier run that did not finish", stale, n)
@@ -188,7 +187,8 @@ def _start(dataset: Dataset, config: RunConfig, announce) -> RunState:
             intrinsics=dataset.intrinsics,
             trajectory_every=config.trajectory_every,
         )
-        recorder = rrd.Recorder(rec_path, layout, config.connect_url, config.serve, in_process=config.record_in_process)
+        recorder = rrd.Recorder(rec_path, layout, config.connect_url, config.serve, in_process=config.record_in_process, hold=lock.inherit())
+        lock.note(writer=recorder.writer_pid)  # a new run refused while it finishes says whom it waits for
         recorder.log_text(f"{dataset.name}: front end {frontend}, back ends {', '.join(backends) or 'none'}")
     bop = BopResultsStream(RunFolder(folder).bop_results)
     return RunState(dataset, config, folder, frontend, backends, recorder, rec_path, RunTables(dataset.models), bop, bop_obj_ids(dataset), bop_scene_id(dataset),
@@ -223,8 +223,16 @@ def process_frame(state: RunState, frame: Frame) -> FrameResult:
 
 
 def run(dataset: Dataset, config: RunConfig, announce=None) -> RunResult:
-    """announce(frontend): called once the front end is built (the CLI prints what runs)."""
-    state = _start(dataset, config, announce)
+    """announce(frontend): called once the front end is built (the CLI prints what runs).
+    Holds the run folder's lock (workbench.runlock) from before anything is read or removed until
+    the last output is written; runlock.FolderInUse (an OutputError) if another run holds it."""
+    folder = check_output_folder(config.out, config.name)
+    with runlock.hold_run(folder, advice="wait for it to finish, or choose another run name") as lock:
+        return _run(dataset, config, announce, folder, lock)
+
+
+def _run(dataset: Dataset, config: RunConfig, announce, folder: Path, lock: runlock.FolderLock) -> RunResult:
+    state = _start(dataset, config, announce, folder, lock)
     guard = OutputGuard(state.folder, state.recording_path)
     t_start = time.perf_counter()
     bar = tqdm(total=len(dataset), desc=dataset.name, unit="frame", disable=not config.progress, dynamic_ncols=True)

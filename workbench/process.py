@@ -8,7 +8,9 @@ adds more). Writes the run folder OUT/NAME/ (see `workbench.layout`).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
+import shlex
 import sys
 from pathlib import Path
 
@@ -44,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, help="number of frames (synthetic default 300)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("recordings"), help="parent folder of the run folder (default recordings/)")
-    p.add_argument("--name", help="run folder name (default: derived from the dataset and seed)")
+    p.add_argument("--name", help="run folder name (default: derived from the dataset and seed); one run per folder: a folder another run is writing is refused (exit 2)")
     p.add_argument("--frontend", choices=FRONTENDS.names(), default=None,
                    help="hypothesis source (default: mhpe, with the shipped model on the built-in scene; the ambiguity simulator elsewhere): "
                         + "; ".join(f"{n}: {s.help}" for n, s in FRONTENDS.items()))
@@ -111,6 +113,32 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: the shipped MHPE model {SHIPPED_WEIGHTS} is missing (a broken install?): reinstall, or pass --weights / --frontend simulated", file=sys.stderr)
             return 2
         args.weights = SHIPPED_WEIGHTS
+    with contextlib.ExitStack() as held:
+        if args.name:  # the folder is known: locked before the dataset is even opened
+            problem = _lock(held, args.out, args.name, argv)
+            if problem:
+                print(f"error: {problem}", file=sys.stderr)
+                return 2
+        return _run(args, argv, frontend_note, held)
+
+
+def _lock(held: contextlib.ExitStack, out: Path, name: str, argv: list[str] | None) -> str | None:
+    """Take the run folder's lock for the rest of main (one run per folder); why not, if it cannot."""
+    from workbench import runlock
+    from workbench.errors import OutputError
+    from workbench.outputs import check_output_folder
+
+    command = "python -m workbench.process " + shlex.join(argv if argv is not None else sys.argv[1:])
+    try:
+        held.enter_context(runlock.hold_run(check_output_folder(out, name), command))
+    except OutputError as exc:  # runlock.FolderInUse among them
+        return str(exc)
+    return None
+
+
+def _run(args, argv: list[str] | None, frontend_note: str | None, held: contextlib.ExitStack) -> int:
+    from workbench.errors import WorkbenchError
+
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     logging.getLogger("evo").setLevel(logging.WARNING)  # evo logs every file it writes
     logging.getLogger("numexpr").setLevel(logging.WARNING)
@@ -134,6 +162,11 @@ def main(argv: list[str] | None = None) -> int:
         ds = with_rgbd_odometry(ds)
         print(f"odometry: none given for {ds.name}: frame-to-frame RGB-D odometry (open3d) from its frames; --odometry FILE to give one")
     name = args.name or (ds.name.replace("/", "-") + (f"-seed{args.seed}" if args.dataset == "synthetic" else ""))
+    if not args.name:  # named after the dataset: locked once that is open, before any frame is read
+        problem = _lock(held, args.out, name, argv)
+        if problem:
+            print(f"error: {problem}", file=sys.stderr)
+            return 2
     cfg = RunConfig(
         out=args.out,
         name=name,

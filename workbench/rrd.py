@@ -111,9 +111,11 @@ class Recorder:
     sent, logs what it buffered, closes the file properly and exits: the recording keeps every
     frame sent before the kill. The writer ignores SIGINT so that Ctrl-C reaches only the run.
     in_process=True logs in this process instead (no kill safety; tests, debugging).
+    hold: the run folder's lock (`workbench.runlock.FolderLock.inherit()`), kept by the writer until
+    it exits: a killed run's folder stays locked while its recording is still being closed.
     """
 
-    def __init__(self, path: Path, layout: Layout, connect_url: str | None = None, serve: bool = False, in_process: bool = False):
+    def __init__(self, path: Path, layout: Layout, connect_url: str | None = None, serve: bool = False, in_process: bool = False, hold=None):
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         if connect_url is not None or serve:
@@ -129,10 +131,14 @@ class Recorder:
 
         ctx = mp.get_context("spawn")  # a clean interpreter: no torch, EGL or gtsam state copied
         r, self._w = ctx.Pipe(duplex=False)
-        self._proc = ctx.Process(target=_writer_main, args=(r, str(path), connect_url, serve, layout), daemon=False, name="rrd-writer")
+        self._proc = ctx.Process(target=_writer_main, args=(r, str(path), connect_url, serve, layout, hold), daemon=False, name="rrd-writer")
         self._proc.start()
         r.close()
         self._writer = None
+
+    @property
+    def writer_pid(self) -> int | None:
+        return self._proc.pid if self._proc is not None else None
 
     def _send(self, msg: tuple) -> None:
         if self._writer is not None:
@@ -203,9 +209,10 @@ def _open_stream(path: str, connect_url: str | None, serve: bool):
     return rec
 
 
-def _writer_main(conn, path: str, connect_url: str | None, serve: bool, layout: Layout) -> None:
+def _writer_main(conn, path: str, connect_url: str | None, serve: bool, layout: Layout, hold: int | None = None) -> None:
     import signal
 
+    # hold: the run folder's lock descriptor, left open on purpose: it is let go when this process exits
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     writer = _Writer(_open_stream(path, connect_url, serve), layout)
     try:
