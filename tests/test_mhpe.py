@@ -263,3 +263,12 @@ def test_train_from_a_folder_of_two_meshes_and_run_it_as_weights(tmp_path):
     assert set(hyp["object"].unique().to_list()) == {"mug", "box"} and hyp.group_by("frame", "object").len()["len"].unique().to_list() == [5]
     assert hyp["add_m"].is_finite().all()
     assert "knows no" in run.stderr  # the other built-in shapes get no hypotheses, and the run says so
+    # calibrating the weights alone (soft targets) leaves every pose output as it was
+    p = subprocess.run([sys.executable, "-m", "workbench.train", str(meshes), "--out", str(tmp_path / "ck-w"), "--epochs", "1", "--samples-per-epoch", "8",
+                        "--batch", "4", "--trunk", "resnet18", "--depth", "--cache-views", "6", "--eval-views", "2", "--finetune-weights", str(tmp_path / "ck/model.pt"),
+                        "--weight-target", "soft", "--lr", "1e-2"], capture_output=True, text=True)  # fmt: skip
+    assert p.returncode == 0, p.stderr[-2000:]
+    tuned, _ = load_checkpoint(tmp_path / "ck-w/model.pt")
+    a, b = model.state_dict(), tuned.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a if not k.startswith("weight."))
+    assert any(not torch.equal(a[k], b[k]) for k in a if k.startswith("weight."))

@@ -60,6 +60,9 @@ class TrainConfig:
     threads: int = 0  # torch threads (0: default)
     fast: bool = True  # bf16 autocast + channels-last where the CPU has AMX / AVX-512 bf16
     real_frames: bool = False  # a YCB-Video root: train on its annotated frames, not on renders of its meshes
+    weight_target: str = "winner"  # weight branch: "winner" (cross-entropy to the WTA winner) or "soft" (softmax of -error / T)
+    weight_temperature: float = 0.05  # "soft": T, in object diameters (--loss-scale diameter) or metres
+    finetune_weights: str = ""  # train only the weight branch of this model (its poses stay exactly as they are)
 
 
 def collate(samples, classes, points, symmetric, device):
@@ -173,7 +176,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, export:
 
     from workbench.frontends.mhpe.data import RandomScenes, build_crop_cache, crops_of_samples, ycbv_samples
     from workbench.frontends.mhpe.frontend import cpu_has_bf16
-    from workbench.frontends.mhpe.loss import weight_loss, wta_loss
+    from workbench.frontends.mhpe.loss import soft_weight_loss, weight_loss, wta_loss
     from workbench.frontends.mhpe.model import MHPEConfig, MHPENet, export_weights, load_checkpoint, save_checkpoint
 
     torch.manual_seed(cfg.seed)
@@ -219,17 +222,32 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, export:
     mcfg = MHPEConfig(cfg.n_hypotheses, classes, diameters, image_scale=cfg.image_scale, trunk=cfg.trunk, input=cfg.input,
                       crop_size=cfg.crop_size, depth=cfg.depth, allocentric=cfg.allocentric, weight_branch=cfg.weight_branch)
     state = None
+    if cfg.finetune_weights:  # the weight branch reads detached features: training it alone leaves every pose as it was
+        base, _ = load_checkpoint(Path(cfg.finetune_weights), expect_n=cfg.n_hypotheses)
+        if base.config.classes != classes or not base.config.weight_branch:
+            raise ValueError(f"{cfg.finetune_weights}: its classes are not this data's, or it has no weight branch")
+        mcfg = base.config
     if resume and ckpt.is_file():
         model, state = load_checkpoint(ckpt, expect_n=cfg.n_hypotheses)
         if model.config != mcfg:
             raise SystemExit(f"error: {ckpt} was trained with another model config; train into another --out or drop --resume")
         start, history = state["epoch"], state["train_config"].get("history", [])
+    elif cfg.finetune_weights:
+        model = base
     else:
         model = MHPENet(mcfg, pretrained=cfg.pretrained)
     model.to(device).train()
+    params = list(model.parameters())
+    if cfg.finetune_weights:
+        model.eval()  # batch-norm statistics stay as trained
+        for q in params:
+            q.requires_grad_(False)
+        params = list(model.weight.parameters())
+        for q in params:
+            q.requires_grad_(True)
     if fast:
         model = model.to(memory_format=torch.channels_last)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    opt = torch.optim.Adam(params, lr=cfg.lr)
     n_items = cfg.samples_per_epoch
     steps_per_epoch = -(-n_items // cfg.batch)
     sched, sched_unit = _schedule(opt, cfg, steps_per_epoch)
@@ -265,11 +283,14 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, export:
                     q, tr, logits = model(imgs, boxes, bidx, cls, K, depth)
                     count = len(imgs)
             scale = diam_t[cls] if cfg.loss_scale == "diameter" else None
-            loss, winner, _ = wta_loss(q.float(), tr.float(), R, t, pts, sy, cfg.relax, scale)
+            loss, winner, err = wta_loss(q.float(), tr.float(), R, t, pts, sy, cfg.relax, scale)
             total = loss
             if logits is not None:
-                wl = weight_loss(logits, winner)
-                total = loss + wl
+                if cfg.weight_target == "soft":
+                    wl = soft_weight_loss(logits, err / scale[:, None] if scale is not None else err, cfg.weight_temperature)
+                else:
+                    wl = weight_loss(logits, winner)
+                total = wl if cfg.finetune_weights else loss + wl
                 wlosses.append(wl.item())
             opt.zero_grad()
             total.backward()
@@ -325,6 +346,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-fast", dest="fast", action="store_false", help="fp32 even where bf16 autocast is available")
     p.add_argument("--pretrained", action="store_true", help="start the trunk from torchvision's ImageNet weights (must be in the local torch cache)")
     p.add_argument("--adds-symmetric", action="store_true", help="ADD-S loss for the classes treated as symmetric")
+    p.add_argument("--weight-target", choices=["winner", "soft"], default=d.weight_target,
+                   help="weight branch target: the WTA winner (cross-entropy) or softmax(-error / --weight-temperature)")
+    p.add_argument("--weight-temperature", type=float, default=d.weight_temperature, help="--weight-target soft: T (object diameters with --loss-scale diameter)")
+    p.add_argument("--finetune-weights", default="", metavar="MODEL", help="train only MODEL's weight branch (its hypotheses stay exactly as they are)")
     p.add_argument("--real-frames", action="store_true", help="a YCB-Video root: train on its annotated frames instead of renders of its meshes")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.ckpt")
     p.add_argument("--export", type=Path, help="write the final weights-only fp16 model here (default OUT/model.pt)")

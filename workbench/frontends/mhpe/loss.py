@@ -43,3 +43,11 @@ def wta_loss(q, t, R_gt, t_gt, points, symmetric=None, relax: float = 0.0, scale
 def weight_loss(logits: torch.Tensor, winner: torch.Tensor) -> torch.Tensor:
     """Cross-entropy of the weight branch towards the winner-takes-all winner."""
     return torch.nn.functional.cross_entropy(logits.float(), winner)
+
+
+def soft_weight_loss(logits: torch.Tensor, errors: torch.Tensor, temperature: float) -> torch.Tensor:
+    """Cross-entropy towards softmax(-error / temperature): a hypothesis nearly as good as the
+    winner gets nearly as much weight (the winner alone, as `weight_loss` asks, makes the weights
+    overconfident where two hypotheses are equally good: symmetric objects)."""
+    target = torch.softmax(-errors.detach().float() / temperature, dim=1)
+    return -(target * torch.log_softmax(logits.float(), dim=1)).sum(dim=1).mean()

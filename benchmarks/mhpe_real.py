@@ -1,0 +1,143 @@
+"""MHPE on the real YCB-Video frames of ../shared: best-of-N ADD / ADD-S AUC (PoseCNN protocol),
+how well the learned weights are calibrated, and the front end's speed on a real frame.
+
+    .venv/bin/python benchmarks/mhpe_real.py [--weights W] [--videos 0000 0002 0050] [--icp]
+
+Each video runs through `python -m workbench.process ROOT --video V --weights W` (boxes from
+`-box.txt`, real depth; max-mixture on the video's ORB-SLAM3 odometry, no recording); the runs'
+tables are pooled and scored by `workbench.evaluate` at PoseCNN's 0.1 m. ADD is scored for every
+class, ADD-S for every class, and ADD(-S) with ADD-S for the classes the PoseCNN protocol treats
+as symmetric (workbench.objects.POSECNN_SYMMETRIC: 024_bowl, 036_wood_block, 051_large_clamp,
+052_extra_large_clamp, 061_foam_brick). Outputs go to benchmarks/out/mhpe_real/ (not in git).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.backends import machine  # noqa: E402
+
+DATA = ROOT.parent / "shared" / "data" / "ycbv"
+OUT = ROOT / "benchmarks" / "out" / "mhpe_real"
+WEIGHT_BINS = (0.0, 0.1, 0.2, 0.3, 0.5, 0.7, 1.0001)
+
+
+def run_video(video: str, weights: Path | None, icp: bool, out: Path) -> Path:
+    name = f"{video}{'-icp' if icp else ''}"
+    cmd = [sys.executable, "-m", "workbench.process", str(DATA), "--video", video, "--odometry", str(DATA / "trajectories/orbslam3_odometry" / f"{video}.txt"),
+           "--backend", "max-mixture", "--no-record", "--no-plots", "--out", str(out), "--name", name]  # fmt: skip
+    if weights is not None:
+        cmd += ["--weights", str(weights)]
+    if icp:
+        cmd.append("--icp")
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    if p.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed:\n{p.stderr[-2000:]}")
+    return out / name
+
+
+def pooled(folders: list[Path], dest: Path) -> Path:
+    """One run folder holding every video's hypotheses and annotations (frames renumbered apart)."""
+    dest.mkdir(parents=True, exist_ok=True)
+    hyp, ann = [], []
+    for k, f in enumerate(folders):
+        off = pl.lit(10_000 * k, dtype=pl.Int64)
+        hyp.append(pl.read_parquet(f / "hypotheses.parquet").with_columns((pl.col("frame").cast(pl.Int64) + off).alias("frame")))
+        ann.append(pl.read_parquet(f / "annotations.parquet").with_columns((pl.col("frame").cast(pl.Int64) + off).alias("frame")))
+    pl.concat(hyp, how="diagonal_relaxed").write_parquet(dest / "hypotheses.parquet")
+    pl.concat(ann, how="diagonal_relaxed").write_parquet(dest / "annotations.parquet")
+    return dest
+
+
+def calibration(folder: Path) -> dict:
+    """How often the top-weight hypothesis is the best one (by ADD(-S)), and a reliability table:
+    per weight bin, how often a hypothesis with that weight was the winner."""
+    from workbench.objects import symmetry_for
+
+    h = pl.read_parquet(folder / "hypotheses.parquet").drop_nulls("add_m")
+    sym = pl.col("object").map_elements(lambda o: symmetry_for(o).adds, return_dtype=pl.Boolean)
+    h = h.with_columns(pl.when(sym).then(pl.col("adds_m")).otherwise(pl.col("add_m")).alias("e"))
+    best = h.group_by("frame", "object").agg(pl.col("hypothesis").sort_by("e").first().alias("best"), pl.col("hypothesis").sort_by("weight", descending=True).first().alias("top"))
+    h = h.join(best, on=["frame", "object"]).with_columns((pl.col("hypothesis") == pl.col("best")).alias("won"))
+    n = int(h["hypothesis"].max()) + 1
+    table = []
+    w, won = h["weight"].to_numpy(), h["won"].to_numpy()
+    for lo, hi in zip(WEIGHT_BINS[:-1], WEIGHT_BINS[1:]):
+        m = (w >= lo) & (w < hi)
+        table.append({"weight_bin": f"{lo:.1f}-{min(hi, 1.0):.1f}", "hypotheses": int(m.sum()), "mean_weight": float(w[m].mean()) if m.any() else None,
+                      "won": float(won[m].mean()) if m.any() else None})  # fmt: skip
+    return {"top_weight_is_best": float((best["best"] == best["top"]).mean()), "chance": 1.0 / n, "objects": best.height, "reliability": table}
+
+
+def frontend_speed(weights: Path | None, video: str = "0050", frame: int = 0, repeats: int = 15) -> dict:
+    """Median time of the front end on one real 640x480 frame with all its boxes: fp32 and the fast mode."""
+    from workbench.datasets.ycbv import YcbvDataset
+    from workbench.frontends.mhpe.frontend import SHIPPED_YCBV_WEIGHTS, MHPEFrontend, cpu_has_bf16
+
+    ds = YcbvDataset(DATA, video)
+    f = next(x for x in ds if x.index == frame)
+    out = {"objects": len(f.detections), "frame": f.source}
+    for label, fast in (("fp32", False), ("bf16", True)):
+        if fast and not cpu_has_bf16():
+            continue
+        fe = MHPEFrontend(weights or SHIPPED_YCBV_WEIGHTS, ds.intrinsics, fast=fast)
+        fe(f)  # warm-up
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            fe(f)
+            times.append(time.perf_counter() - t0)
+        out[f"{label}_ms"] = 1000 * float(np.median(times))
+        out[f"{label}_fps"] = 1.0 / float(np.median(times))
+    return out
+
+
+def main() -> int:
+    from workbench.evaluate import evaluate
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--weights", type=Path, help="default: the shipped YCB-Video model")
+    ap.add_argument("--videos", nargs="+", default=["0000", "0002", "0050"])
+    ap.add_argument("--icp", action="store_true", help="also score the hypotheses refined by ICP on the real depth")
+    ap.add_argument("--out", type=Path, default=OUT)
+    a = ap.parse_args()
+    print(machine())
+    report = {"machine": machine(), "weights": str(a.weights or "shipped"), "videos": a.videos}
+    for icp in (False, True) if a.icp else (False,):
+        runs = [run_video(v, a.weights, icp, a.out) for v in a.videos]
+        key = "icp" if icp else "network"
+        r = evaluate(pooled(runs, a.out / f"pooled-{key}"), threshold=0.1)
+        report[key] = {"add_auc": r["add_auc"], "adds_auc": r["adds_auc"], "add_s_auc": r["add_s_auc"], "objects": r["objects"],
+                       "first_branch_add_auc": r["first_branch"]["add_auc"]["All"], "branch_wins": r["branch_wins"],
+                       "symmetric_classes_for_add_s": r["symmetric_classes_for_add_s"],
+                       "per_video": {v: evaluate(f, threshold=0.1)["add_auc"]["All"] for v, f in zip(a.videos, runs)}}  # fmt: skip
+        report[key]["calibration"] = calibration(a.out / f"pooled-{key}")
+        print(f"\n{key}: {r['objects']} objects on {len(a.videos)} videos, best of {r['n_hypotheses']} (threshold 0.1 m)")
+        print(f"{'class':<24}{'ADD':>8}{'ADD-S':>8}{'ADD(-S)':>9}")
+        for c in r["add_auc"]:
+            print(f"{c:<24}{r['add_auc'][c]:>8.1f}{r['adds_auc'][c]:>8.1f}{r['add_s_auc'][c]:>9.1f}")
+        cal = report[key]["calibration"]
+        print(f"top-weight hypothesis is the best one: {100 * cal['top_weight_is_best']:.1f} % (chance {100 * cal['chance']:.0f} %)")
+        for row in cal["reliability"]:
+            print(f"  weight {row['weight_bin']}: {row['hypotheses']} hypotheses, won {'-' if row['won'] is None else f'{100 * row['won']:.0f} %'}")
+    report["speed"] = frontend_speed(a.weights)
+    print("front end on a real frame:", report["speed"])
+    a.out.mkdir(parents=True, exist_ok=True)
+    (a.out / "report.json").write_text(json.dumps(report, indent=2))
+    print(f"wrote {a.out / 'report.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
