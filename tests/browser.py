@@ -3,8 +3,9 @@
     .venv/bin/python tests/browser.py RUN_FOLDER OUT.png     # screenshot (the README's is made so)
 
 The recording is served over HTTP (with CORS) to the web viewer that `rerun --serve-web` serves;
-Chromium draws WebGL2 through SwiftShader (~30 s on 2 cores). `drawn()` counts pixels of the
-colours the recording uses, per view of the default layout (`workbench.rrd.blueprint`).
+Chromium draws WebGL2 through SwiftShader, as fast as the CPU allows, so `watch()` screenshots until
+what is checked is drawn. `drawn()` counts pixels of the colours the recording uses, per view of the
+default layout (`workbench.rrd.blueprint`).
 Needs Debian's `chromium` and the `playwright` package (the `test` extra); never downloads a browser.
 """
 
@@ -19,7 +20,9 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -33,6 +36,8 @@ REGIONS = {
     "image": (0.61, 0.06, 1.0, 0.30),
     "translation_error": (0.61, 0.32, 1.0, 0.43),
 }
+# What a correct recording draws at frame 0 (measured: ~800, ~340, ~260, ~1,600 pixels).
+MIN_PIXELS = {"3d_active": 200, "image_active": 100, "image_inactive": 100, "translation_error_series": 500}
 
 
 def available() -> str | None:
@@ -61,11 +66,40 @@ class _Cors(http.server.SimpleHTTPRequestHandler):
         pass
 
 
-def screenshot(recording: Path, out: Path, wait_s: float = 35.0) -> list[str]:
-    """Load `recording` in the web viewer, wait, save a PNG; returns the console lines."""
+@dataclass
+class Shot:
+    """What the viewer showed when the wait ended: the last screenshot's pixel counts, where that
+    screenshot and the console were saved, and how long it took."""
+
+    counts: dict[str, int]
+    png: Path
+    console: list[str] = field(repr=False)
+    console_log: Path
+    waited_s: float
+    met: bool  # `until` held (False: the limit ran out, or the viewer crashed)
+    history: list[tuple[float, dict[str, int]]] = field(default_factory=list, repr=False)  # (seconds, counts) of every poll
+
+    @property
+    def crashed(self) -> bool:
+        return any("Rerun has crashed" in ln for ln in self.console)
+
+    def __str__(self) -> str:
+        state = "condition held" if self.met else ("viewer crashed" if self.crashed else "limit reached")
+        return f"{state} after {self.waited_s:.0f} s, {len(self.history)} screenshots; last {self.counts}; screenshot {self.png}; console {self.console_log}"
+
+
+def at_least(minimum: dict[str, int]) -> Callable[[dict[str, int]], bool]:
+    return lambda counts: all(counts[k] >= v for k, v in minimum.items())
+
+
+def watch(recording: Path, out: Path, until: Callable[[dict[str, int]], bool], limit_s: float = 180.0, every_s: float = 2.0, log: Path | None = None) -> Shot:
+    """Load `recording` in the web viewer and screenshot it every `every_s` until `until(drawn(png))`
+    holds or `limit_s` runs out (SwiftShader's speed follows the CPU's: wait for the pixels, not a
+    fixed time). The last screenshot stays at `out`, the console at `log` (default: beside it, `.console.txt`)."""
     from playwright.sync_api import sync_playwright
 
-    recording = Path(recording).resolve()
+    recording, out = Path(recording).resolve(), Path(out)
+    log = Path(log) if log else out.with_suffix(".console.txt")
     httpd = socketserver.TCPServer(("127.0.0.1", free_port()), functools.partial(_Cors, directory=str(recording.parent)))
     threading.Thread(target=httpd.serve_forever, daemon=True).start()
     web, grpc = free_port(), free_port()
@@ -73,28 +107,44 @@ def screenshot(recording: Path, out: Path, wait_s: float = 35.0) -> list[str]:
     srv = subprocess.Popen([str(rerun), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web), "--port", str(grpc)],
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
     console: list[str] = []
+    history: list[tuple[float, dict[str, int]]] = []
+    counts: dict[str, int] = {}
+    met, seen = False, 0
     try:
         url = f"http://127.0.0.1:{web}/?url=http%3A%2F%2F127.0.0.1%3A{httpd.server_address[1]}%2F{recording.name}"
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline:  # the viewer's web server takes a moment
+        t0 = time.monotonic()
+        while True:  # the viewer's web server takes a moment
             try:
                 socket.create_connection(("127.0.0.1", web), timeout=1).close()
                 break
             except OSError:
+                if srv.poll() is not None or time.monotonic() - t0 > limit_s:
+                    raise RuntimeError(f"rerun --serve-web did not listen on port {web} (exit code {srv.poll()})") from None
                 time.sleep(0.3)
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=FLAGS)
             page = browser.new_page(viewport={"width": VIEWPORT[0], "height": VIEWPORT[1]})
+            page.set_default_timeout(limit_s * 1000)  # playwright's 30 s: a slow CPU loads the wasm (or paints a screenshot) slower
             page.on("console", lambda m: console.append(m.text))
+            t0 = time.monotonic()
             page.goto(url)
-            time.sleep(wait_s)
-            page.screenshot(path=str(out))
+            while True:
+                page.screenshot(path=str(out))
+                counts = drawn(out)
+                history.append((time.monotonic() - t0, counts))
+                met = until(counts)
+                if met or history[-1][0] >= limit_s or any("Rerun has crashed" in ln for ln in console[seen:]):
+                    break
+                seen = len(console)
+                page.wait_for_timeout(every_s * 1000)  # the page keeps drawing meanwhile
             browser.close()
     finally:
         srv.terminate()
         srv.wait(10)
         httpd.shutdown()
-    return console
+        httpd.server_close()
+        log.write_text("\n".join(console) + "\n")
+    return Shot(counts, out, console, log, history[-1][0] if history else 0.0, met, history)
 
 
 def count_color(img: np.ndarray, region: str, rgb, tol: int = 40) -> int:
@@ -126,5 +176,8 @@ if __name__ == "__main__":
     why = available()
     if why:
         sys.exit(f"cannot take a screenshot: {why}")
-    lines = screenshot(folder / "recording.rrd", out)
-    print(f"wrote {out}; drawn: {drawn(out)}; viewer crashed: {any('Rerun has crashed' in ln for ln in lines)}")
+    import tempfile
+
+    shot = watch(folder / "recording.rrd", out, at_least(MIN_PIXELS), log=Path(tempfile.gettempdir()) / f"{out.stem}.console.txt")  # not beside the README's image
+    print(f"wrote {out}: {shot}")
+    sys.exit(0 if shot.met else 1)

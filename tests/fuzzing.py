@@ -85,6 +85,7 @@ class Reader:
     strategy: Callable[[], st.SearchStrategy]  # -> bytes to write to `filename`
     load: Callable[[Path], object]
     check: Callable[[object], None]  # asserts the loaded records are valid
+    valid: Callable[[], bytes]  # an undamaged input: the reference for what a load costs here
 
 
 def _rigid_ok(T: np.ndarray) -> None:
@@ -129,13 +130,25 @@ def _box_check(r) -> None:
     assert all(isinstance(w, str) for w in warnings)
 
 
-@st.composite
-def _hyp_table(draw, fmt: str):
+def _hyp_rows():
     import polars as pl
 
     rows = [{"frame": f, "object": o, "hypothesis": j, "qw": 1.0, "qx": 0.0, "qy": 0.0, "qz": 0.0, "tx": 0.1 * j, "ty": 0.0, "tz": 3.0, "weight": 1.0 + j}
             for f in range(2) for o in ("mug", "can") for j in range(3)]  # fmt: skip
-    df = pl.DataFrame(rows)
+    return pl.DataFrame(rows)
+
+
+def _table_bytes(df, fmt: str) -> bytes:
+    buf = io.BytesIO()
+    (df.write_parquet if fmt == "parquet" else df.write_csv)(buf)
+    return buf.getvalue()
+
+
+@st.composite
+def _hyp_table(draw, fmt: str):
+    import polars as pl
+
+    df = _hyp_rows()
     for _ in range(draw(st.integers(0, 4))):
         op = draw(st.sampled_from(["value", "drop_col", "add_col", "str_col", "dup_row", "name", "int_col", "null"]))
         col = draw(st.sampled_from(df.columns)) if df.columns else None
@@ -157,9 +170,7 @@ def _hyp_table(draw, fmt: str):
             df = df.with_columns(pl.when(pl.int_range(pl.len()) == i).then(pl.lit(draw(st.text(max_size=12)))).otherwise(pl.col("object").cast(pl.String)).alias("object"))
         elif op == "null" and col and df.height:
             df = df.with_columns(pl.when(pl.int_range(pl.len()) == i).then(None).otherwise(pl.col(col)).alias(col))
-    buf = io.BytesIO()
-    (df.write_parquet if fmt == "parquet" else df.write_csv)(buf)
-    return draw(damaged_bytes(buf.getvalue()))
+    return draw(damaged_bytes(_table_bytes(df, fmt)))
 
 
 def _hyp_load(p: Path):
@@ -180,15 +191,25 @@ def _hyp_check(r) -> None:
     assert all(isinstance(v, int) and v >= 0 for v in counts.values())
 
 
-@st.composite
-def _meta_bytes(draw):
-    import scipy.io
-
+def _meta_dict() -> dict:
     T = np.zeros((3, 4, 2))
     T[:, :3, 0] = T[:, :3, 1] = np.eye(3)
     T[2, 3, :] = 1.0
-    m = {"cls_indexes": np.array([[1], [3]]), "poses": T, "factor_depth": np.array([[10000.0]]), "intrinsic_matrix": np.array([[500.0, 0, 32], [0, 500.0, 24], [0, 0, 1]]),
-         "rotation_translation_matrix": np.hstack([np.eye(3), np.zeros((3, 1))])}  # fmt: skip
+    return {"cls_indexes": np.array([[1], [3]]), "poses": T, "factor_depth": np.array([[10000.0]]), "intrinsic_matrix": np.array([[500.0, 0, 32], [0, 500.0, 24], [0, 0, 1]]),
+            "rotation_translation_matrix": np.hstack([np.eye(3), np.zeros((3, 1))])}  # fmt: skip
+
+
+def _mat_bytes(m: dict) -> bytes:
+    import scipy.io
+
+    buf = io.BytesIO()
+    scipy.io.savemat(buf, m)
+    return buf.getvalue()
+
+
+@st.composite
+def _meta_bytes(draw):
+    m = _meta_dict()
     for _ in range(draw(st.integers(0, 3))):
         key = draw(st.sampled_from(sorted(m)))
         op = draw(st.sampled_from(["drop", "nan", "string", "shape", "huge", "neg"]))
@@ -203,9 +224,7 @@ def _meta_bytes(draw):
             if a.size:
                 a.flat[draw(st.integers(0, a.size - 1))] = {"nan": math.nan, "huge": 1e300, "neg": -3.0}[op]
             m[key] = a
-    buf = io.BytesIO()
-    scipy.io.savemat(buf, m)
-    return draw(damaged_bytes(buf.getvalue()))
+    return draw(damaged_bytes(_mat_bytes(m)))
 
 
 def _meta_load(p: Path):
@@ -227,13 +246,16 @@ def _meta_check(m) -> None:
 
 @st.composite
 def _png(draw, kind: str):
-    import cv2
-
     dtype = draw(st.sampled_from([np.uint16, np.uint8])) if kind == "depth" else np.uint8
     shape = draw(st.sampled_from([(H, W), (H, W, 3), (H // 2, W), (H, W, 4)])) if draw(st.booleans()) else ((H, W) if kind == "depth" else (H, W, 3))
-    img = np.random.default_rng(draw(st.integers(0, 99))).integers(0, 4000 if dtype == np.uint16 else 255, shape).astype(dtype)
-    ok, enc = cv2.imencode(".png", img)
-    return draw(damaged_bytes(enc.tobytes()))
+    return draw(damaged_bytes(_png_bytes(dtype, shape, draw(st.integers(0, 99)))))
+
+
+def _png_bytes(dtype, shape, seed: int) -> bytes:
+    import cv2
+
+    img = np.random.default_rng(seed).integers(0, 4000 if dtype == np.uint16 else 255, shape).astype(dtype)
+    return cv2.imencode(".png", img)[1].tobytes()
 
 
 def _color_load(p: Path):
@@ -274,18 +296,28 @@ def _xyz_check(m) -> None:
     assert len(m.points) >= 1 and np.all(np.isfinite(m.points)) and m.points.shape[1] == 3 and np.isfinite(m.diameter)
 
 
-@st.composite
-def _ckpt_bytes(draw):
+CKPT_FORMATS = ["workbench-mhpe-weights-2", "workbench-mhpe-2", "other", 3]
+
+
+def _ckpt_cfg() -> dict:
+    return {"n_hypotheses": 5, "classes": ["mug"], "diameters": [0.5], "trunk": "resnet18", "input": "crop", "crop_size": 96, "depth": True, "allocentric": True, "weight_branch": True}
+
+
+def _ckpt_file(cfg: dict, fmt) -> bytes:
     import torch
 
-    cfg = {"n_hypotheses": 5, "classes": ["mug"], "diameters": [0.5], "trunk": "resnet18", "input": "crop", "crop_size": 96, "depth": True, "allocentric": True, "weight_branch": True}
+    buf = io.BytesIO()
+    torch.save({"format": fmt, "model_config": cfg, "model": {"w": torch.zeros(2)}}, buf)
+    return buf.getvalue()
+
+
+@st.composite
+def _ckpt_bytes(draw):
+    cfg = _ckpt_cfg()
     for _ in range(draw(st.integers(0, 3))):
         k = draw(st.sampled_from(sorted(cfg) + ["unknown_field"]))
         cfg[k] = draw(st.sampled_from([None, "x", -1, 0, 1e9, [], {}, True, 2.5, ["a", 3]]))
-    state = {"format": draw(st.sampled_from(["workbench-mhpe-weights-2", "workbench-mhpe-2", "other", 3])), "model_config": cfg, "model": {"w": torch.zeros(2)}}
-    buf = io.BytesIO()
-    torch.save(state, buf)
-    return draw(damaged_bytes(buf.getvalue()))
+    return draw(damaged_bytes(_ckpt_file(cfg, draw(st.sampled_from(CKPT_FORMATS)))))
 
 
 def _ckpt_load(p: Path):
@@ -300,16 +332,20 @@ def _ckpt_check(cfg) -> None:
     assert len(cfg.diameters) == len(cfg.classes) and all(d > 0 for d in cfg.diameters)
 
 
+def _text(lines: list[str]) -> bytes:
+    return ("\n".join(lines) + "\n").encode()
+
+
 READERS = [
-    Reader("TUM trajectory", "traj.txt", lambda: damaged_lines(_tum_lines()).map(str.encode).flatmap(damaged_bytes), _tum_load, _tum_check),
-    Reader("YCB-Video -box.txt", "000001-box.txt", lambda: damaged_lines(_box_lines()).map(str.encode).flatmap(damaged_bytes), _box_load, _box_check),
-    Reader("hypotheses CSV", "hyps.csv", lambda: _hyp_table("csv"), _hyp_load, _hyp_check),
-    Reader("hypotheses parquet", "hyps.parquet", lambda: _hyp_table("parquet"), _hyp_load, _hyp_check),
-    Reader("YCB-Video -meta.mat", "000001-meta.mat", _meta_bytes, _meta_load, _meta_check),
-    Reader("colour PNG", "000001-color.png", lambda: _png("color"), _color_load, _color_check),
-    Reader("depth PNG", "000001-depth.png", lambda: _png("depth"), _depth_load, _depth_check),
-    Reader("model points.xyz", "points.xyz", lambda: damaged_lines(_xyz_lines()).map(str.encode).flatmap(damaged_bytes), _xyz_load, _xyz_check),
-    Reader("MHPE weights file", "model.pt", _ckpt_bytes, _ckpt_load, _ckpt_check),
+    Reader("TUM trajectory", "traj.txt", lambda: damaged_lines(_tum_lines()).map(str.encode).flatmap(damaged_bytes), _tum_load, _tum_check, lambda: _text(_tum_lines())),
+    Reader("YCB-Video -box.txt", "000001-box.txt", lambda: damaged_lines(_box_lines()).map(str.encode).flatmap(damaged_bytes), _box_load, _box_check, lambda: _text(_box_lines())),
+    Reader("hypotheses CSV", "hyps.csv", lambda: _hyp_table("csv"), _hyp_load, _hyp_check, lambda: _table_bytes(_hyp_rows(), "csv")),
+    Reader("hypotheses parquet", "hyps.parquet", lambda: _hyp_table("parquet"), _hyp_load, _hyp_check, lambda: _table_bytes(_hyp_rows(), "parquet")),
+    Reader("YCB-Video -meta.mat", "000001-meta.mat", _meta_bytes, _meta_load, _meta_check, lambda: _mat_bytes(_meta_dict())),
+    Reader("colour PNG", "000001-color.png", lambda: _png("color"), _color_load, _color_check, lambda: _png_bytes(np.uint8, (H, W, 3), 0)),
+    Reader("depth PNG", "000001-depth.png", lambda: _png("depth"), _depth_load, _depth_check, lambda: _png_bytes(np.uint16, (H, W), 0)),
+    Reader("model points.xyz", "points.xyz", lambda: damaged_lines(_xyz_lines()).map(str.encode).flatmap(damaged_bytes), _xyz_load, _xyz_check, lambda: _text(_xyz_lines())),
+    Reader("MHPE weights file", "model.pt", _ckpt_bytes, _ckpt_load, _ckpt_check, lambda: _ckpt_file(_ckpt_cfg(), CKPT_FORMATS[0])),
 ]
 
 
@@ -317,13 +353,46 @@ class Crash(AssertionError):
     pass
 
 
-SLOW_S = 10.0  # an input that takes longer than this to load or refuse counts as a hang
+# A damaged input that takes longer than SLOW_FACTOR references to load or refuse counts as a hang.
+# The reference is measured on this machine, in this process: the slower of the reader's first load
+# of its valid input (its imports, a helper process) and starting a Python that imports numpy and
+# scipy (what a respawned .mat helper costs), so the limit follows the machine's speed and load.
+SLOW_FACTOR = 20
+_reference_s: dict[str, float] = {}
+
+
+def _time_load(reader: Reader, data: bytes):
+    import time
+
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / reader.filename
+        p.write_bytes(data)
+        t0 = time.perf_counter()
+        result = reader.load(p)
+        return time.perf_counter() - t0, result
+
+
+def reference_s(reader: Reader) -> float:
+    if "python" not in _reference_s:
+        import subprocess
+        import sys
+        import time
+
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-c", "import numpy, scipy.io"], check=True)
+        _reference_s["python"] = time.perf_counter() - t0
+    if reader.name not in _reference_s:
+        seconds, result = _time_load(reader, reader.valid())
+        reader.check(result)  # the reference input is one the reader accepts
+        _reference_s[reader.name] = max(seconds, _reference_s["python"])
+    return _reference_s[reader.name]
 
 
 def try_input(reader: Reader, data: bytes) -> str:
     """'loaded' or 'refused'; raises Crash on any other exception, an invalid result or a hang."""
     import time
 
+    slow_s = SLOW_FACTOR * reference_s(reader)
     with tempfile.TemporaryDirectory() as d:
         p = Path(d) / reader.filename
         p.write_bytes(data)
@@ -338,8 +407,9 @@ def try_input(reader: Reader, data: bytes) -> str:
         except Exception as exc:
             raise Crash(f"{reader.name}: {type(exc).__name__}: {exc}") from exc
         finally:
-            if time.perf_counter() - t0 > SLOW_S:
-                raise Crash(f"{reader.name}: took {time.perf_counter() - t0:.0f} s on a {len(data)}-byte input (a hang)")
+            if time.perf_counter() - t0 > slow_s:
+                raise Crash(f"{reader.name}: took {time.perf_counter() - t0:.1f} s on a {len(data)}-byte input, over {SLOW_FACTOR} x this machine's "
+                            f"reference {reference_s(reader):.2f} s (a hang)")
         try:
             reader.check(result)
         except AssertionError as exc:

@@ -3,6 +3,7 @@ hypotheses in the image and 3D views and the error series (tests/browser.py meas
 
 import pickle
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -17,26 +18,30 @@ from workbench.pipeline import RunConfig, run  # noqa: E402
 
 pytestmark = pytest.mark.skipif(browser.available() is not None, reason=f"no browser check: {browser.available()}")
 
-# What a correct recording draws at frame 0 (measured: ~800, ~340, ~260, ~1,600 pixels).
-MIN_PIXELS = {"3d_active": 200, "image_active": 100, "image_inactive": 100, "translation_error_series": 500}
+MIN_PIXELS = browser.MIN_PIXELS
+HYPOTHESES = ("3d_active", "image_active")
 
 
-def _shoot(tmp_path, name, in_process=False):
+def _record(out, name, in_process=False):
     ds = SyntheticDataset(SyntheticConfig(frames=25, seed=1))
-    res = run(ds, RunConfig(out=tmp_path, name=name, frontend="simulated", progress=False, plots=False, record_in_process=in_process))
-    png = tmp_path / f"{name}.png"
-    console = browser.screenshot(res.folder / "recording.rrd", png)
-    return browser.drawn(png), console
+    res = run(ds, RunConfig(out=out, name=name, frontend="simulated", progress=False, plots=False, record_in_process=in_process))
+    return res.folder / "recording.rrd"
 
 
-def test_viewer_draws_hypotheses_and_errors(tmp_path):
-    got, console = _shoot(tmp_path, "ok")
-    assert not any("Rerun has crashed" in ln for ln in console)
-    for key, least in MIN_PIXELS.items():
-        assert got[key] >= least, (key, got)
+@pytest.fixture(scope="module")
+def good(tmp_path_factory):
+    """A correct recording, watched until everything it should draw is drawn."""
+    out = tmp_path_factory.mktemp("browser")
+    return browser.watch(_record(out, "ok"), out / "ok.png", browser.at_least(MIN_PIXELS))
 
 
-def test_check_fails_when_arrays_lose_their_nested_non_null_flags(tmp_path, monkeypatch):
+def test_viewer_draws_hypotheses_and_errors(good):
+    print(good)
+    short = {k: f"{good.counts[k]} < {least}" for k, least in MIN_PIXELS.items() if good.counts[k] < least}
+    assert not short and not good.crashed, f"pixels below the minimum: {short}; {good}"
+
+
+def test_check_fails_when_arrays_lose_their_nested_non_null_flags(good, tmp_path, monkeypatch):
     # The bug found in review: pyarrow arrays that went through pickle lose the nullability of
     # nested fields; the viewer then draws no Points3D / Points2D, and nothing reports an error.
     # The writer builds its archetypes itself now (nothing crosses a pickle), so the bug is made
@@ -59,5 +64,19 @@ def test_check_fails_when_arrays_lose_their_nested_non_null_flags(tmp_path, monk
         rec.log(entity, batches, static=static)
 
     monkeypatch.setattr(rrd, "_emit", pickled)
-    got, _ = _shoot(tmp_path, "broken", in_process=True)
-    assert got["3d_active"] < MIN_PIXELS["3d_active"] and got["image_active"] < MIN_PIXELS["image_active"], got
+    rec = _record(tmp_path, "broken", in_process=True)
+    assert good.met, f"the correct recording did not draw in time, so absence cannot be judged: {good}"
+    # Absence is judged once the page has drawn its error series (the recording is loaded) and then
+    # had as long again as a correct recording needed in all on this machine; stops if hypotheses show.
+    series_at: list[float] = []
+
+    def judged(c):
+        now = time.monotonic()
+        if c["translation_error_series"] >= MIN_PIXELS["translation_error_series"] and not series_at:
+            series_at.append(now)
+        return any(c[k] >= MIN_PIXELS[k] for k in HYPOTHESES) or bool(series_at and now - series_at[0] >= good.waited_s)
+
+    shot = browser.watch(rec, tmp_path / "broken.png", judged)
+    print(shot)
+    assert all(c[k] < MIN_PIXELS[k] for _, c in shot.history for k in HYPOTHESES), f"hypotheses drawn from a broken recording: {shot}"
+    assert series_at and shot.met, f"the viewer never drew the error series of the broken recording: {shot}"

@@ -57,7 +57,9 @@ def test_open_moves_a_viewer_to_the_frame(default_run):
     with viewer.headless_viewer() as (client, url):
         p = _cli(default_run, "--open", frame, "--url", url)
         assert p.returncode == 0, p.stderr
-        state = client.get_state()
-        rec = next(r for r in state.recordings if r.store_id == state.active_recording)
-        assert rec.current_timeline == "frame" and rec.current_time == frame, rec
-        assert open_in_viewer(default_run, 3, url) is not None and next(r for r in client.get_state().recordings if r.store_id == state.active_recording).current_time == 3
+        # the viewer applies commands in its own frame loop: wait for the state, not a fixed time
+        state = viewer.wait_for(client, lambda s: viewer.shown_time(s) == ("frame", frame))
+        assert viewer.shown_time(state) == ("frame", frame), state
+        assert open_in_viewer(default_run, 3, url) is not None
+        again = viewer.wait_for(client, lambda s: viewer.shown_time(s) == ("frame", 3))
+        assert again.active_recording == state.active_recording and viewer.shown_time(again) == ("frame", 3), again

@@ -88,8 +88,8 @@ def _process(*args):
 
 
 def _wait_parts(folder: Path, n: int, proc, timeout=300):
-    t0 = time.time()
-    while time.time() - t0 < timeout:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
         if len(list((folder / "parts").glob("hypotheses-*.parquet"))) >= n:
             return
         assert proc.poll() is None, proc.communicate()
@@ -182,11 +182,11 @@ def test_a_filling_disk_stops_the_run_cleanly_and_keeps_what_was_written(tmp_pat
 
 def test_output_folder_problems_are_one_line_errors_before_any_work(tmp_path):
     (tmp_path / "f").write_text("x")
+    missing = tmp_path / "no-such-dataset"  # refused before the dataset is opened: its own error would come first otherwise
     for out, msg in ((tmp_path / "f", "is a file, not a folder"), (Path("/proc/workbench-test"), "cannot write to")):
-        t0 = time.perf_counter()
-        p = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--frames", "300", "--out", str(out)], capture_output=True, text=True)
-        assert p.returncode == 2 and msg in p.stderr and len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr, p.stderr
-        assert time.perf_counter() - t0 < 30  # refused up front, not after 300 frames
+        for data in ("synthetic", missing):
+            p = subprocess.run([sys.executable, "-m", "workbench.process", str(data), "--frames", "300", "--out", str(out)], capture_output=True, text=True, timeout=600)
+            assert p.returncode == 2 and msg in p.stderr and len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr, p.stderr
 
 
 def test_a_full_disk_stops_the_run_cleanly(tmp_path):

@@ -7,6 +7,7 @@ import contextlib
 import glob
 import os
 import sys
+import time
 from pathlib import Path
 
 from browser import free_port  # tests/ is on the path: pytest puts it there, and it is this script's folder
@@ -43,19 +44,38 @@ def headless_viewer():
             client.quit()
 
 
-def screenshot(rrd: Path, frame: int, out: Path, width: int = 1600) -> None:
-    """The recording's default layout at `frame`, saved as a PNG `width` pixels wide."""
-    import time
+def shown_time(state):
+    """(timeline, time) of the active recording, None while no recording is active or it is loading."""
+    rec = next((r for r in state.recordings if r.store_id == state.active_recording), None)
+    return None if rec is None or state.loading else (rec.current_timeline, rec.current_time)
 
+
+def wait_for(client, condition, limit_s: float = 180.0, every_s: float = 0.3):
+    """Poll `client.get_state()` until `condition(state)` holds or `limit_s` runs out; the last state."""
+    t0 = time.monotonic()
+    while True:
+        state = client.get_state()
+        if condition(state) or time.monotonic() - t0 > limit_s:
+            return state
+        time.sleep(every_s)
+
+
+def screenshot(rrd: Path, frame: int, out: Path, width: int = 1600, limit_s: float = 180.0) -> None:
+    """The recording's default layout at `frame`, saved as a PNG `width` pixels wide: taken once the
+    viewer shows the frame and two screenshots in a row are the same (the 3D view has settled)."""
     import cv2
+    import numpy as np
 
     with headless_viewer() as (client, _):
         client.open(str(Path(rrd).resolve()))
+        wait_for(client, lambda s: shown_time(s) is not None, limit_s)
         client.set_time("frame", sequence=int(frame), play_state="paused")
-        time.sleep(3)  # a few frames of painting: the 3D view settles
-        png = client.take_screenshot()
-    import numpy as np
-
+        state = wait_for(client, lambda s: shown_time(s) == ("frame", int(frame)), limit_s)
+        if shown_time(state) != ("frame", int(frame)):
+            raise RuntimeError(f"the viewer did not reach frame {frame} in {limit_s:.0f} s: {state}")
+        t0, last, png = time.monotonic(), None, client.take_screenshot()
+        while png != last and time.monotonic() - t0 < limit_s:
+            last, png = png, client.take_screenshot()
     img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
     if img.shape[1] > width:
         img = cv2.resize(img, (width, round(img.shape[0] * width / img.shape[1])), interpolation=cv2.INTER_AREA)
