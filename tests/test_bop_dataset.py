@@ -261,3 +261,36 @@ def test_missing_or_corrupt_images_are_skipped_and_named(generated_bop, tmp_path
     assert "depth/000002.png" in skipped[1].reason and "000002" in skipped[1].source
     with pytest.raises(DatasetError, match="scene 5 of split 'test' not found"):
         BopDataset(root, 5)
+
+
+def test_add_s_is_decided_once_from_the_models_symmetry_for_bop_named_objects(generated_bop, tmp_path):
+    """Objects named obj_XXXXXX (no classes.txt) are symmetric only by models_info.json: the
+    tables, evaluate and failures all score those with ADD-S (evaluate once decided by name and
+    scored them with ADD)."""
+    import shutil
+
+    import polars as pl
+
+    from workbench.evaluate import evaluate
+    from workbench.metrics import auc
+
+    root = tmp_path / "bop"
+    shutil.copytree(generated_bop, root)
+    (root / "classes.txt").unlink()
+    p = subprocess.run([sys.executable, "-m", "workbench.process", str(root), "--scene", "0", "--odometry", str(root / "trajectories/odometry/000000.txt"),
+                        "--frontend", "simulated", "--out", str(tmp_path), "--name", "r", "--backend", "max-mixture", "--no-record", "--no-plots"],
+                       capture_output=True, text=True)  # fmt: skip
+    assert p.returncode == 0, p.stderr[-2000:]
+    ds = BopDataset(root, 0)
+    want = sorted(n for n, m in ds.models.items() if m.symmetry.adds)
+    assert want and all(n.startswith("obj_") for n in want)  # by name, none of these would be ADD-S
+    run = tmp_path / "r"
+    ann = pl.read_parquet(run / "annotations.parquet")
+    assert sorted(ann.filter(pl.col("adds"))["object"].unique().to_list()) == want
+    r = evaluate(run, threshold=0.5)
+    assert r["symmetric_classes_for_add_s"] == want
+    best = pl.read_parquet(run / "hypotheses.parquet").group_by("frame", "object").agg(pl.col("add_s_m").min(), pl.col("add_m").min())
+    for name in want:
+        b = best.filter(pl.col("object") == name)
+        assert r["add_s_auc"][name] == pytest.approx(auc(b["add_s_m"].to_numpy(), 0.5))
+    assert any(r["add_s_auc"][n] != pytest.approx(r["add_auc"][n]) for n in want)  # ADD-S is not ADD for them

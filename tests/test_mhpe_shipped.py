@@ -169,13 +169,16 @@ def test_equal_weights_switch(tmp_path):
     assert json.loads((tmp_path / "e/summary.json").read_text())["frontend_model"]["hypothesis_weights"] == "equal"
 
 
-def test_ycbv_root_defaults_to_the_simulator_and_says_why(tmp_path, ycbv_root):
-    tr = ycbv_root / "trajectories"
-    p = subprocess.run([sys.executable, "-m", "workbench.process", str(ycbv_root), "--video", "0050", "--frames", "2", "--odometry", str(tr / "orbslam3_odometry/0050.txt"),
-                        "--out", str(tmp_path), "--name", "y", "--backend", "max-mixture", "--no-record"], capture_output=True, text=True)  # fmt: skip
+def test_a_dataset_no_shipped_model_knows_defaults_to_the_simulator_and_says_why(tmp_path, ycbv_root):
+    # the built-in scene with YCB-Video's meshes x5: neither shipped model knows those sizes
+    p = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--models", str(ycbv_root / "models"), "--frames", "2",
+                        "--out", str(tmp_path), "--name", "y", "--backend", "max-mixture", "--no-record", "--no-plots"], capture_output=True, text=True)  # fmt: skip
     assert p.returncode == 0, p.stderr
-    assert "front end: the ambiguity simulator, since no MHPE model of this dataset's classes ships" in p.stdout
+    assert "front end: the ambiguity simulator, since no shipped MHPE model knows the objects of the built-in scene with --models" in p.stdout
     assert json.loads((tmp_path / "y/summary.json").read_text())["frontend"] == "simulated"
+    bad = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--models", str(ycbv_root / "models"), "--frames", "2", "--frontend", "mhpe",
+                          "--out", str(tmp_path), "--name", "z", "--no-record"], capture_output=True, text=True)  # fmt: skip
+    assert bad.returncode == 2 and "no shipped MHPE model knows this dataset's objects" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_shipped_weights_are_accurate_on_held_out_renders():

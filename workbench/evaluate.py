@@ -5,8 +5,9 @@ end's copy). Per class and "All" pooled: the area under the accuracy-vs-threshol
 threshold, integrated exactly and scaled to 0-100; an error above it and a missed object count as
 failures. The threshold is PoseCNN's 0.1 m scaled to the dataset's objects: 0.1 m for YCB-Video,
 0.5 m for the built-in scene (its objects are YCB-sized shapes x5); --threshold overrides. Reported for the best hypothesis of each set (the paper's Table I), for every branch,
-and for the first branch. ADD(-S) uses ADD-S for the symmetric classes (PoseCNN's five for
-YCB-Video; the built-in scene's can, box, bowl and clamp) and ADD for the rest.
+and for the first branch. ADD(-S) uses ADD-S for the classes the run's tables scored with it
+(`add_s_m`, decided once from each model's symmetry: PoseCNN's five for YCB-Video, the built-in
+scene's can, box, bowl and clamp, a BOP dataset's models_info.json) and ADD for the rest.
 Beside them the BOP 2019 challenge's MSSD and MSPD average recall (workbench.bop_metrics), best
 of each set, per branch and first branch: they need the true poses, the models and the camera,
 which the run folder does not hold, so the run's dataset is rebuilt without images: the built-in
@@ -62,6 +63,18 @@ def error_table(hyp: pl.DataFrame, annotations: pl.DataFrame, extra: tuple[str, 
     grid = annotations.select("frame", "object").unique().join(pl.DataFrame({"hypothesis": list(range(n))}), how="cross")
     cols = ["frame", "object", "hypothesis", "add_m", "adds_m", *extra]
     return grid.join(hyp.select(cols), on=["frame", "object", "hypothesis"], how="left"), n
+
+
+def _by_name_adds() -> pl.Expr:
+    return pl.col("object").map_elements(lambda o: symmetry_for(o).adds, return_dtype=pl.Boolean)
+
+
+def symmetric_classes(annotations: pl.DataFrame) -> list[str]:
+    """The classes scored with ADD-S: as the run's tables recorded them (annotations' `adds`,
+    from each model's symmetry), by name for tables without it."""
+    if "adds" in annotations.columns:
+        return sorted(annotations.filter(pl.col("adds"))["object"].unique().to_list())
+    return sorted(o for o in annotations["object"].unique().to_list() if symmetry_for(o).adds)
 
 
 def _by_class(df: pl.DataFrame, score: Callable[[pl.DataFrame], float]) -> dict[str, float]:
@@ -196,20 +209,23 @@ def evaluate(folder: Path, threshold: float | None = None, dataset: str | None =
     if not threshold > 0:
         raise ValueError(f"threshold must be > 0 m, got {threshold}")
     gt, unavailable = None, None
+    # ADD or ADD-S per object was decided once, from the model's symmetry, when the run wrote its
+    # tables (add_s_m; annotations' adds): read, never decided again here
+    own = ("add_s_m",) if "add_s_m" in hyp.columns else ()
     try:
         missing = [c for c in POSE_COLUMNS if c not in hyp.columns]
         if missing:
             raise ValueError(f"{folder / 'hypotheses.parquet'} has no pose columns {', '.join(missing)}")
         gt = run_ground_truth(folder, set(ann["frame"].unique().to_list()), dataset, models, trajectory)
-        errs, n = error_table(hyp.join(bop_errors(hyp, ann, gt), on=["frame", "object", "hypothesis"], how="left"), ann, ("mssd_m", "mspd_px"))
+        errs, n = error_table(hyp.join(bop_errors(hyp, ann, gt), on=["frame", "object", "hypothesis"], how="left"), ann, ("mssd_m", "mspd_px", *own))
         errs = with_bop_scales(errs, gt)
     except (OSError, ValueError, WorkbenchError) as exc:
         if dataset is not None or models is not None or trajectory is not None:
             raise
         gt, unavailable = None, str(exc)  # the ADD / ADD-S scores do not need it
-        errs, n = error_table(hyp, ann)
-    sym = pl.col("object").map_elements(lambda o: symmetry_for(o).adds, return_dtype=pl.Boolean)
-    errs = errs.with_columns(pl.when(sym).then(pl.col("adds_m")).otherwise(pl.col("add_m")).alias("add_s_m"))
+        errs, n = error_table(hyp, ann, own)
+    if not own:  # a table written by hand: ADD-S by the class's name
+        errs = errs.with_columns(pl.when(_by_name_adds()).then(pl.col("adds_m")).otherwise(pl.col("add_m")).alias("add_s_m"))
     bop_cols = [pl.col("mssd_m").min(), pl.col("mspd_px").min(), pl.col("diameter_m").first(), pl.col("image_width").first()] if gt is not None else []
     best = errs.group_by("frame", "object").agg(pl.col("add_m").min(), pl.col("adds_m").min(), pl.col("add_s_m").min(), *bop_cols)
     no_bop = {"mssd_recall": None, "mspd_recall": None}
@@ -230,7 +246,7 @@ def evaluate(folder: Path, threshold: float | None = None, dataset: str | None =
             "unavailable": unavailable,
         },
         "per_branch": {},
-        "symmetric_classes_for_add_s": sorted(o for o in ann["object"].unique().to_list() if symmetry_for(o).adds),
+        "symmetric_classes_for_add_s": symmetric_classes(ann),
     }
     for j in range(n):
         b = errs.filter(pl.col("hypothesis") == j)

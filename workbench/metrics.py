@@ -24,6 +24,20 @@ def adds_error(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray, tree: cK
     return float(d.mean())
 
 
+def hypothesis_errors(poses: np.ndarray, T_gt: np.ndarray, points: np.ndarray, tree: cKDTree) -> tuple[np.ndarray, np.ndarray]:
+    """ADD and ADD-S (each (H,)) of all hypotheses `poses` (H, 4, 4) of one object at once: the
+    same definitions as `add_error` and `adds_error`, one KD-tree query for every hypothesis (the
+    tree of `points`, built once per model)."""
+    poses = np.asarray(poses, dtype=np.float64)
+    gt = points @ T_gt[:3, :3].T + T_gt[:3, 3]
+    est = np.einsum("hij,mj->hmi", poses[:, :3, :3], points) + poses[:, None, :3, 3]
+    add = np.linalg.norm(est - gt[None], axis=2).mean(axis=1)
+    # the true points in each estimate's object frame: R_h^T (gt - t_h)
+    local = np.einsum("hji,hmj->hmi", poses[:, :3, :3], gt[None] - poses[:, None, :3, 3])
+    d, _ = tree.query(local.reshape(-1, 3), k=1)
+    return add, d.reshape(len(poses), -1).mean(axis=1)
+
+
 POSECNN_THRESHOLD_M = 0.1  # PoseCNN's AUC threshold, for YCB-sized objects
 
 

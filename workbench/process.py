@@ -104,15 +104,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.frontend is None:
         args.frontend, frontend_note = default_frontend(args)
     if args.frontend == "mhpe" and args.weights is None:
-        from workbench.frontends.mhpe.frontend import SHIPPED_WEIGHTS
-
-        if args.dataset != "synthetic" or args.models is not None:
-            print("error: the shipped MHPE model knows the built-in scene's shapes only: pass --weights CKPT trained on this dataset's classes, or --frontend simulated", file=sys.stderr)
+        shipped = shipped_model(args)
+        if shipped is None:
+            print("error: no shipped MHPE model knows this dataset's objects (the two ship for the built-in scene and YCB-Video's 21 objects): "
+                  "pass --weights CKPT trained on its classes (python -m workbench.train MODELS), or --frontend simulated", file=sys.stderr)  # fmt: skip
             return 2
-        if not SHIPPED_WEIGHTS.is_file():
-            print(f"error: the shipped MHPE model {SHIPPED_WEIGHTS} is missing (a broken install?): reinstall, or pass --weights / --frontend simulated", file=sys.stderr)
+        if not shipped.is_file():
+            print(f"error: the shipped MHPE model {shipped} is missing (a broken install?): reinstall, or pass --weights / --frontend simulated", file=sys.stderr)
             return 2
-        args.weights = SHIPPED_WEIGHTS
+        args.weights = shipped
     with contextlib.ExitStack() as held:
         if args.name:  # the folder is known: locked before the dataset is even opened
             problem = _lock(held, args.out, args.name, argv)
@@ -239,17 +239,46 @@ def check_limits(args) -> str | None:
     return None
 
 
+def shipped_model(args) -> Path | None:
+    """The shipped MHPE model whose classes hold the dataset's objects: the built-in shapes' (the
+    built-in scene, or a root written from it), YCB-Video's (a YCB-Video root, a BOP root of its
+    objects such as BOP's ycbv, whose models are registered onto the training meshes); else None."""
+    from workbench.frontends.mhpe.frontend import SHIPPED_WEIGHTS, SHIPPED_YCBV_WEIGHTS
+    from workbench.objects import BUILTIN_NAMES, YCBV_CLASSES
+
+    if args.dataset == "synthetic":
+        return SHIPPED_WEIGHTS if args.models is None else None
+    fmt = args.format or next((n for n, f in DATASETS.items() if f.detect(args.dataset)), None)
+    from workbench.errors import WorkbenchError
+
+    names: list[str] = []
+    try:  # an unreadable class list is reported when the dataset is opened
+        if fmt == "ycbv" and (Path(args.dataset) / "classes.txt").is_file():
+            from workbench.datasets.ycbv import read_classes
+
+            names = read_classes(Path(args.dataset) / "classes.txt")
+        elif fmt == "bop":
+            from workbench.datasets.bop import bop_class_names
+
+            names = bop_class_names(Path(args.dataset))
+    except WorkbenchError:
+        pass
+    if names and set(names) <= set(YCBV_CLASSES):
+        return SHIPPED_YCBV_WEIGHTS
+    if names and set(names) <= set(BUILTIN_NAMES):
+        return SHIPPED_WEIGHTS
+    return None
+
+
 def default_frontend(args) -> tuple[str, str | None]:
-    """MHPE where a model of the dataset's classes ships (the built-in shapes), else the simulator, saying why."""
+    """MHPE where a model of the dataset's classes ships (the built-in shapes, YCB-Video's objects), else the simulator, saying why."""
     if args.hypotheses_file is not None:
         return ("bop" if _is_bop_csv(args.hypotheses_file) else "file"), None
-    if args.weights is not None:
-        return "mhpe", None
-    if args.dataset == "synthetic" and args.models is None:
+    if args.weights is not None or shipped_model(args) is not None:
         return "mhpe", None
     what = "the built-in scene with --models" if args.dataset == "synthetic" else "this dataset"
-    return "simulated", (f"front end: the ambiguity simulator, since no MHPE model of {what}'s classes ships "
-                         "(train one with python -m workbench.train and pass --weights, or say --frontend simulated to silence this)")
+    return "simulated", (f"front end: the ambiguity simulator, since no shipped MHPE model knows the objects of {what} "
+                         "(train one with python -m workbench.train MODELS and pass --weights, or say --frontend simulated to silence this)")
 
 
 def _is_bop_csv(path: Path) -> bool:

@@ -29,7 +29,7 @@ from scipy.spatial import cKDTree
 from workbench.backend.slam import ObjectSlam
 from workbench.geometry import inv, matrix_to_quat, rotation_angle_deg
 from workbench.layout import RunFolder
-from workbench.metrics import add_error, adds_error
+from workbench.metrics import hypothesis_errors
 from workbench.records import FrameErrors, FrameResult, ObjectModel
 
 NULL_COMPONENT = -1  # the `hypothesis` of the null component's row in choices.parquet
@@ -75,7 +75,7 @@ FRAME_SCHEMA = {
     "observations": pl.Int64,
     "seconds": pl.Float64,
 }
-ANNOTATION_SCHEMA = {"frame": pl.Int64, "object": pl.String, "has_hypotheses": pl.Boolean}
+ANNOTATION_SCHEMA = {"frame": pl.Int64, "object": pl.String, "has_hypotheses": pl.Boolean, "adds": pl.Boolean}  # adds: scored with ADD-S (its model's symmetry)
 
 
 class PoseQuality:
@@ -85,11 +85,13 @@ class PoseQuality:
         self.models = models
         self._trees: dict[str, cKDTree] = {}
 
-    def __call__(self, name: str, T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float, float]:
+    def __call__(self, name: str, poses: np.ndarray, T_gt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """ADD, ADD-S (m) and rotation error (deg) of every hypothesis of one object, each (H,)."""
         pts = self.models[name].points
         if name not in self._trees:
             self._trees[name] = cKDTree(pts)
-        return add_error(T_est, T_gt, pts), adds_error(T_est, T_gt, pts, self._trees[name]), rotation_angle_deg(T_est[:3, :3], T_gt[:3, :3])
+        add, adds = hypothesis_errors(poses, T_gt, pts, self._trees[name])
+        return add, adds, np.array([rotation_angle_deg(T[:3, :3], T_gt[:3, :3]) for T in poses])
 
 
 def _components(n: int, null: int | None) -> list[tuple[int, int]]:
@@ -148,23 +150,25 @@ class RunTables:
         seen = {h.object for h in res.hypotheses}
         for d in frame.detections:
             if d.object in frame.gt_object_poses:
-                self.annotations.append({"frame": frame.index, "object": d.object, "has_hypotheses": d.object in seen})
+                m = self.models.get(d.object)
+                self.annotations.append({"frame": frame.index, "object": d.object, "has_hypotheses": d.object in seen, "adds": None if m is None else m.symmetry.adds})
         new = []
         for h in res.hypotheses:
             gt = frame.gt_object_poses.get(h.object)
             w = h.weights_or_equal()
             icp = (res.icp or {}).get(h.object)
+            scored = gt is not None and h.object in self.models
+            if scored:
+                add, adds, rot = self.quality(h.object, h.poses, gt)
+                add_s = adds if self.models[h.object].symmetry.adds else add
             for j, T in enumerate(h.poses):
                 q = matrix_to_quat(T[:3, :3])
-                add = adds = add_s = rot = None
-                if gt is not None and h.object in self.models:
-                    add, adds, rot = self.quality(h.object, T, gt)
-                    add_s = adds if self.models[h.object].symmetry.adds else add
                 new.append({
                     "frame": frame.index, "image_id": frame.image_id, "object": h.object, "hypothesis": j,
                     "qw": q[0], "qx": q[1], "qy": q[2], "qz": q[3],
                     "tx": T[0, 3], "ty": T[1, 3], "tz": T[2, 3], "weight": float(w[j]),
-                    "add_m": add, "adds_m": adds, "add_s_m": add_s, "rotation_error_deg": rot,
+                    **({"add_m": float(add[j]), "adds_m": float(adds[j]), "add_s_m": float(add_s[j]), "rotation_error_deg": float(rot[j])} if scored
+                       else {"add_m": None, "adds_m": None, "add_s_m": None, "rotation_error_deg": None}),
                     "icp_fitness": icp[j].fitness if icp else None,
                     "icp_rmse_m": icp[j].inlier_rmse if icp else None,
                 })  # fmt: skip
