@@ -11,9 +11,12 @@ Needs Debian's `chromium` and the `playwright` package (the `test` extra); never
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import http.server
+import os
 import shutil
+import signal
 import socket
 import socketserver
 import subprocess
@@ -105,7 +108,7 @@ def watch(recording: Path, out: Path, until: Callable[[dict[str, int]], bool], l
     web, grpc = free_port(), free_port()
     rerun = Path(sys.executable).parent / "rerun"
     srv = subprocess.Popen([str(rerun), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web), "--port", str(grpc)],
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
     console: list[str] = []
     history: list[tuple[float, dict[str, int]]] = []
     counts: dict[str, int] = {}
@@ -138,8 +141,9 @@ def watch(recording: Path, out: Path, until: Callable[[dict[str, int]], bool], l
                 seen = len(console)
                 page.wait_for_timeout(every_s * 1000)  # the page keeps drawing meanwhile
             browser.close()
-    finally:
-        srv.terminate()
+    finally:  # the venv's `rerun` is a Python wrapper: end its group, or the server it starts outlives it
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(srv.pid, signal.SIGTERM)
         srv.wait(10)
         httpd.shutdown()
         httpd.server_close()
