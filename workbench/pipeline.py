@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from workbench import plots, rrd, runlock
+from workbench import rrd, runlock
 from workbench.backend import TRAJECTORY_COLORS, color_of, default_backends
 from workbench.backend.archive import ObservationArchive
 from workbench.backend.maxmix import NullHypothesis
@@ -391,6 +391,8 @@ def _write_outputs(state: RunState, summary: dict) -> None:
         write_tum(run.trajectory(name), st, slam.cameras())
     if not (config.plots and have_gt and backends and len(st) >= 2):
         return
+    from workbench import plots  # matplotlib only for runs that plot
+
     run.plots.mkdir(exist_ok=True)
     frames = np.array(state.frames_done)
     nan = lambda v: np.nan if v is None else v  # noqa: E731
