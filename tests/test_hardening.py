@@ -124,6 +124,25 @@ def test_sigkill_keeps_a_valid_recording_and_the_tables_so_far(tmp_path):
     (tmp_path / "kill.json").write_text(json.dumps({"finished": len(done), "recorded": len(rec & set(done))}))
 
 
+def test_a_writer_that_dies_mid_run_makes_the_run_exit_non_zero(tmp_path):
+    """The recording writer process killed mid-run: the run finishes every frame and table, says in
+    summary.json and on stderr that recording.rrd is incomplete, and exits with code 4."""
+    import os
+
+    p = _process("synthetic", "--frames", 60, "--frontend", "simulated", "--out", tmp_path, "--name", "w", "--backend", "max-mixture", "--no-plots")
+    folder = tmp_path / "w"
+    _wait_parts(folder, 5, p)
+    writer = json.loads((folder / "run.lock").read_text())["writer"]
+    assert isinstance(writer, int) and writer != p.pid
+    os.kill(writer, signal.SIGKILL)
+    out, err = p.communicate(timeout=600)
+    assert p.returncode == 4, err[-2000:]
+    assert "recording writer process" in err and "incomplete" in err and "Traceback" not in err
+    s = json.loads((folder / "summary.json").read_text())
+    assert "incomplete" in s["recording_incomplete"] and s["frames"] == 60
+    assert pl.read_parquet(folder / "hypotheses.parquet")["frame"].n_unique() == 60
+
+
 def test_sigint_finishes_the_frame_and_writes_everything(tmp_path):
     p = _process("synthetic", "--frames", 400, "--out", tmp_path, "--name", "i", "--backend", "max-mixture", "--backend", "random")
     folder = tmp_path / "i"

@@ -87,6 +87,7 @@ class RunResult:
     skipped: list[SkippedFrame]
     interrupted: bool = False
     stopped: str | None = None  # why the run stopped early for its outputs (disk full), if it did
+    recording_incomplete: str | None = None  # why recording.rrd is incomplete (its writer died), if it is
 
 
 class _Interrupt:
@@ -286,12 +287,16 @@ def _finish(state: RunState) -> RunResult:
             rec.close()
         raise OutputError(f"writing the final outputs under {state.folder} failed ({exc.strerror or exc}); the recording and the per-frame "
                           f"table parts of the {len(state.frames_done)} finished frames are kept") from None
+    incomplete = None
     if rec is not None:
         rec.log_final({n: s.cameras()[:, :3, 3] for n, s in state.backends.items()}, {n: s.landmarks() for n, s in state.backends.items()})
-        rec.close()
-        if state.stopped is None and rrd.optimize_recording(state.recording_path) is None:
+        incomplete = rec.close()
+        if incomplete:  # the tables and summary are complete; the recording is not, and the summary says so
+            summary["recording_incomplete"] = incomplete
+            RunFolder(state.folder).summary.write_text(json.dumps(summary, indent=2))
+        elif state.stopped is None and rrd.optimize_recording(state.recording_path) is None:
             log.warning("could not optimise %s (kept as written, larger)", state.recording_path)
-    return RunResult(state.folder, summary, state.backends, state.frames_done, state.skipped, state.interrupted, state.stopped)
+    return RunResult(state.folder, summary, state.backends, state.frames_done, state.skipped, state.interrupted, state.stopped, incomplete)
 
 
 FAR_DIAMETERS = 1000.0  # a hypothesis this many object diameters away is not an estimate of a visible object

@@ -208,6 +208,9 @@ def _run(args, argv: list[str] | None, frontend_note: str | None, held: contextl
     if result.stopped:
         print(f"error: stopped after {result.summary['frames']} frames: {result.stopped}; the results of those frames are written and readable", file=sys.stderr)
         return 3
+    if result.recording_incomplete:
+        print(f"error: {result.recording_incomplete} (the tables and summary.json are complete; run again for a whole recording)", file=sys.stderr)
+        return 4
     return 0
 
 

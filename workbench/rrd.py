@@ -121,6 +121,7 @@ class Recorder:
         if connect_url is not None or serve:
             layout.columns_seconds = 0.5  # a live viewer should not wait for a whole batch
         self.layout = layout
+        self.path = path
         self.dead = False
         self._frames = 0
         if in_process:
@@ -184,16 +185,21 @@ class Recorder:
         """Each back end's final smoothed trajectory (positions) and landmarks."""
         self._send(("final", trajectories, landmarks))
 
-    def close(self, timeout: float = 600) -> None:
+    def close(self, timeout: float = 600) -> str | None:
+        """Finish the recording; returns why it is incomplete (its writer process died or hung), or None."""
         if self._writer is not None:
             self._writer.close()
-            return
+            return None
         try:
             self._w.send(("close",))
             self._w.close()
         except OSError:
             pass
         self._proc.join(timeout)
+        if self.dead or self._proc.exitcode != 0:
+            code = self._proc.exitcode
+            return f"the recording writer process {'did not finish' if code is None else f'stopped with exit code {code}'} before the end of the run: {self.path} is incomplete"
+        return None
 
 
 def _open_stream(path: str, connect_url: str | None, serve: bool):
