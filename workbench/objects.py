@@ -317,8 +317,9 @@ def model_offset(trained: np.ndarray, model: np.ndarray, diameter: float, iterat
     if best is None or best[2] > 0.02:
         return None
     R, t, fit = best
-    if same <= 1.1 * fit:  # the same frame (ICP on a sparse model wanders by a few mm): keep it exact
-        return np.eye(4), same
+    turn = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+    if same <= 1.1 * fit or (same < 0.02 and turn < 2 and np.linalg.norm(t) < 0.02 * diameter):
+        return np.eye(4), same  # the same frame (ICP on a sparse model slides by a few mm): keep it exact
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R.T, -R.T @ t
     return T, fit
