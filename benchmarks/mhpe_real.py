@@ -91,7 +91,7 @@ def frontend_speed(weights: Path | None, video: str = "0050", frame: int = 0, re
     for label, fast in (("fp32", False), ("bf16", True)):
         if fast and not cpu_has_bf16():
             continue
-        fe = MHPEFrontend(weights or SHIPPED_YCBV_WEIGHTS, ds.intrinsics, fast=fast)
+        fe = MHPEFrontend(weights or SHIPPED_YCBV_WEIGHTS, ds.intrinsics, engine="eager-bf16" if fast else "eager-fp32")
         fe(f)  # warm-up
         times = []
         for _ in range(repeats):

@@ -40,14 +40,15 @@ def inference(args) -> None:
     import torch
 
     from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
-    from workbench.frontends.mhpe.frontend import SHIPPED_WEIGHTS, MHPEFrontend
+    from workbench.frontends.mhpe.frontend import SHIPPED_WEIGHTS, MHPEFrontend, cpu_has_bf16
     from workbench.frontends.mhpe.model import MHPEConfig, MHPENet, save_checkpoint
 
     ds = SyntheticDataset(SyntheticConfig(frames=300))
     frame = ds.frame(150)
     print(f"frame 150 of the default run: {len(frame.detections)} detections")
     slow = MHPEFrontend(SHIPPED_WEIGHTS, ds.intrinsics, fast=False)
-    fast = MHPEFrontend(SHIPPED_WEIGHTS, ds.intrinsics, fast=True)
+    bf16 = "eager-bf16" if cpu_has_bf16() else "eager-fp32"  # this benchmark's fast mode is bf16 (ONNX Runtime: mhpe_engines.py)
+    fast = MHPEFrontend(SHIPPED_WEIGHTS, ds.intrinsics, engine=bf16)
     t_slow = median_seconds(lambda: slow(frame), args.repeats)
     t_fast = median_seconds(lambda: fast(frame), args.repeats)
     a, b = slow(frame), fast(frame)
@@ -59,7 +60,7 @@ def inference(args) -> None:
     paper = MHPENet(MHPEConfig(5, ds.classes, [m.diameter for m in ds.models.values()], trunk="resnet34", input="image")).eval()
     tmp = ROOT / "benchmarks" / "out" / "paper-image-model.ckpt"
     save_checkpoint(tmp, paper)
-    ps, pf = MHPEFrontend(tmp, ds.intrinsics, fast=False), MHPEFrontend(tmp, ds.intrinsics, fast=True)
+    ps, pf = MHPEFrontend(tmp, ds.intrinsics, fast=False), MHPEFrontend(tmp, ds.intrinsics, engine=bf16)
     t_ps = median_seconds(lambda: ps(frame), max(3, args.repeats // 3))
     t_pf = median_seconds(lambda: pf(frame), max(3, args.repeats // 3))
     print(f"paper layout (ResNet-34 over the 640x480 image, RoI Align 7x7): fp32 {1 / t_ps:.1f} fps, bf16 + channels-last {1 / t_pf:.1f} fps")

@@ -62,6 +62,7 @@ class RunConfig:
     hypotheses_file: Path | None = None
     weights: Path | None = None  # MHPE checkpoint or weights file; given, the front end is MHPE
     equal_weights: bool = False  # MHPE: ignore the learned hypothesis weights
+    mhpe_engine: str = "auto"  # MHPE: auto, eager-fp32, eager-bf16 or onnxruntime (workbench.frontends.mhpe.engine)
     expect_n: int | None = None  # refuse a checkpoint with another N
     simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
     slam: SlamParams = field(default_factory=SlamParams)

@@ -9,6 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.frontends.mhpe.engine import (
+    ENGINES, OrtNetwork, agrees, cpu_description, cpu_has_bf16, hypothesis_difference, tolerance,
+)
 from workbench.geometry import make_pose, quat_to_matrix
 from workbench.records import CameraIntrinsics, Frame, PoseHypotheses
 
@@ -22,41 +25,63 @@ SHIPPED_YCBV_WEIGHTS = SHIPPED_WEIGHTS.with_name("mhpe-ycbv.pt")
 MIN_WEIGHT = 1e-6  # softmax can underflow; the back ends need every weight > 0
 
 
-def file_digest(path: Path) -> str:
+def file_digest(path: Path, full: bool = False) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
-    return h.hexdigest()[:12]
+    return h.hexdigest() if full else h.hexdigest()[:12]
 
 
 class MHPEFrontend:
+    """`engine`: "auto" (default), "eager-fp32", "eager-bf16" or "onnxruntime"
+    (workbench.frontends.mhpe.engine says what each is and how "auto" picks one; `fast=False` is
+    "eager-fp32"). A mode that cannot run here (onnxruntime not installed, the export failed, an
+    image-input model) falls back to the fastest agreeing torch mode, with one warning, and
+    describe() says so. `cache`: where exported engine files go (default engine.cache_dir())."""
+
     name = "mhpe"
 
     def __init__(self, weights: Path, intrinsics: CameraIntrinsics, device: str | None = None, expect_n: int | None = None,
-                 fast: bool = True, equal_weights: bool = False):
+                 fast: bool = True, equal_weights: bool = False, engine: str = "auto", cache: Path | None = None):
         import torch
 
         from workbench.frontends.mhpe.model import class_points_of, load_checkpoint
 
+        if engine not in ENGINES:
+            raise ValueError(f"unknown MHPE engine {engine!r}; choose from {', '.join(ENGINES)}")
         self.torch = torch
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         self.model, state = load_checkpoint(weights, self.device, expect_n)
         self.model.to(self.device).eval()
-        # bf16 autocast + channels-last: 4x faster on a CPU with AMX / AVX-512 bf16, quaternions
-        # within 0.03 and translations within 1e-4 (relative) of fp32 (benchmarks/mhpe_speed.py).
-        self.bf16 = fast and self.device == "cpu" and cpu_has_bf16()
-        if self.bf16:
-            self.model = self.model.to(memory_format=torch.channels_last)
         self.classes = self.model.config.classes
         self.K = intrinsics
         self.weights = Path(weights)
         self.equal_weights = equal_weights or not self.model.config.weight_branch
-        self.digest = file_digest(self.weights)
+        self.sha256 = file_digest(self.weights, full=True)
+        self.digest = self.sha256[:12]
         self._warned: set[str] = set()
         self.class_points = class_points_of(state, self.model.config)  # the training meshes' points (newer files)
         self.offsets: dict[str, np.ndarray] = {}  # class -> T (trained frame <- dataset model frame), where they differ
         self.skipped_classes: dict[str, str] = {}  # class -> why its detections get no hypotheses
+        self.requested = engine if fast else "eager-fp32"
+        self.cache = Path(cache) if cache is not None else None
+        self.engine: str | None = None  # the mode in use, from the first frame with detections
+        self.fallback: str | None = None  # why a requested or candidate mode is not used
+        self.timings_ms: dict[str, float] = {}
+        self.differences: dict[str, dict] = {}
+        self.chosen_on: str | None = None
+        self._models = {"eager-fp32": self.model}
+        self._ort: OrtNetwork | None = None
+        self._onnx: dict | None = None
+        if self.device != "cpu":
+            self.engine = "eager-fp32" if self.requested in ("auto", "onnxruntime") else self.requested
+            if self.requested == "onnxruntime":
+                self._fall_back(f"onnxruntime runs on the CPU only, and this front end is on {self.device}")
+
+    @property
+    def bf16(self) -> bool:
+        return self.engine == "eager-bf16"
 
     def describe(self) -> dict:
         c = self.model.config
@@ -71,6 +96,19 @@ class MHPEFrontend:
             "hypothesis_weights": "equal" if self.equal_weights else "learned",
             "model_offsets": sorted(self.offsets),  # classes whose dataset model sits in another frame (registered)
             "skipped_classes": dict(self.skipped_classes),
+            "engine": {
+                "mode": self.engine,  # None: no frame with detections yet
+                "requested": self.requested,
+                "chosen_on": self.chosen_on,
+                "ms_per_frame": dict(self.timings_ms),
+                "max_difference_from_fp32": dict(self.differences),
+                "tolerance": tolerance(),
+                "fallback": self.fallback,
+                "onnx": self._onnx,
+                "device": self.device,
+                "cpu": cpu_description(),
+                "torch_threads": self.torch.get_num_threads(),
+            },
         }
 
     def __str__(self) -> str:
@@ -81,6 +119,136 @@ class MHPEFrontend:
         if key not in self._warned:
             self._warned.add(key)
             log.warning(msg, *args)
+
+    def _fall_back(self, why: str) -> None:
+        self.fallback = why
+        log.warning("%s: MHPE engine: %s; using the torch modes instead", self.weights, why)
+
+    # --- modes ------------------------------------------------------------------------------
+
+    def _candidates(self) -> list[str]:
+        """The modes to measure (auto), or the forced one; sets up onnxruntime where it is wanted."""
+        want = self.requested
+        if want in ("auto", "onnxruntime") and self._ort is None and self.fallback is None:
+            self._start_onnxruntime()
+        if want == "onnxruntime" and self._ort is not None:
+            return ["onnxruntime"]
+        if want in ("eager-fp32", "eager-bf16"):
+            return [want]
+        modes = ["eager-fp32"] + (["eager-bf16"] if cpu_has_bf16() else [])
+        return modes + (["onnxruntime"] if self._ort is not None else [])
+
+    def _start_onnxruntime(self) -> None:
+        from workbench.frontends.mhpe.engine import ONNX_PIN, ONNXRUNTIME_PIN, cache_dir, export_onnx
+
+        if self.model.config.input != "crop":
+            self._fall_back("onnxruntime runs crop models only, and this is a whole-image model")
+            return
+        try:
+            import onnxruntime  # noqa: F401
+        except ImportError:
+            self._fall_back(f"onnxruntime is not installed (pip install {ONNXRUNTIME_PIN})")
+            return
+        cache = self.cache or cache_dir()
+        try:
+            path, exported = export_onnx(self.model, self.sha256, cache)
+        except ImportError as exc:
+            self._fall_back(f"exporting to ONNX needs the {exc.name or 'onnx'} package (pip install {ONNX_PIN})")
+            return
+        except Exception as exc:  # noqa: BLE001  (any exporter failure: torch mode, said once)
+            self._fall_back(f"the ONNX export into {cache} failed ({type(exc).__name__}: {str(exc).splitlines()[0][:160] if str(exc) else ''})")
+            return
+        try:
+            self._ort = OrtNetwork(path, self.torch.get_num_threads())
+        except Exception as exc:  # noqa: BLE001  (a damaged cache file: export it again, once)
+            if exported:
+                self._fall_back(f"onnxruntime could not load {path} ({type(exc).__name__})")
+                return
+            path.unlink(missing_ok=True)
+            try:
+                path, exported = export_onnx(self.model, self.sha256, cache)
+                self._ort = OrtNetwork(path, self.torch.get_num_threads())
+            except Exception as exc2:  # noqa: BLE001
+                self._fall_back(f"onnxruntime could not load {path} ({type(exc2).__name__})")
+                return
+        self._onnx = {"file": str(path), "exported_now": exported, "onnxruntime": self._ort.version}
+        log.info("%s: MHPE engine: %s %s", self.weights, "exported" if exported else "reusing", path)
+
+    def _model_for(self, mode: str):
+        if mode == "eager-bf16" and mode not in self._models:
+            import copy
+
+            self._models[mode] = copy.deepcopy(self.model).to(memory_format=self.torch.channels_last)
+        return self._models.get(mode, self.model)
+
+    def _run(self, mode: str, frame: Frame, dets: list) -> list[PoseHypotheses]:
+        """One frame's hypotheses in `mode`, from the frame's arrays on."""
+        torch = self.torch
+        # ONNX Runtime has its own threads; the torch glue around it (a few small ops on R crops)
+        # runs on one: OpenMP's fork-join costs more than it saves there, and on a loaded machine
+        # each parallel region waits out a time slice (2 threads beside a nice'd job: 210 ms of
+        # glue a frame, one thread: 8 ms)
+        threads = torch.get_num_threads()
+        if mode == "onnxruntime":
+            torch.set_num_threads(1)
+        try:
+            with torch.inference_mode():
+                img, boxes, bidx, cls, K, depth = self._tensors(frame, dets)
+                if mode == "onnxruntime":
+                    m = self.model
+                    size = torch.tensor(img.shape[-1:-3:-1], dtype=boxes.dtype)
+                    rgb, d = m.crop(img, boxes, bidx, depth if m.config.depth else None)
+                    x, z_box = m.crop_input(rgb, d, cls)
+                    rot, trans, weight = self._ort(x, m.geometry(boxes, size, cls, K))
+                    out = m.decode(rot, trans, weight, boxes, cls, K, z_box)
+                else:
+                    m = self._model_for(mode)
+                    bf16 = mode == "eager-bf16"
+                    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                        if bf16 and m.config.input == "image":  # crop models convert their crops instead
+                            img = img.contiguous(memory_format=torch.channels_last)
+                        out = m(img, boxes, bidx, cls, K, depth)
+                return self._hypotheses(dets, *out)
+        finally:
+            torch.set_num_threads(threads)
+
+    def _choose(self, frame: Frame, dets: list) -> None:
+        import time
+
+        from workbench.frontends.mhpe import engine
+
+        modes = self._candidates()
+        self.chosen_on = f"frame {frame.index}" + (f" ({frame.source})" if frame.source else "") + f", {len(dets)} detections"
+        if len(modes) == 1:
+            self.engine = modes[0]
+            return
+        ref = None
+        for mode in modes:  # warm-up, and each mode's hypotheses
+            hyps = self._run(mode, frame, dets)
+            if ref is None:
+                ref = hyps
+            else:
+                self.differences[mode] = hypothesis_difference(ref, hyps)
+        times = {m: [] for m in modes}
+        for _ in range(engine.TIMING_REPEATS):  # in turn, so all modes see the same machine load
+            for mode in modes:
+                t0 = time.perf_counter()
+                self._run(mode, frame, dets)
+                times[mode].append(time.perf_counter() - t0)
+        self.timings_ms = {m: round(float(np.median(v)) * 1000, 2) for m, v in times.items()}
+        ok = [m for m in modes if m == "eager-fp32" or agrees(self.differences[m])]
+        self.engine = min(ok, key=self.timings_ms.get)
+        for m in modes:
+            if m != self.engine and m in self._models and m != "eager-fp32":
+                del self._models[m]
+        if self.engine != "onnxruntime":
+            self._ort = None
+        log.info("%s: MHPE engine %s (%s ms per frame; %s)", self.weights, self.engine,
+                 ", ".join(f"{m} {t:.1f}" for m, t in self.timings_ms.items()),
+                 ", ".join(f"{m} {d['rotation_deg']:.2g} deg / {d['translation_rel']:.1e} of the distance{'' if agrees(d) else ': too far'}"
+                           for m, d in self.differences.items()))  # fmt: skip
+
+    # --- frames -----------------------------------------------------------------------------
 
     def __call__(self, frame: Frame) -> list[PoseHypotheses]:
         if frame.rgb is None:
@@ -95,6 +263,11 @@ class MHPEFrontend:
                 self._warn_once(d.object, "%s: class %r is not among the model's classes; its detections are skipped", self.weights, d.object)
         if not dets:
             return []
+        if self.engine is None:
+            self._choose(frame, dets)
+        return self._run(self.engine, frame, dets)
+
+    def _tensors(self, frame: Frame, dets: list) -> tuple:
         torch = self.torch
         depth = None
         if self.model.config.depth:
@@ -103,15 +276,15 @@ class MHPEFrontend:
                 depth = torch.zeros(1, *frame.rgb.shape[:2], device=self.device)
             else:
                 depth = torch.from_numpy(np.asarray(frame.depth, dtype=np.float32))[None].to(self.device)
-        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
-            img = torch.from_numpy(np.ascontiguousarray(frame.rgb)).permute(2, 0, 1)[None].float().div(255.0).to(self.device)
-            if self.bf16 and self.model.config.input == "image":  # crop models convert their crops instead
-                img = img.contiguous(memory_format=torch.channels_last)
-            boxes = torch.tensor([d.box for d in dets], dtype=torch.float32, device=self.device)
-            bidx = torch.zeros(len(dets), dtype=torch.long, device=self.device)
-            cls = torch.tensor([self.classes.index(d.object) for d in dets], dtype=torch.long, device=self.device)
-            K = torch.tensor([[self.K.fx, self.K.fy, self.K.cx, self.K.cy]] * len(dets), dtype=torch.float32, device=self.device)
-            q, t, logits = self.model(img, boxes, bidx, cls, K, depth)
+        img = torch.from_numpy(np.ascontiguousarray(frame.rgb)).permute(2, 0, 1)[None].float().div(255.0).to(self.device)
+        boxes = torch.tensor([d.box for d in dets], dtype=torch.float32, device=self.device)
+        bidx = torch.zeros(len(dets), dtype=torch.long, device=self.device)
+        cls = torch.tensor([self.classes.index(d.object) for d in dets], dtype=torch.long, device=self.device)
+        K = torch.tensor([[self.K.fx, self.K.fy, self.K.cx, self.K.cy]] * len(dets), dtype=torch.float32, device=self.device)
+        return img, boxes, bidx, cls, K, depth
+
+    def _hypotheses(self, dets: list, q, t, logits) -> list[PoseHypotheses]:
+        torch = self.torch
         q, t = q.double().cpu().numpy(), t.double().cpu().numpy()
         q /= np.linalg.norm(q, axis=-1, keepdims=True)  # bf16 rounding
         w = None
@@ -126,22 +299,16 @@ class MHPEFrontend:
         return out
 
 
-def cpu_has_bf16() -> bool:
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
-
-
 def make_mhpe_frontend(dataset, config) -> MHPEFrontend:
     from workbench.datasets.base import DatasetError
     from workbench.frontends.mhpe.model import CheckpointError
 
     if config.weights is None:
         raise DatasetError("--frontend mhpe needs --weights CKPT (train one with python -m workbench.train)")
+    if config.mhpe_engine not in ENGINES:
+        raise DatasetError(f"unknown MHPE engine {config.mhpe_engine!r}; choose from {', '.join(ENGINES)}")
     try:
-        fe = MHPEFrontend(config.weights, dataset.intrinsics, expect_n=config.expect_n, equal_weights=config.equal_weights)
+        fe = MHPEFrontend(config.weights, dataset.intrinsics, expect_n=config.expect_n, equal_weights=config.equal_weights, engine=config.mhpe_engine)
     except CheckpointError as exc:
         raise DatasetError(str(exc)) from None
     missing = sorted(set(dataset.models) - set(fe.classes))

@@ -225,6 +225,14 @@ class MHPENet(nn.Module):
 
     def forward_crops(self, rgb, depth_crops, boxes, size, class_index, K):
         """From crops (R, 3, S, S) in [0, 1] and depth crops (R, S, S) metres (depth models)."""
+        x, z_box = self.crop_input(rgb, depth_crops, class_index)
+        if self.trunk[0].weight.is_contiguous(memory_format=torch.channels_last):  # the model was moved to channels-last
+            x = x.contiguous(memory_format=torch.channels_last)
+        return self.head(self.trunk(x).flatten(1), boxes, size, class_index, K, z_box)
+
+    def crop_input(self, rgb, depth_crops, class_index):
+        """The trunk's input (R, 3 or 4, S, S) from the crops, and each box's median depth (R,)
+        (None without depth)."""
         x = (rgb - self.mean) / self.std
         z_box = None
         if self.config.depth:
@@ -233,21 +241,35 @@ class MHPENet(nn.Module):
             rel = (depth_crops - torch.nan_to_num(z_box, nan=0.0)[:, None, None]) / diam[:, None, None]
             rel = torch.where((depth_crops > 0) & torch.isfinite(z_box)[:, None, None], rel.clamp(-3.0, 3.0), torch.zeros_like(rel))
             x = torch.cat([x, rel[:, None].to(x.dtype)], dim=1)
-        if self.trunk[0].weight.is_contiguous(memory_format=torch.channels_last):  # the model was moved to channels-last
-            x = x.contiguous(memory_format=torch.channels_last)
-        return self.head(self.trunk(x).flatten(1), boxes, size, class_index, K, z_box)
+        return x, z_box
 
-    def head(self, feat, boxes, size, class_index, K, z_box):
+    def geometry(self, boxes, size, class_index, K):
+        """The head's inputs beside the features (R, 6 + classes): box centre and size, focal
+        length (over the image size) and the class one-hot."""
         wh = (boxes[:, 2:] - boxes[:, :2]).clamp(min=1.0)
         centre = (boxes[:, :2] + boxes[:, 2:]) / 2
-        onehot = F.one_hot(class_index, len(self.config.classes)).to(feat.dtype)
-        geo = torch.cat([centre / size, wh / size, K[:, :2] / size], dim=1).to(feat.dtype)
-        h = self.shared(torch.cat([feat, geo, onehot], dim=1))
+        onehot = F.one_hot(class_index, len(self.config.classes)).to(boxes.dtype)
+        return torch.cat([centre / size, wh / size, K[:, :2] / size, onehot], dim=1)
+
+    def network(self, feat, geo):
+        """The MLPs on the trunk's flattened features: raw rotation (R, 4N), translation (R, 3N)
+        and weight (R, N, or None) outputs, before decoding."""
+        h = self.shared(torch.cat([feat, geo.to(feat.dtype)], dim=1))
+        return self.rot(h), self.trans(h), self.weight(h.detach()) if self.weight is not None else None
+
+    def head(self, feat, boxes, size, class_index, K, z_box):
+        return self.decode(*self.network(feat, self.geometry(boxes, size, class_index, K)), boxes, class_index, K, z_box)
+
+    def decode(self, rot, trans, weight, boxes, class_index, K, z_box):
+        """Raw outputs -> unit quaternions (R, N, 4), camera-frame translations (R, N, 3) and
+        weight logits (R, N) or None."""
         n = self.config.n_hypotheses
-        q = self.rot(h).float().view(-1, n, 4)
+        wh = (boxes[:, 2:] - boxes[:, :2]).clamp(min=1.0)
+        centre = (boxes[:, :2] + boxes[:, 2:]) / 2
+        q = rot.float().view(-1, n, 4)
         q = torch.cat([F.softplus(q[..., :1]), q[..., 1:]], dim=-1)
         q = q / q.norm(dim=-1, keepdim=True).clamp(min=1e-8)
-        d = self.trans(h).float().view(-1, n, 3)
+        d = trans.float().view(-1, n, 3)
         centre, wh, K = centre.float(), wh.float(), K.float()
         u = centre[:, None, 0] + wh[:, None, 0] * d[..., 0]
         v = centre[:, None, 1] + wh[:, None, 1] * d[..., 1]
@@ -262,7 +284,7 @@ class MHPENet(nn.Module):
             ray = torch.stack([(centre[:, 0] - K[:, 2]) / K[:, 0], (centre[:, 1] - K[:, 3]) / K[:, 1], torch.ones_like(centre[:, 0])], dim=1)
             q = quat_multiply(ray_quaternion(ray)[:, None].expand_as(q), q)
             q = q * torch.where(q[..., :1] < 0, -1.0, 1.0)  # same rotation, w >= 0
-        logits = self.weight(h.detach()).float() if self.weight is not None else None
+        logits = weight.float() if weight is not None else None
         return q, torch.stack([x, y, z], dim=-1), logits
 
 
