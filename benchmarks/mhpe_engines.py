@@ -1,6 +1,6 @@
 """The MHPE front end's modes side by side on the same frames: speed and agreement with fp32.
 
-    .venv/bin/python benchmarks/mhpe_engines.py [--repeats 15] [--frames 20] [--threads N]
+    .venv/bin/python benchmarks/mhpe_engines.py [--repeats 15] [--frames 20] [--threads N] [--openvino]
 
 Modes (workbench/frontends/mhpe/engine.py): eager fp32, eager bf16 (where the CPU has it) and
 ONNX Runtime. On the built-in scene's frame with the most objects, and on a real YCB-Video frame
@@ -8,6 +8,12 @@ ONNX Runtime. On the built-in scene's frame with the most objects, and on a real
 per frame (crops, network, decoding), median of interleaved repeats, frames per second, and each
 mode's largest differences from fp32 over `--frames` frames of the built-in scene. "Without bf16"
 is the fp32 rows: eager vs ONNX Runtime. Ends with what "auto" picks on the first frame.
+
+--openvino (needs `pip install openvino==2026.4.1 nncf==3.4.0`, not dependencies of the workbench):
+also the same exported file compiled by OpenVINO in f32 and bf16, and quantised to int8 by NNCF
+(the convolutions only, the MLPs kept in float: quantising them too cost 5 deg), calibrated on
+built-in frames other than those compared (built-in scene only); each in the front end's ONNX Runtime slot, so the
+rows time the same whole frame.
 """
 
 from __future__ import annotations
@@ -38,13 +44,75 @@ def timed(frontends: dict, frame, repeats: int) -> dict[str, float]:
     return {m: float(np.median(v)) for m, v in times.items()}
 
 
-def compare(weights: Path, intrinsics, frames: list, repeats: int, label: str) -> None:
+class OpenVinoNetwork:
+    """The front end's exported ONNX file compiled by OpenVINO (this benchmark only), in the
+    place of its ONNX Runtime session: same inputs, same raw outputs."""
+
+    def __init__(self, path: Path, precision: str, threads: int, calibration: list | None = None):
+        import openvino as ov
+
+        core = ov.Core()
+        model = core.read_model(str(path))
+        if calibration is not None:
+            import logging
+
+            import nncf
+
+            nncf.set_log_level(logging.ERROR)  # its per-node notes
+            model = nncf.quantize(model, nncf.Dataset(calibration), subset_size=len(calibration), preset=nncf.QuantizationPreset.MIXED,
+                                  ignored_scope=nncf.IgnoredScope(types=["MatMul"]))  # fmt: skip
+        self.compiled = core.compile_model(model, "CPU", {"INFERENCE_PRECISION_HINT": precision, "INFERENCE_NUM_THREADS": threads, "PERFORMANCE_HINT": "LATENCY"})
+        self.request = self.compiled.create_infer_request()
+
+    def __call__(self, x, geo):
+        import torch
+
+        r = self.request.infer({"x": x.float().contiguous().numpy(), "geo": geo.float().contiguous().numpy()})
+        outs = [torch.from_numpy(np.array(r[o])) for o in self.compiled.outputs]
+        return outs[0], outs[1], outs[2] if len(outs) > 2 else None
+
+
+def network_inputs(fe, frames: list) -> list[dict]:
+    """The (x, geo) the front end's engine gets on each frame: NNCF's calibration data."""
+    import torch
+
+    m, out = fe.model, []
+    with torch.inference_mode():
+        for f in frames:
+            img, boxes, bidx, cls, K, depth = fe._tensors(f, f.detections)
+            x, _ = m.crop_input(*m.crop(img, boxes, bidx, depth if m.config.depth else None), cls)
+            out.append({"x": x.numpy(), "geo": m.geometry(boxes, torch.tensor(img.shape[-1:-3:-1], dtype=boxes.dtype), cls, K).numpy()})
+    return out
+
+
+def openvino_frontends(weights: Path, intrinsics, frame, calibration: list) -> dict:
+    import torch
+
+    from workbench.frontends.mhpe.engine import cpu_has_bf16
+    from workbench.frontends.mhpe.frontend import MHPEFrontend
+
+    out = {}
+    for name, precision, calib in (("openvino-f32", "f32", False), ("openvino-bf16", "bf16", False), ("openvino-int8", "f32", True)):
+        if precision == "bf16" and not cpu_has_bf16():
+            continue
+        fe = MHPEFrontend(weights, intrinsics, engine="onnxruntime")
+        fe(frame)  # exports (or finds) the ONNX file
+        fe._ort = OpenVinoNetwork(Path(fe._onnx["file"]), precision, torch.get_num_threads(), network_inputs(fe, calibration) if calib else None)
+        out[name] = fe
+    return out
+
+
+def compare(weights: Path, intrinsics, frames: list, repeats: int, label: str, calibration: list | None = None) -> None:
     from workbench.frontends.mhpe.engine import agrees, cpu_has_bf16, hypothesis_difference
     from workbench.frontends.mhpe.frontend import MHPEFrontend
 
     modes = ["eager-fp32"] + (["eager-bf16"] if cpu_has_bf16() else []) + ["onnxruntime"]
     fes = {m: MHPEFrontend(weights, intrinsics, engine=m) for m in modes}
     frame = max(frames, key=lambda f: len(f.detections))
+    if calibration is not None:
+        extra = openvino_frontends(weights, intrinsics, frame, calibration)
+        fes.update(extra)
+        modes += list(extra)
     t = timed(fes, frame, repeats)
     worst = {m: {} for m in modes[1:]}
     for f in frames:
@@ -55,7 +123,7 @@ def compare(weights: Path, intrinsics, frames: list, repeats: int, label: str) -
     print(f"\n{label}: timed on {frame.source} ({len(frame.detections)} objects); differences over {len(frames)} frames")
     print(f"{'mode':<13} {'ms/frame':>9} {'fps':>7} {'max rot (deg)':>14} {'max t (mm)':>11} {'max t / dist':>13} {'max weight':>11}  same as fp32")
     for m in modes:
-        if fes[m].engine != m:
+        if fes[m].engine != m and not m.startswith("openvino"):
             print(f"{m:<13} fell back: {fes[m].fallback}")
             continue
         d = worst.get(m)
@@ -78,9 +146,17 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--frames", type=int, default=20, help="built-in frames the differences are taken over")
     ap.add_argument("--threads", type=int, default=None, help="torch's (and so ONNX Runtime's) thread count")
+    ap.add_argument("--openvino", action="store_true", help="also OpenVINO f32 / bf16 and NNCF int8 (pip install openvino==2026.4.1 nncf==3.4.0)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.openvino:
+        try:
+            import nncf  # noqa: F401
+            import openvino  # noqa: F401
+        except ImportError as exc:
+            print(f"--openvino: {exc.name} is not installed (pip install openvino==2026.4.1 nncf==3.4.0); without it")
+            args.openvino = False
     import onnxruntime
 
     cpu = cpu_description()
@@ -90,7 +166,8 @@ def main() -> None:
 
     ds = SyntheticDataset(SyntheticConfig(frames=300))
     step = max(1, 300 // args.frames)
-    compare(SHIPPED_WEIGHTS, ds.intrinsics, [ds.frame(k) for k in range(0, 300, step)][: args.frames], args.repeats, "built-in scene, shipped model")
+    calibration = [ds.frame(k) for k in range(step // 2, 300, step)][:40] if args.openvino else None  # not the compared frames
+    compare(SHIPPED_WEIGHTS, ds.intrinsics, [ds.frame(k) for k in range(0, 300, step)][: args.frames], args.repeats, "built-in scene, shipped model", calibration)
 
     video = SHARED / "data" / "0050"
     if not SHIPPED_YCBV_WEIGHTS.is_file() or not (video / "000001-color.png").is_file():
