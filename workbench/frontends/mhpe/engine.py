@@ -134,6 +134,7 @@ def export_onnx(model, sha256: str, cache: Path) -> tuple[Path, bool]:
             torch.onnx.export(crop_network(model), (x, geo), tmp, dynamo=False, opset_version=ONNX_OPSET,
                               input_names=["x", "geo"], output_names=outputs,
                               dynamic_axes={n: {0: "R"} for n in ["x", "geo", *outputs]})  # fmt: skip
+        os.chmod(tmp, 0o644)  # mkstemp's 0600 would hide it from other users of a shared cache
         os.replace(tmp, path)  # another process exporting the same file at once is harmless
     finally:
         Path(tmp).unlink(missing_ok=True)
