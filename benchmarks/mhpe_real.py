@@ -81,25 +81,32 @@ def calibration(folder: Path) -> dict:
 
 
 def frontend_speed(weights: Path | None, video: str = "0050", frame: int = 0, repeats: int = 15) -> dict:
-    """Median time of the front end on one real 640x480 frame with all its boxes: fp32 and the fast mode."""
+    """Median time of the front end on one real 640x480 frame with all its boxes, per engine
+    (eager fp32, eager bf16 where the CPU has it, ONNX Runtime), at 2 and at 1 torch threads."""
     from workbench.datasets.ycbv import YcbvDataset
     from workbench.frontends.mhpe.frontend import SHIPPED_YCBV_WEIGHTS, MHPEFrontend, cpu_has_bf16
 
     ds = YcbvDataset(DATA, video)
     f = next(x for x in ds if x.index == frame)
     out = {"objects": len(f.detections), "frame": f.source}
-    for label, fast in (("fp32", False), ("bf16", True)):
-        if fast and not cpu_has_bf16():
-            continue
-        fe = MHPEFrontend(weights or SHIPPED_YCBV_WEIGHTS, ds.intrinsics, engine="eager-bf16" if fast else "eager-fp32")
-        fe(f)  # warm-up
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            fe(f)
-            times.append(time.perf_counter() - t0)
-        out[f"{label}_ms"] = 1000 * float(np.median(times))
-        out[f"{label}_fps"] = 1.0 / float(np.median(times))
+    import torch
+
+    threads = torch.get_num_threads()
+    for n in sorted({threads, 1}, reverse=True):
+        torch.set_num_threads(n)
+        for mode in ("eager-fp32", "eager-bf16", "onnxruntime"):
+            if mode == "eager-bf16" and not cpu_has_bf16():
+                continue
+            fe = MHPEFrontend(weights or SHIPPED_YCBV_WEIGHTS, ds.intrinsics, engine=mode)
+            fe(f)  # warm-up (and the export, once)
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                fe(f)
+                times.append(time.perf_counter() - t0)
+            out[f"{mode}_threads{n}_ms"] = round(1000 * float(np.median(times)), 1)
+            out[f"{mode}_threads{n}_fps"] = round(1.0 / float(np.median(times)), 1)
+    torch.set_num_threads(threads)
     return out
 
 
@@ -130,7 +137,8 @@ def main() -> int:
         cal = report[key]["calibration"]
         print(f"top-weight hypothesis is the best one: {100 * cal['top_weight_is_best']:.1f} % (chance {100 * cal['chance']:.0f} %)")
         for row in cal["reliability"]:
-            print(f"  weight {row['weight_bin']}: {row['hypotheses']} hypotheses, won {'-' if row['won'] is None else f'{100 * row['won']:.0f} %'}")
+            won = "-" if row["won"] is None else f"{100 * row['won']:.0f} %"
+            print(f"  weight {row['weight_bin']}: {row['hypotheses']} hypotheses, won {won}")
     report["speed"] = frontend_speed(a.weights)
     print("front end on a real frame:", report["speed"])
     a.out.mkdir(parents=True, exist_ok=True)

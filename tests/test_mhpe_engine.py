@@ -124,6 +124,15 @@ def test_auto_picks_the_fastest_mode_that_agrees_with_fp32(scene, tmp_path, monk
     ref = MHPEFrontend(SHIPPED_WEIGHTS, ds.intrinsics, engine="eager-fp32", cache=tmp_path)
     for f in frames:  # the chosen mode, on frames it was not chosen on
         assert agrees(hypothesis_difference(ref(f), fe(f)))
+    # the next run on this machine keeps the mode measured here (so its hypotheses are the same), measuring nothing
+    timed = []
+    monkeypatch.setattr(MHPEFrontend, "_run", lambda self, *a, _r=MHPEFrontend._run: timed.append(1) or _r(self, *a))
+    again = MHPEFrontend(SHIPPED_WEIGHTS, ds.intrinsics, cache=tmp_path)
+    again(frames[0])
+    assert again.engine == fe.engine and "kept for this machine" in again.describe()["engine"]["chosen_on"] and len(timed) == 1
+    monkeypatch.undo()
+    monkeypatch.setattr(eng, "TIMING_REPEATS", 1)
+    monkeypatch.setattr(eng, "read_choice", lambda *a: None)  # below: measured afresh
 
     # an engine that gets the poses wrong is measured and never picked, however fast
     real = eng.OrtNetwork.__call__

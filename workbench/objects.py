@@ -286,19 +286,23 @@ def model_offset(trained: np.ndarray, model: np.ndarray, diameter: float, iterat
     trained in (x_trained = T x_model), and how well it fits: the mean distance (in diameters)
     from the trained points, moved, to the model's points. Found by ICP of the trained points
     onto the model from the 24 axis-aligned starts. Another dataset's copy of the same mesh (BOP's
-    ycbv models are YCB-Video's, re-centred, in mm) fits to about 1 % of its diameter with a
-    sparse model (points.xyz), better with points sampled densely on its mesh; None where nothing
-    fits within 2 % or the sizes differ (another object)."""
+    ycbv models are YCB-Video's, re-centred, in mm) fits to 1-2 % of its diameter with a sparse
+    model (points.xyz), better with points sampled densely on its mesh; None where nothing fits
+    within 1 % plus 1.5 x the model's own point spacing, or the sizes differ (another object)."""
     from scipy.spatial import cKDTree
 
     if abs(diameter_of(model) / diameter - 1) > 0.05:
         return None
     tree = cKDTree(model)
+    # how well a right fit can do is set by how densely the model is sampled (points.xyz: 2,620
+    # points, ~1-2 % of the diameter apart): the tolerance grows with the model's own spacing
+    spacing = float(tree.query(model[:: max(1, len(model) // 2000)], k=2)[0][:, 1].mean() / diameter)
+    tol = 0.01 + 1.5 * spacing
     src = trained[:: max(1, len(trained) // 600)]
     cs, cm = src.mean(axis=0), model.mean(axis=0)
     same = float(tree.query(src)[0].mean() / diameter)
     best = None
-    starts = [(np.eye(3), np.zeros(3))] if same < 0.02 else [(R0, cm - R0 @ cs) for R0 in _axis_rotations()]  # already aligned: only check it
+    starts = [(np.eye(3), np.zeros(3))] if same < tol else [(R0, cm - R0 @ cs) for R0 in _axis_rotations()]  # already aligned: only check it
     for R, t in starts:  # x_model = R x_trained + t
         for _ in range(iterations):
             moved = src @ R.T + t
@@ -314,11 +318,11 @@ def model_offset(trained: np.ndarray, model: np.ndarray, diameter: float, iterat
             best = (R, t, fit)
         if best[2] < 0.005:
             break
-    if best is None or best[2] > 0.02:
+    if best is None or best[2] > tol:
         return None
     R, t, fit = best
     turn = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
-    if same <= 1.1 * fit or (same < 0.02 and turn < 2 and np.linalg.norm(t) < 0.02 * diameter):
+    if same <= 1.1 * fit or (same < tol and turn < 2 and np.linalg.norm(t) < 0.02 * diameter):
         return np.eye(4), same  # the same frame (ICP on a sparse model slides by a few mm): keep it exact
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R.T, -R.T @ t

@@ -52,6 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
                         + "; ".join(f"{n}: {s.help}" for n, s in FRONTENDS.items()))
     p.add_argument("--weights", type=Path, help="MHPE checkpoint or weights file (python -m workbench.train); implies --frontend mhpe")
     p.add_argument("--equal-weights", action="store_true", help="mhpe: give every hypothesis the same weight (ignore the learned weight branch)")
+    p.add_argument("--mhpe-engine", choices=("auto", "eager-fp32", "eager-bf16", "onnxruntime"), default="auto",
+                   help="mhpe: how to run the network (auto: the fastest that agrees with fp32, measured once per machine on the first frame)")
     p.add_argument("--hypotheses", dest="hypotheses_file", type=Path,
                    help="--frontend file: table (parquet/CSV) of frame, object, hypothesis, qw..qz, tx..tz[, weight]; --frontend bop: a BOP results CSV")
     p.add_argument("--icp", action="store_true", help="refine every hypothesis against the depth image (open3d ICP) before the back ends")
@@ -176,6 +178,7 @@ def _run(args, argv: list[str] | None, frontend_note: str | None, held: contextl
         hypotheses_file=args.hypotheses_file,
         weights=args.weights,
         equal_weights=args.equal_weights,
+        mhpe_engine=args.mhpe_engine,
         simulator=SimulatorConfig(n=args.num_hypotheses or 5, inclusion_rate=args.inclusion_rate, seed=args.seed),
         expect_n=args.num_hypotheses,
         icp=IcpParams() if args.icp else None,

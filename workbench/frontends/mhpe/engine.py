@@ -8,7 +8,10 @@ Modes (`ENGINES`):
   run by ONNX Runtime's CPU provider; crop extraction (RoI Align) and decoding stay in torch.
   Crop models only (the paper's whole-image layout keeps RoI Align between trunk and head).
 
-"auto" runs each candidate on the run's first frame with detections (one warm-up, then
+"auto" (once per machine: the choice is kept in the cache folder's choices.json, keyed by the
+weights, the candidates, the thread count, the host, the CPU's flags and the versions, so every
+later run there uses the same mode and gets the same hypotheses) runs each candidate on the run's
+first frame with detections (one warm-up, then
 `TIMING_REPEATS` rounds taken in turn, so every mode sees the same machine load; median) and
 takes the fastest whose hypotheses agree with fp32's: every hypothesis within
 `MAX_ROTATION_DEG` of rotation and `MAX_TRANSLATION_REL` x its distance from the camera of
@@ -48,6 +51,54 @@ MAX_CACHED_FILES = 6  # one exported file per weights file; checkpoints of a tra
 # The versions tested (pyproject.toml): what the fallback note tells a person to install.
 ONNXRUNTIME_PIN = "onnxruntime==1.31.1"
 ONNX_PIN = "onnx==1.23.2"
+
+
+def choice_key(sha256: str, modes: list[str], threads: int) -> str:
+    """What a measured choice holds for: these weights, candidates, thread count, CPU and versions."""
+    import platform
+
+    import torch
+
+    flags = ",".join(sorted(cpu_flags() & {"amx_bf16", "amx_int8", "avx512_bf16", "avx512_vnni", "avx512f", "avx2"}))
+    try:
+        import onnxruntime
+
+        ort = onnxruntime.__version__
+    except ImportError:
+        ort = "-"
+    return f"{sha256}|{'+'.join(modes)}|{threads}|{platform.node()}|{flags}|torch {torch.__version__}|ort {ort}"
+
+
+def read_choice(cache: Path, key: str) -> dict | None:
+    """The mode "auto" measured before for `key`, so that every run on a machine uses the same mode
+    (and gets the same hypotheses); None if there is none or the file is unreadable."""
+    import json
+
+    try:
+        entry = json.loads((Path(cache) / "choices.json").read_text()).get(key)
+    except (OSError, ValueError, AttributeError):
+        return None
+    return entry if isinstance(entry, dict) and isinstance(entry.get("engine"), str) else None
+
+
+def write_choice(cache: Path, key: str, entry: dict) -> None:
+    import json
+    import time
+
+    path = Path(cache) / "choices.json"
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            known = json.loads(path.read_text())
+            known = known if isinstance(known, dict) else {}
+        except (OSError, ValueError):
+            known = {}
+        known[key] = {**entry, "when": time.strftime("%Y-%m-%d %H:%M")}
+        tmp = path.with_name(f".{path.name}.{os.getpid()}")
+        tmp.write_text(json.dumps(known, indent=1))
+        tmp.replace(path)
+    except OSError as exc:  # a read-only home: measured again next time
+        log.warning("could not keep the MHPE engine choice in %s (%s)", path, exc.strerror or exc)
 
 
 def cache_dir() -> Path:

@@ -222,6 +222,13 @@ class MHPEFrontend:
         if len(modes) == 1:
             self.engine = modes[0]
             return
+        key = engine.choice_key(self.sha256, modes, self.torch.get_num_threads())
+        known = engine.read_choice(self.cache or engine.cache_dir(), key)
+        if known is not None and known["engine"] in modes:  # measured before on this machine: the same mode, so the same hypotheses run to run
+            self.engine, self.timings_ms, self.differences = known["engine"], known["ms_per_frame"], known["max_difference_from_fp32"]
+            self.chosen_on = f"{known['chosen_on']} (measured {known['when']}, kept for this machine)"
+            self._keep_only(modes)
+            return
         ref = None
         for mode in modes:  # warm-up, and each mode's hypotheses
             hyps = self._run(mode, frame, dets)
@@ -238,15 +245,20 @@ class MHPEFrontend:
         self.timings_ms = {m: round(float(np.median(v)) * 1000, 2) for m, v in times.items()}
         ok = [m for m in modes if m == "eager-fp32" or agrees(self.differences[m])]
         self.engine = min(ok, key=self.timings_ms.get)
+        engine.write_choice(self.cache or engine.cache_dir(), key, {"engine": self.engine, "ms_per_frame": self.timings_ms,
+                                                                    "max_difference_from_fp32": self.differences, "chosen_on": self.chosen_on})  # fmt: skip
+        self._keep_only(modes)
+        log.info("%s: MHPE engine %s (%s ms per frame; %s)", self.weights, self.engine,
+                 ", ".join(f"{m} {t:.1f}" for m, t in self.timings_ms.items()),
+                 ", ".join(f"{m} {d['rotation_deg']:.2g} deg / {d['translation_rel']:.1e} of the distance{'' if agrees(d) else ': too far'}"
+                           for m, d in self.differences.items()))  # fmt: skip
+
+    def _keep_only(self, modes: list[str]) -> None:
         for m in modes:
             if m != self.engine and m in self._models and m != "eager-fp32":
                 del self._models[m]
         if self.engine != "onnxruntime":
             self._ort = None
-        log.info("%s: MHPE engine %s (%s ms per frame; %s)", self.weights, self.engine,
-                 ", ".join(f"{m} {t:.1f}" for m, t in self.timings_ms.items()),
-                 ", ".join(f"{m} {d['rotation_deg']:.2g} deg / {d['translation_rel']:.1e} of the distance{'' if agrees(d) else ': too far'}"
-                           for m, d in self.differences.items()))  # fmt: skip
 
     # --- frames -----------------------------------------------------------------------------
 
