@@ -16,9 +16,11 @@ import pytest
 from workbench.frontends.mhpe.frontend import SHIPPED_YCBV_WEIGHTS
 from workbench.frontends.mhpe.model import read_model_file
 
-# Measured on video 0050's 20 real frames (100 objects; benchmarks/README.md "MHPE on real frames").
-MEASURED_ADDS_AUC_0050 = None  # filled from the benchmark below
-MEASURED_MEDIAN_BEST_ADDS_0050 = None
+# Measured on video 0050's 20 real frames (100 objects; benchmarks/mhpe_real.py, benchmarks/README.md
+# "MHPE on real frames"): best-of-5 ADD-S AUC 85.9, median best ADD(-S) 3.9 cm (ADD: 0050's five
+# objects are not in PoseCNN's symmetric list).
+MEASURED_ADDS_AUC_0050 = 85.9
+MEASURED_MEDIAN_BEST_ADDS_0050 = 0.039
 
 
 def _process(root, tmp_path, name, *extra):
