@@ -341,7 +341,7 @@ def register_models(fe: MHPEFrontend, models: dict) -> None:
     diam = dict(zip(fe.classes, fe.model.config.diameters))
     for name in sorted(set(models) & set(fe.classes)):
         m = models[name]
-        dense = sample_points(m.mesh, 4000) if m.mesh is not None else m.points
+        dense = sample_points(m.mesh, 8000) if m.mesh is not None else m.points
         found = model_offset(fe.class_points[name], dense, diam[name])
         if found is None:
             fe.skipped_classes[name] = "the dataset's model does not match the mesh the network was trained on (size or shape)"
