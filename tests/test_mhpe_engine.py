@@ -95,7 +95,7 @@ def test_a_missing_engine_falls_back_with_one_line(scene, tmp_path, monkeypatch,
         e = fe.describe()["engine"]
         assert e["requested"] == requested and e["mode"] in ("eager-fp32", "eager-bf16")
         assert "onnxruntime is not installed" in e["fallback"] and e["onnx"] is None
-        assert len(out) >= 3 and not list(tmp_path.iterdir())
+        assert len(out) >= 3 and not list(tmp_path.glob("*.onnx"))  # nothing exported (choices.json may keep the torch mode measured)
 
     # onnxruntime there, and no `onnx` to export with (nothing cached yet): the same, naming onnx
     monkeypatch.setitem(sys.modules, "onnxruntime", onnxruntime)
