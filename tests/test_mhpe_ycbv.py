@@ -112,3 +112,25 @@ def test_bop_copy_with_models_in_other_frames_gives_the_same_poses(tmp_path, ycb
     assert (both["adds_m"] - both["adds_m_b"]).abs().max() < 0.006, both
     plain = both.filter(~pl.col("object").map_elements(lambda o: symmetry_for(o).is_ambiguous, return_dtype=pl.Boolean))
     assert plain.height >= frames * 2 and (plain["add_m"] - plain["add_m_b"]).abs().max() < 0.02, plain
+
+
+def test_a_model_that_is_not_the_trained_mesh_is_skipped_and_said(tmp_path, ycbv_root):
+    """A YCB-Video root whose cracker box model is another object's (the sugar box's points): the
+    network knows the name, not that shape, so the class gets no hypotheses and the run says why."""
+    root = tmp_path / "ycbv"
+    (root / "data").mkdir(parents=True)
+    (root / "data/0050").symlink_to(ycbv_root / "data/0050")
+    (root / "classes.txt").symlink_to(ycbv_root / "classes.txt")
+    (root / "models").mkdir()
+    for m in (ycbv_root / "models").iterdir():
+        if m.name != "003_cracker_box":
+            (root / "models" / m.name).symlink_to(m)
+    (root / "models/003_cracker_box").mkdir()
+    (root / "models/003_cracker_box/points.xyz").symlink_to(ycbv_root / "models/004_sugar_box/points.xyz")
+    p = _process(root, tmp_path, "s", "--video", "0050", "--frames", 2, "--odometry", ycbv_root / "trajectories/orbslam3_odometry/0050.txt")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "003_cracker_box" in p.stderr and "does not match the mesh the network was trained on" in p.stderr
+    fm = json.loads((tmp_path / "s/summary.json").read_text())["frontend_model"]
+    assert list(fm["skipped_classes"]) == ["003_cracker_box"]
+    hyp = pl.read_parquet(tmp_path / "s/hypotheses.parquet")
+    assert "003_cracker_box" not in hyp["object"].to_list() and hyp["object"].n_unique() == 4
