@@ -41,6 +41,16 @@ class Dataset(Protocol):
     def __iter__(self) -> Iterator[Frame | SkippedFrame]: ...
 
 
+def whole_box(K: CameraIntrinsics, points: np.ndarray, T_co: np.ndarray) -> tuple[float, float, float, float]:
+    """The whole object's projected box, clipped to the image (amodal, as YCB-Video's -box.txt and
+    BOP's bbox_obj: an occluded object keeps its full box)."""
+    pc = transform_points(T_co, points)
+    uv = K.project(pc[pc[:, 2] > 0.05])
+    x1, y1 = np.clip(uv.min(axis=0), 0, [K.width, K.height])
+    x2, y2 = np.clip(uv.max(axis=0), 0, [K.width, K.height])
+    return float(x1), float(y1), float(x2), float(y2)
+
+
 def in_view_detection(K: CameraIntrinsics, name: str, points: np.ndarray, T_co: np.ndarray, min_fraction: float) -> Detection | None:
     """A detection for frames without images: the object counts as seen where at least
     `min_fraction` of its model points lie in front of the camera and inside the image."""

@@ -64,6 +64,12 @@ def _load_triton_first() -> None:
         import triton  # noqa: F401
 
 
+def face_corners(mesh) -> np.ndarray:
+    """The mesh's triangles as corner points (3 per face, in face order): what the renderer draws
+    and what per-vertex colours are given for."""
+    return np.asarray(mesh.vertices, dtype=np.float64)[np.asarray(mesh.faces)].reshape(-1, 3)
+
+
 def _projection(K: CameraIntrinsics, near: float, far: float) -> np.ndarray:
     # Straight from OpenCV camera coordinates (x right, y down, z forward) to clip space with
     # w = z. Image row v maps to NDC y = 2(v + 0.5)/h - 1, so the framebuffer's first row read
@@ -111,7 +117,7 @@ class Renderer:
     def add_mesh(self, mesh, pose_w: np.ndarray, color: tuple[int, int, int], label: int, vertex_colors: np.ndarray | None = None) -> None:
         """Add a static mesh (trimesh) at world pose `pose_w` (T_wo); label 0 is background.
         `vertex_colors` (3 per face, in face order, [0, 1]) multiply `color`: a pattern on the mesh."""
-        tri = np.asarray(mesh.vertices, dtype=np.float32)[np.asarray(mesh.faces)].reshape(-1, 3)
+        tri = face_corners(mesh).astype(np.float32)
         nrm = np.repeat(np.asarray(mesh.face_normals, dtype=np.float32), 3, axis=0)
         col = np.ones_like(tri) if vertex_colors is None else np.asarray(vertex_colors, dtype=np.float32).reshape(-1, 3)
         data = np.hstack([tri, nrm, col]).astype("f4")

@@ -21,11 +21,11 @@ from typing import Iterator
 
 import numpy as np
 
-from workbench.datasets.base import DatasetError, in_view_detection
+from workbench.datasets.base import DatasetError, in_view_detection, whole_box
 from workbench.datasets.synthetic import YCB_STAND_INS
 from workbench.datasets.tum import read_tum
 from workbench.datasets.ycbv import ORBSLAM3_NOISE, YCB_INTRINSICS
-from workbench.geometry import inv, make_pose, rotation_about, transform_points
+from workbench.geometry import inv, make_pose, rotation_about
 from workbench.objects import load_models
 from workbench.records import Detection, Frame, SkippedFrame
 
@@ -102,18 +102,16 @@ class SemiRealDataset:
         if self._renderer is None:
             import trimesh
 
-            from workbench.datasets.render import Renderer, pattern_colors
+            from workbench.datasets.render import Renderer, face_corners, pattern_colors
 
             rng = np.random.default_rng([self.seed, 5])
             r = Renderer(self.intrinsics, near=0.05, far=20.0)
             centre, R_up = self._table
             table = trimesh.creation.box(extents=(2.0, 2.0, 0.02))
-            corners = np.asarray(table.vertices)[np.asarray(table.faces)].reshape(-1, 3)
-            r.add_mesh(table, make_pose(R_up, centre - R_up @ np.array([0, 0, 0.0101])), (255, 255, 255), 0, pattern_colors(rng, corners, 0.5))
+            r.add_mesh(table, make_pose(R_up, centre - R_up @ np.array([0, 0, 0.0101])), (255, 255, 255), 0, pattern_colors(rng, face_corners(table), 0.5))
             for label, (name, T_wo) in enumerate(self.gt_landmarks.items(), start=1):
                 mesh = self.models[name].mesh
-                corners = np.asarray(mesh.vertices)[np.asarray(mesh.faces)].reshape(-1, 3)
-                r.add_mesh(mesh, T_wo, (255, 255, 255), self.classes.index(name) + 1, pattern_colors(rng, corners, self.models[name].diameter))
+                r.add_mesh(mesh, T_wo, (255, 255, 255), self.classes.index(name) + 1, pattern_colors(rng, face_corners(mesh), self.models[name].diameter))
             self._renderer = r
         return self._renderer
 
@@ -127,11 +125,7 @@ class SemiRealDataset:
         for name, T_co in f.gt_object_poses.items():
             if (label == self.classes.index(name) + 1).sum() < self.min_pixels:
                 continue
-            pc = transform_points(T_co, self.models[name].points)
-            uv = K.project(pc[pc[:, 2] > 0.05])
-            x1, y1 = np.clip(uv.min(axis=0), 0, [K.width, K.height])
-            x2, y2 = np.clip(uv.max(axis=0), 0, [K.width, K.height])
-            f.detections.append(Detection(name, (float(x1), float(y1), float(x2), float(y2))))
+            f.detections.append(Detection(name, whole_box(K, self.models[name].points, T_co)))
 
     def __iter__(self) -> Iterator[Frame | SkippedFrame]:
         K = self.intrinsics

@@ -26,7 +26,8 @@ import trimesh
 
 from workbench.objects import ModelError
 from workbench.geometry import look_at, make_pose
-from workbench.datasets.render import pattern_colors, sensor_depth, smooth_texture
+from workbench.datasets.base import whole_box
+from workbench.datasets.render import face_corners, pattern_colors, sensor_depth, smooth_texture
 from workbench.records import CameraIntrinsics, ObjectModel
 
 # YCB-Video's camera: what the shipped YCB-Video model is trained for.
@@ -126,7 +127,7 @@ class MeshScenes:
         self.views_per_scene = config.views_per_scene
         self._renderer = None
         self._points = {c: np.unique(np.asarray(models[c].mesh.vertices, np.float64), axis=0) for c in self.classes}
-        self._corners = {c: np.asarray(models[c].mesh.vertices, np.float64)[np.asarray(models[c].mesh.faces)].reshape(-1, 3) for c in self.classes}
+        self._corners = {c: face_corners(models[c].mesh) for c in self.classes}
 
     def renderer(self):
         if self._renderer is None:
@@ -177,13 +178,13 @@ class MeshScenes:
             r.clear()
             table = trimesh.creation.box(extents=(3.0 * self.scale, 3.0 * self.scale, 0.02))
             r.add_mesh(table, make_pose(np.eye(3), np.array([0, 0, -0.0101])), (255, 255, 255), 0,
-                       vertex_colors=pattern_colors(rng, _tri(table), 0.5 * self.scale))  # fmt: skip
+                       vertex_colors=pattern_colors(rng, face_corners(table), 0.5 * self.scale))  # fmt: skip
             for _ in range(int(rng.integers(*self.cfg.distractors) if self.cfg.distractors[1] > 0 else 0)):
                 dm = _distractor(rng, 0.12 * self.scale)
                 xy = rng.uniform(-1.6 * self.cfg.table_radius, 1.6 * self.cfg.table_radius, 2) * self.scale
                 zmin = np.asarray(dm.vertices)[:, 2].min()
                 r.add_mesh(dm, make_pose(_rot_z(rng.uniform(0, 6.3)), np.array([xy[0], xy[1], -zmin])), (255, 255, 255), 0,
-                           vertex_colors=pattern_colors(rng, _tri(dm), 0.1 * self.scale))  # fmt: skip
+                           vertex_colors=pattern_colors(rng, face_corners(dm), 0.1 * self.scale))  # fmt: skip
             for label, (name, T_wo) in enumerate(layout, start=1):
                 m = self.models[name]
                 r.add_mesh(m.mesh, T_wo, (255, 255, 255), label, vertex_colors=pattern_colors(rng, self._corners[name], m.diameter))
@@ -205,12 +206,7 @@ class MeshScenes:
                     if len(xs) < self.cfg.min_pixels:
                         continue
                     T_co = T_cw @ T_wo
-                    # the whole object's projected box (YCB-Video's -box.txt and BOP's bbox_obj are
-                    # amodal: an occluded object keeps its full box), clipped to the image
-                    pc = self._points[name] @ T_co[:3, :3].T + T_co[:3, 3]
-                    uv = K.project(pc[pc[:, 2] > 0.05])
-                    x1, y1 = np.clip(uv.min(axis=0), 0, [K.width, K.height])
-                    x2, y2 = np.clip(uv.max(axis=0), 0, [K.width, K.height])
+                    x1, y1, x2, y2 = whole_box(K, self._points[name], T_co)
                     if x2 - x1 < 8 or y2 - y1 < 8:
                         continue
                     if rng.uniform() < 0.3:  # BOP readers give the visible box (bbox_visib): learn both
@@ -234,10 +230,6 @@ class MeshScenes:
         if self._renderer is not None:
             self._renderer.release()
             self._renderer = None
-
-
-def _tri(mesh: trimesh.Trimesh) -> np.ndarray:
-    return np.asarray(mesh.vertices, np.float64)[np.asarray(mesh.faces)].reshape(-1, 3)
 
 
 def _photometric(rgb: np.ndarray, label: np.ndarray, depth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
