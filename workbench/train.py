@@ -98,6 +98,20 @@ def class_tensors(models, classes, n_points, seed=0):
     return torch.tensor(np.stack(pts), dtype=torch.float32), torch.tensor(sym), diam
 
 
+def mesh_points(models, classes, seed: int, count: int = 512):
+    """(K, count, 3) points of each class's training mesh, for the weights file (dataset models in
+    other frames are registered onto them); None where a class has neither a mesh nor that many points."""
+    import torch
+
+    from workbench.objects import sample_points
+
+    if not all(models[c].mesh is not None or len(models[c].points) >= count for c in classes):
+        return None
+    pts = [sample_points(models[c].mesh, count, seed=seed) if models[c].mesh is not None else models[c].points[:: max(1, len(models[c].points) // count)][:count]
+           for c in classes]  # fmt: skip
+    return torch.tensor(np.stack(pts), dtype=torch.float32)
+
+
 def crop_batch(cache: dict, idx: np.ndarray, device, augment: np.random.Generator | None = None):
     """Tensors of cached crops `idx`: rgb (R, 3, S, S) in [0, 1], depth (R, S, S) metres, box, size, cls, K, R, t."""
     import torch
@@ -318,11 +332,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, export:
             extra = f", held-out median best ADD {ho['median_best_add_m']:.3f} m, ADD AUC {ho['add_auc']:.1f} / ADD-S AUC {ho['adds_auc']:.1f} at {threshold:g} m" if ho else ""
             tqdm.write(f"epoch {epoch + 1}: loss {entry['loss']:.4f}, branch wins {wins.tolist()}{extra}, {secs:.0f} s ({entry[f'{unit}s_per_second']:.1f} {unit}s/s)")
     target = Path(export) if export else out / "model.pt"
-    from workbench.objects import sample_points
-
-    class_pts = torch.tensor(np.stack([sample_points(models[c].mesh, 512, seed=cfg.seed) if models[c].mesh is not None else models[c].points[:: max(1, len(models[c].points) // 512)][:512]
-                                       for c in classes]), dtype=torch.float32) if all(models[c].mesh is not None or len(models[c].points) >= 512 for c in classes) else None  # fmt: skip
-    export_weights(target, model.cpu().to(memory_format=torch.contiguous_format), {"train_config": asdict(cfg), "history": history}, class_points=class_pts)
+    export_weights(target, model.cpu().to(memory_format=torch.contiguous_format), {"train_config": asdict(cfg), "history": history},
+                   class_points=mesh_points(models, classes, cfg.seed))  # fmt: skip
     return ckpt
 
 
