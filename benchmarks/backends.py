@@ -26,7 +26,9 @@ sys.path.insert(0, str(ROOT))
 
 from workbench.backend import default_backends  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
-from workbench.pipeline import SUMMARY_KEYS, RunConfig, run  # noqa: E402
+from workbench.layout import SUMMARY_KEYS
+from workbench.pipeline import run  # noqa: E402
+from workbench.spec import OutputSpec, RunSpec  # noqa: E402
 
 SHARED = Path(os.environ.get("WORKBENCH_SHARED", ROOT.parent / "shared")) / "data" / "ycbv"
 VIDEOS = ["0048", "0050", "0051", "0052", "0053", "0054", "0055", "0056", "0057", "0058", "0059"]
@@ -43,7 +45,7 @@ def machine() -> str:
 
 
 def run_all(ds, name: str, seed: int, backends=None) -> dict:
-    res = run(ds, RunConfig(out=OUT / "runs", name=name, backends=tuple(backends or default_backends()), seed=seed, record=False, plots=False, progress=False))
+    res = run(RunSpec(ds, "simulated", backends=tuple(backends or default_backends()), seed=seed, output=OutputSpec.none(OUT / "runs", name)))
     out = {b: dict(m) for b, m in res.summary["backends"].items()}
     for b, slam in res.backends.items():
         out[b]["median_seconds_per_frame"] = float(np.median(slam.seconds))
@@ -135,7 +137,7 @@ def main() -> None:
     a, b = (int(x) for x in args.scaling.split(","))
     t = time.perf_counter()
     ds = SyntheticDataset(SyntheticConfig(frames=b, seed=0, render=False))
-    res = run(ds, RunConfig(out=OUT / "runs", name="scaling", backends=("max-mixture", "single"), record=False, plots=False, progress=False))
+    res = run(RunSpec(ds, "simulated", backends=("max-mixture", "single"), output=OutputSpec.none(OUT / "runs", "scaling")))
     sc = {}
     w = max(50, a // 10)
     for name, slam in res.backends.items():

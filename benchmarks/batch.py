@@ -28,7 +28,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.backends import machine  # noqa: E402
-from workbench.batch import generate_videos, merge, plan, ray_session, run_videos  # noqa: E402
+from workbench.batch.execute import ray_session, run_videos  # noqa: E402
+from workbench.batch.merge import merge  # noqa: E402
+from workbench.batch.plan import plan  # noqa: E402
+from workbench.generate import generate_videos  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "out"
 OPTIONS = ["--frontend", "simulated", "--no-record"]

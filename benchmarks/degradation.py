@@ -34,7 +34,9 @@ from benchmarks.backends import machine  # noqa: E402
 from workbench.backend.maxmix import NullHypothesis  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
 from workbench.frontends.simulated import SimulatorConfig  # noqa: E402
-from workbench.pipeline import RunConfig, run  # noqa: E402
+from workbench.backend.options import MaxMixtureOptions  # noqa: E402
+from workbench.pipeline import run  # noqa: E402
+from workbench.spec import OutputSpec, RunSpec  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "out"
 INCLUSION = (1.0, 0.9, 0.7, 0.5, 0.3, 0.1)
@@ -49,9 +51,9 @@ WITH_NULL = ("max-mixture", "hybrid")
 
 def ape(seed: int, frames: int, sim: SimulatorConfig, backends, null: NullHypothesis | None) -> dict[str, float]:
     ds = SyntheticDataset(SyntheticConfig(frames=frames, seed=seed, render=False))
-    cfg = RunConfig(out=OUT / "runs", name=f"degradation-s{seed}", backends=tuple(backends), seed=seed, frontend="simulated",
-                    simulator=sim, null_hypothesis=null, record=False, plots=False, tables=False, progress=False)  # fmt: skip
-    res = run(ds, cfg)
+    own = {b: MaxMixtureOptions(null_hypothesis=True) for b in backends if b == "max-mixture"} if null is not None else {}
+    res = run(RunSpec(ds, "simulated", sim, backends=tuple(backends), backend_options=own, seed=seed,
+                      output=OutputSpec.none(OUT / "runs", f"degradation-s{seed}", tables=False)))
     out = {b: m["ape_translation_rmse_m"] for b, m in res.summary["backends"].items()}
     out |= {f"{b} s/frame": m["seconds_per_frame"] for b, m in res.summary["backends"].items()}
     return out

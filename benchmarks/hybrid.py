@@ -25,19 +25,18 @@ sys.path.insert(0, str(ROOT))
 from benchmarks.backends import machine  # noqa: E402
 from workbench.backend.slam import SlamParams  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
-from workbench.frontends.simulated import SimulatorConfig  # noqa: E402
 from workbench.metrics import add_error, adds_error  # noqa: E402
-from workbench.pipeline import RunConfig, run  # noqa: E402
+from workbench.backend.options import HybridOptions  # noqa: E402
+from workbench.pipeline import run  # noqa: E402
+from workbench.spec import OutputSpec, RunSpec  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "out"
 
 
 def one(seed: int, frames: int, leaves: int, backends=("max-mixture", "hybrid", "oracle")):
     ds = SyntheticDataset(SyntheticConfig(frames=frames, seed=seed, render=False))
-    cfg = RunConfig(out=OUT / "runs", name=f"hybrid-s{seed}", backends=backends, seed=seed, frontend="simulated",
-                    simulator=SimulatorConfig(seed=seed), slam=SlamParams(hybrid_leaves=leaves),
-                    record=False, plots=False, tables=False, progress=False)  # fmt: skip
-    return ds, run(ds, cfg)
+    return ds, run(RunSpec(ds, "simulated", backends=backends, backend_options={"hybrid": HybridOptions(leaves=leaves)}, seed=seed,
+                           output=OutputSpec.none(OUT / "runs", f"hybrid-s{seed}", tables=False)))
 
 
 def disagreements(ds, res) -> dict:

@@ -31,7 +31,9 @@ KEY = "ape_translation_rmse_m"
 def main() -> int:
     from workbench.datasets.semireal import SemiRealDataset
     from workbench.frontends.mhpe.frontend import SHIPPED_YCBV_WEIGHTS
-    from workbench.pipeline import RunConfig, run
+    from workbench.frontends.mhpe.options import MhpeOptions
+    from workbench.pipeline import run
+    from workbench.spec import OutputSpec, RunSpec
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--videos", nargs="+", default=["0050", "0052", "0053"])
@@ -43,7 +45,7 @@ def main() -> int:
     for v in a.videos:
         tr = DATA / "trajectories"
         ds = SemiRealDataset(tr / "ground_truth" / f"{v}.txt", tr / "orbslam3_odometry" / f"{v}.txt", DATA / "models", frames=a.frames, render=True)
-        res = run(ds, RunConfig(out=OUT, name=v, frontend="mhpe", weights=a.weights, record=False, plots=False, progress=True))
+        res = run(RunSpec(ds, "mhpe", MhpeOptions(a.weights), output=OutputSpec.none(OUT, v, progress=True)))
         ape = {b: m[KEY] for b, m in res.summary["backends"].items()}
         mm = ape["max-mixture"]
         ratios = {k: mm / ape[k] for k in ("averaging", "random", "oracle") if k in ape}

@@ -32,7 +32,9 @@ def main() -> None:
     from workbench.backend import default_backends
     from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
     from workbench.frontends.mhpe.frontend import SHIPPED_WEIGHTS
-    from workbench.pipeline import RunConfig, run
+    from workbench.frontends.mhpe.options import MhpeOptions
+    from workbench.pipeline import run
+    from workbench.spec import OutputSpec, RunSpec
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=800)
@@ -45,9 +47,8 @@ def main() -> None:
         row = {}
         for mode, backends, equal in (("learned", default_backends(), False), ("equal", WEIGHTED, True)):
             ds = SyntheticDataset(SyntheticConfig(frames=args.frames, seed=seed))
-            cfg = RunConfig(out=OUT / "runs", name=f"mhpe-slam-s{seed}-{mode}", backends=tuple(backends), seed=seed, frontend="mhpe",
-                            weights=SHIPPED_WEIGHTS, equal_weights=equal, record=False, plots=False, progress=False)  # fmt: skip
-            res = run(ds, cfg)
+            res = run(RunSpec(ds, "mhpe", MhpeOptions(SHIPPED_WEIGHTS, equal_weights=equal), backends=tuple(backends), seed=seed,
+                              output=OutputSpec.none(OUT / "runs", f"mhpe-slam-s{seed}-{mode}")))
             for b, m in res.summary["backends"].items():
                 row[f"{b}" if mode == "learned" else f"{b} (equal weights)"] = m["ape_translation_rmse_m"]
         report["runs"][seed] = row

@@ -24,7 +24,9 @@ sys.path.insert(0, str(ROOT))
 from benchmarks.backends import machine  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
 from workbench.frontends.mhpe.frontend import SHIPPED_WEIGHTS  # noqa: E402
-from workbench.pipeline import RunConfig, run  # noqa: E402
+from workbench.frontends.mhpe.options import MhpeOptions  # noqa: E402
+from workbench.pipeline import run  # noqa: E402
+from workbench.spec import OutputSpec, RunSpec  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "out"
 
@@ -58,8 +60,8 @@ def main() -> None:
         for record in (True, False):
             ds = SyntheticDataset(SyntheticConfig(frames=args.frames))
             t0 = time.perf_counter()
-            res = run(ds, RunConfig(out=OUT / "runs", name=f"speed-{record}", record=record, progress=False, frontend=args.frontend,
-                                    weights=SHIPPED_WEIGHTS if args.frontend == "mhpe" else None))
+            res = run(RunSpec(ds, args.frontend, MhpeOptions(SHIPPED_WEIGHTS) if args.frontend == "mhpe" else None,
+                              output=OutputSpec(OUT / "runs", f"speed-{record}", record=record, progress=False)))
             dt = time.perf_counter() - t0
             (rec_s if record else norec_s).append(dt / args.frames)
             if record:

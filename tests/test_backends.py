@@ -7,7 +7,9 @@ from slam_runs import run_backends
 
 from workbench.backend import default_backends
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
-from workbench.pipeline import SUMMARY_KEYS, RunConfig, run
+from workbench.layout import SUMMARY_KEYS
+from workbench.pipeline import run
+from workbench.spec import OutputSpec, RunSpec
 
 
 def _run_all(frames, seed, names):
@@ -38,7 +40,7 @@ def test_run_folder_summary_matches_evo_on_tum_files(tmp_path):
     from evo.tools import file_interface
 
     ds = SyntheticDataset(SyntheticConfig(frames=40, seed=2, render=False))
-    res = run(ds, RunConfig(out=tmp_path, name="r", record=False, progress=False))
+    res = run(RunSpec(ds, "simulated", output=OutputSpec(tmp_path, "r", record=False, progress=False)))
     summary = json.loads((tmp_path / "r" / "summary.json").read_text())
     assert summary["dataset"] == "synthetic" and summary["frames"] == 40 and summary["seed"] == 0
     assert set(summary["backends"]) == set(default_backends())
@@ -65,7 +67,7 @@ def test_evo_command_line_agrees(tmp_path):
     from pathlib import Path
 
     ds = SyntheticDataset(SyntheticConfig(frames=30, seed=1, render=False))
-    run(ds, RunConfig(out=tmp_path, name="r", backends=("max-mixture",), record=False, plots=False, progress=False))
+    run(RunSpec(ds, "simulated", backends=("max-mixture",), output=OutputSpec.none(tmp_path, "r")))
     evo_ape = Path(sys.executable).parent / "evo_ape"
     if not evo_ape.exists():
         evo_ape = shutil.which("evo_ape")

@@ -12,8 +12,10 @@ import polars as pl
 import pytest
 
 from workbench import process
-from workbench.batch import BatchError, generate_videos, main, plan, select
-from workbench.pipeline import SUMMARY_KEYS
+from workbench.batch.__main__ import main
+from workbench.batch.plan import BatchError, plan, select
+from workbench.generate import generate_videos
+from workbench.layout import SUMMARY_KEYS
 
 FRAMES = 5
 QUICK = ["--frontend", "simulated", "--no-record", "--no-plots"]

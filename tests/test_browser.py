@@ -14,7 +14,8 @@ import browser  # noqa: E402
 
 from workbench import rrd  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
-from workbench.pipeline import RunConfig, run  # noqa: E402
+from workbench.pipeline import run  # noqa: E402
+from workbench.spec import OutputSpec, RunSpec  # noqa: E402
 
 pytestmark = pytest.mark.skipif(browser.available() is not None, reason=f"no browser check: {browser.available()}")
 
@@ -24,7 +25,7 @@ HYPOTHESES = ("3d_active", "image_active")
 
 def _record(out, name, in_process=False):
     ds = SyntheticDataset(SyntheticConfig(frames=25, seed=1))
-    res = run(ds, RunConfig(out=out, name=name, frontend="simulated", progress=False, plots=False, record_in_process=in_process))
+    res = run(RunSpec(ds, "simulated", output=OutputSpec(out, name, progress=False, plots=False, record_in_process=in_process)))
     return res.folder / "recording.rrd"
 
 

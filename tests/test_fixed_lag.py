@@ -86,7 +86,8 @@ def test_retired_observations_give_the_same_final_choices_from_disk(tmp_path):
 def test_a_fixed_lag_run_writes_every_observation_to_choices(tmp_path):
     """Through the pipeline: archived observations reach choices.parquet (same rows as a full
     iSAM2 run has, values at its own final estimate) and the archive leaves nothing behind."""
-    from workbench.pipeline import RunConfig, run
+    from workbench.pipeline import run
+    from workbench.spec import OutputSpec, RunSpec, SmootherOptions
 
     # what a killed earlier run into the same folder left: its parts must not join this run's tables
     stale = tmp_path / "fixed-lag" / "parts"
@@ -96,9 +97,7 @@ def test_a_fixed_lag_run_writes_every_observation_to_choices(tmp_path):
     out = {}
     for smoother in ("fixed-lag", "isam2"):
         ds = SyntheticDataset(SyntheticConfig(frames=200, seed=4, render=False))
-        cfg = RunConfig(out=tmp_path, name=smoother, backends=("max-mixture", "averaging"), record=False, plots=False, progress=False,
-                        slam=SlamParams(smoother=smoother, lag=LAG))  # fmt: skip
-        res = run(ds, cfg)
+        res = run(RunSpec(ds, "simulated", backends=("max-mixture", "averaging"), smoother=SmootherOptions(smoother, LAG), output=OutputSpec.none(tmp_path, smoother)))
         out[smoother] = (res, pl.read_parquet(tmp_path / smoother / "choices.parquet"))
     (fl, got), (_, want) = out["fixed-lag"], out["isam2"]
     assert all(len(s.archive) > 300 for s in fl.backends.values())

@@ -10,7 +10,9 @@ from slam_runs import run_backends
 from workbench.backend.maxmix import NullHypothesis
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.frontends.simulated import SimulatorConfig
-from workbench.pipeline import SUMMARY_KEYS, RunConfig, run
+from workbench.layout import SUMMARY_KEYS
+from workbench.pipeline import run
+from workbench.spec import OutputSpec, RunSpec
 from workbench.records import PoseHypotheses
 from workbench.stats import backend_view
 
@@ -76,7 +78,7 @@ def test_hybrid_null_mode_takes_hypotheses_that_are_all_wrong():
 
 def test_hybrid_in_a_run_writes_every_output(tmp_path):
     ds = SyntheticDataset(SyntheticConfig(frames=25, seed=1))
-    res = run(ds, RunConfig(out=tmp_path, name="r", backends=("max-mixture", "hybrid"), frontend="simulated", progress=False))
+    res = run(RunSpec(ds, "simulated", backends=("max-mixture", "hybrid"), output=OutputSpec(tmp_path, "r", progress=False)))
     summary = json.loads((tmp_path / "r" / "summary.json").read_text())
     assert set(summary["backends"]["hybrid"]) == set(SUMMARY_KEYS)
     assert summary["backends"]["hybrid"]["ape_translation_rmse_m"] < 0.2

@@ -10,7 +10,11 @@ import polars as pl
 import pytest
 
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
-from workbench.pipeline import RunConfig, run
+from workbench.backend.options import MaxMixtureOptions
+from workbench.frontends import FileOptions
+from workbench.pipeline import run
+from workbench.refine import IcpParams
+from workbench.spec import OutputSpec, RunSpec
 from workbench.stats import backend_view
 
 N_FRAMES = 25
@@ -20,7 +24,7 @@ N_FRAMES = 25
 def run_folder(tmp_path_factory):
     out = tmp_path_factory.mktemp("rec")
     ds = SyntheticDataset(SyntheticConfig(frames=N_FRAMES, seed=1))
-    res = run(ds, RunConfig(out=out, name="r", progress=False))
+    res = run(RunSpec(ds, "simulated", output=OutputSpec(out, "r", progress=False)))
     return res
 
 
@@ -108,14 +112,13 @@ def test_hypotheses_and_frames_tables(run_folder):
 
 
 def test_null_component_shows_in_the_tables(tmp_path):
-    from workbench.backend.maxmix import NullHypothesis
     from workbench.frontends.simulated import SimulatorConfig
     from workbench.stats import NULL_COMPONENT, null_choices
 
     ds = SyntheticDataset(SyntheticConfig(frames=20, seed=3, render=False))
-    cfg = RunConfig(out=tmp_path, name="n", backends=("max-mixture",), null_hypothesis=NullHypothesis(), record=False, plots=False, progress=False,
-                    simulator=SimulatorConfig(inclusion_rate=0.0, seed=3))  # every hypothesis wrong: the null component must win often
-    res = run(ds, cfg)
+    # every hypothesis wrong: the null component must win often
+    res = run(RunSpec(ds, "simulated", SimulatorConfig(inclusion_rate=0.0), backends=("max-mixture",), seed=3,
+                      backend_options={"max-mixture": MaxMixtureOptions(null_hypothesis=True)}, output=OutputSpec.none(tmp_path, "n")))
     ch = pl.read_parquet(res.folder / "choices.parquet")
     per = ch.group_by("frame", "object").agg(pl.col("hypothesis").max().alias("last"), pl.col("hypothesis").min().alias("first"), pl.len())
     assert (per["first"] == NULL_COMPONENT).all()  # every observation has its null row
@@ -132,14 +135,13 @@ def test_external_hypotheses_reproduce_a_run(run_folder, tmp_path):
     f = tmp_path / "h.csv"
     hyp.select("frame", "object", "hypothesis", "qw", "qx", "qy", "qz", "tx", "ty", "tz", "weight").write_csv(f)
     ds = SyntheticDataset(SyntheticConfig(frames=N_FRAMES, seed=1, render=False))
-    res = run(ds, RunConfig(out=tmp_path, name="f", backends=("max-mixture",), frontend="file", hypotheses_file=f, record=False, plots=False, progress=False))
+    res = run(RunSpec(ds, "file", FileOptions(f), backends=("max-mixture",), output=OutputSpec.none(tmp_path, "f")))
     assert res.summary["frontend"] == "file"
     a = res.summary["backends"]["max-mixture"]["ape_translation_rmse_m"]
     b = run_folder.summary["backends"]["max-mixture"]["ape_translation_rmse_m"]
     assert a == pytest.approx(b, rel=1e-3)
     # the run's own table, as it is (keyed on image_id): N stays 5, not 5 x the number of back ends
-    res = run(ds, RunConfig(out=tmp_path, name="g", backends=("max-mixture",), frontend="file", hypotheses_file=run_folder.folder / "hypotheses.parquet",
-                            record=False, plots=False, progress=False))  # fmt: skip
+    res = run(RunSpec(ds, "file", FileOptions(run_folder.folder / "hypotheses.parquet"), backends=("max-mixture",), output=OutputSpec.none(tmp_path, "g")))
     assert {r.mixture.n_hypotheses for r in res.backends["max-mixture"].observations()} == {5}
     assert res.summary["backends"]["max-mixture"]["ape_translation_rmse_m"] == pytest.approx(b, rel=1e-3)
 
@@ -208,7 +210,7 @@ def test_icp_improves_best_hypothesis_on_real_frames(ycbv_root):
 
 def test_icp_run_records_fitness(tmp_path):
     ds = SyntheticDataset(SyntheticConfig(frames=6, seed=2))
-    res = run(ds, RunConfig(out=tmp_path, name="i", backends=("max-mixture",), icp=__import__("workbench.refine", fromlist=["IcpParams"]).IcpParams(), plots=False, progress=False))
+    res = run(RunSpec(ds, "simulated", backends=("max-mixture",), icp=IcpParams(), output=OutputSpec(tmp_path, "i", plots=False, progress=False)))
     hyp = pl.read_parquet(res.folder / "hypotheses.parquet")
     assert res.summary["icp"] and hyp["icp_fitness"].null_count() == 0 and (hyp["icp_fitness"] > 0.5).mean() > 0.5
     store = _store(res.folder / "recording.rrd")

@@ -107,7 +107,7 @@ def test_failures_are_counted_and_bridged(scene, scene_frames):
     assert np.all(np.diag(out[7].odometry_covariance) < 1e-3)  # measured again
     for x in (out[1], out[3], out[5], out[7]):  # the chain goes on past the failures
         assert np.linalg.norm(x.odometry_pose[:3, 3] - true_motion(f[0], x)[:3, 3]) < 0.03
-    assert ds.summary()["odometry_failed_steps"] == 2
+    assert ds.odometry_summary()["odometry_failed_steps"] == 2
     list(ds)  # counters restart with each pass
     assert ds.failed_steps == 2
 

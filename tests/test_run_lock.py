@@ -16,7 +16,8 @@ import pytest
 from workbench import batch, evaluate, failures, process, runlock
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.layout import RunFolder
-from workbench.pipeline import RunConfig, run
+from workbench.pipeline import run
+from workbench.spec import OutputSpec, RunSpec
 
 RERUN = str(Path(sys.executable).parent / "rerun")
 QUICK = ["--frontend", "simulated", "--no-plots"]
@@ -106,7 +107,7 @@ def test_a_sigkilled_run_leaves_no_stale_lock(tmp_path):
     p.wait()
     assert runlock.running(folder) is None  # the kernel let go with the process
     assert RunFolder(folder).lock.is_file()  # the file stays: it is not what locks
-    res = run(SyntheticDataset(SyntheticConfig(frames=10, seed=2)), RunConfig(out=tmp_path, name="k", seed=2, backends=("max-mixture",), record=False, plots=False, progress=False))
+    res = run(RunSpec(SyntheticDataset(SyntheticConfig(frames=10, seed=2)), "simulated", backends=("max-mixture",), seed=2, output=OutputSpec.none(tmp_path, "k")))
     assert res.summary["frames"] == 10 and not (folder / "parts").exists()  # the killed run's parts removed, not merged
     assert pl.read_parquet(folder / "hypotheses.parquet")["frame"].unique().sort().to_list() == list(range(10))
     assert runlock.running(folder) is None
@@ -160,7 +161,7 @@ def test_a_killed_runs_recording_writer_keeps_the_folder_until_it_has_closed_the
 
 def test_evaluate_and_failures_refuse_a_folder_whose_run_is_going(tmp_path, capsys):
     folder = tmp_path / "r"
-    run(SyntheticDataset(SyntheticConfig(frames=12, seed=1)), RunConfig(out=tmp_path, name="r", seed=1, backends=("max-mixture",), record=False, plots=False, progress=False))
+    run(RunSpec(SyntheticDataset(SyntheticConfig(frames=12, seed=1)), "simulated", backends=("max-mixture",), seed=1, output=OutputSpec.none(tmp_path, "r")))
     with _held_elsewhere(folder) as pid:
         for main in (evaluate.main, failures.main):
             assert main([str(folder)]) == 2

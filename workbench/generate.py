@@ -13,6 +13,7 @@ classes.txt and trajectories/odometry/000000.txt (TUM, BOP has no odometry field
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 from pathlib import Path
 
@@ -89,6 +90,30 @@ def generate_bop(config: SyntheticConfig, root: Path, progress: bool = True) -> 
     ds = SyntheticDataset(config)
     write_bop_dataset(ds, Path(root), scene=BOP_SCENE, progress=progress)
     return ds
+
+
+def generate_videos(root: Path, seeds: list[int], frames: int) -> list[str]:
+    """A YCB-Video root of built-in scenes, video k (0000, 0001, ...) of seed seeds[k], with
+    trajectories/{ground_truth,odometry}/<video>.txt: a dataset to try a batch on."""
+    root = Path(root)
+    videos = []
+    for k, seed in enumerate(seeds):
+        one = root / f".seed{seed}"
+        generate(SyntheticConfig(frames=frames, seed=seed), one, progress=False)  # writes video 0000; moved to its id below
+        video = f"{k:04d}"
+        (root / "data").mkdir(parents=True, exist_ok=True)
+        (one / "data" / VIDEO).rename(root / "data" / video)
+        for kind in ("ground_truth", "odometry"):
+            (root / "trajectories" / kind).mkdir(parents=True, exist_ok=True)
+            (one / "trajectories" / kind / f"{VIDEO}.txt").rename(root / "trajectories" / kind / f"{video}.txt")
+        if k == 0:  # the built-in models and classes are the same for every seed
+            (one / "models").rename(root / "models")
+            (one / "classes.txt").rename(root / "classes.txt")
+        shutil.rmtree(one)
+        videos.append(video)
+    (root / "keyframe.txt").write_text("".join(f"{v}/{i + 1:06d}\n" for v in videos for i in range(frames)))
+    return videos
+
 
 
 def main(argv: list[str] | None = None) -> int:

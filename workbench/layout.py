@@ -51,3 +51,16 @@ class RunFolder:
 
     def part(self, table: str, frame: int, tmp: bool = False) -> Path:
         return self.parts / f"{'.' if tmp else ''}{table}-{frame:06d}.parquet"
+
+
+# summary.json's per-back-end metrics, in the order (and with the short labels) every printout uses
+SUMMARY_LABELS = {
+    "ape_translation_rmse_m": "APE t (m)",
+    "ape_rotation_mean_deg": "APE R (deg)",
+    "rpe_translation_rmse_m": "RPE t (m)",
+    "landmark_translation_mean_m": "lm t (m)",
+    "landmark_chordal_mean": "lm chordal",
+    "landmark_chordal_sym_mean": "lm sym",
+    "seconds_per_frame": "s/frame",
+}
+SUMMARY_KEYS = tuple(SUMMARY_LABELS)

@@ -203,10 +203,19 @@ class RgbdOdometryDataset:
         self.bridged = 0
         self.seconds: list[float] = []  # registration time of each attempted step
 
-    def __getattr__(self, name: str):
-        if name == "_inner":  # not yet set (copy, unpickling): no recursion
-            raise AttributeError(name)
-        return getattr(self._inner, name)
+    # the wrapped dataset's members, forwarded one by one (workbench.datasets.base.Dataset)
+    name = property(lambda self: self._inner.name)
+    intrinsics = property(lambda self: self._inner.intrinsics)
+    models = property(lambda self: self._inner.models)
+    classes = property(lambda self: self._inner.classes)
+    gt_landmarks = property(lambda self: self._inner.gt_landmarks)
+    object_scale = property(lambda self: self._inner.object_scale)
+    scene_id = property(lambda self: self._inner.scene_id)
+    obj_ids = property(lambda self: self._inner.obj_ids)
+
+    @property
+    def inner(self) -> Dataset:
+        return self._inner
 
     def __len__(self) -> int:
         return len(self._inner)
@@ -215,7 +224,7 @@ class RgbdOdometryDataset:
     def failed_steps(self) -> int:
         return len(self.failures)
 
-    def summary(self) -> dict[str, object]:
+    def odometry_summary(self) -> dict[str, object]:
         return {
             "odometry_source": self.odometry_source,
             "odometry_steps": self.steps,

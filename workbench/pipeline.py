@@ -7,6 +7,8 @@ recorder read.
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import json
 import logging
 import shutil
@@ -14,70 +16,57 @@ import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Callable
 
 import numpy as np
 from tqdm import tqdm
 
 from workbench import rrd, runlock
-from workbench.backend import TRAJECTORY_COLORS, color_of, default_backends
+from workbench.backend import TRAJECTORY_COLORS, color_of
 from workbench.backend.archive import ObservationArchive
 from workbench.backend.maxmix import NullHypothesis
+from workbench.backend.options import HybridOptions, MaxMixtureOptions
 from workbench.backend.slam import ObjectSlam, SlamParams
 from workbench.backend.strategies import make_backend
-from workbench.datasets.base import Dataset, DatasetError
-from workbench.datasets.bop import BopResultsStream, bop_obj_ids, bop_result_rows, bop_scene_id
+from workbench.datasets import open_dataset
+from workbench.datasets.base import Dataset
+from workbench.datasets.bop import (
+    BopResultsStream,
+    bop_obj_ids,
+    bop_result_rows,
+)
 from workbench.datasets.tum import write_tum
 from workbench.errors import OutputError
-from workbench.frontends import FRONTENDS
-from workbench.frontends.simulated import SimulatorConfig
-from workbench.layout import RunFolder
-from workbench.metrics import frame_errors, landmark_summary, running_average, trajectory_metrics
+from workbench.frontends import FRONTENDS, Frontend
+from workbench.frontends.mhpe.options import MhpeOptions
+from workbench.layout import SUMMARY_KEYS, RunFolder
+from workbench.metrics import (
+    frame_errors,
+    landmark_summary,
+    running_average,
+    trajectory_metrics,
+)
 from workbench.outputs import OutputGuard, check_output_folder, is_disk_full
-from workbench.records import Frame, FrameErrors, FrameResult, PoseHypotheses, SkippedFrame
+from workbench.records import (
+    Frame,
+    FrameErrors,
+    FrameResult,
+    PoseHypotheses,
+    SkippedFrame,
+)
 from workbench.refine import IcpParams, refine_hypotheses
-from workbench.registry import UnknownName
+from workbench.spec import (
+    DatasetSpec,
+    RunSpec,
+    backend_options,
+    backends_of,
+    choose_frontend,
+    frontend_options,
+    validate,
+)
 from workbench.stats import RunTables, write_part, write_tables
 
 log = logging.getLogger("workbench")
-
-SUMMARY_KEYS = (
-    "ape_translation_rmse_m",
-    "ape_rotation_mean_deg",
-    "rpe_translation_rmse_m",
-    "landmark_translation_mean_m",
-    "landmark_chordal_mean",
-    "landmark_chordal_sym_mean",
-    "seconds_per_frame",
-)
-
-
-@dataclass
-class RunConfig:
-    out: Path = Path("recordings")
-    name: str = "run"
-    backends: tuple[str, ...] = field(default_factory=default_backends)
-    seed: int = 0
-    frontend: str = "simulated"  # a name in workbench.frontends.FRONTENDS; weights given: mhpe
-    hypotheses_file: Path | None = None
-    weights: Path | None = None  # MHPE checkpoint or weights file; given, the front end is MHPE
-    equal_weights: bool = False  # MHPE: ignore the learned hypothesis weights
-    mhpe_engine: str = "auto"  # MHPE: auto, eager-fp32, eager-bf16 or onnxruntime (workbench.frontends.mhpe.engine)
-    expect_n: int | None = None  # refuse a checkpoint with another N
-    simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
-    slam: SlamParams = field(default_factory=SlamParams)
-    null_hypothesis: NullHypothesis | None = None
-    icp: IcpParams | None = None  # refine hypotheses against depth before the back ends
-    record: bool = True
-    recording_path: Path | None = None  # default: OUT/NAME/recording.rrd (Rerun's --save)
-    connect_url: str | None = None  # also stream to a viewer ("" = the default address)
-    serve: bool = False  # also serve the recording over gRPC
-    record_in_process: bool = False  # log in this process (no writer process: no kill safety; tests)
-    trajectory_every: int = 10  # log the whole optimised trajectory every this many frames
-    tables: bool = True
-    plots: bool = True
-    progress: bool = True
-
 
 @dataclass
 class RunResult:
@@ -89,6 +78,7 @@ class RunResult:
     interrupted: bool = False
     stopped: str | None = None  # why the run stopped early for its outputs (disk full), if it did
     recording_incomplete: str | None = None  # why recording.rrd is incomplete (its writer died), if it is
+    recording: Path | None = None  # where the recording went (None: not recorded)
 
 
 class _Interrupt:
@@ -116,13 +106,9 @@ class _Interrupt:
             signal.signal(signal.SIGINT, self._old)
 
 
-def make_frontend(dataset: Dataset, config: RunConfig):
-    """The registered front end `config.frontend` (MHPE where weights are given)."""
-    name = "mhpe" if config.weights is not None else config.frontend
-    try:
-        return FRONTENDS.get(name).make(dataset, config)
-    except UnknownName as exc:
-        raise DatasetError(str(exc)) from None
+def make_frontend(dataset: Dataset, spec: RunSpec) -> Frontend:
+    """The spec's front end, built with its own options."""
+    return FRONTENDS.get(spec.frontend).make(dataset, frontend_options(spec), spec.seed)
 
 
 @dataclass
@@ -130,16 +116,15 @@ class RunState:
     """What a run carries from frame to frame."""
 
     dataset: Dataset
-    config: RunConfig
+    spec: RunSpec
     folder: Path
-    frontend: Any
+    frontend: Frontend
     backends: dict[str, ObjectSlam]
     recorder: rrd.Recorder | None
     recording_path: Path | None
     tables: RunTables
     bop: BopResultsStream  # bop_results.csv, frame by frame
     bop_ids: dict[str, int]
-    bop_scene: int
     dropped: dict[str, int] = field(default_factory=lambda: {"behind_camera": 0, "outside_image": 0, "too_far": 0})
     first_pose: np.ndarray | None = None
     first_odometry: np.ndarray | None = None
@@ -160,53 +145,73 @@ class RunState:
             self.recorder.log_text(text, "WARN")
 
 
-def _start(dataset: Dataset, config: RunConfig, announce, folder: Path, lock: runlock.FolderLock) -> RunState:
+def make_backends(dataset: Dataset, spec: RunSpec, folder: Path) -> dict[str, ObjectSlam]:
+    """Each back end of the spec with its own options; none where the dataset has no odometry."""
+    names = backends_of(spec)
+    if not dataset.has_odometry:
+        if names:
+            log.warning("no odometry for %s: the back ends need --odometry FILE (or RGB-D frames for RGB-D odometry); recording the frames only", dataset.name)
+        return {}
+    out = {}
+    for name in names:
+        own = backend_options(spec, name)
+        null = NullHypothesis() if isinstance(own, (MaxMixtureOptions, HybridOptions)) and own.null_hypothesis else None
+        leaves = own.leaves if isinstance(own, HybridOptions) else SlamParams.hybrid_leaves
+        params = SlamParams(hybrid_leaves=leaves, smoother=spec.smoother.smoother, lag=spec.smoother.lag, keyframe_every=spec.smoother.keyframe_every)
+        out[name] = make_backend(name, dataset.models, dataset.odometry_noise.sigmas(), params, spec.seed, null)
+        out[name].archive = ObservationArchive(RunFolder(folder).archive(name), keep=spec.output.tables)  # fixed-lag: retired observations wait on disk
+    return out
+
+
+def _recorder(dataset: Dataset, spec: RunSpec, folder: Path, backends: dict, lock: runlock.FolderLock) -> tuple[rrd.Recorder | None, Path | None]:
+    out = spec.output
+    if not out.record:
+        return None, None
+    path = Path(out.recording_path) if out.recording_path else RunFolder(folder).recording
+    names = tuple(backends)
+    layout = rrd.Layout(
+        backends=names,
+        focus="max-mixture" if "max-mixture" in backends else next(iter(backends), None),
+        colors={n: color_of(n) for n in (*names, *TRAJECTORY_COLORS)},
+        show_frontend=spec.icp is not None,
+        objects=[T[:3, 3].tolist() for T in dataset.gt_landmarks.values()] or None,
+        models=rrd.layout_models(dataset.models),
+        intrinsics=dataset.intrinsics,
+        trajectory_every=out.trajectory_every,
+    )
+    recorder = rrd.Recorder(path, layout, out.connect_url, out.serve, in_process=out.record_in_process, hold=lock.inherit())
+    lock.note(writer=recorder.writer_pid)  # a new run refused while it finishes says whom it waits for
+    return recorder, path
+
+
+def _start(dataset: Dataset, spec: RunSpec, say: Callable[[str], None], folder: Path, lock: runlock.FolderLock) -> RunState:
     stale = RunFolder(folder).parts
     if stale.is_dir():  # an earlier run into this folder that did not finish (the lock says it is gone): its parts would join this run's tables
         n = sum(f.is_file() for f in stale.rglob("*"))
         shutil.rmtree(stale)
         log.warning("%s: removed %d table parts left by an earlier run that did not finish", stale, n)
-    frontend = make_frontend(dataset, config)
-    if announce is not None:
-        announce(frontend)
-    wanted = list(config.backends) if dataset.has_odometry else []
-    if config.backends and not dataset.has_odometry:
-        log.warning("no odometry for %s: the back ends need --odometry FILE (or RGB-D frames for RGB-D odometry); recording the frames only", dataset.name)
-    backends = {b: make_backend(b, dataset.models, dataset.odometry_noise.sigmas(), config.slam, config.seed, config.null_hypothesis) for b in wanted}
-    for name, slam in backends.items():  # fixed-lag: retired observations wait on disk for the final tables
-        slam.archive = ObservationArchive(RunFolder(folder).archive(name), keep=config.tables)
-    recorder = rec_path = None
-    if config.record:
-        rec_path = Path(config.recording_path) if config.recording_path else RunFolder(folder).recording
-        names = tuple(backends)
-        layout = rrd.Layout(
-            backends=names,
-            focus="max-mixture" if "max-mixture" in backends else next(iter(backends), None),
-            colors={n: color_of(n) for n in (*names, *TRAJECTORY_COLORS)},
-            show_frontend=config.icp is not None,
-            objects=[T[:3, 3].tolist() for T in dataset.gt_landmarks.values()] or None,
-            models=rrd.layout_models(dataset.models),
-            intrinsics=dataset.intrinsics,
-            trajectory_every=config.trajectory_every,
-        )
-        recorder = rrd.Recorder(rec_path, layout, config.connect_url, config.serve, in_process=config.record_in_process, hold=lock.inherit())
-        lock.note(writer=recorder.writer_pid)  # a new run refused while it finishes says whom it waits for
+    frontend = make_frontend(dataset, spec)
+    backends = make_backends(dataset, spec, folder)
+    say(f"{dataset.name}: {len(dataset)} frames, front end: {frontend}{' + ICP' if spec.icp is not None else ''}, "
+        f"back ends: {', '.join(backends_of(spec))} -> {folder}")
+    recorder, rec_path = _recorder(dataset, spec, folder, backends, lock)
+    if recorder is not None:
         recorder.log_text(f"{dataset.name}: front end {frontend}, back ends {', '.join(backends) or 'none'}")
     bop = BopResultsStream(RunFolder(folder).bop_results)
-    return RunState(dataset, config, folder, frontend, backends, recorder, rec_path, RunTables(dataset.models), bop, bop_obj_ids(dataset), bop_scene_id(dataset),
+    return RunState(dataset, spec, folder, frontend, backends, recorder, rec_path, RunTables(dataset.models), bop, bop_obj_ids(dataset),
                     errors={b: [] for b in backends})  # fmt: skip
 
 
 def process_frame(state: RunState, frame: Frame) -> FrameResult:
     """One frame through the front end, ICP and every back end; errors computed once, here."""
-    ds, config = state.dataset, state.config
+    ds, spec = state.dataset, state.spec
     if state.first_pose is None:
         state.first_pose = frame.gt_camera_pose if frame.gt_camera_pose is not None else np.eye(4)
     K = frame.intrinsics or ds.intrinsics
     raw = screen_hypotheses(state.frontend(frame), K, ds.models, state.dropped)
     hyps, icp = raw, None
-    if config.icp is not None:
-        hyps, icp = _refine(ds, frame, raw, config.icp)
+    if spec.icp is not None:
+        hyps, icp = _refine(ds, frame, raw, spec.icp)
     steps = {}
     for name, slam in state.backends.items():
         step = slam.step(frame, hyps, state.first_pose)
@@ -219,22 +224,63 @@ def process_frame(state: RunState, frame: Frame) -> FrameResult:
             state.first_odometry = np.linalg.inv(frame.odometry_pose)
         odo = state.first_pose @ state.first_odometry @ frame.odometry_pose
     state.frames_done.append(frame.index)
-    state.stamps.append(frame.timestamp if frame.timestamp is not None else float(frame.index))
+    state.stamps.append(frame.stamp)
     state.gt_poses.append(frame.gt_camera_pose)
     return FrameResult(frame, raw, hyps, icp, steps, odo)
 
 
-def run(dataset: Dataset, config: RunConfig, announce=None) -> RunResult:
-    """announce(frontend): called once the front end is built (the CLI prints what runs).
-    Holds the run folder's lock (workbench.runlock) from before anything is read or removed until
-    the last output is written; runlock.FolderInUse (an OutputError) if another run holds it."""
-    folder = check_output_folder(config.out, config.name)
-    with runlock.hold_run(folder, advice="wait for it to finish, or choose another run name") as lock:
-        return _run(dataset, config, announce, folder, lock)
+def run(spec: RunSpec, announce: Callable[[str], None] | None = None, command: str | None = None) -> RunResult:
+    """One run of `spec` (workbench.spec): the default front end chosen, the spec validated before
+    any work, the dataset opened, every frame through the front end and back ends, the outputs
+    written. `announce(line)` hears what runs (the CLI prints it; default: the log). Holds the run
+    folder's lock (workbench.runlock) from before anything is read or removed until the last
+    output is written: runlock.FolderInUse (an OutputError) if another run holds it."""
+    say = announce or log.info
+    spec, note = choose_frontend(spec)
+    validate(spec)
+    check_output_folder(spec.output.out, "")  # the parent: before the dataset is opened
+    with contextlib.ExitStack() as held:
+        lock = None
+        if spec.output.name:  # the folder is known: locked before the dataset is even opened
+            lock = _lock(held, spec.output.out / spec.output.name, command)
+        dataset = open_run_dataset(spec, say)
+        name = spec.output.name or default_name(dataset, spec)
+        if lock is None:  # named after the dataset: locked once that is open, before any frame is read
+            lock = _lock(held, spec.output.out / name, command)
+        if note:
+            say(note)
+        return _run(dataset, spec, say, spec.output.out / name, lock)
 
 
-def _run(dataset: Dataset, config: RunConfig, announce, folder: Path, lock: runlock.FolderLock) -> RunResult:
-    state = _start(dataset, config, announce, folder, lock)
+def _lock(held: contextlib.ExitStack, folder: Path, command: str | None) -> runlock.FolderLock:
+    folder = check_output_folder(folder.parent, folder.name)
+    return held.enter_context(runlock.hold_run(folder, command, advice="wait for it to finish, or choose another --name"))
+
+
+def open_run_dataset(spec: RunSpec, say: Callable[[str], None]) -> Dataset:
+    """The spec's dataset, with RGB-D odometry where it has none of its own (and images to estimate it from)."""
+    if not isinstance(spec.dataset, DatasetSpec):
+        return spec.dataset
+    d = spec.dataset
+    ds = open_dataset(d.source, dataclasses.replace(d.options, seed=spec.seed), format=d.format)
+    if not ds.has_odometry and d.rgbd_odometry and d.options.images:
+        from workbench.odometry import with_rgbd_odometry
+
+        ds = with_rgbd_odometry(ds)
+        say(f"odometry: none given for {ds.name}: frame-to-frame RGB-D odometry (open3d) from its frames; --odometry FILE to give one")
+    if d.options.frames is not None and len(ds) < d.options.frames:
+        say(f"note: --frames {d.options.frames}, but {ds.name} has {len(ds)} frames: running all {len(ds)}")
+    return ds
+
+
+def default_name(dataset: Dataset, spec: RunSpec) -> str:
+    builtin = isinstance(spec.dataset, DatasetSpec) and spec.dataset.is_builtin
+    return dataset.name.replace("/", "-") + (f"-seed{spec.seed}" if builtin else "")
+
+
+def _run(dataset: Dataset, spec: RunSpec, say: Callable[[str], None], folder: Path, lock: runlock.FolderLock) -> RunResult:
+    config = spec.output
+    state = _start(dataset, spec, say, folder, lock)
     guard = OutputGuard(state.folder, state.recording_path)
     t_start = time.perf_counter()
     bar = tqdm(total=len(dataset), desc=dataset.name, unit="frame", disable=not config.progress, dynamic_ncols=True)
@@ -255,7 +301,7 @@ def _run(dataset: Dataset, config: RunConfig, announce, folder: Path, lock: runl
                     state.recorder.log_frame(res)  # on its way to the file before the next frame starts: a killed run keeps it
                 if config.tables:  # ADD-S of every hypothesis: costly
                     part = write_part(state.folder, item.index, *state.tables.add(res))
-                state.bop.add(bop_result_rows(state.bop_scene, item.image_id, [h for h in res.hypotheses if h.object in state.bop_ids], state.bop_ids))
+                state.bop.add(bop_result_rows(dataset.scene_id, item.image_id, [h for h in res.hypotheses if h.object in state.bop_ids], state.bop_ids))
             except OSError as exc:
                 if not is_disk_full(exc):
                     raise OutputError(f"writing the outputs of frame {item.index} under {state.folder} failed ({exc.strerror or exc})") from None
@@ -281,7 +327,7 @@ def _finish(state: RunState) -> RunResult:
     rec = state.recorder
     try:
         _write_outputs(state, summary)
-        if state.config.tables:
+        if state.spec.output.tables:
             write_tables(state.folder, state.tables, state.backends)
     except OSError as exc:
         if rec is not None:
@@ -297,7 +343,8 @@ def _finish(state: RunState) -> RunResult:
             RunFolder(state.folder).summary.write_text(json.dumps(summary, indent=2))
         elif state.stopped is None and rrd.optimize_recording(state.recording_path) is None:
             log.warning("could not optimise %s (kept as written, larger)", state.recording_path)
-    return RunResult(state.folder, summary, state.backends, state.frames_done, state.skipped, state.interrupted, state.stopped, incomplete)
+    return RunResult(state.folder, summary, state.backends, state.frames_done, state.skipped, state.interrupted, state.stopped, incomplete,
+                     state.recording_path)
 
 
 FAR_DIAMETERS = 1000.0  # a hypothesis this many object diameters away is not an estimate of a visible object
@@ -343,24 +390,25 @@ def _refine(dataset: Dataset, frame: Frame, hyps: list[PoseHypotheses], params: 
 
 
 def _summary(state: RunState) -> dict:
-    ds, config, backends = state.dataset, state.config, state.backends
+    ds, spec, backends = state.dataset, state.spec, state.backends
+    fe_options = frontend_options(spec)
     gt_poses = state.gt_poses
     have_gt = len(gt_poses) > 0 and all(T is not None for T in gt_poses)
     fe = state.frontend
     out: dict = {
         "dataset": ds.name,
         "frames": len(state.frames_done),
-        "seed": config.seed,
-        "object_scale": float(getattr(ds, "object_scale", 1.0)),
+        "seed": spec.seed,
+        "object_scale": float(ds.object_scale),
         "frontend": fe.name,
-        "icp": config.icp is not None,
-        "smoother": {"kind": config.slam.smoother, "lag_seconds": config.slam.lag if config.slam.smoother == "fixed-lag" else None,
-                     "keyframe_every": config.slam.keyframe_every},
-        "weights": str(config.weights) if config.weights is not None else None,
-        "frontend_model": fe.describe() if hasattr(fe, "describe") else None,
-        "hypotheses_file": getattr(fe, "counts", None),
-        "odometry_source": getattr(ds, "odometry_source", "file" if ds.has_odometry else None),
-        "odometry": ds.summary() if hasattr(ds, "odometry_source") and hasattr(ds, "summary") else None,
+        "icp": spec.icp is not None,
+        "smoother": {"kind": spec.smoother.smoother, "lag_seconds": spec.smoother.lag if spec.smoother.smoother == "fixed-lag" else None,
+                     "keyframe_every": spec.smoother.keyframe_every},
+        "weights": str(fe_options.weights) if isinstance(fe_options, MhpeOptions) and fe_options.weights is not None else None,
+        "frontend_model": fe.describe(),
+        "hypotheses_file": fe.counts,
+        "odometry_source": ds.odometry_source,
+        "odometry": ds.odometry_summary(),
         "interrupted": state.interrupted,
         "stopped": state.stopped,
         "wall_seconds": state.wall,
@@ -385,7 +433,7 @@ def _summary(state: RunState) -> dict:
 
 
 def _write_outputs(state: RunState, summary: dict) -> None:
-    run, backends, config = RunFolder(state.folder), state.backends, state.config
+    run, backends, config = RunFolder(state.folder), state.backends, state.spec.output
     run.summary.write_text(json.dumps(summary, indent=2))
     if not state.stamps:
         return

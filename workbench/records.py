@@ -113,6 +113,11 @@ class Frame:
         if self.image_id is None:
             self.image_id = self.index
 
+    @property
+    def stamp(self) -> float:
+        """Its time on the run's timelines and trajectories: the dataset's timestamp, else its index."""
+        return self.timestamp if self.timestamp is not None else float(self.index)
+
     def detection(self, name: str) -> Detection | None:
         return next((d for d in self.detections if d.object == name), None)
 

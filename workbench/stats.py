@@ -177,7 +177,7 @@ class RunTables:
             e: FrameErrors = step.errors
             self.frames.append({
                 "frame": frame.index, "image_id": frame.image_id, "backend": name,
-                "timestamp": frame.timestamp if frame.timestamp is not None else float(frame.index),
+                "timestamp": frame.stamp,
                 "rotation_error_deg": e.camera_rotation_deg, "translation_error_m": e.camera_translation_m,
                 "landmark_translation_error_m": e.landmark_m, "observations": len(step.active),
                 "seconds": step.seconds,

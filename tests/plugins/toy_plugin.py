@@ -3,6 +3,8 @@ line per kind, as README "Extending" says."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from workbench.backend import BACKENDS, BackendSpec
@@ -10,6 +12,7 @@ from workbench.backend.slam import ObjectSlam
 from workbench.backend.strategies import GaussianStrategy
 from workbench.datasets import DATASETS, DatasetFormat
 from workbench.frontends import FRONTENDS, FrontendSpec
+from workbench.options import option
 from workbench.records import Frame, PoseHypotheses
 
 
@@ -26,9 +29,14 @@ class TruthPlusDecoys:
     """The ground-truth pose, weighted 0.6, plus two decoys 0.3 m off (a perfect but ambiguous detector)."""
 
     name = "truth-plus-decoys"
+    counts = None  # reads no file
 
-    def __init__(self, dataset):
+    def __init__(self, dataset, options: "DecoyOptions"):
         self.models = dataset.models
+        self.offset = options.decoy_offset
+
+    def describe(self) -> dict:
+        return {"decoy_offset_m": self.offset}
 
     def __call__(self, frame: Frame) -> list[PoseHypotheses]:
         out = []
@@ -36,14 +44,21 @@ class TruthPlusDecoys:
             if frame.detection(name) is None or name not in self.models:
                 continue
             decoys = [T.copy(), T.copy()]
-            decoys[0][:3, 3] += [0.3, 0, 0]
-            decoys[1][:3, 3] += [0, 0.3, 0]
+            decoys[0][:3, 3] += [self.offset, 0, 0]
+            decoys[1][:3, 3] += [0, self.offset, 0]
             out.append(PoseHypotheses(name, np.stack([T, *decoys]), np.array([0.6, 0.2, 0.2])))
         return out
 
 
 BACKENDS.register("heaviest", BackendSpec(lambda ctx: ObjectSlam(HeaviestStrategy(ctx.models, ctx.params, ctx.seed), ctx.odometry_sigmas, ctx.params), (10, 200, 200)))
-FRONTENDS.register("truth-plus-decoys", FrontendSpec(lambda dataset, config: TruthPlusDecoys(dataset)))
+@dataclass
+class DecoyOptions:
+    """The front end's own option: it appears on the command line as --decoy-offset."""
+
+    decoy_offset: float = option(0.3, "--decoy-offset", low=0.0, help="truth-plus-decoys: how far the decoys are from the truth, metres")
+
+
+FRONTENDS.register("truth-plus-decoys", FrontendSpec(lambda dataset, options, seed: TruthPlusDecoys(dataset, options), options=DecoyOptions))
 
 
 def open_tiny(spec: str, opts):

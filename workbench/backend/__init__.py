@@ -30,6 +30,7 @@ class BackendSpec:
     color: tuple[int, int, int]  # its colour in the recording and the plots
     default: bool = True  # run unless --backend says otherwise
     help: str = ""
+    options: type | None = None  # its options dataclass (workbench.options), None: it takes none
 
 
 BACKENDS: Registry[BackendSpec] = Registry("back end", "workbench.backends", builtins=("workbench.backend.strategies",))

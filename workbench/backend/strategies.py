@@ -19,6 +19,7 @@ import gtsam
 import numpy as np
 
 from workbench.backend import BACKENDS, BackendContext, BackendSpec, default_backends
+from workbench.backend.options import HybridOptions, MaxMixtureOptions
 from workbench.backend.maxmix import MaxMixture, NullHypothesis, max_mixture_factor
 from workbench.backend.slam import ObjectSlam, Observation, SlamParams
 from workbench.geometry import average_poses
@@ -191,9 +192,11 @@ def _hybrid(ctx: BackendContext) -> ObjectSlam:
 
 for _cls, _color in ((MaxMixtureStrategy, (230, 60, 60)), (Averaging, (60, 130, 230)), (Random, (240, 170, 40)), (Single, (150, 80, 200)),
                      (Oracle, (60, 180, 90)), (OdometryOnly, (120, 120, 120))):  # fmt: skip
-    BACKENDS.register(_cls.name, BackendSpec(_strategy_backend(_cls), _color, help=(_cls.__doc__ or "").strip().split("\n")[0]))
+    BACKENDS.register(_cls.name, BackendSpec(_strategy_backend(_cls), _color, help=(_cls.__doc__ or "").strip().split("\n")[0],
+                                             options=MaxMixtureOptions if _cls is MaxMixtureStrategy else None))
 # hybrid costs ~2.6x max-mixture per frame (benchmarks/hybrid.py): run it with --backend hybrid
-BACKENDS.register("hybrid", BackendSpec(_hybrid, (230, 90, 190), default=False, help=HybridStrategy.__doc__.strip().split("\n")[0]))
+BACKENDS.register("hybrid", BackendSpec(_hybrid, (230, 90, 190), default=False, help=HybridStrategy.__doc__.strip().split("\n")[0],
+                                        options=HybridOptions))
 
 
 def make_backend(

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Callable
 
 from workbench.datasets.base import Dataset, DatasetError, OdometryNoise
+from workbench.options import option
 from workbench.registry import Registry, lazy
 
 
@@ -19,15 +20,15 @@ from workbench.registry import Registry, lazy
 class DatasetOptions:
     """What a run asks of a dataset; each format uses what applies to it."""
 
-    video: str | None = None  # YCB-Video video id
-    scene: int | None = None  # BOP scene id
-    split: str = "test"  # BOP split folder
-    trajectory: Path | None = None  # ground-truth camera trajectory (TUM)
-    odometry: Path | None = None  # odometry trajectory (TUM), one pose per frame
-    frames: int | None = None  # at most this many frames
-    seed: int = 0  # the built-in scene
-    models: Path | None = None  # the built-in scene with real YCB-Video models
-    images: bool = True  # False: no rendering / image reading (back-end benchmarks)
+    video: str | None = option(None, "--video", help="YCB-Video video id, e.g. 0050")
+    scene: int | None = option(None, "--scene", type=int, help="BOP scene id, e.g. 48")
+    split: str = option("test", "--split", help="BOP split folder (default test)")
+    trajectory: Path | None = option(None, "--trajectory", type=Path, help="ground-truth camera trajectory (TUM) to run the video's whole length")
+    odometry: Path | None = option(None, "--odometry", type=Path, help="odometry trajectory (TUM, one pose per frame), e.g. ORB-SLAM3's")
+    frames: int | None = option(None, "--frames", type=int, help="number of frames (synthetic default 300)")
+    seed: int = 0  # the built-in scene's; a run sets it to the run's seed
+    models: Path | None = option(None, "--models", type=Path, help="synthetic: use these YCB-Video models instead of the built-in shapes")
+    images: bool = option(True, "--no-images", switch=True, help="do not render / read images (faster; back ends only)")
 
 
 @dataclass(frozen=True)

@@ -35,10 +35,37 @@ class Dataset(Protocol):
     odometry_noise: OdometryNoise
     gt_landmarks: dict[str, np.ndarray]  # static object world poses T_wo, where known
     has_odometry: bool  # frames carry odometry_pose
+    object_scale: float  # object size / YCB-Video's (scales PoseCNN's thresholds: the built-in scene is x5)
+    odometry_source: str | None  # "file", "rgbd" (estimated from the frames), None: none
+    scene_id: int  # the scene id of its BOP results rows (BOP's own; a YCB-Video video's number; else 0)
+    obj_ids: dict[str, int]  # name -> BOP obj_id
 
     def __len__(self) -> int: ...
 
     def __iter__(self) -> Iterator[Frame | SkippedFrame]: ...
+
+    def odometry_summary(self) -> dict | None:
+        """How its odometry was made, for summary.json (RGB-D odometry: steps, failures); None: read from a file."""
+        ...
+
+
+class DatasetDefaults:
+    """What most readers share: real-size objects, odometry from a file, obj_id = class index + 1
+    (YCB-Video class i is BOP ycbv obj_id i), scene 0. A reader overrides what differs."""
+
+    object_scale = 1.0
+    scene_id = 0
+
+    @property
+    def odometry_source(self) -> str | None:
+        return "file" if self.has_odometry else None
+
+    @property
+    def obj_ids(self) -> dict[str, int]:
+        return {n: i + 1 for i, n in enumerate(self.classes)}
+
+    def odometry_summary(self) -> dict | None:
+        return None
 
 
 def whole_box(K: CameraIntrinsics, points: np.ndarray, T_co: np.ndarray) -> tuple[float, float, float, float]:

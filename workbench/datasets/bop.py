@@ -35,7 +35,7 @@ import numpy as np
 import trimesh
 from tqdm import tqdm
 
-from workbench.datasets.base import Dataset, DatasetError, OdometryNoise
+from workbench.datasets.base import Dataset, DatasetDefaults, DatasetError, OdometryNoise
 from workbench.datasets.tum import read_tum, write_tum
 from workbench.datasets.ycbv import FrameError, read_classes, read_color, read_depth
 from workbench.errors import InputError, OutputError
@@ -571,11 +571,7 @@ class BopResultsStream:
 def bop_scene_id(dataset: Dataset) -> int:
     """The scene id a dataset's results rows carry: a BOP dataset's own, a YCB-Video video's
     number (BOP's ycbv scene i is video i), else 0 (the built-in scene as `generate --format bop` writes it)."""
-    scene = getattr(dataset, "scene", None)
-    video = getattr(dataset, "video", None)
-    if scene is None and isinstance(video, str) and video.isdigit():
-        scene = int(video)
-    return int(scene) if scene is not None else 0
+    return int(dataset.scene_id)
 
 
 def bop_result_rows(scene_id: int, im_id: int, hypotheses: Iterable[PoseHypotheses], obj_ids: dict[str, int], time: float = -1.0) -> list[BopResult]:
@@ -591,8 +587,7 @@ def bop_result_rows(scene_id: int, im_id: int, hypotheses: Iterable[PoseHypothes
 
 def bop_obj_ids(dataset: Dataset) -> dict[str, int]:
     """name -> BOP obj_id: a BOP dataset's own ids, else class index + 1 (YCB-Video class i is ycbv obj_id i)."""
-    ids = getattr(dataset, "obj_ids", None)
-    return dict(ids) if ids is not None else {n: i + 1 for i, n in enumerate(dataset.classes)}
+    return dict(dataset.obj_ids)
 
 
 # --- the dataset ----------------------------------------------------------------------------
@@ -675,7 +670,7 @@ def _read_mask(path: Path, width: int, height: int) -> np.ndarray:
     return (m if m.ndim == 2 else m.max(axis=2)) > 0
 
 
-class BopDataset:
+class BopDataset(DatasetDefaults):
     """One scene of a BOP dataset as a workbench Dataset.
 
     Object names are `obj_XXXXXX`, or the names in ROOT/classes.txt (line i = obj_id i), so
@@ -690,6 +685,12 @@ class BopDataset:
     file must have one row per image), or, with `tum_first_im_id`, row im_id - tum_first_im_id
     (BOP's ycbv with YCB-Video's full-video trajectories: 1).
     """
+
+    obj_ids: dict[str, int] = {}  # its own, from models_info.json (set in __init__)
+
+    @property
+    def scene_id(self) -> int:
+        return self.scene
 
     def __init__(
         self,

@@ -21,7 +21,7 @@ from typing import Iterator
 
 import numpy as np
 
-from workbench.datasets.base import DatasetError, in_view_detection, whole_box
+from workbench.datasets.base import DatasetDefaults, DatasetError, in_view_detection, whole_box
 from workbench.datasets.synthetic import YCB_STAND_INS
 from workbench.datasets.tum import read_tum
 from workbench.datasets.ycbv import ORBSLAM3_NOISE, YCB_INTRINSICS
@@ -42,7 +42,7 @@ def scene_centre(poses: np.ndarray) -> np.ndarray:
     return np.linalg.solve(A, b)
 
 
-class SemiRealDataset:
+class SemiRealDataset(DatasetDefaults):
     has_odometry = True
 
     def __init__(

@@ -15,7 +15,7 @@ from typing import Iterator
 import numpy as np
 import trimesh
 
-from workbench.datasets.base import DatasetError, OdometryNoise
+from workbench.datasets.base import DatasetDefaults, DatasetError, OdometryNoise
 from workbench.geometry import exp_so3, inv, look_at, make_pose, rotation_about, transform_points
 from workbench.objects import BUILTIN_NAMES, builtin_model, load_models, scaled
 from workbench.records import CameraIntrinsics, Detection, Frame, ObjectModel, SkippedFrame
@@ -63,7 +63,7 @@ def _ray_hits_box(origin: np.ndarray, targets: np.ndarray, lo: np.ndarray, hi: n
     return (tmax >= np.maximum(tmin, 0.0)) & (tmin < 1.0)
 
 
-class SyntheticDataset:
+class SyntheticDataset(DatasetDefaults):
     """Iterates Frames of the built-in scene. Same config and seed, same sequence."""
 
     name = "synthetic"

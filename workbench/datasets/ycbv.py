@@ -19,7 +19,7 @@ from typing import Iterator
 import cv2
 import numpy as np
 
-from workbench.datasets.base import DatasetError, OdometryNoise, in_view_detection
+from workbench.datasets.base import DatasetDefaults, DatasetError, OdometryNoise, in_view_detection
 from workbench.datasets.matfile import MatFileError, loadmat
 from workbench.datasets.tum import read_tum
 from workbench.errors import InputError
@@ -197,7 +197,7 @@ def read_boxes(path: Path, classes: list[str], width: int, height: int, warnings
     return dets
 
 
-class YcbvDataset:
+class YcbvDataset(DatasetDefaults):
     name = "ycbv"
 
     def __init__(
@@ -252,6 +252,10 @@ class YcbvDataset:
 
     def __len__(self) -> int:
         return len(self.ids)
+
+    @property
+    def scene_id(self) -> int:
+        return int(self.video) if self.video.isdigit() else 0  # BOP's ycbv scene i is video i
 
     @property
     def has_odometry(self) -> bool:

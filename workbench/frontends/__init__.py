@@ -1,13 +1,17 @@
 """Front ends by name: a front end is a callable `frontend(frame) -> list[PoseHypotheses]` with a
-`name` (and optionally `describe()` for summary.json and `counts` of what it dropped). A
-`FrontendSpec.make(dataset, config)` builds it from the dataset and the run's `RunConfig`; an
-extension registers one spec."""
+`name` and a `describe()` for summary.json. A `FrontendSpec` says how to build one
+(`make(dataset, options, seed)`) and which options dataclass it takes (`workbench.options`: each
+field declares its command-line flag); an extension registers one spec."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable, Protocol
 
+from workbench.frontends.mhpe.options import MhpeOptions
+from workbench.frontends.simulated import SimulatorConfig
+from workbench.options import option
 from workbench.records import Frame, PoseHypotheses
 from workbench.registry import Registry, lazy
 
@@ -17,19 +21,39 @@ class Frontend(Protocol):
 
     def __call__(self, frame: Frame) -> list[PoseHypotheses]: ...
 
+    def describe(self) -> dict | None:
+        """What summary.json says of it (model, engine, counts of rows read and dropped); None: nothing."""
+        ...
+
 
 @dataclass(frozen=True)
 class FrontendSpec:
-    make: Callable[[Any, Any], Frontend]  # (dataset, RunConfig) -> front end; raise InputError/DatasetError for bad settings
+    make: Callable[[Any, Any, int], Frontend]  # (dataset, options, seed) -> front end; raise WorkbenchError for bad settings
     help: str = ""
+    options: type | None = None  # its options dataclass (None: it takes none)
+
+
+HYPOTHESES_FILE = dict(type=Path, metavar="FILE", help="--frontend file: table (parquet/CSV) of frame, object, hypothesis, qw..qz, tx..tz[, weight]; "
+                                                         "--frontend bop: a BOP results CSV")
+
+
+@dataclass
+class FileOptions:
+    hypotheses: Path | None = option(None, "--hypotheses", **HYPOTHESES_FILE)
+
+
+@dataclass
+class BopResultsOptions:
+    hypotheses: Path | None = option(None, "--hypotheses", **HYPOTHESES_FILE)
+    n: int = option(5, "-n", "--num-hypotheses", low=1, high=64, help="bop: keep the top N by score (default 5)")
 
 
 FRONTENDS: Registry[FrontendSpec] = Registry("front end", "workbench.frontends")
 FRONTENDS.register("mhpe", FrontendSpec(lazy("workbench.frontends.mhpe.frontend", "make_mhpe_frontend"),
-                                        "the MHPE network (--weights, or the shipped model on the built-in scene)"))
+                                        "the MHPE network (--weights, or the shipped model on the built-in scene)", MhpeOptions))
 FRONTENDS.register("simulated", FrontendSpec(lazy("workbench.frontends.simulated", "make_simulated_frontend"),
-                                             "the ambiguity simulator (hypotheses around the ground truth)"))
+                                             "the ambiguity simulator (hypotheses around the ground truth)", SimulatorConfig))
 FRONTENDS.register("file", FrontendSpec(lazy("workbench.frontends.file", "make_file_frontend"),
-                                        "a table of hypotheses (--hypotheses FILE: parquet/CSV, e.g. a run's hypotheses.parquet)"))
+                                        "a table of hypotheses (--hypotheses FILE: parquet/CSV, e.g. a run's hypotheses.parquet)", FileOptions))
 FRONTENDS.register("bop", FrontendSpec(lazy("workbench.frontends.bop", "make_bop_frontend"),
-                                       "a BOP results CSV (--hypotheses FILE: scene_id,im_id,obj_id,score,R,t,time)"))
+                                       "a BOP results CSV (--hypotheses FILE: scene_id,im_id,obj_id,score,R,t,time)", BopResultsOptions))

@@ -75,16 +75,16 @@ class BopResultsFrontend:
         return self.by_image.get(frame.image_id, [])
 
 
-def make_bop_frontend(dataset, config) -> BopResultsFrontend:
-    """From a run's settings: --hypotheses FILE, -n (config.simulator.n); the scene is
-    `bop_scene_id(dataset)` (the BOP dataset's, a YCB-Video video's number, else 0)."""
+def make_bop_frontend(dataset, options, seed: int = 0) -> BopResultsFrontend:
+    """From a run's `BopResultsOptions` (--hypotheses FILE, -n); the scene is `bop_scene_id(dataset)`
+    (the BOP dataset's, a YCB-Video video's number, else 0)."""
     from workbench.datasets.base import DatasetError
 
-    if config.hypotheses_file is None:
+    if options.hypotheses is None:
         raise DatasetError("--frontend bop needs --hypotheses FILE (a BOP results CSV)")
     scene = bop_scene_id(dataset)
     names = {i: name for name, i in bop_obj_ids(dataset).items() if name in dataset.models}
     try:
-        return BopResultsFrontend(config.hypotheses_file, names, scene, config.simulator.n)
+        return BopResultsFrontend(options.hypotheses, names, scene, options.n)
     except BopResultsError as exc:
         raise DatasetError(str(exc)) from None

@@ -166,6 +166,9 @@ class FileFrontend:
     def __call__(self, frame: Frame) -> list[PoseHypotheses]:
         return self.by_frame.get(frame.image_id if self.by_image_id else frame.index, [])
 
+    def describe(self) -> None:
+        return None  # what it read is in `counts`
+
 
 def _has_column(path: Path, name: str) -> bool:
     try:
@@ -179,12 +182,12 @@ def _has_column(path: Path, name: str) -> bool:
         return False  # unreadable: read_hypotheses says why
 
 
-def make_file_frontend(dataset, config) -> FileFrontend:
+def make_file_frontend(dataset, options, seed: int = 0) -> FileFrontend:
     from workbench.datasets.base import DatasetError
 
-    if config.hypotheses_file is None:
+    if options.hypotheses is None:
         raise DatasetError("--frontend file needs --hypotheses FILE")
     try:
-        return FileFrontend(config.hypotheses_file, set(dataset.models), len(dataset))
+        return FileFrontend(options.hypotheses, set(dataset.models), len(dataset))
     except HypothesisFileError as exc:
         raise DatasetError(str(exc)) from None

@@ -11,24 +11,28 @@ The order is shuffled, so no branch index is special. Deterministic for (seed, f
 from __future__ import annotations
 
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from workbench.frontends.mhpe.options import MAX_HYPOTHESES
 from workbench.geometry import exp_so3, make_pose, rotation_about
+from workbench.options import option
 from workbench.records import Frame, ObjectModel, PoseHypotheses, Symmetry
 
 
 @dataclass
 class SimulatorConfig:
-    n: int = 5
-    inclusion_rate: float = 0.9  # P(a near-truth hypothesis is among the N): "consistent inclusion"
+    n: int = option(5, "-n", "--num-hypotheses", low=1, high=MAX_HYPOTHESES, help="simulator: N hypotheses per object (default 5)")
+    # P(a near-truth hypothesis is among the N): "consistent inclusion"
+    inclusion_rate: float = option(0.9, "--inclusion-rate", low=0.0, high=1.0, bounds_text="a probability, 0 to 1",
+                                   help="simulator: P(a near-truth hypothesis is included)")
     rotation_noise_deg: float = 3.0
     translation_noise_rel: float = 0.02  # x object diameter
     spurious_fraction: float = 0.3  # of the wrong hypotheses of an ambiguous view
     spurious_rotation_deg: float = 40.0
     spurious_translation_rel: float = 0.5  # x object diameter, along the viewing ray (x0.4 across): RGB-only depth errs most
-    seed: int = 0
+    seed: int = 0  # a run sets it to the run's seed
 
 
 def feature_hidden(sym: Symmetry, T_co: np.ndarray) -> bool:
@@ -59,6 +63,7 @@ def ambiguity_rotations(sym: Symmetry, T_co: np.ndarray, rng: np.random.Generato
 
 class SimulatedFrontend:
     name = "simulated"
+    counts = None  # it reads no file
 
     def __init__(self, models: dict[str, ObjectModel], config: SimulatorConfig | None = None):
         self.models = models
@@ -66,6 +71,9 @@ class SimulatedFrontend:
 
     def __str__(self) -> str:
         return f"ambiguity simulator (from the ground truth; N = {self.cfg.n}, inclusion rate {self.cfg.inclusion_rate:g})"
+
+    def describe(self) -> None:
+        return None
 
     def __call__(self, frame: Frame) -> list[PoseHypotheses]:
         out = []
@@ -114,5 +122,5 @@ class SimulatedFrontend:
         return make_pose(R, t)
 
 
-def make_simulated_frontend(dataset, config) -> SimulatedFrontend:
-    return SimulatedFrontend(dataset.models, config.simulator)
+def make_simulated_frontend(dataset, options: SimulatorConfig, seed: int) -> SimulatedFrontend:
+    return SimulatedFrontend(dataset.models, replace(options, seed=seed))

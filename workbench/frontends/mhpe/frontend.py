@@ -12,16 +12,12 @@ import numpy as np
 from workbench.frontends.mhpe.engine import (
     ENGINES, OrtNetwork, agrees, cpu_description, cpu_has_bf16, hypothesis_difference, tolerance,
 )
+from workbench.frontends.mhpe.options import SHIPPED_WEIGHTS, SHIPPED_YCBV_WEIGHTS, MhpeOptions
 from workbench.geometry import make_pose, quat_to_matrix
 from workbench.records import CameraIntrinsics, Frame, PoseHypotheses
 
 log = logging.getLogger("workbench.mhpe")
 
-# The model that ships with the package: N = 5, the built-in scene's five shapes, RGB-D crops
-# (how it was trained: README, "The shipped model").
-SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "mhpe-builtin.pt"
-# The 21 YCB-Video objects, trained on renders of their meshes only (README, "The shipped models").
-SHIPPED_YCBV_WEIGHTS = SHIPPED_WEIGHTS.with_name("mhpe-ycbv.pt")
 MIN_WEIGHT = 1e-6  # softmax can underflow; the back ends need every weight > 0
 
 
@@ -41,6 +37,7 @@ class MHPEFrontend:
     describe() says so. `cache`: where exported engine files go (default engine.cache_dir())."""
 
     name = "mhpe"
+    counts = None  # it reads no hypotheses file
 
     def __init__(self, weights: Path, intrinsics: CameraIntrinsics, device: str | None = None, expect_n: int | None = None,
                  fast: bool = True, equal_weights: bool = False, engine: str = "auto", cache: Path | None = None):
@@ -311,21 +308,19 @@ class MHPEFrontend:
         return out
 
 
-def make_mhpe_frontend(dataset, config) -> MHPEFrontend:
+def make_mhpe_frontend(dataset, options: MhpeOptions, seed: int = 0) -> MHPEFrontend:
     from workbench.datasets.base import DatasetError
     from workbench.frontends.mhpe.model import CheckpointError
 
-    if config.weights is None:
+    if options.weights is None:
         raise DatasetError("--frontend mhpe needs --weights CKPT (train one with python -m workbench.train)")
-    if config.mhpe_engine not in ENGINES:
-        raise DatasetError(f"unknown MHPE engine {config.mhpe_engine!r}; choose from {', '.join(ENGINES)}")
     try:
-        fe = MHPEFrontend(config.weights, dataset.intrinsics, expect_n=config.expect_n, equal_weights=config.equal_weights, engine=config.mhpe_engine)
+        fe = MHPEFrontend(options.weights, dataset.intrinsics, expect_n=options.n, equal_weights=options.equal_weights, engine=options.engine)
     except CheckpointError as exc:
         raise DatasetError(str(exc)) from None
     missing = sorted(set(dataset.models) - set(fe.classes))
     if missing:
-        log.warning("%s: the checkpoint knows no %s; those objects get no hypotheses", config.weights, ", ".join(missing))
+        log.warning("%s: the checkpoint knows no %s; those objects get no hypotheses", options.weights, ", ".join(missing))
     register_models(fe, dataset.models)
     return fe
 

@@ -1,0 +1,158 @@
+"""The command line of a run, built from what the plug-ins declare (`workbench.options`), and the
+`RunSpec` made from it. `process` and `batch` share it; nothing here runs anything."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any, Iterable
+
+from workbench.backend import BACKENDS, default_backends
+from workbench.datasets import DATASETS, DatasetOptions
+from workbench.frontends import FRONTENDS
+from workbench.options import SpecError, declared
+from workbench.registry import load_plugins
+from workbench.spec import DatasetSpec, IcpOptions, OutputSpec, RunSpec, SmootherOptions
+
+OWN = (DatasetSpec, DatasetOptions, OutputSpec, SmootherOptions, IcpOptions)  # the run's own options, not a plug-in's
+NOT_SUPPORTED = {"stdout": "--stdout is not supported: the recording goes to the run folder (or to --save PATH)"}
+
+
+def load_cli_plugins(argv: list[str] | None) -> None:
+    """--plugin MODULE, imported before the parser is built so its names are among the choices."""
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--plugin", action="append", default=[])
+    load_plugins(pre.parse_known_args(argv)[0].plugin)
+
+
+def plugin_options() -> list[tuple[str, str, type]]:
+    """(kind, name, options class) of every registered front end and back end that declares options."""
+    out = [("front end", n, s.options) for n, s in FRONTENDS.items() if s.options is not None]
+    return out + [("back end", n, s.options) for n, s in BACKENDS.items() if s.options is not None]
+
+
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """Every option of a run: the run's own, then each plug-in's (a flag several declare, once)."""
+    p.add_argument("dataset", help="'synthetic', or the path of a dataset root (" + "; ".join(f"{n}: {f.help}" for n, f in DATASETS.items()) + ")")
+    p.add_argument("--plugin", action="append", default=[], metavar="MODULE", help="import MODULE first (it registers a dataset format, front end or back end)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--frontend", choices=FRONTENDS.names(), default=None,
+                   help="hypothesis source (default: mhpe where a shipped model knows the objects: the built-in scene, YCB-Video; the ambiguity simulator elsewhere): "
+                        + "; ".join(f"{n}: {s.help}" for n, s in FRONTENDS.items()))  # fmt: skip
+    p.add_argument("--backend", action="append", choices=BACKENDS.names(), help="back end to run (repeatable; default: " + ", ".join(default_backends()) + ")")
+    seen: dict[str, list] = {}
+    for cls in OWN:
+        _add_fields(p, cls, seen)
+    for _kind, _name, cls in plugin_options():
+        _add_fields(p, cls, seen)
+    p.add_argument("--no-record", action="store_true", help="do not write recording.rrd")
+    p.add_argument("--no-plots", action="store_true")
+
+
+def _add_fields(p: argparse.ArgumentParser, cls: type, seen: dict[str, Any]) -> None:
+    for f, flag in declared(cls):
+        if flag.name in seen:
+            if seen[flag.name][0] != f.name:
+                raise SpecError(f"{cls.__name__}.{f.name} declares {flag.name}, which {seen[flag.name][1]} declares for another field")
+            seen[flag.name][2].help = _joined(seen[flag.name][2].help, flag.help)
+            continue
+        kw: dict[str, Any] = {"dest": f.name, "default": None, "help": flag.help}
+        if flag.switch:
+            kw["action"] = "store_false" if f.default else "store_true"
+        else:
+            kw["type"] = flag.type or (type(f.default) if f.default is not None else str)
+            if flag.choices is not None:
+                kw["choices"] = flag.choices
+            if flag.metavar:
+                kw["metavar"] = flag.metavar
+        seen[flag.name] = (f.name, cls.__name__, p.add_argument(*flag.flags, **kw))
+
+
+def _joined(a: str, b: str) -> str:
+    return a if b in a else f"{a}; {b}"
+
+
+def options_from(cls: type, args: argparse.Namespace, **fixed: Any) -> Any:
+    """An options dataclass from parsed arguments: its declared defaults where a flag was not given."""
+    given = {f.name: getattr(args, f.name) for f, _ in declared(cls) if getattr(args, f.name, None) is not None}
+    return cls(**(given | fixed))
+
+
+def given_flags(cls: type, args: argparse.Namespace) -> list[str]:
+    return [flag.name for f, flag in declared(cls) if getattr(args, f.name, None) is not None]
+
+
+def spec_from_args(args: argparse.Namespace) -> RunSpec:
+    """The run spec of a parsed command line; flags of plug-ins that do not run are refused."""
+    for dest, why in NOT_SUPPORTED.items():
+        if getattr(args, dest, False):
+            raise SpecError(why)
+    frontend = args.frontend or _implied_frontend(args)
+    backends = tuple(args.backend) if args.backend else default_backends()
+    _refuse_unused(args, frontend, backends)
+    fe_cls = FRONTENDS.get(frontend).options if frontend else None
+    dataset = options_from(DatasetSpec, args, source=args.dataset, options=options_from(DatasetOptions, args, seed=args.seed))
+    output = options_from(OutputSpec, args, record=not args.no_record, plots=not args.no_plots, **_rerun_outputs(args))
+    return RunSpec(
+        dataset=dataset,
+        frontend=frontend,
+        frontend_options=options_from(fe_cls, args) if fe_cls is not None else None,
+        backends=backends,
+        backend_options={n: options_from(BACKENDS.get(n).options, args) for n in backends if BACKENDS.get(n).options is not None},
+        smoother=options_from(SmootherOptions, args),
+        icp=_icp(args),
+        seed=args.seed,
+        output=output,
+    )
+
+
+def _implied_frontend(args: argparse.Namespace) -> str | None:
+    """--weights means MHPE, --hypotheses a table (a BOP CSV: the bop front end); else None: the
+    run's default (workbench.spec.choose_frontend)."""
+    if getattr(args, "weights", None) is not None:
+        return "mhpe"
+    if getattr(args, "hypotheses", None) is not None:
+        return "bop" if is_bop_csv(args.hypotheses) else "file"
+    return None
+
+
+def _refuse_unused(args: argparse.Namespace, frontend: str | None, backends: Iterable[str]) -> None:
+    """A flag that only plug-ins which do not run declare is a mistake, not something to ignore."""
+    chosen = {frontend} if frontend else {"mhpe", "simulated"}  # the default is one of these
+    owners: dict[str, tuple[bool, list[str]]] = {}
+    for kind, name, cls in plugin_options():
+        runs = name in chosen if kind == "front end" else name in backends
+        for flag in given_flags(cls, args):
+            before = owners.get(flag, (False, []))
+            owners[flag] = (before[0] or runs, [*before[1], f"--{'frontend' if kind == 'front end' else 'backend'} {name}"])
+    for flag, (runs, who) in owners.items():
+        if not runs:
+            now = f"--frontend {frontend}" if who[0].startswith("--frontend") else "the back ends: " + ", ".join(backends)
+            raise SpecError(f"{flag} is for {' or '.join(who)}, not {now}")
+
+
+def _icp(args: argparse.Namespace) -> Any:
+    if not args.icp:
+        return None
+    from workbench.refine import IcpParams
+
+    return IcpParams()
+
+
+def _rerun_outputs(args: argparse.Namespace) -> dict[str, Any]:
+    """rr.script_add_args's --save / --connect / --serve as OutputSpec fields."""
+    return {
+        "recording_path": getattr(args, "save", None),
+        "connect_url": (getattr(args, "url", None) or "") if getattr(args, "connect", False) else None,
+        "serve": bool(getattr(args, "serve", False) or getattr(args, "serve_web", False)),
+    }
+
+
+def is_bop_csv(path: Path) -> bool:
+    from workbench.datasets.bop import RESULT_COLUMNS
+
+    try:
+        with open(path, encoding="utf8", errors="replace") as f:
+            return f.readline().replace(" ", "").startswith(",".join(RESULT_COLUMNS[:3]))
+    except OSError:
+        return False  # the front end says what is wrong with the file

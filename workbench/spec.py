@@ -1,0 +1,182 @@
+"""The typed run spec: everything one run needs, checked in one place before any work.
+
+    from workbench.spec import RunSpec, DatasetSpec, OutputSpec
+    from workbench.pipeline import run
+    result = run(RunSpec(DatasetSpec("synthetic"), frontend="simulated", output=OutputSpec.none()))
+
+A spec holds the dataset spec, the chosen front end with its own options dataclass (declared by
+its `FrontendSpec`), the back ends with theirs (declared by each `BackendSpec`), the smoother and
+ICP settings, and where the outputs go. `process` builds one from its command line, `batch` one
+per video; tests and benchmarks build them directly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from workbench.datasets import DATASETS, Dataset, DatasetOptions
+from workbench.frontends import FRONTENDS
+from workbench.options import SpecError, check_options, option, switch
+
+MAX_SYNTHETIC_FRAMES = 1_000_000  # the built-in scene keeps its whole trajectory in memory (~130 MB at this length)
+
+
+@dataclass
+class DatasetSpec:
+    """Which dataset, opened how: `source` is 'synthetic' or a dataset root."""
+
+    source: str = "synthetic"
+    format: str | None = option(None, "--format", help="dataset format (default: recognised from DATASET)")
+    options: DatasetOptions = field(default_factory=DatasetOptions)
+    rgbd_odometry: bool = option(True, "--no-rgbd-odometry", switch=True,
+                                 help="without --odometry, do not estimate odometry from the RGB-D frames (open3d): record the frames only")
+
+    @property
+    def is_builtin(self) -> bool:
+        return self.source == "synthetic" and self.format in (None, "synthetic")
+
+
+@dataclass
+class OutputSpec:
+    """Where a run writes. `OutputSpec.none()`: no recording, no plots, no progress bar (tests, benchmarks)."""
+
+    out: Path = option(Path("recordings"), "--out", help="parent folder of the run folder (default recordings/)", type=Path)
+    name: str | None = option(None, "--name", help="run folder name (default: derived from the dataset and seed); one run per folder: "
+                                                    "a folder another run is writing is refused (exit 2)")  # fmt: skip
+    record: bool = True
+    plots: bool = True
+    tables: bool = True
+    progress: bool = True
+    recording_path: Path | None = None  # default: OUT/NAME/recording.rrd (Rerun's --save)
+    connect_url: str | None = None  # also stream to a viewer ("" = the default address)
+    serve: bool = False  # also serve the recording over gRPC
+    record_in_process: bool = False  # log in this process (no writer process: no kill safety; tests)
+    trajectory_every: int = 10  # log the whole optimised trajectory every this many frames
+
+    @classmethod
+    def none(cls, out: Path = Path("recordings"), name: str | None = None, **kw: Any) -> "OutputSpec":
+        return cls(out=out, name=name, record=False, plots=False, progress=False, **kw)
+
+
+@dataclass
+class SmootherOptions:
+    """How every iSAM2-based back end smooths (the hybrid one has its own smoother)."""
+
+    smoother: str = option("isam2", "--smoother", choices=("isam2", "fixed-lag"),
+                           help="isam2: full smoothing (default, the paper's); fixed-lag: bounded cost per frame for long sequences")
+    lag: float = option(10.0, "--lag", low=1e-9, bounds_text="the fixed-lag window must be > 0 seconds",
+                        help="--smoother fixed-lag: the window, seconds (default 10)")
+    keyframe_every: int = option(1, "--keyframe-every", low=1, bounds_text="1 or more", metavar="K",
+                                 help="object observations from every K-th frame only (default 1: every frame)")
+
+
+@dataclass
+class IcpOptions:
+    icp: bool = switch("--icp", help="refine every hypothesis against the depth image (open3d ICP) before the back ends")
+
+
+@dataclass
+class RunSpec:
+    dataset: DatasetSpec | Dataset = field(default_factory=DatasetSpec)  # or a Dataset already open (tests: degraded readers)
+    frontend: str | None = None  # a name in FRONTENDS; None: MHPE where a shipped model knows the objects, else the simulator
+    frontend_options: Any = None  # that front end's options dataclass; None: its defaults
+    backends: tuple[str, ...] | None = None  # names in BACKENDS; None: the default ones
+    backend_options: dict[str, Any] = field(default_factory=dict)  # back end -> its options dataclass (missing: defaults)
+    smoother: SmootherOptions = field(default_factory=SmootherOptions)
+    icp: Any = None  # workbench.refine.IcpParams, or None: no ICP
+    seed: int = 0
+    output: OutputSpec = field(default_factory=OutputSpec)
+
+
+def frontend_options(spec: RunSpec) -> Any:
+    """The chosen front end's options (its declared defaults where the spec gives none)."""
+    cls = FRONTENDS.get(spec.frontend).options
+    if spec.frontend_options is None:
+        return cls() if cls is not None else None
+    if cls is not None and not isinstance(spec.frontend_options, cls):
+        raise SpecError(f"front end {spec.frontend}: options must be a {cls.__name__}, not {type(spec.frontend_options).__name__}")
+    return spec.frontend_options
+
+
+def backend_options(spec: RunSpec, name: str) -> Any:
+    from workbench.backend import BACKENDS
+
+    cls = BACKENDS.get(name).options
+    given = spec.backend_options.get(name)
+    return given if given is not None else (cls() if cls is not None else None)
+
+
+def choose_frontend(spec: RunSpec) -> tuple[RunSpec, str | None]:
+    """The spec with its front end named (and MHPE's shipped model filled in): MHPE where a shipped
+    model knows the dataset's objects, else the simulator, with a one-line note saying why."""
+    from workbench.frontends.mhpe.options import shipped_model
+
+    if spec.frontend is not None:
+        if spec.frontend == "mhpe" and (spec.frontend_options is None or spec.frontend_options.weights is None):
+            return _with_shipped(spec, shipped_model(spec.dataset)), None
+        return spec, None
+    model = shipped_model(spec.dataset)
+    if model is not None:
+        return _with_shipped(dataclasses.replace(spec, frontend="mhpe"), model), None
+    what = "the built-in scene with --models" if isinstance(spec.dataset, DatasetSpec) and spec.dataset.is_builtin else "this dataset"
+    note = (f"front end: the ambiguity simulator, since no shipped MHPE model knows the objects of {what} "
+            "(train one with python -m workbench.train MODELS and pass --weights, or say --frontend simulated to silence this)")
+    return dataclasses.replace(spec, frontend="simulated"), note
+
+
+def _with_shipped(spec: RunSpec, model: Path | None) -> RunSpec:
+    from workbench.frontends.mhpe.options import MhpeOptions
+
+    if model is None:
+        raise SpecError("no shipped MHPE model knows this dataset's objects (the two ship for the built-in scene and YCB-Video's 21 objects): "
+                        "pass --weights CKPT trained on its classes (python -m workbench.train MODELS), or --frontend simulated")  # fmt: skip
+    if not model.is_file():
+        raise SpecError(f"the shipped MHPE model {model} is missing (a broken install?): reinstall, or pass --weights / --frontend simulated")
+    opts = spec.frontend_options or MhpeOptions()
+    return dataclasses.replace(spec, frontend_options=dataclasses.replace(opts, weights=model))
+
+
+def validate(spec: RunSpec) -> None:
+    """Every check that needs no data, before any work: names, each plug-in's options, combinations."""
+    from workbench.backend import BACKENDS
+
+    if spec.frontend is None:
+        raise SpecError("no front end chosen (workbench.spec.choose_frontend names the default one)")
+    FRONTENDS.get(spec.frontend)  # unknown names list the known ones
+    for name in spec.backends or ():
+        BACKENDS.get(name)
+    unknown = set(spec.backend_options) - set(backends_of(spec))
+    if unknown:
+        raise SpecError(f"options for back ends that do not run: {', '.join(sorted(unknown))}")
+    fe = frontend_options(spec)
+    if fe is not None:
+        check_options(fe)
+    for name in backends_of(spec):
+        opts = backend_options(spec, name)
+        if opts is not None:
+            check_options(opts)
+    check_options(spec.smoother)
+    if spec.smoother.smoother == "fixed-lag" and "hybrid" in backends_of(spec):
+        raise SpecError("--smoother fixed-lag: the hybrid back end has its own smoother (GTSAM's HybridSmoother); run it without --smoother")
+    if isinstance(spec.dataset, DatasetSpec):
+        _check_dataset(spec.dataset)
+
+
+def _check_dataset(ds: DatasetSpec) -> None:
+    frames = ds.options.frames
+    if frames is not None:
+        if frames < 2:
+            raise SpecError(f"--frames {frames}: a run needs at least 2 frames")
+        if ds.is_builtin and frames > MAX_SYNTHETIC_FRAMES:
+            raise SpecError(f"--frames {frames}: the built-in scene runs at most {MAX_SYNTHETIC_FRAMES:,} frames")
+    if ds.format is not None:
+        DATASETS.get(ds.format)
+
+
+def backends_of(spec: RunSpec) -> tuple[str, ...]:
+    from workbench.backend import default_backends
+
+    return tuple(spec.backends) if spec.backends else default_backends()
