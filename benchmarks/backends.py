@@ -45,7 +45,7 @@ def machine() -> str:
 
 
 def run_all(ds, name: str, seed: int, backends=None) -> dict:
-    res = run(RunSpec(ds, "simulated", backends=tuple(backends or default_backends()), seed=seed, output=OutputSpec.none(OUT / "runs", name)))
+    res = run(RunSpec(ds, "simulated", backends=tuple(backends or default_backends()), seed=seed, output=OutputSpec.quiet(OUT / "runs", name)))
     out = {b: dict(m) for b, m in res.summary["backends"].items()}
     for b, slam in res.backends.items():
         out[b]["median_seconds_per_frame"] = float(np.median(slam.seconds))
@@ -137,7 +137,7 @@ def main() -> None:
     a, b = (int(x) for x in args.scaling.split(","))
     t = time.perf_counter()
     ds = SyntheticDataset(SyntheticConfig(frames=b, seed=0, render=False))
-    res = run(RunSpec(ds, "simulated", backends=("max-mixture", "single"), output=OutputSpec.none(OUT / "runs", "scaling")))
+    res = run(RunSpec(ds, "simulated", backends=("max-mixture", "single"), output=OutputSpec.quiet(OUT / "runs", "scaling")))
     sc = {}
     w = max(50, a // 10)
     for name, slam in res.backends.items():

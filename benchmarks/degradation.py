@@ -53,7 +53,7 @@ def ape(seed: int, frames: int, sim: SimulatorConfig, backends, null: NullHypoth
     ds = SyntheticDataset(SyntheticConfig(frames=frames, seed=seed, render=False))
     own = {b: MaxMixtureOptions(null_hypothesis=True) for b in backends if b == "max-mixture"} if null is not None else {}
     res = run(RunSpec(ds, "simulated", sim, backends=tuple(backends), backend_options=own, seed=seed,
-                      output=OutputSpec.none(OUT / "runs", f"degradation-s{seed}", tables=False)))
+                      output=OutputSpec.quiet(OUT / "runs", f"degradation-s{seed}", tables=False)))
     out = {b: m["ape_translation_rmse_m"] for b, m in res.summary["backends"].items()}
     out |= {f"{b} s/frame": m["seconds_per_frame"] for b, m in res.summary["backends"].items()}
     return out

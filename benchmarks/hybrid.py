@@ -36,7 +36,7 @@ OUT = ROOT / "benchmarks" / "out"
 def one(seed: int, frames: int, leaves: int, backends=("max-mixture", "hybrid", "oracle")):
     ds = SyntheticDataset(SyntheticConfig(frames=frames, seed=seed, render=False))
     return ds, run(RunSpec(ds, "simulated", backends=backends, backend_options={"hybrid": HybridOptions(leaves=leaves)}, seed=seed,
-                           output=OutputSpec.none(OUT / "runs", f"hybrid-s{seed}", tables=False)))
+                           output=OutputSpec.quiet(OUT / "runs", f"hybrid-s{seed}", tables=False)))
 
 
 def disagreements(ds, res) -> dict:

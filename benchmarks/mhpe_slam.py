@@ -48,7 +48,7 @@ def main() -> None:
         for mode, backends, equal in (("learned", default_backends(), False), ("equal", WEIGHTED, True)):
             ds = SyntheticDataset(SyntheticConfig(frames=args.frames, seed=seed))
             res = run(RunSpec(ds, "mhpe", MhpeOptions(SHIPPED_WEIGHTS, equal_weights=equal), backends=tuple(backends), seed=seed,
-                              output=OutputSpec.none(OUT / "runs", f"mhpe-slam-s{seed}-{mode}")))
+                              output=OutputSpec.quiet(OUT / "runs", f"mhpe-slam-s{seed}-{mode}")))
             for b, m in res.summary["backends"].items():
                 row[f"{b}" if mode == "learned" else f"{b} (equal weights)"] = m["ape_translation_rmse_m"]
         report["runs"][seed] = row

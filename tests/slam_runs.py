@@ -1,28 +1,35 @@
-"""Back ends stepped side by side over the built-in scene, outside the pipeline (back-end tests)."""
+"""Back ends run side by side over the built-in scene through `run(spec)` without outputs (back-end tests)."""
 
-import numpy as np
-
-from workbench.backend.strategies import make_backend
+from workbench.backend.options import HybridOptions, MaxMixtureOptions
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
-from workbench.frontends.simulated import SimulatedFrontend
-from workbench.metrics import trajectory_metrics
+from workbench.frontends.simulated import SimulatedFrontend, SimulatorConfig
+from workbench.pipeline import run
+from workbench.spec import OutputSpec, RunSpec
+
+
+class Mutated:
+    """The simulator's hypotheses, changed by mutate(frame, hyps) before every back end sees them."""
+
+    name = "simulated"
+    counts = None
+
+    def __init__(self, inner, mutate):
+        self.inner, self.mutate = inner, mutate
+
+    def __call__(self, frame):
+        h = self.inner(frame)
+        return h if self.mutate is None else self.mutate(frame, h)
+
+    def describe(self):
+        return None
 
 
 def run_backends(frames, seed, names, sim=None, null=None, mutate=None):
-    """(dataset, back ends by name, trajectory metrics by name); mutate(frame, hyps) may change
-    the hypotheses before every back end sees them."""
+    """(dataset, back ends by name, their summary metrics by name)."""
     ds = SyntheticDataset(SyntheticConfig(frames=frames, seed=seed, render=False))
-    fe = SimulatedFrontend(ds.models, sim)
-    bes = {n: make_backend(n, ds.models, ds.odometry_noise.sigmas(), seed=seed, null=null) for n in names}
-    gt, st = [], []
-    for f in ds:
-        h = fe(f)
-        if mutate is not None:
-            h = mutate(f, h)
-        for b in bes.values():
-            b.step(f, h, first_pose=ds.camera_poses[0])
-        gt.append(f.gt_camera_pose)
-        st.append(f.timestamp)
-    for b in bes.values():
-        b.finish()
-    return ds, bes, {n: trajectory_metrics(np.array(st), b.cameras(), np.stack(gt)) for n, b in bes.items()}
+    fe = Mutated(SimulatedFrontend(ds.models, sim or SimulatorConfig()), mutate)  # the simulator keeps sim's own seed
+    own = {}
+    if null is not None:  # the built-in null component, on the back ends that have one
+        own = {n: (MaxMixtureOptions if n == "max-mixture" else HybridOptions)(null_hypothesis=True) for n in names if n in ("max-mixture", "hybrid")}
+    res = run(RunSpec(ds, fe, backends=tuple(names), backend_options=own, seed=seed, output=OutputSpec.none()))
+    return ds, res.backends, res.summary["backends"]

@@ -67,7 +67,7 @@ def test_evo_command_line_agrees(tmp_path):
     from pathlib import Path
 
     ds = SyntheticDataset(SyntheticConfig(frames=30, seed=1, render=False))
-    run(RunSpec(ds, "simulated", backends=("max-mixture",), output=OutputSpec.none(tmp_path, "r")))
+    run(RunSpec(ds, "simulated", backends=("max-mixture",), output=OutputSpec.quiet(tmp_path, "r")))
     evo_ape = Path(sys.executable).parent / "evo_ape"
     if not evo_ape.exists():
         evo_ape = shutil.which("evo_ape")

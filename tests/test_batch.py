@@ -104,7 +104,7 @@ def test_a_broken_video_fails_alone_and_a_rerun_resumes(root, tmp_path, capfd):
     (odometry / "0001.txt").write_text("not a pose\n")
     rc, _, err = _batch(capfd, root, tmp_path, "--odometry", str(odometry))
     assert rc == 1, err
-    assert f"0001: error: {odometry / '0001.txt'}:1" in err and "batch.log" in err  # which video, what failed, where its log is
+    assert f"0001: {odometry / '0001.txt'}:1" in err and "batch.log" in err  # which video, what failed, where its log is
     assert "0000 done" in err and (tmp_path / "b/0000/summary.json").is_file()
     merged = pl.scan_parquet(tmp_path / "b/tables/frames/**/*.parquet", hive_partitioning=True).collect()
     assert merged["video"].unique().to_list() == ["0000"]

@@ -97,7 +97,7 @@ def test_a_fixed_lag_run_writes_every_observation_to_choices(tmp_path):
     out = {}
     for smoother in ("fixed-lag", "isam2"):
         ds = SyntheticDataset(SyntheticConfig(frames=200, seed=4, render=False))
-        res = run(RunSpec(ds, "simulated", backends=("max-mixture", "averaging"), smoother=SmootherOptions(smoother, LAG), output=OutputSpec.none(tmp_path, smoother)))
+        res = run(RunSpec(ds, "simulated", backends=("max-mixture", "averaging"), smoother=SmootherOptions(smoother, LAG), output=OutputSpec.quiet(tmp_path, smoother)))
         out[smoother] = (res, pl.read_parquet(tmp_path / smoother / "choices.parquet"))
     (fl, got), (_, want) = out["fixed-lag"], out["isam2"]
     assert all(len(s.archive) > 300 for s in fl.backends.values())

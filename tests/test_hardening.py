@@ -165,7 +165,7 @@ def test_same_seed_same_numbers_and_tables(tmp_path):
     res = []
     for name in ("a", "b"):
         ds = SyntheticDataset(SyntheticConfig(frames=30, seed=4))
-        res.append(run(RunSpec(ds, "simulated", seed=4, output=OutputSpec.none(tmp_path, name))))
+        res.append(run(RunSpec(ds, "simulated", seed=4, output=OutputSpec.quiet(tmp_path, name))))
     strip = lambda s: {b: {k: v for k, v in m.items() if k != "seconds_per_frame"} for b, m in s["backends"].items()}  # noqa: E731
     assert strip(res[0].summary) == strip(res[1].summary)
     for t in ("hypotheses.parquet", "frames.parquet"):
@@ -173,7 +173,7 @@ def test_same_seed_same_numbers_and_tables(tmp_path):
         b = pl.read_parquet(tmp_path / "b" / t).drop("seconds", strict=False)
         assert a.equals(b), t
     ds = SyntheticDataset(SyntheticConfig(frames=30, seed=5))
-    other = run(RunSpec(ds, "simulated", seed=5, output=OutputSpec.none(tmp_path, "c")))
+    other = run(RunSpec(ds, "simulated", seed=5, output=OutputSpec.quiet(tmp_path, "c")))
     assert strip(other.summary) != strip(res[0].summary)
 
 

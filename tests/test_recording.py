@@ -118,7 +118,7 @@ def test_null_component_shows_in_the_tables(tmp_path):
     ds = SyntheticDataset(SyntheticConfig(frames=20, seed=3, render=False))
     # every hypothesis wrong: the null component must win often
     res = run(RunSpec(ds, "simulated", SimulatorConfig(inclusion_rate=0.0), backends=("max-mixture",), seed=3,
-                      backend_options={"max-mixture": MaxMixtureOptions(null_hypothesis=True)}, output=OutputSpec.none(tmp_path, "n")))
+                      backend_options={"max-mixture": MaxMixtureOptions(null_hypothesis=True)}, output=OutputSpec.quiet(tmp_path, "n")))
     ch = pl.read_parquet(res.folder / "choices.parquet")
     per = ch.group_by("frame", "object").agg(pl.col("hypothesis").max().alias("last"), pl.col("hypothesis").min().alias("first"), pl.len())
     assert (per["first"] == NULL_COMPONENT).all()  # every observation has its null row
@@ -135,13 +135,13 @@ def test_external_hypotheses_reproduce_a_run(run_folder, tmp_path):
     f = tmp_path / "h.csv"
     hyp.select("frame", "object", "hypothesis", "qw", "qx", "qy", "qz", "tx", "ty", "tz", "weight").write_csv(f)
     ds = SyntheticDataset(SyntheticConfig(frames=N_FRAMES, seed=1, render=False))
-    res = run(RunSpec(ds, "file", FileOptions(f), backends=("max-mixture",), output=OutputSpec.none(tmp_path, "f")))
+    res = run(RunSpec(ds, "file", FileOptions(f), backends=("max-mixture",), output=OutputSpec.quiet(tmp_path, "f")))
     assert res.summary["frontend"] == "file"
     a = res.summary["backends"]["max-mixture"]["ape_translation_rmse_m"]
     b = run_folder.summary["backends"]["max-mixture"]["ape_translation_rmse_m"]
     assert a == pytest.approx(b, rel=1e-3)
     # the run's own table, as it is (keyed on image_id): N stays 5, not 5 x the number of back ends
-    res = run(RunSpec(ds, "file", FileOptions(run_folder.folder / "hypotheses.parquet"), backends=("max-mixture",), output=OutputSpec.none(tmp_path, "g")))
+    res = run(RunSpec(ds, "file", FileOptions(run_folder.folder / "hypotheses.parquet"), backends=("max-mixture",), output=OutputSpec.quiet(tmp_path, "g")))
     assert {r.mixture.n_hypotheses for r in res.backends["max-mixture"].observations()} == {5}
     assert res.summary["backends"]["max-mixture"]["ape_translation_rmse_m"] == pytest.approx(b, rel=1e-3)
 

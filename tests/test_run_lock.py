@@ -13,7 +13,12 @@ from pathlib import Path
 import polars as pl
 import pytest
 
-from workbench import batch, evaluate, failures, process, runlock
+from workbench import evaluate, failures, process, runlock
+from workbench.batch.__main__ import main as batch_main
+from workbench.batch.execute import run_video
+from workbench.batch.merge import MergeRefused, merge
+from workbench.batch.plan import plan
+from workbench.generate import generate_videos
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.layout import RunFolder
 from workbench.pipeline import run
@@ -107,7 +112,7 @@ def test_a_sigkilled_run_leaves_no_stale_lock(tmp_path):
     p.wait()
     assert runlock.running(folder) is None  # the kernel let go with the process
     assert RunFolder(folder).lock.is_file()  # the file stays: it is not what locks
-    res = run(RunSpec(SyntheticDataset(SyntheticConfig(frames=10, seed=2)), "simulated", backends=("max-mixture",), seed=2, output=OutputSpec.none(tmp_path, "k")))
+    res = run(RunSpec(SyntheticDataset(SyntheticConfig(frames=10, seed=2)), "simulated", backends=("max-mixture",), seed=2, output=OutputSpec.quiet(tmp_path, "k")))
     assert res.summary["frames"] == 10 and not (folder / "parts").exists()  # the killed run's parts removed, not merged
     assert pl.read_parquet(folder / "hypotheses.parquet")["frame"].unique().sort().to_list() == list(range(10))
     assert runlock.running(folder) is None
@@ -161,7 +166,7 @@ def test_a_killed_runs_recording_writer_keeps_the_folder_until_it_has_closed_the
 
 def test_evaluate_and_failures_refuse_a_folder_whose_run_is_going(tmp_path, capsys):
     folder = tmp_path / "r"
-    run(RunSpec(SyntheticDataset(SyntheticConfig(frames=12, seed=1)), "simulated", backends=("max-mixture",), seed=1, output=OutputSpec.none(tmp_path, "r")))
+    run(RunSpec(SyntheticDataset(SyntheticConfig(frames=12, seed=1)), "simulated", backends=("max-mixture",), seed=1, output=OutputSpec.quiet(tmp_path, "r")))
     with _held_elsewhere(folder) as pid:
         for main in (evaluate.main, failures.main):
             assert main([str(folder)]) == 2
@@ -182,7 +187,7 @@ BATCH_QUICK = ["--frontend", "simulated", "--no-record", "--no-plots"]
 @pytest.fixture(scope="module")
 def root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("videos")
-    assert batch.generate_videos(root, [1, 2], FRAMES) == ["0000", "0001"]
+    assert generate_videos(root, [1, 2], FRAMES) == ["0000", "0001"]
     return root
 
 
@@ -193,7 +198,7 @@ def lone(root, tmp_path_factory) -> Path:
     for v in ("0000", "0001"):
         argv = [str(root), "--video", v, "--odometry", str(root / f"trajectories/odometry/{v}.txt"), "--out", str(folder), "--name", v, *BATCH_QUICK]
         assert process.main(argv) == 0
-    assert batch.merge(folder)["videos"] == ["0000", "0001"]
+    assert merge(folder)["videos"] == ["0000", "0001"]
     return folder
 
 
@@ -209,20 +214,20 @@ def _merged(folder: Path, table: str) -> pl.DataFrame:
 def test_a_video_in_use_is_reported_not_run_and_the_merge_waits_for_it(root, lone, tmp_path, capfd):
     folder = tmp_path / "b"
     with _held_elsewhere(folder / "0001") as pid:
-        rc = batch.main(_batch_argv(root, tmp_path, "--workers", "1"))
+        rc = batch_main(_batch_argv(root, tmp_path, "--workers", "1"))
         err = capfd.readouterr().err
         assert rc == 3, err
         assert f"0001: in use by another run (pid {pid}, a test holding the folder" in err and "not run by this batch" in err
         assert "0000 done" in err and "0001 done" not in err and "FAILED" not in err
         assert "not merged while a video of it is running (0001: in use by another run" in err and "incomplete: 0001 was in use" in err
         assert not (folder / "tables").exists() and not (folder / "0001" / "batch.log").exists()
-        with pytest.raises(batch.MergeRefused, match="0001: in use by another run"):
-            batch.merge(folder)
+        with pytest.raises(MergeRefused, match="0001: in use by another run"):
+            merge(folder)
         # a batch's task meeting the lock (the batch's own look came before): in use, not run
-        b = batch.plan(_batch_argv(root, tmp_path))
-        out = batch.run_video("0001", b.argv("0001"), str(b.folder / "0001"), 1, False, b.options, str(b.folder))
+        b = plan(_batch_argv(root, tmp_path))
+        out = run_video(*b.task("0001"))
         assert out.status == "in use" and f"pid {pid}" in out.error and not (folder / "0001" / "batch.log").exists()
-    rc = batch.main(_batch_argv(root, tmp_path, "--workers", "1"))
+    rc = batch_main(_batch_argv(root, tmp_path, "--workers", "1"))
     err = capfd.readouterr().err
     assert rc == 0, err
     assert "0000: already done" in err and "0001 done" in err and "0000 done" not in err
@@ -230,8 +235,8 @@ def test_a_video_in_use_is_reported_not_run_and_the_merge_waits_for_it(root, lon
         assert _merged(folder, t).equals(_merged(lone, t)), t
     # finished meanwhile by another batch: looked at again under the lock, not run again
     log = (folder / "0001" / "batch.log").read_text()
-    b = batch.plan(_batch_argv(root, tmp_path))
-    out = batch.run_video("0001", b.argv("0001"), str(b.folder / "0001"), 1, False, b.options, str(b.folder))
+    b = plan(_batch_argv(root, tmp_path))
+    out = run_video(*b.task("0001"))
     assert out.status == "skipped" and (folder / "0001" / "batch.log").read_text() == log
 
 

@@ -13,6 +13,7 @@ import json
 import logging
 import shutil
 import signal
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -70,7 +71,7 @@ log = logging.getLogger("workbench")
 
 @dataclass
 class RunResult:
-    folder: Path
+    folder: Path | None  # None: a run without outputs (OutputSpec.none())
     summary: dict
     backends: dict[str, ObjectSlam]
     frames: list[int]
@@ -107,7 +108,9 @@ class _Interrupt:
 
 
 def make_frontend(dataset: Dataset, spec: RunSpec) -> Frontend:
-    """The spec's front end, built with its own options."""
+    """The spec's front end, built with its own options (or the spec's own front end object)."""
+    if not isinstance(spec.frontend, str):
+        return spec.frontend
     return FRONTENDS.get(spec.frontend).make(dataset, frontend_options(spec), spec.seed)
 
 
@@ -238,18 +241,26 @@ def run(spec: RunSpec, announce: Callable[[str], None] | None = None, command: s
     say = announce or log.info
     spec, note = choose_frontend(spec)
     validate(spec)
-    check_output_folder(spec.output.out, "")  # the parent: before the dataset is opened
     with contextlib.ExitStack() as held:
-        lock = None
-        if spec.output.name:  # the folder is known: locked before the dataset is even opened
-            lock = _lock(held, spec.output.out / spec.output.name, command)
-        dataset = open_run_dataset(spec, say)
-        name = spec.output.name or default_name(dataset, spec)
-        if lock is None:  # named after the dataset: locked once that is open, before any frame is read
-            lock = _lock(held, spec.output.out / name, command)
-        if note:
-            say(note)
-        return _run(dataset, spec, say, spec.output.out / name, lock)
+        if spec.output.out is None:  # no outputs: the run's files live in a folder removed at the end
+            scratch = Path(held.enter_context(tempfile.TemporaryDirectory(prefix="workbench-run-")))
+            spec = dataclasses.replace(spec, output=dataclasses.replace(spec.output, out=scratch, name="run", record=False, plots=False))
+            return dataclasses.replace(_run_spec(spec, say, note, command, held), folder=None)
+        return _run_spec(spec, say, note, command, held)
+
+
+def _run_spec(spec: RunSpec, say: Callable[[str], None], note: str | None, command: str | None, held: contextlib.ExitStack) -> RunResult:
+    check_output_folder(spec.output.out, "")  # the parent: before the dataset is opened
+    lock = None
+    if spec.output.name:  # the folder is known: locked before the dataset is even opened
+        lock = _lock(held, spec.output.out / spec.output.name, command)
+    dataset = open_run_dataset(spec, say)
+    name = spec.output.name or default_name(dataset, spec)
+    if lock is None:  # named after the dataset: locked once that is open, before any frame is read
+        lock = _lock(held, spec.output.out / name, command)
+    if note:
+        say(note)
+    return _run(dataset, spec, say, spec.output.out / name, lock)
 
 
 def _lock(held: contextlib.ExitStack, folder: Path, command: str | None) -> runlock.FolderLock:

@@ -41,9 +41,11 @@ class DatasetSpec:
 
 @dataclass
 class OutputSpec:
-    """Where a run writes. `OutputSpec.none()`: no recording, no plots, no progress bar (tests, benchmarks)."""
+    """Where a run writes. `OutputSpec.quiet(out, name)`: the run folder without recording, plots or
+    progress bar; `OutputSpec.none()`: no folder at all (the RunResult holds the summary and the back
+    ends: notebooks, tests, benchmarks)."""
 
-    out: Path = option(Path("recordings"), "--out", help="parent folder of the run folder (default recordings/)", type=Path)
+    out: Path | None = option(Path("recordings"), "--out", help="parent folder of the run folder (default recordings/)", type=Path)
     name: str | None = option(None, "--name", help="run folder name (default: derived from the dataset and seed); one run per folder: "
                                                     "a folder another run is writing is refused (exit 2)")  # fmt: skip
     record: bool = True
@@ -57,8 +59,12 @@ class OutputSpec:
     trajectory_every: int = 10  # log the whole optimised trajectory every this many frames
 
     @classmethod
-    def none(cls, out: Path = Path("recordings"), name: str | None = None, **kw: Any) -> "OutputSpec":
+    def quiet(cls, out: Path = Path("recordings"), name: str | None = None, **kw: Any) -> "OutputSpec":
         return cls(out=out, name=name, record=False, plots=False, progress=False, **kw)
+
+    @classmethod
+    def none(cls) -> "OutputSpec":
+        return cls(out=None, record=False, plots=False, tables=False, progress=False)
 
 
 @dataclass
@@ -81,7 +87,9 @@ class IcpOptions:
 @dataclass
 class RunSpec:
     dataset: DatasetSpec | Dataset = field(default_factory=DatasetSpec)  # or a Dataset already open (tests: degraded readers)
-    frontend: str | None = None  # a name in FRONTENDS; None: MHPE where a shipped model knows the objects, else the simulator
+    # a name in FRONTENDS, or a front end object (your own, in a notebook); None: MHPE where a shipped
+    # model knows the objects, else the simulator
+    frontend: Any = None
     frontend_options: Any = None  # that front end's options dataclass; None: its defaults
     backends: tuple[str, ...] | None = None  # names in BACKENDS; None: the default ones
     backend_options: dict[str, Any] = field(default_factory=dict)  # back end -> its options dataclass (missing: defaults)
@@ -93,6 +101,8 @@ class RunSpec:
 
 def frontend_options(spec: RunSpec) -> Any:
     """The chosen front end's options (its declared defaults where the spec gives none)."""
+    if not isinstance(spec.frontend, str):
+        return spec.frontend_options  # a front end object: built already
     cls = FRONTENDS.get(spec.frontend).options
     if spec.frontend_options is None:
         return cls() if cls is not None else None
@@ -115,6 +125,8 @@ def choose_frontend(spec: RunSpec) -> tuple[RunSpec, str | None]:
     from workbench.frontends.mhpe.options import shipped_model
 
     if spec.frontend is not None:
+        if not isinstance(spec.frontend, str):
+            return spec, None
         if spec.frontend == "mhpe" and (spec.frontend_options is None or spec.frontend_options.weights is None):
             return _with_shipped(spec, shipped_model(spec.dataset)), None
         return spec, None
@@ -145,7 +157,8 @@ def validate(spec: RunSpec) -> None:
 
     if spec.frontend is None:
         raise SpecError("no front end chosen (workbench.spec.choose_frontend names the default one)")
-    FRONTENDS.get(spec.frontend)  # unknown names list the known ones
+    if isinstance(spec.frontend, str):
+        FRONTENDS.get(spec.frontend)  # unknown names list the known ones
     for name in spec.backends or ():
         BACKENDS.get(name)
     unknown = set(spec.backend_options) - set(backends_of(spec))

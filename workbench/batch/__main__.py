@@ -30,67 +30,18 @@ from workbench.errors import WorkbenchError
 def main(argv: list[str] | None = None) -> int:
     try:
         batch = plan(argv)
+        todo, in_use = to_run(batch)
+    except WorkbenchError as exc:  # BatchError, an unreadable lock file
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        outcomes, interrupted = execute(batch, todo)
     except BatchError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    todo, in_use = [], {}  # in_use: video -> who holds it
-    for v in batch.videos:
-        try:
-            holder = runlock.running(batch.folder / v)
-        except WorkbenchError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
-        if holder is not None:  # its run task checks again, under the lock; this only spares starting it
-            in_use[v] = f"in use by {holder.describe()}"
-            print(f"{v}: {in_use[v]}: not run by this batch", file=sys.stderr)
-            continue
-        done, changed = incomplete(batch.folder / v) is None, other_options(batch.folder / v, batch.options)
-        if done and changed is None:
-            print(f"{v}: already done ({batch.folder / v / 'summary.json'}), skipped; delete {batch.folder / v} to run it again", file=sys.stderr)
-        else:
-            if done:
-                print(f"{v}: done with other options ({changed}); running it again with these", file=sys.stderr)
-            todo.append(v)
-    outcomes: list[VideoOutcome] = []
-    interrupted = False
-    if todo:
-        if batch.workers and not batch.address and batch.workers * batch.threads > cores():
-            print(f"note: {batch.workers} workers x {batch.threads} threads on {cores()} cores: the videos will slow each other down", file=sys.stderr)
-        where = f"the Ray cluster at {batch.address}" if batch.address else f"a local Ray instance, {batch.workers} at a time, {batch.threads} CPU each"
-        print(f"[batch] {_videos(len(todo))} of {len(batch.videos)} to run on {where} -> {batch.folder}/<video>/", file=sys.stderr)
-        t0 = time.perf_counter()
-        try:
-            with ray_session(batch) as slots:
-                if batch.address:
-                    print(f"[batch] the cluster runs {slots} at a time, {batch.threads} CPU each", file=sys.stderr)
-                for out in run_videos(batch, todo, slots):
-                    outcomes.append(out)
-        except BatchError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
-        except KeyboardInterrupt:
-            interrupted = True
-            print("\ninterrupted: the unfinished videos are left incomplete; run the same command again to resume", file=sys.stderr)
-        print(f"[batch] {_videos(sum(o.status == 'done' for o in outcomes))} run in {_duration(time.perf_counter() - t0)}", file=sys.stderr)
     failed = [o for o in outcomes if o.status == "failed"]
     in_use |= {o.video: o.error for o in outcomes if o.status == "in use"}
-    try:
-        summary = merge(batch.folder)
-    except MergeRefused as exc:
-        summary, refused = None, exc
-    else:
-        refused = None
-    if refused is not None:
-        print(str(refused), file=sys.stderr)
-    elif summary is None:
-        print(f"no finished run in {batch.folder}: nothing merged", file=sys.stderr)
-    else:
-        print(format_summary(summary))
-        print(f"wrote {batch.folder / MERGED}/<table>/video=<id>/part.parquet ({', '.join(TABLES)}; {_videos(len(summary['videos']))}), "
-              f"{batch.folder / SUMMARY_JSON}, {batch.folder / SUMMARY_PARQUET}")  # fmt: skip
-        for v, why in summary["left_out"].items():
-            if v not in {o.video for o in failed}:  # those are listed below, with their errors
-                print(f"left out of the merged outputs: {v} ({why})", file=sys.stderr)
+    summary, refused = merge_and_say(batch, failed)
     # in use by another run, and not (yet) in the merged outputs: that run's batch merges them, or this command run again
     missing = [v for v in in_use if summary is None or v not in summary["videos"]]
     if missing or refused is not None:
@@ -104,6 +55,66 @@ def main(argv: list[str] | None = None) -> int:
     return 130 if interrupted else 1 if failed else 3 if missing or refused is not None else 0
 
 
+def to_run(batch) -> tuple[list[str], dict[str, str]]:
+    """The videos to run (not done, or done with other options), and those another run holds (video -> who)."""
+    todo, in_use = [], {}
+    for v in batch.videos:
+        holder = runlock.running(batch.folder / v)
+        if holder is not None:  # its run task checks again, under the lock; this only spares starting it
+            in_use[v] = f"in use by {holder.describe()}"
+            print(f"{v}: {in_use[v]}: not run by this batch", file=sys.stderr)
+            continue
+        done, changed = incomplete(batch.folder / v) is None, other_options(batch.folder / v, batch.options)
+        if done and changed is None:
+            print(f"{v}: already done ({batch.folder / v / 'summary.json'}), skipped; delete {batch.folder / v} to run it again", file=sys.stderr)
+        else:
+            if done:
+                print(f"{v}: done with other options ({changed}); running it again with these", file=sys.stderr)
+            todo.append(v)
+    return todo, in_use
+
+
+def execute(batch, todo: list[str]) -> tuple[list[VideoOutcome], bool]:
+    """Run `todo` on Ray; the outcomes so far, and whether Ctrl-C stopped it."""
+    outcomes: list[VideoOutcome] = []
+    if not todo:
+        return outcomes, False
+    if batch.workers and not batch.address and batch.workers * batch.threads > cores():
+        print(f"note: {batch.workers} workers x {batch.threads} threads on {cores()} cores: the videos will slow each other down", file=sys.stderr)
+    where = f"the Ray cluster at {batch.address}" if batch.address else f"a local Ray instance, {batch.workers} at a time, {batch.threads} CPU each"
+    print(f"[batch] {_videos(len(todo))} of {len(batch.videos)} to run on {where} -> {batch.folder}/<video>/", file=sys.stderr)
+    t0 = time.perf_counter()
+    interrupted = False
+    try:
+        with ray_session(batch) as slots:
+            if batch.address:
+                print(f"[batch] the cluster runs {slots} at a time, {batch.threads} CPU each", file=sys.stderr)
+            for out in run_videos(batch, todo, slots):
+                outcomes.append(out)
+    except KeyboardInterrupt:
+        interrupted = True
+        print("\ninterrupted: the unfinished videos are left incomplete; run the same command again to resume", file=sys.stderr)
+    print(f"[batch] {_videos(sum(o.status == 'done' for o in outcomes))} run in {_duration(time.perf_counter() - t0)}", file=sys.stderr)
+    return outcomes, interrupted
+
+
+def merge_and_say(batch, failed: list[VideoOutcome]) -> tuple[dict | None, MergeRefused | None]:
+    """The merged outputs (None: nothing finished, or refused), printed."""
+    try:
+        summary = merge(batch.folder)
+    except MergeRefused as exc:
+        print(str(exc), file=sys.stderr)
+        return None, exc
+    if summary is None:
+        print(f"no finished run in {batch.folder}: nothing merged", file=sys.stderr)
+        return None, None
+    print(format_summary(summary))
+    print(f"wrote {batch.folder / MERGED}/<table>/video=<id>/part.parquet ({', '.join(TABLES)}; {_videos(len(summary['videos']))}), "
+          f"{batch.folder / SUMMARY_JSON}, {batch.folder / SUMMARY_PARQUET}")  # fmt: skip
+    for v, why in summary["left_out"].items():
+        if v not in {o.video for o in failed}:  # those are listed below, with their errors
+            print(f"left out of the merged outputs: {v} ({why})", file=sys.stderr)
+    return summary, None
 
 
 if __name__ == "__main__":
