@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import typing
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -49,7 +50,14 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-plots", action="store_true")
 
 
+def _value_type(hint: Any) -> Any:
+    """int of `int | None`: what argparse converts a flag's text to."""
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    return args[0] if args else hint
+
+
 def _add_fields(p: argparse.ArgumentParser, cls: type, seen: dict[str, Any]) -> None:
+    hints = typing.get_type_hints(cls)
     for f, flag in declared(cls):
         if flag.name in seen:
             if seen[flag.name][0] != f.name:
@@ -60,7 +68,7 @@ def _add_fields(p: argparse.ArgumentParser, cls: type, seen: dict[str, Any]) -> 
         if flag.switch:
             kw["action"] = "store_false" if f.default else "store_true"
         else:
-            kw["type"] = flag.type or (type(f.default) if f.default is not None else str)
+            kw["type"] = flag.type or _value_type(hints[f.name])
             if flag.choices is not None:
                 kw["choices"] = flag.choices
             if flag.metavar:

@@ -38,7 +38,7 @@ class Flag:
 
     @property
     def name(self) -> str:
-        return self.flags[-1]
+        return self.flags[0]  # "-n" of ("-n", "--num-hypotheses"), as most users type it
 
 
 def option(default: Any, *flags: str, help: str = "", **kw: Any) -> Any:

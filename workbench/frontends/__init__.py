@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Protocol
 
-from workbench.frontends.mhpe.options import MhpeOptions
+from workbench.frontends.mhpe.options import MAX_HYPOTHESES, N_BOUNDS, MhpeOptions
 from workbench.frontends.simulated import SimulatorConfig
 from workbench.options import option
 from workbench.records import Frame, PoseHypotheses
@@ -45,7 +45,7 @@ class FileOptions:
 @dataclass
 class BopResultsOptions:
     hypotheses: Path | None = option(None, "--hypotheses", **HYPOTHESES_FILE)
-    n: int = option(5, "-n", "--num-hypotheses", low=1, high=64, help="bop: keep the top N by score (default 5)")
+    n: int = option(5, "-n", "--num-hypotheses", low=1, high=MAX_HYPOTHESES, bounds_text=N_BOUNDS, help="bop: keep the top N by score (default 5)")
 
 
 FRONTENDS: Registry[FrontendSpec] = Registry("front end", "workbench.frontends")

@@ -15,7 +15,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from workbench.frontends.mhpe.options import MAX_HYPOTHESES
+from workbench.frontends.mhpe.options import MAX_HYPOTHESES, N_BOUNDS
 from workbench.geometry import exp_so3, make_pose, rotation_about
 from workbench.options import option
 from workbench.records import Frame, ObjectModel, PoseHypotheses, Symmetry
@@ -23,7 +23,7 @@ from workbench.records import Frame, ObjectModel, PoseHypotheses, Symmetry
 
 @dataclass
 class SimulatorConfig:
-    n: int = option(5, "-n", "--num-hypotheses", low=1, high=MAX_HYPOTHESES, help="simulator: N hypotheses per object (default 5)")
+    n: int = option(5, "-n", "--num-hypotheses", low=1, high=MAX_HYPOTHESES, bounds_text=N_BOUNDS, help="simulator: N hypotheses per object (default 5)")
     # P(a near-truth hypothesis is among the N): "consistent inclusion"
     inclusion_rate: float = option(0.9, "--inclusion-rate", low=0.0, high=1.0, bounds_text="a probability, 0 to 1",
                                    help="simulator: P(a near-truth hypothesis is included)")

@@ -18,6 +18,7 @@ SHIPPED_WEIGHTS = WEIGHTS_DIR / "mhpe-builtin.pt"
 SHIPPED_YCBV_WEIGHTS = WEIGHTS_DIR / "mhpe-ycbv.pt"
 ENGINE_CHOICES = ("auto", "eager-fp32", "eager-bf16", "onnxruntime")
 MAX_HYPOTHESES = 64  # a max-mixture of more components per observation costs more than it can tell
+N_BOUNDS = f"the number of hypotheses per object must be 1 to {MAX_HYPOTHESES}"
 
 
 @dataclass
@@ -26,7 +27,8 @@ class MhpeOptions:
     equal_weights: bool = switch("--equal-weights", help="mhpe: give every hypothesis the same weight (ignore the learned weight branch)")
     engine: str = option("auto", "--mhpe-engine", choices=ENGINE_CHOICES,
                          help="mhpe: how to run the network (auto: the fastest that agrees with fp32, measured once per machine on the first frame)")
-    n: int | None = option(None, "-n", "--num-hypotheses", low=1, high=MAX_HYPOTHESES, help="mhpe: the N the checkpoint must have")
+    n: int | None = option(None, "-n", "--num-hypotheses", low=1, high=MAX_HYPOTHESES, bounds_text=N_BOUNDS,
+                            help="mhpe: the N the checkpoint must have")
 
 
 def shipped_model(dataset: Any) -> Path | None:

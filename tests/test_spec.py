@@ -1,0 +1,118 @@
+"""The run spec and the command line built from the plug-ins' declared options: checked in one place,
+before any work (unit tests: no run, no subprocess)."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from workbench.backend.options import HybridOptions, MaxMixtureOptions
+from workbench.cli import spec_from_args
+from workbench.datasets import DatasetOptions
+from workbench.frontends import BopResultsOptions, FileOptions
+from workbench.frontends.mhpe.options import SHIPPED_WEIGHTS, SHIPPED_YCBV_WEIGHTS, MhpeOptions
+from workbench.frontends.simulated import SimulatorConfig
+from workbench.errors import WorkbenchError
+from workbench.options import SpecError
+from workbench.pipeline import run, screen_hypotheses
+from workbench.process import build_parser
+from workbench.records import CameraIntrinsics, ObjectModel, PoseHypotheses
+from workbench.spec import DatasetSpec, OutputSpec, RunSpec, SmootherOptions, choose_frontend, validate
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def _spec(*argv: str) -> RunSpec:
+    return spec_from_args(build_parser().parse_args(["synthetic", *argv]))
+
+
+def test_each_plugin_gets_its_own_options_from_one_command_line():
+    s = _spec("--frontend", "simulated", "-n", "3", "--inclusion-rate", "0.5", "--backend", "max-mixture", "--backend", "hybrid",
+              "--null-hypothesis", "--hybrid-leaves", "7", "--smoother", "isam2", "--keyframe-every", "2", "--seed", "4")  # fmt: skip
+    assert s.frontend == "simulated" and s.frontend_options == SimulatorConfig(n=3, inclusion_rate=0.5)
+    assert s.backend_options == {"max-mixture": MaxMixtureOptions(True), "hybrid": HybridOptions(True, 7)}
+    assert s.smoother == SmootherOptions("isam2", 10.0, 2) and s.seed == 4 and s.dataset.options.seed == 4
+    # the same -n reaches whichever front end runs, with that front end's default where it is not given
+    assert _spec("--frontend", "bop", "--hypotheses", "r.csv", "-n", "2").frontend_options == BopResultsOptions(Path("r.csv"), 2)
+    assert _spec("--frontend", "bop", "--hypotheses", "r.csv").frontend_options.n == 5
+    assert _spec("--weights", "w.pt").frontend_options == MhpeOptions(Path("w.pt"))  # --weights means mhpe
+    assert _spec("--hypotheses", "h.parquet").frontend == "file" and _spec("--hypotheses", "h.parquet").frontend_options == FileOptions(Path("h.parquet"))
+    s = _spec("--no-images", "--frames", "12", "--no-record", "--out", "o", "--name", "n")
+    assert s.dataset.options.images is False and s.dataset.options.frames == 12 and s.output == OutputSpec(Path("o"), "n", record=False)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--weights", "w.pt", "--frontend", "simulated"], "--weights is for --frontend mhpe, not --frontend simulated"),
+    (["--frontend", "file", "--hypotheses", "h.csv", "--inclusion-rate", "0.5"], "--inclusion-rate is for --frontend simulated, not --frontend file"),
+    (["--frontend", "simulated", "--hybrid-leaves", "3"], "--hybrid-leaves is for --backend hybrid, not the back ends: max-mixture"),
+    (["--stdout"], "--stdout is not supported"),
+])  # fmt: skip
+def test_options_of_plugins_that_do_not_run_are_refused(argv, message):
+    with pytest.raises(SpecError, match=message):
+        _spec(*argv)
+
+
+@pytest.mark.parametrize("spec, message", [
+    (RunSpec(frontend="simulated", frontend_options=SimulatorConfig(n=0)), "-n 0: the number of hypotheses per object must be 1 to 64"),
+    (RunSpec(frontend="simulated", frontend_options=SimulatorConfig(inclusion_rate=1.5)), "--inclusion-rate 1.5: a probability, 0 to 1"),
+    (RunSpec(frontend="mhpe", frontend_options=MhpeOptions(engine="fast")), "--mhpe-engine fast: choose from auto, eager-fp32"),
+    (RunSpec(frontend="simulated", smoother=SmootherOptions(lag=0.0)), "--lag 0.0: the fixed-lag window must be > 0 seconds"),
+    (RunSpec(frontend="simulated", smoother=SmootherOptions(keyframe_every=0)), "--keyframe-every 0: 1 or more"),
+    (RunSpec(frontend="simulated", backends=("hybrid",), smoother=SmootherOptions("fixed-lag")), "the hybrid back end has its own smoother"),
+    (RunSpec(frontend="simulated", backends=("hybrid",), backend_options={"hybrid": HybridOptions(leaves=0)}), "--hybrid-leaves 0: 1 to 1000"),
+    (RunSpec(frontend="simulated", backend_options={"hybrid": HybridOptions()}), "options for back ends that do not run: hybrid"),
+    (RunSpec(DatasetSpec(options=DatasetOptions(frames=1)), frontend="simulated"), "--frames 1: a run needs at least 2 frames"),
+    (RunSpec(frontend="simulated", frontend_options=MhpeOptions()), "front end simulated: options must be a SimulatorConfig, not MhpeOptions"),
+    (RunSpec(frontend="nope"), "unknown front end 'nope'; known: mhpe, simulated"),
+])  # fmt: skip
+def test_validate_says_what_is_wrong_before_any_work(spec, message, tmp_path):
+    with pytest.raises(WorkbenchError, match=message):  # SpecError; an unknown name: the registry's UnknownName
+        validate(spec)
+    out = RunSpec(spec.dataset, spec.frontend, spec.frontend_options, spec.backends, spec.backend_options, spec.smoother, output=OutputSpec(tmp_path, "r"))
+    with pytest.raises(WorkbenchError, match=message):  # run() refuses it the same way, and writes nothing
+        run(out)
+    assert not any(tmp_path.iterdir())
+
+
+def test_the_default_front_end_is_mhpe_where_a_shipped_model_knows_the_objects():
+    s, note = choose_frontend(RunSpec())
+    assert s.frontend == "mhpe" and s.frontend_options.weights == SHIPPED_WEIGHTS and note is None
+    s, note = choose_frontend(RunSpec(DatasetSpec(options=DatasetOptions(models=SHARED / "ycbv" / "models"))))
+    assert s.frontend == "simulated" and "no shipped MHPE model knows the objects of the built-in scene with --models" in note
+    s, _ = choose_frontend(RunSpec(frontend="mhpe", frontend_options=MhpeOptions(equal_weights=True)))
+    assert s.frontend_options == MhpeOptions(SHIPPED_WEIGHTS, equal_weights=True)  # the shipped model, the user's other options kept
+    if not (SHARED / "ycbv").is_dir():
+        pytest.skip(f"{SHARED / 'ycbv'} is absent: the YCB-Video default is not checked")
+    s, _ = choose_frontend(RunSpec(DatasetSpec(str(SHARED / "ycbv"))))
+    assert s.frontend == "mhpe" and s.frontend_options.weights == SHIPPED_YCBV_WEIGHTS
+
+
+def test_screen_hypotheses_drops_and_counts_what_no_camera_could_see():
+    K = CameraIntrinsics(500.0, 500.0, 320.0, 240.0, 640, 480)
+    model = ObjectModel("box", np.zeros((8, 3)), diameter=0.2)
+
+    def pose(t):
+        T = np.eye(4)
+        T[:3, 3] = t
+        return T
+
+    poses = np.stack([pose([0, 0, 1.0]), pose([0, 0, -1.0]), pose([0, 0, 0.01]), pose([50.0, 0, 1.0]), pose([0, 0, 500.0])])
+    dropped = {"behind_camera": 0, "outside_image": 0, "too_far": 0}
+    kept = screen_hypotheses([PoseHypotheses("box", poses, np.array([0.4, 0.1, 0.1, 0.2, 0.2]))], K, {"box": model}, dropped)
+    assert dropped == {"behind_camera": 2, "outside_image": 1, "too_far": 1}
+    assert len(kept) == 1 and len(kept[0].poses) == 1 and np.allclose(kept[0].poses[0], poses[0])
+    assert kept[0].weights[0] == pytest.approx(1.0)  # the survivor's weight, renormalised
+    dropped = dict.fromkeys(dropped, 0)
+    assert screen_hypotheses([PoseHypotheses("box", poses[1:3])], K, {"box": model}, dropped) == []  # all dropped: no observation
+
+
+def test_a_run_without_outputs_writes_no_folder(tmp_path, monkeypatch):
+    from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
+
+    monkeypatch.chdir(tmp_path)
+    ds = SyntheticDataset(SyntheticConfig(frames=15, seed=2, render=False))
+    res = run(RunSpec(ds, "simulated", backends=("max-mixture", "odometry"), seed=2, output=OutputSpec.none()))
+    assert res.folder is None and not any(tmp_path.iterdir())
+    m = res.summary["backends"]
+    assert res.summary["frames"] == 15 and m["max-mixture"]["ape_translation_rmse_m"] < m["odometry"]["ape_translation_rmse_m"]
+    assert res.backends["max-mixture"].cameras().shape == (15, 4, 4)
