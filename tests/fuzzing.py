@@ -259,7 +259,7 @@ def _png_bytes(dtype, shape, seed: int) -> bytes:
 
 
 def _color_load(p: Path):
-    from workbench.datasets.ycbv import read_color
+    from workbench.datasets.images import read_color
 
     return read_color(p, W, H)
 
@@ -269,7 +269,7 @@ def _color_check(img) -> None:
 
 
 def _depth_load(p: Path):
-    from workbench.datasets.ycbv import read_depth
+    from workbench.datasets.images import read_depth
 
     return read_depth(p, W, H, 10000.0)
 

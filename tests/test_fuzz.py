@@ -32,7 +32,8 @@ def test_a_mat_file_that_segfaults_scipy_is_a_frame_error(tmp_path):
     import sys
     import zlib
 
-    from workbench.datasets.ycbv import FrameError, read_meta
+    from workbench.datasets.base import FrameError
+    from workbench.datasets.ycbv import read_meta
 
     p = tmp_path / "000007-meta.mat"
     p.write_bytes(zlib.decompress(base64.b64decode(SEGFAULTING_MAT)))

@@ -7,13 +7,17 @@ from typing import Iterator, Protocol
 
 import numpy as np
 
-from workbench.errors import WorkbenchError
+from workbench.errors import InputError, WorkbenchError
 from workbench.geometry import transform_points
 from workbench.records import CameraIntrinsics, Detection, Frame, ObjectModel, SkippedFrame
 
 
 class DatasetError(WorkbenchError, RuntimeError):
     """A problem that stops the run (not a dataset, missing video, unreadable model, ...)."""
+
+
+class FrameError(InputError):
+    """One frame's files are unusable; the run skips it."""
 
 
 @dataclass

@@ -30,14 +30,14 @@ from itertools import islice
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
 
-import cv2
 import numpy as np
 import trimesh
 from tqdm import tqdm
 
-from workbench.datasets.base import Dataset, DatasetError, OdometryNoise
+from workbench.datasets.base import Dataset, DatasetError, FrameError, OdometryNoise
+from workbench.datasets.images import image_size, read_color, read_depth, read_mask, write_image
 from workbench.datasets.tum import read_tum, write_tum
-from workbench.datasets.ycbv import FrameError, read_classes, read_color, read_depth
+from workbench.datasets.ycbv import read_classes
 from workbench.errors import InputError, OutputError
 from workbench.geometry import inv, make_pose, project_to_so3, transform_points
 from workbench.objects import (
@@ -664,17 +664,6 @@ def _find(folder: Path, im_id: int, exts: tuple[str, ...]) -> Path:
     raise FrameError(f"{folder.name}/{im_id:06d}{exts[0]} is missing" + (f" (nor {', '.join(exts[1:])})" if len(exts) > 1 else ""))
 
 
-def _read_mask(path: Path, width: int, height: int) -> np.ndarray:
-    if not path.is_file():
-        raise FrameError(f"{path.parent.name}/{path.name} is missing")
-    m = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if m is None:
-        raise FrameError(f"{path.parent.name}/{path.name} is not a readable image (corrupt or truncated)")
-    if m.shape[:2] != (height, width):
-        raise FrameError(f"{path.parent.name}/{path.name} is {m.shape[1]}x{m.shape[0]}, expected {width}x{height}")
-    return (m if m.ndim == 2 else m.max(axis=2)) > 0
-
-
 class BopDataset:
     """One scene of a BOP dataset as a workbench Dataset.
 
@@ -776,9 +765,9 @@ class BopDataset:
             return (K.width, K.height), scale
         for im_id in self.all_ids:
             for ext in (".png", ".jpg"):
-                img = cv2.imread(str(self.dir / "rgb" / f"{im_id:06d}{ext}"), cv2.IMREAD_UNCHANGED)
-                if img is not None:
-                    return (img.shape[1], img.shape[0]), None
+                size = image_size(self.dir / "rgb" / f"{im_id:06d}{ext}")
+                if size is not None:
+                    return size, None
         raise DatasetError(f"{self.root}: no camera.json and no readable image under {self.dir / 'rgb'}: the image size is unknown")
 
     def _tum(self, path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -850,7 +839,7 @@ class BopDataset:
             depth_path = _find(self.dir / "depth", im_id, (".png", ".tif"))
             try:
                 frame.rgb = read_color(rgb_path, W, H)
-            except FrameError as exc:  # ycbv's messages name the file only: say which folder
+            except FrameError as exc:  # the image readers name the file only: say which folder
                 raise FrameError(f"rgb/{exc}") from None
             try:
                 frame.depth, warnings = read_depth(depth_path, W, H, MM / scale)
@@ -858,7 +847,7 @@ class BopDataset:
                 raise FrameError(f"depth/{exc}") from None
             frame.warnings.extend(f"depth/{w}" for w in warnings)
             if (self.dir / "mask_visib").is_dir():
-                frame.mask_visible = {name: _read_mask(self.dir / "mask_visib" / f"{im_id:06d}_{idx:06d}.png", W, H) for name, idx in first.items()}
+                frame.mask_visible = {name: read_mask(self.dir / "mask_visib" / f"{im_id:06d}_{idx:06d}.png", W, H) for name, idx in first.items()}
                 frame.label = np.zeros((H, W), np.uint16)
                 for name, mask in frame.mask_visible.items():
                     frame.label[mask] = self.obj_ids[name]
@@ -942,12 +931,6 @@ def _depth_image(depth: np.ndarray, where: str) -> tuple[np.ndarray, float]:
     return np.clip(np.rint(mm / scale), 0, 65535).astype(np.uint16), scale
 
 
-def _imwrite(path: Path, img: np.ndarray) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), img):
-        raise OutputError(f"{path}: cannot write image")
-
-
 def write_bop_dataset(
     dataset: Dataset, root: Path, scene: int = 0, split: str = "test", frames: int | None = None, progress: bool = False
 ) -> BopWriteReport:
@@ -999,8 +982,8 @@ def write_bop_dataset(
             raise DatasetError(f"{frame.source}: image id {im_id} repeats (BOP im_ids are unique within a scene)")
         K = frame.intrinsics or dataset.intrinsics
         depth16, scale = _depth_image(frame.depth, frame.source)
-        _imwrite(out_dir / "rgb" / f"{im_id:06d}.png", np.ascontiguousarray(frame.rgb[:, :, ::-1]))
-        _imwrite(out_dir / "depth" / f"{im_id:06d}.png", depth16)
+        write_image(out_dir / "rgb" / f"{im_id:06d}.png", np.ascontiguousarray(frame.rgb[:, :, ::-1]))
+        write_image(out_dir / "depth" / f"{im_id:06d}.png", depth16)
         T_cw = inv(frame.gt_camera_pose) if frame.gt_camera_pose is not None else None
         cameras[im_id] = BopCamera(K.K, scale, T_cw)
         gts, gis = [], []
@@ -1011,7 +994,7 @@ def write_bop_dataset(
             mask = _visible_mask(frame, name, obj_ids[name])
             mask = np.zeros(frame.depth.shape, bool) if mask is None else mask
             det = frame.detection(name)
-            _imwrite(out_dir / "mask_visib" / f"{im_id:06d}_{len(gts):06d}.png", mask.astype(np.uint8) * 255)
+            write_image(out_dir / "mask_visib" / f"{im_id:06d}_{len(gts):06d}.png", mask.astype(np.uint8) * 255)
             gis.append(_gt_info(dataset.models[name], T_co, K, mask, frame.depth, det.visibility if det is not None else None))
             gts.append(BopGt(obj_ids[name], np.asarray(T_co, dtype=np.float64)))
         scene_gt[im_id], scene_gt_info[im_id] = gts, gis

@@ -16,13 +16,12 @@ import logging
 from pathlib import Path
 from typing import Iterator
 
-import cv2
 import numpy as np
 
-from workbench.datasets.base import DatasetError, OdometryNoise, in_view_detection
+from workbench.datasets.base import DatasetError, FrameError, OdometryNoise, in_view_detection
+from workbench.datasets.images import image_size, read_color, read_depth, read_label
 from workbench.datasets.matfile import MatFileError, loadmat
 from workbench.datasets.tum import read_tum
-from workbench.errors import InputError
 from workbench.geometry import inv, make_pose, project_to_so3
 from workbench.objects import ModelError, load_models
 from workbench.records import CameraIntrinsics, Detection, Frame, SkippedFrame
@@ -34,10 +33,6 @@ YCB_INTRINSICS = CameraIntrinsics(1066.778, 1067.487, 312.9869, 241.3109, 640, 4
 # ORB-SLAM3 RGB-D odometry against the ground truth of video 0050, frame to frame: median
 # rotation error 1.6e-3 rad, translation RMS 1.5e-3 m; rounded up, as a filter would be tuned.
 ORBSLAM3_NOISE = OdometryNoise(rotation=0.003, translation=0.005)
-
-
-class FrameError(InputError):
-    """One frame's files are unusable; the run skips it."""
 
 
 def is_ycbv_root(path: Path) -> bool:
@@ -52,49 +47,6 @@ def read_classes(path: Path) -> list[str]:
     if not names:
         raise DatasetError(f"{path}: class list is empty")
     return names
-
-
-def _read_image(path: Path, flags: int) -> np.ndarray:
-    if not path.is_file():
-        raise FrameError(f"{path.name} is missing")
-    img = cv2.imread(str(path), flags)
-    if img is None:
-        raise FrameError(f"{path.name} is not a readable image (corrupt or truncated)")
-    return img
-
-
-DEPTH_PLAUSIBLE_M = (0.05, 20.0)  # an RGB-D camera's range; a median outside it is a scale problem
-
-
-def read_color(path: Path, width: int, height: int) -> np.ndarray:
-    """RGB uint8 (H, W, 3) of a colour PNG that must be width x height."""
-    bgr = _read_image(path, cv2.IMREAD_COLOR)
-    if bgr.shape[:2] != (height, width):
-        raise FrameError(f"{path.name} is {bgr.shape[1]}x{bgr.shape[0]}, expected {width}x{height} (the camera intrinsics' image size)")
-    return np.ascontiguousarray(bgr[:, :, ::-1])
-
-
-def read_depth(path: Path, width: int, height: int, factor: float) -> tuple[np.ndarray, list[str]]:
-    """Depth in metres (float32, 0 = no reading) of a 16-bit depth PNG, and warnings.
-
-    An 8-bit depth image (a common export mistake) would be off by a factor of ~256 and is refused;
-    a plausible-looking file whose median depth lies outside DEPTH_PLAUSIBLE_M is read with a warning.
-    """
-    if not (np.isfinite(factor) and factor > 0):
-        raise FrameError(f"{path.name}: depth factor {factor} is not a positive number (meta.mat 'factor_depth')")
-    d = _read_image(path, cv2.IMREAD_UNCHANGED)
-    if d.ndim != 2 or d.shape != (height, width):
-        raise FrameError(f"{path.name} is {d.shape[1]}x{d.shape[0]}{'' if d.ndim == 2 else f'x{d.shape[2]}'}, expected a {width}x{height} single-channel image")
-    if d.dtype != np.uint16:
-        raise FrameError(f"{path.name} is {d.dtype} ({d.dtype.itemsize * 8}-bit), expected a 16-bit depth PNG (uint16 / factor_depth = metres): re-save it as 16-bit")
-    depth = d.astype(np.float32) / np.float32(factor)
-    warnings = []
-    valid = depth[depth > 0]
-    if valid.size:
-        med = float(np.median(valid))
-        if not DEPTH_PLAUSIBLE_M[0] <= med <= DEPTH_PLAUSIBLE_M[1]:
-            warnings.append(f"{path.name}: median depth {med:.3g} m is outside {DEPTH_PLAUSIBLE_M[0]}-{DEPTH_PLAUSIBLE_M[1]} m: check the depth scale (factor_depth {factor:g})")
-    return depth, warnings
 
 
 def _rigid(T34: np.ndarray) -> np.ndarray:
@@ -294,8 +246,7 @@ class YcbvDataset:
             raise DatasetError(str(exc)) from None
 
     def _image_size(self, fid: int) -> tuple[int, int]:
-        img = cv2.imread(str(self.dir / f"{fid:06d}-color.png"), cv2.IMREAD_UNCHANGED)
-        return (img.shape[1], img.shape[0]) if img is not None else (YCB_INTRINSICS.width, YCB_INTRINSICS.height)
+        return image_size(self.dir / f"{fid:06d}-color.png") or (YCB_INTRINSICS.width, YCB_INTRINSICS.height)
 
     def _camera_pose(self, fid: int, meta: dict | None) -> np.ndarray | None:
         if meta is not None and "T_cw" in meta:
@@ -320,10 +271,8 @@ class YcbvDataset:
                 warnings.extend(w)
                 lab_path = self.dir / f"{fid:06d}-label.png"
                 if lab_path.is_file():
-                    lab = _read_image(lab_path, cv2.IMREAD_UNCHANGED)
-                    if lab.shape[:2] == (H, W):
-                        frame.label = lab
-                    else:
+                    frame.label = read_label(lab_path, W, H)
+                    if frame.label is None:
                         warnings.append(f"{lab_path.name}: wrong size, ignored")
             for ci, i in zip(meta["cls_indexes"], range(len(meta["cls_indexes"]))):
                 frame.gt_object_poses[self.classes[ci - 1]] = meta["poses"][i]
