@@ -12,19 +12,10 @@ import pytest
 import trimesh
 
 from workbench.datasets.base import DatasetError
-from workbench.datasets.bop import (
-    BopDataset,
-    BopModelInfo,
-    BopResultsError,
-    bop_obj_ids,
-    bop_result_rows,
-    is_bop_root,
-    read_models_info,
-    symmetry_from_info,
-    write_bop_dataset,
-    write_bop_results,
-    write_models_info,
-)
+from workbench.datasets.bop.dataset import BopDataset, is_bop_root, symmetry_from_info
+from workbench.datasets.bop.export import write_bop_dataset
+from workbench.datasets.bop.inout import BopModelInfo, read_models_info, write_models_info
+from workbench.datasets.bop.results import BopResultsError, bop_obj_ids, bop_result_rows, write_bop_results
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.datasets.ycbv import YcbvDataset
 from workbench.frontends.bop import BopResultsFrontend

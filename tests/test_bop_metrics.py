@@ -292,7 +292,7 @@ def test_evaluate_on_real_ycbv_frames(tmp_path, ycbv_root, video, symmetries):
 
 def test_evaluate_a_bop_run_finds_scene_and_split_in_the_name(tmp_path):
     from workbench.datasets import open_dataset
-    from workbench.datasets.bop import write_bop_dataset
+    from workbench.datasets.bop.export import write_bop_dataset
     from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
     from workbench.evaluate import evaluate
     from workbench.metrics import add_error

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from workbench.datasets.bop import read_bop_results
+from workbench.datasets.bop.results import read_bop_results
 
 FRAMES = 12
 

@@ -189,7 +189,7 @@ def plan(argv: list[str] | None) -> Batch:
 
 
 def _available(root: Path, fmt: str, split: str) -> list[str]:
-    from workbench.datasets.bop import is_bop_root
+    from workbench.datasets.bop.dataset import is_bop_root
     from workbench.datasets.ycbv import is_ycbv_root
 
     if fmt == "ycbv":

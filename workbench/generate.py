@@ -7,7 +7,7 @@ keyframe.txt; trajectories/ground_truth/0000.txt and trajectories/odometry/0000.
 
 --format bop, a BOP dataset (mm, as BOP is): scene 000000 of split test, models/, models_eval/,
 classes.txt and trajectories/odometry/000000.txt (TUM, BOP has no odometry field), written by
-`workbench.datasets.bop.write_bop_dataset`; `workbench.datasets.bop.BopDataset` reads it back.
+`workbench.datasets.bop.export.write_bop_dataset`; `workbench.datasets.bop.dataset.BopDataset` reads it back.
 """
 
 from __future__ import annotations
@@ -83,7 +83,7 @@ def generate(config: SyntheticConfig, root: Path, progress: bool = True) -> Synt
 
 
 def generate_bop(config: SyntheticConfig, root: Path, progress: bool = True) -> SyntheticDataset:
-    from workbench.datasets.bop import write_bop_dataset
+    from workbench.datasets.bop.export import write_bop_dataset
 
     config.render = True
     ds = SyntheticDataset(config)

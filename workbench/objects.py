@@ -209,7 +209,7 @@ def load_mesh_file(path: Path) -> trimesh.Trimesh:
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.vertices) == 0:
         raise ModelError(f"{path}: no mesh in the file")
     if not np.all(np.isfinite(loaded.vertices)) or np.abs(loaded.vertices).max() > 1e3:
-        raise ModelError(f"{path}: vertices must be finite coordinates in metres (a model in millimetres? BOP models are read by workbench.datasets.bop)")
+        raise ModelError(f"{path}: vertices must be finite coordinates in metres (a model in millimetres? BOP models are read by workbench.datasets.bop.dataset)")
     return loaded
 
 

@@ -26,7 +26,7 @@ from workbench.backend.maxmix import NullHypothesis
 from workbench.backend.slam import ObjectSlam, SlamParams
 from workbench.backend.strategies import make_backend
 from workbench.datasets.base import Dataset, DatasetError
-from workbench.datasets.bop import BopResultsStream, bop_obj_ids, bop_result_rows, bop_scene_id
+from workbench.datasets.bop.results import BopResultsStream, bop_obj_ids, bop_result_rows, bop_scene_id
 from workbench.datasets.tum import write_tum
 from workbench.errors import OutputError
 from workbench.frontends import FRONTENDS

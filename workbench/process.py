@@ -264,7 +264,7 @@ def shipped_model(args) -> Path | None:
 
             names = read_classes(Path(args.dataset) / "classes.txt")
         elif fmt == "bop":
-            from workbench.datasets.bop import bop_class_names
+            from workbench.datasets.bop.dataset import bop_class_names
 
             names = bop_class_names(Path(args.dataset))
     except WorkbenchError:

@@ -67,7 +67,7 @@ DATASETS.register("synthetic", DatasetFormat(lambda s: s == "synthetic", lazy("w
                                              "the built-in scene ('synthetic')"))
 DATASETS.register("ycbv", DatasetFormat(_is_path("workbench.datasets.ycbv", "is_ycbv_root"), lazy("workbench.datasets.ycbv", "open_ycbv"),
                                         "a YCB-Video root with data/ and classes.txt (--video)"))
-DATASETS.register("bop", DatasetFormat(_is_path("workbench.datasets.bop", "is_bop_root"), lazy("workbench.datasets.bop", "open_bop"),
+DATASETS.register("bop", DatasetFormat(_is_path("workbench.datasets.bop.dataset", "is_bop_root"), lazy("workbench.datasets.bop.dataset", "open_bop"),
                                        "a BOP dataset root with camera.json and a split folder (--scene, --split)"))
 
 __all__ = ["DATASETS", "Dataset", "DatasetError", "DatasetFormat", "DatasetOptions", "OdometryNoise", "open_dataset"]

@@ -1,11 +1,11 @@
-"""A BOP results CSV (`scene_id,im_id,obj_id,score,R,t,time`, the bop19 format any BOP method
-writes) as a front end: the rows of one object in one image are its hypotheses, the top n by score.
+"""A BOP results CSV (the bop19 format any BOP method writes, read by workbench.datasets.bop.results)
+as a front end: the rows of one object in one image are its hypotheses, the top n by score.
 
 Weights are the scores normalised over the kept rows. A max-mixture needs every weight > 0 (its
 -log w), and BOP scores are only a ranking: a score below MIN_WEIGHT x the best one (0 or negative
 among positive ones) is raised to that (counted), and a group with no positive score gets equal
 weights.
-Bad rows (see workbench.datasets.bop.read_bop_results), rows of objects outside `obj_names` and
+Bad rows (see workbench.datasets.bop.results.read_bop_results), rows of objects outside `obj_names` and
 rows of other scenes are dropped and counted in `counts`.
 """
 
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from workbench.datasets.bop import BopResult, BopResultsError, bop_obj_ids, bop_scene_id, read_bop_results
+from workbench.datasets.bop.results import BopResult, BopResultsError, bop_obj_ids, bop_scene_id, read_bop_results
 from workbench.errors import InputError
 from workbench.records import Frame, PoseHypotheses
 
