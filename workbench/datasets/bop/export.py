@@ -4,7 +4,7 @@ is); `BopDataset` reads it back."""
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from itertools import islice
 from pathlib import Path
 
@@ -113,6 +113,18 @@ def _depth_image(depth: np.ndarray, where: str) -> tuple[np.ndarray, float]:
     return np.clip(np.rint(mm / scale), 0, 65535).astype(np.uint16), scale
 
 
+@dataclass
+class _SceneFiles:
+    """What the scene's JSON files and the odometry get, image by image."""
+
+    cameras: dict[int, BopCamera] = field(default_factory=dict)
+    scene_gt: dict[int, list[BopGt]] = field(default_factory=dict)
+    scene_gt_info: dict[int, list[BopGtInfo]] = field(default_factory=dict)
+    skipped: list[SkippedFrame] = field(default_factory=list)
+    odo_stamps: list[float] = field(default_factory=list)
+    odo_poses: list[np.ndarray] = field(default_factory=list)
+
+
 def write_bop_dataset(
     dataset: Dataset, root: Path, scene: int = 0, split: str = "test", frames: int | None = None, progress: bool = False
 ) -> BopWriteReport:
@@ -128,6 +140,26 @@ def write_bop_dataset(
     root = Path(root)
     out_dir = scene_dir(root, split, scene)
     obj_ids = {name: i + 1 for i, name in enumerate(dataset.classes)}
+    _write_models(dataset, root, obj_ids)
+    files = _SceneFiles()
+    limit = None if frames is None else max(0, int(frames))
+    total = len(dataset) if limit is None else min(len(dataset), limit)
+    for item in tqdm(islice(dataset, limit), total=total, desc=f"write BOP {out_dir.name}", unit="frame", disable=not progress):
+        skip = item if isinstance(item, SkippedFrame) else _unwritable(item)
+        if skip is not None:
+            files.skipped.append(skip)
+        else:
+            _write_image(dataset, item, out_dir, obj_ids, files)
+    if not files.cameras:
+        raise DatasetError(f"{dataset.name}: no frame could be written as a BOP image ({files.skipped[0] if files.skipped else 'the dataset has no frames'})")
+    odo_path = _write_scene_files(dataset, root, out_dir, int(scene), files)
+    for s in files.skipped:
+        log.warning("BOP writer skipped %s", s)
+    return BopWriteReport(out_dir, len(files.cameras), files.skipped, odo_path)
+
+
+def _write_models(dataset: Dataset, root: Path, obj_ids: dict[str, int]) -> None:
+    """classes.txt, models/ and models_eval/ (PLYs and models_info.json)."""
     write_text(root / "classes.txt", "\n".join(dataset.classes) + "\n")
     infos = {}
     for name, model in dataset.models.items():
@@ -140,59 +172,57 @@ def write_bop_dataset(
     write_models_info(root / "models" / "models_info.json", infos)
     write_models_info(root / "models_eval" / "models_info.json", infos)
 
-    cameras: dict[int, BopCamera] = {}
-    scene_gt: dict[int, list[BopGt]] = {}
-    scene_gt_info: dict[int, list[BopGtInfo]] = {}
-    skipped: list[SkippedFrame] = []
-    odo_stamps: list[float] = []
-    odo_poses: list[np.ndarray] = []
-    limit = None if frames is None else max(0, int(frames))
-    total = len(dataset) if limit is None else min(len(dataset), limit)
-    for item in tqdm(islice(dataset, limit), total=total, desc=f"write BOP {out_dir.name}", unit="frame", disable=not progress):
-        if isinstance(item, SkippedFrame):
-            skipped.append(item)
+
+def _unwritable(frame: Frame) -> SkippedFrame | None:
+    """Why a frame cannot be a BOP image, if it cannot."""
+    missing = [what for what, v in (("RGB", frame.rgb), ("depth", frame.depth)) if v is None]
+    if frame.label is None and frame.mask_visible is None:
+        missing.append("visible masks (a label image or mask_visible)")
+    return SkippedFrame(frame.index, frame.source, f"no {', '.join(missing)}: a BOP image needs them") if missing else None
+
+
+def _write_image(dataset: Dataset, frame: Frame, out_dir: Path, obj_ids: dict[str, int], files: _SceneFiles) -> None:
+    """One frame's rgb/, depth/ and mask_visib/ images, and its entries of the scene files."""
+    im_id = int(frame.image_id)
+    if im_id in files.cameras:
+        raise DatasetError(f"{frame.source}: image id {im_id} repeats (BOP im_ids are unique within a scene)")
+    K = frame.intrinsics or dataset.intrinsics
+    depth16, scale = _depth_image(frame.depth, frame.source)
+    write_image(out_dir / "rgb" / f"{im_id:06d}.png", np.ascontiguousarray(frame.rgb[:, :, ::-1]))
+    write_image(out_dir / "depth" / f"{im_id:06d}.png", depth16)
+    T_cw = inv(frame.gt_camera_pose) if frame.gt_camera_pose is not None else None
+    files.cameras[im_id] = BopCamera(K.K, scale, T_cw)
+    files.scene_gt[im_id], files.scene_gt_info[im_id] = _write_instances(dataset, frame, K, out_dir, obj_ids)
+    if frame.odometry_pose is not None:
+        files.odo_stamps.append(frame.timestamp if frame.timestamp is not None else float(frame.index))
+        files.odo_poses.append(frame.odometry_pose)
+
+
+def _write_instances(dataset: Dataset, frame: Frame, K: CameraIntrinsics, out_dir: Path, obj_ids: dict[str, int]) -> tuple[list[BopGt], list[BopGtInfo]]:
+    """The frame's annotated objects: a mask_visib/ image each, and their scene_gt, scene_gt_info entries."""
+    im_id = int(frame.image_id)
+    gts, gis = [], []
+    for name, T_co in frame.gt_object_poses.items():
+        if name not in dataset.models:
+            log.warning("%s: %s has a pose but no model: left out of scene_gt.json", frame.source, name)
             continue
-        frame: Frame = item
-        missing = [what for what, v in (("RGB", frame.rgb), ("depth", frame.depth)) if v is None]
-        if frame.label is None and frame.mask_visible is None:
-            missing.append("visible masks (a label image or mask_visible)")
-        if missing:
-            skipped.append(SkippedFrame(frame.index, frame.source, f"no {', '.join(missing)}: a BOP image needs them"))
-            continue
-        im_id = int(frame.image_id)
-        if im_id in cameras:
-            raise DatasetError(f"{frame.source}: image id {im_id} repeats (BOP im_ids are unique within a scene)")
-        K = frame.intrinsics or dataset.intrinsics
-        depth16, scale = _depth_image(frame.depth, frame.source)
-        write_image(out_dir / "rgb" / f"{im_id:06d}.png", np.ascontiguousarray(frame.rgb[:, :, ::-1]))
-        write_image(out_dir / "depth" / f"{im_id:06d}.png", depth16)
-        T_cw = inv(frame.gt_camera_pose) if frame.gt_camera_pose is not None else None
-        cameras[im_id] = BopCamera(K.K, scale, T_cw)
-        gts, gis = [], []
-        for name, T_co in frame.gt_object_poses.items():
-            if name not in dataset.models:
-                log.warning("%s: %s has a pose but no model: left out of scene_gt.json", frame.source, name)
-                continue
-            mask = _visible_mask(frame, name, obj_ids[name])
-            mask = np.zeros(frame.depth.shape, bool) if mask is None else mask
-            det = frame.detection(name)
-            write_image(out_dir / "mask_visib" / f"{im_id:06d}_{len(gts):06d}.png", mask.astype(np.uint8) * 255)
-            gis.append(_gt_info(dataset.models[name], T_co, K, mask, frame.depth, det.visibility if det is not None else None))
-            gts.append(BopGt(obj_ids[name], np.asarray(T_co, dtype=np.float64)))
-        scene_gt[im_id], scene_gt_info[im_id] = gts, gis
-        if frame.odometry_pose is not None:
-            odo_stamps.append(frame.timestamp if frame.timestamp is not None else float(frame.index))
-            odo_poses.append(frame.odometry_pose)
-    if not cameras:
-        raise DatasetError(f"{dataset.name}: no frame could be written as a BOP image ({skipped[0] if skipped else 'the dataset has no frames'})")
-    write_camera(root / "camera.json", dataset.intrinsics, cameras[min(cameras)].depth_scale)
-    write_scene_camera(out_dir / "scene_camera.json", cameras)
-    write_scene_gt(out_dir / "scene_gt.json", scene_gt)
-    write_scene_gt_info(out_dir / "scene_gt_info.json", scene_gt_info)
-    odo_path = None
-    if dataset.has_odometry and len(odo_poses) == len(cameras):
-        odo_path = root / "trajectories" / "odometry" / f"{int(scene):06d}.txt"
-        write_tum(odo_path, np.array(odo_stamps), np.stack(odo_poses))
-    for s in skipped:
-        log.warning("BOP writer skipped %s", s)
-    return BopWriteReport(out_dir, len(cameras), skipped, odo_path)
+        mask = _visible_mask(frame, name, obj_ids[name])
+        mask = np.zeros(frame.depth.shape, bool) if mask is None else mask
+        det = frame.detection(name)
+        write_image(out_dir / "mask_visib" / f"{im_id:06d}_{len(gts):06d}.png", mask.astype(np.uint8) * 255)
+        gis.append(_gt_info(dataset.models[name], T_co, K, mask, frame.depth, det.visibility if det is not None else None))
+        gts.append(BopGt(obj_ids[name], np.asarray(T_co, dtype=np.float64)))
+    return gts, gis
+
+
+def _write_scene_files(dataset: Dataset, root: Path, out_dir: Path, scene: int, files: _SceneFiles) -> Path | None:
+    """camera.json, the scene's JSON files, and the odometry where every written image has one; its path."""
+    write_camera(root / "camera.json", dataset.intrinsics, files.cameras[min(files.cameras)].depth_scale)
+    write_scene_camera(out_dir / "scene_camera.json", files.cameras)
+    write_scene_gt(out_dir / "scene_gt.json", files.scene_gt)
+    write_scene_gt_info(out_dir / "scene_gt_info.json", files.scene_gt_info)
+    if not (dataset.has_odometry and len(files.odo_poses) == len(files.cameras)):
+        return None
+    odo_path = root / "trajectories" / "odometry" / f"{scene:06d}.txt"
+    write_tum(odo_path, np.array(files.odo_stamps), np.stack(files.odo_poses))
+    return odo_path
