@@ -14,13 +14,43 @@ import trimesh
 from workbench.datasets.base import DatasetError
 from workbench.datasets.bop.dataset import BopDataset, is_bop_root, symmetry_from_info
 from workbench.datasets.bop.export import write_bop_dataset
-from workbench.datasets.bop.inout import BopModelInfo, read_models_info, write_models_info
-from workbench.datasets.bop.results import BopResultsError, bop_obj_ids, bop_result_rows, write_bop_results
+from workbench.datasets.bop.inout import (
+    NO_BOX,
+    BopCamera,
+    BopGt,
+    BopGtInfo,
+    BopModelInfo,
+    load_json,
+    read_camera,
+    read_model_ply,
+    read_models_info,
+    read_scene_camera,
+    read_scene_gt,
+    read_scene_gt_info,
+    save_json,
+    write_camera,
+    write_model_ply,
+    write_models_info,
+    write_scene_camera,
+    write_scene_gt,
+    write_scene_gt_info,
+)
+from workbench.datasets.bop.results import (
+    RESULT_COLUMNS,
+    RESULTS_HEADER,
+    BopResultsError,
+    BopResultsStream,
+    bop_obj_ids,
+    bop_result_rows,
+    is_bop_results_file,
+    read_bop_results,
+    write_bop_results,
+)
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.datasets.ycbv import YcbvDataset
 from workbench.frontends.bop import BopResultsFrontend
 from workbench.geometry import make_pose, rotation_about
-from workbench.records import Frame, PoseHypotheses, SkippedFrame
+from workbench.records import CameraIntrinsics, Frame, PoseHypotheses, SkippedFrame
 
 ROOT = Path(__file__).resolve().parents[1]
 POSE_TOL = 1e-9  # poses go through JSON as full-precision floats: only mm <-> m rounding
@@ -285,3 +315,92 @@ def test_add_s_is_decided_once_from_the_models_symmetry_for_bop_named_objects(ge
         b = best.filter(pl.col("object") == name)
         assert r["add_s_auc"][name] == pytest.approx(auc(b["add_s_m"].to_numpy(), 0.5))
     assert any(r["add_s_auc"][n] != pytest.approx(r["add_auc"][n]) for n in want)  # ADD-S is not ADD for them
+
+
+# --- (e) inout: each file format's save then load ------------------------------------------
+
+
+def test_inout_save_then_load_gives_the_records_back(tmp_path):
+    rng = np.random.default_rng(3)
+    K = CameraIntrinsics(600.5, 601.25, 320.1, 240.2, 640, 480)
+    write_camera(tmp_path / "camera.json", K, 0.1)
+    assert read_camera(tmp_path / "camera.json") == (K, 0.1)
+
+    cams = {7: BopCamera(K.K, 0.1, _pose(rng)), 0: BopCamera(K.K, None)}
+    write_scene_camera(tmp_path / "scene_camera.json", cams)
+    got = read_scene_camera(tmp_path / "scene_camera.json")
+    assert list(got) == [0, 7]  # image ids in numeric order, as the toolkit writes them
+    assert got[0].depth_scale is None and got[0].T_cw is None and np.array_equal(got[0].K, K.K)
+    assert got[7].depth_scale == 0.1 and np.allclose(got[7].T_cw, cams[7].T_cw, atol=POSE_TOL)
+
+    gt = {0: [BopGt(1, _pose(rng)), BopGt(3, _pose(rng))], 10: []}
+    write_scene_gt(tmp_path / "scene_gt.json", gt)
+    got_gt = read_scene_gt(tmp_path / "scene_gt.json")
+    assert [[g.obj_id for g in v] for v in got_gt.values()] == [[1, 3], []]
+    assert all(np.allclose(a.T_co, b.T_co, atol=POSE_TOL) for a, b in zip(got_gt[0], gt[0]))
+
+    info = {0: [BopGtInfo((1, 2, 30, 40), (3, 4, 10, 12), 1000, 900, 800, 0.8), BopGtInfo(NO_BOX, NO_BOX, 0, 0, 0, 0.0)]}
+    write_scene_gt_info(tmp_path / "scene_gt_info.json", info)
+    assert read_scene_gt_info(tmp_path / "scene_gt_info.json") == info
+
+    sym = make_pose(rotation_about([0, 0, 1], np.pi), [0.01, 0.0, 0.0])
+    models = {2: BopModelInfo(0.2, np.array([-0.05, -0.05, 0.0]), np.array([0.1, 0.1, 0.2]), [sym], [(np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.001, 0.0]))])}
+    write_models_info(tmp_path / "models_info.json", models)
+    m = read_models_info(tmp_path / "models_info.json")[2]
+    assert m.diameter == pytest.approx(0.2) and np.allclose(m.min_xyz, models[2].min_xyz) and np.allclose(m.size_xyz, models[2].size_xyz)
+    assert np.allclose(m.symmetries_discrete[0], sym, atol=1e-12)
+    assert np.allclose(m.symmetries_continuous[0][0], [0, 0, 1]) and np.allclose(m.symmetries_continuous[0][1], [0, 0.001, 0])
+
+    box = trimesh.creation.box((0.1, 0.2, 0.3))
+    verts = write_model_ply(tmp_path / "obj_000001.ply", np.asarray(box.vertices), box)
+    v, mesh = read_model_ply(tmp_path / "obj_000001.ply")
+    assert np.allclose(v, verts, atol=1e-9) and np.array_equal(mesh.faces, box.faces)
+    points = rng.normal(0, 0.05, (20, 3))
+    write_model_ply(tmp_path / "obj_000002.ply", points)
+    v, mesh = read_model_ply(tmp_path / "obj_000002.ply")
+    assert mesh is None and np.allclose(v, points, atol=1e-9)
+
+    save_json(tmp_path / "any.json", {10: {"b": 1, "a": [1.5]}, 2: {}})
+    assert (tmp_path / "any.json").read_text() == '{\n  "2": {},\n  "10": {"a": [1.5], "b": 1}\n}'  # one entry per line
+    assert load_json(tmp_path / "any.json") == {"2": {}, "10": {"a": [1.5], "b": 1}}
+
+
+@pytest.mark.parametrize("read", [read_camera, read_scene_camera, read_scene_gt, read_scene_gt_info, read_models_info, load_json])
+def test_inout_malformed_json_names_the_file(tmp_path, read):
+    path = tmp_path / "damaged.json"
+    path.write_text('{"0": [{"obj_id": 1,')
+    with pytest.raises(DatasetError, match=r"damaged\.json: not valid JSON"):
+        read(path)
+
+
+def test_inout_errors_name_the_image_instance_or_object(tmp_path):
+    path = tmp_path / "scene_camera.json"
+    path.write_text('{"3": {"cam_K": [1, 0, 0, 0, 1, 0, 0, 0]}}')
+    with pytest.raises(DatasetError, match=r"scene_camera\.json: image 3: 'cam_K' must be a list of 9 numbers"):
+        read_scene_camera(path)
+    path = tmp_path / "scene_gt_info.json"
+    path.write_text('{"0": [{"bbox_visib": [0, 0, 1, 1], "visib_fract": 2}]}')
+    with pytest.raises(DatasetError, match=r"scene_gt_info\.json: image 0, instance 0: 'visib_fract' must lie in 0\.\.1"):
+        read_scene_gt_info(path)
+    path = tmp_path / "models_info.json"
+    path.write_text('{"5": {"diameter": -1}}')
+    with pytest.raises(DatasetError, match=r"models_info\.json: object 5: 'diameter' must be > 0"):
+        read_models_info(path)
+    path = tmp_path / "obj_000001.ply"
+    path.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\n")
+    with pytest.raises(DatasetError, match=r"obj_000001\.ply"):
+        read_model_ply(path)
+
+
+def test_results_header_is_written_and_recognised_once(tmp_path):
+    rows = bop_result_rows(0, 1, [PoseHypotheses("mug", np.eye(4)[None])], {"mug": 1})
+    write_bop_results(tmp_path / "a.csv", rows)
+    stream = BopResultsStream(tmp_path / "b.csv")
+    stream.add(rows)
+    stream.close()
+    assert (tmp_path / "a.csv").read_bytes() == (tmp_path / "b.csv").read_bytes()
+    assert (tmp_path / "a.csv").read_text().splitlines()[0] == RESULTS_HEADER == ",".join(RESULT_COLUMNS)
+    assert is_bop_results_file(tmp_path / "a.csv")
+    (tmp_path / "c.csv").write_text("\n".join((tmp_path / "a.csv").read_text().splitlines()[1:]) + "\n")  # no header: readable, not recognised
+    assert read_bop_results(tmp_path / "c.csv")[1]["rows"] == 1 and not is_bop_results_file(tmp_path / "c.csv")
+    assert not is_bop_results_file(tmp_path / "missing.csv")
