@@ -45,6 +45,40 @@ def _read_hypotheses(path: Path, known_objects: set[str] | None, n_frames: int |
     of frames outside 0..n_frames-1 are skipped (and counted) before any pose is built, so a
     huge table costs memory for the frames the run uses only."""
     path = Path(path)
+    df, pushed_down = _load_table(path, n_frames)
+    if "image_id" in df.columns:  # keyed on the dataset's own ids: the run positions may differ
+        df = df.drop("frame", strict=False).rename({"image_id": "frame"})
+        n_frames = None
+    df = _checked_table(path, df)
+    counts = {"rows": df.height + pushed_down, "outside_run": pushed_down}
+    if n_frames is not None:
+        inside = df.filter(pl.col("frame").is_null() | pl.col("frame").is_between(0, n_frames - 1))
+        counts["outside_run"] += df.height - inside.height
+        df = inside
+    counts |= {"dropped_nan": 0, "dropped_zero_norm": 0, "dropped_unknown_object": 0, "normalised": 0, "dropped_bad_weight": 0, "dropped_missing_key": 0}
+    vals, keep = _pose_values(df, counts)
+    if known_objects is not None:
+        unknown = ~df["object"].is_in(list(known_objects)).fill_null(False).to_numpy().astype(bool)
+        counts["dropped_unknown_object"] = int((keep & unknown).sum())
+        keep &= ~unknown
+    frames = df["frame"].fill_null(-1).to_numpy()
+    objects = df["object"].fill_null("").to_list()
+    hyp_idx = df["hypothesis"].fill_null(-1).to_numpy()
+    w = df["weight"].to_numpy().astype(np.float64) if "weight" in df.columns else None
+    if w is not None:
+        _refuse_nonpositive_weights(path, w, keep, frames, objects, hyp_idx)
+        bad = keep & ~(np.isfinite(w) & (w < 1e12))
+        counts["dropped_bad_weight"] = int(bad.sum())
+        keep &= ~bad
+    out = _grouped(vals, keep, frames, objects, hyp_idx, w)
+    dropped = {k: v for k, v in counts.items() if k not in ("rows", "outside_run") and v}
+    if dropped:
+        log.warning("%s: %s", path, ", ".join(f"{k.replace('_', ' ')}: {v}" for k, v in dropped.items()))
+    return out, counts
+
+
+def _load_table(path: Path, n_frames: int | None) -> tuple[pl.DataFrame, int]:
+    """The table, and how many rows of frames outside 0..n_frames-1 the parquet reader left in the file."""
     if not path.is_file():
         raise HypothesisFileError(f"{path}: hypotheses file does not exist")
     try:
@@ -60,15 +94,14 @@ def _read_hypotheses(path: Path, known_objects: set[str] | None, n_frames: int |
                 except Exception:
                     table = None  # no integer frame column: read it all, the checks below say what is wrong
             df = pl.from_arrow(table if table is not None else pq.read_table(path))
-            pushed_down = total - df.height if table is not None else 0
-        else:
-            df = pl.read_csv(path, infer_schema_length=None, encoding="utf8-lossy")  # bad UTF-8 in names: replaced, not a panic later
-            pushed_down = 0
+            return df, (total - df.height if table is not None else 0)
+        return pl.read_csv(path, infer_schema_length=None, encoding="utf8-lossy"), 0  # bad UTF-8 in names: replaced, not a panic later
     except (Exception, pl.exceptions.PanicException) as exc:
         raise HypothesisFileError(f"{path}: cannot read as {'parquet' if path.suffix == '.parquet' else 'CSV'} ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
-    if "image_id" in df.columns:  # keyed on the dataset's own ids: the run positions may differ
-        df = df.drop("frame", strict=False).rename({"image_id": "frame"})
-        n_frames = None
+
+
+def _checked_table(path: Path, df: pl.DataFrame) -> pl.DataFrame:
+    """The columns and their types checked (an error names the column), one back end's copy, unique keys."""
     missing = [c for c in REQUIRED if c not in df.columns]
     if missing:
         raise HypothesisFileError(f"{path}: missing column(s) {', '.join(missing)} (need {', '.join(REQUIRED)}[, weight])")
@@ -92,12 +125,11 @@ def _read_hypotheses(path: Path, known_objects: set[str] | None, n_frames: int |
             f"{path}: {dup.height} rows share a key, e.g. frame {r['frame']}, object {r['object']!r}, hypothesis {r['hypothesis']} "
             "(each (frame, object, hypothesis) must appear once)"
         )
-    counts = {"rows": df.height + pushed_down, "outside_run": pushed_down}
-    if n_frames is not None:
-        inside = df.filter(pl.col("frame").is_null() | pl.col("frame").is_between(0, n_frames - 1))
-        counts["outside_run"] += df.height - inside.height
-        df = inside
-    counts |= {"dropped_nan": 0, "dropped_zero_norm": 0, "dropped_unknown_object": 0, "normalised": 0, "dropped_bad_weight": 0, "dropped_missing_key": 0}
+    return df
+
+
+def _pose_values(df: pl.DataFrame, counts: dict[str, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The rows' qw..tz with unit quaternions, and which rows can be a pose (the others counted)."""
     vals = df.select(NUMERIC).cast(pl.Float64).to_numpy().astype(np.float64)
     missing_key = df.select(pl.any_horizontal(pl.col("frame", "hypothesis", "object").is_null())).to_series().to_numpy()
     finite = np.all(np.isfinite(vals), axis=1) & (np.abs(vals).max(axis=1, initial=0) < 1e12)  # beyond: overflow, not a pose
@@ -110,25 +142,21 @@ def _read_hypotheses(path: Path, known_objects: set[str] | None, n_frames: int |
     counts["normalised"] = int((finite & ~zero & ~missing_key & (np.abs(qn - 1) > 1e-3)).sum())
     keep = finite & ~zero & ~missing_key
     vals[keep, :4] /= qn[keep, None]
-    if known_objects is not None:
-        unknown = ~df["object"].is_in(list(known_objects)).fill_null(False).to_numpy().astype(bool)
-        counts["dropped_unknown_object"] = int((keep & unknown).sum())
-        keep &= ~unknown
-    frames = df["frame"].fill_null(-1).to_numpy()
-    objects = df["object"].fill_null("").to_list()
-    hyp_idx = df["hypothesis"].fill_null(-1).to_numpy()
-    w = df["weight"].to_numpy().astype(np.float64) if "weight" in df.columns else None
-    if w is not None:
-        nonpos = keep & np.isfinite(w) & (w <= 0)
-        if nonpos.any():
-            i = int(np.nonzero(nonpos)[0][0])
-            raise HypothesisFileError(
-                f"{path}: row {i + 1} (frame {frames[i]}, object {objects[i]!r}, hypothesis {hyp_idx[i]}) has weight {w[i]:g}: "
-                f"weights must be > 0 ({int(nonpos.sum())} such rows; drop a hypothesis instead of giving it weight 0)"
-            )
-        bad = keep & ~(np.isfinite(w) & (w < 1e12))
-        counts["dropped_bad_weight"] = int(bad.sum())
-        keep &= ~bad
+    return vals, keep
+
+
+def _refuse_nonpositive_weights(path: Path, w: np.ndarray, keep: np.ndarray, frames: np.ndarray, objects: list, hyp_idx: np.ndarray) -> None:
+    nonpos = keep & np.isfinite(w) & (w <= 0)
+    if nonpos.any():
+        i = int(np.nonzero(nonpos)[0][0])
+        raise HypothesisFileError(
+            f"{path}: row {i + 1} (frame {frames[i]}, object {objects[i]!r}, hypothesis {hyp_idx[i]}) has weight {w[i]:g}: "
+            f"weights must be > 0 ({int(nonpos.sum())} such rows; drop a hypothesis instead of giving it weight 0)"
+        )
+
+
+def _grouped(vals: np.ndarray, keep: np.ndarray, frames: np.ndarray, objects: list, hyp_idx: np.ndarray, w: np.ndarray | None) -> dict[int, list[PoseHypotheses]]:
+    """The kept rows as one PoseHypotheses per (frame, object), hypotheses in index order."""
     idx = np.nonzero(keep)[0]
     obj_arr = np.array(objects, dtype=object)[idx]
     codes = {o: i for i, o in enumerate(sorted(set(obj_arr.tolist())))}
@@ -146,10 +174,7 @@ def _read_hypotheses(path: Path, known_objects: set[str] | None, n_frames: int |
     for a0, b0 in zip(starts, ends):
         weights = None if w is None else w[idx[a0:b0]]
         out.setdefault(int(key_f[a0]), []).append(PoseHypotheses(objects[idx[a0]], poses[a0:b0], weights))
-    dropped = {k: v for k, v in counts.items() if k not in ("rows", "outside_run") and v}
-    if dropped:
-        log.warning("%s: %s", path, ", ".join(f"{k.replace('_', ' ')}: {v}" for k, v in dropped.items()))
-    return out, counts
+    return out
 
 
 class FileFrontend:
