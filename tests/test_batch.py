@@ -13,6 +13,7 @@ import pytest
 
 from workbench import process
 from workbench.batch.__main__ import main
+from workbench.errors import WorkbenchError
 from workbench.batch.plan import BatchError, plan, select
 from workbench.generate import generate_videos
 from workbench.layout import SUMMARY_KEYS
@@ -189,7 +190,7 @@ def test_options_refused_before_any_work(root, tmp_path, extra, message, capsys)
         plan([str(root), "--videos", "all", "--out", str(tmp_path), *extra])
     except SystemExit:  # argparse's own refusals
         assert message in capsys.readouterr().err
-    except BatchError as exc:
+    except WorkbenchError as exc:  # BatchError, or the run spec's own SpecError
         assert message in str(exc)
     else:
         pytest.fail(f"{extra} accepted")

@@ -157,10 +157,6 @@ def _rerun_outputs(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def is_bop_csv(path: Path) -> bool:
-    from workbench.datasets.bop import RESULT_COLUMNS
+    from workbench.datasets.bop.results import is_bop_results_file
 
-    try:
-        with open(path, encoding="utf8", errors="replace") as f:
-            return f.readline().replace(" ", "").startswith(",".join(RESULT_COLUMNS[:3]))
-    except OSError:
-        return False  # the front end says what is wrong with the file
+    return is_bop_results_file(path)

@@ -31,11 +31,7 @@ from workbench.backend.slam import ObjectSlam, SlamParams
 from workbench.backend.strategies import make_backend
 from workbench.datasets import open_dataset
 from workbench.datasets.base import Dataset
-from workbench.datasets.bop import (
-    BopResultsStream,
-    bop_obj_ids,
-    bop_result_rows,
-)
+from workbench.datasets.bop.results import BopResultsStream, bop_obj_ids, bop_result_rows
 from workbench.datasets.tum import write_tum
 from workbench.errors import OutputError
 from workbench.frontends import FRONTENDS, Frontend

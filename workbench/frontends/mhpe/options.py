@@ -65,7 +65,7 @@ def _class_names(dataset: Any) -> list[str] | None:
 
             return read_classes(root / "classes.txt")
         if fmt == "bop":
-            from workbench.datasets.bop import bop_class_names
+            from workbench.datasets.bop.dataset import bop_class_names
 
             return bop_class_names(root)
     except WorkbenchError:
