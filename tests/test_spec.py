@@ -23,7 +23,7 @@ SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
 def _spec(*argv: str) -> RunSpec:
-    return spec_from_args(build_parser().parse_args(["synthetic", *argv]))
+    return spec_from_args(build_parser().parse_args(["synthetic", *argv]))[0]
 
 
 def test_each_plugin_gets_its_own_options_from_one_command_line():
@@ -75,6 +75,9 @@ def test_validate_says_what_is_wrong_before_any_work(spec, message, tmp_path):
 
 
 def test_the_default_front_end_is_mhpe_where_a_shipped_model_knows_the_objects():
+    assert _spec("-n", "4").frontend_options == MhpeOptions(n=4)  # the default front end gets its flags too
+    with pytest.raises(SpecError, match="--inclusion-rate is for --frontend simulated, not --frontend mhpe"):
+        _spec("--inclusion-rate", "0.5")
     s, note = choose_frontend(RunSpec())
     assert s.frontend == "mhpe" and s.frontend_options.weights == SHIPPED_WEIGHTS and note is None
     s, note = choose_frontend(RunSpec(DatasetSpec(options=DatasetOptions(models=SHARED / "ycbv" / "models"))))

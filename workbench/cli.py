@@ -13,7 +13,7 @@ from workbench.datasets import DATASETS, DatasetOptions
 from workbench.frontends import FRONTENDS
 from workbench.options import SpecError, declared
 from workbench.registry import load_plugins
-from workbench.spec import DatasetSpec, IcpOptions, OutputSpec, RunSpec, SmootherOptions
+from workbench.spec import DatasetSpec, IcpOptions, OutputSpec, RunSpec, SmootherOptions, default_frontend
 
 OWN = (DatasetSpec, DatasetOptions, OutputSpec, SmootherOptions, IcpOptions)  # the run's own options, not a plug-in's
 NOT_SUPPORTED = {"stdout": "--stdout is not supported: the recording goes to the run folder (or to --save PATH)"}
@@ -90,18 +90,21 @@ def given_flags(cls: type, args: argparse.Namespace) -> list[str]:
     return [flag.name for f, flag in declared(cls) if getattr(args, f.name, None) is not None]
 
 
-def spec_from_args(args: argparse.Namespace) -> RunSpec:
-    """The run spec of a parsed command line; flags of plug-ins that do not run are refused."""
+def spec_from_args(args: argparse.Namespace) -> tuple[RunSpec, str | None]:
+    """The run spec of a parsed command line, its front end named (the default one where the command
+    line names none, with the note saying why); flags of plug-ins that do not run are refused."""
     for dest, why in NOT_SUPPORTED.items():
         if getattr(args, dest, False):
             raise SpecError(why)
-    frontend = args.frontend or _implied_frontend(args)
+    dataset = options_from(DatasetSpec, args, source=args.dataset, options=options_from(DatasetOptions, args, seed=args.seed))
+    frontend, note = args.frontend or _implied_frontend(args), None
+    if frontend is None:
+        frontend, note = default_frontend(dataset)
     backends = tuple(args.backend) if args.backend else default_backends()
     _refuse_unused(args, frontend, backends)
-    fe_cls = FRONTENDS.get(frontend).options if frontend else None
-    dataset = options_from(DatasetSpec, args, source=args.dataset, options=options_from(DatasetOptions, args, seed=args.seed))
+    fe_cls = FRONTENDS.get(frontend).options
     output = options_from(OutputSpec, args, record=not args.no_record, plots=not args.no_plots, **_rerun_outputs(args))
-    return RunSpec(
+    spec = RunSpec(
         dataset=dataset,
         frontend=frontend,
         frontend_options=options_from(fe_cls, args) if fe_cls is not None else None,
@@ -112,11 +115,12 @@ def spec_from_args(args: argparse.Namespace) -> RunSpec:
         seed=args.seed,
         output=output,
     )
+    return spec, note
 
 
 def _implied_frontend(args: argparse.Namespace) -> str | None:
     """--weights means MHPE, --hypotheses a table (a BOP CSV: the bop front end); else None: the
-    run's default (workbench.spec.choose_frontend)."""
+    run's default (workbench.spec.default_frontend)."""
     if getattr(args, "weights", None) is not None:
         return "mhpe"
     if getattr(args, "hypotheses", None) is not None:
@@ -124,9 +128,9 @@ def _implied_frontend(args: argparse.Namespace) -> str | None:
     return None
 
 
-def _refuse_unused(args: argparse.Namespace, frontend: str | None, backends: Iterable[str]) -> None:
+def _refuse_unused(args: argparse.Namespace, frontend: str, backends: Iterable[str]) -> None:
     """A flag that only plug-ins which do not run declare is a mistake, not something to ignore."""
-    chosen = {frontend} if frontend else {"mhpe", "simulated"}  # the default is one of these
+    chosen = {frontend}
     owners: dict[str, tuple[bool, list[str]]] = {}
     for kind, name, cls in plugin_options():
         runs = name in chosen if kind == "front end" else name in backends

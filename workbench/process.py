@@ -36,8 +36,10 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         load_cli_plugins(argv)
-        spec = spec_from_args(build_parser().parse_args(argv))
+        spec, note = spec_from_args(build_parser().parse_args(argv))
         _quiet_libraries()
+        if note:
+            print(note)
         from workbench.pipeline import run
 
         command = "python -m workbench.process " + shlex.join(argv if argv is not None else sys.argv[1:])

@@ -119,24 +119,29 @@ def backend_options(spec: RunSpec, name: str) -> Any:
     return given if given is not None else (cls() if cls is not None else None)
 
 
-def choose_frontend(spec: RunSpec) -> tuple[RunSpec, str | None]:
-    """The spec with its front end named (and MHPE's shipped model filled in): MHPE where a shipped
-    model knows the dataset's objects, else the simulator, with a one-line note saying why."""
+def default_frontend(dataset: DatasetSpec | Dataset) -> tuple[str, str | None]:
+    """MHPE where a shipped model knows the dataset's objects, else the simulator with a one-line note saying why."""
     from workbench.frontends.mhpe.options import shipped_model
 
-    if spec.frontend is not None:
-        if not isinstance(spec.frontend, str):
-            return spec, None
-        if spec.frontend == "mhpe" and (spec.frontend_options is None or spec.frontend_options.weights is None):
-            return _with_shipped(spec, shipped_model(spec.dataset)), None
-        return spec, None
-    model = shipped_model(spec.dataset)
-    if model is not None:
-        return _with_shipped(dataclasses.replace(spec, frontend="mhpe"), model), None
-    what = "the built-in scene with --models" if isinstance(spec.dataset, DatasetSpec) and spec.dataset.is_builtin else "this dataset"
-    note = (f"front end: the ambiguity simulator, since no shipped MHPE model knows the objects of {what} "
-            "(train one with python -m workbench.train MODELS and pass --weights, or say --frontend simulated to silence this)")
-    return dataclasses.replace(spec, frontend="simulated"), note
+    if shipped_model(dataset) is not None:
+        return "mhpe", None
+    what = "the built-in scene with --models" if isinstance(dataset, DatasetSpec) and dataset.is_builtin else "this dataset"
+    return "simulated", (f"front end: the ambiguity simulator, since no shipped MHPE model knows the objects of {what} "
+                         "(train one with python -m workbench.train MODELS and pass --weights, or say --frontend simulated to silence this)")
+
+
+def choose_frontend(spec: RunSpec) -> tuple[RunSpec, str | None]:
+    """The spec with its front end named (`default_frontend` where it names none) and MHPE's shipped
+    model filled in where it gives no weights; the note of the default choice, if any."""
+    from workbench.frontends.mhpe.options import shipped_model
+
+    note = None
+    if spec.frontend is None:
+        name, note = default_frontend(spec.dataset)
+        spec = dataclasses.replace(spec, frontend=name)
+    if spec.frontend == "mhpe" and (spec.frontend_options is None or spec.frontend_options.weights is None):
+        spec = _with_shipped(spec, shipped_model(spec.dataset))
+    return spec, note
 
 
 def _with_shipped(spec: RunSpec, model: Path | None) -> RunSpec:

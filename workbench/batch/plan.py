@@ -128,7 +128,8 @@ def plan(argv: list[str] | None) -> Batch:
         if d is not None and not d.is_dir():
             raise BatchError(f"{flag} {d}: not a folder (it holds one <video>.txt per video, e.g. {d / videos[0]}.txt)")
     folder = check_output_folder(args.out.resolve(), args.name or dataset.name)
-    spec, note = choose_frontend(spec_from_args(opts))
+    spec, note = spec_from_args(opts)
+    spec, _ = choose_frontend(spec)
     validate(spec)
     if note:
         print(note, file=sys.stderr)
