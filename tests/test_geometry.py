@@ -12,6 +12,7 @@ from workbench.geometry import (
     inv,
     make_pose,
     matrix_to_quat,
+    medoid_index,
     pose_from_quat,
     quat_to_matrix,
     rotation_about,
@@ -63,3 +64,9 @@ def test_chordal_mean_and_distance():
     assert chordal_distance(np.eye(3), rotation_about([0, 1, 0], np.pi)) == pytest.approx(2 * np.sqrt(2))
     T = average_poses(np.stack([make_pose(R, [0, 0, 0]), make_pose(R, [2, 0, 0])]))
     assert np.allclose(T[:3, 3], [1, 0, 0]) and np.allclose(T[:3, :3], R)
+
+
+def test_medoid_index_is_the_translation_with_least_summed_distance():
+    P = np.stack([make_pose(rotation_about([0, 0, 1], a), t) for a, t in ((0.0, [0, 0, 0]), (3.0, [1, 0, 0]), (1.0, [1, 1, 0]), (2.0, [10, 0, 0]))])
+    assert medoid_index(P) == 1  # summed distances 12.41, 11.00, 11.47, 28.06: rotations do not count
+    assert medoid_index(P[[3, 2]]) == 0  # a tie: the first

@@ -161,3 +161,9 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0,
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     return make_pose(np.stack([x, y, z], axis=1), eye)
+
+
+def medoid_index(poses: np.ndarray) -> int:
+    """Index of the pose whose translation is the medoid of the translations (least summed distance)."""
+    t = poses[:, :3, 3]
+    return int(np.argmin(np.linalg.norm(t[:, None] - t[None], axis=2).sum(axis=1)))

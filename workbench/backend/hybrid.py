@@ -36,7 +36,7 @@ import numpy as np
 
 from workbench.backend.maxmix import MaxMixture
 from workbench.backend.slam import L, ObjectSlam, ObservationRecord, SlamParams, X
-from workbench.backend.strategies import medoid_index
+from workbench.geometry import medoid_index
 from workbench.records import Frame, PoseHypotheses, SwitchEvent
 
 log = logging.getLogger("workbench.backend")

@@ -19,9 +19,10 @@ import gtsam
 import numpy as np
 
 from workbench.backend import BACKENDS, BackendContext, BackendSpec, default_backends
+from workbench.backend.hybrid import HybridSlam
 from workbench.backend.maxmix import MaxMixture, NullHypothesis, max_mixture_factor
 from workbench.backend.slam import ObjectSlam, Observation, SlamParams
-from workbench.geometry import average_poses
+from workbench.geometry import average_poses, medoid_index
 from workbench.metrics import add_error
 from workbench.records import Frame, ObjectModel, PoseHypotheses
 
@@ -170,11 +171,6 @@ class HybridStrategy(MaxMixtureStrategy):
         raise NotImplementedError("hybrid observations are built by workbench.backend.hybrid.HybridSlam")
 
 
-def medoid_index(poses: np.ndarray) -> int:
-    t = poses[:, :3, 3]
-    return int(np.argmin(np.linalg.norm(t[:, None] - t[None], axis=2).sum(axis=1)))
-
-
 def _strategy_backend(cls):
     def make(ctx: BackendContext) -> ObjectSlam:
         strategy = cls(ctx.models, ctx.params, ctx.seed, ctx.null) if issubclass(cls, MaxMixtureStrategy) else cls(ctx.models, ctx.params, ctx.seed)
@@ -184,8 +180,6 @@ def _strategy_backend(cls):
 
 
 def _hybrid(ctx: BackendContext) -> ObjectSlam:
-    from workbench.backend.hybrid import HybridSlam
-
     return HybridSlam(HybridStrategy(ctx.models, ctx.params, ctx.seed, ctx.null), ctx.odometry_sigmas, ctx.params)
 
 
