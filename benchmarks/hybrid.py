@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.backends import machine  # noqa: E402
-from workbench.backend.slam import SlamParams  # noqa: E402
+from workbench.backend.params import BackendParams, HybridParams  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
 from workbench.frontends.simulated import SimulatorConfig  # noqa: E402
 from workbench.metrics import add_error, adds_error  # noqa: E402
@@ -35,7 +35,7 @@ OUT = ROOT / "benchmarks" / "out"
 def one(seed: int, frames: int, leaves: int, backends=("max-mixture", "hybrid", "oracle")):
     ds = SyntheticDataset(SyntheticConfig(frames=frames, seed=seed, render=False))
     cfg = RunConfig(out=OUT / "runs", name=f"hybrid-s{seed}", backends=backends, seed=seed, frontend="simulated",
-                    simulator=SimulatorConfig(seed=seed), slam=SlamParams(hybrid_leaves=leaves),
+                    simulator=SimulatorConfig(seed=seed), slam=BackendParams(hybrid=HybridParams(leaves=leaves)),
                     record=False, plots=False, tables=False, progress=False)  # fmt: skip
     return ds, run(ds, cfg)
 
@@ -76,10 +76,10 @@ def main() -> None:
     ap.add_argument("--leaves", type=int, nargs="+", default=[1, 5, 20], help="pruning sweep on the first seed")
     args = ap.parse_args()
     logging.getLogger("evo").setLevel(logging.WARNING)
-    print(f"machine: {machine()}; {args.frames} frames, ambiguity simulator (default settings), leaves {SlamParams.hybrid_leaves}")
+    print(f"machine: {machine()}; {args.frames} frames, ambiguity simulator (default settings), leaves {HybridParams.leaves}")
     rows = {}
     for s in args.seeds:
-        ds, res = one(s, args.frames, SlamParams.hybrid_leaves)
+        ds, res = one(s, args.frames, HybridParams.leaves)
         b = res.summary["backends"]
         row = {n: {"ape_m": b[n]["ape_translation_rmse_m"], "ms_per_frame": 1000 * float(np.mean(res.backends[n].seconds))} for n in b}
         row["modes"] = disagreements(ds, res)

@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.backends import machine  # noqa: E402
-from workbench.backend.slam import SlamParams  # noqa: E402
+from workbench.backend.params import BackendParams, Isam2Params  # noqa: E402
 from workbench.backend.strategies import make_backend  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
 from workbench.frontends.simulated import SimulatedFrontend  # noqa: E402
@@ -36,7 +36,12 @@ from workbench.metrics import trajectory_metrics  # noqa: E402
 OUT = ROOT / "benchmarks" / "out"
 
 
-def run_backend(frames: int, seed: int, params: SlamParams) -> tuple[float, float, float]:
+def isam2(**kw) -> BackendParams:
+    """Settings for the iSAM2 back end (max-mixture's): the rest at their defaults."""
+    return BackendParams(isam2=Isam2Params(**kw))
+
+
+def run_backend(frames: int, seed: int, params: BackendParams) -> tuple[float, float, float]:
     """(APE m, median ms/frame over the last 200 frames, mean ms/frame) of max-mixture."""
     ds = SyntheticDataset(SyntheticConfig(frames=frames, seed=seed, render=False))
     fe = SimulatedFrontend(ds.models)
@@ -69,17 +74,17 @@ def main() -> None:
     short, long, ape_frames, seeds = (300, 1000, 600, [0]) if a.quick else (1000, 10000, 3100, [0, 1, 2])
     print(f"machine: {machine()}; {time.strftime('%Y-%m-%d')}")
     res: dict = {"lag_seconds": a.lag}
-    fl = SlamParams(smoother="fixed-lag", lag=a.lag)
+    fl = isam2(smoother="fixed-lag", lag=a.lag)
     if "scaling" not in a.skip:
         res["scaling"] = {}
-        for name, p in (("fixed-lag", fl), ("isam2", SlamParams())):
+        for name, p in (("fixed-lag", fl), ("isam2", isam2())):
             t = {n: run_backend(n, 0, p)[1] for n in (short, long)}
             res["scaling"][name] = t
             print(f"{name:<10} back-end ms/frame (median of the last 200): {t[short]:.2f} at {short} frames, {t[long]:.2f} at {long}: ratio {t[long] / t[short]:.2f}")
     if "ape" not in a.skip:
-        variants = {"isam2": SlamParams(), "fixed-lag": fl, "isam2 keyframes/3": SlamParams(keyframe_every=3), "fixed-lag keyframes/3": SlamParams(smoother="fixed-lag", lag=a.lag, keyframe_every=3),
+        variants = {"isam2": isam2(), "fixed-lag": fl, "isam2 keyframes/3": isam2(keyframe_every=3), "fixed-lag keyframes/3": isam2(smoother="fixed-lag", lag=a.lag, keyframe_every=3),
                     # GTSAM's own defaults: relinearise variables moved > 0.1, at every 10th update only
-                    "isam2 relinearise 0.1 / 10": SlamParams(relinearize_threshold=0.1, relinearize_skip=10)}  # fmt: skip
+                    "isam2 relinearise 0.1 / 10": isam2(relinearize_threshold=0.1, relinearize_skip=10)}  # fmt: skip
         res["ape"] = {}
         for name, p in variants.items():
             runs = [run_backend(ape_frames, s, p) for s in seeds]

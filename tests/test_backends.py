@@ -6,6 +6,8 @@ import pytest
 from slam_runs import run_backends
 
 from workbench.backend import default_backends
+from workbench.backend.params import BackendParams, HybridParams, Isam2Params, NoiseParams
+from workbench.backend.strategies import make_backend
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.pipeline import SUMMARY_KEYS, RunConfig, run
 
@@ -76,3 +78,19 @@ def test_evo_command_line_agrees(tmp_path):
     rmse = float(next(line.split()[1] for line in out.splitlines() if line.strip().startswith("rmse")))
     summary = json.loads((tmp_path / "r/summary.json").read_text())
     assert rmse == pytest.approx(summary["backends"]["max-mixture"]["ape_translation_rmse_m"], rel=1e-3)
+
+
+def test_each_backend_gets_its_own_parameters():
+    # the old SlamParams defaults, and the CLI's
+    assert BackendParams() == BackendParams(NoiseParams(0.2, 0.03, 1e-4), Isam2Params(0.05, 1, 3, 30, "isam2", 10.0, 1), HybridParams(5, 5, 0.99, 10, 3, 30))
+    from workbench.process import build_parser
+
+    args = build_parser().parse_args(["synthetic"])
+    assert (args.hybrid_leaves, args.lag, args.smoother, args.keyframe_every) == (5, 10.0, "isam2", 1)
+    ds = SyntheticDataset(SyntheticConfig(frames=2, seed=0, render=False))
+    p = BackendParams(NoiseParams(rotation_sigma=0.1), Isam2Params(switch_window=7), HybridParams(leaves=2, switch_window=4))
+    mm, hy = (make_backend(n, ds.models, ds.odometry_noise.sigmas(), p) for n in ("max-mixture", "hybrid"))
+    assert mm.params is p.isam2 and mm.params.switch_window == 7 and hy.params is p.hybrid and hy.params.switch_window == 4
+    d = ds.models["mug"].diameter
+    for b in (mm, hy):
+        assert np.allclose(np.diag(b.strategy.covariance("mug")), [0.01] * 3 + [(0.03 * d) ** 2] * 3)

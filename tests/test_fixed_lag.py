@@ -6,7 +6,8 @@ import polars as pl
 import pytest
 
 from workbench.backend.archive import ObservationArchive
-from workbench.backend.slam import FixedLagSolver, SlamParams, X
+from workbench.backend.params import BackendParams, Isam2Params
+from workbench.backend.slam import FixedLagSolver, X
 from workbench.backend.strategies import make_backend
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.frontends.simulated import SimulatedFrontend
@@ -20,7 +21,7 @@ LAG = 1.0  # seconds: 10 frames of the built-in scene (10 fps)
 def _run(smoother: str, archive: ObservationArchive | None = None, retire: bool = True, live: list | None = None):
     ds = SyntheticDataset(SyntheticConfig(frames=FRAMES, seed=4, render=False))
     fe = SimulatedFrontend(ds.models)
-    slam = make_backend("max-mixture", ds.models, ds.odometry_noise.sigmas(), SlamParams(smoother=smoother, lag=LAG))
+    slam = make_backend("max-mixture", ds.models, ds.odometry_noise.sigmas(), BackendParams(isam2=Isam2Params(smoother=smoother, lag=LAG)))
     if archive is not None:
         slam.archive = archive
     if not retire:
@@ -97,7 +98,7 @@ def test_a_fixed_lag_run_writes_every_observation_to_choices(tmp_path):
     for smoother in ("fixed-lag", "isam2"):
         ds = SyntheticDataset(SyntheticConfig(frames=200, seed=4, render=False))
         cfg = RunConfig(out=tmp_path, name=smoother, backends=("max-mixture", "averaging"), record=False, plots=False, progress=False,
-                        slam=SlamParams(smoother=smoother, lag=LAG))  # fmt: skip
+                        slam=BackendParams(isam2=Isam2Params(smoother=smoother, lag=LAG)))  # fmt: skip
         res = run(ds, cfg)
         out[smoother] = (res, pl.read_parquet(tmp_path / smoother / "choices.parquet"))
     (fl, got), (_, want) = out["fixed-lag"], out["isam2"]

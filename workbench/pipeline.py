@@ -23,7 +23,8 @@ from workbench import rrd, runlock
 from workbench.backend import TRAJECTORY_COLORS, color_of, default_backends
 from workbench.backend.archive import ObservationArchive
 from workbench.backend.maxmix import NullHypothesis
-from workbench.backend.slam import ObjectSlam, SlamParams
+from workbench.backend.params import BackendParams
+from workbench.backend.slam import ObjectSlam
 from workbench.backend.strategies import make_backend
 from workbench.datasets.base import Dataset, DatasetError
 from workbench.datasets.bop import BopResultsStream, bop_obj_ids, bop_result_rows, bop_scene_id
@@ -65,7 +66,7 @@ class RunConfig:
     mhpe_engine: str = "auto"  # MHPE: auto, eager-fp32, eager-bf16 or onnxruntime (workbench.frontends.mhpe.engine)
     expect_n: int | None = None  # refuse a checkpoint with another N
     simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
-    slam: SlamParams = field(default_factory=SlamParams)
+    slam: BackendParams = field(default_factory=BackendParams)
     null_hypothesis: NullHypothesis | None = None
     icp: IcpParams | None = None  # refine hypotheses against depth before the back ends
     record: bool = True
@@ -354,8 +355,8 @@ def _summary(state: RunState) -> dict:
         "object_scale": float(getattr(ds, "object_scale", 1.0)),
         "frontend": fe.name,
         "icp": config.icp is not None,
-        "smoother": {"kind": config.slam.smoother, "lag_seconds": config.slam.lag if config.slam.smoother == "fixed-lag" else None,
-                     "keyframe_every": config.slam.keyframe_every},
+        "smoother": {"kind": config.slam.isam2.smoother, "lag_seconds": config.slam.isam2.lag if config.slam.isam2.smoother == "fixed-lag" else None,
+                     "keyframe_every": config.slam.isam2.keyframe_every},
         "weights": str(config.weights) if config.weights is not None else None,
         "frontend_model": fe.describe() if hasattr(fe, "describe") else None,
         "hypotheses_file": getattr(fe, "counts", None),

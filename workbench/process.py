@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 from workbench.backend import BACKENDS, default_backends
-from workbench.backend.slam import SlamParams
+from workbench.backend.params import BackendParams, HybridParams, Isam2Params
 from workbench.datasets import DATASETS
 from workbench.frontends import FRONTENDS
 from workbench.layout import RunFolder
@@ -62,11 +62,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-n", "--num-hypotheses", type=int, default=None, help="N hypotheses per object (simulator and bop: default 5, bop keeps the top N by score; with --weights: the N the checkpoint must have)")
     p.add_argument("--inclusion-rate", type=float, default=0.9, help="simulator: P(a near-truth hypothesis is included)")
     p.add_argument("--null-hypothesis", action="store_true", help="max-mixture and hybrid: add a wide 'all hypotheses wrong' component")
-    p.add_argument("--hybrid-leaves", type=int, default=SlamParams.hybrid_leaves,
-                   help=f"hybrid: joint mode assignments kept after each update (default {SlamParams.hybrid_leaves})")
+    p.add_argument("--hybrid-leaves", type=int, default=HybridParams.leaves,
+                   help=f"hybrid: joint mode assignments kept after each update (default {HybridParams.leaves})")
     p.add_argument("--smoother", choices=["isam2", "fixed-lag"], default="isam2",
                    help="isam2: full smoothing (default, the paper's); fixed-lag: bounded cost per frame for long sequences")
-    p.add_argument("--lag", type=float, default=SlamParams.lag, help=f"--smoother fixed-lag: the window, seconds (default {SlamParams.lag:g})")
+    p.add_argument("--lag", type=float, default=Isam2Params.lag, help=f"--smoother fixed-lag: the window, seconds (default {Isam2Params.lag:g})")
     p.add_argument("--keyframe-every", type=int, default=1, metavar="K", help="object observations from every K-th frame only (default 1: every frame)")
     p.add_argument("--no-record", action="store_true", help="do not write recording.rrd")
     p.add_argument("--no-images", action="store_true", help="do not render / read images (faster; back ends only)")
@@ -183,7 +183,7 @@ def _run(args, argv: list[str] | None, frontend_note: str | None, held: contextl
         expect_n=args.num_hypotheses,
         icp=IcpParams() if args.icp else None,
         null_hypothesis=NullHypothesis() if args.null_hypothesis else None,
-        slam=SlamParams(hybrid_leaves=args.hybrid_leaves, smoother=args.smoother, lag=args.lag, keyframe_every=args.keyframe_every),
+        slam=BackendParams(isam2=Isam2Params(smoother=args.smoother, lag=args.lag, keyframe_every=args.keyframe_every), hybrid=HybridParams(leaves=args.hybrid_leaves)),
         record=not args.no_record,
         recording_path=getattr(args, "save", None),
         connect_url=(getattr(args, "url", None) or "") if getattr(args, "connect", False) else None,

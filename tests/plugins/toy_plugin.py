@@ -6,8 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from workbench.backend import BACKENDS, BackendSpec
-from workbench.backend.slam import ObjectSlam
-from workbench.backend.strategies import GaussianStrategy
+from workbench.backend.strategies import GaussianStrategy, strategy_backend
 from workbench.datasets import DATASETS, DatasetFormat
 from workbench.frontends import FRONTENDS, FrontendSpec
 from workbench.records import Frame, PoseHypotheses
@@ -42,7 +41,7 @@ class TruthPlusDecoys:
         return out
 
 
-BACKENDS.register("heaviest", BackendSpec(lambda ctx: ObjectSlam(HeaviestStrategy(ctx.models, ctx.params, ctx.seed), ctx.odometry_sigmas, ctx.params), (10, 200, 200)))
+BACKENDS.register("heaviest", BackendSpec(strategy_backend(HeaviestStrategy), (10, 200, 200)))
 FRONTENDS.register("truth-plus-decoys", FrontendSpec(lambda dataset, config: TruthPlusDecoys(dataset)))
 
 

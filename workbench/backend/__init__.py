@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Callable
 
+from workbench.backend.params import BackendParams
 from workbench.registry import Registry
 
 if TYPE_CHECKING:
@@ -19,7 +20,7 @@ class BackendContext:
 
     models: dict  # name -> ObjectModel
     odometry_sigmas: Any  # (6,) per-frame odometry sigmas: rotation (rad) x3, translation (m) x3
-    params: Any  # workbench.backend.slam.SlamParams
+    params: BackendParams  # each back end reads its own part
     seed: int = 0
     null: Any = None  # workbench.backend.maxmix.NullHypothesis or None
 

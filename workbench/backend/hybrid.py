@@ -8,10 +8,10 @@ component); mode j is the Gaussian between-factor on hypothesis j with the const
 `HybridSmoother` eliminates the continuous variables and keeps the discrete posterior as a
 decision tree; its MPE gives the modes and, given them, the continuous MAP.
 
-Exact up to three approximations, each a parameter (SlamParams.hybrid_*):
-- pruning: after each update the discrete posterior keeps its `hybrid_leaves` most probable
+Exact up to these approximations, each a parameter (`HybridParams`):
+- pruning: after each update the discrete posterior keeps its `leaves` most probable
   joint assignments (HybridSmoother's maxNrLeaves);
-- fixing: a mode whose marginal exceeds `hybrid_fix_threshold` is fixed (HybridSmoother's
+- fixing: a mode whose marginal exceeds `fix_threshold` is fixed (HybridSmoother's
   marginalThreshold); measured on the built-in scene, 0.99 and 0.9999 give the same modes;
 - commitment: after each frame its modes are committed to the MPE (the Bayes net is replaced by
   its Gaussian part for that assignment, `choose`): a frame's observations are decided jointly,
@@ -19,7 +19,7 @@ Exact up to three approximations, each a parameter (SlamParams.hybrid_*):
   an old observation at any relinearisation). Without it the decision trees keep every pruned key
   and an update's cost grows with the run (measured: 0.2 s/frame at frame 50, 1.4 s at 250).
 - relinearisation: HybridSmoother linearises each factor once, and its own `relinearize()`
-  eliminates the whole graph without pruning; instead, every `hybrid_relinearize_every` frames
+  eliminates the whole graph without pruning; instead, every `relinearize_every` frames
   the smoother is rebuilt from the committed (now Gaussian) graph at the current estimate.
 
 Observations enter one per update (an update with all of a frame's observations multiplies
@@ -35,7 +35,8 @@ import gtsam
 import numpy as np
 
 from workbench.backend.maxmix import MaxMixture
-from workbench.backend.slam import L, ObjectSlam, ObservationRecord, SlamParams, X
+from workbench.backend.params import HybridParams, NoiseParams
+from workbench.backend.slam import L, ObjectSlam, ObservationRecord, X
 from workbench.geometry import medoid_index
 from workbench.records import Frame, PoseHypotheses, SwitchEvent
 
@@ -58,8 +59,9 @@ class HybridSlam(ObjectSlam):
     """The `ObjectSlam` interface (records, online and final estimates, switch events) on a
     `gtsam.HybridSmoother`; `active()` is the observation's mode in the current MPE."""
 
-    def __init__(self, strategy, odometry_sigmas: np.ndarray, params: SlamParams | None = None):
-        super().__init__(strategy, odometry_sigmas, params)
+    def __init__(self, strategy, odometry_sigmas: np.ndarray, noise: NoiseParams | None = None, params: HybridParams | None = None):
+        super().__init__(strategy, odometry_sigmas, noise)
+        self.params = params or HybridParams()
         self.solver = None  # not used: the smoother below holds the system
         self._smoother = self._new_smoother()
         self._values = gtsam.Values()  # current estimate
@@ -70,10 +72,10 @@ class HybridSlam(ObjectSlam):
         self._pending: dict[str, list] = {}  # new landmarks' held-back views: (frame, camera index, hypotheses)
 
     def _new_smoother(self) -> gtsam.HybridSmoother:
-        return gtsam.HybridSmoother(self.params.hybrid_fix_threshold)
+        return gtsam.HybridSmoother(self.params.fix_threshold)
 
     def _update(self, graph: gtsam.HybridNonlinearFactorGraph, values: gtsam.Values) -> None:
-        self._smoother.update(graph, values, self.params.hybrid_leaves)
+        self._smoother.update(graph, values, self.params.leaves)
 
     def _solve(self) -> None:
         hv = self._smoother.optimize()
@@ -109,7 +111,7 @@ class HybridSlam(ObjectSlam):
             order.push_back(key)
         order.push_back(X(n - 1))
         self._smoother = self._new_smoother()
-        self._smoother.update(graph, self._values, self.params.hybrid_leaves, order)
+        self._smoother.update(graph, self._values, self.params.leaves, order)
         self._solve()
         self._frames_since_relin = 0
 
@@ -137,10 +139,10 @@ class HybridSlam(ObjectSlam):
                 continue
             # A new landmark's first view cannot tell its modes apart (any mode fits a free
             # landmark exactly), so committing it alone would be a coin toss: hold its views back
-            # until it has been seen in hybrid_init_views frames, then add them together.
+            # until it has been seen in init_views frames, then add them together.
             pending = self._pending.setdefault(hyps.object, [])
             pending.append((frame, i, hyps))
-            if len(pending) >= self.params.hybrid_init_views:
+            if len(pending) >= self.params.init_views:
                 T_wo = self._landmark_start(pending, T_wc)
                 for f, ik, h in self._pending.pop(hyps.object):
                     rec = self._observe(f, ik, h, T_wo if hyps.object not in self.landmark_keys else None)
@@ -149,7 +151,7 @@ class HybridSlam(ObjectSlam):
         self._solve()
         self._commit()
         self._frames_since_relin += 1
-        if self._frames_since_relin >= self.params.hybrid_relinearize_every:
+        if self._frames_since_relin >= self.params.relinearize_every:
             self._relinearize()
         late = any(r.frame != frame.index for r in new_records)
         self.records.extend(new_records)
@@ -210,7 +212,7 @@ class HybridSlam(ObjectSlam):
             if used.exists(k):
                 init.insert(k, values.atPose3(k))
         self._smoother = self._new_smoother()
-        self._smoother.update(keep, init, self.params.hybrid_leaves)
+        self._smoother.update(keep, init, self.params.leaves)
 
     def _recheck(self, frame_index: int, objects: set[str], lms) -> None:
         for obj in objects:
@@ -227,7 +229,7 @@ class HybridSlam(ObjectSlam):
         return [self.active(r) for r in self.records]
 
     def finish(self) -> None:
-        # Landmarks seen in fewer than hybrid_init_views frames join now (their modes decided
+        # Landmarks seen in fewer than init_views frames join now (their modes decided
         # together), then Gauss-Newton steps (rebuilds) at the final estimate.
         late = []
         for obj, pending in self._pending.items():

@@ -20,6 +20,7 @@ import numpy as np
 
 from workbench.backend.archive import ObservationArchive
 from workbench.backend.maxmix import MaxMixture
+from workbench.backend.params import Isam2Params, NoiseParams
 from workbench.geometry import inv
 from workbench.records import BackendStep, Frame, FrameErrors, PoseHypotheses, SwitchEvent
 
@@ -29,37 +30,7 @@ X = gtsam.symbol_shorthand.X  # cameras
 L = gtsam.symbol_shorthand.L  # object landmarks
 
 
-@dataclass
-class SlamParams:
-    # Observation covariance: rotation in radians; translation relative to the object's diameter
-    # (scale-free: the same setting serves the x5 built-in scene and real YCB-Video objects).
-    # The rotation sigma is deliberately looser than a good hypothesis's error: a camera metres
-    # away turns a few degrees of object rotation into decimetres of camera position, so a tight
-    # rotation term lets rotation noise drag the trajectory (tuned on seeds 10-11, not the
-    # benchmark's seeds; see benchmarks/README.md).
-    rotation_sigma: float = 0.2
-    translation_sigma_rel: float = 0.03
-    prior_sigma: float = 1e-4
-    # Component switches reach iSAM2 only through relinearisation: relinearise every update
-    # (skip 1) any variable that moved more than the threshold, so a changed argmax takes effect.
-    relinearize_threshold: float = 0.05
-    relinearize_skip: int = 1
-    final_iterations: int = 3  # extra iSAM2 updates at the end for the final smoothed estimate
-    switch_window: int = 30  # re-check this many earlier observations of each object seen, per frame
-    # hybrid back end (workbench.backend.hybrid): leaves kept per update, marginal above which a
-    # mode is fixed, frames between relinearisations, views of a new landmark added together
-    hybrid_leaves: int = 5
-    hybrid_init_views: int = 5  # 5 vs 3 vs 8 tuned on seeds 10-11 (benchmarks/README.md)
-    hybrid_fix_threshold: float = 0.99
-    hybrid_relinearize_every: int = 10
-    # bounded cost for long sequences: "isam2" (full smoothing, the paper's) or "fixed-lag"
-    # (gtsam.IncrementalFixedLagSmoother over the last `lag` seconds; landmarks are kept)
-    smoother: str = "isam2"
-    lag: float = 10.0
-    keyframe_every: int = 1  # object observations from every k-th frame only (1: every frame)
-
-
-def isam2_params(p: SlamParams) -> gtsam.ISAM2Params:
+def isam2_params(p: Isam2Params) -> gtsam.ISAM2Params:
     ip = gtsam.ISAM2Params()
     ip.setRelinearizeThreshold(p.relinearize_threshold)
     ip.relinearizeSkip = p.relinearize_skip
@@ -73,7 +44,7 @@ def isam2_params(p: SlamParams) -> gtsam.ISAM2Params:
 class Isam2Solver:
     """Full smoothing: every camera and landmark stays in the system (the paper's back end)."""
 
-    def __init__(self, params: SlamParams):
+    def __init__(self, params: Isam2Params):
         self.params = params
         self.isam = gtsam.ISAM2(isam2_params(params))
 
@@ -100,7 +71,7 @@ class FixedLagSolver:
     each update so it stays in the window and later observations can still use it (objects are
     few: the window holds lag x rate cameras plus the landmarks, whatever the sequence's length)."""
 
-    def __init__(self, params: SlamParams):
+    def __init__(self, params: Isam2Params):
         self.params = params
         self.smoother = gtsam.IncrementalFixedLagSmoother(params.lag, isam2_params(params))
         self.gone: dict[int, np.ndarray] = {}  # marginalised key -> its estimate when it left the window
@@ -133,7 +104,7 @@ class FixedLagSolver:
         raise RuntimeError("the fixed-lag smoother cannot be rebuilt from marginalised factors")
 
 
-def make_solver(params: SlamParams):
+def make_solver(params: Isam2Params):
     if params.smoother == "fixed-lag":
         return FixedLagSolver(params)
     if params.smoother != "isam2":
@@ -189,12 +160,13 @@ def _constrains_landmark(factor, key_camera: int, T_wc: np.ndarray, key_object: 
 
 
 class ObjectSlam:
-    def __init__(self, strategy: Strategy, odometry_sigmas: np.ndarray, params: SlamParams | None = None):
+    def __init__(self, strategy: Strategy, odometry_sigmas: np.ndarray, noise: NoiseParams | None = None, params: Isam2Params | None = None):
         self.strategy = strategy
-        self.params = p = params or SlamParams()
+        self.noise = noise or NoiseParams()
+        self.params = p = params or Isam2Params()
         self.solver = make_solver(p)
         self.odometry_noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(odometry_sigmas, dtype=np.float64))
-        self.prior_noise = gtsam.noiseModel.Isotropic.Sigma(6, p.prior_sigma)
+        self.prior_noise = gtsam.noiseModel.Isotropic.Sigma(6, self.noise.prior_sigma)
         self.frame_indices: list[int] = []  # dataset frame index of camera key X(i)
         self.timestamps: list[float] = []
         # per-frame (online) estimates; a fixed-lag back end keeps the latest only (bounded memory)

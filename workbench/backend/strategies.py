@@ -21,7 +21,8 @@ import numpy as np
 from workbench.backend import BACKENDS, BackendContext, BackendSpec, default_backends
 from workbench.backend.hybrid import HybridSlam
 from workbench.backend.maxmix import MaxMixture, NullHypothesis, max_mixture_factor
-from workbench.backend.slam import ObjectSlam, Observation, SlamParams
+from workbench.backend.params import BackendParams, NoiseParams
+from workbench.backend.slam import ObjectSlam, Observation
 from workbench.geometry import average_poses, medoid_index
 from workbench.metrics import add_error
 from workbench.records import Frame, ObjectModel, PoseHypotheses
@@ -34,7 +35,7 @@ class GaussianStrategy:
     name = ""
     switches = False
 
-    def __init__(self, models: dict[str, ObjectModel], params: SlamParams, seed: int = 0):
+    def __init__(self, models: dict[str, ObjectModel], params: NoiseParams, seed: int = 0):
         self.models = models
         self.params = params
         self.seed = seed
@@ -171,21 +172,25 @@ class HybridStrategy(MaxMixtureStrategy):
         raise NotImplementedError("hybrid observations are built by workbench.backend.hybrid.HybridSlam")
 
 
-def _strategy_backend(cls):
+def strategy_backend(cls: type[GaussianStrategy]):
+    """A `BackendSpec.make` for a strategy class: its factors on iSAM2 (`ObjectSlam`)."""
+
     def make(ctx: BackendContext) -> ObjectSlam:
-        strategy = cls(ctx.models, ctx.params, ctx.seed, ctx.null) if issubclass(cls, MaxMixtureStrategy) else cls(ctx.models, ctx.params, ctx.seed)
-        return ObjectSlam(strategy, ctx.odometry_sigmas, ctx.params)
+        noise = ctx.params.noise
+        strategy = cls(ctx.models, noise, ctx.seed, ctx.null) if issubclass(cls, MaxMixtureStrategy) else cls(ctx.models, noise, ctx.seed)
+        return ObjectSlam(strategy, ctx.odometry_sigmas, noise, ctx.params.isam2)
 
     return make
 
 
 def _hybrid(ctx: BackendContext) -> ObjectSlam:
-    return HybridSlam(HybridStrategy(ctx.models, ctx.params, ctx.seed, ctx.null), ctx.odometry_sigmas, ctx.params)
+    noise = ctx.params.noise
+    return HybridSlam(HybridStrategy(ctx.models, noise, ctx.seed, ctx.null), ctx.odometry_sigmas, noise, ctx.params.hybrid)
 
 
 for _cls, _color in ((MaxMixtureStrategy, (230, 60, 60)), (Averaging, (60, 130, 230)), (Random, (240, 170, 40)), (Single, (150, 80, 200)),
                      (Oracle, (60, 180, 90)), (OdometryOnly, (120, 120, 120))):  # fmt: skip
-    BACKENDS.register(_cls.name, BackendSpec(_strategy_backend(_cls), _color, help=(_cls.__doc__ or "").strip().split("\n")[0]))
+    BACKENDS.register(_cls.name, BackendSpec(strategy_backend(_cls), _color, help=(_cls.__doc__ or "").strip().split("\n")[0]))
 # hybrid costs ~2.6x max-mixture per frame (benchmarks/hybrid.py): run it with --backend hybrid
 BACKENDS.register("hybrid", BackendSpec(_hybrid, (230, 90, 190), default=False, help=HybridStrategy.__doc__.strip().split("\n")[0]))
 
@@ -194,12 +199,12 @@ def make_backend(
     name: str,
     models: dict[str, ObjectModel],
     odometry_sigmas: np.ndarray,
-    params: SlamParams | None = None,
+    params: BackendParams | None = None,
     seed: int = 0,
     null: NullHypothesis | None = None,
 ) -> ObjectSlam:
     """The registered back end `name` (an unknown name is an error listing the known ones)."""
-    return BACKENDS.get(name).make(BackendContext(models, odometry_sigmas, params or SlamParams(), seed, null))
+    return BACKENDS.get(name).make(BackendContext(models, odometry_sigmas, params or BackendParams(), seed, null))
 
 
-__all__ = ["BACKENDS", "GaussianStrategy", "MaxMixtureStrategy", "default_backends", "make_backend"]
+__all__ = ["BACKENDS", "GaussianStrategy", "MaxMixtureStrategy", "default_backends", "make_backend", "strategy_backend"]

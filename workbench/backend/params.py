@@ -1,0 +1,62 @@
+"""Each back end's own settings, and the run's bundle of them (`BackendParams`).
+
+Every default here was `SlamParams`' (the CLI's defaults are unchanged): the observation noise is
+shared by every strategy, the rest belongs to one kind of back end.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class NoiseParams:
+    """Observation and first-camera prior noise, the same for every back end."""
+
+    # Observation covariance: rotation in radians; translation relative to the object's diameter
+    # (scale-free: the same setting serves the x5 built-in scene and real YCB-Video objects).
+    # The rotation sigma is deliberately looser than a good hypothesis's error: a camera metres
+    # away turns a few degrees of object rotation into decimetres of camera position, so a tight
+    # rotation term lets rotation noise drag the trajectory (tuned on seeds 10-11, not the
+    # benchmark's seeds; see benchmarks/README.md).
+    rotation_sigma: float = 0.2
+    translation_sigma_rel: float = 0.03
+    prior_sigma: float = 1e-4
+
+
+@dataclass
+class Isam2Params:
+    """The iSAM2 back end (`workbench.backend.slam`): every strategy but hybrid."""
+
+    # Component switches reach iSAM2 only through relinearisation: relinearise every update
+    # (skip 1) any variable that moved more than the threshold, so a changed argmax takes effect.
+    relinearize_threshold: float = 0.05
+    relinearize_skip: int = 1
+    final_iterations: int = 3  # extra iSAM2 updates at the end for the final smoothed estimate
+    switch_window: int = 30  # re-check this many earlier observations of each object seen, per frame
+    # bounded cost for long sequences: "isam2" (full smoothing, the paper's) or "fixed-lag"
+    # (gtsam.IncrementalFixedLagSmoother over the last `lag` seconds; landmarks are kept)
+    smoother: str = "isam2"
+    lag: float = 10.0
+    keyframe_every: int = 1  # object observations from every k-th frame only (1: every frame)
+
+
+@dataclass
+class HybridParams:
+    """The hybrid back end (`workbench.backend.hybrid`, where its approximations are described)."""
+
+    leaves: int = 5  # joint mode assignments kept after each update
+    init_views: int = 5  # views of a new landmark added together; 5 vs 3 vs 8 tuned on seeds 10-11 (benchmarks/README.md)
+    fix_threshold: float = 0.99  # marginal above which a mode is fixed
+    relinearize_every: int = 10  # frames between rebuilds at the current estimate
+    final_iterations: int = 3  # rebuilds at the end for the final estimate
+    switch_window: int = 30  # re-check this many earlier observations of each object seen, per frame
+
+
+@dataclass
+class BackendParams:
+    """A run's settings for every back end: each one reads its own part."""
+
+    noise: NoiseParams = field(default_factory=NoiseParams)
+    isam2: Isam2Params = field(default_factory=Isam2Params)
+    hybrid: HybridParams = field(default_factory=HybridParams)
