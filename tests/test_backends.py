@@ -1,5 +1,6 @@
 import json
 
+import gtsam
 import numpy as np
 import pytest
 
@@ -7,8 +8,10 @@ from slam_runs import run_backends
 
 from workbench.backend import default_backends
 from workbench.backend.params import BackendParams, HybridParams, Isam2Params, NoiseParams
+from workbench.backend.slam import FixedLagSolver, Isam2Solver, X, make_solver
 from workbench.backend.strategies import make_backend
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
+from workbench.frontends.simulated import SimulatedFrontend
 from workbench.pipeline import SUMMARY_KEYS, RunConfig, run
 
 
@@ -78,6 +81,59 @@ def test_evo_command_line_agrees(tmp_path):
     rmse = float(next(line.split()[1] for line in out.splitlines() if line.strip().startswith("rmse")))
     summary = json.loads((tmp_path / "r/summary.json").read_text())
     assert rmse == pytest.approx(summary["backends"]["max-mixture"]["ape_translation_rmse_m"], rel=1e-3)
+
+
+def test_solvers_say_what_they_can_do():
+    p = Isam2Params(smoother="fixed-lag", lag=1.0)
+    full, lag = make_solver(Isam2Params()), make_solver(p)
+    assert isinstance(full, Isam2Solver) and (full.can_rebuild, full.marginalises) == (True, False)
+    assert isinstance(lag, FixedLagSolver) and (lag.can_rebuild, lag.marginalises) == (False, True)
+    with pytest.raises(RuntimeError, match="cannot be rebuilt"):
+        lag.rebuild(gtsam.NonlinearFactorGraph(), gtsam.Values())
+    with pytest.raises(ValueError, match="unknown smoother"):
+        make_solver(Isam2Params(smoother="batch"))
+    # what the flags mean for the back end: a marginalising one keeps the latest online estimate
+    # only, archives what it is done with and knows which cameras left
+    ds = SyntheticDataset(SyntheticConfig(frames=60, seed=0, render=False))
+    fe = SimulatedFrontend(ds.models)
+    slams = {k: make_backend("max-mixture", ds.models, ds.odometry_noise.sigmas(), BackendParams(isam2=q)) for k, q in (("full", Isam2Params()), ("lag", p))}
+    for f in ds:
+        h = fe(f)
+        for s in slams.values():
+            s.step(f, h, ds.camera_poses[0])
+    full, lag = slams["full"], slams["lag"]
+    assert len(full.online_cameras) == 60 and len(full.archive) == 0 and full._all.size() > 60
+    assert len(lag.online_cameras) == 1 and len(lag.archive) > 50 and lag._all.size() == 0
+    assert lag.solver.is_marginalised(X(0)) and not lag.solver.is_marginalised(X(59)) and not full.solver.is_marginalised(X(0))
+
+
+def test_a_solver_that_cannot_rebuild_recovers_without_history():
+    """The flag, not the type, decides: an Isam2Solver that says it cannot rebuild takes the
+    fixed-lag path after a failed update (the camera alone; no factors kept)."""
+
+    class NoHistory(Isam2Solver):
+        can_rebuild = False
+        calls = 0
+
+        def update(self, graph, values, stamp, landmarks):
+            self.calls += 1
+            if self.calls == 11:  # frame 10's update
+                raise RuntimeError("Indeterminant linear system detected (made up)")
+            super().update(graph, values, stamp, landmarks)
+
+        def rebuild(self, graph, values):
+            raise AssertionError("rebuilt a solver that cannot")
+
+    ds = SyntheticDataset(SyntheticConfig(frames=20, seed=0, render=False))
+    slam = make_backend("max-mixture", ds.models, ds.odometry_noise.sigmas())
+    slam.solver = NoHistory(slam.params)
+    fe = SimulatedFrontend(ds.models)
+    for f in ds:
+        slam.step(f, fe(f), ds.camera_poses[0])
+    slam.finish()
+    assert len(slam.faults) == 1 and "frame 10" in slam.faults[0] and slam.solver.calls == 21
+    assert slam._all.size() == 0 and 10 not in {r.frame for r in slam.observations()}
+    assert np.linalg.norm(slam.cameras()[-1][:3, 3] - ds.camera_poses[19][:3, 3]) < 0.3
 
 
 def test_each_backend_gets_its_own_parameters():

@@ -3,7 +3,8 @@
 One `ObjectSlam` per back end. Each frame adds its camera (initialised by odometry), an odometry
 between-factor, and one factor per object observation chosen by a `Strategy`
 (`workbench.backend.strategies`); then one iSAM2 update, so per-frame (online) estimates exist
-beside the final smoothed one.
+beside the final smoothed one. The solver says what it can do (`can_rebuild`, `marginalises`);
+the back end asks it rather than its type.
 """
 
 from __future__ import annotations
@@ -30,19 +31,39 @@ X = gtsam.symbol_shorthand.X  # cameras
 L = gtsam.symbol_shorthand.L  # object landmarks
 
 
-def isam2_params(p: Isam2Params) -> gtsam.ISAM2Params:
+def isam2_params(p: Isam2Params, qr: bool = False) -> gtsam.ISAM2Params:
     ip = gtsam.ISAM2Params()
     ip.setRelinearizeThreshold(p.relinearize_threshold)
     ip.relinearizeSkip = p.relinearize_skip
-    if p.smoother == "fixed-lag":
-        # Cholesky met "Indeterminant linear system" on long chains inside the fixed-lag
-        # smoother (marginal factors); QR does not (STACK-NOTES, gtsam 4.3.0)
+    if qr:
         ip.setFactorization("QR")
     return ip
 
 
+class Solver(Protocol):
+    """The smoother under `Isam2Slam`; its two flags say what it can do."""
+
+    can_rebuild: bool  # rebuild() from every factor so far works (nothing was marginalised)
+    marginalises: bool  # old cameras leave the system (their last estimate stays readable by pose())
+
+    def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamp: float, landmarks: list[int]) -> None: ...
+
+    def pose(self, key: int) -> np.ndarray: ...
+
+    def iterate(self) -> None: ...
+
+    def estimate(self) -> gtsam.Values: ...
+
+    def rebuild(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None: ...
+
+    def is_marginalised(self, key: int) -> bool: ...
+
+
 class Isam2Solver:
     """Full smoothing: every camera and landmark stays in the system (the paper's back end)."""
+
+    can_rebuild = True
+    marginalises = False
 
     def __init__(self, params: Isam2Params):
         self.params = params
@@ -64,6 +85,9 @@ class Isam2Solver:
         self.isam = gtsam.ISAM2(isam2_params(self.params))
         self.isam.update(graph, values)  # raises if even this fails: then the input itself is broken
 
+    def is_marginalised(self, key: int) -> bool:
+        return False
+
 
 class FixedLagSolver:
     """gtsam.IncrementalFixedLagSmoother over the last `lag` seconds: cameras older than that are
@@ -71,9 +95,14 @@ class FixedLagSolver:
     each update so it stays in the window and later observations can still use it (objects are
     few: the window holds lag x rate cameras plus the landmarks, whatever the sequence's length)."""
 
+    can_rebuild = False  # marginal factors cannot be rebuilt from
+    marginalises = True
+
     def __init__(self, params: Isam2Params):
         self.params = params
-        self.smoother = gtsam.IncrementalFixedLagSmoother(params.lag, isam2_params(params))
+        # Cholesky met "Indeterminant linear system" on long chains inside the fixed-lag
+        # smoother (marginal factors); QR does not (STACK-NOTES, gtsam 4.3.0)
+        self.smoother = gtsam.IncrementalFixedLagSmoother(params.lag, isam2_params(params, qr=True))
         self.gone: dict[int, np.ndarray] = {}  # marginalised key -> its estimate when it left the window
         self._stamps: deque[tuple[float, int]] = deque()  # (stamp, key) of the keys that will leave, oldest first
 
@@ -103,8 +132,11 @@ class FixedLagSolver:
     def rebuild(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
         raise RuntimeError("the fixed-lag smoother cannot be rebuilt from marginalised factors")
 
+    def is_marginalised(self, key: int) -> bool:
+        return key in self.gone
 
-def make_solver(params: Isam2Params):
+
+def make_solver(params: Isam2Params) -> Solver:
     if params.smoother == "fixed-lag":
         return FixedLagSolver(params)
     if params.smoother != "isam2":
@@ -164,7 +196,7 @@ class ObjectSlam:
         self.strategy = strategy
         self.noise = noise or NoiseParams()
         self.params = p = params or Isam2Params()
-        self.solver = make_solver(p)
+        self.solver: Solver | None = make_solver(p)  # None: a subclass's own solver (hybrid)
         self.odometry_noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(odometry_sigmas, dtype=np.float64))
         self.prior_noise = gtsam.noiseModel.Isotropic.Sigma(6, self.noise.prior_sigma)
         self.frame_indices: list[int] = []  # dataset frame index of camera key X(i)
@@ -196,7 +228,7 @@ class ObjectSlam:
         self.switch_events = []
         self._update_frame(frame, hypotheses, first_pose)
         recs = self.records_of_frame(frame.index)
-        if isinstance(self.solver, FixedLagSolver):
+        if self.solver is not None and self.solver.marginalises:  # None: the hybrid back end's own smoother
             self._retire()
         return BackendStep(
             camera=self.online_cameras[-1],
@@ -252,7 +284,7 @@ class ObjectSlam:
         except RuntimeError as exc:  # e.g. gtsam's IndeterminantLinearSystemException
             graph = self._recover(frame, graph, values, new_landmarks, exc, stamp)
             new_records, new_landmarks = [], []
-        if isinstance(self.solver, Isam2Solver):  # the fixed-lag smoother cannot be rebuilt: keep nothing (bounded memory)
+        if self.solver.can_rebuild:  # else keep nothing: it could not be used (bounded memory)
             for f in range(graph.size()):
                 self._all.add(graph.at(f))
         self.records.extend(new_records)
@@ -286,7 +318,7 @@ class ObjectSlam:
         self._last_odometry = frame.odometry_pose
         self.frame_indices.append(frame.index)
         self.timestamps.append(frame.timestamp if frame.timestamp is not None else float(frame.index))
-        if isinstance(self.solver, FixedLagSolver):
+        if self.solver is not None and self.solver.marginalises:  # keep the latest only (bounded memory)
             self.online_cameras[-1:] = [camera]
             self.online_landmarks[-1:] = [landmarks]
         else:
@@ -312,8 +344,7 @@ class ObjectSlam:
             if len(recs) > self.params.switch_window:
                 self._leaving.extend(recs[: -self.params.switch_window])
                 del recs[: -self.params.switch_window]
-        gone = self.solver.gone
-        done = [r for r in self._leaving if X(r.camera) in gone]
+        done = [r for r in self._leaving if self.solver.is_marginalised(X(r.camera))]
         if not done:
             return
         for r in done:
@@ -359,7 +390,7 @@ class ObjectSlam:
         i = len(self.frame_indices)
         keep = gtsam.NonlinearFactorGraph()
         keep.add(graph.at(0))  # this frame's prior or odometry factor; object factors follow it
-        if isinstance(self.solver, FixedLagSolver):  # no history to rebuild from: add the camera alone
+        if not self.solver.can_rebuild:  # no history to rebuild from: add the camera alone
             only = gtsam.Values()
             only.insert(X(i), values.atPose3(X(i)))
             self.solver.update(keep, only, stamp, list(self.landmark_keys.values()))
