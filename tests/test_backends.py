@@ -2,17 +2,23 @@ import json
 
 import gtsam
 import numpy as np
+import polars as pl
 import pytest
 
 from slam_runs import run_backends
 
-from workbench.backend import default_backends
+from workbench.backend import BACKENDS, Backend, BackendSpec, FinalChoice, default_backends
+from workbench.backend.archive import ObservationArchive
+from workbench.backend.base import ObservationRecord
+from workbench.backend.maxmix import MaxMixture
 from workbench.backend.params import BackendParams, HybridParams, Isam2Params, NoiseParams
 from workbench.backend.slam import FixedLagSolver, Isam2Solver, X, make_solver
 from workbench.backend.strategies import make_backend
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.frontends.simulated import SimulatedFrontend
+from workbench.geometry import inv
 from workbench.pipeline import SUMMARY_KEYS, RunConfig, run
+from workbench.records import BackendStep, FrameErrors
 
 
 def _run_all(frames, seed, names):
@@ -81,6 +87,101 @@ def test_evo_command_line_agrees(tmp_path):
     rmse = float(next(line.split()[1] for line in out.splitlines() if line.strip().startswith("rmse")))
     summary = json.loads((tmp_path / "r/summary.json").read_text())
     assert rmse == pytest.approx(summary["backends"]["max-mixture"]["ape_translation_rmse_m"], rel=1e-3)
+
+
+# --- the Backend protocol, solver capabilities, per-back-end parameters
+
+
+class DeadReckoning:
+    """A `Backend` written from scratch (no SlamBase, no gtsam): the odometry composed, each
+    object where the first hypothesis of its first view puts it, hypothesis 0 always "chosen",
+    and made-up Mahalanobis distances, so a table that shows them can only have read them here."""
+
+    def __init__(self):
+        self.name = "dead-reckoning"
+        self.seconds: list[float] = []
+        self.faults: list[str] = []
+        self.archive = ObservationArchive()
+        self._cams: list[np.ndarray] = []
+        self._lms: dict[str, np.ndarray] = {}
+        self._recs: list[ObservationRecord] = []
+        self._odo0 = None
+
+    def step(self, frame, hypotheses, first_pose=None):
+        if self._odo0 is None:
+            self._odo0 = inv(frame.odometry_pose)
+        T_wc = first_pose @ self._odo0 @ frame.odometry_pose
+        for h in hypotheses:
+            self._lms.setdefault(h.object, T_wc @ h.poses[0])
+            self._recs.append(ObservationRecord(frame.index, len(self._cams), h.object, MaxMixture(h.poses, 0.01 * np.eye(6)), 0, 0, 0))
+        if frame.index == 3:
+            self.faults.append("frame 3: made up")
+        self._cams.append(T_wc)
+        self.seconds.append(0.001 * len(self._cams))
+        return BackendStep(T_wc, dict(self._lms), {h.object: 0 for h in hypotheses}, {h.object: None for h in hypotheses}, False, [], FrameErrors(), self.seconds[-1])
+
+    def finish(self):
+        pass
+
+    def cameras(self):
+        return np.stack(self._cams)
+
+    def landmarks(self):
+        return dict(self._lms)
+
+    def observations(self):
+        return iter(self._recs)
+
+    def final_choices(self):
+        for r in self._recs:
+            n = r.mixture.n_hypotheses
+            yield FinalChoice(r.frame, r.object, n, None, 0, n - 1, tuple(r.frame + j / 10 for j in range(n)))
+
+
+@pytest.fixture
+def dead_reckoning():
+    BACKENDS.register("dead-reckoning", BackendSpec(lambda ctx: DeadReckoning(), (1, 2, 3), default=False))
+    yield
+    BACKENDS.unregister("dead-reckoning")
+
+
+def test_a_backend_from_scratch_runs_through_the_pipeline(tmp_path, dead_reckoning):
+    assert isinstance(DeadReckoning(), Backend)
+    ds = SyntheticDataset(SyntheticConfig(frames=20, seed=2, render=False))
+    res = run(ds, RunConfig(out=tmp_path, name="r", backends=("dead-reckoning", "odometry"), record=False, plots=False, progress=False))
+    fake, odo = res.backends["dead-reckoning"], res.backends["odometry"]
+    # odometry alone on iSAM2 is the composed odometry: the same trajectory and APE
+    assert np.allclose(fake.cameras(), odo.cameras(), atol=1e-6)
+    s = res.summary
+    m, mo = s["backends"]["dead-reckoning"], s["backends"]["odometry"]
+    assert m["ape_translation_rmse_m"] == pytest.approx(mo["ape_translation_rmse_m"], abs=1e-6) and m["ape_translation_rmse_m"] > 0.01
+    assert m["seconds_per_frame"] == pytest.approx(0.001 * 10.5)  # the mean of what it reported: 1..20 ms
+    assert s["numerical_faults"] == {"dead-reckoning": ["frame 3: made up"]}
+    ch = pl.read_parquet(tmp_path / "r" / "choices.parquet")
+    assert set(ch["backend"]) == {"dead-reckoning"}  # odometry adds no observations
+    n_obs = sum(1 for _ in fake.observations())
+    assert ch.height == 5 * n_obs and n_obs > 40
+    assert (ch["active_online"] == (ch["hypothesis"] == 0)).all() and (ch["active_final"] == (ch["hypothesis"] == 4)).all()
+    assert np.allclose(ch["mahalanobis"].to_numpy(), ch["frame"].to_numpy() + ch["hypothesis"].to_numpy() / 10)
+    fr = pl.read_parquet(tmp_path / "r" / "frames.parquet").filter(pl.col("backend") == "dead-reckoning").sort("frame")
+    assert np.allclose(fr["seconds"].to_numpy(), 0.001 * np.arange(1, 21))
+
+
+def test_built_in_backends_satisfy_the_protocol_and_report_their_choices():
+    ds, bes, _ = run_backends(25, 1, ["max-mixture", "hybrid", "averaging"])
+    for name, b in bes.items():
+        assert isinstance(b, Backend) and b.name == name
+        recs = list(b.observations())
+        got = list(b.final_choices())
+        assert len(got) == len(recs) > 40
+        assert [(c.frame, c.object) for c in got] == [(r.frame, r.object) for r in recs]
+        assert all(len(c.mahalanobis) == c.n_hypotheses == 5 and c.null_index is None for c in got)
+        if name == "averaging":  # picks no component
+            assert all(c.active_final is None and c.active_online is None for c in got)
+        else:  # the chosen component fits the final estimate: a small distance, the smallest or near it
+            d = np.array([c.mahalanobis[c.active_final] for c in got])
+            assert np.median(d) < 3.0, np.median(d)
+            assert [c.active_final for c in got] == b.final_active()
 
 
 def test_solvers_say_what_they_can_do():

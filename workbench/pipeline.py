@@ -20,11 +20,9 @@ import numpy as np
 from tqdm import tqdm
 
 from workbench import rrd, runlock
-from workbench.backend import TRAJECTORY_COLORS, color_of, default_backends
+from workbench.backend import TRAJECTORY_COLORS, Backend, BackendParams, color_of, default_backends
 from workbench.backend.archive import ObservationArchive
 from workbench.backend.maxmix import NullHypothesis
-from workbench.backend.params import BackendParams
-from workbench.backend.slam import ObjectSlam
 from workbench.backend.strategies import make_backend
 from workbench.datasets.base import Dataset, DatasetError
 from workbench.datasets.bop import BopResultsStream, bop_obj_ids, bop_result_rows, bop_scene_id
@@ -84,7 +82,7 @@ class RunConfig:
 class RunResult:
     folder: Path
     summary: dict
-    backends: dict[str, ObjectSlam]
+    backends: dict[str, Backend]
     frames: list[int]
     skipped: list[SkippedFrame]
     interrupted: bool = False
@@ -134,7 +132,7 @@ class RunState:
     config: RunConfig
     folder: Path
     frontend: Any
-    backends: dict[str, ObjectSlam]
+    backends: dict[str, Backend]
     recorder: rrd.Recorder | None
     recording_path: Path | None
     tables: RunTables

@@ -21,13 +21,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import gtsam
 import numpy as np
 import polars as pl
 from scipy.spatial import cKDTree
 
-from workbench.backend.slam import ObjectSlam
-from workbench.geometry import inv, matrix_to_quat, rotation_angle_deg
+from workbench.backend.base import Backend
+from workbench.geometry import matrix_to_quat, rotation_angle_deg
 from workbench.layout import RunFolder
 from workbench.metrics import hypothesis_errors
 from workbench.records import FrameErrors, FrameResult, ObjectModel
@@ -185,11 +184,10 @@ class RunTables:
         return new, choices
 
 
-def final_choices(slam: ObjectSlam, chunk: int = 20_000) -> pl.DataFrame:
+def final_choices(slam: Backend, chunk: int = 20_000) -> pl.DataFrame:
     """Every observation's components with active_online (as recorded: a view the hybrid back end
     held back gets it when it is added), active_final and mahalanobis (to the final estimate).
     Built in column chunks: a long run has millions of rows (a dict each was ~0.6 KB)."""
-    cams, lms = slam.cameras(), slam.landmarks()
     frames: list[pl.DataFrame] = []
     cols: dict[str, list] = {k: [] for k in CHOICE_SCHEMA if k != "backend"}
 
@@ -199,16 +197,14 @@ def final_choices(slam: ObjectSlam, chunk: int = 20_000) -> pl.DataFrame:
             for v in cols.values():
                 v.clear()
 
-    for rec in slam.observations():
-        fin = slam.active(rec, cams[rec.camera], lms[rec.object])
-        maha = rec.mixture.mahalanobis(gtsam.Pose3(inv(cams[rec.camera]) @ lms[rec.object]))
-        for j, idx in _components(rec.mixture.n_hypotheses, rec.mixture.null_index):
-            cols["frame"].append(rec.frame)
-            cols["object"].append(rec.object)
+    for c in slam.final_choices():
+        for j, idx in _components(c.n_hypotheses, c.null_index):
+            cols["frame"].append(c.frame)
+            cols["object"].append(c.object)
             cols["hypothesis"].append(j)
-            cols["active_online"].append(None if rec.active_online is None else rec.active_online == idx)
-            cols["active_final"].append(None if fin is None else fin == idx)
-            cols["mahalanobis"].append(float(maha[idx]))
+            cols["active_online"].append(None if c.active_online is None else c.active_online == idx)
+            cols["active_final"].append(None if c.active_final is None else c.active_final == idx)
+            cols["mahalanobis"].append(c.mahalanobis[idx])
         if len(cols["frame"]) >= chunk:
             flush()
     flush()
@@ -253,7 +249,7 @@ def _merge(parts: list[Path], dest: Path, batch: int = 500) -> None:
             f.unlink(missing_ok=True)
 
 
-def write_tables(folder: Path, tables: RunTables, backends: dict[str, ObjectSlam]) -> None:
+def write_tables(folder: Path, tables: RunTables, backends: dict[str, Backend]) -> None:
     run = RunFolder(folder)
     tables.annotations.frame().write_parquet(run.annotations)
     parts = sorted(run.parts.glob("hypotheses-*.parquet"))  # frame order; each part sorted by object, hypothesis

@@ -1,17 +1,15 @@
 """Back ends by name. The built-ins register themselves in `workbench.backend.strategies`; an
-extension registers a `BackendSpec` whose `make` builds an `ObjectSlam` (or a subclass) from a
-`BackendContext`."""
+extension registers a `BackendSpec` whose `make` builds a `Backend` (`workbench.backend.base`)
+from a `BackendContext`: a strategy on iSAM2 (`strategies.strategy_backend`), or its own solver."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Callable
+from typing import Any, Callable
 
+from workbench.backend.base import Backend, FinalChoice
 from workbench.backend.params import BackendParams
 from workbench.registry import Registry
-
-if TYPE_CHECKING:
-    from workbench.backend.slam import ObjectSlam
 
 
 @dataclass
@@ -27,7 +25,7 @@ class BackendContext:
 
 @dataclass(frozen=True)
 class BackendSpec:
-    make: Callable[[BackendContext], "ObjectSlam"]
+    make: Callable[[BackendContext], Backend]
     color: tuple[int, int, int]  # its colour in the recording and the plots
     default: bool = True  # run unless --backend says otherwise
     help: str = ""
@@ -54,3 +52,6 @@ def color_of(name: str) -> tuple[int, int, int]:
 
     h = zlib.crc32(name.encode())  # an unregistered name: a stable colour of its own
     return (h & 0xFF, (h >> 8) & 0xFF, (h >> 16) & 0xFF)
+
+
+__all__ = ["BACKENDS", "Backend", "BackendContext", "BackendParams", "BackendSpec", "FinalChoice", "TRAJECTORY_COLORS", "color_of", "default_backends"]

@@ -36,7 +36,8 @@ import numpy as np
 
 from workbench.backend.maxmix import MaxMixture
 from workbench.backend.params import HybridParams, NoiseParams
-from workbench.backend.slam import L, ObjectSlam, ObservationRecord, X
+from workbench.backend.base import ObservationRecord
+from workbench.backend.slam import L, ObjectSlam, X
 from workbench.geometry import medoid_index
 from workbench.records import Frame, PoseHypotheses, SwitchEvent
 
@@ -193,9 +194,7 @@ class HybridSlam(ObjectSlam):
         if T_wo is not None:
             self.landmark_keys[hyps.object] = key
         self._n_modes += 1
-        rec = ObservationRecord(frame.index, i, hyps.object, mix, None)
-        rec.mode_key = mk
-        return rec
+        return ObservationRecord(frame.index, i, hyps.object, mix, None, mode_key=mk)
 
     def _drop_last(self, frame: Frame, obj: str, exc: Exception) -> None:
         msg = f"frame {frame.index}: {obj}: hybrid update failed ({type(exc).__name__}: {str(exc).strip().splitlines()[0][:120]}); observation dropped"
@@ -223,7 +222,7 @@ class HybridSlam(ObjectSlam):
                     rec.active_now = now
 
     def active(self, rec: ObservationRecord, T_wc=None, T_wo=None) -> int | None:
-        return self._mpe.get(getattr(rec, "mode_key", None))
+        return self._mpe.get(rec.mode_key)
 
     def final_active(self) -> list[int | None]:
         return [self.active(r) for r in self.records]

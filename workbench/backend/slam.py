@@ -13,14 +13,13 @@ import logging
 import time
 from collections import deque
 from collections.abc import Iterator
-from dataclasses import dataclass
 from typing import Protocol
 
 import gtsam
 import numpy as np
 
 from workbench.backend.archive import ObservationArchive
-from workbench.backend.maxmix import MaxMixture
+from workbench.backend.base import FinalChoice, Observation, ObservationRecord, Strategy
 from workbench.backend.params import Isam2Params, NoiseParams
 from workbench.geometry import inv
 from workbench.records import BackendStep, Frame, FrameErrors, PoseHypotheses, SwitchEvent
@@ -144,38 +143,6 @@ def make_solver(params: Isam2Params) -> Solver:
     return Isam2Solver(params)
 
 
-@dataclass
-class Observation:
-    """What a strategy made of one object's hypotheses in one frame."""
-
-    factor: gtsam.NonlinearFactor
-    mixture: MaxMixture  # the hypotheses as components (the factor itself for max-mixture)
-    chosen: int | None = None  # the branch a single-hypothesis baseline used; None: all / a mean
-
-
-@dataclass
-class ObservationRecord:
-    frame: int  # dataset frame index
-    camera: int  # camera index in this back end (key X(camera))
-    object: str
-    mixture: MaxMixture  # its components: the N hypotheses (and the null component)
-    chosen: int | None
-    active_online: int | None = None  # active component right after this frame's update
-    active_now: int | None = None  # at the latest re-check (switch detection)
-    mode_key: int | None = None  # hybrid back end: the observation's discrete key
-
-
-class Strategy(Protocol):
-    """Turns one observation (N hypotheses) into a factor and a landmark initial value."""
-
-    name: str
-    switches: bool  # whether its active component can change (max-mixture)
-
-    def observation(self, key_camera: int, key_object: int, hyps: PoseHypotheses, frame: Frame) -> Observation | None: ...
-
-    def initial_relative_pose(self, hyps: PoseHypotheses, frame: Frame) -> np.ndarray | None: ...
-
-
 def _constrains_landmark(factor, key_camera: int, T_wc: np.ndarray, key_object: int, T_wo: np.ndarray) -> bool:
     """Does the factor alone fix the landmark in all 6 directions (full-rank Jacobian block)?"""
     v = gtsam.Values()
@@ -192,6 +159,8 @@ def _constrains_landmark(factor, key_camera: int, T_wc: np.ndarray, key_object: 
 
 
 class ObjectSlam:
+    """A strategy's factors on an iSAM2 or fixed-lag solver (`Isam2Params.smoother`): a `Backend`."""
+
     def __init__(self, strategy: Strategy, odometry_sigmas: np.ndarray, noise: NoiseParams | None = None, params: Isam2Params | None = None):
         self.strategy = strategy
         self.noise = noise or NoiseParams()
@@ -373,6 +342,15 @@ class ObjectSlam:
         if not self.strategy.switches:
             return rec.chosen
         return rec.mixture.select(gtsam.Pose3(inv(T_wc) @ T_wo))
+
+    def final_choices(self) -> Iterator[FinalChoice]:
+        """Every observation's components at the final estimate, in the order of observations()."""
+        cams, lms = self.cameras(), self.landmarks()
+        for rec in self.observations():
+            T_wc, T_wo = cams[rec.camera], lms[rec.object]
+            maha = rec.mixture.mahalanobis(gtsam.Pose3(inv(T_wc) @ T_wo))
+            yield FinalChoice(rec.frame, rec.object, rec.mixture.n_hypotheses, rec.mixture.null_index, rec.active_online,
+                              self.active(rec, T_wc, T_wo), tuple(maha.tolist()))  # fmt: skip
 
     def final_active(self) -> list[int | None]:
         """Active component of every observation at the final estimate (same order as observations())."""

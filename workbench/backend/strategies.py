@@ -19,10 +19,11 @@ import gtsam
 import numpy as np
 
 from workbench.backend import BACKENDS, BackendContext, BackendSpec, default_backends
+from workbench.backend.base import Backend, Observation
 from workbench.backend.hybrid import HybridSlam
 from workbench.backend.maxmix import MaxMixture, NullHypothesis, max_mixture_factor
 from workbench.backend.params import BackendParams, NoiseParams
-from workbench.backend.slam import ObjectSlam, Observation
+from workbench.backend.slam import ObjectSlam
 from workbench.geometry import average_poses, medoid_index
 from workbench.metrics import add_error
 from workbench.records import Frame, ObjectModel, PoseHypotheses
@@ -202,7 +203,7 @@ def make_backend(
     params: BackendParams | None = None,
     seed: int = 0,
     null: NullHypothesis | None = None,
-) -> ObjectSlam:
+) -> Backend:
     """The registered back end `name` (an unknown name is an error listing the known ones)."""
     return BACKENDS.get(name).make(BackendContext(models, odometry_sigmas, params or BackendParams(), seed, null))
 
