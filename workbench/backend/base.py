@@ -2,9 +2,10 @@
 observation into (`Strategy`, `Observation`), and the plain records a back end reports
 (`ObservationRecord`, `FinalChoice`).
 
-Implementations: `workbench.backend.slam.ObjectSlam` (iSAM2 / fixed-lag, every strategy but
-hybrid) and `workbench.backend.hybrid.HybridSlam`. An extension may implement `Backend` from
-scratch: the pipeline, the recorder and the tables use nothing else.
+Implementations: `workbench.backend.slam.Isam2Slam` (iSAM2 / fixed-lag, every strategy but hybrid)
+and `workbench.backend.hybrid.HybridSlam`, siblings on `workbench.backend.common.SlamBase`. An
+extension may implement `Backend` from scratch: the pipeline, the recorder and the tables use
+nothing else.
 """
 
 from __future__ import annotations

@@ -30,16 +30,17 @@ from __future__ import annotations
 
 import logging
 import time
+from typing import Protocol
 
 import gtsam
 import numpy as np
 
+from workbench.backend.base import ObservationRecord, Strategy
+from workbench.backend.common import L, SlamBase, X
 from workbench.backend.maxmix import MaxMixture
 from workbench.backend.params import HybridParams, NoiseParams
-from workbench.backend.base import ObservationRecord
-from workbench.backend.slam import L, ObjectSlam, X
 from workbench.geometry import medoid_index
-from workbench.records import Frame, PoseHypotheses, SwitchEvent
+from workbench.records import Frame, PoseHypotheses
 
 log = logging.getLogger("workbench.backend")
 
@@ -56,14 +57,21 @@ def hybrid_factor(key_camera: int, key_object: int, key_mode: int, mixture: MaxM
     return gtsam.HybridNonlinearFactor((key_mode, len(comps)), comps)
 
 
-class HybridSlam(ObjectSlam):
-    """The `ObjectSlam` interface (records, online and final estimates, switch events) on a
+class MixtureStrategy(Strategy, Protocol):
+    """A strategy whose observations are mixtures (`strategies.HybridStrategy`): the modes."""
+
+    def mixture(self, hyps: PoseHypotheses) -> MaxMixture: ...
+
+
+class HybridSlam(SlamBase):
+    """The `Backend` (records, online and final estimates, switch events) on a
     `gtsam.HybridSmoother`; `active()` is the observation's mode in the current MPE."""
 
-    def __init__(self, strategy, odometry_sigmas: np.ndarray, noise: NoiseParams | None = None, params: HybridParams | None = None):
-        super().__init__(strategy, odometry_sigmas, noise)
+    strategy: MixtureStrategy
+
+    def __init__(self, strategy: MixtureStrategy, odometry_sigmas: np.ndarray, noise: NoiseParams | None = None, params: HybridParams | None = None):
         self.params = params or HybridParams()
-        self.solver = None  # not used: the smoother below holds the system
+        super().__init__(strategy, odometry_sigmas, noise or NoiseParams(), self.params.switch_window)
         self._smoother = self._new_smoother()
         self._values = gtsam.Values()  # current estimate
         self._committed: dict[int, int] = {}  # mode key -> committed mode
@@ -213,19 +221,12 @@ class HybridSlam(ObjectSlam):
         self._smoother = self._new_smoother()
         self._smoother.update(keep, init, self.params.leaves)
 
-    def _recheck(self, frame_index: int, objects: set[str], lms) -> None:
-        for obj in objects:
-            for rec in self._by_object.get(obj, [])[-self.params.switch_window :]:
-                now = self._mpe.get(rec.mode_key)
-                if now != rec.active_now:
-                    self.switch_events.append(SwitchEvent(frame_index, rec.object, rec.frame, rec.active_now, now))
-                    rec.active_now = now
-
-    def active(self, rec: ObservationRecord, T_wc=None, T_wo=None) -> int | None:
+    def _active_now(self, rec: ObservationRecord, T_wo: np.ndarray) -> int | None:
         return self._mpe.get(rec.mode_key)
 
-    def final_active(self) -> list[int | None]:
-        return [self.active(r) for r in self.records]
+    def active(self, rec: ObservationRecord, T_wc: np.ndarray | None = None, T_wo: np.ndarray | None = None) -> int | None:
+        """Its mode in the latest MPE, whatever the estimates given."""
+        return self._mpe.get(rec.mode_key)
 
     def finish(self) -> None:
         # Landmarks seen in fewer than init_views frames join now (their modes decided
@@ -246,7 +247,6 @@ class HybridSlam(ObjectSlam):
             self.records = sorted(self.records + late, key=lambda r: r.camera)
         for _ in range(self.params.final_iterations):
             self._relinearize()
-        self._estimate = self._values
 
     def estimate(self) -> gtsam.Values:
         return self._values

@@ -1,10 +1,9 @@
-"""Incremental object SLAM on iSAM2: a Pose3 per camera frame and per object landmark.
+"""Incremental object SLAM on iSAM2 (or gtsam's fixed-lag smoother): `Isam2Slam`.
 
-One `ObjectSlam` per back end. Each frame adds its camera (initialised by odometry), an odometry
-between-factor, and one factor per object observation chosen by a `Strategy`
-(`workbench.backend.strategies`); then one iSAM2 update, so per-frame (online) estimates exist
-beside the final smoothed one. The solver says what it can do (`can_rebuild`, `marginalises`);
-the back end asks it rather than its type.
+Each frame adds its camera (initialised by odometry), an odometry between-factor, and one factor
+per object observation chosen by a `Strategy` (`workbench.backend.strategies`); then one solver
+update, so per-frame (online) estimates exist beside the final smoothed one. The solver says what
+it can do (`can_rebuild`, `marginalises`); the back end asks it rather than its type.
 """
 
 from __future__ import annotations
@@ -12,22 +11,20 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
-from collections.abc import Iterator
 from typing import Protocol
 
 import gtsam
 import numpy as np
 
-from workbench.backend.archive import ObservationArchive
-from workbench.backend.base import FinalChoice, Observation, ObservationRecord, Strategy
+from workbench.backend.base import ObservationRecord, Strategy
+from workbench.backend.common import L, SlamBase, X
 from workbench.backend.params import Isam2Params, NoiseParams
 from workbench.geometry import inv
-from workbench.records import BackendStep, Frame, FrameErrors, PoseHypotheses, SwitchEvent
+from workbench.records import Frame, PoseHypotheses
 
 log = logging.getLogger("workbench.backend")
 
-X = gtsam.symbol_shorthand.X  # cameras
-L = gtsam.symbol_shorthand.L  # object landmarks
+__all__ = ["FixedLagSolver", "Isam2Slam", "Isam2Solver", "L", "Solver", "X", "make_solver"]
 
 
 def isam2_params(p: Isam2Params, qr: bool = False) -> gtsam.ISAM2Params:
@@ -158,57 +155,17 @@ def _constrains_landmark(factor, key_camera: int, T_wc: np.ndarray, key_object: 
     return bool(np.all(np.isfinite(block))) and np.linalg.matrix_rank(block, tol=1e-9) == 6
 
 
-class ObjectSlam:
-    """A strategy's factors on an iSAM2 or fixed-lag solver (`Isam2Params.smoother`): a `Backend`."""
+class Isam2Slam(SlamBase):
+    """A strategy's factors on an iSAM2 or fixed-lag solver (`Isam2Params.smoother`)."""
 
     def __init__(self, strategy: Strategy, odometry_sigmas: np.ndarray, noise: NoiseParams | None = None, params: Isam2Params | None = None):
-        self.strategy = strategy
-        self.noise = noise or NoiseParams()
         self.params = p = params or Isam2Params()
-        self.solver: Solver | None = make_solver(p)  # None: a subclass's own solver (hybrid)
-        self.odometry_noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(odometry_sigmas, dtype=np.float64))
-        self.prior_noise = gtsam.noiseModel.Isotropic.Sigma(6, self.noise.prior_sigma)
-        self.frame_indices: list[int] = []  # dataset frame index of camera key X(i)
-        self.timestamps: list[float] = []
-        # per-frame (online) estimates; a fixed-lag back end keeps the latest only (bounded memory)
-        self.online_cameras: list[np.ndarray] = []
-        self.online_landmarks: list[dict[str, np.ndarray]] = []
-        self.landmark_keys: dict[str, int] = {}
-        self.records: list[ObservationRecord] = []  # the live observations (one per object factor added)
-        # fixed-lag: observations whose camera was marginalised and that left the switch window
-        self.archive = ObservationArchive()
+        self.solver: Solver = make_solver(p)
+        # a marginalising solver keeps the latest online estimate only (bounded memory)
+        super().__init__(strategy, odometry_sigmas, noise or NoiseParams(), p.switch_window, online_history=not self.solver.marginalises)
         self._leaving: list[ObservationRecord] = []  # out of the switch window, camera still in the lag
-        self.switch_events: list[SwitchEvent] = []  # since the last step()
-        self._by_object: dict[str, list[ObservationRecord]] = {}
-        self._last_odometry: np.ndarray | None = None
-        self._last_camera: np.ndarray | None = None
         self._estimate: gtsam.Values | None = None
-        self.seconds: list[float] = []
         self._all = gtsam.NonlinearFactorGraph()  # every factor in the system, to rebuild after a fault
-        self.faults: list[str] = []  # numerical problems met and recovered from (for the summary)
-
-    @property
-    def name(self) -> str:
-        return self.strategy.name
-
-    def step(self, frame: Frame, hypotheses: list[PoseHypotheses], first_pose: np.ndarray | None = None) -> BackendStep:
-        """Add one frame (its camera, odometry and object observations), update, and say what
-        came of it (errors are the caller's: they need the ground truth)."""
-        self.switch_events = []
-        self._update_frame(frame, hypotheses, first_pose)
-        recs = self.records_of_frame(frame.index)
-        if self.solver is not None and self.solver.marginalises:  # None: the hybrid back end's own smoother
-            self._retire()
-        return BackendStep(
-            camera=self.online_cameras[-1],
-            landmarks=self.online_landmarks[-1],
-            active={r.object: r.active_online for r in recs},
-            null_index={r.object: r.mixture.null_index for r in recs},
-            has_branches=self.strategy.switches,
-            switches=self.switch_events,
-            errors=FrameErrors(),
-            seconds=self.seconds[-1],
-        )
 
     def _update_frame(self, frame: Frame, hypotheses: list[PoseHypotheses], first_pose: np.ndarray | None) -> None:
         t0 = time.perf_counter()
@@ -219,10 +176,38 @@ class ObjectSlam:
         factor, T_wc = self._camera_factor(frame, first_pose)
         graph.add(factor)
         values.insert(xi, gtsam.Pose3(T_wc))
-        new_landmarks = []
-        new_records: list[ObservationRecord] = []
         if i % self.params.keyframe_every:
             hypotheses = []  # not a keyframe: odometry only
+        new_records, new_landmarks = self._add_observations(frame, i, T_wc, hypotheses, graph, values)
+        stamp = frame.timestamp if frame.timestamp is not None else float(frame.index)
+        try:
+            self.solver.update(graph, values, stamp, list(self.landmark_keys.values()))
+        except RuntimeError as exc:  # e.g. gtsam's IndeterminantLinearSystemException
+            graph = self._recover(frame, graph, values, new_landmarks, exc, stamp)
+            new_records, new_landmarks = [], []
+        if self.solver.can_rebuild:  # else keep nothing: it could not be used (bounded memory)
+            for f in range(graph.size()):
+                self._all.add(graph.at(f))
+        self.records.extend(new_records)
+        n_obs = len(new_records)
+        cam = self.solver.pose(xi)
+        self._frame_done(frame, cam, {n: self.solver.pose(k) for n, k in self.landmark_keys.items()}, t0)
+        self._estimate = None
+        lms = self.online_landmarks[-1]
+        new = self.records[len(self.records) - n_obs :]
+        if self.strategy.switches:
+            self._recheck(frame.index, {r.object for r in new}, lms)
+        for rec in new:
+            rec.active_online = rec.active_now = self.active(rec, cam, lms[rec.object])
+            self._by_object.setdefault(rec.object, []).append(rec)
+
+    def _add_observations(self, frame: Frame, i: int, T_wc: np.ndarray, hypotheses: list[PoseHypotheses],
+                          graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> tuple[list[ObservationRecord], list[str]]:  # fmt: skip
+        """Each observation's factor into `graph` (a new landmark's start into `values`): its
+        records and the landmarks it starts."""
+        xi = X(i)
+        new_landmarks: list[str] = []
+        new_records: list[ObservationRecord] = []
         for hyps in hypotheses:
             key = self.landmark_keys.get(hyps.object)
             is_new = key is None
@@ -247,72 +232,20 @@ class ObjectSlam:
                 new_landmarks.append(hyps.object)
             new_records.append(ObservationRecord(frame.index, i, hyps.object, obs.mixture, obs.chosen))
             graph.add(obs.factor)
-        stamp = frame.timestamp if frame.timestamp is not None else float(frame.index)
-        try:
-            self.solver.update(graph, values, stamp, list(self.landmark_keys.values()))
-        except RuntimeError as exc:  # e.g. gtsam's IndeterminantLinearSystemException
-            graph = self._recover(frame, graph, values, new_landmarks, exc, stamp)
-            new_records, new_landmarks = [], []
-        if self.solver.can_rebuild:  # else keep nothing: it could not be used (bounded memory)
-            for f in range(graph.size()):
-                self._all.add(graph.at(f))
-        self.records.extend(new_records)
-        n_obs = len(new_records)
-        cam = self.solver.pose(xi)
-        self._frame_done(frame, cam, {n: self.solver.pose(k) for n, k in self.landmark_keys.items()}, t0)
-        self._estimate = None
-        lms = self.online_landmarks[-1]
-        new = self.records[len(self.records) - n_obs :]
-        if self.strategy.switches:
-            self._recheck(frame.index, {r.object for r in new}, lms)
-        for rec in new:
-            rec.active_online = rec.active_now = self.active(rec, cam, lms[rec.object])
-            self._by_object.setdefault(rec.object, []).append(rec)
+        return new_records, new_landmarks
 
-    def _camera_factor(self, frame: Frame, first_pose: np.ndarray | None) -> tuple[gtsam.NonlinearFactor, np.ndarray]:
-        """This frame's camera factor (a prior on the first, else odometry) and its predicted pose."""
-        i = len(self.frame_indices)
-        if i == 0:
-            T_wc = np.eye(4) if first_pose is None else np.asarray(first_pose)
-            return gtsam.PriorFactorPose3(X(0), gtsam.Pose3(T_wc), self.prior_noise), T_wc
-        rel = self._odometry_between(frame)
-        noise = self.odometry_noise
-        if frame.odometry_covariance is not None:  # measured per frame (RGB-D odometry)
-            noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(frame.odometry_covariance, dtype=np.float64))
-        return gtsam.BetweenFactorPose3(X(i - 1), X(i), gtsam.Pose3(rel), noise), self._last_camera @ rel
-
-    def _frame_done(self, frame: Frame, camera: np.ndarray, landmarks: dict[str, np.ndarray], t0: float) -> None:
-        """Book-keeping after a frame's update: its online estimates and time."""
-        self._last_camera = camera
-        self._last_odometry = frame.odometry_pose
-        self.frame_indices.append(frame.index)
-        self.timestamps.append(frame.timestamp if frame.timestamp is not None else float(frame.index))
-        if self.solver is not None and self.solver.marginalises:  # keep the latest only (bounded memory)
-            self.online_cameras[-1:] = [camera]
-            self.online_landmarks[-1:] = [landmarks]
-        else:
-            self.online_cameras.append(camera)
-            self.online_landmarks.append(landmarks)
-        self.seconds.append(time.perf_counter() - t0)
-
-    def _recheck(self, frame_index: int, objects: set[str], lms: dict[str, np.ndarray]) -> None:
-        """Re-evaluate recent observations of the objects seen now: a changed active component
-        is a switch (recorded in switch_events). Analysis only; not part of the timed update."""
-        for obj in objects:
-            for rec in self._by_object.get(obj, [])[-self.params.switch_window :]:
-                cam = self.solver.pose(X(rec.camera))
-                now = self.active(rec, cam, lms[obj])
-                if now != rec.active_now:
-                    self.switch_events.append(SwitchEvent(frame_index, rec.object, rec.frame, rec.active_now, now))
-                    rec.active_now = now
+    def _active_now(self, rec: ObservationRecord, T_wo: np.ndarray) -> int | None:
+        return self.active(rec, self.solver.pose(X(rec.camera)), T_wo)
 
     def _retire(self) -> None:
-        """Fixed-lag: move the observations nothing will re-check any more (camera marginalised,
-        older than the object's switch window) from the live records to the archive."""
+        """Marginalising solvers: move the observations nothing will re-check any more (camera
+        marginalised, older than the object's switch window) from the live records to the archive."""
+        if not self.solver.marginalises:
+            return
         for obj, recs in self._by_object.items():
-            if len(recs) > self.params.switch_window:
-                self._leaving.extend(recs[: -self.params.switch_window])
-                del recs[: -self.params.switch_window]
+            if len(recs) > self.switch_window:
+                self._leaving.extend(recs[: -self.switch_window])
+                del recs[: -self.switch_window]
         done = [r for r in self._leaving if self.solver.is_marginalised(X(r.camera))]
         if not done:
             return
@@ -322,40 +255,11 @@ class ObjectSlam:
         self._leaving = [r for r in self._leaving if id(r) not in ids]
         self.records = [r for r in self.records if id(r) not in ids]
 
-    def observations(self) -> Iterator[ObservationRecord]:
-        """Every observation, archived ones (rebuilt one at a time) first, then the live records."""
-        for frame, camera, obj, mix, chosen, online in self.archive:
-            yield ObservationRecord(frame, camera, obj, mix, chosen, online, online)
-        yield from self.records
-
-    def records_of_frame(self, frame_index: int) -> list[ObservationRecord]:
-        """This frame's observations (records are in frame order: walk back from the end)."""
-        out = []
-        for r in reversed(self.records):
-            if r.frame != frame_index:
-                break
-            out.append(r)
-        return out[::-1]
-
     def active(self, rec: ObservationRecord, T_wc: np.ndarray, T_wo: np.ndarray) -> int | None:
         """The component in use for an observation at these estimates."""
         if not self.strategy.switches:
             return rec.chosen
         return rec.mixture.select(gtsam.Pose3(inv(T_wc) @ T_wo))
-
-    def final_choices(self) -> Iterator[FinalChoice]:
-        """Every observation's components at the final estimate, in the order of observations()."""
-        cams, lms = self.cameras(), self.landmarks()
-        for rec in self.observations():
-            T_wc, T_wo = cams[rec.camera], lms[rec.object]
-            maha = rec.mixture.mahalanobis(gtsam.Pose3(inv(T_wc) @ T_wo))
-            yield FinalChoice(rec.frame, rec.object, rec.mixture.n_hypotheses, rec.mixture.null_index, rec.active_online,
-                              self.active(rec, T_wc, T_wo), tuple(maha.tolist()))  # fmt: skip
-
-    def final_active(self) -> list[int | None]:
-        """Active component of every observation at the final estimate (same order as observations())."""
-        cams, lms = self.cameras(), self.landmarks()
-        return [self.active(r, cams[r.camera], lms[r.object]) for r in self.observations()]
 
     def _recover(self, frame, graph, values, new_landmarks, exc, stamp) -> gtsam.NonlinearFactorGraph:
         """The update threw: rebuild iSAM2 from every earlier factor plus this frame's camera and
@@ -385,13 +289,6 @@ class ObjectSlam:
         self.solver.rebuild(full, init)
         return keep
 
-    def _odometry_between(self, frame: Frame) -> np.ndarray:
-        if frame.odometry_pose is None or self._last_odometry is None:
-            # No odometry: a weak "camera stays put" factor would be wrong for a moving camera;
-            # callers must give odometry (process checks this up front).
-            raise ValueError(f"{frame.source}: no odometry pose for this frame")
-        return np.linalg.inv(self._last_odometry) @ frame.odometry_pose
-
     def finish(self) -> None:
         for _ in range(self.params.final_iterations):
             self.solver.iterate()
@@ -401,11 +298,3 @@ class ObjectSlam:
         if self._estimate is None:
             self._estimate = self.solver.estimate()
         return self._estimate
-
-    def cameras(self) -> np.ndarray:
-        est = self.estimate()
-        return np.stack([est.atPose3(X(i)).matrix() for i in range(len(self.frame_indices))])
-
-    def landmarks(self) -> dict[str, np.ndarray]:
-        est = self.estimate()
-        return {n: est.atPose3(k).matrix() for n, k in self.landmark_keys.items()}

@@ -23,7 +23,7 @@ from workbench.backend.base import Backend, Observation
 from workbench.backend.hybrid import HybridSlam
 from workbench.backend.maxmix import MaxMixture, NullHypothesis, max_mixture_factor
 from workbench.backend.params import BackendParams, NoiseParams
-from workbench.backend.slam import ObjectSlam
+from workbench.backend.slam import Isam2Slam
 from workbench.geometry import average_poses, medoid_index
 from workbench.metrics import add_error
 from workbench.records import Frame, ObjectModel, PoseHypotheses
@@ -165,7 +165,7 @@ class HybridStrategy(MaxMixtureStrategy):
     """Max-mixture's components as the modes of a hybrid factor, solved by GTSAM's HybridSmoother.
 
     The same components (and null component) and landmark start as max-mixture; the factor is
-    built by `HybridSlam`."""
+    built by `HybridSlam` from `mixture()`."""
 
     name = "hybrid"
 
@@ -174,17 +174,17 @@ class HybridStrategy(MaxMixtureStrategy):
 
 
 def strategy_backend(cls: type[GaussianStrategy]):
-    """A `BackendSpec.make` for a strategy class: its factors on iSAM2 (`ObjectSlam`)."""
+    """A `BackendSpec.make` for a strategy class: its factors on iSAM2 (`Isam2Slam`)."""
 
-    def make(ctx: BackendContext) -> ObjectSlam:
+    def make(ctx: BackendContext) -> Isam2Slam:
         noise = ctx.params.noise
         strategy = cls(ctx.models, noise, ctx.seed, ctx.null) if issubclass(cls, MaxMixtureStrategy) else cls(ctx.models, noise, ctx.seed)
-        return ObjectSlam(strategy, ctx.odometry_sigmas, noise, ctx.params.isam2)
+        return Isam2Slam(strategy, ctx.odometry_sigmas, noise, ctx.params.isam2)
 
     return make
 
 
-def _hybrid(ctx: BackendContext) -> ObjectSlam:
+def _hybrid(ctx: BackendContext) -> HybridSlam:
     noise = ctx.params.noise
     return HybridSlam(HybridStrategy(ctx.models, noise, ctx.seed, ctx.null), ctx.odometry_sigmas, noise, ctx.params.hybrid)
 
