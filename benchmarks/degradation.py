@@ -34,7 +34,7 @@ from benchmarks.backends import machine  # noqa: E402
 from workbench.backend.maxmix import NullHypothesis  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
 from workbench.frontends.simulated import SimulatorConfig  # noqa: E402
-from workbench.backend.options import MaxMixtureOptions  # noqa: E402
+from workbench.backend.params import MaxMixtureParams  # noqa: E402
 from workbench.pipeline import run  # noqa: E402
 from workbench.spec import OutputSpec, RunSpec  # noqa: E402
 
@@ -51,7 +51,7 @@ WITH_NULL = ("max-mixture", "hybrid")
 
 def ape(seed: int, frames: int, sim: SimulatorConfig, backends, null: NullHypothesis | None) -> dict[str, float]:
     ds = SyntheticDataset(SyntheticConfig(frames=frames, seed=seed, render=False))
-    own = {b: MaxMixtureOptions(null_hypothesis=True) for b in backends if b == "max-mixture"} if null is not None else {}
+    own = {b: MaxMixtureParams(null_hypothesis=True) for b in backends if b == "max-mixture"} if null is not None else {}
     res = run(RunSpec(ds, "simulated", sim, backends=tuple(backends), backend_options=own, seed=seed,
                       output=OutputSpec.quiet(OUT / "runs", f"degradation-s{seed}", tables=False)))
     out = {b: m["ape_translation_rmse_m"] for b, m in res.summary["backends"].items()}

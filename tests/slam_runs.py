@@ -1,6 +1,6 @@
 """Back ends run side by side over the built-in scene through `run(spec)` without outputs (back-end tests)."""
 
-from workbench.backend.options import HybridOptions, MaxMixtureOptions
+from workbench.backend.params import HybridParams, MaxMixtureParams
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.frontends.simulated import SimulatedFrontend, SimulatorConfig
 from workbench.pipeline import run
@@ -25,11 +25,12 @@ class Mutated:
 
 
 def run_backends(frames, seed, names, sim=None, null=None, mutate=None):
-    """(dataset, back ends by name, their summary metrics by name)."""
+    """(dataset, back ends by name, their summary metrics by name, timings aside)."""
     ds = SyntheticDataset(SyntheticConfig(frames=frames, seed=seed, render=False))
     fe = Mutated(SimulatedFrontend(ds.models, sim or SimulatorConfig()), mutate)  # the simulator keeps sim's own seed
     own = {}
     if null is not None:  # the built-in null component, on the back ends that have one
-        own = {n: (MaxMixtureOptions if n == "max-mixture" else HybridOptions)(null_hypothesis=True) for n in names if n in ("max-mixture", "hybrid")}
+        own = {n: (MaxMixtureParams if n == "max-mixture" else HybridParams)(null_hypothesis=True) for n in names if n in ("max-mixture", "hybrid")}
     res = run(RunSpec(ds, fe, backends=tuple(names), backend_options=own, seed=seed, output=OutputSpec.none()))
-    return ds, res.backends, res.summary["backends"]
+    metrics = {n: {k: v for k, v in m.items() if k != "seconds_per_frame"} for n, m in res.summary["backends"].items()}
+    return ds, res.backends, metrics

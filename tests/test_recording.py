@@ -10,7 +10,7 @@ import polars as pl
 import pytest
 
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
-from workbench.backend.options import MaxMixtureOptions
+from workbench.backend.params import MaxMixtureParams
 from workbench.frontends import FileOptions
 from workbench.pipeline import run
 from workbench.refine import IcpParams
@@ -118,7 +118,7 @@ def test_null_component_shows_in_the_tables(tmp_path):
     ds = SyntheticDataset(SyntheticConfig(frames=20, seed=3, render=False))
     # every hypothesis wrong: the null component must win often
     res = run(RunSpec(ds, "simulated", SimulatorConfig(inclusion_rate=0.0), backends=("max-mixture",), seed=3,
-                      backend_options={"max-mixture": MaxMixtureOptions(null_hypothesis=True)}, output=OutputSpec.quiet(tmp_path, "n")))
+                      backend_options={"max-mixture": MaxMixtureParams(null_hypothesis=True)}, output=OutputSpec.quiet(tmp_path, "n")))
     ch = pl.read_parquet(res.folder / "choices.parquet")
     per = ch.group_by("frame", "object").agg(pl.col("hypothesis").max().alias("last"), pl.col("hypothesis").min().alias("first"), pl.len())
     assert (per["first"] == NULL_COMPONENT).all()  # every observation has its null row

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from workbench.backend.options import HybridOptions, MaxMixtureOptions
+from workbench.backend.params import HybridParams, MaxMixtureParams
 from workbench.cli import spec_from_args
 from workbench.datasets import DatasetOptions
 from workbench.frontends import BopResultsOptions, FileOptions
@@ -17,7 +17,8 @@ from workbench.options import SpecError
 from workbench.pipeline import run, screen_hypotheses
 from workbench.process import build_parser
 from workbench.records import CameraIntrinsics, ObjectModel, PoseHypotheses
-from workbench.spec import DatasetSpec, OutputSpec, RunSpec, SmootherOptions, choose_frontend, validate
+from workbench.backend.params import Isam2Params
+from workbench.spec import DatasetSpec, OutputSpec, RunSpec, choose_frontend, validate
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -30,8 +31,8 @@ def test_each_plugin_gets_its_own_options_from_one_command_line():
     s = _spec("--frontend", "simulated", "-n", "3", "--inclusion-rate", "0.5", "--backend", "max-mixture", "--backend", "hybrid",
               "--null-hypothesis", "--hybrid-leaves", "7", "--smoother", "isam2", "--keyframe-every", "2", "--seed", "4")  # fmt: skip
     assert s.frontend == "simulated" and s.frontend_options == SimulatorConfig(n=3, inclusion_rate=0.5)
-    assert s.backend_options == {"max-mixture": MaxMixtureOptions(True), "hybrid": HybridOptions(True, 7)}
-    assert s.smoother == SmootherOptions("isam2", 10.0, 2) and s.seed == 4 and s.dataset.options.seed == 4
+    assert s.backend_options == {"max-mixture": MaxMixtureParams(null_hypothesis=True), "hybrid": HybridParams(leaves=7, null_hypothesis=True)}
+    assert s.isam2 == Isam2Params(smoother="isam2", lag=10.0, keyframe_every=2) and s.seed == 4 and s.dataset.options.seed == 4
     # the same -n reaches whichever front end runs, with that front end's default where it is not given
     assert _spec("--frontend", "bop", "--hypotheses", "r.csv", "-n", "2").frontend_options == BopResultsOptions(Path("r.csv"), 2)
     assert _spec("--frontend", "bop", "--hypotheses", "r.csv").frontend_options.n == 5
@@ -56,11 +57,11 @@ def test_options_of_plugins_that_do_not_run_are_refused(argv, message):
     (RunSpec(frontend="simulated", frontend_options=SimulatorConfig(n=0)), "-n 0: the number of hypotheses per object must be 1 to 64"),
     (RunSpec(frontend="simulated", frontend_options=SimulatorConfig(inclusion_rate=1.5)), "--inclusion-rate 1.5: a probability, 0 to 1"),
     (RunSpec(frontend="mhpe", frontend_options=MhpeOptions(engine="fast")), "--mhpe-engine fast: choose from auto, eager-fp32"),
-    (RunSpec(frontend="simulated", smoother=SmootherOptions(lag=0.0)), "--lag 0.0: the fixed-lag window must be > 0 seconds"),
-    (RunSpec(frontend="simulated", smoother=SmootherOptions(keyframe_every=0)), "--keyframe-every 0: 1 or more"),
-    (RunSpec(frontend="simulated", backends=("hybrid",), smoother=SmootherOptions("fixed-lag")), "the hybrid back end has its own smoother"),
-    (RunSpec(frontend="simulated", backends=("hybrid",), backend_options={"hybrid": HybridOptions(leaves=0)}), "--hybrid-leaves 0: 1 to 1000"),
-    (RunSpec(frontend="simulated", backend_options={"hybrid": HybridOptions()}), "options for back ends that do not run: hybrid"),
+    (RunSpec(frontend="simulated", isam2=Isam2Params(lag=0.0)), "--lag 0.0: the fixed-lag window must be > 0 seconds"),
+    (RunSpec(frontend="simulated", isam2=Isam2Params(keyframe_every=0)), "--keyframe-every 0: 1 or more"),
+    (RunSpec(frontend="simulated", backends=("hybrid",), isam2=Isam2Params(smoother="fixed-lag")), "the hybrid back end has its own smoother"),
+    (RunSpec(frontend="simulated", backends=("hybrid",), backend_options={"hybrid": HybridParams(leaves=0)}), "--hybrid-leaves 0: 1 to 1000"),
+    (RunSpec(frontend="simulated", backend_options={"hybrid": HybridParams()}), "options for back ends that do not run: hybrid"),
     (RunSpec(DatasetSpec(options=DatasetOptions(frames=1)), frontend="simulated"), "--frames 1: a run needs at least 2 frames"),
     (RunSpec(frontend="simulated", frontend_options=MhpeOptions()), "front end simulated: options must be a SimulatorConfig, not MhpeOptions"),
     (RunSpec(frontend="nope"), "unknown front end 'nope'; known: mhpe, simulated"),
@@ -68,7 +69,7 @@ def test_options_of_plugins_that_do_not_run_are_refused(argv, message):
 def test_validate_says_what_is_wrong_before_any_work(spec, message, tmp_path):
     with pytest.raises(WorkbenchError, match=message):  # SpecError; an unknown name: the registry's UnknownName
         validate(spec)
-    out = RunSpec(spec.dataset, spec.frontend, spec.frontend_options, spec.backends, spec.backend_options, spec.smoother, output=OutputSpec(tmp_path, "r"))
+    out = RunSpec(spec.dataset, spec.frontend, spec.frontend_options, spec.backends, spec.backend_options, spec.isam2, output=OutputSpec(tmp_path, "r"))
     with pytest.raises(WorkbenchError, match=message):  # run() refuses it the same way, and writes nothing
         run(out)
     assert not any(tmp_path.iterdir())

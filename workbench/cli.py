@@ -13,9 +13,10 @@ from workbench.datasets import DATASETS, DatasetOptions
 from workbench.frontends import FRONTENDS
 from workbench.options import SpecError, declared
 from workbench.registry import load_plugins
-from workbench.spec import DatasetSpec, IcpOptions, OutputSpec, RunSpec, SmootherOptions, default_frontend
+from workbench.backend.params import Isam2Params
+from workbench.spec import DatasetSpec, IcpOptions, OutputSpec, RunSpec, default_frontend
 
-OWN = (DatasetSpec, DatasetOptions, OutputSpec, SmootherOptions, IcpOptions)  # the run's own options, not a plug-in's
+OWN = (DatasetSpec, DatasetOptions, OutputSpec, Isam2Params, IcpOptions)  # the run's own options, not a plug-in's
 NOT_SUPPORTED = {"stdout": "--stdout is not supported: the recording goes to the run folder (or to --save PATH)"}
 
 
@@ -110,7 +111,7 @@ def spec_from_args(args: argparse.Namespace) -> tuple[RunSpec, str | None]:
         frontend_options=options_from(fe_cls, args) if fe_cls is not None else None,
         backends=backends,
         backend_options={n: options_from(BACKENDS.get(n).options, args) for n in backends if BACKENDS.get(n).options is not None},
-        smoother=options_from(SmootherOptions, args),
+        isam2=options_from(Isam2Params, args),
         icp=_icp(args),
         seed=args.seed,
         output=output,

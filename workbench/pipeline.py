@@ -23,11 +23,10 @@ import numpy as np
 from tqdm import tqdm
 
 from workbench import rrd, runlock
-from workbench.backend import TRAJECTORY_COLORS, color_of
+from workbench.backend import TRAJECTORY_COLORS, Backend, BackendParams, color_of
 from workbench.backend.archive import ObservationArchive
 from workbench.backend.maxmix import NullHypothesis
-from workbench.backend.options import HybridOptions, MaxMixtureOptions
-from workbench.backend.slam import ObjectSlam, SlamParams
+from workbench.backend.params import HybridParams, MaxMixtureParams
 from workbench.backend.strategies import make_backend
 from workbench.datasets import open_dataset
 from workbench.datasets.base import Dataset
@@ -69,7 +68,7 @@ log = logging.getLogger("workbench")
 class RunResult:
     folder: Path | None  # None: a run without outputs (OutputSpec.none())
     summary: dict
-    backends: dict[str, ObjectSlam]
+    backends: dict[str, Backend]
     frames: list[int]
     skipped: list[SkippedFrame]
     interrupted: bool = False
@@ -118,7 +117,7 @@ class RunState:
     spec: RunSpec
     folder: Path
     frontend: Frontend
-    backends: dict[str, ObjectSlam]
+    backends: dict[str, Backend]
     recorder: rrd.Recorder | None
     recording_path: Path | None
     tables: RunTables
@@ -144,8 +143,8 @@ class RunState:
             self.recorder.log_text(text, "WARN")
 
 
-def make_backends(dataset: Dataset, spec: RunSpec, folder: Path) -> dict[str, ObjectSlam]:
-    """Each back end of the spec with its own options; none where the dataset has no odometry."""
+def make_backends(dataset: Dataset, spec: RunSpec, folder: Path) -> dict[str, Backend]:
+    """Each back end of the spec with its own parameters; none where the dataset has no odometry."""
     names = backends_of(spec)
     if not dataset.has_odometry:
         if names:
@@ -154,10 +153,9 @@ def make_backends(dataset: Dataset, spec: RunSpec, folder: Path) -> dict[str, Ob
     out = {}
     for name in names:
         own = backend_options(spec, name)
-        null = NullHypothesis() if isinstance(own, (MaxMixtureOptions, HybridOptions)) and own.null_hypothesis else None
-        leaves = own.leaves if isinstance(own, HybridOptions) else SlamParams.hybrid_leaves
-        params = SlamParams(hybrid_leaves=leaves, smoother=spec.smoother.smoother, lag=spec.smoother.lag, keyframe_every=spec.smoother.keyframe_every)
-        out[name] = make_backend(name, dataset.models, dataset.odometry_noise.sigmas(), params, spec.seed, null)
+        hybrid = own if isinstance(own, HybridParams) else HybridParams()
+        null = NullHypothesis() if isinstance(own, (MaxMixtureParams, HybridParams)) and own.null_hypothesis else None
+        out[name] = make_backend(name, dataset.models, dataset.odometry_noise.sigmas(), BackendParams(isam2=spec.isam2, hybrid=hybrid), spec.seed, null)
         out[name].archive = ObservationArchive(RunFolder(folder).archive(name), keep=spec.output.tables)  # fixed-lag: retired observations wait on disk
     return out
 
@@ -409,8 +407,8 @@ def _summary(state: RunState) -> dict:
         "object_scale": float(ds.object_scale),
         "frontend": fe.name,
         "icp": spec.icp is not None,
-        "smoother": {"kind": spec.smoother.smoother, "lag_seconds": spec.smoother.lag if spec.smoother.smoother == "fixed-lag" else None,
-                     "keyframe_every": spec.smoother.keyframe_every},
+        "smoother": {"kind": spec.isam2.smoother, "lag_seconds": spec.isam2.lag if spec.isam2.smoother == "fixed-lag" else None,
+                     "keyframe_every": spec.isam2.keyframe_every},
         "weights": str(fe_options.weights) if isinstance(fe_options, MhpeOptions) and fe_options.weights is not None else None,
         "frontend_model": fe.describe(),
         "hypotheses_file": fe.counts,

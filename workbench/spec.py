@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from workbench.backend.params import Isam2Params
 from workbench.datasets import DATASETS, Dataset, DatasetOptions
 from workbench.frontends import FRONTENDS
 from workbench.options import SpecError, check_options, option, switch
@@ -68,18 +69,6 @@ class OutputSpec:
 
 
 @dataclass
-class SmootherOptions:
-    """How every iSAM2-based back end smooths (the hybrid one has its own smoother)."""
-
-    smoother: str = option("isam2", "--smoother", choices=("isam2", "fixed-lag"),
-                           help="isam2: full smoothing (default, the paper's); fixed-lag: bounded cost per frame for long sequences")
-    lag: float = option(10.0, "--lag", low=1e-9, bounds_text="the fixed-lag window must be > 0 seconds",
-                        help="--smoother fixed-lag: the window, seconds (default 10)")
-    keyframe_every: int = option(1, "--keyframe-every", low=1, bounds_text="1 or more", metavar="K",
-                                 help="object observations from every K-th frame only (default 1: every frame)")
-
-
-@dataclass
 class IcpOptions:
     icp: bool = switch("--icp", help="refine every hypothesis against the depth image (open3d ICP) before the back ends")
 
@@ -93,7 +82,7 @@ class RunSpec:
     frontend_options: Any = None  # that front end's options dataclass; None: its defaults
     backends: tuple[str, ...] | None = None  # names in BACKENDS; None: the default ones
     backend_options: dict[str, Any] = field(default_factory=dict)  # back end -> its options dataclass (missing: defaults)
-    smoother: SmootherOptions = field(default_factory=SmootherOptions)
+    isam2: Isam2Params = field(default_factory=Isam2Params)  # how every iSAM2-based back end smooths (the hybrid one has its own)
     icp: Any = None  # workbench.refine.IcpParams, or None: no ICP
     seed: int = 0
     output: OutputSpec = field(default_factory=OutputSpec)
@@ -176,8 +165,8 @@ def validate(spec: RunSpec) -> None:
         opts = backend_options(spec, name)
         if opts is not None:
             check_options(opts)
-    check_options(spec.smoother)
-    if spec.smoother.smoother == "fixed-lag" and "hybrid" in backends_of(spec):
+    check_options(spec.isam2)
+    if spec.isam2.smoother == "fixed-lag" and "hybrid" in backends_of(spec):
         raise SpecError("--smoother fixed-lag: the hybrid back end has its own smoother (GTSAM's HybridSmoother); run it without --smoother")
     if isinstance(spec.dataset, DatasetSpec):
         _check_dataset(spec.dataset)

@@ -8,8 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from workbench.backend import BACKENDS, BackendSpec
-from workbench.backend.slam import ObjectSlam
-from workbench.backend.strategies import GaussianStrategy
+from workbench.backend.strategies import GaussianStrategy, strategy_backend
 from workbench.datasets import DATASETS, DatasetFormat
 from workbench.frontends import FRONTENDS, FrontendSpec
 from workbench.options import option
@@ -50,7 +49,7 @@ class TruthPlusDecoys:
         return out
 
 
-BACKENDS.register("heaviest", BackendSpec(lambda ctx: ObjectSlam(HeaviestStrategy(ctx.models, ctx.params, ctx.seed), ctx.odometry_sigmas, ctx.params), (10, 200, 200)))
+BACKENDS.register("heaviest", BackendSpec(strategy_backend(HeaviestStrategy), (10, 200, 200)))
 @dataclass
 class DecoyOptions:
     """The front end's own option: it appears on the command line as --decoy-offset."""

@@ -8,10 +8,10 @@ component); mode j is the Gaussian between-factor on hypothesis j with the const
 `HybridSmoother` eliminates the continuous variables and keeps the discrete posterior as a
 decision tree; its MPE gives the modes and, given them, the continuous MAP.
 
-Exact up to three approximations, each a parameter (SlamParams.hybrid_*):
-- pruning: after each update the discrete posterior keeps its `hybrid_leaves` most probable
+Exact up to these approximations, each a parameter (`HybridParams`):
+- pruning: after each update the discrete posterior keeps its `leaves` most probable
   joint assignments (HybridSmoother's maxNrLeaves);
-- fixing: a mode whose marginal exceeds `hybrid_fix_threshold` is fixed (HybridSmoother's
+- fixing: a mode whose marginal exceeds `fix_threshold` is fixed (HybridSmoother's
   marginalThreshold); measured on the built-in scene, 0.99 and 0.9999 give the same modes;
 - commitment: after each frame its modes are committed to the MPE (the Bayes net is replaced by
   its Gaussian part for that assignment, `choose`): a frame's observations are decided jointly,
@@ -19,7 +19,7 @@ Exact up to three approximations, each a parameter (SlamParams.hybrid_*):
   an old observation at any relinearisation). Without it the decision trees keep every pruned key
   and an update's cost grows with the run (measured: 0.2 s/frame at frame 50, 1.4 s at 250).
 - relinearisation: HybridSmoother linearises each factor once, and its own `relinearize()`
-  eliminates the whole graph without pruning; instead, every `hybrid_relinearize_every` frames
+  eliminates the whole graph without pruning; instead, every `relinearize_every` frames
   the smoother is rebuilt from the committed (now Gaussian) graph at the current estimate.
 
 Observations enter one per update (an update with all of a frame's observations multiplies
@@ -30,14 +30,17 @@ from __future__ import annotations
 
 import logging
 import time
+from typing import Protocol
 
 import gtsam
 import numpy as np
 
+from workbench.backend.base import ObservationRecord, Strategy
+from workbench.backend.common import L, SlamBase, X
 from workbench.backend.maxmix import MaxMixture
-from workbench.backend.slam import L, ObjectSlam, ObservationRecord, SlamParams, X
-from workbench.backend.strategies import medoid_index
-from workbench.records import Frame, PoseHypotheses, SwitchEvent
+from workbench.backend.params import HybridParams, NoiseParams
+from workbench.geometry import medoid_index
+from workbench.records import Frame, PoseHypotheses
 
 log = logging.getLogger("workbench.backend")
 
@@ -54,13 +57,21 @@ def hybrid_factor(key_camera: int, key_object: int, key_mode: int, mixture: MaxM
     return gtsam.HybridNonlinearFactor((key_mode, len(comps)), comps)
 
 
-class HybridSlam(ObjectSlam):
-    """The `ObjectSlam` interface (records, online and final estimates, switch events) on a
+class MixtureStrategy(Strategy, Protocol):
+    """A strategy whose observations are mixtures (`strategies.HybridStrategy`): the modes."""
+
+    def mixture(self, hyps: PoseHypotheses) -> MaxMixture: ...
+
+
+class HybridSlam(SlamBase):
+    """The `Backend` (records, online and final estimates, switch events) on a
     `gtsam.HybridSmoother`; `active()` is the observation's mode in the current MPE."""
 
-    def __init__(self, strategy, odometry_sigmas: np.ndarray, params: SlamParams | None = None):
-        super().__init__(strategy, odometry_sigmas, params)
-        self.solver = None  # not used: the smoother below holds the system
+    strategy: MixtureStrategy
+
+    def __init__(self, strategy: MixtureStrategy, odometry_sigmas: np.ndarray, noise: NoiseParams | None = None, params: HybridParams | None = None):
+        self.params = params or HybridParams()
+        super().__init__(strategy, odometry_sigmas, noise or NoiseParams(), self.params.switch_window)
         self._smoother = self._new_smoother()
         self._values = gtsam.Values()  # current estimate
         self._committed: dict[int, int] = {}  # mode key -> committed mode
@@ -70,10 +81,10 @@ class HybridSlam(ObjectSlam):
         self._pending: dict[str, list] = {}  # new landmarks' held-back views: (frame, camera index, hypotheses)
 
     def _new_smoother(self) -> gtsam.HybridSmoother:
-        return gtsam.HybridSmoother(self.params.hybrid_fix_threshold)
+        return gtsam.HybridSmoother(self.params.fix_threshold)
 
     def _update(self, graph: gtsam.HybridNonlinearFactorGraph, values: gtsam.Values) -> None:
-        self._smoother.update(graph, values, self.params.hybrid_leaves)
+        self._smoother.update(graph, values, self.params.leaves)
 
     def _solve(self) -> None:
         hv = self._smoother.optimize()
@@ -109,7 +120,7 @@ class HybridSlam(ObjectSlam):
             order.push_back(key)
         order.push_back(X(n - 1))
         self._smoother = self._new_smoother()
-        self._smoother.update(graph, self._values, self.params.hybrid_leaves, order)
+        self._smoother.update(graph, self._values, self.params.leaves, order)
         self._solve()
         self._frames_since_relin = 0
 
@@ -137,10 +148,10 @@ class HybridSlam(ObjectSlam):
                 continue
             # A new landmark's first view cannot tell its modes apart (any mode fits a free
             # landmark exactly), so committing it alone would be a coin toss: hold its views back
-            # until it has been seen in hybrid_init_views frames, then add them together.
+            # until it has been seen in init_views frames, then add them together.
             pending = self._pending.setdefault(hyps.object, [])
             pending.append((frame, i, hyps))
-            if len(pending) >= self.params.hybrid_init_views:
+            if len(pending) >= self.params.init_views:
                 T_wo = self._landmark_start(pending, T_wc)
                 for f, ik, h in self._pending.pop(hyps.object):
                     rec = self._observe(f, ik, h, T_wo if hyps.object not in self.landmark_keys else None)
@@ -149,7 +160,7 @@ class HybridSlam(ObjectSlam):
         self._solve()
         self._commit()
         self._frames_since_relin += 1
-        if self._frames_since_relin >= self.params.hybrid_relinearize_every:
+        if self._frames_since_relin >= self.params.relinearize_every:
             self._relinearize()
         late = any(r.frame != frame.index for r in new_records)
         self.records.extend(new_records)
@@ -191,9 +202,7 @@ class HybridSlam(ObjectSlam):
         if T_wo is not None:
             self.landmark_keys[hyps.object] = key
         self._n_modes += 1
-        rec = ObservationRecord(frame.index, i, hyps.object, mix, None)
-        rec.mode_key = mk
-        return rec
+        return ObservationRecord(frame.index, i, hyps.object, mix, None, mode_key=mk)
 
     def _drop_last(self, frame: Frame, obj: str, exc: Exception) -> None:
         msg = f"frame {frame.index}: {obj}: hybrid update failed ({type(exc).__name__}: {str(exc).strip().splitlines()[0][:120]}); observation dropped"
@@ -210,24 +219,17 @@ class HybridSlam(ObjectSlam):
             if used.exists(k):
                 init.insert(k, values.atPose3(k))
         self._smoother = self._new_smoother()
-        self._smoother.update(keep, init, self.params.hybrid_leaves)
+        self._smoother.update(keep, init, self.params.leaves)
 
-    def _recheck(self, frame_index: int, objects: set[str], lms) -> None:
-        for obj in objects:
-            for rec in self._by_object.get(obj, [])[-self.params.switch_window :]:
-                now = self._mpe.get(rec.mode_key)
-                if now != rec.active_now:
-                    self.switch_events.append(SwitchEvent(frame_index, rec.object, rec.frame, rec.active_now, now))
-                    rec.active_now = now
+    def _active_now(self, rec: ObservationRecord, T_wo: np.ndarray) -> int | None:
+        return self._mpe.get(rec.mode_key)
 
-    def active(self, rec: ObservationRecord, T_wc=None, T_wo=None) -> int | None:
-        return self._mpe.get(getattr(rec, "mode_key", None))
-
-    def final_active(self) -> list[int | None]:
-        return [self.active(r) for r in self.records]
+    def active(self, rec: ObservationRecord, T_wc: np.ndarray | None = None, T_wo: np.ndarray | None = None) -> int | None:
+        """Its mode in the latest MPE, whatever the estimates given."""
+        return self._mpe.get(rec.mode_key)
 
     def finish(self) -> None:
-        # Landmarks seen in fewer than hybrid_init_views frames join now (their modes decided
+        # Landmarks seen in fewer than init_views frames join now (their modes decided
         # together), then Gauss-Newton steps (rebuilds) at the final estimate.
         late = []
         for obj, pending in self._pending.items():
@@ -245,7 +247,6 @@ class HybridSlam(ObjectSlam):
             self.records = sorted(self.records + late, key=lambda r: r.camera)
         for _ in range(self.params.final_iterations):
             self._relinearize()
-        self._estimate = self._values
 
     def estimate(self) -> gtsam.Values:
         return self._values

@@ -1,9 +1,9 @@
-"""Incremental object SLAM on iSAM2: a Pose3 per camera frame and per object landmark.
+"""Incremental object SLAM on iSAM2 (or gtsam's fixed-lag smoother): `Isam2Slam`.
 
-One `ObjectSlam` per back end. Each frame adds its camera (initialised by odometry), an odometry
-between-factor, and one factor per object observation chosen by a `Strategy`
-(`workbench.backend.strategies`); then one iSAM2 update, so per-frame (online) estimates exist
-beside the final smoothed one.
+Each frame adds its camera (initialised by odometry), an odometry between-factor, and one factor
+per object observation chosen by a `Strategy` (`workbench.backend.strategies`); then one solver
+update, so per-frame (online) estimates exist beside the final smoothed one. The solver says what
+it can do (`can_rebuild`, `marginalises`); the back end asks it rather than its type.
 """
 
 from __future__ import annotations
@@ -11,69 +11,57 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
-from collections.abc import Iterator
-from dataclasses import dataclass
 from typing import Protocol
 
 import gtsam
 import numpy as np
 
-from workbench.backend.archive import ObservationArchive
-from workbench.backend.maxmix import MaxMixture
+from workbench.backend.base import ObservationRecord, Strategy
+from workbench.backend.common import L, SlamBase, X
+from workbench.backend.params import Isam2Params, NoiseParams
 from workbench.geometry import inv
-from workbench.records import BackendStep, Frame, FrameErrors, PoseHypotheses, SwitchEvent
+from workbench.records import Frame, PoseHypotheses
 
 log = logging.getLogger("workbench.backend")
 
-X = gtsam.symbol_shorthand.X  # cameras
-L = gtsam.symbol_shorthand.L  # object landmarks
+__all__ = ["FixedLagSolver", "Isam2Slam", "Isam2Solver", "L", "Solver", "X", "make_solver"]
 
 
-@dataclass
-class SlamParams:
-    # Observation covariance: rotation in radians; translation relative to the object's diameter
-    # (scale-free: the same setting serves the x5 built-in scene and real YCB-Video objects).
-    # The rotation sigma is deliberately looser than a good hypothesis's error: a camera metres
-    # away turns a few degrees of object rotation into decimetres of camera position, so a tight
-    # rotation term lets rotation noise drag the trajectory (tuned on seeds 10-11, not the
-    # benchmark's seeds; see benchmarks/README.md).
-    rotation_sigma: float = 0.2
-    translation_sigma_rel: float = 0.03
-    prior_sigma: float = 1e-4
-    # Component switches reach iSAM2 only through relinearisation: relinearise every update
-    # (skip 1) any variable that moved more than the threshold, so a changed argmax takes effect.
-    relinearize_threshold: float = 0.05
-    relinearize_skip: int = 1
-    final_iterations: int = 3  # extra iSAM2 updates at the end for the final smoothed estimate
-    switch_window: int = 30  # re-check this many earlier observations of each object seen, per frame
-    # hybrid back end (workbench.backend.hybrid): leaves kept per update, marginal above which a
-    # mode is fixed, frames between relinearisations, views of a new landmark added together
-    hybrid_leaves: int = 5
-    hybrid_init_views: int = 5  # 5 vs 3 vs 8 tuned on seeds 10-11 (benchmarks/README.md)
-    hybrid_fix_threshold: float = 0.99
-    hybrid_relinearize_every: int = 10
-    # bounded cost for long sequences: "isam2" (full smoothing, the paper's) or "fixed-lag"
-    # (gtsam.IncrementalFixedLagSmoother over the last `lag` seconds; landmarks are kept)
-    smoother: str = "isam2"
-    lag: float = 10.0
-    keyframe_every: int = 1  # object observations from every k-th frame only (1: every frame)
-
-
-def isam2_params(p: SlamParams) -> gtsam.ISAM2Params:
+def isam2_params(p: Isam2Params, qr: bool = False) -> gtsam.ISAM2Params:
     ip = gtsam.ISAM2Params()
     ip.setRelinearizeThreshold(p.relinearize_threshold)
     ip.relinearizeSkip = p.relinearize_skip
-    if p.smoother == "fixed-lag":
-        # Cholesky met "Indeterminant linear system" on long chains inside the fixed-lag
-        # smoother (marginal factors); QR does not (STACK-NOTES, gtsam 4.3.0)
+    if qr:
         ip.setFactorization("QR")
     return ip
+
+
+class Solver(Protocol):
+    """The smoother under `Isam2Slam`; its two flags say what it can do."""
+
+    can_rebuild: bool  # rebuild() from every factor so far works (nothing was marginalised)
+    marginalises: bool  # old cameras leave the system (their last estimate stays readable by pose())
+
+    def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamp: float, landmarks: list[int]) -> None: ...
+
+    def pose(self, key: int) -> np.ndarray: ...
+
+    def iterate(self) -> None: ...
+
+    def estimate(self) -> gtsam.Values: ...
+
+    def rebuild(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None: ...
+
+    def is_marginalised(self, key: int) -> bool: ...
 
 
 class Isam2Solver:
     """Full smoothing: every camera and landmark stays in the system (the paper's back end)."""
 
-    def __init__(self, params: SlamParams):
+    can_rebuild = True
+    marginalises = False
+
+    def __init__(self, params: Isam2Params):
         self.params = params
         self.isam = gtsam.ISAM2(isam2_params(params))
 
@@ -93,6 +81,9 @@ class Isam2Solver:
         self.isam = gtsam.ISAM2(isam2_params(self.params))
         self.isam.update(graph, values)  # raises if even this fails: then the input itself is broken
 
+    def is_marginalised(self, key: int) -> bool:
+        return False
+
 
 class FixedLagSolver:
     """gtsam.IncrementalFixedLagSmoother over the last `lag` seconds: cameras older than that are
@@ -100,9 +91,14 @@ class FixedLagSolver:
     each update so it stays in the window and later observations can still use it (objects are
     few: the window holds lag x rate cameras plus the landmarks, whatever the sequence's length)."""
 
-    def __init__(self, params: SlamParams):
+    can_rebuild = False  # marginal factors cannot be rebuilt from
+    marginalises = True
+
+    def __init__(self, params: Isam2Params):
         self.params = params
-        self.smoother = gtsam.IncrementalFixedLagSmoother(params.lag, isam2_params(params))
+        # Cholesky met "Indeterminant linear system" on long chains inside the fixed-lag
+        # smoother (marginal factors); QR does not (STACK-NOTES, gtsam 4.3.0)
+        self.smoother = gtsam.IncrementalFixedLagSmoother(params.lag, isam2_params(params, qr=True))
         self.gone: dict[int, np.ndarray] = {}  # marginalised key -> its estimate when it left the window
         self._stamps: deque[tuple[float, int]] = deque()  # (stamp, key) of the keys that will leave, oldest first
 
@@ -132,45 +128,16 @@ class FixedLagSolver:
     def rebuild(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
         raise RuntimeError("the fixed-lag smoother cannot be rebuilt from marginalised factors")
 
+    def is_marginalised(self, key: int) -> bool:
+        return key in self.gone
 
-def make_solver(params: SlamParams):
+
+def make_solver(params: Isam2Params) -> Solver:
     if params.smoother == "fixed-lag":
         return FixedLagSolver(params)
     if params.smoother != "isam2":
         raise ValueError(f"unknown smoother {params.smoother!r}; known: isam2, fixed-lag")
     return Isam2Solver(params)
-
-
-@dataclass
-class Observation:
-    """What a strategy made of one object's hypotheses in one frame."""
-
-    factor: gtsam.NonlinearFactor
-    mixture: MaxMixture  # the hypotheses as components (the factor itself for max-mixture)
-    chosen: int | None = None  # the branch a single-hypothesis baseline used; None: all / a mean
-
-
-@dataclass
-class ObservationRecord:
-    frame: int  # dataset frame index
-    camera: int  # camera index in this back end (key X(camera))
-    object: str
-    mixture: MaxMixture  # its components: the N hypotheses (and the null component)
-    chosen: int | None
-    active_online: int | None = None  # active component right after this frame's update
-    active_now: int | None = None  # at the latest re-check (switch detection)
-    mode_key: int | None = None  # hybrid back end: the observation's discrete key
-
-
-class Strategy(Protocol):
-    """Turns one observation (N hypotheses) into a factor and a landmark initial value."""
-
-    name: str
-    switches: bool  # whether its active component can change (max-mixture)
-
-    def observation(self, key_camera: int, key_object: int, hyps: PoseHypotheses, frame: Frame) -> Observation | None: ...
-
-    def initial_relative_pose(self, hyps: PoseHypotheses, frame: Frame) -> np.ndarray | None: ...
 
 
 def _constrains_landmark(factor, key_camera: int, T_wc: np.ndarray, key_object: int, T_wo: np.ndarray) -> bool:
@@ -188,54 +155,17 @@ def _constrains_landmark(factor, key_camera: int, T_wc: np.ndarray, key_object: 
     return bool(np.all(np.isfinite(block))) and np.linalg.matrix_rank(block, tol=1e-9) == 6
 
 
-class ObjectSlam:
-    def __init__(self, strategy: Strategy, odometry_sigmas: np.ndarray, params: SlamParams | None = None):
-        self.strategy = strategy
-        self.params = p = params or SlamParams()
-        self.solver = make_solver(p)
-        self.odometry_noise = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(odometry_sigmas, dtype=np.float64))
-        self.prior_noise = gtsam.noiseModel.Isotropic.Sigma(6, p.prior_sigma)
-        self.frame_indices: list[int] = []  # dataset frame index of camera key X(i)
-        self.timestamps: list[float] = []
-        # per-frame (online) estimates; a fixed-lag back end keeps the latest only (bounded memory)
-        self.online_cameras: list[np.ndarray] = []
-        self.online_landmarks: list[dict[str, np.ndarray]] = []
-        self.landmark_keys: dict[str, int] = {}
-        self.records: list[ObservationRecord] = []  # the live observations (one per object factor added)
-        # fixed-lag: observations whose camera was marginalised and that left the switch window
-        self.archive = ObservationArchive()
+class Isam2Slam(SlamBase):
+    """A strategy's factors on an iSAM2 or fixed-lag solver (`Isam2Params.smoother`)."""
+
+    def __init__(self, strategy: Strategy, odometry_sigmas: np.ndarray, noise: NoiseParams | None = None, params: Isam2Params | None = None):
+        self.params = p = params or Isam2Params()
+        self.solver: Solver = make_solver(p)
+        # a marginalising solver keeps the latest online estimate only (bounded memory)
+        super().__init__(strategy, odometry_sigmas, noise or NoiseParams(), p.switch_window, online_history=not self.solver.marginalises)
         self._leaving: list[ObservationRecord] = []  # out of the switch window, camera still in the lag
-        self.switch_events: list[SwitchEvent] = []  # since the last step()
-        self._by_object: dict[str, list[ObservationRecord]] = {}
-        self._last_odometry: np.ndarray | None = None
-        self._last_camera: np.ndarray | None = None
         self._estimate: gtsam.Values | None = None
-        self.seconds: list[float] = []
         self._all = gtsam.NonlinearFactorGraph()  # every factor in the system, to rebuild after a fault
-        self.faults: list[str] = []  # numerical problems met and recovered from (for the summary)
-
-    @property
-    def name(self) -> str:
-        return self.strategy.name
-
-    def step(self, frame: Frame, hypotheses: list[PoseHypotheses], first_pose: np.ndarray | None = None) -> BackendStep:
-        """Add one frame (its camera, odometry and object observations), update, and say what
-        came of it (errors are the caller's: they need the ground truth)."""
-        self.switch_events = []
-        self._update_frame(frame, hypotheses, first_pose)
-        recs = self.records_of_frame(frame.index)
-        if isinstance(self.solver, FixedLagSolver):
-            self._retire()
-        return BackendStep(
-            camera=self.online_cameras[-1],
-            landmarks=self.online_landmarks[-1],
-            active={r.object: r.active_online for r in recs},
-            null_index={r.object: r.mixture.null_index for r in recs},
-            has_branches=self.strategy.switches,
-            switches=self.switch_events,
-            errors=FrameErrors(),
-            seconds=self.seconds[-1],
-        )
 
     def _update_frame(self, frame: Frame, hypotheses: list[PoseHypotheses], first_pose: np.ndarray | None) -> None:
         t0 = time.perf_counter()
@@ -246,10 +176,38 @@ class ObjectSlam:
         factor, T_wc = self._camera_factor(frame, first_pose)
         graph.add(factor)
         values.insert(xi, gtsam.Pose3(T_wc))
-        new_landmarks = []
-        new_records: list[ObservationRecord] = []
         if i % self.params.keyframe_every:
             hypotheses = []  # not a keyframe: odometry only
+        new_records, new_landmarks = self._add_observations(frame, i, T_wc, hypotheses, graph, values)
+        stamp = frame.timestamp if frame.timestamp is not None else float(frame.index)
+        try:
+            self.solver.update(graph, values, stamp, list(self.landmark_keys.values()))
+        except RuntimeError as exc:  # e.g. gtsam's IndeterminantLinearSystemException
+            graph = self._recover(frame, graph, values, new_landmarks, exc, stamp)
+            new_records, new_landmarks = [], []
+        if self.solver.can_rebuild:  # else keep nothing: it could not be used (bounded memory)
+            for f in range(graph.size()):
+                self._all.add(graph.at(f))
+        self.records.extend(new_records)
+        n_obs = len(new_records)
+        cam = self.solver.pose(xi)
+        self._frame_done(frame, cam, {n: self.solver.pose(k) for n, k in self.landmark_keys.items()}, t0)
+        self._estimate = None
+        lms = self.online_landmarks[-1]
+        new = self.records[len(self.records) - n_obs :]
+        if self.strategy.switches:
+            self._recheck(frame.index, {r.object for r in new}, lms)
+        for rec in new:
+            rec.active_online = rec.active_now = self.active(rec, cam, lms[rec.object])
+            self._by_object.setdefault(rec.object, []).append(rec)
+
+    def _add_observations(self, frame: Frame, i: int, T_wc: np.ndarray, hypotheses: list[PoseHypotheses],
+                          graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> tuple[list[ObservationRecord], list[str]]:  # fmt: skip
+        """Each observation's factor into `graph` (a new landmark's start into `values`): its
+        records and the landmarks it starts."""
+        xi = X(i)
+        new_landmarks: list[str] = []
+        new_records: list[ObservationRecord] = []
         for hyps in hypotheses:
             key = self.landmark_keys.get(hyps.object)
             is_new = key is None
@@ -274,74 +232,21 @@ class ObjectSlam:
                 new_landmarks.append(hyps.object)
             new_records.append(ObservationRecord(frame.index, i, hyps.object, obs.mixture, obs.chosen))
             graph.add(obs.factor)
-        stamp = frame.timestamp if frame.timestamp is not None else float(frame.index)
-        try:
-            self.solver.update(graph, values, stamp, list(self.landmark_keys.values()))
-        except RuntimeError as exc:  # e.g. gtsam's IndeterminantLinearSystemException
-            graph = self._recover(frame, graph, values, new_landmarks, exc, stamp)
-            new_records, new_landmarks = [], []
-        if isinstance(self.solver, Isam2Solver):  # the fixed-lag smoother cannot be rebuilt: keep nothing (bounded memory)
-            for f in range(graph.size()):
-                self._all.add(graph.at(f))
-        self.records.extend(new_records)
-        n_obs = len(new_records)
-        cam = self.solver.pose(xi)
-        self._frame_done(frame, cam, {n: self.solver.pose(k) for n, k in self.landmark_keys.items()}, t0)
-        self._estimate = None
-        lms = self.online_landmarks[-1]
-        new = self.records[len(self.records) - n_obs :]
-        if self.strategy.switches:
-            self._recheck(frame.index, {r.object for r in new}, lms)
-        for rec in new:
-            rec.active_online = rec.active_now = self.active(rec, cam, lms[rec.object])
-            self._by_object.setdefault(rec.object, []).append(rec)
+        return new_records, new_landmarks
 
-    def _camera_factor(self, frame: Frame, first_pose: np.ndarray | None) -> tuple[gtsam.NonlinearFactor, np.ndarray]:
-        """This frame's camera factor (a prior on the first, else odometry) and its predicted pose."""
-        i = len(self.frame_indices)
-        if i == 0:
-            T_wc = np.eye(4) if first_pose is None else np.asarray(first_pose)
-            return gtsam.PriorFactorPose3(X(0), gtsam.Pose3(T_wc), self.prior_noise), T_wc
-        rel = self._odometry_between(frame)
-        noise = self.odometry_noise
-        if frame.odometry_covariance is not None:  # measured per frame (RGB-D odometry)
-            noise = gtsam.noiseModel.Gaussian.Covariance(np.asarray(frame.odometry_covariance, dtype=np.float64))
-        return gtsam.BetweenFactorPose3(X(i - 1), X(i), gtsam.Pose3(rel), noise), self._last_camera @ rel
-
-    def _frame_done(self, frame: Frame, camera: np.ndarray, landmarks: dict[str, np.ndarray], t0: float) -> None:
-        """Book-keeping after a frame's update: its online estimates and time."""
-        self._last_camera = camera
-        self._last_odometry = frame.odometry_pose
-        self.frame_indices.append(frame.index)
-        self.timestamps.append(frame.timestamp if frame.timestamp is not None else float(frame.index))
-        if isinstance(self.solver, FixedLagSolver):
-            self.online_cameras[-1:] = [camera]
-            self.online_landmarks[-1:] = [landmarks]
-        else:
-            self.online_cameras.append(camera)
-            self.online_landmarks.append(landmarks)
-        self.seconds.append(time.perf_counter() - t0)
-
-    def _recheck(self, frame_index: int, objects: set[str], lms: dict[str, np.ndarray]) -> None:
-        """Re-evaluate recent observations of the objects seen now: a changed active component
-        is a switch (recorded in switch_events). Analysis only; not part of the timed update."""
-        for obj in objects:
-            for rec in self._by_object.get(obj, [])[-self.params.switch_window :]:
-                cam = self.solver.pose(X(rec.camera))
-                now = self.active(rec, cam, lms[obj])
-                if now != rec.active_now:
-                    self.switch_events.append(SwitchEvent(frame_index, rec.object, rec.frame, rec.active_now, now))
-                    rec.active_now = now
+    def _active_now(self, rec: ObservationRecord, T_wo: np.ndarray) -> int | None:
+        return self.active(rec, self.solver.pose(X(rec.camera)), T_wo)
 
     def _retire(self) -> None:
-        """Fixed-lag: move the observations nothing will re-check any more (camera marginalised,
-        older than the object's switch window) from the live records to the archive."""
+        """Marginalising solvers: move the observations nothing will re-check any more (camera
+        marginalised, older than the object's switch window) from the live records to the archive."""
+        if not self.solver.marginalises:
+            return
         for obj, recs in self._by_object.items():
-            if len(recs) > self.params.switch_window:
-                self._leaving.extend(recs[: -self.params.switch_window])
-                del recs[: -self.params.switch_window]
-        gone = self.solver.gone
-        done = [r for r in self._leaving if X(r.camera) in gone]
+            if len(recs) > self.switch_window:
+                self._leaving.extend(recs[: -self.switch_window])
+                del recs[: -self.switch_window]
+        done = [r for r in self._leaving if self.solver.is_marginalised(X(r.camera))]
         if not done:
             return
         for r in done:
@@ -350,31 +255,11 @@ class ObjectSlam:
         self._leaving = [r for r in self._leaving if id(r) not in ids]
         self.records = [r for r in self.records if id(r) not in ids]
 
-    def observations(self) -> Iterator[ObservationRecord]:
-        """Every observation, archived ones (rebuilt one at a time) first, then the live records."""
-        for frame, camera, obj, mix, chosen, online in self.archive:
-            yield ObservationRecord(frame, camera, obj, mix, chosen, online, online)
-        yield from self.records
-
-    def records_of_frame(self, frame_index: int) -> list[ObservationRecord]:
-        """This frame's observations (records are in frame order: walk back from the end)."""
-        out = []
-        for r in reversed(self.records):
-            if r.frame != frame_index:
-                break
-            out.append(r)
-        return out[::-1]
-
     def active(self, rec: ObservationRecord, T_wc: np.ndarray, T_wo: np.ndarray) -> int | None:
         """The component in use for an observation at these estimates."""
         if not self.strategy.switches:
             return rec.chosen
         return rec.mixture.select(gtsam.Pose3(inv(T_wc) @ T_wo))
-
-    def final_active(self) -> list[int | None]:
-        """Active component of every observation at the final estimate (same order as observations())."""
-        cams, lms = self.cameras(), self.landmarks()
-        return [self.active(r, cams[r.camera], lms[r.object]) for r in self.observations()]
 
     def _recover(self, frame, graph, values, new_landmarks, exc, stamp) -> gtsam.NonlinearFactorGraph:
         """The update threw: rebuild iSAM2 from every earlier factor plus this frame's camera and
@@ -387,7 +272,7 @@ class ObjectSlam:
         i = len(self.frame_indices)
         keep = gtsam.NonlinearFactorGraph()
         keep.add(graph.at(0))  # this frame's prior or odometry factor; object factors follow it
-        if isinstance(self.solver, FixedLagSolver):  # no history to rebuild from: add the camera alone
+        if not self.solver.can_rebuild:  # no history to rebuild from: add the camera alone
             only = gtsam.Values()
             only.insert(X(i), values.atPose3(X(i)))
             self.solver.update(keep, only, stamp, list(self.landmark_keys.values()))
@@ -404,13 +289,6 @@ class ObjectSlam:
         self.solver.rebuild(full, init)
         return keep
 
-    def _odometry_between(self, frame: Frame) -> np.ndarray:
-        if frame.odometry_pose is None or self._last_odometry is None:
-            # No odometry: a weak "camera stays put" factor would be wrong for a moving camera;
-            # callers must give odometry (process checks this up front).
-            raise ValueError(f"{frame.source}: no odometry pose for this frame")
-        return np.linalg.inv(self._last_odometry) @ frame.odometry_pose
-
     def finish(self) -> None:
         for _ in range(self.params.final_iterations):
             self.solver.iterate()
@@ -420,11 +298,3 @@ class ObjectSlam:
         if self._estimate is None:
             self._estimate = self.solver.estimate()
         return self._estimate
-
-    def cameras(self) -> np.ndarray:
-        est = self.estimate()
-        return np.stack([est.atPose3(X(i)).matrix() for i in range(len(self.frame_indices))])
-
-    def landmarks(self) -> dict[str, np.ndarray]:
-        est = self.estimate()
-        return {n: est.atPose3(k).matrix() for n, k in self.landmark_keys.items()}

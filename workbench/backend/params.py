@@ -1,0 +1,79 @@
+"""Each back end's own settings, and the run's bundle of them (`BackendParams`).
+
+Every default here was `SlamParams`' (the CLI's defaults are unchanged): the observation noise is
+shared by every strategy, the rest belongs to one kind of back end.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from workbench.options import option, switch
+
+MAX_HYBRID_LEAVES = 1000
+NULL_HELP = "max-mixture and hybrid: add a wide 'all hypotheses wrong' component"
+
+
+@dataclass
+class NoiseParams:
+    """Observation and first-camera prior noise, the same for every back end."""
+
+    # Observation covariance: rotation in radians; translation relative to the object's diameter
+    # (scale-free: the same setting serves the x5 built-in scene and real YCB-Video objects).
+    # The rotation sigma is deliberately looser than a good hypothesis's error: a camera metres
+    # away turns a few degrees of object rotation into decimetres of camera position, so a tight
+    # rotation term lets rotation noise drag the trajectory (tuned on seeds 10-11, not the
+    # benchmark's seeds; see benchmarks/README.md).
+    rotation_sigma: float = 0.2
+    translation_sigma_rel: float = 0.03
+    prior_sigma: float = 1e-4
+
+
+@dataclass
+class Isam2Params:
+    """The iSAM2 back end (`workbench.backend.slam`): every strategy but hybrid."""
+
+    # Component switches reach iSAM2 only through relinearisation: relinearise every update
+    # (skip 1) any variable that moved more than the threshold, so a changed argmax takes effect.
+    relinearize_threshold: float = 0.05
+    relinearize_skip: int = 1
+    final_iterations: int = 3  # extra iSAM2 updates at the end for the final smoothed estimate
+    switch_window: int = 30  # re-check this many earlier observations of each object seen, per frame
+    # bounded cost for long sequences: "isam2" (full smoothing, the paper's) or "fixed-lag"
+    # (gtsam.IncrementalFixedLagSmoother over the last `lag` seconds; landmarks are kept)
+    smoother: str = option("isam2", "--smoother", choices=("isam2", "fixed-lag"),
+                           help="isam2: full smoothing (default, the paper's); fixed-lag: bounded cost per frame for long sequences")
+    lag: float = option(10.0, "--lag", low=1e-9, bounds_text="the fixed-lag window must be > 0 seconds",
+                        help="--smoother fixed-lag: the window, seconds (default 10)")
+    keyframe_every: int = option(1, "--keyframe-every", low=1, bounds_text="1 or more", metavar="K",
+                                 help="object observations from every K-th frame only (default 1: every frame)")
+
+
+@dataclass
+class HybridParams:
+    """The hybrid back end (`workbench.backend.hybrid`, where its approximations are described)."""
+
+    leaves: int = option(5, "--hybrid-leaves", low=1, high=MAX_HYBRID_LEAVES, bounds_text=f"1 to {MAX_HYBRID_LEAVES} (each update's cost grows with it)",
+                         help="hybrid: joint mode assignments kept after each update (default 5)")
+    init_views: int = 5  # views of a new landmark added together; 5 vs 3 vs 8 tuned on seeds 10-11 (benchmarks/README.md)
+    fix_threshold: float = 0.99  # marginal above which a mode is fixed
+    relinearize_every: int = 10  # frames between rebuilds at the current estimate
+    final_iterations: int = 3  # rebuilds at the end for the final estimate
+    switch_window: int = 30  # re-check this many earlier observations of each object seen, per frame
+    null_hypothesis: bool = switch("--null-hypothesis", help=NULL_HELP)
+
+
+@dataclass
+class MaxMixtureParams:
+    """The max-mixture back end's own option (the rest is Isam2Params')."""
+
+    null_hypothesis: bool = switch("--null-hypothesis", help=NULL_HELP)
+
+
+@dataclass
+class BackendParams:
+    """A run's settings for every back end: each one reads its own part."""
+
+    noise: NoiseParams = field(default_factory=NoiseParams)
+    isam2: Isam2Params = field(default_factory=Isam2Params)
+    hybrid: HybridParams = field(default_factory=HybridParams)
