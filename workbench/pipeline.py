@@ -155,7 +155,7 @@ def make_backends(dataset: Dataset, spec: RunSpec, folder: Path) -> dict[str, Ba
         own = backend_options(spec, name)
         hybrid = own if isinstance(own, HybridParams) else HybridParams()
         null = NullHypothesis() if isinstance(own, (MaxMixtureParams, HybridParams)) and own.null_hypothesis else None
-        out[name] = make_backend(name, dataset.models, dataset.odometry_noise.sigmas(), BackendParams(isam2=spec.isam2, hybrid=hybrid), spec.seed, null)
+        out[name] = make_backend(name, dataset.models, dataset.odometry_noise.sigmas(), BackendParams(isam2=spec.isam2, hybrid=hybrid), spec.seed, null, own)
         out[name].archive = ObservationArchive(RunFolder(folder).archive(name), keep=spec.output.tables)  # fixed-lag: retired observations wait on disk
     return out
 

@@ -21,6 +21,7 @@ class BackendContext:
     params: BackendParams  # each back end reads its own part
     seed: int = 0
     null: Any = None  # workbench.backend.maxmix.NullHypothesis or None
+    options: Any = None  # the back end's own options dataclass (BackendSpec.options), None where it declares none
 
 
 @dataclass(frozen=True)

@@ -14,16 +14,21 @@ Every strategy sees the same hypotheses; they differ only in the factor they add
 from __future__ import annotations
 
 import zlib
+from typing import Any
 
 import gtsam
 import numpy as np
 
 from workbench.backend import BACKENDS, BackendContext, BackendSpec, default_backends
-from workbench.backend.params import HybridParams, MaxMixtureParams
 from workbench.backend.base import Backend, Observation
 from workbench.backend.hybrid import HybridSlam
 from workbench.backend.maxmix import MaxMixture, NullHypothesis, max_mixture_factor
-from workbench.backend.params import BackendParams, NoiseParams
+from workbench.backend.params import (
+    BackendParams,
+    HybridParams,
+    MaxMixtureParams,
+    NoiseParams,
+)
 from workbench.backend.slam import Isam2Slam
 from workbench.geometry import average_poses, medoid_index
 from workbench.metrics import add_error
@@ -206,9 +211,10 @@ def make_backend(
     params: BackendParams | None = None,
     seed: int = 0,
     null: NullHypothesis | None = None,
+    options: Any = None,
 ) -> Backend:
     """The registered back end `name` (an unknown name is an error listing the known ones)."""
-    return BACKENDS.get(name).make(BackendContext(models, odometry_sigmas, params or BackendParams(), seed, null))
+    return BACKENDS.get(name).make(BackendContext(models, odometry_sigmas, params or BackendParams(), seed, null, options))
 
 
 __all__ = ["BACKENDS", "GaussianStrategy", "MaxMixtureStrategy", "default_backends", "make_backend", "strategy_backend"]
