@@ -11,6 +11,17 @@ from typing import Any
 
 import numpy as np
 
+# A point counts as in front of the camera beyond this depth: nearer, its projection is far off
+# the image and unstable, and it is no visible object's (boxes, detections, drawn hypotheses).
+IN_FRONT_M = 0.05
+# The floor under a front end's hypothesis weights (MHPE's softmax can underflow; a BOP score,
+# relative to its group's best, can be 0 or negative): the back ends take -log w.
+MIN_WEIGHT = 1e-6
+# A hypothesis's pose in tables (hypotheses.parquet, hypothesis files): quaternion (w, x, y, z), translation (m).
+QUATERNION_COLUMNS = ("qw", "qx", "qy", "qz")
+TRANSLATION_COLUMNS = ("tx", "ty", "tz")
+POSE_COLUMNS = QUATERNION_COLUMNS + TRANSLATION_COLUMNS
+
 
 @dataclass(frozen=True)
 class CameraIntrinsics:
@@ -26,7 +37,7 @@ class CameraIntrinsics:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
     def project(self, points_c: np.ndarray) -> np.ndarray:
-        """Pixel coordinates (M, 2) of camera-frame points (M, 3); z must be > 0."""
+        """Pixel coordinates (M, 2) of camera-frame points (M, 3); z must be > 0 (see IN_FRONT_M)."""
         z = points_c[:, 2]
         return np.stack([self.fx * points_c[:, 0] / z + self.cx, self.fy * points_c[:, 1] / z + self.cy], axis=1)
 

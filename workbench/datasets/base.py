@@ -9,7 +9,7 @@ import numpy as np
 
 from workbench.errors import WorkbenchError
 from workbench.geometry import transform_points
-from workbench.records import CameraIntrinsics, Detection, Frame, ObjectModel, SkippedFrame
+from workbench.records import IN_FRONT_M, CameraIntrinsics, Detection, Frame, ObjectModel, SkippedFrame
 
 
 class DatasetError(WorkbenchError, RuntimeError):
@@ -45,7 +45,7 @@ def whole_box(K: CameraIntrinsics, points: np.ndarray, T_co: np.ndarray) -> tupl
     """The whole object's projected box, clipped to the image (amodal, as YCB-Video's -box.txt and
     BOP's bbox_obj: an occluded object keeps its full box)."""
     pc = transform_points(T_co, points)
-    uv = K.project(pc[pc[:, 2] > 0.05])
+    uv = K.project(pc[pc[:, 2] > IN_FRONT_M])
     x1, y1 = np.clip(uv.min(axis=0), 0, [K.width, K.height])
     x2, y2 = np.clip(uv.max(axis=0), 0, [K.width, K.height])
     return float(x1), float(y1), float(x2), float(y2)
@@ -55,7 +55,7 @@ def in_view_detection(K: CameraIntrinsics, name: str, points: np.ndarray, T_co: 
     """A detection for frames without images: the object counts as seen where at least
     `min_fraction` of its model points lie in front of the camera and inside the image."""
     pc = transform_points(T_co, points)
-    front = pc[:, 2] > 0.05
+    front = pc[:, 2] > IN_FRONT_M
     if front.sum() < min_fraction * len(pc):
         return None
     uv = K.project(pc[front])

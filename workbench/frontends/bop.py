@@ -2,9 +2,9 @@
 writes) as a front end: the rows of one object in one image are its hypotheses, the top n by score.
 
 Weights are the scores normalised over the kept rows. A max-mixture needs every weight > 0 (its
--log w), and BOP scores are only a ranking: a score below MIN_WEIGHT x the best one (0 or negative
-among positive ones) is raised to that (counted), and a group with no positive score gets equal
-weights.
+-log w), and BOP scores are only a ranking: a score below MIN_WEIGHT (workbench.records) x the
+best one (0 or negative among positive ones) is raised to that (counted), and a group with no
+positive score gets equal weights.
 Bad rows (see workbench.datasets.bop.read_bop_results), rows of objects outside `obj_names` and
 rows of other scenes are dropped and counted in `counts`.
 """
@@ -18,11 +18,9 @@ import numpy as np
 
 from workbench.datasets.bop import BopResult, BopResultsError, bop_obj_ids, bop_scene_id, read_bop_results
 from workbench.errors import InputError
-from workbench.records import Frame, PoseHypotheses
+from workbench.records import MIN_WEIGHT, Frame, PoseHypotheses
 
 log = logging.getLogger("workbench.frontends.bop")
-
-MIN_WEIGHT = 1e-6  # relative to the group's best score, as MHPE's floor under an underflowing softmax
 
 __all__ = ["BopResultsError", "BopResultsFrontend", "make_bop_frontend"]
 

@@ -13,7 +13,7 @@ from workbench.frontends.mhpe.engine import (
     ENGINES, OrtNetwork, agrees, cpu_description, cpu_has_bf16, hypothesis_difference, tolerance,
 )
 from workbench.geometry import make_pose, quat_to_matrix
-from workbench.records import CameraIntrinsics, Frame, PoseHypotheses
+from workbench.records import MIN_WEIGHT, CameraIntrinsics, Frame, PoseHypotheses
 
 log = logging.getLogger("workbench.mhpe")
 
@@ -22,7 +22,6 @@ log = logging.getLogger("workbench.mhpe")
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "mhpe-builtin.pt"
 # The 21 YCB-Video objects, trained on renders of their meshes only (README, "The shipped models").
 SHIPPED_YCBV_WEIGHTS = SHIPPED_WEIGHTS.with_name("mhpe-ycbv.pt")
-MIN_WEIGHT = 1e-6  # softmax can underflow; the back ends need every weight > 0
 
 
 def file_digest(path: Path, full: bool = False) -> str:
