@@ -9,6 +9,7 @@ import numpy as np
 import polars as pl
 import pytest
 
+from workbench import entities as E
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.pipeline import RunConfig, run
 from workbench.stats import backend_view
@@ -38,23 +39,44 @@ def test_recording_entities_and_frames(run_folder):
     path = run_folder.folder / "recording.rrd"
     assert subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(path)], capture_output=True).returncode == 0
     store = _store(path)
-    img = _table(store, "/world/ground_truth/camera/image/**")
+    img = _table(store, E.query(E.IMAGE, subtree=True))
     cols = " ".join(img.columns)
-    for part in ("image/rgb:EncodedImage", "image/boxes:Boxes2D:labels", "hypotheses/max-mixture/"):
+    for part in (f"{E.query(E.IMAGE_RGB)}:EncodedImage", f"{E.query(E.IMAGE_BOXES)}:Boxes2D:labels", E.query(E.image_hypotheses("max-mixture")) + "/"):
         assert part in cols, part
-    depth = _table(store, "/world/ground_truth/camera/depth/**")
-    assert any(c.endswith("depth:EncodedDepthImage:blob") for c in depth.columns) and depth["frame"].n_unique() == N_FRAMES
+    depth = _table(store, E.query(E.DEPTH, subtree=True))
+    assert f"{E.query(E.DEPTH_IMAGE)}:EncodedDepthImage:blob" in depth.columns and depth["frame"].n_unique() == N_FRAMES
     assert img["frame"].n_unique() == N_FRAMES
-    hyp3d = _table(store, "/world/max-mixture/camera/hypotheses/**")
+    hyp3d = _table(store, E.query(E.hypotheses("max-mixture"), subtree=True))
     assert any(c.endswith(":Transform3D:translation") for c in hyp3d.columns)
-    assert len({c.split("/")[5] for c in hyp3d.columns if c.startswith("/world/")}) == 5  # all five objects
+    prefix = E.query(E.hypotheses("max-mixture")) + "/"
+    assert len({c[len(prefix) :].split("/")[0] for c in hyp3d.columns if c.startswith(prefix)}) == 5  # all five objects
     for backend in run_folder.backends:
-        errs = _table(store, f"/errors/camera_translation_m/{backend}")
+        errs = _table(store, E.query(E.errors("camera_translation_m", backend)))
         assert errs.height == N_FRAMES, backend
-    logs = pl.from_arrow(store.reader(index="log_time", contents="/log").to_arrow_table())
+    logs = pl.from_arrow(store.reader(index="log_time", contents=E.query(E.LOG)).to_arrow_table())
     text = logs[next(c for c in logs.columns if c.endswith("TextLog:text"))].to_list()
     assert any("front end ambiguity simulator" in str(v) for v in text)
     assert any("switched from branch" in str(v) for v in text)  # component switches are logged
+
+
+def test_error_series_read_frame_errors_by_name_and_messages_pickle():
+    """Each plotted error is the FrameErrors field of its key (not a position), and every message
+    crosses the pipe to the writer process as it is."""
+    import pickle
+    from dataclasses import fields
+
+    from workbench import rrd
+    from workbench.records import FrameErrors, PoseHypotheses, SwitchEvent
+
+    assert {s.key for s in rrd.ERROR_SERIES} == {f.name for f in fields(FrameErrors)}
+    e = FrameErrors(camera_rotation_deg=2.0, camera_translation_m=0.1, landmark_m=None)
+    assert {s.key: s.value(e) for s in rrd.ERROR_SERIES} == {"camera_rotation_deg": 2.0, "camera_translation_m": 0.1, "landmark_m": None}
+    step = rrd.StepMessage(np.eye(4), {"mug": np.eye(4)}, {"mug": 1}, True, (SwitchEvent(3, "mug", 1, 0, 1),), e)
+    msgs = [rrd.TextMessage("hello", "WARN"), rrd.FinalMessage({"max-mixture": np.zeros((2, 3))}, {}), rrd.CloseMessage(),
+            rrd.FrameMessage(4, None, None, np.eye(4), None, None, (), {}, (), (PoseHypotheses("mug", np.eye(4)[None]),), None, {"max-mixture": step})]  # fmt: skip
+    for m in msgs:
+        back = pickle.loads(pickle.dumps(m))
+        assert type(back) is type(m) and repr(back) == repr(m)
 
 
 def test_logged_active_index_equals_parquet(run_folder):
@@ -62,7 +84,7 @@ def test_logged_active_index_equals_parquet(run_folder):
     mm = backend_view(run_folder.folder, "max-mixture").filter(pl.col("active_online"))
     checked = 0
     for obj in ("mug", "can", "box", "bowl", "clamp"):
-        t = _table(store, f"/active/max-mixture/{obj}")
+        t = _table(store, E.query(E.active("max-mixture", obj)))
         col = next(c for c in t.columns if c.endswith("Scalars:scalars"))
         logged = {int(f): int(v[0]) for f, v in zip(t["frame"], t[col]) if v is not None}
         table = dict(mm.filter(pl.col("object") == obj).select("frame", "hypothesis").iter_rows())
@@ -100,7 +122,7 @@ def test_hypotheses_and_frames_tables(run_folder):
     assert frames.height == N_FRAMES * 6 and frames["translation_error_m"].null_count() == 0
     # the per-frame errors are the recording's (computed once)
     store = _store(run_folder.folder / "recording.rrd")
-    t = _table(store, "/errors/camera_translation_m/max-mixture")
+    t = _table(store, E.query(E.errors("camera_translation_m", "max-mixture")))
     col = next(c for c in t.columns if c.endswith("Scalars:scalars"))
     logged = {int(f): float(v[0]) for f, v in zip(t["frame"], t[col])}
     table = dict(frames.filter(pl.col("backend") == "max-mixture").select("frame", "translation_error_m").iter_rows())
@@ -212,7 +234,7 @@ def test_icp_run_records_fitness(tmp_path):
     hyp = pl.read_parquet(res.folder / "hypotheses.parquet")
     assert res.summary["icp"] and hyp["icp_fitness"].null_count() == 0 and (hyp["icp_fitness"] > 0.5).mean() > 0.5
     store = _store(res.folder / "recording.rrd")
-    assert any("hypotheses_frontend" in c for c in _table(store, "/world/ground_truth/camera/hypotheses_frontend/**").columns)
+    assert any("hypotheses_frontend" in c for c in _table(store, E.query(E.FRONTEND_HYPOTHESES, subtree=True)).columns)
 
 
 def test_notebook_runs_on_a_fresh_run(run_folder):
@@ -239,11 +261,11 @@ def test_recorded_arrow_types_are_the_sdk_types(run_folder):
     from rerun.chunk import RrdReader
 
     store = RrdReader(str(run_folder.folder / "recording.rrd")).stream().collect()
-    t = store.reader(index="frame", contents="/world/max-mixture/trajectory").to_arrow_table()
+    t = store.reader(index="frame", contents=E.query(E.trajectory("max-mixture"))).to_arrow_table()
     col = next(c for c in t.column_names if c.endswith("LineStrips3D:strips"))
     want = rr.LineStrips3D([np.zeros((2, 3), np.float32)]).as_component_batches()[0].as_arrow_array().type
     assert t.schema.field(col).type.value_type.equals(want, check_metadata=False) or str(want) in str(t.schema.field(col).type), (t.schema.field(col).type, want)
-    pts = store.reader(index="frame", contents="/world/ground_truth/camera/image/hypotheses/max-mixture/**").to_arrow_table()
+    pts = store.reader(index="frame", contents=E.query(E.image_hypotheses("max-mixture"), subtree=True)).to_arrow_table()
     pcol = next(c for c in pts.column_names if c.endswith("Points2D:positions"))
     want_p = rr.Points2D(np.zeros((2, 2), np.float32)).as_component_batches()[0].as_arrow_array().type
     assert str(want_p) in str(pts.schema.field(pcol).type), (pts.schema.field(pcol).type, want_p)

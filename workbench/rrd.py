@@ -7,22 +7,7 @@ as columns (`send_columns`, one call per entity for many frames); what does not 
 frames (a static object's pose, a hypothesis's colour) is logged when it changes only.
 
 Timelines: `frame` (sequence) and `time` (the dataset's timestamps, where it has them).
-Entity tree:
-  world/ground_truth/camera                    ground-truth camera pose
-  world/ground_truth/camera/image              pinhole; rgb (JPEG), boxes (class labels)
-  world/ground_truth/camera/depth              half-resolution pinhole; depth (16-bit PNG, mm)
-  world/ground_truth/camera/image/hypotheses/<backend>/<obj>   hypotheses projected on the image, coloured by status
-  world/ground_truth/objects/<obj>             ground-truth object poses and model points
-  world/ground_truth/trajectory                ground-truth camera path
-  world/odometry_input/trajectory              the odometry given to the back ends, anchored at the first camera
-  world/ground_truth/camera/hypotheses_frontend/<obj>/<j>   with --icp: the front end's hypotheses before ICP, placed by the ground-truth camera
-  world/<backend>/camera                       the back end's online camera estimate after each update
-  world/<backend>/camera/hypotheses/<obj>/<j>  hypotheses placed by that estimate; colour = status, label = branch
-  world/<backend>/landmarks/<obj>              online landmark estimates; final/ the smoothed result at the end
-  world/<backend>/trajectory                   the whole optimised trajectory (every few frames and at the end)
-  active/<backend>/<obj>                       active component (branch index) of each new observation, as points
-  errors/{camera_translation_m,camera_rotation_deg,landmark_m}/<backend>   per-frame errors against ground truth
-  log                                          text log: skipped frames, warnings, component switches
+Entity paths and the entity tree: `workbench.entities`.
 """
 
 from __future__ import annotations
@@ -34,16 +19,31 @@ from pathlib import Path
 
 import numpy as np
 
-from workbench.records import CameraIntrinsics, FrameResult, ObjectModel
+from workbench import entities as E
+from workbench.records import IN_FRONT_M, CameraIntrinsics, Detection, FrameErrors, FrameResult, ObjectModel, PoseHypotheses, SwitchEvent
 
 APP_ID = "workbench"
-IMAGE = "world/ground_truth/camera/image"
-DEPTH = "world/ground_truth/camera/depth"
 ACTIVE = (40, 220, 60)
 INACTIVE = (150, 150, 150)
 BEFORE_ICP = (250, 160, 40)
-ERROR_SERIES = (("camera_translation_m", "Camera translation error (m)"), ("camera_rotation_deg", "Camera rotation error (°)"),
-                ("landmark_m", "Landmark translation error (m)"))  # fmt: skip
+
+
+@dataclass(frozen=True)
+class ErrorSeries:
+    """One per-frame error plot: `key` is both the `FrameErrors` field it reads and its entity (errors/<key>/<backend>)."""
+
+    key: str
+    title: str
+
+    def value(self, errors: FrameErrors) -> float | None:
+        return getattr(errors, self.key)
+
+
+ERROR_SERIES = (  # in plot order
+    ErrorSeries("camera_translation_m", "Camera translation error (m)"),
+    ErrorSeries("camera_rotation_deg", "Camera rotation error (°)"),
+    ErrorSeries("landmark_m", "Landmark translation error (m)"),
+)
 
 log = logging.getLogger("workbench.rrd")
 
@@ -57,27 +57,37 @@ def blueprint(backends: tuple[str, ...] = (), focus: str | None = None, objects:
     landmarks), where the 3D eye looks."""
     import rerun.blueprint as rrb
 
-    hidden = {DEPTH: rrb.EntityBehavior(visible=False)}
-    hidden |= {f"world/{b}": rrb.EntityBehavior(visible=False) for b in backends if b != focus}
+    hidden = {E.DEPTH: rrb.EntityBehavior(visible=False)}
+    hidden |= {E.root(b): rrb.EntityBehavior(visible=False) for b in backends if b != focus}
     eye = None
     if objects:
         c = np.mean(objects, axis=0)
         d = max(2.5 * float(np.max(np.linalg.norm(np.asarray(objects) - c, axis=1))), 1.0)
         eye = rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=(c + np.array([d, -d, 0.8 * d])).tolist(), look_target=c.tolist(), eye_up=[0.0, 0.0, 1.0])
-    plots = [rrb.TimeSeriesView(name=title, origin=f"errors/{key}") for key, title in ERROR_SERIES]
-    right = [rrb.Spatial2DView(name="Image + hypotheses", origin=IMAGE), *plots]
+    plots = [rrb.TimeSeriesView(name=series.title, origin=E.errors(series.key)) for series in ERROR_SERIES]
+    right = [rrb.Spatial2DView(name="Image + hypotheses", origin=E.IMAGE), *plots]
     if focus is not None:
-        right.append(rrb.TimeSeriesView(name=f"Active branch per object ({focus})", origin=f"active/{focus}"))
-    right.append(rrb.TextLogView(name="Log", origin="log"))
+        right.append(rrb.TimeSeriesView(name=f"Active branch per object ({focus})", origin=E.active(focus)))
+    right.append(rrb.TextLogView(name="Log", origin=E.LOG))
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(name=f"3D: objects, hypotheses, {focus or 'estimates'}", origin="world", overrides=hidden, eye_controls=eye),
+            rrb.Spatial3DView(name=f"3D: objects, hypotheses, {focus or 'estimates'}", origin=E.WORLD, overrides=hidden, eye_controls=eye),
             rrb.Vertical(*right, row_shares=[4] + [2] * (len(right) - 2) + [2]),
             column_shares=[3, 2],
         ),
         rrb.TimePanel(timeline="frame", play_state="paused", state="collapsed"),
         collapse_panels=True,
     )
+
+
+@dataclass(frozen=True)
+class ModelLayout:
+    """What the writer draws of one object model: subsets of its points (3D and projected)."""
+
+    points: np.ndarray  # (M, 3) float32
+    points_2d: np.ndarray  # (M', 3) float64, fewer: the ones projected onto the image
+    color: tuple[int, int, int]
+    diameter: float
 
 
 @dataclass
@@ -89,7 +99,7 @@ class Layout:
     colors: dict[str, tuple[int, int, int]] = field(default_factory=dict)  # back end / trajectory -> colour
     show_frontend: bool = False  # log the front end's hypotheses before ICP too (with --icp)
     objects: list | None = None  # ground-truth landmark positions (the 3D eye)
-    models: dict[str, dict] = field(default_factory=dict)  # name -> points (3D subset), points_2d, color, diameter
+    models: dict[str, ModelLayout] = field(default_factory=dict)
     intrinsics: CameraIntrinsics | None = None
     depth_step: int = 2  # depth is logged at 1/depth_step resolution (keeps recordings small)
     trajectory_every: int = 10  # frames between whole-trajectory logs
@@ -97,10 +107,61 @@ class Layout:
     columns_seconds: float | None = None  # ... or this long (set for a live viewer, so that it lags at most about this much)
 
 
-def layout_models(models: dict[str, ObjectModel], points_3d: int = 100, points_2d: int = 40) -> dict[str, dict]:
-    return {n: {"points": m.points[:: max(1, len(m.points) // points_3d)].astype(np.float32),
-                "points_2d": m.points[:: max(1, len(m.points) // points_2d)].astype(np.float64),
-                "color": tuple(int(c) for c in m.color), "diameter": float(m.diameter)} for n, m in models.items()}  # fmt: skip
+def layout_models(models: dict[str, ObjectModel], points_3d: int = 100, points_2d: int = 40) -> dict[str, ModelLayout]:
+    return {n: ModelLayout(points=m.points[:: max(1, len(m.points) // points_3d)].astype(np.float32),
+                           points_2d=m.points[:: max(1, len(m.points) // points_2d)].astype(np.float64),
+                           color=tuple(int(c) for c in m.color), diameter=float(m.diameter)) for n, m in models.items()}  # fmt: skip
+
+
+# -- messages from the run to the writer process (pickled through its pipe) -----------------------
+@dataclass(frozen=True)
+class TextMessage:
+    text: str
+    level: str = "INFO"
+
+
+@dataclass(frozen=True)
+class StepMessage:
+    """One back end's part of a frame."""
+
+    camera: np.ndarray  # online T_wc
+    landmarks: dict[str, np.ndarray]  # online T_wo
+    active: dict[str, int | None]  # object -> component in use
+    has_branches: bool  # per-branch status exists (max-mixture, hybrid)
+    switches: tuple[SwitchEvent, ...]
+    errors: FrameErrors
+
+
+@dataclass(frozen=True)
+class FrameMessage:
+    """One frame, as plain arrays: the writer builds every Rerun archetype itself."""
+
+    frame: int
+    time: float | None
+    intrinsics: CameraIntrinsics | None  # the frame's own camera (BOP); None: the layout's
+    gt_camera: np.ndarray | None  # T_wc
+    rgb: np.ndarray | None
+    depth: np.ndarray | None  # at 1/depth_step resolution
+    detections: tuple[Detection, ...]
+    gt_objects: dict[str, np.ndarray]  # T_wo
+    frontend: tuple[PoseHypotheses, ...]  # before ICP
+    hypotheses: tuple[PoseHypotheses, ...]  # what the back ends used
+    odometry_camera: np.ndarray | None
+    steps: dict[str, StepMessage]
+
+
+@dataclass(frozen=True)
+class FinalMessage:
+    trajectories: dict[str, np.ndarray]  # name -> (N, 3) positions
+    landmarks: dict[str, dict[str, np.ndarray]]  # back end -> object -> T_wo
+
+
+@dataclass(frozen=True)
+class CloseMessage:
+    pass
+
+
+Message = TextMessage | FrameMessage | FinalMessage | CloseMessage
 
 
 class Recorder:
@@ -123,7 +184,6 @@ class Recorder:
         self.layout = layout
         self.path = path
         self.dead = False
-        self._frames = 0
         if in_process:
             self._writer = _Writer(_open_stream(str(path), connect_url, serve), layout)
             self._proc = self._w = None
@@ -141,7 +201,7 @@ class Recorder:
     def writer_pid(self) -> int | None:
         return self._proc.pid if self._proc is not None else None
 
-    def _send(self, msg: tuple) -> None:
+    def _send(self, msg: Message) -> None:
         if self._writer is not None:
             self._writer.handle(msg)
             return
@@ -156,34 +216,24 @@ class Recorder:
             log.error("the recording writer process stopped (exit code %s); the run goes on without recording.rrd", self._proc.exitcode)
 
     def log_text(self, text: str, level: str = "INFO") -> None:
-        self._send(("text", text, level))
+        self._send(TextMessage(text, level))
 
     def log_frame(self, res: FrameResult) -> None:
         """One frame, on its way to the file when the run moves on (one pipe message)."""
         f, step = res.frame, self.layout.depth_step
-        msg = {
-            "frame": f.index,
-            "time": f.timestamp,
-            "K": f.intrinsics,
-            "gt_camera": f.gt_camera_pose,
-            "rgb": f.rgb,
-            "depth": None if f.depth is None else np.ascontiguousarray(f.depth[::step, ::step]),
-            "boxes": [(d.object, d.box) for d in f.detections],
-            "gt_objects": {n: f.gt_camera_pose @ T for n, T in f.gt_object_poses.items()} if f.gt_camera_pose is not None else {},
-            "frontend": [(h.object, h.poses) for h in res.frontend],
-            "refined": res.icp is not None,
-            "hypotheses": [(h.object, h.poses) for h in res.hypotheses],
-            "odometry_camera": res.odometry_camera,
-            "steps": {n: {"camera": s.camera, "landmarks": s.landmarks, "active": s.active, "has_branches": s.has_branches,
-                          "switches": [(e.frame, e.object, e.observed_at, e.old, e.new) for e in s.switches],
-                          "errors": (s.errors.camera_translation_m, s.errors.camera_rotation_deg, s.errors.landmark_m)}
-                      for n, s in res.steps.items()},
-        }  # fmt: skip
-        self._send(("frame", msg))
+        gt = f.gt_camera_pose
+        steps = {n: StepMessage(s.camera, s.landmarks, s.active, s.has_branches, tuple(s.switches), s.errors) for n, s in res.steps.items()}
+        self._send(FrameMessage(
+            frame=f.index, time=f.timestamp, intrinsics=f.intrinsics, gt_camera=gt, rgb=f.rgb,
+            depth=None if f.depth is None else np.ascontiguousarray(f.depth[::step, ::step]),
+            detections=tuple(f.detections),
+            gt_objects={n: gt @ T for n, T in f.gt_object_poses.items()} if gt is not None else {},
+            frontend=tuple(res.frontend), hypotheses=tuple(res.hypotheses), odometry_camera=res.odometry_camera, steps=steps,
+        ))  # fmt: skip
 
     def log_final(self, trajectories: dict[str, np.ndarray], landmarks: dict[str, dict[str, np.ndarray]]) -> None:
         """Each back end's final smoothed trajectory (positions) and landmarks."""
-        self._send(("final", trajectories, landmarks))
+        self._send(FinalMessage(trajectories, landmarks))
 
     def close(self, timeout: float = 600) -> str | None:
         """Finish the recording; returns why it is incomplete (its writer process died or hung), or None."""
@@ -191,7 +241,7 @@ class Recorder:
             self._writer.close()
             return None
         try:
-            self._w.send(("close",))
+            self._w.send(CloseMessage())
             self._w.close()
         except OSError:
             pass
@@ -224,7 +274,7 @@ def _writer_main(conn, path: str, connect_url: str | None, serve: bool, layout: 
     try:
         while True:
             msg = conn.recv()
-            if msg[0] == "close":
+            if isinstance(msg, CloseMessage):
                 break
             writer.handle(msg)
     except (EOFError, OSError):
@@ -290,75 +340,59 @@ class _Writer:
         self.frame = 0
         self.time: float | None = None
         rec.send_blueprint(blueprint(layout.backends, layout.focus, layout.objects))
-        _emit(rec, "world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        _emit(rec, E.WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         for name in layout.models:  # the ground truth's colour, as its trajectory: estimates wear their back end's
-            self._static_points(f"world/ground_truth/objects/{name}/points", name, self._c("ground_truth"), self._model_radius(name))
-        for key, _ in ERROR_SERIES:
+            self._static_points(E.points(E.gt_object(name)), name, self._c(E.GROUND_TRUTH), self._model_radius(name))
+        for series in ERROR_SERIES:
             for b in layout.backends:
-                _emit(rec, f"errors/{key}/{b}", rr.SeriesLines(colors=[self._c(b)], names=[b], widths=[1.5]), static=True)
+                _emit(rec, E.errors(series.key, b), rr.SeriesLines(colors=[self._c(b)], names=[b], widths=[1.5]), static=True)
 
     def _model_radius(self, obj: str) -> float:
         """Model points (ground truth, landmark estimates) in world units: small beside the hypotheses."""
-        return 0.006 * max(self.layout.models[obj]["diameter"], 0.05) if obj in self.layout.models else 0.01
+        return 0.006 * max(self.layout.models[obj].diameter, 0.05) if obj in self.layout.models else 0.01
 
     def _c(self, name: str) -> tuple[int, int, int]:
         return tuple(self.layout.colors.get(name, (0, 0, 0)))
 
     # -- messages -------------------------------------------------------------------------
-    def handle(self, msg: tuple) -> None:
-        kind = msg[0]
-        if kind == "frame":
-            self._frame(msg[1])
-        elif kind == "text":
-            _emit(self.rec, "log", self.rr.TextLog(msg[1], level=msg[2]))
-        elif kind == "final":
-            self._final(msg[1], msg[2])
+    def handle(self, msg: Message) -> None:
+        if isinstance(msg, FrameMessage):
+            self._frame(msg)
+        elif isinstance(msg, TextMessage):
+            _emit(self.rec, E.LOG, self.rr.TextLog(msg.text, level=msg.level))
+        elif isinstance(msg, FinalMessage):
+            self._final(msg.trajectories, msg.landmarks)
 
     def close(self) -> None:
         self.cols.send(self.rec)
         self.rec.flush()
         self.rec.disconnect()
 
-    def _frame(self, m: dict) -> None:
-        rr, rec, L = self.rr, self.rec, self.layout
-        self.frame, self.time = m["frame"], m["time"]
+    def _frame(self, m: FrameMessage) -> None:
+        rec, L = self.rec, self.layout
+        self.frame, self.time = m.frame, m.time
         rec.set_time("frame", sequence=self.frame)
         if self.time is not None:
             rec.set_time("time", duration=float(self.time))
-        K = m["K"] or L.intrinsics
+        K = m.intrinsics or L.intrinsics
         self._pinholes(K)
-        gt = m["gt_camera"]
-        if gt is not None:
-            self._pose("world/ground_truth/camera", gt)
-        if m["rgb"] is not None:
-            self._image(m["rgb"])
-        if m["depth"] is not None:
-            self._depth(m["depth"])
-        self._boxes(m["boxes"])
-        for name, T in m["gt_objects"].items():
-            self._pose_on_change(f"world/ground_truth/objects/{name}", T)
-        if gt is not None:
+        if m.gt_camera is not None:
+            self._pose(E.GT_CAMERA, m.gt_camera)
+        if m.rgb is not None:
+            self._image(m.rgb)
+        if m.depth is not None:
+            self._depth(m.depth)
+        self._boxes(m.detections)
+        for name, T in m.gt_objects.items():
+            self._pose_on_change(E.gt_object(name), T)
+        if m.gt_camera is not None:
             if L.show_frontend:  # the front end's hypotheses before ICP: the back ends' copy shows them otherwise
-                self._hypotheses_3d("world/ground_truth/camera/hypotheses_frontend", m["frontend"], None, BEFORE_ICP)
-            self._path("ground_truth", gt)
-        if m["odometry_camera"] is not None:
-            self._path("odometry_input", m["odometry_camera"])
-        for name, s in m["steps"].items():
-            self._pose(f"world/{name}/camera", s["camera"])
-            self._path(name, s["camera"])
-            self._active(name, s["active"])
-            if s["has_branches"]:  # per-branch status exists for max-mixture and hybrid only
-                self._hypotheses_3d(f"world/{name}/camera/hypotheses", m["hypotheses"], s["active"])
-            if name == L.focus and K is not None:
-                self._hypotheses_2d(name, m["hypotheses"], K, s["active"])
-            for obj, T in s["landmarks"].items():
-                self._pose_on_change(f"world/{name}/landmarks/{obj}", T)
-                self._static_points(f"world/{name}/landmarks/{obj}/points", obj, self._c(name), self._model_radius(obj))
-            for f_now, obj, at, old, new in s["switches"]:
-                _emit(rec, "log", rr.TextLog(f"frame {f_now}: {name}: {obj} (observed at frame {at}) switched from branch {old} to {new}", level="INFO"))
-            for (key, _), v in zip(ERROR_SERIES, s["errors"]):
-                if v is not None and np.isfinite(v):
-                    self.cols.scalar(f"errors/{key}/{name}", self.frame, self.time, float(v))
+                self._hypotheses_3d(E.FRONTEND_HYPOTHESES, m.frontend, None, BEFORE_ICP)
+            self._path(E.GROUND_TRUTH, m.gt_camera)
+        if m.odometry_camera is not None:
+            self._path(E.ODOMETRY_INPUT, m.odometry_camera)
+        for name, s in m.steps.items():
+            self._step(name, s, m.hypotheses, K)
         self._frames_buffered += 1
         late = L.columns_seconds is not None and time.monotonic() - self._last_send > L.columns_seconds
         if self._frames_buffered >= L.columns_every or late:
@@ -366,13 +400,33 @@ class _Writer:
             self._frames_buffered, self._last_send = 0, time.monotonic()
             rec.flush()  # no flush per frame: the writer outlives a killed run and writes what it holds
 
+    def _step(self, name: str, s: StepMessage, hyps: tuple[PoseHypotheses, ...], K: CameraIntrinsics | None) -> None:
+        """One back end's estimates, hypotheses, switches and errors at this frame."""
+        self._pose(E.camera(name), s.camera)
+        self._path(name, s.camera)
+        self._active(name, s.active)
+        if s.has_branches:
+            self._hypotheses_3d(E.hypotheses(name), hyps, s.active)
+        if name == self.layout.focus and K is not None:
+            self._hypotheses_2d(name, hyps, K, s.active)
+        for obj, T in s.landmarks.items():
+            self._pose_on_change(E.landmark(name, obj), T)
+            self._static_points(E.points(E.landmark(name, obj)), obj, self._c(name), self._model_radius(obj))
+        for e in s.switches:
+            text = f"frame {e.frame}: {name}: {e.object} (observed at frame {e.observed_at}) switched from branch {e.old} to {e.new}"
+            _emit(self.rec, E.LOG, self.rr.TextLog(text, level="INFO"))
+        for series in ERROR_SERIES:
+            v = series.value(s.errors)
+            if v is not None and np.isfinite(v):
+                self.cols.scalar(E.errors(series.key, name), self.frame, self.time, float(v))
+
     def _final(self, trajectories: dict[str, np.ndarray], landmarks: dict[str, dict[str, np.ndarray]]) -> None:
         for name, pos in trajectories.items():
-            self._line(f"world/{name}/trajectory", pos, self._c(name))
+            self._line(E.trajectory(name), pos, self._c(name))
         for name, lms in landmarks.items():
             for obj, T in lms.items():
-                self._pose(f"world/{name}/final/landmarks/{obj}", T)
-                self._static_points(f"world/{name}/final/landmarks/{obj}/points", obj, self._c(name), self._model_radius(obj))
+                self._pose(E.final_landmark(name, obj), T)
+                self._static_points(E.points(E.final_landmark(name, obj)), obj, self._c(name), self._model_radius(obj))
 
     # -- entities -------------------------------------------------------------------------
     def _pose(self, entity: str, T: np.ndarray) -> None:
@@ -392,17 +446,17 @@ class _Writer:
         self._static.add(entity)
         m = self.layout.models[obj]
         r = self.rr.Radius.ui_points(2.5) if radius is None else radius
-        _emit(self.rec, entity, self.rr.Points3D(m["points"], radii=r, colors=color, labels=[obj], show_labels=False), static=True)
+        _emit(self.rec, entity, self.rr.Points3D(m.points, radii=r, colors=color, labels=[obj], show_labels=False), static=True)
 
     def _pinholes(self, K: CameraIntrinsics | None) -> None:
         if K is None or K == self._K:
             return
         rr, s = self.rr, self.layout.depth_step
         # per frame where the camera changes (BOP: per image); never static, which would shadow later ones
-        _emit(self.rec, IMAGE, rr.Pinhole(image_from_camera=K.K, resolution=[K.width, K.height], camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.5))
+        _emit(self.rec, E.IMAGE, rr.Pinhole(image_from_camera=K.K, resolution=[K.width, K.height], camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.5))
         Kd = K.K.copy()
         Kd[:2] /= s
-        _emit(self.rec, DEPTH, rr.Pinhole(image_from_camera=Kd, resolution=[K.width // s, K.height // s], camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.3))
+        _emit(self.rec, E.DEPTH, rr.Pinhole(image_from_camera=Kd, resolution=[K.width // s, K.height // s], camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.3))
         self._K = K
 
     def _image(self, rgb: np.ndarray, quality: int = 80) -> None:
@@ -410,7 +464,7 @@ class _Writer:
 
         ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(rgb[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality])
         if ok:
-            _emit(self.rec, f"{IMAGE}/rgb", self.rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg"))
+            _emit(self.rec, E.IMAGE_RGB, self.rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg"))
 
     def _depth(self, depth: np.ndarray) -> None:
         """Depth as a 16-bit PNG in millimetres, under its own pinhole of that resolution so that
@@ -420,17 +474,17 @@ class _Writer:
         d = np.clip(np.rint(depth * 1000.0), 0, 65535).astype(np.uint16)
         ok, buf = cv2.imencode(".png", d)
         if ok:
-            _emit(self.rec, f"{DEPTH}/depth", self.rr.EncodedDepthImage(blob=buf.tobytes(), media_type="image/png", meter=1000.0))
+            _emit(self.rec, E.DEPTH_IMAGE, self.rr.EncodedDepthImage(blob=buf.tobytes(), media_type="image/png", meter=1000.0))
 
-    def _boxes(self, boxes: list) -> None:
+    def _boxes(self, detections: tuple[Detection, ...]) -> None:
         rr = self.rr
-        if not boxes:
-            _emit(self.rec, f"{IMAGE}/boxes", rr.Clear(recursive=False))
+        if not detections:
+            _emit(self.rec, E.IMAGE_BOXES, rr.Clear(recursive=False))
             return
         models = self.layout.models
-        colors = [models[o]["color"] if o in models else (255, 255, 255) for o, _ in boxes]
-        _emit(self.rec, f"{IMAGE}/boxes", rr.Boxes2D(array=np.array([b for _, b in boxes], dtype=np.float32), array_format=rr.Box2DFormat.XYXY,
-                                                     labels=[o for o, _ in boxes], colors=colors, radii=rr.Radius.ui_points(1.5)))  # fmt: skip
+        colors = [models[d.object].color if d.object in models else (255, 255, 255) for d in detections]
+        _emit(self.rec, E.IMAGE_BOXES, rr.Boxes2D(array=np.array([d.box for d in detections], dtype=np.float32), array_format=rr.Box2DFormat.XYXY,
+                                                  labels=[d.object for d in detections], colors=colors, radii=rr.Radius.ui_points(1.5)))  # fmt: skip
 
     def _clear_missing(self, prefix: str, present: set[str]) -> None:
         """Clear the objects logged under prefix in the last frame but absent now."""
@@ -440,35 +494,37 @@ class _Writer:
                 del self._color[ent]  # cleared: log the colour again when the object is back
         self._shown[prefix] = set(present)
 
-    def _hypotheses_3d(self, prefix: str, hyps: list, status: dict | None, color=None) -> None:
+    def _hypotheses_3d(self, prefix: str, hyps: tuple[PoseHypotheses, ...], status: dict | None, color=None) -> None:
         """Each hypothesis as the model's points under `prefix/<obj>/<j>` (camera frame of prefix's
         parent), the active branch green, the others grey (or all `color`)."""
         present = set()
-        for obj, poses in hyps:
+        for h in hyps:
+            obj = h.object
             if obj not in self.layout.models:
                 continue
             present.add(obj)
             act = None if status is None else status.get(obj)
-            for j, T in enumerate(poses):
+            for j, T in enumerate(h.poses):
                 ent = f"{prefix}/{obj}/{j}"
-                self._static_points(f"{ent}/points", obj)  # screen-size points: visible from a camera metres away
+                self._static_points(E.points(ent), obj)  # screen-size points: visible from a camera metres away
                 self._pose(ent, T)
                 c = color or (ACTIVE if act == j else INACTIVE)
                 if self._color.get(ent) != c:
                     self._color[ent] = c
-                    _emit(self.rec, f"{ent}/points", self.rr.Points3D.from_fields(colors=[c]))
+                    _emit(self.rec, E.points(ent), self.rr.Points3D.from_fields(colors=[c]))
         self._clear_missing(prefix, present)
 
-    def _hypotheses_2d(self, backend: str, hyps: list, K: CameraIntrinsics, status: dict) -> None:
+    def _hypotheses_2d(self, backend: str, hyps: tuple[PoseHypotheses, ...], K: CameraIntrinsics, status: dict) -> None:
         """Hypotheses projected onto the image; the active branch green, the others grey."""
-        prefix = f"{IMAGE}/hypotheses/{backend}"
+        prefix = E.image_hypotheses(backend)
         present = set()
-        for obj, poses in hyps:
+        for h in hyps:
+            obj, poses = h.object, h.poses
             if obj not in self.layout.models:
                 continue
-            pts = self.layout.models[obj]["points_2d"]
+            pts = self.layout.models[obj].points_2d
             pc = np.einsum("nij,mj->nmi", poses[:, :3, :3], pts) + poses[:, None, :3, 3]  # (N, M, 3)
-            front = pc[..., 2] > 1e-3
+            front = pc[..., 2] > IN_FRONT_M
             if not front.any():
                 continue
             act = status.get(obj)
@@ -485,10 +541,10 @@ class _Writer:
         for obj, j in active.items():
             if j is None:
                 continue
-            ent = f"active/{backend}/{obj}"
+            ent = E.active(backend, obj)
             if ent not in self._static:
                 self._static.add(ent)
-                color = self.layout.models[obj]["color"] if obj in self.layout.models else (200, 200, 200)
+                color = self.layout.models[obj].color if obj in self.layout.models else (200, 200, 200)
                 _emit(self.rec, ent, self.rr.SeriesPoints(colors=[color], names=[obj], markers=["circle"], marker_sizes=[3.0]), static=True)
             self.cols.scalar(ent, self.frame, self.time, float(j))
 
@@ -496,7 +552,7 @@ class _Writer:
         pts = self._paths.setdefault(name, [])
         pts.append(np.asarray(T_wc)[:3, 3].astype(np.float32))
         if len(pts) % self.layout.trajectory_every == 0:
-            self._line(f"world/{name}/trajectory", np.array(pts), self._c(name))
+            self._line(E.trajectory(name), np.array(pts), self._c(name))
 
     def _line(self, entity: str, positions: np.ndarray, color) -> None:
         if len(positions) >= 2:  # float32: the viewer rejects float64 line strips
