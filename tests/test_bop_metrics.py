@@ -167,7 +167,7 @@ def scene():
     return SyntheticDataset(SyntheticConfig(frames=2, seed=0, render=False))
 
 
-def _write_run(folder, scene, backend_copies: int, seed: int = 0) -> None:
+def _write_run(folder, scene, seed: int = 0) -> None:
     """A run folder of the built-in scene (2 frames) with hand-made hypotheses:
     frame 0: box #0 the truth flipped about its x (a symmetry: 0 error), #1 3 m to the side (fails everywhere);
              mug #0 turned 180 deg about its axis (the handle: fails), #1 the truth;
@@ -190,20 +190,16 @@ def _write_run(folder, scene, backend_copies: int, seed: int = 0) -> None:
             add = add_error(T, gt[obj], scene.models[obj].points)
             rows.append({"frame": 0, "object": obj, "hypothesis": j, "qw": q[0], "qx": q[1], "qy": q[2], "qz": q[3],
                          "tx": T[0, 3], "ty": T[1, 3], "tz": T[2, 3], "add_m": add, "adds_m": add})  # fmt: skip
-    table = pl.DataFrame(rows)
-    if backend_copies:
-        table = pl.concat([table.with_columns(pl.lit(b).alias("backend")) for b in ("max-mixture", "single")[:backend_copies]])
-    table.write_parquet(folder / "hypotheses.parquet")
+    pl.DataFrame(rows).write_parquet(folder / "hypotheses.parquet")
     pl.DataFrame({"frame": [0, 0, 0, 1], "object": ["box", "mug", "can", "box"], "has_hypotheses": [True, True, True, False]}).write_parquet(folder / "annotations.parquet")
     summary = {"dataset": "synthetic", "frames": 2, "seed": seed, "object_scale": 5.0, "skipped_frames": {"count": 0, "reasons": []}}
     (folder / "summary.json").write_text(json.dumps(summary))
 
 
-@pytest.mark.parametrize("copies", [0, 2], ids=["one-row-per-hypothesis", "one-copy-per-backend"])
-def test_evaluate_reports_mssd_and_mspd_recall(tmp_path, scene, copies):
+def test_evaluate_reports_mssd_and_mspd_recall(tmp_path, scene):
     from workbench.evaluate import evaluate
 
-    _write_run(tmp_path, scene, copies)
+    _write_run(tmp_path, scene)
     r = evaluate(tmp_path)
     assert r["bop"]["unavailable"] is None
     assert r["bop"]["symmetries"] == {"bowl": 315, "box": 4, "can": 315, "clamp": 2, "mug": 1}
@@ -226,7 +222,7 @@ def test_evaluate_reports_mssd_and_mspd_recall(tmp_path, scene, copies):
 def test_mug_first_branch_mspd_against_brute_force(tmp_path, scene):
     from workbench.evaluate import evaluate
 
-    _write_run(tmp_path, scene, 0)
+    _write_run(tmp_path, scene)
     r = evaluate(tmp_path)
     gt = scene.frame(0).gt_object_poses["mug"]
     est = gt @ make_pose(Rz(np.pi))
@@ -238,7 +234,7 @@ def test_mug_first_branch_mspd_against_brute_force(tmp_path, scene):
 def test_evaluate_without_the_runs_ground_truth(tmp_path, scene, capsys):
     from workbench.evaluate import evaluate, main
 
-    _write_run(tmp_path, scene, 0, seed=1)  # summary says seed 1: another layout than the poses' (seed 0)
+    _write_run(tmp_path, scene, seed=1)  # summary says seed 1: another layout than the poses' (seed 0)
     r = evaluate(tmp_path)
     assert r["mssd_recall"] is None and r["first_branch"]["mspd_recall"] is None
     assert "not the run's dataset" in r["bop"]["unavailable"] and "summary.json" in r["bop"]["unavailable"]
@@ -255,7 +251,7 @@ def test_evaluate_without_the_runs_ground_truth(tmp_path, scene, capsys):
 def test_evaluate_command_line_writes_the_recall(tmp_path, scene, capsys):
     from workbench.evaluate import main
 
-    _write_run(tmp_path, scene, 0)
+    _write_run(tmp_path, scene)
     assert main([str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "MSSD best" in out and "BOP 2019 average recall" in out

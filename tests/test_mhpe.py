@@ -195,7 +195,7 @@ def test_auc_on_a_run_matches_hand_computation(tmp_path):
     # frame 0: mug branches at 0.0 / 0.05 (best 0.0); frame 1: mug best 0.2 (fails); frame 2: mug missed
     for f, errs in ((0, [0.05, 0.0]), (1, [0.2, 0.3])):
         for j, e in enumerate(errs):
-            rows.append({"frame": f, "object": "mug", "hypothesis": j, "add_m": e, "adds_m": e / 2, "backend": "max-mixture"})
+            rows.append({"frame": f, "object": "mug", "hypothesis": j, "add_m": e, "adds_m": e / 2})
     pl.DataFrame(rows).write_parquet(tmp_path / "hypotheses.parquet")
     pl.DataFrame({"frame": [0, 1, 2], "object": ["mug"] * 3, "has_hypotheses": [True, True, False]}).write_parquet(tmp_path / "annotations.parquet")
     r = evaluate(tmp_path)

@@ -1,7 +1,7 @@
 """python -m workbench.evaluate RUN_FOLDER — ADD / ADD-S AUC of a run's hypotheses (PoseCNN protocol).
 
-Reads hypotheses.parquet and annotations.parquet of the run (the front end's columns; any one back
-end's copy). Per class and "All" pooled: the area under the accuracy-vs-threshold curve up to the
+Reads hypotheses.parquet and annotations.parquet of the run (the front end's hypotheses, one row
+each). Per class and "All" pooled: the area under the accuracy-vs-threshold curve up to the
 threshold, integrated exactly and scaled to 0-100; an error above it and a missed object count as
 failures. The threshold is PoseCNN's 0.1 m scaled to the dataset's objects: 0.1 m for YCB-Video,
 0.5 m for the built-in scene (its objects are YCB-sized shapes x5); --threshold overrides. Reported for the best hypothesis of each set (the paper's Table I), for every branch,
@@ -47,18 +47,9 @@ POSE_COLUMNS = ("qw", "qx", "qy", "qz", "tx", "ty", "tz")
 REBUILD_HINT = "give the run's --dataset, --models and --trajectory; an interrupted built-in run cannot be rebuilt"
 
 
-def front_end_rows(hyp: pl.DataFrame) -> pl.DataFrame:
-    """One copy of each hypothesis: the table repeats them per back end where it has a `backend` column."""
-    if "backend" not in hyp.columns:
-        return hyp
-    backends = hyp["backend"].unique().drop_nulls().to_list()
-    return hyp.filter(pl.col("backend") == sorted(backends)[0]) if backends else hyp  # the front end's columns are the same in every copy
-
-
 def error_table(hyp: pl.DataFrame, annotations: pl.DataFrame, extra: tuple[str, ...] = ()) -> tuple[pl.DataFrame, int]:
     """One row per annotated (frame, object) and branch j (null error: no hypothesis = miss);
     `extra`: more per-hypothesis error columns to carry."""
-    hyp = front_end_rows(hyp)
     n = int(hyp["hypothesis"].max()) + 1 if hyp.height else 1
     grid = annotations.select("frame", "object").unique().join(pl.DataFrame({"hypothesis": list(range(n))}), how="cross")
     cols = ["frame", "object", "hypothesis", "add_m", "adds_m", *extra]
@@ -154,7 +145,7 @@ def bop_errors(hyp: pl.DataFrame, annotations: pl.DataFrame, gt: GroundTruth) ->
     if lost:
         raise ValueError(f"{gt.source} has no true pose or model of {lost[0][1]} in frame {lost[0][0]} ({len(lost)} annotated objects): "
                          f"not the run's dataset ({REBUILD_HINT})")
-    rows = front_end_rows(hyp).join(keys, on=["frame", "object"], how="semi").sort("frame", "object", "hypothesis")
+    rows = hyp.join(keys, on=["frame", "object"], how="semi").sort("frame", "object", "hypothesis")
     frames, objects = rows["frame"].to_list(), rows["object"].to_list()
     R_all = quat_to_matrix(rows.select("qw", "qx", "qy", "qz").to_numpy())
     t_all = rows.select("tx", "ty", "tz").to_numpy()
