@@ -42,10 +42,10 @@ def test_viewer_draws_hypotheses_and_errors(good):
 
 
 def test_check_fails_when_arrays_lose_their_nested_non_null_flags(good, tmp_path, monkeypatch):
-    # The bug found in review: pyarrow arrays that went through pickle lose the nullability of
-    # nested fields; the viewer then draws no Points3D / Points2D, and nothing reports an error.
-    # The writer builds its archetypes itself now (nothing crosses a pickle), so the bug is made
-    # on purpose: every logged batch goes through pickle, in a writer inside this process.
+    # pyarrow arrays that go through pickle lose the nullability of nested fields; the viewer then
+    # draws no Points3D / Points2D, and nothing reports an error. The writer builds its archetypes
+    # itself (no Arrow array crosses its pipe), so the check's failure is made on purpose: every
+    # logged batch goes through pickle, in a writer inside this process.
     from rerun._baseclasses import ComponentDescriptor, DescribedComponentBatch
 
     class Batch:

@@ -114,8 +114,8 @@ def _online_choices(res: FrameResult) -> list[dict]:
 
 
 class Rows:
-    """Table rows added one at a time, held as polars chunks of `chunk` rows (a dict per row was
-    ~0.6 KB: a long run's frames table alone grew a 10k-frame run by tens of MB)."""
+    """Table rows added one at a time, held as polars chunks of `chunk` rows (a dict per row takes
+    ~0.6 KB: held as dicts, a 10k-frame run's frames table alone would take tens of MB)."""
 
     def __init__(self, schema: dict, chunk: int = 2000):
         self.schema, self.chunk = schema, chunk
@@ -188,7 +188,7 @@ class RunTables:
 def final_choices(slam: ObjectSlam, chunk: int = 20_000) -> pl.DataFrame:
     """Every observation's components with active_online (as recorded: a view the hybrid back end
     held back gets it when it is added), active_final and mahalanobis (to the final estimate).
-    Built in column chunks: a long run has millions of rows (a dict each was ~0.6 KB)."""
+    Built in column chunks: a long run has millions of rows (a dict each would take ~0.6 KB)."""
     cams, lms = slam.cameras(), slam.landmarks()
     frames: list[pl.DataFrame] = []
     cols: dict[str, list] = {k: [] for k in CHOICE_SCHEMA if k != "backend"}
