@@ -184,59 +184,81 @@ def _schedule(opt, cfg: TrainConfig, steps_per_epoch: int):
     raise ValueError(f"unknown schedule {cfg.schedule!r}; choose step or cosine")
 
 
-def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, export: Path | None = None) -> Path:
-    import torch
-    from tqdm import tqdm
+@dataclass
+class TrainingData:
+    """What a training run reads: its classes and their models, and where an epoch's items come from."""
 
+    classes: list[str]
+    models: dict
+    cache: dict | None = None  # crop input: the training crops
+    held: dict | None = None  # crop input: held-out crops, scored after every epoch
+    scenes: object | None = None  # built-in scene, image input: fresh random renders (RandomScenes)
+    frames: list | None = None  # real frames (--real-frames), image input
+
+    def epoch_items(self, cfg: TrainConfig, epoch: int, rng: np.random.Generator):
+        """This epoch's items: crop indices (crop input) or Samples (image input)."""
+        n = cfg.samples_per_epoch
+        if cfg.input == "crop":
+            size = len(self.cache["cls"])
+            order = rng.choice(size, min(n, size), replace=n > size)
+            if n > len(order):
+                order = np.concatenate([order, rng.choice(size, n - len(order))])
+            return order
+        if self.frames is None:
+            return list(self.scenes.samples(n, offset=epoch * n * 4))
+        return [self.frames[i] for i in rng.permutation(len(self.frames))[:n]]
+
+
+def training_data(cfg: TrainConfig, progress: bool) -> TrainingData:
+    """The built-in scene's renders, renders of a folder of meshes, or a YCB-Video root's annotated
+    frames (--real-frames); crop input renders its crops once into OUT/cache (reused by --resume)."""
     from workbench.frontends.mhpe.data import RandomScenes, build_crop_cache, crops_of_samples, ycbv_samples
-    from workbench.frontends.mhpe.frontend import cpu_has_bf16
-    from workbench.frontends.mhpe.loss import soft_weight_loss, weight_loss, wta_loss
-    from workbench.frontends.mhpe.model import MHPEConfig, MHPENet, export_weights, load_checkpoint, save_checkpoint
 
-    torch.manual_seed(cfg.seed)
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    device = "cuda" if torch.cuda.is_available() else "cpu"
-    fast = cfg.fast and device == "cpu" and cpu_has_bf16()
-    out = Path(cfg.out)
-    crop = cfg.input == "crop"
-    cache = held = None
+    out, crop = Path(cfg.out), cfg.input == "crop"
+
+    def caches(meshes: Path | None) -> tuple[dict, dict | None]:
+        train_crops = build_crop_cache(out / "cache" / f"train-seed{cfg.seed}", cfg.seed, cfg.cache_views, cfg.crop_size, cfg.jitter, cfg.render_workers, progress, meshes)
+        if not cfg.eval_views:
+            return train_crops, None
+        return train_crops, build_crop_cache(out / "cache" / f"heldout-seed{cfg.eval_seed}", cfg.eval_seed, cfg.eval_views, cfg.crop_size, 0.0, 1, progress, meshes)
+
     if cfg.dataset == "synthetic":
         source = RandomScenes(cfg.seed)
-        classes, models = source.classes, source.models
-        fixed = None
+        data = TrainingData(source.classes, source.models, scenes=source)
         if crop:
-            cache = build_crop_cache(out / "cache" / f"train-seed{cfg.seed}", cfg.seed, cfg.cache_views, cfg.crop_size, cfg.jitter, cfg.render_workers, progress)
-            if cfg.eval_views:
-                held = build_crop_cache(out / "cache" / f"heldout-seed{cfg.eval_seed}", cfg.eval_seed, cfg.eval_views, cfg.crop_size, 0.0, 1, progress)
-    elif not cfg.real_frames:
+            data.cache, data.held = caches(None)
+        return data
+    if not cfg.real_frames:
         from workbench.frontends.mhpe.scenes import load_training_models
 
         classes, models = load_training_models(Path(cfg.dataset))
-        fixed = None
         if not crop:
             raise ValueError("renders of meshes train the crop input only (--input crop)")
-        cache = build_crop_cache(out / "cache" / f"train-seed{cfg.seed}", cfg.seed, cfg.cache_views, cfg.crop_size, cfg.jitter, cfg.render_workers, progress, Path(cfg.dataset))
-        if cfg.eval_views:
-            held = build_crop_cache(out / "cache" / f"heldout-seed{cfg.eval_seed}", cfg.eval_seed, cfg.eval_views, cfg.crop_size, 0.0, 1, progress, Path(cfg.dataset))
-    else:
-        fixed, classes, models = ycbv_samples(Path(cfg.dataset))
-        from workbench.objects import load_models
+        data = TrainingData(classes, models)
+        data.cache, data.held = caches(Path(cfg.dataset))
+        return data
+    from workbench.objects import load_models
 
-        models = {**load_models(Path(cfg.dataset) / "models", classes, load_mesh=False), **models}
-        if not fixed:
-            raise SystemExit(f"error: {cfg.dataset}: no annotated frames to train on")
-        if crop:  # the root's frames are few: their crops live in memory, boxes jittered once
-            cache = crops_of_samples(fixed, cfg.crop_size, cfg.jitter, np.random.default_rng(cfg.seed))
-    points, symmetric, diameters = class_tensors(models, classes, cfg.points, cfg.seed)
-    points = points.to(device)
-    diam_t = torch.tensor(diameters, device=device)
-    ckpt = out / "last.ckpt"
-    start, history = 0, []
+    fixed, classes, models = ycbv_samples(Path(cfg.dataset))
+    models = {**load_models(Path(cfg.dataset) / "models", classes, load_mesh=False), **models}
+    if not fixed:
+        raise SystemExit(f"error: {cfg.dataset}: no annotated frames to train on")
+    data = TrainingData(classes, models, frames=fixed)
+    if crop:  # the root's frames are few: their crops live in memory, boxes jittered once
+        data.cache = crops_of_samples(fixed, cfg.crop_size, cfg.jitter, np.random.default_rng(cfg.seed))
+    return data
+
+
+def build_model(cfg: TrainConfig, classes: list[str], diameters: list[float], resume: bool):
+    """(model, checkpoint state or None, first epoch, history): a new network, the one being
+    fine-tuned (--finetune-weights) or OUT/last.ckpt's (--resume)."""
+    from workbench.frontends.mhpe.model import MHPEConfig, MHPENet, load_checkpoint
+
+    ckpt = Path(cfg.out) / "last.ckpt"
     mcfg = MHPEConfig(cfg.n_hypotheses, classes, diameters, image_scale=cfg.image_scale, trunk=cfg.trunk, input=cfg.input,
-                      crop_size=cfg.crop_size, depth=cfg.depth, allocentric=cfg.allocentric, weight_branch=cfg.weight_branch)
-    state = None
-    if cfg.finetune_weights:  # the weight branch reads detached features: training it alone leaves every pose as it was
+                      crop_size=cfg.crop_size, depth=cfg.depth, allocentric=cfg.allocentric, weight_branch=cfg.weight_branch)  # fmt: skip
+    base = None
+    if cfg.finetune_weights:
         base, _ = load_checkpoint(Path(cfg.finetune_weights), expect_n=cfg.n_hypotheses)
         if base.config.classes != classes or not base.config.weight_branch:
             raise ValueError(f"{cfg.finetune_weights}: its classes are not this data's, or it has no weight branch")
@@ -245,95 +267,165 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, export:
         model, state = load_checkpoint(ckpt, expect_n=cfg.n_hypotheses)
         if model.config != mcfg:
             raise SystemExit(f"error: {ckpt} was trained with another model config; train into another --out or drop --resume")
-        start, history = state["epoch"], state["train_config"].get("history", [])
-    elif cfg.finetune_weights:
-        model = base
-    else:
-        model = MHPENet(mcfg, pretrained=cfg.pretrained)
+        return model, state, state["epoch"], state["train_config"].get("history", [])
+    return (base if base is not None else MHPENet(mcfg, pretrained=cfg.pretrained)), None, 0, []
+
+
+def trainable_parameters(model, cfg: TrainConfig, device: str) -> list:
+    """Puts the model in training mode on `device`; returns what the optimiser moves."""
     model.to(device).train()
-    params = list(model.parameters())
-    if cfg.finetune_weights:
-        model.eval()  # batch-norm statistics stay as trained
-        for q in params:
-            q.requires_grad_(False)
-        params = list(model.weight.parameters())
-        for q in params:
-            q.requires_grad_(True)
-    if fast:
-        model = model.to(memory_format=torch.channels_last)
-    opt = torch.optim.Adam(params, lr=cfg.lr)
-    n_items = cfg.samples_per_epoch
-    steps_per_epoch = -(-n_items // cfg.batch)
-    sched, sched_unit = _schedule(opt, cfg, steps_per_epoch)
-    if state is not None:
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-    sym = (symmetric if cfg.adds_symmetric else torch.zeros_like(symmetric)).to(device)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
-    threshold = threshold_for(cfg.dataset)
-    unit = "crop" if crop else "image"
-    for epoch in range(start, cfg.epochs):
-        rng = np.random.default_rng([cfg.seed, epoch])
-        if crop:
-            order = rng.choice(len(cache["cls"]), min(n_items, len(cache["cls"])), replace=n_items > len(cache["cls"]))
-            if n_items > len(order):
-                order = np.concatenate([order, rng.choice(len(cache["cls"]), n_items - len(order))])
-        elif fixed is None:
-            samples = list(source.samples(n_items, offset=epoch * n_items * 4))
-        else:
-            samples = [fixed[i] for i in rng.permutation(len(fixed))[:n_items]]
-        bar = tqdm(total=n_items, desc=f"epoch {epoch + 1}/{cfg.epochs}", unit=unit, disable=not progress, dynamic_ncols=True, mininterval=5)
-        losses, wlosses, wins = [], [], np.zeros(cfg.n_hypotheses, dtype=int)
+    if not cfg.finetune_weights:
+        return list(model.parameters())
+    # the weight branch reads detached features: training it alone leaves every pose as it was
+    model.eval()  # batch-norm statistics stay as trained
+    for q in model.parameters():
+        q.requires_grad_(False)
+    params = list(model.weight.parameters())
+    for q in params:
+        q.requires_grad_(True)
+    return params
+
+
+@dataclass
+class ClassTensors:
+    """Per class, on the training device: model points for the loss, ADD-S flags, diameters."""
+
+    points: object  # (K, P, 3)
+    symmetric: object  # (K,) bool: ADD-S in the loss (all False without --adds-symmetric)
+    diameters: object  # (K,)
+
+
+@dataclass
+class Training:
+    """A training run's state between steps: the data, the model and its optimiser."""
+
+    cfg: TrainConfig
+    data: TrainingData
+    tensors: ClassTensors
+    model: object
+    opt: object
+    sched: object
+    sched_unit: str  # "step" or "epoch": when the scheduler steps
+    device: str
+    fast: bool  # bf16 autocast
+
+    def forward(self, batch, rng: np.random.Generator):
+        """The batch's hypotheses (q, t, weight logits), its ground truth (cls, R, t), points,
+        ADD-S flags and the count of crops or images."""
+        import torch
+
+        c, T = self.cfg, self.tensors
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.fast):
+            if c.input == "crop":
+                rgb, depth, boxes, size, cls, K, R, t = crop_batch(self.data.cache, batch, self.device, rng)
+                q, tr, logits = self.model.forward_crops(rgb, depth, boxes, size, cls, K)
+                return q, tr, logits, cls, R, t, T.points[cls], T.symmetric[cls], len(cls)
+            imgs, boxes, bidx, cls, K, R, t, pts, sy, depth = collate(batch, self.data.classes, T.points, T.symmetric, self.device)
+            q, tr, logits = self.model(imgs, boxes, bidx, cls, K, depth)
+            return q, tr, logits, cls, R, t, pts, sy, len(imgs)
+
+    def step(self, batch, rng: np.random.Generator) -> tuple[float, float | None, np.ndarray, int]:
+        """One optimiser step: WTA loss, weight loss (None without a weight branch), winners, count."""
+        from workbench.frontends.mhpe.loss import soft_weight_loss, weight_loss, wta_loss
+
+        c = self.cfg
+        q, tr, logits, cls, R, t, pts, sy, count = self.forward(batch, rng)
+        scale = self.tensors.diameters[cls] if c.loss_scale == "diameter" else None
+        loss, winner, err = wta_loss(q.float(), tr.float(), R, t, pts, sy, c.relax, scale)
+        total, wl = loss, None
+        if logits is not None:
+            if c.weight_target == "soft":
+                wl = soft_weight_loss(logits, err / scale[:, None] if scale is not None else err, c.weight_temperature)
+            else:
+                wl = weight_loss(logits, winner)
+            total = wl if c.finetune_weights else loss + wl
+        self.opt.zero_grad()
+        total.backward()
+        self.opt.step()
+        if self.sched_unit == "step":
+            self.sched.step()
+        return loss.item(), None if wl is None else wl.item(), winner.cpu().numpy(), count
+
+    def epoch(self, epoch: int, progress: bool) -> dict:
+        """One pass over the epoch's items; its history entry (loss, branch wins, speed)."""
+        from tqdm import tqdm
+
+        c, n_items = self.cfg, self.cfg.samples_per_epoch
+        unit = "crop" if c.input == "crop" else "image"
+        rng = np.random.default_rng([c.seed, epoch])
+        items = self.data.epoch_items(c, epoch, rng)
+        bar = tqdm(total=n_items, desc=f"epoch {epoch + 1}/{c.epochs}", unit=unit, disable=not progress, dynamic_ncols=True, mininterval=5)
+        losses, wlosses, wins = [], [], np.zeros(c.n_hypotheses, dtype=int)
         t0 = time.perf_counter()
-        for i in range(0, n_items, cfg.batch):
-            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=fast):
-                if crop:
-                    rgb, depth, boxes, size, cls, K, R, t = crop_batch(cache, order[i : i + cfg.batch], device, rng)
-                    q, tr, logits = model.forward_crops(rgb, depth, boxes, size, cls, K)
-                    sy, pts, count = sym[cls], points[cls], len(cls)
-                else:
-                    imgs, boxes, bidx, cls, K, R, t, pts, sy, depth = collate(samples[i : i + cfg.batch], classes, points, sym, device)
-                    q, tr, logits = model(imgs, boxes, bidx, cls, K, depth)
-                    count = len(imgs)
-            scale = diam_t[cls] if cfg.loss_scale == "diameter" else None
-            loss, winner, err = wta_loss(q.float(), tr.float(), R, t, pts, sy, cfg.relax, scale)
-            total = loss
-            if logits is not None:
-                if cfg.weight_target == "soft":
-                    wl = soft_weight_loss(logits, err / scale[:, None] if scale is not None else err, cfg.weight_temperature)
-                else:
-                    wl = weight_loss(logits, winner)
-                total = wl if cfg.finetune_weights else loss + wl
-                wlosses.append(wl.item())
-            opt.zero_grad()
-            total.backward()
-            opt.step()
-            if sched_unit == "step":
-                sched.step()
-            losses.append(loss.item())
-            wins += np.bincount(winner.cpu().numpy(), minlength=cfg.n_hypotheses)
+        for i in range(0, n_items, c.batch):
+            loss, wl, winner, count = self.step(items[i : i + c.batch], rng)
+            losses.append(loss)
+            if wl is not None:
+                wlosses.append(wl)
+            wins += np.bincount(winner, minlength=c.n_hypotheses)
             bar.update(count)
-            bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}", lr=f"{opt.param_groups[0]['lr']:.1e}", refresh=False)
+            bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}", lr=f"{self.opt.param_groups[0]['lr']:.1e}", refresh=False)
         bar.close()
-        if sched_unit == "epoch":
-            sched.step()
+        if self.sched_unit == "epoch":
+            self.sched.step()
         secs = time.perf_counter() - t0
         entry = {"epoch": epoch + 1, "loss": float(np.mean(losses)), "wins": wins.tolist(), "seconds": secs, f"{unit}s_per_second": n_items / secs}
         if wlosses:
             entry["weight_loss"] = float(np.mean(wlosses))
-        if held is not None:
-            entry["held_out"] = held_out_scores(model, held, points, sym, threshold, device, fast)
+        return entry
+
+
+def _epoch_line(entry: dict, threshold: float, unit: str) -> str:
+    ho = entry.get("held_out")
+    extra = f", held-out median best ADD {ho['median_best_add_m']:.3f} m, ADD AUC {ho['add_auc']:.1f} / ADD-S AUC {ho['adds_auc']:.1f} at {threshold:g} m" if ho else ""
+    return (f"epoch {entry['epoch']}: loss {entry['loss']:.4f}, branch wins {entry['wins']}{extra}, {entry['seconds']:.0f} s "
+            f"({entry[f'{unit}s_per_second']:.1f} {unit}s/s)")  # fmt: skip
+
+
+def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, export: Path | None = None) -> Path:
+    """Train (or resume, or fine-tune the weight branch) as `cfg` says; writes OUT/last.ckpt after
+    every epoch and the weights file at the end. Returns the checkpoint's path."""
+    import torch
+    from tqdm import tqdm
+
+    from workbench.frontends.mhpe.frontend import cpu_has_bf16
+    from workbench.frontends.mhpe.model import export_weights, save_checkpoint
+
+    torch.manual_seed(cfg.seed)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    fast = cfg.fast and device == "cpu" and cpu_has_bf16()
+    out, ckpt = Path(cfg.out), Path(cfg.out) / "last.ckpt"
+    data = training_data(cfg, progress)
+    points, symmetric, diameters = class_tensors(data.models, data.classes, cfg.points, cfg.seed)
+    model, state, start, history = build_model(cfg, data.classes, diameters, resume)
+    params = trainable_parameters(model, cfg, device)
+    if fast:
+        model = model.to(memory_format=torch.channels_last)
+    opt = torch.optim.Adam(params, lr=cfg.lr)
+    sched, sched_unit = _schedule(opt, cfg, -(-cfg.samples_per_epoch // cfg.batch))
+    if state is not None:
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+    sym = (symmetric if cfg.adds_symmetric else torch.zeros_like(symmetric)).to(device)
+    tensors = ClassTensors(points.to(device), sym, torch.tensor(diameters, device=device))
+    run = Training(cfg, data, tensors, model, opt, sched, sched_unit, device, fast)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(asdict(cfg), indent=2))
+    threshold = threshold_for(cfg.dataset)
+    for epoch in range(start, cfg.epochs):
+        entry = run.epoch(epoch, progress)
+        if data.held is not None:
+            entry["held_out"] = held_out_scores(model, data.held, tensors.points, sym, threshold, device, fast)
         history.append(entry)
         save_checkpoint(ckpt, model, opt, sched, epoch + 1, {**asdict(cfg), "history": history})
         (out / "history.json").write_text(json.dumps(history, indent=2))
         if progress:
-            ho = entry.get("held_out")
-            extra = f", held-out median best ADD {ho['median_best_add_m']:.3f} m, ADD AUC {ho['add_auc']:.1f} / ADD-S AUC {ho['adds_auc']:.1f} at {threshold:g} m" if ho else ""
-            tqdm.write(f"epoch {epoch + 1}: loss {entry['loss']:.4f}, branch wins {wins.tolist()}{extra}, {secs:.0f} s ({entry[f'{unit}s_per_second']:.1f} {unit}s/s)")
+            tqdm.write(_epoch_line(entry, threshold, "crop" if cfg.input == "crop" else "image"))
     target = Path(export) if export else out / "model.pt"
     export_weights(target, model.cpu().to(memory_format=torch.contiguous_format), {"train_config": asdict(cfg), "history": history},
-                   class_points=mesh_points(models, classes, cfg.seed))  # fmt: skip
+                   class_points=mesh_points(data.models, data.classes, cfg.seed))  # fmt: skip
     return ckpt
 
 
