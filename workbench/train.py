@@ -193,7 +193,7 @@ class TrainingData:
     cache: dict | None = None  # crop input: the training crops
     held: dict | None = None  # crop input: held-out crops, scored after every epoch
     scenes: object | None = None  # built-in scene, image input: fresh random renders (RandomScenes)
-    frames: list | None = None  # real frames (--real-frames), image input
+    frames: list | None = None  # real frames (--real-frames): the image input's items, the crop input's source
 
     def epoch_items(self, cfg: TrainConfig, epoch: int, rng: np.random.Generator):
         """This epoch's items: crop indices (crop input) or Samples (image input)."""

@@ -167,64 +167,75 @@ class MeshScenes:
 
     def samples(self, count: int, offset: int = 0) -> Iterator:
         """`count` Samples; the same (seed, offset) gives the same samples."""
-        from workbench.frontends.mhpe.data import Sample
-
-        K = self.intrinsics
         made, scene = 0, offset // self.views_per_scene
         r = self.renderer()
         while made < count:
-            rng = np.random.default_rng([self.seed, scene, 11])
+            rng = np.random.default_rng([self.seed, scene, 11])  # one stream per scene: a scene's views follow from its index
             layout = self._layout(rng)
-            r.clear()
-            table = trimesh.creation.box(extents=(3.0 * self.scale, 3.0 * self.scale, 0.02))
-            r.add_mesh(table, make_pose(np.eye(3), np.array([0, 0, -0.0101])), (255, 255, 255), 0,
-                       vertex_colors=pattern_colors(rng, face_corners(table), 0.5 * self.scale))  # fmt: skip
-            for _ in range(int(rng.integers(*self.cfg.distractors) if self.cfg.distractors[1] > 0 else 0)):
-                dm = _distractor(rng, 0.12 * self.scale)
-                xy = rng.uniform(-1.6 * self.cfg.table_radius, 1.6 * self.cfg.table_radius, 2) * self.scale
-                zmin = np.asarray(dm.vertices)[:, 2].min()
-                r.add_mesh(dm, make_pose(_rot_z(rng.uniform(0, 6.3)), np.array([xy[0], xy[1], -zmin])), (255, 255, 255), 0,
-                           vertex_colors=pattern_colors(rng, face_corners(dm), 0.1 * self.scale))  # fmt: skip
-            for label, (name, T_wo) in enumerate(layout, start=1):
-                m = self.models[name]
-                r.add_mesh(m.mesh, T_wo, (255, 255, 255), label, vertex_colors=pattern_colors(rng, self._corners[name], m.diameter))
+            self._stage(r, rng, layout)
             for _ in range(self.views_per_scene):
-                dist = rng.uniform(*self.cfg.distance) * self.scale
-                el = np.deg2rad(rng.uniform(*self.cfg.elevation_deg))
-                az = rng.uniform(0, 2 * np.pi)
-                target = np.array([*rng.uniform(-0.6, 0.6, 2) * self.cfg.table_radius, rng.uniform(0.0, 0.1)]) * self.scale
-                eye = target + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-                T_wc = look_at(eye, target)
-                T_wc = T_wc @ make_pose(_rot_z(rng.normal(0, 0.15)), np.zeros(3))  # camera roll
-                light = rng.normal(size=3) + np.array([0, 0, 1.5])
-                rgb, depth, lab = r.render(T_wc, background=(0, 0, 0), light_dir_c=light, ambient=float(rng.uniform(0.2, 0.7)))
-                rgb = _photometric(rgb, lab, depth, rng)
-                T_cw = np.linalg.inv(T_wc)
-                boxes, cls, Rs, ts, names = [], [], [], [], []
-                for label, (name, T_wo) in enumerate(layout, start=1):
-                    ys, xs = np.nonzero(lab == label)
-                    if len(xs) < self.cfg.min_pixels:
-                        continue
-                    T_co = T_cw @ T_wo
-                    x1, y1, x2, y2 = whole_box(K, self._points[name], T_co)
-                    if x2 - x1 < 8 or y2 - y1 < 8:
-                        continue
-                    if rng.uniform() < 0.3:  # BOP readers give the visible box (bbox_visib): learn both
-                        x1, y1, x2, y2 = xs.min(), ys.min(), xs.max() + 1, ys.max() + 1
-                    boxes.append([x1, y1, x2, y2])
-                    cls.append(self.classes.index(name))
-                    Rs.append(T_co[:3, :3])
-                    ts.append(T_co[:3, 3])
-                    names.append(name)
-                if not boxes:
+                sample = self._view(r, rng, layout)
+                if sample is None:
                     continue
-                d = sensor_depth(depth, rng, K)
-                yield Sample(rgb, np.asarray(boxes, np.float32), np.asarray(cls), np.asarray(Rs), np.asarray(ts),
-                             np.array([K.fx, K.fy, K.cx, K.cy], np.float32), names, d)  # fmt: skip
+                yield sample
                 made += 1
                 if made >= count:
                     break
             scene += 1
+
+    def _stage(self, r, rng: np.random.Generator, layout: list) -> None:
+        """The scene into the renderer: a patterned table, random distractors, the objects."""
+        r.clear()
+        table = trimesh.creation.box(extents=(3.0 * self.scale, 3.0 * self.scale, 0.02))
+        r.add_mesh(table, make_pose(np.eye(3), np.array([0, 0, -0.0101])), (255, 255, 255), 0,
+                   vertex_colors=pattern_colors(rng, face_corners(table), 0.5 * self.scale))  # fmt: skip
+        for _ in range(int(rng.integers(*self.cfg.distractors) if self.cfg.distractors[1] > 0 else 0)):
+            dm = _distractor(rng, 0.12 * self.scale)
+            xy = rng.uniform(-1.6 * self.cfg.table_radius, 1.6 * self.cfg.table_radius, 2) * self.scale
+            zmin = np.asarray(dm.vertices)[:, 2].min()
+            r.add_mesh(dm, make_pose(_rot_z(rng.uniform(0, 6.3)), np.array([xy[0], xy[1], -zmin])), (255, 255, 255), 0,
+                       vertex_colors=pattern_colors(rng, face_corners(dm), 0.1 * self.scale))  # fmt: skip
+        for label, (name, T_wo) in enumerate(layout, start=1):
+            m = self.models[name]
+            r.add_mesh(m.mesh, T_wo, (255, 255, 255), label, vertex_colors=pattern_colors(rng, self._corners[name], m.diameter))
+
+    def _view(self, r, rng: np.random.Generator, layout: list):
+        """One random view of the staged scene as a Sample, or None where no object is seen well enough."""
+        from workbench.frontends.mhpe.data import Sample
+
+        cfg, K = self.cfg, self.intrinsics
+        dist = rng.uniform(*cfg.distance) * self.scale
+        el = np.deg2rad(rng.uniform(*cfg.elevation_deg))
+        az = rng.uniform(0, 2 * np.pi)
+        target = np.array([*rng.uniform(-0.6, 0.6, 2) * cfg.table_radius, rng.uniform(0.0, 0.1)]) * self.scale
+        eye = target + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        T_wc = look_at(eye, target)
+        T_wc = T_wc @ make_pose(_rot_z(rng.normal(0, 0.15)), np.zeros(3))  # camera roll
+        light = rng.normal(size=3) + np.array([0, 0, 1.5])
+        rgb, depth, lab = r.render(T_wc, background=(0, 0, 0), light_dir_c=light, ambient=float(rng.uniform(0.2, 0.7)))
+        rgb = _photometric(rgb, lab, depth, rng)
+        T_cw = np.linalg.inv(T_wc)
+        boxes, cls, Rs, ts, names = [], [], [], [], []
+        for label, (name, T_wo) in enumerate(layout, start=1):
+            ys, xs = np.nonzero(lab == label)
+            if len(xs) < cfg.min_pixels:
+                continue
+            T_co = T_cw @ T_wo
+            x1, y1, x2, y2 = whole_box(K, self._points[name], T_co)
+            if x2 - x1 < 8 or y2 - y1 < 8:
+                continue
+            if rng.uniform() < 0.3:  # BOP readers give the visible box (bbox_visib): learn both
+                x1, y1, x2, y2 = xs.min(), ys.min(), xs.max() + 1, ys.max() + 1
+            boxes.append([x1, y1, x2, y2])
+            cls.append(self.classes.index(name))
+            Rs.append(T_co[:3, :3])
+            ts.append(T_co[:3, 3])
+            names.append(name)
+        if not boxes:
+            return None
+        d = sensor_depth(depth, rng, K)
+        return Sample(rgb, np.asarray(boxes, np.float32), np.asarray(cls), np.asarray(Rs), np.asarray(ts),
+                      np.array([K.fx, K.fy, K.cx, K.cy], np.float32), names, d)  # fmt: skip
 
     def release(self) -> None:
         if self._renderer is not None:
