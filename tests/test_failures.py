@@ -46,9 +46,47 @@ def test_cli_lists_failures_with_the_command_that_opens_each(default_run):
 
 def test_cli_errors_name_the_problem(tmp_path, default_run):
     p = _cli(tmp_path)
-    assert p.returncode == 2 and "hypotheses.parquet: missing" in p.stderr
+    assert p.returncode == 2 and "not a finished run folder (hypotheses.parquet is missing)" in p.stderr
     p = _cli(default_run, "--backend", "hybrid")
-    assert p.returncode == 2 and "back end 'hybrid' did not run" in p.stderr
+    assert p.returncode == 2 and "back end 'hybrid' did not run" in p.stderr and "--backend" in p.stderr
+    assert "Traceback" not in p.stderr and p.stderr.count("\n") == 1
+
+
+def _small_run(folder):
+    """The tables failures reads, by hand: one observation of two branches, max-mixture keeps #0."""
+    import json
+
+    folder.mkdir()
+    key = {"frame": [0, 0], "object": ["mug", "mug"], "hypothesis": [0, 1]}
+    pl.DataFrame({**key, "adds_m": [0.01, 0.5], "add_s_m": [0.01, 0.5]}).write_parquet(folder / "hypotheses.parquet")
+    pl.DataFrame({"backend": ["max-mixture"] * 2, **key, "active_online": [True, False], "active_final": [True, False], "mahalanobis": [0.1, 3.0]}).write_parquet(
+        folder / "choices.parquet")  # fmt: skip
+    (folder / "summary.json").write_text(json.dumps({"backends": {"max-mixture": {}}, "object_scale": 1.0}))
+    return folder
+
+
+@pytest.mark.parametrize("damage, says", [
+    ("no folder", "no such folder; give failures a run folder written by python -m workbench.process"),
+    ("corrupt table", "choices.parquet: not a readable parquet table"),
+    ("no column", "hypotheses.parquet: no column add_s_m"),
+    ("corrupt summary", "summary.json: not a readable run summary"),
+])  # fmt: skip
+def test_a_bad_run_folder_is_one_line_and_exit_code_2(tmp_path, capsys, damage, says):
+    from workbench.failures import main
+
+    run = _small_run(tmp_path / "r")
+    assert main([str(run)]) == 0 and "1 observations" in capsys.readouterr().out  # the folder is fine before the damage
+    if damage == "no folder":
+        run = tmp_path / "nowhere"
+    elif damage == "corrupt table":
+        (run / "choices.parquet").write_bytes((run / "choices.parquet").read_bytes()[:100])
+    elif damage == "no column":
+        pl.read_parquet(run / "hypotheses.parquet").drop("add_s_m").write_parquet(run / "hypotheses.parquet")
+    else:
+        (run / "summary.json").write_text("{not json")
+    assert main([str(run)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1 and says in err, err
 
 
 @pytest.mark.skipif(viewer.available() is not None, reason=f"no headless viewer: {viewer.available()}")

@@ -15,3 +15,8 @@ class InputError(WorkbenchError, ValueError):
 
 class OutputError(WorkbenchError, OSError):
     """The run's outputs cannot be written (not a folder, not writable, disk full)."""
+
+
+class RunFolderError(InputError):
+    """A run folder that a reader of runs (evaluate, failures) cannot use: missing, not a finished
+    run, or a table in it unreadable or without a column it needs."""

@@ -36,14 +36,15 @@ import polars as pl
 from workbench import runlock
 from workbench.bop_metrics import MSPD_THRESHOLDS_PX, MSSD_THRESHOLD_FRACTIONS, mspd_batch, mspd_recall, mssd_batch, mssd_recall, symmetry_transformations
 from workbench.datasets import Dataset, open_dataset
-from workbench.errors import WorkbenchError
+from workbench.errors import InputError, OutputError, RunFolderError, WorkbenchError
 from workbench.geometry import make_pose, quat_to_matrix
-from workbench.layout import RunFolder
+from workbench.layout import RunFolder, finished_run, object_scale, one_line, read_summary, read_table
 from workbench.metrics import add_error, auc, scaled_threshold
 from workbench.objects import symmetry_for
-from workbench.records import CameraIntrinsics, ObjectModel, SkippedFrame
+from workbench.records import POSE_COLUMNS, QUATERNION_COLUMNS, TRANSLATION_COLUMNS, CameraIntrinsics, ObjectModel, SkippedFrame
 
-POSE_COLUMNS = ("qw", "qx", "qy", "qz", "tx", "ty", "tz")
+HYPOTHESIS_COLUMNS = ("frame", "object", "hypothesis", "add_m", "adds_m")  # what every score needs
+ANNOTATION_COLUMNS = ("frame", "object")
 REBUILD_HINT = "give the run's --dataset, --models and --trajectory; an interrupted built-in run cannot be rebuilt"
 
 
@@ -115,18 +116,19 @@ def run_ground_truth(folder: Path, frames: set[int], dataset: str | None = None,
     dataset's name (with the YCB-Video video, the BOP split and scene), seed and length; `dataset`
     (the root, or 'synthetic'), `models` (synthetic --models) and `trajectory` (--trajectory) what
     it does not record."""
-    summary_file = RunFolder(folder).summary
+    run = RunFolder(folder)
+    summary_file = run.summary
+    if not summary_file.is_file():
+        raise RunFolderError(f"{summary_file} is missing: it names the dataset whose ground truth MSSD / MSPD need")
+    summary = read_summary(run)
     try:
-        summary = json.loads(summary_file.read_text())
         name, seed = str(summary["dataset"]), int(summary["seed"])
         length = int(summary["frames"]) + int(summary["skipped_frames"]["count"])  # a skipped frame still has its index
-    except OSError:
-        raise FileNotFoundError(f"{summary_file} is missing: it names the dataset whose ground truth MSSD / MSPD need") from None
     except (ValueError, KeyError, TypeError) as exc:
-        raise ValueError(f"{summary_file}: not a run summary ({type(exc).__name__}: {exc})") from None
+        raise RunFolderError(f"{summary_file}: not a run summary ({type(exc).__name__}: {one_line(exc)}); run python -m workbench.process again to write it") from None
     spec = dataset or ("synthetic" if name == "synthetic" else None)
     if spec is None:
-        raise ValueError(f"{summary_file}: the run's dataset is {name}: give its root with --dataset to score MSSD / MSPD")
+        raise InputError(f"{summary_file}: the run's dataset is {name}: give its root with --dataset to score MSSD / MSPD")
     where: dict = {}  # which part of the dataset the run read, from its name
     if name.startswith("ycbv/"):
         where["video"] = name.split("/", 1)[1]
@@ -143,12 +145,12 @@ def bop_errors(hyp: pl.DataFrame, annotations: pl.DataFrame, gt: GroundTruth) ->
     keys = annotations.select("frame", "object").unique()
     lost = [(f, o) for f, o in keys.iter_rows() if (f, o) not in gt.poses or o not in gt.models]
     if lost:
-        raise ValueError(f"{gt.source} has no true pose or model of {lost[0][1]} in frame {lost[0][0]} ({len(lost)} annotated objects): "
+        raise InputError(f"{gt.source} has no true pose or model of {lost[0][1]} in frame {lost[0][0]} ({len(lost)} annotated objects): "
                          f"not the run's dataset ({REBUILD_HINT})")
     rows = hyp.join(keys, on=["frame", "object"], how="semi").sort("frame", "object", "hypothesis")
     frames, objects = rows["frame"].to_list(), rows["object"].to_list()
-    R_all = quat_to_matrix(rows.select("qw", "qx", "qy", "qz").to_numpy())
-    t_all = rows.select("tx", "ty", "tz").to_numpy()
+    R_all = quat_to_matrix(rows.select(QUATERNION_COLUMNS).to_numpy())
+    t_all = rows.select(TRANSLATION_COLUMNS).to_numpy()
     table_add = rows["add_m"].cast(pl.Float64).fill_null(np.nan).to_numpy()
     syms = {name: symmetry_transformations(m.symmetry, m.diameter) for name, m in gt.models.items()}
     mssd_m, mspd_px = np.empty(rows.height), np.empty(rows.height)
@@ -158,7 +160,7 @@ def bop_errors(hyp: pl.DataFrame, annotations: pl.DataFrame, gt: GroundTruth) ->
         T_gt, model, R, t = gt.poses[(frame, obj)], gt.models[obj], R_all[a:b], t_all[a:b]
         add = np.array([add_error(make_pose(Rj, tj), T_gt, model.points) for Rj, tj in zip(R, t)])
         if not np.all(np.abs(add - table_add[a:b]) <= 1e-6 * model.diameter):
-            raise ValueError(f"{gt.source} gives {obj} in frame {frame} ADD {np.round(add, 6).tolist()} m, hypotheses.parquet's add_m "
+            raise InputError(f"{gt.source} gives {obj} in frame {frame} ADD {np.round(add, 6).tolist()} m, hypotheses.parquet's add_m "
                              f"{np.round(table_add[a:b], 6).tolist()} m: not the run's dataset, models or frames ({REBUILD_HINT})")
         mssd_m[a:b] = mssd_batch(R, t, T_gt[:3, :3], T_gt[:3, 3], model.points, syms[obj])
         mspd_px[a:b] = mspd_batch(R, t, T_gt[:3, :3], T_gt[:3, 3], gt.cameras[frame].K, model.points, syms[obj])
@@ -175,11 +177,10 @@ def with_bop_scales(errs: pl.DataFrame, gt: GroundTruth) -> pl.DataFrame:
 
 def default_threshold(folder: Path) -> float:
     """PoseCNN's 0.1 m times the run's object scale (summary.json `object_scale`; 1 where absent)."""
-    try:
-        scale = float(json.loads(RunFolder(folder).summary.read_text()).get("object_scale") or 1.0)
-    except (OSError, ValueError):
-        scale = 1.0
-    return scaled_threshold(scale)
+    run = RunFolder(folder)
+    if not run.summary.is_file():  # tables written by hand
+        return scaled_threshold(1.0)
+    return scaled_threshold(object_scale(run, read_summary(run)))
 
 
 def evaluate(folder: Path, threshold: float | None = None, dataset: str | None = None, models: Path | None = None, trajectory: Path | None = None) -> dict:
@@ -187,18 +188,15 @@ def evaluate(folder: Path, threshold: float | None = None, dataset: str | None =
     made (`process` arguments), to rebuild its ground truth for MSSD / MSPD; given, a ground
     truth that cannot be rebuilt or is not the run's is an error, not a note."""
     folder = Path(folder)
-    runlock.refuse_if_running(folder, "evaluate")  # its tables are written at its end: now they are another run's or none
-    run = RunFolder(folder)
-    for f in (run.hypotheses, run.annotations):
-        if not f.is_file():
-            raise FileNotFoundError(f"{f} is missing: evaluate a run folder written by python -m workbench.process")
-    hyp = pl.read_parquet(run.hypotheses)
-    ann = pl.read_parquet(run.annotations)
+    runlock.refuse_if_running(folder, "evaluate")  # a running run writes its tables at its end: until then they are an earlier run's or none
+    run = finished_run(folder, "evaluate", ("hypotheses", "annotations"))
+    hyp = read_table(run.hypotheses, HYPOTHESIS_COLUMNS)
+    ann = read_table(run.annotations, ANNOTATION_COLUMNS)
     if hyp.filter(pl.col("add_m").is_not_null()).height == 0:
-        raise ValueError(f"{folder}: no hypothesis has a ground-truth error (a dataset without ground truth cannot be evaluated)")
+        raise InputError(f"{folder}: no hypothesis has a ground-truth error (add_m): a run on a dataset without ground truth cannot be evaluated")
     threshold = default_threshold(folder) if threshold is None else float(threshold)
     if not threshold > 0:
-        raise ValueError(f"threshold must be > 0 m, got {threshold}")
+        raise InputError(f"threshold must be > 0 m, got {threshold}: give the AUC threshold in metres (PoseCNN's is 0.1 at YCB-Video size)")
     gt, unavailable = None, None
     # ADD or ADD-S per object was decided once, from the model's symmetry, when the run wrote its
     # tables (add_s_m; annotations' adds): read, never decided again here
@@ -206,13 +204,15 @@ def evaluate(folder: Path, threshold: float | None = None, dataset: str | None =
     try:
         missing = [c for c in POSE_COLUMNS if c not in hyp.columns]
         if missing:
-            raise ValueError(f"{folder / 'hypotheses.parquet'} has no pose columns {', '.join(missing)}")
+            raise RunFolderError(f"{run.hypotheses} has no pose columns {', '.join(missing)}")
         gt = run_ground_truth(folder, set(ann["frame"].unique().to_list()), dataset, models, trajectory)
         errs, n = error_table(hyp.join(bop_errors(hyp, ann, gt), on=["frame", "object", "hypothesis"], how="left"), ann, ("mssd_m", "mspd_px", *own))
         errs = with_bop_scales(errs, gt)
     except (OSError, ValueError, WorkbenchError) as exc:
         if dataset is not None or models is not None or trajectory is not None:
-            raise
+            if isinstance(exc, WorkbenchError):
+                raise
+            raise InputError(f"MSSD / MSPD: the run's ground truth could not be rebuilt ({type(exc).__name__}: {one_line(exc)}); {REBUILD_HINT}") from exc
         gt, unavailable = None, str(exc)  # the ADD / ADD-S scores do not need it
         errs, n = error_table(hyp, ann, own)
     if not own:  # a table written by hand: ADD-S by the class's name
@@ -278,15 +278,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--models", type=Path, help="MSSD / MSPD: the models the built-in scene ran with (process --models)")
     p.add_argument("--trajectory", type=Path, help="MSSD / MSPD: the ground-truth trajectory a YCB-Video run used (process --trajectory)")
     a = p.parse_args(argv)
+    out = RunFolder(a.run).evaluation
     try:
         r = evaluate(a.run, a.threshold, a.dataset, a.models, a.trajectory)
-    except (FileNotFoundError, ValueError, WorkbenchError) as exc:
+        print_table(r)
+        write_evaluation(out, r)
+    except WorkbenchError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print_table(r)
-    RunFolder(a.run).evaluation.write_text(json.dumps(r, indent=2))
-    print(f"wrote {RunFolder(a.run).evaluation}")
+    print(f"wrote {out}")
     return 0
+
+
+def write_evaluation(path: Path, result: dict) -> None:
+    try:
+        path.write_text(json.dumps(result, indent=2))
+    except OSError as exc:
+        raise OutputError(f"cannot write {path} ({exc.strerror or exc}): the run folder must be writable") from None
 
 
 if __name__ == "__main__":

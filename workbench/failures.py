@@ -18,7 +18,6 @@ its tables and its recording are complete only when the run ends.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,11 +25,13 @@ from pathlib import Path
 import polars as pl
 
 from workbench import runlock
-from workbench.errors import WorkbenchError
-from workbench.layout import RunFolder
+from workbench.errors import InputError, RunFolderError, WorkbenchError
+from workbench.layout import WRITTEN_BY, RunFolder, finished_run, object_scale, one_line, read_summary, table_columns
 from workbench.stats import backend_view, null_choices
 
 ADDS_OK_YCB_M = 0.02  # "a hypothesis within 2 cm ADD-S" at YCB-Video size; scaled with the run's objects
+HYPOTHESIS_COLUMNS = ("frame", "object", "hypothesis", "adds_m", "add_s_m")
+CHOICE_COLUMNS = ("backend", "frame", "object", "hypothesis", "active_online", "active_final")
 
 
 @dataclass
@@ -53,15 +54,24 @@ class Failures:
 
 def find_failures(folder: Path, backend: str = "max-mixture", adds_ok_m: float | None = None) -> Failures:
     runlock.refuse_if_running(folder, "failures")  # the tables are written at the run's end
-    run = RunFolder(folder)
-    for f in (run.hypotheses, run.choices, run.summary):
-        if not f.is_file():
-            raise FileNotFoundError(f"{f}: missing; is {folder} a finished run folder of python -m workbench.process (with tables)?")
-    summary = json.loads(run.summary.read_text())
-    if backend not in summary.get("backends", {}):
-        raise ValueError(f"{folder}: back end {backend!r} did not run; it ran {', '.join(summary.get('backends', {})) or 'none'}")
+    run = finished_run(folder, "failures", ("hypotheses", "choices", "summary"))
+    summary = read_summary(run)
+    ran = summary.get("backends") or {}
+    if not isinstance(ran, (dict, list)):
+        raise RunFolderError(f"{run.summary}: its backends are not a list of names; run {WRITTEN_BY} again to write it")
+    if backend not in ran:
+        raise InputError(f"{folder}: back end {backend!r} did not run; it ran {', '.join(ran) or 'none'}: pick one of those with --backend")
     if adds_ok_m is None:
-        adds_ok_m = ADDS_OK_YCB_M * float(summary.get("object_scale") or 1.0)
+        adds_ok_m = ADDS_OK_YCB_M * object_scale(run, summary)
+    table_columns(run.hypotheses, HYPOTHESIS_COLUMNS)
+    table_columns(run.choices, CHOICE_COLUMNS)
+    try:
+        return _failures(folder, backend, adds_ok_m)
+    except (OSError, pl.exceptions.PolarsError) as exc:  # a table damaged past its schema
+        raise RunFolderError(f"{folder}: its tables cannot be read ({one_line(exc)}); run {WRITTEN_BY} again to write them") from None
+
+
+def _failures(folder: Path, backend: str, adds_ok_m: float) -> Failures:
     view = backend_view(folder, backend)
     act = (view.group_by("frame", "object")
                .agg(pl.col("hypothesis").filter(pl.col("active_online")).first().alias("online"),
@@ -91,7 +101,7 @@ def open_in_viewer(folder: Path, frame: int, url: str | None = None):
     runlock.refuse_if_running(folder, "failures --open")  # a recording is readable once its writer has closed it
     rrd = RunFolder(folder).recording
     if not rrd.is_file():
-        raise FileNotFoundError(f"{rrd}: no recording in this run folder (was it run with --no-record or --save elsewhere?)")
+        raise RunFolderError(f"{rrd}: no recording in this run folder (was it run with --no-record, or --save elsewhere?): open that file with rerun instead")
     if url:
         client = ViewerClient(url)
     else:  # the venv's own viewer: the same version as the recording (PATH may not hold it)
@@ -138,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"viewer at frame {a.open} of {RunFolder(a.run).recording}")
             return 0
         print(report(find_failures(a.run, a.backend, a.adds_ok), a.run, a.limit))
-    except (FileNotFoundError, ValueError, WorkbenchError) as exc:
+    except WorkbenchError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except Exception as exc:  # the viewer could not start or be reached (no display, wrong --url)

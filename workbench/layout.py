@@ -15,12 +15,21 @@ OUT/NAME/
   plots/*.png
   parts/                   per-frame table parts while the run goes on (superseded by the tables)
   parts/archive-<backend>/ a fixed-lag back end's retired observations until the final tables
+
+Readers of finished runs (evaluate, failures) open them with `finished_run`, `read_summary`,
+`object_scale`, `table_columns` and `read_table`: a missing, unfinished or damaged folder is a RunFolderError
+whose one line says what to do.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterable
+
+from workbench.errors import RunFolderError
+
+WRITTEN_BY = "python -m workbench.process"
 
 
 @dataclass(frozen=True)
@@ -51,3 +60,70 @@ class RunFolder:
 
     def part(self, table: str, frame: int, tmp: bool = False) -> Path:
         return self.parts / f"{'.' if tmp else ''}{table}-{frame:06d}.parquet"
+
+
+def finished_run(folder: Path, tool: str, tables: Iterable[str]) -> RunFolder:
+    """The run folder, where it is a folder and holds `tables` (RunFolder attributes: written when
+    a run ends); RunFolderError otherwise, saying what to give `tool` instead."""
+    run = RunFolder(folder)
+    if not run.root.is_dir():
+        raise RunFolderError(f"{folder}: no such folder; give {tool} a run folder written by {WRITTEN_BY}")
+    for name in tables:
+        f = getattr(run, name)
+        if not f.is_file():
+            raise RunFolderError(f"{folder}: not a finished run folder ({f.name} is missing); give {tool} a folder written by {WRITTEN_BY} "
+                                 "that ran to its end, with tables")  # fmt: skip
+    return run
+
+
+def read_summary(run: RunFolder) -> dict:
+    """summary.json; RunFolderError where it cannot be read or is not a JSON object."""
+    import json
+
+    try:
+        summary = json.loads(run.summary.read_text())
+    except (OSError, ValueError) as exc:
+        raise RunFolderError(f"{run.summary}: not a readable run summary ({one_line(exc)}); run {WRITTEN_BY} again to write it") from None
+    if not isinstance(summary, dict):
+        raise RunFolderError(f"{run.summary}: not a run summary (a JSON {type(summary).__name__}, not an object); run {WRITTEN_BY} again to write it")
+    return summary
+
+
+def object_scale(run: RunFolder, summary: dict) -> float:
+    """summary.json's object_scale (1 where absent): the run's objects' size against YCB-Video's."""
+    scale = summary.get("object_scale") or 1.0
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not scale > 0:
+        raise RunFolderError(f"{run.summary}: object_scale {scale!r} is not a number > 0; run {WRITTEN_BY} again to write it")
+    return float(scale)
+
+
+def table_columns(path: Path, need: Iterable[str] = ()) -> list[str]:
+    """The columns of one of a run's parquet tables; RunFolderError where it cannot be read or
+    lacks a column of `need` (a damaged or foreign file: the run must write it again)."""
+    import polars as pl
+
+    try:
+        columns = list(pl.read_parquet_schema(path))
+    except (OSError, pl.exceptions.PolarsError) as exc:
+        raise RunFolderError(f"{path}: not a readable parquet table ({one_line(exc)}); run {WRITTEN_BY} again to write it") from None
+    missing = [c for c in need if c not in columns]
+    if missing:
+        raise RunFolderError(f"{path}: no column {', '.join(missing)}, so it is no table {WRITTEN_BY} wrote; run it again to write the table")
+    return columns
+
+
+def read_table(path: Path, need: Iterable[str] = ()):
+    """One of a run's parquet tables (a polars DataFrame), checked as `table_columns` does."""
+    import polars as pl
+
+    table_columns(path, need)
+    try:
+        return pl.read_parquet(path)
+    except (OSError, pl.exceptions.PolarsError) as exc:
+        raise RunFolderError(f"{path}: not a readable parquet table ({one_line(exc)}); run {WRITTEN_BY} again to write it") from None
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception's first line (polars' messages go on with the query plan)."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
