@@ -183,6 +183,26 @@ def default_threshold(folder: Path) -> float:
     return scaled_threshold(object_scale(run, read_summary(run)))
 
 
+def _error_tables(run: RunFolder, hyp: pl.DataFrame, ann: pl.DataFrame, own: tuple[str, ...], dataset: str | None, models: Path | None,
+                  trajectory: Path | None) -> tuple[pl.DataFrame, int, GroundTruth | None, str | None]:  # fmt: skip
+    """`error_table` with MSSD / MSPD where the run's ground truth can be rebuilt; else without
+    them and why (an error instead where the dataset was given)."""
+    try:
+        missing = [c for c in POSE_COLUMNS if c not in hyp.columns]
+        if missing:
+            raise RunFolderError(f"{run.hypotheses} has no pose columns {', '.join(missing)}")
+        gt = run_ground_truth(run.root, set(ann["frame"].unique().to_list()), dataset, models, trajectory)
+        errs, n = error_table(hyp.join(bop_errors(hyp, ann, gt), on=["frame", "object", "hypothesis"], how="left"), ann, ("mssd_m", "mspd_px", *own))
+        return with_bop_scales(errs, gt), n, gt, None
+    except (OSError, ValueError, WorkbenchError) as exc:
+        if dataset is not None or models is not None or trajectory is not None:
+            if isinstance(exc, WorkbenchError):
+                raise
+            raise InputError(f"MSSD / MSPD: the run's ground truth could not be rebuilt ({type(exc).__name__}: {one_line(exc)}); {REBUILD_HINT}") from exc
+        errs, n = error_table(hyp, ann, own)  # the ADD / ADD-S scores do not need it
+        return errs, n, None, str(exc)
+
+
 def evaluate(folder: Path, threshold: float | None = None, dataset: str | None = None, models: Path | None = None, trajectory: Path | None = None) -> dict:
     """The run's scores (see the module docstring). dataset / models / trajectory: as the run was
     made (`process` arguments), to rebuild its ground truth for MSSD / MSPD; given, a ground
@@ -197,24 +217,10 @@ def evaluate(folder: Path, threshold: float | None = None, dataset: str | None =
     threshold = default_threshold(folder) if threshold is None else float(threshold)
     if not threshold > 0:
         raise InputError(f"threshold must be > 0 m, got {threshold}: give the AUC threshold in metres (PoseCNN's is 0.1 at YCB-Video size)")
-    gt, unavailable = None, None
     # ADD or ADD-S per object was decided once, from the model's symmetry, when the run wrote its
     # tables (add_s_m; annotations' adds): read, never decided again here
     own = ("add_s_m",) if "add_s_m" in hyp.columns else ()
-    try:
-        missing = [c for c in POSE_COLUMNS if c not in hyp.columns]
-        if missing:
-            raise RunFolderError(f"{run.hypotheses} has no pose columns {', '.join(missing)}")
-        gt = run_ground_truth(folder, set(ann["frame"].unique().to_list()), dataset, models, trajectory)
-        errs, n = error_table(hyp.join(bop_errors(hyp, ann, gt), on=["frame", "object", "hypothesis"], how="left"), ann, ("mssd_m", "mspd_px", *own))
-        errs = with_bop_scales(errs, gt)
-    except (OSError, ValueError, WorkbenchError) as exc:
-        if dataset is not None or models is not None or trajectory is not None:
-            if isinstance(exc, WorkbenchError):
-                raise
-            raise InputError(f"MSSD / MSPD: the run's ground truth could not be rebuilt ({type(exc).__name__}: {one_line(exc)}); {REBUILD_HINT}") from exc
-        gt, unavailable = None, str(exc)  # the ADD / ADD-S scores do not need it
-        errs, n = error_table(hyp, ann, own)
+    errs, n, gt, unavailable = _error_tables(run, hyp, ann, own, dataset, models, trajectory)
     if not own:  # a table written by hand: ADD-S by the class's name
         errs = errs.with_columns(pl.when(_by_name_adds()).then(pl.col("adds_m")).otherwise(pl.col("add_m")).alias("add_s_m"))
     bop_cols = [pl.col("mssd_m").min(), pl.col("mspd_px").min(), pl.col("diameter_m").first(), pl.col("image_width").first()] if gt is not None else []
