@@ -22,6 +22,7 @@ from typing import Callable
 import numpy as np
 from tqdm import tqdm
 
+from workbench import entities as E
 from workbench import rrd, runlock
 from workbench.backend import TRAJECTORY_COLORS, Backend, BackendParams, color_of
 from workbench.backend.archive import ObservationArchive
@@ -30,7 +31,11 @@ from workbench.backend.params import HybridParams, MaxMixtureParams
 from workbench.backend.strategies import make_backend
 from workbench.datasets import open_dataset
 from workbench.datasets.base import Dataset
-from workbench.datasets.bop.results import BopResultsStream, bop_obj_ids, bop_result_rows
+from workbench.datasets.bop.results import (
+    BopResultsStream,
+    bop_obj_ids,
+    bop_result_rows,
+)
 from workbench.datasets.tum import write_tum
 from workbench.errors import OutputError
 from workbench.frontends import FRONTENDS, Frontend
@@ -44,6 +49,7 @@ from workbench.metrics import (
 )
 from workbench.outputs import OutputGuard, check_output_folder, is_disk_full
 from workbench.records import (
+    IN_FRONT_M,
     Frame,
     FrameErrors,
     FrameResult,
@@ -362,7 +368,7 @@ def screen_hypotheses(hyps: list[PoseHypotheses], K, models, dropped: dict[str, 
     for h in hyps:
         t = h.poses[:, :3, 3]
         z = t[:, 2]
-        behind = ~(z > 0.05)
+        behind = ~(z > IN_FRONT_M)
         with np.errstate(divide="ignore", invalid="ignore"):
             u = K.fx * t[:, 0] / z + K.cx
             v = K.fy * t[:, 1] / z + K.cy
@@ -445,7 +451,7 @@ def _write_outputs(state: RunState, summary: dict) -> None:
     st = np.array(state.stamps)
     have_gt = all(T is not None for T in state.gt_poses)
     if have_gt:
-        write_tum(run.trajectory("ground_truth"), st, np.stack(state.gt_poses))
+        write_tum(run.trajectory(E.GROUND_TRUTH), st, np.stack(state.gt_poses))
     for name, slam in backends.items():
         write_tum(run.trajectory(name), st, slam.cameras())
     if not (config.plots and have_gt and backends and len(st) >= 2):
@@ -461,5 +467,5 @@ def _write_outputs(state: RunState, summary: dict) -> None:
     plots.running_errors(run.plots / "camera_error_running_mean.png", frames, run_err)
     plots.landmark_errors(run.plots / "landmark_error.png", frames, lm_err)
     gt = np.stack(state.gt_poses)
-    trajs = {"ground_truth": gt[:, :3, 3]} | {n: s.cameras()[:, :3, 3] for n, s in backends.items()}
+    trajs = {E.GROUND_TRUTH: gt[:, :3, 3]} | {n: s.cameras()[:, :3, 3] for n, s in backends.items()}
     plots.top_view(run.plots / "top_view.png", trajs, state.dataset.gt_landmarks, {n: s.landmarks() for n, s in backends.items() if n != "odometry"})

@@ -29,7 +29,14 @@ from workbench.backend.base import Backend
 from workbench.geometry import matrix_to_quat, rotation_angle_deg
 from workbench.layout import RunFolder
 from workbench.metrics import hypothesis_errors
-from workbench.records import FrameErrors, FrameResult, ObjectModel
+from workbench.records import (
+    POSE_COLUMNS,
+    QUATERNION_COLUMNS,
+    TRANSLATION_COLUMNS,
+    FrameErrors,
+    FrameResult,
+    ObjectModel,
+)
 
 NULL_COMPONENT = -1  # the `hypothesis` of the null component's row in choices.parquet
 KEY = ["frame", "object", "hypothesis"]
@@ -39,13 +46,7 @@ HYPOTHESIS_SCHEMA = {
     "image_id": pl.Int64,
     "object": pl.String,
     "hypothesis": pl.Int64,
-    "qw": pl.Float64,
-    "qx": pl.Float64,
-    "qy": pl.Float64,
-    "qz": pl.Float64,
-    "tx": pl.Float64,
-    "ty": pl.Float64,
-    "tz": pl.Float64,
+    **{c: pl.Float64 for c in POSE_COLUMNS},
     "weight": pl.Float64,
     "add_m": pl.Float64,
     "adds_m": pl.Float64,
@@ -113,8 +114,8 @@ def _online_choices(res: FrameResult) -> list[dict]:
 
 
 class Rows:
-    """Table rows added one at a time, held as polars chunks of `chunk` rows (a dict per row was
-    ~0.6 KB: a long run's frames table alone grew a 10k-frame run by tens of MB)."""
+    """Table rows added one at a time, held as polars chunks of `chunk` rows (a dict per row takes
+    ~0.6 KB: held as dicts, a 10k-frame run's frames table alone would take tens of MB)."""
 
     def __init__(self, schema: dict, chunk: int = 2000):
         self.schema, self.chunk = schema, chunk
@@ -164,8 +165,7 @@ class RunTables:
                 q = matrix_to_quat(T[:3, :3])
                 new.append({
                     "frame": frame.index, "image_id": frame.image_id, "object": h.object, "hypothesis": j,
-                    "qw": q[0], "qx": q[1], "qy": q[2], "qz": q[3],
-                    "tx": T[0, 3], "ty": T[1, 3], "tz": T[2, 3], "weight": float(w[j]),
+                    **dict(zip(QUATERNION_COLUMNS, map(float, q))), **dict(zip(TRANSLATION_COLUMNS, map(float, T[:3, 3]))), "weight": float(w[j]),
                     **({"add_m": float(add[j]), "adds_m": float(adds[j]), "add_s_m": float(add_s[j]), "rotation_error_deg": float(rot[j])} if scored
                        else {"add_m": None, "adds_m": None, "add_s_m": None, "rotation_error_deg": None}),
                     "icp_fitness": icp[j].fitness if icp else None,
@@ -187,7 +187,7 @@ class RunTables:
 def final_choices(slam: Backend, chunk: int = 20_000) -> pl.DataFrame:
     """Every observation's components with active_online (as recorded: a view the hybrid back end
     held back gets it when it is added), active_final and mahalanobis (to the final estimate).
-    Built in column chunks: a long run has millions of rows (a dict each was ~0.6 KB)."""
+    Built in column chunks: a long run has millions of rows (a dict each would take ~0.6 KB)."""
     frames: list[pl.DataFrame] = []
     cols: dict[str, list] = {k: [] for k in CHOICE_SCHEMA if k != "backend"}
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Callable
 
+from workbench import entities as E
 from workbench.backend.base import Backend, FinalChoice
 from workbench.backend.params import BackendParams
 from workbench.registry import Registry
@@ -41,7 +42,7 @@ def default_backends() -> tuple[str, ...]:
 
 
 # ground truth in cyan: visible on the viewer's dark and light backgrounds, apart from every back end
-TRAJECTORY_COLORS = {"ground_truth": (0, 205, 215), "odometry_input": (170, 170, 170)}
+TRAJECTORY_COLORS = {E.GROUND_TRUTH: (0, 205, 215), E.ODOMETRY_INPUT: (170, 170, 170)}
 
 
 def color_of(name: str) -> tuple[int, int, int]:

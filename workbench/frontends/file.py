@@ -20,12 +20,12 @@ import polars as pl
 
 from workbench.errors import InputError
 from workbench.geometry import quat_to_matrix
-from workbench.records import Frame, PoseHypotheses
+from workbench.records import POSE_COLUMNS, Frame, PoseHypotheses
 
 log = logging.getLogger("workbench.frontends.file")
 
-REQUIRED = ("frame", "object", "hypothesis", "qw", "qx", "qy", "qz", "tx", "ty", "tz")
-NUMERIC = ("qw", "qx", "qy", "qz", "tx", "ty", "tz")
+REQUIRED = ("frame", "object", "hypothesis", *POSE_COLUMNS)
+NUMERIC = POSE_COLUMNS
 
 
 class HypothesisFileError(InputError):

@@ -32,7 +32,13 @@ from workbench.datasets.images import write_image
 from workbench.datasets.tum import write_tum
 from workbench.geometry import inv, transform_points
 from workbench.objects import diameter_of
-from workbench.records import CameraIntrinsics, Frame, ObjectModel, SkippedFrame
+from workbench.records import (
+    IN_FRONT_M,
+    CameraIntrinsics,
+    Frame,
+    ObjectModel,
+    SkippedFrame,
+)
 
 log = logging.getLogger("workbench.bop")
 
@@ -83,7 +89,7 @@ def _gt_info(model: ObjectModel, T_co: np.ndarray, K: CameraIntrinsics, mask: np
     bbox_obj is the box of the projected model points (unclipped, as the toolkit's)."""
     ys, xs = np.nonzero(mask)
     pc = transform_points(T_co, model.points)
-    front = pc[pc[:, 2] > 1e-3]
+    front = pc[pc[:, 2] > IN_FRONT_M]
     if visibility is None:
         uv = np.rint(K.project(front)).astype(np.int64) if len(front) else np.zeros((0, 2), np.int64)
         inside = (uv[:, 0] >= 0) & (uv[:, 0] < K.width) & (uv[:, 1] >= 0) & (uv[:, 1] < K.height)

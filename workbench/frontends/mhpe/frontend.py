@@ -14,11 +14,10 @@ from workbench.frontends.mhpe.engine import (
 )
 from workbench.frontends.mhpe.options import SHIPPED_WEIGHTS, SHIPPED_YCBV_WEIGHTS, MhpeOptions
 from workbench.geometry import make_pose, quat_to_matrix
-from workbench.records import CameraIntrinsics, Frame, PoseHypotheses
+from workbench.records import MIN_WEIGHT, CameraIntrinsics, Frame, PoseHypotheses
 
 log = logging.getLogger("workbench.mhpe")
 
-MIN_WEIGHT = 1e-6  # softmax can underflow; the back ends need every weight > 0
 
 
 def file_digest(path: Path, full: bool = False) -> str:
