@@ -37,7 +37,6 @@ def median_seconds(fn, repeats: int) -> float:
 
 
 def inference(args) -> None:
-    import torch
 
     from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
     from workbench.frontends.mhpe.frontend import SHIPPED_WEIGHTS, MHPEFrontend, cpu_has_bf16

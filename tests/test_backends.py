@@ -253,8 +253,7 @@ def test_a_solver_that_cannot_rebuild_recovers_without_history():
 def test_each_backend_gets_its_own_parameters():
     # the old SlamParams defaults, and the CLI's
     assert BackendParams() == BackendParams(NoiseParams(0.2, 0.03, 1e-4), Isam2Params(0.05, 1, 3, 30, "isam2", 10.0, 1), HybridParams(5, 5, 0.99, 10, 3, 30))
-    from workbench.cli import spec_from_args
-    from workbench.process import build_parser
+    from workbench.cli import build_parser, spec_from_args
 
     spec, _ = spec_from_args(build_parser().parse_args(["synthetic", "--backend", "hybrid", "--backend", "max-mixture"]))
     assert spec.isam2 == Isam2Params() and spec.backend_options == {"hybrid": HybridParams(), "max-mixture": MaxMixtureParams()}

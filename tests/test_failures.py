@@ -11,7 +11,7 @@ import pytest
 import viewer
 
 from workbench.failures import find_failures, open_in_viewer
-from workbench.stats import backend_view
+from workbench.tables import backend_view
 
 
 @pytest.fixture(scope="module")

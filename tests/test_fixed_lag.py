@@ -12,7 +12,7 @@ from workbench.backend.strategies import make_backend
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.frontends.simulated import SimulatedFrontend
 from workbench.metrics import trajectory_metrics
-from workbench.stats import final_choices
+from workbench.tables import final_choices
 
 FRAMES = 240
 LAG = 1.0  # seconds: 10 frames of the built-in scene (10 fps)

@@ -118,7 +118,7 @@ def test_sigkill_keeps_a_valid_recording_and_the_tables_so_far(tmp_path):
     assert v.returncode == 0, v.stderr
     rec = _recorded_frames(folder / "recording.rrd")
     assert set(done) <= rec, f"frames finished but not in the recording: {sorted(set(done) - rec)}"
-    from workbench.stats import read_parts
+    from workbench.tables import read_parts
 
     parts, choices = read_parts(folder), read_parts(folder, "choices")
     assert parts["frame"].n_unique() == len(done) and choices.filter(pl.col("active_online"))["frame"].n_unique() == len(done)

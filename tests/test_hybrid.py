@@ -14,7 +14,7 @@ from workbench.layout import SUMMARY_KEYS
 from workbench.pipeline import run
 from workbench.spec import OutputSpec, RunSpec
 from workbench.records import PoseHypotheses
-from workbench.stats import backend_view
+from workbench.tables import backend_view
 
 # Every wrong hypothesis spurious (no symmetric look-alikes) and the near-truth one always there:
 # each observation has exactly one right mode, the oracle's.

@@ -16,7 +16,7 @@ from workbench.frontends import FileOptions
 from workbench.pipeline import run
 from workbench.refine import IcpParams
 from workbench.spec import OutputSpec, RunSpec
-from workbench.stats import backend_view
+from workbench.tables import backend_view
 
 N_FRAMES = 25
 
@@ -135,7 +135,7 @@ def test_hypotheses_and_frames_tables(run_folder):
 
 def test_null_component_shows_in_the_tables(tmp_path):
     from workbench.frontends.simulated import SimulatorConfig
-    from workbench.stats import NULL_COMPONENT, null_choices
+    from workbench.tables import NULL_COMPONENT, null_choices
 
     ds = SyntheticDataset(SyntheticConfig(frames=20, seed=3, render=False))
     # every hypothesis wrong: the null component must win often

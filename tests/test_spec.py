@@ -6,18 +6,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from workbench.backend.params import HybridParams, MaxMixtureParams
-from workbench.cli import spec_from_args
+from workbench.backend.params import HybridParams, Isam2Params, MaxMixtureParams
+from workbench.cli import build_parser, spec_from_args
 from workbench.datasets import DatasetOptions
-from workbench.frontends import BopResultsOptions, FileOptions
-from workbench.frontends.mhpe.options import SHIPPED_WEIGHTS, SHIPPED_YCBV_WEIGHTS, MhpeOptions
-from workbench.frontends.simulated import SimulatorConfig
 from workbench.errors import WorkbenchError
+from workbench.frontends import BopResultsOptions, FileOptions
+from workbench.frontends.mhpe.options import (
+    SHIPPED_WEIGHTS,
+    SHIPPED_YCBV_WEIGHTS,
+    MhpeOptions,
+)
+from workbench.frontends.simulated import SimulatorConfig
 from workbench.options import SpecError
 from workbench.pipeline import run, screen_hypotheses
-from workbench.process import build_parser
 from workbench.records import CameraIntrinsics, ObjectModel, PoseHypotheses
-from workbench.backend.params import Isam2Params
 from workbench.spec import DatasetSpec, OutputSpec, RunSpec, choose_frontend, validate
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"

@@ -4,20 +4,41 @@
 from __future__ import annotations
 
 import argparse
+import sys
 import typing
 from pathlib import Path
 from typing import Any, Iterable
 
 from workbench.backend import BACKENDS, default_backends
+from workbench.backend.params import Isam2Params
 from workbench.datasets import DATASETS, DatasetOptions
 from workbench.frontends import FRONTENDS
+from workbench.layout import SUMMARY_LABELS
 from workbench.options import SpecError, declared
 from workbench.registry import load_plugins
-from workbench.backend.params import Isam2Params
-from workbench.spec import DatasetSpec, IcpOptions, OutputSpec, RunSpec, default_frontend
+from workbench.spec import (
+    DatasetSpec,
+    IcpOptions,
+    OutputSpec,
+    RunSpec,
+    default_frontend,
+)
 
 OWN = (DatasetSpec, DatasetOptions, OutputSpec, Isam2Params, IcpOptions)  # the run's own options, not a plug-in's
 NOT_SUPPORTED = {"stdout": "--stdout is not supported: the recording goes to the run folder (or to --save PATH)"}
+
+
+# exit codes of a run that went: 3 stopped early (disk full), 4 its recording is incomplete
+EXIT_STOPPED, EXIT_RECORDING = 3, 4
+
+
+def build_parser() -> argparse.ArgumentParser:
+    import rerun as rr
+
+    p = argparse.ArgumentParser(prog="python -m workbench.process", description="run front end + back ends over a dataset, write a run folder")
+    add_run_arguments(p)
+    rr.script_add_args(p)  # --connect/--serve/--save as in Rerun's examples
+    return p
 
 
 def load_cli_plugins(argv: list[str] | None) -> None:
@@ -165,3 +186,31 @@ def is_bop_csv(path: Path) -> bool:
     from workbench.datasets.bop.results import is_bop_results_file
 
     return is_bop_results_file(path)
+
+
+def report(result) -> int:
+    """The run's summary and where it went, as the console shows them; the exit code (0, EXIT_STOPPED, EXIT_RECORDING)."""
+    print_summary(result.summary)
+    recording = f" (open the recording with: rerun {result.recording})" if result.recording is not None else ""
+    print(f"wrote {result.folder}/{recording}")
+    frames = result.summary["frames"]
+    if result.interrupted:
+        print(f"interrupted after {frames} frames: the results of those frames are written")
+    if result.stopped:
+        print(f"error: stopped after {frames} frames: {result.stopped}; the results of those frames are written and readable", file=sys.stderr)
+        return EXIT_STOPPED
+    if result.recording_incomplete:
+        print(f"error: {result.recording_incomplete} (the tables and summary.json are complete; run again for a whole recording)", file=sys.stderr)
+        return EXIT_RECORDING
+    return 0
+
+
+def print_summary(summary: dict) -> None:
+    rows = summary["backends"]
+    if not rows:
+        return
+    print(f"{'back end':<12}" + "".join(f"{s:>12}" for s in SUMMARY_LABELS.values()))
+    for name, m in rows.items():
+        print(f"{name:<12}" + "".join(f"{m[c]:>12.4f}" if m[c] is not None else f"{'-':>12}" for c in SUMMARY_LABELS))
+    if summary["skipped_frames"]["count"]:
+        print(f"skipped {summary['skipped_frames']['count']} frames (reasons in summary.json)")

@@ -27,7 +27,7 @@ import polars as pl
 from workbench import runlock
 from workbench.errors import InputError, RunFolderError, WorkbenchError
 from workbench.layout import WRITTEN_BY, RunFolder, finished_run, object_scale, one_line, read_summary, table_columns
-from workbench.stats import backend_view, null_choices
+from workbench.tables import backend_view, null_choices
 
 ADDS_OK_YCB_M = 0.02  # "a hypothesis within 2 cm ADD-S" at YCB-Video size; scaled with the run's objects
 HYPOTHESIS_COLUMNS = ("frame", "object", "hypothesis", "adds_m", "add_s_m")

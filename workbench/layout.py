@@ -5,7 +5,7 @@ OUT/NAME/
                            per folder (workbench.runlock); it names the last holder and stays after the run
   recording.rrd            the Rerun recording (python -m workbench.process --save PATH puts it elsewhere)
   summary.json             metrics per back end, the run's settings and counts
-  hypotheses.parquet       one row per front-end hypothesis (workbench.stats)
+  hypotheses.parquet       one row per front-end hypothesis (workbench.tables)
   choices.parquet          one row per back end x hypothesis (and null component) of each observation
   frames.parquet           one row per back end x frame: errors and time
   annotations.parquet      every (frame, object) with ground truth and a detection

@@ -66,7 +66,7 @@ from workbench.spec import (
     frontend_options,
     validate,
 )
-from workbench.stats import RunTables, write_part, write_tables
+from workbench.tables import RunTables, write_part, write_tables
 
 log = logging.getLogger("workbench")
 

@@ -8,31 +8,17 @@ calls `workbench.pipeline.run(spec)` and prints: a library user builds the `RunS
 
 from __future__ import annotations
 
-import argparse
 import logging
 import shlex
 import sys
 
 from workbench.errors import WorkbenchError
-from workbench.layout import SUMMARY_LABELS
 
-# exit codes: 2 bad input (nothing run), 3 stopped early (disk full), 4 recording incomplete
-EXIT_BAD_INPUT, EXIT_STOPPED, EXIT_RECORDING = 2, 3, 4
-
-
-def build_parser() -> argparse.ArgumentParser:
-    import rerun as rr
-
-    from workbench.cli import add_run_arguments
-
-    p = argparse.ArgumentParser(prog="python -m workbench.process", description=__doc__.split("\n")[0])
-    add_run_arguments(p)
-    rr.script_add_args(p)  # --connect/--serve/--save as in Rerun's examples
-    return p
+EXIT_BAD_INPUT = 2  # nothing run; 3: stopped early (disk full), 4: recording incomplete (workbench.cli.report)
 
 
 def main(argv: list[str] | None = None) -> int:
-    from workbench.cli import load_cli_plugins, spec_from_args
+    from workbench.cli import build_parser, load_cli_plugins, report, spec_from_args
 
     try:
         load_cli_plugins(argv)
@@ -50,38 +36,10 @@ def main(argv: list[str] | None = None) -> int:
     return report(result)
 
 
-def report(result) -> int:
-    """The run's summary and where it went, as the console shows them; the exit code."""
-    print_summary(result.summary)
-    recording = f" (open the recording with: rerun {result.recording})" if result.recording is not None else ""
-    print(f"wrote {result.folder}/{recording}")
-    frames = result.summary["frames"]
-    if result.interrupted:
-        print(f"interrupted after {frames} frames: the results of those frames are written")
-    if result.stopped:
-        print(f"error: stopped after {frames} frames: {result.stopped}; the results of those frames are written and readable", file=sys.stderr)
-        return EXIT_STOPPED
-    if result.recording_incomplete:
-        print(f"error: {result.recording_incomplete} (the tables and summary.json are complete; run again for a whole recording)", file=sys.stderr)
-        return EXIT_RECORDING
-    return 0
-
-
 def _quiet_libraries() -> None:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     logging.getLogger("evo").setLevel(logging.WARNING)  # evo logs every file it writes
     logging.getLogger("numexpr").setLevel(logging.WARNING)
-
-
-def print_summary(summary: dict) -> None:
-    rows = summary["backends"]
-    if not rows:
-        return
-    print(f"{'back end':<12}" + "".join(f"{s:>12}" for s in SUMMARY_LABELS.values()))
-    for name, m in rows.items():
-        print(f"{name:<12}" + "".join(f"{m[c]:>12.4f}" if m[c] is not None else f"{'-':>12}" for c in SUMMARY_LABELS))
-    if summary["skipped_frames"]["count"]:
-        print(f"skipped {summary['skipped_frames']['count']} frames (reasons in summary.json)")
 
 
 if __name__ == "__main__":

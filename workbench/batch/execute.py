@@ -71,8 +71,8 @@ def run_video(video: str, spec: RunSpec, folder: str, threads: int, torch_thread
 
 def _run_logged(video: str, spec: RunSpec, run: Path, command: str, t0: float) -> VideoOutcome:
     """run(spec) with everything it says (print, log, progress bar) in RUN/batch.log; its error, typed."""
+    from workbench.cli import report
     from workbench.pipeline import run as run_spec
-    from workbench.process import report
 
     log_path = run / LOG
     with open(log_path, "w", encoding="utf8") as log, redirect_stdout(log), redirect_stderr(log), _logging_to(log):

@@ -359,7 +359,7 @@ def export_weights(path: Path, model: MHPENet, provenance: dict, dtype: torch.dt
     _atomic_save(out, path)
 
 
-def class_points_of(state: dict, config: MHPEConfig) -> dict[str, "np.ndarray"] | None:
+def class_points_of(state: dict, config: MHPEConfig) -> dict[str, object] | None:
     """The training meshes' points per class that a weights file carries (None for older files)."""
     pts = state.get("class_points")
     if not isinstance(pts, torch.Tensor) or pts.ndim != 3 or pts.shape[0] != len(config.classes) or pts.shape[2] != 3:

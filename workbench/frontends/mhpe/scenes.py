@@ -52,7 +52,7 @@ def load_training_models(path: Path) -> tuple[list[str], dict[str, ObjectModel]]
     + models_info.json), a folder of model folders, or a folder of PLY / OBJ files (names = stems)."""
     path = Path(path)
     from workbench.datasets.bop.dataset import is_bop_root, load_bop_models
-    from workbench.objects import load_mesh_file, load_model_folder, load_models
+    from workbench.objects import load_mesh_file, load_models
 
     if is_bop_root(path):
         models = load_bop_models(path)
