@@ -97,7 +97,8 @@ def cores() -> int:
 
 def plan(argv: list[str] | None) -> Batch:
     """The batch's videos and each run's options, all checked before any work."""
-    from workbench.cli import build_parser, load_cli_plugins, spec_from_args
+    from workbench.cli import build_parser as run_parser
+    from workbench.cli import load_cli_plugins, spec_from_args
     from workbench.outputs import check_output_folder
     from workbench.spec import choose_frontend, validate
 
@@ -109,7 +110,7 @@ def plan(argv: list[str] | None) -> Batch:
     dataset = args.dataset.resolve()  # absolute: the runs need not share the batch's working directory
     load_cli_plugins(rest)  # a plugin's names must be among the choices of process's parser
     try:
-        opts = build_parser().parse_args([str(dataset), *rest])
+        opts = run_parser().parse_args([str(dataset), *rest])
     except SystemExit:  # argparse said why, naming python -m workbench.process
         raise BatchError("the options above are passed to each video's run (python -m workbench.process) and it refused them") from None
     for dest, instead in PER_VIDEO.items():
