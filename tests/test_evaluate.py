@@ -47,3 +47,30 @@ def test_a_bad_run_folder_is_one_line_and_exit_code_2(tmp_path, capsys, damage, 
 def test_a_threshold_that_is_not_positive_is_one_line(tmp_path, capsys):
     assert main([str(_small_run(tmp_path / "r")), "--threshold", "0"]) == 2
     assert "threshold must be > 0 m, got 0.0" in _error(capsys)
+
+
+def test_a_run_is_scored_from_its_folder_the_same_as_from_its_rebuilt_dataset(tmp_path, monkeypatch):
+    """annotations.parquet holds the true poses and cameras: MSSD / MSPD need no frame of the
+    dataset read again, and give what reading it again gives."""
+    import workbench.evaluate as ev
+    from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
+    from workbench.pipeline import run
+    from workbench.spec import OutputSpec, RunSpec
+    from workbench.tables import CAMERA_COLUMNS, GT_POSE_COLUMNS
+
+    res = run(RunSpec(SyntheticDataset(SyntheticConfig(frames=15, seed=3, render=False)), "simulated", backends=("max-mixture",), seed=3,
+                      output=OutputSpec.quiet(tmp_path, "r")))  # fmt: skip
+    ann = pl.read_parquet(res.folder / "annotations.parquet")
+    assert ann.height > 0 and ann.select(GT_POSE_COLUMNS + CAMERA_COLUMNS).null_count().sum_horizontal().item() == 0
+
+    def no_frames(*a, **k):
+        raise AssertionError("the dataset's frames were read again")
+
+    with monkeypatch.context() as m:
+        m.setattr(ev, "ground_truth", no_frames)
+        stored = ev.evaluate(res.folder)
+    assert stored["bop"]["unavailable"] is None and 0 < stored["mssd_recall"]["All"] <= 1
+    ann.drop(GT_POSE_COLUMNS + CAMERA_COLUMNS).write_parquet(res.folder / "annotations.parquet")  # as older runs wrote it
+    rebuilt = ev.evaluate(res.folder)
+    for key in ("mssd_recall", "mspd_recall", "add_s_auc"):
+        assert stored[key] == pytest.approx(rebuilt[key]), key

@@ -10,10 +10,12 @@ and for the first branch. ADD(-S) uses ADD-S for the classes the run's tables sc
 scene's can, box, bowl and clamp, a BOP dataset's models_info.json) and ADD for the rest.
 Beside them the BOP 2019 challenge's MSSD and MSPD average recall (workbench.bop_metrics), best
 of each set, per branch and first branch: they need the true poses, the models and the camera,
-which the run folder does not hold, so the run's dataset is rebuilt without images: the built-in
-scene from summary.json (dataset, seed, frames), anything else from --dataset (and --models,
---trajectory as the run was made). The rebuilt ground truth must reproduce the table's add_m, or
-MSSD/MSPD are not reported (bop.unavailable says why; an error where the dataset was given).
+which annotations.parquet holds (gt_qw..gt_tz, fx..height: a run is scored from its folder, an
+interrupted one too); the models come from the run's dataset, opened without reading a frame: the
+built-in scene from summary.json (dataset, seed), anything else from --dataset (and --models as the
+run was made). Run folders written before the annotations held the truth have their dataset's
+frames read again (--trajectory as the run was made). The ground truth must reproduce the table's
+add_m, or MSSD/MSPD are not reported (bop.unavailable says why; an error where the dataset was given).
 Writes RUN_FOLDER/evaluation.json (threshold_m; add_auc, adds_auc, add_s_auc: class -> AUC of the
 best hypothesis; mssd_recall, mspd_recall: class -> average recall 0-1 of the best hypothesis;
 bop: thresholds, symmetry counts, unavailable; per_branch and first_branch with the same keys).
@@ -40,12 +42,13 @@ from workbench.errors import InputError, OutputError, RunFolderError, WorkbenchE
 from workbench.geometry import make_pose, quat_to_matrix
 from workbench.layout import RunFolder, finished_run, object_scale, one_line, read_summary, read_table
 from workbench.metrics import add_error, auc, scaled_threshold
+from workbench.tables import CAMERA_COLUMNS, GT_POSE_COLUMNS
 from workbench.objects import symmetry_for
 from workbench.records import POSE_COLUMNS, QUATERNION_COLUMNS, TRANSLATION_COLUMNS, CameraIntrinsics, ObjectModel, SkippedFrame
 
 HYPOTHESIS_COLUMNS = ("frame", "object", "hypothesis", "add_m", "adds_m")  # what every score needs
 ANNOTATION_COLUMNS = ("frame", "object")
-REBUILD_HINT = "give the run's --dataset, --models and --trajectory; an interrupted built-in run cannot be rebuilt"
+REBUILD_HINT = "give the run's --dataset, --models and --trajectory"
 
 
 def error_table(hyp: pl.DataFrame, annotations: pl.DataFrame, extra: tuple[str, ...] = ()) -> tuple[pl.DataFrame, int]:
@@ -111,11 +114,25 @@ def ground_truth(dataset: Dataset, frames: set[int], source: str) -> GroundTruth
     return GroundTruth(poses, cameras, dataset.models, source)
 
 
-def run_ground_truth(folder: Path, frames: set[int], dataset: str | None = None, models: Path | None = None, trajectory: Path | None = None) -> GroundTruth:
-    """The run's ground truth, from its dataset rebuilt without images: summary.json gives the
-    dataset's name (with the YCB-Video video, the BOP split and scene), seed and length; `dataset`
-    (the root, or 'synthetic'), `models` (synthetic --models) and `trajectory` (--trajectory) what
-    it does not record."""
+def stored_ground_truth(annotations: pl.DataFrame, models: dict[str, ObjectModel], source: str) -> GroundTruth | None:
+    """The true poses and cameras annotations.parquet holds (None: a table written without them)."""
+    if not all(c in annotations.columns for c in (*GT_POSE_COLUMNS, *CAMERA_COLUMNS)):
+        return None
+    rows = annotations.select("frame", "object", *GT_POSE_COLUMNS, *CAMERA_COLUMNS).drop_nulls()
+    R = quat_to_matrix(rows.select(GT_POSE_COLUMNS[:4]).to_numpy())
+    t = rows.select(GT_POSE_COLUMNS[4:]).to_numpy()
+    poses = {(f, o): make_pose(Ri, ti) for f, o, Ri, ti in zip(rows["frame"], rows["object"], R, t)}
+    cameras = {r["frame"]: CameraIntrinsics(*(r[c] for c in CAMERA_COLUMNS)) for r in rows.unique("frame").iter_rows(named=True)}
+    return GroundTruth(poses, cameras, models, source)
+
+
+def run_ground_truth(folder: Path, frames: set[int], dataset: str | None = None, models: Path | None = None, trajectory: Path | None = None,
+                     annotations: pl.DataFrame | None = None) -> GroundTruth:  # fmt: skip
+    """The run's ground truth: the poses and cameras of its annotations, the models of its dataset
+    (opened, no frame read; summary.json gives its name, with the YCB-Video video, the BOP split
+    and scene, and seed; `dataset`, the root or 'synthetic', and `models`, synthetic --models, what
+    it does not record). Annotations without the truth (older run folders): the dataset's frames
+    read again, without images, up to the run's length (`trajectory`: its --trajectory)."""
     run = RunFolder(folder)
     summary_file = run.summary
     if not summary_file.is_file():
@@ -136,7 +153,8 @@ def run_ground_truth(folder: Path, frames: set[int], dataset: str | None = None,
         where["split"], scene = name.split("/")[-2:]
         where["scene"] = int(scene)
     ds = open_dataset(spec, trajectory=trajectory, frames=length, seed=seed, models=models, images=False, **where)
-    return ground_truth(ds, frames, f"{spec} rebuilt from {summary_file} (seed {seed}, {length} frames)")
+    stored = None if annotations is None else stored_ground_truth(annotations, ds.models, f"{run.annotations} with the models of {spec}")
+    return stored or ground_truth(ds, frames, f"{spec} rebuilt from {summary_file} (seed {seed}, {length} frames)")
 
 
 def bop_errors(hyp: pl.DataFrame, annotations: pl.DataFrame, gt: GroundTruth) -> pl.DataFrame:
@@ -191,7 +209,7 @@ def _error_tables(run: RunFolder, hyp: pl.DataFrame, ann: pl.DataFrame, own: tup
         missing = [c for c in POSE_COLUMNS if c not in hyp.columns]
         if missing:
             raise RunFolderError(f"{run.hypotheses} has no pose columns {', '.join(missing)}")
-        gt = run_ground_truth(run.root, set(ann["frame"].unique().to_list()), dataset, models, trajectory)
+        gt = run_ground_truth(run.root, set(ann["frame"].unique().to_list()), dataset, models, trajectory, ann)
         errs, n = error_table(hyp.join(bop_errors(hyp, ann, gt), on=["frame", "object", "hypothesis"], how="left"), ann, ("mssd_m", "mspd_px", *own))
         return with_bop_scales(errs, gt), n, gt, None
     except (OSError, ValueError, WorkbenchError) as exc:

@@ -201,7 +201,7 @@ def _start(dataset: Dataset, spec: RunSpec, say: Callable[[str], None], folder: 
     if recorder is not None:
         recorder.log_text(f"{dataset.name}: front end {frontend}, back ends {', '.join(backends) or 'none'}")
     bop = BopResultsStream(RunFolder(folder).bop_results)
-    return RunState(dataset, spec, folder, frontend, backends, recorder, rec_path, RunTables(dataset.models), bop, bop_obj_ids(dataset),
+    return RunState(dataset, spec, folder, frontend, backends, recorder, rec_path, RunTables(dataset.models, dataset.intrinsics), bop, bop_obj_ids(dataset),
                     errors={b: [] for b in backends})  # fmt: skip
 
 

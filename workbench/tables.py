@@ -1,7 +1,9 @@
 """Per-hypothesis and per-frame tables (polars -> parquet) for notebooks; file names in `workbench.layout`.
 
-annotations.parquet: every (frame, object) with ground truth and a detection, and whether the front
-  end gave it hypotheses (a miss counts as a failure in evaluation).
+annotations.parquet: every (frame, object) with ground truth and a detection, whether the front end
+  gave it hypotheses (a miss counts as a failure in evaluation), whether it is scored with ADD-S,
+  its true pose gt_qw..gt_tz (camera frame) and the frame's camera fx, fy, cx, cy, width, height:
+  what `evaluate` needs of the ground truth, so a run is scored from its folder.
 hypotheses.parquet: one row per frame x object x hypothesis, the front end's: frame (the run's
   position), image_id (the dataset's own id), object, hypothesis, qw, qx, qy, qz, tx, ty, tz (camera
   frame, after ICP where --icp), weight, add_m, adds_m, add_s_m (ADD-S for the objects whose metric
@@ -29,14 +31,7 @@ from workbench.backend.base import Backend
 from workbench.geometry import matrix_to_quat, rotation_angle_deg
 from workbench.layout import RunFolder
 from workbench.metrics import hypothesis_errors
-from workbench.records import (
-    POSE_COLUMNS,
-    QUATERNION_COLUMNS,
-    TRANSLATION_COLUMNS,
-    FrameErrors,
-    FrameResult,
-    ObjectModel,
-)
+from workbench.records import POSE_COLUMNS, CameraIntrinsics, FrameErrors, FrameResult, ObjectModel
 
 NULL_COMPONENT = -1  # the `hypothesis` of the null component's row in choices.parquet
 KEY = ["frame", "object", "hypothesis"]
@@ -75,7 +70,15 @@ FRAME_SCHEMA = {
     "observations": pl.Int64,
     "seconds": pl.Float64,
 }
+GT_POSE_COLUMNS = tuple(f"gt_{c}" for c in POSE_COLUMNS)
+CAMERA_COLUMNS = ("fx", "fy", "cx", "cy", "width", "height")
 ANNOTATION_SCHEMA = {"frame": pl.Int64, "object": pl.String, "has_hypotheses": pl.Boolean, "adds": pl.Boolean}  # adds: scored with ADD-S (its model's symmetry)
+ANNOTATION_SCHEMA |= {c: pl.Float64 for c in GT_POSE_COLUMNS} | {c: (pl.Int64 if c in ("width", "height") else pl.Float64) for c in CAMERA_COLUMNS}
+
+
+def pose_row(T) -> tuple[float, ...]:
+    """A pose as the tables hold it: qw, qx, qy, qz, tx, ty, tz (POSE_COLUMNS)."""
+    return (*map(float, matrix_to_quat(T[:3, :3])), *map(float, T[:3, 3]))
 
 
 class PoseQuality:
@@ -138,6 +141,7 @@ class RunTables:
     in memory (a long run has millions): each frame's part on disk is the only copy until the end."""
 
     models: dict[str, ObjectModel]
+    intrinsics: CameraIntrinsics  # the dataset's, where a frame carries none of its own
     annotations: Rows = field(default_factory=lambda: Rows(ANNOTATION_SCHEMA))  # (frame, object) with ground truth: misses count
     frames: Rows = field(default_factory=lambda: Rows(FRAME_SCHEMA))
 
@@ -148,10 +152,14 @@ class RunTables:
         """One frame's rows; returns its hypothesis and choice rows (for the per-frame part)."""
         frame = res.frame
         seen = {h.object for h in res.hypotheses}
+        K = frame.intrinsics or self.intrinsics
+        camera = dict(zip(CAMERA_COLUMNS, (float(K.fx), float(K.fy), float(K.cx), float(K.cy), int(K.width), int(K.height))))
         for d in frame.detections:
-            if d.object in frame.gt_object_poses:
+            T = frame.gt_object_poses.get(d.object)
+            if T is not None:
                 m = self.models.get(d.object)
-                self.annotations.append({"frame": frame.index, "object": d.object, "has_hypotheses": d.object in seen, "adds": None if m is None else m.symmetry.adds})
+                self.annotations.append({"frame": frame.index, "object": d.object, "has_hypotheses": d.object in seen, "adds": None if m is None else m.symmetry.adds,
+                                         **dict(zip(GT_POSE_COLUMNS, pose_row(T))), **camera})  # fmt: skip
         new = []
         for h in res.hypotheses:
             gt = frame.gt_object_poses.get(h.object)
@@ -162,10 +170,9 @@ class RunTables:
                 add, adds, rot = self.quality(h.object, h.poses, gt)
                 add_s = adds if self.models[h.object].symmetry.adds else add
             for j, T in enumerate(h.poses):
-                q = matrix_to_quat(T[:3, :3])
                 new.append({
                     "frame": frame.index, "image_id": frame.image_id, "object": h.object, "hypothesis": j,
-                    **dict(zip(QUATERNION_COLUMNS, map(float, q))), **dict(zip(TRANSLATION_COLUMNS, map(float, T[:3, 3]))), "weight": float(w[j]),
+                    **dict(zip(POSE_COLUMNS, pose_row(T))), "weight": float(w[j]),
                     **({"add_m": float(add[j]), "adds_m": float(adds[j]), "add_s_m": float(add_s[j]), "rotation_error_deg": float(rot[j])} if scored
                        else {"add_m": None, "adds_m": None, "add_s_m": None, "rotation_error_deg": None}),
                     "icp_fitness": icp[j].fitness if icp else None,
