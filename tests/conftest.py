@@ -5,6 +5,19 @@ from pathlib import Path
 
 import pytest
 
+
+def _share_the_cores() -> None:
+    """Under pytest-xdist the workers share the cores: each worker, and every process it starts,
+    gets its share of threads (OpenMP threads spinning on a core another worker needs slow both
+    down many times over; STACK-NOTES)."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if workers > 1:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "POLARS_MAX_THREADS"):
+            os.environ.setdefault(var, str(max(1, cores // workers)))
+
+
+_share_the_cores()  # before any test module imports torch
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("WORKBENCH_SHARED", ROOT.parent / "shared"))
 YCBV = SHARED / "data" / "ycbv"
