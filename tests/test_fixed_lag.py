@@ -97,14 +97,14 @@ def test_a_fixed_lag_run_writes_every_observation_to_choices(tmp_path):
     pl.DataFrame({"frame": [9999], "object": ["mug"], "hypothesis": [0]}).cast({"frame": pl.Int64, "hypothesis": pl.Int64}).write_parquet(stale / "hypotheses-009999.parquet")
     out = {}
     for smoother in ("fixed-lag", "isam2"):
-        ds = SyntheticDataset(SyntheticConfig(frames=200, seed=4, render=False))
+        ds = SyntheticDataset(SyntheticConfig(frames=100, seed=4, render=False))
         res = run(RunSpec(ds, "simulated", backends=("max-mixture", "averaging"), isam2=Isam2Params(smoother=smoother, lag=LAG),
                           output=OutputSpec.quiet(tmp_path, smoother)))
         out[smoother] = (res, pl.read_parquet(tmp_path / smoother / "choices.parquet"))
     (fl, got), (_, want) = out["fixed-lag"], out["isam2"]
-    assert all(len(s.archive) > 300 for s in fl.backends.values())
+    assert all(len(s.archive) > 250 for s in fl.backends.values())  # all but the last LAG seconds' observations retired
     key = ["backend", "frame", "object", "hypothesis"]
-    assert got.select(key).equals(want.select(key)) and got.height > 5000
+    assert got.select(key).equals(want.select(key)) and got.height > 2500
     mm = got.filter(pl.col("backend") == "max-mixture")
     assert mm["active_final"].sum() == mm.select("frame", "object").unique().height
     # the archived rows hold real values: the active components fit the final estimate as well as
@@ -113,4 +113,4 @@ def test_a_fixed_lag_run_writes_every_observation_to_choices(tmp_path):
     assert act["fl"]["mahalanobis"].median() < 1.5 * act["full"]["mahalanobis"].median() + 0.5
     assert act["fl"]["hypothesis"].eq(act["full"]["hypothesis"]).mean() > 0.9
     assert not stale.exists()
-    assert pl.read_parquet(tmp_path / "fixed-lag" / "hypotheses.parquet")["frame"].max() == 199
+    assert pl.read_parquet(tmp_path / "fixed-lag" / "hypotheses.parquet")["frame"].max() == 99

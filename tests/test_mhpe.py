@@ -152,9 +152,8 @@ def test_train_resume_and_process_with_mhpe(tmp_path):
     hist = state["train_config"]["history"]
     assert state["epoch"] == 2 and len(hist) == 2 and all(0 <= h["held_out"]["add_auc"] <= 100 for h in hist)
     assert (tmp_path / "ck/model.pt").is_file() and (tmp_path / "ck/cache/train-seed0/shard-0000.npz").is_file()
-    p = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--frames", 6, "--weights", ck, "--out", tmp_path, "--name", "m", "--backend", "max-mixture"][:0]
-                       or [sys.executable, "-m", "workbench.process", "synthetic", "--frames", "6", "--weights", str(ck), "--out", str(tmp_path), "--name", "m", "--backend", "max-mixture"],
-                       capture_output=True, text=True)  # fmt: skip
+    p = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--frames", "6", "--weights", str(ck), "--out", str(tmp_path), "--name", "m",
+                        "--backend", "max-mixture", "--mhpe-engine", "eager-fp32"], capture_output=True, text=True)  # fmt: skip
     assert p.returncode == 0, p.stderr
     assert "front end: MHPE resnet18 crop+depth N=5" in p.stdout
     summary = json.loads((tmp_path / "m/summary.json").read_text())
@@ -255,7 +254,7 @@ def test_train_from_a_folder_of_two_meshes_and_run_it_as_weights(tmp_path):
     assert len(cache["cls"]) >= 6 and set(cache["cls"].tolist()) <= {0, 1}  # crops of the two meshes, rendered with depth
     assert (cache["depth_mm"] > 0).mean() > 0.3
     run = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--frames", "4", "--weights", str(tmp_path / "ck/model.pt"), "--out", str(tmp_path),
-                          "--name", "w", "--backend", "max-mixture", "--no-record", "--no-plots"], capture_output=True, text=True)  # fmt: skip
+                          "--name", "w", "--backend", "max-mixture", "--no-record", "--no-plots", "--mhpe-engine", "eager-fp32"], capture_output=True, text=True)  # fmt: skip
     assert run.returncode == 0, run.stderr[-2000:]
     import polars as pl
 

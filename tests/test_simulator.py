@@ -51,8 +51,10 @@ def test_inclusion_rate_and_shuffle():
     for rate in (0.0, 0.7, 1.0):
         fe = SimulatedFrontend(MODELS, SimulatorConfig(inclusion_rate=rate, seed=1))
         included, where = 0, []
+        m = MODELS["can"]
         for k in range(300):
-            h, near, _ = _classify(fe, "can", T_co, k)
+            h = fe.hypotheses(k, "can", T_co)  # near the truth only: no ADD-S needed (the slow nearest-neighbour part)
+            near = [add_error(T, T_co, m.points) < 0.1 * m.diameter for T in h.poses]
             assert h.n == 5
             if any(near):
                 included += 1
