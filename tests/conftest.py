@@ -18,6 +18,15 @@ def _share_the_cores() -> None:
 
 
 _share_the_cores()  # before any test module imports torch
+
+# The longest files first, so the workers (each takes whole files) finish together; a hint only.
+SLOW_FIRST = ("test_mhpe.py", "test_hardening.py", "test_browser.py", "test_run_lock.py", "test_batch.py", "test_mhpe_ycbv.py",
+              "test_process.py", "test_mhpe_shipped.py", "test_rgbd_odometry.py", "test_fixed_lag.py", "test_recording.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file's own order kept
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("WORKBENCH_SHARED", ROOT.parent / "shared"))
 YCBV = SHARED / "data" / "ycbv"

@@ -68,14 +68,17 @@ def test_check_fails_when_arrays_lose_their_nested_non_null_flags(good, tmp_path
     rec = _record(tmp_path, "broken", in_process=True)
     assert good.met, f"the correct recording did not draw in time, so absence cannot be judged: {good}"
     # Absence is judged once the page has drawn its error series (the recording is loaded) and then
-    # had as long again as a correct recording needed in all on this machine; stops if hypotheses show.
+    # had three times as long as the correct recording needed from its series to everything (at
+    # least 5 screenshots' worth) on this machine; stops if hypotheses show.
     series_at: list[float] = []
+    good_series_s = next(t for t, c in good.history if c["translation_error_series"] >= MIN_PIXELS["translation_error_series"])
+    grace_s = max(3 * (good.waited_s - good_series_s), 10.0)
 
     def judged(c):
         now = time.monotonic()
         if c["translation_error_series"] >= MIN_PIXELS["translation_error_series"] and not series_at:
             series_at.append(now)
-        return any(c[k] >= MIN_PIXELS[k] for k in HYPOTHESES) or bool(series_at and now - series_at[0] >= good.waited_s)
+        return any(c[k] >= MIN_PIXELS[k] for k in HYPOTHESES) or bool(series_at and now - series_at[0] >= grace_s)
 
     shot = browser.watch(rec, tmp_path / "broken.png", judged)
     print(shot)

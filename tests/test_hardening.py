@@ -164,7 +164,7 @@ def test_sigint_finishes_the_frame_and_writes_everything(tmp_path):
 def test_same_seed_same_numbers_and_tables(tmp_path):
     res = []
     for name in ("a", "b"):
-        ds = SyntheticDataset(SyntheticConfig(frames=30, seed=4))
+        ds = SyntheticDataset(SyntheticConfig(frames=30, seed=4, render=False))  # the simulator needs no images
         res.append(run(RunSpec(ds, "simulated", seed=4, output=OutputSpec.quiet(tmp_path, name))))
     strip = lambda s: {b: {k: v for k, v in m.items() if k != "seconds_per_frame"} for b, m in s["backends"].items()}  # noqa: E731
     assert strip(res[0].summary) == strip(res[1].summary)
@@ -172,7 +172,7 @@ def test_same_seed_same_numbers_and_tables(tmp_path):
         a = pl.read_parquet(tmp_path / "a" / t).drop("seconds", strict=False)
         b = pl.read_parquet(tmp_path / "b" / t).drop("seconds", strict=False)
         assert a.equals(b), t
-    ds = SyntheticDataset(SyntheticConfig(frames=30, seed=5))
+    ds = SyntheticDataset(SyntheticConfig(frames=30, seed=5, render=False))
     other = run(RunSpec(ds, "simulated", seed=5, output=OutputSpec.quiet(tmp_path, "c")))
     assert strip(other.summary) != strip(res[0].summary)
 

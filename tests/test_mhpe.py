@@ -89,7 +89,7 @@ def test_tiny_batch_overfits_to_small_add():
     sample = next(src.samples(1))
     points, sym, diam = class_tensors(src.models, src.classes, 200)
     torch.manual_seed(0)
-    net = MHPENet(MHPEConfig(5, src.classes, diam, image_scale=0.125))  # tiny input: fast on a CPU
+    net = MHPENet(MHPEConfig(5, src.classes, diam, image_scale=0.125, trunk="resnet18"))  # tiny input, the shipped trunk: fast on a CPU
     opt = torch.optim.Adam(net.parameters(), lr=3e-4)
     batch = collate([sample], src.classes, points, torch.zeros_like(sym), "cpu")
     losses = []

@@ -96,8 +96,9 @@ def test_bop_copy_with_models_in_other_frames_gives_the_same_poses(tmp_path, ycb
             g.T_co = g.T_co @ inv(offsets[g.obj_id])
     write_scene_gt(gt_file, gt)
     # models_info.json keeps its YCB-frame boxes and symmetries: ADD (compared below) needs neither
-    a = _process(same, tmp_path, "y", "--scene", "50")  # RGB-D odometry from their 4 frames
-    b = _process(root, tmp_path, "b", "--scene", "50")
+    # the hypotheses are compared: no odometry, no back ends; the engine choice is tested elsewhere
+    a = _process(same, tmp_path, "y", "--scene", "50", "--no-rgbd-odometry", "--mhpe-engine", "eager-fp32")
+    b = _process(root, tmp_path, "b", "--scene", "50", "--no-rgbd-odometry", "--mhpe-engine", "eager-fp32")
     assert a.returncode == 0 and b.returncode == 0, (a.stderr[-1500:], b.stderr[-1500:])
     assert "front end: MHPE" in b.stdout
     summary = json.loads((tmp_path / "b/summary.json").read_text())
@@ -128,7 +129,7 @@ def test_a_model_that_is_not_the_trained_mesh_is_skipped_and_said(tmp_path, ycbv
             (root / "models" / m.name).symlink_to(m)
     (root / "models/003_cracker_box").mkdir()
     (root / "models/003_cracker_box/points.xyz").symlink_to(ycbv_root / "models/004_sugar_box/points.xyz")
-    p = _process(root, tmp_path, "s", "--video", "0050", "--frames", 2, "--odometry", ycbv_root / "trajectories/orbslam3_odometry/0050.txt")
+    p = _process(root, tmp_path, "s", "--video", "0050", "--frames", 2, "--odometry", ycbv_root / "trajectories/orbslam3_odometry/0050.txt", "--mhpe-engine", "eager-fp32")
     assert p.returncode == 0, p.stderr[-2000:]
     assert "003_cracker_box" in p.stderr and "does not match the mesh the network was trained on" in p.stderr
     fm = json.loads((tmp_path / "s/summary.json").read_text())["frontend_model"]
