@@ -93,7 +93,7 @@ def test_tiny_batch_overfits_to_small_add():
     opt = torch.optim.Adam(net.parameters(), lr=3e-4)
     batch = collate([sample], src.classes, points, torch.zeros_like(sym), "cpu")
     losses = []
-    for _ in range(80):
+    for _ in range(40):  # measured: 0.03 diameters by step 40 (the bound is 0.15)
         imgs, boxes, bidx, cls, K, R, t, pts, sy, _depth = batch
         q, tr, _ = net(imgs, boxes, bidx, cls, K)
         loss, _, _ = wta_loss(q, tr, R, t, pts)
@@ -102,7 +102,7 @@ def test_tiny_batch_overfits_to_small_add():
         opt.step()
         losses.append(loss.item())
     mean_d = float(np.mean([src.models[c].diameter for c in sample.names]))
-    best_late = min(losses[-30:])
+    best_late = min(losses[-15:])
     assert best_late < 0.15 * mean_d and best_late < 0.2 * losses[0], (losses[0], best_late, mean_d)
 
 

@@ -119,9 +119,9 @@ def test_bad_trajectory_file_is_a_clear_error(tmp_path, generated):
 
 
 def test_real_video_without_odometry_records_frames(tmp_path, ycbv_root):
-    p = _process(ycbv_root, "--video", "0050", "--frames", 5, "--out", tmp_path, "--name", "y")
+    p = _process(ycbv_root, "--video", "0050", "--frames", 5, "--out", tmp_path, "--name", "y", "--no-rgbd-odometry", "--mhpe-engine", "eager-fp32")
     assert p.returncode == 0, p.stderr
-    assert "odometry" in p.stdout + p.stderr  # says why the back ends did not run
+    assert "no odometry for ycbv/0050" in p.stdout + p.stderr  # says why the back ends did not run
     store = _read_recording(tmp_path / "y/recording.rrd")
     df = pl.from_arrow(store.reader(index="frame", contents="/world/ground_truth/camera/image/**").to_arrow_table())
     assert df["frame"].n_unique() == 5
