@@ -94,20 +94,27 @@ def open_command(folder: Path, frame: int) -> str:
 
 
 def open_in_viewer(folder: Path, frame: int, url: str | None = None):
-    """Show the run's recording at `frame` in a Rerun viewer: the one at `url` (gRPC, e.g. a
-    viewer started with `rerun`), else a new one spawned here. Returns the ViewerClient."""
-    from rerun.experimental import ViewerClient
-
+    """Show the run's recording at `frame` in a Rerun viewer (see `open_recording`)."""
     runlock.refuse_if_running(folder, "failures --open")  # a recording is readable once its writer has closed it
     rrd = RunFolder(folder).recording
     if not rrd.is_file():
         raise RunFolderError(f"{rrd}: no recording in this run folder (was it run with --no-record, or --save elsewhere?): open that file with rerun instead")
+    return open_recording(rrd, frame, url)
+
+
+def open_recording(rrd: Path, frame: int, url: str | None = None):
+    """Show a recording at `frame` in a Rerun viewer: the one at `url` (gRPC, e.g. a viewer started
+    with `rerun`), else a new one spawned here. Returns the ViewerClient."""
+    from rerun.experimental import ViewerClient
+
+    if not Path(rrd).is_file():
+        raise InputError(f"{rrd}: no such recording (compare writes it with --recording)")
     if url:
         client = ViewerClient(url)
     else:  # the venv's own viewer: the same version as the recording (PATH may not hold it)
         exe = Path(sys.executable).parent / "rerun"
         client = ViewerClient.spawn(executable_path=str(exe) if exe.exists() else None)
-    client.open(str(rrd.resolve()))
+    client.open(str(Path(rrd).resolve()))
     client.set_time("frame", sequence=int(frame), play_state="paused")
     return client
 

@@ -64,6 +64,7 @@ from workbench.spec import (
     backends_of,
     choose_frontend,
     frontend_options,
+    options_record,
     validate,
 )
 from workbench.tables import RunTables, write_part, write_tables
@@ -427,6 +428,7 @@ def _summary(state: RunState) -> dict:
         "warnings": state.warnings,
         "hypotheses_dropped": state.dropped,
         "numerical_faults": {n: s.faults for n, s in backends.items() if s.faults},
+        "options": options_record(spec),
         "backends": {},
     }
     for name, slam in backends.items():

@@ -187,3 +187,28 @@ def backends_of(spec: RunSpec) -> tuple[str, ...]:
     from workbench.backend import default_backends
 
     return tuple(spec.backends) if spec.backends else default_backends()
+
+
+def options_record(spec: RunSpec) -> dict:
+    """What a run was asked to do, as plain JSON (summary.json `options`): its front end and back
+    ends with their options, the smoother, ICP, the seed. `workbench.compare` labels runs by it."""
+
+    def plain(obj: Any) -> Any:
+        if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+            return {f.name: plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        if isinstance(obj, Path):
+            return str(obj)
+        if isinstance(obj, (list, tuple)):
+            return [plain(v) for v in obj]
+        return obj
+
+    name = spec.frontend if isinstance(spec.frontend, str) else getattr(spec.frontend, "name", type(spec.frontend).__name__)
+    return {
+        "frontend": name,
+        "frontend_options": plain(frontend_options(spec)),
+        "backends": list(backends_of(spec)),
+        "backend_options": {n: plain(backend_options(spec, n)) for n in backends_of(spec)},
+        "isam2": plain(spec.isam2),
+        "icp": plain(spec.icp),
+        "seed": spec.seed,
+    }
