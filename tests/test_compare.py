@@ -107,3 +107,23 @@ def test_compare_prints_its_tables_and_writes_them(file_runs, tmp_path, capsys):
     assert "APE t (m)" in out and "missed: " in out and "fails in hypotheses=bad, not in hypotheses=good" in out  # labels: what differs
     assert (tmp_path / "compare.json").is_file() and (tmp_path / "compare.parquet").is_file()
     assert np.isfinite(json.loads((tmp_path / "compare.json").read_text())["classes"][0]["auc hypotheses=good"])
+
+
+def test_the_comparison_notebook_runs_on_two_runs(file_runs):
+    import os
+    from pathlib import Path
+
+    import nbformat
+    from nbclient import NotebookClient
+
+    root = Path(__file__).resolve().parents[1]
+    nb = nbformat.read(root / "notebooks" / "compare_runs.ipynb", as_version=4)
+    os.environ |= {"RUN_A": str(file_runs / "good"), "RUN_B": str(file_runs / "bad")}
+    try:
+        NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(root / "notebooks")}}).execute()
+    finally:
+        for k in ("RUN_A", "RUN_B"):
+            os.environ.pop(k, None)
+    text = "\n".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.outputs)
+    assert "observations whose active hypothesis differs most" in text and " mug " in text.split("differs most")[1].splitlines()[1]
+    assert "missed: " in text and (file_runs / "good" / "compare_notebook.png").stat().st_size > 5000
