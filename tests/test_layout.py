@@ -5,7 +5,7 @@ import ast
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "workbench"
-ENTRY_POINTS = {"workbench.process", "workbench.batch.__main__", "workbench.failures", "workbench.generate", "workbench.train", "workbench.evaluate"}
+ENTRY_POINTS = {"workbench.process", "workbench.batch.__main__", "workbench.generate", "workbench.train", "workbench.evaluate"}  # failures and compare are libraries with a main
 MAX_FUNCTION_LINES = 80
 
 

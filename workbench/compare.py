@@ -111,12 +111,19 @@ def default_labels(runs: list[Run]) -> list[str]:
         models = [Path(str((o.get("frontend_options") or {}).get("weights") or "")).stem for o in opts]
         labels = [f"{n}:{m}" if m and names.count(n) > 1 else n for n, m in zip(names, models)]
     else:
-        flat = [_flatten(o) for o in opts]
+        flat = [_flatten(o) for o in _presence(opts)]
         keys = [k for k in dict.fromkeys(k for f in flat for k in f) if len({json.dumps(f.get(k)) for f in flat}) > 1]
         labels = [",".join(_short(k, f.get(k)) for k in keys[:2]) for f in flat] if keys else []
     if not labels or len(set(labels)) < len(runs):
         labels = [r.folder.name for r in runs]
     return labels if len(set(labels)) == len(runs) else [f"{i}:{label}" for i, label in enumerate(labels)]
+
+
+def _presence(opts: list[dict]) -> list[dict]:
+    """An option that is a dataclass in one run and None in another (--icp) is told by being there."""
+    keys = {k for o in opts for k, v in o.items() if isinstance(v, dict)}
+    mixed = {k for k in keys if any(o.get(k) is None for o in opts)}
+    return [{k: (o.get(k) is not None if k in mixed else v) for k, v in o.items()} for o in opts]
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:
