@@ -41,7 +41,17 @@ def machine() -> str:
         cpu = next(ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name"))
     except (OSError, StopIteration):
         pass
-    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}"
+    return f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}; CPU flags: {cpu_flags()}"
+
+
+def cpu_flags() -> str:
+    """The flags that decide the fast paths (bf16 autocast, AMX) on this CPU."""
+    try:
+        flags = set(open("/proc/cpuinfo").read().split())
+    except OSError:
+        return "unknown"
+    have = [f for f in ("amx_bf16", "amx_int8", "amx_tile", "avx512_bf16", "avx512_vnni", "avx512f", "avx2") if f in flags]
+    return ", ".join(have) or "none of amx / avx512 / avx2"
 
 
 def run_all(ds, name: str, seed: int, backends=None) -> dict:

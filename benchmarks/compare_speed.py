@@ -22,12 +22,6 @@ from benchmarks.backends import machine  # noqa: E402
 OUT = ROOT / "benchmarks" / "out" / "compare"
 
 
-def cpu_flags() -> str:
-    flags = set(open("/proc/cpuinfo").read().split()) if Path("/proc/cpuinfo").is_file() else set()
-    have = [f for f in ("amx_bf16", "amx_int8", "amx_tile", "avx512_bf16", "avx512_vnni", "avx512f") if f in flags]
-    return ", ".join(have) or "none of amx / avx512"
-
-
 def default_runs() -> list[Path]:
     runs = []
     for name, extra in (("mhpe", []), ("simulated", ["--frontend", "simulated"])):
@@ -54,7 +48,7 @@ def main() -> None:
         write(c, OUT / "out")
         text = report(c, OUT / "out")
         times.append(time.perf_counter() - t0)
-    print(f"machine: {machine()}; CPU flags: {cpu_flags()}")
+    print(f"machine: {machine()}")
     print(f"runs: {', '.join(map(str, runs))} ({c.observations.height} observations, {c.metrics.height} metric rows)")
     print(f"compare + write + printout: median {statistics.median(times):.2f} s over {a.repeats} (min {min(times):.2f}, max {max(times):.2f}); target <= 5 s")
     print(f"printout: {len(text.splitlines())} lines")

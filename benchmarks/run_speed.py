@@ -1,10 +1,12 @@
-"""Render time, default run time per frame, recording overhead and recording size.
+"""Render time, default run time per frame and each stage's share of it, recording overhead and
+size, and the README's command start to exit, with the CPU's flags (a newcomer's benchmark).
 
     .venv/bin/python benchmarks/run_speed.py [--frames 300] [--repeats 3]
 
 Runs the default job (built-in scene, the shipped MHPE front end, all back ends) with and without
-the recording, alternating, `repeats` times each; prints medians and the ratio. Then times the
-README's command itself, `python -m workbench.process synthetic`, start to exit (imports, run,
+the recording, alternating, `repeats` times each; prints medians, the ratio and the stages' shares
+of a frame (summary.json `stage_seconds`: dataset = render, front end, back ends, tables,
+recording). Then times `python -m workbench.process synthetic`, start to exit (imports, run,
 outputs, recording optimisation), `repeats` times.
 """
 
@@ -55,7 +57,7 @@ def main() -> None:
         ds.frame(k % len(ds))
         t.append(time.perf_counter() - t0)
     print(f"whole built-in frame (render + visibility + boxes): median {1000 * np.median(t):.1f} ms")
-    rec_s, norec_s, sizes = [], [], []
+    rec_s, norec_s, sizes, stages = [], [], [], []
     for i in range(args.repeats):
         for record in (True, False):
             ds = SyntheticDataset(SyntheticConfig(frames=args.frames))
@@ -66,10 +68,15 @@ def main() -> None:
             (rec_s if record else norec_s).append(dt / args.frames)
             if record:
                 sizes.append((res.folder / "recording.rrd").stat().st_size / args.frames / 1024)
+                stages.append(res.summary["stage_seconds"])
         print(f"repeat {i}: with recording {1000 * rec_s[-1]:.0f} ms/frame, without {1000 * norec_s[-1]:.0f} ms/frame, {sizes[-1]:.1f} KB/frame")
     print(f"default run ({args.frames} frames, 6 back ends): median {1000 * np.median(rec_s):.0f} ms per frame with the recording, "
           f"{1000 * np.median(norec_s):.0f} ms without; overhead ratio {np.median(rec_s) / np.median(norec_s):.2f}; "
           f"recording {np.median(sizes):.1f} KB per frame")
+    total = {k: float(np.median([st[k] for st in stages])) for k in stages[0]}
+    whole = sum(total.values())
+    print("stages of a frame (with the recording, medians): " + ", ".join(
+        f"{k} {1000 * v / args.frames:.1f} ms ({100 * v / whole:.0f} %)" for k, v in total.items()))
     if args.frames == 300 and args.frontend == "mhpe":
         import subprocess
 

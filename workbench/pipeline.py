@@ -116,6 +116,33 @@ def make_frontend(dataset: Dataset, spec: RunSpec) -> Frontend:
     return FRONTENDS.get(spec.frontend).make(dataset, frontend_options(spec), spec.seed)
 
 
+class Stages:
+    """Seconds spent per stage (summary.json `stage_seconds`): where a run's time goes."""
+
+    NAMES = ("dataset", "frontend", "icp", "backends", "recording", "tables")
+
+    def __init__(self) -> None:
+        self.seconds = dict.fromkeys(self.NAMES, 0.0)
+
+    @contextlib.contextmanager
+    def __call__(self, name: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds[name] += time.perf_counter() - t0
+
+    def items(self, dataset: Dataset):
+        """The dataset's frames, the time spent reading or rendering each counted as "dataset"."""
+        it = iter(dataset)
+        while True:
+            with self("dataset"):
+                item = next(it, None)
+            if item is None:
+                return
+            yield item
+
+
 @dataclass
 class RunState:
     """What a run carries from frame to frame."""
@@ -142,6 +169,7 @@ class RunState:
     interrupted: bool = False
     stopped: str | None = None
     wall: float = 0.0
+    stages: Stages = field(default_factory=Stages)
 
     def note(self, text: str, console: str) -> None:
         """A warning for the console (as `console` says it) and the recording's log."""
@@ -212,16 +240,19 @@ def process_frame(state: RunState, frame: Frame) -> FrameResult:
     if state.first_pose is None:
         state.first_pose = frame.gt_camera_pose if frame.gt_camera_pose is not None else np.eye(4)
     K = frame.intrinsics or ds.intrinsics
-    raw = screen_hypotheses(state.frontend(frame), K, ds.models, state.dropped)
+    with state.stages("frontend"):
+        raw = screen_hypotheses(state.frontend(frame), K, ds.models, state.dropped)
     hyps, icp = raw, None
     if spec.icp is not None:
-        hyps, icp = _refine(ds, frame, raw, spec.icp)
+        with state.stages("icp"):
+            hyps, icp = _refine(ds, frame, raw, spec.icp)
     steps = {}
-    for name, slam in state.backends.items():
-        step = slam.step(frame, hyps, state.first_pose)
-        step.errors = frame_errors(step.camera, step.landmarks, frame.gt_camera_pose, ds.gt_landmarks)
-        state.errors[name].append(step.errors)
-        steps[name] = step
+    with state.stages("backends"):
+        for name, slam in state.backends.items():
+            step = slam.step(frame, hyps, state.first_pose)
+            step.errors = frame_errors(step.camera, step.landmarks, frame.gt_camera_pose, ds.gt_landmarks)
+            state.errors[name].append(step.errors)
+            steps[name] = step
     odo = None
     if frame.odometry_pose is not None:
         if state.first_odometry is None:
@@ -297,7 +328,7 @@ def _run(dataset: Dataset, spec: RunSpec, say: Callable[[str], None], folder: Pa
     t_start = time.perf_counter()
     bar = tqdm(total=len(dataset), desc=dataset.name, unit="frame", disable=not config.progress, dynamic_ncols=True)
     with _Interrupt() as intr:
-        for item in dataset:
+        for item in state.stages.items(dataset):
             bar.update(1)
             if isinstance(item, SkippedFrame):
                 state.skipped.append(item)
@@ -310,10 +341,12 @@ def _run(dataset: Dataset, spec: RunSpec, say: Callable[[str], None], folder: Pa
             part = None
             try:
                 if state.recorder is not None:
-                    state.recorder.log_frame(res)  # on its way to the file before the next frame starts: a killed run keeps it
-                if config.tables:  # ADD-S of every hypothesis: costly
-                    part = write_part(state.folder, item.index, *state.tables.add(res))
-                state.bop.add(bop_result_rows(dataset.scene_id, item.image_id, [h for h in res.hypotheses if h.object in state.bop_ids], state.bop_ids))
+                    with state.stages("recording"):
+                        state.recorder.log_frame(res)  # on its way to the file before the next frame starts: a killed run keeps it
+                with state.stages("tables"):
+                    if config.tables:  # ADD-S of every hypothesis: costly
+                        part = write_part(state.folder, item.index, *state.tables.add(res))
+                    state.bop.add(bop_result_rows(dataset.scene_id, item.image_id, [h for h in res.hypotheses if h.object in state.bop_ids], state.bop_ids))
             except OSError as exc:
                 if not is_disk_full(exc):
                     raise OutputError(f"writing the outputs of frame {item.index} under {state.folder} failed ({exc.strerror or exc})") from None
@@ -423,7 +456,8 @@ def _summary(state: RunState) -> dict:
         "odometry": ds.odometry_summary(),
         "interrupted": state.interrupted,
         "stopped": state.stopped,
-        "wall_seconds": state.wall,
+        "wall_seconds": state.wall,  # the frame loop's; stage_seconds splits it (other: the loop's own bookkeeping, the progress bar)
+        "stage_seconds": state.stages.seconds | {"other": max(0.0, state.wall - sum(state.stages.seconds.values()))},
         "skipped_frames": {"count": len(state.skipped), "reasons": [str(s) for s in state.skipped]},
         "warnings": state.warnings,
         "hypotheses_dropped": state.dropped,
