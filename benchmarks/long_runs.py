@@ -27,29 +27,27 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.backends import machine  # noqa: E402
-from workbench.backend.params import BackendParams, Isam2Params  # noqa: E402
-from workbench.backend.strategies import make_backend  # noqa: E402
+from workbench.backend.params import Isam2Params  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
-from workbench.frontends.simulated import SimulatedFrontend  # noqa: E402
-from workbench.metrics import trajectory_metrics  # noqa: E402
+from workbench.frontends.simulated import SimulatorConfig  # noqa: E402
+from workbench.pipeline import run  # noqa: E402
+from workbench.spec import OutputSpec, RunSpec  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "out"
 
 
-def isam2(**kw) -> BackendParams:
+def isam2(**kw) -> Isam2Params:
     """Settings for the iSAM2 back end (max-mixture's): the rest at their defaults."""
-    return BackendParams(isam2=Isam2Params(**kw))
+    return Isam2Params(**kw)
 
 
-def run_backend(frames: int, seed: int, params: BackendParams) -> tuple[float, float, float]:
-    """(APE m, median ms/frame over the last 200 frames, mean ms/frame) of max-mixture."""
+def run_backend(frames: int, seed: int, params: Isam2Params) -> tuple[float, float, float]:
+    """(APE m, median ms/frame over the last 200 frames, mean ms/frame) of max-mixture, run by
+    `run(spec)` without outputs (no tables: the back end's own cost)."""
     ds = SyntheticDataset(SyntheticConfig(frames=frames, seed=seed, render=False))
-    fe = SimulatedFrontend(ds.models)
-    slam = make_backend("max-mixture", ds.models, ds.odometry_noise.sigmas(), params)
-    for f in ds:
-        slam.step(f, fe(f), ds.camera_poses[0])
-    slam.finish()
-    ape = trajectory_metrics(np.arange(frames) / ds.cfg.fps, slam.cameras(), ds.camera_poses[:frames])["ape_translation_rmse_m"]
+    res = run(RunSpec(ds, "simulated", SimulatorConfig(seed=0), backends=("max-mixture",), isam2=params, seed=0, output=OutputSpec.none()))
+    slam = res.backends["max-mixture"]
+    ape = res.summary["backends"]["max-mixture"]["ape_translation_rmse_m"]
     return ape, 1000 * float(np.median(slam.seconds[-200:])), 1000 * float(np.mean(slam.seconds))
 
 

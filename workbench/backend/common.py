@@ -115,7 +115,7 @@ class SlamBase:
         self._last_camera = camera
         self._last_odometry = frame.odometry_pose
         self.frame_indices.append(frame.index)
-        self.timestamps.append(frame.timestamp if frame.timestamp is not None else float(frame.index))
+        self.timestamps.append(frame.stamp)
         if self.online_history:
             self.online_cameras.append(camera)
             self.online_landmarks.append(landmarks)

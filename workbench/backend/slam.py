@@ -179,7 +179,7 @@ class Isam2Slam(SlamBase):
         if i % self.params.keyframe_every:
             hypotheses = []  # not a keyframe: odometry only
         new_records, new_landmarks = self._add_observations(frame, i, T_wc, hypotheses, graph, values)
-        stamp = frame.timestamp if frame.timestamp is not None else float(frame.index)
+        stamp = frame.stamp
         try:
             self.solver.update(graph, values, stamp, list(self.landmark_keys.values()))
         except RuntimeError as exc:  # e.g. gtsam's IndeterminantLinearSystemException

@@ -200,7 +200,7 @@ def _write_image(dataset: Dataset, frame: Frame, out_dir: Path, obj_ids: dict[st
     files.cameras[im_id] = BopCamera(K.K, scale, T_cw)
     files.scene_gt[im_id], files.scene_gt_info[im_id] = _write_instances(dataset, frame, K, out_dir, obj_ids)
     if frame.odometry_pose is not None:
-        files.odo_stamps.append(frame.timestamp if frame.timestamp is not None else float(frame.index))
+        files.odo_stamps.append(frame.stamp)
         files.odo_poses.append(frame.odometry_pose)
 
 
