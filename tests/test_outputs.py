@@ -1,0 +1,82 @@
+"""The output guard and a batch's resume state, as units (the end-to-end tests fill real disks and run Ray)."""
+
+import json
+from collections import namedtuple
+
+import pytest
+
+from workbench import outputs
+from workbench.batch.merge import TABLES, incomplete
+from workbench.batch.plan import OPTIONS, other_options
+from workbench.layout import RunFolder
+from workbench.outputs import FINISH_BYTES, OutputGuard
+
+Usage = namedtuple("Usage", "total used free")
+
+
+def test_the_guard_stops_a_run_before_the_disk_is_too_full_to_finish(tmp_path, monkeypatch):
+    free = {"bytes": 10**12}
+    monkeypatch.setattr(outputs.shutil, "disk_usage", lambda p: Usage(0, 0, free["bytes"]))
+    guard = OutputGuard(tmp_path, None)
+    part = tmp_path / "part.parquet"
+    part.write_bytes(b"x" * 100_000)
+    for _ in range(10):
+        assert guard.frame_done(part) is None  # room enough
+    assert guard.parts_bytes == 1_000_000 and guard.largest_part == 100_000
+    # what finishing needs: the merge beside the parts (1.5 x their size), a few frames more, a margin
+    need = FINISH_BYTES + 1.5 * guard.parts_bytes + 4 * 100_000
+    free["bytes"] = int(need * 1.2)
+    assert guard.frame_done(part) is None
+    free["bytes"] = int(need * 0.9)
+    why = guard.frame_done(part)
+    assert why is not None and why.startswith("the disk is nearly full") and str(tmp_path) in why
+
+
+def test_the_guard_stops_before_the_per_file_size_limit(tmp_path, monkeypatch):
+    monkeypatch.setattr(outputs.shutil, "disk_usage", lambda p: Usage(0, 0, 10**12))
+    rec = tmp_path / "recording.rrd"
+    rec.write_bytes(b"r" * 1000)
+    monkeypatch.setattr(outputs, "_file_limit", lambda: FINISH_BYTES + 2_000_000)
+    guard = OutputGuard(tmp_path, rec)
+    assert guard.frame_done(None) is None
+    for k in range(12):  # the recording grows 200 kB a frame: four more frames would pass the limit
+        rec.write_bytes(b"r" * (1000 + 200_000 * (k + 1)))
+        why = guard.frame_done(None)
+        if why:
+            break
+    assert why is not None and "per-file size limit" in why and k < 11
+
+
+def _finished(folder, **summary):
+    folder.mkdir(parents=True)
+    (folder / "summary.json").write_text(json.dumps({"frames": 3, **summary}))
+    for t in TABLES:
+        getattr(RunFolder(folder), t).write_bytes(b"")
+
+
+def test_a_video_counts_as_done_only_when_its_run_finished(tmp_path):
+    assert incomplete(tmp_path / "none") == "no summary.json"
+    _finished(tmp_path / "ok")
+    assert incomplete(tmp_path / "ok") is None
+    _finished(tmp_path / "ctrl-c", interrupted=True)
+    assert incomplete(tmp_path / "ctrl-c") == "the run was interrupted"
+    _finished(tmp_path / "full", stopped="the disk is nearly full")
+    assert incomplete(tmp_path / "full") == "the run stopped early: the disk is nearly full"
+    _finished(tmp_path / "lost")
+    RunFolder(tmp_path / "lost").choices.unlink()
+    assert incomplete(tmp_path / "lost") == "no choices.parquet"
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "summary.json").write_text("{not json")
+    assert incomplete(tmp_path / "bad").startswith("summary.json unreadable")
+
+
+@pytest.mark.parametrize("before, now, changed", [
+    (["--frontend", "simulated"], ["--frontend", "simulated"], None),
+    (["--frontend", "simulated"], ["--frontend", "simulated", "-n", "3"], "was: --frontend simulated; now: --frontend simulated -n 3"),
+    ([], ["--icp"], "was: none; now: --icp"),
+    (None, ["--icp"], None),  # a folder process made itself: counts as done
+])  # fmt: skip
+def test_a_rerun_knows_which_videos_ran_with_other_options(tmp_path, before, now, changed):
+    if before is not None:
+        (tmp_path / OPTIONS).write_text(json.dumps({"options": before}))
+    assert other_options(tmp_path, now) == changed
