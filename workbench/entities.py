@@ -17,6 +17,9 @@ Entity tree:
   errors/{camera_translation_m,camera_rotation_deg,landmark_m}/<backend>   per-frame errors against ground truth
   log                                          text log: skipped frames, warnings, component switches
 
+The comparison recording (compare.rrd, workbench.compare_recording) holds each run's tree under its own root:
+  run/<label>/<any path above>                 that run's entities, on the shared `frame` timeline
+
 A `<name>` under world/ is a back end or one of the trajectories GROUND_TRUTH and ODOMETRY_INPUT.
 Readers (rerun's dataframe API) spell an entity with a leading "/": `query` does.
 """
@@ -27,6 +30,7 @@ WORLD = "world"
 LOG = "log"
 GROUND_TRUTH = "ground_truth"  # also the name of its trajectory and colour
 ODOMETRY_INPUT = "odometry_input"
+RUN = "run"  # the comparison recording's parent of the runs' roots
 
 
 def root(name: str) -> str:
@@ -85,6 +89,16 @@ def active(backend: str, obj: str | None = None) -> str:
 def errors(key: str, backend: str | None = None) -> str:
     """key: an error series (workbench.rrd.ERROR_SERIES)."""
     return f"errors/{key}" if backend is None else f"errors/{key}/{backend}"
+
+
+def run_root(label: str) -> str:
+    """A run's root in the comparison recording; label: one plain path part (no "/")."""
+    return f"{RUN}/{label}"
+
+
+def in_run(label: str, entity: str) -> str:
+    """An entity of a run's own recording, as the comparison recording places it."""
+    return f"{run_root(label)}/{entity}"
 
 
 def query(entity: str, subtree: bool = False) -> str:
