@@ -5,7 +5,8 @@
 The recording is served over HTTP (with CORS) to the web viewer that `rerun --serve-web` serves;
 Chromium draws WebGL2 through SwiftShader, as fast as the CPU allows, so `watch()` screenshots until
 what is checked is drawn. `drawn()` counts pixels of the colours the recording uses, per view of the
-default layout (`workbench.rrd.blueprint`).
+default layout (`workbench.rrd.blueprint`); `drawn_compare()` per run of the comparison layout
+(`workbench.compare_recording`).
 Needs Debian's `chromium` and the `playwright` package (the `test` extra); never downloads a browser.
 """
 
@@ -41,6 +42,17 @@ REGIONS = {
 }
 # What a correct recording draws at frame 0 (measured: ~800, ~340, ~260, ~1,600 pixels).
 MIN_PIXELS = {"3d_active": 200, "image_active": 100, "image_inactive": 100, "translation_error_series": 500}
+
+
+def compare_regions(n: int) -> dict[str, tuple[float, float, float, float]]:
+    """Where the comparison layout (workbench.compare_recording.comparison_blueprint) puts its views
+    for n runs side by side: each run's image (image_<i>) and 3D view (3d_<i>), and the first plot."""
+    regions = {"translation_error": (0.01, 0.80, 0.33, 0.95)}
+    for i in range(n):
+        x0, x1 = i / n, (i + 1) / n
+        regions[f"image_{i}"] = (x0 + 0.01, 0.07, x1 - 0.01, 0.34)
+        regions[f"3d_{i}"] = (x0 + 0.01, 0.38, x1 - 0.01, 0.75)
+    return regions
 
 
 def available() -> str | None:
@@ -95,10 +107,12 @@ def at_least(minimum: dict[str, int]) -> Callable[[dict[str, int]], bool]:
     return lambda counts: all(counts[k] >= v for k, v in minimum.items())
 
 
-def watch(recording: Path, out: Path, until: Callable[[dict[str, int]], bool], limit_s: float = 180.0, every_s: float = 2.0, log: Path | None = None) -> Shot:
-    """Load `recording` in the web viewer and screenshot it every `every_s` until `until(drawn(png))`
+def watch(recording: Path, out: Path, until: Callable[[dict[str, int]], bool], limit_s: float = 180.0, every_s: float = 2.0, log: Path | None = None,
+          measure: Callable[[Path], dict[str, int]] | None = None) -> Shot:  # fmt: skip
+    """Load `recording` in the web viewer and screenshot it every `every_s` until `until(measure(png))`
     holds or `limit_s` runs out (SwiftShader's speed follows the CPU's: wait for the pixels, not a
-    fixed time). The last screenshot stays at `out`, the console at `log` (default: beside it, `.console.txt`)."""
+    fixed time). measure: the pixel counts of a screenshot (default `drawn`, the default layout's).
+    The last screenshot stays at `out`, the console at `log` (default: beside it, `.console.txt`)."""
     from playwright.sync_api import sync_playwright
 
     recording, out = Path(recording).resolve(), Path(out)
@@ -133,7 +147,7 @@ def watch(recording: Path, out: Path, until: Callable[[dict[str, int]], bool], l
             page.goto(url)
             while True:
                 page.screenshot(path=str(out))
-                counts = drawn(out)
+                counts = (measure or drawn)(out)
                 history.append((time.monotonic() - t0, counts))
                 met = until(counts)
                 if met or history[-1][0] >= limit_s or any("Rerun has crashed" in ln for ln in console[seen:]):
@@ -151,9 +165,10 @@ def watch(recording: Path, out: Path, until: Callable[[dict[str, int]], bool], l
     return Shot(counts, out, console, log, history[-1][0] if history else 0.0, met, history)
 
 
-def count_color(img: np.ndarray, region: str, rgb, tol: int = 40) -> int:
+def count_color(img: np.ndarray, region, rgb, tol: int = 40) -> int:
+    """Pixels within `tol` (L1) of rgb in a region: a name in REGIONS or (x0, y0, x1, y1) fractions."""
     h, w = img.shape[:2]
-    x0, y0, x1, y1 = REGIONS[region]
+    x0, y0, x1, y1 = REGIONS[region] if isinstance(region, str) else region
     crop = img[int(y0 * h) : int(y1 * h), int(x0 * w) : int(x1 * w), :3].astype(int)
     return int((np.abs(crop - np.asarray(rgb)).sum(axis=2) < tol).sum())
 
@@ -173,6 +188,25 @@ def drawn(png: Path) -> dict[str, int]:
         "image_inactive": count_color(img, "image", INACTIVE, tol=12),
         "translation_error_series": sum(count_color(img, "translation_error", color_of(b)) for b in ("max-mixture", "averaging", "random", "odometry")),
     }
+
+
+def drawn_compare(png: Path, run_colors: list) -> dict[str, int]:
+    """Pixels the comparison layout should show, per run i (in layout order): the active branch
+    (green) in its 3D and image views, the inactive ones (grey) in its image view, its error series
+    (its colour) in the first plot."""
+    import cv2
+
+    from workbench.rrd import ACTIVE, INACTIVE
+
+    img = cv2.imread(str(png), cv2.IMREAD_COLOR)[:, :, ::-1]
+    regions = compare_regions(len(run_colors))
+    counts = {}
+    for i, color in enumerate(run_colors):
+        counts[f"3d_active_{i}"] = count_color(img, regions[f"3d_{i}"], ACTIVE)
+        counts[f"image_active_{i}"] = count_color(img, regions[f"image_{i}"], ACTIVE)
+        counts[f"image_inactive_{i}"] = count_color(img, regions[f"image_{i}"], INACTIVE, tol=12)
+        counts[f"series_{i}"] = count_color(img, regions["translation_error"], color)
+    return counts
 
 
 if __name__ == "__main__":
