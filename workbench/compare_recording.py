@@ -15,6 +15,7 @@ Why one recording: Rerun 0.41 cannot sync the timelines of two recordings.
 
 from __future__ import annotations
 
+import contextlib
 import re
 import uuid
 from collections.abc import Mapping, Sequence
@@ -79,7 +80,8 @@ def write_comparison_recording(runs: list[tuple[str, Path]], out: Path, open_fra
     colors = run_colors(labels, colors)
     if open_frame is None:
         open_frame = differ_most_frame(sources)
-    eyes = {s.label: _source_eye(s.recording) for s in sources if s.recording is not None}
+    readers = {s.label: _reader(s.recording) for s in sources if s.recording is not None}  # opened once: ~8 ms each
+    eyes = {label: _source_eye(reader) for label, reader in readers.items()}
     blueprint = comparison_blueprint(labels, {s.label: s.backends for s in sources}, open_frame, colors, eyes)
     path = _output_path(Path(out))
     tmp = path.with_name(f".{path.stem}.writing.rrd")
@@ -89,7 +91,7 @@ def write_comparison_recording(runs: list[tuple[str, Path]], out: Path, open_fra
         rec.send_recording_name(f"compare: {', '.join(labels)}")
         for s in sources:
             if s.recording is not None:
-                _copy_recording(rec, s)
+                _copy_recording(rec, s, readers[s.label])
             else:
                 _log_tables(rec, s, colors[s.label])
         rec.flush()
@@ -151,39 +153,46 @@ def _table_backends(run: RunFolder) -> tuple[str, ...]:
 def _recording_backends(path: Path) -> tuple[str, ...]:
     """The back ends with error series in a recording (read from its manifest, not its data)."""
     prefix = "/" + E.errors(OPEN_BY) + "/"
-    entities = _reading(path, lambda reader: reader.store().schema().entity_paths())
+    with _reading(path):
+        entities = _reader(path).store().schema().entity_paths()
     return tuple(sorted(e[len(prefix) :] for e in entities if e.startswith(prefix)))
 
 
-def _reading(path: Path, read):
-    """read(RrdReader(path)), an unreadable recording a RunFolderError naming it."""
-    from rerun.chunk import RrdReader
-
+@contextlib.contextmanager
+def _reading(path: Path):
+    """Reading the recording at path: Rerun's errors become a RunFolderError naming it."""
     try:
-        return read(RrdReader(path))
+        yield
     except (OSError, ValueError, RuntimeError) as exc:
         raise RunFolderError(f"{path}: not a readable Rerun recording ({one_line(exc)}); run {WRITTEN_BY} again to write it "
                              "(or remove it: the run then shows from its tables)") from None  # fmt: skip
 
 
-def _copy_recording(rec, src: RunSource) -> None:
-    """Every chunk of the run's recording, under its root: the native pipeline re-paths them as they stream."""
+def _reader(path: Path):
+    from rerun.chunk import RrdReader
+
+    with _reading(path):
+        return RrdReader(path)
+
+
+def _copy_recording(rec, src: RunSource, reader) -> None:
+    """Every chunk of the run's recording (reader: its RrdReader), under its root: Rerun's native
+    pipeline streams them from file to file; only the entity path changes (a Python call per chunk)."""
     prefix = "/" + E.run_root(src.label)
 
     def moved(chunk):
         p = chunk.entity_path
         return chunk.with_entity_path(prefix if p == "/" else prefix + p)
 
-    _reading(src.recording, lambda reader: rec.send_chunks(reader.stream().drop(content=PROPERTIES).map(moved)))
+    with _reading(src.recording):
+        rec.send_chunks(reader.stream().drop(content=PROPERTIES).map(moved))
 
 
-def _source_eye(path: Path):
+def _source_eye(reader):
     """The 3D eye of the run's own blueprint (workbench.rrd.blueprint aims it at the objects), or None."""
     import rerun.blueprint as rrb
-    from rerun.chunk import RrdReader
 
     try:
-        reader = RrdReader(path)
         stores = reader.blueprints()
         if not stores:
             return None
@@ -227,7 +236,8 @@ def error_series(src: RunSource, key: str) -> dict[int, float]:
         pairs = zip(t["frame"].to_list(), t[col].to_list())
     else:
         entity = "/" + E.errors(key, src.focus)
-        chunks = _reading(src.recording, lambda reader: reader.store().stream().filter(content=entity).to_chunks())
+        with _reading(src.recording):
+            chunks = _reader(src.recording).store().stream().filter(content=entity).to_chunks()
         pairs = []
         for chunk in chunks:
             b = chunk.to_record_batch()
