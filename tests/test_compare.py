@@ -104,9 +104,9 @@ def test_batches_compare_video_by_video(file_runs, tmp_path):
 def test_compare_prints_its_tables_and_writes_them(file_runs, tmp_path, capsys):
     assert main([str(file_runs / "good"), str(file_runs / "bad"), "--out", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "APE t (m)" in out and "missed: " in out and "fails in hypotheses=bad, not in hypotheses=good" in out  # labels: what differs
+    assert "APE t (m)" in out and "missed: " in out and "fails in hypotheses-bad, not in hypotheses-good" in out  # labels: what differs
     assert (tmp_path / "compare.json").is_file() and (tmp_path / "compare.parquet").is_file()
-    assert np.isfinite(json.loads((tmp_path / "compare.json").read_text())["classes"][0]["auc hypotheses=good"])
+    assert np.isfinite(json.loads((tmp_path / "compare.json").read_text())["classes"][0]["auc hypotheses-good"])
 
 
 def test_the_comparison_notebook_runs_on_two_runs(file_runs):
@@ -127,3 +127,16 @@ def test_the_comparison_notebook_runs_on_two_runs(file_runs):
     text = "\n".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.outputs)
     assert "observations whose active hypothesis differs most" in text and " mug " in text.split("differs most")[1].splitlines()[1]
     assert "missed: " in text and (file_runs / "good" / "compare_notebook.png").stat().st_size > 5000
+
+
+def test_recording_holds_every_run_under_its_label(file_runs, tmp_path, capsys):
+    from rerun.chunk import RrdReader
+
+    assert main([str(file_runs / "good"), str(file_runs / "bad"), "--label", "good", "--label", "bad", "--out", str(tmp_path), "--recording"]) == 0
+    assert "wrote " + str(tmp_path / "compare.rrd") in capsys.readouterr().out
+    store = RrdReader(str(tmp_path / "compare.rrd")).stream().collect()
+    for label in ("good", "bad"):  # runs without recordings: drawn from their tables, one error row per frame
+        rows = pl.from_arrow(store.reader(index="frame", contents=f"/run/{label}/errors/**").to_arrow_table())
+        assert rows["frame"].n_unique() == FRAMES
+    assert main([str(file_runs / "good"), str(file_runs / "bad"), "--label", "a/b", "--label", "c", "--out", str(tmp_path / "x")]) == 2
+    assert "--label 'a/b'" in capsys.readouterr().err

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +29,7 @@ from pathlib import Path
 import polars as pl
 
 from workbench import runlock
+from workbench.entities import bad_run_label
 from workbench.errors import InputError, WorkbenchError
 from workbench.failures import ADDS_OK_YCB_M, Failures, find_failures
 from workbench.layout import SUMMARY_KEYS, SUMMARY_LABELS, RunFolder, finished_run, object_scale, read_summary, read_table
@@ -109,14 +111,15 @@ def default_labels(runs: list[Run]) -> list[str]:
     names = [str(o.get("frontend")) for o in opts]
     if len(set(names)) > 1:
         models = [Path(str((o.get("frontend_options") or {}).get("weights") or "")).stem for o in opts]
-        labels = [f"{n}:{m}" if m and names.count(n) > 1 else n for n, m in zip(names, models)]
+        labels = [f"{n}.{m}" if m and names.count(n) > 1 else n for n, m in zip(names, models)]
     else:
         flat = [_flatten(o) for o in _presence(opts)]
         keys = [k for k in dict.fromkeys(k for f in flat for k in f) if len({json.dumps(f.get(k)) for f in flat}) > 1]
-        labels = [",".join(_short(k, f.get(k)) for k in keys[:2]) for f in flat] if keys else []
+        labels = [".".join(_short(k, f.get(k)) for k in keys[:2]) for f in flat] if keys else []
     if not labels or len(set(labels)) < len(runs):
         labels = [r.folder.name for r in runs]
-    return labels if len(set(labels)) == len(runs) else [f"{i}:{label}" for i, label in enumerate(labels)]
+    labels = [re.sub(r"[^A-Za-z0-9_.\-]", "-", label) for label in labels]  # each names a root run/<label> of the recording
+    return labels if len(set(labels)) == len(runs) else [f"{i}-{label}" for i, label in enumerate(labels)]
 
 
 def _presence(opts: list[dict]) -> list[dict]:
@@ -142,7 +145,7 @@ def _short(key: str, value) -> str:
     name = key.split(".")[-1]
     if isinstance(value, bool):
         return name if value else f"no-{name}"
-    return f"{name}={Path(value).stem if isinstance(value, str) and '/' in value else value}"
+    return f"{name}-{Path(value).stem if isinstance(value, str) and '/' in value else value}"
 
 
 def metrics_table(runs: list[Run]) -> pl.DataFrame:
@@ -232,6 +235,9 @@ def compare(folders: list[Path], labels: list[str] | None = None, backend: str =
     runs = [load_run(f) for f in folders]
     check_comparable(runs)
     for r, label in zip(runs, labels or default_labels(runs)):
+        why = bad_run_label(label)
+        if why:
+            raise InputError(f"--label {label!r} (of {r.folder}): {why}")
         r.label = label
     obs = observations_table(runs, backend)
     return Comparison(runs, backend, metrics_table(runs), obs, failure_differences(runs, backend), classes_table(runs, obs), differ_most(runs, obs))
@@ -316,6 +322,8 @@ def main(argv: list[str] | None = None) -> int:
         write(c, out)
         print(report(c, out, a.limit))
         print(f"\nwrote {out / 'compare.json'}, {out / 'compare.parquet'}")
+        if a.recording and c.videos:
+            raise InputError(f"--recording: one recording shows one video; give two of its run folders (e.g. {c.runs[0].folder / c.videos[0]} {c.runs[1].folder / c.videos[0]})")
         if a.recording:
             from workbench.compare_recording import write_comparison_recording
 

@@ -16,7 +16,6 @@ Why one recording: Rerun 0.41 cannot sync the timelines of two recordings.
 from __future__ import annotations
 
 import contextlib
-import re
 import uuid
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -122,8 +121,9 @@ def _checked(runs: list[tuple[str, Path]]) -> list[tuple[str, Path]]:
         raise InputError(f"{TOOL}: no runs to compare; give at least one run folder")
     seen: set[str] = set()
     for label, folder in runs:
-        if not re.fullmatch(r"[A-Za-z0-9_.\-]+", label) or label in (".", ".."):
-            raise InputError(f"run label {label!r} (of {folder}): use letters, digits, '_', '-' and '.' only; it names the run's root run/<label>")
+        why = E.bad_run_label(label)
+        if why:
+            raise InputError(f"run label {label!r} (of {folder}): {why}")
         if label in seen:
             raise InputError(f"run label {label!r} is given twice (the second for {folder}): give each run its own label")
         seen.add(label)

@@ -91,6 +91,16 @@ def errors(key: str, backend: str | None = None) -> str:
     return f"errors/{key}" if backend is None else f"errors/{key}/{backend}"
 
 
+def bad_run_label(label: str) -> str | None:
+    """Why `label` cannot name a run's root run/<label> (None: it can): one path part of letters,
+    digits, '_', '-' and '.'."""
+    import re
+
+    if not re.fullmatch(r"[A-Za-z0-9_.\-]+", label) or label in (".", ".."):
+        return "use letters, digits, '_', '-' and '.' only; it names the run's root run/<label>"
+    return None
+
+
 def run_root(label: str) -> str:
     """A run's root in the comparison recording; label: one plain path part (no "/")."""
     return f"{RUN}/{label}"
