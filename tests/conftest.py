@@ -56,3 +56,14 @@ def small_scene():
     from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 
     return SyntheticDataset(SyntheticConfig(frames=40, seed=3))
+
+
+@pytest.fixture(scope="module")
+def ray_instance():
+    """One local Ray for a test module's in-process batches (a batch uses a Ray it finds running
+    and leaves it so): each batch would otherwise start and stop its own, ~6 s each."""
+    import ray
+
+    ray.init(address="local", num_cpus=2, include_dashboard=False, object_store_memory=256 * 1024 * 1024, log_to_driver=False)
+    yield
+    ray.shutdown()

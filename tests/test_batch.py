@@ -20,7 +20,7 @@ from workbench.layout import SUMMARY_KEYS
 
 FRAMES = 5
 QUICK = ["--frontend", "simulated", "--no-record", "--no-plots"]
-TIMING = {"wall_seconds", "seconds_per_frame"}
+TIMING = {"wall_seconds", "stage_seconds", "seconds_per_frame"}
 
 
 @pytest.fixture(scope="module")
@@ -28,6 +28,9 @@ def root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("videos")
     assert generate_videos(root, [1, 2], FRAMES) == ["0000", "0001"]
     return root
+
+
+pytestmark = pytest.mark.usefixtures("ray_instance")  # the in-process batches share one Ray (the command-line one starts its own)
 
 
 def _batch(capfd, root: Path, out: Path, *extra: str) -> tuple[int, str, str]:

@@ -211,6 +211,7 @@ def _merged(folder: Path, table: str) -> pl.DataFrame:
     return q.collect().drop(TIMING, strict=False).sort("video", maintain_order=True)
 
 
+@pytest.mark.usefixtures("ray_instance")  # the two in-process batches share one Ray
 def test_a_video_in_use_is_reported_not_run_and_the_merge_waits_for_it(root, lone, tmp_path, capfd):
     folder = tmp_path / "b"
     with _held_elsewhere(folder / "0001") as pid:

@@ -116,6 +116,10 @@ def ray_session(batch: Batch) -> Iterator[int]:
     import ray
 
     quiet = {"log_to_driver": False, "logging_level": logging.WARNING}  # each task's output is in its batch.log
+    if ray.is_initialized() and not batch.address:  # the caller's own Ray (a notebook, a test module): used as it is, left running
+        slots = max(1, int(ray.cluster_resources().get("CPU", 1) // batch.threads))
+        yield min(slots, batch.workers) if batch.workers else slots
+        return
     if batch.address:
         try:
             ray.init(address=batch.address, **quiet)
