@@ -200,13 +200,17 @@ def test_a_filling_disk_stops_the_run_cleanly_and_keeps_what_was_written(tmp_pat
     assert hyp["frame"].n_unique() == done and (folder / "trajectories/max-mixture.tum").is_file()
 
 
-def test_output_folder_problems_are_one_line_errors_before_any_work(tmp_path):
+def test_output_folder_problems_are_one_line_errors_before_any_work(tmp_path, capsys):
+    from workbench import process
+
     (tmp_path / "f").write_text("x")
     missing = tmp_path / "no-such-dataset"  # refused before the dataset is opened: its own error would come first otherwise
     for out, msg in ((tmp_path / "f", "is a file, not a folder"), (Path("/proc/workbench-test"), "cannot write to")):
         for data in ("synthetic", missing):
-            p = subprocess.run([sys.executable, "-m", "workbench.process", str(data), "--frames", "300", "--out", str(out)], capture_output=True, text=True, timeout=600)
-            assert p.returncode == 2 and msg in p.stderr and len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr, p.stderr
+            capsys.readouterr()
+            rc = process.main([str(data), "--frames", "300", "--out", str(out)])
+            err = capsys.readouterr().err
+            assert rc == 2 and msg in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
 
 
 def test_a_full_disk_stops_the_run_cleanly(tmp_path):

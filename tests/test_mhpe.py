@@ -140,7 +140,8 @@ def test_auc_hand_computed():
     assert auc([np.nan, 0.02]) == pytest.approx(40.0)
 
 
-def test_train_resume_and_process_with_mhpe(tmp_path):
+def test_train_resume_and_process_with_mhpe(tmp_path, capsys):
+    from workbench import evaluate, process
     from workbench.train import TrainConfig, train
 
     cfg = TrainConfig("synthetic", str(tmp_path / "ck"), 5, epochs=2, samples_per_epoch=8, batch=4, trunk="resnet18", depth=True, cache_views=6, eval_views=2)
@@ -152,19 +153,21 @@ def test_train_resume_and_process_with_mhpe(tmp_path):
     hist = state["train_config"]["history"]
     assert state["epoch"] == 2 and len(hist) == 2 and all(0 <= h["held_out"]["add_auc"] <= 100 for h in hist)
     assert (tmp_path / "ck/model.pt").is_file() and (tmp_path / "ck/cache/train-seed0/shard-0000.npz").is_file()
-    p = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--frames", "6", "--weights", str(ck), "--out", str(tmp_path), "--name", "m",
-                        "--backend", "max-mixture", "--mhpe-engine", "eager-fp32"], capture_output=True, text=True)  # fmt: skip
-    assert p.returncode == 0, p.stderr
-    assert "front end: MHPE resnet18 crop+depth N=5" in p.stdout
+    capsys.readouterr()
+    rc = process.main(["synthetic", "--frames", "6", "--weights", str(ck), "--out", str(tmp_path), "--name", "m", "--backend", "max-mixture", "--mhpe-engine", "eager-fp32"])
+    out = capsys.readouterr()
+    assert rc == 0, out.err
+    assert "front end: MHPE resnet18 crop+depth N=5" in out.out
     summary = json.loads((tmp_path / "m/summary.json").read_text())
     assert summary["frontend"] == "mhpe" and summary["weights"] == str(ck)
     assert summary["frontend_model"]["hypothesis_weights"] == "learned" and not summary["frontend_model"]["shipped"]
-    e = subprocess.run([sys.executable, "-m", "workbench.evaluate", str(tmp_path / "m")], capture_output=True, text=True)
-    assert e.returncode == 0, e.stderr
+    assert evaluate.main([str(tmp_path / "m")]) == 0, capsys.readouterr().err
     ev = json.loads((tmp_path / "m/evaluation.json").read_text())
     assert set(ev["add_auc"]) == set(CLASSES) | {"All"} and set(ev["per_branch"]) == {str(j) for j in range(5)}
-    bad = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--frames", "3", "--weights", str(ck), "-n", "1", "--out", str(tmp_path)], capture_output=True, text=True)
-    assert bad.returncode == 2 and "expected N = 1" in bad.stderr and "Traceback" not in bad.stderr
+    capsys.readouterr()
+    assert process.main(["synthetic", "--frames", "3", "--weights", str(ck), "-n", "1", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "expected N = 1" in err and "Traceback" not in err
 
 
 def test_mhpe_on_real_ycbv_frames(tmp_path, ycbv_root):

@@ -67,7 +67,9 @@ def test_depth_prior_and_allocentric_rotation():
         net(img, boxes, bidx, cls, K)
 
 
-def test_malicious_pickle_checkpoint_is_refused_without_running_it(tmp_path):
+def test_malicious_pickle_checkpoint_is_refused_without_running_it(tmp_path, capsys):
+    from workbench import process
+
     marker = tmp_path / "payload-ran"
 
     class Payload:
@@ -82,8 +84,10 @@ def test_malicious_pickle_checkpoint_is_refused_without_running_it(tmp_path):
         load_checkpoint(path)
     assert "\n" not in str(exc.value) and str(path) in str(exc.value)
     assert not marker.exists()
-    p = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--frames", "2", "--weights", str(path), "--out", str(tmp_path)], capture_output=True, text=True)
-    assert p.returncode == 2 and "refused" in p.stderr and "Traceback" not in p.stderr
+    capsys.readouterr()
+    assert process.main(["synthetic", "--frames", "2", "--weights", str(path), "--out", str(tmp_path)]) == 2  # the command line refuses it too
+    err = capsys.readouterr().err
+    assert "refused" in err and "Traceback" not in err
     assert not marker.exists()
 
 
@@ -100,7 +104,7 @@ def test_exported_weights_are_small_fp16_and_load_weights_only(tmp_path):
         assert torch.allclose(net(*x)[1], m(*x)[1], rtol=2e-2, atol=2e-2)
 
 
-def test_hypothesis_weight_of_zero_is_an_error_at_the_input(tmp_path):
+def test_hypothesis_weight_of_zero_is_an_error_at_the_input(tmp_path, capsys):
     from workbench.frontends.file import HypothesisFileError, read_hypotheses
     from workbench.records import PoseHypotheses
 
@@ -113,8 +117,12 @@ def test_hypothesis_weight_of_zero_is_an_error_at_the_input(tmp_path):
     pl.DataFrame(rows).write_csv(f)
     with pytest.raises(HypothesisFileError, match=r"h.csv: row 2 \(frame 3, object 'mug', hypothesis 1\) has weight 0"):
         read_hypotheses(f)
-    p = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--frames", "4", "--frontend", "file", "--hypotheses", str(f), "--out", str(tmp_path), "--no-record"], capture_output=True, text=True)
-    assert p.returncode == 2 and "weights must be > 0" in p.stderr and "Traceback" not in p.stderr
+    from workbench import process
+
+    capsys.readouterr()
+    assert process.main(["synthetic", "--frames", "4", "--frontend", "file", "--hypotheses", str(f), "--out", str(tmp_path), "--no-record"]) == 2
+    err = capsys.readouterr().err
+    assert "weights must be > 0" in err and "Traceback" not in err
 
 
 @pytest.fixture(scope="module")
@@ -146,22 +154,22 @@ def test_process_synthetic_runs_the_shipped_mhpe_by_default(default_run):
     assert any("front end MHPE resnet18 crop+depth N=5 (shipped model, sha256" in str(v) for v in text), text[:3]
 
 
-def test_evaluate_on_the_builtin_scene_uses_the_scene_scaled_threshold(default_run):
+def test_evaluate_on_the_builtin_scene_uses_the_scene_scaled_threshold(default_run, capsys):
+    from workbench import evaluate
+
     folder, _ = default_run
-    p = subprocess.run([sys.executable, "-m", "workbench.evaluate", str(folder)], capture_output=True, text=True)
-    assert p.returncode == 0, p.stderr
-    assert "threshold 0.5 m" in p.stdout
+    assert evaluate.main([str(folder)]) == 0
+    assert "threshold 0.5 m" in capsys.readouterr().out
     ev = json.loads((folder / "evaluation.json").read_text())
     assert ev["threshold_m"] == 0.5
-    p = subprocess.run([sys.executable, "-m", "workbench.evaluate", str(folder), "--threshold", "0.1"], capture_output=True, text=True)
-    assert p.returncode == 0 and json.loads((folder / "evaluation.json").read_text())["threshold_m"] == 0.1
+    assert evaluate.main([str(folder), "--threshold", "0.1"]) == 0 and json.loads((folder / "evaluation.json").read_text())["threshold_m"] == 0.1
     assert json.loads((folder / "evaluation.json").read_text())["add_auc"]["All"] < ev["add_auc"]["All"]
 
 
 def test_equal_weights_switch(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--frames", "3", "--equal-weights", "--out", str(tmp_path), "--name", "e",
-                        "--backend", "averaging", "--no-record"], capture_output=True, text=True)  # fmt: skip
-    assert p.returncode == 0, p.stderr
+    from workbench import process
+
+    assert process.main(["synthetic", "--frames", "3", "--equal-weights", "--out", str(tmp_path), "--name", "e", "--backend", "averaging", "--no-record"]) == 0
     import polars as pl
 
     hyp = pl.read_parquet(tmp_path / "e/hypotheses.parquet")
@@ -169,16 +177,18 @@ def test_equal_weights_switch(tmp_path):
     assert json.loads((tmp_path / "e/summary.json").read_text())["frontend_model"]["hypothesis_weights"] == "equal"
 
 
-def test_a_dataset_no_shipped_model_knows_defaults_to_the_simulator_and_says_why(tmp_path, ycbv_root):
+def test_a_dataset_no_shipped_model_knows_defaults_to_the_simulator_and_says_why(tmp_path, ycbv_root, capsys):
+    from workbench import process
+
     # the built-in scene with YCB-Video's meshes x5: neither shipped model knows those sizes
-    p = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--models", str(ycbv_root / "models"), "--frames", "2",
-                        "--out", str(tmp_path), "--name", "y", "--backend", "max-mixture", "--no-record", "--no-plots"], capture_output=True, text=True)  # fmt: skip
-    assert p.returncode == 0, p.stderr
-    assert "front end: the ambiguity simulator, since no shipped MHPE model knows the objects of the built-in scene with --models" in p.stdout
+    capsys.readouterr()
+    assert process.main(["synthetic", "--models", str(ycbv_root / "models"), "--frames", "2", "--out", str(tmp_path), "--name", "y", "--backend", "max-mixture",
+                         "--no-record", "--no-plots"]) == 0  # fmt: skip
+    assert "front end: the ambiguity simulator, since no shipped MHPE model knows the objects of the built-in scene with --models" in capsys.readouterr().out
     assert json.loads((tmp_path / "y/summary.json").read_text())["frontend"] == "simulated"
-    bad = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--models", str(ycbv_root / "models"), "--frames", "2", "--frontend", "mhpe",
-                          "--out", str(tmp_path), "--name", "z", "--no-record"], capture_output=True, text=True)  # fmt: skip
-    assert bad.returncode == 2 and "no shipped MHPE model knows this dataset's objects" in bad.stderr and "Traceback" not in bad.stderr
+    assert process.main(["synthetic", "--models", str(ycbv_root / "models"), "--frames", "2", "--frontend", "mhpe", "--out", str(tmp_path), "--name", "z", "--no-record"]) == 2
+    err = capsys.readouterr().err
+    assert "no shipped MHPE model knows this dataset's objects" in err and "Traceback" not in err
 
 
 def test_shipped_weights_are_accurate_on_held_out_renders():
