@@ -51,6 +51,7 @@ from workbench.datasets.ycbv import YcbvDataset
 from workbench.frontends.bop import BopResultsFrontend
 from workbench.geometry import make_pose, rotation_about
 from workbench.records import CameraIntrinsics, Frame, PoseHypotheses, SkippedFrame
+from incli import call
 
 ROOT = Path(__file__).resolve().parents[1]
 POSE_TOL = 1e-9  # poses go through JSON as full-precision floats: only mm <-> m rounding
@@ -298,9 +299,10 @@ def test_add_s_is_decided_once_from_the_models_symmetry_for_bop_named_objects(ge
     root = tmp_path / "bop"
     shutil.copytree(generated_bop, root)
     (root / "classes.txt").unlink()
-    p = subprocess.run([sys.executable, "-m", "workbench.process", str(root), "--scene", "0", "--odometry", str(root / "trajectories/odometry/000000.txt"),
-                        "--frontend", "simulated", "--out", str(tmp_path), "--name", "r", "--backend", "max-mixture", "--no-record", "--no-plots"],
-                       capture_output=True, text=True)  # fmt: skip
+    from workbench import process
+
+    p = call(process.main, root, "--scene", "0", "--odometry", root / "trajectories/odometry/000000.txt", "--frontend", "simulated", "--out", tmp_path, "--name", "r",
+             "--backend", "max-mixture", "--no-record", "--no-plots")  # fmt: skip
     assert p.returncode == 0, p.stderr[-2000:]
     ds = BopDataset(root, 0)
     want = sorted(n for n, m in ds.models.items() if m.symmetry.adds)

@@ -2,13 +2,12 @@
 `--frontend bop` reproduces the run that wrote it (issue: one-file extensions, proven by BOP)."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from workbench.datasets.bop.results import read_bop_results
+from incli import call
 
 FRAMES = 12
 
@@ -16,16 +15,18 @@ FRAMES = 12
 @pytest.fixture(scope="module")
 def bop_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("bop") / "synthetic-bop"
-    p = subprocess.run([sys.executable, "-m", "workbench.generate", "synthetic", "--format", "bop", "--frames", str(FRAMES), "--out", str(root)],
-                       capture_output=True, text=True)  # fmt: skip
+    from workbench import generate
+
+    p = call(generate.main, "synthetic", "--format", "bop", "--frames", FRAMES, "--out", root)
     assert p.returncode == 0, p.stderr
     return root
 
 
 def _process(root, out, name, *extra):
-    p = subprocess.run([sys.executable, "-m", "workbench.process", str(root), "--scene", "0", "--odometry", str(root / "trajectories/odometry/000000.txt"),
-                        "--backend", "max-mixture", "--no-record", "--no-plots", "--out", str(out), "--name", name, *map(str, extra)],
-                       capture_output=True, text=True)  # fmt: skip
+    from workbench import process
+
+    p = call(process.main, root, "--scene", "0", "--odometry", root / "trajectories/odometry/000000.txt", "--backend", "max-mixture", "--no-record", "--no-plots",
+             "--out", out, "--name", name, *extra)  # fmt: skip
     assert p.returncode == 0, p.stderr
     return out / name, p.stdout
 

@@ -12,13 +12,16 @@ import viewer
 
 from workbench.failures import find_failures, open_in_viewer
 from workbench.tables import backend_view
+from incli import call
 
 
 @pytest.fixture(scope="module")
 def default_run(tmp_path_factory):
     """The default job (the shipped MHPE, every default back end), shortened."""
     out = tmp_path_factory.mktemp("failures")
-    p = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--frames", "30", "--out", str(out), "--name", "d"], capture_output=True, text=True)
+    from workbench import process
+
+    p = call(process.main, "synthetic", "--frames", "30", "--out", out, "--name", "d")
     assert p.returncode == 0, p.stderr
     return out / "d"
 

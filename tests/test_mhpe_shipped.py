@@ -1,8 +1,6 @@
 """The shipped MHPE model and what the main job does with it (issue: MHPE for real)."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -11,6 +9,7 @@ import torch
 from workbench.frontends.mhpe.frontend import SHIPPED_WEIGHTS
 from workbench.frontends.mhpe.loss import weight_loss, wta_loss
 from workbench.frontends.mhpe.model import CheckpointError, MHPEConfig, MHPENet, export_weights, load_checkpoint, read_model_file, save_checkpoint
+from incli import call
 
 CLASSES = ["mug", "can", "box", "bowl", "clamp"]
 HELD_OUT_SEED = 1001  # neither the training stream (7), its per-epoch held-out stream (1000) nor a run seed
@@ -129,7 +128,9 @@ def test_hypothesis_weight_of_zero_is_an_error_at_the_input(tmp_path, capsys):
 def default_run(tmp_path_factory):
     """`process synthetic` with no front-end options, a few frames."""
     out = tmp_path_factory.mktemp("default")
-    p = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--frames", "12", "--out", str(out), "--name", "d"], capture_output=True, text=True)
+    from workbench import process
+
+    p = call(process.main, "synthetic", "--frames", "12", "--out", out, "--name", "d")
     assert p.returncode == 0, p.stderr
     return out / "d", p.stdout
 

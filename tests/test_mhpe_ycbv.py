@@ -6,8 +6,6 @@ figures in benchmarks/README.md), with a small margin for bf16 / fp32 difference
 """
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import polars as pl
@@ -16,6 +14,7 @@ import trimesh
 
 from workbench.frontends.mhpe.frontend import SHIPPED_YCBV_WEIGHTS
 from workbench.frontends.mhpe.model import read_model_file
+from incli import call
 
 # Measured on video 0050's 20 real frames (100 objects; benchmarks/mhpe_real.py, benchmarks/README.md
 # "MHPE on real frames"): best-of-5 ADD-S AUC 85.9, median best ADD(-S) 3.9 cm (ADD: 0050's five
@@ -25,8 +24,9 @@ MEASURED_MEDIAN_BEST_ADDS_0050 = 0.039
 
 
 def _process(root, tmp_path, name, *extra):
-    cmd = [sys.executable, "-m", "workbench.process", str(root), "--out", str(tmp_path), "--name", name, "--backend", "max-mixture", "--no-record", "--no-plots", *map(str, extra)]
-    return subprocess.run(cmd, capture_output=True, text=True)
+    from workbench import process
+
+    return call(process.main, root, "--out", tmp_path, "--name", name, "--backend", "max-mixture", "--no-record", "--no-plots", *extra)
 
 
 def test_shipped_ycbv_file_is_small_weights_only_and_carries_its_meshes():
@@ -51,7 +51,9 @@ def test_ycbv_root_runs_the_shipped_ycbv_model_on_real_frames(tmp_path, ycbv_roo
     hyp = pl.read_parquet(tmp_path / "y/hypotheses.parquet")
     assert hyp.select("frame", "object").unique().height == 100  # 20 frames x 5 objects, each with N = 5
     best = hyp.group_by("frame", "object").agg(pl.col("add_s_m").min())["add_s_m"].to_numpy()
-    e = subprocess.run([sys.executable, "-m", "workbench.evaluate", str(tmp_path / "y")], capture_output=True, text=True)
+    from workbench import evaluate
+
+    e = call(evaluate.main, tmp_path / "y")
     assert e.returncode == 0, e.stderr[-2000:]
     ev = json.loads((tmp_path / "y/evaluation.json").read_text())
     assert ev["threshold_m"] == pytest.approx(0.1)
