@@ -63,13 +63,11 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="hypothesis source (default: mhpe where a shipped model knows the objects: the built-in scene, YCB-Video; the ambiguity simulator elsewhere): "
                         + "; ".join(f"{n}: {s.help}" for n, s in FRONTENDS.items()))  # fmt: skip
     p.add_argument("--backend", action="append", choices=BACKENDS.names(), help="back end to run (repeatable; default: " + ", ".join(default_backends()) + ")")
-    seen: dict[str, list] = {}
+    seen: dict[str, tuple] = {}  # flag -> (field name, declaring class, its argparse action)
     for cls in OWN:
         _add_fields(p, cls, seen)
     for _kind, _name, cls in plugin_options():
         _add_fields(p, cls, seen)
-    p.add_argument("--no-record", action="store_true", help="do not write recording.rrd")
-    p.add_argument("--no-plots", action="store_true")
 
 
 def _value_type(hint: Any) -> Any:
@@ -125,7 +123,7 @@ def spec_from_args(args: argparse.Namespace) -> tuple[RunSpec, str | None]:
     backends = tuple(args.backend) if args.backend else default_backends()
     _refuse_unused(args, frontend, backends)
     fe_cls = FRONTENDS.get(frontend).options
-    output = options_from(OutputSpec, args, record=not args.no_record, plots=not args.no_plots, **_rerun_outputs(args))
+    output = options_from(OutputSpec, args, **_rerun_outputs(args))
     spec = RunSpec(
         dataset=dataset,
         frontend=frontend,

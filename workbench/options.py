@@ -60,7 +60,7 @@ def declared(cls_or_obj: Any) -> Iterator[tuple[dataclasses.Field, Flag]]:
 
 
 def check_options(obj: Any) -> None:
-    """Every declared field within its choices and bounds, then the dataclass's own `check()`."""
+    """Every declared field within its choices and bounds."""
     for f, flag in declared(obj):
         v = getattr(obj, f.name)
         if v is None or flag.switch:
@@ -71,9 +71,6 @@ def check_options(obj: Any) -> None:
         high = flag.high if flag.high is not None else float("inf")
         if isinstance(v, (int, float)) and not low <= v <= high:
             raise SpecError(f"{flag.name} {v}: {flag.bounds_text or _bounds(flag)}")
-    check = getattr(type(obj), "check", None)  # an options class may add checks across its fields
-    if check is not None:
-        check(obj)
 
 
 def _bounds(flag: Flag) -> str:

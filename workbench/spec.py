@@ -49,8 +49,8 @@ class OutputSpec:
     out: Path | None = option(Path("recordings"), "--out", help="parent folder of the run folder (default recordings/)", type=Path)
     name: str | None = option(None, "--name", help="run folder name (default: derived from the dataset and seed); one run per folder: "
                                                     "a folder another run is writing is refused (exit 2)")  # fmt: skip
-    record: bool = True
-    plots: bool = True
+    record: bool = option(True, "--no-record", switch=True, help="do not write recording.rrd")
+    plots: bool = option(True, "--no-plots", switch=True, help="do not draw the plots")
     tables: bool = True
     progress: bool = True
     recording_path: Path | None = None  # default: OUT/NAME/recording.rrd (Rerun's --save)
@@ -110,13 +110,20 @@ def backend_options(spec: RunSpec, name: str) -> Any:
 
 def default_frontend(dataset: DatasetSpec | Dataset) -> tuple[str, str | None]:
     """MHPE where a shipped model knows the dataset's objects, else the simulator with a one-line note saying why."""
+    name, note, _ = _default_frontend(dataset)
+    return name, note
+
+
+def _default_frontend(dataset: DatasetSpec | Dataset) -> tuple[str, str | None, Path | None]:
+    """default_frontend's choice and the shipped model it found (None for the simulator)."""
     from workbench.frontends.mhpe.options import shipped_model
 
-    if shipped_model(dataset) is not None:
-        return "mhpe", None
+    model = shipped_model(dataset)
+    if model is not None:
+        return "mhpe", None, model
     what = "the built-in scene with --models" if isinstance(dataset, DatasetSpec) and dataset.is_builtin else "this dataset"
     return "simulated", (f"front end: the ambiguity simulator, since no shipped MHPE model knows the objects of {what} "
-                         "(train one with python -m workbench.train MODELS and pass --weights, or say --frontend simulated to silence this)")
+                         "(train one with python -m workbench.train MODELS and pass --weights, or say --frontend simulated to silence this)"), None
 
 
 def choose_frontend(spec: RunSpec) -> tuple[RunSpec, str | None]:
@@ -124,12 +131,12 @@ def choose_frontend(spec: RunSpec) -> tuple[RunSpec, str | None]:
     model filled in where it gives no weights; the note of the default choice, if any."""
     from workbench.frontends.mhpe.options import shipped_model
 
-    note = None
+    note = model = None
     if spec.frontend is None:
-        name, note = default_frontend(spec.dataset)
+        name, note, model = _default_frontend(spec.dataset)
         spec = dataclasses.replace(spec, frontend=name)
     if spec.frontend == "mhpe" and (spec.frontend_options is None or spec.frontend_options.weights is None):
-        spec = _with_shipped(spec, shipped_model(spec.dataset))
+        spec = _with_shipped(spec, model or shipped_model(spec.dataset))  # the default's own look, where it made one
     return spec, note
 
 

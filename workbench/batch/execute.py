@@ -89,7 +89,8 @@ def _run_logged(video: str, spec: RunSpec, run: Path, command: str, t0: float) -
     if rc != 0:
         why = result.stopped or result.recording_incomplete or f"exit code {rc}"
         return VideoOutcome(video, "failed", time.perf_counter() - t0, why, log_path)
-    return VideoOutcome(video, "failed" if incomplete(run) else "done", time.perf_counter() - t0, incomplete(run), log_path)
+    why = incomplete(run)
+    return VideoOutcome(video, "failed" if why else "done", time.perf_counter() - t0, why, log_path)
 
 
 @contextmanager

@@ -72,6 +72,18 @@ class DatasetDefaults:
         return None
 
 
+class FramesFromFiles:
+    """A reader of one folder of numbered frames (YCB-Video's video, a BOP scene): frame k is
+    `self._frame(k, self.ids[k])`; one whose files cannot be used (FrameError) is skipped, named."""
+
+    def __iter__(self) -> Iterator[Frame | SkippedFrame]:
+        for k, fid in enumerate(self.ids):
+            try:
+                yield self._frame(k, fid)
+            except FrameError as exc:
+                yield SkippedFrame(k, f"{self.dir}/{fid:06d}", str(exc))
+
+
 def whole_box(K: CameraIntrinsics, points: np.ndarray, T_co: np.ndarray) -> tuple[float, float, float, float]:
     """The whole object's projected box, clipped to the image (amodal, as YCB-Video's -box.txt and
     BOP's bbox_obj: an occluded object keeps its full box)."""

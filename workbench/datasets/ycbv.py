@@ -14,17 +14,16 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
-from workbench.datasets.base import DatasetDefaults, DatasetError, FrameError, OdometryNoise, in_view_detection
+from workbench.datasets.base import DatasetDefaults, DatasetError, FrameError, FramesFromFiles, OdometryNoise, in_view_detection
 from workbench.datasets.images import image_size, read_color, read_depth, read_label
 from workbench.datasets.matfile import MatFileError, loadmat
 from workbench.datasets.tum import read_tum
 from workbench.geometry import inv, make_pose, project_to_so3
 from workbench.objects import ModelError, load_models
-from workbench.records import CameraIntrinsics, Detection, Frame, SkippedFrame
+from workbench.records import CameraIntrinsics, Detection, Frame
 
 log = logging.getLogger("workbench.ycbv")
 
@@ -149,7 +148,7 @@ def read_boxes(path: Path, classes: list[str], width: int, height: int, warnings
     return dets
 
 
-class YcbvDataset(DatasetDefaults):
+class YcbvDataset(FramesFromFiles, DatasetDefaults):
     name = "ycbv"
 
     def __init__(
@@ -297,13 +296,6 @@ class YcbvDataset(DatasetDefaults):
         if self.trajectory is not None and fid - 1 < len(self.traj_stamps):
             return float(self.traj_stamps[fid - 1])
         return (fid - 1) / 10.0
-
-    def __iter__(self) -> Iterator[Frame | SkippedFrame]:
-        for k, fid in enumerate(self.ids):
-            try:
-                yield self._frame(k, fid)
-            except FrameError as exc:
-                yield SkippedFrame(k, f"{self.dir}/{fid:06d}", str(exc))
 
 
 def open_ycbv(spec: str, opts) -> YcbvDataset:

@@ -6,11 +6,10 @@ from __future__ import annotations
 import dataclasses
 import logging
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
-from workbench.datasets.base import DatasetDefaults, DatasetError, FrameError, OdometryNoise
+from workbench.datasets.base import DatasetDefaults, DatasetError, FrameError, FramesFromFiles, OdometryNoise
 from workbench.datasets.bop.inout import (
     MM,
     BopModelInfo,
@@ -38,7 +37,7 @@ from workbench.objects import (
     sample_points,
     symmetry_for,
 )
-from workbench.records import CameraIntrinsics, Detection, Frame, ObjectModel, SkippedFrame, Symmetry
+from workbench.records import CameraIntrinsics, Detection, Frame, ObjectModel, Symmetry
 
 log = logging.getLogger("workbench.bop")
 
@@ -126,7 +125,7 @@ def _find(folder: Path, im_id: int, exts: tuple[str, ...]) -> Path:
     raise FrameError(f"{folder.name}/{im_id:06d}{exts[0]} is missing" + (f" (nor {', '.join(exts[1:])})" if len(exts) > 1 else ""))
 
 
-class BopDataset(DatasetDefaults):
+class BopDataset(FramesFromFiles, DatasetDefaults):
     """One scene of a BOP dataset as a workbench Dataset.
 
     Object names are `obj_XXXXXX`, or the names in ROOT/classes.txt (line i = obj_id i), so
@@ -327,13 +326,6 @@ class BopDataset(DatasetDefaults):
             x1, y1, x2, y2 = min(box[0], W), min(box[1], H), min(box[2], W), min(box[3], H)
             frame.detections.append(Detection(name, (x1, y1, x2, y2), visibility=info.visib_fract))
         return frame
-
-    def __iter__(self) -> Iterator[Frame | SkippedFrame]:
-        for k, im_id in enumerate(self.ids):
-            try:
-                yield self._frame(k, im_id)
-            except FrameError as exc:
-                yield SkippedFrame(k, f"{self.dir}/{im_id:06d}", str(exc))
 
 
 def open_bop(spec: str, opts) -> BopDataset:
