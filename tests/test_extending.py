@@ -24,11 +24,11 @@ def _cli(*args):
 
 def test_plugin_dataset_frontend_and_backend_run_like_built_ins(tmp_path):
     p = _cli("tiny", "--plugin", "toy_plugin", "--frontend", "truth-plus-decoys", "--backend", "heaviest", "--backend", "averaging",
-             "--backend", "max-mixture", "--decoy-offset", "0.4", "--out", tmp_path, "--name", "toy", "--no-plots")  # fmt: skip
+             "--backend", "max-mixture", "--decoy-offset", "0.4", "--tiny-length", "24", "--out", tmp_path, "--name", "toy", "--no-plots")  # fmt: skip
     assert p.returncode == 0, p.stderr
     run = tmp_path / "toy"
     s = json.loads((run / "summary.json").read_text())
-    assert s["dataset"] == "tiny" and s["frames"] == 20 and s["frontend"] == "truth-plus-decoys"
+    assert s["dataset"] == "tiny" and s["frames"] == 24 and s["frontend"] == "truth-plus-decoys"  # the format's own option reached it
     assert s["frontend_model"] == {"decoy_offset_m": 0.4}  # the plug-in's own option reached it from the command line
     hyp = pl.read_parquet(run / "hypotheses.parquet")
     h0, h1 = (hyp.filter(pl.col("hypothesis") == k).sort("frame", "object") for k in (0, 1))
@@ -42,7 +42,7 @@ def test_plugin_dataset_frontend_and_backend_run_like_built_ins(tmp_path):
 
     store = RrdReader(str(run / "recording.rrd")).stream().collect()
     cam = pl.from_arrow(store.reader(index="frame", contents="/world/heaviest/camera").to_arrow_table())
-    assert cam["frame"].n_unique() == 20
+    assert cam["frame"].n_unique() == 24
 
 
 def test_a_plugins_option_is_checked_and_refused_where_it_does_not_run(tmp_path):
@@ -50,6 +50,10 @@ def test_a_plugins_option_is_checked_and_refused_where_it_does_not_run(tmp_path)
     assert p.returncode == 2 and "--decoy-offset -1.0: >= 0" in p.stderr, p.stderr
     p = _cli("tiny", "--plugin", "toy_plugin", "--frontend", "simulated", "--decoy-offset", "0.2", "--out", tmp_path)
     assert p.returncode == 2 and "--decoy-offset is for --frontend truth-plus-decoys, not --frontend simulated" in p.stderr, p.stderr
+    p = _cli("tiny", "--plugin", "toy_plugin", "--tiny-length", "1", "--frontend", "simulated", "--out", tmp_path)
+    assert p.returncode == 2 and "--tiny-length 1: >= 2" in p.stderr, p.stderr
+    p = _cli("synthetic", "--plugin", "toy_plugin", "--tiny-length", "5", "--out", tmp_path)
+    assert p.returncode == 2 and "--tiny-length is for --format tiny, not this dataset, of format synthetic" in p.stderr, p.stderr
     assert not any(tmp_path.iterdir())  # refused before any work
 
 

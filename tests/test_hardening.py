@@ -98,6 +98,16 @@ def _wait_parts(folder: Path, n: int, proc, timeout=300):
     raise TimeoutError
 
 
+def _wait_unlocked(folder: Path, timeout: float = 300) -> None:
+    """Wait until nothing holds the run folder: the recording's writer outlives a killed run to close the file."""
+    from workbench import runlock
+
+    t0 = time.monotonic()
+    while runlock.running(folder) is not None:
+        assert time.monotonic() - t0 < timeout, f"{folder} still held {timeout:.0f} s after its run was killed: {runlock.running(folder).describe()}"
+        time.sleep(0.1)
+
+
 def _recorded_frames(path: Path) -> set[int]:
     from rerun.chunk import RrdReader
 
@@ -112,6 +122,7 @@ def test_sigkill_keeps_a_valid_recording_and_the_tables_so_far(tmp_path):
     _wait_parts(folder, 15, p)
     p.send_signal(signal.SIGKILL)
     p.wait()
+    _wait_unlocked(folder)
     done = sorted(int(f.stem.split("-")[1]) for f in (folder / "parts").glob("hypotheses-*.parquet"))
     assert done == list(range(len(done))) and len(done) >= 15
     v = subprocess.run([RERUN, "rrd", "verify", str(folder / "recording.rrd")], capture_output=True, text=True)

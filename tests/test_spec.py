@@ -8,7 +8,7 @@ import pytest
 
 from workbench.backend.params import HybridParams, Isam2Params, MaxMixtureParams
 from workbench.cli import build_parser, spec_from_args
-from workbench.datasets import DatasetOptions
+from workbench.datasets import BopOptions, DatasetOptions, SyntheticOptions, YcbvOptions
 from workbench.errors import WorkbenchError
 from workbench.frontends import BopResultsOptions, FileOptions
 from workbench.frontends.mhpe.options import (
@@ -49,6 +49,8 @@ def test_each_plugin_gets_its_own_options_from_one_command_line():
     (["--frontend", "file", "--hypotheses", "h.csv", "--inclusion-rate", "0.5"], "--inclusion-rate is for --frontend simulated, not --frontend file"),
     (["--frontend", "simulated", "--hybrid-leaves", "3"], "--hybrid-leaves is for --backend hybrid, not the back ends: max-mixture"),
     (["--stdout"], "--stdout is not supported"),
+    (["--video", "0050"], "--video is for --format ycbv, not this dataset, of format synthetic"),
+    (["--trajectory", "t.txt"], "--trajectory is for --format ycbv or --format bop, not this dataset, of format synthetic"),
 ])  # fmt: skip
 def test_options_of_plugins_that_do_not_run_are_refused(argv, message):
     with pytest.raises(SpecError, match=message):
@@ -67,6 +69,7 @@ def test_options_of_plugins_that_do_not_run_are_refused(argv, message):
     (RunSpec(DatasetSpec(options=DatasetOptions(frames=1)), frontend="simulated"), "--frames 1: a run needs at least 2 frames"),
     (RunSpec(frontend="simulated", frontend_options=MhpeOptions()), "front end simulated: options must be a SimulatorConfig, not MhpeOptions"),
     (RunSpec(frontend="nope"), "unknown front end 'nope'; known: mhpe, simulated"),
+    (RunSpec(DatasetSpec(format_options=YcbvOptions(video="0050")), frontend="simulated"), "dataset format synthetic: its options are SyntheticOptions, not a YcbvOptions"),
 ])  # fmt: skip
 def test_validate_says_what_is_wrong_before_any_work(spec, message, tmp_path):
     with pytest.raises(WorkbenchError, match=message):  # SpecError; an unknown name: the registry's UnknownName
@@ -83,7 +86,7 @@ def test_the_default_front_end_is_mhpe_where_a_shipped_model_knows_the_objects()
         _spec("--inclusion-rate", "0.5")
     s, note = choose_frontend(RunSpec())
     assert s.frontend == "mhpe" and s.frontend_options.weights == SHIPPED_WEIGHTS and note is None
-    s, note = choose_frontend(RunSpec(DatasetSpec(options=DatasetOptions(models=SHARED / "ycbv" / "models"))))
+    s, note = choose_frontend(RunSpec(DatasetSpec(format_options=SyntheticOptions(models=SHARED / "ycbv" / "models"))))
     assert s.frontend == "simulated" and "no shipped MHPE model knows the objects of the built-in scene with --models" in note
     s, _ = choose_frontend(RunSpec(frontend="mhpe", frontend_options=MhpeOptions(equal_weights=True)))
     assert s.frontend_options == MhpeOptions(SHIPPED_WEIGHTS, equal_weights=True)  # the shipped model, the user's other options kept
@@ -133,3 +136,16 @@ def test_the_readmes_python_example_runs_as_written(tmp_path, monkeypatch):
     res = scope["result"]
     assert res.folder is None and res.summary["frames"] == 100 and set(res.summary["backends"]) == {"max-mixture", "averaging"}
     assert res.summary["backends"]["max-mixture"]["ape_translation_rmse_m"] < 0.2 and not any(tmp_path.iterdir())
+
+
+def test_each_dataset_format_gets_its_own_options(tmp_path):
+    s = _spec("--models", "m", "--frames", "9")
+    assert s.dataset.format_options == SyntheticOptions(models=Path("m")) and s.dataset.options == DatasetOptions(frames=9)
+    root = tmp_path / "bop"  # a BOP root as detect sees it: models/ and a scene folder with its cameras
+    (root / "test" / "000001").mkdir(parents=True)
+    (root / "models").mkdir()
+    (root / "test" / "000001" / "scene_camera.json").write_text("{}")
+    s = spec_from_args(build_parser().parse_args([str(root), "--scene", "1", "--split", "test", "--odometry", "o.txt"]))[0]
+    assert s.dataset.format_name() == "bop" and s.dataset.format_options == BopOptions(odometry=Path("o.txt"), scene=1)
+    with pytest.raises(SpecError, match="--video is for --format ycbv, not this dataset, of format bop"):
+        spec_from_args(build_parser().parse_args([str(root), "--video", "0001"]))

@@ -7,11 +7,12 @@ import argparse
 import sys
 import typing
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 from workbench.backend import BACKENDS, default_backends
 from workbench.backend.params import Isam2Params
 from workbench.datasets import DATASETS, DatasetOptions
+from workbench.errors import WorkbenchError
 from workbench.frontends import FRONTENDS
 from workbench.layout import SUMMARY_LABELS
 from workbench.options import SpecError, declared
@@ -25,6 +26,7 @@ from workbench.spec import (
 )
 
 OWN = (DatasetSpec, DatasetOptions, OutputSpec, Isam2Params, IcpOptions)  # the run's own options, not a plug-in's
+CHOOSER = {"dataset format": "--format", "front end": "--frontend", "back end": "--backend"}  # the flag that picks a plug-in of each kind
 NOT_SUPPORTED = {"stdout": "--stdout is not supported: the recording goes to the run folder (or to --save PATH)"}
 
 
@@ -49,8 +51,9 @@ def load_cli_plugins(argv: list[str] | None) -> None:
 
 
 def plugin_options() -> list[tuple[str, str, type]]:
-    """(kind, name, options class) of every registered front end and back end that declares options."""
-    out = [("front end", n, s.options) for n, s in FRONTENDS.items() if s.options is not None]
+    """(kind, name, options class) of every registered dataset format, front end and back end that declares options."""
+    out = [("dataset format", n, f.options) for n, f in DATASETS.items() if f.options is not None]
+    out += [("front end", n, s.options) for n, s in FRONTENDS.items() if s.options is not None]
     return out + [("back end", n, s.options) for n, s in BACKENDS.items() if s.options is not None]
 
 
@@ -117,11 +120,14 @@ def spec_from_args(args: argparse.Namespace) -> tuple[RunSpec, str | None]:
         if getattr(args, dest, False):
             raise SpecError(why)
     dataset = options_from(DatasetSpec, args, source=args.dataset, options=options_from(DatasetOptions, args, seed=args.seed))
+    fmt = _format_of(dataset)
+    own = DATASETS.get(fmt).options if fmt is not None else None
+    dataset.format_options = options_from(own, args) if own is not None else None
     frontend, note = args.frontend or _implied_frontend(args), None
     if frontend is None:
         frontend, note = default_frontend(dataset)
     backends = tuple(args.backend) if args.backend else default_backends()
-    _refuse_unused(args, frontend, backends)
+    _refuse_unused(args, {"dataset format": (fmt,) if fmt is not None else None, "front end": (frontend,), "back end": backends})
     fe_cls = FRONTENDS.get(frontend).options
     output = options_from(OutputSpec, args, **_rerun_outputs(args))
     spec = RunSpec(
@@ -138,6 +144,15 @@ def spec_from_args(args: argparse.Namespace) -> tuple[RunSpec, str | None]:
     return spec, note
 
 
+def _format_of(dataset: DatasetSpec) -> str | None:
+    """The dataset's format; None where no format recognises it (opening it says why, after the
+    output folder's checks)."""
+    try:
+        return dataset.format_name()
+    except WorkbenchError:
+        return None
+
+
 def _implied_frontend(args: argparse.Namespace) -> str | None:
     """--weights means MHPE, --hypotheses a table (a BOP CSV: the bop front end); else None: the
     run's default (workbench.spec.default_frontend)."""
@@ -148,19 +163,21 @@ def _implied_frontend(args: argparse.Namespace) -> str | None:
     return None
 
 
-def _refuse_unused(args: argparse.Namespace, frontend: str, backends: Iterable[str]) -> None:
-    """A flag that only plug-ins which do not run declare is a mistake, not something to ignore."""
-    chosen = {frontend}
-    owners: dict[str, tuple[bool, list[str]]] = {}
+def _refuse_unused(args: argparse.Namespace, chosen: dict[str, tuple[str, ...] | None]) -> None:
+    """A flag that only plug-ins which do not run declare is a mistake, not something to ignore.
+    `chosen`: kind -> the names of that kind that run."""
+    owners: dict[str, tuple[bool, str, list[str]]] = {}  # flag -> (a declarer runs, its kind, the declarers)
     for kind, name, cls in plugin_options():
-        runs = name in chosen if kind == "front end" else name in backends
+        if chosen[kind] is None:  # not known yet (a missing dataset: opening it says so)
+            continue
         for flag in given_flags(cls, args):
-            before = owners.get(flag, (False, []))
-            owners[flag] = (before[0] or runs, [*before[1], f"--{'frontend' if kind == 'front end' else 'backend'} {name}"])
-    for flag, (runs, who) in owners.items():
+            runs, _, who = owners.get(flag, (False, kind, []))
+            owners[flag] = (runs or name in chosen[kind], kind, [*who, name])
+    for flag, (runs, kind, who) in owners.items():
         if not runs:
-            now = f"--frontend {frontend}" if who[0].startswith("--frontend") else "the back ends: " + ", ".join(backends)
-            raise SpecError(f"{flag} is for {' or '.join(who)}, not {now}")
+            named = " or ".join(f"{CHOOSER[kind]} {n}" for n in who)
+            now = {"front end": "--frontend ", "back end": "the back ends: ", "dataset format": "this dataset, of format "}[kind] + ", ".join(chosen[kind])
+            raise SpecError(f"{flag} is for {named}, not {now}")
 
 
 def _icp(args: argparse.Namespace) -> Any:

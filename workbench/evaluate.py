@@ -152,7 +152,8 @@ def run_ground_truth(folder: Path, frames: set[int], dataset: str | None = None,
     elif name.startswith("bop/"):  # bop/ROOT_NAME/SPLIT/SCENE
         where["split"], scene = name.split("/")[-2:]
         where["scene"] = int(scene)
-    ds = open_dataset(spec, trajectory=trajectory, frames=length, seed=seed, models=models, images=False, **where)
+    where |= {k: v for k, v in (("trajectory", trajectory), ("models", models)) if v is not None}  # only formats that declare them take them
+    ds = open_dataset(spec, frames=length, seed=seed, images=False, **where)
     stored = None if annotations is None else stored_ground_truth(annotations, ds.models, f"{run.annotations} with the models of {spec}")
     return stored or ground_truth(ds, frames, f"{spec} rebuilt from {summary_file} (seed {seed}, {length} frames)")
 

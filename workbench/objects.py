@@ -247,13 +247,15 @@ def load_model_folder(folder: Path, name: str | None = None, load_mesh: bool = T
         pts = model_points(mesh)
     if mesh is not None and len(mesh.faces) == 0:
         mesh = None  # a point cloud: no surface to render
-    if not load_mesh:
-        mesh = None
+    return model_of(name, pts, mesh if load_mesh else None)
+
+
+def model_of(name: str, points: np.ndarray, mesh: trimesh.Trimesh | None = None) -> ObjectModel:
+    """An object model with its symmetry (from its name) and colour; `mesh` None: points only."""
     sym = symmetry_for(name)
     if sym.feature is not None and sym.axis is not None:
-        sym = dataclasses.replace(sym, feature=feature_direction(pts, np.asarray(sym.axis)))
-    color = BUILTIN_COLORS.get(name) or color_for(name)
-    return ObjectModel(name, pts, mesh, diameter_of(pts), sym, color)
+        sym = dataclasses.replace(sym, feature=feature_direction(points, np.asarray(sym.axis)))
+    return ObjectModel(name, points, mesh, diameter_of(points), sym, BUILTIN_COLORS.get(name) or color_for(name))
 
 
 def load_models(models_dir: Path, names: list[str] | None = None, load_mesh: bool = True) -> dict[str, ObjectModel]:

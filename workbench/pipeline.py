@@ -305,7 +305,7 @@ def open_run_dataset(spec: RunSpec, say: Callable[[str], None]) -> Dataset:
     if not isinstance(spec.dataset, DatasetSpec):
         return spec.dataset
     d = spec.dataset
-    ds = open_dataset(d.source, dataclasses.replace(d.options, seed=spec.seed), format=d.format)
+    ds = open_dataset(d.source, dataclasses.replace(d.options, seed=spec.seed), format=d.format, format_options=d.format_options)
     if not ds.has_odometry and d.rgbd_odometry and d.options.images:
         from workbench.odometry import with_rgbd_odometry
 

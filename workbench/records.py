@@ -100,6 +100,7 @@ class Detection:
     object: str  # class name
     box: tuple[float, float, float, float]  # x1, y1, x2, y2 in pixels
     visibility: float | None = None  # visible fraction of the object, where known
+    score: float | None = None  # the detector's confidence, where a detector gave the box
 
 
 @dataclass

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from workbench.backend.params import Isam2Params
-from workbench.datasets import DATASETS, Dataset, DatasetOptions
+from workbench.datasets import DATASETS, Dataset, DatasetOptions, detect_format, format_options
 from workbench.frontends import FRONTENDS
 from workbench.options import SpecError, check_options, option, switch
 
@@ -32,12 +32,21 @@ class DatasetSpec:
     source: str = "synthetic"
     format: str | None = option(None, "--format", help="dataset format (default: recognised from DATASET)")
     options: DatasetOptions = field(default_factory=DatasetOptions)
+    format_options: Any = None  # the format's own options dataclass (DatasetFormat.options); None: its defaults
     rgbd_odometry: bool = option(True, "--no-rgbd-odometry", switch=True,
                                  help="without --odometry, do not estimate odometry from the RGB-D frames (open3d): record the frames only")
 
     @property
     def is_builtin(self) -> bool:
         return self.source == "synthetic" and self.format in (None, "synthetic")
+
+    def format_name(self) -> str:
+        """The named format, or the one that recognises the source (DatasetError where none does)."""
+        return self.format or detect_format(self.source)
+
+    def own_options(self) -> Any:
+        """The format's own options: those given, or its declared defaults."""
+        return format_options(self.format_name(), self.format_options)
 
 
 @dataclass
@@ -188,6 +197,8 @@ def _check_dataset(ds: DatasetSpec) -> None:
             raise SpecError(f"--frames {frames}: the built-in scene runs at most {MAX_SYNTHETIC_FRAMES:,} frames")
     if ds.format is not None:
         DATASETS.get(ds.format)
+    if ds.format_options is not None:  # defaults need no check; a missing dataset is said after the output folder's checks
+        check_options(ds.own_options())
 
 
 def backends_of(spec: RunSpec) -> tuple[str, ...]:

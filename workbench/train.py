@@ -229,9 +229,9 @@ def training_data(cfg: TrainConfig, progress: bool) -> TrainingData:
             data.cache, data.held = caches(None)
         return data
     if not cfg.real_frames:
-        from workbench.frontends.mhpe.scenes import load_training_models
+        from workbench.datasets.user_objects import load_model_set
 
-        classes, models = load_training_models(Path(cfg.dataset))
+        classes, models = load_model_set(Path(cfg.dataset))
         if not crop:
             raise ValueError("renders of meshes train the crop input only (--input crop)")
         data = TrainingData(classes, models)

@@ -60,13 +60,20 @@ class DecoyOptions:
 FRONTENDS.register("truth-plus-decoys", FrontendSpec(lambda dataset, options, seed: TruthPlusDecoys(dataset, options), options=DecoyOptions))
 
 
-def open_tiny(spec: str, opts):
-    """A dataset format: `tiny` is the built-in scene's first 20 frames, unrendered."""
+@dataclass
+class TinyOptions:
+    """The dataset format's own option: --tiny-length."""
+
+    length: int = option(20, "--tiny-length", low=2, help="tiny: how many frames of the built-in scene")
+
+
+def open_tiny(spec: str, opts, own: TinyOptions):
+    """A dataset format: `tiny` is the built-in scene's first --tiny-length frames, unrendered."""
     from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 
-    ds = SyntheticDataset(SyntheticConfig(frames=20, seed=opts.seed, render=False))
+    ds = SyntheticDataset(SyntheticConfig(frames=own.length, seed=opts.seed, render=False))
     ds.name = "tiny"
     return ds
 
 
-DATASETS.register("tiny", DatasetFormat(lambda spec: spec == "tiny", open_tiny, "the built-in scene's first 20 frames, unrendered"))
+DATASETS.register("tiny", DatasetFormat(lambda spec: spec == "tiny", open_tiny, "the built-in scene's first frames, unrendered", TinyOptions))

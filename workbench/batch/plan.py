@@ -55,15 +55,15 @@ class Batch:
 
     def spec_for(self, video: str) -> RunSpec:
         ds = self.spec.dataset
-        opts = dataclasses.replace(
-            ds.options,
-            video=video if self.format == "ycbv" else None,
-            scene=int(video) if self.format == "bop" else None,
+        which = {"video": video} if self.format == "ycbv" else {"scene": int(video)}
+        own = dataclasses.replace(
+            ds.own_options(),
+            **which,
             trajectory=self.trajectories / f"{video}.txt" if self.trajectories is not None else None,
             odometry=self.odometry / f"{video}.txt" if self.odometry is not None else None,
         )
         out = dataclasses.replace(self.spec.output, out=self.folder, name=video, progress=True)
-        return dataclasses.replace(self.spec, dataset=dataclasses.replace(ds, options=opts), output=out)
+        return dataclasses.replace(self.spec, dataset=dataclasses.replace(ds, format_options=own), output=out)
 
     def task(self, video: str) -> tuple:
         """The arguments of `workbench.batch.execute.run_video` for one video."""

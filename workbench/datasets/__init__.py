@@ -2,14 +2,16 @@
 
 `DATASETS` maps a format name to how it is recognised and opened; `open_dataset` picks the first
 format that recognises the spec (or the one named). A new format: a module with a Dataset class
-(see `workbench.datasets.base.Dataset`) and one `DATASETS.register(...)` line.
+(see `workbench.datasets.base.Dataset`), a dataclass of its own options (fields made with
+`workbench.options.option`, so they appear on the command line), and one `DATASETS.register(...)` line.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 from workbench.datasets.base import Dataset, DatasetError, OdometryNoise
 from workbench.options import option
@@ -18,42 +20,89 @@ from workbench.registry import Registry, lazy
 
 @dataclass
 class DatasetOptions:
-    """What a run asks of a dataset; each format uses what applies to it."""
+    """What a run asks of any dataset. A format's own options (the YCB-Video video, the BOP scene, ...)
+    are its own dataclass, `DatasetFormat.options`."""
 
-    video: str | None = option(None, "--video", help="YCB-Video video id, e.g. 0050")
-    scene: int | None = option(None, "--scene", type=int, help="BOP scene id, e.g. 48")
-    split: str = option("test", "--split", help="BOP split folder (default test)")
-    trajectory: Path | None = option(None, "--trajectory", type=Path, help="ground-truth camera trajectory (TUM) to run the video's whole length")
-    odometry: Path | None = option(None, "--odometry", type=Path, help="odometry trajectory (TUM, one pose per frame), e.g. ORB-SLAM3's")
     frames: int | None = option(None, "--frames", type=int, help="number of frames (synthetic default 300)")
     seed: int = 0  # the built-in scene's; a run sets it to the run's seed
-    models: Path | None = option(None, "--models", type=Path, help="synthetic: use these YCB-Video models instead of the built-in shapes")
     images: bool = option(True, "--no-images", switch=True, help="do not render / read images (faster; back ends only)")
+
+
+@dataclass
+class SyntheticOptions:
+    models: Path | None = option(None, "--models", type=Path, help="synthetic: use these YCB-Video models instead of the built-in shapes")
+
+
+@dataclass
+class CameraPathOptions:
+    """Trajectory files for a dataset whose frames have no camera path of their own to run along."""
+
+    trajectory: Path | None = option(None, "--trajectory", type=Path, help="ground-truth camera trajectory (TUM) to run the video's whole length")
+    odometry: Path | None = option(None, "--odometry", type=Path, help="odometry trajectory (TUM, one pose per frame), e.g. ORB-SLAM3's")
+
+
+@dataclass
+class YcbvOptions(CameraPathOptions):
+    video: str | None = option(None, "--video", help="YCB-Video video id, e.g. 0050")
+
+
+@dataclass
+class BopOptions(CameraPathOptions):
+    scene: int | None = option(None, "--scene", type=int, help="BOP scene id, e.g. 48")
+    split: str = option("test", "--split", help="BOP split folder (default test)")
 
 
 @dataclass(frozen=True)
 class DatasetFormat:
     detect: Callable[[str], bool]  # does this spec (a name or a path) belong to the format?
-    open: Callable[[str, DatasetOptions], Dataset]
+    open: Callable[[str, DatasetOptions, Any], Dataset]  # (spec, the common options, the format's own options or None)
     help: str = ""
+    options: type | None = None  # the format's own options dataclass (its fields declare their flags)
 
 
 DATASETS: Registry[DatasetFormat] = Registry("dataset format", "workbench.datasets")
 
 
-def open_dataset(spec: str, options: DatasetOptions | None = None, *, format: str | None = None, **kw) -> Dataset:
-    """Open `spec` with the named format, or the first registered format that recognises it.
-    Options come as a DatasetOptions or as its fields (`open_dataset(root, video="0050")`)."""
-    opts = options or DatasetOptions(**kw)
-    if format is not None:
-        return DATASETS.get(format).open(spec, opts)
-    for _, fmt in DATASETS.items():
+def detect_format(spec: str) -> str:
+    """The name of the first registered format that recognises `spec`; DatasetError saying why none does."""
+    for name, fmt in DATASETS.items():
         if fmt.detect(spec):
-            return fmt.open(spec, opts)
+            return name
     if spec != "synthetic" and not Path(spec).exists():
         raise DatasetError(f"{spec}: no such dataset (give 'synthetic' or the path of a dataset root)")
     known = "; ".join(f"{n}: {f.help}" for n, f in DATASETS.items())
     raise DatasetError(f"{spec}: not a dataset of a known format ({known})")
+
+
+def format_options(format: str, given: Any = None, **kw: Any) -> Any:
+    """The format's own options: `given` (checked to be of its class), or its defaults with the fields in `kw`."""
+    cls = DATASETS.get(format).options
+    if given is not None:
+        if cls is None or not isinstance(given, cls):
+            raise DatasetError(f"dataset format {format}: its options are {cls.__name__ if cls else 'none'}, not a {type(given).__name__}")
+        return dataclasses.replace(given, **kw) if kw else given
+    if cls is None:
+        if kw:
+            raise DatasetError(f"dataset format {format} takes no options ({', '.join(kw)} given)")
+        return None
+    unknown = set(kw) - {f.name for f in dataclasses.fields(cls)}
+    if unknown:
+        raise DatasetError(f"dataset format {format} has no option {', '.join(sorted(unknown))} (its options: {cls.__name__})")
+    return cls(**kw)
+
+
+def open_dataset(spec: str, options: DatasetOptions | None = None, *, format: str | None = None, format_options: Any = None, **kw) -> Dataset:
+    """Open `spec` with the named format, or the first registered format that recognises it.
+    Options come as dataclasses or as their fields (`open_dataset(root, video="0050", frames=20)`):
+    DatasetOptions' fields for any format, the rest the format's own."""
+    name = format or detect_format(spec)
+    common = {f.name for f in dataclasses.fields(DatasetOptions)}
+    opts = options or DatasetOptions(**{k: v for k, v in kw.items() if k in common})
+    own = _format_options(name, format_options, **{k: v for k, v in kw.items() if k not in common})
+    return DATASETS.get(name).open(spec, opts, own)
+
+
+_format_options = format_options  # open_dataset's keyword of the same name hides the function
 
 
 def _is_path(check: str, attr: str) -> Callable[[str], bool]:
@@ -65,10 +114,11 @@ def _is_path(check: str, attr: str) -> Callable[[str], bool]:
 
 
 DATASETS.register("synthetic", DatasetFormat(lambda s: s == "synthetic", lazy("workbench.datasets.synthetic", "open_synthetic"),
-                                             "the built-in scene ('synthetic')"))
+                                             "the built-in scene ('synthetic')", SyntheticOptions))
 DATASETS.register("ycbv", DatasetFormat(_is_path("workbench.datasets.ycbv", "is_ycbv_root"), lazy("workbench.datasets.ycbv", "open_ycbv"),
-                                        "a YCB-Video root with data/ and classes.txt (--video)"))
+                                        "a YCB-Video root with data/ and classes.txt (--video)", YcbvOptions))
 DATASETS.register("bop", DatasetFormat(_is_path("workbench.datasets.bop.dataset", "is_bop_root"), lazy("workbench.datasets.bop.dataset", "open_bop"),
-                                       "a BOP dataset root with camera.json and a split folder (--scene, --split)"))
+                                       "a BOP dataset root with camera.json and a split folder (--scene, --split)", BopOptions))
 
-__all__ = ["DATASETS", "Dataset", "DatasetError", "DatasetFormat", "DatasetOptions", "OdometryNoise", "open_dataset"]
+__all__ = ["DATASETS", "BopOptions", "Dataset", "DatasetError", "DatasetFormat", "DatasetOptions", "OdometryNoise", "SyntheticOptions", "YcbvOptions",
+           "detect_format", "format_options", "open_dataset"]

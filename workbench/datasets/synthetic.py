@@ -234,9 +234,9 @@ class SyntheticDataset(DatasetDefaults):
             yield self.frame(k)
 
 
-def open_synthetic(spec: str, opts) -> SyntheticDataset:
+def open_synthetic(spec: str, opts, own) -> SyntheticDataset:
     """The `synthetic` dataset format (workbench.datasets.DATASETS)."""
-    cfg = SyntheticConfig(seed=opts.seed, models_dir=opts.models, render=opts.images)
+    cfg = SyntheticConfig(seed=opts.seed, models_dir=own.models, render=opts.images)
     if opts.frames is not None:
         cfg.frames = opts.frames
     return SyntheticDataset(cfg)

@@ -298,6 +298,6 @@ class YcbvDataset(FramesFromFiles, DatasetDefaults):
         return (fid - 1) / 10.0
 
 
-def open_ycbv(spec: str, opts) -> YcbvDataset:
+def open_ycbv(spec: str, opts, own) -> YcbvDataset:
     """The `ycbv` dataset format (workbench.datasets.DATASETS)."""
-    return YcbvDataset(Path(spec), opts.video, trajectory=opts.trajectory, odometry=opts.odometry, frames=opts.frames, load_images=opts.images)
+    return YcbvDataset(Path(spec), own.video, trajectory=own.trajectory, odometry=own.odometry, frames=opts.frames, load_images=opts.images)

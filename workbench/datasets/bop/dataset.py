@@ -328,14 +328,14 @@ class BopDataset(FramesFromFiles, DatasetDefaults):
         return frame
 
 
-def open_bop(spec: str, opts) -> BopDataset:
+def open_bop(spec: str, opts, own) -> BopDataset:
     """The `bop` dataset format (workbench.datasets.DATASETS): --scene, or the split's only scene."""
     root = Path(spec)
-    scene = opts.scene
+    scene = own.scene
     if scene is None:
-        split_dir = root / opts.split
+        split_dir = root / own.split
         scenes = sorted(p.name for p in split_dir.iterdir() if p.is_dir() and p.name.isdigit()) if split_dir.is_dir() else []
         if len(scenes) != 1:
             raise DatasetError(f"{split_dir}: choose a scene with --scene ({', '.join(str(int(s)) for s in scenes[:30]) or 'none found'})")
         scene = int(scenes[0])
-    return BopDataset(root, scene, split=opts.split, frames=opts.frames, load_images=opts.images, odometry=opts.odometry, trajectory=opts.trajectory)
+    return BopDataset(root, scene, split=own.split, frames=opts.frames, load_images=opts.images, odometry=own.odometry, trajectory=own.trajectory)

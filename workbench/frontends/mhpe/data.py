@@ -174,9 +174,10 @@ def _render_shard(args) -> str:
     if models is None:
         src = RandomScenes(seed)
     else:  # random scenes of a set of meshes (workbench.frontends.mhpe.scenes)
-        from workbench.frontends.mhpe.scenes import MeshScenes, load_training_models
+        from workbench.datasets.user_objects import load_model_set
+        from workbench.frontends.mhpe.scenes import MeshScenes
 
-        classes, loaded = load_training_models(Path(models))
+        classes, loaded = load_model_set(Path(models))
         src = MeshScenes(loaded, classes, seed)
     arrays = crops_of_samples(src.samples(views, offset=shard * VIEWS_PER_SHARD), crop_size, jitter, np.random.default_rng([seed, shard, 7]))
     tmp = path.with_name(path.stem + ".tmp.npz")

@@ -56,7 +56,7 @@ def _class_names(dataset: Any) -> list[str] | None:
     if not isinstance(dataset, DatasetSpec):
         return list(dataset.models)
     if dataset.is_builtin:
-        return None if dataset.options.models is None else []
+        return None if dataset.own_options().models is None else []
     fmt = dataset.format or next((n for n, f in DATASETS.items() if f.detect(dataset.source)), None)
     root = Path(dataset.source)
     try:  # an unreadable class list is reported when the dataset is opened

@@ -18,7 +18,6 @@ so every real frame stays a measurement. What a render randomises, and why:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Iterator
 
 import numpy as np
@@ -45,46 +44,6 @@ class SceneConfig:
     distractors: tuple[int, int] = (0, 4)
     min_pixels: int = 250  # visible pixels for an object to get a box
     views_per_scene: int = 8
-
-
-def load_training_models(path: Path) -> tuple[list[str], dict[str, ObjectModel]]:
-    """The meshes of a YCB-Video root (models/<class>/, classes.txt), a BOP root (models/obj_*.ply
-    + models_info.json), a folder of model folders, or a folder of PLY / OBJ files (names = stems)."""
-    path = Path(path)
-    from workbench.datasets.bop.dataset import is_bop_root, load_bop_models
-    from workbench.objects import load_mesh_file, load_models
-
-    if is_bop_root(path):
-        models = load_bop_models(path)
-        return list(models), models
-    if (path / "models").is_dir() and (path / "classes.txt").is_file():  # a YCB-Video root
-        from workbench.datasets.ycbv import read_classes
-
-        classes = read_classes(path / "classes.txt")
-        return classes, load_models(path / "models", classes)
-    if not path.is_dir():
-        raise ModelError(f"{path}: not a folder of models (a YCB-Video root, a BOP root, or a folder of PLY / OBJ files)")
-    files = sorted(p for p in path.iterdir() if p.suffix.lower() in (".ply", ".obj") and p.is_file())
-    if files:
-        models = {}
-        for f in files:
-            mesh = load_mesh_file(f)
-            models[f.stem] = _model_of_mesh(f.stem, mesh)
-        return list(models), models
-    models = load_models(path)
-    return list(models), models
-
-
-def _model_of_mesh(name: str, mesh: trimesh.Trimesh) -> ObjectModel:
-    import dataclasses
-
-    from workbench.objects import BUILTIN_COLORS, color_for, diameter_of, feature_direction, model_points, symmetry_for
-
-    pts = model_points(mesh)
-    sym = symmetry_for(name)
-    if sym.feature is not None and sym.axis is not None:
-        sym = dataclasses.replace(sym, feature=feature_direction(pts, np.asarray(sym.axis)))
-    return ObjectModel(name, pts, mesh, diameter_of(pts), sym, BUILTIN_COLORS.get(name) or color_for(name))
 
 
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:
