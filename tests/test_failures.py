@@ -43,8 +43,10 @@ def test_cli_lists_failures_with_the_command_that_opens_each(default_run):
     assert f"switched: {n_switched} observations" in p.stdout
     best = view.group_by("frame", "object").agg(pl.col("adds_m").min())
     assert f"missed: {best.filter(pl.col('adds_m') > 0.1).height} observations" in p.stdout  # 2 cm x the scene's scale 5
+    chosen = view.filter(pl.col("active_final"))
+    assert f"off_map: {chosen.filter(pl.col('mahalanobis') > 4.1).height} observations" in p.stdout  # chi(6 DoF), 99 %
     f = find_failures(default_run)
-    assert len(rows) == f.switched.height + f.missed.height + f.far.height + f.null.height > 0
+    assert len(rows) == f.switched.height + f.missed.height + f.far.height + f.null.height + f.off_map.height > 0
 
 
 def test_cli_errors_name_the_problem(tmp_path, default_run):

@@ -197,6 +197,14 @@ def _rerun_outputs(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+def absent_by_reason(summary: dict) -> dict[str, list[str]]:
+    """summary.json's absent metrics (ground_truth.absent) grouped by their reason, named as the console's table names them."""
+    out: dict[str, list[str]] = {}
+    for key, why in (summary.get("ground_truth") or {}).get("absent", {}).items():
+        out.setdefault(why, []).append(SUMMARY_LABELS.get(key, key))
+    return out
+
+
 def is_bop_csv(path: Path) -> bool:
     from workbench.datasets.bop.results import is_bop_results_file
 
@@ -222,10 +230,11 @@ def report(result) -> int:
 
 def print_summary(summary: dict) -> None:
     rows = summary["backends"]
-    if not rows:
-        return
-    print(f"{'back end':<12}" + "".join(f"{s:>12}" for s in SUMMARY_LABELS.values()))
+    if rows:
+        print(f"{'back end':<12}" + "".join(f"{s:>12}" for s in SUMMARY_LABELS.values()))
     for name, m in rows.items():
         print(f"{name:<12}" + "".join(f"{m[c]:>12.4f}" if m[c] is not None else f"{'-':>12}" for c in SUMMARY_LABELS))
+    for why, what in absent_by_reason(summary).items():
+        print(f"absent: {', '.join(what)}: {why}")
     if summary["skipped_frames"]["count"]:
         print(f"skipped {summary['skipped_frames']['count']} frames (reasons in summary.json)")

@@ -31,12 +31,11 @@ import polars as pl
 from workbench import runlock
 from workbench.entities import bad_run_label
 from workbench.errors import InputError, WorkbenchError
-from workbench.failures import ADDS_OK_YCB_M, Failures, find_failures
+from workbench.failures import ADDS_OK_YCB_M, FAILURE_KINDS, Failures, find_failures
 from workbench.layout import SUMMARY_KEYS, SUMMARY_LABELS, RunFolder, finished_run, object_scale, read_summary, read_table
 from workbench.metrics import auc, scaled_threshold
 
 KEY = ["frame", "object"]
-FAILURE_KINDS = ("switched", "missed", "far", "null")
 BATCH_SUMMARY = "dataset_summary.json"  # workbench.batch.merge.SUMMARY_JSON (batch imports Ray-free merge; so may we)
 
 

@@ -232,7 +232,7 @@ def evaluate(folder: Path, threshold: float | None = None, dataset: str | None =
     hyp = read_table(run.hypotheses, HYPOTHESIS_COLUMNS)
     ann = read_table(run.annotations, ANNOTATION_COLUMNS)
     if hyp.filter(pl.col("add_m").is_not_null()).height == 0:
-        raise InputError(f"{folder}: no hypothesis has a ground-truth error (add_m): a run on a dataset without ground truth cannot be evaluated")
+        return without_truth(folder, hyp)
     threshold = default_threshold(folder) if threshold is None else float(threshold)
     if not threshold > 0:
         raise InputError(f"threshold must be > 0 m, got {threshold}: give the AUC threshold in metres (PoseCNN's is 0.1 at YCB-Video size)")
@@ -277,7 +277,44 @@ def evaluate(folder: Path, threshold: float | None = None, dataset: str | None =
     return result
 
 
+NO_TRUTH = "the run has no ground-truth object poses (hypotheses.parquet's add_m is null)"
+
+
+def without_truth(folder: Path, hyp: pl.DataFrame) -> dict:
+    """What a run without ground truth can be scored by, per class and All: its observations, the
+    mean weight of each set's top hypothesis, and how far a set's hypotheses spread (RMS distance
+    of their positions from the top one's, metres). The accuracy scores are absent, with the reason."""
+    cols = [c for c in ("weight", "tx", "ty", "tz") if c not in hyp.columns]
+    if cols:
+        raise RunFolderError(f"{RunFolder(folder).hypotheses}: no column {', '.join(cols)}; run python -m workbench.process again to write it")
+    top = hyp.sort("weight", descending=True).group_by("frame", "object").first().select("frame", "object", *(pl.col(c).alias(f"top_{c}") for c in ("tx", "ty", "tz")), pl.col("weight").alias("top_weight"))
+    sets = (hyp.join(top, on=["frame", "object"])
+               .with_columns(((pl.col("tx") - pl.col("top_tx")) ** 2 + (pl.col("ty") - pl.col("top_ty")) ** 2 + (pl.col("tz") - pl.col("top_tz")) ** 2).alias("d2"))
+               .group_by("frame", "object").agg(pl.col("top_weight").first(), pl.col("d2").mean().sqrt().alias("spread_m"), pl.len().alias("n")))  # fmt: skip
+
+    def per_class(col: str) -> dict[str, float]:
+        out = {o: float(g[col].mean()) for (o,), g in sorted(sets.group_by("object"), key=lambda kv: kv[0])}
+        return out | {"All": float(sets[col].mean()) if sets.height else None}
+
+    absent = dict.fromkeys(("add_auc", "adds_auc", "add_s_auc", "mssd_recall", "mspd_recall", "per_branch", "first_branch", "branch_wins"), NO_TRUTH)
+    return {
+        "run": str(folder),
+        "observations": {o: int(n) for (o,), n in sorted((k, g.height) for k, g in sets.group_by("object"))} | {"All": sets.height},
+        "n_hypotheses": int(sets["n"].max()) if sets.height else 0,
+        "top_weight_mean": per_class("top_weight"),
+        "spread_m": per_class("spread_m"),
+        "absent": absent,
+    }
+
+
 def print_table(r: dict) -> None:
+    if "absent" in r:
+        print(f"no accuracy scores: {NO_TRUTH}; what needs no truth (N = {r['n_hypotheses']}):")
+        print(f"{'class':<24}{'observations':>14}{'top weight':>12}{'spread (m)':>12}")
+        for c, n in r["observations"].items():
+            w, s = r["top_weight_mean"][c], r["spread_m"][c]
+            print(f"{c:<24}{n:>14}" + (f"{w:>12.3f}{s:>12.4f}" if n else f"{'-':>12}{'-':>12}"))
+        return
     classes = [c for c in r["add_auc"] if c != "All"] + ["All"]
     print(f"{r['objects']} annotated objects, N = {r['n_hypotheses']} (AUC 0-100, threshold {r['threshold_m']:g} m)")
     bop = r["mssd_recall"] is not None

@@ -6,7 +6,11 @@ Prints the same lists as notebooks/ambiguity_failures.ipynb (both call `find_fai
   far       observations where the back end kept a branch more than ADDS_OK_M worse than the best
             (ADD(-S): ADD-S for the objects whose metric it is, ADD for the rest)
   null      observations where the null component ("every hypothesis is wrong") won (--null-hypothesis)
-each with the command that opens the recording at that frame:
+  off_map   observations whose kept branch lies more than MAHALANOBIS_OK from the back end's final
+            estimate of camera and object (the map disagrees with what it kept)
+missed and far need the ground-truth object poses; on a run without them (a robot's own bag) they
+are absent, with the reason, and switched, null and off_map are what there is. Each row comes
+with the command that opens the recording at that frame:
   python -m workbench.failures RUN_FOLDER --open FRAME
 opens (or reuses) a Rerun viewer, loads the run's recording and moves its time cursor to FRAME on
 the `frame` timeline, paused (rerun.experimental.ViewerClient, rerun-sdk 0.41). The web viewer's
@@ -30,8 +34,11 @@ from workbench.layout import WRITTEN_BY, RunFolder, finished_run, object_scale, 
 from workbench.tables import backend_view, null_choices
 
 ADDS_OK_YCB_M = 0.02  # "a hypothesis within 2 cm ADD-S" at YCB-Video size; scaled with the run's objects
+MAHALANOBIS_OK = 4.10  # sqrt of chi-square(6 DoF)'s 99 % quantile: a kept branch farther than this disagrees with the map
 HYPOTHESIS_COLUMNS = ("frame", "object", "hypothesis", "adds_m", "add_s_m")
-CHOICE_COLUMNS = ("backend", "frame", "object", "hypothesis", "active_online", "active_final")
+CHOICE_COLUMNS = ("backend", "frame", "object", "hypothesis", "active_online", "active_final", "mahalanobis")
+FAILURE_KINDS = ("switched", "missed", "far", "null", "off_map")
+NEEDS_TRUTH = ("missed", "far")
 
 
 @dataclass
@@ -43,12 +50,14 @@ class Failures:
     missed: pl.DataFrame  # frame, object, best_adds_m, best_add_s_m
     far: pl.DataFrame  # frame, object, hypothesis, chosen_add_s_m, best_add_s_m, excess_m
     null: pl.DataFrame  # frame, object, active_online, active_final
+    off_map: pl.DataFrame  # frame, object, hypothesis, mahalanobis
+    absent: dict[str, str]  # kind -> why it could not be listed (no ground truth)
 
     def frames(self) -> list[int]:
         """Every frame worth opening, once."""
         out: set[int] = set()
-        for df in (self.switched, self.missed, self.far, self.null):
-            out |= set(df["frame"].to_list())
+        for kind in FAILURE_KINDS:
+            out |= set(getattr(self, kind)["frame"].to_list())
         return sorted(out)
 
 
@@ -86,7 +95,13 @@ def _failures(folder: Path, backend: str, adds_ok_m: float) -> Failures:
                  .filter(pl.col("excess_m") > adds_ok_m)
                  .sort("excess_m", descending=True))  # fmt: skip
     null = null_choices(folder, backend).select("frame", "object", "active_online", "active_final").sort("frame", "object")
-    return Failures(backend, adds_ok_m, act.height, switched, missed, far, null)
+    off_map = (view.filter(pl.col("active_final") & (pl.col("mahalanobis") > MAHALANOBIS_OK))
+                   .select("frame", "object", "hypothesis", "mahalanobis").sort("mahalanobis", descending=True))  # fmt: skip
+    absent = {}
+    if view.height and view["adds_m"].null_count() == view.height:  # no hypothesis has an error: no truth
+        why = "the run has no ground-truth object poses (hypotheses.parquet's adds_m is null)"
+        absent = dict.fromkeys(NEEDS_TRUTH, why)
+    return Failures(backend, adds_ok_m, act.height, switched, missed, far, null, off_map, absent)
 
 
 def open_command(folder: Path, frame: int) -> str:
@@ -127,8 +142,13 @@ def report(f: Failures, folder: Path, limit: int = 20) -> str:
         ("missed", f.missed, f"observations with no hypothesis within {f.adds_ok_m:g} m ADD-S (the front end failed)", ("best_adds_m",)),
         ("far", f.far, f"observations where {f.backend} kept a branch more than {f.adds_ok_m:g} m ADD(-S) worse than the best", ("hypothesis", "excess_m")),
         ("null", f.null, "observations where the null component won", ("active_online", "active_final")),
-    )
+        ("off_map", f.off_map, f"observations whose kept branch is more than {MAHALANOBIS_OK:g} (Mahalanobis) from {f.backend}'s final estimate",
+         ("hypothesis", "mahalanobis")),
+    )  # fmt: skip
     for name, df, what, cols in sections:
+        if name in f.absent:
+            lines.append(f"\n{name}: absent: {f.absent[name]}")
+            continue
         lines.append(f"\n{name}: {df.height} {what}")
         for r in df.head(limit).iter_rows(named=True):
             vals = "  ".join(f"{c} {r[c]:.3f}" if isinstance(r[c], float) else f"{c} {r[c]}" for c in cols)

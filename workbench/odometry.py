@@ -212,6 +212,8 @@ class RgbdOdometryDataset:
     object_scale = property(lambda self: self._inner.object_scale)
     scene_id = property(lambda self: self._inner.scene_id)
     obj_ids = property(lambda self: self._inner.obj_ids)
+    has_camera_truth = property(lambda self: self._inner.has_camera_truth)
+    has_object_truth = property(lambda self: self._inner.has_object_truth)
 
     @property
     def inner(self) -> Dataset:

@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from workbench import entities as E
 from workbench import rrd, runlock
-from workbench.backend import TRAJECTORY_COLORS, Backend, BackendParams, color_of
+from workbench.backend import BACKENDS, TRAJECTORY_COLORS, Backend, BackendParams, color_of
 from workbench.backend.archive import ObservationArchive
 from workbench.backend.maxmix import NullHypothesis
 from workbench.backend.params import HybridParams, MaxMixtureParams
@@ -47,6 +47,7 @@ from workbench.metrics import (
     running_average,
     trajectory_metrics,
 )
+from workbench.options import SpecError
 from workbench.outputs import OutputGuard, check_output_folder, is_disk_full
 from workbench.records import (
     IN_FRONT_M,
@@ -163,6 +164,8 @@ class RunState:
     frames_done: list[int] = field(default_factory=list)
     stamps: list[float] = field(default_factory=list)
     gt_poses: list[np.ndarray | None] = field(default_factory=list)
+    object_truth_frames: int = 0  # frames with at least one ground-truth object pose
+    left_out: dict[str, str] = field(default_factory=dict)  # back end -> why it did not run
     errors: dict[str, list[FrameErrors]] = field(default_factory=dict)  # back end -> per frame
     skipped: list[SkippedFrame] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
@@ -178,9 +181,20 @@ class RunState:
             self.recorder.log_text(text, "WARN")
 
 
-def make_backends(dataset: Dataset, spec: RunSpec, folder: Path) -> dict[str, Backend]:
-    """Each back end of the spec with its own parameters; none where the dataset has no odometry."""
+def runnable_backends(dataset: Dataset, spec: RunSpec) -> tuple[tuple[str, ...], dict[str, str]]:
+    """The spec's back ends that can run on the dataset: one that chooses by the ground truth (the
+    oracle) is left out of the default ones, with a note, where the dataset has no object truth, and
+    refused where it was asked for. (names, {left out: why})."""
     names = backends_of(spec)
+    blind = [] if dataset.has_object_truth else [n for n in names if BACKENDS.get(n).needs_truth]
+    if blind and spec.backends:
+        raise SpecError(f"--backend {blind[0]}: it chooses hypotheses by the ground-truth object poses, and {dataset.name} has none; run the others")
+    why = f"left out: it chooses by the ground-truth object poses, which {dataset.name} has none of"
+    return tuple(n for n in names if n not in blind), {n: why for n in blind}
+
+
+def make_backends(dataset: Dataset, spec: RunSpec, folder: Path, names: tuple[str, ...]) -> dict[str, Backend]:
+    """Each of the back ends `names` with its own parameters; none where the dataset has no odometry."""
     if not dataset.has_odometry:
         if names:
             log.warning("no odometry for %s: the back ends need --odometry FILE (or RGB-D frames for RGB-D odometry); recording the frames only", dataset.name)
@@ -210,10 +224,21 @@ def _recorder(dataset: Dataset, spec: RunSpec, folder: Path, backends: dict, loc
         models=rrd.layout_models(dataset.models),
         intrinsics=dataset.intrinsics,
         trajectory_every=out.trajectory_every,
+        absent=absent_series(dataset),
     )
     recorder = rrd.Recorder(path, layout, out.connect_url, out.serve, in_process=out.record_in_process, hold=lock.inherit())
     lock.note(writer=recorder.writer_pid)  # a new run refused while it finishes says whom it waits for
     return recorder, path
+
+
+def absent_series(dataset: Dataset) -> dict[str, str]:
+    """The recording's error plots that the dataset has no ground truth for, and why."""
+    out = {}
+    if not dataset.has_camera_truth:
+        out |= dict.fromkeys(("camera_translation_m", "camera_rotation_deg"), f"{dataset.name} has no ground-truth camera poses")
+    if not dataset.gt_landmarks:
+        out["landmark_m"] = f"{dataset.name} has no ground-truth object poses in the world"
+    return out
 
 
 def _start(dataset: Dataset, spec: RunSpec, say: Callable[[str], None], folder: Path, lock: runlock.FolderLock) -> RunState:
@@ -222,16 +247,19 @@ def _start(dataset: Dataset, spec: RunSpec, say: Callable[[str], None], folder: 
         n = sum(f.is_file() for f in stale.rglob("*"))
         shutil.rmtree(stale)
         log.warning("%s: removed %d table parts left by an earlier run that did not finish", stale, n)
+    names, left_out = runnable_backends(dataset, spec)
+    for n, why in left_out.items():
+        say(f"back end {n}: {why}")
     frontend = make_frontend(dataset, spec)
-    backends = make_backends(dataset, spec, folder)
+    backends = make_backends(dataset, spec, folder, names)
     say(f"{dataset.name}: {len(dataset)} frames, front end: {frontend}{' + ICP' if spec.icp is not None else ''}, "
-        f"back ends: {', '.join(backends_of(spec))} -> {folder}")
+        f"back ends: {', '.join(names)} -> {folder}")
     recorder, rec_path = _recorder(dataset, spec, folder, backends, lock)
     if recorder is not None:
         recorder.log_text(f"{dataset.name}: front end {frontend}, back ends {', '.join(backends) or 'none'}")
     bop = BopResultsStream(RunFolder(folder).bop_results)
     return RunState(dataset, spec, folder, frontend, backends, recorder, rec_path, RunTables(dataset.models, dataset.intrinsics), bop, bop_obj_ids(dataset),
-                    errors={b: [] for b in backends})  # fmt: skip
+                    errors={b: [] for b in backends}, left_out=left_out)  # fmt: skip
 
 
 def process_frame(state: RunState, frame: Frame) -> FrameResult:
@@ -261,6 +289,7 @@ def process_frame(state: RunState, frame: Frame) -> FrameResult:
     state.frames_done.append(frame.index)
     state.stamps.append(frame.stamp)
     state.gt_poses.append(frame.gt_camera_pose)
+    state.object_truth_frames += bool(frame.gt_object_poses)
     return FrameResult(frame, raw, hyps, icp, steps, odo)
 
 
@@ -434,11 +463,45 @@ def _refine(dataset: Dataset, frame: Frame, hyps: list[PoseHypotheses], params: 
     return out, res
 
 
+CAMERA_METRICS = ("ape_translation_rmse_m", "ape_rotation_mean_deg", "rpe_translation_rmse_m")
+LANDMARK_METRICS = ("landmark_translation_mean_m", "landmark_chordal_mean", "landmark_chordal_sym_mean")
+HYPOTHESIS_ERRORS = "hypothesis errors"  # summary.json ground_truth.absent key of the tables' truth columns
+
+
+def camera_truth(state: RunState) -> tuple[np.ndarray, str | None]:
+    """Which done frames have a ground-truth camera pose, and why the camera metrics are absent (None: they are not).
+    The estimates start at the first frame's true pose: without it they share no frame with the truth."""
+    have = np.array([T is not None for T in state.gt_poses], dtype=bool)
+    name = state.dataset.name
+    if not have.any():
+        return have, f"{name} has no ground-truth camera poses" if not state.dataset.has_camera_truth else f"no frame of {name} had a ground-truth camera pose"
+    if not have[0]:
+        return have, "the first frame has no ground-truth camera pose, so the estimates (which start from it) share no frame with the truth"
+    if have.sum() < 2:
+        return have, "fewer than 2 frames have a ground-truth camera pose"
+    return have, None
+
+
+def truth_summary(state: RunState) -> dict:
+    """summary.json `ground_truth`: how many frames had it, and each absent metric with the reason."""
+    ds = state.dataset
+    have, why_camera = camera_truth(state)
+    absent = dict.fromkeys(CAMERA_METRICS, why_camera) if why_camera else {}
+    if not ds.gt_landmarks:
+        why = (f"{ds.name} has no ground-truth object poses" if not ds.has_object_truth or not state.object_truth_frames
+               else f"{ds.name} has no ground-truth camera poses to put its true object poses in the world")  # fmt: skip
+        absent |= dict.fromkeys(LANDMARK_METRICS, why)
+    if not state.object_truth_frames:
+        absent[HYPOTHESIS_ERRORS] = (f"{ds.name} has no ground-truth object poses (hypotheses.parquet's add_m, adds_m, add_s_m, rotation_error_deg "
+                                     "are null; annotations.parquet is empty)")  # fmt: skip
+    return {"camera_frames": int(have.sum()), "object_frames": state.object_truth_frames,
+            "absent": absent | {f"back end {n}": why for n, why in state.left_out.items()}}  # fmt: skip
+
+
 def _summary(state: RunState) -> dict:
     ds, spec, backends = state.dataset, state.spec, state.backends
     fe_options = frontend_options(spec)
-    gt_poses = state.gt_poses
-    have_gt = len(gt_poses) > 0 and all(T is not None for T in gt_poses)
+    have, why_camera = camera_truth(state)
     fe = state.frontend
     out: dict = {
         "dataset": ds.name,
@@ -463,13 +526,15 @@ def _summary(state: RunState) -> dict:
         "hypotheses_dropped": state.dropped,
         "numerical_faults": {n: s.faults for n, s in backends.items() if s.faults},
         "options": options_record(spec),
+        "ground_truth": truth_summary(state),
         "backends": {},
     }
     for name, slam in backends.items():
         m: dict = {k: None for k in SUMMARY_KEYS}
         try:
-            if have_gt and len(state.frames_done) >= 2:
-                m.update(trajectory_metrics(np.array(state.stamps), slam.cameras(), np.stack(gt_poses)))
+            if why_camera is None:  # on the frames with the truth
+                gt = np.stack([T for T in state.gt_poses if T is not None])
+                m.update(trajectory_metrics(np.array(state.stamps)[have], slam.cameras()[have], gt))
             m.update(landmark_summary(slam.landmarks(), ds.gt_landmarks, ds.models))
         except Exception as exc:  # a metric must not cost the run its other outputs
             log.error("%s: metrics failed (%s: %s); the trajectories are still written", name, type(exc).__name__, exc)
@@ -485,12 +550,12 @@ def _write_outputs(state: RunState, summary: dict) -> None:
     if not state.stamps:
         return
     st = np.array(state.stamps)
-    have_gt = all(T is not None for T in state.gt_poses)
-    if have_gt:
-        write_tum(run.trajectory(E.GROUND_TRUTH), st, np.stack(state.gt_poses))
+    have, why_camera = camera_truth(state)
+    if have.any():
+        write_tum(run.trajectory(E.GROUND_TRUTH), st[have], np.stack([T for T in state.gt_poses if T is not None]))
     for name, slam in backends.items():
         write_tum(run.trajectory(name), st, slam.cameras())
-    if not (config.plots and have_gt and backends and len(st) >= 2):
+    if not (config.plots and backends and len(st) >= 2):
         return
     from workbench import plots  # matplotlib only for runs that plot
 
@@ -500,8 +565,10 @@ def _write_outputs(state: RunState, summary: dict) -> None:
     run_err = {n: (running_average([nan(e.camera_rotation_deg) for e in es]), running_average([nan(e.camera_translation_m) for e in es]))
                for n, es in state.errors.items()}  # fmt: skip
     lm_err = {n: np.array([nan(e.landmark_m) for e in es]) for n, es in state.errors.items()}
-    plots.running_errors(run.plots / "camera_error_running_mean.png", frames, run_err)
-    plots.landmark_errors(run.plots / "landmark_error.png", frames, lm_err)
-    gt = np.stack(state.gt_poses)
-    trajs = {E.GROUND_TRUTH: gt[:, :3, 3]} | {n: s.cameras()[:, :3, 3] for n, s in backends.items()}
+    if why_camera is None:  # the plots of what there is truth for (summary.json ground_truth says why the others are not drawn)
+        plots.running_errors(run.plots / "camera_error_running_mean.png", frames, run_err)
+    if state.dataset.gt_landmarks:
+        plots.landmark_errors(run.plots / "landmark_error.png", frames, lm_err)
+    gt = {E.GROUND_TRUTH: np.stack([T[:3, 3] for T in state.gt_poses if T is not None])} if why_camera is None else {}
+    trajs = gt | {n: s.cameras()[:, :3, 3] for n, s in backends.items()}
     plots.top_view(run.plots / "top_view.png", trajs, state.dataset.gt_landmarks, {n: s.landmarks() for n, s in backends.items() if n != "odometry"})

@@ -48,13 +48,14 @@ ERROR_SERIES = (  # in plot order
 log = logging.getLogger("workbench.rrd")
 
 
-def blueprint(backends: tuple[str, ...] = (), focus: str | None = None, objects: list | None = None):
+def blueprint(backends: tuple[str, ...] = (), focus: str | None = None, objects: list | None = None, absent: dict[str, str] | None = None):
     """The default layout, built for "where did ambiguity break the run?": the 3D view shows the
     objects, hypotheses and trajectories of the back end in focus (the others and the depth cloud
     are in the tree, hidden: one click shows them), the image with the hypotheses projected, the
     errors one quantity per plot, the focus back end's active branch per object as points, the
     log, on the `frame` timeline, paused. objects: world positions of the objects (ground-truth
-    landmarks), where the 3D eye looks."""
+    landmarks), where the 3D eye looks. absent: error series (ERROR_SERIES keys) without ground
+    truth -> why: a text panel in place of the plot says it."""
     import rerun.blueprint as rrb
 
     hidden = {E.DEPTH: rrb.EntityBehavior(visible=False)}
@@ -64,7 +65,9 @@ def blueprint(backends: tuple[str, ...] = (), focus: str | None = None, objects:
         c = np.mean(objects, axis=0)
         d = max(2.5 * float(np.max(np.linalg.norm(np.asarray(objects) - c, axis=1))), 1.0)
         eye = rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=(c + np.array([d, -d, 0.8 * d])).tolist(), look_target=c.tolist(), eye_up=[0.0, 0.0, 1.0])
-    plots = [rrb.TimeSeriesView(name=series.title, origin=E.errors(series.key)) for series in ERROR_SERIES]
+    absent = absent or {}
+    plots = [rrb.TextDocumentView(name=f"{series.title}: no ground truth", origin=E.errors(series.key)) if series.key in absent
+             else rrb.TimeSeriesView(name=series.title, origin=E.errors(series.key)) for series in ERROR_SERIES]  # fmt: skip
     right = [rrb.Spatial2DView(name="Image + hypotheses", origin=E.IMAGE), *plots]
     if focus is not None:
         right.append(rrb.TimeSeriesView(name=f"Active branch per object ({focus})", origin=E.active(focus)))
@@ -105,6 +108,7 @@ class Layout:
     trajectory_every: int = 10  # frames between whole-trajectory logs
     columns_every: int = 50  # frames of transforms / scalars buffered before one send_columns per entity
     columns_seconds: float | None = None  # ... or this long (set for a live viewer, so that it lags at most about this much)
+    absent: dict[str, str] = field(default_factory=dict)  # error series without ground truth -> why (shown in place of its plot)
 
 
 def layout_models(models: dict[str, ObjectModel], points_3d: int = 100, points_2d: int = 40) -> dict[str, ModelLayout]:
@@ -339,11 +343,15 @@ class _Writer:
         self._last_send = time.monotonic()
         self.frame = 0
         self.time: float | None = None
-        rec.send_blueprint(blueprint(layout.backends, layout.focus, layout.objects))
+        rec.send_blueprint(blueprint(layout.backends, layout.focus, layout.objects, layout.absent))
         _emit(rec, E.WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         for name in layout.models:  # the ground truth's colour, as its trajectory: estimates wear their back end's
             self._static_points(E.points(E.gt_object(name)), name, self._c(E.GROUND_TRUTH), self._model_radius(name))
+        for key, why in layout.absent.items():
+            _emit(rec, E.errors(key), rr.TextDocument(f"No ground truth: {why}. The run's other outputs need none (summary.json ground_truth)."), static=True)
         for series in ERROR_SERIES:
+            if series.key in layout.absent:
+                continue
             for b in layout.backends:
                 _emit(rec, E.errors(series.key, b), rr.SeriesLines(colors=[self._c(b)], names=[b], widths=[1.5]), static=True)
 

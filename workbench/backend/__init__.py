@@ -32,6 +32,7 @@ class BackendSpec:
     default: bool = True  # run unless --backend says otherwise
     help: str = ""
     options: type | None = None  # its options dataclass (workbench.options), None: it takes none
+    needs_truth: bool = False  # chooses by the ground-truth object poses (the oracle): left out where a dataset has none
 
 
 BACKENDS: Registry[BackendSpec] = Registry("back end", "workbench.backends", builtins=("workbench.backend.strategies",))

@@ -198,7 +198,7 @@ def _hybrid(ctx: BackendContext) -> HybridSlam:
 for _cls, _color in ((MaxMixtureStrategy, (230, 60, 60)), (Averaging, (60, 130, 230)), (Random, (240, 170, 40)), (Single, (150, 80, 200)),
                      (Oracle, (60, 180, 90)), (OdometryOnly, (120, 120, 120))):  # fmt: skip
     BACKENDS.register(_cls.name, BackendSpec(strategy_backend(_cls), _color, help=(_cls.__doc__ or "").strip().split("\n")[0],
-                                             options=MaxMixtureParams if _cls is MaxMixtureStrategy else None))
+                                             options=MaxMixtureParams if _cls is MaxMixtureStrategy else None, needs_truth=_cls is Oracle))
 # hybrid costs ~2.6x max-mixture per frame (benchmarks/hybrid.py): run it with --backend hybrid
 BACKENDS.register("hybrid", BackendSpec(_hybrid, (230, 90, 190), default=False, help=HybridStrategy.__doc__.strip().split("\n")[0],
                                         options=HybridParams))

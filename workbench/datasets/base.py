@@ -43,6 +43,8 @@ class Dataset(Protocol):
     odometry_source: str | None  # "file", "rgbd" (estimated from the frames), None: none
     scene_id: int  # the scene id of its BOP results rows (BOP's own; a YCB-Video video's number; else 0)
     obj_ids: dict[str, int]  # name -> BOP obj_id
+    has_camera_truth: bool  # frames may carry gt_camera_pose (False: a robot's own recording; metrics that need it are absent)
+    has_object_truth: bool  # frames may carry gt_object_poses
 
     def __len__(self) -> int: ...
 
@@ -59,6 +61,8 @@ class DatasetDefaults:
 
     object_scale = 1.0
     scene_id = 0
+    has_camera_truth = True
+    has_object_truth = True
 
     @property
     def odometry_source(self) -> str | None:

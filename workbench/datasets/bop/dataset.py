@@ -211,6 +211,14 @@ class BopDataset(FramesFromFiles, DatasetDefaults):
             for g in self.gt.get(im_id, []) if T_wc is not None else []:
                 self.gt_landmarks.setdefault(self.obj_names[g.obj_id], T_wc @ g.T_co)  # BOP scenes are static
 
+    @property
+    def has_object_truth(self) -> bool:
+        return bool(self.gt)  # a test split without scene_gt.json
+
+    @property
+    def has_camera_truth(self) -> bool:
+        return self._camera_pose(self.all_ids[0]) is not None
+
     def __len__(self) -> int:
         return len(self.ids)
 
