@@ -17,7 +17,6 @@ import browser  # noqa: E402
 from workbench import entities as E  # noqa: E402
 from workbench.compare_recording import (  # noqa: E402
     APP_ID,
-    TABLE_COLUMNS,
     differ_most_frame,
     open_run,
     run_colors,
@@ -118,7 +117,7 @@ def _panel_selection(path: Path):
 def test_opens_where_the_runs_differ_most(runs, combined):
     good, poor = (open_run(label, f) for label, f in runs.items())
     frames = {label: pl.read_parquet(f / "frames.parquet").filter(pl.col("backend") == "max-mixture").sort("frame") for label, f in runs.items()}
-    spread = np.abs(frames["good"]["translation_error_m"].to_numpy() - frames["poor"]["translation_error_m"].to_numpy())
+    spread = np.abs(frames["good"]["camera_translation_m"].to_numpy() - frames["poor"]["camera_translation_m"].to_numpy())
     k = differ_most_frame([good, poor])
     assert k == int(frames["good"]["frame"][int(np.argmax(spread))]) and spread.max() > 0
     assert _panel_selection(combined) == (k, k)
@@ -143,7 +142,7 @@ def test_a_run_without_recording_shows_from_its_tables(runs, tmp_path):
     mine = _under(_contents(out), "tables")
     table = pl.read_parquet(folder / "frames.parquet")
     for series in ERROR_SERIES:
-        col = TABLE_COLUMNS[series.key]
+        col = series.key  # frames.parquet names its columns after the series
         want = table.filter(pl.col(col).is_not_null() & pl.col(col).is_finite()).height
         got = sum(v[1] for p, v in mine.items() if p.startswith("/" + E.errors(series.key) + "/"))
         assert got == want, f"{series.key}: {got} rows of its series, {want} table rows"

@@ -123,13 +123,13 @@ def test_hypotheses_and_frames_tables(run_folder):
     nearest = mm.sort("mahalanobis").group_by("frame", "object").first()
     assert (nearest["active_final"]).mean() > 0.95  # equal weights: only the log-det term differs (none here)
     frames = pl.read_parquet(run_folder.folder / "frames.parquet")
-    assert frames.height == N_FRAMES * 6 and frames["translation_error_m"].null_count() == 0
+    assert frames.height == N_FRAMES * 6 and frames["camera_translation_m"].null_count() == 0
     # the per-frame errors are the recording's (computed once)
     store = _store(run_folder.folder / "recording.rrd")
     t = _table(store, E.query(E.errors("camera_translation_m", "max-mixture")))
     col = next(c for c in t.columns if c.endswith("Scalars:scalars"))
     logged = {int(f): float(v[0]) for f, v in zip(t["frame"], t[col])}
-    table = dict(frames.filter(pl.col("backend") == "max-mixture").select("frame", "translation_error_m").iter_rows())
+    table = dict(frames.filter(pl.col("backend") == "max-mixture").select("frame", "camera_translation_m").iter_rows())
     assert logged == pytest.approx(table)
 
 

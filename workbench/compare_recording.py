@@ -34,7 +34,6 @@ FILE_NAME = "compare.rrd"
 FOCUS = "max-mixture"
 # apart from the back ends' colours, the ground truth's and the hypotheses' green / grey (workbench.rrd)
 RUN_COLORS = ((255, 215, 0), (255, 40, 220), (150, 200, 255), (190, 255, 0))
-TABLE_COLUMNS = {"camera_translation_m": "translation_error_m", "camera_rotation_deg": "rotation_error_deg", "landmark_m": "landmark_translation_error_m"}
 OPEN_BY = "camera_translation_m"  # the quantity whose spread across runs picks the opening frame
 PROPERTIES = "/__properties/**"  # the source recording's own properties (start time): not the comparison's
 TOOL = "python -m workbench.compare --recording"
@@ -231,9 +230,8 @@ def error_series(src: RunSource, key: str) -> dict[int, float]:
     if run.frames.is_file():
         import polars as pl
 
-        col = TABLE_COLUMNS[key]
-        t = read_table(run.frames, need=("frame", "backend", col)).filter(pl.col("backend") == src.focus)
-        pairs = zip(t["frame"].to_list(), t[col].to_list())
+        t = read_table(run.frames, need=("frame", "backend", key)).filter(pl.col("backend") == src.focus)
+        pairs = zip(t["frame"].to_list(), t[key].to_list())
     else:
         entity = "/" + E.errors(key, src.focus)
         with _reading(src.recording):
@@ -302,12 +300,12 @@ def _log_tables(rec, src: RunSource, color: tuple[int, int, int]) -> None:
     from workbench.backend import color_of
 
     run = RunFolder(src.folder)
-    frames = read_table(run.frames, need=("frame", "backend", "timestamp", *TABLE_COLUMNS.values()))
+    frames = read_table(run.frames, need=("frame", "backend", "timestamp", *(s.key for s in ERROR_SERIES)))
     rec.log(E.in_run(src.label, E.WORLD), rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     for b in src.backends:
         rows = frames.filter(pl.col("backend") == b).sort("frame")
         for series in ERROR_SERIES:
-            col = TABLE_COLUMNS[series.key]
+            col = series.key  # frames.parquet's column of that series
             r = rows.filter(pl.col(col).is_not_null() & pl.col(col).is_finite())
             if r.height == 0:
                 continue

@@ -15,11 +15,14 @@ choices.parquet: what each back end made of each observation: one row per back e
   estimate), mahalanobis (to the final estimate). A back end that picks no component (averaging)
   has null active_* columns; one without object factors (odometry) has no rows. `backend_view`
   joins it to the hypotheses.
-frames.parquet: one row per frame and back end: camera errors, landmark error, time taken.
+frames.parquet: one row per frame and back end: its camera errors camera_rotation_deg and
+  camera_translation_m, its mean landmark error landmark_m (null without ground truth), the
+  observations it used and the time it took.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -64,9 +67,10 @@ FRAME_SCHEMA = {
     "image_id": pl.Int64,
     "backend": pl.String,
     "timestamp": pl.Float64,
-    "rotation_error_deg": pl.Float64,
-    "translation_error_m": pl.Float64,
-    "landmark_translation_error_m": pl.Float64,
+    # the back end's errors at the frame (FrameErrors' fields, the recording's error series' keys)
+    "camera_rotation_deg": pl.Float64,
+    "camera_translation_m": pl.Float64,
+    "landmark_m": pl.Float64,
     "observations": pl.Int64,
     "seconds": pl.Float64,
 }
@@ -184,8 +188,7 @@ class RunTables:
             self.frames.append({
                 "frame": frame.index, "image_id": frame.image_id, "backend": name,
                 "timestamp": frame.stamp,
-                "rotation_error_deg": e.camera_rotation_deg, "translation_error_m": e.camera_translation_m,
-                "landmark_translation_error_m": e.landmark_m, "observations": len(step.active),
+                **dataclasses.asdict(e), "observations": len(step.active),
                 "seconds": step.seconds,
             })  # fmt: skip
         return new, choices
