@@ -32,9 +32,7 @@ def running_errors(path: Path, frames: np.ndarray, series: dict[str, tuple[np.nd
         ax.set_yscale("log")
         ax.grid(alpha=0.3)
     a.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def landmark_errors(path: Path, frames: np.ndarray, series: dict[str, np.ndarray]) -> None:
@@ -46,9 +44,7 @@ def landmark_errors(path: Path, frames: np.ndarray, series: dict[str, np.ndarray
     ax.set_ylabel("mean landmark translation error (m)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def top_view(path: Path, trajectories: dict[str, np.ndarray], objects_gt: dict[str, np.ndarray], objects_est: dict[str, dict[str, np.ndarray]]) -> None:
@@ -70,6 +66,10 @@ def top_view(path: Path, trajectories: dict[str, np.ndarray], objects_gt: dict[s
     ax.set_ylabel("xyz"[axes[1]] + " (m)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
+    _save(fig, path)
+
+
+def _save(fig, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -118,27 +118,15 @@ def max_mixture_factor(key_camera: int, key_object: int, mixture: MaxMixture) ->
     """A gtsam factor on (T_wc, T_wo); its error dimension is 7 (6 + the normalisation row)."""
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
-        T_wc = values.atPose3(key_camera)
-        T_wo = values.atPose3(key_object)
-        if H is None:
-            h = T_wc.between(T_wo)
-        else:
-            Hc = np.zeros((6, 6), order="F")
-            Ho = np.zeros((6, 6), order="F")
-            h = T_wc.between(T_wo, Hc, Ho)
+        want = H is not None
+        h, Hc, Ho = _with_jacobians(values.atPose3(key_camera).between, values.atPose3(key_object), want)
         j = mixture.select(h)
-        z = mixture.measurements[j]
-        if H is None:
-            e = z.localCoordinates(h)
-        else:
-            Hz = np.zeros((6, 6), order="F")
-            Hh = np.zeros((6, 6), order="F")
-            e = z.localCoordinates(h, Hz, Hh)
+        e, _, Hh = _with_jacobians(mixture.measurements[j].localCoordinates, h, want)
         L = mixture.sqrt_info[j]
         r = np.empty(7)
         r[:6] = L @ e
         r[6] = mixture.norm_rows[j]
-        if H is not None:
+        if want:
             J = L @ Hh
             zero = np.zeros((1, 6))
             H[0] = np.vstack([J @ Hc, zero])
@@ -146,3 +134,11 @@ def max_mixture_factor(key_camera: int, key_object: int, mixture: MaxMixture) ->
         return r
 
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(7), [key_camera, key_object], error)
+
+
+def _with_jacobians(f, x, want: bool):
+    """f(x), with gtsam's two 6x6 Jacobians (filled in place) where wanted: (value, H1, H2)."""
+    if not want:
+        return f(x), None, None
+    H1, H2 = np.zeros((6, 6), order="F"), np.zeros((6, 6), order="F")
+    return f(x, H1, H2), H1, H2
