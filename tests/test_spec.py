@@ -1,6 +1,7 @@
 """The run spec and the command line built from the plug-ins' declared options: checked in one place,
 before any work (unit tests: no run, no subprocess)."""
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,7 @@ from workbench.frontends.mhpe.options import (
     MhpeOptions,
 )
 from workbench.frontends.simulated import SimulatorConfig
-from workbench.options import SpecError
+from workbench.options import SpecError, option
 from workbench.pipeline import run, screen_hypotheses
 from workbench.records import CameraIntrinsics, ObjectModel, PoseHypotheses
 from workbench.spec import DatasetSpec, OutputSpec, RunSpec, choose_frontend, validate
@@ -149,3 +150,24 @@ def test_each_dataset_format_gets_its_own_options(tmp_path):
     assert s.dataset.format_name() == "bop" and s.dataset.format_options == BopOptions(odometry=Path("o.txt"), scene=1)
     with pytest.raises(SpecError, match="--video is for --format ycbv, not this dataset, of format bop"):
         spec_from_args(build_parser().parse_args([str(root), "--video", "0001"]))
+
+
+@dataclass
+class _SeveralValues:
+    size: tuple[int, int] | None = option(None, "--size", nargs=2, help="width height")
+    point: tuple[float, float, float] = option((0.0, 0.0, 0.0), "--point", nargs=3, metavar=("X", "Y", "Z"))
+
+
+def test_a_flag_of_several_values_fills_one_tuple_field(capsys):
+    import argparse
+
+    from workbench.cli import _add_fields, options_from
+
+    p = argparse.ArgumentParser()
+    _add_fields(p, _SeveralValues, {})
+    assert options_from(_SeveralValues, p.parse_args(["--size", "640", "480", "--point", "1", "2.5", "-3"])) == _SeveralValues((640, 480), (1.0, 2.5, -3.0))
+    assert options_from(_SeveralValues, p.parse_args([])) == _SeveralValues()  # the declared defaults
+    assert "--point X Y Z" in p.format_help()
+    with pytest.raises(SystemExit):
+        p.parse_args(["--size", "640"])  # argparse: expected 2 arguments
+    assert "expected 2 arguments" in capsys.readouterr().err

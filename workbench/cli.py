@@ -74,9 +74,10 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _value_type(hint: Any) -> Any:
-    """int of `int | None`: what argparse converts a flag's text to."""
+    """int of `int | None`, float of `tuple[float, ...] | None`: what argparse converts a flag's text (each value's) to."""
     args = [a for a in typing.get_args(hint) if a is not type(None)]
-    return args[0] if args else hint
+    hint = args[0] if args else hint
+    return typing.get_args(hint)[0] if typing.get_origin(hint) is tuple else hint
 
 
 def _add_fields(p: argparse.ArgumentParser, cls: type, seen: dict[str, Any]) -> None:
@@ -96,6 +97,8 @@ def _add_fields(p: argparse.ArgumentParser, cls: type, seen: dict[str, Any]) -> 
                 kw["choices"] = flag.choices
             if flag.metavar:
                 kw["metavar"] = flag.metavar
+            if flag.nargs is not None:
+                kw["nargs"] = flag.nargs
         seen[flag.name] = (f.name, cls.__name__, p.add_argument(*flag.flags, **kw))
 
 
@@ -106,6 +109,7 @@ def _joined(a: str, b: str) -> str:
 def options_from(cls: type, args: argparse.Namespace, **fixed: Any) -> Any:
     """An options dataclass from parsed arguments: its declared defaults where a flag was not given."""
     given = {f.name: getattr(args, f.name) for f, _ in declared(cls) if getattr(args, f.name, None) is not None}
+    given = {k: tuple(v) if isinstance(v, list) else v for k, v in given.items()}  # a flag of several values (Flag.nargs): a tuple field
     return cls(**(given | fixed))
 
 

@@ -32,8 +32,9 @@ class Flag:
     choices: tuple[Any, ...] | None = None
     low: float | None = None  # inclusive bounds, checked by check_options
     high: float | None = None
-    metavar: str | None = None
+    metavar: str | tuple[str, ...] | None = None
     switch: bool = False  # a boolean flag: present means True
+    nargs: int | None = None  # values the flag takes (argparse nargs), e.g. 4 for --intrinsics FX FY CX CY: a tuple field
     bounds_text: str | None = None  # what the bounds mean, for the error message
 
     @property
