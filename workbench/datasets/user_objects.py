@@ -55,6 +55,25 @@ def load_model_set(path: Path) -> tuple[list[str], dict[str, ObjectModel]]:
     return list(models), models
 
 
+def model_set_names(path: Path) -> list[str]:
+    """The class names `load_model_set` gives the folder, read without loading a mesh (for choosing a
+    front end before the dataset opens); [] where it is no model set."""
+    from workbench.datasets.bop.dataset import bop_class_names, is_bop_root
+    from workbench.objects import MESH_FILES
+
+    path = Path(path)
+    if is_bop_root(path):
+        return bop_class_names(path)
+    if (path / "models").is_dir() and (path / "classes.txt").is_file():
+        from workbench.datasets.ycbv import read_classes
+
+        return read_classes(path / "classes.txt")
+    if not path.is_dir():
+        return []
+    files = sorted(p.stem for p in path.iterdir() if p.suffix.lower() in (".ply", ".obj") and p.is_file())
+    return files or sorted(p.name for p in path.iterdir() if p.is_dir() and ((p / "points.xyz").is_file() or any(next(p.glob(m), None) is not None for m in MESH_FILES)))
+
+
 @dataclass
 class BoxTable:
     """Boxes keyed by stamp (seconds): `at(stamp, tolerance)` gives those of the nearest stamp."""

@@ -68,6 +68,11 @@ def _class_names(dataset: Any) -> list[str] | None:
             from workbench.datasets.bop.dataset import bop_class_names
 
             return bop_class_names(root)
+        from workbench.datasets.user_objects import ObjectOptions, model_set_names
+
+        own = dataset.own_options() if fmt is not None else None
+        if isinstance(own, ObjectOptions) and own.models is not None:  # a recording with the researcher's own objects (--models)
+            return model_set_names(own.models)
     except WorkbenchError:
         pass
     return []
