@@ -296,6 +296,22 @@ def _xyz_check(m) -> None:
     assert len(m.points) >= 1 and np.all(np.isfinite(m.points)) and m.points.shape[1] == 3 and np.isfinite(m.diameter)
 
 
+def _rgb_list_lines() -> list[str]:
+    return ["# color images", "# timestamp filename"] + [f"{1305031102.175304 + k / 30:.6f} rgb/{1305031102.175304 + k / 30:.6f}.png" for k in range(5)]
+
+
+def _rgb_list_load(p: Path):
+    from workbench.datasets.tum_rgbd import read_list
+
+    return read_list(p)
+
+
+def _rgb_list_check(r) -> None:
+    stamps, names = r
+    assert len(stamps) == len(names) >= 1 and np.all(np.isfinite(stamps)) and np.all(np.diff(stamps) > 0)
+    assert all(isinstance(n, str) and n and not any(c.isspace() for c in n) for n in names)
+
+
 CKPT_FORMATS = ["workbench-mhpe-weights-2", "workbench-mhpe-2", "other", 3]
 
 
@@ -345,6 +361,8 @@ READERS = [
     Reader("colour PNG", "000001-color.png", lambda: _png("color"), _color_load, _color_check, lambda: _png_bytes(np.uint8, (H, W, 3), 0)),
     Reader("depth PNG", "000001-depth.png", lambda: _png("depth"), _depth_load, _depth_check, lambda: _png_bytes(np.uint16, (H, W), 0)),
     Reader("model points.xyz", "points.xyz", lambda: damaged_lines(_xyz_lines()).map(str.encode).flatmap(damaged_bytes), _xyz_load, _xyz_check, lambda: _text(_xyz_lines())),
+    Reader("TUM RGB-D rgb.txt", "rgb.txt", lambda: damaged_lines(_rgb_list_lines()).map(str.encode).flatmap(damaged_bytes), _rgb_list_load, _rgb_list_check,
+           lambda: _text(_rgb_list_lines())),
     Reader("MHPE weights file", "model.pt", _ckpt_bytes, _ckpt_load, _ckpt_check, lambda: _ckpt_file(_ckpt_cfg(), CKPT_FORMATS[0])),
 ]
 

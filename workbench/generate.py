@@ -1,4 +1,4 @@
-"""python -m workbench.generate synthetic --out DIR [--format ycbv|bop] — write the built-in scene.
+"""python -m workbench.generate synthetic --out DIR [--format ycbv|bop|tum] — write the built-in scene.
 
 --format ycbv (default), YCB-Video's layout: DIR/data/0000/<frame>-{color,depth,label}.png,
 -meta.mat, -box.txt; DIR/models/<class>/points.xyz and textured_simple.obj; classes.txt;
@@ -8,6 +8,10 @@ keyframe.txt; trajectories/ground_truth/0000.txt and trajectories/odometry/0000.
 --format bop, a BOP dataset (mm, as BOP is): scene 000000 of split test, models/, models_eval/,
 classes.txt and trajectories/odometry/000000.txt (TUM, BOP has no odometry field), written by
 `workbench.datasets.bop.export.write_bop_dataset`; `workbench.datasets.bop.dataset.BopDataset` reads it back.
+
+--format tum, a TUM RGB-D sequence (rgb/, depth/ at 5000 per metre, rgb.txt, depth.txt,
+groundtruth.txt, odometry.txt) with models/<class>.ply and boxes.csv for --models / --boxes,
+written by `workbench.datasets.tum_rgbd.write_tum_rgbd`; the `tum-rgbd` format reads it back.
 """
 
 from __future__ import annotations
@@ -92,6 +96,13 @@ def generate_bop(config: SyntheticConfig, root: Path, progress: bool = True) -> 
     return ds
 
 
+def generate_tum(config: SyntheticConfig, root: Path, progress: bool = True):
+    from workbench.datasets.tum_rgbd import write_tum_rgbd
+
+    config.render = True
+    return write_tum_rgbd(SyntheticDataset(config), Path(root), progress=progress)
+
+
 def generate_videos(root: Path, seeds: list[int], frames: int) -> list[str]:
     """A YCB-Video root of built-in scenes, video k (0000, 0001, ...) of seed seeds[k], with
     trajectories/{ground_truth,odometry}/<video>.txt: a dataset to try a batch on."""
@@ -120,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m workbench.generate", description=__doc__.split("\n")[0])
     p.add_argument("scene", choices=["synthetic"])
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--format", choices=["ycbv", "bop"], default="ycbv", help="YCB-Video's layout (default) or a BOP dataset")
+    p.add_argument("--format", choices=["ycbv", "bop", "tum"], default="ycbv", help="YCB-Video's layout (default), a BOP dataset, or a TUM RGB-D sequence")
     p.add_argument("--frames", type=int, default=SyntheticConfig.frames)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--models", type=Path, help="real YCB-Video models instead of the built-in shapes")
@@ -132,12 +143,17 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.format == "bop":
             generate_bop(config, args.out)
+        elif args.format == "tum":
+            tum = generate_tum(config, args.out)
         else:
             generate(config, args.out)
     except WorkbenchError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    if args.format == "bop":
+    if args.format == "tum":
+        print(f"wrote {args.out}: {tum.frames} frames; {tum.depth_beyond:.1%} of the depth readings lie beyond the 13.1 m a TUM depth PNG holds: written as 0, no reading")
+        print(f"read it with: python -m workbench.process {args.out} --intrinsics {tum.intrinsics} --models {tum.models} --boxes {tum.boxes} --odometry {tum.odometry}")
+    elif args.format == "bop":
         odometry = args.out / "trajectories" / "odometry" / f"{BOP_SCENE:06d}.txt"
         print(f"wrote {args.out} (read it with: python -m workbench.process {args.out} --scene {BOP_SCENE} --odometry {odometry})")
     else:

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from workbench.datasets.base import Dataset, DatasetError, OdometryNoise
+from workbench.datasets.tum_rgbd import TumRgbdOptions  # light: its reader's heavy imports wait for a sequence
 from workbench.options import option
 from workbench.registry import Registry, lazy
 
@@ -119,6 +120,8 @@ DATASETS.register("ycbv", DatasetFormat(_is_path("workbench.datasets.ycbv", "is_
                                         "a YCB-Video root with data/ and classes.txt (--video)", YcbvOptions))
 DATASETS.register("bop", DatasetFormat(_is_path("workbench.datasets.bop.dataset", "is_bop_root"), lazy("workbench.datasets.bop.dataset", "open_bop"),
                                        "a BOP dataset root with camera.json and a split folder (--scene, --split)", BopOptions))
+DATASETS.register("tum-rgbd", DatasetFormat(_is_path("workbench.datasets.tum_rgbd", "is_tum_rgbd_root"), lazy("workbench.datasets.tum_rgbd", "open_tum_rgbd"),
+                                            "a TUM RGB-D sequence folder with rgb.txt and depth.txt (--intrinsics, --models, --boxes, --odometry)", TumRgbdOptions))
 
 __all__ = ["DATASETS", "BopOptions", "Dataset", "DatasetError", "DatasetFormat", "DatasetOptions", "OdometryNoise", "SyntheticOptions", "YcbvOptions",
            "detect_format", "format_options", "open_dataset"]
