@@ -45,7 +45,7 @@ def main() -> int:
     for v in a.videos:
         tr = DATA / "trajectories"
         ds = SemiRealDataset(tr / "ground_truth" / f"{v}.txt", tr / "orbslam3_odometry" / f"{v}.txt", DATA / "models", frames=a.frames, render=True)
-        res = run(RunSpec(ds, "mhpe", MhpeOptions(a.weights), output=OutputSpec.quiet(OUT, v, progress=True)))
+        res = run(RunSpec(ds, "mhpe", MhpeOptions(a.weights), output=OutputSpec(OUT, v, record=False, plots=False)))
         ape = {b: m[KEY] for b, m in res.summary["backends"].items()}
         mm = ape["max-mixture"]
         ratios = {k: mm / ape[k] for k in ("averaging", "random", "oracle") if k in ape}

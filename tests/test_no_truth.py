@@ -16,7 +16,7 @@ from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.datasets.tum import read_tum
 from workbench.frontends import FileOptions
 from workbench.options import SpecError
-from workbench.pipeline import run
+from workbench.pipeline import CAMERA_METRICS, run
 from workbench.spec import OutputSpec, RunSpec
 
 FRAMES = 40
@@ -134,11 +134,21 @@ def test_partial_camera_truth_scores_the_frames_that_have_it(tmp_path):
     assert g["camera_frames"] == FRAMES // 2 and "ape_translation_rmse_m" not in g["absent"]
     a, b = (r.summary["backends"]["max-mixture"]["ape_translation_rmse_m"] for r in (full, half))
     assert b is not None and 0.5 * a < b < 2 * a, (a, b)  # the same estimates, scored on every other frame
-    late = run(RunSpec(WithoutTruth(_scene(), lambda k: k > 0), "file", hyps, backends=("max-mixture",), seed=3, output=OutputSpec.none()))
-    assert "the first frame has no ground-truth camera pose" in late.summary["ground_truth"]["absent"]["ape_translation_rmse_m"]
+    # a truth that starts late: the estimate (from the first camera) aligned to it, and said so
+    late = run(RunSpec(WithoutTruth(_scene(), lambda k: k >= 5), "file", hyps, backends=("max-mixture",), seed=3, output=OutputSpec.none()))
+    g = late.summary["ground_truth"]
+    assert g["camera_frames"] == FRAMES - 5 and "SE(3) alignment" in g["aligned"] and not set(CAMERA_METRICS) & set(g["absent"])
+    c = late.summary["backends"]["max-mixture"]["ape_translation_rmse_m"]
+    assert c is not None and c < 1.05 * a + 1e-3, (a, c)  # the best rigid fit of the same estimate is no worse than the anchored one
 
 
 def test_the_oracle_asked_for_on_a_dataset_without_truth_is_refused(tmp_path):
     spec = RunSpec(WithoutTruth(_scene()), "file", FileOptions(tmp_path / "none.parquet"), backends=("oracle", "max-mixture"), output=OutputSpec.none())
     with pytest.raises(SpecError, match="--backend oracle: it chooses hypotheses by the ground-truth object poses, and synthetic has none"):
         run(spec)
+
+
+def test_the_simulator_on_a_dataset_without_object_truth_is_refused_not_silent(tmp_path):
+    """It builds its hypotheses from the true poses: on such a dataset it would give none, and the run would look like one of a blind front end."""
+    with pytest.raises(SpecError, match="--frontend simulated: it builds hypotheses from the ground-truth object poses, and synthetic has none"):
+        run(RunSpec(WithoutTruth(_scene()), "simulated", output=OutputSpec.quiet(tmp_path, "s")))

@@ -64,17 +64,21 @@ def auc(errors: np.ndarray, max_threshold: float = 0.1) -> float:
 
 
 
-def trajectory_metrics(stamps: np.ndarray, est: np.ndarray, gt: np.ndarray) -> dict[str, float]:
+def trajectory_metrics(stamps: np.ndarray, est: np.ndarray, gt: np.ndarray, align: bool = False) -> dict[str, float]:
     """APE (translation RMSE, rotation mean) and RPE (translation RMSE, 1 frame) with evo.
 
     No alignment: every back end and the ground truth share the first camera's frame (the first
     camera is anchored at its ground-truth pose), which is what an online system must deliver.
+    `align`: the estimate first aligned to the truth by evo's SE(3) Umeyama fit (for a truth that
+    starts after the first frame, so the estimate shares no frame with it).
     """
     from evo.core import metrics
     from evo.core.trajectory import PoseTrajectory3D
 
     t_est = PoseTrajectory3D(poses_se3=list(est), timestamps=np.asarray(stamps, float))
     t_gt = PoseTrajectory3D(poses_se3=list(gt), timestamps=np.asarray(stamps, float))
+    if align:
+        t_est.align(t_gt, correct_scale=False)
     ape_t = metrics.APE(metrics.PoseRelation.translation_part)
     ape_t.process_data((t_gt, t_est))
     ape_r = metrics.APE(metrics.PoseRelation.rotation_angle_deg)

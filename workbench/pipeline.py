@@ -114,7 +114,11 @@ def make_frontend(dataset: Dataset, spec: RunSpec) -> Frontend:
     """The spec's front end, built with its own options (or the spec's own front end object)."""
     if not isinstance(spec.frontend, str):
         return spec.frontend
-    return FRONTENDS.get(spec.frontend).make(dataset, frontend_options(spec), spec.seed)
+    fe = FRONTENDS.get(spec.frontend)
+    if fe.needs_truth and not dataset.has_object_truth and dataset.models:  # a sequence without objects needs no hypotheses
+        raise SpecError(f"--frontend {spec.frontend}: it builds hypotheses from the ground-truth object poses, and {dataset.name} has none: "
+                        "run a network (--weights CKPT, trained with python -m workbench.train MODELS) or give hypotheses (--hypotheses FILE)")  # fmt: skip
+    return fe.make(dataset, frontend_options(spec), spec.seed)
 
 
 class Stages:
@@ -468,17 +472,18 @@ LANDMARK_METRICS = ("landmark_translation_mean_m", "landmark_chordal_mean", "lan
 HYPOTHESIS_ERRORS = "hypothesis errors"  # summary.json ground_truth.absent key of the tables' truth columns
 
 
+ALIGNED = ("the first frame has no ground-truth camera pose, so the estimates (which start from it) share no frame with the truth: "
+           "APE and RPE are scored after an SE(3) alignment (Umeyama, evo) on the frames that have one")  # fmt: skip
+
+
 def camera_truth(state: RunState) -> tuple[np.ndarray, str | None]:
-    """Which done frames have a ground-truth camera pose, and why the camera metrics are absent (None: they are not).
-    The estimates start at the first frame's true pose: without it they share no frame with the truth."""
+    """Which done frames have a ground-truth camera pose, and why the camera metrics are absent (None: they are not)."""
     have = np.array([T is not None for T in state.gt_poses], dtype=bool)
     name = state.dataset.name
     if not have.any():
         return have, f"{name} has no ground-truth camera poses" if not state.dataset.has_camera_truth else f"no frame of {name} had a ground-truth camera pose"
-    if not have[0]:
-        return have, "the first frame has no ground-truth camera pose, so the estimates (which start from it) share no frame with the truth"
-    if have.sum() < 2:
-        return have, "fewer than 2 frames have a ground-truth camera pose"
+    if have.sum() < 2 + (not have[0]):  # an alignment needs three
+        return have, "too few frames have a ground-truth camera pose"
     return have, None
 
 
@@ -487,6 +492,7 @@ def truth_summary(state: RunState) -> dict:
     ds = state.dataset
     have, why_camera = camera_truth(state)
     absent = dict.fromkeys(CAMERA_METRICS, why_camera) if why_camera else {}
+    aligned = bool(have.any() and not have[0] and why_camera is None)
     if not ds.gt_landmarks:
         why = (f"{ds.name} has no ground-truth object poses" if not ds.has_object_truth or not state.object_truth_frames
                else f"{ds.name} has no ground-truth camera poses to put its true object poses in the world")  # fmt: skip
@@ -494,7 +500,7 @@ def truth_summary(state: RunState) -> dict:
     if not state.object_truth_frames:
         absent[HYPOTHESIS_ERRORS] = (f"{ds.name} has no ground-truth object poses (hypotheses.parquet's add_m, adds_m, add_s_m, rotation_error_deg "
                                      "are null; annotations.parquet is empty)")  # fmt: skip
-    return {"camera_frames": int(have.sum()), "object_frames": state.object_truth_frames,
+    return {"camera_frames": int(have.sum()), "object_frames": state.object_truth_frames, "aligned": ALIGNED if aligned else None,
             "absent": absent | {f"back end {n}": why for n, why in state.left_out.items()}}  # fmt: skip
 
 
@@ -534,7 +540,7 @@ def _summary(state: RunState) -> dict:
         try:
             if why_camera is None:  # on the frames with the truth
                 gt = np.stack([T for T in state.gt_poses if T is not None])
-                m.update(trajectory_metrics(np.array(state.stamps)[have], slam.cameras()[have], gt))
+                m.update(trajectory_metrics(np.array(state.stamps)[have], slam.cameras()[have], gt, align=not have[0]))
             m.update(landmark_summary(slam.landmarks(), ds.gt_landmarks, ds.models))
         except Exception as exc:  # a metric must not cost the run its other outputs
             log.error("%s: metrics failed (%s: %s); the trajectories are still written", name, type(exc).__name__, exc)

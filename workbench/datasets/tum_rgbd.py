@@ -184,6 +184,8 @@ def freiburg_camera(folder: Path) -> int | None:
 class TumRgbdDataset(DatasetDefaults):
     """A TUM RGB-D sequence as workbench Frames (see the module's docstring)."""
 
+    has_object_truth = False  # TUM has objects only where --models / --boxes give them, never their true poses
+
     def __init__(self, root: Path, options: TumRgbdOptions | None = None, frames: int | None = None, load_images: bool = True):
         self.root = root = Path(root)
         opts = options or TumRgbdOptions()
@@ -264,9 +266,9 @@ class TumRgbdDataset(DatasetDefaults):
     def _ground_truth(self) -> None:
         path = self.root / "groundtruth.txt"
         self.gt_poses: list[np.ndarray | None] = [None] * len(self.ids)
-        self.has_ground_truth = path.is_file()
+        self.has_camera_truth = path.is_file()
         self.gt_missing = 0
-        if not self.has_ground_truth:
+        if not self.has_camera_truth:
             log.info("%s: no groundtruth.txt: the run has no camera ground truth", self.root)
             return
         gt_stamps, gt = read_tum(path)
@@ -330,7 +332,7 @@ class TumRgbdDataset(DatasetDefaults):
         K = self.intrinsics
         frame = Frame(index=k, image_id=k, timestamp=float(self.stamps[k]), source=source, intrinsics=K)
         frame.gt_camera_pose = self.gt_poses[k]
-        if self.has_ground_truth and frame.gt_camera_pose is None:
+        if self.has_camera_truth and frame.gt_camera_pose is None:
             frame.warnings.append(f"no ground truth at {self.stamps[k]:.6f} (outside groundtruth.txt's span, or in a gap over {GT_MAX_GAP_S:g} s)")
         if self.odometry is not None:
             frame.odometry_pose = self.odometry[k]

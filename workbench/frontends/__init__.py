@@ -31,6 +31,7 @@ class FrontendSpec:
     make: Callable[[Any, Any, int], Frontend]  # (dataset, options, seed) -> front end; raise WorkbenchError for bad settings
     help: str = ""
     options: type | None = None  # its options dataclass (None: it takes none)
+    needs_truth: bool = False  # builds its hypotheses from the ground-truth object poses (the simulator): refused where a dataset has none
 
 
 HYPOTHESES_FILE = dict(type=Path, metavar="FILE", help="--frontend file: table (parquet/CSV) of frame, object, hypothesis, qw..qz, tx..tz[, weight]; "
@@ -52,7 +53,7 @@ FRONTENDS: Registry[FrontendSpec] = Registry("front end", "workbench.frontends")
 FRONTENDS.register("mhpe", FrontendSpec(lazy("workbench.frontends.mhpe.frontend", "make_mhpe_frontend"),
                                         "the MHPE network (--weights, or the shipped model on the built-in scene)", MhpeOptions))
 FRONTENDS.register("simulated", FrontendSpec(lazy("workbench.frontends.simulated", "make_simulated_frontend"),
-                                             "the ambiguity simulator (hypotheses around the ground truth)", SimulatorConfig))
+                                             "the ambiguity simulator (hypotheses around the ground truth)", SimulatorConfig, needs_truth=True))
 FRONTENDS.register("file", FrontendSpec(lazy("workbench.frontends.file", "make_file_frontend"),
                                         "a table of hypotheses (--hypotheses FILE: parquet/CSV, e.g. a run's hypotheses.parquet)", FileOptions))
 FRONTENDS.register("bop", FrontendSpec(lazy("workbench.frontends.bop", "make_bop_frontend"),
