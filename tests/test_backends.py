@@ -54,6 +54,11 @@ def test_random_is_seeded_and_single_uses_branch_zero():
     _, a, ma = _run_all(30, 5, ["random", "single"])
     _, b, mb = _run_all(30, 5, ["random", "single"])
     assert ma == mb
+    assert np.array_equal(a["random"].cameras(), b["random"].cameras())  # the same seed, the same branches and trajectory
+    assert [r.chosen for r in a["random"].observations()] == [r.chosen for r in b["random"].observations()]
+    chosen = [r.chosen for r in a["single"].observations()]
+    assert len(chosen) > 40 and set(chosen) == {0} and set(a["single"].final_active()) == {0}
+    assert len({r.chosen for r in a["random"].observations()}) == 5  # random draws every branch
     assert not np.allclose(a["random"].cameras(), a["single"].cameras())
 
 
@@ -194,6 +199,8 @@ def test_built_in_backends_satisfy_the_protocol_and_report_their_choices():
         else:  # the chosen component fits the final estimate: a small distance, the smallest or near it
             d = np.array([c.mahalanobis[c.active_final] for c in got])
             assert np.median(d) < 3.0, np.median(d)
+            excess = d - np.array([min(c.mahalanobis) for c in got])  # over the nearest component's
+            assert np.mean(excess <= 0.5) > 0.8, (name, np.sort(excess)[-10:])
             assert [c.active_final for c in got] == b.final_active()
 
 
