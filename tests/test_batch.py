@@ -168,10 +168,11 @@ def test_the_dataset_failures_notebook_runs(batch):
     assert (folder / "dataset_failures.png").stat().st_size > 5000
 
 
-def test_video_selection():
+def test_video_selection(capsys):
     have = ["0000", "0048", "0050", "0051"]
     assert select("all", have, "--videos") == have
     assert select("0048-0050", have, "--videos") == ["0048", "0050"]  # 0049 is not there: said, not an error
+    assert "--videos 0048-0050: 0049 not in the dataset; running the 2 that are" in capsys.readouterr().err
     assert select("0051,0000,48", have, "--videos") == ["0000", "0048", "0051"]
     with pytest.raises(BatchError, match="0049 is not in the dataset"):
         select("0049", have, "--videos")
