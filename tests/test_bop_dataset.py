@@ -317,6 +317,15 @@ def test_add_s_is_decided_once_from_the_models_symmetry_for_bop_named_objects(ge
         b = best.filter(pl.col("object") == name)
         assert r["add_s_auc"][name] == pytest.approx(auc(b["add_s_m"].to_numpy(), 0.5))
     assert any(r["add_s_auc"][n] != pytest.approx(r["add_auc"][n]) for n in want)  # ADD-S is not ADD for them
+    # failures: adds_ok_m below 0 lists every kept branch in `far`, with the error it is scored by
+    from workbench.failures import find_failures
+
+    far = find_failures(run, "max-mixture", adds_ok_m=-1.0).far
+    hyp = pl.read_parquet(run / "hypotheses.parquet").select("frame", "object", "hypothesis", "adds_m", "add_m")
+    kept = far.join(hyp, on=["frame", "object", "hypothesis"])
+    sym = kept.filter(pl.col("object").is_in(want))
+    assert kept.height == far.height and sym["object"].n_unique() == len(want)
+    assert (sym["chosen_add_s_m"] - sym["adds_m"]).abs().max() < 1e-12 and (sym["chosen_add_s_m"] - sym["add_m"]).abs().max() > 1e-3  # ADD-S, not ADD
 
 
 # --- (e) inout: each file format's save then load ------------------------------------------
@@ -396,13 +405,16 @@ def test_inout_errors_name_the_image_instance_or_object(tmp_path):
 
 def test_results_header_is_written_and_recognised_once(tmp_path):
     rows = bop_result_rows(0, 1, [PoseHypotheses("mug", np.eye(4)[None])], {"mug": 1})
-    write_bop_results(tmp_path / "a.csv", rows)
+    write_bop_results(tmp_path / "a.csv", rows + rows)
     stream = BopResultsStream(tmp_path / "b.csv")
+    stream.add(rows)  # frame by frame: the header once, before the first frame's rows
+    stream.add([])
     stream.add(rows)
     stream.close()
     assert (tmp_path / "a.csv").read_bytes() == (tmp_path / "b.csv").read_bytes()
-    assert (tmp_path / "a.csv").read_text().splitlines()[0] == RESULTS_HEADER == ",".join(RESULT_COLUMNS)
+    lines = (tmp_path / "a.csv").read_text().splitlines()
+    assert lines[0] == RESULTS_HEADER == ",".join(RESULT_COLUMNS) and lines.count(RESULTS_HEADER) == 1 and len(lines) == 3
     assert is_bop_results_file(tmp_path / "a.csv")
-    (tmp_path / "c.csv").write_text("\n".join((tmp_path / "a.csv").read_text().splitlines()[1:]) + "\n")  # no header: readable, not recognised
-    assert read_bop_results(tmp_path / "c.csv")[1]["rows"] == 1 and not is_bop_results_file(tmp_path / "c.csv")
+    (tmp_path / "c.csv").write_text("\n".join(lines[1:]) + "\n")  # no header: readable, not recognised
+    assert read_bop_results(tmp_path / "c.csv")[1]["rows"] == 2 and not is_bop_results_file(tmp_path / "c.csv")
     assert not is_bop_results_file(tmp_path / "missing.csv")
