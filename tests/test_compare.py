@@ -71,7 +71,8 @@ def test_the_null_component_on_and_off(tmp_path):
     null = c.failures["null"]
     assert null.height > 0 and set(null["fails_in"]) == {"null_hypothesis"}
     # the same hypotheses in both: the best and top-weight errors agree everywhere
-    assert (c.observations["best no-null_hypothesis"] - c.observations["best null_hypothesis"]).abs().max() < 1e-12
+    for col in ("best", "top"):
+        assert (c.observations[f"{col} no-null_hypothesis"] - c.observations[f"{col} null_hypothesis"]).abs().max() < 1e-12, col
 
 
 def test_runs_over_other_frames_or_datasets_are_refused(file_runs, tmp_path, capsys):
@@ -84,6 +85,13 @@ def test_runs_over_other_frames_or_datasets_are_refused(file_runs, tmp_path, cap
     assert not (tmp_path / "c").exists()
     with pytest.raises(InputError, match="--label given 1 times for 2 runs"):
         compare([file_runs / "good", file_runs / "bad"], ["x"])
+    import shutil  # the same frames, another dataset (as its summary says)
+
+    shutil.copytree(file_runs / "bad", tmp_path / "other")
+    summary = json.loads((tmp_path / "other" / "summary.json").read_text())
+    (tmp_path / "other" / "summary.json").write_text(json.dumps(summary | {"dataset": "synthetic-elsewhere"}))
+    with pytest.raises(CompareError, match=r"other datasets \(synthetic-elsewhere vs synthetic\)"):
+        compare([file_runs / "good", tmp_path / "other"])
 
 
 def test_batches_compare_video_by_video(file_runs, tmp_path):
