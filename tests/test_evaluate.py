@@ -24,7 +24,7 @@ def _error(capsys) -> str:
 
 @pytest.mark.parametrize("damage, says", [
     ("no folder", "no such folder; give evaluate a run folder written by python -m workbench.process"),
-    ("not a run", "not a finished run folder (annotations.parquet is missing)"),
+    ("not a run", "not a finished run folder (annotations.parquet is missing); give evaluate a folder written by python -m workbench.process"),
     ("corrupt table", "hypotheses.parquet: not a readable parquet table"),
     ("no column", "annotations.parquet: no column object"),
 ])  # fmt: skip
@@ -41,7 +41,8 @@ def test_a_bad_run_folder_is_one_line_and_exit_code_2(tmp_path, capsys, damage, 
     else:
         pl.read_parquet(run / "annotations.parquet").drop("object").write_parquet(run / "annotations.parquet")
     assert main([str(run)]) == 2
-    assert says in _error(capsys)
+    err = _error(capsys)
+    assert says in err and "python -m workbench.process" in err  # what failed, and what to do: (re)run the command that writes the folder
 
 
 def test_a_threshold_that_is_not_positive_is_one_line(tmp_path, capsys):
