@@ -45,6 +45,11 @@ def test_cli_lists_failures_with_the_command_that_opens_each(default_run):
     assert f"missed: {best.filter(pl.col('adds_m') > 0.1).height} observations" in p.stdout  # 2 cm x the scene's scale 5
     chosen = view.filter(pl.col("active_final"))
     assert f"off_map: {chosen.filter(pl.col('mahalanobis') > 4.1).height} observations" in p.stdout  # chi(6 DoF), 99 %
+    lowest = view.group_by("frame", "object").agg(pl.col("add_s_m").min().alias("least"))
+    n_far = chosen.join(lowest, on=["frame", "object"]).filter(pl.col("add_s_m") - pl.col("least") > 0.1).height
+    assert f"far: {n_far} observations" in p.stdout
+    ch = pl.read_parquet(default_run / "choices.parquet").filter((pl.col("backend") == "max-mixture") & (pl.col("hypothesis") == -1))
+    assert f"null: {ch.filter(pl.col('active_online') | pl.col('active_final')).height} observations" in p.stdout
     f = find_failures(default_run)
     assert len(rows) == f.switched.height + f.missed.height + f.far.height + f.null.height + f.off_map.height > 0
 
