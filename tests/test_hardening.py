@@ -152,7 +152,8 @@ def test_a_writer_that_dies_mid_run_makes_the_run_exit_non_zero(tmp_path):
     assert "recording writer process" in err and "incomplete" in err and "Traceback" not in err
     s = json.loads((folder / "summary.json").read_text())
     assert "incomplete" in s["recording_incomplete"] and s["frames"] == 60
-    assert pl.read_parquet(folder / "hypotheses.parquet")["frame"].n_unique() == 60
+    for table in ("hypotheses", "choices", "frames"):  # every table has every frame
+        assert pl.read_parquet(folder / f"{table}.parquet")["frame"].n_unique() == 60, table
 
 
 def test_sigint_finishes_the_frame_and_writes_everything(tmp_path):
@@ -179,7 +180,7 @@ def test_same_seed_same_numbers_and_tables(tmp_path):
         res.append(run(RunSpec(ds, "simulated", seed=4, output=OutputSpec.quiet(tmp_path, name))))
     strip = lambda s: {b: {k: v for k, v in m.items() if k != "seconds_per_frame"} for b, m in s["backends"].items()}  # noqa: E731
     assert strip(res[0].summary) == strip(res[1].summary)
-    for t in ("hypotheses.parquet", "frames.parquet"):
+    for t in ("hypotheses.parquet", "choices.parquet", "frames.parquet", "annotations.parquet"):
         a = pl.read_parquet(tmp_path / "a" / t).drop("seconds", strict=False)
         b = pl.read_parquet(tmp_path / "b" / t).drop("seconds", strict=False)
         assert a.equals(b), t
