@@ -55,7 +55,7 @@ def test_hybrid_matches_max_mixture_where_modes_are_unambiguous(unambiguous):
 
 
 def test_hybrid_null_mode_takes_hypotheses_that_are_all_wrong():
-    # every 4th view of the can (not its first) gets five hypotheses 3 diameters off: with the
+    # every 4th view of the can (not its first) gets five hypotheses 1.5 m (2.5 diameters) off: with the
     # null component the hybrid explains them by the null mode (index N) instead of bending the map
     def corrupt(frame, hyps):
         out = []
@@ -67,13 +67,17 @@ def test_hybrid_null_mode_takes_hypotheses_that_are_all_wrong():
             out.append(h)
         return out
 
-    bes, ape = _run(60, 3, ["hybrid"], UNAMBIGUOUS, null=NullHypothesis(), mutate=corrupt)
+    ds, bes, _ = run_backends(60, 3, ["hybrid"], UNAMBIGUOUS, NullHypothesis(), corrupt)
     hyb = bes["hybrid"]
     modes = hyb.final_active()
     bad = [m for r, m in zip(hyb.records, modes) if r.object == "can" and r.frame % 4 == 2]
     good = [m for r, m in zip(hyb.records, modes) if not (r.object == "can" and r.frame % 4 == 2)]
     assert len(bad) > 5 and np.mean([m == 5 for m in bad]) > 0.9, bad
     assert np.mean([m == 5 for m in good]) < 0.05
+    # the map is not bent: the can stays where its true views put it, within a tenth of its diameter
+    # (a quarter of its views are 1.5 m off: followed, they would pull it a good part of that)
+    err = np.linalg.norm(hyb.landmarks()["can"][:3, 3] - ds.gt_landmarks["can"][:3, 3])
+    assert err < 0.1 * ds.models["can"].diameter, err
 
 
 def test_hybrid_in_a_run_writes_every_output(tmp_path):
