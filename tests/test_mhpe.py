@@ -66,8 +66,9 @@ def test_wta_sends_gradient_only_to_the_winner():
     assert torch.allclose(loss, err.min(dim=1).values.mean())
     for i in range(4):
         for j in range(5):
-            has = t.grad[i, j].abs().sum() > 0
-            assert bool(has) == (j == int(winner[i])), (i, j)
+            for grad in (q.grad, t.grad):  # rotation and translation both
+                has = grad[i, j].abs().sum() > 0
+                assert bool(has) == (j == int(winner[i])), (i, j)
 
 
 def test_adds_is_below_add_for_a_symmetric_flip():
@@ -140,18 +141,24 @@ def test_auc_hand_computed():
     assert auc([np.nan, 0.02]) == pytest.approx(40.0)
 
 
-def test_train_resume_and_process_with_mhpe(tmp_path, capsys):
+def test_train_resume_and_process_with_mhpe(tmp_path, capsys, monkeypatch):
     from workbench import evaluate, process
-    from workbench.train import TrainConfig, train
+    from workbench.train import Training, TrainConfig, train
 
     cfg = TrainConfig("synthetic", str(tmp_path / "ck"), 5, epochs=2, samples_per_epoch=8, batch=4, trunk="resnet18", depth=True, cache_views=6, eval_views=2)
     cfg.epochs = 1
     ck = train(cfg, progress=False)
+    _, first = load_checkpoint(ck)
+    epochs_run = []
+    monkeypatch.setattr(Training, "epoch", lambda self, epoch, progress, _e=Training.epoch: epochs_run.append(epoch) or _e(self, epoch, progress))
     cfg.epochs = 2
     ck = train(cfg, resume=True, progress=False)
+    monkeypatch.undo()
+    assert epochs_run == [1]  # resumed: epoch 0 is not trained again
     _, state = load_checkpoint(ck)
     hist = state["train_config"]["history"]
     assert state["epoch"] == 2 and len(hist) == 2 and all(0 <= h["held_out"]["add_auc"] <= 100 for h in hist)
+    assert hist[0] == first["train_config"]["history"][0]  # the first epoch's record kept as it was
     assert (tmp_path / "ck/model.pt").is_file() and (tmp_path / "ck/cache/train-seed0/shard-0000.npz").is_file()
     capsys.readouterr()
     rc = process.main(["synthetic", "--frames", "6", "--weights", str(ck), "--out", str(tmp_path), "--name", "m", "--backend", "max-mixture", "--mhpe-engine", "eager-fp32"])
