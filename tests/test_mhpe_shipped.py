@@ -62,6 +62,24 @@ def test_depth_prior_and_allocentric_rotation():
     u = K[:, None, 0] * t[..., 0] / t[..., 2] + K[:, None, 2]
     assert torch.allclose(u, ((boxes[:, 0] + boxes[:, 2]) / 2)[:, None].expand(3, 5), atol=1e-3)
     assert torch.all(q[..., 0] >= 0) and torch.allclose(q.norm(dim=-1), torch.ones(3, 5), atol=1e-5)
+    # allocentric: the same weights read as camera-frame rotations, turned by the rotation that
+    # takes the optical axis onto the ray through the box centre (about an axis in the image plane)
+    import dataclasses
+
+    from workbench.frontends.mhpe.model import quat_to_rotmat
+
+    ego = MHPENet(dataclasses.replace(net.config, allocentric=False)).eval()
+    ego.load_state_dict(net.state_dict())
+    with torch.no_grad():
+        q_ego, t_ego, _ = ego(img, boxes, bidx, cls, K, depth)
+    assert torch.allclose(t_ego, t)  # the translation does not depend on it
+    turn = quat_to_rotmat(q).double() @ quat_to_rotmat(q_ego).double().transpose(-1, -2)  # (3, 5, 3, 3)
+    centre = (boxes[:, :2] + boxes[:, 2:]) / 2
+    ray = torch.stack([(centre[:, 0] - K[:, 2]) / K[:, 0], (centre[:, 1] - K[:, 3]) / K[:, 1], torch.ones(3)], dim=1).double()
+    ray = ray / ray.norm(dim=1, keepdim=True)
+    assert torch.allclose(turn[..., :, 2], ray[:, None, :].expand(3, 5, 3), atol=1e-5)  # optical axis -> the box's ray
+    angle = torch.arccos(((turn.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1))
+    assert torch.allclose(angle, torch.arccos(ray[:, 2:]).expand(3, 5), atol=1e-4) and angle.min() > 0.1  # the shortest such turn, not nothing
     with pytest.raises(ValueError, match="RGB-D"):
         net(img, boxes, bidx, cls, K)
 
@@ -94,6 +112,7 @@ def test_exported_weights_are_small_fp16_and_load_weights_only(tmp_path):
     net = _crop_net()
     save_checkpoint(tmp_path / "a.ckpt", net)
     export_weights(tmp_path / "w.pt", net, {"note": "test"})
+    assert (tmp_path / "w.pt").stat().st_size < 0.6 * (tmp_path / "a.ckpt").stat().st_size  # fp16: about half the fp32 checkpoint
     state = read_model_file(tmp_path / "w.pt")
     assert state["model"]["trunk.0.weight"].dtype == torch.float16 and state["provenance"] == {"note": "test"}
     m, _ = load_checkpoint(tmp_path / "w.pt")
