@@ -78,9 +78,11 @@ def test_models_load_from_ply_obj_or_points(tmp_path):
     models = load_models(tmp_path)
     assert sorted(models) == ["a", "b", "c"]
     diag = float(np.linalg.norm([0.1, 0.2, 0.3]))
+    half = np.array([0.05, 0.1, 0.15])
     for name in ("a", "b"):  # sampled on the surface: every point on the box, the diameter its diagonal
         pts = models[name].points
-        assert len(pts) == 2620 and np.all(np.abs(pts).max(axis=0) <= np.array([0.05, 0.1, 0.15]) + 1e-6)  # OBJ keeps 8 digits
+        assert len(pts) == 2620 and np.all(np.abs(pts).max(axis=0) <= half + 1e-6)  # OBJ keeps 8 digits
+        assert np.all(np.isclose(np.abs(pts), half, atol=1e-6).any(axis=1))  # on a face, not inside
         assert models[name].diameter == pytest.approx(diag, rel=0.02)
     assert models["c"].diameter == pytest.approx(diag) and models["c"].mesh is None
     (tmp_path / "d").mkdir()
