@@ -36,15 +36,19 @@ def test_the_guard_stops_before_the_per_file_size_limit(tmp_path, monkeypatch):
     monkeypatch.setattr(outputs.shutil, "disk_usage", lambda p: Usage(0, 0, 10**12))
     rec = tmp_path / "recording.rrd"
     rec.write_bytes(b"r" * 1000)
-    monkeypatch.setattr(outputs, "_file_limit", lambda: FINISH_BYTES + 2_000_000)
+    limit = FINISH_BYTES + 2_000_000
+    monkeypatch.setattr(outputs, "_file_limit", lambda: limit)
     guard = OutputGuard(tmp_path, rec)
     assert guard.frame_done(None) is None
-    for k in range(12):  # the recording grows 200 kB a frame: four more frames would pass the limit
-        rec.write_bytes(b"r" * (1000 + 200_000 * (k + 1)))
+    grow = 200_000
+    for k in range(12):  # the recording grows 200 kB a frame: it stops at the first frame where four more would pass the limit
+        rec.write_bytes(b"r" * (1000 + grow * (k + 1)))
         why = guard.frame_done(None)
         if why:
             break
-    assert why is not None and "per-file size limit" in why and k < 11
+    assert why is not None and "per-file size limit" in why
+    size, room = rec.stat().st_size, limit - FINISH_BYTES  # what finishing needs is kept free
+    assert size + 4 * grow > room >= size - grow + 4 * grow, (k, size)  # now four more frames would not fit; a frame earlier they did
 
 
 def _finished(folder, **summary):
