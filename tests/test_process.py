@@ -49,6 +49,17 @@ def test_default_run_writes_folder_and_recording(tmp_path):
     # the logged per-frame error of a back end equals the one recomputed from its online estimate
     err = pl.from_arrow(store.reader(index="frame", contents="/errors/camera_translation_m/max-mixture").to_arrow_table())
     assert err.height == 15
+
+    def translations(entity):
+        t = pl.from_arrow(store.reader(index="frame", contents=entity).to_arrow_table()).sort("frame")
+        col = next(c for c in t.columns if c.endswith(":Transform3D:translation"))
+        return dict(zip(t["frame"].to_list(), (np.asarray(v[0], dtype=np.float64) for v in t[col])))
+
+    online, truth = translations("/world/max-mixture/camera"), translations("/world/ground_truth/camera")
+    logged = dict(zip(err["frame"].to_list(), (v[0] for v in err[next(c for c in err.columns if c.endswith("Scalars:scalars"))])))
+    assert set(online) == set(truth) == set(logged) == set(range(15))
+    recomputed = {k: float(np.linalg.norm(online[k] - truth[k])) for k in logged}
+    assert logged == pytest.approx(recomputed, abs=1e-5) and max(recomputed.values()) > 1e-3  # float32 poses in the recording
     verify = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(folder / "recording.rrd")], capture_output=True, text=True)
     assert verify.returncode == 0, verify.stderr
 
