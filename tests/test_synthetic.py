@@ -24,6 +24,10 @@ def test_scene_layout_two_loops_and_occluder(small_scene):
     assert len(ds.models) == 5 and set(ds.models) == {"mug", "can", "box", "bowl", "clamp"}
     r = np.linalg.norm(ds.camera_poses[:, :2, 3], axis=1)
     assert abs(r[0] - ds.cfg.inner_radius) < 0.1 and abs(r[-1] - ds.cfg.outer_radius) < 0.1
+    # two loops about the scene: the camera's bearing turns one way through nearly 4 pi
+    turned = np.unwrap(np.arctan2(ds.camera_poses[:, 1, 3], ds.camera_poses[:, 0, 3]))
+    steps = np.diff(turned)
+    assert (np.all(steps > 0) or np.all(steps < 0)) and 3.5 * np.pi < abs(turned[-1] - turned[0]) <= 4 * np.pi
     # the cuboid hides some object from some viewpoints
     vis = np.array([[ds.visibility(n, T) for n in ds.models] for T in ds.camera_poses])
     assert (vis < 0.3).any() and (vis > 0.9).any()
