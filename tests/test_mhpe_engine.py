@@ -128,8 +128,10 @@ def test_auto_picks_the_fastest_mode_that_agrees_with_fp32(scene, tmp_path, monk
     timed = []
     monkeypatch.setattr(MHPEFrontend, "_run", lambda self, *a, _r=MHPEFrontend._run: timed.append(1) or _r(self, *a))
     again = MHPEFrontend(SHIPPED_WEIGHTS, ds.intrinsics, cache=tmp_path)
-    again(frames[0])
+    kept = again(frames[0])
     assert again.engine == fe.engine and "kept for this machine" in again.describe()["engine"]["chosen_on"] and len(timed) == 1
+    d = hypothesis_difference(fe(frames[0]), kept)
+    assert d["rotation_deg"] < 1e-3 and d["translation_rel"] < 1e-6, d  # the same hypotheses: float rounding at most
     monkeypatch.undo()
     monkeypatch.setattr(eng, "TIMING_REPEATS", 1)
     monkeypatch.setattr(eng, "read_choice", lambda *a: None)  # below: measured afresh
