@@ -208,8 +208,9 @@ def test_a_filling_disk_stops_the_run_cleanly_and_keeps_what_was_written(tmp_pat
     store = RrdReader(str(folder / "recording.rrd")).stream().collect()
     img = pl.from_arrow(store.reader(index="frame", contents="/world/ground_truth/camera/image/**").to_arrow_table())
     assert img["frame"].n_unique() == done  # frames recovered = frames written
-    hyp = pl.read_parquet(folder / "hypotheses.parquet")
-    assert hyp["frame"].n_unique() == done and (folder / "trajectories/max-mixture.tum").is_file()
+    for table in ("hypotheses", "choices", "frames"):
+        assert pl.read_parquet(folder / f"{table}.parquet")["frame"].n_unique() == done, table
+    assert len((folder / "trajectories/max-mixture.tum").read_text().splitlines()) == done
 
 
 def test_output_folder_problems_are_one_line_errors_before_any_work(tmp_path, capsys):
