@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from workbench.datasets.bag import BagOptions  # light: rosbags is imported when a bag is opened
 from workbench.datasets.base import Dataset, DatasetError, OdometryNoise
 from workbench.options import option
 from workbench.registry import Registry, lazy
@@ -58,6 +59,9 @@ class DatasetFormat:
     open: Callable[[str, DatasetOptions, Any], Dataset]  # (spec, the common options, the format's own options or None)
     help: str = ""
     options: type | None = None  # the format's own options dataclass (its fields declare their flags)
+    # (spec, its own options) -> the front end this dataset brings its own hypotheses for (a bag's
+    # Detection3DArray topic: "bag-hypotheses"), or None: the run's usual default (workbench.spec)
+    default_frontend: Callable[[str, Any], str | None] | None = None
 
 
 DATASETS: Registry[DatasetFormat] = Registry("dataset format", "workbench.datasets")
@@ -119,6 +123,9 @@ DATASETS.register("ycbv", DatasetFormat(_is_path("workbench.datasets.ycbv", "is_
                                         "a YCB-Video root with data/ and classes.txt (--video)", YcbvOptions))
 DATASETS.register("bop", DatasetFormat(_is_path("workbench.datasets.bop.dataset", "is_bop_root"), lazy("workbench.datasets.bop.dataset", "open_bop"),
                                        "a BOP dataset root with camera.json and a split folder (--scene, --split)", BopOptions))
+DATASETS.register("bag", DatasetFormat(lazy("workbench.datasets.bag", "is_bag"), lazy("workbench.datasets.bag", "open_bag"),
+                                       "a ROS 1 .bag, an .mcap, or a ROS 2 bag folder (--color-topic, --depth-topic, ...; --list-topics)", BagOptions,
+                                       lazy("workbench.datasets.bag", "bag_default_frontend")))
 
-__all__ = ["DATASETS", "BopOptions", "Dataset", "DatasetError", "DatasetFormat", "DatasetOptions", "OdometryNoise", "SyntheticOptions", "YcbvOptions",
+__all__ = ["DATASETS", "BagOptions", "BopOptions", "Dataset", "DatasetError", "DatasetFormat", "DatasetOptions", "OdometryNoise", "SyntheticOptions", "YcbvOptions",
            "detect_format", "format_options", "open_dataset"]
