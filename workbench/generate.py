@@ -1,4 +1,4 @@
-"""python -m workbench.generate synthetic --out DIR [--format ycbv|bop] — write the built-in scene.
+"""python -m workbench.generate synthetic --out DIR [--format ycbv|bop|mcap|rosbag1] — write the built-in scene.
 
 --format ycbv (default), YCB-Video's layout: DIR/data/0000/<frame>-{color,depth,label}.png,
 -meta.mat, -box.txt; DIR/models/<class>/points.xyz and textured_simple.obj; classes.txt;
@@ -8,6 +8,9 @@ keyframe.txt; trajectories/ground_truth/0000.txt and trajectories/odometry/0000.
 --format bop, a BOP dataset (mm, as BOP is): scene 000000 of split test, models/, models_eval/,
 classes.txt and trajectories/odometry/000000.txt (TUM, BOP has no odometry field), written by
 `workbench.datasets.bop.export.write_bop_dataset`; `workbench.datasets.bop.dataset.BopDataset` reads it back.
+
+--format mcap / rosbag1, a robot recording (`workbench.datasets.bag_writer`): DIR/synthetic/ (a ROS 2
+bag, MCAP storage) or DIR/synthetic.bag (ROS 1) and DIR/models/; `workbench.datasets.bag` reads it back.
 """
 
 from __future__ import annotations
@@ -120,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m workbench.generate", description=__doc__.split("\n")[0])
     p.add_argument("scene", choices=["synthetic"])
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--format", choices=["ycbv", "bop"], default="ycbv", help="YCB-Video's layout (default) or a BOP dataset")
+    p.add_argument("--format", choices=["ycbv", "bop", "mcap", "rosbag1"], default="ycbv", help="YCB-Video's layout (default), a BOP dataset, or a robot recording (workbench.datasets.bag_writer)")
     p.add_argument("--frames", type=int, default=SyntheticConfig.frames)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--models", type=Path, help="real YCB-Video models instead of the built-in shapes")
@@ -130,6 +133,11 @@ def main(argv: list[str] | None = None) -> int:
     logging.getLogger("evo").setLevel(logging.WARNING)
     config = SyntheticConfig(frames=args.frames, seed=args.seed, models_dir=args.models)
     try:
+        if args.format in ("mcap", "rosbag1"):  # a bag: DIR/synthetic (ROS 2, MCAP) or DIR/synthetic.bag, and DIR/models
+            from workbench.datasets.bag_writer import generate_bag
+
+            print(f"wrote {args.out} (read it with: {generate_bag(config, args.out, args.format)[1]})")
+            return 0
         if args.format == "bop":
             generate_bop(config, args.out)
         else:
