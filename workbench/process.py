@@ -1,7 +1,7 @@
 """python -m workbench.process DATASET — run front end + back ends over a dataset, write a run folder.
 
-DATASET is `synthetic` (the built-in scene), a YCB-Video root (with --video) or a BOP dataset root
-(with --scene); formats, front ends and back ends come from their registries (`--plugin MODULE`
+DATASET is `synthetic` (the built-in scene), a YCB-Video root (with --video), a BOP dataset root
+(with --scene) or a robot recording (a ROS 1 .bag, an .mcap, a ROS 2 bag folder; --list-topics); formats, front ends and back ends come from their registries (`--plugin MODULE`
 adds more). Writes the run folder OUT/NAME/ (see `workbench.layout`). The command line only parses,
 calls `workbench.pipeline.run(spec)` and prints: a library user builds the `RunSpec` directly.
 """
@@ -23,6 +23,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         load_cli_plugins(argv)
         spec, note = spec_from_args(build_parser().parse_args(argv))
+        if getattr(spec.dataset.format_options, "list_topics", False):  # a bag's --list-topics: its listing, no run
+            from workbench.datasets.bag import topic_listing
+
+            print(topic_listing(spec.dataset.source))
+            return 0
         _quiet_libraries()
         if note:
             print(note)

@@ -19,6 +19,7 @@ from typing import Any
 
 from workbench.backend.params import Isam2Params
 from workbench.datasets import DATASETS, Dataset, DatasetOptions, detect_format, format_options
+from workbench.errors import WorkbenchError
 from workbench.frontends import FRONTENDS
 from workbench.options import SpecError, check_options, option, switch
 
@@ -127,12 +128,27 @@ def _default_frontend(dataset: DatasetSpec | Dataset) -> tuple[str, str | None, 
     """default_frontend's choice and the shipped model it found (None for the simulator)."""
     from workbench.frontends.mhpe.options import shipped_model
 
+    own = _format_frontend(dataset)
+    if own is not None:
+        return own, f"front end: {own}, the dataset's own hypotheses (--frontend NAME for another)", None
     model = shipped_model(dataset)
     if model is not None:
         return "mhpe", None, model
     what = "the built-in scene with --models" if isinstance(dataset, DatasetSpec) and dataset.is_builtin else "this dataset"
     return "simulated", (f"front end: the ambiguity simulator, since no shipped MHPE model knows the objects of {what} "
                          "(train one with python -m workbench.train MODELS and pass --weights, or say --frontend simulated to silence this)"), None
+
+
+def _format_frontend(dataset: DatasetSpec | Dataset) -> str | None:
+    """The front end the dataset's format names for it (DatasetFormat.default_frontend; an open
+    dataset's `default_frontend`), e.g. a bag's Detection3DArray topic; None: none."""
+    if not isinstance(dataset, DatasetSpec):
+        return getattr(dataset, "default_frontend", None)
+    try:
+        hook = DATASETS.get(dataset.format_name()).default_frontend
+        return hook(dataset.source, dataset.own_options()) if hook is not None else None
+    except WorkbenchError:  # not a dataset of a known format: opening it says so
+        return None
 
 
 def choose_frontend(spec: RunSpec) -> tuple[RunSpec, str | None]:

@@ -57,3 +57,5 @@ FRONTENDS.register("file", FrontendSpec(lazy("workbench.frontends.file", "make_f
                                         "a table of hypotheses (--hypotheses FILE: parquet/CSV, e.g. a run's hypotheses.parquet)", FileOptions))
 FRONTENDS.register("bop", FrontendSpec(lazy("workbench.frontends.bop", "make_bop_frontend"),
                                        "a BOP results CSV (--hypotheses FILE: scene_id,im_id,obj_id,score,R,t,time)", BopResultsOptions))
+FRONTENDS.register("bag-hypotheses", FrontendSpec(lazy("workbench.frontends.bag", "make_bag_frontend"),
+                                                  "a bag's vision_msgs/Detection3DArray topic (--hypotheses-topic; every result of a detection is a hypothesis)"))
