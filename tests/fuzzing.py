@@ -8,6 +8,7 @@ benchmarks/fuzz.py (a larger run, with counts).
 
 from __future__ import annotations
 
+import functools
 import io
 import math
 import tempfile
@@ -332,6 +333,50 @@ def _ckpt_check(cfg) -> None:
     assert len(cfg.diameters) == len(cfg.classes) and all(d > 0 for d in cfg.diameters)
 
 
+@functools.lru_cache(maxsize=2)
+def _bag_bytes(fmt: str) -> bytes:
+    """A small bag (3 frames of W x H) with every topic the bag reader reads, as the writer writes it."""
+    from workbench.datasets.bag_writer import write_bag
+    from workbench.records import CameraIntrinsics, Detection, Frame, PoseHypotheses
+
+    rng = np.random.default_rng(0)
+    K = CameraIntrinsics(50.0, 50.0, W / 2, H / 2, W, H)
+    T = np.eye(4)
+    T[2, 3] = 1.0
+    frames = [Frame(index=k, timestamp=0.1 * k, rgb=rng.integers(0, 255, (H, W, 3)).astype(np.uint8), depth=rng.uniform(0.5, 3.0, (H, W)).astype(np.float32),
+                    detections=[Detection("mug", (3.0, 4.0, 30.0, 40.0))], gt_camera_pose=np.eye(4), odometry_pose=np.eye(4), intrinsics=K) for k in range(3)]  # fmt: skip
+    hyps = lambda frame: [PoseHypotheses("mug", np.stack([T, T]), np.array([0.7, 0.3]))]  # noqa: E731
+    with tempfile.TemporaryDirectory() as d:
+        path = write_bag(Path(d) / "run", frames, K, fmt, landmarks={"mug": T}, hypotheses=hyps)
+        return (path / "run.mcap" if fmt == "mcap" else path).read_bytes()
+
+
+def _bag_load(p: Path):
+    from workbench.datasets import open_dataset
+    from workbench.datasets.bag import BagOptions
+
+    return list(open_dataset(str(p), format_options=BagOptions(groundtruth_frame="camera_gt")))
+
+
+def _bag_check(items) -> None:
+    from workbench.records import Frame, SkippedFrame
+
+    stamps = []
+    for it in items:
+        assert isinstance(it, (Frame, SkippedFrame)), it
+        if isinstance(it, SkippedFrame):
+            assert isinstance(it.reason, str) and it.reason
+            continue
+        assert it.rgb.shape == (H, W, 3) and it.rgb.dtype == np.uint8
+        assert it.depth.shape == (H, W) and it.depth.dtype == np.float32 and np.all(np.isfinite(it.depth)) and np.all(it.depth >= 0)
+        assert it.image_id == round(it.timestamp * 1e9) and it.intrinsics.fx > 0 and it.intrinsics.fy > 0
+        for T in [it.odometry_pose, it.gt_camera_pose, *it.gt_object_poses.values()]:
+            if T is not None:
+                _rigid_ok(T)
+        stamps.append(it.image_id)
+    assert all(b > a for a, b in zip(stamps, stamps[1:])), stamps
+
+
 def _text(lines: list[str]) -> bytes:
     return ("\n".join(lines) + "\n").encode()
 
@@ -346,6 +391,8 @@ READERS = [
     Reader("depth PNG", "000001-depth.png", lambda: _png("depth"), _depth_load, _depth_check, lambda: _png_bytes(np.uint16, (H, W), 0)),
     Reader("model points.xyz", "points.xyz", lambda: damaged_lines(_xyz_lines()).map(str.encode).flatmap(damaged_bytes), _xyz_load, _xyz_check, lambda: _text(_xyz_lines())),
     Reader("MHPE weights file", "model.pt", _ckpt_bytes, _ckpt_load, _ckpt_check, lambda: _ckpt_file(_ckpt_cfg(), CKPT_FORMATS[0])),
+    Reader("MCAP bag", "run.mcap", lambda: damaged_bytes(_bag_bytes("mcap")), _bag_load, _bag_check, lambda: _bag_bytes("mcap")),
+    Reader("ROS 1 bag", "run.bag", lambda: damaged_bytes(_bag_bytes("rosbag1")), _bag_load, _bag_check, lambda: _bag_bytes("rosbag1")),
 ]
 
 
