@@ -138,7 +138,7 @@ def spec_from_args(args: argparse.Namespace) -> tuple[RunSpec, str | None]:
         dataset=dataset,
         frontend=frontend,
         frontend_options=options_from(fe_cls, args) if fe_cls is not None else None,
-        backends=backends,
+        backends=tuple(args.backend) if args.backend else None,  # None: the defaults (the dataset may leave some out)
         backend_options={n: options_from(BACKENDS.get(n).options, args) for n in backends if BACKENDS.get(n).options is not None},
         isam2=options_from(Isam2Params, args),
         icp=_icp(args),

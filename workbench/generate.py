@@ -1,4 +1,4 @@
-"""python -m workbench.generate synthetic --out DIR [--format ycbv|bop|tum] — write the built-in scene.
+"""python -m workbench.generate synthetic --out DIR [--format ycbv|bop|tum|mcap|rosbag1] — write the built-in scene.
 
 --format ycbv (default), YCB-Video's layout: DIR/data/0000/<frame>-{color,depth,label}.png,
 -meta.mat, -box.txt; DIR/models/<class>/points.xyz and textured_simple.obj; classes.txt;
@@ -12,6 +12,9 @@ classes.txt and trajectories/odometry/000000.txt (TUM, BOP has no odometry field
 --format tum, a TUM RGB-D sequence (rgb/, depth/ at 5000 per metre, rgb.txt, depth.txt,
 groundtruth.txt, odometry.txt) with models/<class>.ply and boxes.csv for --models / --boxes,
 written by `workbench.datasets.tum_rgbd.write_tum_rgbd`; the `tum-rgbd` format reads it back.
+
+--format mcap / rosbag1, a robot recording (`workbench.datasets.bag_writer`): DIR/synthetic/ (a ROS 2
+bag, MCAP storage) or DIR/synthetic.bag (ROS 1) and DIR/models/; `workbench.datasets.bag` reads it back.
 """
 
 from __future__ import annotations
@@ -131,7 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m workbench.generate", description=__doc__.split("\n")[0])
     p.add_argument("scene", choices=["synthetic"])
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--format", choices=["ycbv", "bop", "tum"], default="ycbv", help="YCB-Video's layout (default), a BOP dataset, or a TUM RGB-D sequence")
+    p.add_argument("--format", choices=["ycbv", "bop", "tum", "mcap", "rosbag1"], default="ycbv",
+                   help="YCB-Video's layout (default), a BOP dataset, a TUM RGB-D sequence, or a robot recording (workbench.datasets.bag_writer)")
     p.add_argument("--frames", type=int, default=SyntheticConfig.frames)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--models", type=Path, help="real YCB-Video models instead of the built-in shapes")
@@ -141,6 +145,11 @@ def main(argv: list[str] | None = None) -> int:
     logging.getLogger("evo").setLevel(logging.WARNING)
     config = SyntheticConfig(frames=args.frames, seed=args.seed, models_dir=args.models)
     try:
+        if args.format in ("mcap", "rosbag1"):  # a bag: DIR/synthetic (ROS 2, MCAP) or DIR/synthetic.bag, and DIR/models
+            from workbench.datasets.bag_writer import generate_bag
+
+            print(f"wrote {args.out} (read it with: {generate_bag(config, args.out, args.format)[1]})")
+            return 0
         if args.format == "bop":
             generate_bop(config, args.out)
         elif args.format == "tum":
