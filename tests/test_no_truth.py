@@ -32,6 +32,7 @@ class WithoutTruth:
             setattr(self, k, getattr(inner, k))
         self.has_camera_truth = keep_camera is not None
         self.has_object_truth = False
+        self.default_frontend = None
         self.gt_landmarks = {}
 
     def odometry_summary(self):

@@ -214,6 +214,7 @@ class RgbdOdometryDataset:
     obj_ids = property(lambda self: self._inner.obj_ids)
     has_camera_truth = property(lambda self: self._inner.has_camera_truth)
     has_object_truth = property(lambda self: self._inner.has_object_truth)
+    default_frontend = property(lambda self: self._inner.default_frontend)
 
     @property
     def inner(self) -> Dataset:

@@ -12,6 +12,7 @@ import logging
 import shlex
 import sys
 
+from workbench.datasets import BagOptions
 from workbench.errors import WorkbenchError
 
 EXIT_BAD_INPUT = 2  # nothing run; 3: stopped early (disk full), 4: recording incomplete (workbench.cli.report)
@@ -23,7 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         load_cli_plugins(argv)
         spec, note = spec_from_args(build_parser().parse_args(argv))
-        if getattr(spec.dataset.format_options, "list_topics", False):  # a bag's --list-topics: its listing, no run
+        if isinstance(spec.dataset.format_options, BagOptions) and spec.dataset.format_options.list_topics:  # its listing, no run
             from workbench.datasets.bag import topic_listing
 
             print(topic_listing(spec.dataset.source))

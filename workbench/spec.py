@@ -143,7 +143,7 @@ def _format_frontend(dataset: DatasetSpec | Dataset) -> str | None:
     """The front end the dataset's format names for it (DatasetFormat.default_frontend; an open
     dataset's `default_frontend`), e.g. a bag's Detection3DArray topic; None: none."""
     if not isinstance(dataset, DatasetSpec):
-        return getattr(dataset, "default_frontend", None)
+        return dataset.default_frontend
     try:
         hook = DATASETS.get(dataset.format_name()).default_frontend
         return hook(dataset.source, dataset.own_options()) if hook is not None else None

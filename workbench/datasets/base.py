@@ -45,6 +45,7 @@ class Dataset(Protocol):
     obj_ids: dict[str, int]  # name -> BOP obj_id
     has_camera_truth: bool  # frames may carry gt_camera_pose (False: a robot's own recording; metrics that need it are absent)
     has_object_truth: bool  # frames may carry gt_object_poses
+    default_frontend: str | None  # a front end the dataset brings its own hypotheses for (a bag's Detection3DArray); None: none
 
     def __len__(self) -> int: ...
 
@@ -63,6 +64,7 @@ class DatasetDefaults:
     scene_id = 0
     has_camera_truth = True
     has_object_truth = True
+    default_frontend = None
 
     @property
     def odometry_source(self) -> str | None:
