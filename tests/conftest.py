@@ -20,8 +20,8 @@ def _share_the_cores() -> None:
 _share_the_cores()  # before any test module imports torch
 
 # The longest files first, so the workers (each takes whole files) finish together; a hint only.
-SLOW_FIRST = ("test_mhpe.py", "test_hardening.py", "test_browser.py", "test_run_lock.py", "test_batch.py", "test_mhpe_ycbv.py",
-              "test_process.py", "test_mhpe_shipped.py", "test_rgbd_odometry.py", "test_fixed_lag.py", "test_recording.py")
+SLOW_FIRST = ("test_mhpe.py", "test_hardening.py", "test_browser.py", "test_compare_recording.py", "test_run_lock.py", "test_batch.py", "test_mhpe_ycbv.py",
+              "test_process.py", "test_mhpe_shipped.py", "test_rgbd_odometry.py", "test_fixed_lag.py", "test_tum_rgbd.py", "test_recording.py")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -63,6 +63,9 @@ class DatasetFormat:
     # (spec, its own options) -> the front end this dataset brings its own hypotheses for (a bag's
     # Detection3DArray topic: "bag-hypotheses"), or None: the run's usual default (workbench.spec)
     default_frontend: Callable[[str, Any], str | None] | None = None
+    # (spec, its own options) -> its class names, read without opening it (which shipped MHPE model
+    # knows them); None: unknown (the simulator's default)
+    class_names: Callable[[str, Any], list[str]] | None = None
 
 
 DATASETS: Registry[DatasetFormat] = Registry("dataset format", "workbench.datasets")
@@ -110,6 +113,11 @@ def open_dataset(spec: str, options: DatasetOptions | None = None, *, format: st
 _format_options = format_options  # open_dataset's keyword of the same name hides the function
 
 
+def _own_models(spec: str, own: Any) -> list[str]:
+    """The class names of a recording's --models (a bag, a TUM sequence)."""
+    return [] if own.models is None else lazy("workbench.datasets.user_objects", "model_set_names")(own.models)
+
+
 def _is_path(check: str, attr: str) -> Callable[[str], bool]:
     def detect(spec: str) -> bool:
         p = Path(spec)
@@ -121,14 +129,17 @@ def _is_path(check: str, attr: str) -> Callable[[str], bool]:
 DATASETS.register("synthetic", DatasetFormat(lambda s: s == "synthetic", lazy("workbench.datasets.synthetic", "open_synthetic"),
                                              "the built-in scene ('synthetic')", SyntheticOptions))
 DATASETS.register("ycbv", DatasetFormat(_is_path("workbench.datasets.ycbv", "is_ycbv_root"), lazy("workbench.datasets.ycbv", "open_ycbv"),
-                                        "a YCB-Video root with data/ and classes.txt (--video)", YcbvOptions))
+                                        "a YCB-Video root with data/ and classes.txt (--video)", YcbvOptions,
+                                        class_names=lambda s, own: lazy("workbench.datasets.ycbv", "root_classes")(Path(s))))
 DATASETS.register("bop", DatasetFormat(_is_path("workbench.datasets.bop.dataset", "is_bop_root"), lazy("workbench.datasets.bop.dataset", "open_bop"),
-                                       "a BOP dataset root with camera.json and a split folder (--scene, --split)", BopOptions))
+                                       "a BOP dataset root with camera.json and a split folder (--scene, --split)", BopOptions,
+                                       class_names=lambda s, own: lazy("workbench.datasets.bop.dataset", "bop_class_names")(Path(s))))
 DATASETS.register("tum-rgbd", DatasetFormat(_is_path("workbench.datasets.tum_rgbd", "is_tum_rgbd_root"), lazy("workbench.datasets.tum_rgbd", "open_tum_rgbd"),
-                                            "a TUM RGB-D sequence folder with rgb.txt and depth.txt (--intrinsics, --models, --boxes, --odometry)", TumRgbdOptions))
+                                            "a TUM RGB-D sequence folder with rgb.txt and depth.txt (--intrinsics, --models, --boxes, --odometry)", TumRgbdOptions,
+                                            class_names=_own_models))
 DATASETS.register("bag", DatasetFormat(lazy("workbench.datasets.bag", "is_bag"), lazy("workbench.datasets.bag", "open_bag"),
                                        "a ROS 1 .bag, an .mcap, or a ROS 2 bag folder (--color-topic, --depth-topic, ...; --list-topics)", BagOptions,
-                                       lazy("workbench.datasets.bag", "bag_default_frontend")))
+                                       lazy("workbench.datasets.bag", "bag_default_frontend"), _own_models))
 
 __all__ = ["DATASETS", "BagOptions", "BopOptions", "Dataset", "DatasetError", "DatasetFormat", "DatasetOptions", "OdometryNoise", "SyntheticOptions", "YcbvOptions",
            "detect_format", "format_options", "open_dataset"]

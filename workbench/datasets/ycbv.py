@@ -48,6 +48,11 @@ def read_classes(path: Path) -> list[str]:
     return names
 
 
+def root_classes(root: Path) -> list[str]:
+    """A YCB-Video root's class names (classes.txt), [] where it has none."""
+    return read_classes(root / "classes.txt") if (root / "classes.txt").is_file() else []
+
+
 def _rigid(T34: np.ndarray) -> np.ndarray:
     """4x4 pose from a 3x4 [R | t] whose R is stored with few digits: re-orthonormalised, so
     that Lie-group code (gtsam, evo) accepts it (changes R by ~1e-6). A matrix far from any

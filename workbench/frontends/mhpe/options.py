@@ -49,7 +49,8 @@ def shipped_model(dataset: Any) -> Path | None:
 
 
 def _class_names(dataset: Any) -> list[str] | None:
-    """The dataset's class names (None: the built-in scene's own shapes), read without opening it."""
+    """The dataset's class names (None: the built-in scene's own shapes), read without opening it
+    (its format's `class_names`)."""
     from workbench.datasets import DATASETS
     from workbench.spec import DatasetSpec
 
@@ -57,22 +58,8 @@ def _class_names(dataset: Any) -> list[str] | None:
         return list(dataset.models)
     if dataset.is_builtin:
         return None if dataset.own_options().models is None else []
-    fmt = dataset.format or next((n for n, f in DATASETS.items() if f.detect(dataset.source)), None)
-    root = Path(dataset.source)
-    try:  # an unreadable class list is reported when the dataset is opened
-        if fmt == "ycbv" and (root / "classes.txt").is_file():
-            from workbench.datasets.ycbv import read_classes
-
-            return read_classes(root / "classes.txt")
-        if fmt == "bop":
-            from workbench.datasets.bop.dataset import bop_class_names
-
-            return bop_class_names(root)
-        from workbench.datasets.user_objects import ObjectOptions, model_set_names
-
-        own = dataset.own_options() if fmt is not None else None
-        if isinstance(own, ObjectOptions) and own.models is not None:  # a recording with the researcher's own objects (--models)
-            return model_set_names(own.models)
+    try:  # an unreadable class list, or no dataset at all, is reported when the dataset is opened
+        fmt = DATASETS.get(dataset.format_name())
+        return fmt.class_names(dataset.source, dataset.own_options()) if fmt.class_names is not None else []
     except WorkbenchError:
-        pass
-    return []
+        return []
