@@ -16,6 +16,7 @@ from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.datasets.tum import read_tum
 from workbench.frontends import FileOptions
 from workbench.options import SpecError
+from workbench.metrics import running_average
 from workbench.pipeline import CAMERA_METRICS, run
 from workbench.spec import OutputSpec, RunSpec
 
@@ -130,13 +131,19 @@ def test_failures_and_evaluate_give_what_needs_no_truth(runs, capsys):
 def test_partial_camera_truth_scores_the_frames_that_have_it(tmp_path):
     full = run(RunSpec(_scene(), "simulated", backends=("max-mixture",), seed=3, output=OutputSpec.quiet(tmp_path, "full")))
     hyps = FileOptions(tmp_path / "full" / "hypotheses.parquet")
-    half = run(RunSpec(WithoutTruth(_scene(), lambda k: k % 2 == 0), "file", hyps, backends=("max-mixture",), seed=3, output=OutputSpec.none()))
+    half = run(RunSpec(WithoutTruth(_scene(), lambda k: k % 2 == 0), "file", hyps, backends=("max-mixture",), seed=3,
+                       output=OutputSpec(tmp_path, "half", record=False, progress=False)))  # fmt: skip
+    assert (tmp_path / "half" / "plots" / "camera_error_running_mean.png").stat().st_size > 5000  # the running mean skips the gaps
+    assert np.isfinite(running_average([0.1, np.nan, 0.3])).all() and running_average([np.nan, 0.2])[1] == 0.2
     g = half.summary["ground_truth"]
     assert g["camera_frames"] == FRAMES // 2 and "ape_translation_rmse_m" not in g["absent"]
     a, b = (r.summary["backends"]["max-mixture"]["ape_translation_rmse_m"] for r in (full, half))
     assert b is not None and 0.5 * a < b < 2 * a, (a, b)  # the same estimates, scored on every other frame
     # a truth that starts late: the estimate (from the first camera) aligned to it, and said so
-    late = run(RunSpec(WithoutTruth(_scene(), lambda k: k >= 5), "file", hyps, backends=("max-mixture",), seed=3, output=OutputSpec.none()))
+    late = run(RunSpec(WithoutTruth(_scene(), lambda k: k >= 5), "file", hyps, backends=("max-mixture",), seed=3,
+                       output=OutputSpec(tmp_path, "late", record=False, progress=False)))  # fmt: skip
+    assert pl.read_parquet(tmp_path / "late" / "frames.parquet")["camera_translation_m"].null_count() == FRAMES  # no frame shared with the truth
+    assert not (tmp_path / "late" / "plots" / "camera_error_running_mean.png").exists() and (tmp_path / "late" / "plots" / "top_view.png").is_file()
     g = late.summary["ground_truth"]
     assert g["camera_frames"] == FRAMES - 5 and "SE(3) alignment" in g["aligned"] and not set(CAMERA_METRICS) & set(g["absent"])
     c = late.summary["backends"]["max-mixture"]["ape_translation_rmse_m"]

@@ -132,8 +132,12 @@ def per_frame_camera_errors(est: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray
 
 
 def running_average(x: np.ndarray) -> np.ndarray:
+    """The mean of the values so far, unknown ones (NaN: a frame without ground truth) left out;
+    NaN until the first known value."""
     x = np.asarray(x, dtype=np.float64)
-    return np.cumsum(x) / np.arange(1, len(x) + 1)
+    seen = np.cumsum(np.isfinite(x))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(seen > 0, np.nancumsum(np.where(np.isfinite(x), x, np.nan)) / np.maximum(seen, 1), np.nan)
 
 
 def frame_errors(camera: np.ndarray, landmarks: dict[str, np.ndarray], gt_camera: np.ndarray | None, gt_landmarks: dict[str, np.ndarray]) -> FrameErrors:

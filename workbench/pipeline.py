@@ -169,6 +169,7 @@ class RunState:
     stamps: list[float] = field(default_factory=list)
     gt_poses: list[np.ndarray | None] = field(default_factory=list)
     object_truth_frames: int = 0  # frames with at least one ground-truth object pose
+    anchored: bool = True  # the estimates start at the first frame's true camera pose (else at the identity: the truth's frame unknown)
     left_out: dict[str, str] = field(default_factory=dict)  # back end -> why it did not run
     errors: dict[str, list[FrameErrors]] = field(default_factory=dict)  # back end -> per frame
     skipped: list[SkippedFrame] = field(default_factory=list)
@@ -271,6 +272,7 @@ def process_frame(state: RunState, frame: Frame) -> FrameResult:
     ds, spec = state.dataset, state.spec
     if state.first_pose is None:
         state.first_pose = frame.gt_camera_pose if frame.gt_camera_pose is not None else np.eye(4)
+        state.anchored = frame.gt_camera_pose is not None
     K = frame.intrinsics or ds.intrinsics
     with state.stages("frontend"):
         raw = screen_hypotheses(state.frontend(frame), K, ds.models, state.dropped)
@@ -282,7 +284,8 @@ def process_frame(state: RunState, frame: Frame) -> FrameResult:
     with state.stages("backends"):
         for name, slam in state.backends.items():
             step = slam.step(frame, hyps, state.first_pose)
-            step.errors = frame_errors(step.camera, step.landmarks, frame.gt_camera_pose, ds.gt_landmarks)
+            # unanchored (the first frame without a true pose), the estimates share no frame with the truth: no per-frame errors
+            step.errors = frame_errors(step.camera, step.landmarks, frame.gt_camera_pose, ds.gt_landmarks) if state.anchored else FrameErrors()
             state.errors[name].append(step.errors)
             steps[name] = step
     odo = None
@@ -473,7 +476,9 @@ HYPOTHESIS_ERRORS = "hypothesis errors"  # summary.json ground_truth.absent key 
 
 
 ALIGNED = ("the first frame has no ground-truth camera pose, so the estimates (which start from it) share no frame with the truth: "
-           "APE and RPE are scored after an SE(3) alignment (Umeyama, evo) on the frames that have one")  # fmt: skip
+           "APE and RPE are scored after an SE(3) alignment (Umeyama, evo) on the frames that have one; the per-frame errors "
+           "(frames.parquet, the recording) and the landmark errors are absent")  # fmt: skip
+UNANCHORED = "the first frame has no ground-truth camera pose: the map shares no frame with the truth"
 
 
 def camera_truth(state: RunState) -> tuple[np.ndarray, str | None]:
@@ -493,6 +498,8 @@ def truth_summary(state: RunState) -> dict:
     have, why_camera = camera_truth(state)
     absent = dict.fromkeys(CAMERA_METRICS, why_camera) if why_camera else {}
     aligned = bool(have.any() and not have[0] and why_camera is None)
+    if ds.gt_landmarks and not state.anchored:
+        absent |= dict.fromkeys(LANDMARK_METRICS, UNANCHORED)
     if not ds.gt_landmarks:
         why = (f"{ds.name} has no ground-truth object poses" if not ds.has_object_truth or not state.object_truth_frames
                else f"{ds.name} has no ground-truth camera poses to put its true object poses in the world")  # fmt: skip
@@ -541,7 +548,8 @@ def _summary(state: RunState) -> dict:
             if why_camera is None:  # on the frames with the truth
                 gt = np.stack([T for T in state.gt_poses if T is not None])
                 m.update(trajectory_metrics(np.array(state.stamps)[have], slam.cameras()[have], gt, align=not have[0]))
-            m.update(landmark_summary(slam.landmarks(), ds.gt_landmarks, ds.models))
+            if state.anchored:
+                m.update(landmark_summary(slam.landmarks(), ds.gt_landmarks, ds.models))
         except Exception as exc:  # a metric must not cost the run its other outputs
             log.error("%s: metrics failed (%s: %s); the trajectories are still written", name, type(exc).__name__, exc)
             m["error"] = f"{type(exc).__name__}: {exc}"
@@ -563,6 +571,14 @@ def _write_outputs(state: RunState, summary: dict) -> None:
         write_tum(run.trajectory(name), st, slam.cameras())
     if not (config.plots and backends and len(st) >= 2):
         return
+    try:
+        _plots(state, why_camera)
+    except Exception as exc:  # a figure must not cost the run its tables and recording
+        log.error("the plots under %s failed (%s: %s); the tables, trajectories and recording are still written", run.plots, type(exc).__name__, exc)
+
+
+def _plots(state: RunState, why_camera: str | None) -> None:
+    run, backends = RunFolder(state.folder), state.backends
     from workbench import plots  # matplotlib only for runs that plot
 
     run.plots.mkdir(exist_ok=True)
@@ -571,10 +587,11 @@ def _write_outputs(state: RunState, summary: dict) -> None:
     run_err = {n: (running_average([nan(e.camera_rotation_deg) for e in es]), running_average([nan(e.camera_translation_m) for e in es]))
                for n, es in state.errors.items()}  # fmt: skip
     lm_err = {n: np.array([nan(e.landmark_m) for e in es]) for n, es in state.errors.items()}
-    if why_camera is None:  # the plots of what there is truth for (summary.json ground_truth says why the others are not drawn)
+    truth = why_camera is None and state.anchored  # the plots of what there is truth for (summary.json ground_truth says why the others are not drawn)
+    if truth:
         plots.running_errors(run.plots / "camera_error_running_mean.png", frames, run_err)
-    if state.dataset.gt_landmarks:
+    if state.dataset.gt_landmarks and state.anchored:
         plots.landmark_errors(run.plots / "landmark_error.png", frames, lm_err)
-    gt = {E.GROUND_TRUTH: np.stack([T[:3, 3] for T in state.gt_poses if T is not None])} if why_camera is None else {}
+    gt = {E.GROUND_TRUTH: np.stack([T[:3, 3] for T in state.gt_poses if T is not None])} if truth else {}
     trajs = gt | {n: s.cameras()[:, :3, 3] for n, s in backends.items()}
     plots.top_view(run.plots / "top_view.png", trajs, state.dataset.gt_landmarks, {n: s.landmarks() for n, s in backends.items() if n != "odometry"})

@@ -385,7 +385,10 @@ def select(path: Path, topics: dict[str, Topic], own: BagOptions) -> Selection:
         raise DatasetError(f"{path}: give --odometry-topic or --odometry-frame, not both")
     odometry = None
     if own.odometry_frame is None:
-        odometry = _choose(path, topics, own.odometry_topic, "--odometry-topic", "odometry (nav_msgs/Odometry)", lambda t: t.msgtype == ODOMETRY, required=False)
+        named = own.odometry_topic is not None  # a named topic may be any of the three; found alone, Odometry first
+        kinds = (ODOMETRY, POSE_STAMPED, POSE_COV_STAMPED) if named else (ODOMETRY,)
+        odometry = _choose(path, topics, own.odometry_topic, "--odometry-topic", "odometry (nav_msgs/Odometry, geometry_msgs/PoseStamped)",
+                           lambda t: t.msgtype in kinds, required=False)  # fmt: skip
         if odometry is None and own.odometry_topic is None:  # no Odometry: the only pose topic, where there is one
             odometry = _choose(path, topics, None, "--odometry-topic", "pose (geometry_msgs/PoseStamped)", lambda t: t.msgtype in (POSE_STAMPED, POSE_COV_STAMPED), required=False)
     if own.boxes is not None and own.detections_topic is not None:
