@@ -415,6 +415,10 @@ def _finish(state: RunState) -> RunResult:
             rec.close()
         raise OutputError(f"writing the final outputs under {state.folder} failed ({exc.strerror or exc}); the recording and the per-frame "
                           f"table parts of the {len(state.frames_done)} finished frames are kept") from None
+    except BaseException:  # anything else: the writer process still closes the recording, so the run can exit
+        if rec is not None:
+            rec.close()
+        raise
     incomplete = None
     if rec is not None:
         rec.log_final({n: s.cameras()[:, :3, 3] for n, s in state.backends.items()}, {n: s.landmarks() for n, s in state.backends.items()})
