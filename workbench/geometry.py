@@ -151,6 +151,14 @@ def exp_so3(omega: np.ndarray) -> np.ndarray:
     return Rotation.from_rotvec(np.asarray(omega, dtype=np.float64)).as_matrix()
 
 
+def interpolate_pose(A: np.ndarray, B: np.ndarray, alpha: float) -> np.ndarray:
+    """The pose a fraction `alpha` of the way from A to B: rotation slerp, translation linear."""
+    T = np.eye(4)
+    T[:3, :3] = A[:3, :3] @ exp_so3(alpha * Rotation.from_matrix(A[:3, :3].T @ B[:3, :3]).as_rotvec())
+    T[:3, 3] = (1 - alpha) * A[:3, 3] + alpha * B[:3, 3]
+    return T
+
+
 def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
     """Camera pose T_wc (OpenCV axes) at `eye` looking at `target` with world `up`."""
     z = np.asarray(target, float) - np.asarray(eye, float)

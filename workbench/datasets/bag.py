@@ -62,7 +62,7 @@ import numpy as np
 
 from workbench.datasets.base import DatasetDefaults, DatasetError, FrameError, OdometryNoise
 from workbench.datasets.user_objects import BoxTable, ObjectOptions, load_model_set
-from workbench.geometry import inv
+from workbench.geometry import interpolate_pose, inv
 from workbench.options import option, switch
 from workbench.records import CameraIntrinsics, Detection, Frame, ObjectModel, PoseHypotheses, SkippedFrame
 
@@ -611,19 +611,9 @@ class PoseSeries:
         if i < len(s) and s[i] == t:
             return self.poses[i]
         if 0 < i < len(s) and s[i] - s[i - 1] <= ODOMETRY_MAX_GAP_S * 1e9:
-            return _interpolate(self.poses[i - 1], self.poses[i], (t - s[i - 1]) / (s[i] - s[i - 1]))
+            return interpolate_pose(self.poses[i - 1], self.poses[i], (t - s[i - 1]) / (s[i] - s[i - 1]))
         j = min((k for k in (i - 1, i) if 0 <= k < len(s)), key=lambda k: abs(int(s[k]) - t))
         return self.poses[j] if abs(int(s[j]) - t) <= tolerance_ns else None
-
-
-def _interpolate(A: np.ndarray, B: np.ndarray, alpha: float) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    rel = Rotation.from_matrix(A[:3, :3].T @ B[:3, :3]).as_rotvec()
-    T = np.eye(4)
-    T[:3, :3] = A[:3, :3] @ Rotation.from_rotvec(alpha * rel).as_matrix()
-    T[:3, 3] = (1 - alpha) * A[:3, 3] + alpha * B[:3, 3]
-    return T
 
 
 class TfTree:

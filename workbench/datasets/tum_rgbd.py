@@ -35,6 +35,7 @@ import numpy as np
 
 from workbench.datasets.base import DatasetDefaults, DatasetError, FrameError
 from workbench.datasets.tum import read_tum
+from workbench.geometry import interpolate_pose
 from workbench.datasets.user_objects import BoxTable, ObjectOptions
 from workbench.options import option
 from workbench.records import CameraIntrinsics, Detection, Frame, SkippedFrame
@@ -146,8 +147,6 @@ def interpolate_poses(stamps: np.ndarray, poses: np.ndarray, at: np.ndarray, max
     """The pose at each stamp of `at`, between the trajectory's two samples around it (rotation
     slerp, translation linear); None outside the trajectory's span or between samples more than
     `max_gap` seconds apart. `stamps` increasing, `poses` (N, 4, 4)."""
-    from scipy.spatial.transform import Rotation
-
     stamps = np.asarray(stamps, dtype=np.float64)
     out: list[np.ndarray | None] = []
     for t in np.asarray(at, dtype=np.float64).reshape(-1):
@@ -162,13 +161,7 @@ def interpolate_poses(stamps: np.ndarray, poses: np.ndarray, at: np.ndarray, max
         if stamps[j] - stamps[i] > max_gap:
             out.append(None)
             continue
-        alpha = (t - stamps[i]) / (stamps[j] - stamps[i])
-        Ri, Rj = poses[i][:3, :3], poses[j][:3, :3]
-        delta = Rotation.from_matrix(Ri.T @ Rj).as_rotvec()
-        T = np.eye(4)
-        T[:3, :3] = Ri @ Rotation.from_rotvec(alpha * delta).as_matrix()
-        T[:3, 3] = (1 - alpha) * poses[i][:3, 3] + alpha * poses[j][:3, 3]
-        out.append(T)
+        out.append(interpolate_pose(poses[i], poses[j], (t - stamps[i]) / (stamps[j] - stamps[i])))
     return out
 
 
