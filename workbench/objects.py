@@ -258,11 +258,16 @@ def model_of(name: str, points: np.ndarray, mesh: trimesh.Trimesh | None = None)
     return ObjectModel(name, points, mesh, diameter_of(points), sym, BUILTIN_COLORS.get(name) or color_for(name))
 
 
+def model_folder_names(models_dir: Path) -> list[str]:
+    """The model folders in `models_dir` (each with points.xyz or a PLY / OBJ mesh), by name."""
+    return sorted(p.name for p in Path(models_dir).iterdir() if p.is_dir() and ((p / "points.xyz").is_file() or _mesh_file(p)))
+
+
 def load_models(models_dir: Path, names: list[str] | None = None, load_mesh: bool = True) -> dict[str, ObjectModel]:
     models_dir = Path(models_dir)
     if not models_dir.is_dir():
         raise ModelError(f"{models_dir}: models folder does not exist")
-    names = names if names is not None else sorted(p.name for p in models_dir.iterdir() if p.is_dir() and ((p / "points.xyz").is_file() or _mesh_file(p)))
+    names = names if names is not None else model_folder_names(models_dir)
     if not names:
         raise ModelError(f"{models_dir}: no model folders (with points.xyz or a PLY / OBJ mesh)")
     return {n: load_model_folder(models_dir / n, n, load_mesh) for n in names}

@@ -44,7 +44,7 @@ def load_model_set(path: Path) -> tuple[list[str], dict[str, ObjectModel]]:
         return classes, load_models(path / "models", classes)
     if not path.is_dir():
         raise ModelError(f"{path}: not a folder of models (a YCB-Video root, a BOP root, or a folder of PLY / OBJ files)")
-    files = sorted(p for p in path.iterdir() if p.suffix.lower() in (".ply", ".obj") and p.is_file())
+    files = _mesh_files(path)
     if files:
         models = {}
         for f in files:
@@ -59,7 +59,7 @@ def model_set_names(path: Path) -> list[str]:
     """The class names `load_model_set` gives the folder, read without loading a mesh (for choosing a
     front end before the dataset opens); [] where it is no model set."""
     from workbench.datasets.bop.dataset import bop_class_names, is_bop_root
-    from workbench.objects import MESH_FILES
+    from workbench.objects import model_folder_names
 
     path = Path(path)
     if is_bop_root(path):
@@ -70,8 +70,12 @@ def model_set_names(path: Path) -> list[str]:
         return read_classes(path / "classes.txt")
     if not path.is_dir():
         return []
-    files = sorted(p.stem for p in path.iterdir() if p.suffix.lower() in (".ply", ".obj") and p.is_file())
-    return files or sorted(p.name for p in path.iterdir() if p.is_dir() and ((p / "points.xyz").is_file() or any(next(p.glob(m), None) is not None for m in MESH_FILES)))
+    return [f.stem for f in _mesh_files(path)] or model_folder_names(path)
+
+
+def _mesh_files(folder: Path) -> list[Path]:
+    """The PLY / OBJ files directly in `folder` (a model set named by its files' stems)."""
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() in (".ply", ".obj") and p.is_file())
 
 
 @dataclass
