@@ -496,10 +496,9 @@ def camera_truth(state: RunState) -> tuple[np.ndarray, str | None]:
     return have, None
 
 
-def truth_summary(state: RunState) -> dict:
-    """summary.json `ground_truth`: how many frames had it, and each absent metric with the reason."""
+def truth_summary(state: RunState, have: np.ndarray, why_camera: str | None) -> dict:
+    """summary.json `ground_truth` (`have`, `why_camera`: camera_truth's): how many frames had it, and each absent metric with the reason."""
     ds = state.dataset
-    have, why_camera = camera_truth(state)
     absent = dict.fromkeys(CAMERA_METRICS, why_camera) if why_camera else {}
     aligned = bool(have.any() and not have[0] and why_camera is None)
     if ds.gt_landmarks and not state.anchored:
@@ -543,7 +542,7 @@ def _summary(state: RunState) -> dict:
         "hypotheses_dropped": state.dropped,
         "numerical_faults": {n: s.faults for n, s in backends.items() if s.faults},
         "options": options_record(spec),
-        "ground_truth": truth_summary(state),
+        "ground_truth": truth_summary(state, have, why_camera),
         "backends": {},
     }
     for name, slam in backends.items():
