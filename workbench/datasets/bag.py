@@ -61,7 +61,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from workbench.datasets.base import DatasetDefaults, DatasetError, FrameError, OdometryNoise
-from workbench.datasets.user_objects import BoxTable, ObjectOptions, load_model_set
+from workbench.datasets.user_objects import BoxTable, ObjectOptions, load_model_set, nearest_index
 from workbench.geometry import interpolate_pose, inv
 from workbench.options import option, switch
 from workbench.records import CameraIntrinsics, Detection, Frame, ObjectModel, PoseHypotheses, SkippedFrame
@@ -612,7 +612,7 @@ class PoseSeries:
             return self.poses[i]
         if 0 < i < len(s) and s[i] - s[i - 1] <= ODOMETRY_MAX_GAP_S * 1e9:
             return interpolate_pose(self.poses[i - 1], self.poses[i], (t - s[i - 1]) / (s[i] - s[i - 1]))
-        j = min((k for k in (i - 1, i) if 0 <= k < len(s)), key=lambda k: abs(int(s[k]) - t))
+        j = int(nearest_index(s, np.array([t]))[0])
         return self.poses[j] if abs(int(s[j]) - t) <= tolerance_ns else None
 
 
@@ -683,14 +683,6 @@ class TfTree:
 # --- pairing --------------------------------------------------------------------------------------
 
 
-def _nearest(sorted_vals: np.ndarray, queries: np.ndarray) -> np.ndarray:
-    """Index (into sorted_vals) of each query's nearest value."""
-    i = np.clip(np.searchsorted(sorted_vals, queries), 1, len(sorted_vals) - 1) if len(sorted_vals) > 1 else np.zeros(len(queries), int)
-    if len(sorted_vals) > 1:
-        i = np.where(np.abs(sorted_vals[i - 1] - queries) <= np.abs(sorted_vals[i] - queries), i - 1, i)
-    return i
-
-
 def pair_stamps(a: list[int], b: list[int], tolerance_ns: int) -> np.ndarray:
     """For each stamp of `a`, the index in `b` of its partner (-1: none): the two are each other's
     nearest and at most `tolerance_ns` apart."""
@@ -699,8 +691,8 @@ def pair_stamps(a: list[int], b: list[int], tolerance_ns: int) -> np.ndarray:
     if not len(A) or not len(B):
         return out
     ob, oa = np.argsort(B, kind="stable"), np.argsort(A, kind="stable")
-    ab = ob[_nearest(B[ob], A)]  # a's nearest b
-    ba = oa[_nearest(A[oa], B)]  # b's nearest a
+    ab = ob[nearest_index(B[ob], A)]  # a's nearest b
+    ba = oa[nearest_index(A[oa], B)]  # b's nearest a
     mutual = (ba[ab] == np.arange(len(A))) & (np.abs(A - B[ab]) <= tolerance_ns)
     out[mutual] = ab[mutual]
     return out
@@ -1056,7 +1048,7 @@ class _Nearest:
     def at(self, t: int, tolerance_ns: int) -> Any | None:
         if not len(self.stamps):
             return None
-        j = int(_nearest(self.stamps, np.array([t]))[0])
+        j = int(nearest_index(self.stamps, np.array([t]))[0])
         return self.messages[j] if abs(int(self.stamps[j]) - t) <= tolerance_ns else None
 
 

@@ -78,6 +78,14 @@ def _mesh_files(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in (".ply", ".obj") and p.is_file())
 
 
+def nearest_index(sorted_vals: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    """Index (into sorted_vals, not empty) of each query's nearest value; a tie goes to the earlier."""
+    i = np.clip(np.searchsorted(sorted_vals, queries), 1, len(sorted_vals) - 1) if len(sorted_vals) > 1 else np.zeros(len(queries), int)
+    if len(sorted_vals) > 1:
+        i = np.where(np.abs(sorted_vals[i - 1] - queries) <= np.abs(sorted_vals[i] - queries), i - 1, i)
+    return i
+
+
 @dataclass
 class BoxTable:
     """Boxes keyed by stamp (seconds): `at(stamp, tolerance)` gives those of the nearest stamp."""
@@ -109,9 +117,7 @@ class BoxTable:
 
     def at(self, stamp: float, tolerance: float) -> list[Detection]:
         """The boxes of the stamp nearest `stamp`, if within `tolerance` seconds; else none."""
-        i = int(np.searchsorted(self.stamps, stamp))
-        near = [j for j in (i - 1, i) if 0 <= j < len(self.stamps)]
-        j = min(near, key=lambda j: abs(self.stamps[j] - stamp))
+        j = int(nearest_index(self.stamps, np.array([stamp]))[0])
         return list(self.boxes[j]) if abs(self.stamps[j] - stamp) <= tolerance else []
 
 
