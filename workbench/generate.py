@@ -145,30 +145,29 @@ def main(argv: list[str] | None = None) -> int:
     logging.getLogger("evo").setLevel(logging.WARNING)
     config = SyntheticConfig(frames=args.frames, seed=args.seed, models_dir=args.models)
     try:
-        if args.format in ("mcap", "rosbag1"):  # a bag: DIR/synthetic (ROS 2, MCAP) or DIR/synthetic.bag, and DIR/models
-            from workbench.datasets.bag_writer import generate_bag
-
-            print(f"wrote {args.out} (read it with: {generate_bag(config, args.out, args.format)[1]})")
-            return 0
-        if args.format == "bop":
-            generate_bop(config, args.out)
-        elif args.format == "tum":
-            tum = generate_tum(config, args.out)
-        else:
-            generate(config, args.out)
+        print(write_format(args.format, config, args.out))
     except WorkbenchError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    if args.format == "tum":
-        print(f"wrote {args.out}: {tum.frames} frames; {tum.depth_beyond:.1%} of the depth readings lie beyond the 13.1 m a TUM depth PNG holds: written as 0, no reading")
-        print(f"read it with: python -m workbench.process {args.out} --intrinsics {tum.intrinsics} --models {tum.models} --boxes {tum.boxes} --odometry {tum.odometry}")
-    elif args.format == "bop":
-        odometry = args.out / "trajectories" / "odometry" / f"{BOP_SCENE:06d}.txt"
-        print(f"wrote {args.out} (read it with: python -m workbench.process {args.out} --scene {BOP_SCENE} --odometry {odometry})")
-    else:
-        print(f"wrote {args.out} (read it with: python -m workbench.process {args.out} --video {VIDEO})")
     return 0
 
+
+def write_format(fmt: str, config: SyntheticConfig, out: Path) -> str:
+    """The built-in scene written in format `fmt` under `out`; what to tell the user (how to read it back)."""
+    if fmt in ("mcap", "rosbag1"):  # a bag: DIR/synthetic (ROS 2, MCAP) or DIR/synthetic.bag, and DIR/models
+        from workbench.datasets.bag_writer import generate_bag
+
+        return f"wrote {out} (read it with: {generate_bag(config, out, fmt)[1]})"
+    if fmt == "tum":
+        tum = generate_tum(config, out)
+        return (f"wrote {out}: {tum.frames} frames; {tum.depth_beyond:.1%} of the depth readings lie beyond the 13.1 m a TUM depth PNG holds: written as 0, no reading\n"
+                f"read it with: python -m workbench.process {out} --intrinsics {tum.intrinsics} --models {tum.models} --boxes {tum.boxes} --odometry {tum.odometry}")  # fmt: skip
+    if fmt == "bop":
+        generate_bop(config, out)
+        odometry = out / "trajectories" / "odometry" / f"{BOP_SCENE:06d}.txt"
+        return f"wrote {out} (read it with: python -m workbench.process {out} --scene {BOP_SCENE} --odometry {odometry})"
+    generate(config, out)
+    return f"wrote {out} (read it with: python -m workbench.process {out} --video {VIDEO})"
 
 if __name__ == "__main__":
     sys.exit(main())
