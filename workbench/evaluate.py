@@ -40,7 +40,7 @@ from workbench.bop_metrics import MSPD_THRESHOLDS_PX, MSSD_THRESHOLD_FRACTIONS, 
 from workbench.datasets import Dataset, open_dataset
 from workbench.errors import InputError, OutputError, RunFolderError, WorkbenchError
 from workbench.geometry import make_pose, quat_to_matrix
-from workbench.layout import RunFolder, finished_run, object_scale, one_line, read_summary, read_table
+from workbench.layout import RunFolder, finished_run, object_scale, one_line, read_summary, read_table, table_columns
 from workbench.metrics import add_error, auc, scaled_threshold
 from workbench.tables import CAMERA_COLUMNS, GT_POSE_COLUMNS
 from workbench.objects import symmetry_for
@@ -284,9 +284,7 @@ def without_truth(folder: Path, hyp: pl.DataFrame) -> dict:
     """What a run without ground truth can be scored by, per class and All: its observations, the
     mean weight of each set's top hypothesis, and how far a set's hypotheses spread (RMS distance
     of their positions from the top one's, metres). The accuracy scores are absent, with the reason."""
-    cols = [c for c in ("weight", "tx", "ty", "tz") if c not in hyp.columns]
-    if cols:
-        raise RunFolderError(f"{RunFolder(folder).hypotheses}: no column {', '.join(cols)}; run python -m workbench.process again to write it")
+    table_columns(RunFolder(folder).hypotheses, ("weight", "tx", "ty", "tz"))
     top = hyp.sort("weight", descending=True).group_by("frame", "object").first().select("frame", "object", *(pl.col(c).alias(f"top_{c}") for c in ("tx", "ty", "tz")), pl.col("weight").alias("top_weight"))
     sets = (hyp.join(top, on=["frame", "object"])
                .with_columns(((pl.col("tx") - pl.col("top_tx")) ** 2 + (pl.col("ty") - pl.col("top_ty")) ** 2 + (pl.col("tz") - pl.col("top_tz")) ** 2).alias("d2"))
