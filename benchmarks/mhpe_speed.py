@@ -88,7 +88,7 @@ def training(args) -> None:
         m = models[mode]
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=mode != "fp32"):
             rgb, depth, box, size, cls, K, R, t = crop_batch(cache, idx, "cpu")
-            q, tr, logits = m.forward_crops(rgb, depth, box, size, cls, K)
+            q, tr, logits, _ = m.forward_crops(rgb, depth, box, size, cls, K)
         loss, winner, _ = wta_loss(q.float(), tr.float(), R, t, points[cls], None, 0.0, dt[cls])
         total = loss + weight_loss(logits, winner)
         opts[mode].zero_grad()

@@ -96,7 +96,7 @@ def test_tiny_batch_overfits_to_small_add():
     losses = []
     for _ in range(40):  # measured: 0.03 diameters by step 40 (the bound is 0.15)
         imgs, boxes, bidx, cls, K, R, t, pts, sy, _depth = batch
-        q, tr, _ = net(imgs, boxes, bidx, cls, K)
+        q, tr, _, _ = net(imgs, boxes, bidx, cls, K)
         loss, _, _ = wta_loss(q, tr, R, t, pts)
         opt.zero_grad()
         loss.backward()
@@ -281,3 +281,29 @@ def test_train_from_a_folder_of_two_meshes_and_run_it_as_weights(tmp_path):
     a, b = model.state_dict(), tuned.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a if not k.startswith("weight."))
     assert any(not torch.equal(a[k], b[k]) for k in a if k.startswith("weight."))
+    # the uncertainty branch and the depth-checked weights: poses stay, the head's NLL falls
+    p = subprocess.run([sys.executable, "-m", "workbench.train", str(meshes), "--out", str(tmp_path / "ck-u"), "--epochs", "30", "--lr", "3e-3",
+                        "--cache-views", "16", "--eval-views", "8", "--seed", "3", "--uncertainty", str(tmp_path / "ck/model.pt")], capture_output=True, text=True)  # fmt: skip
+    assert p.returncode == 0, p.stderr[-2000:]
+    unc, ustate = load_checkpoint(tmp_path / "ck-u/model.pt")
+    assert unc.config.uncertainty and not model.config.uncertainty
+    c = unc.state_dict()
+    assert all(torch.equal(a[k], c[k]) for k in a)  # every pose and weight output as it was
+    hist = ustate["provenance"]["uncertainty"]["history"]
+    assert len(hist) == 30 and hist[-1]["nll"] < hist[0]["nll"] - 0.5, [h["nll"] for h in hist[::5]]
+    assert set(ustate["calibration"]["weights"]) == {"network", "agree", "violate"}
+    # resumable like the rest: the finished run resumed trains nothing more and writes the same head
+    p = subprocess.run([sys.executable, "-m", "workbench.train", str(meshes), "--out", str(tmp_path / "ck-u"), "--epochs", "30", "--lr", "3e-3",
+                        "--cache-views", "16", "--eval-views", "8", "--seed", "3", "--uncertainty", str(tmp_path / "ck/model.pt"), "--resume"], capture_output=True, text=True)  # fmt: skip
+    assert p.returncode == 0, p.stderr[-2000:]
+    again, _ = load_checkpoint(tmp_path / "ck-u/model.pt")
+    assert all(torch.equal(c[k], again.state_dict()[k]) for k in c)
+    run = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--frames", "4", "--weights", str(tmp_path / "ck-u/model.pt"), "--out", str(tmp_path),
+                          "--name", "u", "--backend", "max-mixture", "--no-record", "--no-plots", "--mhpe-engine", "eager-fp32"], capture_output=True, text=True)  # fmt: skip
+    assert run.returncode == 0, run.stderr[-2000:]
+    from workbench.layout import DEPTH_COLUMNS, SIGMA_COLUMNS
+
+    hyp = pl.read_parquet(tmp_path / "u/hypotheses.parquet")
+    assert all(hyp[col].is_finite().all() and (hyp[col] > 0).all() for col in SIGMA_COLUMNS)
+    assert all(hyp[col].is_between(0, 1).all() for col in DEPTH_COLUMNS)  # the built-in scene has depth: every hypothesis scored
+    assert hyp.group_by("frame", "object").agg(pl.col("weight").sum())["weight"].is_between(0.999, 1.001).all()

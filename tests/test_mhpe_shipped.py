@@ -30,7 +30,7 @@ def _crop_inputs():
 
 def test_weight_branch_sums_to_one_and_sends_no_gradient_to_the_pose_branches():
     net = _crop_net()
-    q, t, logits = net(*_crop_inputs())
+    q, t, logits, _ = net(*_crop_inputs())
     assert logits.shape == (3, 5)
     w = torch.softmax(logits, dim=1)
     assert torch.allclose(w.sum(dim=1), torch.ones(3), atol=1e-6)
@@ -51,7 +51,7 @@ def test_depth_prior_and_allocentric_rotation():
     net = _crop_net().eval()
     img, boxes, bidx, cls, K, depth = _crop_inputs()
     with torch.no_grad():
-        q, t, _ = net(img, boxes, bidx, cls, K, depth)
+        q, t, _, _ = net(img, boxes, bidx, cls, K, depth)
         # translation starts at the prior: depth = median in the box (zeroed last layer); the
         # projected centre = the box centre
         rgb, d = net.crop(img, boxes, bidx, depth)

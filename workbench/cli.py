@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from workbench.backend import BACKENDS, default_backends
-from workbench.backend.params import Isam2Params
+from workbench.backend.params import Isam2Params, NoiseParams
 from workbench.datasets import DATASETS, DatasetOptions
 from workbench.errors import WorkbenchError
 from workbench.frontends import FRONTENDS
@@ -25,7 +25,7 @@ from workbench.spec import (
     default_frontend,
 )
 
-OWN = (DatasetSpec, DatasetOptions, OutputSpec, Isam2Params, IcpOptions)  # the run's own options, not a plug-in's
+OWN = (DatasetSpec, DatasetOptions, OutputSpec, Isam2Params, NoiseParams, IcpOptions)  # the run's own options, not a plug-in's
 CHOOSER = {"dataset format": "--format", "front end": "--frontend", "back end": "--backend"}  # the flag that picks a plug-in of each kind
 NOT_SUPPORTED = {"stdout": "--stdout is not supported: the recording goes to the run folder (or to --save PATH)"}
 
@@ -141,6 +141,7 @@ def spec_from_args(args: argparse.Namespace) -> tuple[RunSpec, str | None]:
         backends=tuple(args.backend) if args.backend else None,  # None: the defaults (the dataset may leave some out)
         backend_options={n: options_from(BACKENDS.get(n).options, args) for n in backends if BACKENDS.get(n).options is not None},
         isam2=options_from(Isam2Params, args),
+        noise=options_from(NoiseParams, args),
         icp=_icp(args),
         seed=args.seed,
         output=output,

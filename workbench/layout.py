@@ -31,6 +31,16 @@ from workbench.errors import RunFolderError
 
 WRITTEN_BY = "python -m workbench.process"
 
+# hypotheses.parquet's uncertainty columns (workbench.uncertainty says the frames; null where the
+# front end gives none): each hypothesis's six sigmas (rotation rad about its object axes,
+# translation m along the camera axes), its whole 6x6 covariance (gtsam's Pose3 local coordinates,
+# row-major, 36 values), the network's own weight before the depth check, and the depth check's
+# fractions of visible model points that agree / are hidden / violate free space.
+SIGMA_COLUMNS = ("sigma_rx", "sigma_ry", "sigma_rz", "sigma_tx", "sigma_ty", "sigma_tz")
+COVARIANCE_COLUMN = "covariance"
+NETWORK_WEIGHT_COLUMN = "network_weight"
+DEPTH_COLUMNS = ("depth_agree", "depth_hidden", "depth_violate")
+
 
 @dataclass(frozen=True)
 class RunFolder:

@@ -78,3 +78,17 @@ def _bounds(flag: Flag) -> str:
     if flag.low is not None and flag.high is not None:
         return f"{flag.low:g} to {flag.high:g}"
     return f">= {flag.low:g}" if flag.low is not None else f"<= {flag.high:g}"
+
+
+def sigma_pair(text: str) -> tuple[float, float]:
+    """A command line's ROTATION,TRANSLATION pair of sigmas (rad, m per frame), both finite and > 0."""
+    import argparse
+    import math
+
+    try:
+        r, t = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give ROTATION,TRANSLATION (rad, m per frame), e.g. 0.01,0.01") from None
+    if not (math.isfinite(r) and math.isfinite(t) and r > 0 and t > 0):
+        raise argparse.ArgumentTypeError(f"{text!r}: both sigmas must be finite and > 0")
+    return r, t

@@ -198,6 +198,12 @@ def runnable_backends(dataset: Dataset, spec: RunSpec) -> tuple[tuple[str, ...],
     return tuple(n for n in names if n not in blind), {n: why for n in blind}
 
 
+def odometry_sigmas(dataset: Dataset, spec: RunSpec) -> np.ndarray:
+    """The odometry's per-frame sigmas the back ends assume: --odometry-sigmas, else the dataset's own."""
+    given = spec.noise.odometry_sigmas
+    return np.array([given[0]] * 3 + [given[1]] * 3) if given is not None else dataset.odometry_noise.sigmas()
+
+
 def make_backends(dataset: Dataset, spec: RunSpec, folder: Path, names: tuple[str, ...]) -> dict[str, Backend]:
     """Each of the back ends `names` with its own parameters; none where the dataset has no odometry."""
     if not dataset.has_odometry:
@@ -205,11 +211,12 @@ def make_backends(dataset: Dataset, spec: RunSpec, folder: Path, names: tuple[st
             log.warning("no odometry for %s: the back ends need --odometry FILE (or RGB-D frames for RGB-D odometry); recording the frames only", dataset.name)
         return {}
     out = {}
+    sigmas = odometry_sigmas(dataset, spec)
     for name in names:
         own = backend_options(spec, name)
         hybrid = own if isinstance(own, HybridParams) else HybridParams()
         null = NullHypothesis() if isinstance(own, (MaxMixtureParams, HybridParams)) and own.null_hypothesis else None
-        out[name] = make_backend(name, dataset.models, dataset.odometry_noise.sigmas(), BackendParams(isam2=spec.isam2, hybrid=hybrid), spec.seed, null, own)
+        out[name] = make_backend(name, dataset.models, sigmas, BackendParams(noise=spec.noise, isam2=spec.isam2, hybrid=hybrid), spec.seed, null, own)
         out[name].archive = ObservationArchive(RunFolder(folder).archive(name), keep=spec.output.tables)  # fixed-lag: retired observations wait on disk
     return out
 
@@ -456,7 +463,7 @@ def screen_hypotheses(hyps: list[PoseHypotheses], K, models, dropped: dict[str, 
         if keep.all():
             out.append(h)
         elif keep.any():
-            out.append(PoseHypotheses(h.object, h.poses[keep], None if h.weights is None else h.weights[keep]))
+            out.append(h.subset(keep))
     return out
 
 

@@ -136,11 +136,24 @@ class Frame:
 
 @dataclass
 class PoseHypotheses:
-    """N pose hypotheses camera->object (T_co) for one object in one frame."""
+    """N pose hypotheses camera->object (T_co) for one object in one frame.
+
+    Beside the poses, what a front end knows of them (each None where it does not):
+    weights: what the back ends use (a learned front end's: its network weight combined with the
+        depth check, `workbench.uncertainty.combine_weights`);
+    covariances (N, 6, 6): each hypothesis's covariance in gtsam's Pose3 local coordinates at that
+        pose (rotation rad, then translation metres, both in the object frame);
+    network_weights: the network's own weights, before the depth check;
+    depth_scores (N, 3): fractions of each hypothesis's visible model points that agree with the
+        measured depth, are hidden behind something nearer, or violate free space.
+    """
 
     object: str
     poses: np.ndarray  # (N, 4, 4)
     weights: np.ndarray | None = None  # (N,), sums to 1; None = equal weights
+    covariances: np.ndarray | None = None
+    network_weights: np.ndarray | None = None
+    depth_scores: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.poses = np.asarray(self.poses, dtype=np.float64).reshape(-1, 4, 4)
@@ -152,10 +165,20 @@ class PoseHypotheses:
                     "(a weight of 0 would make the max-mixture's -log w infinite: leave that hypothesis out instead)"
                 )
             self.weights = w / w.sum()
+        if self.covariances is not None:
+            c = np.asarray(self.covariances, dtype=np.float64).reshape(-1, 6, 6)
+            if len(c) != len(self.poses) or not np.all(np.isfinite(c)) or np.any(np.linalg.eigvalsh((c + c.transpose(0, 2, 1)) / 2)[:, 0] <= 0):
+                raise ValueError(f"{self.object}: hypothesis covariances must be {len(self.poses)} finite positive-definite 6x6 matrices")
+            self.covariances = c
 
     @property
     def n(self) -> int:
         return len(self.poses)
+
+    def subset(self, keep: np.ndarray) -> "PoseHypotheses":
+        """The hypotheses where `keep` (bool (N,) or indices), with everything known of them."""
+        pick = (lambda a: None if a is None else np.asarray(a)[keep])  # noqa: E731
+        return PoseHypotheses(self.object, self.poses[keep], pick(self.weights), pick(self.covariances), pick(self.network_weights), pick(self.depth_scores))
 
     def weights_or_equal(self) -> np.ndarray:
         return np.full(self.n, 1.0 / self.n) if self.weights is None else self.weights

@@ -75,12 +75,47 @@ def refine_hypotheses(
     reg = o3d.pipelines.registration
     crit = reg.ICPConvergenceCriteria(max_iteration=p.max_iterations)
     max_d = p.max_distance_rel * max(model.diameter, 1e-3)
-    out, results = [], []
-    for T in hyps.poses:
+    out, covs, results = [], [], []
+    for j, T in enumerate(hyps.poses):
         tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(transform_points(T, model.points)))
         r = reg.registration_icp(src, tgt, max_d, np.eye(4), reg.TransformationEstimationPointToPoint(), crit)
         # r.transformation maps the scene onto the model placed at T: the object is at inv(M) @ T.
-        refined = inv(np.asarray(r.transformation)) @ T
+        M = np.asarray(r.transformation)
+        refined = inv(M) @ T
         out.append(refined)
         results.append(IcpResult(refined, float(r.fitness), float(r.inlier_rmse), len(scene)))
-    return PoseHypotheses(hyps.object, np.stack(out), hyps.weights), results
+        info = np.asarray(reg.get_information_matrix_from_point_clouds(src, tgt, max_d, M))
+        prior = None if hyps.covariances is None else hyps.covariances[j]
+        covs.append(registration_covariance(info, M, refined, float(r.inlier_rmse), max_d, prior))
+    return PoseHypotheses(hyps.object, np.stack(out), hyps.weights, np.stack(covs), hyps.network_weights, hyps.depth_scores), results
+
+
+def adjoint(T: np.ndarray) -> np.ndarray:
+    """gtsam's Pose3 adjoint (rotation first): Ad_T = [[R, 0], [[t]x R, R]]."""
+    R, t = T[:3, :3], T[:3, 3]
+    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    A = np.zeros((6, 6))
+    A[:3, :3] = R
+    A[3:, :3] = tx @ R
+    A[3:, 3:] = R
+    return A
+
+
+def registration_covariance(info: np.ndarray, M: np.ndarray, refined: np.ndarray, rmse: float, max_distance: float,
+                            prior: np.ndarray | None = None) -> np.ndarray:
+    """The refined pose's covariance (gtsam's local coordinates at `refined`) from the registration's
+    information matrix (open3d: rotation then translation, of the scene's correction M in the camera
+    frame, one unit per point and axis), scaled by the inliers' squared RMSE as the point noise.
+
+    Directions the points do not fix (a can's rotation about its axis) get no information; there the
+    prior covariance (the network's, where it has one) stands, else a sigma of max_distance (and
+    1 rad): ICP cannot move a pose further than that, so it can say nothing beyond it."""
+    noise = max(rmse, 1e-4) ** 2
+    fallback = np.diag([1.0] * 3 + [max_distance**2] * 3) if prior is None else prior
+    info_right = np.asarray(info, dtype=np.float64) / noise
+    # the correction's information, moved to the refined object's frame: right perturbation
+    A = adjoint(inv(refined)) @ adjoint(inv(M))
+    Ainv = np.linalg.inv(A)
+    info_right = Ainv.T @ info_right @ Ainv
+    info_right = (info_right + info_right.T) / 2 + np.linalg.inv(fallback)
+    return np.linalg.inv(info_right)

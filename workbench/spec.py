@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from workbench.backend.params import Isam2Params
+from workbench.backend.params import Isam2Params, NoiseParams
 from workbench.datasets import DATASETS, Dataset, DatasetOptions, detect_format, format_options
 from workbench.errors import WorkbenchError
 from workbench.frontends import FRONTENDS
@@ -93,6 +93,7 @@ class RunSpec:
     backends: tuple[str, ...] | None = None  # names in BACKENDS; None: the default ones
     backend_options: dict[str, Any] = field(default_factory=dict)  # back end -> its options dataclass (missing: defaults)
     isam2: Isam2Params = field(default_factory=Isam2Params)  # how every iSAM2-based back end smooths (the hybrid one has its own)
+    noise: NoiseParams = field(default_factory=NoiseParams)  # the observations' and the odometry's noise, every back end's
     icp: Any = None  # workbench.refine.IcpParams, or None: no ICP
     seed: int = 0
     output: OutputSpec = field(default_factory=OutputSpec)
@@ -198,6 +199,7 @@ def validate(spec: RunSpec) -> None:
         if opts is not None:
             check_options(opts)
     check_options(spec.isam2)
+    check_options(spec.noise)
     if spec.isam2.smoother == "fixed-lag" and "hybrid" in backends_of(spec):
         raise SpecError("--smoother fixed-lag: the hybrid back end has its own smoother (GTSAM's HybridSmoother); run it without --smoother")
     if isinstance(spec.dataset, DatasetSpec):
@@ -243,6 +245,7 @@ def options_record(spec: RunSpec) -> dict:
         "backends": list(backends_of(spec)),
         "backend_options": {n: plain(backend_options(spec, n)) for n in backends_of(spec)},
         "isam2": plain(spec.isam2),
+        "noise": plain(spec.noise),
         "icp": plain(spec.icp),
         "seed": spec.seed,
     }

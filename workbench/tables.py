@@ -32,7 +32,7 @@ from scipy.spatial import cKDTree
 
 from workbench.backend.base import Backend
 from workbench.geometry import matrix_to_quat, rotation_angle_deg
-from workbench.layout import RunFolder
+from workbench.layout import COVARIANCE_COLUMN, DEPTH_COLUMNS, NETWORK_WEIGHT_COLUMN, SIGMA_COLUMNS, RunFolder
 from workbench.metrics import hypothesis_errors
 from workbench.records import POSE_COLUMNS, CameraIntrinsics, FrameErrors, FrameResult, ObjectModel
 
@@ -52,6 +52,10 @@ HYPOTHESIS_SCHEMA = {
     "rotation_error_deg": pl.Float64,
     "icp_fitness": pl.Float64,
     "icp_rmse_m": pl.Float64,
+    **{c: pl.Float64 for c in SIGMA_COLUMNS},
+    COVARIANCE_COLUMN: pl.List(pl.Float64),
+    NETWORK_WEIGHT_COLUMN: pl.Float64,
+    **{c: pl.Float64 for c in DEPTH_COLUMNS},
 }
 CHOICE_SCHEMA = {
     "backend": pl.String,
@@ -181,6 +185,7 @@ class RunTables:
                        else {"add_m": None, "adds_m": None, "add_s_m": None, "rotation_error_deg": None}),
                     "icp_fitness": icp[j].fitness if icp else None,
                     "icp_rmse_m": icp[j].inlier_rmse if icp else None,
+                    **uncertainty_row(h, j),
                 })  # fmt: skip
         choices = _online_choices(res)  # for the per-frame part; the full table is built from the back ends at the end
         for name, step in res.steps.items():
@@ -192,6 +197,19 @@ class RunTables:
                 "seconds": step.seconds,
             })  # fmt: skip
         return new, choices
+
+
+def uncertainty_row(h, j: int) -> dict:
+    """Hypothesis j's uncertainty columns (null where the front end gave none)."""
+    from workbench.uncertainty import camera_translation_sigmas
+
+    row: dict = {NETWORK_WEIGHT_COLUMN: None if h.network_weights is None else float(h.network_weights[j])}
+    row |= dict(zip(DEPTH_COLUMNS, [None] * 3 if h.depth_scores is None else map(float, h.depth_scores[j])))
+    if h.covariances is None:
+        return row | dict.fromkeys(SIGMA_COLUMNS) | {COVARIANCE_COLUMN: None}
+    c = h.covariances[j]
+    sig = [*np.sqrt(np.diag(c)[:3]), *camera_translation_sigmas(h.poses[j], c)]
+    return row | dict(zip(SIGMA_COLUMNS, map(float, sig))) | {COVARIANCE_COLUMN: c.ravel().tolist()}
 
 
 def final_choices(slam: Backend, chunk: int = 20_000) -> pl.DataFrame:

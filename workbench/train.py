@@ -29,6 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.frontends.mhpe.data import crop_batch
+
+
 @dataclass
 class TrainConfig:
     dataset: str = "synthetic"
@@ -112,22 +115,6 @@ def mesh_points(models, classes, seed: int, count: int = 512):
     return torch.tensor(np.stack(pts), dtype=torch.float32)
 
 
-def crop_batch(cache: dict, idx: np.ndarray, device, augment: np.random.Generator | None = None):
-    """Tensors of cached crops `idx`: rgb (R, 3, S, S) in [0, 1], depth (R, S, S) metres, box, size, cls, K, R, t."""
-    import torch
-
-    rgb = torch.from_numpy(cache["rgb"][idx]).permute(0, 3, 1, 2).float().div(255.0)
-    if augment is not None:  # lighting / white-balance jitter per crop
-        r = len(idx)
-        gain = torch.from_numpy(augment.uniform(0.75, 1.25, (r, 1, 1, 1)) * augment.uniform(0.92, 1.08, (r, 3, 1, 1))).float()
-        bias = torch.from_numpy(augment.uniform(-0.06, 0.06, (r, 1, 1, 1))).float()
-        rgb = (rgb * gain + bias).clamp(0, 1)
-    depth = torch.from_numpy(cache["depth_mm"][idx].astype(np.float32) / 1000.0)
-    rest = [torch.from_numpy(cache[k][idx]) for k in ("box", "size", "cls", "K", "R", "t")]
-    rest[2] = rest[2].long()
-    return [x.to(device) for x in [rgb, depth, *rest]]
-
-
 def threshold_for(dataset: str) -> float:
     """PoseCNN's 0.1 m AUC threshold, scaled to the dataset's objects (built-in scene: x5)."""
     from workbench.datasets.synthetic import SyntheticConfig
@@ -150,7 +137,7 @@ def held_out_scores(model, cache, points, sym_all, threshold, device, fast) -> d
         for i in range(0, len(cache["cls"]), 128):
             idx = np.arange(i, min(i + 128, len(cache["cls"])))
             rgb, depth, box, size, cls, K, R, t = crop_batch(cache, idx, device)
-            q, tr, logits = model.forward_crops(rgb, depth, box, size, cls, K)
+            q, tr, logits, _ = model.forward_crops(rgb, depth, box, size, cls, K)
             e = hypothesis_errors(q.float(), tr.float(), R, t, points[cls])
             es = hypothesis_errors(q.float(), tr.float(), R, t, points[cls], torch.ones(len(cls), dtype=torch.bool))
             add.append(e.cpu().numpy())
@@ -318,10 +305,10 @@ class Training:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.fast):
             if c.input == "crop":
                 rgb, depth, boxes, size, cls, K, R, t = crop_batch(self.data.cache, batch, self.device, rng)
-                q, tr, logits = self.model.forward_crops(rgb, depth, boxes, size, cls, K)
+                q, tr, logits, _ = self.model.forward_crops(rgb, depth, boxes, size, cls, K)
                 return q, tr, logits, cls, R, t, T.points[cls], T.symmetric[cls], len(cls)
             imgs, boxes, bidx, cls, K, R, t, pts, sy, depth = collate(batch, self.data.classes, T.points, T.symmetric, self.device)
-            q, tr, logits = self.model(imgs, boxes, bidx, cls, K, depth)
+            q, tr, logits, _ = self.model(imgs, boxes, bidx, cls, K, depth)
             return q, tr, logits, cls, R, t, pts, sy, len(imgs)
 
     def step(self, batch, rng: np.random.Generator) -> tuple[float, float | None, np.ndarray, int]:
@@ -454,11 +441,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--weight-temperature", type=float, default=d.weight_temperature, help="--weight-target soft: T (object diameters with --loss-scale diameter)")
     p.add_argument("--finetune-weights", default="", metavar="MODEL", help="train only MODEL's weight branch (its hypotheses stay exactly as they are)")
     p.add_argument("--real-frames", action="store_true", help="a YCB-Video root: train on its annotated frames instead of renders of its meshes")
+    p.add_argument("--uncertainty", default="", metavar="MODEL",
+                   help="add the uncertainty branch and the depth-checked weights to MODEL (its poses stay exactly as they are); "
+                        "renders --cache-views new views of seed --seed (not MODEL's) and --eval-views held-out ones")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.ckpt")
     p.add_argument("--export", type=Path, help="write the final weights-only fp16 model here (default OUT/model.pt)")
     a = p.parse_args(argv)
     cfg = TrainConfig(**{f.name: getattr(a, f.name) for f in fields(TrainConfig)})
     from workbench.frontends.mhpe.model import CheckpointError, PretrainedWeightsMissing
+
+    if a.uncertainty:
+        return _uncertainty_main(a, cfg)
 
     try:
         ckpt = train(cfg, resume=a.resume, export=a.export)
@@ -467,6 +460,24 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     model_file = a.export or Path(cfg.out) / "model.pt"
     print(f"wrote {ckpt} and {model_file} (use it with: python -m workbench.process DATASET --weights {model_file})")
+    return 0
+
+
+def _uncertainty_main(a, cfg: TrainConfig) -> int:
+    from workbench.frontends.mhpe.calibration import UncertaintyConfig, train_uncertainty
+    from workbench.frontends.mhpe.model import CheckpointError
+
+    import torch
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    try:
+        target = train_uncertainty(Path(a.uncertainty), cfg.dataset, Path(cfg.out), cfg.cache_views, cfg.eval_views, cfg.seed, cfg.eval_seed,
+                                   UncertaintyConfig(epochs=cfg.epochs, lr=cfg.lr, seed=cfg.seed), a.resume, True, a.export, cfg.render_workers)
+    except (CheckpointError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {target} (its held-out calibration: {Path(cfg.out) / 'calibration.json'})")
     return 0
 
 

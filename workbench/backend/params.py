@@ -8,9 +8,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from workbench.options import option, switch
+from workbench.options import option, sigma_pair, switch
 
 MAX_HYBRID_LEAVES = 1000
+OBSERVATION_NOISE = ("learned", "fixed")
 NULL_HELP = "max-mixture and hybrid: add a wide 'all hypotheses wrong' component"
 
 
@@ -27,6 +28,17 @@ class NoiseParams:
     rotation_sigma: float = 0.2
     translation_sigma_rel: float = 0.03
     prior_sigma: float = 1e-4
+    # Each hypothesis's own covariance where the front end gives one (an MHPE model with an
+    # uncertainty branch, ICP's registration, a hypotheses file's columns); "fixed": the sigmas above
+    # for every hypothesis, as before the models knew their uncertainty.
+    observation_noise: str = option("learned", "--observation-noise", choices=OBSERVATION_NOISE,
+                                    help="learned (default): each hypothesis's own covariance where the front end gives one, else the fixed one; "
+                                         "fixed: one covariance for every hypothesis (0.2 rad, 0.03 x the diameter)")
+    # The odometry's per-frame sigmas (rad, m), for every dataset format; None: the dataset's own
+    # (its reader's measured or calibrated default, summary.json says which)
+    odometry_sigmas: tuple[float, float] | None = option(None, "--odometry-sigmas", type=sigma_pair, metavar="RAD,M",
+                                                         help="the odometry's noise per frame the back ends assume, rotation (rad) and translation (m), "
+                                                              "for every dataset format; default: the dataset's own (summary.json odometry)")
 
 
 @dataclass

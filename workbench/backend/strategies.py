@@ -48,9 +48,25 @@ class GaussianStrategy:
         self.seed = seed
 
     def covariance(self, obj: str) -> np.ndarray:
+        """The fixed covariance (NoiseParams' sigmas, the translation scaled by the object's diameter)."""
         d = self.models[obj].diameter if obj in self.models else 1.0
         s = np.array([self.params.rotation_sigma] * 3 + [self.params.translation_sigma_rel * max(d, 1e-3)] * 3)
         return np.diag(s**2)
+
+    def covariances(self, hyps: PoseHypotheses) -> np.ndarray:
+        """(N, 6, 6): each hypothesis's own covariance (--observation-noise learned, where the front
+        end gave them), else the fixed one for all."""
+        if self.params.observation_noise == "learned" and hyps.covariances is not None:
+            return hyps.covariances
+        return np.broadcast_to(self.covariance(hyps.object), (hyps.n, 6, 6))
+
+    def measurement_covariance(self, hyps: PoseHypotheses, chosen: int | None) -> np.ndarray:
+        """The covariance of the factor on hypothesis `chosen` (None: the weighted mean pose, whose
+        covariance is the weighted mean of the components')."""
+        covs = self.covariances(hyps)
+        if chosen is not None:
+            return covs[chosen]
+        return np.einsum("n,nij->ij", hyps.weights_or_equal(), covs)
 
     def noise(self, obj: str) -> gtsam.noiseModel.Base:
         return gtsam.noiseModel.Gaussian.Covariance(self.covariance(obj))
@@ -64,14 +80,15 @@ class GaussianStrategy:
         return None if j is None else (hyps.poses[j], j)
 
     def mixture(self, hyps: PoseHypotheses) -> MaxMixture:
-        return MaxMixture(hyps.poses, self.covariance(hyps.object), hyps.weights)
+        return MaxMixture(hyps.poses, self.covariances(hyps), hyps.weights)
 
     def observation(self, kc: int, ko: int, hyps: PoseHypotheses, frame: Frame) -> Observation | None:
         m = self.measurement(hyps, frame)
         if m is None:
             return None
         z, chosen = m
-        factor = gtsam.BetweenFactorPose3(kc, ko, gtsam.Pose3(z), self.noise(hyps.object))
+        noise = gtsam.noiseModel.Gaussian.Covariance(np.ascontiguousarray(self.measurement_covariance(hyps, chosen)))
+        factor = gtsam.BetweenFactorPose3(kc, ko, gtsam.Pose3(z), noise)
         return Observation(factor, self.mixture(hyps), chosen)
 
     def initial_relative_pose(self, hyps: PoseHypotheses, frame: Frame) -> np.ndarray | None:
@@ -146,7 +163,7 @@ class MaxMixtureStrategy(GaussianStrategy):
     def mixture(self, hyps):
         return MaxMixture(
             hyps.poses,
-            self.covariance(hyps.object),
+            self.covariances(hyps),
             hyps.weights,
             null=self.null,
             null_measurement=average_poses(hyps.poses, hyps.weights) if self.null else None,

@@ -97,18 +97,6 @@ VISION_MSGS = {
 TF2_MSGS = {"tf2_msgs/msg/TFMessage": "geometry_msgs/TransformStamped[] transforms\n"}  # ROS 1 Noetic's store lacks it
 
 
-def _sigmas(text: str) -> tuple[float, float]:
-    import argparse
-
-    try:
-        r, t = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: give ROTATION,TRANSLATION (rad, m per frame), e.g. 0.01,0.01") from None
-    if not (np.isfinite(r) and np.isfinite(t) and r > 0 and t > 0):
-        raise argparse.ArgumentTypeError(f"{text!r}: both sigmas must be finite and > 0")
-    return r, t
-
-
 @dataclass
 class BagOptions(ObjectOptions):
     """The `bag` format's options (besides --models / --boxes): which topics and frames hold what."""
@@ -123,8 +111,7 @@ class BagOptions(ObjectOptions):
     hypotheses_topic: str | None = option(None, "--hypotheses-topic", help="bag: the vision_msgs/Detection3DArray topic of pose hypotheses (--frontend bag-hypotheses); default: the only one")
     sync_tolerance: float = option(DEFAULT_SYNC_TOLERANCE, "--sync-tolerance", low=0.0, high=10.0, bounds_text="0 to 10 seconds",
                                    help=f"bag: pair colour, depth, boxes and hypotheses whose stamps differ by at most this (s, default {DEFAULT_SYNC_TOLERANCE})")  # fmt: skip
-    odometry_sigmas: tuple[float, float] = option((0.01, 0.01), "--odometry-sigmas", type=_sigmas, metavar="RAD,M",
-                                                  help="bag: the odometry's noise per frame the back ends assume (default 0.01,0.01)")  # fmt: skip
+    odometry_sigmas: tuple[float, float] = (0.01, 0.01)  # the odometry's default noise per frame (rad, m); --odometry-sigmas overrides it for any format
     list_topics: bool = switch("--list-topics", help="bag: print its topics (type, count, what the reader makes of them) and exit")
 
 

@@ -227,3 +227,19 @@ def build_crop_cache(folder: Path, seed: int, views: int, crop_size: int, jitter
             for k in CROP_FIELDS:
                 arrays[k].append(z[k])
     return {k: np.concatenate(v) for k, v in arrays.items()}
+
+
+def crop_batch(cache: dict, idx: np.ndarray, device, augment: np.random.Generator | None = None):
+    """Tensors of cached crops `idx`: rgb (R, 3, S, S) in [0, 1], depth (R, S, S) metres, box, size, cls, K, R, t."""
+    import torch
+
+    rgb = torch.from_numpy(cache["rgb"][idx]).permute(0, 3, 1, 2).float().div(255.0)
+    if augment is not None:  # lighting / white-balance jitter per crop
+        r = len(idx)
+        gain = torch.from_numpy(augment.uniform(0.75, 1.25, (r, 1, 1, 1)) * augment.uniform(0.92, 1.08, (r, 3, 1, 1))).float()
+        bias = torch.from_numpy(augment.uniform(-0.06, 0.06, (r, 1, 1, 1))).float()
+        rgb = (rgb * gain + bias).clamp(0, 1)
+    depth = torch.from_numpy(cache["depth_mm"][idx].astype(np.float32) / 1000.0)
+    rest = [torch.from_numpy(cache[k][idx]) for k in ("box", "size", "cls", "K", "R", "t")]
+    rest[2] = rest[2].long()
+    return [x.to(device) for x in [rgb, depth, *rest]]

@@ -46,7 +46,7 @@ MAX_ROTATION_DEG = 1.0
 MAX_TRANSLATION_REL = 0.002  # of the fp32 hypothesis's distance from the camera
 TIMING_REPEATS = 5
 ONNX_OPSET = 17
-EXPORT_LAYOUT = "crops1"  # CropNetwork's inputs and outputs; change it when they change
+EXPORT_LAYOUT = "crops2"  # CropNetwork's inputs and outputs; change it when they change
 MAX_CACHED_FILES = 6  # one exported file per weights file; checkpoints of a training run add up
 # The versions tested (pyproject.toml): what the fallback note tells a person to install.
 ONNXRUNTIME_PIN = "onnxruntime==1.31.1"
@@ -175,7 +175,7 @@ def export_onnx(model, sha256: str, cache: Path) -> tuple[Path, bool]:
     k = len(c.classes)
     x = torch.zeros(2, 4 if c.depth else 3, c.crop_size, c.crop_size)
     geo = torch.zeros(2, 6 + k)
-    outputs = ["rot", "trans"] + (["weight"] if c.weight_branch else [])
+    outputs = ["rot", "trans"] + (["extras"] if c.weight_branch or c.uncertainty else [])
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
     os.close(fd)

@@ -42,7 +42,7 @@ class MHPEFrontend:
                  fast: bool = True, equal_weights: bool = False, engine: str = "auto", cache: Path | None = None):
         import torch
 
-        from workbench.frontends.mhpe.model import class_points_of, load_checkpoint
+        from workbench.frontends.mhpe.model import calibration_of, class_points_of, load_checkpoint
 
         if engine not in ENGINES:
             raise ValueError(f"unknown MHPE engine {engine!r}; choose from {', '.join(ENGINES)}")
@@ -60,6 +60,9 @@ class MHPEFrontend:
         self.class_points = class_points_of(state, self.model.config)  # the training meshes' points (newer files)
         self.offsets: dict[str, np.ndarray] = {}  # class -> T (trained frame <- dataset model frame), where they differ
         self.skipped_classes: dict[str, str] = {}  # class -> why its detections get no hypotheses
+        self.calibration = calibration_of(state)  # how the weights combine with the depth check (None: older files)
+        self.dataset_models: dict = {}  # class -> the dataset's ObjectModel (register_models): the depth check's points
+        self.depth_frames = [0, 0]  # frames with detections scored against their depth / without depth
         self.requested = engine if fast else "eager-fp32"
         self.cache = Path(cache) if cache is not None else None
         self.engine: str | None = None  # the mode in use, from the first frame with detections
@@ -90,6 +93,11 @@ class MHPEFrontend:
             "n_hypotheses": c.n_hypotheses,
             "classes": list(c.classes),
             "hypothesis_weights": "equal" if self.equal_weights else "learned",
+            "uncertainty": "learned" if c.uncertainty else None,  # per-hypothesis covariances from the model
+            "weight_calibration": self.calibration,
+            "depth_check": {"frames_scored": self.depth_frames[0], "frames_without_depth": self.depth_frames[1],
+                            "note": None if self.calibration is None or not self.depth_frames[1] else
+                            "frames without depth keep the network's weight (re-tempered on renders)"},
             "model_offsets": sorted(self.offsets),  # classes whose dataset model sits in another frame (registered)
             "skipped_classes": dict(self.skipped_classes),
             "engine": {
@@ -204,7 +212,7 @@ class MHPEFrontend:
                         if bf16 and m.config.input == "image":  # crop models convert their crops instead
                             img = img.contiguous(memory_format=torch.channels_last)
                         out = m(img, boxes, bidx, cls, K, depth)
-                return self._hypotheses(dets, *out)
+                return self._hypotheses(frame, dets, *out)
         finally:
             torch.set_num_threads(threads)
 
@@ -291,19 +299,37 @@ class MHPEFrontend:
         K = torch.tensor([[self.K.fx, self.K.fy, self.K.cx, self.K.cy]] * len(dets), dtype=torch.float32, device=self.device)
         return img, boxes, bidx, cls, K, depth
 
-    def _hypotheses(self, dets: list, q, t, logits) -> list[PoseHypotheses]:
+    def _hypotheses(self, frame: Frame, dets: list, q, t, logits, sigmas=None) -> list[PoseHypotheses]:
+        from workbench.uncertainty import combine_weights, depth_consistency, pose_covariance
+
         torch = self.torch
         q, t = q.double().cpu().numpy(), t.double().cpu().numpy()
         q /= np.linalg.norm(q, axis=-1, keepdims=True)  # bf16 rounding
+        sig = None if sigmas is None else sigmas.double().cpu().numpy()
         w = None
         if not self.equal_weights and logits is not None:
             w = torch.softmax(logits.float(), dim=1).double().cpu().numpy().clip(MIN_WEIGHT, None)
+        scored = frame.depth is not None and self.calibration is not None and w is not None
+        self.depth_frames[0 if scored else 1] += 1
         out = []
         for i, d in enumerate(dets):
             poses = np.stack([make_pose(quat_to_matrix(q[i, j]), t[i, j]) for j in range(q.shape[1])])
-            if d.object in self.offsets:  # the network's pose is of its training mesh's frame
-                poses = poses @ self.offsets[d.object]
-            out.append(PoseHypotheses(d.object, poses, None if w is None else w[i]))
+            off = self.offsets.get(d.object)
+            if off is not None:  # the network's pose is of its training mesh's frame
+                poses = poses @ off
+            covs = None
+            if sig is not None:
+                covs = np.stack([pose_covariance(poses[j], sig[i, j], None if off is None else off[:3, :3]) for j in range(len(poses))])
+            weights, depth = None if w is None else w[i], None
+            if weights is not None and self.calibration is not None:
+                model = self.dataset_models.get(d.object)
+                if scored and model is not None:
+                    depth = depth_consistency(model.points, poses, frame.depth, (self.K.fx, self.K.fy, self.K.cx, self.K.cy), model.diameter)
+                    weights = combine_weights(w[i], depth, self.calibration["weights"])
+                else:
+                    weights = combine_weights(w[i], None, self.calibration["weights_without_depth"])
+                weights = weights.clip(MIN_WEIGHT, None)
+            out.append(PoseHypotheses(d.object, poses, weights, covs, None if w is None else w[i], depth))
         return out
 
 
@@ -330,6 +356,7 @@ def register_models(fe: MHPEFrontend, models: dict) -> None:
     are YCB-Video's, re-centred); a model that fits none is another object, and is skipped."""
     from workbench.objects import model_offset, sample_points
 
+    fe.dataset_models = dict(models)
     if fe.class_points is None:
         return
     diam = dict(zip(fe.classes, fe.model.config.diameters))

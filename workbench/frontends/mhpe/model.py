@@ -21,6 +21,10 @@ Beyond the paper, as options:
 - `weight_branch=True`: a third branch gives N logits per object; softmax = each hypothesis's
   weight (the paper's future work). It reads the shared features detached, so its
   cross-entropy loss sends no gradient into the pose branches or the trunk.
+- `uncertainty=True`: a fourth branch, also on the detached features, gives six sigmas per
+  hypothesis (rotation in its object frame, rad; translation in the camera frame, in object
+  diameters; see `workbench.uncertainty`), trained by the Gaussian NLL of the winner's error
+  (`python -m workbench.train --uncertainty`).
 
 Translation decoding is scale-free: the projected centre as an offset from the box centre in
 box units, and the depth as a log-factor on z_ref = f * diameter / box size (RGB) or as an
@@ -30,6 +34,7 @@ normalised geometry and the class (one-hot).
 
 from __future__ import annotations
 
+import math
 import pickle
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -46,6 +51,10 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 TRUNKS = ("resnet34", "resnet18")
 CROP_CONTEXT = 1.2  # crop side = this x the box's longer side
+# The uncertainty branch's sigmas, bounded (a sigmoid between log bounds): rotation rad,
+# translation in object diameters. The bounds span a perfect pose to one that says nothing.
+LOG_SIGMA_ROTATION = (math.log(0.003), math.log(3.0))
+LOG_SIGMA_TRANSLATION = (math.log(0.002), math.log(3.0))
 CHECKPOINT_FORMAT = "workbench-mhpe-2"
 WEIGHTS_FORMAT = "workbench-mhpe-weights-2"
 
@@ -63,6 +72,7 @@ class MHPEConfig:
     depth: bool = False
     allocentric: bool = False
     weight_branch: bool = False
+    uncertainty: bool = False  # a fourth branch: six sigmas per hypothesis (workbench.uncertainty's frame)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -177,6 +187,7 @@ class MHPENet(nn.Module):
         self.rot = _mlp(512, 4 * n)
         self.trans = _mlp(512, 3 * n)
         self.weight = _mlp(512, n) if config.weight_branch else None
+        self.uncertainty = _mlp(512, 6 * n) if config.uncertainty else None
         # The translation branch starts at the prior (box centre, reference depth): zero last layer.
         nn.init.zeros_(self.trans[-1].weight)
         nn.init.zeros_(self.trans[-1].bias)
@@ -253,17 +264,36 @@ class MHPENet(nn.Module):
 
     def network(self, feat, geo):
         """The MLPs on the trunk's flattened features: raw rotation (R, 4N), translation (R, 3N)
-        and weight (R, N, or None) outputs, before decoding."""
+        and the per-hypothesis extras (R, N weight logits then 6N uncertainty outputs, those the
+        model has; None without either), before decoding."""
         h = self.shared(torch.cat([feat, geo.to(feat.dtype)], dim=1))
-        return self.rot(h), self.trans(h), self.weight(h.detach()) if self.weight is not None else None
+        return self.rot(h), self.trans(h), self.extras(h)
+
+    def extras(self, h):
+        """The weight and uncertainty branches on the shared features h (R, 512), detached: no
+        gradient of theirs reaches the poses."""
+        parts = [b(h.detach()) for b in (self.weight, self.uncertainty) if b is not None]
+        return torch.cat(parts, dim=1) if parts else None
+
+    def sigmas(self, raw, class_index):
+        """Raw uncertainty outputs (R, 6N) -> sigmas (R, N, 6): rotation rad, translation metres."""
+        u = torch.sigmoid(raw.float().view(len(raw), self.config.n_hypotheses, 6))
+        lo = torch.tensor([LOG_SIGMA_ROTATION[0]] * 3 + [LOG_SIGMA_TRANSLATION[0]] * 3, device=u.device)
+        hi = torch.tensor([LOG_SIGMA_ROTATION[1]] * 3 + [LOG_SIGMA_TRANSLATION[1]] * 3, device=u.device)
+        s = torch.exp(lo + (hi - lo) * u)
+        scale = torch.ones(len(raw), 1, 6, device=u.device)
+        scale[:, :, 3:] = self.diameters[class_index][:, None, None]
+        return s * scale
 
     def head(self, feat, boxes, size, class_index, K, z_box):
         return self.decode(*self.network(feat, self.geometry(boxes, size, class_index, K)), boxes, class_index, K, z_box)
 
-    def decode(self, rot, trans, weight, boxes, class_index, K, z_box):
-        """Raw outputs -> unit quaternions (R, N, 4), camera-frame translations (R, N, 3) and
-        weight logits (R, N) or None."""
+    def decode(self, rot, trans, extras, boxes, class_index, K, z_box):
+        """Raw outputs -> unit quaternions (R, N, 4), camera-frame translations (R, N, 3), weight
+        logits (R, N) or None, and sigmas (R, N, 6) or None (`sigmas`)."""
         n = self.config.n_hypotheses
+        weight = extras[:, :n] if self.weight is not None else None
+        unc = extras[:, (n if self.weight is not None else 0) :] if self.uncertainty is not None else None
         wh = (boxes[:, 2:] - boxes[:, :2]).clamp(min=1.0)
         centre = (boxes[:, :2] + boxes[:, 2:]) / 2
         q = rot.float().view(-1, n, 4)
@@ -285,7 +315,8 @@ class MHPENet(nn.Module):
             q = quat_multiply(ray_quaternion(ray)[:, None].expand_as(q), q)
             q = q * torch.where(q[..., :1] < 0, -1.0, 1.0)  # same rotation, w >= 0
         logits = weight.float() if weight is not None else None
-        return q, torch.stack([x, y, z], dim=-1), logits
+        sig = self.sigmas(unc, class_index) if unc is not None else None
+        return q, torch.stack([x, y, z], dim=-1), logits, sig
 
 
 def ray_quaternion(ray: torch.Tensor) -> torch.Tensor:
@@ -348,15 +379,34 @@ def save_checkpoint(path: Path, model: MHPENet, optimizer=None, scheduler=None, 
     }, path)  # fmt: skip
 
 
-def export_weights(path: Path, model: MHPENet, provenance: dict, dtype: torch.dtype = torch.float16, class_points: torch.Tensor | None = None) -> None:
+def export_weights(path: Path, model: MHPENet, provenance: dict, dtype: torch.dtype = torch.float16, class_points: torch.Tensor | None = None,
+                   calibration: dict | None = None) -> None:
     """The model alone (no optimiser state), floating tensors in `dtype`: what ships. `class_points`
     (K, P, 3) metres: points of each class's training mesh, so a dataset whose models sit in
-    another frame can be registered onto them (workbench.objects.model_offset)."""
+    another frame can be registered onto them (workbench.objects.model_offset). `calibration`:
+    how its weights combine with the depth image (workbench.frontends.mhpe.calibration)."""
     state = {k: (v.to(dtype) if v.is_floating_point() and k not in ("diameters",) else v) for k, v in model.state_dict().items()}
     out = {"format": WEIGHTS_FORMAT, "model_config": model.config.to_dict(), "model": state, "provenance": provenance}
     if class_points is not None:
         out["class_points"] = class_points.float()
+    if calibration is not None:
+        out["calibration"] = calibration
     _atomic_save(out, path)
+
+
+def calibration_of(state: dict) -> dict[str, dict[str, float]] | None:
+    """A weights file's weight combination ({"weights": {...}, "weights_without_depth": {...}},
+    each coefficient a finite number), or None (older files, or one that fails the check)."""
+    cal = state.get("calibration")
+    if not isinstance(cal, dict):
+        return None
+    out = {}
+    for key, need in (("weights", ("network", "agree", "violate")), ("weights_without_depth", ("network",))):
+        c = cal.get(key)
+        if not isinstance(c, dict) or not all(isinstance(c.get(k), float) and math.isfinite(c[k]) and abs(c[k]) < 1e3 for k in need):
+            return None
+        out[key] = {k: float(c[k]) for k in need}
+    return out
 
 
 def class_points_of(state: dict, config: MHPEConfig) -> dict[str, object] | None:

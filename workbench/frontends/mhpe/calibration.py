@@ -1,0 +1,267 @@
+"""`python -m workbench.train --uncertainty MODEL`: teach a trained MHPE model its own uncertainty.
+
+The pose branches, the trunk and the weight branch stay exactly as they are (frozen); what is
+added, all fitted on renders the pose network never saw (a crop cache of another seed):
+1. the uncertainty branch (six sigmas per hypothesis, `workbench.uncertainty`'s frame), trained
+   by the Gaussian negative log-likelihood of the winner's error (the hypothesis nearest the
+   truth by ADD, ADD-S for the symmetric classes; its error to the nearest symmetric equivalent);
+2. the weight combination: the network's weight and the depth image's agreement / free-space
+   violation (`depth_consistency`, scored on the crop's depth) combined by a conditional-logit
+   fit of which hypothesis is best (`fit_weight_combination`), and the network's weight alone
+   re-tempered for frames without depth.
+Everything is frozen before the head, so the network runs once over the crops: its shared
+features, hypotheses and depth scores are kept in OUT/features-*.npz (a --resume reads them back),
+and the head then trains in seconds an epoch. OUT/last.ckpt after every epoch, as `train` does.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from workbench.geometry import make_pose
+from workbench.uncertainty import DepthCheck, depth_consistency, error_vector, fit_weight_combination, masked_axes
+
+
+@dataclass
+class CropSet:
+    """One crop cache run through the frozen network, with its truth and depth scores."""
+
+    h: np.ndarray  # (S, 512) shared features
+    poses: np.ndarray  # (S, N, 4, 4) hypotheses, camera frame
+    weights: np.ndarray  # (S, N) the network's softmax weights
+    depth: np.ndarray  # (S, N, 3) agree / hidden / violate fractions on the crop's depth
+    cls: np.ndarray  # (S,)
+    best: np.ndarray  # (S,) the hypothesis nearest the truth (ADD, ADD-S for symmetric classes)
+    errors: np.ndarray  # (S, 6) the best one's error vector
+    masked: np.ndarray  # (S, 6) bool: components not learned (rotation about a continuous axis)
+    best_error_m: np.ndarray  # (S,) its ADD(-S)
+
+    def save(self, path: Path) -> None:
+        tmp = path.with_name(path.stem + ".tmp.npz")
+        np.savez(tmp, **self.__dict__)
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path: Path) -> "CropSet":
+        with np.load(path) as z:
+            return cls(**{k: z[k] for k in cls.__dataclass_fields__})
+
+
+def run_frozen(model, cache: dict, models: dict, classes: list[str], progress: bool, batch: int = 128) -> CropSet:
+    """The frozen network over every crop of `cache`: features, hypotheses, weights, depth scores."""
+    import torch
+    from tqdm import tqdm
+
+    from workbench.frontends.mhpe.model import crop_boxes
+    from workbench.frontends.mhpe.data import crop_batch
+    from workbench.metrics import adds_error, add_error
+
+    model.eval()
+    n = model.config.n_hypotheses
+    S = len(cache["cls"])
+    parts: dict[str, list] = {k: [] for k in ("h", "poses", "weights", "depth", "best", "errors", "masked", "best_error_m")}
+    check = DepthCheck()
+    bar = tqdm(total=S, desc="frozen network over the crops", unit="crop", disable=not progress, dynamic_ncols=True, mininterval=5)
+    for i in range(0, S, batch):
+        idx = np.arange(i, min(i + batch, S))
+        rgb, depth, box, size, cls, K, R, t = crop_batch(cache, idx, "cpu")
+        with torch.inference_mode():
+            x, z_box = model.crop_input(rgb, depth, cls)
+            feat = model.trunk(x).flatten(1)
+            h = model.shared(torch.cat([feat, model.geometry(box, size, cls, K)], dim=1))
+            q, tr, logits, _ = model.decode(model.rot(h), model.trans(h), model.extras(h), box, cls, K, z_box)
+            w = torch.softmax(logits, dim=1) if logits is not None else torch.full((len(idx), n), 1.0 / n)
+            crop = crop_boxes(box)
+        q, tr = q.double().numpy(), tr.double().numpy()
+        from workbench.geometry import quat_to_matrix
+
+        for r in range(len(idx)):
+            name = classes[int(cls[r])]
+            m = models[name]
+            poses = np.stack([make_pose(quat_to_matrix(q[r, j]), tr[r, j]) for j in range(n)])
+            T_gt = make_pose(R[r].double().numpy(), t[r].double().numpy())
+            errs = [adds_error(T, T_gt, m.points) if m.symmetry.adds else add_error(T, T_gt, m.points) for T in poses]
+            b = int(np.argmin(errs))
+            x0, y0, x1, _ = crop[r].tolist()
+            side = max(x1 - x0, 1e-6)
+            scale = depth.shape[-1] / side
+            ds = depth_consistency(m.points, poses, depth[r].numpy().astype(np.float64), tuple(K[r].tolist()), m.diameter, check, (x0, y0, scale))
+            parts["poses"].append(poses)
+            parts["depth"].append(ds)
+            parts["best"].append(b)
+            parts["errors"].append(error_vector(poses[b], T_gt, m.symmetry))
+            parts["masked"].append(np.concatenate([masked_axes(m.symmetry), np.zeros(3, bool)]))
+            parts["best_error_m"].append(errs[b])
+        parts["h"].append(h.float().numpy())
+        parts["weights"].append(w.double().numpy())
+        bar.update(len(idx))
+    bar.close()
+    out = {k: (np.concatenate(v) if k in ("h", "weights") else np.stack(v) if k != "best" else np.array(v)) for k, v in parts.items()}
+    return CropSet(cls=np.asarray(cache["cls"]).astype(np.int64), **out)
+
+
+def nll(sig, errors, masked):
+    """Gaussian negative log-likelihood (per set, constants dropped) of errors (S, 6) under
+    sigmas (S, 6), the masked components left out."""
+    import torch
+
+    z = (errors / sig) ** 2
+    terms = torch.log(sig) + 0.5 * z
+    return torch.where(masked, torch.zeros_like(terms), terms).sum(dim=1).mean()
+
+
+def head_sigmas(model, h, cls, best):
+    """The uncertainty branch's sigmas (S, 6) of each set's best hypothesis from features h."""
+    import torch
+
+    sig = model.sigmas(model.uncertainty(h), cls)
+    return sig[torch.arange(len(best)), best]
+
+
+@dataclass
+class UncertaintyConfig:
+    epochs: int = 60
+    batch: int = 256
+    lr: float = 1e-3
+    seed: int = 0
+
+
+def train_head(model, train: CropSet, held: CropSet, cfg: UncertaintyConfig, out: Path, resume: bool, progress: bool) -> list[dict]:
+    """The uncertainty branch by the NLL of the best hypothesis's error; OUT/last.ckpt every epoch."""
+    import torch
+
+    from workbench.frontends.mhpe.model import load_checkpoint, save_checkpoint
+
+    torch.manual_seed(cfg.seed)
+    ckpt = out / "last.ckpt"
+    history: list[dict] = []
+    start = 0
+    opt = torch.optim.Adam(model.uncertainty.parameters(), lr=cfg.lr)
+    if resume and ckpt.is_file():
+        saved, state = load_checkpoint(ckpt)
+        model.load_state_dict(saved.state_dict())
+        opt.load_state_dict(state["optimizer"])
+        start, history = state["epoch"], state["train_config"].get("history", [])
+    tensors = [torch.from_numpy(a) for a in (train.h, train.cls, train.best, train.errors.astype(np.float32), train.masked)]
+    held_t = [torch.from_numpy(a) for a in (held.h, held.cls, held.best, held.errors.astype(np.float32), held.masked)]
+    rng = np.random.default_rng([cfg.seed, 31])
+    for epoch in range(start, cfg.epochs):
+        t0 = time.perf_counter()
+        order = rng.permutation(len(train.cls))
+        losses = []
+        model.uncertainty.train()
+        for i in range(0, len(order), cfg.batch):
+            b = torch.from_numpy(order[i : i + cfg.batch])
+            h, c, best, e, m = (x[b] for x in tensors)
+            loss = nll(head_sigmas(model, h, c, best), e, m)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+        model.uncertainty.eval()
+        with torch.no_grad():
+            h, c, best, e, m = held_t
+            held_loss = nll(head_sigmas(model, h, c, best), e, m).item()
+        history.append({"epoch": epoch + 1, "nll": float(np.mean(losses)), "held_out_nll": held_loss, "seconds": time.perf_counter() - t0})
+        save_checkpoint(ckpt, model, opt, None, epoch + 1, {"uncertainty": cfg.__dict__, "history": history})
+        if progress and (epoch + 1) % 10 == 0 or epoch + 1 == cfg.epochs:
+            print(f"uncertainty epoch {epoch + 1}/{cfg.epochs}: NLL {history[-1]['nll']:.3f}, held-out {held_loss:.3f}", flush=True)
+    return history
+
+
+def predicted_sigmas(model, s: CropSet) -> np.ndarray:
+    """(S, N, 6) sigmas of every hypothesis of a crop set."""
+    import torch
+
+    with torch.no_grad():
+        return model.sigmas(model.uncertainty(torch.from_numpy(s.h)), torch.from_numpy(s.cls)).double().numpy()
+
+
+def calibration_report(model, held: CropSet, coef: dict, coef_rgb: dict, fixed_sigmas: np.ndarray) -> dict:
+    """Held-out renders: the weights as a forecast of the best and the sigmas' coverage, beside
+    the network's raw weights and the fixed covariance."""
+    from workbench.uncertainty import combine_weights, coverage, reliability
+
+    sig = predicted_sigmas(model, held)[np.arange(len(held.best)), held.best]
+    sig = np.where(held.masked, 1.0, sig)
+    return {
+        "crops": int(len(held.best)),
+        "weights_network": reliability(held.weights, held.best),
+        "weights_combined": reliability(combine_weights(held.weights, held.depth, coef), held.best),
+        "weights_without_depth": reliability(combine_weights(held.weights, None, coef_rgb), held.best),
+        "coverage_learned": coverage(held.errors, sig, held.masked),
+        "coverage_fixed": coverage(held.errors, fixed_sigmas[held.cls], held.masked),
+    }
+
+
+def train_uncertainty(base: Path, dataset: str, out: Path, views: int, eval_views: int, seed: int, eval_seed: int, cfg: UncertaintyConfig,
+                      resume: bool, progress: bool, export: Path | None, render_workers: int = 1) -> Path:
+    """The whole `--uncertainty` run; returns the weights file written."""
+    import torch
+
+    from workbench.backend.params import NoiseParams
+    from workbench.frontends.mhpe.data import build_crop_cache
+    from workbench.frontends.mhpe.model import MHPENet, export_weights, load_checkpoint, read_model_file
+
+    out.mkdir(parents=True, exist_ok=True)
+    frozen, state = load_checkpoint(base)
+    classes = frozen.config.classes
+    models = _class_models(dataset, classes)
+    config = frozen.config.__class__(**{**frozen.config.to_dict(), "uncertainty": True})
+    model = MHPENet(config)
+    missing = model.load_state_dict(frozen.state_dict(), strict=False)
+    if any(not k.startswith("uncertainty.") for k in missing.missing_keys):
+        raise ValueError(f"{base}: weights do not fit the model with an uncertainty branch ({missing.missing_keys[:3]})")
+    model.eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    for p in model.uncertainty.parameters():
+        p.requires_grad_(True)
+    meshes = None if dataset == "synthetic" else Path(dataset)
+    crop = config.crop_size
+    sets = {}
+    for name, s, v, jitter in (("train", seed, views, 0.05), ("heldout", eval_seed, eval_views, 0.0)):
+        path = out / f"features-{name}-seed{s}.npz"
+        if path.is_file():
+            sets[name] = CropSet.load(path)
+            continue
+        cache = build_crop_cache(out / "cache" / f"{name}-seed{s}", s, v, crop, jitter, render_workers, progress, meshes)
+        sets[name] = run_frozen(model, cache, models, classes, progress)
+        sets[name].save(path)
+    history = train_head(model, sets["train"], sets["heldout"], cfg, out, resume, progress)
+    # weights: fitted on the training crops, reported on the held-out ones
+    tr = sets["train"]
+    coef = fit_weight_combination(tr.weights, tr.depth, tr.best)
+    coef_rgb = fit_weight_combination(tr.weights, None, tr.best)
+    noise = NoiseParams()
+    fixed = np.array([[noise.rotation_sigma] * 3 + [noise.translation_sigma_rel * d] * 3 for d in config.diameters])
+    report = calibration_report(model, sets["heldout"], coef, coef_rgb, fixed)
+    (out / "calibration.json").write_text(json.dumps({"coefficients": coef, "coefficients_without_depth": coef_rgb, "held_out": report}, indent=2))
+    provenance = dict(read_model_file(base).get("provenance", {}))
+    provenance["uncertainty"] = {"base": base.name, "dataset": dataset, "views": views, "seed": seed, "eval_seed": eval_seed, "eval_views": eval_views,
+                                 "history": history, "held_out": {k: v for k, v in report.items()}}
+    target = export or out / "model.pt"
+    pts = state.get("class_points")
+    export_weights(target, model, provenance, class_points=pts if isinstance(pts, torch.Tensor) else None,
+                   calibration={"weights": coef, "weights_without_depth": coef_rgb})
+    return target
+
+
+def _class_models(dataset: str, classes: list[str]) -> dict:
+    """The models of the classes (points, diameters, symmetry) the crops were rendered from."""
+    if dataset == "synthetic":
+        from workbench.frontends.mhpe.data import RandomScenes
+
+        return RandomScenes(0).models
+    from workbench.datasets.user_objects import load_model_set
+
+    _, models = load_model_set(Path(dataset))
+    missing = [c for c in classes if c not in models]
+    if missing:
+        raise ValueError(f"{dataset}: no models for the network's classes {missing[:3]}")
+    return models
