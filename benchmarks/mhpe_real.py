@@ -30,7 +30,6 @@ from benchmarks.backends import machine  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "ycbv"
 OUT = ROOT / "benchmarks" / "out" / "mhpe_real"
-WEIGHT_BINS = (0.0, 0.1, 0.2, 0.3, 0.5, 0.7, 1.0001)
 
 
 def run_video(video: str, weights: Path | None, icp: bool, out: Path) -> Path:
@@ -58,26 +57,6 @@ def pooled(folders: list[Path], dest: Path) -> Path:
     pl.concat(hyp, how="diagonal_relaxed").write_parquet(dest / "hypotheses.parquet")
     pl.concat(ann, how="diagonal_relaxed").write_parquet(dest / "annotations.parquet")
     return dest
-
-
-def calibration(folder: Path) -> dict:
-    """How often the top-weight hypothesis is the best one (by ADD(-S)), and a reliability table:
-    per weight bin, how often a hypothesis with that weight was the winner."""
-    from workbench.objects import symmetry_for
-
-    h = pl.read_parquet(folder / "hypotheses.parquet").drop_nulls("add_m")
-    sym = pl.col("object").map_elements(lambda o: symmetry_for(o).adds, return_dtype=pl.Boolean)
-    h = h.with_columns(pl.when(sym).then(pl.col("adds_m")).otherwise(pl.col("add_m")).alias("e"))
-    best = h.group_by("frame", "object").agg(pl.col("hypothesis").sort_by("e").first().alias("best"), pl.col("hypothesis").sort_by("weight", descending=True).first().alias("top"))
-    h = h.join(best, on=["frame", "object"]).with_columns((pl.col("hypothesis") == pl.col("best")).alias("won"))
-    n = int(h["hypothesis"].max()) + 1
-    table = []
-    w, won = h["weight"].to_numpy(), h["won"].to_numpy()
-    for lo, hi in zip(WEIGHT_BINS[:-1], WEIGHT_BINS[1:]):
-        m = (w >= lo) & (w < hi)
-        table.append({"weight_bin": f"{lo:.1f}-{min(hi, 1.0):.1f}", "hypotheses": int(m.sum()), "mean_weight": float(w[m].mean()) if m.any() else None,
-                      "won": float(won[m].mean()) if m.any() else None})  # fmt: skip
-    return {"top_weight_is_best": float((best["best"] == best["top"]).mean()), "chance": 1.0 / n, "objects": best.height, "reliability": table}
 
 
 def frontend_speed(weights: Path | None, video: str = "0050", frame: int = 0, repeats: int = 15) -> dict:
@@ -111,13 +90,17 @@ def frontend_speed(weights: Path | None, video: str = "0050", frame: int = 0, re
 
 
 def main() -> int:
-    from workbench.evaluate import evaluate
+    from workbench.datasets.user_objects import load_model_set
+    from workbench.evaluate import calibration, evaluate, print_calibration
+
+    _, models = load_model_set(DATA)
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--weights", type=Path, help="default: the shipped YCB-Video model")
     ap.add_argument("--videos", nargs="+", default=["0000", "0002", "0050"])
     ap.add_argument("--icp", action="store_true", help="also score the hypotheses refined by ICP on the real depth")
     ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--no-speed", action="store_true", help="skip the front end's timing")
     a = ap.parse_args()
     print(machine())
     report = {"machine": machine(), "weights": str(a.weights or "shipped"), "videos": a.videos}
@@ -129,18 +112,24 @@ def main() -> int:
                        "first_branch_add_auc": r["first_branch"]["add_auc"]["All"], "branch_wins": r["branch_wins"],
                        "symmetric_classes_for_add_s": r["symmetric_classes_for_add_s"],
                        "per_video": {v: evaluate(f, threshold=0.1)["add_auc"]["All"] for v, f in zip(a.videos, runs)}}  # fmt: skip
-        report[key]["calibration"] = calibration(a.out / f"pooled-{key}")
+        pool = a.out / f"pooled-{key}"
+        r["calibration"] = calibration(pl.read_parquet(pool / "hypotheses.parquet"), pl.read_parquet(pool / "annotations.parquet"), 0.1, models)
+        report[key]["calibration"] = r["calibration"]
         print(f"\n{key}: {r['objects']} objects on {len(a.videos)} videos, best of {r['n_hypotheses']} (threshold 0.1 m)")
         print(f"{'class':<24}{'ADD':>8}{'ADD-S':>8}{'ADD(-S)':>9}")
         for c in r["add_auc"]:
             print(f"{c:<24}{r['add_auc'][c]:>8.1f}{r['adds_auc'][c]:>8.1f}{r['add_s_auc'][c]:>9.1f}")
-        cal = report[key]["calibration"]
-        print(f"top-weight hypothesis is the best one: {100 * cal['top_weight_is_best']:.1f} % (chance {100 * cal['chance']:.0f} %)")
-        for row in cal["reliability"]:
-            won = "-" if row["won"] is None else f"{100 * row['won']:.0f} %"
-            print(f"  weight {row['weight_bin']}: {row['hypotheses']} hypotheses, won {won}")
-    report["speed"] = frontend_speed(a.weights)
-    print("front end on a real frame:", report["speed"])
+        print_calibration(r["calibration"])
+        print("reliability of the weights (bin: hypotheses, mean weight, how often the best):")
+        for row in r["calibration"]["weights"]["table"]:
+            print(f"  {row['bin']}: {row['count']:>5}  {row['mean_weight']:.3f}  {100 * row['best_rate']:.1f} %")
+        cal_t = r["calibration"]["top_weight_auc"]
+        print(f"{'class':<24}{'top ADD':>9}{'best ADD':>9}{'top ADD(-S)':>12}{'best ADD(-S)':>13}")
+        for c in cal_t["add"]:
+            print(f"{c:<24}{cal_t['add'][c]:>9.1f}{cal_t['best_of_n_add'][c]:>9.1f}{cal_t['add_s'][c]:>12.1f}{cal_t['best_of_n_add_s'][c]:>13.1f}")
+    if not a.no_speed:
+        report["speed"] = frontend_speed(a.weights)
+        print("front end on a real frame:", report["speed"])
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "report.json").write_text(json.dumps(report, indent=2))
     print(f"wrote {a.out / 'report.json'}")

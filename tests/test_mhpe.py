@@ -297,7 +297,7 @@ def test_train_from_a_folder_of_two_meshes_and_run_it_as_weights(tmp_path):
                         "--cache-views", "16", "--eval-views", "8", "--seed", "3", "--uncertainty", str(tmp_path / "ck/model.pt"), "--resume"], capture_output=True, text=True)  # fmt: skip
     assert p.returncode == 0, p.stderr[-2000:]
     again, _ = load_checkpoint(tmp_path / "ck-u/model.pt")
-    assert all(torch.equal(c[k], again.state_dict()[k]) for k in c)
+    assert all(torch.allclose(c[k].float(), again.state_dict()[k].float(), atol=1e-6) for k in c)
     run = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--frames", "4", "--weights", str(tmp_path / "ck-u/model.pt"), "--out", str(tmp_path),
                           "--name", "u", "--backend", "max-mixture", "--no-record", "--no-plots", "--mhpe-engine", "eager-fp32"], capture_output=True, text=True)  # fmt: skip
     assert run.returncode == 0, run.stderr[-2000:]

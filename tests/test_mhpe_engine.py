@@ -54,6 +54,9 @@ def test_the_tolerance_tells_a_rounding_from_another_pose():
     assert not agrees(hypothesis_difference(ref, [PoseHypotheses("can", base)]))  # not the same objects
 
 
+SESSION_ROUNDING_DEG, SESSION_ROUNDING_REL = 1e-3, 1e-6  # far below the engine tolerance (1 deg, 0.2 %), far above float rounding
+
+
 def test_onnxruntime_gives_fp32s_hypotheses_and_exports_once(scene, tmp_path):
     ds, frames = scene
     ref = MHPEFrontend(SHIPPED_WEIGHTS, ds.intrinsics, engine="eager-fp32", cache=tmp_path)
@@ -73,7 +76,9 @@ def test_onnxruntime_gives_fp32s_hypotheses_and_exports_once(scene, tmp_path):
 
     again = MHPEFrontend(SHIPPED_WEIGHTS, ds.intrinsics, engine="onnxruntime", cache=tmp_path)
     d = hypothesis_difference(ort(frames[0]), again(frames[0]))
-    assert d["rotation_deg"] == 0.0 and d["translation_m"] == 0.0  # the same file, the same numbers
+    # the same file, the same numbers up to float rounding: an engine's threads and kernels may round
+    # differently from one session to the next (1.7e-6 deg seen on a CPU without AMX)
+    assert d["rotation_deg"] < SESSION_ROUNDING_DEG and d["translation_rel"] < SESSION_ROUNDING_REL, d
     assert again.describe()["engine"]["onnx"]["exported_now"] is False and path.stat().st_mtime_ns == stamp
     assert sorted(tmp_path.iterdir()) == [path]  # no temporary file left beside it
 

@@ -64,6 +64,11 @@ def trajectory(name: str) -> str:
     return f"{root(name)}/trajectory"
 
 
+def uncertainty(entity: str) -> str:
+    """The 1-sigma ellipsoid of a hypothesis's position, drawn under its pose entity."""
+    return f"{entity}/uncertainty"
+
+
 def hypotheses(backend: str) -> str:
     """Parent of `<obj>/<j>`: the hypotheses placed by the back end's camera estimate."""
     return f"{camera(backend)}/hypotheses"

@@ -274,7 +274,62 @@ def evaluate(folder: Path, threshold: float | None = None, dataset: str | None =
     result["first_branch"] = result["per_branch"]["0"]
     winners = errs.drop_nulls("add_m").sort("add_m").group_by("frame", "object").first()["hypothesis"].value_counts().sort("hypothesis")
     result["branch_wins"] = {str(int(h)): int(c) for h, c in winners.iter_rows()}
+    result["calibration"] = calibration(hyp, ann, threshold, gt.models if gt is not None else None)
     return result
+
+
+def calibration(hyp: pl.DataFrame, ann: pl.DataFrame, threshold: float, models: dict[str, ObjectModel] | None = None) -> dict:
+    """How far to trust the weights and the covariances (workbench.uncertainty): over the sets with
+    all N hypotheses and a true pose, which hypothesis is best (by add_s_m: ADD, ADD-S for the
+    symmetric classes), the weights as a forecast of it (the back ends' `weight`, and the
+    network's own where the table has it), the top-weight hypothesis's AUC beside the best of N,
+    and how often the best one's error lies inside its predicted sigmas, beside the fixed covariance's."""
+    from workbench.backend.params import NoiseParams
+    from workbench.layout import NETWORK_WEIGHT_COLUMN, SIGMA_COLUMNS
+    from workbench.uncertainty import coverage, error_vector, masked_axes, reliability
+
+    if "add_s_m" not in hyp.columns or not {"gt_qw", *GT_POSE_COLUMNS} <= set(ann.columns):
+        return {"absent": "the tables have no add_s_m or annotated true poses (written by an older workbench)"}
+    n = int(hyp["hypothesis"].max()) + 1
+    full = hyp.drop_nulls("add_s_m").filter(pl.len().over("frame", "object") == n).sort("frame", "object", "hypothesis")
+    S = full.height // n
+    if S == 0:
+        return {"absent": "no set of hypotheses with a true pose"}
+    obj = full["object"].to_numpy()[::n]
+    err = full["add_s_m"].to_numpy().reshape(S, n)
+    best = err.argmin(axis=1)
+    out: dict = {"sets": S, "best_by": "add_s_m (ADD; ADD-S for the symmetric classes)"}
+    w = full["weight"].to_numpy().reshape(S, n)
+    out["weights"] = reliability(w, best)
+    if NETWORK_WEIGHT_COLUMN in full.columns and full[NETWORK_WEIGHT_COLUMN].null_count() == 0:
+        out["network_weights"] = reliability(full[NETWORK_WEIGHT_COLUMN].to_numpy().reshape(S, n), best)
+    top = w.argmax(axis=1)
+    rows = np.arange(S)
+    add = full["add_m"].to_numpy().reshape(S, n)
+    adds = full["adds_m"].to_numpy().reshape(S, n)
+    per = {"add": add[rows, top], "adds": adds[rows, top], "add_s": err[rows, top], "best_of_n_add": add.min(axis=1), "best_of_n_adds": adds.min(axis=1),
+           "best_of_n_add_s": err.min(axis=1)}  # fmt: skip
+    out["top_weight_auc"] = {k: _auc_by_class(pl.DataFrame({"object": obj, "e": v}), "e", threshold) for k, v in per.items()}
+    # the covariances: the best hypothesis's error vector against its sigmas
+    gt = ann.select("frame", "object", *GT_POSE_COLUMNS).unique(["frame", "object"])
+    b = full.join(pl.DataFrame({"frame": full["frame"].to_numpy()[::n], "object": obj, "hypothesis": best}), on=["frame", "object", "hypothesis"]).join(gt, on=["frame", "object"])
+    sym = {o: (models[o].symmetry if models is not None and o in models else symmetry_for(o)) for o in set(obj)}
+    diam = {o: (models[o].diameter if models is not None and o in models else None) for o in set(obj)}
+    P = b.select(*POSE_COLUMNS).to_numpy()
+    G = b.select(*GT_POSE_COLUMNS).to_numpy()
+    names = b["object"].to_list()
+    e = np.stack([error_vector(make_pose(quat_to_matrix(p[:4]), p[4:]), make_pose(quat_to_matrix(g[:4]), g[4:]), sym[o]) for p, g, o in zip(P, G, names)])
+    masked = np.stack([np.concatenate([masked_axes(sym[o]), np.zeros(3, bool)]) for o in names])
+    noise = NoiseParams()
+    cov: dict = {}
+    if all(c in b.columns for c in SIGMA_COLUMNS) and b[SIGMA_COLUMNS[0]].null_count() == 0:
+        cov["learned"] = coverage(e, b.select(*SIGMA_COLUMNS).to_numpy(), masked)
+    if all(d is not None for d in diam.values()):
+        fixed = np.array([[noise.rotation_sigma] * 3 + [noise.translation_sigma_rel * diam[o]] * 3 for o in names])
+        cov["fixed"] = coverage(e, fixed, masked)
+    out["coverage"] = cov
+    out["best_error_abs_median"] = {"rotation_rad": float(np.median(np.abs(e[:, :3])[~masked[:, :3]])), "translation_m": float(np.median(np.abs(e[:, 3:])))}
+    return out
 
 
 NO_TRUTH = "the run has no ground-truth object poses (hypotheses.parquet's add_m is null)"
@@ -328,6 +383,23 @@ def print_table(r: dict) -> None:
         print(f"MSSD / MSPD not scored: {r['bop']['unavailable']}")
     print("per-branch ADD AUC (All):", ", ".join(f"#{j} {v['add_auc']['All']:.1f}" for j, v in r["per_branch"].items()))
     print("branch closest to the truth:", r["branch_wins"])
+    print_calibration(r.get("calibration") or {})
+
+
+def print_calibration(c: dict) -> None:
+    if "absent" in c:
+        print(f"calibration: {c['absent']}")
+        return
+    print(f"weights as a forecast of the best hypothesis ({c['sets']} sets; uniform log loss {c['weights']['uniform_log_loss']:.2f}):")
+    for key in ("weights", "network_weights"):
+        if key in c:
+            r = c[key]
+            print(f"  {key:<16} log loss {r['log_loss']:.3f}, ECE {r['ece']:.3f}, top = best {100 * r['top_is_best']:.1f} %, mean top weight {r['mean_top_weight']:.2f}")
+    t = c["top_weight_auc"]
+    print(f"  top-weight hypothesis: ADD AUC {t['add']['All']:.1f}, ADD-S {t['adds']['All']:.1f}, ADD(-S) {t['add_s']['All']:.1f} "
+          f"(best of N: {t['best_of_n_add']['All']:.1f} / {t['best_of_n_adds']['All']:.1f} / {t['best_of_n_add_s']['All']:.1f})")
+    for name, r in c["coverage"].items():
+        print(f"  {name} covariance: best hypothesis within 1 sigma per axis {100 * r['within_1sigma']:.1f} %, inside chi2(6) 95 % {100 * r['inside_chi2_95']:.1f} %")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -520,7 +520,27 @@ class _Writer:
                 if self._color.get(ent) != c:
                     self._color[ent] = c
                     _emit(self.rec, E.points(ent), self.rr.Points3D.from_fields(colors=[c]))
+                if h.covariances is not None and prefix == self._uncertainty_prefix:
+                    self._ellipsoid(E.uncertainty(ent), h.covariances[j], c)
         self._clear_missing(prefix, present)
+
+    @property
+    def _uncertainty_prefix(self) -> str | None:
+        """Where the hypotheses' uncertainty is drawn: under the focus back end's hypotheses only
+        (the same hypotheses under every back end; one copy keeps the recording small)."""
+        return E.hypotheses(self.layout.focus) if self.layout.focus else None
+
+    def _ellipsoid(self, entity: str, cov: np.ndarray, color) -> None:
+        """The 1-sigma ellipsoid of a hypothesis's position (the covariance's translation block, in
+        its object frame): a tight hypothesis draws a small one, a loose one a large one."""
+        vals, vecs = np.linalg.eigh(np.asarray(cov)[3:, 3:])
+        if np.linalg.det(vecs) < 0:
+            vecs[:, 0] = -vecs[:, 0]
+        from workbench.geometry import matrix_to_quat
+
+        q = matrix_to_quat(vecs)  # w, x, y, z
+        _emit(self.rec, entity, self.rr.Ellipsoids3D(half_sizes=[np.sqrt(np.clip(vals, 0, None))], quaternions=[[q[1], q[2], q[3], q[0]]],
+                                                     colors=[color], fill_mode="MajorWireframe"))
 
     def _hypotheses_2d(self, backend: str, hyps: tuple[PoseHypotheses, ...], K: CameraIntrinsics, status: dict) -> None:
         """Hypotheses projected onto the image; the active branch green, the others grey."""

@@ -16,7 +16,7 @@ from typing import Any, Callable
 from workbench.datasets.bag import BagOptions  # light: rosbags is imported when a bag is opened
 from workbench.datasets.base import Dataset, DatasetError, OdometryNoise
 from workbench.datasets.tum_rgbd import TumRgbdOptions  # light: its reader's heavy imports wait for a sequence
-from workbench.options import option
+from workbench.options import option, switch
 from workbench.registry import Registry, lazy
 
 
@@ -46,6 +46,8 @@ class CameraPathOptions:
 @dataclass
 class YcbvOptions(CameraPathOptions):
     video: str | None = option(None, "--video", help="YCB-Video video id, e.g. 0050")
+    render_objects: bool = switch("--render-objects", help="ycbv: render the root's object meshes along --trajectory with its --odometry "
+                                                           "(a semi-real sequence: real camera path and odometry, rendered RGB-D; MHPE its default front end)")
 
 
 @dataclass

@@ -29,9 +29,11 @@ log = logging.getLogger("workbench.ycbv")
 
 YCB_INTRINSICS = CameraIntrinsics(1066.778, 1067.487, 312.9869, 241.3109, 640, 480)
 
-# ORB-SLAM3 RGB-D odometry against the ground truth of video 0050, frame to frame: median
-# rotation error 1.6e-3 rad, translation RMS 1.5e-3 m; rounded up, as a filter would be tuned.
-ORBSLAM3_NOISE = OdometryNoise(rotation=0.003, translation=0.005)
+# ORB-SLAM3 RGB-D odometry (../shared's trajectories) against the ground truth, frame to frame,
+# pooled RMS per axis over the videos 0000, 0002, 0048, 0051, 0054-0059 (0050, 0052 and 0053 are
+# left out: the semi-real benchmark measures on them): 2.7e-3 rad, 1.9e-3 m (per video 0.9-7.0
+# mrad and 0.5-6.0 mm per axis; benchmarks/README.md). --odometry-sigmas overrides it.
+ORBSLAM3_NOISE = OdometryNoise(rotation=0.0027, translation=0.0019)
 
 
 def is_ycbv_root(path: Path) -> bool:
@@ -303,6 +305,13 @@ class YcbvDataset(FramesFromFiles, DatasetDefaults):
         return (fid - 1) / 10.0
 
 
-def open_ycbv(spec: str, opts, own) -> YcbvDataset:
-    """The `ycbv` dataset format (workbench.datasets.DATASETS)."""
+def open_ycbv(spec: str, opts, own):
+    """The `ycbv` dataset format (workbench.datasets.DATASETS); with --render-objects the semi-real
+    sequence along the video's camera path (workbench.datasets.semireal)."""
+    if own.render_objects:
+        from workbench.datasets.semireal import SemiRealDataset
+
+        if own.trajectory is None or own.odometry is None:
+            raise DatasetError("--render-objects renders the objects along a real camera path: give its --trajectory and its --odometry (TUM files)")
+        return SemiRealDataset(own.trajectory, own.odometry, Path(spec) / "models", seed=opts.seed, frames=opts.frames, render=opts.images)
     return YcbvDataset(Path(spec), own.video, trajectory=own.trajectory, odometry=own.odometry, frames=opts.frames, load_images=opts.images)
