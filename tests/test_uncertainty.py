@@ -162,3 +162,20 @@ def test_a_loose_covariance_moves_the_trajectory_less_than_a_tight_one():
     _, _, clean = run_backends(60, 2, ["max-mixture"])
     assert ape["loose"] < 0.7 * ape["tight"], ape
     assert ape["loose"] < 3 * clean["max-mixture"]["ape_translation_rmse_m"] + 0.05, (ape, clean)
+
+
+def test_a_hypotheses_file_brings_its_own_covariances_or_gets_the_fixed_one(tmp_path):
+    import polars as pl
+
+    from workbench.frontends.file import read_hypotheses
+
+    good = np.diag([0.01, 0.02, 0.03, 0.001, 0.002, 0.003]).ravel().tolist()
+    rows = [{"frame": 0, "object": "box", "hypothesis": j, "qw": 1.0, "qx": 0.0, "qy": 0.0, "qz": 0.0, "tx": 0.0, "ty": 0.0, "tz": 2.0, "covariance": good}
+            for j in range(2)]  # fmt: skip
+    rows += [{**rows[0], "object": "can", "hypothesis": 0}, {**rows[0], "object": "can", "hypothesis": 1, "covariance": [1.0] * 36}]  # not positive-definite
+    path = tmp_path / "h.parquet"
+    pl.DataFrame(rows).write_parquet(path)
+    by_frame, counts = read_hypotheses(path)
+    got = {h.object: h for h in by_frame[0]}
+    assert np.allclose(got["box"].covariances, np.array(good).reshape(6, 6)) and got["can"].covariances is None
+    assert counts["fixed_covariance"] == 1

@@ -70,7 +70,7 @@ def _read_hypotheses(path: Path, known_objects: set[str] | None, n_frames: int |
         bad = keep & ~(np.isfinite(w) & (w < 1e12))
         counts["dropped_bad_weight"] = int(bad.sum())
         keep &= ~bad
-    out = _grouped(vals, keep, frames, objects, hyp_idx, w)
+    out = _grouped(vals, keep, frames, objects, hyp_idx, w, _covariances(df, counts))
     dropped = {k: v for k, v in counts.items() if k not in ("rows", "outside_run") and v}
     if dropped:
         log.warning("%s: %s", path, ", ".join(f"{k.replace('_', ' ')}: {v}" for k, v in dropped.items()))
@@ -155,7 +155,26 @@ def _refuse_nonpositive_weights(path: Path, w: np.ndarray, keep: np.ndarray, fra
         )
 
 
-def _grouped(vals: np.ndarray, keep: np.ndarray, frames: np.ndarray, objects: list, hyp_idx: np.ndarray, w: np.ndarray | None) -> dict[int, list[PoseHypotheses]]:
+def _covariances(df: pl.DataFrame, counts: dict[str, int]) -> np.ndarray | None:
+    """(rows, 6, 6) from a `covariance` column (36 values a row, gtsam's Pose3 local coordinates, as a
+    run's hypotheses.parquet writes it), NaN rows where a row has none or a bad one; None without the column."""
+    from workbench.layout import COVARIANCE_COLUMN
+
+    if COVARIANCE_COLUMN not in df.columns or not isinstance(df.schema[COVARIANCE_COLUMN], pl.List):
+        return None
+    out = np.full((df.height, 6, 6), np.nan)
+    for i, c in enumerate(df[COVARIANCE_COLUMN].to_list()):
+        if c is not None and len(c) == 36:
+            m = np.asarray(c, dtype=np.float64).reshape(6, 6)
+            if np.all(np.isfinite(m)) and np.allclose(m, m.T, rtol=1e-6, atol=1e-12) and np.linalg.eigvalsh(m)[0] > 0:
+                out[i] = m
+                continue
+        counts["fixed_covariance"] = counts.get("fixed_covariance", 0) + 1
+    return out
+
+
+def _grouped(vals: np.ndarray, keep: np.ndarray, frames: np.ndarray, objects: list, hyp_idx: np.ndarray, w: np.ndarray | None,
+             covs: np.ndarray | None = None) -> dict[int, list[PoseHypotheses]]:
     """The kept rows as one PoseHypotheses per (frame, object), hypotheses in index order."""
     idx = np.nonzero(keep)[0]
     obj_arr = np.array(objects, dtype=object)[idx]
@@ -173,7 +192,9 @@ def _grouped(vals: np.ndarray, keep: np.ndarray, frames: np.ndarray, objects: li
     out: dict[int, list[PoseHypotheses]] = {}
     for a0, b0 in zip(starts, ends):
         weights = None if w is None else w[idx[a0:b0]]
-        out.setdefault(int(key_f[a0]), []).append(PoseHypotheses(objects[idx[a0]], poses[a0:b0], weights))
+        c = None if covs is None else covs[idx[a0:b0]]
+        c = None if c is None or np.isnan(c).any() else c  # a set with any hypothesis lacking one gets the fixed covariance
+        out.setdefault(int(key_f[a0]), []).append(PoseHypotheses(objects[idx[a0]], poses[a0:b0], weights, c))
     return out
 
 

@@ -132,27 +132,32 @@ class UncertaintyConfig:
 
 
 def train_head(model, train: CropSet, held: CropSet, cfg: UncertaintyConfig, out: Path, resume: bool, progress: bool) -> list[dict]:
-    """The uncertainty branch by the NLL of the best hypothesis's error; OUT/last.ckpt every epoch."""
+    """The uncertainty branch by the NLL of the best hypothesis's error; OUT/last.ckpt every epoch.
+    The last tenth of the training crops (whole shards of views: no view on both sides) stops it
+    early: the head kept is the epoch's whose NLL there was lowest (OUT/best.ckpt)."""
     import torch
 
     from workbench.frontends.mhpe.model import load_checkpoint, save_checkpoint
 
     torch.manual_seed(cfg.seed)
-    ckpt = out / "last.ckpt"
+    ckpt, best_ckpt = out / "last.ckpt", out / "best.ckpt"
     history: list[dict] = []
     start = 0
-    opt = torch.optim.Adam(model.uncertainty.parameters(), lr=cfg.lr)
+    opt = torch.optim.Adam(model.uncertainty.parameters(), lr=cfg.lr, weight_decay=1e-4)
     if resume and ckpt.is_file():
         saved, state = load_checkpoint(ckpt)
         model.load_state_dict(saved.state_dict())
         opt.load_state_dict(state["optimizer"])
         start, history = state["epoch"], state["train_config"].get("history", [])
-    tensors = [torch.from_numpy(a) for a in (train.h, train.cls, train.best, train.errors.astype(np.float32), train.masked)]
+    split = int(len(train.cls) * 0.9)
+    arrays = [torch.from_numpy(a) for a in (train.h, train.cls, train.best, train.errors.astype(np.float32), train.masked)]
+    tensors = [a[:split] for a in arrays]
+    val_t = [a[split:] for a in arrays]
     held_t = [torch.from_numpy(a) for a in (held.h, held.cls, held.best, held.errors.astype(np.float32), held.masked)]
     rng = np.random.default_rng([cfg.seed, 31])
     for epoch in range(start, cfg.epochs):
         t0 = time.perf_counter()
-        order = rng.permutation(len(train.cls))
+        order = rng.permutation(split)
         losses = []
         model.uncertainty.train()
         for i in range(0, len(order), cfg.batch):
@@ -165,12 +170,16 @@ def train_head(model, train: CropSet, held: CropSet, cfg: UncertaintyConfig, out
             losses.append(loss.item())
         model.uncertainty.eval()
         with torch.no_grad():
-            h, c, best, e, m = held_t
-            held_loss = nll(head_sigmas(model, h, c, best), e, m).item()
-        history.append({"epoch": epoch + 1, "nll": float(np.mean(losses)), "held_out_nll": held_loss, "seconds": time.perf_counter() - t0})
+            val_loss = nll(head_sigmas(model, *val_t[:2], val_t[2]), *val_t[3:]).item()
+            held_loss = nll(head_sigmas(model, *held_t[:2], held_t[2]), *held_t[3:]).item()
+        history.append({"epoch": epoch + 1, "nll": float(np.mean(losses)), "validation_nll": val_loss, "held_out_nll": held_loss, "seconds": time.perf_counter() - t0})
+        if val_loss <= min(h["validation_nll"] for h in history):
+            save_checkpoint(best_ckpt, model, None, None, epoch + 1, {"uncertainty": cfg.__dict__})
         save_checkpoint(ckpt, model, opt, None, epoch + 1, {"uncertainty": cfg.__dict__, "history": history})
         if progress and (epoch + 1) % 10 == 0 or epoch + 1 == cfg.epochs:
-            print(f"uncertainty epoch {epoch + 1}/{cfg.epochs}: NLL {history[-1]['nll']:.3f}, held-out {held_loss:.3f}", flush=True)
+            print(f"uncertainty epoch {epoch + 1}/{cfg.epochs}: NLL {history[-1]['nll']:.3f}, validation {val_loss:.3f}, held-out {held_loss:.3f}", flush=True)
+    if best_ckpt.is_file():
+        model.load_state_dict(load_checkpoint(best_ckpt)[0].state_dict())
     return history
 
 
