@@ -179,3 +179,33 @@ def test_a_hypotheses_file_brings_its_own_covariances_or_gets_the_fixed_one(tmp_
     got = {h.object: h for h in by_frame[0]}
     assert np.allclose(got["box"].covariances, np.array(good).reshape(6, 6)) and got["can"].covariances is None
     assert counts["fixed_covariance"] == 1
+
+
+def test_the_recording_draws_each_hypothesis_uncertainty_as_the_table_says(tmp_path):
+    """The shipped built-in model's covariances: in hypotheses.parquet, and in the recording as each
+    hypothesis's 1-sigma ellipsoid whose axes are the covariance's translation block's."""
+    import polars as pl
+    from rerun.chunk import RrdReader
+
+    from workbench import entities as E
+    from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
+    from workbench.frontends.mhpe.options import MhpeOptions
+    from workbench.layout import COVARIANCE_COLUMN
+    from workbench.pipeline import run
+    from workbench.spec import OutputSpec, RunSpec
+
+    ds = SyntheticDataset(SyntheticConfig(frames=4, seed=1))
+    res = run(RunSpec(ds, "mhpe", MhpeOptions(engine="eager-fp32"), backends=("max-mixture",), output=OutputSpec(tmp_path, "u", progress=False, plots=False)))
+    hyp = pl.read_parquet(res.folder / "hypotheses.parquet").filter(pl.col("frame") == 3)
+    assert hyp[COVARIANCE_COLUMN].null_count() == 0 and hyp.height >= 10
+    store = RrdReader(str(res.folder / "recording.rrd")).stream().collect()
+    checked = 0
+    for row in hyp.iter_rows(named=True):
+        ent = E.uncertainty(f"{E.hypotheses('max-mixture')}/{row['object']}/{row['hypothesis']}")
+        t = pl.from_arrow(store.reader(index="frame", contents=E.query(ent)).to_arrow_table()).filter(pl.col("frame") == 3)
+        col = next(c for c in t.columns if c.endswith("Ellipsoids3D:half_sizes"))
+        half = np.sort(np.asarray(t[col][0][0], dtype=np.float64))
+        cov = np.asarray(row[COVARIANCE_COLUMN]).reshape(6, 6)
+        assert np.allclose(half, np.sqrt(np.linalg.eigvalsh(cov[3:, 3:])), rtol=1e-4), (row["object"], half)
+        checked += 1
+    assert checked == hyp.height

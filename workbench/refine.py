@@ -107,12 +107,20 @@ def registration_covariance(info: np.ndarray, M: np.ndarray, refined: np.ndarray
     information matrix (open3d: rotation then translation, of the scene's correction M in the camera
     frame, one unit per point and axis), scaled by the inliers' squared RMSE as the point noise.
 
+    The matrix sums over every correspondence as if each point's error were independent; a depth
+    camera's errors and a mesh's are not (they bend whole surfaces), and taken as they are the
+    covariance put the refined best hypothesis inside its chi2 95 % region for none of the real
+    frames' objects. So the information is that of one point's worth: divided by the number of
+    correspondences (its translation block's trace / 3), as if the points agreed as one measurement.
+
     Directions the points do not fix (a can's rotation about its axis) get no information; there the
     prior covariance (the network's, where it has one) stands, else a sigma of max_distance (and
     1 rad): ICP cannot move a pose further than that, so it can say nothing beyond it."""
     noise = max(rmse, 1e-4) ** 2
+    info = np.asarray(info, dtype=np.float64)
+    info = info / max(np.trace(info[3:, 3:]) / 3.0, 1.0)
     fallback = np.diag([1.0] * 3 + [max_distance**2] * 3) if prior is None else prior
-    info_right = np.asarray(info, dtype=np.float64) / noise
+    info_right = info / noise
     # the correction's information, moved to the refined object's frame: right perturbation
     A = adjoint(inv(refined)) @ adjoint(inv(M))
     Ainv = np.linalg.inv(A)
