@@ -40,7 +40,7 @@ def _inputs(r=3):
 
 def test_shapes_unit_quaternions_and_w_nonnegative():
     for n in (5, 1):
-        q, t, logits = _net(n)(*_inputs())
+        q, t, logits, _ = _net(n)(*_inputs())
         assert logits is None  # no weight branch asked for
         assert q.shape == (3, n, 4) and t.shape == (3, n, 3)
         assert torch.all(q[..., 0] >= 0)

@@ -71,7 +71,7 @@ def test_depth_prior_and_allocentric_rotation():
     ego = MHPENet(dataclasses.replace(net.config, allocentric=False)).eval()
     ego.load_state_dict(net.state_dict())
     with torch.no_grad():
-        q_ego, t_ego, _ = ego(img, boxes, bidx, cls, K, depth)
+        q_ego, t_ego, _, _ = ego(img, boxes, bidx, cls, K, depth)
     assert torch.allclose(t_ego, t)  # the translation does not depend on it
     turn = quat_to_rotmat(q).double() @ quat_to_rotmat(q_ego).double().transpose(-1, -2)  # (3, 5, 3, 3)
     centre = (boxes[:, :2] + boxes[:, 2:]) / 2

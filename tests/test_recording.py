@@ -99,9 +99,13 @@ def test_logged_active_index_equals_parquet(run_folder):
 
 def test_hypotheses_and_frames_tables(run_folder):
     hyp = pl.read_parquet(run_folder.folder / "hypotheses.parquet")
+    from workbench.layout import COVARIANCE_COLUMN, DEPTH_COLUMNS, NETWORK_WEIGHT_COLUMN, SIGMA_COLUMNS
+
     need = ["frame", "image_id", "object", "hypothesis", "qw", "qx", "qy", "qz", "tx", "ty", "tz", "weight", "add_m", "adds_m", "add_s_m",
-            "rotation_error_deg", "icp_fitness", "icp_rmse_m"]  # fmt: skip
+            "rotation_error_deg", "icp_fitness", "icp_rmse_m", *SIGMA_COLUMNS, COVARIANCE_COLUMN, NETWORK_WEIGHT_COLUMN, *DEPTH_COLUMNS]  # fmt: skip
     assert hyp.columns == need
+    # the simulator knows no uncertainty: those columns are null, not made up
+    assert all(hyp[c].null_count() == hyp.height for c in (*SIGMA_COLUMNS, COVARIANCE_COLUMN, NETWORK_WEIGHT_COLUMN, *DEPTH_COLUMNS))
     # one row per hypothesis (not one per back end): keys are unique
     n_obs = sum(r.mixture.n_hypotheses for r in run_folder.backends["max-mixture"].observations())
     assert hyp.height == n_obs and not hyp.select("frame", "object", "hypothesis").is_duplicated().any()

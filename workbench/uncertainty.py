@@ -119,14 +119,29 @@ class DepthCheck:
     """What scoring against depth counts (see `depth_consistency`)."""
 
     cell_px: int = 3  # z-buffer cells: a model point is on the front surface if nearest in its cell
-    tol_m: float = 0.01  # agreement: |measured - model| <= tol_m + tol_rel * z + tol_diameter * diameter
-    tol_rel: float = 0.02
-    tol_diameter: float = 0.05
-    max_points: int = 400
+    tol_m: float = 0.005  # agreement: |measured - model| <= tol_m + tol_rel * z + tol_diameter * diameter
+    tol_rel: float = 0.01
+    tol_diameter: float = 0.02
+    max_points: int = 600
+
+
+def surface_samples(model) -> tuple[np.ndarray, np.ndarray]:
+    """A model's points with outward normals (object frame), for the depth check: normals from each
+    point's 12 nearest neighbours, turned away from the centre. The points, not a mesh: a dataset's
+    models may be points only (YCB-Video's points.xyz), and renders and real frames are scored alike."""
+    import open3d as o3d
+
+    pts = np.asarray(model.points, dtype=np.float64)
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(12))
+    n = np.asarray(pc.normals).copy()
+    n *= np.where(np.einsum("ij,ij->i", n, pts - pts.mean(axis=0)) < 0, -1.0, 1.0)[:, None]
+    return pts, n
 
 
 def depth_consistency(points_o: np.ndarray, poses: np.ndarray, depth: np.ndarray, K: tuple[float, float, float, float],
-                      diameter: float, check: DepthCheck = DepthCheck(), pixel_map: tuple[float, float, float] | None = None) -> np.ndarray:
+                      diameter: float, check: DepthCheck = DepthCheck(), pixel_map: tuple[float, float, float] | None = None,
+                      normals_o: np.ndarray | None = None) -> np.ndarray:
     """(N, 3) fractions of each hypothesis's visible model points that agree with the measured depth,
     are hidden behind something nearer, or violate free space (the measured surface lies behind
     where the model would be: the camera sees through it). Rows sum to 1, or to 0 where no point
@@ -134,10 +149,15 @@ def depth_consistency(points_o: np.ndarray, poses: np.ndarray, depth: np.ndarray
 
     points_o (M, 3) object frame; poses (N, 4, 4) camera->object; depth (H, W) metres, 0 = none;
     K = fx, fy, cx, cy of the image the points project into; pixel_map (x0, y0, scale) maps those
-    pixels into `depth`'s (a crop: (u - x0) * scale), None for the image itself."""
+    pixels into `depth`'s (a crop: (u - x0) * scale), None for the image itself. normals_o (M, 3):
+    the points' outward normals (`surface_samples`): only points whose surface faces the camera
+    count, so the model's far side, which a sparse z-buffer cannot hide, is not taken for surface."""
     pts = np.asarray(points_o, dtype=np.float64)
+    nrm = None if normals_o is None else np.asarray(normals_o, dtype=np.float64)
     if len(pts) > check.max_points:
-        pts = pts[:: -(-len(pts) // check.max_points)]
+        step = -(-len(pts) // check.max_points)
+        pts = pts[::step]
+        nrm = None if nrm is None else nrm[::step]
     fx, fy, cx, cy = K
     H, W = depth.shape
     out = np.zeros((len(poses), 3))
@@ -145,6 +165,8 @@ def depth_consistency(points_o: np.ndarray, poses: np.ndarray, depth: np.ndarray
         p = pts @ T[:3, :3].T + T[:3, 3]
         z = p[:, 2]
         ok = z > 1e-3
+        if nrm is not None:
+            ok &= np.einsum("ij,ij->i", nrm @ T[:3, :3].T, p) < 0  # facing the camera
         if not ok.any():
             continue
         u = fx * p[ok, 0] / z[ok] + cx

@@ -18,13 +18,15 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from workbench.geometry import make_pose
-from workbench.uncertainty import DepthCheck, depth_consistency, error_vector, fit_weight_combination, masked_axes
+from workbench.uncertainty import DepthCheck, depth_consistency, error_vector, fit_weight_combination, masked_axes, surface_samples
+
+DEPTH_CHECK_VERSION = 2  # features files scored by another version of the depth check are re-scored (the network's pass is kept)
 
 
 @dataclass
@@ -40,6 +42,7 @@ class CropSet:
     errors: np.ndarray  # (S, 6) the best one's error vector
     masked: np.ndarray  # (S, 6) bool: components not learned (rotation about a continuous axis)
     best_error_m: np.ndarray  # (S,) its ADD(-S)
+    depth_version: np.ndarray = field(default_factory=lambda: np.array(DEPTH_CHECK_VERSION))  # the depth check that scored `depth`
 
     def save(self, path: Path) -> None:
         tmp = path.with_name(path.stem + ".tmp.npz")
@@ -49,7 +52,8 @@ class CropSet:
     @classmethod
     def load(cls, path: Path) -> "CropSet":
         with np.load(path) as z:
-            return cls(**{k: z[k] for k in cls.__dataclass_fields__})
+            got = {k: z[k] for k in cls.__dataclass_fields__ if k in z.files}
+        return cls(**{"depth_version": np.array(1), **got})  # files before the version was kept: the first depth check
 
 
 def run_frozen(model, cache: dict, models: dict, classes: list[str], progress: bool, batch: int = 128) -> CropSet:
@@ -64,8 +68,7 @@ def run_frozen(model, cache: dict, models: dict, classes: list[str], progress: b
     model.eval()
     n = model.config.n_hypotheses
     S = len(cache["cls"])
-    parts: dict[str, list] = {k: [] for k in ("h", "poses", "weights", "depth", "best", "errors", "masked", "best_error_m")}
-    check = DepthCheck()
+    parts: dict[str, list] = {k: [] for k in ("h", "poses", "weights", "best", "errors", "masked", "best_error_m")}
     bar = tqdm(total=S, desc="frozen network over the crops", unit="crop", disable=not progress, dynamic_ncols=True, mininterval=5)
     for i in range(0, S, batch):
         idx = np.arange(i, min(i + batch, S))
@@ -76,7 +79,6 @@ def run_frozen(model, cache: dict, models: dict, classes: list[str], progress: b
             h = model.shared(torch.cat([feat, model.geometry(box, size, cls, K)], dim=1))
             q, tr, logits, _ = model.decode(model.rot(h), model.trans(h), model.extras(h), box, cls, K, z_box)
             w = torch.softmax(logits, dim=1) if logits is not None else torch.full((len(idx), n), 1.0 / n)
-            crop = crop_boxes(box)
         q, tr = q.double().numpy(), tr.double().numpy()
         from workbench.geometry import quat_to_matrix
 
@@ -87,12 +89,7 @@ def run_frozen(model, cache: dict, models: dict, classes: list[str], progress: b
             T_gt = make_pose(R[r].double().numpy(), t[r].double().numpy())
             errs = [adds_error(T, T_gt, m.points) if m.symmetry.adds else add_error(T, T_gt, m.points) for T in poses]
             b = int(np.argmin(errs))
-            x0, y0, x1, _ = crop[r].tolist()
-            side = max(x1 - x0, 1e-6)
-            scale = depth.shape[-1] / side
-            ds = depth_consistency(m.points, poses, depth[r].numpy().astype(np.float64), tuple(K[r].tolist()), m.diameter, check, (x0, y0, scale))
             parts["poses"].append(poses)
-            parts["depth"].append(ds)
             parts["best"].append(b)
             parts["errors"].append(error_vector(poses[b], T_gt, m.symmetry))
             parts["masked"].append(np.concatenate([masked_axes(m.symmetry), np.zeros(3, bool)]))
@@ -102,7 +99,30 @@ def run_frozen(model, cache: dict, models: dict, classes: list[str], progress: b
         bar.update(len(idx))
     bar.close()
     out = {k: (np.concatenate(v) if k in ("h", "weights") else np.stack(v) if k != "best" else np.array(v)) for k, v in parts.items()}
-    return CropSet(cls=np.asarray(cache["cls"]).astype(np.int64), **out)
+    crops = CropSet(cls=np.asarray(cache["cls"]).astype(np.int64), depth=np.zeros((S, n, 3)), **out)
+    score_depth(crops, cache, models, classes)
+    return crops
+
+
+def score_depth(crops: CropSet, cache: dict, models: dict, classes: list[str]) -> None:
+    """Every hypothesis of a crop set against its crop's depth (`depth_consistency` through the
+    crop's pixel map), with the depth check of this version."""
+    from workbench.frontends.mhpe.model import crop_boxes
+
+    import torch
+
+    check = DepthCheck()
+    surface = {c: surface_samples(models[c]) for c in classes}
+    boxes = crop_boxes(torch.from_numpy(np.asarray(cache["box"], dtype=np.float32))).numpy()
+    size = cache["depth_mm"].shape[-1]
+    for r in range(len(crops.cls)):
+        name = classes[int(crops.cls[r])]
+        x0, y0, x1, _ = boxes[r].tolist()
+        pts, nrm = surface[name]
+        d = cache["depth_mm"][r].astype(np.float64) / 1000.0
+        crops.depth[r] = depth_consistency(pts, crops.poses[r], d, tuple(cache["K"][r].tolist()), models[name].diameter, check,
+                                           (x0, y0, size / max(x1 - x0, 1e-6)), normals_o=nrm)  # fmt: skip
+    crops.depth_version = np.array(DEPTH_CHECK_VERSION)
 
 
 def nll(sig, errors, masked):
@@ -236,11 +256,16 @@ def train_uncertainty(base: Path, dataset: str, out: Path, views: int, eval_view
     sets = {}
     for name, s, v, jitter in (("train", seed, views, 0.05), ("heldout", eval_seed, eval_views, 0.0)):
         path = out / f"features-{name}-seed{s}.npz"
-        if path.is_file():
-            sets[name] = CropSet.load(path)
+        loaded = CropSet.load(path) if path.is_file() else None
+        if loaded is not None and int(loaded.depth_version) == DEPTH_CHECK_VERSION:
+            sets[name] = loaded
             continue
         cache = build_crop_cache(out / "cache" / f"{name}-seed{s}", s, v, crop, jitter, render_workers, progress, meshes)
-        sets[name] = run_frozen(model, cache, models, classes, progress)
+        if loaded is not None:  # the network's pass is still right: only the depth check changed
+            score_depth(loaded, cache, models, classes)
+            sets[name] = loaded
+        else:
+            sets[name] = run_frozen(model, cache, models, classes, progress)
         sets[name].save(path)
     history = train_head(model, sets["train"], sets["heldout"], cfg, out, resume, progress)
     # weights: fitted on the training crops, reported on the held-out ones

@@ -61,7 +61,8 @@ class MHPEFrontend:
         self.offsets: dict[str, np.ndarray] = {}  # class -> T (trained frame <- dataset model frame), where they differ
         self.skipped_classes: dict[str, str] = {}  # class -> why its detections get no hypotheses
         self.calibration = calibration_of(state)  # how the weights combine with the depth check (None: older files)
-        self.dataset_models: dict = {}  # class -> the dataset's ObjectModel (register_models): the depth check's points
+        self.dataset_models: dict = {}  # class -> the dataset's ObjectModel (register_models)
+        self.surfaces: dict = {}  # class -> its surface points and normals, the depth check's (register_models)
         self.depth_frames = [0, 0]  # frames with detections scored against their depth / without depth
         self.requested = engine if fast else "eager-fp32"
         self.cache = Path(cache) if cache is not None else None
@@ -322,9 +323,10 @@ class MHPEFrontend:
                 covs = np.stack([pose_covariance(poses[j], sig[i, j], None if off is None else off[:3, :3]) for j in range(len(poses))])
             weights, depth = None if w is None else w[i], None
             if weights is not None and self.calibration is not None:
-                model = self.dataset_models.get(d.object)
-                if scored and model is not None:
-                    depth = depth_consistency(model.points, poses, frame.depth, (self.K.fx, self.K.fy, self.K.cx, self.K.cy), model.diameter)
+                surface = self.surfaces.get(d.object)
+                if scored and surface is not None:
+                    depth = depth_consistency(surface[0], poses, frame.depth, (self.K.fx, self.K.fy, self.K.cx, self.K.cy),
+                                              self.dataset_models[d.object].diameter, normals_o=surface[1])
                     weights = combine_weights(w[i], depth, self.calibration["weights"])
                 else:
                     weights = combine_weights(w[i], None, self.calibration["weights_without_depth"])
@@ -356,7 +358,11 @@ def register_models(fe: MHPEFrontend, models: dict) -> None:
     are YCB-Video's, re-centred); a model that fits none is another object, and is skipped."""
     from workbench.objects import model_offset, sample_points
 
+    from workbench.uncertainty import surface_samples
+
     fe.dataset_models = dict(models)
+    if fe.calibration is not None:
+        fe.surfaces = {n: surface_samples(m) for n, m in models.items() if n in fe.classes}
     if fe.class_points is None:
         return
     diam = dict(zip(fe.classes, fe.model.config.diameters))
