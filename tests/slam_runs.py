@@ -11,7 +11,6 @@ class Mutated:
     """The simulator's hypotheses, changed by mutate(frame, hyps) before every back end sees them."""
 
     name = "simulated"
-    counts = None
 
     def __init__(self, inner, mutate):
         self.inner, self.mutate = inner, mutate

@@ -66,3 +66,62 @@ def test_unknown_names_list_the_known_ones(tmp_path):
     assert p.returncode == 2 and "invalid choice: 'nope'" in p.stderr and "mhpe" in p.stderr
     p = _cli("synthetic", "--plugin", "no_such_module", "--out", tmp_path)
     assert p.returncode == 2 and "--plugin no_such_module: cannot import it" in p.stderr
+
+
+def test_a_front_end_written_to_the_protocol_and_nothing_more_runs_to_the_end(tmp_path):
+    """The Frontend protocol (name, __call__, describe) is all the run reads of a front end: one
+    with nothing else runs all its frames and writes its summary (it once raised AttributeError
+    on `counts` after the last frame)."""
+    import json
+
+    import numpy as np
+
+    from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
+    from workbench.pipeline import run
+    from workbench.records import PoseHypotheses
+    from workbench.spec import OutputSpec, RunSpec
+
+    class Minimal:
+        name = "minimal"
+
+        def __call__(self, frame):
+            return [PoseHypotheses(o, T[None]) for o, T in frame.gt_object_poses.items()]
+
+        def describe(self):
+            return None
+
+    ds = SyntheticDataset(SyntheticConfig(frames=5, seed=1, render=False))
+    res = run(RunSpec(ds, Minimal(), backends=("max-mixture",), output=OutputSpec(tmp_path, "m", record=False, plots=False, progress=False)))
+    summary = json.loads((res.folder / "summary.json").read_text())
+    assert summary["frames"] == 5 and summary["frontend"] == "minimal" and summary["hypotheses_file"] is None
+    assert np.isfinite(summary["backends"]["max-mixture"]["ape_translation_rmse_m"])
+
+
+@pytest.mark.parametrize("where", ["finish", "summary"])
+def test_a_back_end_that_raises_at_its_finish_ends_the_run_with_a_valid_recording(tmp_path, monkeypatch, where):
+    """An exception in a back end's finish() or in the summary ends the run with that exception, a
+    recording `rerun rrd verify` accepts, and no writer process left behind."""
+    import multiprocessing
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from workbench import pipeline
+    from workbench.backend.slam import Isam2Slam
+    from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
+    from workbench.spec import OutputSpec, RunSpec
+
+    class Boom(RuntimeError):
+        pass
+
+    def boom(*a, **k):
+        raise Boom(where)
+
+    monkeypatch.setattr(Isam2Slam if where == "finish" else pipeline, "finish" if where == "finish" else "_summary", boom)
+    ds = SyntheticDataset(SyntheticConfig(frames=4, seed=1))
+    with pytest.raises(Boom):
+        pipeline.run(RunSpec(ds, "simulated", backends=("max-mixture",), output=OutputSpec(tmp_path, "b", plots=False, progress=False)))
+    assert not [p for p in multiprocessing.active_children() if p.name == "rrd-writer"]
+    rec = tmp_path / "b" / "recording.rrd"
+    v = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(rec)], capture_output=True, text=True)
+    assert v.returncode == 0, v.stderr[-1000:]

@@ -70,3 +70,18 @@ def test_the_pipeline_reads_datasets_and_front_ends_through_their_protocols():
     tree = _modules()["workbench.pipeline"]
     probes = [n for n in ast.walk(tree) if isinstance(n, ast.Call) and isinstance(n.func, ast.Name) and n.func.id in ("getattr", "hasattr")]
     assert not probes, [ast.unparse(p) for p in probes]
+
+
+def test_help_imports_no_solver_network_or_point_cloud_library():
+    """`python -m workbench.process --help` lists every option and plug-in without importing gtsam,
+    torch or open3d (it imported gtsam through the back ends' registry)."""
+    import subprocess
+    import sys
+
+    code = ("import contextlib, io, sys\nfrom workbench.process import main\nout = io.StringIO()\n"
+            "with contextlib.redirect_stdout(out):\n    try:\n        main(['--help'])\n    except SystemExit:\n        pass\n"
+            "assert '--observation-noise' in out.getvalue() and 'max-mixture' in out.getvalue()\n"
+            "print(sorted(m for m in ('gtsam', 'torch', 'open3d', 'torchvision') if m in sys.modules))")  # fmt: skip
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert p.stdout.strip().splitlines()[-1] == "[]", p.stdout

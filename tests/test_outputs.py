@@ -84,3 +84,58 @@ def test_a_rerun_knows_which_videos_ran_with_other_options(tmp_path, before, now
     if before is not None:
         (tmp_path / OPTIONS).write_text(json.dumps({"options": before}))
     assert other_options(tmp_path, now) == changed
+
+
+def _listening(port: int) -> set[str]:
+    """The local addresses listening on TCP `port` (from /proc/net/tcp and tcp6)."""
+    out = set()
+    for name in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            rows = open(name).read().splitlines()[1:]
+        except OSError:
+            continue
+        for row in rows:
+            local, state = row.split()[1], row.split()[3]
+            addr, p = local.rsplit(":", 1)
+            if int(p, 16) == port and state == "0A":  # LISTEN
+                out.add(addr)
+    return out
+
+
+def test_serve_listens_on_the_loopback_unless_told_and_a_busy_port_is_one_line(tmp_path):
+    """--serve hands Rerun's gRPC server 127.0.0.1 (it defaults to every interface); --serve-bind
+    says otherwise; a port already in use is refused in one line before the run starts."""
+    import socket
+
+    from workbench import rrd
+    from workbench.errors import OutputError
+
+    if _listening(rrd.SERVE_PORT):
+        pytest.skip(f"port {rrd.SERVE_PORT} is in use on this machine")
+    rec = rrd._open_stream(str(tmp_path / "r.rrd"), None, "127.0.0.1")
+    try:
+        import time
+
+        deadline = time.monotonic() + 20
+        while not _listening(rrd.SERVE_PORT) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert _listening(rrd.SERVE_PORT) == {"0100007F"}  # 127.0.0.1 only, not 00000000 (every interface)
+        with pytest.raises(OutputError) as err:
+            rrd.check_serve_address("127.0.0.1")
+        assert "port 9876 on 127.0.0.1 is in use" in str(err.value) and "\n" not in str(err.value)
+    finally:
+        rec.set_sinks(rr_file_sink(tmp_path / "r2.rrd"))  # replacing the sinks shuts the server down
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    s.listen()
+    try:
+        with pytest.raises(OutputError, match="is in use"):
+            rrd.check_serve_address("127.0.0.1", s.getsockname()[1])
+    finally:
+        s.close()
+
+
+def rr_file_sink(path):
+    import rerun as rr
+
+    return rr.FileSink(str(path))

@@ -238,7 +238,7 @@ def _recorder(dataset: Dataset, spec: RunSpec, folder: Path, backends: dict, loc
         trajectory_every=out.trajectory_every,
         absent=absent_series(dataset),
     )
-    recorder = rrd.Recorder(path, layout, out.connect_url, out.serve, in_process=out.record_in_process, hold=lock.inherit())
+    recorder = rrd.Recorder(path, layout, out.connect_url, out.serve_bind if out.serve else None, in_process=out.record_in_process, hold=lock.inherit())
     lock.note(writer=recorder.writer_pid)  # a new run refused while it finishes says whom it waits for
     return recorder, path
 
@@ -409,11 +409,11 @@ def _run(dataset: Dataset, spec: RunSpec, say: Callable[[str], None], folder: Pa
 def _finish(state: RunState) -> RunResult:
     """Final estimates, summary, tables, trajectories, plots; close the recording."""
     state.bop.close()
-    for slam in state.backends.values():
-        slam.finish()
-    summary = _summary(state)
     rec = state.recorder
-    try:
+    try:  # a back end's finish() or the summary that raises ends the run as a front end's error does: recording closed, the error raised
+        for slam in state.backends.values():
+            slam.finish()
+        summary = _summary(state)
         _write_outputs(state, summary)
         if state.spec.output.tables:
             write_tables(state.folder, state.tables, state.backends)
@@ -536,8 +536,9 @@ def _summary(state: RunState) -> dict:
         "smoother": {"kind": spec.isam2.smoother, "lag_seconds": spec.isam2.lag if spec.isam2.smoother == "fixed-lag" else None,
                      "keyframe_every": spec.isam2.keyframe_every},
         "weights": str(fe_options.weights) if isinstance(fe_options, MhpeOptions) and fe_options.weights is not None else None,
-        "frontend_model": fe.describe(),
-        "hypotheses_file": fe.counts,
+        "frontend_model": (described := fe.describe()),
+        # what a front end read from a file and dropped (its describe()'s "counts"): the one thing the summary reads of a front end beyond the protocol
+        "hypotheses_file": described.get("counts") if isinstance(described, dict) else None,
         "odometry_source": ds.odometry_source,
         "odometry": ds.odometry_summary(),
         "interrupted": state.interrupted,

@@ -180,10 +180,13 @@ class Recorder:
     it exits: a killed run's folder stays locked while its recording is still being closed.
     """
 
-    def __init__(self, path: Path, layout: Layout, connect_url: str | None = None, serve: bool = False, in_process: bool = False, hold=None):
+    def __init__(self, path: Path, layout: Layout, connect_url: str | None = None, serve: str | None = None, in_process: bool = False, hold=None):
+        """serve: the address to serve the recording on over gRPC (None: not served)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        if connect_url is not None or serve:
+        if serve is not None:
+            check_serve_address(serve)
+        if connect_url is not None or serve is not None:
             layout.columns_seconds = 0.5  # a live viewer should not wait for a whole batch
         self.layout = layout
         self.path = path
@@ -256,20 +259,38 @@ class Recorder:
         return None
 
 
-def _open_stream(path: str, connect_url: str | None, serve: bool):
+SERVE_PORT = 9876  # Rerun's gRPC server port (rr.GrpcServerSink's default)
+
+
+def check_serve_address(addr: str, port: int = SERVE_PORT) -> None:
+    """OutputError in one line where --serve could not listen on addr:port (in use, or not this machine's)."""
+    import socket
+
+    from workbench.errors import OutputError
+
+    family = socket.AF_INET6 if ":" in addr else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((addr, port))
+        except OSError as exc:
+            why = "is in use (another run or viewer serving?)" if exc.errno in (98, 48) else f"cannot be listened on ({exc.strerror})"
+            raise OutputError(f"--serve: port {port} on {addr} {why}: stop the other server, or run without --serve and open the recording afterwards") from None
+
+
+def _open_stream(path: str, connect_url: str | None, serve: str | None):
     import rerun as rr
 
     rec = rr.RecordingStream(APP_ID)
     sinks = [rr.FileSink(path)]
     if connect_url is not None:
         sinks.append(rr.GrpcSink(connect_url) if connect_url else rr.GrpcSink())
-    if serve:
-        sinks.append(rr.GrpcServerSink())
+    if serve is not None:
+        sinks.append(rr.GrpcServerSink(bind_ip=serve, port=SERVE_PORT))
     rec.set_sinks(*sinks)
     return rec
 
 
-def _writer_main(conn, path: str, connect_url: str | None, serve: bool, layout: Layout, hold: int | None = None) -> None:
+def _writer_main(conn, path: str, connect_url: str | None, serve: str | None, layout: Layout, hold: int | None = None) -> None:
     import signal
 
     # hold: the run folder's lock descriptor, left open on purpose: it is let go when this process exits

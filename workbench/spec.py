@@ -65,7 +65,10 @@ class OutputSpec:
     progress: bool = True
     recording_path: Path | None = None  # default: OUT/NAME/recording.rrd (Rerun's --save)
     connect_url: str | None = None  # also stream to a viewer ("" = the default address)
-    serve: bool = False  # also serve the recording over gRPC
+    serve: bool = False  # also serve the recording over gRPC (Rerun's --serve)
+    serve_bind: str = option("127.0.0.1", "--serve-bind", metavar="ADDR",
+                             help="--serve: the address the recording's gRPC server listens on (default 127.0.0.1, this machine only; "
+                                  "0.0.0.0 lets anyone who can reach the machine stream the recording, with no authentication)")
     record_in_process: bool = False  # log in this process (no writer process: no kill safety; tests)
     trajectory_every: int = 10  # log the whole optimised trajectory every this many frames
 

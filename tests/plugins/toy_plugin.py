@@ -28,7 +28,6 @@ class TruthPlusDecoys:
     """The ground-truth pose, weighted 0.6, plus two decoys 0.3 m off (a perfect but ambiguous detector)."""
 
     name = "truth-plus-decoys"
-    counts = None  # reads no file
 
     def __init__(self, dataset, options: "DecoyOptions"):
         self.models = dataset.models

@@ -1,4 +1,4 @@
-"""Back ends by name. The built-ins register themselves in `workbench.backend.strategies`; an
+"""Back ends by name. The built-ins are registered by `workbench.backend.builtins` (no gtsam until one is built); an
 extension registers a `BackendSpec` whose `make` builds a `Backend` (`workbench.backend.base`)
 from a `BackendContext`: a strategy on iSAM2 (`strategies.strategy_backend`), or its own solver."""
 
@@ -35,7 +35,7 @@ class BackendSpec:
     needs_truth: bool = False  # chooses by the ground-truth object poses (the oracle): left out where a dataset has none
 
 
-BACKENDS: Registry[BackendSpec] = Registry("back end", "workbench.backends", builtins=("workbench.backend.strategies",))
+BACKENDS: Registry[BackendSpec] = Registry("back end", "workbench.backends", builtins=("workbench.backend.builtins",))
 
 
 def default_backends() -> tuple[str, ...]:

@@ -19,7 +19,8 @@ from typing import Any
 import gtsam
 import numpy as np
 
-from workbench.backend import BACKENDS, BackendContext, BackendSpec, default_backends
+from workbench.backend import BACKENDS, BackendContext, default_backends
+from workbench.backend.builtins import AVERAGING, HYBRID, MAX_MIXTURE, ODOMETRY, ORACLE, RANDOM, SINGLE
 from workbench.backend.base import Backend, Observation
 from workbench.backend.hybrid import HybridSlam
 from workbench.backend.maxmix import MaxMixture, NullHypothesis, max_mixture_factor
@@ -99,7 +100,7 @@ class GaussianStrategy:
 class Averaging(GaussianStrategy):
     """A Gaussian factor on the mean hypothesis (chordal mean rotation, mean translation)."""
 
-    name = "averaging"
+    name = AVERAGING
 
     def measurement(self, hyps, frame):
         return average_poses(hyps.poses, hyps.weights), None
@@ -108,7 +109,7 @@ class Averaging(GaussianStrategy):
 class Random(GaussianStrategy):
     """A Gaussian factor on one hypothesis drawn uniformly (seeded)."""
 
-    name = "random"
+    name = RANDOM
 
     def choose(self, hyps, frame):
         # Seeded per (run seed, frame, object), so a choice does not depend on what else was seen.
@@ -119,7 +120,7 @@ class Random(GaussianStrategy):
 class Single(GaussianStrategy):
     """A Gaussian factor on the first branch."""
 
-    name = "single"
+    name = SINGLE
 
     def choose(self, hyps, frame):
         return 0
@@ -128,7 +129,7 @@ class Single(GaussianStrategy):
 class Oracle(GaussianStrategy):
     """A Gaussian factor on the hypothesis closest to the ground truth (an upper bound)."""
 
-    name = "oracle"
+    name = ORACLE
 
     def choose(self, hyps, frame):
         gt = frame.gt_object_poses.get(hyps.object)
@@ -141,7 +142,7 @@ class Oracle(GaussianStrategy):
 class OdometryOnly(GaussianStrategy):
     """Odometry only, no object factors."""
 
-    name = "odometry"
+    name = ODOMETRY
 
     def observation(self, kc, ko, hyps, frame):
         return None
@@ -153,7 +154,7 @@ class OdometryOnly(GaussianStrategy):
 class MaxMixtureStrategy(GaussianStrategy):
     """One max-mixture factor over all N hypotheses (the paper's method)."""
 
-    name = "max-mixture"
+    name = MAX_MIXTURE
     switches = True
 
     def __init__(self, models, params, seed=0, null: NullHypothesis | None = None):
@@ -190,7 +191,7 @@ class HybridStrategy(MaxMixtureStrategy):
     The same components (and null component) and landmark start as max-mixture; the factor is
     built by `HybridSlam` from `mixture()`."""
 
-    name = "hybrid"
+    name = HYBRID
 
     def observation(self, kc, ko, hyps, frame):
         raise NotImplementedError("hybrid observations are built by workbench.backend.hybrid.HybridSlam")
@@ -212,13 +213,13 @@ def _hybrid(ctx: BackendContext) -> HybridSlam:
     return HybridSlam(HybridStrategy(ctx.models, noise, ctx.seed, ctx.null), ctx.odometry_sigmas, noise, ctx.params.hybrid)
 
 
-for _cls, _color in ((MaxMixtureStrategy, (230, 60, 60)), (Averaging, (60, 130, 230)), (Random, (240, 170, 40)), (Single, (150, 80, 200)),
-                     (Oracle, (60, 180, 90)), (OdometryOnly, (120, 120, 120))):  # fmt: skip
-    BACKENDS.register(_cls.name, BackendSpec(strategy_backend(_cls), _color, help=(_cls.__doc__ or "").strip().split("\n")[0],
-                                             options=MaxMixtureParams if _cls is MaxMixtureStrategy else None, needs_truth=_cls is Oracle))
-# hybrid costs ~2.6x max-mixture per frame (benchmarks/hybrid.py): run it with --backend hybrid
-BACKENDS.register("hybrid", BackendSpec(_hybrid, (230, 90, 190), default=False, help=HybridStrategy.__doc__.strip().split("\n")[0],
-                                        options=HybridParams))
+make_max_mixture = strategy_backend(MaxMixtureStrategy)  # the registry's `make`s (workbench.backend.builtins)
+make_averaging = strategy_backend(Averaging)
+make_random = strategy_backend(Random)
+make_single = strategy_backend(Single)
+make_oracle = strategy_backend(Oracle)
+make_odometry = strategy_backend(OdometryOnly)
+make_hybrid = _hybrid
 
 
 def make_backend(

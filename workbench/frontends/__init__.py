@@ -22,7 +22,9 @@ class Frontend(Protocol):
     def __call__(self, frame: Frame) -> list[PoseHypotheses]: ...
 
     def describe(self) -> dict | None:
-        """What summary.json says of it (model, engine, counts of rows read and dropped); None: nothing."""
+        """What summary.json says of it (`frontend_model`: model, engine, ...); None: nothing. A front end
+        that reads hypotheses from a file gives what it read and dropped as its "counts"
+        (summary.json `hypotheses_file`)."""
         ...
 
 

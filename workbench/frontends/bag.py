@@ -23,7 +23,7 @@ class BagHypothesesFrontend:
         return list(self.by_stamp.get(frame.image_id, []))
 
     def describe(self) -> dict:
-        return {"bag": str(self.path), "topic": self.topic}
+        return {"bag": str(self.path), "topic": self.topic, "counts": self.counts}
 
 
 def make_bag_frontend(dataset, options=None, seed: int = 0) -> BagHypothesesFrontend:

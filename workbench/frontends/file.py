@@ -212,8 +212,8 @@ class FileFrontend:
     def __call__(self, frame: Frame) -> list[PoseHypotheses]:
         return self.by_frame.get(frame.image_id if self.by_image_id else frame.index, [])
 
-    def describe(self) -> None:
-        return None  # what it read is in `counts`
+    def describe(self) -> dict:
+        return {"path": str(self.path), "counts": dict(self.counts)}
 
 
 def _has_column(path: Path, name: str) -> bool:

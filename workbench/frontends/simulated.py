@@ -63,7 +63,6 @@ def ambiguity_rotations(sym: Symmetry, T_co: np.ndarray, rng: np.random.Generato
 
 class SimulatedFrontend:
     name = "simulated"
-    counts = None  # it reads no file
 
     def __init__(self, models: dict[str, ObjectModel], config: SimulatorConfig | None = None):
         self.models = models

@@ -36,7 +36,6 @@ class MHPEFrontend:
     describe() says so. `cache`: where exported engine files go (default engine.cache_dir())."""
 
     name = "mhpe"
-    counts = None  # it reads no hypotheses file
 
     def __init__(self, weights: Path, intrinsics: CameraIntrinsics, device: str | None = None, expect_n: int | None = None,
                  fast: bool = True, equal_weights: bool = False, engine: str = "auto", cache: Path | None = None):
