@@ -55,12 +55,13 @@ def degraded(odo: np.ndarray, sigmas: tuple[float, float], seed: int) -> np.ndar
     return np.stack(out)
 
 
-def run_one(video: str, odometry: Path, frames: int, weights: Path | None, noise: str, sigmas: tuple[float, float] | None, name: str) -> dict:
+def run_one(video: str, odometry: Path, frames: int, weights: Path | None, noise: str, sigmas: tuple[float, float] | None, name: str,
+            view_change: float) -> dict:
     from workbench.cli import build_parser, spec_from_args
     from workbench.pipeline import run
 
     argv = [str(DATA), "--video", video, "--trajectory", str(DATA / "trajectories/ground_truth" / f"{video}.txt"), "--odometry", str(odometry),
-            "--render-objects", "--frames", str(frames), "--observation-noise", noise, "--no-record", "--no-plots", "--out", str(OUT), "--name", name]  # fmt: skip
+            "--render-objects", "--frames", str(frames), "--observation-noise", noise, "--view-change", str(view_change), "--no-record", "--no-plots", "--out", str(OUT), "--name", name]  # fmt: skip
     for b in ("max-mixture", "averaging", "random", "single", "oracle", "odometry"):
         argv += ["--backend", b]
     if weights is not None:
@@ -84,9 +85,11 @@ def main() -> int:
     ap.add_argument("--observation-noise", default="learned", choices=("learned", "fixed"))
     ap.add_argument("--degrade", type=float, default=5.0, help="degraded odometry: noise of this x its own per-frame error (default 5)")
     ap.add_argument("--real-only", action="store_true", help="skip the degraded-odometry runs")
+    ap.add_argument("--view-change", type=float, default=5.0, help="process --view-change DEG (default 5)")
     a = ap.parse_args()
     print(machine())
-    report = {"machine": machine(), "weights": str(a.weights or "shipped"), "observation_noise": a.observation_noise, "frames": a.frames, "runs": {}}
+    report = {"machine": machine(), "weights": str(a.weights or "shipped"), "observation_noise": a.observation_noise, "frames": a.frames,
+              "view_change_deg": a.view_change, "runs": {}}
     OUT.mkdir(parents=True, exist_ok=True)
     tr = DATA / "trajectories"
     for v in a.videos:
@@ -100,8 +103,8 @@ def main() -> int:
             write_tum(path, stamps[: len(odo)], degraded(odo, add, seed=int(v)))
             variants.append((f"degraded x{a.degrade:g}", path, (float(np.hypot(own[0], add[0])), float(np.hypot(own[1], add[1])))))
         for label, path, sig in variants:
-            name = f"{v}-{label.split()[0]}-{a.observation_noise}"
-            r = run_one(v, path, a.frames, a.weights, a.observation_noise, sig, name)
+            name = f"{v}-{label.split()[0]}-{a.observation_noise}-vc{a.view_change:g}"
+            r = run_one(v, path, a.frames, a.weights, a.observation_noise, sig, name, a.view_change)
             r.update(own_error=own, odometry_sigmas=sig)
             report["runs"][f"{v} {label}"] = r
             print(f"{v} {label} ({a.frames} frames, odometry's own error {own[0] * 1e3:.2f} mrad / {own[1] * 1e3:.2f} mm): "

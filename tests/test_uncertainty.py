@@ -4,6 +4,8 @@ far as it says."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -209,3 +211,40 @@ def test_the_recording_draws_each_hypothesis_uncertainty_as_the_table_says(tmp_p
         assert np.allclose(half, np.sqrt(np.linalg.eigvalsh(cov[3:, 3:])), rtol=1e-4), (row["object"], half)
         checked += 1
     assert checked == hyp.height
+
+
+def test_view_change_keeps_an_objects_observations_from_new_views_only():
+    """--view-change DEG: an object's observation reaches the back end only where the camera's
+    view of it turned or moved by DEG since its last one; every object keeps its first view, and a
+    still camera adds nothing new."""
+    from workbench.backend.params import NoiseParams
+    from workbench.backend.strategies import make_backend
+    from workbench.backend.params import BackendParams
+    from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
+    from workbench.frontends.simulated import SimulatedFrontend, SimulatorConfig
+
+    ds = SyntheticDataset(SyntheticConfig(frames=60, seed=2, render=False))
+    fe = SimulatedFrontend(ds.models, SimulatorConfig())
+    frames = list(ds)
+    hyps = [fe(f) for f in frames]
+    counts, apes = {}, {}
+    for deg in (0.0, 25.0):  # 60 frames of the built-in loop: the camera turns ~12 deg a frame
+        b = make_backend("max-mixture", ds.models, ds.odometry_noise.sigmas(), BackendParams(noise=NoiseParams(view_change_deg=deg)))
+        for f, h in zip(frames, hyps):
+            b.step(f, h, f.gt_camera_pose if f.index == 0 else None)
+        b.finish()
+        obs = list(b.observations())
+        counts[deg] = {o: sum(r.object == o for r in obs) for o in ds.models}
+        err = b.cameras()[:, :3, 3] - np.stack([f.gt_camera_pose[:3, 3] for f in frames])
+        apes[deg] = float(np.sqrt((err**2).sum(axis=1).mean()))
+        if deg:
+            assert b.repeated_views == sum(counts[0.0].values()) - sum(counts[deg].values())
+    seen = [o for o, n in counts[0.0].items() if n]
+    assert all(1 <= counts[25.0][o] < counts[0.0][o] for o in seen), counts
+    assert apes[25.0] < 3 * apes[0.0] + 0.05, apes
+    # a camera that does not move: after the first view, nothing new
+    still = [dataclasses.replace(frames[0], index=k, timestamp=float(k)) for k in range(5)]
+    b = make_backend("max-mixture", ds.models, ds.odometry_noise.sigmas(), BackendParams(noise=NoiseParams(view_change_deg=1.0)))
+    for f in still:
+        b.step(f, hyps[0], f.gt_camera_pose if f.index == 0 else None)
+    assert sum(1 for _ in b.observations()) == len(hyps[0])

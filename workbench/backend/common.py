@@ -44,6 +44,8 @@ class SlamBase:
         self._last_camera: np.ndarray | None = None
         self.seconds: list[float] = []
         self.faults: list[str] = []  # numerical problems met and recovered from (for the summary)
+        self._last_view: dict[str, np.ndarray] = {}  # object -> odometry pose of its last observation (view_change_deg)
+        self.repeated_views = 0  # observations left out as a view already seen (view_change_deg)
 
     @property
     def name(self) -> str:
@@ -77,7 +79,7 @@ class SlamBase:
         """Add one frame (its camera, odometry and object observations), update, and say what
         came of it (errors are the caller's: they need the ground truth)."""
         self.switch_events = []
-        self._update_frame(frame, hypotheses, first_pose)
+        self._update_frame(frame, self._new_views(frame, hypotheses), first_pose)
         recs = self.records_of_frame(frame.index)
         self._retire()
         return BackendStep(
@@ -90,6 +92,26 @@ class SlamBase:
             errors=FrameErrors(),
             seconds=self.seconds[-1],
         )
+
+    def _new_views(self, frame: Frame, hypotheses: list[PoseHypotheses]) -> list[PoseHypotheses]:
+        """The observations whose view differs enough from the object's last one (NoiseParams.view_change_deg)."""
+        limit = np.radians(self.noise.view_change_deg)
+        T = frame.odometry_pose
+        if limit <= 0 or T is None:
+            return hypotheses
+        out = []
+        for h in hypotheses:
+            last = self._last_view.get(h.object)
+            if last is not None:
+                turned = np.arccos(np.clip((np.trace(last[:3, :3].T @ T[:3, :3]) - 1) / 2, -1.0, 1.0))
+                distance = max(float(np.linalg.norm(h.poses[:, :3, 3].mean(axis=0))), 1e-3)
+                moved = np.linalg.norm(T[:3, 3] - last[:3, 3]) / distance  # the angle the move subtends at the object
+                if turned < limit and moved < limit:
+                    self.repeated_views += 1
+                    continue
+            self._last_view[h.object] = T
+            out.append(h)
+        return out
 
     def _camera_factor(self, frame: Frame, first_pose: np.ndarray | None) -> tuple[gtsam.NonlinearFactor, np.ndarray]:
         """This frame's camera factor (a prior on the first, else odometry) and its predicted pose."""

@@ -34,6 +34,14 @@ class NoiseParams:
     observation_noise: str = option("learned", "--observation-noise", choices=OBSERVATION_NOISE,
                                     help="learned (default): each hypothesis's own covariance where the front end gives one, else the fixed one; "
                                          "fixed: one covariance for every hypothesis (0.2 rad, 0.03 x the diameter)")
+    # A network's error on an object is much the same from much the same view: factors from frames
+    # a camera barely moved between are one measurement counted many times, and they pull the
+    # trajectory as if they agreed independently. With view_change_deg > 0 an object's observation
+    # reaches the back ends only where the camera (by its odometry) turned, or moved as seen from the
+    # object, by at least this angle since that object's last one (0: every frame, the paper's).
+    view_change_deg: float = option(0.0, "--view-change", low=0.0, high=180.0, bounds_text="0 to 180 degrees", metavar="DEG",
+                                    help="add an object's observation only where the camera's view of it changed by DEG since its last one "
+                                         "(default 0: every frame); correlated errors of near-identical views then count once")
     # The odometry's per-frame sigmas (rad, m), for every dataset format; None: the dataset's own
     # (its reader's measured or calibrated default, summary.json says which)
     odometry_sigmas: tuple[float, float] | None = option(None, "--odometry-sigmas", type=sigma_pair, metavar="RAD,M",

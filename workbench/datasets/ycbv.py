@@ -29,11 +29,14 @@ log = logging.getLogger("workbench.ycbv")
 
 YCB_INTRINSICS = CameraIntrinsics(1066.778, 1067.487, 312.9869, 241.3109, 640, 480)
 
-# ORB-SLAM3 RGB-D odometry (../shared's trajectories) against the ground truth, frame to frame,
-# pooled RMS per axis over the videos 0000, 0002, 0048, 0051, 0054-0059 (0050, 0052 and 0053 are
-# left out: the semi-real benchmark measures on them): 2.7e-3 rad, 1.9e-3 m (per video 0.9-7.0
-# mrad and 0.5-6.0 mm per axis; benchmarks/README.md). --odometry-sigmas overrides it.
-ORBSLAM3_NOISE = OdometryNoise(rotation=0.0027, translation=0.0019)
+# ORB-SLAM3 RGB-D odometry (../shared's trajectories) against the ground truth, on the videos 0000,
+# 0002, 0048, 0051, 0054-0059 (0050, 0052 and 0053 are left out: the semi-real benchmark measures
+# on them). Its frame-to-frame error is 2.8 mrad / 2.0 mm RMS per axis, but that jitter does not
+# add up: over 100 frames the error is 6.3 mrad / 5.2 mm, a random walk of 0.63 mrad / 0.52 mm a
+# frame (10 frames: 1.2 / 0.92; 200 frames: 0.54 / 0.46). A chain of between-factors is a random
+# walk, so its sigmas are the drift's at 100 frames, the span over which objects are seen again
+# (benchmarks/README.md). --odometry-sigmas overrides it.
+ORBSLAM3_NOISE = OdometryNoise(rotation=0.0006, translation=0.0005)
 
 
 def is_ycbv_root(path: Path) -> bool:
