@@ -35,11 +35,18 @@ def main() -> int:
         sets = []
         for _ in range(40):
             G = make_pose(Rotation.random(random_state=int(rng.integers(1e9))).as_matrix(), [0, 0, 0.8])
-            R = [Rotation.random(random_state=int(rng.integers(1e9))).as_matrix() if spread is None else G[:3, :3] @ Rotation.from_rotvec(rng.normal(0, spread, 3)).as_matrix() for _ in range(5)]
+            R = [
+                Rotation.random(random_state=int(rng.integers(1e9))).as_matrix()
+                if spread is None
+                else G[:3, :3] @ Rotation.from_rotvec(rng.normal(0, spread, 3)).as_matrix()
+                for _ in range(5)
+            ]
             sets.append((np.stack([make_pose(r, G[:3, 3] + rng.normal(0, 0.01, 3)) for r in R]), G))
-        runs = {"adds_error, tree per call": lambda P, G: [adds_error(T, G, pts) for T in P],
-                "adds_error, cached tree": lambda P, G: [adds_error(T, G, pts, tree) for T in P],
-                "hypothesis_errors (N at once)": lambda P, G: hypothesis_errors(P, G, pts, tree)[1]}  # fmt: skip
+        runs = {
+            "adds_error, tree per call": lambda P, G: [adds_error(T, G, pts) for T in P],
+            "adds_error, cached tree": lambda P, G: [adds_error(T, G, pts, tree) for T in P],
+            "hypothesis_errors (N at once)": lambda P, G: hypothesis_errors(P, G, pts, tree)[1],
+        }
         times = {k: [] for k in runs}
         for _ in range(7):
             for k, f in runs.items():

@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 
 from workbench.backend import default_backends  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
-from workbench.layout import SUMMARY_KEYS
+from workbench.layout import SUMMARY_KEYS  # noqa: E402
 from workbench.pipeline import run  # noqa: E402
 from workbench.spec import OutputSpec, RunSpec  # noqa: E402
 
@@ -107,12 +107,16 @@ def main() -> None:
     med = median_rows(per_seed)
     report["synthetic_median"] = med
     report["synthetic_ratios_per_seed"] = [ratios(r) for r in per_seed]
-    report["synthetic_ratios_median"] = {k: float(np.median([r[k] for r in report["synthetic_ratios_per_seed"]])) for k in report["synthetic_ratios_per_seed"][0]}
+    report["synthetic_ratios_median"] = {
+        k: float(np.median([r[k] for r in report["synthetic_ratios_per_seed"]])) for k in report["synthetic_ratios_per_seed"][0]
+    }
     print(table(f"built-in scene, {args.frames} frames, median over {args.seeds} seeds", med))
     print("APE ratios (median over seeds):", {k: round(v, 3) for k, v in report["synthetic_ratios_median"].items()})
     tr = [r["max-mixture"]["median_seconds_per_frame"] / r["single"]["median_seconds_per_frame"] for r in per_seed]
     report["time_ratio_maxmix_vs_gaussian"] = {"per_seed": tr, "median": float(np.median(tr))}
-    print(f"back-end time per frame, max-mixture / plain Gaussian (single), same runs: median {np.median(tr):.2f} ({', '.join(f'{x:.2f}' for x in tr)})")
+    print(
+        f"back-end time per frame, max-mixture / plain Gaussian (single), same runs: median {np.median(tr):.2f} ({', '.join(f'{x:.2f}' for x in tr)})"
+    )
 
     # 2. semi-real videos: real trajectories and ORB-SLAM3 odometry, objects placed where the camera looks
     if (SHARED / "trajectories").is_dir():
@@ -136,7 +140,13 @@ def main() -> None:
             print(table("semi-real videos, median over videos", median_rows([r["metrics"] for r in report["semireal"].values()])))
             print("APE ratios (median over videos):", {k: round(v, 3) for k, v in report["semireal_ratios_median"].items()})
         if "0050" in args.videos and (SHARED / "data/0050").is_dir():
-            ds = YcbvDataset(SHARED, "0050", trajectory=SHARED / "trajectories/ground_truth/0050.txt", odometry=SHARED / "trajectories/orbslam3_odometry/0050.txt", load_images=False)
+            ds = YcbvDataset(
+                SHARED,
+                "0050",
+                trajectory=SHARED / "trajectories/ground_truth/0050.txt",
+                odometry=SHARED / "trajectories/orbslam3_odometry/0050.txt",
+                load_images=False,
+            )
             rows = run_all(ds, "ycbv-0050", 0)
             report["ycbv_0050_annotated_objects"] = {"metrics": rows, "ratios": ratios(rows)}
             print(table("YCB-Video 0050, objects at their annotated poses, 1,916 frames", rows))
@@ -154,7 +164,9 @@ def main() -> None:
         s = np.array(slam.seconds)
         sc[name] = {f"median_s_at_{a}": float(np.median(s[a - w : a])), f"median_s_at_{b}": float(np.median(s[b - w : b]))}
         sc[name]["ratio"] = sc[name][f"median_s_at_{b}"] / sc[name][f"median_s_at_{a}"]
-        print(f"{name}: per-frame time {1000 * sc[name][f'median_s_at_{a}']:.2f} ms at {a} frames, {1000 * sc[name][f'median_s_at_{b}']:.2f} ms at {b}: ratio {sc[name]['ratio']:.2f}")
+        print(
+            f"{name}: per-frame time {1000 * sc[name][f'median_s_at_{a}']:.2f} ms at {a} frames, {1000 * sc[name][f'median_s_at_{b}']:.2f} ms at {b}: ratio {sc[name]['ratio']:.2f}"
+        )
     report["scaling"] = sc
     print(f"scaling run: {time.perf_counter() - t:.0f} s")
     OUT.mkdir(parents=True, exist_ok=True)

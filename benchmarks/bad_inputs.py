@@ -1,6 +1,6 @@
 """Runs the bad-input corpus (tests/corpus.py) through the command line and counts the outcomes.
 
-    .venv/bin/python benchmarks/bad_inputs.py
+.venv/bin/python benchmarks/bad_inputs.py
 """
 
 from __future__ import annotations

@@ -58,7 +58,11 @@ def write_all(folder: Path, n: int) -> dict[str, Path]:
         for f in fs:
             cv2.imwrite(str(out["png"] / f"{f.index:06d}-color.png"), f.rgb[:, :, ::-1])
             cv2.imwrite(str(out["png"] / f"{f.index:06d}-depth.png"), np.clip(np.rint(f.depth * 1000), 0, 65535).astype(np.uint16))
-    for key, fmt, kw in (("mcap-raw", "mcap", {}), ("mcap-png", "mcap", {"color": "png", "depth": "16UC1; compressedDepth png"}), ("rosbag1-raw", "rosbag1", {})):
+    for key, fmt, kw in (
+        ("mcap-raw", "mcap", {}),
+        ("mcap-png", "mcap", {"color": "png", "depth": "16UC1; compressedDepth png"}),
+        ("rosbag1-raw", "rosbag1", {}),
+    ):
         if not out[key].exists():
             ds, fs = frames(n)
             write_bag(out[key], fs, ds.intrinsics, fmt, groundtruth=False, boxes=False, **kw)
@@ -143,10 +147,17 @@ def main() -> None:
             opens.append(opened / n)
             decodes.append(decoded / n)
         total_ms, open_ms, decode_ms = (1e3 * statistics.median(v) for v in (totals, opens, decodes))
-        report[key] = {"ms_per_frame": total_ms, "first_read_ms_per_frame": open_ms, "decode_ms_per_frame": decode_ms,
-                       "beyond_decoding_ms_per_frame": total_ms - decode_ms, "runs_ms_per_frame": [1e3 * t for t in totals]}  # fmt: skip
+        report[key] = {
+            "ms_per_frame": total_ms,
+            "first_read_ms_per_frame": open_ms,
+            "decode_ms_per_frame": decode_ms,
+            "beyond_decoding_ms_per_frame": total_ms - decode_ms,
+            "runs_ms_per_frame": [1e3 * t for t in totals],
+        }
         verdict = "" if key == "png" else ("  (target <= 15: met)" if total_ms - decode_ms <= TARGET_MS else "  (target <= 15: MISSED)")
-        print(f"{key:<12} {total_ms:7.2f} ms/frame  (decoding {decode_ms:6.2f}, beyond decoding {total_ms - decode_ms:6.2f}; the bag's first read {open_ms:5.2f}){verdict}")
+        print(
+            f"{key:<12} {total_ms:7.2f} ms/frame  (decoding {decode_ms:6.2f}, beyond decoding {total_ms - decode_ms:6.2f}; the bag's first read {open_ms:5.2f}){verdict}"
+        )
     print(json.dumps(report, indent=1))
     if not args.keep:
         shutil.rmtree(args.dir, ignore_errors=True)

@@ -45,8 +45,21 @@ def without_timing(summary: dict) -> dict:
 
 
 def _process_argv(data: Path, v: str, out: Path) -> list[str]:
-    return [sys.executable, "-m", "workbench.process", str(data), "--video", v, "--odometry", str(data / "trajectories/odometry" / f"{v}.txt"),
-            "--out", str(out), "--name", v, *OPTIONS]  # fmt: skip
+    return [
+        sys.executable,
+        "-m",
+        "workbench.process",
+        str(data),
+        "--video",
+        v,
+        "--odometry",
+        str(data / "trajectories/odometry" / f"{v}.txt"),
+        "--out",
+        str(out),
+        "--name",
+        v,
+        *OPTIONS,
+    ]
 
 
 def _wait(p: subprocess.Popen) -> None:
@@ -76,8 +89,22 @@ def side_by_side(data: Path, videos: list[str], out: Path) -> float:
 
 def batch(data: Path, out: Path, workers: int) -> dict:
     """The batch as main() runs it, timed: the tasks alone, and end to end (Ray start, merge)."""
-    b = plan([str(data), "--videos", "all", "--odometry", str(data / "trajectories/odometry"), "--out", str(out.parent), "--name", out.name,
-              "--workers", str(workers), *OPTIONS])  # fmt: skip
+    b = plan(
+        [
+            str(data),
+            "--videos",
+            "all",
+            "--odometry",
+            str(data / "trajectories/odometry"),
+            "--out",
+            str(out.parent),
+            "--name",
+            out.name,
+            "--workers",
+            str(workers),
+            *OPTIONS,
+        ]
+    )
     t0 = time.perf_counter()
     with ray_session(b) as slots:
         t1 = time.perf_counter()
@@ -89,9 +116,16 @@ def batch(data: Path, out: Path, workers: int) -> dict:
     if failed:
         sys.exit(f"{len(failed)} videos failed with {workers} workers: " + "; ".join(f"{o.video}: {o.error} ({o.log})" for o in failed))
     n = len(outcomes)
-    return {"workers": workers, "videos": n, "tasks_s": t2 - t1, "end_to_end_s": t3 - t0, "ray_start_s": t1 - t0,
-            "videos_per_s": n / (t2 - t1), "videos_per_s_end_to_end": n / (t3 - t0),
-            "per_video_s": sorted(round(o.seconds, 2) for o in outcomes)}  # fmt: skip
+    return {
+        "workers": workers,
+        "videos": n,
+        "tasks_s": t2 - t1,
+        "end_to_end_s": t3 - t0,
+        "ray_start_s": t1 - t0,
+        "videos_per_s": n / (t2 - t1),
+        "videos_per_s_end_to_end": n / (t3 - t0),
+        "per_video_s": sorted(round(o.seconds, 2) for o in outcomes),
+    }
 
 
 def same_outputs(a: Path, b: Path, videos: list[str]) -> list[str]:
@@ -128,13 +162,19 @@ def main() -> None:
     print(f"sequential process runs: {seq_s:.1f} s ({len(videos) / seq_s:.4f} videos/s), each {[round(x, 1) for x in seq]}", flush=True)
     pair_s = side_by_side(data, videos[:2], work / "side_by_side")
     control = sum(seq[:2]) / pair_s
-    print(f"control, no Ray: {videos[0]} and {videos[1]} as two process runs at once: {pair_s:.1f} s, {control:.2f}x the throughput of one after another", flush=True)
+    print(
+        f"control, no Ray: {videos[0]} and {videos[1]} as two process runs at once: {pair_s:.1f} s, {control:.2f}x the throughput of one after another",
+        flush=True,
+    )
     runs = {}
     for w in (1, 2):
         runs[w] = batch(data, work / f"workers{w}", w)
         load.append(os.getloadavg()[0])
-        print(f"{w} worker{'s' * (w > 1)}: tasks {runs[w]['tasks_s']:.1f} s ({runs[w]['videos_per_s']:.4f} videos/s), end to end {runs[w]['end_to_end_s']:.1f} s "
-              f"(Ray start {runs[w]['ray_start_s']:.1f} s), per video {runs[w]['per_video_s']}", flush=True)  # fmt: skip
+        print(
+            f"{w} worker{'s' * (w > 1)}: tasks {runs[w]['tasks_s']:.1f} s ({runs[w]['videos_per_s']:.4f} videos/s), end to end {runs[w]['end_to_end_s']:.1f} s "
+            f"(Ray start {runs[w]['ray_start_s']:.1f} s), per video {runs[w]['per_video_s']}",
+            flush=True,
+        )
     ratio = runs[2]["videos_per_s"] / runs[1]["videos_per_s"]
     ratio_e2e = runs[2]["videos_per_s_end_to_end"] / runs[1]["videos_per_s_end_to_end"]
     diffs = {f"workers{w}": same_outputs(work / "sequential", work / f"workers{w}", videos) for w in (1, 2)}

@@ -89,12 +89,18 @@ def main() -> None:
         times["read"].append(time.perf_counter() - t0)
     sizes = {name: (f / "recording.rrd").stat().st_size for name, f in runs}
     total, combined = sum(sizes.values()), out.stat().st_size
-    print("sizes: " + ", ".join(f"{n} {s / 1e6:.2f} MB" for n, s in sizes.items()) + f"; sum {total / 1e6:.2f} MB; combined {combined / 1e6:.2f} MB; "
-          f"ratio {combined / total:.3f} (target <= 1.1)")  # fmt: skip
+    print(
+        "sizes: " + ", ".join(f"{n} {s / 1e6:.2f} MB" for n, s in sizes.items()) + f"; sum {total / 1e6:.2f} MB; combined {combined / 1e6:.2f} MB; "
+        f"ratio {combined / total:.3f} (target <= 1.1)"
+    )
     med = {k: float(np.median(v)) for k, v in times.items()}
-    print(f"build {1000 * med['build']:.0f} ms vs copy {1000 * med['copy']:.0f} ms (medians of {args.repeats}, alternating): "
-          f"ratio {med['build'] / med['copy']:.1f} (target <= 1.5)")  # fmt: skip
-    print(f"reading both recordings alone (Rerun's chunk reader, no writing): {1000 * med['read']:.0f} ms = {med['read'] / med['copy']:.1f} x the copy")
+    print(
+        f"build {1000 * med['build']:.0f} ms vs copy {1000 * med['copy']:.0f} ms (medians of {args.repeats}, alternating): "
+        f"ratio {med['build'] / med['copy']:.1f} (target <= 1.5)"
+    )
+    print(
+        f"reading both recordings alone (Rerun's chunk reader, no writing): {1000 * med['read']:.0f} ms = {med['read'] / med['copy']:.1f} x the copy"
+    )
     print("all times (ms): " + "; ".join(f"{k} " + ", ".join(f"{1000 * t:.0f}" for t in v) for k, v in times.items()))
 
 

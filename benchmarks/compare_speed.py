@@ -27,8 +27,11 @@ def default_runs() -> list[Path]:
     for name, extra in (("mhpe", []), ("simulated", ["--frontend", "simulated"])):
         folder = OUT / name
         if not (folder / "summary.json").is_file():
-            subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--out", str(OUT), "--name", name, "--no-plots", *extra], check=True,
-                           stdout=subprocess.DEVNULL)  # fmt: skip
+            subprocess.run(
+                [sys.executable, "-m", "workbench.process", "synthetic", "--out", str(OUT), "--name", name, "--no-plots", *extra],
+                check=True,
+                stdout=subprocess.DEVNULL,
+            )
         runs.append(folder)
     return runs
 
@@ -50,7 +53,9 @@ def main() -> None:
         times.append(time.perf_counter() - t0)
     print(f"machine: {machine()}")
     print(f"runs: {', '.join(map(str, runs))} ({c.observations.height} observations, {c.metrics.height} metric rows)")
-    print(f"compare + write + printout: median {statistics.median(times):.2f} s over {a.repeats} (min {min(times):.2f}, max {max(times):.2f}); target <= 5 s")
+    print(
+        f"compare + write + printout: median {statistics.median(times):.2f} s over {a.repeats} (min {min(times):.2f}, max {max(times):.2f}); target <= 5 s"
+    )
     print(f"printout: {len(text.splitlines())} lines")
     cli = []
     for _ in range(3):

@@ -32,9 +32,9 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.backends import machine  # noqa: E402
 from workbench.backend.maxmix import NullHypothesis  # noqa: E402
+from workbench.backend.params import MaxMixtureParams  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
 from workbench.frontends.simulated import SimulatorConfig  # noqa: E402
-from workbench.backend.params import MaxMixtureParams  # noqa: E402
 from workbench.pipeline import run  # noqa: E402
 from workbench.spec import OutputSpec, RunSpec  # noqa: E402
 
@@ -52,8 +52,17 @@ WITH_NULL = ("max-mixture", "hybrid")
 def ape(seed: int, frames: int, sim: SimulatorConfig, backends, null: NullHypothesis | None) -> dict[str, float]:
     ds = SyntheticDataset(SyntheticConfig(frames=frames, seed=seed, render=False))
     own = {b: MaxMixtureParams(null_hypothesis=True) for b in backends if b == "max-mixture"} if null is not None else {}
-    res = run(RunSpec(ds, "simulated", sim, backends=tuple(backends), backend_options=own, seed=seed,
-                      output=OutputSpec.quiet(OUT / "runs", f"degradation-s{seed}", tables=False)))
+    res = run(
+        RunSpec(
+            ds,
+            "simulated",
+            sim,
+            backends=tuple(backends),
+            backend_options=own,
+            seed=seed,
+            output=OutputSpec.quiet(OUT / "runs", f"degradation-s{seed}", tables=False),
+        )
+    )
     out = {b: m["ape_translation_rmse_m"] for b, m in res.summary["backends"].items()}
     out |= {f"{b} s/frame": m["seconds_per_frame"] for b, m in res.summary["backends"].items()}
     return out
@@ -78,8 +87,10 @@ def sim_config(profile: str, rate: float, seed: int) -> SimulatorConfig:
 def tune(args) -> None:
     weights = (0.005, 0.02, 0.1)
     scales = (30.0, 100.0, 300.0)
-    print(f"machine: {machine()}; tuning the null component on seeds {args.seeds}, {args.frames} frames, max-mixture only, "
-          f"inclusion rates {TUNE_RATES} x profiles {list(PROFILES)}")  # fmt: skip
+    print(
+        f"machine: {machine()}; tuning the null component on seeds {args.seeds}, {args.frames} frames, max-mixture only, "
+        f"inclusion rates {TUNE_RATES} x profiles {list(PROFILES)}"
+    )
     conds = [(p, r, s) for p in PROFILES for r in TUNE_RATES for s in args.seeds]
     base = {c: ape(c[2], args.frames, sim_config(*c), ("odometry", "averaging"), None) for c in conds}
     results = []
@@ -92,9 +103,14 @@ def tune(args) -> None:
                 if c[0] == "default" and c[1] == 0.9:
                     at_default.append(mm / base[c]["averaging"])
             results.append({"weight": w, "sigma_scale": sc, "worst_vs_odometry": worst, "vs_averaging_at_0.9": float(np.median(at_default))})
-            print(f"  weight {w:<6} sigma_scale {sc:<6} worst max-mixture+null / odometry {worst:.3f}; / averaging at 0.9: {np.median(at_default):.3f}", flush=True)
+            print(
+                f"  weight {w:<6} sigma_scale {sc:<6} worst max-mixture+null / odometry {worst:.3f}; / averaging at 0.9: {np.median(at_default):.3f}",
+                flush=True,
+            )
     OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / "degradation_tuning.json").write_text(json.dumps({"machine": machine(), "seeds": args.seeds, "frames": args.frames, "grid": results}, indent=2))
+    (OUT / "degradation_tuning.json").write_text(
+        json.dumps({"machine": machine(), "seeds": args.seeds, "frames": args.frames, "grid": results}, indent=2)
+    )
 
 
 def plot(path: Path, sweeps: dict) -> None:
@@ -141,12 +157,26 @@ def report(args) -> None:
         m = sweeps[key][str(x)]
         worst = max(r["max-mixture+null"] / r["odometry"] for r in rows)
         el = time.perf_counter() - t0
-        print(f"{key}, inclusion {x}: " + ", ".join(f"{b} {v:.3f}" for b, v in m.items() if "s/frame" not in b)
-              + f"; max-mixture+null / odometry worst seed {worst:.2f}  [{k + 1}/{len(conditions)}, {el:.0f} s, ~{el / (k + 1) * (len(conditions) - k - 1):.0f} s left]", flush=True)  # fmt: skip
+        print(
+            f"{key}, inclusion {x}: "
+            + ", ".join(f"{b} {v:.3f}" for b, v in m.items() if "s/frame" not in b)
+            + f"; max-mixture+null / odometry worst seed {worst:.2f}  [{k + 1}/{len(conditions)}, {el:.0f} s, ~{el / (k + 1) * (len(conditions) - k - 1):.0f} s left]",
+            flush=True,
+        )
     OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / "degradation.json").write_text(json.dumps({"machine": machine(), "seeds": args.seeds, "frames": args.frames,
-                                                      "null": {"weight": null.weight, "sigma_scale": null.sigma_scale},
-                                                      "median": sweeps, "per_seed": per_seed}, indent=2))  # fmt: skip
+    (OUT / "degradation.json").write_text(
+        json.dumps(
+            {
+                "machine": machine(),
+                "seeds": args.seeds,
+                "frames": args.frames,
+                "null": {"weight": null.weight, "sigma_scale": null.sigma_scale},
+                "median": sweeps,
+                "per_seed": per_seed,
+            },
+            indent=2,
+        )
+    )
     plot(ROOT / "benchmarks" / "degradation.png", sweeps)
     names = [b for b in next(iter(next(iter(sweeps.values())).values())) if "s/frame" not in b]
     print("\n| condition | " + " | ".join(names) + " | mm+null / odometry (worst seed) |")

@@ -54,7 +54,9 @@ def main() -> None:
         settings(max_examples=args.examples, deadline=None, database=None, suppress_health_check=list(HealthCheck))(given(reader.strategy())(one))()
         counts["seconds"] = round(time.perf_counter() - t0, 1)
         report[reader.name] = {**counts, "crash_messages": crashes}
-        print(f"{reader.name:<22} tried {counts['tried']:>6}  loaded {counts['loaded']:>6}  refused {counts['refused']:>6}  crashes {counts['crashes']:>3}  ({counts['seconds']} s)")
+        print(
+            f"{reader.name:<22} tried {counts['tried']:>6}  loaded {counts['loaded']:>6}  refused {counts['refused']:>6}  crashes {counts['crashes']:>3}  ({counts['seconds']} s)"
+        )
         for c in crashes:
             print("   ", c)
     total = {k: sum(r[k] for r in report.values()) for k in ("tried", "loaded", "refused", "crashes")}

@@ -23,9 +23,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.backends import machine  # noqa: E402
+from workbench.backend.params import HybridParams  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
 from workbench.metrics import add_error, adds_error  # noqa: E402
-from workbench.backend.params import HybridParams  # noqa: E402
 from workbench.pipeline import run  # noqa: E402
 from workbench.spec import OutputSpec, RunSpec  # noqa: E402
 
@@ -34,8 +34,16 @@ OUT = ROOT / "benchmarks" / "out"
 
 def one(seed: int, frames: int, leaves: int, backends=("max-mixture", "hybrid", "oracle")):
     ds = SyntheticDataset(SyntheticConfig(frames=frames, seed=seed, render=False))
-    return ds, run(RunSpec(ds, "simulated", backends=backends, backend_options={"hybrid": HybridParams(leaves=leaves)}, seed=seed,
-                           output=OutputSpec.quiet(OUT / "runs", f"hybrid-s{seed}", tables=False)))
+    return ds, run(
+        RunSpec(
+            ds,
+            "simulated",
+            backends=backends,
+            backend_options={"hybrid": HybridParams(leaves=leaves)},
+            seed=seed,
+            output=OutputSpec.quiet(OUT / "runs", f"hybrid-s{seed}", tables=False),
+        )
+    )
 
 
 def disagreements(ds, res) -> dict:
@@ -83,28 +91,50 @@ def main() -> None:
         row["modes"] = disagreements(ds, res)
         rows[s] = row
         d = row["modes"]
-        print(f"seed {s}: APE max-mixture {row['max-mixture']['ape_m']:.4f}, hybrid {row['hybrid']['ape_m']:.4f}, oracle {row['oracle']['ape_m']:.4f} m; "
-              f"ms/frame max-mixture {row['max-mixture']['ms_per_frame']:.1f}, hybrid {row['hybrid']['ms_per_frame']:.1f} "
-              f"({row['hybrid']['ms_per_frame'] / row['max-mixture']['ms_per_frame']:.1f}x); modes differ on {d['differ']}/{d['observations']}: "
-              f"{d['look_alike']} look-alikes, {d['real']} real (hybrid nearer the truth {d['hybrid_nearer']}, max-mixture {d['max_mixture_nearer']})", flush=True)  # fmt: skip
+        print(
+            f"seed {s}: APE max-mixture {row['max-mixture']['ape_m']:.4f}, hybrid {row['hybrid']['ape_m']:.4f}, oracle {row['oracle']['ape_m']:.4f} m; "
+            f"ms/frame max-mixture {row['max-mixture']['ms_per_frame']:.1f}, hybrid {row['hybrid']['ms_per_frame']:.1f} "
+            f"({row['hybrid']['ms_per_frame'] / row['max-mixture']['ms_per_frame']:.1f}x); modes differ on {d['differ']}/{d['observations']}: "
+            f"{d['look_alike']} look-alikes, {d['real']} real (hybrid nearer the truth {d['hybrid_nearer']}, max-mixture {d['max_mixture_nearer']})",
+            flush=True,
+        )
     ratio = [r["hybrid"]["ape_m"] / r["max-mixture"]["ape_m"] for r in rows.values()]
     tratio = [r["hybrid"]["ms_per_frame"] / r["max-mixture"]["ms_per_frame"] for r in rows.values()]
     med_h = float(np.median([r["hybrid"]["ape_m"] for r in rows.values()]))
     med_m = float(np.median([r["max-mixture"]["ape_m"] for r in rows.values()]))
-    print(f"median APE hybrid {med_h:.4f} vs max-mixture {med_m:.4f} m (target: hybrid <= max-mixture); "
-          f"hybrid/max-mixture APE per seed {', '.join(f'{x:.2f}' for x in ratio)}; time ratio median {np.median(tratio):.1f}x (target <= 10x)")
+    print(
+        f"median APE hybrid {med_h:.4f} vs max-mixture {med_m:.4f} m (target: hybrid <= max-mixture); "
+        f"hybrid/max-mixture APE per seed {', '.join(f'{x:.2f}' for x in ratio)}; time ratio median {np.median(tratio):.1f}x (target <= 10x)"
+    )
     sweep = {}
     s0 = args.seeds[0]
     for k in args.leaves:
         _, res = one(s0, args.frames, k, ("max-mixture", "hybrid"))
         b = res.summary["backends"]
-        sweep[k] = {"ape_m": b["hybrid"]["ape_translation_rmse_m"], "ms_per_frame": 1000 * float(np.mean(res.backends["hybrid"].seconds)),
-                    "max_mixture_ms_per_frame": 1000 * float(np.mean(res.backends["max-mixture"].seconds))}  # fmt: skip
-        print(f"seed {s0}, leaves {k}: hybrid APE {sweep[k]['ape_m']:.4f} m, {sweep[k]['ms_per_frame']:.1f} ms/frame "
-              f"(max-mixture {sweep[k]['max_mixture_ms_per_frame']:.1f} in the same run)", flush=True)  # fmt: skip
+        sweep[k] = {
+            "ape_m": b["hybrid"]["ape_translation_rmse_m"],
+            "ms_per_frame": 1000 * float(np.mean(res.backends["hybrid"].seconds)),
+            "max_mixture_ms_per_frame": 1000 * float(np.mean(res.backends["max-mixture"].seconds)),
+        }
+        print(
+            f"seed {s0}, leaves {k}: hybrid APE {sweep[k]['ape_m']:.4f} m, {sweep[k]['ms_per_frame']:.1f} ms/frame "
+            f"(max-mixture {sweep[k]['max_mixture_ms_per_frame']:.1f} in the same run)",
+            flush=True,
+        )
     OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / "hybrid.json").write_text(json.dumps({"machine": machine(), "frames": args.frames, "per_seed": rows, "leaves_sweep": sweep,
-                                                 "median_ape": {"hybrid": med_h, "max-mixture": med_m}, "time_ratio": tratio}, indent=2))  # fmt: skip
+    (OUT / "hybrid.json").write_text(
+        json.dumps(
+            {
+                "machine": machine(),
+                "frames": args.frames,
+                "per_seed": rows,
+                "leaves_sweep": sweep,
+                "median_ape": {"hybrid": med_h, "max-mixture": med_m},
+                "time_ratio": tratio,
+            },
+            indent=2,
+        )
+    )
 
 
 if __name__ == "__main__":

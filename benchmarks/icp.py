@@ -54,7 +54,9 @@ def main() -> None:
     print(f"mean ADD   {1000 * np.mean(add_b):.1f} mm -> {1000 * np.mean(add_a):.1f} mm with ICP")
     print(f"ADD AUC    {auc(add_b):.1f} -> {auc(add_a):.1f}")
     print(f"ADD-S AUC  {auc(adds_b):.1f} -> {auc(adds_a):.1f}")
-    print(f"improved for {np.mean(np.array(add_a) < np.array(add_b)) * 100:.0f} % of objects; ICP {1000 * np.median(secs):.1f} ms per hypothesis (median)")
+    print(
+        f"improved for {np.mean(np.array(add_a) < np.array(add_b)) * 100:.0f} % of objects; ICP {1000 * np.median(secs):.1f} ms per hypothesis (median)"
+    )
 
 
 if __name__ == "__main__":

@@ -53,10 +53,32 @@ def run_backend(frames: int, seed: int, params: Isam2Params) -> tuple[float, flo
 
 def peak_rss_mb(frames: int, smoother: str, lag: float) -> float:
     """Peak resident memory (MB) of one whole run in a fresh process."""
-    code = ("import resource, sys; from workbench.process import main; rc = main(sys.argv[1:]); "
-            "print('PEAK', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(rc)")  # fmt: skip
-    args = ["synthetic", "--frames", str(frames), "--frontend", "simulated", "--no-images", "--no-record", "--no-plots", "--backend", "max-mixture", "--backend", "averaging",
-            "--smoother", smoother, "--lag", str(lag), "--out", str(OUT / "runs"), "--name", f"mem-{smoother}-{frames}"]  # fmt: skip
+    code = (
+        "import resource, sys; from workbench.process import main; rc = main(sys.argv[1:]); "
+        "print('PEAK', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(rc)"
+    )
+    args = [
+        "synthetic",
+        "--frames",
+        str(frames),
+        "--frontend",
+        "simulated",
+        "--no-images",
+        "--no-record",
+        "--no-plots",
+        "--backend",
+        "max-mixture",
+        "--backend",
+        "averaging",
+        "--smoother",
+        smoother,
+        "--lag",
+        str(lag),
+        "--out",
+        str(OUT / "runs"),
+        "--name",
+        f"mem-{smoother}-{frames}",
+    ]
     p = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, cwd=ROOT)
     if p.returncode != 0:
         raise RuntimeError(p.stderr[-2000:])
@@ -78,19 +100,28 @@ def main() -> None:
         for name, p in (("fixed-lag", fl), ("isam2", isam2())):
             t = {n: run_backend(n, 0, p)[1] for n in (short, long)}
             res["scaling"][name] = t
-            print(f"{name:<10} back-end ms/frame (median of the last 200): {t[short]:.2f} at {short} frames, {t[long]:.2f} at {long}: ratio {t[long] / t[short]:.2f}")
+            print(
+                f"{name:<10} back-end ms/frame (median of the last 200): {t[short]:.2f} at {short} frames, {t[long]:.2f} at {long}: ratio {t[long] / t[short]:.2f}"
+            )
     if "ape" not in a.skip:
-        variants = {"isam2": isam2(), "fixed-lag": fl, "isam2 keyframes/3": isam2(keyframe_every=3), "fixed-lag keyframes/3": isam2(smoother="fixed-lag", lag=a.lag, keyframe_every=3),
-                    # GTSAM's own defaults: relinearise variables moved > 0.1, at every 10th update only
-                    "isam2 relinearise 0.1 / 10": isam2(relinearize_threshold=0.1, relinearize_skip=10)}  # fmt: skip
+        variants = {
+            "isam2": isam2(),
+            "fixed-lag": fl,
+            "isam2 keyframes/3": isam2(keyframe_every=3),
+            "fixed-lag keyframes/3": isam2(smoother="fixed-lag", lag=a.lag, keyframe_every=3),
+            # GTSAM's own defaults: relinearise variables moved > 0.1, at every 10th update only
+            "isam2 relinearise 0.1 / 10": isam2(relinearize_threshold=0.1, relinearize_skip=10),
+        }
         res["ape"] = {}
         for name, p in variants.items():
             runs = [run_backend(ape_frames, s, p) for s in seeds]
             res["ape"][name] = {"ape": [r[0] for r in runs], "ms_mean": [r[2] for r in runs]}
         base = np.median(res["ape"]["isam2"]["ape"])
         for name, r in res["ape"].items():
-            print(f"{name:<22} APE median {np.median(r['ape']):.4f} m ({', '.join(f'{x:.4f}' for x in r['ape'])}), {np.median(r['ape']) / base:.2f}x full iSAM2; "
-                  f"mean {np.median(r['ms_mean']):.2f} ms/frame ({ape_frames} frames)")
+            print(
+                f"{name:<22} APE median {np.median(r['ape']):.4f} m ({', '.join(f'{x:.4f}' for x in r['ape'])}), {np.median(r['ape']) / base:.2f}x full iSAM2; "
+                f"mean {np.median(r['ms_mean']):.2f} ms/frame ({ape_frames} frames)"
+            )
     if "memory" not in a.skip:
         res["memory_mb"] = {}
         for smoother, (n1, n2) in (("fixed-lag", (short, long)), ("isam2", (short, ape_frames))):

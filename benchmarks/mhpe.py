@@ -55,9 +55,12 @@ def held_out(weights: Path, views: int) -> dict:
         m = names == obj if obj != "All" else np.ones(len(rows), bool)
         sel = [r for r, k in zip(rows, m) if k]
         res["per_object"][obj] = {
-            "add_auc": auc([r[1] for r in sel], th), "adds_auc": auc([r[2] for r in sel], th),
-            "top_weight_add_auc": auc([r[4] for r in sel], th), "median_best_add_m": float(np.median([r[1] for r in sel])), "count": len(sel),
-        }  # fmt: skip
+            "add_auc": auc([r[1] for r in sel], th),
+            "adds_auc": auc([r[2] for r in sel], th),
+            "top_weight_add_auc": auc([r[4] for r in sel], th),
+            "median_best_add_m": float(np.median([r[1] for r in sel])),
+            "count": len(sel),
+        }
     return res
 
 
@@ -73,7 +76,14 @@ def main() -> None:
     ap.add_argument("--cache-views", type=int, default=16000)
     args = ap.parse_args()
     print(f"machine: {machine()}")
-    report = {"machine": machine(), "epochs": args.epochs, "samples_per_epoch": args.samples_per_epoch, "eval_stream": EVAL_STREAM, "threshold_m": 0.5, "models": {}}
+    report = {
+        "machine": machine(),
+        "epochs": args.epochs,
+        "samples_per_epoch": args.samples_per_epoch,
+        "eval_stream": EVAL_STREAM,
+        "threshold_m": 0.5,
+        "models": {},
+    }
     if SHIPPED_WEIGHTS.is_file():
         report["models"]["shipped"] = held_out(SHIPPED_WEIGHTS, args.eval_views)
     for n in (5, 1):
@@ -82,8 +92,22 @@ def main() -> None:
         src_cache = args.cache_from / "cache"
         if src_cache.is_dir() and not (out / "cache").exists():
             (out / "cache").symlink_to(src_cache.resolve())
-        cfg = TrainConfig("synthetic", str(out), n, args.epochs, args.samples_per_epoch, 64, 5e-4, "cosine", seed=7, trunk="resnet18",
-                          depth=True, cache_views=args.cache_views, eval_views=0, loss_scale="diameter")  # fmt: skip
+        cfg = TrainConfig(
+            "synthetic",
+            str(out),
+            n,
+            args.epochs,
+            args.samples_per_epoch,
+            64,
+            5e-4,
+            "cosine",
+            seed=7,
+            trunk="resnet18",
+            depth=True,
+            cache_views=args.cache_views,
+            eval_views=0,
+            loss_scale="diameter",
+        )
         t0 = time.perf_counter()
         train(cfg, resume=False, progress=False)
         res = held_out(out / "model.pt", args.eval_views)
@@ -92,7 +116,9 @@ def main() -> None:
     for key, res in report["models"].items():
         print(f"{key}: held-out branch wins {res['branch_wins']}" + (f", trained {res['train_minutes']:.1f} min" if "train_minutes" in res else ""))
         for obj, v in res["per_object"].items():
-            print(f"  {obj:<6} best ADD AUC {v['add_auc']:5.1f}  ADD-S AUC {v['adds_auc']:5.1f}  top-weight ADD AUC {v['top_weight_add_auc']:5.1f}  median best ADD {v['median_best_add_m']:.3f} m  ({v['count']})")
+            print(
+                f"  {obj:<6} best ADD AUC {v['add_auc']:5.1f}  ADD-S AUC {v['adds_auc']:5.1f}  top-weight ADD AUC {v['top_weight_add_auc']:5.1f}  median best ADD {v['median_best_add_m']:.3f} m  ({v['count']})"
+            )
     d = {o: report["models"]["n5"]["per_object"][o]["add_auc"] - report["models"]["n1"]["per_object"][o]["add_auc"] for o in AMBIGUOUS}
     report["gain_ambiguous_add_auc"] = d
     print("best-of-5 minus N = 1, ADD AUC at 0.5 m, same budget:", {k: round(v, 1) for k, v in d.items()})

@@ -59,9 +59,16 @@ class OpenVinoNetwork:
             import nncf
 
             nncf.set_log_level(logging.ERROR)  # its per-node notes
-            model = nncf.quantize(model, nncf.Dataset(calibration), subset_size=len(calibration), preset=nncf.QuantizationPreset.MIXED,
-                                  ignored_scope=nncf.IgnoredScope(types=["MatMul"]))  # fmt: skip
-        self.compiled = core.compile_model(model, "CPU", {"INFERENCE_PRECISION_HINT": precision, "INFERENCE_NUM_THREADS": threads, "PERFORMANCE_HINT": "LATENCY"})
+            model = nncf.quantize(
+                model,
+                nncf.Dataset(calibration),
+                subset_size=len(calibration),
+                preset=nncf.QuantizationPreset.MIXED,
+                ignored_scope=nncf.IgnoredScope(types=["MatMul"]),
+            )
+        self.compiled = core.compile_model(
+            model, "CPU", {"INFERENCE_PRECISION_HINT": precision, "INFERENCE_NUM_THREADS": threads, "PERFORMANCE_HINT": "LATENCY"}
+        )
         self.request = self.compiled.create_infer_request()
 
     def __call__(self, x, geo):
@@ -127,7 +134,11 @@ def compare(weights: Path, intrinsics, frames: list, repeats: int, label: str, c
             print(f"{m:<13} fell back: {fes[m].fallback}")
             continue
         d = worst.get(m)
-        diffs = "" if d is None else f"{d['rotation_deg']:>14.2e} {d['translation_m'] * 1000:>11.3f} {d['translation_rel']:>13.1e} {d['weight']:>11.1e}  {'yes' if agrees(d) else 'NO'}"
+        diffs = (
+            ""
+            if d is None
+            else f"{d['rotation_deg']:>14.2e} {d['translation_m'] * 1000:>11.3f} {d['translation_rel']:>13.1e} {d['weight']:>11.1e}  {'yes' if agrees(d) else 'NO'}"
+        )
         print(f"{m:<13} {t[m] * 1000:>9.1f} {1 / t[m]:>7.1f} {diffs if d else ' ' * 14 + '   (reference)'}")
     auto = MHPEFrontend(weights, intrinsics)
     auto(frames[0])
@@ -167,7 +178,14 @@ def main() -> None:
     ds = SyntheticDataset(SyntheticConfig(frames=300))
     step = max(1, 300 // args.frames)
     calibration = [ds.frame(k) for k in range(step // 2, 300, step)][:40] if args.openvino else None  # not the compared frames
-    compare(SHIPPED_WEIGHTS, ds.intrinsics, [ds.frame(k) for k in range(0, 300, step)][: args.frames], args.repeats, "built-in scene, shipped model", calibration)
+    compare(
+        SHIPPED_WEIGHTS,
+        ds.intrinsics,
+        [ds.frame(k) for k in range(0, 300, step)][: args.frames],
+        args.repeats,
+        "built-in scene, shipped model",
+        calibration,
+    )
 
     video = SHARED / "data" / "0050"
     if not SHIPPED_YCBV_WEIGHTS.is_file() or not (video / "000001-color.png").is_file():

@@ -34,8 +34,24 @@ OUT = ROOT / "benchmarks" / "out" / "mhpe_real"
 
 def run_video(video: str, weights: Path | None, icp: bool, out: Path) -> Path:
     name = f"{video}{'-icp' if icp else ''}"
-    cmd = [sys.executable, "-m", "workbench.process", str(DATA), "--video", video, "--odometry", str(DATA / "trajectories/orbslam3_odometry" / f"{video}.txt"),
-           "--backend", "max-mixture", "--no-record", "--no-plots", "--out", str(out), "--name", name]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "workbench.process",
+        str(DATA),
+        "--video",
+        video,
+        "--odometry",
+        str(DATA / "trajectories/orbslam3_odometry" / f"{video}.txt"),
+        "--backend",
+        "max-mixture",
+        "--no-record",
+        "--no-plots",
+        "--out",
+        str(out),
+        "--name",
+        name,
+    ]
     if weights is not None:
         cmd += ["--weights", str(weights)]
     if icp:
@@ -108,10 +124,16 @@ def main() -> int:
         runs = [run_video(v, a.weights, icp, a.out) for v in a.videos]
         key = "icp" if icp else "network"
         r = evaluate(pooled(runs, a.out / f"pooled-{key}"), threshold=0.1)
-        report[key] = {"add_auc": r["add_auc"], "adds_auc": r["adds_auc"], "add_s_auc": r["add_s_auc"], "objects": r["objects"],
-                       "first_branch_add_auc": r["first_branch"]["add_auc"]["All"], "branch_wins": r["branch_wins"],
-                       "symmetric_classes_for_add_s": r["symmetric_classes_for_add_s"],
-                       "per_video": {v: evaluate(f, threshold=0.1)["add_auc"]["All"] for v, f in zip(a.videos, runs)}}  # fmt: skip
+        report[key] = {
+            "add_auc": r["add_auc"],
+            "adds_auc": r["adds_auc"],
+            "add_s_auc": r["add_s_auc"],
+            "objects": r["objects"],
+            "first_branch_add_auc": r["first_branch"]["add_auc"]["All"],
+            "branch_wins": r["branch_wins"],
+            "symmetric_classes_for_add_s": r["symmetric_classes_for_add_s"],
+            "per_video": {v: evaluate(f, threshold=0.1)["add_auc"]["All"] for v, f in zip(a.videos, runs)},
+        }
         pool = a.out / f"pooled-{key}"
         r["calibration"] = calibration(pl.read_parquet(pool / "hypotheses.parquet"), pl.read_parquet(pool / "annotations.parquet"), 0.1, models)
         report[key]["calibration"] = r["calibration"]

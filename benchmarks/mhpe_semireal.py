@@ -55,13 +55,34 @@ def degraded(odo: np.ndarray, sigmas: tuple[float, float], seed: int) -> np.ndar
     return np.stack(out)
 
 
-def run_one(video: str, odometry: Path, frames: int, weights: Path | None, noise: str, sigmas: tuple[float, float] | None, name: str,
-            view_change: float) -> dict:
+def run_one(
+    video: str, odometry: Path, frames: int, weights: Path | None, noise: str, sigmas: tuple[float, float] | None, name: str, view_change: float
+) -> dict:
     from workbench.cli import build_parser, spec_from_args
     from workbench.pipeline import run
 
-    argv = [str(DATA), "--video", video, "--trajectory", str(DATA / "trajectories/ground_truth" / f"{video}.txt"), "--odometry", str(odometry),
-            "--render-objects", "--frames", str(frames), "--observation-noise", noise, "--view-change", str(view_change), "--no-record", "--no-plots", "--out", str(OUT), "--name", name]  # fmt: skip
+    argv = [
+        str(DATA),
+        "--video",
+        video,
+        "--trajectory",
+        str(DATA / "trajectories/ground_truth" / f"{video}.txt"),
+        "--odometry",
+        str(odometry),
+        "--render-objects",
+        "--frames",
+        str(frames),
+        "--observation-noise",
+        noise,
+        "--view-change",
+        str(view_change),
+        "--no-record",
+        "--no-plots",
+        "--out",
+        str(OUT),
+        "--name",
+        name,
+    ]
     for b in ("max-mixture", "averaging", "random", "single", "oracle", "odometry"):
         argv += ["--backend", b]
     if weights is not None:
@@ -88,8 +109,14 @@ def main() -> int:
     ap.add_argument("--view-change", type=float, default=5.0, help="process --view-change DEG (default 5)")
     a = ap.parse_args()
     print(machine())
-    report = {"machine": machine(), "weights": str(a.weights or "shipped"), "observation_noise": a.observation_noise, "frames": a.frames,
-              "view_change_deg": a.view_change, "runs": {}}
+    report = {
+        "machine": machine(),
+        "weights": str(a.weights or "shipped"),
+        "observation_noise": a.observation_noise,
+        "frames": a.frames,
+        "view_change_deg": a.view_change,
+        "runs": {},
+    }
     OUT.mkdir(parents=True, exist_ok=True)
     tr = DATA / "trajectories"
     for v in a.videos:
@@ -107,8 +134,13 @@ def main() -> int:
             r = run_one(v, path, a.frames, a.weights, a.observation_noise, sig, name, a.view_change)
             r.update(own_error=own, odometry_sigmas=sig)
             report["runs"][f"{v} {label}"] = r
-            print(f"{v} {label} ({a.frames} frames, odometry's own error {own[0] * 1e3:.2f} mrad / {own[1] * 1e3:.2f} mm): "
-                  + ", ".join(f"{b} {x:.4f}" for b, x in r["ape_m"].items()) + " | max-mixture / " + ", ".join(f"{k} {x:.2f}" for k, x in r["ratios"].items()), flush=True)
+            print(
+                f"{v} {label} ({a.frames} frames, odometry's own error {own[0] * 1e3:.2f} mrad / {own[1] * 1e3:.2f} mm): "
+                + ", ".join(f"{b} {x:.4f}" for b, x in r["ape_m"].items())
+                + " | max-mixture / "
+                + ", ".join(f"{k} {x:.2f}" for k, x in r["ratios"].items()),
+                flush=True,
+            )
     (OUT / f"report-{a.observation_noise}.json").write_text(json.dumps(report, indent=2))
     print(f"wrote {OUT / f'report-{a.observation_noise}.json'}")
     return 0

@@ -47,15 +47,25 @@ def main() -> None:
         row = {}
         for mode, backends, equal in (("learned", default_backends(), False), ("equal", WEIGHTED, True)):
             ds = SyntheticDataset(SyntheticConfig(frames=args.frames, seed=seed))
-            res = run(RunSpec(ds, "mhpe", MhpeOptions(SHIPPED_WEIGHTS, equal_weights=equal), backends=tuple(backends), seed=seed,
-                              output=OutputSpec.quiet(OUT / "runs", f"mhpe-slam-s{seed}-{mode}")))
+            res = run(
+                RunSpec(
+                    ds,
+                    "mhpe",
+                    MhpeOptions(SHIPPED_WEIGHTS, equal_weights=equal),
+                    backends=tuple(backends),
+                    seed=seed,
+                    output=OutputSpec.quiet(OUT / "runs", f"mhpe-slam-s{seed}-{mode}"),
+                )
+            )
             for b, m in res.summary["backends"].items():
                 row[f"{b}" if mode == "learned" else f"{b} (equal weights)"] = m["ape_translation_rmse_m"]
         report["runs"][seed] = row
         mm = row["max-mixture"]
         print(f"seed {seed}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items()))
-        print(f"  max-mixture / averaging {mm / row['averaging']:.2f}, / random {mm / row['random']:.2f}, / oracle {mm / row['oracle']:.2f}; "
-              f"equal weights: max-mixture {row['max-mixture (equal weights)']:.3f} m")
+        print(
+            f"  max-mixture / averaging {mm / row['averaging']:.2f}, / random {mm / row['random']:.2f}, / oracle {mm / row['oracle']:.2f}; "
+            f"equal weights: max-mixture {row['max-mixture (equal weights)']:.3f} m"
+        )
     ratios = {
         "max-mixture / averaging": [r["max-mixture"] / r["averaging"] for r in report["runs"].values()],
         "max-mixture / random": [r["max-mixture"] / r["random"] for r in report["runs"].values()],

@@ -37,7 +37,6 @@ def median_seconds(fn, repeats: int) -> float:
 
 
 def inference(args) -> None:
-
     from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
     from workbench.frontends.mhpe.frontend import SHIPPED_WEIGHTS, MHPEFrontend, cpu_has_bf16
     from workbench.frontends.mhpe.model import MHPEConfig, MHPENet, save_checkpoint
@@ -53,8 +52,10 @@ def inference(args) -> None:
     a, b = slow(frame), fast(frame)
     dR = max(float(np.abs(x.poses[:, :3, :3] - y.poses[:, :3, :3]).max()) for x, y in zip(a, b))
     dt = max(float(np.linalg.norm(x.poses[:, :3, 3] - y.poses[:, :3, 3], axis=1).max()) for x, y in zip(a, b))
-    print(f"shipped model (front end, whole frame): fp32 {1 / t_slow:.1f} fps, bf16 + channels-last {1 / t_fast:.1f} fps "
-          f"({t_slow / t_fast:.2f}x; bf16: {fast.bf16}); max |dR| {dR:.4f}, max |dt| {dt * 1000:.1f} mm")
+    print(
+        f"shipped model (front end, whole frame): fp32 {1 / t_slow:.1f} fps, bf16 + channels-last {1 / t_fast:.1f} fps "
+        f"({t_slow / t_fast:.2f}x; bf16: {fast.bf16}); max |dR| {dR:.4f}, max |dt| {dt * 1000:.1f} mm"
+    )
 
     paper = MHPENet(MHPEConfig(5, ds.classes, [m.diameter for m in ds.models.values()], trunk="resnet34", input="image")).eval()
     tmp = ROOT / "benchmarks" / "out" / "paper-image-model.ckpt"
@@ -101,7 +102,9 @@ def training(args) -> None:
     l32, g32 = step("fp32", update=False)
     l16, g16 = step("bf16 + channels-last", update=False)
     cos = float(torch.nn.functional.cosine_similarity(g32, g16, dim=0))
-    print(f"fixed batch: loss fp32 {l32:.5f}, bf16 {l16:.5f} (rel. diff {abs(l16 - l32) / l32:.2e}); gradient cosine {cos:.4f}, norm ratio {float(g16.norm() / g32.norm()):.4f}")
+    print(
+        f"fixed batch: loss fp32 {l32:.5f}, bf16 {l16:.5f} (rel. diff {abs(l16 - l32) / l32:.2e}); gradient cosine {cos:.4f}, norm ratio {float(g16.norm() / g32.norm()):.4f}"
+    )
     times = {k: [] for k in models}
     for _ in range(args.train_steps):  # alternating, so both see the same machine load
         for k in models:

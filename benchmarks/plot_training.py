@@ -1,6 +1,6 @@
 """The training curve of an MHPE run: loss and held-out best-of-N ADD per epoch.
 
-    .venv/bin/python benchmarks/plot_training.py checkpoints/shipped [--out benchmarks/mhpe_training_curve.png]
+.venv/bin/python benchmarks/plot_training.py checkpoints/shipped [--out benchmarks/mhpe_training_curve.png]
 """
 
 from __future__ import annotations

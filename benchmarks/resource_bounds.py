@@ -45,11 +45,21 @@ def main() -> None:
     idx = np.arange(n)
     objects = np.array(["mug", "can", "box", "bowl", "clamp"])
     q = rng.normal(size=(n, 4))
-    table = pa.table({
-        "frame": idx // 25, "object": objects[(idx // 5) % 5], "hypothesis": idx % 5,
-        "qw": q[:, 0], "qx": q[:, 1], "qy": q[:, 2], "qz": q[:, 3],
-        "tx": rng.normal(0, 1, n), "ty": rng.normal(0, 1, n), "tz": rng.uniform(2, 8, n), "weight": rng.uniform(0.1, 1, n),
-    })  # fmt: skip
+    table = pa.table(
+        {
+            "frame": idx // 25,
+            "object": objects[(idx // 5) % 5],
+            "hypothesis": idx % 5,
+            "qw": q[:, 0],
+            "qx": q[:, 1],
+            "qy": q[:, 2],
+            "qz": q[:, 3],
+            "tx": rng.normal(0, 1, n),
+            "ty": rng.normal(0, 1, n),
+            "tz": rng.uniform(2, 8, n),
+            "weight": rng.uniform(0.1, 1, n),
+        }
+    )
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "big.parquet"
         pq.write_table(table, path)
@@ -62,8 +72,10 @@ def main() -> None:
                 print(f"  frames {frames}: failed: {out.stderr[-400:]}")
                 continue
             nf, nh, secs, rss = out.stdout.split()
-            print(f"  read for {'a 300-frame run' if frames == '300' else 'all frames':<16}: {int(nf):>9,} frames, {int(nh):>10,} hypothesis sets, "
-                  f"{float(secs):6.1f} s, peak resident memory {float(rss):7.0f} MB (wall {time.perf_counter() - t0:.1f} s)")
+            print(
+                f"  read for {'a 300-frame run' if frames == '300' else 'all frames':<16}: {int(nf):>9,} frames, {int(nh):>10,} hypothesis sets, "
+                f"{float(secs):6.1f} s, peak resident memory {float(rss):7.0f} MB (wall {time.perf_counter() - t0:.1f} s)"
+            )
 
 
 if __name__ == "__main__":

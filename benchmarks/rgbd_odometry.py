@@ -124,12 +124,16 @@ def main() -> None:
     print(f"\n{'odometry':<24}{'video':>6}" + "".join(f"{c:>12}" for c in COLS))
     for (name, video), m in rows.items():
         print(f"{name:<24}{video:>6}" + "".join(f"{m[c]:>12.3f}" if c != "failed" else f"{m[c]:>12d}" for c in COLS))
-    print("\ncovariance calibration (point_sigma %.3g): mean squared Mahalanobis distance per step (expected 6),"
-          " per-axis variance of the whitened error (rx ry rz tx ty tz; expected 1 each)" % DEFAULT.point_sigma)
+    print(
+        "\ncovariance calibration (point_sigma %.3g): mean squared Mahalanobis distance per step (expected 6),"
+        " per-axis variance of the whitened error (rx ry rz tx ty tz; expected 1 each)" % DEFAULT.point_sigma
+    )
     for name, ws in white.items():
         w = np.concatenate(ws)
         d2 = float((w**2).sum(1).mean())
-        print(f"{name:<24} d2 {d2:6.2f}   per axis {np.round((w**2).mean(0), 2).tolist()}   point_sigma for d2 = 6: {VARIANTS[name].point_sigma * np.sqrt(d2 / 6):.3f}")
+        print(
+            f"{name:<24} d2 {d2:6.2f}   per axis {np.round((w**2).mean(0), 2).tolist()}   point_sigma for d2 = 6: {VARIANTS[name].point_sigma * np.sqrt(d2 / 6):.3f}"
+        )
 
 
 if __name__ == "__main__":

@@ -62,30 +62,47 @@ def main() -> None:
         for record in (True, False):
             ds = SyntheticDataset(SyntheticConfig(frames=args.frames))
             t0 = time.perf_counter()
-            res = run(RunSpec(ds, args.frontend, MhpeOptions(SHIPPED_WEIGHTS) if args.frontend == "mhpe" else None,
-                              output=OutputSpec(OUT / "runs", f"speed-{record}", record=record, progress=False)))
+            res = run(
+                RunSpec(
+                    ds,
+                    args.frontend,
+                    MhpeOptions(SHIPPED_WEIGHTS) if args.frontend == "mhpe" else None,
+                    output=OutputSpec(OUT / "runs", f"speed-{record}", record=record, progress=False),
+                )
+            )
             dt = time.perf_counter() - t0
             (rec_s if record else norec_s).append(dt / args.frames)
             if record:
                 sizes.append((res.folder / "recording.rrd").stat().st_size / args.frames / 1024)
                 stages.append(res.summary["stage_seconds"])
         print(f"repeat {i}: with recording {1000 * rec_s[-1]:.0f} ms/frame, without {1000 * norec_s[-1]:.0f} ms/frame, {sizes[-1]:.1f} KB/frame")
-    print(f"default run ({args.frames} frames, 6 back ends): median {1000 * np.median(rec_s):.0f} ms per frame with the recording, "
-          f"{1000 * np.median(norec_s):.0f} ms without; overhead ratio {np.median(rec_s) / np.median(norec_s):.2f}; "
-          f"recording {np.median(sizes):.1f} KB per frame")
+    print(
+        f"default run ({args.frames} frames, 6 back ends): median {1000 * np.median(rec_s):.0f} ms per frame with the recording, "
+        f"{1000 * np.median(norec_s):.0f} ms without; overhead ratio {np.median(rec_s) / np.median(norec_s):.2f}; "
+        f"recording {np.median(sizes):.1f} KB per frame"
+    )
     total = {k: float(np.median([st[k] for st in stages])) for k in stages[0]}
     whole = sum(total.values())
-    print("stages of a frame (with the recording, medians): " + ", ".join(
-        f"{k} {1000 * v / args.frames:.1f} ms ({100 * v / whole:.0f} %)" for k, v in total.items()))
+    print(
+        "stages of a frame (with the recording, medians): "
+        + ", ".join(f"{k} {1000 * v / args.frames:.1f} ms ({100 * v / whole:.0f} %)" for k, v in total.items())
+    )
     if args.frames == 300 and args.frontend == "mhpe":
         import subprocess
 
         wall = []
         for i in range(args.repeats):
             t0 = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--out", str(OUT / "runs"), "--name", "cli"], check=True, capture_output=True, cwd=ROOT)
+            subprocess.run(
+                [sys.executable, "-m", "workbench.process", "synthetic", "--out", str(OUT / "runs"), "--name", "cli"],
+                check=True,
+                capture_output=True,
+                cwd=ROOT,
+            )
             wall.append(time.perf_counter() - t0)
-        print(f"`python -m workbench.process synthetic` (the default job), start to exit: median {np.median(wall):.1f} s ({', '.join(f'{w:.1f}' for w in wall)})")
+        print(
+            f"`python -m workbench.process synthetic` (the default job), start to exit: median {np.median(wall):.1f} s ({', '.join(f'{w:.1f}' for w in wall)})"
+        )
 
 
 if __name__ == "__main__":

@@ -31,8 +31,16 @@ from typing import Callable
 import numpy as np
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-FLAGS = ["--no-sandbox", "--disable-quic", "--no-first-run", "--disable-background-networking", "--disable-component-update",
-         "--disable-sync", "--enable-unsafe-swiftshader", "--use-angle=swiftshader"]  # fmt: skip
+FLAGS = [
+    "--no-sandbox",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--enable-unsafe-swiftshader",
+    "--use-angle=swiftshader",
+]
 VIEWPORT = (1600, 1000)
 # Where the default layout puts its views, as fractions of the page (x0, y0, x1, y1).
 REGIONS = {
@@ -107,8 +115,15 @@ def at_least(minimum: dict[str, int]) -> Callable[[dict[str, int]], bool]:
     return lambda counts: all(counts[k] >= v for k, v in minimum.items())
 
 
-def watch(recording: Path, out: Path, until: Callable[[dict[str, int]], bool], limit_s: float = 180.0, every_s: float = 2.0, log: Path | None = None,
-          measure: Callable[[Path], dict[str, int]] | None = None) -> Shot:  # fmt: skip
+def watch(
+    recording: Path,
+    out: Path,
+    until: Callable[[dict[str, int]], bool],
+    limit_s: float = 180.0,
+    every_s: float = 2.0,
+    log: Path | None = None,
+    measure: Callable[[Path], dict[str, int]] | None = None,
+) -> Shot:
     """Load `recording` in the web viewer and screenshot it every `every_s` until `until(measure(png))`
     holds or `limit_s` runs out (SwiftShader's speed follows the CPU's: wait for the pixels, not a
     fixed time). measure: the pixel counts of a screenshot (default `drawn`, the default layout's).
@@ -121,8 +136,12 @@ def watch(recording: Path, out: Path, until: Callable[[dict[str, int]], bool], l
     threading.Thread(target=httpd.serve_forever, daemon=True).start()
     web, grpc = free_port(), free_port()
     rerun = Path(sys.executable).parent / "rerun"
-    srv = subprocess.Popen([str(rerun), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web), "--port", str(grpc)],
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+    srv = subprocess.Popen(
+        [str(rerun), "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web), "--port", str(grpc)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     console: list[str] = []
     history: list[tuple[float, dict[str, int]]] = []
     counts: dict[str, int] = {}
@@ -186,7 +205,9 @@ def drawn(png: Path) -> dict[str, int]:
         "3d_active": count_color(img, "3d", ACTIVE),
         "image_active": count_color(img, "image", ACTIVE),
         "image_inactive": count_color(img, "image", INACTIVE, tol=12),
-        "translation_error_series": sum(count_color(img, "translation_error", color_of(b)) for b in ("max-mixture", "averaging", "random", "odometry")),
+        "translation_error_series": sum(
+            count_color(img, "translation_error", color_of(b)) for b in ("max-mixture", "averaging", "random", "odometry")
+        ),
     }
 
 
@@ -216,6 +237,8 @@ if __name__ == "__main__":
         sys.exit(f"cannot take a screenshot: {why}")
     import tempfile
 
-    shot = watch(folder / "recording.rrd", out, at_least(MIN_PIXELS), log=Path(tempfile.gettempdir()) / f"{out.stem}.console.txt")  # not beside the README's image
+    shot = watch(
+        folder / "recording.rrd", out, at_least(MIN_PIXELS), log=Path(tempfile.gettempdir()) / f"{out.stem}.console.txt"
+    )  # not beside the README's image
     print(f"wrote {out}: {shot}")
     sys.exit(0 if shot.met else 1)

@@ -21,15 +21,37 @@ _share_the_cores()  # before any test module imports torch
 
 # the files by their summed test time (--durations=0, 2026-12-16), longest first: xdist's loadfile
 # hands them out in this order, so the last file a worker starts is a short one
-SLOW_FIRST = ("test_hardening.py", "test_browser.py", "test_run_lock.py", "test_mhpe.py", "test_compare_recording.py", "test_process.py",
-              "test_rgbd_odometry.py", "test_batch.py", "test_fixed_lag.py", "test_backends.py", "test_recording.py", "test_compare.py",
-              "test_tum_rgbd.py", "test_mhpe_ycbv.py", "test_bag.py", "test_failures.py", "test_extending.py", "test_fuzz.py",
-              "test_no_truth.py", "test_mhpe_shipped.py", "test_degradation.py", "test_ycbv.py")
+SLOW_FIRST = (
+    "test_hardening.py",
+    "test_browser.py",
+    "test_run_lock.py",
+    "test_mhpe.py",
+    "test_compare_recording.py",
+    "test_process.py",
+    "test_rgbd_odometry.py",
+    "test_batch.py",
+    "test_fixed_lag.py",
+    "test_backends.py",
+    "test_recording.py",
+    "test_compare.py",
+    "test_tum_rgbd.py",
+    "test_mhpe_ycbv.py",
+    "test_bag.py",
+    "test_failures.py",
+    "test_extending.py",
+    "test_fuzz.py",
+    "test_no_truth.py",
+    "test_mhpe_shipped.py",
+    "test_degradation.py",
+    "test_ycbv.py",
+)
 
 
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(SLOW_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: each file's own order kept
+
+
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("WORKBENCH_SHARED", ROOT.parent / "shared"))
 YCBV = SHARED / "data" / "ycbv"

@@ -51,8 +51,11 @@ def _truncate(path: Path, n: int = 300) -> None:
 
 
 def _hyp_file(scratch: Path, edit: Callable[[pl.DataFrame], pl.DataFrame]) -> list[str]:
-    rows = [{"frame": f, "object": "mug", "hypothesis": j, "qw": 1.0, "qx": 0.0, "qy": 0.0, "qz": 0.0, "tx": 0.0, "ty": 0.0, "tz": 4.0}
-            for f in range(6) for j in range(3)]  # fmt: skip
+    rows = [
+        {"frame": f, "object": "mug", "hypothesis": j, "qw": 1.0, "qx": 0.0, "qy": 0.0, "qz": 0.0, "tx": 0.0, "ty": 0.0, "tz": 4.0}
+        for f in range(6)
+        for j in range(3)
+    ]
     p = scratch / "hyps.parquet"
     edit(pl.DataFrame(rows)).write_parquet(p)
     return ["--frontend", "file", "--hypotheses", str(p)]
@@ -130,41 +133,120 @@ def _out_file(root: Path, scratch: Path) -> list[str]:
 
 CASES = [
     Case("truncated color PNG", "skip", "000002-color.png is not a readable image", lambda r, s: (_truncate(_d(r) / "000002-color.png"), _tr(r))[1]),
-    Case("empty (0-byte) color PNG", "skip", "000003-color.png is not a readable image", lambda r, s: ((_d(r) / "000003-color.png").write_bytes(b""), _tr(r))[1]),
-    Case("corrupt depth PNG", "skip", "000002-depth.png is not a readable image", lambda r, s: ((_d(r) / "000002-depth.png").write_bytes(np.random.default_rng(0).bytes(5000)), _tr(r))[1]),
-    Case("depth of the wrong size", "skip", "expected a 640x480", lambda r, s: (__import__("cv2").imwrite(str(_d(r) / "000004-depth.png"), np.zeros((240, 320), np.uint16)), _tr(r))[1]),
+    Case(
+        "empty (0-byte) color PNG",
+        "skip",
+        "000003-color.png is not a readable image",
+        lambda r, s: ((_d(r) / "000003-color.png").write_bytes(b""), _tr(r))[1],
+    ),
+    Case(
+        "corrupt depth PNG",
+        "skip",
+        "000002-depth.png is not a readable image",
+        lambda r, s: ((_d(r) / "000002-depth.png").write_bytes(np.random.default_rng(0).bytes(5000)), _tr(r))[1],
+    ),
+    Case(
+        "depth of the wrong size",
+        "skip",
+        "expected a 640x480",
+        lambda r, s: (__import__("cv2").imwrite(str(_d(r) / "000004-depth.png"), np.zeros((240, 320), np.uint16)), _tr(r))[1],
+    ),
     Case("missing meta.mat", "skip", "000005-meta.mat is missing", lambda r, s: ((_d(r) / "000005-meta.mat").unlink(), _tr(r))[1]),
-    Case("meta.mat without poses", "skip", "has no 'poses'", lambda r, s: (_meta(r, 2, lambda m: {k: v for k, v in m.items() if k != "poses"}), _tr(r))[1]),
-    Case("pose count does not match cls_indexes", "skip", "expected 3x4x", lambda r, s: (_meta(r, 3, lambda m: m | {"poses": m["poses"][:, :, :1]}), _tr(r))[1]),
-    Case("meta.mat that is not a .mat file", "skip", "not a readable .mat file", lambda r, s: ((_d(r) / "000004-meta.mat").write_bytes(b"MATLAB junk"), _tr(r))[1]),
-    Case("unknown class in -box.txt", "warn", "unknown class 'teapot'", lambda r, s: (_write(_d(r) / "000002-box.txt", (_d(r) / "000002-box.txt").read_text() + "teapot 1 2 30 40\n"), _tr(r))[1]),
-    Case("box outside the image", "warn", "outside the 640x480 image", lambda r, s: (_write(_d(r) / "000003-box.txt", (_d(r) / "000003-box.txt").read_text() + "mug 700 500 800 600\n"), _tr(r))[1]),
+    Case(
+        "meta.mat without poses",
+        "skip",
+        "has no 'poses'",
+        lambda r, s: (_meta(r, 2, lambda m: {k: v for k, v in m.items() if k != "poses"}), _tr(r))[1],
+    ),
+    Case(
+        "pose count does not match cls_indexes",
+        "skip",
+        "expected 3x4x",
+        lambda r, s: (_meta(r, 3, lambda m: m | {"poses": m["poses"][:, :, :1]}), _tr(r))[1],
+    ),
+    Case(
+        "meta.mat that is not a .mat file",
+        "skip",
+        "not a readable .mat file",
+        lambda r, s: ((_d(r) / "000004-meta.mat").write_bytes(b"MATLAB junk"), _tr(r))[1],
+    ),
+    Case(
+        "unknown class in -box.txt",
+        "warn",
+        "unknown class 'teapot'",
+        lambda r, s: (_write(_d(r) / "000002-box.txt", (_d(r) / "000002-box.txt").read_text() + "teapot 1 2 30 40\n"), _tr(r))[1],
+    ),
+    Case(
+        "box outside the image",
+        "warn",
+        "outside the 640x480 image",
+        lambda r, s: (_write(_d(r) / "000003-box.txt", (_d(r) / "000003-box.txt").read_text() + "mug 700 500 800 600\n"), _tr(r))[1],
+    ),
     Case("box of zero area", "warn", "empty or outside", lambda r, s: (_write(_d(r) / "000003-box.txt", "mug 100 100 100 150\n"), _tr(r))[1]),
     Case("box line that is not numbers", "warn", "box is not 4 numbers", lambda r, s: (_write(_d(r) / "000004-box.txt", "mug a b c d\n"), _tr(r))[1]),
     Case("empty frame (no boxes)", "ok", "", lambda r, s: (_write(_d(r) / "000002-box.txt", ""), _tr(r))[1]),
     Case("dataset path that is not a dataset", "error", "not a dataset", lambda r, s: (shutil.rmtree(r / "data"), [])[1]),
     Case("dataset path that does not exist", "error", "no such dataset", lambda r, s: (shutil.rmtree(r), [])[1]),
     Case("missing video", "error", "video 0007 not found", lambda r, s: ["--video", "0007"]),
-    Case("missing model (no points, no mesh)", "error", "neither points.xyz nor a mesh",
-         lambda r, s: ((r / "models/mug/points.xyz").unlink(), (r / "models/mug/textured_simple.obj").unlink(missing_ok=True), [])[2]),
+    Case(
+        "missing model (no points, no mesh)",
+        "error",
+        "neither points.xyz nor a mesh",
+        lambda r, s: ((r / "models/mug/points.xyz").unlink(), (r / "models/mug/textured_simple.obj").unlink(missing_ok=True), [])[2],
+    ),
     Case("TUM file with a malformed line", "error", "0000.txt:3: expected 8 numbers", _bad_tum_line),
     Case("TUM odometry with missing frames", "error", "has 3 poses but the sequence has 6 frames", _short_tum),
     Case("TUM file with NaN", "error", "0000.txt:2: NaN", _nan_tum),
     Case("hypotheses with a NaN quaternion", "warn", "dropped_nan", lambda r, s: _tr(r) + _hyp_file(s, lambda d: _with_row(d, qw=float("nan")))),
     Case("hypotheses with a zero-norm quaternion", "warn", "dropped_zero_norm", lambda r, s: _tr(r) + _hyp_file(s, lambda d: _with_row(d, qw=0.0))),
     Case("hypotheses with a non-unit quaternion", "warn", "normalised", lambda r, s: _tr(r) + _hyp_file(s, lambda d: _with_row(d, qw=3.0))),
-    Case("hypotheses with wrong column types", "error", "'tz' must be numeric", lambda r, s: _tr(r) + _hyp_file(s, lambda d: d.with_columns(pl.col("tz").cast(pl.String)))),
-    Case("hypotheses file that does not exist", "error", "hypotheses file does not exist", lambda r, s: _tr(r) + ["--frontend", "file", "--hypotheses", str(s / "none.parquet")]),
+    Case(
+        "hypotheses with wrong column types",
+        "error",
+        "'tz' must be numeric",
+        lambda r, s: _tr(r) + _hyp_file(s, lambda d: d.with_columns(pl.col("tz").cast(pl.String))),
+    ),
+    Case(
+        "hypotheses file that does not exist",
+        "error",
+        "hypotheses file does not exist",
+        lambda r, s: _tr(r) + ["--frontend", "file", "--hypotheses", str(s / "none.parquet")],
+    ),
     Case("checkpoint of another N", "error", "expected N = 5", lambda r, s: _tr(r) + _other_n_checkpoint(s)),
     # round two: silent corruption, output faults, resource bounds
     Case("8-bit depth PNG", "skip", "expected a 16-bit depth PNG", _depth_8bit),
-    Case("depth scale off (factor_depth 10 for mm data)", "warn", "check the depth scale", lambda r, s: (_meta(r, 2, lambda m: m | {"factor_depth": np.array([[10.0]])}), _tr(r))[1]),
-    Case("colour image of the wrong size", "skip", "expected 640x480", lambda r, s: (__import__("cv2").imwrite(str(_d(r) / "000005-color.png"), np.zeros((100, 120, 3), np.uint8)), _tr(r))[1]),
-    Case("degenerate intrinsics (fx = 0)", "skip", "positive focal lengths", lambda r, s: (_meta(r, 4, lambda m: m | {"intrinsic_matrix": np.diag([0.0, 500.0, 1.0])}), _tr(r))[1]),
-    Case("rotation that is not a rotation in meta.mat", "skip", "not a rotation matrix", lambda r, s: (_meta(r, 3, lambda m: m | {"poses": m["poses"] * 2.0}), _tr(r))[1]),
+    Case(
+        "depth scale off (factor_depth 10 for mm data)",
+        "warn",
+        "check the depth scale",
+        lambda r, s: (_meta(r, 2, lambda m: m | {"factor_depth": np.array([[10.0]])}), _tr(r))[1],
+    ),
+    Case(
+        "colour image of the wrong size",
+        "skip",
+        "expected 640x480",
+        lambda r, s: (__import__("cv2").imwrite(str(_d(r) / "000005-color.png"), np.zeros((100, 120, 3), np.uint8)), _tr(r))[1],
+    ),
+    Case(
+        "degenerate intrinsics (fx = 0)",
+        "skip",
+        "positive focal lengths",
+        lambda r, s: (_meta(r, 4, lambda m: m | {"intrinsic_matrix": np.diag([0.0, 500.0, 1.0])}), _tr(r))[1],
+    ),
+    Case(
+        "rotation that is not a rotation in meta.mat",
+        "skip",
+        "not a rotation matrix",
+        lambda r, s: (_meta(r, 3, lambda m: m | {"poses": m["poses"] * 2.0}), _tr(r))[1],
+    ),
     Case("model points with NaN", "error", "points.xyz: model points must be", _nan_points),
     Case("odometry with a duplicated timestamp", "error", "timestamps must increase", _dup_stamp),
-    Case("hypothesis weight of 0", "error", "weights must be > 0", lambda r, s: _tr(r) + _hyp_file(s, lambda d: d.with_columns(pl.lit(1.0).alias("weight")).pipe(lambda x: _with_row(x, weight=0.0)))),
+    Case(
+        "hypothesis weight of 0",
+        "error",
+        "weights must be > 0",
+        lambda r, s: _tr(r) + _hyp_file(s, lambda d: d.with_columns(pl.lit(1.0).alias("weight")).pipe(lambda x: _with_row(x, weight=0.0))),
+    ),
     Case("hypotheses with a duplicated key", "error", "rows share a key", lambda r, s: _tr(r) + _hyp_file(s, lambda d: pl.concat([d, d[:1]]))),
     Case("hypotheses behind the camera", "warn", "behind_camera", lambda r, s: _tr(r) + _hyp_file(s, lambda d: _with_row(d, tz=-4.0))),
     Case("hypotheses far outside the image", "warn", "outside_image", lambda r, s: _tr(r) + _hyp_file(s, lambda d: _with_row(d, tx=500.0))),

@@ -29,6 +29,7 @@ NASTY_TEXT = ["", " ", "nan", "inf", "-inf", "1e999", "0x10", "１２", "é", "�
 
 # --- byte- and line-level damage ----------------------------------------------------------
 
+
 @st.composite
 def damaged_bytes(draw, data: bytes) -> bytes:
     """Truncated, bytes flipped, bytes inserted, or untouched."""
@@ -78,6 +79,7 @@ def damaged_lines(draw, lines: list[str]) -> str:
 
 
 # --- readers, their valid inputs, and what "valid records" means ---------------------------
+
 
 @dataclass
 class Reader:
@@ -134,8 +136,12 @@ def _box_check(r) -> None:
 def _hyp_rows():
     import polars as pl
 
-    rows = [{"frame": f, "object": o, "hypothesis": j, "qw": 1.0, "qx": 0.0, "qy": 0.0, "qz": 0.0, "tx": 0.1 * j, "ty": 0.0, "tz": 3.0, "weight": 1.0 + j}
-            for f in range(2) for o in ("mug", "can") for j in range(3)]  # fmt: skip
+    rows = [
+        {"frame": f, "object": o, "hypothesis": j, "qw": 1.0, "qx": 0.0, "qy": 0.0, "qz": 0.0, "tx": 0.1 * j, "ty": 0.0, "tz": 3.0, "weight": 1.0 + j}
+        for f in range(2)
+        for o in ("mug", "can")
+        for j in range(3)
+    ]
     return pl.DataFrame(rows)
 
 
@@ -168,7 +174,12 @@ def _hyp_table(draw, fmt: str):
         elif op == "dup_row" and df.height:
             df = pl.concat([df, df[i : i + 1]])
         elif op == "name" and "object" in df.columns and df.height:
-            df = df.with_columns(pl.when(pl.int_range(pl.len()) == i).then(pl.lit(draw(st.text(max_size=12)))).otherwise(pl.col("object").cast(pl.String)).alias("object"))
+            df = df.with_columns(
+                pl.when(pl.int_range(pl.len()) == i)
+                .then(pl.lit(draw(st.text(max_size=12))))
+                .otherwise(pl.col("object").cast(pl.String))
+                .alias("object")
+            )
         elif op == "null" and col and df.height:
             df = df.with_columns(pl.when(pl.int_range(pl.len()) == i).then(None).otherwise(pl.col(col)).alias(col))
     return draw(damaged_bytes(_table_bytes(df, fmt)))
@@ -196,8 +207,13 @@ def _meta_dict() -> dict:
     T = np.zeros((3, 4, 2))
     T[:, :3, 0] = T[:, :3, 1] = np.eye(3)
     T[2, 3, :] = 1.0
-    return {"cls_indexes": np.array([[1], [3]]), "poses": T, "factor_depth": np.array([[10000.0]]), "intrinsic_matrix": np.array([[500.0, 0, 32], [0, 500.0, 24], [0, 0, 1]]),
-            "rotation_translation_matrix": np.hstack([np.eye(3), np.zeros((3, 1))])}  # fmt: skip
+    return {
+        "cls_indexes": np.array([[1], [3]]),
+        "poses": T,
+        "factor_depth": np.array([[10000.0]]),
+        "intrinsic_matrix": np.array([[500.0, 0, 32], [0, 500.0, 24], [0, 0, 1]]),
+        "rotation_translation_matrix": np.hstack([np.eye(3), np.zeros((3, 1))]),
+    }
 
 
 def _mat_bytes(m: dict) -> bytes:
@@ -298,7 +314,9 @@ def _xyz_check(m) -> None:
 
 
 def _rgb_list_lines() -> list[str]:
-    return ["# color images", "# timestamp filename"] + [f"{1305031102.175304 + k / 30:.6f} rgb/{1305031102.175304 + k / 30:.6f}.png" for k in range(5)]
+    return ["# color images", "# timestamp filename"] + [
+        f"{1305031102.175304 + k / 30:.6f} rgb/{1305031102.175304 + k / 30:.6f}.png" for k in range(5)
+    ]
 
 
 def _rgb_list_load(p: Path):
@@ -317,7 +335,17 @@ CKPT_FORMATS = ["workbench-mhpe-weights-2", "workbench-mhpe-2", "other", 3]
 
 
 def _ckpt_cfg() -> dict:
-    return {"n_hypotheses": 5, "classes": ["mug"], "diameters": [0.5], "trunk": "resnet18", "input": "crop", "crop_size": 96, "depth": True, "allocentric": True, "weight_branch": True}
+    return {
+        "n_hypotheses": 5,
+        "classes": ["mug"],
+        "diameters": [0.5],
+        "trunk": "resnet18",
+        "input": "crop",
+        "crop_size": 96,
+        "depth": True,
+        "allocentric": True,
+        "weight_branch": True,
+    }
 
 
 def _ckpt_file(cfg: dict, fmt) -> bytes:
@@ -359,8 +387,19 @@ def _bag_bytes(fmt: str) -> bytes:
     K = CameraIntrinsics(50.0, 50.0, W / 2, H / 2, W, H)
     T = np.eye(4)
     T[2, 3] = 1.0
-    frames = [Frame(index=k, timestamp=0.1 * k, rgb=rng.integers(0, 255, (H, W, 3)).astype(np.uint8), depth=rng.uniform(0.5, 3.0, (H, W)).astype(np.float32),
-                    detections=[Detection("mug", (3.0, 4.0, 30.0, 40.0))], gt_camera_pose=np.eye(4), odometry_pose=np.eye(4), intrinsics=K) for k in range(3)]  # fmt: skip
+    frames = [
+        Frame(
+            index=k,
+            timestamp=0.1 * k,
+            rgb=rng.integers(0, 255, (H, W, 3)).astype(np.uint8),
+            depth=rng.uniform(0.5, 3.0, (H, W)).astype(np.float32),
+            detections=[Detection("mug", (3.0, 4.0, 30.0, 40.0))],
+            gt_camera_pose=np.eye(4),
+            odometry_pose=np.eye(4),
+            intrinsics=K,
+        )
+        for k in range(3)
+    ]
     hyps = lambda frame: [PoseHypotheses("mug", np.stack([T, T]), np.array([0.7, 0.3]))]  # noqa: E731
     with tempfile.TemporaryDirectory() as d:
         path = write_bag(Path(d) / "run", frames, K, fmt, landmarks={"mug": T}, hypotheses=hyps)
@@ -398,16 +437,43 @@ def _text(lines: list[str]) -> bytes:
 
 
 READERS = [
-    Reader("TUM trajectory", "traj.txt", lambda: damaged_lines(_tum_lines()).map(str.encode).flatmap(damaged_bytes), _tum_load, _tum_check, lambda: _text(_tum_lines())),
-    Reader("YCB-Video -box.txt", "000001-box.txt", lambda: damaged_lines(_box_lines()).map(str.encode).flatmap(damaged_bytes), _box_load, _box_check, lambda: _text(_box_lines())),
+    Reader(
+        "TUM trajectory",
+        "traj.txt",
+        lambda: damaged_lines(_tum_lines()).map(str.encode).flatmap(damaged_bytes),
+        _tum_load,
+        _tum_check,
+        lambda: _text(_tum_lines()),
+    ),
+    Reader(
+        "YCB-Video -box.txt",
+        "000001-box.txt",
+        lambda: damaged_lines(_box_lines()).map(str.encode).flatmap(damaged_bytes),
+        _box_load,
+        _box_check,
+        lambda: _text(_box_lines()),
+    ),
     Reader("hypotheses CSV", "hyps.csv", lambda: _hyp_table("csv"), _hyp_load, _hyp_check, lambda: _table_bytes(_hyp_rows(), "csv")),
     Reader("hypotheses parquet", "hyps.parquet", lambda: _hyp_table("parquet"), _hyp_load, _hyp_check, lambda: _table_bytes(_hyp_rows(), "parquet")),
     Reader("YCB-Video -meta.mat", "000001-meta.mat", _meta_bytes, _meta_load, _meta_check, lambda: _mat_bytes(_meta_dict())),
     Reader("colour PNG", "000001-color.png", lambda: _png("color"), _color_load, _color_check, lambda: _png_bytes(np.uint8, (H, W, 3), 0)),
     Reader("depth PNG", "000001-depth.png", lambda: _png("depth"), _depth_load, _depth_check, lambda: _png_bytes(np.uint16, (H, W), 0)),
-    Reader("model points.xyz", "points.xyz", lambda: damaged_lines(_xyz_lines()).map(str.encode).flatmap(damaged_bytes), _xyz_load, _xyz_check, lambda: _text(_xyz_lines())),
-    Reader("TUM RGB-D rgb.txt", "rgb.txt", lambda: damaged_lines(_rgb_list_lines()).map(str.encode).flatmap(damaged_bytes), _rgb_list_load, _rgb_list_check,
-           lambda: _text(_rgb_list_lines())),
+    Reader(
+        "model points.xyz",
+        "points.xyz",
+        lambda: damaged_lines(_xyz_lines()).map(str.encode).flatmap(damaged_bytes),
+        _xyz_load,
+        _xyz_check,
+        lambda: _text(_xyz_lines()),
+    ),
+    Reader(
+        "TUM RGB-D rgb.txt",
+        "rgb.txt",
+        lambda: damaged_lines(_rgb_list_lines()).map(str.encode).flatmap(damaged_bytes),
+        _rgb_list_load,
+        _rgb_list_check,
+        lambda: _text(_rgb_list_lines()),
+    ),
     Reader("MHPE weights file", "model.pt", _ckpt_bytes, _ckpt_load, _ckpt_check, lambda: _ckpt_file(_ckpt_cfg(), CKPT_FORMATS[0])),
     Reader("MCAP bag", "run.mcap", lambda: damaged_bytes(_bag_bytes("mcap")), _bag_load, _bag_check, lambda: _bag_bytes("mcap")),
     Reader("ROS 1 bag", "run.bag", lambda: damaged_bytes(_bag_bytes("rosbag1")), _bag_load, _bag_check, lambda: _bag_bytes("rosbag1")),
@@ -473,8 +539,10 @@ def try_input(reader: Reader, data: bytes) -> str:
             raise Crash(f"{reader.name}: {type(exc).__name__}: {exc}") from exc
         finally:
             if time.perf_counter() - t0 > slow_s:
-                raise Crash(f"{reader.name}: took {time.perf_counter() - t0:.1f} s on a {len(data)}-byte input, over {SLOW_FACTOR} x this machine's "
-                            f"reference {reference_s(reader):.2f} s (a hang)")
+                raise Crash(
+                    f"{reader.name}: took {time.perf_counter() - t0:.1f} s on a {len(data)}-byte input, over {SLOW_FACTOR} x this machine's "
+                    f"reference {reference_s(reader):.2f} s (a hang)"
+                )
         try:
             reader.check(result)
         except AssertionError as exc:

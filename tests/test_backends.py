@@ -100,7 +100,9 @@ def test_evo_command_line_agrees(tmp_path):
         evo_ape = shutil.which("evo_ape")
     out = subprocess.run(
         [str(evo_ape), "tum", str(tmp_path / "r/trajectories/ground_truth.tum"), str(tmp_path / "r/trajectories/max-mixture.tum"), "--no_warnings"],
-        capture_output=True, text=True, check=True,
+        capture_output=True,
+        text=True,
+        check=True,
     ).stdout
     rmse = float(next(line.split()[1] for line in out.splitlines() if line.strip().startswith("rmse")))
     summary = json.loads((tmp_path / "r/summary.json").read_text())
@@ -136,7 +138,9 @@ class DeadReckoning:
             self.faults.append("frame 3: made up")
         self._cams.append(T_wc)
         self.seconds.append(0.001 * len(self._cams))
-        return BackendStep(T_wc, dict(self._lms), {h.object: 0 for h in hypotheses}, {h.object: None for h in hypotheses}, False, [], FrameErrors(), self.seconds[-1])
+        return BackendStep(
+            T_wc, dict(self._lms), {h.object: 0 for h in hypotheses}, {h.object: None for h in hypotheses}, False, [], FrameErrors(), self.seconds[-1]
+        )
 
     def finish(self):
         pass
@@ -217,7 +221,10 @@ def test_solvers_say_what_they_can_do():
     # only, archives what it is done with and knows which cameras left
     ds = SyntheticDataset(SyntheticConfig(frames=60, seed=0, render=False))
     fe = SimulatedFrontend(ds.models)
-    slams = {k: make_backend("max-mixture", ds.models, ds.odometry_noise.sigmas(), BackendParams(isam2=q)) for k, q in (("full", Isam2Params()), ("lag", p))}
+    slams = {
+        k: make_backend("max-mixture", ds.models, ds.odometry_noise.sigmas(), BackendParams(isam2=q))
+        for k, q in (("full", Isam2Params()), ("lag", p))
+    }
     for f in ds:
         h = fe(f)
         for s in slams.values():
@@ -259,7 +266,9 @@ def test_a_solver_that_cannot_rebuild_recovers_without_history():
 
 def test_each_backend_gets_its_own_parameters():
     # the old SlamParams defaults, and the CLI's
-    assert BackendParams() == BackendParams(NoiseParams(0.2, 0.03, 1e-4), Isam2Params(0.05, 1, 3, 30, "isam2", 10.0, 1), HybridParams(5, 5, 0.99, 10, 3, 30))
+    assert BackendParams() == BackendParams(
+        NoiseParams(0.2, 0.03, 1e-4), Isam2Params(0.05, 1, 3, 30, "isam2", 10.0, 1), HybridParams(5, 5, 0.99, 10, 3, 30)
+    )
     from workbench.cli import build_parser, spec_from_args
 
     spec, _ = spec_from_args(build_parser().parse_args(["synthetic", "--backend", "hybrid", "--backend", "max-mixture"]))

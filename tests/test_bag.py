@@ -10,8 +10,8 @@ import json
 import cv2
 import numpy as np
 import pytest
-
 from incli import call
+
 from workbench.datasets import BagOptions, DatasetError, DatasetOptions, open_dataset
 from workbench.datasets.bag_writer import CAMERA_FRAME, TOPICS, _image_messages, _Out, write_bag, write_models
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
@@ -79,9 +79,14 @@ def test_without_ground_truth_the_frames_have_none(bags):
     assert [f.image_id for f in lean] == [f.image_id for f in frames] and all(f.rgb is None and f.depth is None for f in lean)
 
 
-@pytest.mark.parametrize("color, depth, bound_m", [
-    ("bgr8", "16UC1", 0.0005), ("png", "16UC1; compressedDepth png", 0.0005), ("jpeg", "32FC1; compressedDepth png", None),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "color, depth, bound_m",
+    [
+        ("bgr8", "16UC1", 0.0005),
+        ("png", "16UC1; compressedDepth png", 0.0005),
+        ("jpeg", "32FC1; compressedDepth png", None),
+    ],
+)
 def test_other_encodings_read_back_within_their_bounds(scene, tmp_path, color, depth, bound_m):
     ref, frames = scene
     path = write_bag(tmp_path / "b", frames[:3], ref.intrinsics, "mcap", color=color, depth=depth)
@@ -133,7 +138,7 @@ def _run(dataset, frontend, **kw):
 
 
 def test_a_bag_runs_as_the_built_in_scene_runs(scene, bags):
-    from workbench.spec import DatasetSpec, choose_frontend, RunSpec
+    from workbench.spec import DatasetSpec, RunSpec, choose_frontend
 
     ref, ref_frames = scene
     base = _run(ref, "simulated")
@@ -143,11 +148,15 @@ def test_a_bag_runs_as_the_built_in_scene_runs(scene, bags):
         res = _run(bag, frontend)
         assert res.summary["frames"] == base.summary["frames"] == FRAMES
         assert sorted(res.backends["max-mixture"].landmarks()) == sorted(base.backends["max-mixture"].landmarks())
-        ape, ape0 = res.summary["backends"]["max-mixture"]["ape_translation_rmse_m"], base.summary["backends"]["max-mixture"]["ape_translation_rmse_m"]
+        ape, ape0 = (
+            res.summary["backends"]["max-mixture"]["ape_translation_rmse_m"],
+            base.summary["backends"]["max-mixture"]["ape_translation_rmse_m"],
+        )
         assert 0 < ape <= 1.05 * ape0 and ape0 <= 1.05 * ape, (frontend, ape, ape0)
     assert res.summary["frontend"] == "bag-hypotheses" and res.summary["hypotheses_file"]["rows"] > 0
     assert {k: v for k, v in res.summary["hypotheses_file"].items() if k != "rows"} == dict.fromkeys(
-        ("dropped_nan", "dropped_zero_norm", "dropped_unknown_object", "dropped_second_instance", "normalised", "weights_floored"), 0)
+        ("dropped_nan", "dropped_zero_norm", "dropped_unknown_object", "dropped_second_instance", "normalised", "weights_floored"), 0
+    )
     # the same hypotheses, object by object: the simulator on the bag's frames, and the bag's own topic
     ds = _open(bags["rosbag1"], bags["models"])
     sim, sim_bag = SimulatedFrontend(ref.models, SimulatorConfig(seed=0)), SimulatedFrontend(ds.models, SimulatorConfig(seed=0))
@@ -182,7 +191,11 @@ def test_mhpe_runs_on_a_bag_with_boxes_and_models(bags):
     from workbench.frontends.mhpe.options import SHIPPED_WEIGHTS, MhpeOptions
     from workbench.spec import DatasetSpec
 
-    bag = DatasetSpec(str(bags["mcap"]), options=DatasetOptions(frames=3), format_options=BagOptions(models=bags["models"], groundtruth_frame="camera_gt", odometry_sigmas=SIGMAS))
+    bag = DatasetSpec(
+        str(bags["mcap"]),
+        options=DatasetOptions(frames=3),
+        format_options=BagOptions(models=bags["models"], groundtruth_frame="camera_gt", odometry_sigmas=SIGMAS),
+    )
     res = _run(bag, "mhpe", frontend_options=MhpeOptions(SHIPPED_WEIGHTS, engine="eager-fp32"))
     assert res.summary["frames"] == 3 and res.summary["frontend"] == "mhpe"
     obs = list(res.backends["max-mixture"].observations())
@@ -206,7 +219,9 @@ def test_the_command_line_lists_topics_and_runs(bags, tmp_path):
     assert p.returncode == 0, p.stderr
     command = p.stdout.split("read it with: ")[1].rstrip(")\n").split()[3:]
     assert command[:1] == [str(tmp_path / "gen" / "synthetic.bag")] and (tmp_path / "gen" / "models" / "mug" / "points.xyz").is_file()
-    run = call(process.main, *command, "--frontend", "simulated", "--backend", "max-mixture", "--no-record", "--no-plots", "--out", tmp_path, "--name", "r")
+    run = call(
+        process.main, *command, "--frontend", "simulated", "--backend", "max-mixture", "--no-record", "--no-plots", "--out", tmp_path, "--name", "r"
+    )
     assert run.returncode == 0, run.stderr
     s = json.loads((tmp_path / "r" / "summary.json").read_text())
     assert s["frames"] == 3 and s["dataset"] == "bag/synthetic" and s["odometry_source"] == "bag topic /odom"
@@ -224,7 +239,10 @@ def test_a_bag_without_ground_truth_runs_and_says_what_it_skipped(bags, tmp_path
     args = [bags["mcap"], "--models", bags["models"], "--odometry-sigmas", "0.0025,0.01", "--out", tmp_path, "--no-plots"]
     blind = call(process.main, *args, "--name", "blind")
     assert blind.returncode == 0, blind.stderr
-    assert "back end oracle: left out" in blind.stdout and "absent: APE t (m), APE R (deg), RPE t (m): bag/synthetic has no ground-truth camera poses" in blind.stdout
+    assert (
+        "back end oracle: left out" in blind.stdout
+        and "absent: APE t (m), APE R (deg), RPE t (m): bag/synthetic has no ground-truth camera poses" in blind.stdout
+    )
     s = json.loads((tmp_path / "blind" / "summary.json").read_text())
     assert s["frontend"] == "bag-hypotheses" and s["frames"] == FRAMES and "oracle" not in s["backends"]
     assert s["ground_truth"]["camera_frames"] == 0 and all(m["ape_translation_rmse_m"] is None for m in s["backends"].values())
@@ -271,8 +289,21 @@ def _image(out, t, rgb=None, depth=None, encoding=None):
     h, w = (rgb if rgb is not None else depth).shape[:2]
     px = rgb if rgb is not None else depth
     enc = encoding or ("rgb8" if rgb is not None else "32FC1")
-    return [("sensor_msgs/msg/Image", out.make("sensor_msgs/msg/Image", header=out.header(t, CAMERA_FRAME), height=h, width=w, encoding=enc, is_bigendian=0,
-                                               step=px.nbytes // h, data=np.ascontiguousarray(px).reshape(-1).view(np.uint8)))]  # fmt: skip
+    return [
+        (
+            "sensor_msgs/msg/Image",
+            out.make(
+                "sensor_msgs/msg/Image",
+                header=out.header(t, CAMERA_FRAME),
+                height=h,
+                width=w,
+                encoding=enc,
+                is_bigendian=0,
+                step=px.nbytes // h,
+                data=np.ascontiguousarray(px).reshape(-1).view(np.uint8),
+            ),
+        )
+    ]
 
 
 def test_bad_bags_are_one_line_errors_naming_the_file(scene, tmp_path):
@@ -281,12 +312,28 @@ def test_bad_bags_are_one_line_errors_naming_the_file(scene, tmp_path):
     no_images = [dataclasses.replace(f, rgb=None, depth=None) for f in few]
     cases = {
         "no image topic": (_write(tmp_path / "a", no_images, K), "no colour image"),
-        "two colour topics": (_write(tmp_path / "b", few, K, extra=[("/camera2/image", lambda o, t, f: _image(o, t, rgb=f.rgb))]),
-                              "2 colour image .* topics: /camera/color/image_raw .*; /camera2/image .*: choose one with --color-topic"),
-        "mismatched sizes": (_write(tmp_path / "c", [dataclasses.replace(f, depth=None) for f in few], K,
-                                    extra=[("/depth", lambda o, t, f: _image(o, t, depth=frames[f.index].depth[::2, ::2].copy()))]), "mismatched colour and depth sizes"),  # fmt: skip
-        "unreadable depth": (_write(tmp_path / "d", [dataclasses.replace(f, depth=None) for f in few], K,
-                                    extra=[("/depth", lambda o, t, f: _image(o, t, depth=(frames[f.index].depth * 1000).astype(np.int16), encoding="16SC1"))]), None),  # fmt: skip
+        "two colour topics": (
+            _write(tmp_path / "b", few, K, extra=[("/camera2/image", lambda o, t, f: _image(o, t, rgb=f.rgb))]),
+            "2 colour image .* topics: /camera/color/image_raw .*; /camera2/image .*: choose one with --color-topic",
+        ),
+        "mismatched sizes": (
+            _write(
+                tmp_path / "c",
+                [dataclasses.replace(f, depth=None) for f in few],
+                K,
+                extra=[("/depth", lambda o, t, f: _image(o, t, depth=frames[f.index].depth[::2, ::2].copy()))],
+            ),
+            "mismatched colour and depth sizes",
+        ),
+        "unreadable depth": (
+            _write(
+                tmp_path / "d",
+                [dataclasses.replace(f, depth=None) for f in few],
+                K,
+                extra=[("/depth", lambda o, t, f: _image(o, t, depth=(frames[f.index].depth * 1000).astype(np.int16), encoding="16SC1"))],
+            ),
+            None,
+        ),
     }
     for what, (path, message) in cases.items():
         if message is None:
@@ -300,7 +347,12 @@ def test_bad_bags_are_one_line_errors_naming_the_file(scene, tmp_path):
     assert next(iter(lone)).depth is None and "no depth topic" in lone.warnings[0] and "16SC1" in lone.warnings[0]
     with pytest.raises(DatasetError, match="--groundtruth-frame nope: no such tf child frame"):
         _open(cases["two colour topics"][0], None, groundtruth_frame="nope", color_topic="/camera2/image")
-    for name, data in (("empty.mcap", b""), ("empty.bag", b""), ("junk.bag", b"#ROSBAG V2.0\n" + b"\x00" * 50), ("junk.mcap", b"\x89MCAP0\r\n" + b"\x01" * 40)):
+    for name, data in (
+        ("empty.mcap", b""),
+        ("empty.bag", b""),
+        ("junk.bag", b"#ROSBAG V2.0\n" + b"\x00" * 50),
+        ("junk.mcap", b"\x89MCAP0\r\n" + b"\x01" * 40),
+    ):
         (tmp_path / name).write_bytes(data)
         with pytest.raises(DatasetError, match=name):
             _open(tmp_path / name, None)
@@ -310,15 +362,25 @@ def test_truncated_bags_and_backwards_stamps_are_counted_skips(scene, tmp_path):
     ref, frames = scene
     stamps = [0.0, 0.1, 0.2, 0.15, 0.3, 0.4]  # the fourth goes backwards
     shifted = [dataclasses.replace(f, timestamp=s) for f, s in zip(frames, stamps)]
-    ds = _open(_write(tmp_path / "back.bag", shifted, ref.intrinsics, "rosbag1", received=lambda f: f.index * 100_000_000), None, groundtruth_frame=None)
+    ds = _open(
+        _write(tmp_path / "back.bag", shifted, ref.intrinsics, "rosbag1", received=lambda f: f.index * 100_000_000), None, groundtruth_frame=None
+    )
     items = list(ds)
     assert [type(i).__name__ for i in items] == ["Frame"] * 3 + ["SkippedFrame"] + ["Frame"] * 2
     assert "stamps going backwards" in items[3].reason and items[3].index == 3
     # depth that misses its colour by more than the tolerance: those frames are left out, counted
-    late = _write(tmp_path / "late", [dataclasses.replace(f, depth=None) for f in frames[:6]], ref.intrinsics,
-                  extra=[("/depth", lambda o, t, f: _image(o, t + (50_000_000 if f.index % 2 else 0), depth=frames[f.index].depth))])  # fmt: skip
+    late = _write(
+        tmp_path / "late",
+        [dataclasses.replace(f, depth=None) for f in frames[:6]],
+        ref.intrinsics,
+        extra=[("/depth", lambda o, t, f: _image(o, t + (50_000_000 if f.index % 2 else 0), depth=frames[f.index].depth))],
+    )
     ds = _open(late, None, groundtruth_frame=None)
-    assert len(ds) == 3 and "3 of 6 colour messages (/camera/color/image_raw) and 3 of 6 depth messages (/depth) have no partner within --sync-tolerance 0.02 s" in next(iter(ds)).warnings[0]
+    assert (
+        len(ds) == 3
+        and "3 of 6 colour messages (/camera/color/image_raw) and 3 of 6 depth messages (/depth) have no partner within --sync-tolerance 0.02 s"
+        in next(iter(ds)).warnings[0]
+    )
     assert len(_open(late, None, groundtruth_frame=None, sync_tolerance=0.06)) == 6
     # cut off: what can be read is read (the rest counted) or the file is refused by name; never another exception
     whole = (write_bag(tmp_path / "whole.bag", frames[:6], ref.intrinsics, "rosbag1")).read_bytes()

@@ -13,8 +13,8 @@ import pytest
 
 from workbench import process
 from workbench.batch.__main__ import main
-from workbench.errors import WorkbenchError
 from workbench.batch.plan import BatchError, plan, select
+from workbench.errors import WorkbenchError
 from workbench.generate import generate_videos
 from workbench.layout import SUMMARY_KEYS
 
@@ -43,8 +43,28 @@ def _batch(capfd, root: Path, out: Path, *extra: str) -> tuple[int, str, str]:
 def batch(root, tmp_path_factory):
     """The command line itself, as a user runs it."""
     out = tmp_path_factory.mktemp("batch")
-    p = subprocess.run([sys.executable, "-m", "workbench.batch", str(root), "--videos", "0000-0001", "--odometry", str(root / "trajectories/odometry"),
-                        "--out", str(out), "--name", "b", "--workers", "2", *QUICK], capture_output=True, text=True, timeout=600)  # fmt: skip
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "workbench.batch",
+            str(root),
+            "--videos",
+            "0000-0001",
+            "--odometry",
+            str(root / "trajectories/odometry"),
+            "--out",
+            str(out),
+            "--name",
+            "b",
+            "--workers",
+            "2",
+            *QUICK,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     return out / "b", p.returncode, p.stderr
 
 
@@ -94,7 +114,18 @@ def test_dataset_summary_equals_the_per_video_summaries(batch):
 
 def test_a_video_runs_as_process_runs_it(batch, root, tmp_path, capfd):
     folder, _, _ = batch
-    argv = [str(root), "--video", "0001", "--odometry", str(root / "trajectories/odometry/0001.txt"), "--out", str(tmp_path), "--name", "0001", *QUICK]
+    argv = [
+        str(root),
+        "--video",
+        "0001",
+        "--odometry",
+        str(root / "trajectories/odometry/0001.txt"),
+        "--out",
+        str(tmp_path),
+        "--name",
+        "0001",
+        *QUICK,
+    ]
     assert process.main(argv) == 0
     capfd.readouterr()
     direct = json.loads((tmp_path / "0001" / "summary.json").read_text())
@@ -182,13 +213,16 @@ def test_video_selection(capsys):
         select("0050-0048", have, "--videos")
 
 
-@pytest.mark.parametrize("extra, message", [
-    (["--video", "0000"], "give --videos"),
-    (["--trajectory", "x.txt"], "give --trajectories DIR"),
-    (["--save", "x.rrd"], "each run writes its own"),
-    (["-n", "0"], "-n 0"),
-    (["--scenes", "1"], "not allowed with argument --videos"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--video", "0000"], "give --videos"),
+        (["--trajectory", "x.txt"], "give --trajectories DIR"),
+        (["--save", "x.rrd"], "each run writes its own"),
+        (["-n", "0"], "-n 0"),
+        (["--scenes", "1"], "not allowed with argument --videos"),
+    ],
+)
 def test_options_refused_before_any_work(root, tmp_path, extra, message, capsys):
     try:
         plan([str(root), "--videos", "all", "--out", str(tmp_path), *extra])

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from incli import call
 
 from workbench.datasets.base import DatasetError
 from workbench.datasets.bop.dataset import BopDataset, is_bop_root, symmetry_from_info
@@ -51,7 +52,6 @@ from workbench.datasets.ycbv import YcbvDataset
 from workbench.frontends.bop import BopResultsFrontend
 from workbench.geometry import make_pose, rotation_about
 from workbench.records import CameraIntrinsics, Frame, PoseHypotheses, SkippedFrame
-from incli import call
 
 ROOT = Path(__file__).resolve().parents[1]
 POSE_TOL = 1e-9  # poses go through JSON as full-precision floats: only mm <-> m rounding
@@ -136,8 +136,13 @@ def test_real_ycbv_frames_round_trip_through_bop(ycbv_root, tmp_path):
 @pytest.fixture(scope="module")
 def generated_bop(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("bop") / "synthetic"
-    p = subprocess.run([sys.executable, "-m", "workbench.generate", "synthetic", "--format", "bop", "--frames", str(GEN_FRAMES), "--out", str(out)],
-                       capture_output=True, text=True, cwd=ROOT, timeout=600)
+    p = subprocess.run(
+        [sys.executable, "-m", "workbench.generate", "synthetic", "--format", "bop", "--frames", str(GEN_FRAMES), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=600,
+    )
     assert p.returncode == 0, p.stderr
     assert "--scene 0" in p.stdout
     return out
@@ -218,8 +223,16 @@ def test_results_csv_round_trips_through_the_frontend(tmp_path):
         f.write("7,12,1,0.9\n")  # fields missing
         f.write(f"7,12,99,0.9,{good_R},0 0 1000,-1\n")  # unknown object
     fe = BopResultsFrontend(path, {i: n for n, i in obj_ids.items()}, scene_id=7, n=3)
-    assert fe.counts == {"rows": 19, "dropped_bad_fields": 2, "dropped_nan": 1, "dropped_not_rotation": 1,
-                         "other_scene": 5, "dropped_unknown_object": 1, "beyond_top_n": 2, "raised_score": 0}
+    assert fe.counts == {
+        "rows": 19,
+        "dropped_bad_fields": 2,
+        "dropped_nan": 1,
+        "dropped_not_rotation": 1,
+        "other_scene": 5,
+        "dropped_unknown_object": 1,
+        "beyond_top_n": 2,
+        "raised_score": 0,
+    }
     hyps = {h.object: h for h in fe(Frame(index=0, image_id=12))}
     top = np.argsort(-mug.weights)[:3]  # the top 3 by score, best first, weights renormalised
     assert np.allclose(hyps["mug"].poses, mug.poses[top], atol=1e-12)
@@ -239,7 +252,9 @@ def test_results_csv_round_trips_through_the_frontend(tmp_path):
 def test_scores_that_are_not_positive_still_give_positive_weights(tmp_path):
     R = " ".join(map(str, np.eye(3).reshape(-1)))
     path = tmp_path / "r.csv"
-    path.write_text("".join(f"0,1,{o},{s},{R},0 0 {1000 + k},-1\n" for k, (o, s) in enumerate([(1, 0.8), (1, 0.0), (2, -1.0), (2, 0.0)])))  # no header
+    path.write_text(
+        "".join(f"0,1,{o},{s},{R},0 0 {1000 + k},-1\n" for k, (o, s) in enumerate([(1, 0.8), (1, 0.0), (2, -1.0), (2, 0.0)]))
+    )  # no header
     fe = BopResultsFrontend(path, {1: "mug", 2: "can"}, scene_id=0)
     hyps = {h.object: h for h in fe(Frame(index=0, image_id=1))}
     assert np.all(hyps["mug"].weights > 0) and hyps["mug"].weights[0] > 0.999
@@ -301,8 +316,24 @@ def test_add_s_is_decided_once_from_the_models_symmetry_for_bop_named_objects(ge
     (root / "classes.txt").unlink()
     from workbench import process
 
-    p = call(process.main, root, "--scene", "0", "--odometry", root / "trajectories/odometry/000000.txt", "--frontend", "simulated", "--out", tmp_path, "--name", "r",
-             "--backend", "max-mixture", "--no-record", "--no-plots")  # fmt: skip
+    p = call(
+        process.main,
+        root,
+        "--scene",
+        "0",
+        "--odometry",
+        root / "trajectories/odometry/000000.txt",
+        "--frontend",
+        "simulated",
+        "--out",
+        tmp_path,
+        "--name",
+        "r",
+        "--backend",
+        "max-mixture",
+        "--no-record",
+        "--no-plots",
+    )
     assert p.returncode == 0, p.stderr[-2000:]
     ds = BopDataset(root, 0)
     want = sorted(n for n, m in ds.models.items() if m.symmetry.adds)
@@ -355,7 +386,11 @@ def test_inout_save_then_load_gives_the_records_back(tmp_path):
     assert read_scene_gt_info(tmp_path / "scene_gt_info.json") == info
 
     sym = make_pose(rotation_about([0, 0, 1], np.pi), [0.01, 0.0, 0.0])
-    models = {2: BopModelInfo(0.2, np.array([-0.05, -0.05, 0.0]), np.array([0.1, 0.1, 0.2]), [sym], [(np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.001, 0.0]))])}
+    models = {
+        2: BopModelInfo(
+            0.2, np.array([-0.05, -0.05, 0.0]), np.array([0.1, 0.1, 0.2]), [sym], [(np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.001, 0.0]))]
+        )
+    }
     write_models_info(tmp_path / "models_info.json", models)
     m = read_models_info(tmp_path / "models_info.json")[2]
     assert m.diameter == pytest.approx(0.2) and np.allclose(m.min_xyz, models[2].min_xyz) and np.allclose(m.size_xyz, models[2].size_xyz)

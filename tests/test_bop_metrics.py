@@ -24,6 +24,7 @@ def Rz(angle: float) -> np.ndarray:
 
 def reference_errors(R_est, t_est, R_gt, t_gt, K, points, syms) -> tuple[float, float]:
     """The toolkit's loops, written out: per symmetry, the largest point / pixel distance; the smallest of those."""
+
     def proj(X):
         x = X @ K.T
         return x[:, :2] / x[:, 2:]
@@ -188,10 +189,26 @@ def _write_run(folder, scene, seed: int = 0) -> None:
         for j, T in enumerate(Ts):
             q = matrix_to_quat(T[:3, :3])
             add = add_error(T, gt[obj], scene.models[obj].points)
-            rows.append({"frame": 0, "object": obj, "hypothesis": j, "qw": q[0], "qx": q[1], "qy": q[2], "qz": q[3],
-                         "tx": T[0, 3], "ty": T[1, 3], "tz": T[2, 3], "add_m": add, "adds_m": add})  # fmt: skip
+            rows.append(
+                {
+                    "frame": 0,
+                    "object": obj,
+                    "hypothesis": j,
+                    "qw": q[0],
+                    "qx": q[1],
+                    "qy": q[2],
+                    "qz": q[3],
+                    "tx": T[0, 3],
+                    "ty": T[1, 3],
+                    "tz": T[2, 3],
+                    "add_m": add,
+                    "adds_m": add,
+                }
+            )
     pl.DataFrame(rows).write_parquet(folder / "hypotheses.parquet")
-    pl.DataFrame({"frame": [0, 0, 0, 1], "object": ["box", "mug", "can", "box"], "has_hypotheses": [True, True, True, False]}).write_parquet(folder / "annotations.parquet")
+    pl.DataFrame({"frame": [0, 0, 0, 1], "object": ["box", "mug", "can", "box"], "has_hypotheses": [True, True, True, False]}).write_parquet(
+        folder / "annotations.parquet"
+    )
     summary = {"dataset": "synthetic", "frames": 2, "seed": seed, "object_scale": 5.0, "skipped_frames": {"count": 0, "reasons": []}}
     (folder / "summary.json").write_text(json.dumps(summary))
 
@@ -259,7 +276,9 @@ def test_evaluate_command_line_writes_the_recall(tmp_path, scene, capsys):
     assert ev["mssd_recall"]["All"] == pytest.approx(0.75) and ev["first_branch"]["mssd_recall"]["mug"] == 0.0
 
 
-@pytest.mark.parametrize("video, symmetries", [("0000", {"025_mug": 1, "009_gelatin_box": 4}), ("0050", {"005_tomato_soup_can": 315, "003_cracker_box": 4})])
+@pytest.mark.parametrize(
+    "video, symmetries", [("0000", {"025_mug": 1, "009_gelatin_box": 4}), ("0050", {"005_tomato_soup_can": 315, "003_cracker_box": 4})]
+)
 def test_evaluate_on_real_ycbv_frames(tmp_path, ycbv_root, video, symmetries):
     from workbench.datasets.ycbv import YcbvDataset
     from workbench.evaluate import evaluate
@@ -273,8 +292,22 @@ def test_evaluate_on_real_ycbv_frames(tmp_path, ycbv_root, video, symmetries):
             for j, E in enumerate([T, make_pose(t=[0.3, 0.0, 0.0]) @ T]):  # the truth; 0.3 m aside: > 0.5 x any diameter, ~300 px at ~1 m
                 q = matrix_to_quat(E[:3, :3])
                 add = add_error(E, T, ds.models[obj].points)
-                rows.append({"frame": frame.index, "object": obj, "hypothesis": j, "qw": q[0], "qx": q[1], "qy": q[2], "qz": q[3],
-                             "tx": E[0, 3], "ty": E[1, 3], "tz": E[2, 3], "add_m": add, "adds_m": add})  # fmt: skip
+                rows.append(
+                    {
+                        "frame": frame.index,
+                        "object": obj,
+                        "hypothesis": j,
+                        "qw": q[0],
+                        "qx": q[1],
+                        "qy": q[2],
+                        "qz": q[3],
+                        "tx": E[0, 3],
+                        "ty": E[1, 3],
+                        "tz": E[2, 3],
+                        "add_m": add,
+                        "adds_m": add,
+                    }
+                )
     pl.DataFrame(rows).write_parquet(tmp_path / "hypotheses.parquet")
     pl.DataFrame(ann).write_parquet(tmp_path / "annotations.parquet")
     (tmp_path / "summary.json").write_text(json.dumps({"dataset": f"ycbv/{video}", "frames": 2, "seed": 0, "skipped_frames": {"count": 0}}))
@@ -302,8 +335,22 @@ def test_evaluate_a_bop_run_finds_scene_and_split_in_the_name(tmp_path):
             T = frame.gt_object_poses[d.object]
             ann.append({"frame": frame.index, "object": d.object, "has_hypotheses": True})
             q = matrix_to_quat(T[:3, :3])
-            rows.append({"frame": frame.index, "object": d.object, "hypothesis": 0, "qw": q[0], "qx": q[1], "qy": q[2], "qz": q[3],
-                         "tx": T[0, 3], "ty": T[1, 3], "tz": T[2, 3], "add_m": add_error(T, T, ds.models[d.object].points), "adds_m": 0.0})  # fmt: skip
+            rows.append(
+                {
+                    "frame": frame.index,
+                    "object": d.object,
+                    "hypothesis": 0,
+                    "qw": q[0],
+                    "qx": q[1],
+                    "qy": q[2],
+                    "qz": q[3],
+                    "tx": T[0, 3],
+                    "ty": T[1, 3],
+                    "tz": T[2, 3],
+                    "add_m": add_error(T, T, ds.models[d.object].points),
+                    "adds_m": 0.0,
+                }
+            )
     run = tmp_path / "run"
     run.mkdir()
     pl.DataFrame(rows).write_parquet(run / "hypotheses.parquet")

@@ -5,9 +5,9 @@ import json
 
 import numpy as np
 import pytest
+from incli import call
 
 from workbench.datasets.bop.results import read_bop_results
-from incli import call
 
 FRAMES = 12
 
@@ -25,8 +25,23 @@ def bop_root(tmp_path_factory):
 def _process(root, out, name, *extra):
     from workbench import process
 
-    p = call(process.main, root, "--scene", "0", "--odometry", root / "trajectories/odometry/000000.txt", "--backend", "max-mixture", "--no-record", "--no-plots",
-             "--out", out, "--name", name, *extra)  # fmt: skip
+    p = call(
+        process.main,
+        root,
+        "--scene",
+        "0",
+        "--odometry",
+        root / "trajectories/odometry/000000.txt",
+        "--backend",
+        "max-mixture",
+        "--no-record",
+        "--no-plots",
+        "--out",
+        out,
+        "--name",
+        name,
+        *extra,
+    )
     assert p.returncode == 0, p.stderr
     return out / name, p.stdout
 

@@ -61,7 +61,9 @@ def test_check_fails_when_arrays_lose_their_nested_non_null_flags(good, tmp_path
         for c in archetype.as_component_batches():
             d = c.component_descriptor()
             arr = pickle.loads(pickle.dumps(c.as_arrow_array()))
-            batches.append(DescribedComponentBatch(Batch(arr), ComponentDescriptor(d.component, archetype=d.archetype, component_type=d.component_type)))
+            batches.append(
+                DescribedComponentBatch(Batch(arr), ComponentDescriptor(d.component, archetype=d.archetype, component_type=d.component_type))
+            )
         rec.log(entity, batches, static=static)
 
     monkeypatch.setattr(rrd, "_emit", pickled)

@@ -29,10 +29,16 @@ def file_runs(tmp_path_factory):
     """The same hypotheses through the file front end twice, the second with every mug hypothesis
     moved 1 m along the camera's x: a front end worse on one object only."""
     out = tmp_path_factory.mktemp("compare")
-    base = run(RunSpec(_dataset(), "simulated", SimulatorConfig(inclusion_rate=1.0), backends=("max-mixture",), seed=1, output=OutputSpec.quiet(out, "base")))
-    table = pl.read_parquet(base.folder / "hypotheses.parquet").select("frame", "image_id", "object", "hypothesis", "qw", "qx", "qy", "qz", "tx", "ty", "tz", "weight")
+    base = run(
+        RunSpec(_dataset(), "simulated", SimulatorConfig(inclusion_rate=1.0), backends=("max-mixture",), seed=1, output=OutputSpec.quiet(out, "base"))
+    )
+    table = pl.read_parquet(base.folder / "hypotheses.parquet").select(
+        "frame", "image_id", "object", "hypothesis", "qw", "qx", "qy", "qz", "tx", "ty", "tz", "weight"
+    )
     table.write_parquet(out / "good.parquet")
-    table.with_columns(pl.when(pl.col("object") == "mug").then(pl.col("tx") + 1.0).otherwise(pl.col("tx")).alias("tx")).write_parquet(out / "bad.parquet")
+    table.with_columns(pl.when(pl.col("object") == "mug").then(pl.col("tx") + 1.0).otherwise(pl.col("tx")).alias("tx")).write_parquet(
+        out / "bad.parquet"
+    )
     for name in ("good", "bad"):
         run(RunSpec(_dataset(), "file", FileOptions(out / f"{name}.parquet"), backends=BACKENDS, seed=1, output=OutputSpec.quiet(out, name)))
     return out
@@ -64,8 +70,17 @@ def test_the_null_component_on_and_off(tmp_path):
     win, and the labels say which run had it."""
     sim = SimulatorConfig(inclusion_rate=0.0)
     for name, on in (("off", False), ("on", True)):
-        run(RunSpec(_dataset(), "simulated", sim, backends=("max-mixture",), backend_options={"max-mixture": MaxMixtureParams(null_hypothesis=on)}, seed=1,
-                    output=OutputSpec.quiet(tmp_path, name)))  # fmt: skip
+        run(
+            RunSpec(
+                _dataset(),
+                "simulated",
+                sim,
+                backends=("max-mixture",),
+                backend_options={"max-mixture": MaxMixtureParams(null_hypothesis=on)},
+                seed=1,
+                output=OutputSpec.quiet(tmp_path, name),
+            )
+        )
     c = compare([tmp_path / "off", tmp_path / "on"])
     assert c.labels == ["no-null_hypothesis", "null_hypothesis"]
     null = c.failures["null"]

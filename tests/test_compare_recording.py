@@ -34,7 +34,11 @@ FRAMES = 15
 
 def _run(out, name, inclusion_rate=0.9, record=True):
     ds = SyntheticDataset(SyntheticConfig(frames=FRAMES, seed=1))  # one scene: the runs differ in their front end only
-    res = run(RunSpec(ds, "simulated", SimulatorConfig(inclusion_rate=inclusion_rate), output=OutputSpec(out, name, progress=False, plots=False, record=record)))
+    res = run(
+        RunSpec(
+            ds, "simulated", SimulatorConfig(inclusion_rate=inclusion_rate), output=OutputSpec(out, name, progress=False, plots=False, record=record)
+        )
+    )
     return res.folder
 
 

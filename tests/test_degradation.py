@@ -20,4 +20,3 @@ def test_null_hypothesis_bounds_max_mixture_by_odometry_under_a_harsh_front_end(
     assert null["max-mixture"] <= 1.2 * plain["odometry"], (null, plain)
     # and the null component is what holds it there: without it max-mixture bends further
     assert null["max-mixture"] < 0.8 * plain["max-mixture"], (null, plain)
-

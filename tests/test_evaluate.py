@@ -11,7 +11,9 @@ from workbench.evaluate import main
 def _small_run(folder):
     """The two tables evaluate reads, by hand: one mug of two branches, the second 1 cm off."""
     folder.mkdir()
-    pl.DataFrame({"frame": [0, 0], "object": ["mug", "mug"], "hypothesis": [0, 1], "add_m": [0.3, 0.01], "adds_m": [0.2, 0.01]}).write_parquet(folder / "hypotheses.parquet")
+    pl.DataFrame({"frame": [0, 0], "object": ["mug", "mug"], "hypothesis": [0, 1], "add_m": [0.3, 0.01], "adds_m": [0.2, 0.01]}).write_parquet(
+        folder / "hypotheses.parquet"
+    )
     pl.DataFrame({"frame": [0], "object": ["mug"], "has_hypotheses": [True]}).write_parquet(folder / "annotations.parquet")
     return folder
 
@@ -22,12 +24,15 @@ def _error(capsys) -> str:
     return err
 
 
-@pytest.mark.parametrize("damage, says", [
-    ("no folder", "no such folder; give evaluate a run folder written by python -m workbench.process"),
-    ("not a run", "not a finished run folder (annotations.parquet is missing); give evaluate a folder written by python -m workbench.process"),
-    ("corrupt table", "hypotheses.parquet: not a readable parquet table"),
-    ("no column", "annotations.parquet: no column object"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "damage, says",
+    [
+        ("no folder", "no such folder; give evaluate a run folder written by python -m workbench.process"),
+        ("not a run", "not a finished run folder (annotations.parquet is missing); give evaluate a folder written by python -m workbench.process"),
+        ("corrupt table", "hypotheses.parquet: not a readable parquet table"),
+        ("no column", "annotations.parquet: no column object"),
+    ],
+)
 def test_a_bad_run_folder_is_one_line_and_exit_code_2(tmp_path, capsys, damage, says):
     run = _small_run(tmp_path / "r")
     assert main([str(run)]) == 0 and json.loads((run / "evaluation.json").read_text())["add_auc"]["mug"] == pytest.approx(90.0)
@@ -59,8 +64,15 @@ def test_a_run_is_scored_from_its_folder_the_same_as_from_its_rebuilt_dataset(tm
     from workbench.spec import OutputSpec, RunSpec
     from workbench.tables import CAMERA_COLUMNS, GT_POSE_COLUMNS
 
-    res = run(RunSpec(SyntheticDataset(SyntheticConfig(frames=15, seed=3, render=False)), "simulated", backends=("max-mixture",), seed=3,
-                      output=OutputSpec.quiet(tmp_path, "r")))  # fmt: skip
+    res = run(
+        RunSpec(
+            SyntheticDataset(SyntheticConfig(frames=15, seed=3, render=False)),
+            "simulated",
+            backends=("max-mixture",),
+            seed=3,
+            output=OutputSpec.quiet(tmp_path, "r"),
+        )
+    )
     ann = pl.read_parquet(res.folder / "annotations.parquet")
     assert ann.height > 0 and ann.select(GT_POSE_COLUMNS + CAMERA_COLUMNS).null_count().sum_horizontal().item() == 0
 

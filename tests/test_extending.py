@@ -23,8 +23,28 @@ def _cli(*args):
 
 
 def test_plugin_dataset_frontend_and_backend_run_like_built_ins(tmp_path):
-    p = _cli("tiny", "--plugin", "toy_plugin", "--frontend", "truth-plus-decoys", "--backend", "heaviest", "--backend", "averaging",
-             "--backend", "max-mixture", "--decoy-offset", "0.4", "--tiny-length", "24", "--out", tmp_path, "--name", "toy", "--no-plots")  # fmt: skip
+    p = _cli(
+        "tiny",
+        "--plugin",
+        "toy_plugin",
+        "--frontend",
+        "truth-plus-decoys",
+        "--backend",
+        "heaviest",
+        "--backend",
+        "averaging",
+        "--backend",
+        "max-mixture",
+        "--decoy-offset",
+        "0.4",
+        "--tiny-length",
+        "24",
+        "--out",
+        tmp_path,
+        "--name",
+        "toy",
+        "--no-plots",
+    )
     assert p.returncode == 0, p.stderr
     run = tmp_path / "toy"
     s = json.loads((run / "summary.json").read_text())

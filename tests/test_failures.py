@@ -9,10 +9,10 @@ import sys
 import polars as pl
 import pytest
 import viewer
+from incli import call
 
 from workbench.failures import find_failures, open_in_viewer
 from workbench.tables import backend_view
-from incli import call
 
 
 @pytest.fixture(scope="module")
@@ -37,8 +37,10 @@ def test_cli_lists_failures_with_the_command_that_opens_each(default_run):
     assert rows and all(f == g and run == str(default_run) for f, _, run, g in rows)
     # the counts are the tables' own (computed here from choices.parquet, not from find_failures)
     view = backend_view(default_run, "max-mixture")
-    act = view.group_by("frame", "object").agg(pl.col("hypothesis").filter(pl.col("active_online")).first().alias("a"),
-                                               pl.col("hypothesis").filter(pl.col("active_final")).first().alias("b"))  # fmt: skip
+    act = view.group_by("frame", "object").agg(
+        pl.col("hypothesis").filter(pl.col("active_online")).first().alias("a"),
+        pl.col("hypothesis").filter(pl.col("active_final")).first().alias("b"),
+    )
     n_switched = act.filter(pl.col("a") != pl.col("b")).height
     assert f"switched: {n_switched} observations" in p.stdout
     best = view.group_by("frame", "object").agg(pl.col("adds_m").min())
@@ -69,18 +71,22 @@ def _small_run(folder):
     folder.mkdir()
     key = {"frame": [0, 0], "object": ["mug", "mug"], "hypothesis": [0, 1]}
     pl.DataFrame({**key, "adds_m": [0.01, 0.5], "add_s_m": [0.01, 0.5]}).write_parquet(folder / "hypotheses.parquet")
-    pl.DataFrame({"backend": ["max-mixture"] * 2, **key, "active_online": [True, False], "active_final": [True, False], "mahalanobis": [0.1, 3.0]}).write_parquet(
-        folder / "choices.parquet")  # fmt: skip
+    pl.DataFrame(
+        {"backend": ["max-mixture"] * 2, **key, "active_online": [True, False], "active_final": [True, False], "mahalanobis": [0.1, 3.0]}
+    ).write_parquet(folder / "choices.parquet")
     (folder / "summary.json").write_text(json.dumps({"backends": {"max-mixture": {}}, "object_scale": 1.0}))
     return folder
 
 
-@pytest.mark.parametrize("damage, says", [
-    ("no folder", "no such folder; give failures a run folder written by python -m workbench.process"),
-    ("corrupt table", "choices.parquet: not a readable parquet table"),
-    ("no column", "hypotheses.parquet: no column add_s_m"),
-    ("corrupt summary", "summary.json: not a readable run summary"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "damage, says",
+    [
+        ("no folder", "no such folder; give failures a run folder written by python -m workbench.process"),
+        ("corrupt table", "choices.parquet: not a readable parquet table"),
+        ("no column", "hypotheses.parquet: no column add_s_m"),
+        ("corrupt summary", "summary.json: not a readable run summary"),
+    ],
+)
 def test_a_bad_run_folder_is_one_line_and_exit_code_2(tmp_path, capsys, damage, says):
     from workbench.failures import main
 

@@ -94,12 +94,21 @@ def test_a_fixed_lag_run_writes_every_observation_to_choices(tmp_path):
     stale = tmp_path / "fixed-lag" / "parts"
     (stale / "archive-max-mixture").mkdir(parents=True)
     (stale / "archive-max-mixture" / "chunk-000007.npz").write_bytes(b"left over")
-    pl.DataFrame({"frame": [9999], "object": ["mug"], "hypothesis": [0]}).cast({"frame": pl.Int64, "hypothesis": pl.Int64}).write_parquet(stale / "hypotheses-009999.parquet")
+    pl.DataFrame({"frame": [9999], "object": ["mug"], "hypothesis": [0]}).cast({"frame": pl.Int64, "hypothesis": pl.Int64}).write_parquet(
+        stale / "hypotheses-009999.parquet"
+    )
     out = {}
     for smoother in ("fixed-lag", "isam2"):
         ds = SyntheticDataset(SyntheticConfig(frames=100, seed=4, render=False))
-        res = run(RunSpec(ds, "simulated", backends=("max-mixture", "averaging"), isam2=Isam2Params(smoother=smoother, lag=LAG),
-                          output=OutputSpec.quiet(tmp_path, smoother)))
+        res = run(
+            RunSpec(
+                ds,
+                "simulated",
+                backends=("max-mixture", "averaging"),
+                isam2=Isam2Params(smoother=smoother, lag=LAG),
+                output=OutputSpec.quiet(tmp_path, smoother),
+            )
+        )
         out[smoother] = (res, pl.read_parquet(tmp_path / smoother / "choices.parquet"))
     (fl, got), (_, want) = out["fixed-lag"], out["isam2"]
     assert all(len(s.archive) > 250 for s in fl.backends.values())  # all but the last LAG seconds' observations retired

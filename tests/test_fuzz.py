@@ -2,9 +2,8 @@
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
-
 from fuzzing import READERS, try_input
+from hypothesis import HealthCheck, given, settings
 
 EXAMPLES = 60  # per reader in the default suite; benchmarks/fuzz.py runs many more
 
@@ -21,9 +20,7 @@ def test_reader_loads_valid_records_or_names_the_file(reader):
 
 # A damaged -meta.mat the fuzzer found that segfaults scipy 1.17.1's loadmat (zlib + base64 of
 # its 888 bytes). Read in the helper process, it costs one frame, not the run.
-SEGFAULTING_MAT = (
-    "eNrzdQzxcXRSMNUzUPB1DNFNy8xJVQjISSxJyy/KtVIoyC/OrNBRcC5KTSxJTVHIz7NS8M3PU3BJTVYwNFEwMLIyNrAysVQwMjAyYyADMHr68gGpACBmA2IOIObrkQJLsUL5TCBlUMwNxNk5xfGZeSmpFanFYHU8QCwAlQcBZijNxwARhJnLxtAAN5cHqo4Faj5UKVgO6GOwyZxAfADu0A/2+D1CrjxEvJSG5oPCwYMBORwYUMKXEQmDwiUtMbkkvyg+JbWgJIMBGg4cMOM6DjuAzOvAYx4zFDNC4yUzr6QoM684Mzk+NxHIquCEugcMHOod8HoLQ94ByrdwQPbfBgLuYYG6RxqIi/JLEksy8/PiS4oS84pzIGyI0xhg/k2gebwzMAAA1MVMxQ=="
-)
+SEGFAULTING_MAT = "eNrzdQzxcXRSMNUzUPB1DNFNy8xJVQjISSxJyy/KtVIoyC/OrNBRcC5KTSxJTVHIz7NS8M3PU3BJTVYwNFEwMLIyNrAysVQwMjAyYyADMHr68gGpACBmA2IOIObrkQJLsUL5TCBlUMwNxNk5xfGZeSmpFanFYHU8QCwAlQcBZijNxwARhJnLxtAAN5cHqo4Faj5UKVgO6GOwyZxAfADu0A/2+D1CrjxEvJSG5oPCwYMBORwYUMKXEQmDwiUtMbkkvyg+JbWgJIMBGg4cMOM6DjuAzOvAYx4zFDNC4yUzr6QoM684Mzk+NxHIquCEugcMHOod8HoLQ94ByrdwQPbfBgLuYYG6RxqIi/JLEksy8/PiS4oS84pzIGyI0xhg/k2gebwzMAAA1MVMxQ=="
 
 
 def test_a_mat_file_that_segfaults_scipy_is_a_frame_error(tmp_path):

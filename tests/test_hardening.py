@@ -11,8 +11,8 @@ import gtsam
 import numpy as np
 import polars as pl
 import pytest
-
 from corpus import CASES, make_base, run_case
+
 from workbench.backend.strategies import make_backend
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.frontends.simulated import SimulatedFrontend
@@ -45,7 +45,11 @@ def test_degenerate_first_observation_is_delayed():
         obs = real(kc, ko, hyps, frame)
         if frame.index < 3 and hyps.object == "mug":
             # an error that does not depend on the landmark: it would leave it indeterminate
-            obs.factor = gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), [kc, ko], lambda this, v, H: (H.__setitem__(0, np.zeros((1, 6))), H.__setitem__(1, np.zeros((1, 6))))[0] if H is not None else np.zeros(1))
+            obs.factor = gtsam.CustomFactor(
+                gtsam.noiseModel.Unit.Create(1),
+                [kc, ko],
+                lambda this, v, H: (H.__setitem__(0, np.zeros((1, 6))), H.__setitem__(1, np.zeros((1, 6))))[0] if H is not None else np.zeros(1),
+            )
         return obs
 
     strat.observation = degenerate_once
@@ -75,7 +79,9 @@ def test_isam2_exception_is_caught_and_recovered(monkeypatch):
             raise RuntimeError("Indeterminant linear system detected while working near variable 7566047373982433280 (Symbol: l0).")
         return real_update(*a, **k)
 
-    monkeypatch.setattr(slam.solver, "isam", type("Wrapped", (), {"update": staticmethod(failing), "__getattr__": lambda s, n: getattr(real_update.__self__, n)})())
+    monkeypatch.setattr(
+        slam.solver, "isam", type("Wrapped", (), {"update": staticmethod(failing), "__getattr__": lambda s, n: getattr(real_update.__self__, n)})()
+    )
     for f in frames[10:]:
         slam.step(f, fe(f), ds.camera_poses[0])
     slam.finish()
@@ -192,8 +198,10 @@ def test_same_seed_same_numbers_and_tables(tmp_path):
 def test_a_filling_disk_stops_the_run_cleanly_and_keeps_what_was_written(tmp_path):
     """A per-file size limit (`ulimit -f`, 6 MB) that the recording reaches mid-run: the run stops
     with one clear line and exit code 3, and everything of the frames it finished reads back."""
-    cmd = (f"ulimit -f 6000; exec {sys.executable} -m workbench.process synthetic --frames 150 --frontend simulated "
-           f"--backend max-mixture --out {tmp_path} --name r")  # fmt: skip
+    cmd = (
+        f"ulimit -f 6000; exec {sys.executable} -m workbench.process synthetic --frames 150 --frontend simulated "
+        f"--backend max-mixture --out {tmp_path} --name r"
+    )
     p = subprocess.run(["bash", "-c", cmd], capture_output=True, text=True, timeout=600)
     assert p.returncode == 3, p.stderr[-2000:]
     err = [ln for ln in p.stderr.splitlines() if ln.startswith("error:")]
@@ -233,8 +241,27 @@ def test_a_full_disk_stops_the_run_cleanly(tmp_path):
     if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=12m", "tmpfs", str(disk)], capture_output=True).returncode != 0:
         pytest.skip("cannot mount a tmpfs here (needs root); the ulimit -f test covers the per-file limit")
     try:
-        p = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--frames", "200", "--frontend", "simulated", "--backend", "max-mixture",
-                            "--out", str(disk), "--name", "r"], capture_output=True, text=True, timeout=600)  # fmt: skip
+        p = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "workbench.process",
+                "synthetic",
+                "--frames",
+                "200",
+                "--frontend",
+                "simulated",
+                "--backend",
+                "max-mixture",
+                "--out",
+                str(disk),
+                "--name",
+                "r",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=600,
+        )
         assert p.returncode == 3 and "the disk is nearly full" in p.stderr, p.stderr[-2000:]
         folder = disk / "r"
         done = json.loads((folder / "summary.json").read_text())["frames"]

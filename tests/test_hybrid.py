@@ -12,8 +12,8 @@ from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.frontends.simulated import SimulatorConfig
 from workbench.layout import SUMMARY_KEYS
 from workbench.pipeline import run
-from workbench.spec import OutputSpec, RunSpec
 from workbench.records import PoseHypotheses
+from workbench.spec import OutputSpec, RunSpec
 from workbench.tables import backend_view
 
 # Every wrong hypothesis spurious (no symmetric look-alikes) and the near-truth one always there:

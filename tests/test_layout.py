@@ -5,7 +5,13 @@ import ast
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "workbench"
-ENTRY_POINTS = {"workbench.process", "workbench.batch.__main__", "workbench.generate", "workbench.train", "workbench.evaluate"}  # failures and compare are libraries with a main
+ENTRY_POINTS = {
+    "workbench.process",
+    "workbench.batch.__main__",
+    "workbench.generate",
+    "workbench.train",
+    "workbench.evaluate",
+}  # failures and compare are libraries with a main
 MAX_FUNCTION_LINES = 80
 
 
@@ -36,7 +42,7 @@ def test_no_import_cycle_among_module_level_imports():
     def visit(m: str, path: list[str]) -> None:
         state[m] = 1
         for n in sorted(graph[m]):
-            assert state.get(n) != 1, f"import cycle: {' -> '.join(path[path.index(n):] + [n]) if n in path else m + ' -> ' + n}"
+            assert state.get(n) != 1, f"import cycle: {' -> '.join(path[path.index(n) :] + [n]) if n in path else m + ' -> ' + n}"
             if n not in state:
                 visit(n, path + [n])
         state[m] = 2
@@ -78,10 +84,12 @@ def test_help_imports_no_solver_network_or_point_cloud_library():
     import subprocess
     import sys
 
-    code = ("import contextlib, io, sys\nfrom workbench.process import main\nout = io.StringIO()\n"
-            "with contextlib.redirect_stdout(out):\n    try:\n        main(['--help'])\n    except SystemExit:\n        pass\n"
-            "assert '--observation-noise' in out.getvalue() and 'max-mixture' in out.getvalue()\n"
-            "print(sorted(m for m in ('gtsam', 'torch', 'open3d', 'torchvision') if m in sys.modules))")  # fmt: skip
+    code = (
+        "import contextlib, io, sys\nfrom workbench.process import main\nout = io.StringIO()\n"
+        "with contextlib.redirect_stdout(out):\n    try:\n        main(['--help'])\n    except SystemExit:\n        pass\n"
+        "assert '--observation-noise' in out.getvalue() and 'max-mixture' in out.getvalue()\n"
+        "print(sorted(m for m in ('gtsam', 'torch', 'open3d', 'torchvision') if m in sys.modules))"
+    )
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr[-2000:]
     assert p.stdout.strip().splitlines()[-1] == "[]", p.stdout

@@ -143,9 +143,11 @@ def test_auc_hand_computed():
 
 def test_train_resume_and_process_with_mhpe(tmp_path, capsys, monkeypatch):
     from workbench import evaluate, process
-    from workbench.train import Training, TrainConfig, train
+    from workbench.train import TrainConfig, Training, train
 
-    cfg = TrainConfig("synthetic", str(tmp_path / "ck"), 5, epochs=2, samples_per_epoch=8, batch=4, trunk="resnet18", depth=True, cache_views=6, eval_views=2)
+    cfg = TrainConfig(
+        "synthetic", str(tmp_path / "ck"), 5, epochs=2, samples_per_epoch=8, batch=4, trunk="resnet18", depth=True, cache_views=6, eval_views=2
+    )
     cfg.epochs = 1
     ck = train(cfg, progress=False)
     _, first = load_checkpoint(ck)
@@ -161,7 +163,23 @@ def test_train_resume_and_process_with_mhpe(tmp_path, capsys, monkeypatch):
     assert hist[0] == first["train_config"]["history"][0]  # the first epoch's record kept as it was
     assert (tmp_path / "ck/model.pt").is_file() and (tmp_path / "ck/cache/train-seed0/shard-0000.npz").is_file()
     capsys.readouterr()
-    rc = process.main(["synthetic", "--frames", "6", "--weights", str(ck), "--out", str(tmp_path), "--name", "m", "--backend", "max-mixture", "--mhpe-engine", "eager-fp32"])
+    rc = process.main(
+        [
+            "synthetic",
+            "--frames",
+            "6",
+            "--weights",
+            str(ck),
+            "--out",
+            str(tmp_path),
+            "--name",
+            "m",
+            "--backend",
+            "max-mixture",
+            "--mhpe-engine",
+            "eager-fp32",
+        ]
+    )
     out = capsys.readouterr()
     assert rc == 0, out.err
     assert "front end: MHPE resnet18 crop+depth N=5" in out.out
@@ -183,11 +201,35 @@ def test_mhpe_on_real_ycbv_frames(tmp_path, ycbv_root):
 
     classes = read_classes(ycbv_root / "classes.txt")
     models = load_models(ycbv_root / "models", classes, load_mesh=False)
-    save_checkpoint(tmp_path / "y.ckpt", MHPENet(MHPEConfig(5, classes, [models[c].diameter for c in classes], trunk="resnet18", input="crop", depth=True, weight_branch=True)))
+    save_checkpoint(
+        tmp_path / "y.ckpt",
+        MHPENet(MHPEConfig(5, classes, [models[c].diameter for c in classes], trunk="resnet18", input="crop", depth=True, weight_branch=True)),
+    )
     tr = ycbv_root / "trajectories"
-    p = subprocess.run([sys.executable, "-m", "workbench.process", str(ycbv_root), "--video", "0050", "--frames", "4", "--weights", str(tmp_path / "y.ckpt"),
-                        "--odometry", str(tr / "orbslam3_odometry/0050.txt"), "--out", str(tmp_path), "--name", "y", "--backend", "max-mixture"],
-                       capture_output=True, text=True)  # fmt: skip
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "workbench.process",
+            str(ycbv_root),
+            "--video",
+            "0050",
+            "--frames",
+            "4",
+            "--weights",
+            str(tmp_path / "y.ckpt"),
+            "--odometry",
+            str(tr / "orbslam3_odometry/0050.txt"),
+            "--out",
+            str(tmp_path),
+            "--name",
+            "y",
+            "--backend",
+            "max-mixture",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert p.returncode == 0, p.stderr
     import polars as pl
 
@@ -218,8 +260,18 @@ def test_training_on_real_ycbv_frames(tmp_path, ycbv_root):
     from workbench.train import TrainConfig, train
 
     for inp, items in (("image", 2), ("crop", 8)):  # the paper's whole-image input, and crops
-        cfg = TrainConfig(str(ycbv_root), str(tmp_path / inp), 5, epochs=1, samples_per_epoch=items, batch=items, image_scale=0.25, input=inp, trunk="resnet18",
-                          real_frames=True)  # fmt: skip
+        cfg = TrainConfig(
+            str(ycbv_root),
+            str(tmp_path / inp),
+            5,
+            epochs=1,
+            samples_per_epoch=items,
+            batch=items,
+            image_scale=0.25,
+            input=inp,
+            trunk="resnet18",
+            real_frames=True,
+        )
         ck = train(cfg, progress=False)
         model, state = load_checkpoint(ck)
         assert len(model.config.classes) == 21 and state["train_config"]["history"][0]["loss"] > 0
@@ -252,8 +304,31 @@ def test_train_from_a_folder_of_two_meshes_and_run_it_as_weights(tmp_path):
     meshes.mkdir()
     models["mug"].mesh.export(meshes / "mug.ply")
     models["box"].mesh.export(meshes / "box.obj")
-    p = subprocess.run([sys.executable, "-m", "workbench.train", str(meshes), "--out", str(tmp_path / "ck"), "--epochs", "1", "--samples-per-epoch", "8",
-                        "--batch", "4", "--trunk", "resnet18", "--depth", "--cache-views", "6", "--eval-views", "2"], capture_output=True, text=True)  # fmt: skip
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "workbench.train",
+            str(meshes),
+            "--out",
+            str(tmp_path / "ck"),
+            "--epochs",
+            "1",
+            "--samples-per-epoch",
+            "8",
+            "--batch",
+            "4",
+            "--trunk",
+            "resnet18",
+            "--depth",
+            "--cache-views",
+            "6",
+            "--eval-views",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert p.returncode == 0, p.stderr[-2000:]
     model, state = load_checkpoint(tmp_path / "ck/model.pt")
     assert sorted(model.config.classes) == ["box", "mug"] and model.config.depth
@@ -263,8 +338,30 @@ def test_train_from_a_folder_of_two_meshes_and_run_it_as_weights(tmp_path):
     cache = np.load(tmp_path / "ck/cache/train-seed0/shard-0000.npz")
     assert len(cache["cls"]) >= 6 and set(cache["cls"].tolist()) <= {0, 1}  # crops of the two meshes, rendered with depth
     assert (cache["depth_mm"] > 0).mean() > 0.3
-    run = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--frames", "4", "--weights", str(tmp_path / "ck/model.pt"), "--out", str(tmp_path),
-                          "--name", "w", "--backend", "max-mixture", "--no-record", "--no-plots", "--mhpe-engine", "eager-fp32"], capture_output=True, text=True)  # fmt: skip
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "workbench.process",
+            "synthetic",
+            "--frames",
+            "4",
+            "--weights",
+            str(tmp_path / "ck/model.pt"),
+            "--out",
+            str(tmp_path),
+            "--name",
+            "w",
+            "--backend",
+            "max-mixture",
+            "--no-record",
+            "--no-plots",
+            "--mhpe-engine",
+            "eager-fp32",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert run.returncode == 0, run.stderr[-2000:]
     import polars as pl
 
@@ -273,17 +370,67 @@ def test_train_from_a_folder_of_two_meshes_and_run_it_as_weights(tmp_path):
     assert hyp["add_m"].is_finite().all()
     assert "knows no" in run.stderr  # the other built-in shapes get no hypotheses, and the run says so
     # calibrating the weights alone (soft targets) leaves every pose output as it was
-    p = subprocess.run([sys.executable, "-m", "workbench.train", str(meshes), "--out", str(tmp_path / "ck-w"), "--epochs", "1", "--samples-per-epoch", "8",
-                        "--batch", "4", "--trunk", "resnet18", "--depth", "--cache-views", "6", "--eval-views", "2", "--finetune-weights", str(tmp_path / "ck/model.pt"),
-                        "--weight-target", "soft", "--lr", "1e-2"], capture_output=True, text=True)  # fmt: skip
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "workbench.train",
+            str(meshes),
+            "--out",
+            str(tmp_path / "ck-w"),
+            "--epochs",
+            "1",
+            "--samples-per-epoch",
+            "8",
+            "--batch",
+            "4",
+            "--trunk",
+            "resnet18",
+            "--depth",
+            "--cache-views",
+            "6",
+            "--eval-views",
+            "2",
+            "--finetune-weights",
+            str(tmp_path / "ck/model.pt"),
+            "--weight-target",
+            "soft",
+            "--lr",
+            "1e-2",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert p.returncode == 0, p.stderr[-2000:]
     tuned, _ = load_checkpoint(tmp_path / "ck-w/model.pt")
     a, b = model.state_dict(), tuned.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a if not k.startswith("weight."))
     assert any(not torch.equal(a[k], b[k]) for k in a if k.startswith("weight."))
     # the uncertainty branch and the depth-checked weights: poses stay, the head's NLL falls
-    p = subprocess.run([sys.executable, "-m", "workbench.train", str(meshes), "--out", str(tmp_path / "ck-u"), "--epochs", "30", "--lr", "3e-3",
-                        "--cache-views", "16", "--eval-views", "8", "--seed", "3", "--uncertainty", str(tmp_path / "ck/model.pt")], capture_output=True, text=True)  # fmt: skip
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "workbench.train",
+            str(meshes),
+            "--out",
+            str(tmp_path / "ck-u"),
+            "--epochs",
+            "30",
+            "--lr",
+            "3e-3",
+            "--cache-views",
+            "16",
+            "--eval-views",
+            "8",
+            "--seed",
+            "3",
+            "--uncertainty",
+            str(tmp_path / "ck/model.pt"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert p.returncode == 0, p.stderr[-2000:]
     unc, ustate = load_checkpoint(tmp_path / "ck-u/model.pt")
     assert unc.config.uncertainty and not model.config.uncertainty
@@ -293,13 +440,58 @@ def test_train_from_a_folder_of_two_meshes_and_run_it_as_weights(tmp_path):
     assert len(hist) == 30 and hist[-1]["nll"] < hist[0]["nll"] - 0.5, [h["nll"] for h in hist[::5]]
     assert set(ustate["calibration"]["weights"]) == {"network", "agree", "violate"}
     # resumable like the rest: the finished run resumed trains nothing more and writes the same head
-    p = subprocess.run([sys.executable, "-m", "workbench.train", str(meshes), "--out", str(tmp_path / "ck-u"), "--epochs", "30", "--lr", "3e-3",
-                        "--cache-views", "16", "--eval-views", "8", "--seed", "3", "--uncertainty", str(tmp_path / "ck/model.pt"), "--resume"], capture_output=True, text=True)  # fmt: skip
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "workbench.train",
+            str(meshes),
+            "--out",
+            str(tmp_path / "ck-u"),
+            "--epochs",
+            "30",
+            "--lr",
+            "3e-3",
+            "--cache-views",
+            "16",
+            "--eval-views",
+            "8",
+            "--seed",
+            "3",
+            "--uncertainty",
+            str(tmp_path / "ck/model.pt"),
+            "--resume",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert p.returncode == 0, p.stderr[-2000:]
     again, _ = load_checkpoint(tmp_path / "ck-u/model.pt")
     assert all(torch.allclose(c[k].float(), again.state_dict()[k].float(), atol=1e-6) for k in c)
-    run = subprocess.run([sys.executable, "-m", "workbench.process", "synthetic", "--frames", "4", "--weights", str(tmp_path / "ck-u/model.pt"), "--out", str(tmp_path),
-                          "--name", "u", "--backend", "max-mixture", "--no-record", "--no-plots", "--mhpe-engine", "eager-fp32"], capture_output=True, text=True)  # fmt: skip
+    run = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "workbench.process",
+            "synthetic",
+            "--frames",
+            "4",
+            "--weights",
+            str(tmp_path / "ck-u/model.pt"),
+            "--out",
+            str(tmp_path),
+            "--name",
+            "u",
+            "--backend",
+            "max-mixture",
+            "--no-record",
+            "--no-plots",
+            "--mhpe-engine",
+            "eager-fp32",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert run.returncode == 0, run.stderr[-2000:]
     from workbench.layout import DEPTH_COLUMNS, SIGMA_COLUMNS
 

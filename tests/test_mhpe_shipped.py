@@ -5,11 +5,11 @@ import json
 import numpy as np
 import pytest
 import torch
+from incli import call
 
 from workbench.frontends.mhpe.frontend import SHIPPED_WEIGHTS
 from workbench.frontends.mhpe.loss import weight_loss, wta_loss
 from workbench.frontends.mhpe.model import CheckpointError, MHPEConfig, MHPENet, export_weights, load_checkpoint, read_model_file, save_checkpoint
-from incli import call
 
 CLASSES = ["mug", "can", "box", "bowl", "clamp"]
 HELD_OUT_SEED = 1001  # neither the training stream (7), its per-epoch held-out stream (1000) nor a run seed
@@ -17,7 +17,20 @@ HELD_OUT_SEED = 1001  # neither the training stream (7), its per-epoch held-out 
 
 def _crop_net(**kw):
     torch.manual_seed(0)
-    return MHPENet(MHPEConfig(5, CLASSES, [0.7, 0.6, 1.3, 0.8, 1.1], trunk="resnet18", input="crop", crop_size=64, depth=True, allocentric=True, weight_branch=True, **kw))
+    return MHPENet(
+        MHPEConfig(
+            5,
+            CLASSES,
+            [0.7, 0.6, 1.3, 0.8, 1.1],
+            trunk="resnet18",
+            input="crop",
+            crop_size=64,
+            depth=True,
+            allocentric=True,
+            weight_branch=True,
+            **kw,
+        )
+    )
 
 
 def _crop_inputs():
@@ -130,7 +143,10 @@ def test_hypothesis_weight_of_zero_is_an_error_at_the_input(tmp_path, capsys):
         PoseHypotheses("mug", np.stack([np.eye(4)] * 2), np.array([1.0, 0.0]))
     import polars as pl
 
-    rows = [{"frame": 3, "object": "mug", "hypothesis": j, "qw": 1.0, "qx": 0.0, "qy": 0.0, "qz": 0.0, "tx": 0.0, "ty": 0.0, "tz": 3.0, "weight": w} for j, w in enumerate([0.5, 0.0])]
+    rows = [
+        {"frame": 3, "object": "mug", "hypothesis": j, "qw": 1.0, "qx": 0.0, "qy": 0.0, "qz": 0.0, "tx": 0.0, "ty": 0.0, "tz": 3.0, "weight": w}
+        for j, w in enumerate([0.5, 0.0])
+    ]
     f = tmp_path / "h.csv"
     pl.DataFrame(rows).write_csv(f)
     with pytest.raises(HypothesisFileError, match=r"h.csv: row 2 \(frame 3, object 'mug', hypothesis 1\) has weight 0"):
@@ -189,7 +205,12 @@ def test_evaluate_on_the_builtin_scene_uses_the_scene_scaled_threshold(default_r
 def test_equal_weights_switch(tmp_path):
     from workbench import process
 
-    assert process.main(["synthetic", "--frames", "3", "--equal-weights", "--out", str(tmp_path), "--name", "e", "--backend", "averaging", "--no-record"]) == 0
+    assert (
+        process.main(
+            ["synthetic", "--frames", "3", "--equal-weights", "--out", str(tmp_path), "--name", "e", "--backend", "averaging", "--no-record"]
+        )
+        == 0
+    )
     import polars as pl
 
     hyp = pl.read_parquet(tmp_path / "e/hypotheses.parquet")
@@ -202,11 +223,50 @@ def test_a_dataset_no_shipped_model_knows_defaults_to_the_simulator_and_says_why
 
     # the built-in scene with YCB-Video's meshes x5: neither shipped model knows those sizes
     capsys.readouterr()
-    assert process.main(["synthetic", "--models", str(ycbv_root / "models"), "--frames", "2", "--out", str(tmp_path), "--name", "y", "--backend", "max-mixture",
-                         "--no-record", "--no-plots"]) == 0  # fmt: skip
-    assert "front end: the ambiguity simulator, since no shipped MHPE model knows the objects of the built-in scene with --models" in capsys.readouterr().out
+    assert (
+        process.main(
+            [
+                "synthetic",
+                "--models",
+                str(ycbv_root / "models"),
+                "--frames",
+                "2",
+                "--out",
+                str(tmp_path),
+                "--name",
+                "y",
+                "--backend",
+                "max-mixture",
+                "--no-record",
+                "--no-plots",
+            ]
+        )
+        == 0
+    )
+    assert (
+        "front end: the ambiguity simulator, since no shipped MHPE model knows the objects of the built-in scene with --models"
+        in capsys.readouterr().out
+    )
     assert json.loads((tmp_path / "y/summary.json").read_text())["frontend"] == "simulated"
-    assert process.main(["synthetic", "--models", str(ycbv_root / "models"), "--frames", "2", "--frontend", "mhpe", "--out", str(tmp_path), "--name", "z", "--no-record"]) == 2
+    assert (
+        process.main(
+            [
+                "synthetic",
+                "--models",
+                str(ycbv_root / "models"),
+                "--frames",
+                "2",
+                "--frontend",
+                "mhpe",
+                "--out",
+                str(tmp_path),
+                "--name",
+                "z",
+                "--no-record",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert "no shipped MHPE model knows this dataset's objects" in err and "Traceback" not in err
 

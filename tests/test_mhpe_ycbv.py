@@ -11,10 +11,10 @@ import numpy as np
 import polars as pl
 import pytest
 import trimesh
+from incli import call
 
 from workbench.frontends.mhpe.frontend import SHIPPED_YCBV_WEIGHTS
 from workbench.frontends.mhpe.model import read_model_file
-from incli import call
 
 # Measured on video 0050's 20 real frames (100 objects; benchmarks/mhpe_real.py, benchmarks/README.md
 # "MHPE on real frames"): best-of-5 ADD-S AUC 85.9, median best ADD(-S) 3.9 cm (ADD: 0050's five
@@ -131,7 +131,19 @@ def test_a_model_that_is_not_the_trained_mesh_is_skipped_and_said(tmp_path, ycbv
             (root / "models" / m.name).symlink_to(m)
     (root / "models/003_cracker_box").mkdir()
     (root / "models/003_cracker_box/points.xyz").symlink_to(ycbv_root / "models/004_sugar_box/points.xyz")
-    p = _process(root, tmp_path, "s", "--video", "0050", "--frames", 2, "--odometry", ycbv_root / "trajectories/orbslam3_odometry/0050.txt", "--mhpe-engine", "eager-fp32")
+    p = _process(
+        root,
+        tmp_path,
+        "s",
+        "--video",
+        "0050",
+        "--frames",
+        2,
+        "--odometry",
+        ycbv_root / "trajectories/orbslam3_odometry/0050.txt",
+        "--mhpe-engine",
+        "eager-fp32",
+    )
     assert p.returncode == 0, p.stderr[-2000:]
     assert "003_cracker_box" in p.stderr and "does not match the mesh the network was trained on" in p.stderr
     fm = json.loads((tmp_path / "s/summary.json").read_text())["frontend_model"]

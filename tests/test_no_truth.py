@@ -15,8 +15,8 @@ from workbench.cli import print_summary
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.datasets.tum import read_tum
 from workbench.frontends import FileOptions
-from workbench.options import SpecError
 from workbench.metrics import running_average
+from workbench.options import SpecError
 from workbench.pipeline import CAMERA_METRICS, run
 from workbench.spec import OutputSpec, RunSpec
 
@@ -29,7 +29,18 @@ class WithoutTruth:
 
     def __init__(self, inner, keep_camera=None):
         self._inner, self.keep_camera = inner, keep_camera
-        for k in ("name", "intrinsics", "models", "classes", "odometry_noise", "has_odometry", "object_scale", "odometry_source", "scene_id", "obj_ids"):
+        for k in (
+            "name",
+            "intrinsics",
+            "models",
+            "classes",
+            "odometry_noise",
+            "has_odometry",
+            "object_scale",
+            "odometry_source",
+            "scene_id",
+            "obj_ids",
+        ):
             setattr(self, k, getattr(inner, k))
         self.has_camera_truth = keep_camera is not None
         self.has_object_truth = False
@@ -58,8 +69,13 @@ def runs(tmp_path_factory):
     end) on the same frames without any truth, recorded."""
     out = tmp_path_factory.mktemp("truth")
     with_truth = run(RunSpec(_scene(), "simulated", seed=3, output=OutputSpec.quiet(out, "truth")))
-    spec = RunSpec(WithoutTruth(_scene()), "file", FileOptions(out / "truth" / "hypotheses.parquet"), seed=3,
-                   output=OutputSpec(out, "blind", progress=False, record_in_process=True))  # fmt: skip
+    spec = RunSpec(
+        WithoutTruth(_scene()),
+        "file",
+        FileOptions(out / "truth" / "hypotheses.parquet"),
+        seed=3,
+        output=OutputSpec(out, "blind", progress=False, record_in_process=True),
+    )
     return with_truth, run(spec), out
 
 
@@ -103,7 +119,13 @@ def test_the_recording_says_where_its_error_plots_have_no_truth(runs):
             texts[chunk.entity_path] = " ".join(map(str, b.column(col).to_pylist()))
     for key in ("camera_translation_m", "camera_rotation_deg", "landmark_m"):
         assert "No ground truth: synthetic has no ground-truth" in texts[f"/errors/{key}"]
-    rows = RrdReader(str(out / "blind" / "recording.rrd")).stream().collect().reader(index="frame", contents="/world/max-mixture/camera").to_arrow_table()
+    rows = (
+        RrdReader(str(out / "blind" / "recording.rrd"))
+        .stream()
+        .collect()
+        .reader(index="frame", contents="/world/max-mixture/camera")
+        .to_arrow_table()
+    )
     assert pl.from_arrow(rows)["frame"].n_unique() == FRAMES  # the estimates are there, frame by frame
 
 
@@ -131,8 +153,16 @@ def test_failures_and_evaluate_give_what_needs_no_truth(runs, capsys):
 def test_partial_camera_truth_scores_the_frames_that_have_it(tmp_path):
     full = run(RunSpec(_scene(), "simulated", backends=("max-mixture",), seed=3, output=OutputSpec.quiet(tmp_path, "full")))
     hyps = FileOptions(tmp_path / "full" / "hypotheses.parquet")
-    half = run(RunSpec(WithoutTruth(_scene(), lambda k: k % 2 == 0), "file", hyps, backends=("max-mixture",), seed=3,
-                       output=OutputSpec(tmp_path, "half", record=False, progress=False)))  # fmt: skip
+    half = run(
+        RunSpec(
+            WithoutTruth(_scene(), lambda k: k % 2 == 0),
+            "file",
+            hyps,
+            backends=("max-mixture",),
+            seed=3,
+            output=OutputSpec(tmp_path, "half", record=False, progress=False),
+        )
+    )
     assert (tmp_path / "half" / "plots" / "camera_error_running_mean.png").stat().st_size > 5000  # the running mean skips the gaps
     assert np.isfinite(running_average([0.1, np.nan, 0.3])).all() and running_average([np.nan, 0.2])[1] == 0.2
     g = half.summary["ground_truth"]
@@ -140,8 +170,16 @@ def test_partial_camera_truth_scores_the_frames_that_have_it(tmp_path):
     a, b = (r.summary["backends"]["max-mixture"]["ape_translation_rmse_m"] for r in (full, half))
     assert b is not None and 0.5 * a < b < 2 * a, (a, b)  # the same estimates, scored on every other frame
     # a truth that starts late: the estimate (from the first camera) aligned to it, and said so
-    late = run(RunSpec(WithoutTruth(_scene(), lambda k: k >= 5), "file", hyps, backends=("max-mixture",), seed=3,
-                       output=OutputSpec(tmp_path, "late", record=False, progress=False)))  # fmt: skip
+    late = run(
+        RunSpec(
+            WithoutTruth(_scene(), lambda k: k >= 5),
+            "file",
+            hyps,
+            backends=("max-mixture",),
+            seed=3,
+            output=OutputSpec(tmp_path, "late", record=False, progress=False),
+        )
+    )
     assert pl.read_parquet(tmp_path / "late" / "frames.parquet")["camera_translation_m"].null_count() == FRAMES  # no frame shared with the truth
     assert not (tmp_path / "late" / "plots" / "camera_error_running_mean.png").exists() and (tmp_path / "late" / "plots" / "top_view.png").is_file()
     g = late.summary["ground_truth"]
@@ -151,7 +189,9 @@ def test_partial_camera_truth_scores_the_frames_that_have_it(tmp_path):
 
 
 def test_the_oracle_asked_for_on_a_dataset_without_truth_is_refused(tmp_path):
-    spec = RunSpec(WithoutTruth(_scene()), "file", FileOptions(tmp_path / "none.parquet"), backends=("oracle", "max-mixture"), output=OutputSpec.none())
+    spec = RunSpec(
+        WithoutTruth(_scene()), "file", FileOptions(tmp_path / "none.parquet"), backends=("oracle", "max-mixture"), output=OutputSpec.none()
+    )
     with pytest.raises(SpecError, match="--backend oracle: it chooses hypotheses by the ground-truth object poses, and synthetic has none"):
         run(spec)
 

@@ -3,7 +3,7 @@ import pytest
 
 from workbench.geometry import make_pose, rotation_about
 from workbench.metrics import add_error, adds_error
-from workbench.objects import BUILTIN_NAMES, builtin_model, load_model_folder, load_models, ModelError
+from workbench.objects import BUILTIN_NAMES, ModelError, builtin_model, load_model_folder, load_models
 
 
 def test_builtin_models_are_scaled_and_have_points():

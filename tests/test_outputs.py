@@ -74,12 +74,15 @@ def test_a_video_counts_as_done_only_when_its_run_finished(tmp_path):
     assert incomplete(tmp_path / "bad").startswith("summary.json unreadable")
 
 
-@pytest.mark.parametrize("before, now, changed", [
-    (["--frontend", "simulated"], ["--frontend", "simulated"], None),
-    (["--frontend", "simulated"], ["--frontend", "simulated", "-n", "3"], "was: --frontend simulated; now: --frontend simulated -n 3"),
-    ([], ["--icp"], "was: none; now: --icp"),
-    (None, ["--icp"], None),  # a folder process made itself: counts as done
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "before, now, changed",
+    [
+        (["--frontend", "simulated"], ["--frontend", "simulated"], None),
+        (["--frontend", "simulated"], ["--frontend", "simulated", "-n", "3"], "was: --frontend simulated; now: --frontend simulated -n 3"),
+        ([], ["--icp"], "was: none; now: --icp"),
+        (None, ["--icp"], None),  # a folder process made itself: counts as done
+    ],
+)
 def test_a_rerun_knows_which_videos_ran_with_other_options(tmp_path, before, now, changed):
     if before is not None:
         (tmp_path / OPTIONS).write_text(json.dumps({"options": before}))

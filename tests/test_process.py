@@ -9,9 +9,9 @@ import numpy as np
 import polars as pl
 import pytest
 
+from workbench.datasets.synthetic import SyntheticConfig
 from workbench.datasets.ycbv import YcbvDataset
 from workbench.generate import generate
-from workbench.datasets.synthetic import SyntheticConfig
 from workbench.records import SkippedFrame
 
 
@@ -60,7 +60,9 @@ def test_default_run_writes_folder_and_recording(tmp_path):
     assert set(online) == set(truth) == set(logged) == set(range(15))
     recomputed = {k: float(np.linalg.norm(online[k] - truth[k])) for k in logged}
     assert logged == pytest.approx(recomputed, abs=1e-5) and max(recomputed.values()) > 1e-3  # float32 poses in the recording
-    verify = subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(folder / "recording.rrd")], capture_output=True, text=True)
+    verify = subprocess.run(
+        [str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(folder / "recording.rrd")], capture_output=True, text=True
+    )
     assert verify.returncode == 0, verify.stderr
 
 
@@ -68,7 +70,9 @@ def test_generated_dataset_round_trip(generated):
     from workbench.datasets.synthetic import SyntheticDataset
 
     src = SyntheticDataset(SyntheticConfig(frames=12, seed=4))
-    ds = YcbvDataset(generated, "0000", trajectory=generated / "trajectories/ground_truth/0000.txt", odometry=generated / "trajectories/odometry/0000.txt")
+    ds = YcbvDataset(
+        generated, "0000", trajectory=generated / "trajectories/ground_truth/0000.txt", odometry=generated / "trajectories/odometry/0000.txt"
+    )
     assert ds.intrinsics.fx == src.intrinsics.fx and ds.intrinsics.width == 640
     assert set(ds.models) <= set(src.models)
     for a, b in zip(src, ds):
@@ -109,7 +113,21 @@ def test_bad_frames_are_skipped_and_reported(tmp_path, generated):
     assert "000003-color.png" in skipped[0].reason and "corrupt or truncated" in skipped[0].reason
     assert "000005-meta.mat" in skipped[1].reason and "000007-depth.png is missing" in skipped[2].reason
     tr = root / "trajectories"
-    p = _process(root, "--video", "0000", "--trajectory", tr / "ground_truth/0000.txt", "--odometry", tr / "odometry/0000.txt", "--out", tmp_path, "--name", "r", "--backend", "max-mixture")
+    p = _process(
+        root,
+        "--video",
+        "0000",
+        "--trajectory",
+        tr / "ground_truth/0000.txt",
+        "--odometry",
+        tr / "odometry/0000.txt",
+        "--out",
+        tmp_path,
+        "--name",
+        "r",
+        "--backend",
+        "max-mixture",
+    )
     assert p.returncode == 0, p.stderr
     summary = json.loads((tmp_path / "r/summary.json").read_text())
     assert summary["skipped_frames"]["count"] == 3 and summary["frames"] == 9

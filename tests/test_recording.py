@@ -10,8 +10,8 @@ import polars as pl
 import pytest
 
 from workbench import entities as E
-from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.backend.params import MaxMixtureParams
+from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.frontends import FileOptions
 from workbench.pipeline import run
 from workbench.refine import IcpParams
@@ -45,7 +45,11 @@ def test_recording_entities_and_frames(run_folder):
     store = _store(path)
     img = _table(store, E.query(E.IMAGE, subtree=True))
     cols = " ".join(img.columns)
-    for part in (f"{E.query(E.IMAGE_RGB)}:EncodedImage", f"{E.query(E.IMAGE_BOXES)}:Boxes2D:labels", E.query(E.image_hypotheses("max-mixture")) + "/"):
+    for part in (
+        f"{E.query(E.IMAGE_RGB)}:EncodedImage",
+        f"{E.query(E.IMAGE_BOXES)}:Boxes2D:labels",
+        E.query(E.image_hypotheses("max-mixture")) + "/",
+    ):
         assert part in cols, part
     depth = _table(store, E.query(E.DEPTH, subtree=True))
     assert f"{E.query(E.DEPTH_IMAGE)}:EncodedDepthImage:blob" in depth.columns and depth["frame"].n_unique() == N_FRAMES
@@ -76,8 +80,12 @@ def test_error_series_read_frame_errors_by_name_and_messages_pickle():
     e = FrameErrors(camera_rotation_deg=2.0, camera_translation_m=0.1, landmark_m=None)
     assert {s.key: s.value(e) for s in rrd.ERROR_SERIES} == {"camera_rotation_deg": 2.0, "camera_translation_m": 0.1, "landmark_m": None}
     step = rrd.StepMessage(np.eye(4), {"mug": np.eye(4)}, {"mug": 1}, True, (SwitchEvent(3, "mug", 1, 0, 1),), e)
-    msgs = [rrd.TextMessage("hello", "WARN"), rrd.FinalMessage({"max-mixture": np.zeros((2, 3))}, {}), rrd.CloseMessage(),
-            rrd.FrameMessage(4, None, None, np.eye(4), None, None, (), {}, (), (PoseHypotheses("mug", np.eye(4)[None]),), None, {"max-mixture": step})]  # fmt: skip
+    msgs = [
+        rrd.TextMessage("hello", "WARN"),
+        rrd.FinalMessage({"max-mixture": np.zeros((2, 3))}, {}),
+        rrd.CloseMessage(),
+        rrd.FrameMessage(4, None, None, np.eye(4), None, None, (), {}, (), (PoseHypotheses("mug", np.eye(4)[None]),), None, {"max-mixture": step}),
+    ]
     for m in msgs:
         back = pickle.loads(pickle.dumps(m))
         assert type(back) is type(m) and repr(back) == repr(m)
@@ -101,8 +109,30 @@ def test_hypotheses_and_frames_tables(run_folder):
     hyp = pl.read_parquet(run_folder.folder / "hypotheses.parquet")
     from workbench.layout import COVARIANCE_COLUMN, DEPTH_COLUMNS, NETWORK_WEIGHT_COLUMN, SIGMA_COLUMNS
 
-    need = ["frame", "image_id", "object", "hypothesis", "qw", "qx", "qy", "qz", "tx", "ty", "tz", "weight", "add_m", "adds_m", "add_s_m",
-            "rotation_error_deg", "icp_fitness", "icp_rmse_m", *SIGMA_COLUMNS, COVARIANCE_COLUMN, NETWORK_WEIGHT_COLUMN, *DEPTH_COLUMNS]  # fmt: skip
+    need = [
+        "frame",
+        "image_id",
+        "object",
+        "hypothesis",
+        "qw",
+        "qx",
+        "qy",
+        "qz",
+        "tx",
+        "ty",
+        "tz",
+        "weight",
+        "add_m",
+        "adds_m",
+        "add_s_m",
+        "rotation_error_deg",
+        "icp_fitness",
+        "icp_rmse_m",
+        *SIGMA_COLUMNS,
+        COVARIANCE_COLUMN,
+        NETWORK_WEIGHT_COLUMN,
+        *DEPTH_COLUMNS,
+    ]
     assert hyp.columns == need
     # the simulator knows no uncertainty: those columns are null, not made up
     assert all(hyp[c].null_count() == hyp.height for c in (*SIGMA_COLUMNS, COVARIANCE_COLUMN, NETWORK_WEIGHT_COLUMN, *DEPTH_COLUMNS))
@@ -143,8 +173,17 @@ def test_null_component_shows_in_the_tables(tmp_path):
 
     ds = SyntheticDataset(SyntheticConfig(frames=20, seed=3, render=False))
     # every hypothesis wrong: the null component must win often
-    res = run(RunSpec(ds, "simulated", SimulatorConfig(inclusion_rate=0.0), backends=("max-mixture",), seed=3,
-                      backend_options={"max-mixture": MaxMixtureParams(null_hypothesis=True)}, output=OutputSpec.quiet(tmp_path, "n")))
+    res = run(
+        RunSpec(
+            ds,
+            "simulated",
+            SimulatorConfig(inclusion_rate=0.0),
+            backends=("max-mixture",),
+            seed=3,
+            backend_options={"max-mixture": MaxMixtureParams(null_hypothesis=True)},
+            output=OutputSpec.quiet(tmp_path, "n"),
+        )
+    )
     ch = pl.read_parquet(res.folder / "choices.parquet")
     per = ch.group_by("frame", "object").agg(pl.col("hypothesis").max().alias("last"), pl.col("hypothesis").min().alias("first"), pl.len())
     assert (per["first"] == NULL_COMPONENT).all()  # every observation has its null row
@@ -167,7 +206,9 @@ def test_external_hypotheses_reproduce_a_run(run_folder, tmp_path):
     b = run_folder.summary["backends"]["max-mixture"]["ape_translation_rmse_m"]
     assert a == pytest.approx(b, rel=1e-3)
     # the run's own table, as it is (keyed on image_id): N stays 5, not 5 x the number of back ends
-    res = run(RunSpec(ds, "file", FileOptions(run_folder.folder / "hypotheses.parquet"), backends=("max-mixture",), output=OutputSpec.quiet(tmp_path, "g")))
+    res = run(
+        RunSpec(ds, "file", FileOptions(run_folder.folder / "hypotheses.parquet"), backends=("max-mixture",), output=OutputSpec.quiet(tmp_path, "g"))
+    )
     assert {r.mixture.n_hypotheses for r in res.backends["max-mixture"].observations()} == {5}
     assert res.summary["backends"]["max-mixture"]["ape_translation_rmse_m"] == pytest.approx(b, rel=1e-3)
 
@@ -175,9 +216,18 @@ def test_external_hypotheses_reproduce_a_run(run_folder, tmp_path):
 def test_bad_hypotheses_files(tmp_path):
     from workbench.frontends.file import HypothesisFileError, read_hypotheses
 
-    base = {"frame": [0, 0, 0, 0, 1], "object": ["mug"] * 5, "hypothesis": [0, 1, 2, 3, 0],
-            "qw": [1.0, float("nan"), 0.0, 2.0, 1.0], "qx": [0.0, 0, 0, 0, 0], "qy": [0.0] * 5, "qz": [0.0] * 5,
-            "tx": [0.0] * 5, "ty": [0.0] * 5, "tz": [1.0] * 5}  # fmt: skip
+    base = {
+        "frame": [0, 0, 0, 0, 1],
+        "object": ["mug"] * 5,
+        "hypothesis": [0, 1, 2, 3, 0],
+        "qw": [1.0, float("nan"), 0.0, 2.0, 1.0],
+        "qx": [0.0, 0, 0, 0, 0],
+        "qy": [0.0] * 5,
+        "qz": [0.0] * 5,
+        "tx": [0.0] * 5,
+        "ty": [0.0] * 5,
+        "tz": [1.0] * 5,
+    }
     p = tmp_path / "h.parquet"
     pl.DataFrame(base).write_parquet(p)
     by_frame, counts = read_hypotheses(p, {"mug"})
@@ -270,7 +320,10 @@ def test_recorded_arrow_types_are_the_sdk_types(run_folder):
     t = store.reader(index="frame", contents=E.query(E.trajectory("max-mixture"))).to_arrow_table()
     col = next(c for c in t.column_names if c.endswith("LineStrips3D:strips"))
     want = rr.LineStrips3D([np.zeros((2, 3), np.float32)]).as_component_batches()[0].as_arrow_array().type
-    assert t.schema.field(col).type.value_type.equals(want, check_metadata=False) or str(want) in str(t.schema.field(col).type), (t.schema.field(col).type, want)
+    assert t.schema.field(col).type.value_type.equals(want, check_metadata=False) or str(want) in str(t.schema.field(col).type), (
+        t.schema.field(col).type,
+        want,
+    )
     pts = store.reader(index="frame", contents=E.query(E.image_hypotheses("max-mixture"), subtree=True)).to_arrow_table()
     pcol = next(c for c in pts.column_names if c.endswith("Points2D:positions"))
     want_p = rr.Points2D(np.zeros((2, 2), np.float32)).as_component_batches()[0].as_arrow_array().type

@@ -181,9 +181,32 @@ def test_a_video_without_odometry_runs_the_back_ends_on_rgbd_odometry(ycbv_root,
     import subprocess
     import sys
 
-    p = subprocess.run([sys.executable, "-m", "workbench.process", str(ycbv_root), "--video", "0050", "--frames", "8", "--frontend", "simulated",
-                        "--backend", "max-mixture", "--backend", "odometry", "--no-record", "--no-plots", "--out", str(tmp_path), "--name", "r"],
-                       capture_output=True, text=True)  # fmt: skip
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "workbench.process",
+            str(ycbv_root),
+            "--video",
+            "0050",
+            "--frames",
+            "8",
+            "--frontend",
+            "simulated",
+            "--backend",
+            "max-mixture",
+            "--backend",
+            "odometry",
+            "--no-record",
+            "--no-plots",
+            "--out",
+            str(tmp_path),
+            "--name",
+            "r",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert p.returncode == 0, p.stderr
     assert "RGB-D odometry" in p.stdout
     s = json.loads((tmp_path / "r" / "summary.json").read_text())

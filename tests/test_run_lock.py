@@ -18,8 +18,8 @@ from workbench.batch.__main__ import main as batch_main
 from workbench.batch.execute import run_video
 from workbench.batch.merge import MergeRefused, merge
 from workbench.batch.plan import plan
-from workbench.generate import generate_videos
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
+from workbench.generate import generate_videos
 from workbench.layout import RunFolder
 from workbench.pipeline import run
 from workbench.spec import OutputSpec, RunSpec
@@ -31,7 +31,9 @@ TIMING = ("seconds",)  # the only column of the tables that differs between equa
 
 
 def _process(*args, **kw):
-    return subprocess.Popen([sys.executable, "-m", "workbench.process", *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+    return subprocess.Popen(
+        [sys.executable, "-m", "workbench.process", *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw
+    )
 
 
 def _wait(condition, proc, what: str, timeout: float = 300):
@@ -61,8 +63,10 @@ def _assert_same_tables(a: Path, b: Path) -> None:
 @contextmanager
 def _held_elsewhere(folder: Path):
     """The run folder's lock, held by another process (as a run there would), until the block ends."""
-    code = ("import sys; from workbench import runlock; from workbench.layout import RunFolder; "
-            "lock = runlock.acquire(RunFolder(sys.argv[1]).lock, 'a test holding the folder', lambda h: 'busy'); print('held', flush=True); sys.stdin.read()")
+    code = (
+        "import sys; from workbench import runlock; from workbench.layout import RunFolder; "
+        "lock = runlock.acquire(RunFolder(sys.argv[1]).lock, 'a test holding the folder', lambda h: 'busy'); print('held', flush=True); sys.stdin.read()"
+    )
     p = subprocess.Popen([sys.executable, "-c", code, str(folder)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
         assert p.stdout.readline().strip() == "held"
@@ -81,8 +85,9 @@ def test_a_second_run_into_a_folder_in_use_is_refused_and_the_first_is_whole(tmp
         _wait(lambda: len(_parts(folder)) >= 2, first, "the first run's table parts")
         first.send_signal(signal.SIGSTOP)  # holds the lock, mid-run, for as long as the second takes
         before = _parts(folder)
-        second = subprocess.run([sys.executable, "-m", "workbench.process", *map(str, args), "--name", "same", "--seed", "5"],
-                                capture_output=True, text=True, timeout=300)  # fmt: skip
+        second = subprocess.run(
+            [sys.executable, "-m", "workbench.process", *map(str, args), "--name", "same", "--seed", "5"], capture_output=True, text=True, timeout=300
+        )
         assert second.returncode == 2, second.stderr
         lines = second.stderr.strip().splitlines()
         assert len(lines) == 1 and "Traceback" not in second.stderr, second.stderr
@@ -112,7 +117,15 @@ def test_a_sigkilled_run_leaves_no_stale_lock(tmp_path):
     p.wait()
     assert runlock.running(folder) is None  # the kernel let go with the process
     assert RunFolder(folder).lock.is_file()  # the file stays: it is not what locks
-    res = run(RunSpec(SyntheticDataset(SyntheticConfig(frames=10, seed=2)), "simulated", backends=("max-mixture",), seed=2, output=OutputSpec.quiet(tmp_path, "k")))
+    res = run(
+        RunSpec(
+            SyntheticDataset(SyntheticConfig(frames=10, seed=2)),
+            "simulated",
+            backends=("max-mixture",),
+            seed=2,
+            output=OutputSpec.quiet(tmp_path, "k"),
+        )
+    )
     assert res.summary["frames"] == 10 and not (folder / "parts").exists()  # the killed run's parts removed, not merged
     assert pl.read_parquet(folder / "hypotheses.parquet")["frame"].unique().sort().to_list() == list(range(10))
     assert runlock.running(folder) is None
@@ -166,7 +179,15 @@ def test_a_killed_runs_recording_writer_keeps_the_folder_until_it_has_closed_the
 
 def test_evaluate_and_failures_refuse_a_folder_whose_run_is_going(tmp_path, capsys):
     folder = tmp_path / "r"
-    run(RunSpec(SyntheticDataset(SyntheticConfig(frames=12, seed=1)), "simulated", backends=("max-mixture",), seed=1, output=OutputSpec.quiet(tmp_path, "r")))
+    run(
+        RunSpec(
+            SyntheticDataset(SyntheticConfig(frames=12, seed=1)),
+            "simulated",
+            backends=("max-mixture",),
+            seed=1,
+            output=OutputSpec.quiet(tmp_path, "r"),
+        )
+    )
     with _held_elsewhere(folder) as pid:
         for main in (evaluate.main, failures.main):
             assert main([str(folder)]) == 2
@@ -251,8 +272,12 @@ def test_two_concurrent_batches_run_each_video_once_and_merge_as_one(root, lone,
     for v in ("0000", "0001"):
         assert sum(err.count(f"{v} done in") for err in errs) == 1, errs  # run once, by one of them
         for err in errs:  # and the other says why it did not
-            assert f"{v} done in" in err or f"{v}: in use by another run" in err or f"{v}: finished by another run meanwhile" in err \
-                or f"{v}: already done" in err, err
+            assert (
+                f"{v} done in" in err
+                or f"{v}: in use by another run" in err
+                or f"{v}: finished by another run meanwhile" in err
+                or f"{v}: already done" in err
+            ), err
         assert (tmp_path / "b" / v / "batch.log").read_text().count("python -m workbench.process ") == 1
     for t in TABLES:
         assert _merged(tmp_path / "b", t).equals(_merged(lone, t)), t

@@ -1,7 +1,7 @@
 import numpy as np
 
 from workbench.frontends.simulated import SimulatedFrontend, SimulatorConfig, feature_hidden
-from workbench.geometry import look_at, inv, make_pose, rotation_about
+from workbench.geometry import inv, look_at, make_pose, rotation_about
 from workbench.metrics import add_error, adds_error
 from workbench.objects import builtin_models
 

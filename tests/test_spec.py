@@ -31,8 +31,27 @@ def _spec(*argv: str) -> RunSpec:
 
 
 def test_each_plugin_gets_its_own_options_from_one_command_line():
-    s = _spec("--frontend", "simulated", "-n", "3", "--inclusion-rate", "0.5", "--backend", "max-mixture", "--backend", "hybrid",
-              "--null-hypothesis", "--hybrid-leaves", "7", "--smoother", "isam2", "--keyframe-every", "2", "--seed", "4")  # fmt: skip
+    s = _spec(
+        "--frontend",
+        "simulated",
+        "-n",
+        "3",
+        "--inclusion-rate",
+        "0.5",
+        "--backend",
+        "max-mixture",
+        "--backend",
+        "hybrid",
+        "--null-hypothesis",
+        "--hybrid-leaves",
+        "7",
+        "--smoother",
+        "isam2",
+        "--keyframe-every",
+        "2",
+        "--seed",
+        "4",
+    )
     assert s.frontend == "simulated" and s.frontend_options == SimulatorConfig(n=3, inclusion_rate=0.5)
     assert s.backend_options == {"max-mixture": MaxMixtureParams(null_hypothesis=True), "hybrid": HybridParams(leaves=7, null_hypothesis=True)}
     assert s.isam2 == Isam2Params(smoother="isam2", lag=10.0, keyframe_every=2) and s.seed == 4 and s.dataset.options.seed == 4
@@ -40,42 +59,58 @@ def test_each_plugin_gets_its_own_options_from_one_command_line():
     assert _spec("--frontend", "bop", "--hypotheses", "r.csv", "-n", "2").frontend_options == BopResultsOptions(Path("r.csv"), 2)
     assert _spec("--frontend", "bop", "--hypotheses", "r.csv").frontend_options.n == 5
     assert _spec("--weights", "w.pt").frontend_options == MhpeOptions(Path("w.pt"))  # --weights means mhpe
-    assert _spec("--hypotheses", "h.parquet").frontend == "file" and _spec("--hypotheses", "h.parquet").frontend_options == FileOptions(Path("h.parquet"))
+    assert _spec("--hypotheses", "h.parquet").frontend == "file" and _spec("--hypotheses", "h.parquet").frontend_options == FileOptions(
+        Path("h.parquet")
+    )
     s = _spec("--no-images", "--frames", "12", "--no-record", "--out", "o", "--name", "n")
     assert s.dataset.options.images is False and s.dataset.options.frames == 12 and s.output == OutputSpec(Path("o"), "n", record=False)
 
 
-@pytest.mark.parametrize("argv, message", [
-    (["--weights", "w.pt", "--frontend", "simulated"], "--weights is for --frontend mhpe, not --frontend simulated"),
-    (["--frontend", "file", "--hypotheses", "h.csv", "--inclusion-rate", "0.5"], "--inclusion-rate is for --frontend simulated, not --frontend file"),
-    (["--frontend", "simulated", "--hybrid-leaves", "3"], "--hybrid-leaves is for --backend hybrid, not the back ends: max-mixture"),
-    (["--stdout"], "--stdout is not supported"),
-    (["--video", "0050"], "--video is for --format ycbv, not this dataset, of format synthetic"),
-    (["--trajectory", "t.txt"], "--trajectory is for --format ycbv or --format bop, not this dataset, of format synthetic"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--weights", "w.pt", "--frontend", "simulated"], "--weights is for --frontend mhpe, not --frontend simulated"),
+        (
+            ["--frontend", "file", "--hypotheses", "h.csv", "--inclusion-rate", "0.5"],
+            "--inclusion-rate is for --frontend simulated, not --frontend file",
+        ),
+        (["--frontend", "simulated", "--hybrid-leaves", "3"], "--hybrid-leaves is for --backend hybrid, not the back ends: max-mixture"),
+        (["--stdout"], "--stdout is not supported"),
+        (["--video", "0050"], "--video is for --format ycbv, not this dataset, of format synthetic"),
+        (["--trajectory", "t.txt"], "--trajectory is for --format ycbv or --format bop, not this dataset, of format synthetic"),
+    ],
+)
 def test_options_of_plugins_that_do_not_run_are_refused(argv, message):
     with pytest.raises(SpecError, match=message):
         _spec(*argv)
 
 
-@pytest.mark.parametrize("spec, message", [
-    (RunSpec(frontend="simulated", frontend_options=SimulatorConfig(n=0)), "-n 0: the number of hypotheses per object must be 1 to 64"),
-    (RunSpec(frontend="simulated", frontend_options=SimulatorConfig(inclusion_rate=1.5)), "--inclusion-rate 1.5: a probability, 0 to 1"),
-    (RunSpec(frontend="mhpe", frontend_options=MhpeOptions(engine="fast")), "--mhpe-engine fast: choose from auto, eager-fp32"),
-    (RunSpec(frontend="simulated", isam2=Isam2Params(lag=0.0)), "--lag 0.0: the fixed-lag window must be > 0 seconds"),
-    (RunSpec(frontend="simulated", isam2=Isam2Params(keyframe_every=0)), "--keyframe-every 0: 1 or more"),
-    (RunSpec(frontend="simulated", backends=("hybrid",), isam2=Isam2Params(smoother="fixed-lag")), "the hybrid back end has its own smoother"),
-    (RunSpec(frontend="simulated", backends=("hybrid",), backend_options={"hybrid": HybridParams(leaves=0)}), "--hybrid-leaves 0: 1 to 1000"),
-    (RunSpec(frontend="simulated", backend_options={"hybrid": HybridParams()}), "options for back ends that do not run: hybrid"),
-    (RunSpec(DatasetSpec(options=DatasetOptions(frames=1)), frontend="simulated"), "--frames 1: a run needs at least 2 frames"),
-    (RunSpec(frontend="simulated", frontend_options=MhpeOptions()), "front end simulated: options must be a SimulatorConfig, not MhpeOptions"),
-    (RunSpec(frontend="nope"), "unknown front end 'nope'; known: mhpe, simulated"),
-    (RunSpec(DatasetSpec(format_options=YcbvOptions(video="0050")), frontend="simulated"), "dataset format synthetic: its options are SyntheticOptions, not a YcbvOptions"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "spec, message",
+    [
+        (RunSpec(frontend="simulated", frontend_options=SimulatorConfig(n=0)), "-n 0: the number of hypotheses per object must be 1 to 64"),
+        (RunSpec(frontend="simulated", frontend_options=SimulatorConfig(inclusion_rate=1.5)), "--inclusion-rate 1.5: a probability, 0 to 1"),
+        (RunSpec(frontend="mhpe", frontend_options=MhpeOptions(engine="fast")), "--mhpe-engine fast: choose from auto, eager-fp32"),
+        (RunSpec(frontend="simulated", isam2=Isam2Params(lag=0.0)), "--lag 0.0: the fixed-lag window must be > 0 seconds"),
+        (RunSpec(frontend="simulated", isam2=Isam2Params(keyframe_every=0)), "--keyframe-every 0: 1 or more"),
+        (RunSpec(frontend="simulated", backends=("hybrid",), isam2=Isam2Params(smoother="fixed-lag")), "the hybrid back end has its own smoother"),
+        (RunSpec(frontend="simulated", backends=("hybrid",), backend_options={"hybrid": HybridParams(leaves=0)}), "--hybrid-leaves 0: 1 to 1000"),
+        (RunSpec(frontend="simulated", backend_options={"hybrid": HybridParams()}), "options for back ends that do not run: hybrid"),
+        (RunSpec(DatasetSpec(options=DatasetOptions(frames=1)), frontend="simulated"), "--frames 1: a run needs at least 2 frames"),
+        (RunSpec(frontend="simulated", frontend_options=MhpeOptions()), "front end simulated: options must be a SimulatorConfig, not MhpeOptions"),
+        (RunSpec(frontend="nope"), "unknown front end 'nope'; known: mhpe, simulated"),
+        (
+            RunSpec(DatasetSpec(format_options=YcbvOptions(video="0050")), frontend="simulated"),
+            "dataset format synthetic: its options are SyntheticOptions, not a YcbvOptions",
+        ),
+    ],
+)
 def test_validate_says_what_is_wrong_before_any_work(spec, message, tmp_path):
     with pytest.raises(WorkbenchError, match=message):  # SpecError; an unknown name: the registry's UnknownName
         validate(spec)
-    out = RunSpec(spec.dataset, spec.frontend, spec.frontend_options, spec.backends, spec.backend_options, spec.isam2, output=OutputSpec(tmp_path, "r"))
+    out = RunSpec(
+        spec.dataset, spec.frontend, spec.frontend_options, spec.backends, spec.backend_options, spec.isam2, output=OutputSpec(tmp_path, "r")
+    )
     with pytest.raises(WorkbenchError, match=message):  # run() refuses it the same way, and writes nothing
         run(out)
     assert not any(tmp_path.iterdir())
@@ -165,7 +200,9 @@ def test_a_flag_of_several_values_fills_one_tuple_field(capsys):
 
     p = argparse.ArgumentParser()
     _add_fields(p, _SeveralValues, {})
-    assert options_from(_SeveralValues, p.parse_args(["--size", "640", "480", "--point", "1", "2.5", "-3"])) == _SeveralValues((640, 480), (1.0, 2.5, -3.0))
+    assert options_from(_SeveralValues, p.parse_args(["--size", "640", "480", "--point", "1", "2.5", "-3"])) == _SeveralValues(
+        (640, 480), (1.0, 2.5, -3.0)
+    )
     assert options_from(_SeveralValues, p.parse_args([])) == _SeveralValues()  # the declared defaults
     assert "--point X Y Z" in p.format_help()
     with pytest.raises(SystemExit):

@@ -44,7 +44,9 @@ def test_asymmetric_object_equals_the_chordal_distance(seed):
     R_est = exp_so3(rng.normal(size=3))
     # the mug's axis is broken by its handle: it is not a symmetry, the metric is the paper's
     mug = BUILTIN_SYMMETRIES["mug"]
-    assert symmetric_landmark_error(make_pose(R_est, [0, 0, 0]), make_pose(R0, [0, 0, 0]), mug) == pytest.approx(chordal_distance(R_est, R0), abs=1e-9)
+    assert symmetric_landmark_error(make_pose(R_est, [0, 0, 0]), make_pose(R0, [0, 0, 0]), mug) == pytest.approx(
+        chordal_distance(R_est, R0), abs=1e-9
+    )
     assert symmetric_chordal_distance(R_est, R0) == pytest.approx(chordal_distance(R_est, R0), abs=1e-9)
 
 
@@ -55,8 +57,11 @@ def test_discrete_and_continuous_together_match_brute_force():
     for _ in range(5):
         R_est = exp_so3(rng.normal(size=3))
         got = symmetric_chordal_distance(R_est, R0, [flip], (0, 0, 1))
-        brute = min(chordal_distance(R_est, R0 @ D @ rotation_about(np.array([0, 0, 1.0]), t))
-                    for D in (np.eye(3), flip) for t in np.linspace(0, 2 * np.pi, 4001))
+        brute = min(
+            chordal_distance(R_est, R0 @ D @ rotation_about(np.array([0, 0, 1.0]), t))
+            for D in (np.eye(3), flip)
+            for t in np.linspace(0, 2 * np.pi, 4001)
+        )
         assert got == pytest.approx(brute, abs=1e-5)
         assert got <= chordal_distance(R_est, R0) + 1e-12
 

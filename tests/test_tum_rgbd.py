@@ -31,6 +31,7 @@ BUILTIN_K = (525.0, 525.0, 319.5, 239.5)  # the built-in scene's camera (TUM's "
 
 # --- association, as associate.py does it ------------------------------------------------
 
+
 def _associate_py(first_list, second_list, offset, max_difference):
     """associate.py of the TUM RGB-D tools (Sturm et al.), its `associate` as published (Python 3)."""
     first_keys = list(first_list)
@@ -54,16 +55,19 @@ def _as_stamps(a, b, pairs):
 RGB_30HZ = [0.000, 0.033, 0.067, 0.100, 0.133, 0.167]
 
 
-@pytest.mark.parametrize("rgb, depth, expected", [
-    # depth 12 ms after colour, its third frame dropped: colour 2 has nothing within 0.02 s (0.022 away)
-    (RGB_30HZ, [0.012, 0.045, 0.112, 0.145, 0.179], [(0, 0), (1, 1), (3, 2), (4, 3), (5, 4)]),
-    # unequal rates, colour 30 Hz and depth 20 Hz: each depth image once, the closest colour image first
-    (RGB_30HZ, [0.005, 0.055, 0.105, 0.155], [(0, 0), (2, 1), (3, 2), (5, 3)]),
-    # two colour images want one depth image: the closer gets it, the other none (nearest-neighbour would pair both)
-    ([0.0, 0.015], [0.01], [(1, 0)]),
-    # a difference of exactly the tolerance is not a match (associate.py's strict <)
-    ([1.0, 2.0], [1.03, 2.0], [(1, 1)]),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "rgb, depth, expected",
+    [
+        # depth 12 ms after colour, its third frame dropped: colour 2 has nothing within 0.02 s (0.022 away)
+        (RGB_30HZ, [0.012, 0.045, 0.112, 0.145, 0.179], [(0, 0), (1, 1), (3, 2), (4, 3), (5, 4)]),
+        # unequal rates, colour 30 Hz and depth 20 Hz: each depth image once, the closest colour image first
+        (RGB_30HZ, [0.005, 0.055, 0.105, 0.155], [(0, 0), (2, 1), (3, 2), (5, 3)]),
+        # two colour images want one depth image: the closer gets it, the other none (nearest-neighbour would pair both)
+        ([0.0, 0.015], [0.01], [(1, 0)]),
+        # a difference of exactly the tolerance is not a match (associate.py's strict <)
+        ([1.0, 2.0], [1.03, 2.0], [(1, 1)]),
+    ],
+)
 def test_association_matches_associate_py_on_hand_made_lists(rgb, depth, expected):
     tol = 0.02 if rgb != [1.0, 2.0] else 0.03
     pairs = associate(np.array(rgb), np.array(depth), tol)
@@ -85,8 +89,11 @@ def test_association_matches_associate_py_on_jittered_streams_with_drops_and_an_
 
 # --- ground truth at its own rate, interpolated to the frames ----------------------------
 
+
 def test_ground_truth_is_interpolated_halfway_by_slerp_and_linearly():
-    Rz = lambda deg: rotation_about([0, 0, 1], np.radians(deg))
+    def Rz(deg):
+        return rotation_about([0, 0, 1], np.radians(deg))
+
     stamps = np.array([10.0, 12.0, 20.0])
     poses = np.stack([make_pose(np.eye(3), [0, 0, 0]), make_pose(Rz(90), [2, 4, 0]), make_pose(Rz(90), [2, 4, 0])])
     got = interpolate_poses(stamps, poses, [11.0, 10.5, 12.0, 9.99, 16.0, 20.01], max_gap=5.0)
@@ -98,6 +105,7 @@ def test_ground_truth_is_interpolated_halfway_by_slerp_and_linearly():
 
 
 # --- the built-in scene written in the TUM layout and read back ---------------------------
+
 
 @pytest.fixture(scope="module")
 def generated(tmp_path_factory):
@@ -118,7 +126,9 @@ def _options(root: Path, **kw) -> TumRgbdOptions:
 def test_a_sequence_written_from_the_built_in_scene_reads_back_the_same_frames(generated):
     assert detect_format(str(generated)) == "tum-rgbd"
     scene = SyntheticDataset(SyntheticConfig(frames=20))
-    tum = TumRgbdDataset(generated, _options(generated, models=generated / "models", boxes=generated / "boxes.csv", odometry=generated / "odometry.txt"))
+    tum = TumRgbdDataset(
+        generated, _options(generated, models=generated / "models", boxes=generated / "boxes.csv", odometry=generated / "odometry.txt")
+    )
     assert len(tum) == 20 and tum.unpaired_rgb == 0 and tum.gt_missing == 0 and tum.intrinsics == scene.intrinsics
     assert sorted(tum.classes) == sorted(scene.classes)
     frames = list(tum)
@@ -155,8 +165,26 @@ def test_process_with_models_and_boxes_scores_like_the_built_in_scene(generated,
     from workbench.process import main
     from workbench.spec import DatasetSpec, OutputSpec, RunSpec
 
-    args = ["--intrinsics", *BUILTIN_K, "--models", generated / "models", "--boxes", generated / "boxes.csv", "--odometry", generated / "odometry.txt",
-            "--backend", "max-mixture", "--backend", "odometry", "--out", tmp_path, "--name", "tum", "--no-record", "--no-plots"]  # fmt: skip
+    args = [
+        "--intrinsics",
+        *BUILTIN_K,
+        "--models",
+        generated / "models",
+        "--boxes",
+        generated / "boxes.csv",
+        "--odometry",
+        generated / "odometry.txt",
+        "--backend",
+        "max-mixture",
+        "--backend",
+        "odometry",
+        "--out",
+        tmp_path,
+        "--name",
+        "tum",
+        "--no-record",
+        "--no-plots",
+    ]
     r = call(main, generated, *args)
     assert r.returncode == 0, r.stderr
     s = json.loads((tmp_path / "tum" / "summary.json").read_text())
@@ -168,7 +196,9 @@ def test_process_with_models_and_boxes_scores_like_the_built_in_scene(generated,
 
     fe, backends = MhpeOptions(), ("max-mixture",)  # the engine this machine runs fastest: fp32, ONNX Runtime (agree to 1e-6 m) or bf16
     builtin = run(RunSpec(DatasetSpec("synthetic", options=DatasetOptions(frames=20)), "mhpe", fe, backends=backends, output=OutputSpec.none()))
-    tum = TumRgbdDataset(generated, _options(generated, models=generated / "models", boxes=generated / "boxes.csv", odometry=generated / "odometry.txt"))
+    tum = TumRgbdDataset(
+        generated, _options(generated, models=generated / "models", boxes=generated / "boxes.csv", odometry=generated / "odometry.txt")
+    )
     tum.odometry_noise = scene.odometry_noise  # the same back end as the built-in run's, to compare the readers alone
     copy = run(RunSpec(tum, "mhpe", fe, backends=backends, output=OutputSpec.none()))
     a, b = (x.summary["backends"]["max-mixture"]["ape_translation_rmse_m"] for x in (builtin, copy))
@@ -186,15 +216,23 @@ def test_a_sequence_without_objects_runs_rgbd_odometry_and_is_scored_against_its
     root = tmp_path / "rgbd_dataset_built_in"
     scene = SyntheticDataset(SyntheticConfig(frames=1200))
     write_tum_rgbd(scene, root, frames=30)
-    res = run(RunSpec(DatasetSpec(str(root), format_options=_options(root)), "simulated", backends=("max-mixture", "odometry"), output=OutputSpec.none()))
+    res = run(
+        RunSpec(DatasetSpec(str(root), format_options=_options(root)), "simulated", backends=("max-mixture", "odometry"), output=OutputSpec.none())
+    )
     s = res.summary
     assert s["frames"] == 30 and s["odometry_source"] == "rgbd-open3d" and s["odometry"]["odometry_failed_steps"] == 0
     ape = s["backends"]["odometry"]["ape_translation_rmse_m"]
     assert 0.0 < ape < 0.08 and s["backends"]["max-mixture"]["ape_translation_rmse_m"] == pytest.approx(ape, abs=1e-6)  # nothing to correct it
 
     # ... and with --odometry FILE (one pose per frame, matched by stamp): scored the same way
-    res = run(RunSpec(DatasetSpec(str(root), format_options=_options(root, odometry=root / "odometry.txt")), "simulated", backends=("odometry",),
-                      output=OutputSpec.none()))  # fmt: skip
+    res = run(
+        RunSpec(
+            DatasetSpec(str(root), format_options=_options(root, odometry=root / "odometry.txt")),
+            "simulated",
+            backends=("odometry",),
+            output=OutputSpec.none(),
+        )
+    )
     assert res.summary["odometry_source"] == "file"
     expected = _anchored_ape(scene.camera_poses[:30], scene.odometry_poses[:30])
     assert res.summary["backends"]["odometry"]["ape_translation_rmse_m"] == pytest.approx(expected, abs=1e-6)  # 0.1026
@@ -226,8 +264,15 @@ def _seq(tmp_path: Path, name: str = "rgbd_dataset_freiburg1_xyz", n: int = 5, g
     return root
 
 
-@pytest.mark.parametrize("name, camera", [("rgbd_dataset_freiburg1_xyz", 1), ("rgbd_dataset_freiburg2_desk", 2),
-                                          ("rgbd_dataset_freiburg3_long_office_household", 3), ("fr2_pioneer_360", 2)])  # fmt: skip
+@pytest.mark.parametrize(
+    "name, camera",
+    [
+        ("rgbd_dataset_freiburg1_xyz", 1),
+        ("rgbd_dataset_freiburg2_desk", 2),
+        ("rgbd_dataset_freiburg3_long_office_household", 3),
+        ("fr2_pioneer_360", 2),
+    ],
+)
 def test_the_folder_name_names_the_freiburg_camera(tmp_path, name, camera):
     ds = TumRgbdDataset(_seq(tmp_path, name))
     K = ds.intrinsics
@@ -259,17 +304,25 @@ def _edit(path: Path, lineno: int, text: str | None) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
-@pytest.mark.parametrize("edit, message", [
-    (lambda r: _edit(r / "rgb.txt", 4, "1305031102.2 rgb/a.png extra"), r"rgb.txt:4: expected 'timestamp filename', found 3 fields"),
-    (lambda r: _edit(r / "depth.txt", 3, "noon depth/a.png"), r"depth.txt:3: the timestamp 'noon' is not a number"),
-    (lambda r: _edit(r / "rgb.txt", 5, "1305031102.000000 rgb/x.png"), r"rgb.txt:5: timestamp 1305031102.000000 is not after line 4's .*stamps must increase"),
-    (lambda r: _edit(r / "rgb.txt", 4, "nan rgb/x.png"), r"rgb.txt:4: the timestamp is NaN"),
-    (lambda r: (r / "depth.txt").write_text("# nothing\n"), r"depth.txt: lists no images"),
-    (lambda r: (r / "groundtruth.txt").write_text("1 2 3\n"), r"groundtruth.txt:1: expected 8 numbers"),
-    (lambda r: cv2.imwrite(str(min((r / "depth").iterdir())), np.zeros((H // 2, W), np.uint16)),
-     r"depth is 64x24, the colour image rgb/.* 64x48: the depth images must be registered to the colour images"),
-    (lambda r: (r / "depth.txt").write_text("1.0 depth/a.png\n"), r"no colour image of rgb.txt has a depth image of depth.txt within 0.02 s"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda r: _edit(r / "rgb.txt", 4, "1305031102.2 rgb/a.png extra"), r"rgb.txt:4: expected 'timestamp filename', found 3 fields"),
+        (lambda r: _edit(r / "depth.txt", 3, "noon depth/a.png"), r"depth.txt:3: the timestamp 'noon' is not a number"),
+        (
+            lambda r: _edit(r / "rgb.txt", 5, "1305031102.000000 rgb/x.png"),
+            r"rgb.txt:5: timestamp 1305031102.000000 is not after line 4's .*stamps must increase",
+        ),
+        (lambda r: _edit(r / "rgb.txt", 4, "nan rgb/x.png"), r"rgb.txt:4: the timestamp is NaN"),
+        (lambda r: (r / "depth.txt").write_text("# nothing\n"), r"depth.txt: lists no images"),
+        (lambda r: (r / "groundtruth.txt").write_text("1 2 3\n"), r"groundtruth.txt:1: expected 8 numbers"),
+        (
+            lambda r: cv2.imwrite(str(min((r / "depth").iterdir())), np.zeros((H // 2, W), np.uint16)),
+            r"depth is 64x24, the colour image rgb/.* 64x48: the depth images must be registered to the colour images",
+        ),
+        (lambda r: (r / "depth.txt").write_text("1.0 depth/a.png\n"), r"no colour image of rgb.txt has a depth image of depth.txt within 0.02 s"),
+    ],
+)
 def test_bad_list_files_stop_the_run_naming_file_and_line(tmp_path, edit, message):
     root = _seq(tmp_path)
     edit(root)
@@ -321,7 +374,9 @@ def test_the_command_line_takes_the_formats_options(tmp_path):
     argv = [str(root), "--intrinsics", "517.3", "516.5", "318.6", "255.3", "--odometry", "o.txt", "--sync-tolerance", "0.01", "--models", "m"]
     s = spec_from_args(build_parser().parse_args(argv))[0]
     assert s.dataset.format_name() == "tum-rgbd"
-    assert s.dataset.format_options == TumRgbdOptions(models=Path("m"), intrinsics=(517.3, 516.5, 318.6, 255.3), odometry=Path("o.txt"), sync_tolerance=0.01)
+    assert s.dataset.format_options == TumRgbdOptions(
+        models=Path("m"), intrinsics=(517.3, 516.5, 318.6, 255.3), odometry=Path("o.txt"), sync_tolerance=0.01
+    )
     with pytest.raises(SpecError, match="--intrinsics is for --format tum-rgbd, not this dataset, of format synthetic"):
         spec_from_args(build_parser().parse_args(["synthetic", "--intrinsics", "1", "2", "3", "4"]))
     from workbench.spec import validate

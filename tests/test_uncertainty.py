@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from tests.slam_runs import run_backends
-from workbench.geometry import exp_so3, inv, make_pose, rotation_about
+from workbench.geometry import exp_so3, make_pose, rotation_about
 from workbench.records import PoseHypotheses, Symmetry
 from workbench.uncertainty import (
     combine_weights,
@@ -92,7 +92,10 @@ def test_the_true_pose_agrees_with_the_depth_and_a_shifted_one_is_seen_through(r
         flipped = T @ make_pose(rotation_about(np.array([0.0, 1.0, 0.0]), np.pi / 2))
         s = depth_consistency(m.points, np.stack([T, nearer, further, flipped]), f.depth, K, m.diameter)
         assert np.allclose(s.sum(axis=1), 1.0)
-        assert s[0, 0] > s[1:, 0].max() + 0.1 and s[0, 2] < 0.1, (name, s)  # the truth agrees best (the rest of it hidden by nearer objects), violates nothing
+        assert s[0, 0] > s[1:, 0].max() + 0.1 and s[0, 2] < 0.1, (
+            name,
+            s,
+        )  # the truth agrees best (the rest of it hidden by nearer objects), violates nothing
         assert s[3, 2] > s[0, 2], (name, s)  # turned by 90 deg: parts of it stand where the camera sees through
         assert s[1, 2] > 0.5, (name, s)  # the nearer one: the camera sees the real surface through it
         assert s[2, 1] > 0.5 and s[2, 2] < 0.2, (name, s)  # the further one is hidden, not a violation
@@ -172,9 +175,26 @@ def test_a_hypotheses_file_brings_its_own_covariances_or_gets_the_fixed_one(tmp_
     from workbench.frontends.file import read_hypotheses
 
     good = np.diag([0.01, 0.02, 0.03, 0.001, 0.002, 0.003]).ravel().tolist()
-    rows = [{"frame": 0, "object": "box", "hypothesis": j, "qw": 1.0, "qx": 0.0, "qy": 0.0, "qz": 0.0, "tx": 0.0, "ty": 0.0, "tz": 2.0, "covariance": good}
-            for j in range(2)]  # fmt: skip
-    rows += [{**rows[0], "object": "can", "hypothesis": 0}, {**rows[0], "object": "can", "hypothesis": 1, "covariance": [1.0] * 36}]  # not positive-definite
+    rows = [
+        {
+            "frame": 0,
+            "object": "box",
+            "hypothesis": j,
+            "qw": 1.0,
+            "qx": 0.0,
+            "qy": 0.0,
+            "qz": 0.0,
+            "tx": 0.0,
+            "ty": 0.0,
+            "tz": 2.0,
+            "covariance": good,
+        }
+        for j in range(2)
+    ]
+    rows += [
+        {**rows[0], "object": "can", "hypothesis": 0},
+        {**rows[0], "object": "can", "hypothesis": 1, "covariance": [1.0] * 36},
+    ]  # not positive-definite
     path = tmp_path / "h.parquet"
     pl.DataFrame(rows).write_parquet(path)
     by_frame, counts = read_hypotheses(path)
@@ -197,7 +217,11 @@ def test_the_recording_draws_each_hypothesis_uncertainty_as_the_table_says(tmp_p
     from workbench.spec import OutputSpec, RunSpec
 
     ds = SyntheticDataset(SyntheticConfig(frames=4, seed=1))
-    res = run(RunSpec(ds, "mhpe", MhpeOptions(engine="eager-fp32"), backends=("max-mixture",), output=OutputSpec(tmp_path, "u", progress=False, plots=False)))
+    res = run(
+        RunSpec(
+            ds, "mhpe", MhpeOptions(engine="eager-fp32"), backends=("max-mixture",), output=OutputSpec(tmp_path, "u", progress=False, plots=False)
+        )
+    )
     hyp = pl.read_parquet(res.folder / "hypotheses.parquet").filter(pl.col("frame") == 3)
     assert hyp[COVARIANCE_COLUMN].null_count() == 0 and hyp.height >= 10
     store = RrdReader(str(res.folder / "recording.rrd")).stream().collect()
@@ -217,9 +241,8 @@ def test_view_change_keeps_an_objects_observations_from_new_views_only():
     """--view-change DEG: an object's observation reaches the back end only where the camera's
     view of it turned or moved by DEG since its last one; every object keeps its first view, and a
     still camera adds nothing new."""
-    from workbench.backend.params import NoiseParams
+    from workbench.backend.params import BackendParams, NoiseParams
     from workbench.backend.strategies import make_backend
-    from workbench.backend.params import BackendParams
     from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
     from workbench.frontends.simulated import SimulatedFrontend, SimulatorConfig
 

@@ -102,7 +102,9 @@ def mssd_batch(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.
     return np.array([truth.error((points @ R.T + t).T) for R, t in zip(*_poses(R_est, t_est))])
 
 
-def mspd_batch(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray, K: np.ndarray, points: np.ndarray, syms: list[np.ndarray]) -> np.ndarray:
+def mspd_batch(
+    R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray, K: np.ndarray, points: np.ndarray, syms: list[np.ndarray]
+) -> np.ndarray:
     """`mspd` of N estimates (R_est (N, 3, 3), t_est (N, 3)) of one object against one ground truth, (N,) pixels."""
     points = np.asarray(points, dtype=np.float64)
     truth = _SymmetricTruth(R_gt, t_gt, points, syms, K)
@@ -117,7 +119,9 @@ def mssd(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarra
     return float(mssd_batch(R_est, t_est, R_gt, t_gt, points, syms)[0])
 
 
-def mspd(R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray, K: np.ndarray, points: np.ndarray, syms: list[np.ndarray]) -> float:
+def mspd(
+    R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray, K: np.ndarray, points: np.ndarray, syms: list[np.ndarray]
+) -> float:
     """Maximum Symmetry-Aware Projection Distance (pixels): as `mssd` but between the points'
     projections with the 3x3 camera matrix K (BOP 2020 Sec. 2.2; toolkit `pose_error.mspd`)."""
     return float(mspd_batch(R_est, t_est, R_gt, t_gt, K, points, syms)[0])

@@ -60,12 +60,20 @@ def plugin_options() -> list[tuple[str, str, type]]:
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
     """Every option of a run: the run's own, then each plug-in's (a flag several declare, once)."""
     p.add_argument("dataset", help="'synthetic', or the path of a dataset root (" + "; ".join(f"{n}: {f.help}" for n, f in DATASETS.items()) + ")")
-    p.add_argument("--plugin", action="append", default=[], metavar="MODULE", help="import MODULE first (it registers a dataset format, front end or back end)")
+    p.add_argument(
+        "--plugin", action="append", default=[], metavar="MODULE", help="import MODULE first (it registers a dataset format, front end or back end)"
+    )
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--frontend", choices=FRONTENDS.names(), default=None,
-                   help="hypothesis source (default: mhpe where a shipped model knows the objects: the built-in scene, YCB-Video; the ambiguity simulator elsewhere): "
-                        + "; ".join(f"{n}: {s.help}" for n, s in FRONTENDS.items()))  # fmt: skip
-    p.add_argument("--backend", action="append", choices=BACKENDS.names(), help="back end to run (repeatable; default: " + ", ".join(default_backends()) + ")")
+    p.add_argument(
+        "--frontend",
+        choices=FRONTENDS.names(),
+        default=None,
+        help="hypothesis source (default: mhpe where a shipped model knows the objects: the built-in scene, YCB-Video; the ambiguity simulator elsewhere): "
+        + "; ".join(f"{n}: {s.help}" for n, s in FRONTENDS.items()),
+    )
+    p.add_argument(
+        "--backend", action="append", choices=BACKENDS.names(), help="back end to run (repeatable; default: " + ", ".join(default_backends()) + ")"
+    )
     seen: dict[str, tuple] = {}  # flag -> (field name, declaring class, its argparse action)
     for cls in OWN:
         _add_fields(p, cls, seen)
@@ -181,7 +189,9 @@ def _refuse_unused(args: argparse.Namespace, chosen: dict[str, tuple[str, ...] |
     for flag, (runs, kind, who) in owners.items():
         if not runs:
             named = " or ".join(f"{CHOOSER[kind]} {n}" for n in who)
-            now = {"front end": "--frontend ", "back end": "the back ends: ", "dataset format": "this dataset, of format "}[kind] + ", ".join(chosen[kind])
+            now = {"front end": "--frontend ", "back end": "the back ends: ", "dataset format": "this dataset, of format "}[kind] + ", ".join(
+                chosen[kind]
+            )
             raise SpecError(f"{flag} is for {named}, not {now}")
 
 

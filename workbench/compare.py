@@ -77,8 +77,12 @@ def load_run(folder: Path, label: str | None = None) -> Run:
     folder = Path(folder)
     runlock.refuse_if_running(folder, "compare")
     run = finished_run(folder, "compare", ("hypotheses", "choices", "annotations", "summary"))
-    hyp = read_table(run.hypotheses, ("frame", "image_id", "object", "hypothesis", "weight", "add_s_m")).select("frame", "image_id", "object", "hypothesis", "weight", "add_s_m")
-    ch = read_table(run.choices, ("backend", "frame", "object", "hypothesis", "active_final")).select("backend", "frame", "object", "hypothesis", "active_final")
+    hyp = read_table(run.hypotheses, ("frame", "image_id", "object", "hypothesis", "weight", "add_s_m")).select(
+        "frame", "image_id", "object", "hypothesis", "weight", "add_s_m"
+    )
+    ch = read_table(run.choices, ("backend", "frame", "object", "hypothesis", "active_final")).select(
+        "backend", "frame", "object", "hypothesis", "active_final"
+    )
     ann = read_table(run.annotations, ("frame", "object")).select(KEY)
     return Run(label or folder.name, folder, read_summary(run), hyp, ch, ann)
 
@@ -163,9 +167,18 @@ def metrics_table(runs: list[Run]) -> pl.DataFrame:
 def run_observations(run: Run, backend: str) -> pl.DataFrame:
     """Per (frame, object) of one run: best, top-weight and active ADD(-S), the active branch."""
     h = run.hypotheses.sort("weight", descending=True)
-    per = h.group_by(KEY).agg(pl.col("add_s_m").min().alias("best"), pl.col("add_s_m").first().alias("top"), pl.col("hypothesis").first().alias("top_branch"))
-    act = (run.choices.filter((pl.col("backend") == backend) & pl.col("active_final")).select(*KEY, pl.col("hypothesis").alias("active_branch"))
-           .join(run.hypotheses.select(*KEY, pl.col("hypothesis").alias("active_branch"), pl.col("add_s_m").alias("active")), on=[*KEY, "active_branch"], how="left"))  # fmt: skip
+    per = h.group_by(KEY).agg(
+        pl.col("add_s_m").min().alias("best"), pl.col("add_s_m").first().alias("top"), pl.col("hypothesis").first().alias("top_branch")
+    )
+    act = (
+        run.choices.filter((pl.col("backend") == backend) & pl.col("active_final"))
+        .select(*KEY, pl.col("hypothesis").alias("active_branch"))
+        .join(
+            run.hypotheses.select(*KEY, pl.col("hypothesis").alias("active_branch"), pl.col("add_s_m").alias("active")),
+            on=[*KEY, "active_branch"],
+            how="left",
+        )
+    )
     obs = run.annotations.unique().join(per, on=KEY, how="left").join(act, on=KEY, how="left")
     return obs.select(*KEY, "best", "top", "top_branch", "active", "active_branch").sort(KEY)
 
@@ -218,7 +231,11 @@ def classes_table(runs: list[Run], observations: pl.DataFrame) -> pl.DataFrame:
 def differ_most(runs: list[Run], observations: pl.DataFrame) -> int | None:
     """The first frame where the runs' active errors differ most (summed over its objects)."""
     cols = [f"active {r.label}" for r in runs]
-    spread = observations.with_columns(pl.max_horizontal(cols).sub(pl.min_horizontal(cols)).fill_null(0.0).alias("d")).group_by("frame").agg(pl.col("d").sum())
+    spread = (
+        observations.with_columns(pl.max_horizontal(cols).sub(pl.min_horizontal(cols)).fill_null(0.0).alias("d"))
+        .group_by("frame")
+        .agg(pl.col("d").sum())
+    )
     if spread.height == 0 or spread["d"].max() <= 0:
         return None
     return int(spread.filter(pl.col("d") == spread["d"].max())["frame"].min())
@@ -257,7 +274,10 @@ def compare_batches(folders: list[Path], labels: list[str] | None, backend: str)
         r.summary["object_scale"] = first.summary.get("object_scale")
     metrics = pl.concat([c.metrics.with_columns(pl.lit(v).alias("video")) for v, c in zip(videos, per)]).select("video", pl.exclude("video"))
     obs = pl.concat([c.observations.with_columns(pl.lit(v).alias("video")) for v, c in zip(videos, per)]).select("video", pl.exclude("video"))
-    fails = {k: pl.concat([c.failures[k].with_columns(pl.lit(v).alias("video")) for v, c in zip(videos, per)]).select("video", pl.exclude("video")) for k in FAILURE_KINDS}
+    fails = {
+        k: pl.concat([c.failures[k].with_columns(pl.lit(v).alias("video")) for v, c in zip(videos, per)]).select("video", pl.exclude("video"))
+        for k in FAILURE_KINDS
+    }
     return Comparison(runs, backend, metrics, obs, fails, classes_table(runs, obs), None, videos)
 
 
@@ -282,17 +302,25 @@ def report(c: Comparison, out: Path, limit: int = 10) -> str:
     labels = c.labels
     lines = [f"{len(c.runs)} runs: " + "; ".join(f"{r.label} = {r.folder}" for r in c.runs) + (f" ({len(c.videos)} videos)" if c.videos else "")]
     m = c.metrics if not c.videos else c.metrics.group_by("backend", "metric", maintain_order=True).agg(pl.exclude("video").median())
-    lines.append(f"\n{'back end':<12} {'metric':<12}" + "".join(f"{lab[:14]:>15}" for lab in labels) + "".join(f"{'x ' + lab[:12]:>15}" for lab in labels[1:]))
+    lines.append(
+        f"\n{'back end':<12} {'metric':<12}" + "".join(f"{lab[:14]:>15}" for lab in labels) + "".join(f"{'x ' + lab[:12]:>15}" for lab in labels[1:])
+    )
     for row in m.iter_rows(named=True):
         vals = [row[lab] for lab in labels] + [row[f"ratio {lab}"] for lab in labels[1:]]
-        lines.append(f"{row['backend']:<12} {SUMMARY_LABELS[row['metric']]:<12}" + "".join(f"{v:>15.4f}" if v is not None else f"{'-':>15}" for v in vals))
-    lines.append(f"\nper class ({c.backend}; auc: best-of-N ADD(-S) AUC; better / worse: how often its active hypothesis beat / lost to {labels[0]}'s)")
+        lines.append(
+            f"{row['backend']:<12} {SUMMARY_LABELS[row['metric']]:<12}" + "".join(f"{v:>15.4f}" if v is not None else f"{'-':>15}" for v in vals)
+        )
+    lines.append(
+        f"\nper class ({c.backend}; auc: best-of-N ADD(-S) AUC; better / worse: how often its active hypothesis beat / lost to {labels[0]}'s)"
+    )
     with pl.Config(tbl_rows=-1, tbl_cols=-1, tbl_width_chars=240, float_precision=3, tbl_hide_dataframe_shape=True, tbl_hide_column_data_types=True):
         lines.append(str(c.classes))
     for kind, df in c.failures.items():
         lines.append(f"\n{kind}: {df.height} observations fail in one run and not in the other")
         for r in df.head(limit).iter_rows(named=True):
-            lines.append(f"  frame {r['frame']:>5}  {r['object']:<24} fails in {r['fails_in']}, not in {r['not_in']}   open: {open_command(c, out, r['frame'])}")
+            lines.append(
+                f"  frame {r['frame']:>5}  {r['object']:<24} fails in {r['fails_in']}, not in {r['not_in']}   open: {open_command(c, out, r['frame'])}"
+            )
         if df.height > limit:
             lines.append(f"  ... {df.height - limit} more (compare.json)")
     if c.open_frame is not None:
@@ -322,7 +350,9 @@ def main(argv: list[str] | None = None) -> int:
         print(report(c, out, a.limit))
         print(f"\nwrote {out / 'compare.json'}, {out / 'compare.parquet'}")
         if a.recording and c.videos:
-            raise InputError(f"--recording: one recording shows one video; give two of its run folders (e.g. {c.runs[0].folder / c.videos[0]} {c.runs[1].folder / c.videos[0]})")
+            raise InputError(
+                f"--recording: one recording shows one video; give two of its run folders (e.g. {c.runs[0].folder / c.videos[0]} {c.runs[1].folder / c.videos[0]})"
+            )
         if a.recording:
             from workbench.compare_recording import write_comparison_recording
 

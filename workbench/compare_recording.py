@@ -64,8 +64,9 @@ def run_colors(labels: Sequence[str], colors: Mapping[str, tuple[int, int, int]]
     return {label: tuple(given.get(label, RUN_COLORS[i % len(RUN_COLORS)])) for i, label in enumerate(labels)}
 
 
-def write_comparison_recording(runs: list[tuple[str, Path]], out: Path, open_frame: int | None = None,
-                               colors: dict[str, tuple[int, int, int]] | None = None) -> Path:  # fmt: skip
+def write_comparison_recording(
+    runs: list[tuple[str, Path]], out: Path, open_frame: int | None = None, colors: dict[str, tuple[int, int, int]] | None = None
+) -> Path:
     """Write the comparison recording of `runs` ((label, run folder), in display order) to `out`
     (a path ending .rrd, else a folder: OUT/compare.rrd); returns its path. open_frame: where the
     viewer opens (default: `differ_most_frame`). colors: label -> RGB (default: RUN_COLORS in
@@ -140,8 +141,10 @@ def open_run(label: str, folder: Path) -> RunSource:
         return RunSource(label, run.root, run.recording, _recording_backends(run.recording))
     if run.frames.is_file():
         return RunSource(label, run.root, None, _table_backends(run))
-    raise RunFolderError(f"{folder}: neither recording.rrd nor frames.parquet in it, so there is nothing of run {label!r} to show; "
-                         f"give {TOOL} a folder written by {WRITTEN_BY} (with its recording or its tables)")  # fmt: skip
+    raise RunFolderError(
+        f"{folder}: neither recording.rrd nor frames.parquet in it, so there is nothing of run {label!r} to show; "
+        f"give {TOOL} a folder written by {WRITTEN_BY} (with its recording or its tables)"
+    )
 
 
 def _table_backends(run: RunFolder) -> tuple[str, ...]:
@@ -163,8 +166,10 @@ def _reading(path: Path):
     try:
         yield
     except (OSError, ValueError, RuntimeError) as exc:
-        raise RunFolderError(f"{path}: not a readable Rerun recording ({one_line(exc)}); run {WRITTEN_BY} again to write it "
-                             "(or remove it: the run then shows from its tables)") from None  # fmt: skip
+        raise RunFolderError(
+            f"{path}: not a readable Rerun recording ({one_line(exc)}); run {WRITTEN_BY} again to write it "
+            "(or remove it: the run then shows from its tables)"
+        ) from None
 
 
 def _reader(path: Path):
@@ -204,7 +209,9 @@ def _source_eye(reader):
                     found[name] = batch.column(col).to_pylist()[-1][0]
         if "position" not in found or "look_target" not in found:
             return None
-        return rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=found["position"], look_target=found["look_target"], eye_up=found.get("eye_up", [0.0, 0.0, 1.0]))
+        return rrb.EyeControls3D(
+            kind=rrb.Eye3DKind.Orbital, position=found["position"], look_target=found["look_target"], eye_up=found.get("eye_up", [0.0, 0.0, 1.0])
+        )
     except (OSError, ValueError, RuntimeError, KeyError, IndexError, TypeError):
         return None  # only the view's starting eye: the viewer frames the scene itself
 
@@ -244,8 +251,13 @@ def error_series(src: RunSource, key: str) -> dict[int, float]:
     return {int(f): float(v) for f, v in pairs if f is not None and v is not None and np.isfinite(v)}
 
 
-def comparison_blueprint(labels: Sequence[str], backends: Mapping[str, Sequence[str]] | Sequence[str], open_frame: int | None = None,
-                         colors: Mapping[str, tuple[int, int, int]] | None = None, eyes: Mapping | None = None):  # fmt: skip
+def comparison_blueprint(
+    labels: Sequence[str],
+    backends: Mapping[str, Sequence[str]] | Sequence[str],
+    open_frame: int | None = None,
+    colors: Mapping[str, tuple[int, int, int]] | None = None,
+    eyes: Mapping | None = None,
+):
     """The runs' image views side by side, their 3D views (each its focus back end; the others and
     the depth cloud hidden, one click shows them) side by side, one plot per error quantity
     overlaying the runs' focus back ends, one colour per run. backends: label -> that run's back
@@ -262,11 +274,18 @@ def comparison_blueprint(labels: Sequence[str], backends: Mapping[str, Sequence[
         hidden = {E.in_run(label, E.DEPTH): rrb.EntityBehavior(visible=False)}
         hidden |= {E.in_run(label, E.root(b)): rrb.EntityBehavior(visible=False) for b in per_run[label] if b != focus}
         images.append(rrb.Spatial2DView(name=f"{label}: image + hypotheses", origin=E.in_run(label, E.IMAGE)))
-        views.append(rrb.Spatial3DView(name=f"{label}: 3D, {focus or 'no back end'}", origin=E.in_run(label, E.WORLD), overrides=hidden, eye_controls=eyes.get(label)))
+        views.append(
+            rrb.Spatial3DView(
+                name=f"{label}: 3D, {focus or 'no back end'}", origin=E.in_run(label, E.WORLD), overrides=hidden, eye_controls=eyes.get(label)
+            )
+        )
     plots = []
     for series in ERROR_SERIES:
         lines = {E.in_run(label, E.errors(series.key, focus_of(per_run[label]))): label for label in labels if focus_of(per_run[label])}
-        overrides = {ent: rr.SeriesLines.from_fields(colors=[colors[label]], names=[f"{label}: {focus_of(per_run[label])}"], widths=[2.0]) for ent, label in lines.items()}
+        overrides = {
+            ent: rr.SeriesLines.from_fields(colors=[colors[label]], names=[f"{label}: {focus_of(per_run[label])}"], widths=[2.0])
+            for ent, label in lines.items()
+        }
         plots.append(rrb.TimeSeriesView(name=series.title, origin="/", contents=[f"+ /{ent}" for ent in lines], overrides=overrides))
     return rrb.Blueprint(
         rrb.Vertical(rrb.Horizontal(*images), rrb.Horizontal(*views), rrb.Horizontal(*plots), row_shares=[3, 4, 2]),
@@ -285,8 +304,14 @@ def _time_panel(open_frame: int | None):
 
     if open_frame is None:
         return rrb.TimePanel(timeline="frame", play_state="paused", state="collapsed")
-    return rrb.TimePanel(timeline="frame", play_state="playing", loop_mode="selection", time_selection=AbsoluteTimeRange(min=int(open_frame), max=int(open_frame)),
-                         fps=max(30.0, float(open_frame)), state="collapsed")  # fmt: skip
+    return rrb.TimePanel(
+        timeline="frame",
+        play_state="playing",
+        loop_mode="selection",
+        time_selection=AbsoluteTimeRange(min=int(open_frame), max=int(open_frame)),
+        fps=max(30.0, float(open_frame)),
+        state="collapsed",
+    )
 
 
 # -- a run without a recording: from its tables --------------------------------------------------------
@@ -342,9 +367,17 @@ def _log_camera(rec, src: RunSource, run: RunFolder, per_frame) -> None:
         poses = None
     if poses is None or len(poses) != per_frame.height:
         why = "is missing" if not path.is_file() else "does not hold one pose per frame"
-        rec.log(E.in_run(src.label, E.LOG), rr.TextLog(f"{path} {why}: the front end's hypotheses are drawn in the camera frame, at the world origin", level="WARN"), static=True)
+        rec.log(
+            E.in_run(src.label, E.LOG),
+            rr.TextLog(f"{path} {why}: the front end's hypotheses are drawn in the camera frame, at the world origin", level="WARN"),
+            static=True,
+        )
         return
-    rec.send_columns(E.in_run(src.label, E.GT_CAMERA), indexes=_index(per_frame), columns=rr.Transform3D.columns(translation=poses[:, :3, 3], mat3x3=poses[:, :3, :3]))
+    rec.send_columns(
+        E.in_run(src.label, E.GT_CAMERA),
+        indexes=_index(per_frame),
+        columns=rr.Transform3D.columns(translation=poses[:, :3, 3], mat3x3=poses[:, :3, :3]),
+    )
 
 
 def _log_hypotheses(rec, src: RunSource, hyps, per_frame, color: tuple[int, int, int]) -> None:

@@ -36,15 +36,23 @@ import numpy as np
 import polars as pl
 
 from workbench import runlock
-from workbench.bop_metrics import MSPD_THRESHOLDS_PX, MSSD_THRESHOLD_FRACTIONS, mspd_batch, mspd_recall, mssd_batch, mssd_recall, symmetry_transformations
+from workbench.bop_metrics import (
+    MSPD_THRESHOLDS_PX,
+    MSSD_THRESHOLD_FRACTIONS,
+    mspd_batch,
+    mspd_recall,
+    mssd_batch,
+    mssd_recall,
+    symmetry_transformations,
+)
 from workbench.datasets import Dataset, open_dataset
 from workbench.errors import InputError, OutputError, RunFolderError, WorkbenchError
 from workbench.geometry import make_pose, quat_to_matrix
 from workbench.layout import RunFolder, finished_run, object_scale, one_line, read_summary, read_table, table_columns
 from workbench.metrics import add_error, auc, scaled_threshold
-from workbench.tables import CAMERA_COLUMNS, GT_POSE_COLUMNS
 from workbench.objects import symmetry_for
 from workbench.records import POSE_COLUMNS, QUATERNION_COLUMNS, TRANSLATION_COLUMNS, CameraIntrinsics, ObjectModel, SkippedFrame
+from workbench.tables import CAMERA_COLUMNS, GT_POSE_COLUMNS
 
 HYPOTHESIS_COLUMNS = ("frame", "object", "hypothesis", "add_m", "adds_m")  # what every score needs
 ANNOTATION_COLUMNS = ("frame", "object")
@@ -126,8 +134,14 @@ def stored_ground_truth(annotations: pl.DataFrame, models: dict[str, ObjectModel
     return GroundTruth(poses, cameras, models, source)
 
 
-def run_ground_truth(folder: Path, frames: set[int], dataset: str | None = None, models: Path | None = None, trajectory: Path | None = None,
-                     annotations: pl.DataFrame | None = None) -> GroundTruth:  # fmt: skip
+def run_ground_truth(
+    folder: Path,
+    frames: set[int],
+    dataset: str | None = None,
+    models: Path | None = None,
+    trajectory: Path | None = None,
+    annotations: pl.DataFrame | None = None,
+) -> GroundTruth:
     """The run's ground truth: the poses and cameras of its annotations, the models of its dataset
     (opened, no frame read; summary.json gives its name, with the YCB-Video video, the BOP split
     and scene, and seed; `dataset`, the root or 'synthetic', and `models`, synthetic --models, what
@@ -142,7 +156,9 @@ def run_ground_truth(folder: Path, frames: set[int], dataset: str | None = None,
         name, seed = str(summary["dataset"]), int(summary["seed"])
         length = int(summary["frames"]) + int(summary["skipped_frames"]["count"])  # a skipped frame still has its index
     except (ValueError, KeyError, TypeError) as exc:
-        raise RunFolderError(f"{summary_file}: not a run summary ({type(exc).__name__}: {one_line(exc)}); run python -m workbench.process again to write it") from None
+        raise RunFolderError(
+            f"{summary_file}: not a run summary ({type(exc).__name__}: {one_line(exc)}); run python -m workbench.process again to write it"
+        ) from None
     spec = dataset or ("synthetic" if name == "synthetic" else None)
     if spec is None:
         raise InputError(f"{summary_file}: the run's dataset is {name}: give its root with --dataset to score MSSD / MSPD")
@@ -164,8 +180,10 @@ def bop_errors(hyp: pl.DataFrame, annotations: pl.DataFrame, gt: GroundTruth) ->
     keys = annotations.select("frame", "object").unique()
     lost = [(f, o) for f, o in keys.iter_rows() if (f, o) not in gt.poses or o not in gt.models]
     if lost:
-        raise InputError(f"{gt.source} has no true pose or model of {lost[0][1]} in frame {lost[0][0]} ({len(lost)} annotated objects): "
-                         f"not the run's dataset ({REBUILD_HINT})")
+        raise InputError(
+            f"{gt.source} has no true pose or model of {lost[0][1]} in frame {lost[0][0]} ({len(lost)} annotated objects): "
+            f"not the run's dataset ({REBUILD_HINT})"
+        )
     rows = hyp.join(keys, on=["frame", "object"], how="semi").sort("frame", "object", "hypothesis")
     frames, objects = rows["frame"].to_list(), rows["object"].to_list()
     R_all = quat_to_matrix(rows.select(QUATERNION_COLUMNS).to_numpy())
@@ -179,8 +197,10 @@ def bop_errors(hyp: pl.DataFrame, annotations: pl.DataFrame, gt: GroundTruth) ->
         T_gt, model, R, t = gt.poses[(frame, obj)], gt.models[obj], R_all[a:b], t_all[a:b]
         add = np.array([add_error(make_pose(Rj, tj), T_gt, model.points) for Rj, tj in zip(R, t)])
         if not np.all(np.abs(add - table_add[a:b]) <= 1e-6 * model.diameter):
-            raise InputError(f"{gt.source} gives {obj} in frame {frame} ADD {np.round(add, 6).tolist()} m, hypotheses.parquet's add_m "
-                             f"{np.round(table_add[a:b], 6).tolist()} m: not the run's dataset, models or frames ({REBUILD_HINT})")
+            raise InputError(
+                f"{gt.source} gives {obj} in frame {frame} ADD {np.round(add, 6).tolist()} m, hypotheses.parquet's add_m "
+                f"{np.round(table_add[a:b], 6).tolist()} m: not the run's dataset, models or frames ({REBUILD_HINT})"
+            )
         mssd_m[a:b] = mssd_batch(R, t, T_gt[:3, :3], T_gt[:3, 3], model.points, syms[obj])
         mspd_px[a:b] = mspd_batch(R, t, T_gt[:3, :3], T_gt[:3, 3], gt.cameras[frame].K, model.points, syms[obj])
     return rows.select("frame", "object", "hypothesis").with_columns(pl.Series("mssd_m", mssd_m), pl.Series("mspd_px", mspd_px))
@@ -202,8 +222,9 @@ def default_threshold(folder: Path) -> float:
     return scaled_threshold(object_scale(run, read_summary(run)))
 
 
-def _error_tables(run: RunFolder, hyp: pl.DataFrame, ann: pl.DataFrame, own: tuple[str, ...], dataset: str | None, models: Path | None,
-                  trajectory: Path | None) -> tuple[pl.DataFrame, int, GroundTruth | None, str | None]:  # fmt: skip
+def _error_tables(
+    run: RunFolder, hyp: pl.DataFrame, ann: pl.DataFrame, own: tuple[str, ...], dataset: str | None, models: Path | None, trajectory: Path | None
+) -> tuple[pl.DataFrame, int, GroundTruth | None, str | None]:
     """`error_table` with MSSD / MSPD where the run's ground truth can be rebuilt; else without
     them and why (an error instead where the dataset was given)."""
     try:
@@ -217,12 +238,16 @@ def _error_tables(run: RunFolder, hyp: pl.DataFrame, ann: pl.DataFrame, own: tup
         if dataset is not None or models is not None or trajectory is not None:
             if isinstance(exc, WorkbenchError):
                 raise
-            raise InputError(f"MSSD / MSPD: the run's ground truth could not be rebuilt ({type(exc).__name__}: {one_line(exc)}); {REBUILD_HINT}") from exc
+            raise InputError(
+                f"MSSD / MSPD: the run's ground truth could not be rebuilt ({type(exc).__name__}: {one_line(exc)}); {REBUILD_HINT}"
+            ) from exc
         errs, n = error_table(hyp, ann, own)  # the ADD / ADD-S scores do not need it
         return errs, n, None, str(exc)
 
 
-def evaluate(folder: Path, threshold: float | None = None, dataset: str | None = None, models: Path | None = None, trajectory: Path | None = None) -> dict:
+def evaluate(
+    folder: Path, threshold: float | None = None, dataset: str | None = None, models: Path | None = None, trajectory: Path | None = None
+) -> dict:
     """The run's scores (see the module docstring). dataset / models / trajectory: as the run was
     made (`process` arguments), to rebuild its ground truth for MSSD / MSPD; given, a ground
     truth that cannot be rebuilt or is not the run's is an error, not a note."""
@@ -242,7 +267,9 @@ def evaluate(folder: Path, threshold: float | None = None, dataset: str | None =
     errs, n, gt, unavailable = _error_tables(run, hyp, ann, own, dataset, models, trajectory)
     if not own:  # a table written by hand: ADD-S by the class's name
         errs = errs.with_columns(pl.when(_by_name_adds()).then(pl.col("adds_m")).otherwise(pl.col("add_m")).alias("add_s_m"))
-    bop_cols = [pl.col("mssd_m").min(), pl.col("mspd_px").min(), pl.col("diameter_m").first(), pl.col("image_width").first()] if gt is not None else []
+    bop_cols = (
+        [pl.col("mssd_m").min(), pl.col("mspd_px").min(), pl.col("diameter_m").first(), pl.col("image_width").first()] if gt is not None else []
+    )
     best = errs.group_by("frame", "object").agg(pl.col("add_m").min(), pl.col("adds_m").min(), pl.col("add_s_m").min(), *bop_cols)
     no_bop = {"mssd_recall": None, "mspd_recall": None}
     result = {
@@ -257,7 +284,9 @@ def evaluate(folder: Path, threshold: float | None = None, dataset: str | None =
         "bop": {
             "mssd_thresholds_x_diameter": MSSD_THRESHOLD_FRACTIONS.tolist(),
             "mspd_thresholds_px_at_640": MSPD_THRESHOLDS_PX.tolist(),  # x image width / 640
-            "symmetries": {o: len(symmetry_transformations(m.symmetry, m.diameter)) for o, m in sorted(gt.models.items())} if gt is not None else None,
+            "symmetries": {o: len(symmetry_transformations(m.symmetry, m.diameter)) for o, m in sorted(gt.models.items())}
+            if gt is not None
+            else None,
             "ground_truth": gt.source if gt is not None else None,
             "unavailable": unavailable,
         },
@@ -307,18 +336,28 @@ def calibration(hyp: pl.DataFrame, ann: pl.DataFrame, threshold: float, models: 
     rows = np.arange(S)
     add = full["add_m"].to_numpy().reshape(S, n)
     adds = full["adds_m"].to_numpy().reshape(S, n)
-    per = {"add": add[rows, top], "adds": adds[rows, top], "add_s": err[rows, top], "best_of_n_add": add.min(axis=1), "best_of_n_adds": adds.min(axis=1),
-           "best_of_n_add_s": err.min(axis=1)}  # fmt: skip
+    per = {
+        "add": add[rows, top],
+        "adds": adds[rows, top],
+        "add_s": err[rows, top],
+        "best_of_n_add": add.min(axis=1),
+        "best_of_n_adds": adds.min(axis=1),
+        "best_of_n_add_s": err.min(axis=1),
+    }
     out["top_weight_auc"] = {k: _auc_by_class(pl.DataFrame({"object": obj, "e": v}), "e", threshold) for k, v in per.items()}
     # the covariances: the best hypothesis's error vector against its sigmas
     gt = ann.select("frame", "object", *GT_POSE_COLUMNS).unique(["frame", "object"])
-    b = full.join(pl.DataFrame({"frame": full["frame"].to_numpy()[::n], "object": obj, "hypothesis": best}), on=["frame", "object", "hypothesis"]).join(gt, on=["frame", "object"])
+    b = full.join(
+        pl.DataFrame({"frame": full["frame"].to_numpy()[::n], "object": obj, "hypothesis": best}), on=["frame", "object", "hypothesis"]
+    ).join(gt, on=["frame", "object"])
     sym = {o: (models[o].symmetry if models is not None and o in models else symmetry_for(o)) for o in set(obj)}
     diam = {o: (models[o].diameter if models is not None and o in models else None) for o in set(obj)}
     P = b.select(*POSE_COLUMNS).to_numpy()
     G = b.select(*GT_POSE_COLUMNS).to_numpy()
     names = b["object"].to_list()
-    e = np.stack([error_vector(make_pose(quat_to_matrix(p[:4]), p[4:]), make_pose(quat_to_matrix(g[:4]), g[4:]), sym[o]) for p, g, o in zip(P, G, names)])
+    e = np.stack(
+        [error_vector(make_pose(quat_to_matrix(p[:4]), p[4:]), make_pose(quat_to_matrix(g[:4]), g[4:]), sym[o]) for p, g, o in zip(P, G, names)]
+    )
     masked = np.stack([np.concatenate([masked_axes(sym[o]), np.zeros(3, bool)]) for o in names])
     noise = NoiseParams()
     cov: dict = {}
@@ -328,7 +367,10 @@ def calibration(hyp: pl.DataFrame, ann: pl.DataFrame, threshold: float, models: 
         fixed = np.array([[noise.rotation_sigma] * 3 + [noise.translation_sigma_rel * diam[o]] * 3 for o in names])
         cov["fixed"] = coverage(e, fixed, masked)
     out["coverage"] = cov
-    out["best_error_abs_median"] = {"rotation_rad": float(np.median(np.abs(e[:, :3])[~masked[:, :3]])), "translation_m": float(np.median(np.abs(e[:, 3:])))}
+    out["best_error_abs_median"] = {
+        "rotation_rad": float(np.median(np.abs(e[:, :3])[~masked[:, :3]])),
+        "translation_m": float(np.median(np.abs(e[:, 3:]))),
+    }
     return out
 
 
@@ -340,10 +382,20 @@ def without_truth(folder: Path, hyp: pl.DataFrame) -> dict:
     mean weight of each set's top hypothesis, and how far a set's hypotheses spread (RMS distance
     of their positions from the top one's, metres). The accuracy scores are absent, with the reason."""
     table_columns(RunFolder(folder).hypotheses, ("weight", "tx", "ty", "tz"))
-    top = hyp.sort("weight", descending=True).group_by("frame", "object").first().select("frame", "object", *(pl.col(c).alias(f"top_{c}") for c in ("tx", "ty", "tz")), pl.col("weight").alias("top_weight"))
-    sets = (hyp.join(top, on=["frame", "object"])
-               .with_columns(((pl.col("tx") - pl.col("top_tx")) ** 2 + (pl.col("ty") - pl.col("top_ty")) ** 2 + (pl.col("tz") - pl.col("top_tz")) ** 2).alias("d2"))
-               .group_by("frame", "object").agg(pl.col("top_weight").first(), pl.col("d2").mean().sqrt().alias("spread_m"), pl.len().alias("n")))  # fmt: skip
+    top = (
+        hyp.sort("weight", descending=True)
+        .group_by("frame", "object")
+        .first()
+        .select("frame", "object", *(pl.col(c).alias(f"top_{c}") for c in ("tx", "ty", "tz")), pl.col("weight").alias("top_weight"))
+    )
+    sets = (
+        hyp.join(top, on=["frame", "object"])
+        .with_columns(
+            ((pl.col("tx") - pl.col("top_tx")) ** 2 + (pl.col("ty") - pl.col("top_ty")) ** 2 + (pl.col("tz") - pl.col("top_tz")) ** 2).alias("d2")
+        )
+        .group_by("frame", "object")
+        .agg(pl.col("top_weight").first(), pl.col("d2").mean().sqrt().alias("spread_m"), pl.len().alias("n"))
+    )
 
     def per_class(col: str) -> dict[str, float]:
         out = {o: float(g[col].mean()) for (o,), g in sorted(sets.group_by("object"), key=lambda kv: kv[0])}
@@ -376,7 +428,10 @@ def print_table(r: dict) -> None:
     for c in classes:
         f = r["first_branch"]
         line = f"{c:<24}{r['add_auc'][c]:>10.1f}{r['adds_auc'][c]:>12.1f}{r['add_s_auc'][c]:>10.1f}{f['add_auc'][c]:>10.1f}{f['adds_auc'][c]:>11.1f}"
-        print(line + (f"{r['mssd_recall'][c]:>11.3f}{r['mspd_recall'][c]:>11.3f}{f['mssd_recall'][c]:>10.3f}{f['mspd_recall'][c]:>10.3f}" if bop else ""))
+        print(
+            line
+            + (f"{r['mssd_recall'][c]:>11.3f}{r['mspd_recall'][c]:>11.3f}{f['mssd_recall'][c]:>10.3f}{f['mspd_recall'][c]:>10.3f}" if bop else "")
+        )
     if bop:
         print("MSSD / MSPD: BOP 2019 average recall 0-1 (thresholds 0.05-0.5 x diameter, 5-50 px x width / 640)")
     else:
@@ -394,19 +449,28 @@ def print_calibration(c: dict) -> None:
     for key in ("weights", "network_weights"):
         if key in c:
             r = c[key]
-            print(f"  {key:<16} log loss {r['log_loss']:.3f}, ECE {r['ece']:.3f}, top = best {100 * r['top_is_best']:.1f} %, mean top weight {r['mean_top_weight']:.2f}")
+            print(
+                f"  {key:<16} log loss {r['log_loss']:.3f}, ECE {r['ece']:.3f}, top = best {100 * r['top_is_best']:.1f} %, mean top weight {r['mean_top_weight']:.2f}"
+            )
     t = c["top_weight_auc"]
-    print(f"  top-weight hypothesis: ADD AUC {t['add']['All']:.1f}, ADD-S {t['adds']['All']:.1f}, ADD(-S) {t['add_s']['All']:.1f} "
-          f"(best of N: {t['best_of_n_add']['All']:.1f} / {t['best_of_n_adds']['All']:.1f} / {t['best_of_n_add_s']['All']:.1f})")
+    print(
+        f"  top-weight hypothesis: ADD AUC {t['add']['All']:.1f}, ADD-S {t['adds']['All']:.1f}, ADD(-S) {t['add_s']['All']:.1f} "
+        f"(best of N: {t['best_of_n_add']['All']:.1f} / {t['best_of_n_adds']['All']:.1f} / {t['best_of_n_add_s']['All']:.1f})"
+    )
     for name, r in c["coverage"].items():
-        print(f"  {name} covariance: best hypothesis within 1 sigma per axis {100 * r['within_1sigma']:.1f} %, inside chi2(6) 95 % {100 * r['inside_chi2_95']:.1f} %")
+        print(
+            f"  {name} covariance: best hypothesis within 1 sigma per axis {100 * r['within_1sigma']:.1f} %, inside chi2(6) 95 % {100 * r['inside_chi2_95']:.1f} %"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m workbench.evaluate", description=__doc__.split("\n")[0])
     p.add_argument("run", type=Path, help="a finished run folder (recordings/NAME); one whose run is still going is refused")
     p.add_argument("--threshold", type=float, help="AUC threshold in metres (default: 0.1 m x the run's object scale: 0.5 m on the built-in scene)")
-    p.add_argument("--dataset", help="MSSD / MSPD: the run's dataset, 'synthetic' or a YCB-Video or BOP root (default: summary.json's, where it is the built-in scene)")
+    p.add_argument(
+        "--dataset",
+        help="MSSD / MSPD: the run's dataset, 'synthetic' or a YCB-Video or BOP root (default: summary.json's, where it is the built-in scene)",
+    )
     p.add_argument("--models", type=Path, help="MSSD / MSPD: the models the built-in scene ran with (process --models)")
     p.add_argument("--trajectory", type=Path, help="MSSD / MSPD: the ground-truth trajectory a YCB-Video run used (process --trajectory)")
     a = p.parse_args(argv)

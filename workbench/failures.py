@@ -82,21 +82,30 @@ def find_failures(folder: Path, backend: str = "max-mixture", adds_ok_m: float |
 
 def _failures(folder: Path, backend: str, adds_ok_m: float) -> Failures:
     view = backend_view(folder, backend)
-    act = (view.group_by("frame", "object")
-               .agg(pl.col("hypothesis").filter(pl.col("active_online")).first().alias("online"),
-                    pl.col("hypothesis").filter(pl.col("active_final")).first().alias("final"))
-               .sort("frame", "object"))  # fmt: skip
+    act = (
+        view.group_by("frame", "object")
+        .agg(
+            pl.col("hypothesis").filter(pl.col("active_online")).first().alias("online"),
+            pl.col("hypothesis").filter(pl.col("active_final")).first().alias("final"),
+        )
+        .sort("frame", "object")
+    )
     switched = act.filter(pl.col("online").is_not_null() & pl.col("final").is_not_null() & (pl.col("online") != pl.col("final")))
     best = view.group_by("frame", "object").agg(pl.col("adds_m").min().alias("best_adds_m"), pl.col("add_s_m").min().alias("best_add_s_m"))
     missed = best.filter(pl.col("best_adds_m") > adds_ok_m).sort("frame", "object")
     chosen = view.filter(pl.col("active_final")).select("frame", "object", "hypothesis", pl.col("add_s_m").alias("chosen_add_s_m"))
-    far = (chosen.join(best.select("frame", "object", "best_add_s_m"), on=["frame", "object"])
-                 .with_columns((pl.col("chosen_add_s_m") - pl.col("best_add_s_m")).alias("excess_m"))
-                 .filter(pl.col("excess_m") > adds_ok_m)
-                 .sort("excess_m", descending=True))  # fmt: skip
+    far = (
+        chosen.join(best.select("frame", "object", "best_add_s_m"), on=["frame", "object"])
+        .with_columns((pl.col("chosen_add_s_m") - pl.col("best_add_s_m")).alias("excess_m"))
+        .filter(pl.col("excess_m") > adds_ok_m)
+        .sort("excess_m", descending=True)
+    )
     null = null_choices(folder, backend).select("frame", "object", "active_online", "active_final").sort("frame", "object")
-    off_map = (view.filter(pl.col("active_final") & (pl.col("mahalanobis") > MAHALANOBIS_OK))
-                   .select("frame", "object", "hypothesis", "mahalanobis").sort("mahalanobis", descending=True))  # fmt: skip
+    off_map = (
+        view.filter(pl.col("active_final") & (pl.col("mahalanobis") > MAHALANOBIS_OK))
+        .select("frame", "object", "hypothesis", "mahalanobis")
+        .sort("mahalanobis", descending=True)
+    )
     absent = {}
     if view.height and view["adds_m"].null_count() == view.height:  # no hypothesis has an error: no truth
         why = "the run has no ground-truth object poses (hypotheses.parquet's adds_m is null)"
@@ -113,7 +122,9 @@ def open_in_viewer(folder: Path, frame: int, url: str | None = None):
     runlock.refuse_if_running(folder, "failures --open")  # a recording is readable once its writer has closed it
     rrd = RunFolder(folder).recording
     if not rrd.is_file():
-        raise RunFolderError(f"{rrd}: no recording in this run folder (was it run with --no-record, or --save elsewhere?): open that file with rerun instead")
+        raise RunFolderError(
+            f"{rrd}: no recording in this run folder (was it run with --no-record, or --save elsewhere?): open that file with rerun instead"
+        )
     return open_recording(rrd, frame, url)
 
 
@@ -140,11 +151,20 @@ def report(f: Failures, folder: Path, limit: int = 20) -> str:
     sections = (
         ("switched", f.switched, "observations whose active branch changed between their own frame and the end", ("online", "final")),
         ("missed", f.missed, f"observations with no hypothesis within {f.adds_ok_m:g} m ADD-S (the front end failed)", ("best_adds_m",)),
-        ("far", f.far, f"observations where {f.backend} kept a branch more than {f.adds_ok_m:g} m ADD(-S) worse than the best", ("hypothesis", "excess_m")),
+        (
+            "far",
+            f.far,
+            f"observations where {f.backend} kept a branch more than {f.adds_ok_m:g} m ADD(-S) worse than the best",
+            ("hypothesis", "excess_m"),
+        ),
         ("null", f.null, "observations where the null component won", ("active_online", "active_final")),
-        ("off_map", f.off_map, f"observations whose kept branch is more than {MAHALANOBIS_OK:g} (Mahalanobis) from {f.backend}'s final estimate",
-         ("hypothesis", "mahalanobis")),
-    )  # fmt: skip
+        (
+            "off_map",
+            f.off_map,
+            f"observations whose kept branch is more than {MAHALANOBIS_OK:g} (Mahalanobis) from {f.backend}'s final estimate",
+            ("hypothesis", "mahalanobis"),
+        ),
+    )
     for name, df, what, cols in sections:
         if name in f.absent:
             lines.append(f"\n{name}: absent: {f.absent[name]}")
@@ -181,8 +201,11 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # the viewer could not start or be reached (no display, wrong --url)
         if a.open is None:
             raise
-        print(f"error: could not show frame {a.open} in a Rerun viewer ({type(exc).__name__}: {exc}); open it by hand: rerun {RunFolder(a.run).recording}, "
-              f"then set the 'frame' timeline to {a.open}", file=sys.stderr)  # fmt: skip
+        print(
+            f"error: could not show frame {a.open} in a Rerun viewer ({type(exc).__name__}: {exc}); open it by hand: rerun {RunFolder(a.run).recording}, "
+            f"then set the 'frame' timeline to {a.open}",
+            file=sys.stderr,
+        )
         return 2
     return 0
 

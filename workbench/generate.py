@@ -129,13 +129,16 @@ def generate_videos(root: Path, seeds: list[int], frames: int) -> list[str]:
     return videos
 
 
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m workbench.generate", description=__doc__.split("\n")[0])
     p.add_argument("scene", choices=["synthetic"])
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--format", choices=["ycbv", "bop", "tum", "mcap", "rosbag1"], default="ycbv",
-                   help="YCB-Video's layout (default), a BOP dataset, a TUM RGB-D sequence, or a robot recording (workbench.datasets.bag_writer)")
+    p.add_argument(
+        "--format",
+        choices=["ycbv", "bop", "tum", "mcap", "rosbag1"],
+        default="ycbv",
+        help="YCB-Video's layout (default), a BOP dataset, a TUM RGB-D sequence, or a robot recording (workbench.datasets.bag_writer)",
+    )
     p.add_argument("--frames", type=int, default=SyntheticConfig.frames)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--models", type=Path, help="real YCB-Video models instead of the built-in shapes")
@@ -160,14 +163,17 @@ def write_format(fmt: str, config: SyntheticConfig, out: Path) -> str:
         return f"wrote {out} (read it with: {generate_bag(config, out, fmt)[1]})"
     if fmt == "tum":
         tum = generate_tum(config, out)
-        return (f"wrote {out}: {tum.frames} frames; {tum.depth_beyond:.1%} of the depth readings lie beyond the 13.1 m a TUM depth PNG holds: written as 0, no reading\n"
-                f"read it with: python -m workbench.process {out} --intrinsics {tum.intrinsics} --models {tum.models} --boxes {tum.boxes} --odometry {tum.odometry}")  # fmt: skip
+        return (
+            f"wrote {out}: {tum.frames} frames; {tum.depth_beyond:.1%} of the depth readings lie beyond the 13.1 m a TUM depth PNG holds: written as 0, no reading\n"
+            f"read it with: python -m workbench.process {out} --intrinsics {tum.intrinsics} --models {tum.models} --boxes {tum.boxes} --odometry {tum.odometry}"
+        )
     if fmt == "bop":
         generate_bop(config, out)
         odometry = out / "trajectories" / "odometry" / f"{BOP_SCENE:06d}.txt"
         return f"wrote {out} (read it with: python -m workbench.process {out} --scene {BOP_SCENE} --odometry {odometry})"
     generate(config, out)
     return f"wrote {out} (read it with: python -m workbench.process {out} --video {VIDEO})"
+
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -94,8 +94,10 @@ def finished_run(folder: Path, tool: str, tables: Iterable[str]) -> RunFolder:
     for name in tables:
         f = getattr(run, name)
         if not f.is_file():
-            raise RunFolderError(f"{folder}: not a finished run folder ({f.name} is missing); give {tool} a folder written by {WRITTEN_BY} "
-                                 "that ran to its end, with tables")  # fmt: skip
+            raise RunFolderError(
+                f"{folder}: not a finished run folder ({f.name} is missing); give {tool} a folder written by {WRITTEN_BY} "
+                "that ran to its end, with tables"
+            )
     return run
 
 

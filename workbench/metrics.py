@@ -62,8 +62,6 @@ def auc(errors: np.ndarray, max_threshold: float = 0.1) -> float:
     return float(100.0 * np.sum(max_threshold - e) / (n * max_threshold))
 
 
-
-
 def trajectory_metrics(stamps: np.ndarray, est: np.ndarray, gt: np.ndarray, align: bool = False) -> dict[str, float]:
     """APE (translation RMSE, rotation mean) and RPE (translation RMSE, 1 frame) with evo.
 
@@ -94,11 +92,7 @@ def trajectory_metrics(stamps: np.ndarray, est: np.ndarray, gt: np.ndarray, alig
 
 def landmark_errors(est: dict[str, np.ndarray], gt: dict[str, np.ndarray]) -> dict[str, tuple[float, float]]:
     """Per landmark: (translation error m, chordal distance ||R_est - R_gt||_F)."""
-    return {
-        n: (float(np.linalg.norm(T[:3, 3] - gt[n][:3, 3])), chordal_distance(T[:3, :3], gt[n][:3, :3]))
-        for n, T in est.items()
-        if n in gt
-    }
+    return {n: (float(np.linalg.norm(T[:3, 3] - gt[n][:3, 3])), chordal_distance(T[:3, :3], gt[n][:3, :3])) for n, T in est.items() if n in gt}
 
 
 def symmetric_landmark_error(T_est: np.ndarray, T_gt: np.ndarray, symmetry) -> float:
@@ -140,7 +134,9 @@ def running_average(x: np.ndarray) -> np.ndarray:
         return np.where(seen > 0, np.nancumsum(np.where(np.isfinite(x), x, np.nan)) / np.maximum(seen, 1), np.nan)
 
 
-def frame_errors(camera: np.ndarray, landmarks: dict[str, np.ndarray], gt_camera: np.ndarray | None, gt_landmarks: dict[str, np.ndarray]) -> FrameErrors:
+def frame_errors(
+    camera: np.ndarray, landmarks: dict[str, np.ndarray], gt_camera: np.ndarray | None, gt_landmarks: dict[str, np.ndarray]
+) -> FrameErrors:
     """One back end's errors at one frame: the only place they are computed (the recording, the
     frames table and the plots read them)."""
     out = FrameErrors()

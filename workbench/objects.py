@@ -19,11 +19,28 @@ from workbench.records import ObjectModel, Symmetry
 # YCB-Video's 21 classes in its own order (classes.txt of the YCB_Video_toolbox); BOP's ycbv numbers
 # its objects obj_000001 ... obj_000021 in this order.
 YCBV_CLASSES = (
-    "002_master_chef_can", "003_cracker_box", "004_sugar_box", "005_tomato_soup_can", "006_mustard_bottle", "007_tuna_fish_can",
-    "008_pudding_box", "009_gelatin_box", "010_potted_meat_can", "011_banana", "019_pitcher_base", "021_bleach_cleanser", "024_bowl",
-    "025_mug", "035_power_drill", "036_wood_block", "037_scissors", "040_large_marker", "051_large_clamp", "052_extra_large_clamp",
+    "002_master_chef_can",
+    "003_cracker_box",
+    "004_sugar_box",
+    "005_tomato_soup_can",
+    "006_mustard_bottle",
+    "007_tuna_fish_can",
+    "008_pudding_box",
+    "009_gelatin_box",
+    "010_potted_meat_can",
+    "011_banana",
+    "019_pitcher_base",
+    "021_bleach_cleanser",
+    "024_bowl",
+    "025_mug",
+    "035_power_drill",
+    "036_wood_block",
+    "037_scissors",
+    "040_large_marker",
+    "051_large_clamp",
+    "052_extra_large_clamp",
     "061_foam_brick",
-)  # fmt: skip
+)
 
 # The PoseCNN protocol's ADD-S set for YCB-Video (the BOP list also counts the can, mug and marker).
 POSECNN_SYMMETRIC = ("024_bowl", "036_wood_block", "051_large_clamp", "052_extra_large_clamp", "061_foam_brick")
@@ -209,7 +226,9 @@ def load_mesh_file(path: Path) -> trimesh.Trimesh:
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.vertices) == 0:
         raise ModelError(f"{path}: no mesh in the file")
     if not np.all(np.isfinite(loaded.vertices)) or np.abs(loaded.vertices).max() > 1e3:
-        raise ModelError(f"{path}: vertices must be finite coordinates in metres (a model in millimetres? BOP models are read by workbench.datasets.bop.dataset)")
+        raise ModelError(
+            f"{path}: vertices must be finite coordinates in metres (a model in millimetres? BOP models are read by workbench.datasets.bop.dataset)"
+        )
     return loaded
 
 
@@ -241,7 +260,9 @@ def load_model_folder(folder: Path, name: str | None = None, load_mesh: bool = T
         except Exception as exc:
             raise ModelError(f"{pts_file}: cannot read model points ({str(exc)[:120]})") from None
         if pts.shape[0] == 0 or pts.shape[1] < 3 or not np.all(np.isfinite(pts[:, :3])) or np.abs(pts[:, :3]).max() > 1e3:
-            raise ModelError(f"{pts_file}: model points must be rows of 3 finite coordinates in metres (empty, NaN, too few columns or absurd values)")
+            raise ModelError(
+                f"{pts_file}: model points must be rows of 3 finite coordinates in metres (empty, NaN, too few columns or absurd values)"
+            )
         pts = pts[:, :3]
     else:
         pts = model_points(mesh)

@@ -159,14 +159,18 @@ class RgbdOdometry:
         if not (np.all(np.isfinite(T_cur_prev)) and np.all(np.isfinite(info))):
             return RelativeMotion(None, None, failure="open3d returned non-finite values")
         if n < p.min_correspondences * K.width * K.height:
-            return RelativeMotion(None, None, n, f"{n} correspondences at the result ({n / (K.width * K.height):.1%} of pixels, need {p.min_correspondences:.0%})")
+            return RelativeMotion(
+                None, None, n, f"{n} correspondences at the result ({n / (K.width * K.height):.1%} of pixels, need {p.min_correspondences:.0%})"
+            )
         # Open3D keeps composing onto the guess; a rotation a hair off SO(3) in the guess grows ~4x
         # per step when each result seeds the next, so it is projected back.
         T = inv(make_pose(project_to_so3(T_cur_prev[:3, :3]), T_cur_prev[:3, 3]))
         angle = float(np.arccos(np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
         dist = float(np.linalg.norm(T[:3, 3]))
         if dist > p.max_translation or angle > p.max_rotation:
-            return RelativeMotion(None, None, n, f"implausible step of {dist:.3f} m, {angle:.3f} rad (limits {p.max_translation} m, {p.max_rotation} rad)")
+            return RelativeMotion(
+                None, None, n, f"implausible step of {dist:.3f} m, {angle:.3f} rad (limits {p.max_translation} m, {p.max_rotation} rad)"
+            )
         cov = p.point_sigma**2 * np.linalg.inv(info)
         return RelativeMotion(T, 0.5 * (cov + cov.T), n)
 
@@ -280,8 +284,13 @@ class RgbdOdometryDataset:
             frame.odometry_pose, frame.odometry_covariance = pose, cov
             yield frame
         if self.steps and self.failed_steps > 0.2 * self.steps:
-            log.warning("%s: RGB-D odometry failed on %d of %d steps (each kept the last motion, with a wide covariance); first: %s",
-                        self.name, self.failed_steps, self.steps, self.failures[0].reason)
+            log.warning(
+                "%s: RGB-D odometry failed on %d of %d steps (each kept the last motion, with a wide covariance); first: %s",
+                self.name,
+                self.failed_steps,
+                self.steps,
+                self.failures[0].reason,
+            )
 
 
 def with_rgbd_odometry(dataset: Dataset, params: RgbdOdometryParams | None = None) -> RgbdOdometryDataset:

@@ -38,7 +38,9 @@ def check_output_folder(out: Path, name: str) -> Path:
         raise OutputError(f"--out: cannot write to {folder} ({exc.strerror or exc}): choose a writable folder") from None
     left = space_left(folder, [])
     if left < MIN_START_BYTES:
-        raise OutputError(f"--out: only {left / 1e6:.1f} MB can be written under {folder} (disk space or `ulimit -f`); at least {MIN_START_BYTES / 1e6:.0f} MB are needed")
+        raise OutputError(
+            f"--out: only {left / 1e6:.1f} MB can be written under {folder} (disk space or `ulimit -f`); at least {MIN_START_BYTES / 1e6:.0f} MB are needed"
+        )
     return folder
 
 

@@ -72,6 +72,7 @@ from workbench.tables import RunTables, write_part, write_tables
 
 log = logging.getLogger("workbench")
 
+
 @dataclass
 class RunResult:
     folder: Path | None  # None: a run without outputs (OutputSpec.none())
@@ -116,8 +117,10 @@ def make_frontend(dataset: Dataset, spec: RunSpec) -> Frontend:
         return spec.frontend
     fe = FRONTENDS.get(spec.frontend)
     if fe.needs_truth and not dataset.has_object_truth and dataset.models:  # a sequence without objects needs no hypotheses
-        raise SpecError(f"--frontend {spec.frontend}: it builds hypotheses from the ground-truth object poses, and {dataset.name} has none: "
-                        "run a network (--weights CKPT, trained with python -m workbench.train MODELS) or give hypotheses (--hypotheses FILE)")  # fmt: skip
+        raise SpecError(
+            f"--frontend {spec.frontend}: it builds hypotheses from the ground-truth object poses, and {dataset.name} has none: "
+            "run a network (--weights CKPT, trained with python -m workbench.train MODELS) or give hypotheses (--hypotheses FILE)"
+        )
     return fe.make(dataset, frontend_options(spec), spec.seed)
 
 
@@ -208,7 +211,9 @@ def make_backends(dataset: Dataset, spec: RunSpec, folder: Path, names: tuple[st
     """Each of the back ends `names` with its own parameters; none where the dataset has no odometry."""
     if not dataset.has_odometry:
         if names:
-            log.warning("no odometry for %s: the back ends need --odometry FILE (or RGB-D frames for RGB-D odometry); recording the frames only", dataset.name)
+            log.warning(
+                "no odometry for %s: the back ends need --odometry FILE (or RGB-D frames for RGB-D odometry); recording the frames only", dataset.name
+            )
         return {}
     out = {}
     sigmas = odometry_sigmas(dataset, spec)
@@ -217,7 +222,9 @@ def make_backends(dataset: Dataset, spec: RunSpec, folder: Path, names: tuple[st
         hybrid = own if isinstance(own, HybridParams) else HybridParams()
         null = NullHypothesis() if isinstance(own, (MaxMixtureParams, HybridParams)) and own.null_hypothesis else None
         out[name] = make_backend(name, dataset.models, sigmas, BackendParams(noise=spec.noise, isam2=spec.isam2, hybrid=hybrid), spec.seed, null, own)
-        out[name].archive = ObservationArchive(RunFolder(folder).archive(name), keep=spec.output.tables)  # fixed-lag: retired observations wait on disk
+        out[name].archive = ObservationArchive(
+            RunFolder(folder).archive(name), keep=spec.output.tables
+        )  # fixed-lag: retired observations wait on disk
     return out
 
 
@@ -238,7 +245,9 @@ def _recorder(dataset: Dataset, spec: RunSpec, folder: Path, backends: dict, loc
         trajectory_every=out.trajectory_every,
         absent=absent_series(dataset),
     )
-    recorder = rrd.Recorder(path, layout, out.connect_url, out.serve_bind if out.serve else None, in_process=out.record_in_process, hold=lock.inherit())
+    recorder = rrd.Recorder(
+        path, layout, out.connect_url, out.serve_bind if out.serve else None, in_process=out.record_in_process, hold=lock.inherit()
+    )
     lock.note(writer=recorder.writer_pid)  # a new run refused while it finishes says whom it waits for
     return recorder, path
 
@@ -264,14 +273,28 @@ def _start(dataset: Dataset, spec: RunSpec, say: Callable[[str], None], folder: 
         say(f"back end {n}: {why}")
     frontend = make_frontend(dataset, spec)
     backends = make_backends(dataset, spec, folder, names)
-    say(f"{dataset.name}: {len(dataset)} frames, front end: {frontend}{' + ICP' if spec.icp is not None else ''}, "
-        f"back ends: {', '.join(names)} -> {folder}")
+    say(
+        f"{dataset.name}: {len(dataset)} frames, front end: {frontend}{' + ICP' if spec.icp is not None else ''}, "
+        f"back ends: {', '.join(names)} -> {folder}"
+    )
     recorder, rec_path = _recorder(dataset, spec, folder, backends, lock)
     if recorder is not None:
         recorder.log_text(f"{dataset.name}: front end {frontend}, back ends {', '.join(backends) or 'none'}")
     bop = BopResultsStream(RunFolder(folder).bop_results)
-    return RunState(dataset, spec, folder, frontend, backends, recorder, rec_path, RunTables(dataset.models, dataset.intrinsics), bop, bop_obj_ids(dataset),
-                    errors={b: [] for b in backends}, left_out=left_out)  # fmt: skip
+    return RunState(
+        dataset,
+        spec,
+        folder,
+        frontend,
+        backends,
+        recorder,
+        rec_path,
+        RunTables(dataset.models, dataset.intrinsics),
+        bop,
+        bop_obj_ids(dataset),
+        errors={b: [] for b in backends},
+        left_out=left_out,
+    )
 
 
 def process_frame(state: RunState, frame: Frame) -> FrameResult:
@@ -389,7 +412,9 @@ def _run(dataset: Dataset, spec: RunSpec, say: Callable[[str], None], folder: Pa
                 with state.stages("tables"):
                     if config.tables:  # ADD-S of every hypothesis: costly
                         part = write_part(state.folder, item.index, *state.tables.add(res))
-                    state.bop.add(bop_result_rows(dataset.scene_id, item.image_id, [h for h in res.hypotheses if h.object in state.bop_ids], state.bop_ids))
+                    state.bop.add(
+                        bop_result_rows(dataset.scene_id, item.image_id, [h for h in res.hypotheses if h.object in state.bop_ids], state.bop_ids)
+                    )
             except OSError as exc:
                 if not is_disk_full(exc):
                     raise OutputError(f"writing the outputs of frame {item.index} under {state.folder} failed ({exc.strerror or exc})") from None
@@ -420,8 +445,10 @@ def _finish(state: RunState) -> RunResult:
     except OSError as exc:
         if rec is not None:
             rec.close()
-        raise OutputError(f"writing the final outputs under {state.folder} failed ({exc.strerror or exc}); the recording and the per-frame "
-                          f"table parts of the {len(state.frames_done)} finished frames are kept") from None
+        raise OutputError(
+            f"writing the final outputs under {state.folder} failed ({exc.strerror or exc}); the recording and the per-frame "
+            f"table parts of the {len(state.frames_done)} finished frames are kept"
+        ) from None
     except BaseException:  # anything else: the writer process still closes the recording, so the run can exit
         if rec is not None:
             rec.close()
@@ -435,8 +462,9 @@ def _finish(state: RunState) -> RunResult:
             RunFolder(state.folder).summary.write_text(json.dumps(summary, indent=2))
         elif state.stopped is None and rrd.optimize_recording(state.recording_path) is None:
             log.warning("could not optimise %s (kept as written, larger)", state.recording_path)
-    return RunResult(state.folder, summary, state.backends, state.frames_done, state.skipped, state.interrupted, state.stopped, incomplete,
-                     state.recording_path)
+    return RunResult(
+        state.folder, summary, state.backends, state.frames_done, state.skipped, state.interrupted, state.stopped, incomplete, state.recording_path
+    )
 
 
 FAR_DIAMETERS = 1000.0  # a hypothesis this many object diameters away is not an estimate of a visible object
@@ -486,9 +514,11 @@ LANDMARK_METRICS = ("landmark_translation_mean_m", "landmark_chordal_mean", "lan
 HYPOTHESIS_ERRORS = "hypothesis errors"  # summary.json ground_truth.absent key of the tables' truth columns
 
 
-ALIGNED = ("the first frame has no ground-truth camera pose, so the estimates (which start from it) share no frame with the truth: "
-           "APE and RPE are scored after an SE(3) alignment (Umeyama, evo) on the frames that have one; the per-frame errors "
-           "(frames.parquet, the recording) and the landmark errors are absent")  # fmt: skip
+ALIGNED = (
+    "the first frame has no ground-truth camera pose, so the estimates (which start from it) share no frame with the truth: "
+    "APE and RPE are scored after an SE(3) alignment (Umeyama, evo) on the frames that have one; the per-frame errors "
+    "(frames.parquet, the recording) and the landmark errors are absent"
+)
 UNANCHORED = "the first frame has no ground-truth camera pose: the map shares no frame with the truth"
 
 
@@ -497,7 +527,12 @@ def camera_truth(state: RunState) -> tuple[np.ndarray, str | None]:
     have = np.array([T is not None for T in state.gt_poses], dtype=bool)
     name = state.dataset.name
     if not have.any():
-        return have, f"{name} has no ground-truth camera poses" if not state.dataset.has_camera_truth else f"no frame of {name} had a ground-truth camera pose"
+        return (
+            have,
+            f"{name} has no ground-truth camera poses"
+            if not state.dataset.has_camera_truth
+            else f"no frame of {name} had a ground-truth camera pose",
+        )
     if have.sum() < 2 + (not have[0]):  # an alignment needs three
         return have, "too few frames have a ground-truth camera pose"
     return have, None
@@ -511,14 +546,23 @@ def truth_summary(state: RunState, have: np.ndarray, why_camera: str | None) -> 
     if ds.gt_landmarks and not state.anchored:
         absent |= dict.fromkeys(LANDMARK_METRICS, UNANCHORED)
     if not ds.gt_landmarks:
-        why = (f"{ds.name} has no ground-truth object poses" if not ds.has_object_truth or not state.object_truth_frames
-               else f"{ds.name} has no ground-truth camera poses to put its true object poses in the world")  # fmt: skip
+        why = (
+            f"{ds.name} has no ground-truth object poses"
+            if not ds.has_object_truth or not state.object_truth_frames
+            else f"{ds.name} has no ground-truth camera poses to put its true object poses in the world"
+        )
         absent |= dict.fromkeys(LANDMARK_METRICS, why)
     if not state.object_truth_frames:
-        absent[HYPOTHESIS_ERRORS] = (f"{ds.name} has no ground-truth object poses (hypotheses.parquet's add_m, adds_m, add_s_m, rotation_error_deg "
-                                     "are null; annotations.parquet is empty)")  # fmt: skip
-    return {"camera_frames": int(have.sum()), "object_frames": state.object_truth_frames, "aligned": ALIGNED if aligned else None,
-            "absent": absent | {f"back end {n}": why for n, why in state.left_out.items()}}  # fmt: skip
+        absent[HYPOTHESIS_ERRORS] = (
+            f"{ds.name} has no ground-truth object poses (hypotheses.parquet's add_m, adds_m, add_s_m, rotation_error_deg "
+            "are null; annotations.parquet is empty)"
+        )
+    return {
+        "camera_frames": int(have.sum()),
+        "object_frames": state.object_truth_frames,
+        "aligned": ALIGNED if aligned else None,
+        "absent": absent | {f"back end {n}": why for n, why in state.left_out.items()},
+    }
 
 
 def _summary(state: RunState) -> dict:
@@ -533,8 +577,11 @@ def _summary(state: RunState) -> dict:
         "object_scale": float(ds.object_scale),
         "frontend": fe.name,
         "icp": spec.icp is not None,
-        "smoother": {"kind": spec.isam2.smoother, "lag_seconds": spec.isam2.lag if spec.isam2.smoother == "fixed-lag" else None,
-                     "keyframe_every": spec.isam2.keyframe_every},
+        "smoother": {
+            "kind": spec.isam2.smoother,
+            "lag_seconds": spec.isam2.lag if spec.isam2.smoother == "fixed-lag" else None,
+            "keyframe_every": spec.isam2.keyframe_every,
+        },
         "weights": str(fe_options.weights) if isinstance(fe_options, MhpeOptions) and fe_options.weights is not None else None,
         "frontend_model": (described := fe.describe()),
         # what a front end read from a file and dropped (its describe()'s "counts"): the one thing the summary reads of a front end beyond the protocol
@@ -595,10 +642,14 @@ def _plots(state: RunState, why_camera: str | None) -> None:
     run.plots.mkdir(exist_ok=True)
     frames = np.array(state.frames_done)
     nan = lambda v: np.nan if v is None else v  # noqa: E731
-    run_err = {n: (running_average([nan(e.camera_rotation_deg) for e in es]), running_average([nan(e.camera_translation_m) for e in es]))
-               for n, es in state.errors.items()}  # fmt: skip
+    run_err = {
+        n: (running_average([nan(e.camera_rotation_deg) for e in es]), running_average([nan(e.camera_translation_m) for e in es]))
+        for n, es in state.errors.items()
+    }
     lm_err = {n: np.array([nan(e.landmark_m) for e in es]) for n, es in state.errors.items()}
-    truth = why_camera is None and state.anchored  # the plots of what there is truth for (summary.json ground_truth says why the others are not drawn)
+    truth = (
+        why_camera is None and state.anchored
+    )  # the plots of what there is truth for (summary.json ground_truth says why the others are not drawn)
     if truth:
         plots.running_errors(run.plots / "camera_error_running_mean.png", frames, run_err)
     if state.dataset.gt_landmarks and state.anchored:

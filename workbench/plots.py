@@ -47,7 +47,9 @@ def landmark_errors(path: Path, frames: np.ndarray, series: dict[str, np.ndarray
     _save(fig, path)
 
 
-def top_view(path: Path, trajectories: dict[str, np.ndarray], objects_gt: dict[str, np.ndarray], objects_est: dict[str, dict[str, np.ndarray]]) -> None:
+def top_view(
+    path: Path, trajectories: dict[str, np.ndarray], objects_gt: dict[str, np.ndarray], objects_est: dict[str, dict[str, np.ndarray]]
+) -> None:
     """trajectories: name -> (N, 3) positions (include 'ground_truth'); objects: name -> T_wo."""
     gt = trajectories.get("ground_truth", next(iter(trajectories.values())))
     # The two axes along which the ground-truth path spreads most form the "top" view.

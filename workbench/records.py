@@ -115,7 +115,9 @@ class Frame:
     gt_camera_pose: np.ndarray | None = None  # T_wc
     gt_object_poses: dict[str, np.ndarray] = field(default_factory=dict)  # name -> T_co
     odometry_pose: np.ndarray | None = None  # camera pose in the odometry's own frame
-    odometry_covariance: np.ndarray | None = None  # 6x6 covariance (rotation, translation) of the motion from the previous frame; None: the dataset's fixed noise
+    odometry_covariance: np.ndarray | None = (
+        None  # 6x6 covariance (rotation, translation) of the motion from the previous frame; None: the dataset's fixed noise
+    )
     source: str = ""  # file or frame id, for messages
     warnings: list[str] = field(default_factory=list)  # problems the reader worked around
     intrinsics: CameraIntrinsics | None = None  # this frame's camera (BOP: per image); None = the dataset's
@@ -177,8 +179,10 @@ class PoseHypotheses:
 
     def subset(self, keep: np.ndarray) -> "PoseHypotheses":
         """The hypotheses where `keep` (bool (N,) or indices), with everything known of them."""
-        pick = (lambda a: None if a is None else np.asarray(a)[keep])  # noqa: E731
-        return PoseHypotheses(self.object, self.poses[keep], pick(self.weights), pick(self.covariances), pick(self.network_weights), pick(self.depth_scores))
+        pick = lambda a: None if a is None else np.asarray(a)[keep]  # noqa: E731
+        return PoseHypotheses(
+            self.object, self.poses[keep], pick(self.weights), pick(self.covariances), pick(self.network_weights), pick(self.depth_scores)
+        )
 
     def weights_or_equal(self) -> np.ndarray:
         return np.full(self.n, 1.0 / self.n) if self.weights is None else self.weights

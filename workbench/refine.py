@@ -101,8 +101,9 @@ def adjoint(T: np.ndarray) -> np.ndarray:
     return A
 
 
-def registration_covariance(info: np.ndarray, M: np.ndarray, refined: np.ndarray, rmse: float, max_distance: float,
-                            prior: np.ndarray | None = None) -> np.ndarray:
+def registration_covariance(
+    info: np.ndarray, M: np.ndarray, refined: np.ndarray, rmse: float, max_distance: float, prior: np.ndarray | None = None
+) -> np.ndarray:
     """The refined pose's covariance (gtsam's local coordinates at `refined`) from the registration's
     information matrix (open3d: rotation then translation, of the scene's correction M in the camera
     frame, one unit per point and axis), scaled by the inliers' squared RMSE as the point noise.

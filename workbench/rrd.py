@@ -64,10 +64,16 @@ def blueprint(backends: tuple[str, ...] = (), focus: str | None = None, objects:
     if objects:
         c = np.mean(objects, axis=0)
         d = max(2.5 * float(np.max(np.linalg.norm(np.asarray(objects) - c, axis=1))), 1.0)
-        eye = rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=(c + np.array([d, -d, 0.8 * d])).tolist(), look_target=c.tolist(), eye_up=[0.0, 0.0, 1.0])
+        eye = rrb.EyeControls3D(
+            kind=rrb.Eye3DKind.Orbital, position=(c + np.array([d, -d, 0.8 * d])).tolist(), look_target=c.tolist(), eye_up=[0.0, 0.0, 1.0]
+        )
     absent = absent or {}
-    plots = [rrb.TextDocumentView(name=f"{series.title}: no ground truth", origin=E.errors(series.key)) if series.key in absent
-             else rrb.TimeSeriesView(name=series.title, origin=E.errors(series.key)) for series in ERROR_SERIES]  # fmt: skip
+    plots = [
+        rrb.TextDocumentView(name=f"{series.title}: no ground truth", origin=E.errors(series.key))
+        if series.key in absent
+        else rrb.TimeSeriesView(name=series.title, origin=E.errors(series.key))
+        for series in ERROR_SERIES
+    ]
     right = [rrb.Spatial2DView(name="Image + hypotheses", origin=E.IMAGE), *plots]
     if focus is not None:
         right.append(rrb.TimeSeriesView(name=f"Active branch per object ({focus})", origin=E.active(focus)))
@@ -112,9 +118,15 @@ class Layout:
 
 
 def layout_models(models: dict[str, ObjectModel], points_3d: int = 100, points_2d: int = 40) -> dict[str, ModelLayout]:
-    return {n: ModelLayout(points=m.points[:: max(1, len(m.points) // points_3d)].astype(np.float32),
-                           points_2d=m.points[:: max(1, len(m.points) // points_2d)].astype(np.float64),
-                           color=tuple(int(c) for c in m.color), diameter=float(m.diameter)) for n, m in models.items()}  # fmt: skip
+    return {
+        n: ModelLayout(
+            points=m.points[:: max(1, len(m.points) // points_3d)].astype(np.float32),
+            points_2d=m.points[:: max(1, len(m.points) // points_2d)].astype(np.float64),
+            color=tuple(int(c) for c in m.color),
+            diameter=float(m.diameter),
+        )
+        for n, m in models.items()
+    }
 
 
 # -- messages from the run to the writer process (pickled through its pipe) -----------------------
@@ -230,13 +242,22 @@ class Recorder:
         f, step = res.frame, self.layout.depth_step
         gt = f.gt_camera_pose
         steps = {n: StepMessage(s.camera, s.landmarks, s.active, s.has_branches, tuple(s.switches), s.errors) for n, s in res.steps.items()}
-        self._send(FrameMessage(
-            frame=f.index, time=f.timestamp, intrinsics=f.intrinsics, gt_camera=gt, rgb=f.rgb,
-            depth=None if f.depth is None else np.ascontiguousarray(f.depth[::step, ::step]),
-            detections=tuple(f.detections),
-            gt_objects={n: gt @ T for n, T in f.gt_object_poses.items()} if gt is not None else {},
-            frontend=tuple(res.frontend), hypotheses=tuple(res.hypotheses), odometry_camera=res.odometry_camera, steps=steps,
-        ))  # fmt: skip
+        self._send(
+            FrameMessage(
+                frame=f.index,
+                time=f.timestamp,
+                intrinsics=f.intrinsics,
+                gt_camera=gt,
+                rgb=f.rgb,
+                depth=None if f.depth is None else np.ascontiguousarray(f.depth[::step, ::step]),
+                detections=tuple(f.detections),
+                gt_objects={n: gt @ T for n, T in f.gt_object_poses.items()} if gt is not None else {},
+                frontend=tuple(res.frontend),
+                hypotheses=tuple(res.hypotheses),
+                odometry_camera=res.odometry_camera,
+                steps=steps,
+            )
+        )
 
     def log_final(self, trajectories: dict[str, np.ndarray], landmarks: dict[str, dict[str, np.ndarray]]) -> None:
         """Each back end's final smoothed trajectory (positions) and landmarks."""
@@ -274,7 +295,9 @@ def check_serve_address(addr: str, port: int = SERVE_PORT) -> None:
             s.bind((addr, port))
         except OSError as exc:
             why = "is in use (another run or viewer serving?)" if exc.errno in (98, 48) else f"cannot be listened on ({exc.strerror})"
-            raise OutputError(f"--serve: port {port} on {addr} {why}: stop the other server, or run without --serve and open the recording afterwards") from None
+            raise OutputError(
+                f"--serve: port {port} on {addr} {why}: stop the other server, or run without --serve and open the recording afterwards"
+            ) from None
 
 
 def _open_stream(path: str, connect_url: str | None, serve: str | None):
@@ -369,7 +392,12 @@ class _Writer:
         for name in layout.models:  # the ground truth's colour, as its trajectory: estimates wear their back end's
             self._static_points(E.points(E.gt_object(name)), name, self._c(E.GROUND_TRUTH), self._model_radius(name))
         for key, why in layout.absent.items():
-            _emit(rec, E.errors(key), rr.TextDocument(f"No ground truth: {why}. The run's other outputs need none (summary.json ground_truth)."), static=True)
+            _emit(
+                rec,
+                E.errors(key),
+                rr.TextDocument(f"No ground truth: {why}. The run's other outputs need none (summary.json ground_truth)."),
+                static=True,
+            )
         for series in ERROR_SERIES:
             if series.key in layout.absent:
                 continue
@@ -482,10 +510,18 @@ class _Writer:
             return
         rr, s = self.rr, self.layout.depth_step
         # per frame where the camera changes (BOP: per image); never static, which would shadow later ones
-        _emit(self.rec, E.IMAGE, rr.Pinhole(image_from_camera=K.K, resolution=[K.width, K.height], camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.5))
+        _emit(
+            self.rec,
+            E.IMAGE,
+            rr.Pinhole(image_from_camera=K.K, resolution=[K.width, K.height], camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.5),
+        )
         Kd = K.K.copy()
         Kd[:2] /= s
-        _emit(self.rec, E.DEPTH, rr.Pinhole(image_from_camera=Kd, resolution=[K.width // s, K.height // s], camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.3))
+        _emit(
+            self.rec,
+            E.DEPTH,
+            rr.Pinhole(image_from_camera=Kd, resolution=[K.width // s, K.height // s], camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.3),
+        )
         self._K = K
 
     def _image(self, rgb: np.ndarray, quality: int = 80) -> None:
@@ -512,8 +548,17 @@ class _Writer:
             return
         models = self.layout.models
         colors = [models[d.object].color if d.object in models else (255, 255, 255) for d in detections]
-        _emit(self.rec, E.IMAGE_BOXES, rr.Boxes2D(array=np.array([d.box for d in detections], dtype=np.float32), array_format=rr.Box2DFormat.XYXY,
-                                                  labels=[d.object for d in detections], colors=colors, radii=rr.Radius.ui_points(1.5)))  # fmt: skip
+        _emit(
+            self.rec,
+            E.IMAGE_BOXES,
+            rr.Boxes2D(
+                array=np.array([d.box for d in detections], dtype=np.float32),
+                array_format=rr.Box2DFormat.XYXY,
+                labels=[d.object for d in detections],
+                colors=colors,
+                radii=rr.Radius.ui_points(1.5),
+            ),
+        )
 
     def _clear_missing(self, prefix: str, present: set[str]) -> None:
         """Clear the objects logged under prefix in the last frame but absent now."""
@@ -560,8 +605,13 @@ class _Writer:
         from workbench.geometry import matrix_to_quat
 
         q = matrix_to_quat(vecs)  # w, x, y, z
-        _emit(self.rec, entity, self.rr.Ellipsoids3D(half_sizes=[np.sqrt(np.clip(vals, 0, None))], quaternions=[[q[1], q[2], q[3], q[0]]],
-                                                     colors=[color], fill_mode="MajorWireframe"))
+        _emit(
+            self.rec,
+            entity,
+            self.rr.Ellipsoids3D(
+                half_sizes=[np.sqrt(np.clip(vals, 0, None))], quaternions=[[q[1], q[2], q[3], q[0]]], colors=[color], fill_mode="MajorWireframe"
+            ),
+        )
 
     def _hypotheses_2d(self, backend: str, hyps: tuple[PoseHypotheses, ...], K: CameraIntrinsics, status: dict) -> None:
         """Hypotheses projected onto the image; the active branch green, the others grey."""
@@ -581,7 +631,11 @@ class _Writer:
             uv = K.project(pc[front])
             col = np.where((branch == act)[:, None], np.array(ACTIVE, np.uint8), np.array(INACTIVE, np.uint8))
             present.add(obj)
-            _emit(self.rec, f"{prefix}/{obj}", self.rr.Points2D(uv.astype(np.float32), colors=col, class_ids=branch, radii=self.rr.Radius.ui_points(2.0)))
+            _emit(
+                self.rec,
+                f"{prefix}/{obj}",
+                self.rr.Points2D(uv.astype(np.float32), colors=col, class_ids=branch, radii=self.rr.Radius.ui_points(2.0)),
+            )
         self._clear_missing(prefix, present)
 
     def _active(self, backend: str, active: dict) -> None:
@@ -605,7 +659,9 @@ class _Writer:
 
     def _line(self, entity: str, positions: np.ndarray, color) -> None:
         if len(positions) >= 2:  # float32: the viewer rejects float64 line strips
-            _emit(self.rec, entity, self.rr.LineStrips3D([np.asarray(positions, dtype=np.float32)], colors=[color], radii=self.rr.Radius.ui_points(1.5)))
+            _emit(
+                self.rec, entity, self.rr.LineStrips3D([np.asarray(positions, dtype=np.float32)], colors=[color], radii=self.rr.Radius.ui_points(1.5))
+            )
 
 
 def optimize_recording(path: Path) -> tuple[int, int] | None:

@@ -152,8 +152,16 @@ def _open(path: Path) -> int:
         raise OutputError(f"cannot open the lock file {path} ({exc.strerror or exc}): the folder must be writable") from None
 
 
-def acquire(path: Path, command: str | None, in_use: Callable[[Holder], str], *, shared: bool = False, wait_s: float = 0.0,
-            wait_for_writer: bool = False, say: Callable[[str], None] | None = None) -> FolderLock:
+def acquire(
+    path: Path,
+    command: str | None,
+    in_use: Callable[[Holder], str],
+    *,
+    shared: bool = False,
+    wait_s: float = 0.0,
+    wait_for_writer: bool = False,
+    say: Callable[[str], None] | None = None,
+) -> FolderLock:
     """Lock the file `path` (created if missing), exclusive or shared, without blocking: retried
     for LOCK_GRACE_S, or `wait_s`, or (wait_for_writer) WRITER_WAIT_S while the holding run is
     gone and only its writer holds it; then FolderInUse(in_use(holder)). An exclusive lock this
@@ -177,8 +185,9 @@ def acquire(path: Path, command: str | None, in_use: Callable[[Holder], str], *,
             except BlockingIOError:
                 pass
             except OSError as exc:
-                raise OutputError(f"cannot lock {path} ({exc.strerror or exc}): the file system must support file locks (flock); "
-                                  "put the outputs on a local disk") from None
+                raise OutputError(
+                    f"cannot lock {path} ({exc.strerror or exc}): the file system must support file locks (flock); put the outputs on a local disk"
+                ) from None
             holder = Holder.read(path)
             limit = max(LOCK_GRACE_S, wait_s)
             if wait_for_writer and holder.ended():
@@ -229,8 +238,13 @@ def in_use_message(folder: Path, advice: str) -> Callable[[Holder], str]:
     return lambda h: f"{folder} is in use by {h.describe()}: {advice}"
 
 
-def hold_run(folder: Path, command: str | None = None, advice: str = "wait for it to finish, or choose another --name",
-             wait_for_writer: bool = True, say: Callable[[str], None] | None = None):
+def hold_run(
+    folder: Path,
+    command: str | None = None,
+    advice: str = "wait for it to finish, or choose another --name",
+    wait_for_writer: bool = True,
+    say: Callable[[str], None] | None = None,
+):
     """The run folder's lock (a context manager yielding the FolderLock); FolderInUse if another
     process holds it. By default waits for a killed run's recording writer (saying so on stderr)."""
     say = say or (lambda text: print(text, file=sys.stderr, flush=True))
@@ -245,7 +259,9 @@ def running(folder: Path) -> Holder | None:
     except FileNotFoundError:
         return None  # a run takes its lock before anything else: no run has started here
     except OSError as exc:
-        raise OutputError(f"cannot read the lock file {path} ({exc.strerror or exc}), so it is unknown whether a run is still writing {folder}") from None
+        raise OutputError(
+            f"cannot read the lock file {path} ({exc.strerror or exc}), so it is unknown whether a run is still writing {folder}"
+        ) from None
     try:
         fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
         return None
@@ -262,5 +278,8 @@ def refuse_if_running(folder: Path, tool: str) -> None:
     reading the folder before then would mix the finished run's files with the new one's."""
     holder = running(folder)
     if holder is not None:
-        raise FolderInUse(f"{folder}: its run is still going ({holder.describe()}); {tool} reads finished runs only "
-                          "(the tables are written when the run ends): wait for it to finish", holder)
+        raise FolderInUse(
+            f"{folder}: its run is still going ({holder.describe()}); {tool} reads finished runs only "
+            "(the tables are written when the run ends): wait for it to finish",
+            holder,
+        )

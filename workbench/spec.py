@@ -34,8 +34,12 @@ class DatasetSpec:
     format: str | None = option(None, "--format", help="dataset format (default: recognised from DATASET)")
     options: DatasetOptions = field(default_factory=DatasetOptions)
     format_options: Any = None  # the format's own options dataclass (DatasetFormat.options); None: its defaults
-    rgbd_odometry: bool = option(True, "--no-rgbd-odometry", switch=True,
-                                 help="without --odometry, do not estimate odometry from the RGB-D frames (open3d): record the frames only")
+    rgbd_odometry: bool = option(
+        True,
+        "--no-rgbd-odometry",
+        switch=True,
+        help="without --odometry, do not estimate odometry from the RGB-D frames (open3d): record the frames only",
+    )
 
     @property
     def is_builtin(self) -> bool:
@@ -57,8 +61,11 @@ class OutputSpec:
     ends: notebooks, tests, benchmarks)."""
 
     out: Path | None = option(Path("recordings"), "--out", help="parent folder of the run folder (default recordings/)", type=Path)
-    name: str | None = option(None, "--name", help="run folder name (default: derived from the dataset and seed); one run per folder: "
-                                                    "a folder another run is writing is refused (exit 2)")  # fmt: skip
+    name: str | None = option(
+        None,
+        "--name",
+        help="run folder name (default: derived from the dataset and seed); one run per folder: a folder another run is writing is refused (exit 2)",
+    )
     record: bool = option(True, "--no-record", switch=True, help="do not write recording.rrd")
     plots: bool = option(True, "--no-plots", switch=True, help="do not draw the plots")
     tables: bool = True
@@ -66,9 +73,13 @@ class OutputSpec:
     recording_path: Path | None = None  # default: OUT/NAME/recording.rrd (Rerun's --save)
     connect_url: str | None = None  # also stream to a viewer ("" = the default address)
     serve: bool = False  # also serve the recording over gRPC (Rerun's --serve)
-    serve_bind: str = option("127.0.0.1", "--serve-bind", metavar="ADDR",
-                             help="--serve: the address the recording's gRPC server listens on (default 127.0.0.1, this machine only; "
-                                  "0.0.0.0 lets anyone who can reach the machine stream the recording, with no authentication)")
+    serve_bind: str = option(
+        "127.0.0.1",
+        "--serve-bind",
+        metavar="ADDR",
+        help="--serve: the address the recording's gRPC server listens on (default 127.0.0.1, this machine only; "
+        "0.0.0.0 lets anyone who can reach the machine stream the recording, with no authentication)",
+    )
     record_in_process: bool = False  # log in this process (no writer process: no kill safety; tests)
     trajectory_every: int = 10  # log the whole optimised trajectory every this many frames
 
@@ -139,8 +150,14 @@ def _default_frontend(dataset: DatasetSpec | Dataset) -> tuple[str, str | None, 
     if model is not None:
         return "mhpe", None, model
     what = "the built-in scene with --models" if isinstance(dataset, DatasetSpec) and dataset.is_builtin else "this dataset"
-    return "simulated", (f"front end: the ambiguity simulator, since no shipped MHPE model knows the objects of {what} "
-                         "(train one with python -m workbench.train MODELS and pass --weights, or say --frontend simulated to silence this)"), None
+    return (
+        "simulated",
+        (
+            f"front end: the ambiguity simulator, since no shipped MHPE model knows the objects of {what} "
+            "(train one with python -m workbench.train MODELS and pass --weights, or say --frontend simulated to silence this)"
+        ),
+        None,
+    )
 
 
 def _format_frontend(dataset: DatasetSpec | Dataset) -> str | None:
@@ -173,8 +190,10 @@ def _with_shipped(spec: RunSpec, model: Path | None) -> RunSpec:
     from workbench.frontends.mhpe.options import MhpeOptions
 
     if model is None:
-        raise SpecError("no shipped MHPE model knows this dataset's objects (the two ship for the built-in scene and YCB-Video's 21 objects): "
-                        "pass --weights CKPT trained on its classes (python -m workbench.train MODELS), or --frontend simulated")  # fmt: skip
+        raise SpecError(
+            "no shipped MHPE model knows this dataset's objects (the two ship for the built-in scene and YCB-Video's 21 objects): "
+            "pass --weights CKPT trained on its classes (python -m workbench.train MODELS), or --frontend simulated"
+        )
     if not model.is_file():
         raise SpecError(f"the shipped MHPE model {model} is missing (a broken install?): reinstall, or pass --weights / --frontend simulated")
     opts = spec.frontend_options or MhpeOptions()

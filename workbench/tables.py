@@ -80,7 +80,12 @@ FRAME_SCHEMA = {
 }
 GT_POSE_COLUMNS = tuple(f"gt_{c}" for c in POSE_COLUMNS)
 CAMERA_COLUMNS = ("fx", "fy", "cx", "cy", "width", "height")
-ANNOTATION_SCHEMA = {"frame": pl.Int64, "object": pl.String, "has_hypotheses": pl.Boolean, "adds": pl.Boolean}  # adds: scored with ADD-S (its model's symmetry)
+ANNOTATION_SCHEMA = {
+    "frame": pl.Int64,
+    "object": pl.String,
+    "has_hypotheses": pl.Boolean,
+    "adds": pl.Boolean,
+}  # adds: scored with ADD-S (its model's symmetry)
 ANNOTATION_SCHEMA |= {c: pl.Float64 for c in GT_POSE_COLUMNS} | {c: (pl.Int64 if c in ("width", "height") else pl.Float64) for c in CAMERA_COLUMNS}
 
 
@@ -119,8 +124,15 @@ def _online_choices(res: FrameResult) -> list[dict]:
                 continue  # no factor for this object (odometry, a delayed first view)
             act = step.active[h.object]
             for j, idx in _components(h.n, step.null_index.get(h.object)):
-                rows.append({"backend": name, "frame": res.frame.index, "object": h.object, "hypothesis": j,
-                             "active_online": None if act is None else act == idx})  # fmt: skip
+                rows.append(
+                    {
+                        "backend": name,
+                        "frame": res.frame.index,
+                        "object": h.object,
+                        "hypothesis": j,
+                        "active_online": None if act is None else act == idx,
+                    }
+                )
     return rows
 
 
@@ -166,8 +178,16 @@ class RunTables:
             T = frame.gt_object_poses.get(d.object)
             if T is not None:
                 m = self.models.get(d.object)
-                self.annotations.append({"frame": frame.index, "object": d.object, "has_hypotheses": d.object in seen, "adds": None if m is None else m.symmetry.adds,
-                                         **dict(zip(GT_POSE_COLUMNS, pose_row(T))), **camera})  # fmt: skip
+                self.annotations.append(
+                    {
+                        "frame": frame.index,
+                        "object": d.object,
+                        "has_hypotheses": d.object in seen,
+                        "adds": None if m is None else m.symmetry.adds,
+                        **dict(zip(GT_POSE_COLUMNS, pose_row(T))),
+                        **camera,
+                    }
+                )
         new = []
         for h in res.hypotheses:
             gt = frame.gt_object_poses.get(h.object)
@@ -178,24 +198,38 @@ class RunTables:
                 add, adds, rot = self.quality(h.object, h.poses, gt)
                 add_s = adds if self.models[h.object].symmetry.adds else add
             for j, T in enumerate(h.poses):
-                new.append({
-                    "frame": frame.index, "image_id": frame.image_id, "object": h.object, "hypothesis": j,
-                    **dict(zip(POSE_COLUMNS, pose_row(T))), "weight": float(w[j]),
-                    **({"add_m": float(add[j]), "adds_m": float(adds[j]), "add_s_m": float(add_s[j]), "rotation_error_deg": float(rot[j])} if scored
-                       else {"add_m": None, "adds_m": None, "add_s_m": None, "rotation_error_deg": None}),
-                    "icp_fitness": icp[j].fitness if icp else None,
-                    "icp_rmse_m": icp[j].inlier_rmse if icp else None,
-                    **uncertainty_row(h, j),
-                })  # fmt: skip
+                new.append(
+                    {
+                        "frame": frame.index,
+                        "image_id": frame.image_id,
+                        "object": h.object,
+                        "hypothesis": j,
+                        **dict(zip(POSE_COLUMNS, pose_row(T))),
+                        "weight": float(w[j]),
+                        **(
+                            {"add_m": float(add[j]), "adds_m": float(adds[j]), "add_s_m": float(add_s[j]), "rotation_error_deg": float(rot[j])}
+                            if scored
+                            else {"add_m": None, "adds_m": None, "add_s_m": None, "rotation_error_deg": None}
+                        ),
+                        "icp_fitness": icp[j].fitness if icp else None,
+                        "icp_rmse_m": icp[j].inlier_rmse if icp else None,
+                        **uncertainty_row(h, j),
+                    }
+                )
         choices = _online_choices(res)  # for the per-frame part; the full table is built from the back ends at the end
         for name, step in res.steps.items():
             e: FrameErrors = step.errors
-            self.frames.append({
-                "frame": frame.index, "image_id": frame.image_id, "backend": name,
-                "timestamp": frame.stamp,
-                **dataclasses.asdict(e), "observations": len(step.active),
-                "seconds": step.seconds,
-            })  # fmt: skip
+            self.frames.append(
+                {
+                    "frame": frame.index,
+                    "image_id": frame.image_id,
+                    "backend": name,
+                    "timestamp": frame.stamp,
+                    **dataclasses.asdict(e),
+                    "observations": len(step.active),
+                    "seconds": step.seconds,
+                }
+            )
         return new, choices
 
 
@@ -246,8 +280,10 @@ def write_part(folder: Path, frame_index: int, rows: list[dict], choices: list[d
     estimate and come with the full tables at the end."""
     run = RunFolder(folder)
     run.parts.mkdir(exist_ok=True)
-    for table, df in (("choices", pl.DataFrame(choices, schema={k: CHOICE_SCHEMA[k] for k in ("backend", "frame", "object", "hypothesis", "active_online")})),
-                      ("hypotheses", pl.DataFrame(rows, schema=HYPOTHESIS_SCHEMA).sort(KEY))):  # fmt: skip
+    for table, df in (
+        ("choices", pl.DataFrame(choices, schema={k: CHOICE_SCHEMA[k] for k in ("backend", "frame", "object", "hypothesis", "active_online")})),
+        ("hypotheses", pl.DataFrame(rows, schema=HYPOTHESIS_SCHEMA).sort(KEY)),
+    ):
         tmp = run.part(table, frame_index, tmp=True)
         df.write_parquet(tmp)
         tmp.replace(run.part(table, frame_index))  # whole files only; hypotheses last: its presence marks a complete frame

@@ -110,8 +110,12 @@ def mesh_points(models, classes, seed: int, count: int = 512):
 
     if not all(models[c].mesh is not None or len(models[c].points) >= count for c in classes):
         return None
-    pts = [sample_points(models[c].mesh, count, seed=seed) if models[c].mesh is not None else models[c].points[:: max(1, len(models[c].points) // count)][:count]
-           for c in classes]  # fmt: skip
+    pts = [
+        sample_points(models[c].mesh, count, seed=seed)
+        if models[c].mesh is not None
+        else models[c].points[:: max(1, len(models[c].points) // count)][:count]
+        for c in classes
+    ]
     return torch.tensor(np.stack(pts), dtype=torch.float32)
 
 
@@ -204,10 +208,14 @@ def training_data(cfg: TrainConfig, progress: bool) -> TrainingData:
     out, crop = Path(cfg.out), cfg.input == "crop"
 
     def caches(meshes: Path | None) -> tuple[dict, dict | None]:
-        train_crops = build_crop_cache(out / "cache" / f"train-seed{cfg.seed}", cfg.seed, cfg.cache_views, cfg.crop_size, cfg.jitter, cfg.render_workers, progress, meshes)
+        train_crops = build_crop_cache(
+            out / "cache" / f"train-seed{cfg.seed}", cfg.seed, cfg.cache_views, cfg.crop_size, cfg.jitter, cfg.render_workers, progress, meshes
+        )
         if not cfg.eval_views:
             return train_crops, None
-        return train_crops, build_crop_cache(out / "cache" / f"heldout-seed{cfg.eval_seed}", cfg.eval_seed, cfg.eval_views, cfg.crop_size, 0.0, 1, progress, meshes)
+        return train_crops, build_crop_cache(
+            out / "cache" / f"heldout-seed{cfg.eval_seed}", cfg.eval_seed, cfg.eval_views, cfg.crop_size, 0.0, 1, progress, meshes
+        )
 
     if cfg.dataset == "synthetic":
         source = RandomScenes(cfg.seed)
@@ -242,8 +250,18 @@ def build_model(cfg: TrainConfig, classes: list[str], diameters: list[float], re
     from workbench.frontends.mhpe.model import MHPEConfig, MHPENet, load_checkpoint
 
     ckpt = Path(cfg.out) / "last.ckpt"
-    mcfg = MHPEConfig(cfg.n_hypotheses, classes, diameters, image_scale=cfg.image_scale, trunk=cfg.trunk, input=cfg.input,
-                      crop_size=cfg.crop_size, depth=cfg.depth, allocentric=cfg.allocentric, weight_branch=cfg.weight_branch)  # fmt: skip
+    mcfg = MHPEConfig(
+        cfg.n_hypotheses,
+        classes,
+        diameters,
+        image_scale=cfg.image_scale,
+        trunk=cfg.trunk,
+        input=cfg.input,
+        crop_size=cfg.crop_size,
+        depth=cfg.depth,
+        allocentric=cfg.allocentric,
+        weight_branch=cfg.weight_branch,
+    )
     base = None
     if cfg.finetune_weights:
         base, _ = load_checkpoint(Path(cfg.finetune_weights), expect_n=cfg.n_hypotheses)
@@ -364,9 +382,15 @@ class Training:
 
 def _epoch_line(entry: dict, threshold: float, unit: str) -> str:
     ho = entry.get("held_out")
-    extra = f", held-out median best ADD {ho['median_best_add_m']:.3f} m, ADD AUC {ho['add_auc']:.1f} / ADD-S AUC {ho['adds_auc']:.1f} at {threshold:g} m" if ho else ""
-    return (f"epoch {entry['epoch']}: loss {entry['loss']:.4f}, branch wins {entry['wins']}{extra}, {entry['seconds']:.0f} s "
-            f"({entry[f'{unit}s_per_second']:.1f} {unit}s/s)")  # fmt: skip
+    extra = (
+        f", held-out median best ADD {ho['median_best_add_m']:.3f} m, ADD AUC {ho['add_auc']:.1f} / ADD-S AUC {ho['adds_auc']:.1f} at {threshold:g} m"
+        if ho
+        else ""
+    )
+    return (
+        f"epoch {entry['epoch']}: loss {entry['loss']:.4f}, branch wins {entry['wins']}{extra}, {entry['seconds']:.0f} s "
+        f"({entry[f'{unit}s_per_second']:.1f} {unit}s/s)"
+    )
 
 
 def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, export: Path | None = None) -> Path:
@@ -411,8 +435,12 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, export:
         if progress:
             tqdm.write(_epoch_line(entry, threshold, "crop" if cfg.input == "crop" else "image"))
     target = Path(export) if export else out / "model.pt"
-    export_weights(target, model.cpu().to(memory_format=torch.contiguous_format), {"train_config": asdict(cfg), "history": history},
-                   class_points=mesh_points(data.models, data.classes, cfg.seed))  # fmt: skip
+    export_weights(
+        target,
+        model.cpu().to(memory_format=torch.contiguous_format),
+        {"train_config": asdict(cfg), "history": history},
+        class_points=mesh_points(data.models, data.classes, cfg.seed),
+    )
     return ckpt
 
 
@@ -421,8 +449,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("dataset", metavar="MODELS", help="'synthetic', or object meshes: a YCB-Video root, a BOP root or a folder of PLY / OBJ files")
     d = TrainConfig()
     p.add_argument("--out", default=d.out, help="checkpoint folder (keep it out of git; default checkpoints/mhpe)")
-    p.add_argument("-n", "--num-hypotheses", dest="n_hypotheses", type=int, default=d.n_hypotheses, help="N (paper 5; 1 = single-hypothesis baseline)")
-    for name in ("epochs", "samples_per_epoch", "batch", "seed", "points", "threads", "crop_size", "cache_views", "eval_views", "eval_seed", "render_workers"):
+    p.add_argument(
+        "-n", "--num-hypotheses", dest="n_hypotheses", type=int, default=d.n_hypotheses, help="N (paper 5; 1 = single-hypothesis baseline)"
+    )
+    for name in (
+        "epochs",
+        "samples_per_epoch",
+        "batch",
+        "seed",
+        "points",
+        "threads",
+        "crop_size",
+        "cache_views",
+        "eval_views",
+        "eval_seed",
+        "render_workers",
+    ):
         p.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(d, name))
     for name in ("lr", "image_scale", "relax", "jitter"):
         p.add_argument(f"--{name.replace('_', '-')}", type=float, default=getattr(d, name))
@@ -436,14 +478,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-fast", dest="fast", action="store_false", help="fp32 even where bf16 autocast is available")
     p.add_argument("--pretrained", action="store_true", help="start the trunk from torchvision's ImageNet weights (must be in the local torch cache)")
     p.add_argument("--adds-symmetric", action="store_true", help="ADD-S loss for the classes treated as symmetric")
-    p.add_argument("--weight-target", choices=["winner", "soft"], default=d.weight_target,
-                   help="weight branch target: the WTA winner (cross-entropy) or softmax(-error / --weight-temperature)")
-    p.add_argument("--weight-temperature", type=float, default=d.weight_temperature, help="--weight-target soft: T (object diameters with --loss-scale diameter)")
-    p.add_argument("--finetune-weights", default="", metavar="MODEL", help="train only MODEL's weight branch (its hypotheses stay exactly as they are)")
+    p.add_argument(
+        "--weight-target",
+        choices=["winner", "soft"],
+        default=d.weight_target,
+        help="weight branch target: the WTA winner (cross-entropy) or softmax(-error / --weight-temperature)",
+    )
+    p.add_argument(
+        "--weight-temperature", type=float, default=d.weight_temperature, help="--weight-target soft: T (object diameters with --loss-scale diameter)"
+    )
+    p.add_argument(
+        "--finetune-weights", default="", metavar="MODEL", help="train only MODEL's weight branch (its hypotheses stay exactly as they are)"
+    )
     p.add_argument("--real-frames", action="store_true", help="a YCB-Video root: train on its annotated frames instead of renders of its meshes")
-    p.add_argument("--uncertainty", default="", metavar="MODEL",
-                   help="add the uncertainty branch and the depth-checked weights to MODEL (its poses stay exactly as they are); "
-                        "renders --cache-views new views of seed --seed (not MODEL's) and --eval-views held-out ones")
+    p.add_argument(
+        "--uncertainty",
+        default="",
+        metavar="MODEL",
+        help="add the uncertainty branch and the depth-checked weights to MODEL (its poses stay exactly as they are); "
+        "renders --cache-views new views of seed --seed (not MODEL's) and --eval-views held-out ones",
+    )
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.ckpt")
     p.add_argument("--export", type=Path, help="write the final weights-only fp16 model here (default OUT/model.pt)")
     a = p.parse_args(argv)
@@ -464,16 +518,28 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _uncertainty_main(a, cfg: TrainConfig) -> int:
+    import torch
+
     from workbench.frontends.mhpe.calibration import UncertaintyConfig, train_uncertainty
     from workbench.frontends.mhpe.model import CheckpointError
-
-    import torch
 
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     try:
-        target = train_uncertainty(Path(a.uncertainty), cfg.dataset, Path(cfg.out), cfg.cache_views, cfg.eval_views, cfg.seed, cfg.eval_seed,
-                                   UncertaintyConfig(epochs=cfg.epochs, lr=cfg.lr, seed=cfg.seed), a.resume, True, a.export, cfg.render_workers)
+        target = train_uncertainty(
+            Path(a.uncertainty),
+            cfg.dataset,
+            Path(cfg.out),
+            cfg.cache_views,
+            cfg.eval_views,
+            cfg.seed,
+            cfg.eval_seed,
+            UncertaintyConfig(epochs=cfg.epochs, lr=cfg.lr, seed=cfg.seed),
+            a.resume,
+            True,
+            a.export,
+            cfg.render_workers,
+        )
     except (CheckpointError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -139,9 +139,16 @@ def surface_samples(model) -> tuple[np.ndarray, np.ndarray]:
     return pts, n
 
 
-def depth_consistency(points_o: np.ndarray, poses: np.ndarray, depth: np.ndarray, K: tuple[float, float, float, float],
-                      diameter: float, check: DepthCheck = DepthCheck(), pixel_map: tuple[float, float, float] | None = None,
-                      normals_o: np.ndarray | None = None) -> np.ndarray:
+def depth_consistency(
+    points_o: np.ndarray,
+    poses: np.ndarray,
+    depth: np.ndarray,
+    K: tuple[float, float, float, float],
+    diameter: float,
+    check: DepthCheck = DepthCheck(),
+    pixel_map: tuple[float, float, float] | None = None,
+    normals_o: np.ndarray | None = None,
+) -> np.ndarray:
     """(N, 3) fractions of each hypothesis's visible model points that agree with the measured depth,
     are hidden behind something nearer, or violate free space (the measured surface lies behind
     where the model would be: the camera sees through it). Rows sum to 1, or to 0 where no point

@@ -49,6 +49,8 @@ class TruthPlusDecoys:
 
 
 BACKENDS.register("heaviest", BackendSpec(strategy_backend(HeaviestStrategy), (10, 200, 200)))
+
+
 @dataclass
 class DecoyOptions:
     """The front end's own option: it appears on the command line as --decoy-offset."""

@@ -58,4 +58,14 @@ def color_of(name: str) -> tuple[int, int, int]:
     return (h & 0xFF, (h >> 8) & 0xFF, (h >> 16) & 0xFF)
 
 
-__all__ = ["BACKENDS", "Backend", "BackendContext", "BackendParams", "BackendSpec", "FinalChoice", "TRAJECTORY_COLORS", "color_of", "default_backends"]
+__all__ = [
+    "BACKENDS",
+    "Backend",
+    "BackendContext",
+    "BackendParams",
+    "BackendSpec",
+    "FinalChoice",
+    "TRAJECTORY_COLORS",
+    "color_of",
+    "default_backends",
+]

@@ -24,9 +24,25 @@ _BUILTINS = (  # name, colour, help, options, needs truth, run by default
     (ORACLE, (60, 180, 90), "A Gaussian factor on the hypothesis closest to the ground truth (an upper bound).", None, True, True),
     (ODOMETRY, (120, 120, 120), "Odometry only, no object factors.", None, False, True),
     # hybrid costs ~2.6x max-mixture per frame (benchmarks/hybrid.py): run it with --backend hybrid
-    (HYBRID, (230, 90, 190), "Max-mixture's components as the modes of a hybrid factor, solved by GTSAM's HybridSmoother.", HybridParams, False, False),
+    (
+        HYBRID,
+        (230, 90, 190),
+        "Max-mixture's components as the modes of a hybrid factor, solved by GTSAM's HybridSmoother.",
+        HybridParams,
+        False,
+        False,
+    ),
 )
 
 for _name, _color, _help, _options, _truth, _default in _BUILTINS:
-    BACKENDS.register(_name, BackendSpec(lazy("workbench.backend.strategies", f"make_{_name.replace('-', '_')}"), _color, default=_default,
-                                         help=_help, options=_options, needs_truth=_truth))  # fmt: skip
+    BACKENDS.register(
+        _name,
+        BackendSpec(
+            lazy("workbench.backend.strategies", f"make_{_name.replace('-', '_')}"),
+            _color,
+            default=_default,
+            help=_help,
+            options=_options,
+            needs_truth=_truth,
+        ),
+    )

@@ -177,8 +177,15 @@ class SlamBase:
         for rec in self.observations():
             T_wc, T_wo = cams[rec.camera], lms[rec.object]
             maha = rec.mixture.mahalanobis(gtsam.Pose3(inv(T_wc) @ T_wo))
-            yield FinalChoice(rec.frame, rec.object, rec.mixture.n_hypotheses, rec.mixture.null_index, rec.active_online,
-                              self.active(rec, T_wc, T_wo), tuple(maha.tolist()))  # fmt: skip
+            yield FinalChoice(
+                rec.frame,
+                rec.object,
+                rec.mixture.n_hypotheses,
+                rec.mixture.null_index,
+                rec.active_online,
+                self.active(rec, T_wc, T_wo),
+                tuple(maha.tolist()),
+            )
 
     def final_active(self) -> list[int | None]:
         """Active component of every observation at the final estimate (same order as observations())."""

@@ -205,7 +205,9 @@ class HybridSlam(SlamBase):
         return ObservationRecord(frame.index, i, hyps.object, mix, None, mode_key=mk)
 
     def _drop_last(self, frame: Frame, obj: str, exc: Exception) -> None:
-        msg = f"frame {frame.index}: {obj}: hybrid update failed ({type(exc).__name__}: {str(exc).strip().splitlines()[0][:120]}); observation dropped"
+        msg = (
+            f"frame {frame.index}: {obj}: hybrid update failed ({type(exc).__name__}: {str(exc).strip().splitlines()[0][:120]}); observation dropped"
+        )
         self.faults.append(msg)
         log.warning("%s: %s", self.name, msg)
         graph = self._smoother.allFactors()

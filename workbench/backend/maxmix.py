@@ -19,7 +19,6 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-
 _SQRT_INFO: dict[bytes, np.ndarray] = {}
 
 

@@ -31,22 +31,38 @@ class NoiseParams:
     # Each hypothesis's own covariance where the front end gives one (an MHPE model with an
     # uncertainty branch, ICP's registration, a hypotheses file's columns); "fixed": the sigmas above
     # for every hypothesis, as before the models knew their uncertainty.
-    observation_noise: str = option("learned", "--observation-noise", choices=OBSERVATION_NOISE,
-                                    help="learned (default): each hypothesis's own covariance where the front end gives one, else the fixed one; "
-                                         "fixed: one covariance for every hypothesis (0.2 rad, 0.03 x the diameter)")
+    observation_noise: str = option(
+        "learned",
+        "--observation-noise",
+        choices=OBSERVATION_NOISE,
+        help="learned (default): each hypothesis's own covariance where the front end gives one, else the fixed one; "
+        "fixed: one covariance for every hypothesis (0.2 rad, 0.03 x the diameter)",
+    )
     # A network's error on an object is much the same from much the same view: factors from frames
     # a camera barely moved between are one measurement counted many times, and they pull the
     # trajectory as if they agreed independently. With view_change_deg > 0 an object's observation
     # reaches the back ends only where the camera (by its odometry) turned, or moved as seen from the
     # object, by at least this angle since that object's last one (0: every frame, the paper's).
-    view_change_deg: float = option(0.0, "--view-change", low=0.0, high=180.0, bounds_text="0 to 180 degrees", metavar="DEG",
-                                    help="add an object's observation only where the camera's view of it changed by DEG since its last one "
-                                         "(default 0: every frame); correlated errors of near-identical views then count once")
+    view_change_deg: float = option(
+        0.0,
+        "--view-change",
+        low=0.0,
+        high=180.0,
+        bounds_text="0 to 180 degrees",
+        metavar="DEG",
+        help="add an object's observation only where the camera's view of it changed by DEG since its last one "
+        "(default 0: every frame); correlated errors of near-identical views then count once",
+    )
     # The odometry's per-frame sigmas (rad, m), for every dataset format; None: the dataset's own
     # (its reader's measured or calibrated default, summary.json says which)
-    odometry_sigmas: tuple[float, float] | None = option(None, "--odometry-sigmas", type=sigma_pair, metavar="RAD,M",
-                                                         help="the odometry's noise per frame the back ends assume, rotation (rad) and translation (m), "
-                                                              "for every dataset format; default: the dataset's own (summary.json odometry)")
+    odometry_sigmas: tuple[float, float] | None = option(
+        None,
+        "--odometry-sigmas",
+        type=sigma_pair,
+        metavar="RAD,M",
+        help="the odometry's noise per frame the back ends assume, rotation (rad) and translation (m), "
+        "for every dataset format; default: the dataset's own (summary.json odometry)",
+    )
 
 
 @dataclass
@@ -61,20 +77,37 @@ class Isam2Params:
     switch_window: int = 30  # re-check this many earlier observations of each object seen, per frame
     # bounded cost for long sequences: "isam2" (full smoothing, the paper's) or "fixed-lag"
     # (gtsam.IncrementalFixedLagSmoother over the last `lag` seconds; landmarks are kept)
-    smoother: str = option("isam2", "--smoother", choices=("isam2", "fixed-lag"),
-                           help="isam2: full smoothing (default, the paper's); fixed-lag: bounded cost per frame for long sequences")
-    lag: float = option(10.0, "--lag", low=1e-9, bounds_text="the fixed-lag window must be > 0 seconds",
-                        help="--smoother fixed-lag: the window, seconds (default 10)")
-    keyframe_every: int = option(1, "--keyframe-every", low=1, bounds_text="1 or more", metavar="K",
-                                 help="object observations from every K-th frame only (default 1: every frame)")
+    smoother: str = option(
+        "isam2",
+        "--smoother",
+        choices=("isam2", "fixed-lag"),
+        help="isam2: full smoothing (default, the paper's); fixed-lag: bounded cost per frame for long sequences",
+    )
+    lag: float = option(
+        10.0, "--lag", low=1e-9, bounds_text="the fixed-lag window must be > 0 seconds", help="--smoother fixed-lag: the window, seconds (default 10)"
+    )
+    keyframe_every: int = option(
+        1,
+        "--keyframe-every",
+        low=1,
+        bounds_text="1 or more",
+        metavar="K",
+        help="object observations from every K-th frame only (default 1: every frame)",
+    )
 
 
 @dataclass
 class HybridParams:
     """The hybrid back end (`workbench.backend.hybrid`, where its approximations are described)."""
 
-    leaves: int = option(5, "--hybrid-leaves", low=1, high=MAX_HYBRID_LEAVES, bounds_text=f"1 to {MAX_HYBRID_LEAVES} (each update's cost grows with it)",
-                         help="hybrid: joint mode assignments kept after each update (default 5)")
+    leaves: int = option(
+        5,
+        "--hybrid-leaves",
+        low=1,
+        high=MAX_HYBRID_LEAVES,
+        bounds_text=f"1 to {MAX_HYBRID_LEAVES} (each update's cost grows with it)",
+        help="hybrid: joint mode assignments kept after each update (default 5)",
+    )
     init_views: int = 5  # views of a new landmark added together; 5 vs 3 vs 8 tuned on seeds 10-11 (benchmarks/README.md)
     fix_threshold: float = 0.99  # marginal above which a mode is fixed
     relinearize_every: int = 10  # frames between rebuilds at the current estimate

@@ -201,8 +201,9 @@ class Isam2Slam(SlamBase):
             rec.active_online = rec.active_now = self.active(rec, cam, lms[rec.object])
             self._by_object.setdefault(rec.object, []).append(rec)
 
-    def _add_observations(self, frame: Frame, i: int, T_wc: np.ndarray, hypotheses: list[PoseHypotheses],
-                          graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> tuple[list[ObservationRecord], list[str]]:  # fmt: skip
+    def _add_observations(
+        self, frame: Frame, i: int, T_wc: np.ndarray, hypotheses: list[PoseHypotheses], graph: gtsam.NonlinearFactorGraph, values: gtsam.Values
+    ) -> tuple[list[ObservationRecord], list[str]]:
         """Each observation's factor into `graph` (a new landmark's start into `values`): its
         records and the landmarks it starts."""
         xi = X(i)

@@ -20,14 +20,12 @@ import gtsam
 import numpy as np
 
 from workbench.backend import BACKENDS, BackendContext, default_backends
-from workbench.backend.builtins import AVERAGING, HYBRID, MAX_MIXTURE, ODOMETRY, ORACLE, RANDOM, SINGLE
 from workbench.backend.base import Backend, Observation
+from workbench.backend.builtins import AVERAGING, HYBRID, MAX_MIXTURE, ODOMETRY, ORACLE, RANDOM, SINGLE
 from workbench.backend.hybrid import HybridSlam
 from workbench.backend.maxmix import MaxMixture, NullHypothesis, max_mixture_factor
 from workbench.backend.params import (
     BackendParams,
-    HybridParams,
-    MaxMixtureParams,
     NoiseParams,
 )
 from workbench.backend.slam import Isam2Slam

@@ -45,11 +45,17 @@ def main(argv: list[str] | None = None) -> int:
     # in use by another run, and not (yet) in the merged outputs: that run's batch merges them, or this command run again
     missing = [v for v in in_use if summary is None or v not in summary["videos"]]
     if missing or refused is not None:
-        which = f"{', '.join(missing)} {'was' if len(missing) == 1 else 'were'} in use by another run, not run by this batch, and not merged" if missing else \
-                "the merged outputs were not written"
+        which = (
+            f"{', '.join(missing)} {'was' if len(missing) == 1 else 'were'} in use by another run, not run by this batch, and not merged"
+            if missing
+            else "the merged outputs were not written"
+        )
         print(f"incomplete: {which}; run the same command again once the other run has finished, to merge everything", file=sys.stderr)
     if failed:
-        print(f"error: {len(failed)} of {len(batch.videos)} videos failed (the others are written); fix them and run the same command again:", file=sys.stderr)
+        print(
+            f"error: {len(failed)} of {len(batch.videos)} videos failed (the others are written); fix them and run the same command again:",
+            file=sys.stderr,
+        )
         for o in failed:
             print(f"  {o.video}: {o.error} (log: {o.log})", file=sys.stderr)
     return 130 if interrupted else 1 if failed else 3 if missing or refused is not None else 0
@@ -109,8 +115,10 @@ def merge_and_say(batch, failed: list[VideoOutcome]) -> tuple[dict | None, Merge
         print(f"no finished run in {batch.folder}: nothing merged", file=sys.stderr)
         return None, None
     print(format_summary(summary))
-    print(f"wrote {batch.folder / MERGED}/<table>/video=<id>/part.parquet ({', '.join(TABLES)}; {_videos(len(summary['videos']))}), "
-          f"{batch.folder / SUMMARY_JSON}, {batch.folder / SUMMARY_PARQUET}")  # fmt: skip
+    print(
+        f"wrote {batch.folder / MERGED}/<table>/video=<id>/part.parquet ({', '.join(TABLES)}; {_videos(len(summary['videos']))}), "
+        f"{batch.folder / SUMMARY_JSON}, {batch.folder / SUMMARY_PARQUET}"
+    )
     for v, why in summary["left_out"].items():
         if v not in {o.video for o in failed}:  # those are listed below, with their errors
             print(f"left out of the merged outputs: {v} ({why})", file=sys.stderr)

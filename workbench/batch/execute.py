@@ -40,12 +40,20 @@ def video_lock(video: str, folder: Path, batch_folder: Path) -> runlock.FolderLo
     """The video's run folder lock, taken while no merge goes on (a merge holds every video's lock
     for its whole length: a run refused by it would be reported in use for nothing)."""
     merge_lock = Path(batch_folder) / MERGE_LOCK
-    with runlock.holding(merge_lock, None, runlock.in_use_message(batch_folder, "a merge has held it for too long"), shared=True, wait_s=MERGE_WAIT_S):
-        return runlock.acquire(RunFolder(folder).lock, f"python -m workbench.batch, video {video} of {batch_folder}",
-                               runlock.in_use_message(folder, "not run by this batch"), wait_for_writer=True)
+    with runlock.holding(
+        merge_lock, None, runlock.in_use_message(batch_folder, "a merge has held it for too long"), shared=True, wait_s=MERGE_WAIT_S
+    ):
+        return runlock.acquire(
+            RunFolder(folder).lock,
+            f"python -m workbench.batch, video {video} of {batch_folder}",
+            runlock.in_use_message(folder, "not run by this batch"),
+            wait_for_writer=True,
+        )
 
 
-def run_video(video: str, spec: RunSpec, folder: str, threads: int, torch_threads: bool, options: list[str], batch_folder: str, command: str) -> VideoOutcome:
+def run_video(
+    video: str, spec: RunSpec, folder: str, threads: int, torch_threads: bool, options: list[str], batch_folder: str, command: str
+) -> VideoOutcome:
     """One video's run (the Ray task's body), its output in FOLDER/batch.log, under the video
     folder's lock for the whole of it: a video another run holds comes back "in use", one finished
     meanwhile (by another batch) with these options "skipped"."""
@@ -125,8 +133,10 @@ def ray_session(batch: Batch) -> Iterator[int]:
         try:
             ray.init(address=batch.address, **quiet)
         except ConnectionError as exc:
-            raise BatchError(f"--address {batch.address}: cannot connect to a Ray cluster there ({exc}); check the address (`ray status` on the head node), "
-                             "and for a cluster with token authentication that its token is set here (RAY_AUTH_TOKEN)") from None
+            raise BatchError(
+                f"--address {batch.address}: cannot connect to a Ray cluster there ({exc}); check the address (`ray status` on the head node), "
+                "and for a cluster with token authentication that its token is set here (RAY_AUTH_TOKEN)"
+            ) from None
     else:
         ray.init(address="local", num_cpus=batch.workers * batch.threads, include_dashboard=False, object_store_memory=OBJECT_STORE_BYTES, **quiet)
     try:
@@ -160,7 +170,11 @@ class Progress:
         if self.seconds and running + queued:
             left = f", ~{_duration(np.mean(self.seconds) * math.ceil((running + queued) / self.slots))} left"
         elsewhere = f", {self.in_use} in use by another run" if self.in_use else ""
-        print(f"[batch] {self.done}/{self.total} done, {running} running, {self.failed} failed{elsewhere}, {queued} queued{left} | {news}", file=sys.stderr, flush=True)
+        print(
+            f"[batch] {self.done}/{self.total} done, {running} running, {self.failed} failed{elsewhere}, {queued} queued{left} | {news}",
+            file=sys.stderr,
+            flush=True,
+        )
 
 
 def run_videos(batch: Batch, videos: list[str], slots: int, heartbeat_s: float = 60.0) -> Iterator[VideoOutcome]:
@@ -214,5 +228,3 @@ def run_videos(batch: Batch, videos: list[str], slots: int, heartbeat_s: float =
                 news = f"{v} FAILED: {out.error} (log: {out.log})"
             progress.line(len(running), len(queue), news)
             yield out
-
-

@@ -50,7 +50,6 @@ def incomplete(folder: Path) -> str | None:
     return f"no {', '.join(f'{t}.parquet' for t in missing)}" if missing else None
 
 
-
 def _runs(folder: Path) -> tuple[dict[str, Path], dict[str, str]]:
     """The finished run folders in a batch folder, and why the others are left out."""
     runs, left_out = {}, {}
@@ -78,8 +77,12 @@ def dataset_summary(runs: dict[str, Path]) -> dict:
         s = json.loads(RunFolder(p).summary.read_text())
         per_video[v] = {b: {k: m.get(k) for k in SUMMARY_KEYS} for b, m in s["backends"].items()}
     backends = list(dict.fromkeys(b for rows in per_video.values() for b in rows))
-    out: dict = {"keys": list(SUMMARY_KEYS), "videos": list(per_video), "per_video": per_video,
-                 "videos_per_backend": {b: sum(b in rows for rows in per_video.values()) for b in backends}}  # fmt: skip
+    out: dict = {
+        "keys": list(SUMMARY_KEYS),
+        "videos": list(per_video),
+        "per_video": per_video,
+        "videos_per_backend": {b: sum(b in rows for rows in per_video.values()) for b in backends},
+    }
     for how in STATISTICS:
         out[how] = {b: {k: _stat([rows[b][k] for rows in per_video.values() if b in rows], how) for k in SUMMARY_KEYS} for b in backends}
     return out
@@ -96,8 +99,14 @@ def summary_frame(summary: dict) -> pl.DataFrame:
 
 def _video_folders(folder: Path) -> list[Path]:
     """The folders of `folder` a run has started in (a run takes its run.lock before anything else)."""
-    return [p for p in sorted(folder.iterdir()) if p.is_dir() and p.name != MERGED and not p.name.startswith(".")
-            and (RunFolder(p).lock.is_file() or (p / LOG).is_file() or RunFolder(p).summary.is_file())]  # fmt: skip
+    return [
+        p
+        for p in sorted(folder.iterdir())
+        if p.is_dir()
+        and p.name != MERGED
+        and not p.name.startswith(".")
+        and (RunFolder(p).lock.is_file() or (p / LOG).is_file() or RunFolder(p).summary.is_file())
+    ]
 
 
 def merge(folder: Path) -> dict | None:
@@ -108,8 +117,14 @@ def merge(folder: Path) -> dict | None:
     folder = Path(folder)
     with ExitStack() as held:
         try:
-            held.enter_context(runlock.holding(folder / MERGE_LOCK, f"merge of {folder} ({runlock.this_command()})",
-                                               runlock.in_use_message(folder, "another merge of it is going"), wait_s=MERGE_WAIT_S))
+            held.enter_context(
+                runlock.holding(
+                    folder / MERGE_LOCK,
+                    f"merge of {folder} ({runlock.this_command()})",
+                    runlock.in_use_message(folder, "another merge of it is going"),
+                    wait_s=MERGE_WAIT_S,
+                )
+            )
         except runlock.FolderInUse as exc:
             raise MergeRefused(f"not merged: {exc}", {}) from None
         busy = {}
@@ -119,8 +134,11 @@ def merge(folder: Path) -> dict | None:
             except runlock.FolderInUse as exc:
                 busy[p.name] = exc.holder.describe()
         if busy:
-            raise MergeRefused(f"{folder}: not merged while a video of it is running ({'; '.join(f'{v}: in use by {h}' for v, h in busy.items())}); "
-                               "the merged outputs are left as they were: the batch running it merges when it finishes, or merge again then", busy)
+            raise MergeRefused(
+                f"{folder}: not merged while a video of it is running ({'; '.join(f'{v}: in use by {h}' for v, h in busy.items())}); "
+                "the merged outputs are left as they were: the batch running it merges when it finishes, or merge again then",
+                busy,
+            )
         return _merge_runs(folder)
 
 
@@ -145,8 +163,6 @@ def _merge_runs(folder: Path) -> dict | None:
     return summary
 
 
-
-
 def format_summary(summary: dict) -> str:
     df = summary_frame(summary)
     width = max(8, *(len(v) for v in df["video"]))
@@ -154,7 +170,7 @@ def format_summary(summary: dict) -> str:
     for r, before in zip(df.iter_rows(named=True), [None, *df["video"]]):
         if r["video"] in STATISTICS and before not in STATISTICS:
             lines.append("")  # the statistics apart from the videos
-        lines.append(f"{r['video']:<{width}}  {r['backend']:<12}" + "".join(f"{r[k]:>12.4f}" if r[k] is not None else f"{'-':>12}" for k in SUMMARY_KEYS))
+        lines.append(
+            f"{r['video']:<{width}}  {r['backend']:<12}" + "".join(f"{r[k]:>12.4f}" if r[k] is not None else f"{'-':>12}" for k in SUMMARY_KEYS)
+        )
     return "\n".join(lines)
-
-

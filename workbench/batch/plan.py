@@ -16,8 +16,14 @@ from workbench.spec import RunSpec
 
 OPTIONS = "batch.json"  # in each video's run folder: the process options the batch ran it with
 # process options the batch sets per video (an abbreviation of the batch's own, e.g. --odo, lands here too)
-PER_VIDEO = {"video": "give --videos", "scene": "give --scenes", "trajectory": "give --trajectories DIR (one <video>.txt each)",
-             "odometry": "give --odometry DIR (one <video>.txt each), spelled in full", "out": "spell out --out in full", "name": "spell out --name in full"}
+PER_VIDEO = {
+    "video": "give --videos",
+    "scene": "give --scenes",
+    "trajectory": "give --trajectories DIR (one <video>.txt each)",
+    "odometry": "give --odometry DIR (one <video>.txt each), spelled in full",
+    "out": "spell out --out in full",
+    "name": "spell out --name in full",
+}
 NOT_IN_BATCH = ("save", "connect", "serve", "stdout")  # one recording stream or file cannot take many runs
 
 
@@ -51,7 +57,9 @@ class Batch:
 
     def command(self, video: str) -> str:
         """The `process` command line that runs what the batch runs for one video."""
-        return "python -m workbench.process " + shlex.join([str(self.dataset), *self.where(video), "--out", str(self.folder), "--name", video, *self.options])
+        return "python -m workbench.process " + shlex.join(
+            [str(self.dataset), *self.where(video), "--out", str(self.folder), "--name", video, *self.options]
+        )
 
     def spec_for(self, video: str) -> RunSpec:
         ds = self.spec.dataset
@@ -72,11 +80,15 @@ class Batch:
 
 def build_parser() -> argparse.ArgumentParser:
     # allow_abbrev=False: `--trajectory FILE` (process's) must not be taken for `--trajectories`
-    p = argparse.ArgumentParser(prog="python -m workbench.batch", description=__doc__.split("\n")[0], allow_abbrev=False,
-                                epilog="Every other option is passed to each video's run: see python -m workbench.process --help "
-                                       "(--video, --scene, --trajectory, --odometry FILE, --out, --name are set per video; "
-                                       "--save, --connect, --serve, --stdout cannot be shared by many runs). A video another run is writing is not run (reported in use); "
-                                       "the merge refuses while a video of the folder runs: exit code 3 when such videos are not in the merged outputs (1: a video failed).")  # fmt: skip
+    p = argparse.ArgumentParser(
+        prog="python -m workbench.batch",
+        description=__doc__.split("\n")[0],
+        allow_abbrev=False,
+        epilog="Every other option is passed to each video's run: see python -m workbench.process --help "
+        "(--video, --scene, --trajectory, --odometry FILE, --out, --name are set per video; "
+        "--save, --connect, --serve, --stdout cannot be shared by many runs). A video another run is writing is not run (reported in use); "
+        "the merge refuses while a video of the folder runs: exit code 3 when such videos are not in the merged outputs (1: a video failed).",
+    )
     p.add_argument("dataset", type=Path, help="a YCB-Video root (with --videos) or a BOP dataset root (with --scenes)")
     which = p.add_mutually_exclusive_group(required=True)
     which.add_argument("--videos", help="YCB-Video videos: 0048-0059, 0048,0050, 0048-0050,0055 or all")
@@ -85,9 +97,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--odometry", type=Path, metavar="DIR", help="odometry, DIR/<video>.txt (each run's --odometry)")
     p.add_argument("--out", type=Path, default=Path("recordings"), help="parent folder of the batch folder (default recordings/)")
     p.add_argument("--name", help="batch folder name (default: the dataset folder's name)")
-    p.add_argument("--workers", type=int, help="videos at once (default: the cores over --threads; with --address: the cluster's CPUs over --threads)")
+    p.add_argument(
+        "--workers", type=int, help="videos at once (default: the cores over --threads; with --address: the cluster's CPUs over --threads)"
+    )
     p.add_argument("--threads", type=int, default=1, help="CPUs per video: torch, OpenMP and BLAS threads (default 1)")
-    p.add_argument("--address", help="an existing Ray cluster (e.g. auto, or 10.0.0.1:6379) instead of a local Ray instance; paths must be the same on every node")
+    p.add_argument(
+        "--address",
+        help="an existing Ray cluster (e.g. auto, or 10.0.0.1:6379) instead of a local Ray instance; paths must be the same on every node",
+    )
     return p
 
 
@@ -118,7 +135,9 @@ def plan(argv: list[str] | None) -> Batch:
             raise BatchError(f"--{dest}: the batch sets it for each video's run: {instead}")
     for dest in NOT_IN_BATCH:
         if getattr(opts, dest, False):
-            raise BatchError(f"--{dest}: every video's run would use the same recording stream or file; each run writes its own OUT/NAME/<video>/recording.rrd")
+            raise BatchError(
+                f"--{dest}: every video's run would use the same recording stream or file; each run writes its own OUT/NAME/<video>/recording.rrd"
+            )
     fmt = "ycbv" if args.videos is not None else "bop"
     if opts.format not in (None, fmt):
         raise BatchError(f"--format {opts.format}: {'--videos' if fmt == 'ycbv' else '--scenes'} is for {fmt} datasets")
@@ -133,9 +152,20 @@ def plan(argv: list[str] | None) -> Batch:
     validate(spec)
     if note:
         print(note, file=sys.stderr)
-    return Batch(dataset, fmt, videos, folder, rest, spec, args.trajectories and args.trajectories.resolve(), args.odometry and args.odometry.resolve(),
-                 args.workers if args.workers or args.address else max(1, cores() // args.threads), args.threads, args.address,
-                 torch=spec.frontend == "mhpe")  # fmt: skip
+    return Batch(
+        dataset,
+        fmt,
+        videos,
+        folder,
+        rest,
+        spec,
+        args.trajectories and args.trajectories.resolve(),
+        args.odometry and args.odometry.resolve(),
+        args.workers if args.workers or args.address else max(1, cores() // args.threads),
+        args.threads,
+        args.address,
+        torch=spec.frontend == "mhpe",
+    )
 
 
 def _available(root: Path, fmt: str, split: str) -> list[str]:
@@ -175,7 +205,10 @@ def select(spec: str, available: list[str], flag: str) -> list[str]:
                 raise BatchError(f"{flag} {item}: none of the dataset's videos is in this range (it has {have})")
             missing = sorted(set(range(int(lo), int(hi) + 1)) - {int(v) for v in inside})
             if missing:
-                print(f"note: {flag} {item}: {', '.join(f'{m:0{len(lo)}d}' for m in missing)} not in the dataset; running the {len(inside)} that are", file=sys.stderr)
+                print(
+                    f"note: {flag} {item}: {', '.join(f'{m:0{len(lo)}d}' for m in missing)} not in the dataset; running the {len(inside)} that are",
+                    file=sys.stderr,
+                )
             chosen.update(inside)
         else:
             match = [v for v in available if _same(v, item)]
@@ -197,5 +230,3 @@ def other_options(folder: Path, options: list[str]) -> str | None:
     if before == options:
         return None
     return f"was: {shlex.join(before) or 'none'}; now: {shlex.join(options) or 'none'}"
-
-

@@ -46,8 +46,11 @@ class CameraPathOptions:
 @dataclass
 class YcbvOptions(CameraPathOptions):
     video: str | None = option(None, "--video", help="YCB-Video video id, e.g. 0050")
-    render_objects: bool = switch("--render-objects", help="ycbv: render the root's object meshes along --trajectory with its --odometry "
-                                                           "(a semi-real sequence: real camera path and odometry, rendered RGB-D; MHPE its default front end)")
+    render_objects: bool = switch(
+        "--render-objects",
+        help="ycbv: render the root's object meshes along --trajectory with its --odometry "
+        "(a semi-real sequence: real camera path and odometry, rendered RGB-D; MHPE its default front end)",
+    )
 
 
 @dataclass
@@ -128,20 +131,66 @@ def _is_path(check: str, attr: str) -> Callable[[str], bool]:
     return detect
 
 
-DATASETS.register("synthetic", DatasetFormat(lambda s: s == "synthetic", lazy("workbench.datasets.synthetic", "open_synthetic"),
-                                             "the built-in scene ('synthetic')", SyntheticOptions))
-DATASETS.register("ycbv", DatasetFormat(_is_path("workbench.datasets.ycbv", "is_ycbv_root"), lazy("workbench.datasets.ycbv", "open_ycbv"),
-                                        "a YCB-Video root with data/ and classes.txt (--video)", YcbvOptions,
-                                        class_names=lambda s, own: lazy("workbench.datasets.ycbv", "root_classes")(Path(s))))
-DATASETS.register("bop", DatasetFormat(_is_path("workbench.datasets.bop.dataset", "is_bop_root"), lazy("workbench.datasets.bop.dataset", "open_bop"),
-                                       "a BOP dataset root with camera.json and a split folder (--scene, --split)", BopOptions,
-                                       class_names=lambda s, own: lazy("workbench.datasets.bop.dataset", "bop_class_names")(Path(s))))
-DATASETS.register("tum-rgbd", DatasetFormat(_is_path("workbench.datasets.tum_rgbd", "is_tum_rgbd_root"), lazy("workbench.datasets.tum_rgbd", "open_tum_rgbd"),
-                                            "a TUM RGB-D sequence folder with rgb.txt and depth.txt (--intrinsics, --models, --boxes, --odometry)", TumRgbdOptions,
-                                            class_names=_own_models))
-DATASETS.register("bag", DatasetFormat(lazy("workbench.datasets.bag", "is_bag"), lazy("workbench.datasets.bag", "open_bag"),
-                                       "a ROS 1 .bag, an .mcap, or a ROS 2 bag folder (--color-topic, --depth-topic, ...; --list-topics)", BagOptions,
-                                       lazy("workbench.datasets.bag", "bag_default_frontend"), _own_models))
+DATASETS.register(
+    "synthetic",
+    DatasetFormat(
+        lambda s: s == "synthetic", lazy("workbench.datasets.synthetic", "open_synthetic"), "the built-in scene ('synthetic')", SyntheticOptions
+    ),
+)
+DATASETS.register(
+    "ycbv",
+    DatasetFormat(
+        _is_path("workbench.datasets.ycbv", "is_ycbv_root"),
+        lazy("workbench.datasets.ycbv", "open_ycbv"),
+        "a YCB-Video root with data/ and classes.txt (--video)",
+        YcbvOptions,
+        class_names=lambda s, own: lazy("workbench.datasets.ycbv", "root_classes")(Path(s)),
+    ),
+)
+DATASETS.register(
+    "bop",
+    DatasetFormat(
+        _is_path("workbench.datasets.bop.dataset", "is_bop_root"),
+        lazy("workbench.datasets.bop.dataset", "open_bop"),
+        "a BOP dataset root with camera.json and a split folder (--scene, --split)",
+        BopOptions,
+        class_names=lambda s, own: lazy("workbench.datasets.bop.dataset", "bop_class_names")(Path(s)),
+    ),
+)
+DATASETS.register(
+    "tum-rgbd",
+    DatasetFormat(
+        _is_path("workbench.datasets.tum_rgbd", "is_tum_rgbd_root"),
+        lazy("workbench.datasets.tum_rgbd", "open_tum_rgbd"),
+        "a TUM RGB-D sequence folder with rgb.txt and depth.txt (--intrinsics, --models, --boxes, --odometry)",
+        TumRgbdOptions,
+        class_names=_own_models,
+    ),
+)
+DATASETS.register(
+    "bag",
+    DatasetFormat(
+        lazy("workbench.datasets.bag", "is_bag"),
+        lazy("workbench.datasets.bag", "open_bag"),
+        "a ROS 1 .bag, an .mcap, or a ROS 2 bag folder (--color-topic, --depth-topic, ...; --list-topics)",
+        BagOptions,
+        lazy("workbench.datasets.bag", "bag_default_frontend"),
+        _own_models,
+    ),
+)
 
-__all__ = ["DATASETS", "BagOptions", "BopOptions", "Dataset", "DatasetError", "DatasetFormat", "DatasetOptions", "OdometryNoise", "SyntheticOptions", "YcbvOptions",
-           "detect_format", "format_options", "open_dataset"]
+__all__ = [
+    "DATASETS",
+    "BagOptions",
+    "BopOptions",
+    "Dataset",
+    "DatasetError",
+    "DatasetFormat",
+    "DatasetOptions",
+    "OdometryNoise",
+    "SyntheticOptions",
+    "YcbvOptions",
+    "detect_format",
+    "format_options",
+    "open_dataset",
+]

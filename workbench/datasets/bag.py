@@ -101,17 +101,50 @@ TF2_MSGS = {"tf2_msgs/msg/TFMessage": "geometry_msgs/TransformStamped[] transfor
 class BagOptions(ObjectOptions):
     """The `bag` format's options (besides --models / --boxes): which topics and frames hold what."""
 
-    color_topic: str | None = option(None, "--color-topic", help="bag: the colour topic (sensor_msgs/Image rgb8/bgr8/mono8 or CompressedImage); default: the bag's only one")
-    depth_topic: str | None = option(None, "--depth-topic", help="bag: the depth topic, registered to the colour camera (Image 16UC1 mm / 32FC1 m, or compressedDepth); default: the only one")
-    camera_info_topic: str | None = option(None, "--camera-info-topic", help="bag: the colour camera's sensor_msgs/CameraInfo topic; default: the only one (or the colour topic's sibling)")
-    odometry_topic: str | None = option(None, "--odometry-topic", help="bag: nav_msgs/Odometry or geometry_msgs/PoseStamped topic; default: the only one (none: RGB-D odometry)")
-    odometry_frame: str | None = option(None, "--odometry-frame", help="bag: take the odometry from tf instead: this child frame's pose in its tf root (e.g. base_link)")
-    groundtruth_frame: str | None = option(None, "--groundtruth-frame", help="bag: the tf child frame of the camera's true pose (tf frames named after classes: the objects'); default: no ground truth")
-    detections_topic: str | None = option(None, "--detections-topic", help="bag: the vision_msgs/Detection2DArray topic of the boxes; default: the only one")
-    hypotheses_topic: str | None = option(None, "--hypotheses-topic", help="bag: the vision_msgs/Detection3DArray topic of pose hypotheses (--frontend bag-hypotheses); default: the only one")
-    sync_tolerance: float = option(DEFAULT_SYNC_TOLERANCE, "--sync-tolerance", low=0.0, high=10.0, bounds_text="0 to 10 seconds",
-                                   help=f"bag: pair colour, depth, boxes and hypotheses whose stamps differ by at most this (s, default {DEFAULT_SYNC_TOLERANCE})")  # fmt: skip
-    odometry_sigmas: tuple[float, float] = (0.01, 0.01)  # the odometry's default noise per frame (rad, m); --odometry-sigmas overrides it for any format
+    color_topic: str | None = option(
+        None, "--color-topic", help="bag: the colour topic (sensor_msgs/Image rgb8/bgr8/mono8 or CompressedImage); default: the bag's only one"
+    )
+    depth_topic: str | None = option(
+        None,
+        "--depth-topic",
+        help="bag: the depth topic, registered to the colour camera (Image 16UC1 mm / 32FC1 m, or compressedDepth); default: the only one",
+    )
+    camera_info_topic: str | None = option(
+        None,
+        "--camera-info-topic",
+        help="bag: the colour camera's sensor_msgs/CameraInfo topic; default: the only one (or the colour topic's sibling)",
+    )
+    odometry_topic: str | None = option(
+        None, "--odometry-topic", help="bag: nav_msgs/Odometry or geometry_msgs/PoseStamped topic; default: the only one (none: RGB-D odometry)"
+    )
+    odometry_frame: str | None = option(
+        None, "--odometry-frame", help="bag: take the odometry from tf instead: this child frame's pose in its tf root (e.g. base_link)"
+    )
+    groundtruth_frame: str | None = option(
+        None,
+        "--groundtruth-frame",
+        help="bag: the tf child frame of the camera's true pose (tf frames named after classes: the objects'); default: no ground truth",
+    )
+    detections_topic: str | None = option(
+        None, "--detections-topic", help="bag: the vision_msgs/Detection2DArray topic of the boxes; default: the only one"
+    )
+    hypotheses_topic: str | None = option(
+        None,
+        "--hypotheses-topic",
+        help="bag: the vision_msgs/Detection3DArray topic of pose hypotheses (--frontend bag-hypotheses); default: the only one",
+    )
+    sync_tolerance: float = option(
+        DEFAULT_SYNC_TOLERANCE,
+        "--sync-tolerance",
+        low=0.0,
+        high=10.0,
+        bounds_text="0 to 10 seconds",
+        help=f"bag: pair colour, depth, boxes and hypotheses whose stamps differ by at most this (s, default {DEFAULT_SYNC_TOLERANCE})",
+    )
+    odometry_sigmas: tuple[float, float] = (
+        0.01,
+        0.01,
+    )  # the odometry's default noise per frame (rad, m); --odometry-sigmas overrides it for any format
     list_topics: bool = switch("--list-topics", help="bag: print its topics (type, count, what the reader makes of them) and exit")
 
 
@@ -182,8 +215,17 @@ def open_reader(path: Path):
         reader.open()
     except Exception as exc:  # rosbags' own errors, and whatever a damaged file makes its parsers raise
         cut = any(w in str(exc).lower() for w in ("index", "end magic", "header could not"))
-        hint = (" (cut off while recording? `mcap recover` rewrites a whole MCAP from what it holds)" if path.suffix.lower() == ".mcap"
-                else " (cut off while recording? `rosbag reindex` rebuilds a ROS 1 bag's index)" if path.suffix.lower() == ".bag" else "") if cut else ""  # fmt: skip
+        hint = (
+            (
+                " (cut off while recording? `mcap recover` rewrites a whole MCAP from what it holds)"
+                if path.suffix.lower() == ".mcap"
+                else " (cut off while recording? `rosbag reindex` rebuilds a ROS 1 bag's index)"
+                if path.suffix.lower() == ".bag"
+                else ""
+            )
+            if cut
+            else ""
+        )
         raise DatasetError(f"{path}: cannot read it as a bag ({_why(exc)}){hint}") from None
     try:
         _register_missing(reader)
@@ -245,7 +287,7 @@ class Topic:
 
     @property
     def role(self) -> str | None:
-        """"color", "depth", "unreadable" (an image encoding the reader cannot read) or None (not an image)."""
+        """ "color", "depth", "unreadable" (an image encoding the reader cannot read) or None (not an image)."""
         if self.msgtype == COMPRESSED:
             return None if self.encoding is None else ("depth" if "compresseddepth" in self.encoding.lower() else "color")
         if self.msgtype != IMAGE or self.encoding is None:
@@ -261,10 +303,25 @@ class Topic:
 def listing(topics: dict[str, Topic]) -> str:
     """The bag's topics, one a line: name, type, count, what the reader makes of it."""
     role = {"color": "colour", "depth": "depth", "unreadable": "image of an encoding it cannot read"}
-    kind = {CAMERA_INFO: "camera info", ODOMETRY: "odometry", POSE_STAMPED: "odometry (pose)", POSE_COV_STAMPED: "odometry (pose)",
-            TF: "tf", DETECTIONS_2D: "boxes", DETECTIONS_3D: "hypotheses"}  # fmt: skip
-    rows = [(t.name, t.msgtype.replace("/msg/", "/"), str(t.count), role.get(t.role or "") or kind.get(t.msgtype, "-"),
-             " ".join(e for e in (t.encoding, f"{t.size[0]}x{t.size[1]}" if t.size else None) if e)) for t in topics.values()]  # fmt: skip
+    kind = {
+        CAMERA_INFO: "camera info",
+        ODOMETRY: "odometry",
+        POSE_STAMPED: "odometry (pose)",
+        POSE_COV_STAMPED: "odometry (pose)",
+        TF: "tf",
+        DETECTIONS_2D: "boxes",
+        DETECTIONS_3D: "hypotheses",
+    }
+    rows = [
+        (
+            t.name,
+            t.msgtype.replace("/msg/", "/"),
+            str(t.count),
+            role.get(t.role or "") or kind.get(t.msgtype, "-"),
+            " ".join(e for e in (t.encoding, f"{t.size[0]}x{t.size[1]}" if t.size else None) if e),
+        )
+        for t in topics.values()
+    ]
     w = [max([len(h)] + [len(r[i]) for r in rows]) for i, h in enumerate(("topic", "type", "messages", "read as", "encoding"))]
     lines = ["  ".join(h.ljust(w[i]) for i, h in enumerate(("topic", "type", "messages", "read as", "encoding"))).rstrip()]
     lines += ["  ".join(c.ljust(w[i]) for i, c in enumerate(r)).rstrip() for r in rows]
@@ -336,7 +393,9 @@ def _choose(path: Path, topics: dict[str, Topic], given: str | None, flag: str, 
         if required:
             raise DatasetError(f"{path}: no {what} topic; the bag's topics: {every}")
         return None
-    raise DatasetError(f"{path}: {len(found)} {what} topics: {'; '.join(t.describe() for t in found)}: choose one with {flag} (--list-topics lists them all)")
+    raise DatasetError(
+        f"{path}: {len(found)} {what} topics: {'; '.join(t.describe() for t in found)}: choose one with {flag} (--list-topics lists them all)"
+    )
 
 
 @dataclass
@@ -349,40 +408,103 @@ class Selection:
     hypotheses: Topic | None
 
 
-def select(path: Path, topics: dict[str, Topic], own: BagOptions) -> Selection:
-    """The topics of each kind (DatasetError where a kind is missing, ambiguous, or of an encoding the reader cannot read)."""
-    unreadable = [t for t in topics.values() if t.role == "unreadable"]
-    color = _choose(path, topics, own.color_topic, "--color-topic", "colour image (sensor_msgs/Image rgb8, bgr8, rgba8, bgra8, mono8 or CompressedImage)",
-                    lambda t: t.role == "color", required=not (own.color_topic is None and unreadable),
-                    prefer=lambda t: (t.encoding or "").lower() != "mono8")  # a camera's infrared images (mono8) beside its colour ones  # fmt: skip
-    if color is None:
-        raise DatasetError(f"{path}: no colour image topic it can read: {'; '.join(t.describe() for t in unreadable)}: "
-                           f"colour images must be rgb8, bgr8, rgba8, bgra8, mono8 or a CompressedImage")  # fmt: skip
-    if own.depth_topic is not None and own.depth_topic in topics and topics[own.depth_topic].role in ("unreadable", "color"):
-        raise DatasetError(f"{path}: --depth-topic {own.depth_topic}: a depth encoding it cannot read ({topics[own.depth_topic].encoding}): "
-                           "depth must be 16UC1 / mono16 (mm), 32FC1 (m) or a compressedDepth PNG")  # fmt: skip
-    depth = _choose(path, topics, own.depth_topic, "--depth-topic", "depth image (Image 16UC1 / mono16 / 32FC1, or compressedDepth)",
-                    lambda t: t.role == "depth", required=False, prefer=lambda t: t.size == color.size)  # only one the colour's size can be registered to it  # fmt: skip
-    if depth is not None and depth.msgtype == COMPRESSED and "rvl" in (depth.encoding or "").lower():
-        raise DatasetError(f"{path}: {depth.describe()}: a depth encoding it cannot read (compressedDepth rvl): record it as compressedDepth png or raw")
-    ns = color.name.rsplit("/", 1)[0]
-    info = _choose(path, topics, own.camera_info_topic, "--camera-info-topic", "sensor_msgs/CameraInfo", lambda t: t.msgtype == CAMERA_INFO,
-                   required=True, prefer=lambda t: ns.startswith(t.name.rsplit("/", 1)[0]))  # fmt: skip
+def _select_odometry(path: Path, topics: dict[str, Topic], own: BagOptions) -> Topic | None:
+    """The odometry topic: the one named, else the only Odometry, else the only pose topic (None: from tf or none)."""
     if own.odometry_topic is not None and own.odometry_frame is not None:
         raise DatasetError(f"{path}: give --odometry-topic or --odometry-frame, not both")
     odometry = None
     if own.odometry_frame is None:
         named = own.odometry_topic is not None  # a named topic may be any of the three; found alone, Odometry first
         kinds = (ODOMETRY, POSE_STAMPED, POSE_COV_STAMPED) if named else (ODOMETRY,)
-        odometry = _choose(path, topics, own.odometry_topic, "--odometry-topic", "odometry (nav_msgs/Odometry, geometry_msgs/PoseStamped)",
-                           lambda t: t.msgtype in kinds, required=False)  # fmt: skip
+        odometry = _choose(
+            path,
+            topics,
+            own.odometry_topic,
+            "--odometry-topic",
+            "odometry (nav_msgs/Odometry, geometry_msgs/PoseStamped)",
+            lambda t: t.msgtype in kinds,
+            required=False,
+        )
         if odometry is None and own.odometry_topic is None:  # no Odometry: the only pose topic, where there is one
-            odometry = _choose(path, topics, None, "--odometry-topic", "pose (geometry_msgs/PoseStamped)", lambda t: t.msgtype in (POSE_STAMPED, POSE_COV_STAMPED), required=False)
+            odometry = _choose(
+                path,
+                topics,
+                None,
+                "--odometry-topic",
+                "pose (geometry_msgs/PoseStamped)",
+                lambda t: t.msgtype in (POSE_STAMPED, POSE_COV_STAMPED),
+                required=False,
+            )
+    return odometry
+
+
+def select(path: Path, topics: dict[str, Topic], own: BagOptions) -> Selection:
+    """The topics of each kind (DatasetError where a kind is missing, ambiguous, or of an encoding the reader cannot read)."""
+    unreadable = [t for t in topics.values() if t.role == "unreadable"]
+    color = _choose(
+        path,
+        topics,
+        own.color_topic,
+        "--color-topic",
+        "colour image (sensor_msgs/Image rgb8, bgr8, rgba8, bgra8, mono8 or CompressedImage)",
+        lambda t: t.role == "color",
+        required=not (own.color_topic is None and unreadable),
+        prefer=lambda t: (t.encoding or "").lower() != "mono8",
+    )  # a camera's infrared images (mono8) beside its colour ones
+    if color is None:
+        raise DatasetError(
+            f"{path}: no colour image topic it can read: {'; '.join(t.describe() for t in unreadable)}: "
+            f"colour images must be rgb8, bgr8, rgba8, bgra8, mono8 or a CompressedImage"
+        )
+    if own.depth_topic is not None and own.depth_topic in topics and topics[own.depth_topic].role in ("unreadable", "color"):
+        raise DatasetError(
+            f"{path}: --depth-topic {own.depth_topic}: a depth encoding it cannot read ({topics[own.depth_topic].encoding}): "
+            "depth must be 16UC1 / mono16 (mm), 32FC1 (m) or a compressedDepth PNG"
+        )
+    depth = _choose(
+        path,
+        topics,
+        own.depth_topic,
+        "--depth-topic",
+        "depth image (Image 16UC1 / mono16 / 32FC1, or compressedDepth)",
+        lambda t: t.role == "depth",
+        required=False,
+        prefer=lambda t: t.size == color.size,
+    )  # only one the colour's size can be registered to it
+    if depth is not None and depth.msgtype == COMPRESSED and "rvl" in (depth.encoding or "").lower():
+        raise DatasetError(
+            f"{path}: {depth.describe()}: a depth encoding it cannot read (compressedDepth rvl): record it as compressedDepth png or raw"
+        )
+    ns = color.name.rsplit("/", 1)[0]
+    info = _choose(
+        path,
+        topics,
+        own.camera_info_topic,
+        "--camera-info-topic",
+        "sensor_msgs/CameraInfo",
+        lambda t: t.msgtype == CAMERA_INFO,
+        required=True,
+        prefer=lambda t: ns.startswith(t.name.rsplit("/", 1)[0]),
+    )
+    odometry = _select_odometry(path, topics, own)
     if own.boxes is not None and own.detections_topic is not None:
         raise DatasetError(f"{path}: give --boxes or --detections-topic, not both")
-    detections = None if own.boxes is not None else _choose(path, topics, own.detections_topic, "--detections-topic", "vision_msgs/Detection2DArray",
-                                                             lambda t: t.msgtype == DETECTIONS_2D, required=False)  # fmt: skip
-    hypotheses = _choose(path, topics, own.hypotheses_topic, "--hypotheses-topic", "vision_msgs/Detection3DArray", lambda t: t.msgtype == DETECTIONS_3D, required=False)
+    detections = (
+        None
+        if own.boxes is not None
+        else _choose(
+            path,
+            topics,
+            own.detections_topic,
+            "--detections-topic",
+            "vision_msgs/Detection2DArray",
+            lambda t: t.msgtype == DETECTIONS_2D,
+            required=False,
+        )
+    )
+    hypotheses = _choose(
+        path, topics, own.hypotheses_topic, "--hypotheses-topic", "vision_msgs/Detection3DArray", lambda t: t.msgtype == DETECTIONS_3D, required=False
+    )
     return Selection(color, depth, info, odometry, detections, hypotheses)
 
 
@@ -414,8 +536,16 @@ def bag_default_frontend(source: str, own: BagOptions | None) -> str | None:
 
 # --- images ---------------------------------------------------------------------------------------
 
-_RAW_LAYOUT = {"rgb8": (3, np.uint8), "bgr8": (3, np.uint8), "rgba8": (4, np.uint8), "bgra8": (4, np.uint8), "mono8": (1, np.uint8),
-               "16uc1": (1, np.uint16), "mono16": (1, np.uint16), "32fc1": (1, np.float32)}  # fmt: skip
+_RAW_LAYOUT = {
+    "rgb8": (3, np.uint8),
+    "bgr8": (3, np.uint8),
+    "rgba8": (4, np.uint8),
+    "bgra8": (4, np.uint8),
+    "mono8": (1, np.uint8),
+    "16uc1": (1, np.uint16),
+    "mono16": (1, np.uint16),
+    "32fc1": (1, np.float32),
+}
 COMPRESSED_DEPTH_HEADER = 12  # compressed_depth_image_transport's ConfigHeader: int32 format, float32 depthParam[2]
 
 
@@ -497,7 +627,9 @@ def decode_depth(msg: Any, msgtype: str) -> np.ndarray:
             quant_a = quant_b = None
             v = _imdecode(data, cv2.IMREAD_UNCHANGED)
         if v.ndim != 2 or v.dtype != np.uint16:
-            raise FrameError(f"depth format {msg.format!r}: its image is {v.dtype} with {1 if v.ndim == 2 else v.shape[2]} channels, not 16-bit single-channel")
+            raise FrameError(
+                f"depth format {msg.format!r}: its image is {v.dtype} with {1 if v.ndim == 2 else v.shape[2]} channels, not 16-bit single-channel"
+            )
         if enc == "32fc1" and quant_a is not None:
             with np.errstate(divide="ignore", invalid="ignore"):
                 d = np.where(v > 0, np.float32(quant_a) / (v.astype(np.float32) - np.float32(quant_b)), 0).astype(np.float32)
@@ -536,8 +668,14 @@ class Undistort:
 
         x1, y1, x2, y2 = box
         s = np.linspace(0.0, 1.0, 9)
-        outline = np.concatenate([np.c_[x1 + s * (x2 - x1), np.full(9, y1)], np.c_[x1 + s * (x2 - x1), np.full(9, y2)],
-                                  np.c_[np.full(9, x1), y1 + s * (y2 - y1)], np.c_[np.full(9, x2), y1 + s * (y2 - y1)]])  # fmt: skip
+        outline = np.concatenate(
+            [
+                np.c_[x1 + s * (x2 - x1), np.full(9, y1)],
+                np.c_[x1 + s * (x2 - x1), np.full(9, y2)],
+                np.c_[np.full(9, x1), y1 + s * (y2 - y1)],
+                np.c_[np.full(9, x2), y1 + s * (y2 - y1)],
+            ]
+        )
         p = cv2.undistortPoints(outline.reshape(-1, 1, 2).astype(np.float64), self.K, self.D, P=self.K).reshape(-1, 2)
         w, h = self.size
         lo, hi = np.clip(p.min(axis=0), 0, [w, h]), np.clip(p.max(axis=0), 0, [w, h])
@@ -556,9 +694,13 @@ def camera_of(path: Path, info: Topic, size: tuple[int, int] | None) -> tuple[Ca
     if (w, h) == (0, 0) and size is not None:
         w, h = size
     if K.size != 9 or not np.all(np.isfinite(K)) or K[0] <= 0 or K[4] <= 0 or w <= 0 or h <= 0:
-        raise DatasetError(f"{path}: {info.name}: unusable intrinsics (K {np.round(K, 3).tolist()}, {w}x{h}): fx and fy must be > 0, the image size known")
+        raise DatasetError(
+            f"{path}: {info.name}: unusable intrinsics (K {np.round(K, 3).tolist()}, {w}x{h}): fx and fy must be > 0, the image size known"
+        )
     if size is not None and size != (w, h):
-        raise DatasetError(f"{path}: {info.name} is for {w}x{h} images, the colour images are {size[0]}x{size[1]}: give the colour camera's --camera-info-topic")
+        raise DatasetError(
+            f"{path}: {info.name} is for {w}x{h} images, the colour images are {size[0]}x{size[1]}: give the colour camera's --camera-info-topic"
+        )
     K3 = K.reshape(3, 3)
     intr = CameraIntrinsics(float(K3[0, 0]), float(K3[1, 1]), float(K3[0, 2]), float(K3[1, 2]), w, h)
     model = str(msg.distortion_model).lower()
@@ -567,8 +709,10 @@ def camera_of(path: Path, info: Topic, size: tuple[int, int] | None) -> tuple[Ca
     if not np.all(np.isfinite(D)):
         raise DatasetError(f"{path}: {info.name}: non-finite distortion coefficients {D.tolist()}")
     if model not in ("plumb_bob", "rational_polynomial") or D.size not in (4, 5, 8, 12, 14):
-        raise DatasetError(f"{path}: {info.name}: distortion model {msg.distortion_model!r} with {D.size} coefficients: cannot undistort it "
-                           "(plumb_bob and rational_polynomial can be; rectify the images first, e.g. with image_proc)")  # fmt: skip
+        raise DatasetError(
+            f"{path}: {info.name}: distortion model {msg.distortion_model!r} with {D.size} coefficients: cannot undistort it "
+            "(plumb_bob and rational_polynomial can be; rectify the images first, e.g. with image_proc)"
+        )
     return intr, Undistort(K3, D, (w, h))
 
 
@@ -818,8 +962,10 @@ class BagDataset(DatasetDefaults):
         self.classes, self.models = self._models()
         self.intrinsics, self.undistort = camera_of(path, sel.camera_info, sel.color.size)
         if sel.depth is not None and sel.depth.size is not None and sel.depth.size != (self.intrinsics.width, self.intrinsics.height):
-            raise DatasetError(f"{path}: mismatched colour and depth sizes: {sel.color.describe()} but {sel.depth.describe()}: "
-                               "the depth must be registered to the colour camera (e.g. a RealSense's aligned_depth_to_color)")  # fmt: skip
+            raise DatasetError(
+                f"{path}: mismatched colour and depth sizes: {sel.color.describe()} but {sel.depth.describe()}: "
+                "the depth must be registered to the colour camera (e.g. a RealSense's aligned_depth_to_color)"
+            )
         self.tf = TfTree([t for t in self.topics.values() if t.msgtype == TF])
         self.camera_frame = sel.color.frame_id or ""
         self.entries = self._pair(frames)
@@ -875,14 +1021,23 @@ class BagDataset(DatasetDefaults):
         if partner is not None:
             n_c, n_d = int((partner < 0).sum()), len(depth.stamps) - int((partner >= 0).sum())
             if n_c or n_d:
-                self.warnings.append(f"{self.path.name}: {n_c} of {len(color.stamps)} colour messages ({color.name}) and {n_d} of {len(depth.stamps)} "
-                                     f"depth messages ({depth.name}) have no partner within --sync-tolerance {self.own.sync_tolerance:g} s: left out")  # fmt: skip
+                self.warnings.append(
+                    f"{self.path.name}: {n_c} of {len(color.stamps)} colour messages ({color.name}) and {n_d} of {len(depth.stamps)} "
+                    f"depth messages ({depth.name}) have no partner within --sync-tolerance {self.own.sync_tolerance:g} s: left out"
+                )
         else:
             odd = [t.describe() for t in self.topics.values() if t.role == "unreadable"]
-            self.warnings.append(f"{self.path.name}: no depth topic: the frames have no depth" + (f" (images of encodings it cannot read: {'; '.join(odd)})" if odd else ""))
+            self.warnings.append(
+                f"{self.path.name}: no depth topic: the frames have no depth"
+                + (f" (images of encodings it cannot read: {'; '.join(odd)})" if odd else "")
+            )
         if not entries:
-            raise DatasetError(f"{self.path}: no frame: none of the {len(color.stamps)} colour messages of {color.name} has a depth partner "
-                               f"within --sync-tolerance {self.own.sync_tolerance:g} s" if color.stamps else f"{self.path}: {color.name} has no readable message")  # fmt: skip
+            raise DatasetError(
+                f"{self.path}: no frame: none of the {len(color.stamps)} colour messages of {color.name} has a depth partner "
+                f"within --sync-tolerance {self.own.sync_tolerance:g} s"
+                if color.stamps
+                else f"{self.path}: {color.name} has no readable message"
+            )
         return entries[: max(0, int(frames))] if frames is not None else entries
 
     def _offset(self, child: str | None) -> np.ndarray:
@@ -891,8 +1046,10 @@ class BagDataset(DatasetDefaults):
             return np.eye(4)
         T = self.tf.static_offset(child, self.camera_frame)
         if T is None:
-            self.warnings.append(f"{self.path.name}: no tf_static chain from {child} to the camera's frame {self.camera_frame or '(none)'}: "
-                                 f"{child}'s pose is taken as the camera's")  # fmt: skip
+            self.warnings.append(
+                f"{self.path.name}: no tf_static chain from {child} to the camera's frame {self.camera_frame or '(none)'}: "
+                f"{child}'s pose is taken as the camera's"
+            )
             return np.eye(4)
         return T
 
@@ -902,7 +1059,9 @@ class BagDataset(DatasetDefaults):
         self._odometry_source: str | None = None
         if own.odometry_frame is not None:
             if own.odometry_frame not in self.tf.parent:
-                raise DatasetError(f"{self.path}: --odometry-frame {own.odometry_frame}: no such tf child frame (the bag's tf frames: {', '.join(self.tf.frames()) or 'none'})")
+                raise DatasetError(
+                    f"{self.path}: --odometry-frame {own.odometry_frame}: no such tf child frame (the bag's tf frames: {', '.join(self.tf.frames()) or 'none'})"
+                )
             self._odometry_source = f"bag tf frame {own.odometry_frame}"
             offset = self._offset(own.odometry_frame)
 
@@ -928,7 +1087,9 @@ class BagDataset(DatasetDefaults):
         for e in self.entries:
             e.odometry = sample(e.stamp)
             if e.odometry is None and e.skip is None:
-                e.skip = f"no odometry at its stamp {e.stamp / 1e9:.6f} s ({self._odometry_source}: none within {ODOMETRY_MAX_GAP_S:g} s on both sides)"
+                e.skip = (
+                    f"no odometry at its stamp {e.stamp / 1e9:.6f} s ({self._odometry_source}: none within {ODOMETRY_MAX_GAP_S:g} s on both sides)"
+                )
 
     def _ground_truth(self) -> None:
         """With --groundtruth-frame: the camera's true pose per frame, the objects' (tf frames named after classes)."""
@@ -938,7 +1099,9 @@ class BagDataset(DatasetDefaults):
         if g is None:
             return
         if g not in self.tf.parent:
-            raise DatasetError(f"{self.path}: --groundtruth-frame {g}: no such tf child frame (the bag's tf frames: {', '.join(self.tf.frames()) or 'none'})")
+            raise DatasetError(
+                f"{self.path}: --groundtruth-frame {g}: no such tf child frame (the bag's tf frames: {', '.join(self.tf.frames()) or 'none'})"
+            )
         root = self.tf.root_of(g)
         objects = [c for c in self.classes if c in self.tf.parent and self.tf.root_of(c) == root]
         for e in self.entries:
@@ -954,15 +1117,21 @@ class BagDataset(DatasetDefaults):
         self.has_object_truth = bool(self.gt_landmarks)  # the objects' tf frames, where the bag has them
         missing = sum(e.gt_camera is None for e in self.entries)
         if missing:
-            self.warnings.append(f"{self.path.name}: {missing} of {len(self.entries)} frames have no ground truth (tf {g} has no pose near their stamps)")
+            self.warnings.append(
+                f"{self.path.name}: {missing} of {len(self.entries)} frames have no ground truth (tf {g} has no pose near their stamps)"
+            )
 
     def _boxes(self) -> None:
-        counts = dict.fromkeys(("boxes", "dropped_unreadable", "dropped_no_class", "dropped_unknown_class", "dropped_empty_box", "dropped_second_instance"), 0)
+        counts = dict.fromkeys(
+            ("boxes", "dropped_unreadable", "dropped_no_class", "dropped_unknown_class", "dropped_empty_box", "dropped_second_instance"), 0
+        )
         size, known = (self.intrinsics.width, self.intrinsics.height), set(self.classes)
         if self.own.boxes is not None:
             table = BoxTable.read(self.own.boxes, self.classes if self.models else None)
             for e in self.entries:
-                e.boxes = [d for d in (self._undistorted(d) for d in table.at(e.stamp / 1e9, self.own.sync_tolerance)) if d is not None and d.object in known]
+                e.boxes = [
+                    d for d in (self._undistorted(d) for d in table.at(e.stamp / 1e9, self.own.sync_tolerance)) if d is not None and d.object in known
+                ]
             if not self.models:
                 self.warnings.append(f"{self.own.boxes}: no --models: its boxes are left out (every class is unknown)")
             return
@@ -976,8 +1145,11 @@ class BagDataset(DatasetDefaults):
                 e.boxes = [d for d in (self._undistorted(d) for d in boxes_of(msg, known, size, counts)) if d is not None]
         dropped = {k: v for k, v in counts.items() if k != "boxes" and v}
         if dropped:
-            self.warnings.append(f"{self.path.name}: {topic.name}: of {counts['boxes']} boxes, " + ", ".join(f"{k.replace('_', ' ')}: {v}" for k, v in dropped.items())
-                                 + ("" if self.models else " (no --models: every class is unknown)"))  # fmt: skip
+            self.warnings.append(
+                f"{self.path.name}: {topic.name}: of {counts['boxes']} boxes, "
+                + ", ".join(f"{k.replace('_', ' ')}: {v}" for k, v in dropped.items())
+                + ("" if self.models else " (no --models: every class is unknown)")
+            )
 
     def _undistorted(self, det: Detection) -> Detection | None:
         if self.undistort is None:
@@ -1001,9 +1173,19 @@ class BagDataset(DatasetDefaults):
 
     def frame(self, k: int, rgb: np.ndarray | None = None, depth: np.ndarray | None = None) -> Frame:
         e = self.entries[k]
-        return Frame(index=k, image_id=e.stamp, timestamp=e.stamp / 1e9, rgb=rgb, depth=depth, detections=list(e.boxes),
-                     gt_camera_pose=e.gt_camera, gt_object_poses=dict(e.gt_objects), odometry_pose=e.odometry,
-                     source=self._source(e), intrinsics=self.intrinsics)  # fmt: skip
+        return Frame(
+            index=k,
+            image_id=e.stamp,
+            timestamp=e.stamp / 1e9,
+            rgb=rgb,
+            depth=depth,
+            detections=list(e.boxes),
+            gt_camera_pose=e.gt_camera,
+            gt_object_poses=dict(e.gt_objects),
+            odometry_pose=e.odometry,
+            source=self._source(e),
+            intrinsics=self.intrinsics,
+        )
 
     def _source(self, e: Entry) -> str:
         return f"{self.path.name} {self.sel.color.name} #{e.color} ({e.stamp / 1e9:.6f} s)"
@@ -1117,7 +1299,9 @@ class _ImageStream:
         if rgb.shape[:2] != (K.height, K.width):
             raise FrameError(f"its colour image is {rgb.shape[1]}x{rgb.shape[0]}, the camera info's {K.width}x{K.height}")
         if depth is not None and depth.shape != rgb.shape[:2]:
-            raise FrameError(f"its depth image is {depth.shape[1]}x{depth.shape[0]}, its colour image {rgb.shape[1]}x{rgb.shape[0]} (mismatched colour / depth sizes)")
+            raise FrameError(
+                f"its depth image is {depth.shape[1]}x{depth.shape[0]}, its colour image {rgb.shape[1]}x{rgb.shape[0]} (mismatched colour / depth sizes)"
+            )
         if ds.undistort is not None:
             rgb, depth = ds.undistort.color(rgb), None if depth is None else ds.undistort.depth(depth)
         return rgb, depth

@@ -93,13 +93,17 @@ class _Out:
 
     def pose(self, T: np.ndarray) -> Any:
         q = matrix_to_quat(T[:3, :3])
-        return self.T["geometry_msgs/msg/Pose"](position=self.T["geometry_msgs/msg/Point"](*map(float, T[:3, 3])),
-                                                orientation=self.T["geometry_msgs/msg/Quaternion"](x=float(q[1]), y=float(q[2]), z=float(q[3]), w=float(q[0])))  # fmt: skip
+        return self.T["geometry_msgs/msg/Pose"](
+            position=self.T["geometry_msgs/msg/Point"](*map(float, T[:3, 3])),
+            orientation=self.T["geometry_msgs/msg/Quaternion"](x=float(q[1]), y=float(q[2]), z=float(q[3]), w=float(q[0])),
+        )
 
     def transform(self, stamp: int, parent: str, child: str, T: np.ndarray) -> Any:
         q = matrix_to_quat(T[:3, :3])
-        tr = self.T["geometry_msgs/msg/Transform"](translation=self.T["geometry_msgs/msg/Vector3"](*map(float, T[:3, 3])),
-                                                   rotation=self.T["geometry_msgs/msg/Quaternion"](x=float(q[1]), y=float(q[2]), z=float(q[3]), w=float(q[0])))  # fmt: skip
+        tr = self.T["geometry_msgs/msg/Transform"](
+            translation=self.T["geometry_msgs/msg/Vector3"](*map(float, T[:3, 3])),
+            rotation=self.T["geometry_msgs/msg/Quaternion"](x=float(q[1]), y=float(q[2]), z=float(q[3]), w=float(q[0])),
+        )
         return self.T["geometry_msgs/msg/TransformStamped"](header=self.header(stamp, parent), child_frame_id=child, transform=tr)
 
     def with_covariance(self, T: np.ndarray) -> Any:
@@ -133,20 +137,56 @@ def _image_messages(out: _Out, stamp: int, frame: Frame, color: str, depth: str,
         h, w = frame.rgb.shape[:2]
         if color in ("rgb8", "bgr8"):
             px = frame.rgb if color == "rgb8" else frame.rgb[:, :, ::-1]
-            msgs.append((topics["color"], "sensor_msgs/msg/Image", out.make("sensor_msgs/msg/Image", header=hdr, height=h, width=w, encoding=color, is_bigendian=0,
-                                                                            step=3 * w, data=np.ascontiguousarray(px).reshape(-1))))  # fmt: skip
+            msgs.append(
+                (
+                    topics["color"],
+                    "sensor_msgs/msg/Image",
+                    out.make(
+                        "sensor_msgs/msg/Image",
+                        header=hdr,
+                        height=h,
+                        width=w,
+                        encoding=color,
+                        is_bigendian=0,
+                        step=3 * w,
+                        data=np.ascontiguousarray(px).reshape(-1),
+                    ),
+                )
+            )
         else:
             data = cv2.imencode(".jpg" if color == "jpeg" else ".png", frame.rgb[:, :, ::-1])[1].reshape(-1)
-            msgs.append((topics["color"], "sensor_msgs/msg/CompressedImage", out.make("sensor_msgs/msg/CompressedImage", header=hdr, format=f"rgb8; {color} compressed bgr8", data=data)))
+            msgs.append(
+                (
+                    topics["color"],
+                    "sensor_msgs/msg/CompressedImage",
+                    out.make("sensor_msgs/msg/CompressedImage", header=hdr, format=f"rgb8; {color} compressed bgr8", data=data),
+                )
+            )
     if frame.depth is not None:
         h, w = frame.depth.shape
         if "compressedDepth" in depth:
             data = np.frombuffer(compressed_depth(frame.depth, depth), dtype=np.uint8)
-            msgs.append((topics["depth"], "sensor_msgs/msg/CompressedImage", out.make("sensor_msgs/msg/CompressedImage", header=hdr, format=depth, data=data)))
+            msgs.append(
+                (topics["depth"], "sensor_msgs/msg/CompressedImage", out.make("sensor_msgs/msg/CompressedImage", header=hdr, format=depth, data=data))
+            )
         else:
             px = frame.depth.astype("<f4") if depth == "32FC1" else np.clip(np.rint(frame.depth * 1000.0), 0, 65535).astype("<u2")
-            msgs.append((topics["depth"], "sensor_msgs/msg/Image", out.make("sensor_msgs/msg/Image", header=hdr, height=h, width=w, encoding=depth, is_bigendian=0,
-                                                                            step=px.itemsize * w, data=px.reshape(-1).view(np.uint8))))  # fmt: skip
+            msgs.append(
+                (
+                    topics["depth"],
+                    "sensor_msgs/msg/Image",
+                    out.make(
+                        "sensor_msgs/msg/Image",
+                        header=hdr,
+                        height=h,
+                        width=w,
+                        encoding=depth,
+                        is_bigendian=0,
+                        step=px.itemsize * w,
+                        data=px.reshape(-1).view(np.uint8),
+                    ),
+                )
+            )
     return msgs
 
 
@@ -155,19 +195,37 @@ def _camera_info(out: _Out, stamp: int, K: CameraIntrinsics, distortion: tuple[s
     P[:3, :3] = K.K
     model, D = distortion or ("plumb_bob", np.zeros(5))
     roi = out.T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
-    return out.make("sensor_msgs/msg/CameraInfo", header=out.header(stamp, CAMERA_FRAME), height=K.height, width=K.width, distortion_model=model,
-                    d=np.asarray(D, dtype=np.float64), k=K.K.reshape(-1), r=np.eye(3).reshape(-1), p=P.reshape(-1), binning_x=0, binning_y=0, roi=roi)  # fmt: skip
+    return out.make(
+        "sensor_msgs/msg/CameraInfo",
+        header=out.header(stamp, CAMERA_FRAME),
+        height=K.height,
+        width=K.width,
+        distortion_model=model,
+        d=np.asarray(D, dtype=np.float64),
+        k=K.K.reshape(-1),
+        r=np.eye(3).reshape(-1),
+        p=P.reshape(-1),
+        binning_x=0,
+        binning_y=0,
+        roi=roi,
+    )
 
 
 def _odometry(out: _Out, stamp: int, T: np.ndarray) -> Any:
     V = out.T["geometry_msgs/msg/Vector3"]
-    twist = out.T["geometry_msgs/msg/TwistWithCovariance"](twist=out.T["geometry_msgs/msg/Twist"](linear=V(0.0, 0.0, 0.0), angular=V(0.0, 0.0, 0.0)), covariance=np.zeros(36))
-    return out.make("nav_msgs/msg/Odometry", header=out.header(stamp, ODOMETRY_FRAME), child_frame_id=CAMERA_FRAME, pose=out.with_covariance(T), twist=twist)
+    twist = out.T["geometry_msgs/msg/TwistWithCovariance"](
+        twist=out.T["geometry_msgs/msg/Twist"](linear=V(0.0, 0.0, 0.0), angular=V(0.0, 0.0, 0.0)), covariance=np.zeros(36)
+    )
+    return out.make(
+        "nav_msgs/msg/Odometry", header=out.header(stamp, ODOMETRY_FRAME), child_frame_id=CAMERA_FRAME, pose=out.with_covariance(T), twist=twist
+    )
 
 
 def _result(out: _Out, name: str, score: float, T: np.ndarray | None = None) -> Any:
-    return out.T["vision_msgs/msg/ObjectHypothesisWithPose"](hypothesis=out.T["vision_msgs/msg/ObjectHypothesis"](class_id=name, score=float(score)),
-                                                              pose=out.with_covariance(np.eye(4) if T is None else T))  # fmt: skip
+    return out.T["vision_msgs/msg/ObjectHypothesisWithPose"](
+        hypothesis=out.T["vision_msgs/msg/ObjectHypothesis"](class_id=name, score=float(score)),
+        pose=out.with_covariance(np.eye(4) if T is None else T),
+    )
 
 
 def _detections(out: _Out, stamp: int, frame: Frame) -> Any:
@@ -176,7 +234,9 @@ def _detections(out: _Out, stamp: int, frame: Frame) -> Any:
         x1, y1, x2, y2 = d.box
         center = out.T["vision_msgs/msg/Pose2D"](position=out.T["vision_msgs/msg/Point2D"](x=(x1 + x2) / 2, y=(y1 + y2) / 2), theta=0.0)
         bbox = out.T["vision_msgs/msg/BoundingBox2D"](center=center, size_x=x2 - x1, size_y=y2 - y1)
-        dets.append(out.T["vision_msgs/msg/Detection2D"](header=hdr, results=[_result(out, d.object, 1.0 if d.score is None else d.score)], bbox=bbox, id=""))
+        dets.append(
+            out.T["vision_msgs/msg/Detection2D"](header=hdr, results=[_result(out, d.object, 1.0 if d.score is None else d.score)], bbox=bbox, id="")
+        )
     return out.T["vision_msgs/msg/Detection2DArray"](header=hdr, detections=dets)
 
 
@@ -193,10 +253,22 @@ def stamp_ns(frame: Frame) -> int:
     return int(round(frame.stamp * 1e9))
 
 
-def write_bag(path: Path, frames: Iterable[Frame], intrinsics: CameraIntrinsics, fmt: str = "mcap", *, landmarks: dict[str, np.ndarray] | None = None,
-              color: str = "rgb8", depth: str = "32FC1", hypotheses: Callable[[Frame], list[PoseHypotheses]] | None = None,
-              groundtruth: bool = True, odometry: bool = True, boxes: bool = True, topics: dict[str, str] | None = None,
-              distortion: tuple[str, np.ndarray] | None = None) -> Path:  # fmt: skip
+def write_bag(
+    path: Path,
+    frames: Iterable[Frame],
+    intrinsics: CameraIntrinsics,
+    fmt: str = "mcap",
+    *,
+    landmarks: dict[str, np.ndarray] | None = None,
+    color: str = "rgb8",
+    depth: str = "32FC1",
+    hypotheses: Callable[[Frame], list[PoseHypotheses]] | None = None,
+    groundtruth: bool = True,
+    odometry: bool = True,
+    boxes: bool = True,
+    topics: dict[str, str] | None = None,
+    distortion: tuple[str, np.ndarray] | None = None,
+) -> Path:
     """Write `frames` as a bag at `path` (mcap: a ROS 2 bag folder; rosbag1: a .bag file); `landmarks`:
     the objects' true world poses (tf_static), `hypotheses(frame)`: a front end whose output is the
     Detection3DArray topic. Frames without images, odometry or ground truth leave those messages out.
@@ -218,11 +290,20 @@ def write_bag(path: Path, frames: Iterable[Frame], intrinsics: CameraIntrinsics,
         for frame in frames:
             t = stamp_ns(frame)
             if first and groundtruth and landmarks:
-                out.write(topics["tf_static"], "tf2_msgs/msg/TFMessage", t, out.T["tf2_msgs/msg/TFMessage"](
-                    transforms=[out.transform(t, WORLD_FRAME, name, T) for name, T in landmarks.items()]))  # fmt: skip
+                out.write(
+                    topics["tf_static"],
+                    "tf2_msgs/msg/TFMessage",
+                    t,
+                    out.T["tf2_msgs/msg/TFMessage"](transforms=[out.transform(t, WORLD_FRAME, name, T) for name, T in landmarks.items()]),
+                )
             first = False
             if groundtruth and frame.gt_camera_pose is not None:
-                out.write(topics["tf"], "tf2_msgs/msg/TFMessage", t, out.T["tf2_msgs/msg/TFMessage"](transforms=[out.transform(t, WORLD_FRAME, GROUNDTRUTH_FRAME, frame.gt_camera_pose)]))
+                out.write(
+                    topics["tf"],
+                    "tf2_msgs/msg/TFMessage",
+                    t,
+                    out.T["tf2_msgs/msg/TFMessage"](transforms=[out.transform(t, WORLD_FRAME, GROUNDTRUTH_FRAME, frame.gt_camera_pose)]),
+                )
             out.write(topics["camera_info"], "sensor_msgs/msg/CameraInfo", t, _camera_info(out, t, frame.intrinsics or intrinsics, distortion))
             for topic, msgtype, msg in _image_messages(out, t, frame, color, depth, topics):
                 out.write(topic, msgtype, t, msg)
@@ -263,5 +344,7 @@ def generate_bag(config, root: Path, fmt: str, progress: bool = True, **kw: Any)
     frames = tqdm(ds, total=len(ds), desc="generate", unit="frame", disable=not progress)
     write_bag(bag, frames, ds.intrinsics, fmt, landmarks=ds.gt_landmarks, **kw)
     noise = ds.odometry_noise
-    return bag, (f"python -m workbench.process {bag} --models {root / 'models'} --groundtruth-frame {GROUNDTRUTH_FRAME} "
-                 f"--odometry-sigmas {noise.rotation:.6g},{noise.translation:.6g}")
+    return bag, (
+        f"python -m workbench.process {bag} --models {root / 'models'} --groundtruth-frame {GROUNDTRUTH_FRAME} "
+        f"--odometry-sigmas {noise.rotation:.6g},{noise.translation:.6g}"
+    )

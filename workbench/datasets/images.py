@@ -51,16 +51,22 @@ def read_depth(path: Path, width: int, height: int, factor: float) -> tuple[np.n
         raise FrameError(f"{path.name}: depth factor {factor} is not a positive number (meta.mat 'factor_depth')")
     d = read_image(path, cv2.IMREAD_UNCHANGED)
     if d.ndim != 2 or d.shape != (height, width):
-        raise FrameError(f"{path.name} is {d.shape[1]}x{d.shape[0]}{'' if d.ndim == 2 else f'x{d.shape[2]}'}, expected a {width}x{height} single-channel image")
+        raise FrameError(
+            f"{path.name} is {d.shape[1]}x{d.shape[0]}{'' if d.ndim == 2 else f'x{d.shape[2]}'}, expected a {width}x{height} single-channel image"
+        )
     if d.dtype != np.uint16:
-        raise FrameError(f"{path.name} is {d.dtype} ({d.dtype.itemsize * 8}-bit), expected a 16-bit depth PNG (uint16 / factor_depth = metres): re-save it as 16-bit")
+        raise FrameError(
+            f"{path.name} is {d.dtype} ({d.dtype.itemsize * 8}-bit), expected a 16-bit depth PNG (uint16 / factor_depth = metres): re-save it as 16-bit"
+        )
     depth = d.astype(np.float32) / np.float32(factor)
     warnings = []
     valid = depth[depth > 0]
     if valid.size:
         med = float(np.median(valid))
         if not DEPTH_PLAUSIBLE_M[0] <= med <= DEPTH_PLAUSIBLE_M[1]:
-            warnings.append(f"{path.name}: median depth {med:.3g} m is outside {DEPTH_PLAUSIBLE_M[0]}-{DEPTH_PLAUSIBLE_M[1]} m: check the depth scale (factor_depth {factor:g})")
+            warnings.append(
+                f"{path.name}: median depth {med:.3g} m is outside {DEPTH_PLAUSIBLE_M[0]}-{DEPTH_PLAUSIBLE_M[1]} m: check the depth scale (factor_depth {factor:g})"
+            )
     return depth, warnings
 
 

@@ -108,10 +108,14 @@ class SemiRealDataset(DatasetDefaults):
             r = Renderer(self.intrinsics, near=0.05, far=20.0)
             centre, R_up = self._table
             table = trimesh.creation.box(extents=(2.0, 2.0, 0.02))
-            r.add_mesh(table, make_pose(R_up, centre - R_up @ np.array([0, 0, 0.0101])), (255, 255, 255), 0, pattern_colors(rng, face_corners(table), 0.5))
+            r.add_mesh(
+                table, make_pose(R_up, centre - R_up @ np.array([0, 0, 0.0101])), (255, 255, 255), 0, pattern_colors(rng, face_corners(table), 0.5)
+            )
             for label, (name, T_wo) in enumerate(self.gt_landmarks.items(), start=1):
                 mesh = self.models[name].mesh
-                r.add_mesh(mesh, T_wo, (255, 255, 255), self.classes.index(name) + 1, pattern_colors(rng, face_corners(mesh), self.models[name].diameter))
+                r.add_mesh(
+                    mesh, T_wo, (255, 255, 255), self.classes.index(name) + 1, pattern_colors(rng, face_corners(mesh), self.models[name].diameter)
+                )
             self._renderer = r
         return self._renderer
 

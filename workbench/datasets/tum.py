@@ -61,5 +61,3 @@ def write_tum(path: Path, stamps: np.ndarray, poses: np.ndarray) -> None:
 def relative_motions(poses: np.ndarray) -> np.ndarray:
     """Between consecutive poses: T_{k-1}^-1 T_k, shape (N-1, 4, 4)."""
     return np.einsum("nij,njk->nik", inv(poses[:-1]), poses[1:])
-
-

@@ -35,8 +35,8 @@ import numpy as np
 
 from workbench.datasets.base import DatasetDefaults, DatasetError, FrameError
 from workbench.datasets.tum import read_tum
-from workbench.geometry import interpolate_pose
 from workbench.datasets.user_objects import BoxTable, ObjectOptions
+from workbench.geometry import interpolate_pose
 from workbench.options import option
 from workbench.records import CameraIntrinsics, Detection, Frame, SkippedFrame
 
@@ -59,12 +59,22 @@ _FREIBURG_NAME = re.compile(r"(?:freiburg|fr)([123])(?![0-9])")
 @dataclass
 class TumRgbdOptions(ObjectOptions):
     intrinsics: tuple[float, float, float, float] | None = option(
-        None, "--intrinsics", nargs=4, metavar=("FX", "FY", "CX", "CY"),
-        help="tum-rgbd: the colour camera's intrinsics in pixels (default: the Freiburg camera the folder's name names, freiburg1/2/3)")  # fmt: skip
+        None,
+        "--intrinsics",
+        nargs=4,
+        metavar=("FX", "FY", "CX", "CY"),
+        help="tum-rgbd: the colour camera's intrinsics in pixels (default: the Freiburg camera the folder's name names, freiburg1/2/3)",
+    )
     odometry: Path | None = option(None, "--odometry", type=Path, help="tum-rgbd: matched to the frames by stamp")
-    sync_tolerance: float = option(SYNC_TOLERANCE_S, "--sync-tolerance", type=float, low=1e-6, high=1.0,
-                                   bounds_text="the stamp tolerance must be above 0 and at most 1 s",
-                                   help=f"stamps this close (seconds, default {SYNC_TOLERANCE_S}) are the same moment: colour-depth pairs, boxes, odometry")  # fmt: skip
+    sync_tolerance: float = option(
+        SYNC_TOLERANCE_S,
+        "--sync-tolerance",
+        type=float,
+        low=1e-6,
+        high=1.0,
+        bounds_text="the stamp tolerance must be above 0 and at most 1 s",
+        help=f"stamps this close (seconds, default {SYNC_TOLERANCE_S}) are the same moment: colour-depth pairs, boxes, odometry",
+    )
 
     def __post_init__(self) -> None:
         if self.intrinsics is not None:
@@ -196,11 +206,19 @@ class TumRgbdDataset(DatasetDefaults):
         depth_stamps, depth_files = read_list(root / "depth.txt")
         pairs = associate(rgb_stamps, depth_stamps, self.tolerance)
         if not pairs:
-            raise DatasetError(f"{root}: no colour image of rgb.txt has a depth image of depth.txt within {self.tolerance:g} s "
-                               f"(rgb.txt {rgb_stamps[0]:.6f}..{rgb_stamps[-1]:.6f}, depth.txt {depth_stamps[0]:.6f}..{depth_stamps[-1]:.6f}); --sync-tolerance to widen")  # fmt: skip
+            raise DatasetError(
+                f"{root}: no colour image of rgb.txt has a depth image of depth.txt within {self.tolerance:g} s "
+                f"(rgb.txt {rgb_stamps[0]:.6f}..{rgb_stamps[-1]:.6f}, depth.txt {depth_stamps[0]:.6f}..{depth_stamps[-1]:.6f}); --sync-tolerance to widen"
+            )
         self.unpaired_rgb = len(rgb_stamps) - len(pairs)
         if self.unpaired_rgb:
-            log.warning("%s: %d of %d colour images have no depth image within %g s: left out (as associate.py does)", root, self.unpaired_rgb, len(rgb_stamps), self.tolerance)
+            log.warning(
+                "%s: %d of %d colour images have no depth image within %g s: left out (as associate.py does)",
+                root,
+                self.unpaired_rgb,
+                len(rgb_stamps),
+                self.tolerance,
+            )
         self.stamps = np.array([rgb_stamps[i] for i, _ in pairs])
         self.rgb_files = [rgb_files[i] for i, _ in pairs]
         self.depth_stamps = np.array([depth_stamps[j] for _, j in pairs])
@@ -232,8 +250,10 @@ class TumRgbdDataset(DatasetDefaults):
         else:
             cam = freiburg_camera(self.root)
             if cam is None:
-                raise DatasetError(f"{self.root}: its name names no Freiburg camera (freiburg1, freiburg2, freiburg3), so the intrinsics are unknown: "
-                                   f"pass --intrinsics FX FY CX CY (e.g. the ROS default {' '.join(f'{v:g}' for v in ROS_DEFAULT_INTRINSICS)})")  # fmt: skip
+                raise DatasetError(
+                    f"{self.root}: its name names no Freiburg camera (freiburg1, freiburg2, freiburg3), so the intrinsics are unknown: "
+                    f"pass --intrinsics FX FY CX CY (e.g. the ROS default {' '.join(f'{v:g}' for v in ROS_DEFAULT_INTRINSICS)})"
+                )
             fx, fy, cx, cy = FREIBURG_INTRINSICS[cam]
         w, h = self._image_size()
         return CameraIntrinsics(float(fx), float(fy), float(cx), float(cy), w, h)
@@ -251,10 +271,14 @@ class TumRgbdDataset(DatasetDefaults):
             dpath = self.root / self.depth_files[k]
             dsize = image_size(dpath)
             if dsize is not None and dsize != size:
-                raise DatasetError(f"{dpath}: depth is {dsize[0]}x{dsize[1]}, the colour image {self.rgb_files[k]} {size[0]}x{size[1]}: "
-                                   "the depth images must be registered to the colour images (the same size)")  # fmt: skip
+                raise DatasetError(
+                    f"{dpath}: depth is {dsize[0]}x{dsize[1]}, the colour image {self.rgb_files[k]} {size[0]}x{size[1]}: "
+                    "the depth images must be registered to the colour images (the same size)"
+                )
             return size
-        raise DatasetError(f"{self.root}: none of the first {min(50, len(self.ids))} colour images of rgb.txt is readable (missing or corrupt): the image size is unknown")
+        raise DatasetError(
+            f"{self.root}: none of the first {min(50, len(self.ids))} colour images of rgb.txt is readable (missing or corrupt): the image size is unknown"
+        )
 
     def _ground_truth(self) -> None:
         path = self.root / "groundtruth.txt"
@@ -269,8 +293,15 @@ class TumRgbdDataset(DatasetDefaults):
         self.gt_poses = interpolate_poses(gt_stamps, gt, self.stamps[: len(self.ids)])
         self.gt_missing = sum(p is None for p in self.gt_poses)
         if self.gt_missing:
-            log.warning("%s: %d of %d frames lie outside groundtruth.txt's span (%.6f..%.6f) or in a gap over %g s: no ground truth for them",
-                        self.root, self.gt_missing, len(self.ids), gt_stamps[0], gt_stamps[-1], GT_MAX_GAP_S)
+            log.warning(
+                "%s: %d of %d frames lie outside groundtruth.txt's span (%.6f..%.6f) or in a gap over %g s: no ground truth for them",
+                self.root,
+                self.gt_missing,
+                len(self.ids),
+                gt_stamps[0],
+                gt_stamps[-1],
+                GT_MAX_GAP_S,
+            )
 
     def _odometry(self, path: Path | None) -> None:
         self.odometry = None
@@ -284,8 +315,10 @@ class TumRgbdDataset(DatasetDefaults):
             self.odometry[i] = poses[j]
         missing = sum(p is None for p in self.odometry)
         if len(self.ids) and missing == len(self.ids):
-            raise DatasetError(f"{path}: none of its {len(stamps)} stamps ({stamps[0]:.6f}..{stamps[-1]:.6f}) is within {self.tolerance:g} s of a frame's "
-                               f"colour stamp ({mine[0]:.6f}..{mine[-1]:.6f}): the odometry must be stamped with the sequence's rgb.txt stamps")  # fmt: skip
+            raise DatasetError(
+                f"{path}: none of its {len(stamps)} stamps ({stamps[0]:.6f}..{stamps[-1]:.6f}) is within {self.tolerance:g} s of a frame's "
+                f"colour stamp ({mine[0]:.6f}..{mine[-1]:.6f}): the odometry must be stamped with the sequence's rgb.txt stamps"
+            )
         if missing:
             log.warning("%s: no pose within %g s of %d of the %d frames: those frames are skipped", path, self.tolerance, missing, len(self.ids))
 
@@ -389,8 +422,9 @@ class TumWriteReport:
     intrinsics: str  # FX FY CX CY, as --intrinsics takes them (the layout has no calibration file)
 
 
-def write_tum_rgbd(ds, root: Path, frames: int | None = None, start: float = 1305031100.0, depth_offset: float = 0.004,
-                   progress: bool = False) -> TumWriteReport:  # fmt: skip
+def write_tum_rgbd(
+    ds, root: Path, frames: int | None = None, start: float = 1305031100.0, depth_offset: float = 0.004, progress: bool = False
+) -> TumWriteReport:
     """The built-in scene (a `SyntheticDataset` that renders) in the TUM RGB-D layout: rgb/ and
     depth/ PNGs named by stamp, rgb.txt, depth.txt (each depth stamp `depth_offset` s after its
     colour stamp, as a Kinect's streams are), groundtruth.txt at the frames' stamps, odometry.txt
@@ -438,4 +472,6 @@ def write_tum_rgbd(ds, root: Path, frames: int | None = None, start: float = 130
     write_tum(root / "odometry.txt", np.array(stamps), ds.odometry_poses[:n])
     (root / "boxes.csv").write_text("\n".join(boxes) + "\n")
     K = ds.intrinsics
-    return TumWriteReport(n, beyond / max(1, total), root / "odometry.txt", root / "models", root / "boxes.csv", f"{K.fx:g} {K.fy:g} {K.cx:g} {K.cy:g}")
+    return TumWriteReport(
+        n, beyond / max(1, total), root / "odometry.txt", root / "models", root / "boxes.csv", f"{K.fx:g} {K.fy:g} {K.cx:g} {K.cy:g}"
+    )

@@ -20,10 +20,18 @@ BOXES_HEADER = ("stamp", "class", "x1", "y1", "x2", "y2")  # then an optional sc
 class ObjectOptions:
     """The objects of a recording without curated ones; shared by the formats that take them."""
 
-    models: Path | None = option(None, "--models", type=Path,
-                                 help="the objects' models: a folder of PLY / OBJ files (names = classes), a folder of model folders, a YCB-Video or BOP root")  # fmt: skip
-    boxes: Path | None = option(None, "--boxes", type=Path,
-                                help="each frame's object boxes: a CSV 'stamp,class,x1,y1,x2,y2[,score]' (stamp in seconds, pixels), matched to the frame nearest in time")  # fmt: skip
+    models: Path | None = option(
+        None,
+        "--models",
+        type=Path,
+        help="the objects' models: a folder of PLY / OBJ files (names = classes), a folder of model folders, a YCB-Video or BOP root",
+    )
+    boxes: Path | None = option(
+        None,
+        "--boxes",
+        type=Path,
+        help="each frame's object boxes: a CSV 'stamp,class,x1,y1,x2,y2[,score]' (stamp in seconds, pixels), matched to the frame nearest in time",
+    )
 
 
 def load_model_set(path: Path) -> tuple[list[str], dict[str, ObjectModel]]:

@@ -289,9 +289,7 @@ class YcbvDataset(FramesFromFiles, DatasetDefaults):
                         warnings.append(f"{lab_path.name}: wrong size, ignored")
             for ci, i in zip(meta["cls_indexes"], range(len(meta["cls_indexes"]))):
                 frame.gt_object_poses[self.classes[ci - 1]] = meta["poses"][i]
-            frame.detections = [
-                d for d in read_boxes(self.dir / f"{fid:06d}-box.txt", self.classes, W, H, warnings) if d.object in self.models
-            ]
+            frame.detections = [d for d in read_boxes(self.dir / f"{fid:06d}-box.txt", self.classes, W, H, warnings) if d.object in self.models]
         elif frame.gt_camera_pose is not None:
             T_cw = inv(frame.gt_camera_pose)
             for name, T_wo in self.gt_landmarks.items():

@@ -36,8 +36,11 @@ class FrontendSpec:
     needs_truth: bool = False  # builds its hypotheses from the ground-truth object poses (the simulator): refused where a dataset has none
 
 
-HYPOTHESES_FILE = dict(type=Path, metavar="FILE", help="--frontend file: table (parquet/CSV) of frame, object, hypothesis, qw..qz, tx..tz[, weight]; "
-                                                         "--frontend bop: a BOP results CSV")
+HYPOTHESES_FILE = dict(
+    type=Path,
+    metavar="FILE",
+    help="--frontend file: table (parquet/CSV) of frame, object, hypothesis, qw..qz, tx..tz[, weight]; --frontend bop: a BOP results CSV",
+)
 
 
 @dataclass
@@ -52,13 +55,43 @@ class BopResultsOptions:
 
 
 FRONTENDS: Registry[FrontendSpec] = Registry("front end", "workbench.frontends")
-FRONTENDS.register("mhpe", FrontendSpec(lazy("workbench.frontends.mhpe.frontend", "make_mhpe_frontend"),
-                                        "the MHPE network (--weights, or the shipped model on the built-in scene)", MhpeOptions))
-FRONTENDS.register("simulated", FrontendSpec(lazy("workbench.frontends.simulated", "make_simulated_frontend"),
-                                             "the ambiguity simulator (hypotheses around the ground truth)", SimulatorConfig, needs_truth=True))
-FRONTENDS.register("file", FrontendSpec(lazy("workbench.frontends.file", "make_file_frontend"),
-                                        "a table of hypotheses (--hypotheses FILE: parquet/CSV, e.g. a run's hypotheses.parquet)", FileOptions))
-FRONTENDS.register("bop", FrontendSpec(lazy("workbench.frontends.bop", "make_bop_frontend"),
-                                       "a BOP results CSV (--hypotheses FILE: scene_id,im_id,obj_id,score,R,t,time)", BopResultsOptions))
-FRONTENDS.register("bag-hypotheses", FrontendSpec(lazy("workbench.frontends.bag", "make_bag_frontend"),
-                                                  "a bag's vision_msgs/Detection3DArray topic (--hypotheses-topic; every result of a detection is a hypothesis)"))
+FRONTENDS.register(
+    "mhpe",
+    FrontendSpec(
+        lazy("workbench.frontends.mhpe.frontend", "make_mhpe_frontend"),
+        "the MHPE network (--weights, or the shipped model on the built-in scene)",
+        MhpeOptions,
+    ),
+)
+FRONTENDS.register(
+    "simulated",
+    FrontendSpec(
+        lazy("workbench.frontends.simulated", "make_simulated_frontend"),
+        "the ambiguity simulator (hypotheses around the ground truth)",
+        SimulatorConfig,
+        needs_truth=True,
+    ),
+)
+FRONTENDS.register(
+    "file",
+    FrontendSpec(
+        lazy("workbench.frontends.file", "make_file_frontend"),
+        "a table of hypotheses (--hypotheses FILE: parquet/CSV, e.g. a run's hypotheses.parquet)",
+        FileOptions,
+    ),
+)
+FRONTENDS.register(
+    "bop",
+    FrontendSpec(
+        lazy("workbench.frontends.bop", "make_bop_frontend"),
+        "a BOP results CSV (--hypotheses FILE: scene_id,im_id,obj_id,score,R,t,time)",
+        BopResultsOptions,
+    ),
+)
+FRONTENDS.register(
+    "bag-hypotheses",
+    FrontendSpec(
+        lazy("workbench.frontends.bag", "make_bag_frontend"),
+        "a bag's vision_msgs/Detection3DArray topic (--hypotheses-topic; every result of a detection is a hypothesis)",
+    ),
+)

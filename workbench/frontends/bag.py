@@ -33,6 +33,8 @@ def make_bag_frontend(dataset, options=None, seed: int = 0) -> BagHypothesesFron
     while getattr(inner, "hypotheses", None) is None and getattr(inner, "inner", None) is not None:
         inner = inner.inner  # a bag wrapped for RGB-D odometry
     if getattr(inner, "hypothesis_counts", None) is None:
-        raise DatasetError(f"--frontend bag-hypotheses: {dataset.name} has no vision_msgs/Detection3DArray topic "
-                           "(it reads a bag's hypotheses; --hypotheses-topic names the topic)")  # fmt: skip
+        raise DatasetError(
+            f"--frontend bag-hypotheses: {dataset.name} has no vision_msgs/Detection3DArray topic "
+            "(it reads a bag's hypotheses; --hypotheses-topic names the topic)"
+        )
     return BagHypothesesFrontend(inner)

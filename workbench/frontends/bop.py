@@ -51,8 +51,12 @@ class BopResultsFrontend:
         if self.counts["other_scene"] == self.counts["rows"] and self.counts["rows"]:
             log.warning("%s: no row is of scene %d (the run's scene): the front end gives no hypotheses", self.path, self.scene_id)
         elif self.counts["dropped_unknown_object"] or self.counts["raised_score"]:
-            log.warning("%s: %d rows of unknown objects dropped, %d scores near or below 0 raised to a small weight",
-                        self.path, self.counts["dropped_unknown_object"], self.counts["raised_score"])
+            log.warning(
+                "%s: %d rows of unknown objects dropped, %d scores near or below 0 raised to a small weight",
+                self.path,
+                self.counts["dropped_unknown_object"],
+                self.counts["raised_score"],
+            )
 
     def _weights(self, kept: list[BopResult]) -> np.ndarray | None:
         scores = np.array([r.score for r in kept])

@@ -32,7 +32,9 @@ class HypothesisFileError(InputError):
     pass
 
 
-def read_hypotheses(path: Path, known_objects: set[str] | None = None, n_frames: int | None = None) -> tuple[dict[int, list[PoseHypotheses]], dict[str, int]]:
+def read_hypotheses(
+    path: Path, known_objects: set[str] | None = None, n_frames: int | None = None
+) -> tuple[dict[int, list[PoseHypotheses]], dict[str, int]]:
     """See _read_hypotheses; a panic in the table library (Rust) on odd data becomes an error naming the file."""
     try:
         return _read_hypotheses(Path(path), known_objects, n_frames)
@@ -55,7 +57,14 @@ def _read_hypotheses(path: Path, known_objects: set[str] | None, n_frames: int |
         inside = df.filter(pl.col("frame").is_null() | pl.col("frame").is_between(0, n_frames - 1))
         counts["outside_run"] += df.height - inside.height
         df = inside
-    counts |= {"dropped_nan": 0, "dropped_zero_norm": 0, "dropped_unknown_object": 0, "normalised": 0, "dropped_bad_weight": 0, "dropped_missing_key": 0}
+    counts |= {
+        "dropped_nan": 0,
+        "dropped_zero_norm": 0,
+        "dropped_unknown_object": 0,
+        "normalised": 0,
+        "dropped_bad_weight": 0,
+        "dropped_missing_key": 0,
+    }
     vals, keep = _pose_values(df, counts)
     if known_objects is not None:
         unknown = ~df["object"].is_in(list(known_objects)).fill_null(False).to_numpy().astype(bool)
@@ -88,7 +97,9 @@ def _load_table(path: Path, n_frames: int | None) -> tuple[pl.DataFrame, int]:
             pf = pq.ParquetFile(path)
             total = pf.metadata.num_rows
             table = None
-            if n_frames is not None and "image_id" not in pf.schema_arrow.names:  # only the run's frames leave the file (bounded memory for huge tables)
+            if (
+                n_frames is not None and "image_id" not in pf.schema_arrow.names
+            ):  # only the run's frames leave the file (bounded memory for huge tables)
                 try:
                     table = pq.read_table(path, filters=[("frame", ">=", 0), ("frame", "<", n_frames)])
                 except Exception:
@@ -97,7 +108,9 @@ def _load_table(path: Path, n_frames: int | None) -> tuple[pl.DataFrame, int]:
             return df, (total - df.height if table is not None else 0)
         return pl.read_csv(path, infer_schema_length=None, encoding="utf8-lossy"), 0  # bad UTF-8 in names: replaced, not a panic later
     except (Exception, pl.exceptions.PanicException) as exc:
-        raise HypothesisFileError(f"{path}: cannot read as {'parquet' if path.suffix == '.parquet' else 'CSV'} ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
+        raise HypothesisFileError(
+            f"{path}: cannot read as {'parquet' if path.suffix == '.parquet' else 'CSV'} ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})"
+        ) from None
 
 
 def _checked_table(path: Path, df: pl.DataFrame) -> pl.DataFrame:
@@ -173,8 +186,9 @@ def _covariances(df: pl.DataFrame, counts: dict[str, int]) -> np.ndarray | None:
     return out
 
 
-def _grouped(vals: np.ndarray, keep: np.ndarray, frames: np.ndarray, objects: list, hyp_idx: np.ndarray, w: np.ndarray | None,
-             covs: np.ndarray | None = None) -> dict[int, list[PoseHypotheses]]:
+def _grouped(
+    vals: np.ndarray, keep: np.ndarray, frames: np.ndarray, objects: list, hyp_idx: np.ndarray, w: np.ndarray | None, covs: np.ndarray | None = None
+) -> dict[int, list[PoseHypotheses]]:
     """The kept rows as one PoseHypotheses per (frame, object), hypotheses in index order."""
     idx = np.nonzero(keep)[0]
     obj_arr = np.array(objects, dtype=object)[idx]

@@ -23,10 +23,13 @@ from workbench.records import Frame, ObjectModel, PoseHypotheses, Symmetry
 
 @dataclass
 class SimulatorConfig:
-    n: int = option(5, "-n", "--num-hypotheses", low=1, high=MAX_HYPOTHESES, bounds_text=N_BOUNDS, help="simulator: N hypotheses per object (default 5)")
+    n: int = option(
+        5, "-n", "--num-hypotheses", low=1, high=MAX_HYPOTHESES, bounds_text=N_BOUNDS, help="simulator: N hypotheses per object (default 5)"
+    )
     # P(a near-truth hypothesis is among the N): "consistent inclusion"
-    inclusion_rate: float = option(0.9, "--inclusion-rate", low=0.0, high=1.0, bounds_text="a probability, 0 to 1",
-                                   help="simulator: P(a near-truth hypothesis is included)")
+    inclusion_rate: float = option(
+        0.9, "--inclusion-rate", low=0.0, high=1.0, bounds_text="a probability, 0 to 1", help="simulator: P(a near-truth hypothesis is included)"
+    )
     rotation_noise_deg: float = 3.0
     translation_noise_rel: float = 0.02  # x object diameter
     spurious_fraction: float = 0.3  # of the wrong hypotheses of an ambiguous view

@@ -53,9 +53,15 @@ def symmetry_from_info(info: BopModelInfo, where: str) -> Symmetry:
         a, offset = info.symmetries_continuous[0]
         axis = tuple(float(v) for v in a)
         if len(info.symmetries_continuous) > 1:
-            log.warning("%s: %d continuous symmetries; the workbench keeps one axis (%s)", where, len(info.symmetries_continuous), np.round(a, 3).tolist())
+            log.warning(
+                "%s: %d continuous symmetries; the workbench keeps one axis (%s)", where, len(info.symmetries_continuous), np.round(a, 3).tolist()
+            )
         if np.linalg.norm(offset) > 1e-6:
-            log.warning("%s: the continuous symmetry's axis passes %.4g m off the origin; the workbench's axes pass through it (offset dropped)", where, np.linalg.norm(offset))
+            log.warning(
+                "%s: the continuous symmetry's axis passes %.4g m off the origin; the workbench's axes pass through it (offset dropped)",
+                where,
+                np.linalg.norm(offset),
+            )
     return Symmetry(
         axis=axis,
         discrete=tuple(tuple(tuple(float(v) for v in row) for row in T[:3, :3]) for T in discrete),
@@ -166,7 +172,9 @@ class BopDataset(FramesFromFiles, DatasetDefaults):
         self.dir = scene_dir(root, split, scene)
         if not self.dir.is_dir():
             scenes = sorted(p.name for p in (root / split).iterdir() if p.is_dir()) if (root / split).is_dir() else []
-            raise DatasetError(f"{self.dir}: scene {int(scene)} of split {split!r} not found; {root / split} has {', '.join(scenes[:20]) or 'no scenes'}")
+            raise DatasetError(
+                f"{self.dir}: scene {int(scene)} of split {split!r} not found; {root / split} has {', '.join(scenes[:20]) or 'no scenes'}"
+            )
         self.scene, self.split = int(scene), split
         self.name = f"bop/{root.name}/{split}/{self.scene:06d}"
         self.load_images = load_images

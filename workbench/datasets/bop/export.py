@@ -157,7 +157,9 @@ def write_bop_dataset(
         else:
             _write_image(dataset, item, out_dir, obj_ids, files)
     if not files.cameras:
-        raise DatasetError(f"{dataset.name}: no frame could be written as a BOP image ({files.skipped[0] if files.skipped else 'the dataset has no frames'})")
+        raise DatasetError(
+            f"{dataset.name}: no frame could be written as a BOP image ({files.skipped[0] if files.skipped else 'the dataset has no frames'})"
+        )
     odo_path = _write_scene_files(dataset, root, out_dir, int(scene), files)
     for s in files.skipped:
         log.warning("BOP writer skipped %s", s)
@@ -204,7 +206,9 @@ def _write_image(dataset: Dataset, frame: Frame, out_dir: Path, obj_ids: dict[st
         files.odo_poses.append(frame.odometry_pose)
 
 
-def _write_instances(dataset: Dataset, frame: Frame, K: CameraIntrinsics, out_dir: Path, obj_ids: dict[str, int]) -> tuple[list[BopGt], list[BopGtInfo]]:
+def _write_instances(
+    dataset: Dataset, frame: Frame, K: CameraIntrinsics, out_dir: Path, obj_ids: dict[str, int]
+) -> tuple[list[BopGt], list[BopGtInfo]]:
     """The frame's annotated objects: a mask_visib/ image each, and their scene_gt, scene_gt_info entries."""
     im_id = int(frame.image_id)
     gts, gis = [], []

@@ -349,7 +349,9 @@ def write_models_info(path: Path, infos: dict[int, BopModelInfo]) -> None:
         if info.symmetries_discrete:
             e["symmetries_discrete"] = [[float(v) for v in _scaled_translation(T, MM).reshape(-1)] for T in info.symmetries_discrete]
         if info.symmetries_continuous:
-            e["symmetries_continuous"] = [{"axis": [float(v) for v in a], "offset": [float(v) * MM for v in o]} for a, o in info.symmetries_continuous]
+            e["symmetries_continuous"] = [
+                {"axis": [float(v) for v in a], "offset": [float(v) * MM for v in o]} for a, o in info.symmetries_continuous
+            ]
         content[int(obj_id)] = e
     save_json(Path(path), content)
 

@@ -61,9 +61,8 @@ def run_frozen(model, cache: dict, models: dict, classes: list[str], progress: b
     import torch
     from tqdm import tqdm
 
-    from workbench.frontends.mhpe.model import crop_boxes
     from workbench.frontends.mhpe.data import crop_batch
-    from workbench.metrics import adds_error, add_error
+    from workbench.metrics import add_error, adds_error
 
     model.eval()
     n = model.config.n_hypotheses
@@ -107,9 +106,9 @@ def run_frozen(model, cache: dict, models: dict, classes: list[str], progress: b
 def score_depth(crops: CropSet, cache: dict, models: dict, classes: list[str]) -> None:
     """Every hypothesis of a crop set against its crop's depth (`depth_consistency` through the
     crop's pixel map), with the depth check of this version."""
-    from workbench.frontends.mhpe.model import crop_boxes
-
     import torch
+
+    from workbench.frontends.mhpe.model import crop_boxes
 
     check = DepthCheck()
     surface = {c: surface_samples(models[c]) for c in classes}
@@ -120,8 +119,9 @@ def score_depth(crops: CropSet, cache: dict, models: dict, classes: list[str]) -
         x0, y0, x1, _ = boxes[r].tolist()
         pts, nrm = surface[name]
         d = cache["depth_mm"][r].astype(np.float64) / 1000.0
-        crops.depth[r] = depth_consistency(pts, crops.poses[r], d, tuple(cache["K"][r].tolist()), models[name].diameter, check,
-                                           (x0, y0, size / max(x1 - x0, 1e-6)), normals_o=nrm)  # fmt: skip
+        crops.depth[r] = depth_consistency(
+            pts, crops.poses[r], d, tuple(cache["K"][r].tolist()), models[name].diameter, check, (x0, y0, size / max(x1 - x0, 1e-6)), normals_o=nrm
+        )
     crops.depth_version = np.array(DEPTH_CHECK_VERSION)
 
 
@@ -192,12 +192,23 @@ def train_head(model, train: CropSet, held: CropSet, cfg: UncertaintyConfig, out
         with torch.no_grad():
             val_loss = nll(head_sigmas(model, *val_t[:2], val_t[2]), *val_t[3:]).item()
             held_loss = nll(head_sigmas(model, *held_t[:2], held_t[2]), *held_t[3:]).item()
-        history.append({"epoch": epoch + 1, "nll": float(np.mean(losses)), "validation_nll": val_loss, "held_out_nll": held_loss, "seconds": time.perf_counter() - t0})
+        history.append(
+            {
+                "epoch": epoch + 1,
+                "nll": float(np.mean(losses)),
+                "validation_nll": val_loss,
+                "held_out_nll": held_loss,
+                "seconds": time.perf_counter() - t0,
+            }
+        )
         if val_loss <= min(h["validation_nll"] for h in history):
             save_checkpoint(best_ckpt, model, None, None, epoch + 1, {"uncertainty": cfg.__dict__})
         save_checkpoint(ckpt, model, opt, None, epoch + 1, {"uncertainty": cfg.__dict__, "history": history})
         if progress and (epoch + 1) % 10 == 0 or epoch + 1 == cfg.epochs:
-            print(f"uncertainty epoch {epoch + 1}/{cfg.epochs}: NLL {history[-1]['nll']:.3f}, validation {val_loss:.3f}, held-out {held_loss:.3f}", flush=True)
+            print(
+                f"uncertainty epoch {epoch + 1}/{cfg.epochs}: NLL {history[-1]['nll']:.3f}, validation {val_loss:.3f}, held-out {held_loss:.3f}",
+                flush=True,
+            )
     if best_ckpt.is_file():
         model.load_state_dict(load_checkpoint(best_ckpt)[0].state_dict())
     return history
@@ -228,13 +239,50 @@ def calibration_report(model, held: CropSet, coef: dict, coef_rgb: dict, fixed_s
     }
 
 
-def train_uncertainty(base: Path, dataset: str, out: Path, views: int, eval_views: int, seed: int, eval_seed: int, cfg: UncertaintyConfig,
-                      resume: bool, progress: bool, export: Path | None, render_workers: int = 1) -> Path:
+def _crop_sets(
+    model, dataset: str, out: Path, which: tuple, models: dict, classes: list[str], render_workers: int, progress: bool
+) -> dict[str, CropSet]:
+    """Each (name, seed, views, jitter) crop cache run through the frozen network, kept in
+    OUT/features-NAME-seedS.npz (re-scored where the depth check changed since)."""
+    from workbench.frontends.mhpe.data import build_crop_cache
+
+    meshes = None if dataset == "synthetic" else Path(dataset)
+    crop = model.config.crop_size
+    sets = {}
+    for name, s, v, jitter in which:
+        path = out / f"features-{name}-seed{s}.npz"
+        loaded = CropSet.load(path) if path.is_file() else None
+        if loaded is not None and int(loaded.depth_version) == DEPTH_CHECK_VERSION:
+            sets[name] = loaded
+            continue
+        cache = build_crop_cache(out / "cache" / f"{name}-seed{s}", s, v, crop, jitter, render_workers, progress, meshes)
+        if loaded is not None:  # the network's pass is still right: only the depth check changed
+            score_depth(loaded, cache, models, classes)
+            sets[name] = loaded
+        else:
+            sets[name] = run_frozen(model, cache, models, classes, progress)
+        sets[name].save(path)
+    return sets
+
+
+def train_uncertainty(
+    base: Path,
+    dataset: str,
+    out: Path,
+    views: int,
+    eval_views: int,
+    seed: int,
+    eval_seed: int,
+    cfg: UncertaintyConfig,
+    resume: bool,
+    progress: bool,
+    export: Path | None,
+    render_workers: int = 1,
+) -> Path:
     """The whole `--uncertainty` run; returns the weights file written."""
     import torch
 
     from workbench.backend.params import NoiseParams
-    from workbench.frontends.mhpe.data import build_crop_cache
     from workbench.frontends.mhpe.model import MHPENet, export_weights, load_checkpoint, read_model_file
 
     out.mkdir(parents=True, exist_ok=True)
@@ -251,22 +299,9 @@ def train_uncertainty(base: Path, dataset: str, out: Path, views: int, eval_view
         p.requires_grad_(False)
     for p in model.uncertainty.parameters():
         p.requires_grad_(True)
-    meshes = None if dataset == "synthetic" else Path(dataset)
-    crop = config.crop_size
-    sets = {}
-    for name, s, v, jitter in (("train", seed, views, 0.05), ("heldout", eval_seed, eval_views, 0.0)):
-        path = out / f"features-{name}-seed{s}.npz"
-        loaded = CropSet.load(path) if path.is_file() else None
-        if loaded is not None and int(loaded.depth_version) == DEPTH_CHECK_VERSION:
-            sets[name] = loaded
-            continue
-        cache = build_crop_cache(out / "cache" / f"{name}-seed{s}", s, v, crop, jitter, render_workers, progress, meshes)
-        if loaded is not None:  # the network's pass is still right: only the depth check changed
-            score_depth(loaded, cache, models, classes)
-            sets[name] = loaded
-        else:
-            sets[name] = run_frozen(model, cache, models, classes, progress)
-        sets[name].save(path)
+    sets = _crop_sets(
+        model, dataset, out, (("train", seed, views, 0.05), ("heldout", eval_seed, eval_views, 0.0)), models, classes, render_workers, progress
+    )
     history = train_head(model, sets["train"], sets["heldout"], cfg, out, resume, progress)
     # weights: fitted on the training crops, reported on the held-out ones
     tr = sets["train"]
@@ -277,12 +312,25 @@ def train_uncertainty(base: Path, dataset: str, out: Path, views: int, eval_view
     report = calibration_report(model, sets["heldout"], coef, coef_rgb, fixed)
     (out / "calibration.json").write_text(json.dumps({"coefficients": coef, "coefficients_without_depth": coef_rgb, "held_out": report}, indent=2))
     provenance = dict(read_model_file(base).get("provenance", {}))
-    provenance["uncertainty"] = {"base": base.name, "dataset": dataset, "views": views, "seed": seed, "eval_seed": eval_seed, "eval_views": eval_views,
-                                 "history": history, "held_out": {k: v for k, v in report.items()}}
+    provenance["uncertainty"] = {
+        "base": base.name,
+        "dataset": dataset,
+        "views": views,
+        "seed": seed,
+        "eval_seed": eval_seed,
+        "eval_views": eval_views,
+        "history": history,
+        "held_out": {k: v for k, v in report.items()},
+    }
     target = export or out / "model.pt"
     pts = state.get("class_points")
-    export_weights(target, model, provenance, class_points=pts if isinstance(pts, torch.Tensor) else None,
-                   calibration={"weights": coef, "weights_without_depth": coef_rgb})
+    export_weights(
+        target,
+        model,
+        provenance,
+        class_points=pts if isinstance(pts, torch.Tensor) else None,
+        calibration={"weights": coef, "weights_without_depth": coef_rgb},
+    )
     return target
 
 

@@ -42,9 +42,15 @@ def sample_from_frame(frame: Frame, K: CameraIntrinsics, classes: list[str]) -> 
         return None
     T = np.stack([frame.gt_object_poses[d.object] for d in dets])
     return Sample(
-        frame.rgb, np.array([d.box for d in dets], dtype=np.float32), np.array([classes.index(d.object) for d in dets]),
-        T[:, :3, :3], T[:, :3, 3], np.array([K.fx, K.fy, K.cx, K.cy], dtype=np.float32), [d.object for d in dets], frame.depth,
-    )  # fmt: skip
+        frame.rgb,
+        np.array([d.box for d in dets], dtype=np.float32),
+        np.array([classes.index(d.object) for d in dets]),
+        T[:, :3, :3],
+        T[:, :3, 3],
+        np.array([K.fx, K.fy, K.cx, K.cy], dtype=np.float32),
+        [d.object for d in dets],
+        frame.depth,
+    )
 
 
 def scene_seed(stream: int, scene: int) -> int:
@@ -160,8 +166,19 @@ def crops_of_samples(samples, crop_size: int, jitter: float, rng: np.random.Gene
         h, w = s.image.shape[:2]
         boxes = jitter_boxes(s.boxes, rng, jitter, w, h)
         rgb, dmm = crops_of_sample(s, crop_size, boxes)
-        for k, v in zip(CROP_FIELDS, (rgb, dmm, boxes, s.classes.astype(np.int16), s.R.astype(np.float32), s.t.astype(np.float32),
-                                      np.tile(s.K, (len(boxes), 1)), np.tile([w, h], (len(boxes), 1)).astype(np.float32))):
+        for k, v in zip(
+            CROP_FIELDS,
+            (
+                rgb,
+                dmm,
+                boxes,
+                s.classes.astype(np.int16),
+                s.R.astype(np.float32),
+                s.t.astype(np.float32),
+                np.tile(s.K, (len(boxes), 1)),
+                np.tile([w, h], (len(boxes), 1)).astype(np.float32),
+            ),
+        ):
             parts[k].append(v)
     return {k: np.concatenate(v) for k, v in parts.items()}
 
@@ -186,8 +203,9 @@ def _render_shard(args) -> str:
     return str(path)
 
 
-def build_crop_cache(folder: Path, seed: int, views: int, crop_size: int, jitter: float, workers: int = 1, progress: bool = True,
-                     models: Path | None = None) -> dict[str, np.ndarray]:  # fmt: skip
+def build_crop_cache(
+    folder: Path, seed: int, views: int, crop_size: int, jitter: float, workers: int = 1, progress: bool = True, models: Path | None = None
+) -> dict[str, np.ndarray]:
     """Render `views` random views (seed `seed`) into crop shards under `folder` (kept: a later
     call with the same arguments only loads them) and return all crops as arrays. Views of the
     built-in scene, or of random scenes of the meshes at `models` (a YCB-Video or BOP root, a folder
@@ -209,7 +227,14 @@ def build_crop_cache(folder: Path, seed: int, views: int, crop_size: int, jitter
     jobs = [(str(folder), seed, i, min(VIEWS_PER_SHARD, views - i * VIEWS_PER_SHARD), crop_size, jitter, meta.get("models")) for i in range(n_shards)]
     todo = [j for j in jobs if not (folder / f"shard-{j[2]:04d}.npz").is_file()]
     if todo:
-        bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc=f"rendering crops ({folder.name})", unit="shard", disable=not progress, dynamic_ncols=True)
+        bar = tqdm(
+            total=len(jobs),
+            initial=len(jobs) - len(todo),
+            desc=f"rendering crops ({folder.name})",
+            unit="shard",
+            disable=not progress,
+            dynamic_ncols=True,
+        )
         if workers > 1:
             import multiprocessing as mp
 

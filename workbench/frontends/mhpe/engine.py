@@ -182,9 +182,16 @@ def export_onnx(model, sha256: str, cache: Path) -> tuple[Path, bool]:
     try:
         with warnings.catch_warnings(), torch.no_grad():
             warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
-            torch.onnx.export(crop_network(model), (x, geo), tmp, dynamo=False, opset_version=ONNX_OPSET,
-                              input_names=["x", "geo"], output_names=outputs,
-                              dynamic_axes={n: {0: "R"} for n in ["x", "geo", *outputs]})  # fmt: skip
+            torch.onnx.export(
+                crop_network(model),
+                (x, geo),
+                tmp,
+                dynamo=False,
+                opset_version=ONNX_OPSET,
+                input_names=["x", "geo"],
+                output_names=outputs,
+                dynamic_axes={n: {0: "R"} for n in ["x", "geo", *outputs]},
+            )
         os.chmod(tmp, 0o644)  # mkstemp's 0600 would hide it from other users of a shared cache
         os.replace(tmp, path)  # another process exporting the same file at once is harmless
     finally:

@@ -10,14 +10,19 @@ from pathlib import Path
 import numpy as np
 
 from workbench.frontends.mhpe.engine import (
-    ENGINES, OrtNetwork, agrees, cpu_description, cpu_has_bf16, hypothesis_difference, tolerance,
+    ENGINES,
+    OrtNetwork,
+    agrees,
+    cpu_description,
+    cpu_has_bf16,
+    hypothesis_difference,
+    tolerance,
 )
 from workbench.frontends.mhpe.options import SHIPPED_WEIGHTS, SHIPPED_YCBV_WEIGHTS, MhpeOptions
 from workbench.geometry import make_pose, quat_to_matrix
 from workbench.records import MIN_WEIGHT, CameraIntrinsics, Frame, PoseHypotheses
 
 log = logging.getLogger("workbench.mhpe")
-
 
 
 def file_digest(path: Path, full: bool = False) -> str:
@@ -37,8 +42,17 @@ class MHPEFrontend:
 
     name = "mhpe"
 
-    def __init__(self, weights: Path, intrinsics: CameraIntrinsics, device: str | None = None, expect_n: int | None = None,
-                 fast: bool = True, equal_weights: bool = False, engine: str = "auto", cache: Path | None = None):
+    def __init__(
+        self,
+        weights: Path,
+        intrinsics: CameraIntrinsics,
+        device: str | None = None,
+        expect_n: int | None = None,
+        fast: bool = True,
+        equal_weights: bool = False,
+        engine: str = "auto",
+        cache: Path | None = None,
+    ):
         import torch
 
         from workbench.frontends.mhpe.model import calibration_of, class_points_of, load_checkpoint
@@ -95,9 +109,13 @@ class MHPEFrontend:
             "hypothesis_weights": "equal" if self.equal_weights else "learned",
             "uncertainty": "learned" if c.uncertainty else None,  # per-hypothesis covariances from the model
             "weight_calibration": self.calibration,
-            "depth_check": {"frames_scored": self.depth_frames[0], "frames_without_depth": self.depth_frames[1],
-                            "note": None if self.calibration is None or not self.depth_frames[1] else
-                            "frames without depth keep the network's weight (re-tempered on renders)"},
+            "depth_check": {
+                "frames_scored": self.depth_frames[0],
+                "frames_without_depth": self.depth_frames[1],
+                "note": None
+                if self.calibration is None or not self.depth_frames[1]
+                else "frames without depth keep the network's weight (re-tempered on renders)",
+            },
             "model_offsets": sorted(self.offsets),  # classes whose dataset model sits in another frame (registered)
             "skipped_classes": dict(self.skipped_classes),
             "engine": {
@@ -249,13 +267,22 @@ class MHPEFrontend:
         self.timings_ms = {m: round(float(np.median(v)) * 1000, 2) for m, v in times.items()}
         ok = [m for m in modes if m == "eager-fp32" or agrees(self.differences[m])]
         self.engine = min(ok, key=self.timings_ms.get)
-        engine.write_choice(self.cache or engine.cache_dir(), key, {"engine": self.engine, "ms_per_frame": self.timings_ms,
-                                                                    "max_difference_from_fp32": self.differences, "chosen_on": self.chosen_on})  # fmt: skip
+        engine.write_choice(
+            self.cache or engine.cache_dir(),
+            key,
+            {"engine": self.engine, "ms_per_frame": self.timings_ms, "max_difference_from_fp32": self.differences, "chosen_on": self.chosen_on},
+        )
         self._keep_only(modes)
-        log.info("%s: MHPE engine %s (%s ms per frame; %s)", self.weights, self.engine,
-                 ", ".join(f"{m} {t:.1f}" for m, t in self.timings_ms.items()),
-                 ", ".join(f"{m} {d['rotation_deg']:.2g} deg / {d['translation_rel']:.1e} of the distance{'' if agrees(d) else ': too far'}"
-                           for m, d in self.differences.items()))  # fmt: skip
+        log.info(
+            "%s: MHPE engine %s (%s ms per frame; %s)",
+            self.weights,
+            self.engine,
+            ", ".join(f"{m} {t:.1f}" for m, t in self.timings_ms.items()),
+            ", ".join(
+                f"{m} {d['rotation_deg']:.2g} deg / {d['translation_rel']:.1e} of the distance{'' if agrees(d) else ': too far'}"
+                for m, d in self.differences.items()
+            ),
+        )
 
     def _keep_only(self, modes: list[str]) -> None:
         for m in modes:
@@ -288,7 +315,12 @@ class MHPEFrontend:
         depth = None
         if self.model.config.depth:
             if frame.depth is None:
-                self._warn_once("depth", "%s: an RGB-D model, and %s has no depth image: depth falls back to the box-size prior (less accurate)", self.weights, frame.source)
+                self._warn_once(
+                    "depth",
+                    "%s: an RGB-D model, and %s has no depth image: depth falls back to the box-size prior (less accurate)",
+                    self.weights,
+                    frame.source,
+                )
                 depth = torch.zeros(1, *frame.rgb.shape[:2], device=self.device)
             else:
                 depth = torch.from_numpy(np.asarray(frame.depth, dtype=np.float32))[None].to(self.device)
@@ -324,8 +356,14 @@ class MHPEFrontend:
             if weights is not None and self.calibration is not None:
                 surface = self.surfaces.get(d.object)
                 if scored and surface is not None:
-                    depth = depth_consistency(surface[0], poses, frame.depth, (self.K.fx, self.K.fy, self.K.cx, self.K.cy),
-                                              self.dataset_models[d.object].diameter, normals_o=surface[1])
+                    depth = depth_consistency(
+                        surface[0],
+                        poses,
+                        frame.depth,
+                        (self.K.fx, self.K.fy, self.K.cx, self.K.cy),
+                        self.dataset_models[d.object].diameter,
+                        normals_o=surface[1],
+                    )
                     weights = combine_weights(w[i], depth, self.calibration["weights"])
                 else:
                     weights = combine_weights(w[i], None, self.calibration["weights_without_depth"])
@@ -356,7 +394,6 @@ def register_models(fe: MHPEFrontend, models: dict) -> None:
     registered onto them, so hypotheses come out in the dataset's model frame (BOP's ycbv models
     are YCB-Video's, re-centred); a model that fits none is another object, and is skipped."""
     from workbench.objects import model_offset, sample_points
-
     from workbench.uncertainty import surface_samples
 
     fe.dataset_models = dict(models)
@@ -375,4 +412,9 @@ def register_models(fe: MHPEFrontend, models: dict) -> None:
         elif not np.allclose(found[0], np.eye(4)):
             fe.offsets[name] = found[0]
     if fe.offsets:
-        log.info("%s: %d dataset models sit in other frames than the network's training meshes: registered (%s)", fe.weights, len(fe.offsets), ", ".join(sorted(fe.offsets)))
+        log.info(
+            "%s: %d dataset models sit in other frames than the network's training meshes: registered (%s)",
+            fe.weights,
+            len(fe.offsets),
+            ", ".join(sorted(fe.offsets)),
+        )

@@ -7,7 +7,9 @@ import torch
 from workbench.frontends.mhpe.model import quat_to_rotmat
 
 
-def hypothesis_errors(q: torch.Tensor, t: torch.Tensor, R_gt: torch.Tensor, t_gt: torch.Tensor, points: torch.Tensor, symmetric: torch.Tensor | None = None) -> torch.Tensor:
+def hypothesis_errors(
+    q: torch.Tensor, t: torch.Tensor, R_gt: torch.Tensor, t_gt: torch.Tensor, points: torch.Tensor, symmetric: torch.Tensor | None = None
+) -> torch.Tensor:
     """ADD (or ADD-S where `symmetric`) of every hypothesis: (R, N).
 
     q (R, N, 4), t (R, N, 3); R_gt (R, 3, 3), t_gt (R, 3); points (R, P, 3) model points of each object.
@@ -27,7 +29,9 @@ def hypothesis_errors(q: torch.Tensor, t: torch.Tensor, R_gt: torch.Tensor, t_gt
     return err
 
 
-def wta_loss(q, t, R_gt, t_gt, points, symmetric=None, relax: float = 0.0, scale: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def wta_loss(
+    q, t, R_gt, t_gt, points, symmetric=None, relax: float = 0.0, scale: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(loss, winner index (R,), errors (R, N) in metres). relax > 0 gives the losers that share
     of the gradient (relaxed WTA, beyond the paper; 0 = the paper's pure WTA). scale (R,):
     divide each object's errors by it (e.g. its diameter, so small and large objects weigh alike)."""

@@ -41,11 +41,11 @@ from pathlib import Path
 
 import torch
 import torch.nn as nn
-
-from workbench.errors import InputError
 import torch.nn.functional as F
 import torchvision
 from torchvision.ops import roi_align
+
+from workbench.errors import InputError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -92,7 +92,13 @@ class MHPEConfig:
             if isinstance(default, bool):
                 ok = isinstance(v, bool)
             elif isinstance(default, (int, float)):
-                ok = isinstance(v, (int, float)) and not isinstance(v, bool) and v == v and abs(v) < 1e6 and (isinstance(v, int) or not isinstance(default, int))
+                ok = (
+                    isinstance(v, (int, float))
+                    and not isinstance(v, bool)
+                    and v == v
+                    and abs(v) < 1e6
+                    and (isinstance(v, int) or not isinstance(default, int))
+                )
             elif isinstance(default, list):
                 ok = isinstance(v, list)
             else:
@@ -104,7 +110,9 @@ class MHPEConfig:
                 bad.append("n_hypotheses, crop_size, roi_size or image_scale out of range")
             if not all(isinstance(c, str) for c in cfg.classes) or len(cfg.classes) == 0:
                 bad.append("classes must be a non-empty list of names")
-            elif len(cfg.diameters) != len(cfg.classes) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and 0 < x < 1e3 for x in cfg.diameters):
+            elif len(cfg.diameters) != len(cfg.classes) or not all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) and 0 < x < 1e3 for x in cfg.diameters
+            ):
                 bad.append("diameters must be one positive number per class")
             if cfg.trunk not in TRUNKS or cfg.input not in ("image", "crop"):
                 bad.append(f"trunk {cfg.trunk!r} / input {cfg.input!r} unknown")
@@ -155,7 +163,9 @@ def crop_boxes(boxes: torch.Tensor) -> torch.Tensor:
     return torch.cat([c - half, c + half], dim=1)
 
 
-def object_crops(images: torch.Tensor, boxes: torch.Tensor, batch_index: torch.Tensor, size: int, depth: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+def object_crops(
+    images: torch.Tensor, boxes: torch.Tensor, batch_index: torch.Tensor, size: int, depth: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Object-centred crops: images (B, 3, H, W) in [0, 1] -> (R, 3, S, S); depth (B, H, W)
     metres (0 = none) -> (R, S, S) metres, or None. Invalid depth is left out of the bilinear
     mix (a crop pixel with mostly invalid neighbours reads 0)."""
@@ -227,7 +237,9 @@ class MHPENet(nn.Module):
                 x = F.interpolate(x, scale_factor=self.config.image_scale, mode="bilinear", align_corners=False)
             feat = self.trunk(x)
             rois = torch.cat([batch_index.to(boxes.dtype)[:, None], boxes], dim=1)
-            pooled = roi_align(feat, rois, output_size=self.config.roi_size, spatial_scale=self.config.image_scale / self.STRIDE, sampling_ratio=2, aligned=True)
+            pooled = roi_align(
+                feat, rois, output_size=self.config.roi_size, spatial_scale=self.config.image_scale / self.STRIDE, sampling_ratio=2, aligned=True
+            )
             return self.head(pooled.flatten(1), boxes, size, class_index, K, None)
         if self.config.depth and depth is None:
             raise ValueError("this MHPE model takes RGB-D input: pass the frame's depth")
@@ -304,7 +316,9 @@ class MHPENet(nn.Module):
         u = centre[:, None, 0] + wh[:, None, 0] * d[..., 0]
         v = centre[:, None, 1] + wh[:, None, 1] * d[..., 1]
         diam = self.diameters[class_index][:, None]
-        z = K[:, None, 0] * diam / wh.max(dim=1).values[:, None] * torch.exp(4.0 * torch.tanh(d[..., 2] / 4.0))  # soft bound: a clamp stops the gradient
+        z = (
+            K[:, None, 0] * diam / wh.max(dim=1).values[:, None] * torch.exp(4.0 * torch.tanh(d[..., 2] / 4.0))
+        )  # soft bound: a clamp stops the gradient
         if z_box is not None:
             z_depth = z_box.float()[:, None] + diam * 2.0 * torch.tanh(d[..., 2] / 2.0)
             z = torch.where(torch.isfinite(z_box)[:, None], z_depth, z)  # no depth in the box: the box-size prior
@@ -332,12 +346,15 @@ def quat_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Hamilton product of (..., 4) quaternions (w, x, y, z)."""
     aw, ax, ay, az = a.unbind(-1)
     bw, bx, by, bz = b.unbind(-1)
-    return torch.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], dim=-1)  # fmt: skip
+    return torch.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        dim=-1,
+    )
 
 
 def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
@@ -345,12 +362,18 @@ def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
     w, x, y, z = q.unbind(-1)
     return torch.stack(
         [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
         ],
         dim=-1,
-    ).view(*q.shape[:-1], 3, 3)  # fmt: skip
+    ).view(*q.shape[:-1], 3, 3)
 
 
 # --- files ------------------------------------------------------------------------------
@@ -368,19 +391,28 @@ def _atomic_save(obj: dict, path: Path) -> None:
 
 
 def save_checkpoint(path: Path, model: MHPENet, optimizer=None, scheduler=None, epoch: int = 0, train_config: dict | None = None) -> None:
-    _atomic_save({
-        "format": CHECKPOINT_FORMAT,
-        "model_config": model.config.to_dict(),
-        "model": model.state_dict(),
-        "epoch": epoch,
-        "train_config": train_config or {},
-        "optimizer": optimizer.state_dict() if optimizer is not None else None,
-        "scheduler": scheduler.state_dict() if scheduler is not None else None,
-    }, path)  # fmt: skip
+    _atomic_save(
+        {
+            "format": CHECKPOINT_FORMAT,
+            "model_config": model.config.to_dict(),
+            "model": model.state_dict(),
+            "epoch": epoch,
+            "train_config": train_config or {},
+            "optimizer": optimizer.state_dict() if optimizer is not None else None,
+            "scheduler": scheduler.state_dict() if scheduler is not None else None,
+        },
+        path,
+    )
 
 
-def export_weights(path: Path, model: MHPENet, provenance: dict, dtype: torch.dtype = torch.float16, class_points: torch.Tensor | None = None,
-                   calibration: dict | None = None) -> None:
+def export_weights(
+    path: Path,
+    model: MHPENet,
+    provenance: dict,
+    dtype: torch.dtype = torch.float16,
+    class_points: torch.Tensor | None = None,
+    calibration: dict | None = None,
+) -> None:
     """The model alone (no optimiser state), floating tensors in `dtype`: what ships. `class_points`
     (K, P, 3) metres: points of each class's training mesh, so a dataset whose models sit in
     another frame can be registered onto them (workbench.objects.model_offset). `calibration`:
@@ -427,11 +459,15 @@ def read_model_file(path: Path, map_location: str = "cpu") -> dict:
     except pickle.UnpicklingError as exc:
         first = str(exc).strip().splitlines()
         why = next((ln for ln in first if "Unsupported" in ln or "global" in ln.lower()), first[0] if first else type(exc).__name__)
-        raise CheckpointError(f"{path}: refused: the file holds Python objects beyond tensors and plain values, and loading it could run code ({why.strip()[:160]})") from None
+        raise CheckpointError(
+            f"{path}: refused: the file holds Python objects beyond tensors and plain values, and loading it could run code ({why.strip()[:160]})"
+        ) from None
     except Exception as exc:
         raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__})") from None
     if not isinstance(state, dict) or state.get("format") not in (CHECKPOINT_FORMAT, WEIGHTS_FORMAT) or not isinstance(state.get("model"), dict):
-        raise CheckpointError(f"{path}: not a workbench MHPE checkpoint or weights file (format {state.get('format') if isinstance(state, dict) else None!r})")
+        raise CheckpointError(
+            f"{path}: not a workbench MHPE checkpoint or weights file (format {state.get('format') if isinstance(state, dict) else None!r})"
+        )
     return state
 
 

@@ -23,12 +23,19 @@ N_BOUNDS = f"the number of hypotheses per object must be 1 to {MAX_HYPOTHESES}"
 
 @dataclass
 class MhpeOptions:
-    weights: Path | None = option(None, "--weights", type=Path, help="MHPE checkpoint or weights file (python -m workbench.train); implies --frontend mhpe")
+    weights: Path | None = option(
+        None, "--weights", type=Path, help="MHPE checkpoint or weights file (python -m workbench.train); implies --frontend mhpe"
+    )
     equal_weights: bool = switch("--equal-weights", help="mhpe: give every hypothesis the same weight (ignore the learned weight branch)")
-    engine: str = option("auto", "--mhpe-engine", choices=ENGINE_CHOICES,
-                         help="mhpe: how to run the network (auto: the fastest that agrees with fp32, measured once per machine on the first frame)")
-    n: int | None = option(None, "-n", "--num-hypotheses", low=1, high=MAX_HYPOTHESES, bounds_text=N_BOUNDS,
-                            help="mhpe: the N the checkpoint must have")
+    engine: str = option(
+        "auto",
+        "--mhpe-engine",
+        choices=ENGINE_CHOICES,
+        help="mhpe: how to run the network (auto: the fastest that agrees with fp32, measured once per machine on the first frame)",
+    )
+    n: int | None = option(
+        None, "-n", "--num-hypotheses", low=1, high=MAX_HYPOTHESES, bounds_text=N_BOUNDS, help="mhpe: the N the checkpoint must have"
+    )
 
 
 def shipped_model(dataset: Any) -> Path | None:

@@ -23,10 +23,10 @@ from typing import Iterator
 import numpy as np
 import trimesh
 
-from workbench.objects import ModelError
-from workbench.geometry import look_at, make_pose
 from workbench.datasets.base import whole_box
 from workbench.datasets.render import face_corners, pattern_colors, sensor_depth, smooth_texture
+from workbench.geometry import look_at, make_pose
+from workbench.objects import ModelError
 from workbench.records import CameraIntrinsics, ObjectModel
 
 # YCB-Video's camera: what the shipped YCB-Video model is trained for.
@@ -50,11 +50,13 @@ def _random_rotation(rng: np.random.Generator) -> np.ndarray:
     q = rng.normal(size=4)
     q /= np.linalg.norm(q)
     w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])  # fmt: skip
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def _rot_z(a: float) -> np.ndarray:
@@ -72,8 +74,14 @@ def _distractor(rng: np.random.Generator, scale: float) -> trimesh.Trimesh:
 class MeshScenes:
     """Endless, seeded stream of random RGB-D views of random scenes of `models` (Samples)."""
 
-    def __init__(self, models: dict[str, ObjectModel], classes: list[str] | None = None, seed: int = 0,
-                 intrinsics: CameraIntrinsics = YCB_CAMERA, config: SceneConfig = SceneConfig()):  # fmt: skip
+    def __init__(
+        self,
+        models: dict[str, ObjectModel],
+        classes: list[str] | None = None,
+        seed: int = 0,
+        intrinsics: CameraIntrinsics = YCB_CAMERA,
+        config: SceneConfig = SceneConfig(),
+    ):
         self.models = models
         self.classes = list(classes or models)
         missing = [c for c in self.classes if models[c].mesh is None]
@@ -146,14 +154,24 @@ class MeshScenes:
         """The scene into the renderer: a patterned table, random distractors, the objects."""
         r.clear()
         table = trimesh.creation.box(extents=(3.0 * self.scale, 3.0 * self.scale, 0.02))
-        r.add_mesh(table, make_pose(np.eye(3), np.array([0, 0, -0.0101])), (255, 255, 255), 0,
-                   vertex_colors=pattern_colors(rng, face_corners(table), 0.5 * self.scale))  # fmt: skip
+        r.add_mesh(
+            table,
+            make_pose(np.eye(3), np.array([0, 0, -0.0101])),
+            (255, 255, 255),
+            0,
+            vertex_colors=pattern_colors(rng, face_corners(table), 0.5 * self.scale),
+        )
         for _ in range(int(rng.integers(*self.cfg.distractors) if self.cfg.distractors[1] > 0 else 0)):
             dm = _distractor(rng, 0.12 * self.scale)
             xy = rng.uniform(-1.6 * self.cfg.table_radius, 1.6 * self.cfg.table_radius, 2) * self.scale
             zmin = np.asarray(dm.vertices)[:, 2].min()
-            r.add_mesh(dm, make_pose(_rot_z(rng.uniform(0, 6.3)), np.array([xy[0], xy[1], -zmin])), (255, 255, 255), 0,
-                       vertex_colors=pattern_colors(rng, face_corners(dm), 0.1 * self.scale))  # fmt: skip
+            r.add_mesh(
+                dm,
+                make_pose(_rot_z(rng.uniform(0, 6.3)), np.array([xy[0], xy[1], -zmin])),
+                (255, 255, 255),
+                0,
+                vertex_colors=pattern_colors(rng, face_corners(dm), 0.1 * self.scale),
+            )
         for label, (name, T_wo) in enumerate(layout, start=1):
             m = self.models[name]
             r.add_mesh(m.mesh, T_wo, (255, 255, 255), label, vertex_colors=pattern_colors(rng, self._corners[name], m.diameter))
@@ -193,8 +211,16 @@ class MeshScenes:
         if not boxes:
             return None
         d = sensor_depth(depth, rng, K)
-        return Sample(rgb, np.asarray(boxes, np.float32), np.asarray(cls), np.asarray(Rs), np.asarray(ts),
-                      np.array([K.fx, K.fy, K.cx, K.cy], np.float32), names, d)  # fmt: skip
+        return Sample(
+            rgb,
+            np.asarray(boxes, np.float32),
+            np.asarray(cls),
+            np.asarray(Rs),
+            np.asarray(ts),
+            np.array([K.fx, K.fy, K.cx, K.cy], np.float32),
+            names,
+            d,
+        )
 
     def release(self) -> None:
         if self._renderer is not None:
