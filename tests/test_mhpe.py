@@ -499,3 +499,22 @@ def test_train_from_a_folder_of_two_meshes_and_run_it_as_weights(tmp_path):
     assert all(hyp[col].is_finite().all() and (hyp[col] > 0).all() for col in SIGMA_COLUMNS)
     assert all(hyp[col].is_between(0, 1).all() for col in DEPTH_COLUMNS)  # the built-in scene has depth: every hypothesis scored
     assert hyp.group_by("frame", "object").agg(pl.col("weight").sum())["weight"].is_between(0.999, 1.001).all()
+
+
+def test_train_declares_every_option_with_help_and_bounds(capsys):
+    """`train --help` explains every option (17 of 34 had no help text), and a value out of its
+    bounds is refused in one line naming the flag, before any rendering."""
+    import argparse
+
+    from workbench.cli import add_options
+    from workbench.options import declared
+    from workbench.train import TrainConfig, main
+
+    p = argparse.ArgumentParser()
+    add_options(p, TrainConfig)
+    flags = [a for a in p._actions if a.option_strings and a.dest != "help"]
+    assert len(flags) == len(list(declared(TrainConfig))) >= 30
+    assert all(a.help and len(a.help) > 10 for a in flags), [a.option_strings for a in flags if not a.help]
+    assert main(["synthetic", "--lr", "5", "--out", "/nonexistent/never-written"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: --lr 5") and "1e-08 to 1" in err[0], err

@@ -81,6 +81,11 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
         _add_fields(p, cls, seen)
 
 
+def add_options(p: argparse.ArgumentParser, cls: type) -> None:
+    """The declared options of one dataclass as arguments of `p` (another command's own, e.g. train's)."""
+    _add_fields(p, cls, {})
+
+
 def _value_type(hint: Any) -> Any:
     """int of `int | None`, float of `tuple[float, ...] | None`: what argparse converts a flag's text (each value's) to."""
     args = [a for a in typing.get_args(hint) if a is not type(None)]

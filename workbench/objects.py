@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
 import warnings
 import zlib
 from pathlib import Path
@@ -68,9 +69,21 @@ def diameter_of(points: np.ndarray) -> float:
     return float(pdist(pts).max()) if len(pts) > 1 else 0.0
 
 
+class _EvenSamplingShortfall(logging.Filter):
+    """trimesh's sample_surface_even says "only got N/M samples!" when its even spacing leaves it
+    short; sample_points tops the rest up at once, so the line tells the user nothing."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "samples!" not in record.getMessage()
+
+
+logging.getLogger("trimesh.sample").addFilter(_EvenSamplingShortfall())
+
+
 def sample_points(mesh: trimesh.Trimesh, count: int = N_MODEL_POINTS, seed: int = 0) -> np.ndarray:
     pts, _ = trimesh.sample.sample_surface_even(mesh, count, seed=seed)
     if len(pts) < count:  # even sampling may return fewer; top up with plain sampling
+        logging.getLogger("workbench.objects").debug("even sampling gave %d of %d surface points; the rest sampled at random", len(pts), count)
         extra, _ = trimesh.sample.sample_surface(mesh, count - len(pts), seed=seed + 1)
         pts = np.vstack([pts, extra])
     return np.asarray(pts, dtype=np.float64)

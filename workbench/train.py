@@ -24,48 +24,66 @@ import json
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from workbench.frontends.mhpe.data import crop_batch
+from workbench.options import option, switch
 
 
 @dataclass
 class TrainConfig:
-    dataset: str = "synthetic"
-    out: str = "checkpoints/mhpe"
-    n_hypotheses: int = 5
-    epochs: int = 100
-    samples_per_epoch: int = 512  # crops (crop input) or images (image input) per epoch
-    batch: int = 8  # crops (crop input) or images (image input) per step
-    lr: float = 1e-4
-    schedule: str = "step"  # "step": x0.1 at half the epochs (the paper's); "cosine": to lr/100
-    seed: int = 0
-    trunk: str = "resnet34"
-    input: str = "crop"
-    crop_size: int = 96
-    image_scale: float = 0.5  # image input only
-    depth: bool = False  # RGB-D input and depth prior (beyond the paper)
-    allocentric: bool = True
-    weight_branch: bool = True
-    cache_views: int = 2000  # built-in scene, crop input: rendered views in the cache
-    jitter: float = 0.05  # detector-like box noise on the training crops
-    eval_views: int = 120  # held-out views scored after every epoch (seed eval_seed)
-    eval_seed: int = 1000
-    render_workers: int = 1
-    pretrained: bool = False
-    relax: float = 0.0
-    adds_symmetric: bool = False  # ADD-S for classes marked symmetric (ADD otherwise)
-    loss_scale: str = "none"  # "diameter": errors in object diameters (classes weigh alike)
-    points: int = 500  # model points per object in the loss
-    threads: int = 0  # torch threads (0: default)
-    fast: bool = True  # bf16 autocast + channels-last where the CPU has AMX / AVX-512 bf16
-    real_frames: bool = False  # a YCB-Video root: train on its annotated frames, not on renders of its meshes
-    weight_target: str = "winner"  # weight branch: "winner" (cross-entropy to the WTA winner) or "soft" (softmax of -error / T)
-    weight_temperature: float = 0.05  # "soft": T, in object diameters (--loss-scale diameter) or metres
-    finetune_weights: str = ""  # train only the weight branch of this model (its poses stay exactly as they are)
+    """A training run's settings; each field names its flag, help and bounds (workbench.options), as
+    the run's plug-ins do, and `main` builds the command line from them."""
+
+    dataset: str = "synthetic"  # the positional MODELS
+    out: str = option("checkpoints/mhpe", "--out", help="checkpoint folder (keep it out of git; default checkpoints/mhpe)")
+    n_hypotheses: int = option(5, "-n", "--num-hypotheses", low=1, high=64, help="N hypotheses per object (paper 5; 1 = single-hypothesis baseline)")
+    epochs: int = option(100, "--epochs", low=0, help="passes of --samples-per-epoch (paper 100; --uncertainty: epochs of the head)")
+    samples_per_epoch: int = option(512, "--samples-per-epoch", low=1, help="crops (crop input) or images (image input) per epoch")
+    batch: int = option(8, "--batch", low=1, help="crops (crop input) or images (image input) per optimiser step")
+    lr: float = option(1e-4, "--lr", low=1e-8, high=1.0, help="Adam's learning rate (paper 1e-4)")
+    schedule: str = option(
+        "step",
+        "--schedule",
+        choices=("step", "cosine"),
+        help="step: x0.1 at half the epochs (the paper's); cosine: smoothly to lr/100 after a warm-up",
+    )
+    seed: int = option(0, "--seed", low=0, help="the render stream and initialisation (--uncertainty: its new views' stream)")
+    trunk: str = option("resnet34", "--trunk", choices=("resnet34", "resnet18"), help="resnet34: the paper's; resnet18 trains 1.6x faster")
+    input: str = option("crop", "--input", choices=("crop", "image"), help="object-centred crops (default) or the paper's whole-image trunk")
+    crop_size: int = option(96, "--crop-size", low=32, high=512, help="crop input: side of the object crop in pixels")
+    image_scale: float = option(0.5, "--image-scale", low=0.05, high=2.0, help="image input: resize factor before the trunk")
+    depth: bool = switch("--depth", help="RGB-D: depth crop as input and depth prior for the translation (beyond the paper)")
+    allocentric: bool = option(True, "--no-allocentric", switch=True, help="predict rotations in the camera frame directly")
+    weight_branch: bool = option(True, "--no-weight-branch", switch=True, help="no learned hypothesis weights")
+    cache_views: int = option(2000, "--cache-views", low=1, help="crop input: rendered views in the training crop cache")
+    jitter: float = option(0.05, "--jitter", low=0.0, high=1.0, help="detector-like box noise on the training crops (box sizes)")
+    eval_views: int = option(120, "--eval-views", low=0, help="held-out views scored after every epoch (0: none)")
+    eval_seed: int = option(1000, "--eval-seed", low=0, help="the held-out views' stream")
+    render_workers: int = option(1, "--render-workers", low=1, high=64, help="processes rendering the crop cache")
+    pretrained: bool = switch("--pretrained", help="start the trunk from torchvision's ImageNet weights (must be in the local torch cache)")
+    relax: float = option(0.0, "--relax", low=0.0, high=1.0, help="relaxed WTA: the losers' share of the gradient (0: the paper's pure WTA)")
+    adds_symmetric: bool = switch("--adds-symmetric", help="ADD-S loss for the classes treated as symmetric")
+    loss_scale: str = option("none", "--loss-scale", choices=("none", "diameter"), help="diameter: errors in object diameters (classes weigh alike)")
+    points: int = option(500, "--points", low=1, help="model points per object in the loss")
+    threads: int = option(0, "--threads", low=0, help="torch threads (0: torch's default)")
+    fast: bool = option(True, "--no-fast", switch=True, help="fp32 even where bf16 autocast is available")
+    real_frames: bool = switch("--real-frames", help="a YCB-Video root: train on its annotated frames instead of renders of its meshes")
+    weight_target: str = option(
+        "winner",
+        "--weight-target",
+        choices=("winner", "soft"),
+        help="weight branch target: the WTA winner (cross-entropy) or softmax(-error / --weight-temperature)",
+    )
+    weight_temperature: float = option(
+        0.05, "--weight-temperature", low=1e-6, help="--weight-target soft: T (object diameters with --loss-scale diameter)"
+    )
+    finetune_weights: str = option(
+        "", "--finetune-weights", metavar="MODEL", help="train only MODEL's weight branch (its hypotheses stay exactly as they are)"
+    )
 
 
 def collate(samples, classes, points, symmetric, device):
@@ -445,52 +463,12 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, export:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from workbench.cli import add_options, options_from
+    from workbench.options import SpecError, check_options
+
     p = argparse.ArgumentParser(prog="python -m workbench.train", description=__doc__.split("\n")[0])
     p.add_argument("dataset", metavar="MODELS", help="'synthetic', or object meshes: a YCB-Video root, a BOP root or a folder of PLY / OBJ files")
-    d = TrainConfig()
-    p.add_argument("--out", default=d.out, help="checkpoint folder (keep it out of git; default checkpoints/mhpe)")
-    p.add_argument(
-        "-n", "--num-hypotheses", dest="n_hypotheses", type=int, default=d.n_hypotheses, help="N (paper 5; 1 = single-hypothesis baseline)"
-    )
-    for name in (
-        "epochs",
-        "samples_per_epoch",
-        "batch",
-        "seed",
-        "points",
-        "threads",
-        "crop_size",
-        "cache_views",
-        "eval_views",
-        "eval_seed",
-        "render_workers",
-    ):
-        p.add_argument(f"--{name.replace('_', '-')}", type=int, default=getattr(d, name))
-    for name in ("lr", "image_scale", "relax", "jitter"):
-        p.add_argument(f"--{name.replace('_', '-')}", type=float, default=getattr(d, name))
-    p.add_argument("--schedule", choices=["step", "cosine"], default=d.schedule)
-    p.add_argument("--trunk", choices=["resnet34", "resnet18"], default=d.trunk, help="resnet34: the paper's")
-    p.add_argument("--input", choices=["crop", "image"], default=d.input, help="object-centred crops (default) or the paper's whole-image trunk")
-    p.add_argument("--loss-scale", choices=["none", "diameter"], default=d.loss_scale)
-    p.add_argument("--depth", action="store_true", help="RGB-D: depth crop as input and depth prior for the translation (beyond the paper)")
-    p.add_argument("--no-allocentric", dest="allocentric", action="store_false", help="predict rotations in the camera frame directly")
-    p.add_argument("--no-weight-branch", dest="weight_branch", action="store_false", help="no learned hypothesis weights")
-    p.add_argument("--no-fast", dest="fast", action="store_false", help="fp32 even where bf16 autocast is available")
-    p.add_argument("--pretrained", action="store_true", help="start the trunk from torchvision's ImageNet weights (must be in the local torch cache)")
-    p.add_argument("--adds-symmetric", action="store_true", help="ADD-S loss for the classes treated as symmetric")
-    p.add_argument(
-        "--weight-target",
-        choices=["winner", "soft"],
-        default=d.weight_target,
-        help="weight branch target: the WTA winner (cross-entropy) or softmax(-error / --weight-temperature)",
-    )
-    p.add_argument(
-        "--weight-temperature", type=float, default=d.weight_temperature, help="--weight-target soft: T (object diameters with --loss-scale diameter)"
-    )
-    p.add_argument(
-        "--finetune-weights", default="", metavar="MODEL", help="train only MODEL's weight branch (its hypotheses stay exactly as they are)"
-    )
-    p.add_argument("--real-frames", action="store_true", help="a YCB-Video root: train on its annotated frames instead of renders of its meshes")
+    add_options(p, TrainConfig)
     p.add_argument(
         "--uncertainty",
         default="",
@@ -501,7 +479,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.ckpt")
     p.add_argument("--export", type=Path, help="write the final weights-only fp16 model here (default OUT/model.pt)")
     a = p.parse_args(argv)
-    cfg = TrainConfig(**{f.name: getattr(a, f.name) for f in fields(TrainConfig)})
+    cfg = options_from(TrainConfig, a, dataset=a.dataset)
+    try:
+        check_options(cfg)
+    except SpecError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     from workbench.frontends.mhpe.model import CheckpointError, PretrainedWeightsMissing
 
     if a.uncertainty:
