@@ -90,6 +90,9 @@ def refine_hypotheses(
     return PoseHypotheses(hyps.object, np.stack(out), hyps.weights, np.stack(covs), hyps.network_weights, hyps.depth_scores), results
 
 
+ICP_SIGMA_SCALE = 2.0  # see registration_covariance
+
+
 def adjoint(T: np.ndarray) -> np.ndarray:
     """gtsam's Pose3 adjoint (rotation first): Ad_T = [[R, 0], [[t]x R, R]]."""
     R, t = T[:3, :3], T[:3, 3]
@@ -112,14 +115,18 @@ def registration_covariance(
     camera's errors and a mesh's are not (they bend whole surfaces), and taken as they are the
     covariance put the refined best hypothesis inside its chi2 95 % region for none of the real
     frames' objects. So the information is that of one point's worth: divided by the number of
-    correspondences (its translation block's trace / 3), as if the points agreed as one measurement.
+    correspondences (its translation block's trace / 3), as if the points agreed as one measurement,
+    and its sigmas widened by ICP_SIGMA_SCALE: fitted on semi-real renders (video 0048's camera path,
+    120 frames, the shipped YCB-Video model with --icp; never the real frames it is measured on),
+    where 2x puts the refined best hypothesis within 1 sigma per axis for 73 % and inside chi2(6) 95 %
+    for 85 % (1x: 49 / 23 %).
 
     Directions the points do not fix (a can's rotation about its axis) get no information; there the
     prior covariance (the network's, where it has one) stands, else a sigma of max_distance (and
     1 rad): ICP cannot move a pose further than that, so it can say nothing beyond it."""
     noise = max(rmse, 1e-4) ** 2
     info = np.asarray(info, dtype=np.float64)
-    info = info / max(np.trace(info[3:, 3:]) / 3.0, 1.0)
+    info = info / max(np.trace(info[3:, 3:]) / 3.0, 1.0) / ICP_SIGMA_SCALE**2
     fallback = np.diag([1.0] * 3 + [max_distance**2] * 3) if prior is None else prior
     info_right = info / noise
     # the correction's information, moved to the refined object's frame: right perturbation
