@@ -5,7 +5,7 @@
 The recording is served over HTTP (with CORS) to the web viewer that `rerun --serve-web` serves;
 Chromium draws WebGL2 through SwiftShader, as fast as the CPU allows, so `watch()` screenshots until
 what is checked is drawn. `drawn()` counts pixels of the colours the recording uses, per view of the
-default layout (`workbench.rrd.blueprint`); `drawn_compare()` per run of the comparison layout
+default layout (`workbench.recording.blueprint`); `drawn_compare()` per run of the comparison layout
 (`workbench.compare_recording`).
 Needs Debian's `chromium` and the `playwright` package (the `test` extra); never downloads a browser.
 """
@@ -198,7 +198,7 @@ def drawn(png: Path) -> dict[str, int]:
     import cv2
 
     from workbench.backend import color_of
-    from workbench.rrd import ACTIVE, INACTIVE
+    from workbench.recording import ACTIVE, INACTIVE
 
     img = cv2.imread(str(png), cv2.IMREAD_COLOR)[:, :, ::-1]
     return {
@@ -217,7 +217,7 @@ def drawn_compare(png: Path, run_colors: list) -> dict[str, int]:
     (its colour) in the first plot."""
     import cv2
 
-    from workbench.rrd import ACTIVE, INACTIVE
+    from workbench.recording import ACTIVE, INACTIVE
 
     img = cv2.imread(str(png), cv2.IMREAD_COLOR)[:, :, ::-1]
     regions = compare_regions(len(run_colors))

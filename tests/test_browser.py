@@ -12,9 +12,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import browser  # noqa: E402
 
-from workbench import rrd  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
 from workbench.pipeline import run  # noqa: E402
+from workbench.recording import writer as recording_writer  # noqa: E402
 from workbench.spec import OutputSpec, RunSpec  # noqa: E402
 
 pytestmark = pytest.mark.skipif(browser.available() is not None, reason=f"no browser check: {browser.available()}")
@@ -66,7 +66,7 @@ def test_check_fails_when_arrays_lose_their_nested_non_null_flags(good, tmp_path
             )
         rec.log(entity, batches, static=static)
 
-    monkeypatch.setattr(rrd, "_emit", pickled)
+    monkeypatch.setattr(recording_writer, "_emit", pickled)
     rec = _record(tmp_path, "broken", in_process=True)
     assert good.met, f"the correct recording did not draw in time, so absence cannot be judged: {good}"
     # Absence is judged once the page has drawn its error series (the recording is loaded) and then

@@ -26,7 +26,7 @@ from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # no
 from workbench.errors import InputError, RunFolderError, WorkbenchError  # noqa: E402
 from workbench.frontends.simulated import SimulatorConfig  # noqa: E402
 from workbench.pipeline import run  # noqa: E402
-from workbench.rrd import ERROR_SERIES  # noqa: E402
+from workbench.recording import ERROR_SERIES  # noqa: E402
 from workbench.spec import OutputSpec, RunSpec  # noqa: E402
 
 FRAMES = 15

@@ -137,7 +137,7 @@ def test_a_back_end_that_raises_at_its_finish_ends_the_run_with_a_valid_recordin
     def boom(*a, **k):
         raise Boom(where)
 
-    monkeypatch.setattr(Isam2Slam if where == "finish" else pipeline, "finish" if where == "finish" else "_summary", boom)
+    monkeypatch.setattr(Isam2Slam if where == "finish" else pipeline, "finish" if where == "finish" else "run_summary", boom)
     ds = SyntheticDataset(SyntheticConfig(frames=4, seed=1))
     with pytest.raises(Boom):
         pipeline.run(RunSpec(ds, "simulated", backends=("max-mixture",), output=OutputSpec(tmp_path, "b", plots=False, progress=False)))

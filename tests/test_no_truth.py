@@ -17,8 +17,9 @@ from workbench.datasets.tum import read_tum
 from workbench.frontends import FileOptions
 from workbench.metrics import running_average
 from workbench.options import SpecError
-from workbench.pipeline import CAMERA_METRICS, run
+from workbench.pipeline import run
 from workbench.spec import OutputSpec, RunSpec
+from workbench.summary import CAMERA_METRICS
 
 FRAMES = 40
 

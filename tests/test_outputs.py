@@ -110,21 +110,21 @@ def test_serve_listens_on_the_loopback_unless_told_and_a_busy_port_is_one_line(t
     says otherwise; a port already in use is refused in one line before the run starts."""
     import socket
 
-    from workbench import rrd
+    from workbench import recording
     from workbench.errors import OutputError
 
-    if _listening(rrd.SERVE_PORT):
-        pytest.skip(f"port {rrd.SERVE_PORT} is in use on this machine")
-    rec = rrd._open_stream(str(tmp_path / "r.rrd"), None, "127.0.0.1")
+    if _listening(recording.SERVE_PORT):
+        pytest.skip(f"port {recording.SERVE_PORT} is in use on this machine")
+    rec = recording._open_stream(str(tmp_path / "r.rrd"), None, "127.0.0.1")
     try:
         import time
 
         deadline = time.monotonic() + 20
-        while not _listening(rrd.SERVE_PORT) and time.monotonic() < deadline:
+        while not _listening(recording.SERVE_PORT) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert _listening(rrd.SERVE_PORT) == {"0100007F"}  # 127.0.0.1 only, not 00000000 (every interface)
+        assert _listening(recording.SERVE_PORT) == {"0100007F"}  # 127.0.0.1 only, not 00000000 (every interface)
         with pytest.raises(OutputError) as err:
-            rrd.check_serve_address("127.0.0.1")
+            recording.check_serve_address("127.0.0.1")
         assert "port 9876 on 127.0.0.1 is in use" in str(err.value) and "\n" not in str(err.value)
     finally:
         rec.set_sinks(rr_file_sink(tmp_path / "r2.rrd"))  # replacing the sinks shuts the server down
@@ -133,7 +133,7 @@ def test_serve_listens_on_the_loopback_unless_told_and_a_busy_port_is_one_line(t
     s.listen()
     try:
         with pytest.raises(OutputError, match="is in use"):
-            rrd.check_serve_address("127.0.0.1", s.getsockname()[1])
+            recording.check_serve_address("127.0.0.1", s.getsockname()[1])
     finally:
         s.close()
 

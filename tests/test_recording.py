@@ -73,18 +73,20 @@ def test_error_series_read_frame_errors_by_name_and_messages_pickle():
     import pickle
     from dataclasses import fields
 
-    from workbench import rrd
+    from workbench import recording
     from workbench.records import FrameErrors, PoseHypotheses, SwitchEvent
 
-    assert {s.key for s in rrd.ERROR_SERIES} == {f.name for f in fields(FrameErrors)}
+    assert {s.key for s in recording.ERROR_SERIES} == {f.name for f in fields(FrameErrors)}
     e = FrameErrors(camera_rotation_deg=2.0, camera_translation_m=0.1, landmark_m=None)
-    assert {s.key: s.value(e) for s in rrd.ERROR_SERIES} == {"camera_rotation_deg": 2.0, "camera_translation_m": 0.1, "landmark_m": None}
-    step = rrd.StepMessage(np.eye(4), {"mug": np.eye(4)}, {"mug": 1}, True, (SwitchEvent(3, "mug", 1, 0, 1),), e)
+    assert {s.key: s.value(e) for s in recording.ERROR_SERIES} == {"camera_rotation_deg": 2.0, "camera_translation_m": 0.1, "landmark_m": None}
+    step = recording.StepMessage(np.eye(4), {"mug": np.eye(4)}, {"mug": 1}, True, (SwitchEvent(3, "mug", 1, 0, 1),), e)
     msgs = [
-        rrd.TextMessage("hello", "WARN"),
-        rrd.FinalMessage({"max-mixture": np.zeros((2, 3))}, {}),
-        rrd.CloseMessage(),
-        rrd.FrameMessage(4, None, None, np.eye(4), None, None, (), {}, (), (PoseHypotheses("mug", np.eye(4)[None]),), None, {"max-mixture": step}),
+        recording.TextMessage("hello", "WARN"),
+        recording.FinalMessage({"max-mixture": np.zeros((2, 3))}, {}),
+        recording.CloseMessage(),
+        recording.FrameMessage(
+            4, None, None, np.eye(4), None, None, (), {}, (), (PoseHypotheses("mug", np.eye(4)[None]),), None, {"max-mixture": step}
+        ),
     ]
     for m in msgs:
         back = pickle.loads(pickle.dumps(m))

@@ -19,8 +19,9 @@ from workbench.frontends.mhpe.options import (
 )
 from workbench.frontends.simulated import SimulatorConfig
 from workbench.options import SpecError, option
-from workbench.pipeline import run, screen_hypotheses
+from workbench.pipeline import run
 from workbench.records import CameraIntrinsics, ObjectModel, PoseHypotheses
+from workbench.screening import screen_hypotheses
 from workbench.spec import DatasetSpec, OutputSpec, RunSpec, choose_frontend, validate
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"

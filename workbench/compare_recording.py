@@ -26,13 +26,13 @@ import numpy as np
 from workbench import entities as E
 from workbench.errors import InputError, OutputError, RunFolderError
 from workbench.layout import WRITTEN_BY, RunFolder, one_line, read_table
+from workbench.recording import ERROR_SERIES
 from workbench.records import POSE_COLUMNS
-from workbench.rrd import ERROR_SERIES
 
 APP_ID = "workbench-compare"  # not the runs' "workbench": the viewer keeps one default blueprint per application
 FILE_NAME = "compare.rrd"
 FOCUS = "max-mixture"
-# apart from the back ends' colours, the ground truth's and the hypotheses' green / grey (workbench.rrd)
+# apart from the back ends' colours, the ground truth's and the hypotheses' green / grey (workbench.recording)
 RUN_COLORS = ((255, 215, 0), (255, 40, 220), (150, 200, 255), (190, 255, 0))
 OPEN_BY = "camera_translation_m"  # the quantity whose spread across runs picks the opening frame
 PROPERTIES = "/__properties/**"  # the source recording's own properties (start time): not the comparison's
@@ -193,7 +193,7 @@ def _copy_recording(rec, src: RunSource, reader) -> None:
 
 
 def _source_eye(reader):
-    """The 3D eye of the run's own blueprint (workbench.rrd.blueprint aims it at the objects), or None."""
+    """The 3D eye of the run's own blueprint (workbench.recording.blueprint aims it at the objects), or None."""
     import rerun.blueprint as rrb
 
     try:

@@ -1,4 +1,4 @@
-"""The recording's entity paths (workbench.rrd writes them; tests and notebooks read them). No imports.
+"""The recording's entity paths (workbench.recording writes them; tests and notebooks read them). No imports.
 
 Entity tree:
   world/ground_truth/camera                    ground-truth camera pose
@@ -92,7 +92,7 @@ def active(backend: str, obj: str | None = None) -> str:
 
 
 def errors(key: str, backend: str | None = None) -> str:
-    """key: an error series (workbench.rrd.ERROR_SERIES)."""
+    """key: an error series (workbench.recording.ERROR_SERIES)."""
     return f"errors/{key}" if backend is None else f"errors/{key}/{backend}"
 
 

@@ -15,7 +15,7 @@ import shutil
 import signal
 import tempfile
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -23,7 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from workbench import entities as E
-from workbench import rrd, runlock
+from workbench import recording, runlock
 from workbench.backend import BACKENDS, TRAJECTORY_COLORS, Backend, BackendParams, color_of
 from workbench.backend.archive import ObservationArchive
 from workbench.backend.maxmix import NullHypothesis
@@ -39,25 +39,22 @@ from workbench.datasets.bop.results import (
 from workbench.datasets.tum import write_tum
 from workbench.errors import OutputError
 from workbench.frontends import FRONTENDS, Frontend
-from workbench.frontends.mhpe.options import MhpeOptions
-from workbench.layout import SUMMARY_KEYS, RunFolder
+from workbench.layout import RunFolder
 from workbench.metrics import (
     frame_errors,
-    landmark_summary,
     running_average,
-    trajectory_metrics,
 )
 from workbench.options import SpecError
 from workbench.outputs import OutputGuard, check_output_folder, is_disk_full
 from workbench.records import (
-    IN_FRONT_M,
     Frame,
     FrameErrors,
     FrameResult,
-    PoseHypotheses,
     SkippedFrame,
 )
-from workbench.refine import IcpParams, refine_hypotheses
+from workbench.refine import refine_frame
+from workbench.runstate import RunState
+from workbench.screening import screen_hypotheses
 from workbench.spec import (
     DatasetSpec,
     RunSpec,
@@ -65,9 +62,9 @@ from workbench.spec import (
     backends_of,
     choose_frontend,
     frontend_options,
-    options_record,
     validate,
 )
+from workbench.summary import camera_truth, run_summary
 from workbench.tables import RunTables, write_part, write_tables
 
 log = logging.getLogger("workbench")
@@ -124,71 +121,6 @@ def make_frontend(dataset: Dataset, spec: RunSpec) -> Frontend:
     return fe.make(dataset, frontend_options(spec), spec.seed)
 
 
-class Stages:
-    """Seconds spent per stage (summary.json `stage_seconds`): where a run's time goes."""
-
-    NAMES = ("dataset", "frontend", "icp", "backends", "recording", "tables")
-
-    def __init__(self) -> None:
-        self.seconds = dict.fromkeys(self.NAMES, 0.0)
-
-    @contextlib.contextmanager
-    def __call__(self, name: str):
-        t0 = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.seconds[name] += time.perf_counter() - t0
-
-    def items(self, dataset: Dataset):
-        """The dataset's frames, the time spent reading or rendering each counted as "dataset"."""
-        it = iter(dataset)
-        while True:
-            with self("dataset"):
-                item = next(it, None)
-            if item is None:
-                return
-            yield item
-
-
-@dataclass
-class RunState:
-    """What a run carries from frame to frame."""
-
-    dataset: Dataset
-    spec: RunSpec
-    folder: Path
-    frontend: Frontend
-    backends: dict[str, Backend]
-    recorder: rrd.Recorder | None
-    recording_path: Path | None
-    tables: RunTables
-    bop: BopResultsStream  # bop_results.csv, frame by frame
-    bop_ids: dict[str, int]
-    dropped: dict[str, int] = field(default_factory=lambda: {"behind_camera": 0, "outside_image": 0, "too_far": 0})
-    first_pose: np.ndarray | None = None
-    first_odometry: np.ndarray | None = None
-    frames_done: list[int] = field(default_factory=list)
-    stamps: list[float] = field(default_factory=list)
-    gt_poses: list[np.ndarray | None] = field(default_factory=list)
-    object_truth_frames: int = 0  # frames with at least one ground-truth object pose
-    anchored: bool = True  # the estimates start at the first frame's true camera pose (else at the identity: the truth's frame unknown)
-    left_out: dict[str, str] = field(default_factory=dict)  # back end -> why it did not run
-    errors: dict[str, list[FrameErrors]] = field(default_factory=dict)  # back end -> per frame
-    skipped: list[SkippedFrame] = field(default_factory=list)
-    warnings: list[str] = field(default_factory=list)
-    interrupted: bool = False
-    stopped: str | None = None
-    wall: float = 0.0
-    stages: Stages = field(default_factory=Stages)
-
-    def note(self, text: str, console: str) -> None:
-        """A warning for the console (as `console` says it) and the recording's log."""
-        tqdm.write(console)
-        if self.recorder is not None:
-            self.recorder.log_text(text, "WARN")
-
-
 def runnable_backends(dataset: Dataset, spec: RunSpec) -> tuple[tuple[str, ...], dict[str, str]]:
     """The spec's back ends that can run on the dataset: one that chooses by the ground truth (the
     oracle) is left out of the default ones, with a note, where the dataset has no object truth, and
@@ -228,24 +160,26 @@ def make_backends(dataset: Dataset, spec: RunSpec, folder: Path, names: tuple[st
     return out
 
 
-def _recorder(dataset: Dataset, spec: RunSpec, folder: Path, backends: dict, lock: runlock.FolderLock) -> tuple[rrd.Recorder | None, Path | None]:
+def _recorder(
+    dataset: Dataset, spec: RunSpec, folder: Path, backends: dict, lock: runlock.FolderLock
+) -> tuple[recording.Recorder | None, Path | None]:
     out = spec.output
     if not out.record:
         return None, None
     path = Path(out.recording_path) if out.recording_path else RunFolder(folder).recording
     names = tuple(backends)
-    layout = rrd.Layout(
+    layout = recording.RecordingLayout(
         backends=names,
         focus="max-mixture" if "max-mixture" in backends else next(iter(backends), None),
         colors={n: color_of(n) for n in (*names, *TRAJECTORY_COLORS)},
         show_frontend=spec.icp is not None,
         objects=[T[:3, 3].tolist() for T in dataset.gt_landmarks.values()] or None,
-        models=rrd.layout_models(dataset.models),
+        models=recording.layout_models(dataset.models),
         intrinsics=dataset.intrinsics,
         trajectory_every=out.trajectory_every,
         absent=absent_series(dataset),
     )
-    recorder = rrd.Recorder(
+    recorder = recording.Recorder(
         path, layout, out.connect_url, out.serve_bind if out.serve else None, in_process=out.record_in_process, hold=lock.inherit()
     )
     lock.note(writer=recorder.writer_pid)  # a new run refused while it finishes says whom it waits for
@@ -309,7 +243,7 @@ def process_frame(state: RunState, frame: Frame) -> FrameResult:
     hyps, icp = raw, None
     if spec.icp is not None:
         with state.stages("icp"):
-            hyps, icp = _refine(ds, frame, raw, spec.icp)
+            hyps, icp = refine_frame(ds, frame, raw, spec.icp)
     steps = {}
     with state.stages("backends"):
         for name, slam in state.backends.items():
@@ -438,7 +372,7 @@ def _finish(state: RunState) -> RunResult:
     try:  # a back end's finish() or the summary that raises ends the run as a front end's error does: recording closed, the error raised
         for slam in state.backends.values():
             slam.finish()
-        summary = _summary(state)
+        summary = run_summary(state)
         _write_outputs(state, summary)
         if state.spec.output.tables:
             write_tables(state.folder, state.tables, state.backends)
@@ -460,160 +394,11 @@ def _finish(state: RunState) -> RunResult:
         if incomplete:  # the tables and summary are complete; the recording is not, and the summary says so
             summary["recording_incomplete"] = incomplete
             RunFolder(state.folder).summary.write_text(json.dumps(summary, indent=2))
-        elif state.stopped is None and rrd.optimize_recording(state.recording_path) is None:
+        elif state.stopped is None and recording.optimize_recording(state.recording_path) is None:
             log.warning("could not optimise %s (kept as written, larger)", state.recording_path)
     return RunResult(
         state.folder, summary, state.backends, state.frames_done, state.skipped, state.interrupted, state.stopped, incomplete, state.recording_path
     )
-
-
-FAR_DIAMETERS = 1000.0  # a hypothesis this many object diameters away is not an estimate of a visible object
-
-
-def screen_hypotheses(hyps: list[PoseHypotheses], K, models, dropped: dict[str, int]) -> list[PoseHypotheses]:
-    """Drop hypotheses no camera could have seen: centre behind the camera, projecting more than
-    an image width/height outside the image, or absurdly far; count them in `dropped` (summary.json)."""
-    out = []
-    for h in hyps:
-        t = h.poses[:, :3, 3]
-        z = t[:, 2]
-        behind = ~(z > IN_FRONT_M)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = K.fx * t[:, 0] / z + K.cx
-            v = K.fy * t[:, 1] / z + K.cy
-        outside = ~behind & ((u < -K.width) | (u > 2 * K.width) | (v < -K.height) | (v > 2 * K.height))
-        diam = models[h.object].diameter if h.object in models else 1.0
-        far = ~behind & ~outside & (np.linalg.norm(t, axis=1) > FAR_DIAMETERS * max(diam, 1e-3))
-        keep = ~(behind | outside | far)
-        dropped["behind_camera"] += int(behind.sum())
-        dropped["outside_image"] += int(outside.sum())
-        dropped["too_far"] += int(far.sum())
-        if keep.all():
-            out.append(h)
-        elif keep.any():
-            out.append(h.subset(keep))
-    return out
-
-
-def _refine(dataset: Dataset, frame: Frame, hyps: list[PoseHypotheses], params: IcpParams):
-    out, res = [], {}
-    for h in hyps:
-        model = dataset.models.get(h.object)
-        if model is None or frame.depth is None:
-            out.append(h)
-            continue
-        label = dataset.classes.index(h.object) + 1 if h.object in dataset.classes else None
-        refined, results = refine_hypotheses(frame, h, model, frame.intrinsics or dataset.intrinsics, label, params)
-        out.append(refined)
-        res[h.object] = results
-    return out, res
-
-
-CAMERA_METRICS = ("ape_translation_rmse_m", "ape_rotation_mean_deg", "rpe_translation_rmse_m")
-LANDMARK_METRICS = ("landmark_translation_mean_m", "landmark_chordal_mean", "landmark_chordal_sym_mean")
-HYPOTHESIS_ERRORS = "hypothesis errors"  # summary.json ground_truth.absent key of the tables' truth columns
-
-
-ALIGNED = (
-    "the first frame has no ground-truth camera pose, so the estimates (which start from it) share no frame with the truth: "
-    "APE and RPE are scored after an SE(3) alignment (Umeyama, evo) on the frames that have one; the per-frame errors "
-    "(frames.parquet, the recording) and the landmark errors are absent"
-)
-UNANCHORED = "the first frame has no ground-truth camera pose: the map shares no frame with the truth"
-
-
-def camera_truth(state: RunState) -> tuple[np.ndarray, str | None]:
-    """Which done frames have a ground-truth camera pose, and why the camera metrics are absent (None: they are not)."""
-    have = np.array([T is not None for T in state.gt_poses], dtype=bool)
-    name = state.dataset.name
-    if not have.any():
-        return (
-            have,
-            f"{name} has no ground-truth camera poses"
-            if not state.dataset.has_camera_truth
-            else f"no frame of {name} had a ground-truth camera pose",
-        )
-    if have.sum() < 2 + (not have[0]):  # an alignment needs three
-        return have, "too few frames have a ground-truth camera pose"
-    return have, None
-
-
-def truth_summary(state: RunState, have: np.ndarray, why_camera: str | None) -> dict:
-    """summary.json `ground_truth` (`have`, `why_camera`: camera_truth's): how many frames had it, and each absent metric with the reason."""
-    ds = state.dataset
-    absent = dict.fromkeys(CAMERA_METRICS, why_camera) if why_camera else {}
-    aligned = bool(have.any() and not have[0] and why_camera is None)
-    if ds.gt_landmarks and not state.anchored:
-        absent |= dict.fromkeys(LANDMARK_METRICS, UNANCHORED)
-    if not ds.gt_landmarks:
-        why = (
-            f"{ds.name} has no ground-truth object poses"
-            if not ds.has_object_truth or not state.object_truth_frames
-            else f"{ds.name} has no ground-truth camera poses to put its true object poses in the world"
-        )
-        absent |= dict.fromkeys(LANDMARK_METRICS, why)
-    if not state.object_truth_frames:
-        absent[HYPOTHESIS_ERRORS] = (
-            f"{ds.name} has no ground-truth object poses (hypotheses.parquet's add_m, adds_m, add_s_m, rotation_error_deg "
-            "are null; annotations.parquet is empty)"
-        )
-    return {
-        "camera_frames": int(have.sum()),
-        "object_frames": state.object_truth_frames,
-        "aligned": ALIGNED if aligned else None,
-        "absent": absent | {f"back end {n}": why for n, why in state.left_out.items()},
-    }
-
-
-def _summary(state: RunState) -> dict:
-    ds, spec, backends = state.dataset, state.spec, state.backends
-    fe_options = frontend_options(spec)
-    have, why_camera = camera_truth(state)
-    fe = state.frontend
-    out: dict = {
-        "dataset": ds.name,
-        "frames": len(state.frames_done),
-        "seed": spec.seed,
-        "object_scale": float(ds.object_scale),
-        "frontend": fe.name,
-        "icp": spec.icp is not None,
-        "smoother": {
-            "kind": spec.isam2.smoother,
-            "lag_seconds": spec.isam2.lag if spec.isam2.smoother == "fixed-lag" else None,
-            "keyframe_every": spec.isam2.keyframe_every,
-        },
-        "weights": str(fe_options.weights) if isinstance(fe_options, MhpeOptions) and fe_options.weights is not None else None,
-        "frontend_model": (described := fe.describe()),
-        # what a front end read from a file and dropped (its describe()'s "counts"): the one thing the summary reads of a front end beyond the protocol
-        "hypotheses_file": described.get("counts") if isinstance(described, dict) else None,
-        "odometry_source": ds.odometry_source,
-        "odometry": ds.odometry_summary(),
-        "interrupted": state.interrupted,
-        "stopped": state.stopped,
-        "wall_seconds": state.wall,  # the frame loop's; stage_seconds splits it (other: the loop's own bookkeeping, the progress bar)
-        "stage_seconds": state.stages.seconds | {"other": max(0.0, state.wall - sum(state.stages.seconds.values()))},
-        "skipped_frames": {"count": len(state.skipped), "reasons": [str(s) for s in state.skipped]},
-        "warnings": state.warnings,
-        "hypotheses_dropped": state.dropped,
-        "numerical_faults": {n: s.faults for n, s in backends.items() if s.faults},
-        "options": options_record(spec),
-        "ground_truth": truth_summary(state, have, why_camera),
-        "backends": {},
-    }
-    for name, slam in backends.items():
-        m: dict = {k: None for k in SUMMARY_KEYS}
-        try:
-            if why_camera is None:  # on the frames with the truth
-                gt = np.stack([T for T in state.gt_poses if T is not None])
-                m.update(trajectory_metrics(np.array(state.stamps)[have], slam.cameras()[have], gt, align=not have[0]))
-            if state.anchored:
-                m.update(landmark_summary(slam.landmarks(), ds.gt_landmarks, ds.models))
-        except Exception as exc:  # a metric must not cost the run its other outputs
-            log.error("%s: metrics failed (%s: %s); the trajectories are still written", name, type(exc).__name__, exc)
-            m["error"] = f"{type(exc).__name__}: {exc}"
-        m["seconds_per_frame"] = float(np.mean(slam.seconds)) if slam.seconds else None
-        out["backends"][name] = m
-    return out
 
 
 def _write_outputs(state: RunState, summary: dict) -> None:

@@ -135,3 +135,18 @@ def registration_covariance(
     info_right = Ainv.T @ info_right @ Ainv
     info_right = (info_right + info_right.T) / 2 + np.linalg.inv(fallback)
     return np.linalg.inv(info_right)
+
+
+def refine_frame(dataset, frame: Frame, hyps: list[PoseHypotheses], params: IcpParams):
+    """Every object's hypotheses of a frame refined by ICP (unchanged where there is no model or no depth); the ICP results by object."""
+    out, res = [], {}
+    for h in hyps:
+        model = dataset.models.get(h.object)
+        if model is None or frame.depth is None:
+            out.append(h)
+            continue
+        label = dataset.classes.index(h.object) + 1 if h.object in dataset.classes else None
+        refined, results = refine_hypotheses(frame, h, model, frame.intrinsics or dataset.intrinsics, label, params)
+        out.append(refined)
+        res[h.object] = results
+    return out, res

@@ -1,284 +1,19 @@
-"""The Rerun recording (.rrd): the default blueprint and the writer that logs FrameResults.
-
-The run hands each frame's `FrameResult` to `Recorder.log_frame`, which turns it into plain arrays
-and sends them to a writer process; all Rerun work (archetypes, encoding, JPEG/PNG) happens
-there, off the run's critical path. Transforms and scalars are buffered in the writer and sent
-as columns (`send_columns`, one call per entity for many frames); what does not change between
-frames (a static object's pose, a hypothesis's colour) is logged when it changes only.
-
-Timelines: `frame` (sequence) and `time` (the dataset's timestamps, where it has them).
-Entity paths and the entity tree: `workbench.entities`.
-"""
+"""The writer process: all Rerun work (archetypes, encoding, columns) for the messages it receives."""
 
 from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from workbench import entities as E
-from workbench.records import IN_FRONT_M, CameraIntrinsics, Detection, FrameErrors, FrameResult, ObjectModel, PoseHypotheses, SwitchEvent
+from workbench.recording.blueprint import ACTIVE, APP_ID, BEFORE_ICP, ERROR_SERIES, INACTIVE, blueprint
+from workbench.recording.messages import CloseMessage, FinalMessage, FrameMessage, Message, RecordingLayout, StepMessage, TextMessage
+from workbench.records import IN_FRONT_M, CameraIntrinsics, Detection, PoseHypotheses
 
-APP_ID = "workbench"
-ACTIVE = (40, 220, 60)
-INACTIVE = (150, 150, 150)
-BEFORE_ICP = (250, 160, 40)
-
-
-@dataclass(frozen=True)
-class ErrorSeries:
-    """One per-frame error plot: `key` is both the `FrameErrors` field it reads and its entity (errors/<key>/<backend>)."""
-
-    key: str
-    title: str
-
-    def value(self, errors: FrameErrors) -> float | None:
-        return getattr(errors, self.key)
-
-
-ERROR_SERIES = (  # in plot order
-    ErrorSeries("camera_translation_m", "Camera translation error (m)"),
-    ErrorSeries("camera_rotation_deg", "Camera rotation error (°)"),
-    ErrorSeries("landmark_m", "Landmark translation error (m)"),
-)
-
-log = logging.getLogger("workbench.rrd")
-
-
-def blueprint(backends: tuple[str, ...] = (), focus: str | None = None, objects: list | None = None, absent: dict[str, str] | None = None):
-    """The default layout, built for "where did ambiguity break the run?": the 3D view shows the
-    objects, hypotheses and trajectories of the back end in focus (the others and the depth cloud
-    are in the tree, hidden: one click shows them), the image with the hypotheses projected, the
-    errors one quantity per plot, the focus back end's active branch per object as points, the
-    log, on the `frame` timeline, paused. objects: world positions of the objects (ground-truth
-    landmarks), where the 3D eye looks. absent: error series (ERROR_SERIES keys) without ground
-    truth -> why: a text panel in place of the plot says it."""
-    import rerun.blueprint as rrb
-
-    hidden = {E.DEPTH: rrb.EntityBehavior(visible=False)}
-    hidden |= {E.root(b): rrb.EntityBehavior(visible=False) for b in backends if b != focus}
-    eye = None
-    if objects:
-        c = np.mean(objects, axis=0)
-        d = max(2.5 * float(np.max(np.linalg.norm(np.asarray(objects) - c, axis=1))), 1.0)
-        eye = rrb.EyeControls3D(
-            kind=rrb.Eye3DKind.Orbital, position=(c + np.array([d, -d, 0.8 * d])).tolist(), look_target=c.tolist(), eye_up=[0.0, 0.0, 1.0]
-        )
-    absent = absent or {}
-    plots = [
-        rrb.TextDocumentView(name=f"{series.title}: no ground truth", origin=E.errors(series.key))
-        if series.key in absent
-        else rrb.TimeSeriesView(name=series.title, origin=E.errors(series.key))
-        for series in ERROR_SERIES
-    ]
-    right = [rrb.Spatial2DView(name="Image + hypotheses", origin=E.IMAGE), *plots]
-    if focus is not None:
-        right.append(rrb.TimeSeriesView(name=f"Active branch per object ({focus})", origin=E.active(focus)))
-    right.append(rrb.TextLogView(name="Log", origin=E.LOG))
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial3DView(name=f"3D: objects, hypotheses, {focus or 'estimates'}", origin=E.WORLD, overrides=hidden, eye_controls=eye),
-            rrb.Vertical(*right, row_shares=[4] + [2] * (len(right) - 2) + [2]),
-            column_shares=[3, 2],
-        ),
-        rrb.TimePanel(timeline="frame", play_state="paused", state="collapsed"),
-        collapse_panels=True,
-    )
-
-
-@dataclass(frozen=True)
-class ModelLayout:
-    """What the writer draws of one object model: subsets of its points (3D and projected)."""
-
-    points: np.ndarray  # (M, 3) float32
-    points_2d: np.ndarray  # (M', 3) float64, fewer: the ones projected onto the image
-    color: tuple[int, int, int]
-    diameter: float
-
-
-@dataclass
-class Layout:
-    """What the writer needs to know once: the back ends and their colours, the models, the camera."""
-
-    backends: tuple[str, ...] = ()
-    focus: str | None = None  # the back end shown in 3D and projected on the image
-    colors: dict[str, tuple[int, int, int]] = field(default_factory=dict)  # back end / trajectory -> colour
-    show_frontend: bool = False  # log the front end's hypotheses before ICP too (with --icp)
-    objects: list | None = None  # ground-truth landmark positions (the 3D eye)
-    models: dict[str, ModelLayout] = field(default_factory=dict)
-    intrinsics: CameraIntrinsics | None = None
-    depth_step: int = 2  # depth is logged at 1/depth_step resolution (keeps recordings small)
-    trajectory_every: int = 10  # frames between whole-trajectory logs
-    columns_every: int = 50  # frames of transforms / scalars buffered before one send_columns per entity
-    columns_seconds: float | None = None  # ... or this long (set for a live viewer, so that it lags at most about this much)
-    absent: dict[str, str] = field(default_factory=dict)  # error series without ground truth -> why (shown in place of its plot)
-
-
-def layout_models(models: dict[str, ObjectModel], points_3d: int = 100, points_2d: int = 40) -> dict[str, ModelLayout]:
-    return {
-        n: ModelLayout(
-            points=m.points[:: max(1, len(m.points) // points_3d)].astype(np.float32),
-            points_2d=m.points[:: max(1, len(m.points) // points_2d)].astype(np.float64),
-            color=tuple(int(c) for c in m.color),
-            diameter=float(m.diameter),
-        )
-        for n, m in models.items()
-    }
-
-
-# -- messages from the run to the writer process (pickled through its pipe) -----------------------
-@dataclass(frozen=True)
-class TextMessage:
-    text: str
-    level: str = "INFO"
-
-
-@dataclass(frozen=True)
-class StepMessage:
-    """One back end's part of a frame."""
-
-    camera: np.ndarray  # online T_wc
-    landmarks: dict[str, np.ndarray]  # online T_wo
-    active: dict[str, int | None]  # object -> component in use
-    has_branches: bool  # per-branch status exists (max-mixture, hybrid)
-    switches: tuple[SwitchEvent, ...]
-    errors: FrameErrors
-
-
-@dataclass(frozen=True)
-class FrameMessage:
-    """One frame, as plain arrays: the writer builds every Rerun archetype itself."""
-
-    frame: int
-    time: float | None
-    intrinsics: CameraIntrinsics | None  # the frame's own camera (BOP); None: the layout's
-    gt_camera: np.ndarray | None  # T_wc
-    rgb: np.ndarray | None
-    depth: np.ndarray | None  # at 1/depth_step resolution
-    detections: tuple[Detection, ...]
-    gt_objects: dict[str, np.ndarray]  # T_wo
-    frontend: tuple[PoseHypotheses, ...]  # before ICP
-    hypotheses: tuple[PoseHypotheses, ...]  # what the back ends used
-    odometry_camera: np.ndarray | None
-    steps: dict[str, StepMessage]
-
-
-@dataclass(frozen=True)
-class FinalMessage:
-    trajectories: dict[str, np.ndarray]  # name -> (N, 3) positions
-    landmarks: dict[str, dict[str, np.ndarray]]  # back end -> object -> T_wo
-
-
-@dataclass(frozen=True)
-class CloseMessage:
-    pass
-
-
-Message = TextMessage | FrameMessage | FinalMessage | CloseMessage
-
-
-class Recorder:
-    """The run's side of the recording: turns results into plain arrays for the writer process.
-
-    Why a process: a .rrd file is only valid (`rerun rrd verify`) once its writer closes it. If
-    the run is killed (SIGKILL), the pipe's write end closes, the writer reads everything already
-    sent, logs what it buffered, closes the file properly and exits: the recording keeps every
-    frame sent before the kill. The writer ignores SIGINT so that Ctrl-C reaches only the run.
-    in_process=True logs in this process instead (no kill safety; tests, debugging).
-    hold: the run folder's lock (`workbench.runlock.FolderLock.inherit()`), kept by the writer until
-    it exits: a killed run's folder stays locked while its recording is still being closed.
-    """
-
-    def __init__(self, path: Path, layout: Layout, connect_url: str | None = None, serve: str | None = None, in_process: bool = False, hold=None):
-        """serve: the address to serve the recording on over gRPC (None: not served)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        if serve is not None:
-            check_serve_address(serve)
-        if connect_url is not None or serve is not None:
-            layout.columns_seconds = 0.5  # a live viewer should not wait for a whole batch
-        self.layout = layout
-        self.path = path
-        self.dead = False
-        if in_process:
-            self._writer = _Writer(_open_stream(str(path), connect_url, serve), layout)
-            self._proc = self._w = None
-            return
-        import multiprocessing as mp
-
-        ctx = mp.get_context("spawn")  # a clean interpreter: no torch, EGL or gtsam state copied
-        r, self._w = ctx.Pipe(duplex=False)
-        self._proc = ctx.Process(target=_writer_main, args=(r, str(path), connect_url, serve, layout, hold), daemon=False, name="rrd-writer")
-        self._proc.start()
-        r.close()
-        self._writer = None
-
-    @property
-    def writer_pid(self) -> int | None:
-        return self._proc.pid if self._proc is not None else None
-
-    def _send(self, msg: Message) -> None:
-        if self._writer is not None:
-            self._writer.handle(msg)
-            return
-        if self.dead:
-            return
-        try:
-            self._w.send(msg)
-        except (BrokenPipeError, OSError):
-            # The writer died (e.g. a script without `if __name__ == "__main__":` cannot spawn it):
-            # say so once and let the run go on without its recording rather than lose the run.
-            self.dead = True
-            log.error("the recording writer process stopped (exit code %s); the run goes on without recording.rrd", self._proc.exitcode)
-
-    def log_text(self, text: str, level: str = "INFO") -> None:
-        self._send(TextMessage(text, level))
-
-    def log_frame(self, res: FrameResult) -> None:
-        """One frame, on its way to the file when the run moves on (one pipe message)."""
-        f, step = res.frame, self.layout.depth_step
-        gt = f.gt_camera_pose
-        steps = {n: StepMessage(s.camera, s.landmarks, s.active, s.has_branches, tuple(s.switches), s.errors) for n, s in res.steps.items()}
-        self._send(
-            FrameMessage(
-                frame=f.index,
-                time=f.timestamp,
-                intrinsics=f.intrinsics,
-                gt_camera=gt,
-                rgb=f.rgb,
-                depth=None if f.depth is None else np.ascontiguousarray(f.depth[::step, ::step]),
-                detections=tuple(f.detections),
-                gt_objects={n: gt @ T for n, T in f.gt_object_poses.items()} if gt is not None else {},
-                frontend=tuple(res.frontend),
-                hypotheses=tuple(res.hypotheses),
-                odometry_camera=res.odometry_camera,
-                steps=steps,
-            )
-        )
-
-    def log_final(self, trajectories: dict[str, np.ndarray], landmarks: dict[str, dict[str, np.ndarray]]) -> None:
-        """Each back end's final smoothed trajectory (positions) and landmarks."""
-        self._send(FinalMessage(trajectories, landmarks))
-
-    def close(self, timeout: float = 600) -> str | None:
-        """Finish the recording; returns why it is incomplete (its writer process died or hung), or None."""
-        if self._writer is not None:
-            self._writer.close()
-            return None
-        try:
-            self._w.send(CloseMessage())
-            self._w.close()
-        except OSError:
-            pass
-        self._proc.join(timeout)
-        if self.dead or self._proc.exitcode != 0:
-            code = self._proc.exitcode
-            return f"the recording writer process {'did not finish' if code is None else f'stopped with exit code {code}'} before the end of the run: {self.path} is incomplete"
-        return None
-
+log = logging.getLogger("workbench.recording")
 
 SERVE_PORT = 9876  # Rerun's gRPC server port (rr.GrpcServerSink's default)
 
@@ -313,7 +48,7 @@ def _open_stream(path: str, connect_url: str | None, serve: str | None):
     return rec
 
 
-def _writer_main(conn, path: str, connect_url: str | None, serve: str | None, layout: Layout, hold: int | None = None) -> None:
+def _writer_main(conn, path: str, connect_url: str | None, serve: str | None, layout: RecordingLayout, hold: int | None = None) -> None:
     import signal
 
     # hold: the run folder's lock descriptor, left open on purpose: it is let go when this process exits
@@ -372,7 +107,7 @@ class _Columns:
 class _Writer:
     """Turns the run's messages into Rerun calls (in the writer process)."""
 
-    def __init__(self, rec, layout: Layout):
+    def __init__(self, rec, layout: RecordingLayout):
         import rerun as rr
 
         self.rr, self.rec, self.layout = rr, rec, layout
