@@ -393,3 +393,38 @@ def test_truncated_bags_and_backwards_stamps_are_counted_skips(scene, tmp_path):
             assert p.name in str(exc)
         else:
             assert all(isinstance(i, (Frame, SkippedFrame)) for i in got)
+
+
+def test_a_bags_frames_are_on_a_timestamp_timeline_of_their_stamps(scene, bags, tmp_path):
+    """A bag's frames carry wall-clock stamps: the recording puts them on a `timestamp` timeline
+    (shown as dates) beside `frame`, where the built-in scene, whose stamps count from zero, has none."""
+    import dataclasses
+
+    import polars as pl
+    from rerun.chunk import RrdReader
+
+    from workbench import entities as E
+    from workbench.pipeline import run
+    from workbench.spec import DatasetSpec, OutputSpec, RunSpec
+
+    ref, frames = scene
+    epoch = [dataclasses.replace(f, timestamp=1_766_000_000.0 + f.timestamp) for f in frames]  # a robot's clock: seconds since 1970
+    path = write_bag(tmp_path / "epoch", epoch, ref.intrinsics, "mcap", landmarks=ref.gt_landmarks)
+    bag = DatasetSpec(str(path), format_options=BagOptions(models=bags["models"], groundtruth_frame="camera_gt", odometry_sigmas=SIGMAS))
+    stamps = [f.timestamp for f in _open(path, bags["models"])]
+    assert min(stamps) > 1e9
+    res = run(RunSpec(bag, "simulated", backends=("max-mixture",), output=OutputSpec(tmp_path, "t", plots=False, progress=False)))
+    store = RrdReader(str(res.folder / "recording.rrd")).stream().collect()
+    errs = pl.from_arrow(store.reader(index="timestamp", contents=E.query(E.errors("camera_translation_m", "max-mixture"))).to_arrow_table())
+    got = errs["timestamp"].cast(pl.Int64).to_numpy() / 1e9  # nanoseconds since the epoch
+    assert len(got) == len(stamps) and np.allclose(np.sort(got), np.sort(stamps), atol=1e-6)
+    built_in = run(
+        RunSpec(
+            SyntheticDataset(SyntheticConfig(frames=3)),
+            "simulated",
+            backends=("max-mixture",),
+            output=OutputSpec(tmp_path, "s", plots=False, progress=False),
+        )
+    )
+    with pytest.raises(Exception):
+        RrdReader(str(built_in.folder / "recording.rrd")).stream().collect().reader(index="timestamp", contents="/**").to_arrow_table()

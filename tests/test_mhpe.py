@@ -407,30 +407,9 @@ def test_train_from_a_folder_of_two_meshes_and_run_it_as_weights(tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a if not k.startswith("weight."))
     assert any(not torch.equal(a[k], b[k]) for k in a if k.startswith("weight."))
     # the uncertainty branch and the depth-checked weights: poses stay, the head's NLL falls
-    p = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "workbench.train",
-            str(meshes),
-            "--out",
-            str(tmp_path / "ck-u"),
-            "--epochs",
-            "30",
-            "--lr",
-            "3e-3",
-            "--cache-views",
-            "16",
-            "--eval-views",
-            "8",
-            "--seed",
-            "3",
-            "--uncertainty",
-            str(tmp_path / "ck/model.pt"),
-        ],
-        capture_output=True,
-        text=True,
-    )
+    uncertainty = [sys.executable, "-m", "workbench.train", str(meshes), "--out", str(tmp_path / "ck-u"), "--epochs", "30", "--lr", "3e-3"]
+    uncertainty += ["--cache-views", "16", "--eval-views", "8", "--seed", "3", "--uncertainty", str(tmp_path / "ck/model.pt")]
+    p = subprocess.run(uncertainty, capture_output=True, text=True)
     assert p.returncode == 0, p.stderr[-2000:]
     unc, ustate = load_checkpoint(tmp_path / "ck-u/model.pt")
     assert unc.config.uncertainty and not model.config.uncertainty
@@ -440,31 +419,7 @@ def test_train_from_a_folder_of_two_meshes_and_run_it_as_weights(tmp_path):
     assert len(hist) == 30 and hist[-1]["nll"] < hist[0]["nll"] - 0.5, [h["nll"] for h in hist[::5]]
     assert set(ustate["calibration"]["weights"]) == {"network", "agree", "violate"}
     # resumable like the rest: the finished run resumed trains nothing more and writes the same head
-    p = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "workbench.train",
-            str(meshes),
-            "--out",
-            str(tmp_path / "ck-u"),
-            "--epochs",
-            "30",
-            "--lr",
-            "3e-3",
-            "--cache-views",
-            "16",
-            "--eval-views",
-            "8",
-            "--seed",
-            "3",
-            "--uncertainty",
-            str(tmp_path / "ck/model.pt"),
-            "--resume",
-        ],
-        capture_output=True,
-        text=True,
-    )
+    p = subprocess.run([*uncertainty, "--resume"], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr[-2000:]
     again, _ = load_checkpoint(tmp_path / "ck-u/model.pt")
     assert all(torch.allclose(c[k].float(), again.state_dict()[k].float(), atol=1e-6) for k in c)

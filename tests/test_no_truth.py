@@ -41,6 +41,7 @@ class WithoutTruth:
             "odometry_source",
             "scene_id",
             "obj_ids",
+            "absolute_stamps",
         ):
             setattr(self, k, getattr(inner, k))
         self.has_camera_truth = keep_camera is not None

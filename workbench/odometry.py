@@ -219,6 +219,7 @@ class RgbdOdometryDataset:
     has_camera_truth = property(lambda self: self._inner.has_camera_truth)
     has_object_truth = property(lambda self: self._inner.has_object_truth)
     default_frontend = property(lambda self: self._inner.default_frontend)
+    absolute_stamps = property(lambda self: self._inner.absolute_stamps)
 
     @property
     def inner(self) -> Dataset:

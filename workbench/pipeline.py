@@ -26,6 +26,7 @@ from workbench import entities as E
 from workbench import recording, runlock
 from workbench.backend import BACKENDS, TRAJECTORY_COLORS, Backend, BackendParams, color_of
 from workbench.backend.archive import ObservationArchive
+from workbench.backend.builtins import MAX_MIXTURE
 from workbench.backend.maxmix import NullHypothesis
 from workbench.backend.params import HybridParams, MaxMixtureParams
 from workbench.backend.strategies import make_backend
@@ -170,7 +171,7 @@ def _recorder(
     names = tuple(backends)
     layout = recording.RecordingLayout(
         backends=names,
-        focus="max-mixture" if "max-mixture" in backends else next(iter(backends), None),
+        focus=MAX_MIXTURE if MAX_MIXTURE in backends else next(iter(backends), None),
         colors={n: color_of(n) for n in (*names, *TRAJECTORY_COLORS)},
         show_frontend=spec.icp is not None,
         objects=[T[:3, 3].tolist() for T in dataset.gt_landmarks.values()] or None,
@@ -178,6 +179,7 @@ def _recorder(
         intrinsics=dataset.intrinsics,
         trajectory_every=out.trajectory_every,
         absent=absent_series(dataset),
+        absolute_time=dataset.absolute_stamps,
     )
     recorder = recording.Recorder(
         path, layout, out.connect_url, out.serve_bind if out.serve else None, in_process=out.record_in_process, hold=lock.inherit()

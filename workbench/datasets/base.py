@@ -46,6 +46,7 @@ class Dataset(Protocol):
     has_camera_truth: bool  # frames may carry gt_camera_pose (False: a robot's own recording; metrics that need it are absent)
     has_object_truth: bool  # frames may carry gt_object_poses
     default_frontend: str | None  # a front end the dataset brings its own hypotheses for (a bag's Detection3DArray); None: none
+    absolute_stamps: bool  # frame stamps are wall-clock times (epoch seconds: a bag, a TUM sequence), not seconds from the start
 
     def __len__(self) -> int: ...
 
@@ -65,6 +66,7 @@ class DatasetDefaults:
     has_camera_truth = True
     has_object_truth = True
     default_frontend = None
+    absolute_stamps = False
 
     @property
     def odometry_source(self) -> str | None:

@@ -187,6 +187,8 @@ def freiburg_camera(folder: Path) -> int | None:
 class TumRgbdDataset(DatasetDefaults):
     """A TUM RGB-D sequence as workbench Frames (see the module's docstring)."""
 
+    absolute_stamps = True  # header stamps, epoch seconds: the recording's `timestamp` timeline
+
     has_object_truth = False  # TUM has objects only where --models / --boxes give them, never their true poses
 
     def __init__(self, root: Path, options: TumRgbdOptions | None = None, frames: int | None = None, load_images: bool = True):

@@ -36,6 +36,7 @@ class RecordingLayout:
     columns_every: int = 50  # frames of transforms / scalars buffered before one send_columns per entity
     columns_seconds: float | None = None  # ... or this long (set for a live viewer, so that it lags at most about this much)
     absent: dict[str, str] = field(default_factory=dict)  # error series without ground truth -> why (shown in place of its plot)
+    absolute_time: bool = False  # the frames' times are wall-clock stamps: also on a `timestamp` timeline (shown as dates)
 
 
 def layout_models(models: dict[str, ObjectModel], points_3d: int = 100, points_2d: int = 40) -> dict[str, ModelLayout]:

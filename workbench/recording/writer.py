@@ -74,9 +74,10 @@ def _emit(rec, entity: str, archetype, static: bool = False) -> None:
 class _Columns:
     """Per-entity buffers of transforms and scalars, sent with send_columns."""
 
-    def __init__(self) -> None:
+    def __init__(self, absolute_time: bool = False) -> None:
         self.transforms: dict[str, tuple[list, list, list]] = {}  # entity -> (frames, times, 4x4s)
         self.scalars: dict[str, tuple[list, list, list]] = {}
+        self.absolute_time = absolute_time
 
     def transform(self, entity: str, frame: int, t: float | None, T: np.ndarray) -> None:
         b = self.transforms.setdefault(entity, ([], [], []))
@@ -93,6 +94,8 @@ class _Columns:
             idx = [rr.TimeColumn("frame", sequence=frames)]
             if all(t is not None for t in times):
                 idx.append(rr.TimeColumn("time", duration=np.asarray(times, dtype=np.float64)))
+                if self.absolute_time:
+                    idx.append(rr.TimeColumn("timestamp", timestamp=np.asarray(times, dtype=np.float64)))
             return idx
 
         for ent, (frames, times, Ts) in self.transforms.items():
@@ -111,7 +114,7 @@ class _Writer:
         import rerun as rr
 
         self.rr, self.rec, self.layout = rr, rec, layout
-        self.cols = _Columns()
+        self.cols = _Columns(layout.absolute_time)
         self._static: set[str] = set()
         self._color: dict[str, tuple] = {}  # entity -> colour logged last (logged again on change)
         self._shown: dict[str, set[str]] = {}  # entity prefix -> objects shown in the last frame
@@ -166,6 +169,8 @@ class _Writer:
         rec.set_time("frame", sequence=self.frame)
         if self.time is not None:
             rec.set_time("time", duration=float(self.time))
+            if L.absolute_time:
+                rec.set_time("timestamp", timestamp=float(self.time))
         K = m.intrinsics or L.intrinsics
         self._pinholes(K)
         if m.gt_camera is not None:

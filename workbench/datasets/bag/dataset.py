@@ -47,6 +47,8 @@ class BagDataset(DatasetDefaults):
     around (also the first frame's warnings); `hypotheses`: image_id -> the Detection3DArray's
     PoseHypotheses where the bag has that topic, with `hypothesis_counts`."""
 
+    absolute_stamps = True  # header stamps, epoch seconds: the recording's `timestamp` timeline
+
     def __init__(self, path: Path, own: BagOptions | None = None, frames: int | None = None, load_images: bool = True):
         self.path = path = Path(path)
         self.own = own = own or BagOptions()
