@@ -42,7 +42,9 @@ def test_cli_lists_failures_with_the_command_that_opens_each(default_run):
         pl.col("hypothesis").filter(pl.col("active_final")).first().alias("b"),
     )
     n_switched = act.filter(pl.col("a") != pl.col("b")).height
-    assert f"switched: {n_switched} observations" in p.stdout
+    f = find_failures(default_run)
+    assert f.switched.height == n_switched and f.switched["kind"].null_count() == 0  # every switch classified
+    assert f"broken: {f.rows('broken').height} switches" in p.stdout and "equivalent:" not in p.stdout  # by default: what needs a look
     best = view.group_by("frame", "object").agg(pl.col("adds_m").min())
     assert f"missed: {best.filter(pl.col('adds_m') > 0.1).height} observations" in p.stdout  # 2 cm x the scene's scale 5
     chosen = view.filter(pl.col("active_final"))
@@ -52,8 +54,10 @@ def test_cli_lists_failures_with_the_command_that_opens_each(default_run):
     assert f"far: {n_far} observations" in p.stdout
     ch = pl.read_parquet(default_run / "choices.parquet").filter((pl.col("backend") == "max-mixture") & (pl.col("hypothesis") == -1))
     assert f"null: {ch.filter(pl.col('active_online') | pl.col('active_final')).height} observations" in p.stdout
-    f = find_failures(default_run)
-    assert len(rows) == f.switched.height + f.missed.height + f.far.height + f.null.height + f.off_map.height > 0
+    assert len(rows) == f.rows("broken").height + f.missed.height + f.far.height + f.null.height + f.off_map.height > 0
+    written = pl.read_parquet(default_run / "failures.parquet")  # every row of every kind, with its class
+    assert written.height == f.switched.height + f.missed.height + f.far.height + f.null.height + f.off_map.height
+    assert set(written["kind"].unique()) <= {"equivalent", "recovered", "broken", "wandering", "missed", "far", "null", "off_map"}
 
 
 def test_cli_errors_name_the_problem(tmp_path, default_run):
@@ -117,3 +121,54 @@ def test_open_moves_a_viewer_to_the_frame(default_run):
         assert open_in_viewer(default_run, 3, url) is not None
         again = viewer.wait_for(client, lambda s: viewer.shown_time(s) == ("frame", 3))
         assert again.active_recording == state.active_recording and viewer.shown_time(again) == ("frame", 3), again
+
+
+def _switch_run(folder, online_final_errors, truth=True):
+    """Tables by hand: one observation per row of (online ADD(-S), final ADD(-S)); branch 0 is kept
+    online, branch 1 at the end (a switch); no truth: null errors."""
+    import json
+
+    folder.mkdir()
+    rows, choices = [], []
+    for frame, (e_on, e_fi) in enumerate(online_final_errors):
+        for j, e in enumerate((e_on, e_fi)):
+            rows.append({"frame": frame, "object": "can", "hypothesis": j, "adds_m": e if truth else None, "add_s_m": e if truth else None})
+            choices.append({"backend": "max-mixture", "frame": frame, "object": "can", "hypothesis": j, "active_online": j == 0, "active_final": j == 1,
+                            "mahalanobis": 1.0})  # fmt: skip
+    schema = {"frame": pl.Int64, "object": pl.String, "hypothesis": pl.Int64, "adds_m": pl.Float64, "add_s_m": pl.Float64}
+    pl.DataFrame(rows, schema=schema).write_parquet(folder / "hypotheses.parquet")
+    pl.DataFrame(choices).write_parquet(folder / "choices.parquet")
+    (folder / "summary.json").write_text(json.dumps({"backends": {"max-mixture": {}}, "object_scale": 1.0}))
+    return folder
+
+
+def test_switches_are_classified_by_what_they_did(tmp_path):
+    """A symmetric object switching between equivalent branches, a recovery, a break and a wander,
+    each known by construction (close = 0.02 m at YCB-Video size): each classified so; only the
+    break is listed by default, every kind with --all."""
+    cases = [(0.010, 0.012), (0.050, 0.049), (0.30, 0.01), (0.01, 0.30), (0.20, 0.45)]
+    want = ["equivalent", "equivalent", "recovered", "broken", "wandering"]
+    run = _switch_run(tmp_path / "s", cases)
+    f = find_failures(run)
+    assert f.switched.sort("frame")["kind"].to_list() == want
+    p = _cli(run)
+    assert p.returncode == 0, p.stderr
+    broken = p.stdout.split("\nbroken: ")[1].split("\n\n")[0]
+    assert broken.startswith("1 switches") and re.findall(r"^  frame +(\d+)  can ", broken, re.M) == ["3"]
+    assert not re.search(r"^(equivalent|recovered|wandering): ", p.stdout, re.M) and "not listed (--all lists them): 2 equivalent" in p.stdout
+    assert "per class: can: " in p.stdout and "broken 1" in p.stdout
+    every = _cli(run, "--all").stdout
+    for kind, frames in (("equivalent", ["0", "1"]), ("recovered", ["2"]), ("broken", ["3"]), ("wandering", ["4"])):
+        assert re.findall(r"^  frame +(\d+)  can ", every.split(f"\n{kind}: ")[1].split("\n\n")[0], re.M) == frames, kind
+    written = pl.read_parquet(run / "failures.parquet")
+    switches = written.filter(pl.col("kind").is_in(["equivalent", "recovered", "broken", "wandering"])).sort("frame")
+    assert switches["kind"].to_list() == want and set(written["kind"]) == {*want, "missed", "far"}
+
+
+def test_without_truth_the_switches_are_listed_unclassified_and_the_kinds_named_absent(tmp_path):
+    run = _switch_run(tmp_path / "n", [(0.01, 0.3), (0.3, 0.01)], truth=False)
+    p = _cli(run)
+    assert p.returncode == 0, p.stderr
+    assert "switched: 2 observations whose active branch changed" in p.stdout
+    assert "absent without ground truth: equivalent, recovered, broken, wandering, missed, far" in p.stdout
+    assert pl.read_parquet(run / "failures.parquet")["kind"].to_list() == ["switched", "switched"]

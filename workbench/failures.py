@@ -1,7 +1,17 @@
 """python -m workbench.failures RUN_FOLDER — where pose ambiguity broke a run, frame by frame.
 
 Prints the same lists as notebooks/ambiguity_failures.ipynb (both call `find_failures`):
-  switched  observations whose active component changed between their own frame and the end
+  switched  observations whose active component changed between their own frame and the end, each
+            classified by what the change did to the observation (from the tables: the ADD(-S) and
+            ADD-S of the online and the final branch against the truth, close = within ADDS_OK_M):
+              equivalent  the switch moved its ADD(-S) by no more than the close threshold: the two
+                          branches are as near the truth as each other (look-alikes under the
+                          object's symmetry, ADD-S for the objects whose metric it is): it changed nothing
+              recovered   the online branch was far, the final one is close
+              broken      the online branch was close, the final one is far
+              wandering   far both times
+            By default only `broken` is listed (with missed, far, null and off_map: what needs a look);
+            --all lists every kind. Without ground truth the kinds are absent and every change is listed.
   missed    observations with no hypothesis within ADDS_OK_M (ADD-S) of the truth: the front end failed
   far       observations where the back end kept a branch more than ADDS_OK_M worse than the best
             (ADD(-S): ADD-S for the objects whose metric it is, ADD for the rest)
@@ -38,7 +48,9 @@ MAHALANOBIS_OK = 4.10  # sqrt of chi-square(6 DoF)'s 99 % quantile: a kept branc
 HYPOTHESIS_COLUMNS = ("frame", "object", "hypothesis", "adds_m", "add_s_m")
 CHOICE_COLUMNS = ("backend", "frame", "object", "hypothesis", "active_online", "active_final", "mahalanobis")
 FAILURE_KINDS = ("switched", "missed", "far", "null", "off_map")
-NEEDS_TRUTH = ("missed", "far")
+SWITCH_KINDS = ("equivalent", "recovered", "broken", "wandering")
+NEEDS_TRUTH = ("missed", "far", *SWITCH_KINDS)
+SHOWN = ("broken", "missed", "far", "null", "off_map")  # the default listing: what needs a look
 
 
 @dataclass
@@ -46,19 +58,43 @@ class Failures:
     backend: str
     adds_ok_m: float
     observations: int
-    switched: pl.DataFrame  # frame, object, online, final
+    switched: pl.DataFrame  # frame, object, online, final, online_add_s_m, final_add_s_m, kind (SWITCH_KINDS; null without truth)
     missed: pl.DataFrame  # frame, object, best_adds_m, best_add_s_m
     far: pl.DataFrame  # frame, object, hypothesis, chosen_add_s_m, best_add_s_m, excess_m
     null: pl.DataFrame  # frame, object, active_online, active_final
     off_map: pl.DataFrame  # frame, object, hypothesis, mahalanobis
     absent: dict[str, str]  # kind -> why it could not be listed (no ground truth)
 
-    def frames(self) -> list[int]:
-        """Every frame worth opening, once."""
+    def frames(self, kinds: tuple[str, ...] = FAILURE_KINDS) -> list[int]:
+        """Every frame worth opening (of these kinds), once."""
         out: set[int] = set()
-        for kind in FAILURE_KINDS:
-            out |= set(getattr(self, kind)["frame"].to_list())
+        for kind in kinds:
+            out |= set(self.rows(kind)["frame"].to_list())
         return sorted(out)
+
+    def rows(self, kind: str) -> pl.DataFrame:
+        """The rows of one kind: a FAILURE_KINDS list, or the switches of one SWITCH_KINDS class."""
+        if kind in SWITCH_KINDS:
+            return self.switched.filter(pl.col("kind") == kind)
+        return getattr(self, kind)
+
+    def table(self) -> pl.DataFrame:
+        """Every row of every kind in one table (failures.parquet): kind, frame, object, the branches
+        and the values that put it there (null where a kind has none)."""
+        parts = []
+        for kind in ("missed", "far", "null", "off_map"):
+            parts.append(self.rows(kind).with_columns(pl.lit(kind).alias("kind")))
+        sw = self.switched.with_columns(pl.col("kind").fill_null("switched"))
+        parts.append(sw)
+        out = pl.concat([p for p in parts if p.height], how="diagonal_relaxed") if any(p.height for p in parts) else pl.DataFrame()
+        return out.select("kind", "frame", "object", pl.exclude("kind", "frame", "object")).sort("frame", "object") if out.height else out
+
+    def counts_by_class(self) -> pl.DataFrame:
+        """Per object class, how many rows of each kind (the listing's header)."""
+        t = self.table()
+        if not t.height:
+            return pl.DataFrame()
+        return t.pivot(on="kind", index="object", values="frame", aggregate_function="len").fill_null(0).sort("object")
 
 
 def find_failures(folder: Path, backend: str = "max-mixture", adds_ok_m: float | None = None) -> Failures:
@@ -91,6 +127,7 @@ def _failures(folder: Path, backend: str, adds_ok_m: float) -> Failures:
         .sort("frame", "object")
     )
     switched = act.filter(pl.col("online").is_not_null() & pl.col("final").is_not_null() & (pl.col("online") != pl.col("final")))
+    switched = classify_switches(switched, view, adds_ok_m)
     best = view.group_by("frame", "object").agg(pl.col("adds_m").min().alias("best_adds_m"), pl.col("add_s_m").min().alias("best_add_s_m"))
     missed = best.filter(pl.col("best_adds_m") > adds_ok_m).sort("frame", "object")
     chosen = view.filter(pl.col("active_final")).select("frame", "object", "hypothesis", pl.col("add_s_m").alias("chosen_add_s_m"))
@@ -111,6 +148,29 @@ def _failures(folder: Path, backend: str, adds_ok_m: float) -> Failures:
         why = "the run has no ground-truth object poses (hypotheses.parquet's adds_m is null)"
         absent = dict.fromkeys(NEEDS_TRUTH, why)
     return Failures(backend, adds_ok_m, act.height, switched, missed, far, null, off_map, absent)
+
+
+def classify_switches(switched: pl.DataFrame, view: pl.DataFrame, adds_ok_m: float) -> pl.DataFrame:
+    """Each switch (frame, object, online, final) with its branches' ADD(-S) and its kind (SWITCH_KINDS;
+    null where the tables have no truth). See the module docstring for the rule."""
+    err = view.select("frame", "object", "hypothesis", "add_s_m").unique(["frame", "object", "hypothesis"])
+    on = err.rename({"hypothesis": "online", "add_s_m": "online_add_s_m"})
+    fi = err.rename({"hypothesis": "final", "add_s_m": "final_add_s_m"})
+    out = switched.join(on, on=["frame", "object", "online"], how="left").join(fi, on=["frame", "object", "final"], how="left")
+    close_on, close_fi = pl.col("online_add_s_m") <= adds_ok_m, pl.col("final_add_s_m") <= adds_ok_m
+    same = (pl.col("online_add_s_m") - pl.col("final_add_s_m")).abs() <= adds_ok_m
+    kind = (
+        pl.when(pl.col("online_add_s_m").is_null() | pl.col("final_add_s_m").is_null())
+        .then(None)
+        .when(same)
+        .then(pl.lit("equivalent"))
+        .when(~close_on & close_fi)
+        .then(pl.lit("recovered"))
+        .when(close_on & ~close_fi)
+        .then(pl.lit("broken"))
+        .otherwise(pl.lit("wandering"))
+    )
+    return out.with_columns(kind.alias("kind")).sort("frame", "object")
 
 
 def open_command(folder: Path, frame: int) -> str:
@@ -145,39 +205,68 @@ def open_recording(rrd: Path, frame: int, url: str | None = None):
     return client
 
 
-def report(f: Failures, folder: Path, limit: int = 20) -> str:
-    """The lists as text, each row with the command that opens its frame."""
+def report(f: Failures, folder: Path, limit: int = 20, every: bool = False) -> str:
+    """The lists as text, each row with the command that opens its frame: what needs a look (SHOWN),
+    or with `every` each kind; per-class counts at the top."""
     lines = [f"{folder}: {f.backend}, {f.observations} observations; a hypothesis counts as close within {f.adds_ok_m:g} m"]
-    sections = (
-        ("switched", f.switched, "observations whose active branch changed between their own frame and the end", ("online", "final")),
-        ("missed", f.missed, f"observations with no hypothesis within {f.adds_ok_m:g} m ADD-S (the front end failed)", ("best_adds_m",)),
-        (
-            "far",
-            f.far,
-            f"observations where {f.backend} kept a branch more than {f.adds_ok_m:g} m ADD(-S) worse than the best",
-            ("hypothesis", "excess_m"),
-        ),
-        ("null", f.null, "observations where the null component won", ("active_online", "active_final")),
-        (
-            "off_map",
-            f.off_map,
+    counts = f.counts_by_class()
+    if counts.height:
+        kinds = [c for c in counts.columns if c != "object"]
+        lines.append(
+            "per class: " + "; ".join(f"{r['object']}: " + ", ".join(f"{k} {r[k]}" for k in kinds if r[k]) for r in counts.iter_rows(named=True))
+        )
+    t = f.adds_ok_m
+    what = {
+        "switched": ("observations whose active branch changed between their own frame and the end", ("online", "final")),
+        "equivalent": (f"switches between look-alike branches (ADD(-S) moved <= {t:g} m): nothing changed", ("online", "final", "final_add_s_m")),
+        "recovered": ("switches from a far branch to a close one", ("online", "final", "online_add_s_m", "final_add_s_m")),
+        "broken": (f"switches from a close branch to one more than {t:g} m off", ("online", "final", "online_add_s_m", "final_add_s_m")),
+        "wandering": ("switches between far branches", ("online", "final", "online_add_s_m", "final_add_s_m")),
+        "missed": (f"observations with no hypothesis within {t:g} m ADD-S (the front end failed)", ("best_adds_m",)),
+        "far": (f"observations where {f.backend} kept a branch more than {t:g} m ADD(-S) worse than the best", ("hypothesis", "excess_m")),
+        "null": ("observations where the null component won", ("active_online", "active_final")),
+        "off_map": (
             f"observations whose kept branch is more than {MAHALANOBIS_OK:g} (Mahalanobis) from {f.backend}'s final estimate",
             ("hypothesis", "mahalanobis"),
         ),
-    )
-    for name, df, what, cols in sections:
+    }
+    truth = not set(SWITCH_KINDS) & set(f.absent)
+    kinds = (*SWITCH_KINDS, "missed", "far", "null", "off_map") if every else SHOWN
+    if not truth:  # no truth: the switches cannot be classified, so every branch change is what there is
+        kinds = ("switched", *(k for k in kinds if k not in SWITCH_KINDS))
+    elif not every:
+        hidden = {k: f.rows(k).height for k in SWITCH_KINDS if k not in kinds and f.rows(k).height}
+        if hidden:
+            lines.append("not listed (--all lists them): " + ", ".join(f"{n} {k} switches" for k, n in hidden.items()))
+    shown = []
+    for name in kinds:
         if name in f.absent:
             lines.append(f"\n{name}: absent: {f.absent[name]}")
             continue
-        lines.append(f"\n{name}: {df.height} {what}")
+        df, (text, cols) = f.rows(name), what[name]
+        shown.append(name)
+        lines.append(f"\n{name}: {df.height} {text}")
         for r in df.head(limit).iter_rows(named=True):
             vals = "  ".join(f"{c} {r[c]:.3f}" if isinstance(r[c], float) else f"{c} {r[c]}" for c in cols)
             lines.append(f"  frame {r['frame']:>5}  {r['object']:<24} {vals:<36} open: {open_command(folder, r['frame'])}")
         if df.height > limit:
             lines.append(f"  ... {df.height - limit} more (--limit)")
-    frames = f.frames()
+    absent = [k for k in (*SWITCH_KINDS, *NEEDS_TRUTH) if k in f.absent]
+    if absent:
+        lines.append(f"\nabsent without ground truth: {', '.join(dict.fromkeys(absent))}")
+    frames = f.frames(tuple(shown))
     lines.append(f"\n{len(frames)} frames to open: {frames[:60]}{' ...' if len(frames) > 60 else ''}")
     return "\n".join(lines)
+
+
+def write_failures(f: Failures, path: Path) -> None:
+    """failures.parquet: `Failures.table()` (an OutputError naming the file where it cannot be written)."""
+    from workbench.errors import OutputError
+
+    try:
+        f.table().write_parquet(path)
+    except OSError as exc:
+        raise OutputError(f"cannot write {path} ({exc.strerror or exc}): the run folder must be writable") from None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -186,6 +275,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--backend", default="max-mixture", help="the back end whose choices to judge (default max-mixture)")
     p.add_argument("--adds-ok", type=float, help="ADD(-S) within which a hypothesis counts as close, metres (default 0.02 x the run's object scale)")
     p.add_argument("--limit", type=int, default=20, help="rows shown per list (default 20)")
+    p.add_argument("--all", action="store_true", help="list every kind of switch too (equivalent, recovered, wandering), not only what needs a look")
     p.add_argument("--open", type=int, metavar="FRAME", help="open the recording at FRAME in a Rerun viewer instead of listing")
     p.add_argument("--url", help="with --open: the gRPC address of a running viewer (default: spawn one)")
     a = p.parse_args(argv)
@@ -194,7 +284,10 @@ def main(argv: list[str] | None = None) -> int:
             open_in_viewer(a.run, a.open, a.url)
             print(f"viewer at frame {a.open} of {RunFolder(a.run).recording}")
             return 0
-        print(report(find_failures(a.run, a.backend, a.adds_ok), a.run, a.limit))
+        f = find_failures(a.run, a.backend, a.adds_ok)
+        print(report(f, a.run, a.limit, a.all))
+        write_failures(f, RunFolder(a.run).failures)
+        print(f"wrote {RunFolder(a.run).failures} (every row of every kind, its class in `kind`)")
     except WorkbenchError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

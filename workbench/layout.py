@@ -11,6 +11,7 @@ OUT/NAME/
   annotations.parquet      every (frame, object) with ground truth and a detection
   bop_results.csv          every hypothesis in the BOP results format (scores = weights)
   evaluation.json          written by python -m workbench.evaluate
+  failures.parquet         written by python -m workbench.failures: every failure row, its kind
   trajectories/<name>.tum  ground truth and each back end's final trajectory
   plots/*.png
   parts/                   per-frame table parts while the run goes on (superseded by the tables)
@@ -58,6 +59,7 @@ class RunFolder:
     annotations = property(lambda self: self.root / "annotations.parquet")
     bop_results = property(lambda self: self.root / "bop_results.csv")
     evaluation = property(lambda self: self.root / "evaluation.json")
+    failures = property(lambda self: self.root / "failures.parquet")
     trajectories = property(lambda self: self.root / "trajectories")
     plots = property(lambda self: self.root / "plots")
     parts = property(lambda self: self.root / "parts")

@@ -89,6 +89,22 @@ def masked_axes(sym: Symmetry) -> np.ndarray:
     return np.zeros(3, bool) if a is None else np.abs(a) > 0.999
 
 
+def with_unobservable_axis(sigmas: np.ndarray, model, frame_rotation: np.ndarray | None = None) -> np.ndarray:
+    """Sigmas (..., 6) with the rotation about the model's continuous symmetry axis set to AXIS_SIGMA
+    (the network learns no sigma there: no view can tell that rotation). The axis is the model's
+    (its object frame); frame_rotation: as in pose_covariance, where the sigmas' frame is another."""
+    out = np.array(sigmas, dtype=np.float64, copy=True)
+    a = None if model is None else continuous_axis(model.symmetry)
+    if a is None:
+        return out
+    if frame_rotation is not None:
+        a = np.asarray(frame_rotation, dtype=np.float64) @ a  # the axis in the sigmas' frame
+    k = int(np.argmax(np.abs(a)))
+    if abs(a[k]) > 0.999:  # along one of the sigmas' axes (the shipped classes' are z or y)
+        out[..., k] = AXIS_SIGMA
+    return out
+
+
 def pose_covariance(T_hyp: np.ndarray, sigmas: np.ndarray, frame_rotation: np.ndarray | None = None) -> np.ndarray:
     """The 6x6 covariance in gtsam's Pose3 local coordinates at T_hyp from the six sigmas
     (rotation rad in the object frame, translation metres in the camera frame). frame_rotation:

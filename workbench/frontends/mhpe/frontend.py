@@ -332,7 +332,7 @@ class MHPEFrontend:
         return img, boxes, bidx, cls, K, depth
 
     def _hypotheses(self, frame: Frame, dets: list, q, t, logits, sigmas=None) -> list[PoseHypotheses]:
-        from workbench.uncertainty import combine_weights, depth_consistency, pose_covariance
+        from workbench.uncertainty import combine_weights, depth_consistency, pose_covariance, with_unobservable_axis
 
         torch = self.torch
         q, t = q.double().cpu().numpy(), t.double().cpu().numpy()
@@ -351,7 +351,8 @@ class MHPEFrontend:
                 poses = poses @ off
             covs = None
             if sig is not None:
-                covs = np.stack([pose_covariance(poses[j], sig[i, j], None if off is None else off[:3, :3]) for j in range(len(poses))])
+                axis_sig = with_unobservable_axis(sig[i], self.dataset_models.get(d.object), None if off is None else off[:3, :3])
+                covs = np.stack([pose_covariance(poses[j], axis_sig[j], None if off is None else off[:3, :3]) for j in range(len(poses))])
             weights, depth = None if w is None else w[i], None
             if weights is not None and self.calibration is not None:
                 surface = self.surfaces.get(d.object)
