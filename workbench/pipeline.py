@@ -27,8 +27,6 @@ from workbench import recording, runlock
 from workbench.backend import BACKENDS, TRAJECTORY_COLORS, Backend, BackendParams, color_of
 from workbench.backend.archive import ObservationArchive
 from workbench.backend.builtins import MAX_MIXTURE
-from workbench.backend.maxmix import NullHypothesis
-from workbench.backend.params import HybridParams, MaxMixtureParams
 from workbench.backend.strategies import make_backend
 from workbench.datasets import open_dataset
 from workbench.datasets.base import Dataset
@@ -151,13 +149,9 @@ def make_backends(dataset: Dataset, spec: RunSpec, folder: Path, names: tuple[st
     out = {}
     sigmas = odometry_sigmas(dataset, spec)
     for name in names:
-        own = backend_options(spec, name)
-        hybrid = own if isinstance(own, HybridParams) else HybridParams()
-        null = NullHypothesis() if isinstance(own, (MaxMixtureParams, HybridParams)) and own.null_hypothesis else None
-        out[name] = make_backend(name, dataset.models, sigmas, BackendParams(noise=spec.noise, isam2=spec.isam2, hybrid=hybrid), spec.seed, null, own)
-        out[name].archive = ObservationArchive(
-            RunFolder(folder).archive(name), keep=spec.output.tables
-        )  # fixed-lag: retired observations wait on disk
+        archive = ObservationArchive(RunFolder(folder).archive(name), keep=spec.output.tables)  # fixed-lag: retired observations wait on disk
+        params = BackendParams(noise=spec.noise, isam2=spec.isam2)
+        out[name] = make_backend(name, dataset.models, sigmas, params, spec.seed, options=backend_options(spec, name), archive=archive)
     return out
 
 

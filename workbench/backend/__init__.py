@@ -21,8 +21,8 @@ class BackendContext:
     odometry_sigmas: Any  # (6,) per-frame odometry sigmas: rotation (rad) x3, translation (m) x3
     params: BackendParams  # each back end reads its own part
     seed: int = 0
-    null: Any = None  # workbench.backend.maxmix.NullHypothesis or None
-    options: Any = None  # the back end's own options dataclass (BackendSpec.options), None where it declares none
+    options: Any = None  # the back end's own options dataclass (BackendSpec.options: e.g. its null component), None: its defaults
+    archive: Any = None  # workbench.backend.archive.ObservationArchive where a back end retires observations (a run's folder), None: in memory
 
 
 @dataclass(frozen=True)

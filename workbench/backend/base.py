@@ -74,8 +74,8 @@ class Backend(Protocol):
     what it reports are read. Nothing else of it is used by the pipeline, the recorder
     (`BackendStep`s) or the tables (`final_choices`)."""
 
-    # Settable: the pipeline gives each back end its run folder's archive; the tables remove its
-    # files at the end. A back end that retires no observations leaves it empty.
+    # Where it retires observations: the run folder's (BackendContext.archive, which its `make` sets);
+    # the tables remove its files at the end. A back end that retires no observations leaves it empty.
     archive: ObservationArchive
 
     @property

@@ -114,13 +114,17 @@ class HybridParams:
     final_iterations: int = 3  # rebuilds at the end for the final estimate
     switch_window: int = 30  # re-check this many earlier observations of each object seen, per frame
     null_hypothesis: bool = switch("--null-hypothesis", help=NULL_HELP)
+    null_weight: float = 0.005  # the null component's (workbench.backend.maxmix.NullHypothesis)
+    null_sigma_scale: float = 30.0
 
 
 @dataclass
 class MaxMixtureParams:
-    """The max-mixture back end's own option (the rest is Isam2Params')."""
+    """The max-mixture back end's own options (the rest is Isam2Params')."""
 
     null_hypothesis: bool = switch("--null-hypothesis", help=NULL_HELP)
+    null_weight: float = 0.005  # the null component's weight and width (workbench.backend.maxmix.NullHypothesis)
+    null_sigma_scale: float = 30.0
 
 
 @dataclass

@@ -13,6 +13,7 @@ Every strategy sees the same hypotheses; they differ only in the factor they add
 
 from __future__ import annotations
 
+import dataclasses
 import zlib
 from typing import Any
 
@@ -195,20 +196,34 @@ class HybridStrategy(MaxMixtureStrategy):
         raise NotImplementedError("hybrid observations are built by workbench.backend.hybrid.HybridSlam")
 
 
+def null_of(options: Any) -> NullHypothesis | None:
+    """The null component a back end's own options ask for (MaxMixtureParams, HybridParams), or None."""
+    if options is None or not getattr(options, "null_hypothesis", False):
+        return None
+    return NullHypothesis(options.null_weight, options.null_sigma_scale)
+
+
 def strategy_backend(cls: type[GaussianStrategy]):
     """A `BackendSpec.make` for a strategy class: its factors on iSAM2 (`Isam2Slam`)."""
 
     def make(ctx: BackendContext) -> Isam2Slam:
         noise = ctx.params.noise
-        strategy = cls(ctx.models, noise, ctx.seed, ctx.null) if issubclass(cls, MaxMixtureStrategy) else cls(ctx.models, noise, ctx.seed)
-        return Isam2Slam(strategy, ctx.odometry_sigmas, noise, ctx.params.isam2)
+        strategy = cls(ctx.models, noise, ctx.seed, null_of(ctx.options)) if issubclass(cls, MaxMixtureStrategy) else cls(ctx.models, noise, ctx.seed)
+        slam = Isam2Slam(strategy, ctx.odometry_sigmas, noise, ctx.params.isam2)
+        if ctx.archive is not None:
+            slam.archive = ctx.archive
+        return slam
 
     return make
 
 
 def _hybrid(ctx: BackendContext) -> HybridSlam:
     noise = ctx.params.noise
-    return HybridSlam(HybridStrategy(ctx.models, noise, ctx.seed, ctx.null), ctx.odometry_sigmas, noise, ctx.params.hybrid)
+    params = ctx.options if ctx.options is not None else ctx.params.hybrid
+    slam = HybridSlam(HybridStrategy(ctx.models, noise, ctx.seed, null_of(params)), ctx.odometry_sigmas, noise, params)
+    if ctx.archive is not None:
+        slam.archive = ctx.archive
+    return slam
 
 
 make_max_mixture = strategy_backend(MaxMixtureStrategy)  # the registry's `make`s (workbench.backend.builtins)
@@ -228,9 +243,17 @@ def make_backend(
     seed: int = 0,
     null: NullHypothesis | None = None,
     options: Any = None,
+    archive: Any = None,
 ) -> Backend:
-    """The registered back end `name` (an unknown name is an error listing the known ones)."""
-    return BACKENDS.get(name).make(BackendContext(models, odometry_sigmas, params or BackendParams(), seed, null, options))
+    """The registered back end `name` (an unknown name is an error listing the known ones). `null`: a
+    null component for max-mixture or hybrid, as their own options' null_* fields say it."""
+    spec = BACKENDS.get(name)
+    if null is not None:
+        if spec.options is None or not hasattr(spec.options, "null_weight"):
+            raise ValueError(f"back end {name} has no null component")
+        own = options if options is not None else spec.options()
+        options = dataclasses.replace(own, null_hypothesis=True, null_weight=null.weight, null_sigma_scale=null.sigma_scale)
+    return spec.make(BackendContext(models, odometry_sigmas, params or BackendParams(), seed, options, archive))
 
 
 __all__ = ["BACKENDS", "GaussianStrategy", "MaxMixtureStrategy", "default_backends", "make_backend", "strategy_backend"]
