@@ -209,3 +209,21 @@ def test_a_flag_of_several_values_fills_one_tuple_field(capsys):
     with pytest.raises(SystemExit):
         p.parse_args(["--size", "640"])  # argparse: expected 2 arguments
     assert "expected 2 arguments" in capsys.readouterr().err
+
+
+def test_icp_declares_its_flags_like_every_other_option_set():
+    """ICP's four settings are flags of their own (they could not be set from the command line),
+    checked like the rest, and refused without --icp."""
+    from workbench.cli import build_parser, spec_from_args
+    from workbench.options import SpecError
+    from workbench.refine import IcpParams
+    from workbench.spec import validate
+
+    parse = lambda *a: spec_from_args(build_parser().parse_args(["synthetic", *a]))[0]  # noqa: E731
+    assert parse().icp is None and parse("--icp").icp == IcpParams()
+    spec = parse("--icp", "--icp-iterations", "5", "--icp-max-distance", "0.05", "--icp-points", "500", "--icp-min-points", "20")
+    assert spec.icp == IcpParams(max_distance_rel=0.05, max_iterations=5, max_points=500, min_points=20)
+    with pytest.raises(SpecError, match="--icp-iterations sets ICP, which runs with --icp only"):
+        parse("--icp-iterations", "5")
+    with pytest.raises(SpecError, match="--icp-max-distance 0"):
+        validate(parse("--icp", "--icp-max-distance", "0"))

@@ -16,6 +16,7 @@ from workbench.errors import WorkbenchError
 from workbench.frontends import FRONTENDS
 from workbench.layout import SUMMARY_LABELS
 from workbench.options import SpecError, declared
+from workbench.refine import IcpParams
 from workbench.registry import load_plugins
 from workbench.spec import (
     DatasetSpec,
@@ -25,7 +26,7 @@ from workbench.spec import (
     default_frontend,
 )
 
-OWN = (DatasetSpec, DatasetOptions, OutputSpec, Isam2Params, NoiseParams, IcpOptions)  # the run's own options, not a plug-in's
+OWN = (DatasetSpec, DatasetOptions, OutputSpec, Isam2Params, NoiseParams, IcpOptions, IcpParams)  # the run's own options, not a plug-in's
 CHOOSER = {"dataset format": "--format", "front end": "--frontend", "back end": "--backend"}  # the flag that picks a plug-in of each kind
 NOT_SUPPORTED = {"stdout": "--stdout is not supported: the recording goes to the run folder (or to --save PATH)"}
 
@@ -200,12 +201,14 @@ def _refuse_unused(args: argparse.Namespace, chosen: dict[str, tuple[str, ...] |
             raise SpecError(f"{flag} is for {named}, not {now}")
 
 
-def _icp(args: argparse.Namespace) -> Any:
+def _icp(args: argparse.Namespace) -> IcpParams | None:
+    """ICP's settings where --icp is given; its own flags without --icp are refused."""
     if not args.icp:
+        given = given_flags(IcpParams, args)
+        if given:
+            raise SpecError(f"{given[0]} sets ICP, which runs with --icp only: add --icp, or drop {given[0]}")
         return None
-    from workbench.refine import IcpParams
-
-    return IcpParams()
+    return options_from(IcpParams, args)
 
 
 def _rerun_outputs(args: argparse.Namespace) -> dict[str, Any]:

@@ -15,15 +15,27 @@ from dataclasses import dataclass
 import numpy as np
 
 from workbench.geometry import inv, transform_points
+from workbench.options import option
 from workbench.records import CameraIntrinsics, Frame, ObjectModel, PoseHypotheses
 
 
 @dataclass
 class IcpParams:
-    max_distance_rel: float = 0.1  # x object diameter
-    max_iterations: int = 30
-    max_points: int = 2000  # depth points used (random subset)
-    min_points: int = 50  # fewer than this: leave the hypothesis as it is
+    """ICP's settings (--icp turns it on); each names its flag (workbench.options)."""
+
+    max_distance_rel: float = option(
+        0.1,
+        "--icp-max-distance",
+        low=1e-6,
+        high=10.0,
+        metavar="X",
+        help="--icp: correspondences at most X object diameters apart (default 0.1): it polishes a branch, never jumps to another",
+    )
+    max_iterations: int = option(30, "--icp-iterations", low=1, high=10_000, help="--icp: iterations per hypothesis (default 30)")
+    max_points: int = option(2000, "--icp-points", low=10, high=1_000_000, help="--icp: depth points used, a random subset (default 2000)")
+    min_points: int = option(
+        50, "--icp-min-points", low=1, high=1_000_000, help="--icp: with fewer depth points on the object a hypothesis is left as it is (default 50)"
+    )
 
 
 @dataclass

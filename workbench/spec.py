@@ -22,6 +22,7 @@ from workbench.datasets import DATASETS, Dataset, DatasetOptions, detect_format,
 from workbench.errors import WorkbenchError
 from workbench.frontends import FRONTENDS
 from workbench.options import SpecError, check_options, option, switch
+from workbench.refine import IcpParams
 
 MAX_SYNTHETIC_FRAMES = 1_000_000  # the built-in scene keeps its whole trajectory in memory (~130 MB at this length)
 
@@ -108,7 +109,7 @@ class RunSpec:
     backend_options: dict[str, Any] = field(default_factory=dict)  # back end -> its options dataclass (missing: defaults)
     isam2: Isam2Params = field(default_factory=Isam2Params)  # how every iSAM2-based back end smooths (the hybrid one has its own)
     noise: NoiseParams = field(default_factory=NoiseParams)  # the observations' and the odometry's noise, every back end's
-    icp: Any = None  # workbench.refine.IcpParams, or None: no ICP
+    icp: IcpParams | None = None  # ICP's settings, or None: no ICP
     seed: int = 0
     output: OutputSpec = field(default_factory=OutputSpec)
 
@@ -222,6 +223,8 @@ def validate(spec: RunSpec) -> None:
             check_options(opts)
     check_options(spec.isam2)
     check_options(spec.noise)
+    if spec.icp is not None:
+        check_options(spec.icp)
     if spec.isam2.smoother == "fixed-lag" and "hybrid" in backends_of(spec):
         raise SpecError("--smoother fixed-lag: the hybrid back end has its own smoother (GTSAM's HybridSmoother); run it without --smoother")
     if isinstance(spec.dataset, DatasetSpec):
