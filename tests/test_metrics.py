@@ -1,4 +1,5 @@
-"""ADD / ADD-S of all hypotheses at once (metrics.hypothesis_errors) against the definitions."""
+"""ADD / ADD-S of all hypotheses at once (metrics.hypothesis_errors, pykdtree's exact search) against
+the definitions and against scipy's cKDTree (today's before it), on random poses and symmetric models."""
 
 import numpy as np
 import pytest
@@ -6,7 +7,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from workbench.geometry import make_pose
-from workbench.metrics import add_error, adds_error, hypothesis_errors
+from workbench.metrics import add_error, adds_error, hypothesis_errors, nearest_tree
 from workbench.objects import builtin_model
 
 
@@ -30,7 +31,9 @@ def test_all_hypotheses_at_once_equal_the_definitions(name):
     for S in m.symmetry.discrete_rotations()[:1]:  # a symmetric pose: ADD-S near zero, ADD not
         poses.append(T_gt @ make_pose(S))
     poses.append(T_gt)
-    add, adds = hypothesis_errors(np.stack(poses), T_gt, pts, cKDTree(pts))
+    add, adds = hypothesis_errors(np.stack(poses), T_gt, pts, nearest_tree(pts))
+    add_ck, adds_ck = hypothesis_errors(np.stack(poses), T_gt, pts, cKDTree(pts))
+    assert np.abs(add - add_ck).max() <= 1e-9 and np.abs(adds - adds_ck).max() <= 1e-9  # the same values as with cKDTree
     for j, T in enumerate(poses):
         ref_add, ref_adds = _brute_force(T, T_gt, pts)
         assert abs(add[j] - ref_add) < 1e-9 and abs(adds[j] - ref_adds) < 1e-9

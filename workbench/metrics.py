@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
+from pykdtree.kdtree import KDTree
 
 from workbench.geometry import chordal_distance, inv, symmetric_chordal_distance, transform_points
 from workbench.records import FrameErrors
@@ -14,17 +14,23 @@ def add_error(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray) -> float:
     return float(np.linalg.norm(transform_points(T_est, points) - transform_points(T_gt, points), axis=1).mean())
 
 
-def adds_error(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray, tree: cKDTree | None = None) -> float:
+def nearest_tree(points: np.ndarray) -> KDTree:
+    """The exact nearest-neighbour search ADD-S uses: pykdtree (2.9x scipy's cKDTree on the mug's
+    2,620 points x 5 hypotheses, identical distances; benchmarks/README.md "ADD-S per hypothesis")."""
+    return KDTree(np.ascontiguousarray(points, dtype=np.float64))
+
+
+def adds_error(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray, tree: KDTree | None = None) -> float:
     """ADD-S: mean distance from each true-pose point to the closest estimated-pose point.
 
     Computed in the estimate's object frame, so a KD-tree of the model points (`tree`) can be
     built once per model and reused."""
     gt_in_est = transform_points(inv(T_est) @ T_gt, points)
-    d, _ = (tree if tree is not None else cKDTree(points)).query(gt_in_est, k=1)
+    d, _ = (tree if tree is not None else nearest_tree(points)).query(np.ascontiguousarray(gt_in_est), k=1)
     return float(d.mean())
 
 
-def hypothesis_errors(poses: np.ndarray, T_gt: np.ndarray, points: np.ndarray, tree: cKDTree) -> tuple[np.ndarray, np.ndarray]:
+def hypothesis_errors(poses: np.ndarray, T_gt: np.ndarray, points: np.ndarray, tree: KDTree) -> tuple[np.ndarray, np.ndarray]:
     """ADD and ADD-S (each (H,)) of all hypotheses `poses` (H, 4, 4) of one object at once: the
     same definitions as `add_error` and `adds_error`, one KD-tree query for every hypothesis (the
     tree of `points`, built once per model)."""
@@ -34,7 +40,7 @@ def hypothesis_errors(poses: np.ndarray, T_gt: np.ndarray, points: np.ndarray, t
     add = np.linalg.norm(est - gt[None], axis=2).mean(axis=1)
     # the true points in each estimate's object frame: R_h^T (gt - t_h)
     local = np.einsum("hji,hmj->hmi", poses[:, :3, :3], gt[None] - poses[:, None, :3, 3])
-    d, _ = tree.query(local.reshape(-1, 3), k=1)
+    d, _ = tree.query(np.ascontiguousarray(local.reshape(-1, 3)), k=1)
     return add, d.reshape(len(poses), -1).mean(axis=1)
 
 

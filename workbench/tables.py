@@ -28,12 +28,11 @@ from pathlib import Path
 
 import numpy as np
 import polars as pl
-from scipy.spatial import cKDTree
 
 from workbench.backend.base import Backend
 from workbench.geometry import matrix_to_quat, rotation_angle_deg
 from workbench.layout import COVARIANCE_COLUMN, DEPTH_COLUMNS, NETWORK_WEIGHT_COLUMN, SIGMA_COLUMNS, RunFolder
-from workbench.metrics import hypothesis_errors
+from workbench.metrics import hypothesis_errors, nearest_tree
 from workbench.records import POSE_COLUMNS, CameraIntrinsics, FrameErrors, FrameResult, ObjectModel
 
 NULL_COMPONENT = -1  # the `hypothesis` of the null component's row in choices.parquet
@@ -99,13 +98,13 @@ class PoseQuality:
 
     def __init__(self, models: dict[str, ObjectModel]):
         self.models = models
-        self._trees: dict[str, cKDTree] = {}
+        self._trees: dict = {}  # name -> metrics.nearest_tree of its points
 
     def __call__(self, name: str, poses: np.ndarray, T_gt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """ADD, ADD-S (m) and rotation error (deg) of every hypothesis of one object, each (H,)."""
         pts = self.models[name].points
         if name not in self._trees:
-            self._trees[name] = cKDTree(pts)
+            self._trees[name] = nearest_tree(pts)
         add, adds = hypothesis_errors(poses, T_gt, pts, self._trees[name])
         return add, adds, np.array([rotation_angle_deg(T[:3, :3], T_gt[:3, :3]) for T in poses])
 
