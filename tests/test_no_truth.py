@@ -134,9 +134,11 @@ def test_the_recording_says_where_its_error_plots_have_no_truth(runs):
 def test_failures_and_evaluate_give_what_needs_no_truth(runs, capsys):
     _, _, out = runs
     f = failures_cli.find_failures(out / "blind")
-    assert set(f.absent) == {"missed", "far"} and f.missed.height == 0 and f.far.height == 0
+    assert set(f.absent) == {"missed", "far", *failures_cli.SWITCH_KINDS} and f.missed.height == 0 and f.far.height == 0
+    assert f.switched["kind"].null_count() == f.switched.height  # a branch change, unclassified without truth
     g = failures_cli.find_failures(out / "truth")  # the same hypotheses and choices: the lists that need no truth agree
-    assert g.absent == {} and f.switched.equals(g.switched) and f.off_map.height == g.off_map.height > 0
+    branches = ["frame", "object", "online", "final"]
+    assert g.absent == {} and f.switched.select(branches).equals(g.switched.select(branches)) and f.off_map.height == g.off_map.height > 0
     key = ["frame", "object", "hypothesis"]
     assert f.off_map.select(key).sort(key).equals(g.off_map.select(key).sort(key))
     assert np.allclose(f.off_map.sort(key)["mahalanobis"], g.off_map.sort(key)["mahalanobis"], rtol=1e-3)
