@@ -33,8 +33,7 @@ KEY = "ape_translation_rmse_m"
 
 def increment_error(gt: np.ndarray, odo: np.ndarray) -> tuple[float, float]:
     """The odometry's per-frame error against the truth: RMS per axis, rotation (rad) and translation (m)."""
-    from workbench.geometry import inv
-    from workbench.uncertainty import log_so3
+    from workbench.geometry import inv, log_so3
 
     E = [inv(inv(gt[i]) @ gt[i + 1]) @ (inv(odo[i]) @ odo[i + 1]) for i in range(min(len(gt), len(odo)) - 1)]
     r = np.array([log_so3(e[:3, :3]) for e in E])

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from tests.slam_runs import run_backends
-from workbench.geometry import exp_so3, make_pose, rotation_about
+from workbench.geometry import exp_so3, log_so3, make_pose, rotation_about
 from workbench.records import PoseHypotheses, Symmetry
 from workbench.uncertainty import (
     combine_weights,
@@ -18,7 +18,6 @@ from workbench.uncertainty import (
     depth_consistency,
     error_vector,
     fit_weight_combination,
-    log_so3,
     pose_covariance,
     reliability,
 )

@@ -47,7 +47,7 @@ from workbench.bop_metrics import (
 )
 from workbench.datasets import Dataset, open_dataset
 from workbench.errors import InputError, OutputError, RunFolderError, WorkbenchError
-from workbench.geometry import make_pose, quat_to_matrix
+from workbench.geometry import make_pose, pose_from_quat, quat_to_matrix
 from workbench.layout import RunFolder, finished_run, object_scale, one_line, read_summary, read_table, table_columns
 from workbench.metrics import add_error, auc, scaled_threshold
 from workbench.objects import symmetry_for
@@ -355,9 +355,7 @@ def calibration(hyp: pl.DataFrame, ann: pl.DataFrame, threshold: float, models: 
     P = b.select(*POSE_COLUMNS).to_numpy()
     G = b.select(*GT_POSE_COLUMNS).to_numpy()
     names = b["object"].to_list()
-    e = np.stack(
-        [error_vector(make_pose(quat_to_matrix(p[:4]), p[4:]), make_pose(quat_to_matrix(g[:4]), g[4:]), sym[o]) for p, g, o in zip(P, G, names)]
-    )
+    e = np.stack([error_vector(pose_from_quat(p[:4], p[4:]), pose_from_quat(g[:4], g[4:]), sym[o]) for p, g, o in zip(P, G, names)])
     masked = np.stack([np.concatenate([masked_axes(sym[o]), np.zeros(3, bool)]) for o in names])
     noise = NoiseParams()
     cov: dict = {}

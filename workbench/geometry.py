@@ -114,7 +114,7 @@ def symmetric_chordal_distance(R_est: np.ndarray, R_gt: np.ndarray, discrete=(),
         else:
             a = np.asarray(axis, dtype=np.float64)
             a = a / np.linalg.norm(a)
-            ax = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+            ax = skew(a)
             aca = float(a @ C @ a)
             tr = aca + float(np.hypot(np.trace(C) - aca, np.trace(C @ ax)))
         best = max(best, tr)
@@ -149,6 +149,17 @@ def rotation_about(axis: np.ndarray, angle: float) -> np.ndarray:
 
 def exp_so3(omega: np.ndarray) -> np.ndarray:
     return Rotation.from_rotvec(np.asarray(omega, dtype=np.float64)).as_matrix()
+
+
+def log_so3(R: np.ndarray) -> np.ndarray:
+    """Rotation vectors (..., 3) of rotations (..., 3, 3), angle in [0, pi]: exp_so3's inverse."""
+    R = np.asarray(R, dtype=np.float64)
+    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(*R.shape[:-2], 3)
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """[v]x, the cross-product matrix of a 3-vector (skew(a) @ b == a x b)."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def interpolate_pose(A: np.ndarray, B: np.ndarray, alpha: float) -> np.ndarray:

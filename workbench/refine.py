@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from workbench.geometry import inv, transform_points
+from workbench.geometry import inv, skew, transform_points
 from workbench.options import option
 from workbench.records import CameraIntrinsics, Frame, ObjectModel, PoseHypotheses
 
@@ -108,10 +108,9 @@ ICP_SIGMA_SCALE = 2.0  # see registration_covariance
 def adjoint(T: np.ndarray) -> np.ndarray:
     """gtsam's Pose3 adjoint (rotation first): Ad_T = [[R, 0], [[t]x R, R]]."""
     R, t = T[:3, :3], T[:3, 3]
-    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
     A = np.zeros((6, 6))
     A[:3, :3] = R
-    A[3:, :3] = tx @ R
+    A[3:, :3] = skew(t) @ R
     A[3:, 3:] = R
     return A
 

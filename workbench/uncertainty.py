@@ -21,30 +21,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from workbench.geometry import exp_so3
+from workbench.geometry import exp_so3, log_so3, skew
 from workbench.records import Symmetry
 
 AXIS_SIGMA = np.pi  # rad: rotation about a continuous symmetry axis, which no image can fix
-CHI2_6_95 = 12.591587243743977  # chi-squared, 6 degrees of freedom, 95 %
-
-
-def log_so3(R: np.ndarray) -> np.ndarray:
-    """Rotation vectors (..., 3) of rotations (..., 3, 3) (angle in [0, pi])."""
-    R = np.asarray(R, dtype=np.float64)
-    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    angle = np.arccos(cos)
-    v = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1)
-    s = np.sin(angle)
-    small = s < 1e-6
-    out = np.where(small[..., None], v / 2.0, v * (angle / np.where(small, 1.0, 2.0 * s))[..., None])
-    near_pi = small & (cos < 0)
-    if np.any(near_pi):  # angle ~ pi: the axis from the symmetric part
-        for idx in zip(*np.nonzero(near_pi)) if near_pi.ndim else [()]:
-            B = (R[idx] + np.eye(3)) / 2.0
-            k = int(np.argmax(np.diag(B)))
-            axis = B[:, k] / np.sqrt(max(B[k, k], 1e-12))
-            out[idx] = axis / np.linalg.norm(axis) * np.pi
-    return out
 
 
 def continuous_axis(sym: Symmetry) -> np.ndarray | None:
@@ -57,9 +37,8 @@ def continuous_axis(sym: Symmetry) -> np.ndarray | None:
 
 def _best_about_axis(C: np.ndarray, a: np.ndarray) -> np.ndarray:
     """C R_a(theta) with theta making it closest to the identity (max trace, closed form)."""
-    ax = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
     aca = a @ C @ a
-    theta = np.arctan2(np.trace(C @ ax), np.trace(C) - aca)
+    theta = np.arctan2(np.trace(C @ skew(a)), np.trace(C) - aca)
     return C @ exp_so3(a * theta)
 
 
@@ -82,11 +61,15 @@ def error_vector(T_hyp: np.ndarray, T_gt: np.ndarray, sym: Symmetry = Symmetry()
     return best
 
 
+def _axis_mask(a: np.ndarray | None) -> np.ndarray:
+    """(3,) bool: which coordinate axis a unit axis `a` lies along (none where it lies along none)."""
+    return np.zeros(3, bool) if a is None else np.abs(a) > 0.999
+
+
 def masked_axes(sym: Symmetry) -> np.ndarray:
     """(3,) bool: the object-frame rotation axes not learned (a continuous symmetry axis that is a
     coordinate axis; the shipped classes' are z or y)."""
-    a = continuous_axis(sym)
-    return np.zeros(3, bool) if a is None else np.abs(a) > 0.999
+    return _axis_mask(continuous_axis(sym))
 
 
 def with_unobservable_axis(sigmas: np.ndarray, model, frame_rotation: np.ndarray | None = None) -> np.ndarray:
@@ -95,13 +78,9 @@ def with_unobservable_axis(sigmas: np.ndarray, model, frame_rotation: np.ndarray
     (its object frame); frame_rotation: as in pose_covariance, where the sigmas' frame is another."""
     out = np.array(sigmas, dtype=np.float64, copy=True)
     a = None if model is None else continuous_axis(model.symmetry)
-    if a is None:
-        return out
-    if frame_rotation is not None:
+    if a is not None and frame_rotation is not None:
         a = np.asarray(frame_rotation, dtype=np.float64) @ a  # the axis in the sigmas' frame
-    k = int(np.argmax(np.abs(a)))
-    if abs(a[k]) > 0.999:  # along one of the sigmas' axes (the shipped classes' are z or y)
-        out[..., k] = AXIS_SIGMA
+    out[..., :3][..., _axis_mask(a)] = AXIS_SIGMA
     return out
 
 

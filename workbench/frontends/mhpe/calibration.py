@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from workbench.geometry import make_pose
+from workbench.geometry import make_pose, pose_from_quat
 from workbench.uncertainty import DepthCheck, depth_consistency, error_vector, fit_weight_combination, masked_axes, surface_samples
 
 DEPTH_CHECK_VERSION = 2  # features files scored by another version of the depth check are re-scored (the network's pass is kept)
@@ -79,12 +79,10 @@ def run_frozen(model, cache: dict, models: dict, classes: list[str], progress: b
             q, tr, logits, _ = model.decode(model.rot(h), model.trans(h), model.extras(h), box, cls, K, z_box)
             w = torch.softmax(logits, dim=1) if logits is not None else torch.full((len(idx), n), 1.0 / n)
         q, tr = q.double().numpy(), tr.double().numpy()
-        from workbench.geometry import quat_to_matrix
-
         for r in range(len(idx)):
             name = classes[int(cls[r])]
             m = models[name]
-            poses = np.stack([make_pose(quat_to_matrix(q[r, j]), tr[r, j]) for j in range(n)])
+            poses = np.stack([pose_from_quat(q[r, j], tr[r, j]) for j in range(n)])
             T_gt = make_pose(R[r].double().numpy(), t[r].double().numpy())
             errs = [adds_error(T, T_gt, m.points) if m.symmetry.adds else add_error(T, T_gt, m.points) for T in poses]
             b = int(np.argmin(errs))
