@@ -362,7 +362,7 @@ def calibration(hyp: pl.DataFrame, ann: pl.DataFrame, threshold: float, models: 
     if all(c in b.columns for c in SIGMA_COLUMNS) and b[SIGMA_COLUMNS[0]].null_count() == 0:
         cov["learned"] = coverage(e, b.select(*SIGMA_COLUMNS).to_numpy(), masked)
     if all(d is not None for d in diam.values()):
-        fixed = np.array([[noise.rotation_sigma] * 3 + [noise.translation_sigma_rel * diam[o]] * 3 for o in names])
+        fixed = np.array([noise.fixed_sigmas(diam[o]) for o in names])
         cov["fixed"] = coverage(e, fixed, masked)
     out["coverage"] = cov
     out["best_error_abs_median"] = {

@@ -81,13 +81,13 @@ class Failures:
     def table(self) -> pl.DataFrame:
         """Every row of every kind in one table (failures.parquet): kind, frame, object, the branches
         and the values that put it there (null where a kind has none)."""
-        parts = []
-        for kind in ("missed", "far", "null", "off_map"):
-            parts.append(self.rows(kind).with_columns(pl.lit(kind).alias("kind")))
-        sw = self.switched.with_columns(pl.col("kind").fill_null("switched"))
-        parts.append(sw)
-        out = pl.concat([p for p in parts if p.height], how="diagonal_relaxed") if any(p.height for p in parts) else pl.DataFrame()
-        return out.select("kind", "frame", "object", pl.exclude("kind", "frame", "object")).sort("frame", "object") if out.height else out
+        parts = [self.rows(k).with_columns(pl.lit(k).alias("kind")) for k in ("missed", "far", "null", "off_map")]
+        parts.append(self.switched.with_columns(pl.col("kind").fill_null("switched")))  # a switch's kind, or "switched" without truth
+        parts = [p for p in parts if p.height]
+        if not parts:
+            return pl.DataFrame()
+        out = pl.concat(parts, how="diagonal_relaxed")
+        return out.select("kind", "frame", "object", pl.exclude("kind", "frame", "object")).sort("frame", "object")
 
     def counts_by_class(self) -> pl.DataFrame:
         """Per object class, how many rows of each kind (the listing's header)."""

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from workbench.geometry import inv, skew, transform_points
+from workbench.geometry import inv, transform_points
 from workbench.options import option
 from workbench.records import CameraIntrinsics, Frame, ObjectModel, PoseHypotheses
 
@@ -105,16 +105,6 @@ def refine_hypotheses(
 ICP_SIGMA_SCALE = 2.0  # see registration_covariance
 
 
-def adjoint(T: np.ndarray) -> np.ndarray:
-    """gtsam's Pose3 adjoint (rotation first): Ad_T = [[R, 0], [[t]x R, R]]."""
-    R, t = T[:3, :3], T[:3, 3]
-    A = np.zeros((6, 6))
-    A[:3, :3] = R
-    A[3:, :3] = skew(t) @ R
-    A[3:, 3:] = R
-    return A
-
-
 def registration_covariance(
     info: np.ndarray, M: np.ndarray, refined: np.ndarray, rmse: float, max_distance: float, prior: np.ndarray | None = None
 ) -> np.ndarray:
@@ -140,10 +130,12 @@ def registration_covariance(
     info = info / max(np.trace(info[3:, 3:]) / 3.0, 1.0) / ICP_SIGMA_SCALE**2
     fallback = np.diag([1.0] * 3 + [max_distance**2] * 3) if prior is None else prior
     info_right = info / noise
-    # the correction's information, moved to the refined object's frame: right perturbation
-    A = adjoint(inv(refined)) @ adjoint(inv(M))
-    Ainv = np.linalg.inv(A)
-    info_right = Ainv.T @ info_right @ Ainv
+    # the correction's information, moved to the refined object's frame (right perturbation):
+    # xi = Ad(refined^-1) Ad(M^-1) delta, so the information is B^T I B with B = Ad(M) Ad(refined)
+    from gtsam import Pose3
+
+    B = Pose3(np.asarray(M, dtype=np.float64)).AdjointMap() @ Pose3(np.asarray(refined, dtype=np.float64)).AdjointMap()
+    info_right = B.T @ info_right @ B
     info_right = (info_right + info_right.T) / 2 + np.linalg.inv(fallback)
     return np.linalg.inv(info_right)
 

@@ -34,6 +34,7 @@ from workbench.geometry import matrix_to_quat, rotation_angle_deg
 from workbench.layout import COVARIANCE_COLUMN, DEPTH_COLUMNS, NETWORK_WEIGHT_COLUMN, SIGMA_COLUMNS, RunFolder
 from workbench.metrics import hypothesis_errors, nearest_tree
 from workbench.records import POSE_COLUMNS, CameraIntrinsics, FrameErrors, FrameResult, ObjectModel
+from workbench.uncertainty import camera_translation_sigmas
 
 NULL_COMPONENT = -1  # the `hypothesis` of the null component's row in choices.parquet
 KEY = ["frame", "object", "hypothesis"]
@@ -234,8 +235,6 @@ class RunTables:
 
 def uncertainty_row(h, j: int) -> dict:
     """Hypothesis j's uncertainty columns (null where the front end gave none)."""
-    from workbench.uncertainty import camera_translation_sigmas
-
     row: dict = {NETWORK_WEIGHT_COLUMN: None if h.network_weights is None else float(h.network_weights[j])}
     row |= dict(zip(DEPTH_COLUMNS, [None] * 3 if h.depth_scores is None else map(float, h.depth_scores[j])))
     if h.covariances is None:

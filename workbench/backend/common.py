@@ -14,7 +14,7 @@ import numpy as np
 from workbench.backend.archive import ObservationArchive
 from workbench.backend.base import FinalChoice, ObservationRecord, Strategy
 from workbench.backend.params import NoiseParams
-from workbench.geometry import inv
+from workbench.geometry import inv, rotation_angle_deg
 from workbench.records import BackendStep, Frame, FrameErrors, PoseHypotheses, SwitchEvent
 
 X = gtsam.symbol_shorthand.X  # cameras
@@ -95,7 +95,7 @@ class SlamBase:
 
     def _new_views(self, frame: Frame, hypotheses: list[PoseHypotheses]) -> list[PoseHypotheses]:
         """The observations whose view differs enough from the object's last one (NoiseParams.view_change_deg)."""
-        limit = np.radians(self.noise.view_change_deg)
+        limit = self.noise.view_change_deg
         T = frame.odometry_pose
         if limit <= 0 or T is None:
             return hypotheses
@@ -103,10 +103,9 @@ class SlamBase:
         for h in hypotheses:
             last = self._last_view.get(h.object)
             if last is not None:
-                turned = np.arccos(np.clip((np.trace(last[:3, :3].T @ T[:3, :3]) - 1) / 2, -1.0, 1.0))
                 distance = max(float(np.linalg.norm(h.poses[:, :3, 3].mean(axis=0))), 1e-3)
-                moved = np.linalg.norm(T[:3, 3] - last[:3, 3]) / distance  # the angle the move subtends at the object
-                if turned < limit and moved < limit:
+                moved = np.degrees(np.linalg.norm(T[:3, 3] - last[:3, 3]) / distance)  # the angle the move subtends at the object
+                if rotation_angle_deg(last[:3, :3], T[:3, :3]) < limit and moved < limit:
                     self.repeated_views += 1
                     continue
             self._last_view[h.object] = T

@@ -64,6 +64,10 @@ class NoiseParams:
         "for every dataset format; default: the dataset's own (summary.json odometry)",
     )
 
+    def fixed_sigmas(self, diameter: float) -> tuple[float, ...]:
+        """The fixed covariance's six sigmas for an object of this diameter: rotation rad x3, translation m x3."""
+        return (self.rotation_sigma,) * 3 + (self.translation_sigma_rel * max(diameter, 1e-3),) * 3
+
 
 @dataclass
 class Isam2Params:

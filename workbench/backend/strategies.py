@@ -50,7 +50,7 @@ class GaussianStrategy:
     def covariance(self, obj: str) -> np.ndarray:
         """The fixed covariance (NoiseParams' sigmas, the translation scaled by the object's diameter)."""
         d = self.models[obj].diameter if obj in self.models else 1.0
-        s = np.array([self.params.rotation_sigma] * 3 + [self.params.translation_sigma_rel * max(d, 1e-3)] * 3)
+        s = np.array(self.params.fixed_sigmas(d))
         return np.diag(s**2)
 
     def covariances(self, hyps: PoseHypotheses) -> np.ndarray:
@@ -67,9 +67,6 @@ class GaussianStrategy:
         if chosen is not None:
             return covs[chosen]
         return np.einsum("n,nij->ij", hyps.weights_or_equal(), covs)
-
-    def noise(self, obj: str) -> gtsam.noiseModel.Base:
-        return gtsam.noiseModel.Gaussian.Covariance(self.covariance(obj))
 
     def choose(self, hyps: PoseHypotheses, frame: Frame) -> int | None:
         """The branch a single-hypothesis baseline uses (None: no factor)."""
@@ -209,10 +206,7 @@ def strategy_backend(cls: type[GaussianStrategy]):
     def make(ctx: BackendContext) -> Isam2Slam:
         noise = ctx.params.noise
         strategy = cls(ctx.models, noise, ctx.seed, null_of(ctx.options)) if issubclass(cls, MaxMixtureStrategy) else cls(ctx.models, noise, ctx.seed)
-        slam = Isam2Slam(strategy, ctx.odometry_sigmas, noise, ctx.params.isam2)
-        if ctx.archive is not None:
-            slam.archive = ctx.archive
-        return slam
+        return _with_archive(Isam2Slam(strategy, ctx.odometry_sigmas, noise, ctx.params.isam2), ctx)
 
     return make
 
@@ -220,7 +214,11 @@ def strategy_backend(cls: type[GaussianStrategy]):
 def _hybrid(ctx: BackendContext) -> HybridSlam:
     noise = ctx.params.noise
     params = ctx.options if ctx.options is not None else ctx.params.hybrid
-    slam = HybridSlam(HybridStrategy(ctx.models, noise, ctx.seed, null_of(params)), ctx.odometry_sigmas, noise, params)
+    return _with_archive(HybridSlam(HybridStrategy(ctx.models, noise, ctx.seed, null_of(params)), ctx.odometry_sigmas, noise, params), ctx)
+
+
+def _with_archive(slam, ctx: BackendContext):
+    """The back end retiring its observations where its context says (a run's folder), else in memory."""
     if ctx.archive is not None:
         slam.archive = ctx.archive
     return slam

@@ -62,12 +62,13 @@ def run_frozen(model, cache: dict, models: dict, classes: list[str], progress: b
     from tqdm import tqdm
 
     from workbench.frontends.mhpe.data import crop_batch
-    from workbench.metrics import add_error, adds_error
+    from workbench.metrics import hypothesis_errors, nearest_tree
 
     model.eval()
     n = model.config.n_hypotheses
     S = len(cache["cls"])
     parts: dict[str, list] = {k: [] for k in ("h", "poses", "weights", "best", "errors", "masked", "best_error_m")}
+    trees = {c: nearest_tree(models[c].points) for c in classes}  # one per model, as the run's tables keep them
     bar = tqdm(total=S, desc="frozen network over the crops", unit="crop", disable=not progress, dynamic_ncols=True, mininterval=5)
     for i in range(0, S, batch):
         idx = np.arange(i, min(i + batch, S))
@@ -84,13 +85,14 @@ def run_frozen(model, cache: dict, models: dict, classes: list[str], progress: b
             m = models[name]
             poses = np.stack([pose_from_quat(q[r, j], tr[r, j]) for j in range(n)])
             T_gt = make_pose(R[r].double().numpy(), t[r].double().numpy())
-            errs = [adds_error(T, T_gt, m.points) if m.symmetry.adds else add_error(T, T_gt, m.points) for T in poses]
+            add, adds = hypothesis_errors(poses, T_gt, m.points, trees[name])
+            errs = adds if m.symmetry.adds else add
             b = int(np.argmin(errs))
             parts["poses"].append(poses)
             parts["best"].append(b)
             parts["errors"].append(error_vector(poses[b], T_gt, m.symmetry))
             parts["masked"].append(np.concatenate([masked_axes(m.symmetry), np.zeros(3, bool)]))
-            parts["best_error_m"].append(errs[b])
+            parts["best_error_m"].append(float(errs[b]))
         parts["h"].append(h.float().numpy())
         parts["weights"].append(w.double().numpy())
         bar.update(len(idx))
@@ -306,7 +308,7 @@ def train_uncertainty(
     coef = fit_weight_combination(tr.weights, tr.depth, tr.best)
     coef_rgb = fit_weight_combination(tr.weights, None, tr.best)
     noise = NoiseParams()
-    fixed = np.array([[noise.rotation_sigma] * 3 + [noise.translation_sigma_rel * d] * 3 for d in config.diameters])
+    fixed = np.array([noise.fixed_sigmas(d) for d in config.diameters])
     report = calibration_report(model, sets["heldout"], coef, coef_rgb, fixed)
     (out / "calibration.json").write_text(json.dumps({"coefficients": coef, "coefficients_without_depth": coef_rgb, "held_out": report}, indent=2))
     provenance = dict(read_model_file(base).get("provenance", {}))

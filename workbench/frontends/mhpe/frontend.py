@@ -308,7 +308,12 @@ class MHPEFrontend:
             return []
         if self.engine is None:
             self._choose(frame, dets)
+        self.depth_frames[0 if self._depth_checked(frame) else 1] += 1  # counted here: the engine check runs frames too
         return self._run(self.engine, frame, dets)
+
+    def _depth_checked(self, frame: Frame) -> bool:
+        """Whether this frame's weights are checked against its depth (a calibrated model with learned weights, a frame with depth)."""
+        return frame.depth is not None and self.calibration is not None and not self.equal_weights
 
     def _tensors(self, frame: Frame, dets: list) -> tuple:
         torch = self.torch
@@ -341,8 +346,7 @@ class MHPEFrontend:
         w = None
         if not self.equal_weights and logits is not None:
             w = torch.softmax(logits.float(), dim=1).double().cpu().numpy().clip(MIN_WEIGHT, None)
-        scored = frame.depth is not None and self.calibration is not None and w is not None
-        self.depth_frames[0 if scored else 1] += 1
+        scored = self._depth_checked(frame) and w is not None
         out = []
         for i, d in enumerate(dets):
             poses = np.stack([make_pose(quat_to_matrix(q[i, j]), t[i, j]) for j in range(q.shape[1])])
