@@ -29,7 +29,7 @@ from workbench.backend.archive import ObservationArchive
 from workbench.backend.builtins import MAX_MIXTURE
 from workbench.backend.strategies import make_backend
 from workbench.datasets import open_dataset
-from workbench.datasets.base import Dataset
+from workbench.datasets.base import Dataset, OdometryNoise
 from workbench.datasets.bop.results import (
     BopResultsStream,
     bop_obj_ids,
@@ -135,7 +135,7 @@ def runnable_backends(dataset: Dataset, spec: RunSpec) -> tuple[tuple[str, ...],
 def odometry_sigmas(dataset: Dataset, spec: RunSpec) -> np.ndarray:
     """The odometry's per-frame sigmas the back ends assume: --odometry-sigmas, else the dataset's own."""
     given = spec.noise.odometry_sigmas
-    return np.array([given[0]] * 3 + [given[1]] * 3) if given is not None else dataset.odometry_noise.sigmas()
+    return (OdometryNoise(*given) if given is not None else dataset.odometry_noise).sigmas()
 
 
 def make_backends(dataset: Dataset, spec: RunSpec, folder: Path, names: tuple[str, ...]) -> dict[str, Backend]:
