@@ -44,12 +44,13 @@ FLAGS = [
 VIEWPORT = (1600, 1000)
 # Where the default layout puts its views, as fractions of the page (x0, y0, x1, y1).
 REGIONS = {
-    "3d": (0.0, 0.06, 0.59, 0.95),
+    "3d": (0.0, 0.06, 0.59, 0.80),
+    "failures": (0.0, 0.84, 0.59, 0.97),  # the failures per frame, under the 3D view
     "image": (0.61, 0.06, 1.0, 0.30),
     "translation_error": (0.61, 0.32, 1.0, 0.43),
 }
-# What a correct recording draws at frame 0 (measured: ~800, ~340, ~260, ~1,600 pixels).
-MIN_PIXELS = {"3d_active": 200, "image_active": 100, "image_inactive": 100, "translation_error_series": 500}
+# What a correct recording draws at frame 0 (measured: ~800, ~340, ~260, ~1,600, ~2,700 pixels).
+MIN_PIXELS = {"3d_active": 200, "image_active": 100, "image_inactive": 100, "translation_error_series": 500, "failures_series": 300}
 
 
 def compare_regions(n: int) -> dict[str, tuple[float, float, float, float]]:
@@ -194,14 +195,16 @@ def count_color(img: np.ndarray, region, rgb, tol: int = 40) -> int:
 
 def drawn(png: Path) -> dict[str, int]:
     """Pixels of the colours the default layout should show: the active branch (green) in the 3D
-    and image views, the inactive branches (grey) in the image view, the back ends' error series."""
+    and image views, the inactive branches (grey) in the image view, the back ends' error series,
+    the failure kinds' series under the 3D view."""
     import cv2
 
     from workbench.backend import color_of
-    from workbench.recording import ACTIVE, INACTIVE
+    from workbench.recording import ACTIVE, FAILURE_COLORS, INACTIVE
 
     img = cv2.imread(str(png), cv2.IMREAD_COLOR)[:, :, ::-1]
     return {
+        "failures_series": sum(count_color(img, "failures", c, tol=30) for c in FAILURE_COLORS.values()),
         "3d_active": count_color(img, "3d", ACTIVE),
         "image_active": count_color(img, "image", ACTIVE),
         "image_inactive": count_color(img, "image", INACTIVE, tol=12),

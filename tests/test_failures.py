@@ -5,7 +5,9 @@ with the command that opens the recording there, and that command moves a viewer
 import re
 import subprocess
 import sys
+from pathlib import Path
 
+import numpy as np
 import polars as pl
 import pytest
 import viewer
@@ -172,3 +174,167 @@ def test_without_truth_the_switches_are_listed_unclassified_and_the_kinds_named_
     assert "switched: 2 observations whose active branch changed" in p.stdout
     assert "absent without ground truth: equivalent, recovered, broken, wandering, missed, far" in p.stdout
     assert pl.read_parquet(run / "failures.parquet")["kind"].to_list() == ["switched", "switched"]
+
+
+def _ambiguity_run(folder):
+    """Tables by hand with known modes: a mug (ADD) whose five hypotheses form two modes (three near
+    the truth, two turned 90 deg), and a can (ADD-S) whose five are turns about its axis (one mode
+    under ADD-S, five under ADD); the best alternates between the mug's modes, the top weight is
+    the best in two of four frames, max-mixture keeps hypothesis 0."""
+    import json
+
+    from workbench.geometry import matrix_to_quat, rotation_about
+    from workbench.tables import OBJECT_SCHEMA
+
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    mug = rng.uniform(-0.05, 0.05, (300, 3)) * [1.0, 0.6, 1.4]
+    a = rng.uniform(0, 2 * np.pi, 300)
+    can = np.c_[0.035 * np.cos(a), 0.035 * np.sin(a), rng.uniform(-0.05, 0.05, 300)]
+    objects = [
+        {"object": "mug", "diameter_m": 0.12, "adds": False, "points": mug.ravel().tolist()},
+        {"object": "can", "diameter_m": 0.1, "adds": True, "points": can.ravel().tolist()},
+    ]
+    pl.DataFrame(objects, schema=OBJECT_SCHEMA).write_parquet(folder / "objects.parquet")
+    z = np.array([0.0, 0.0, 1.0])
+    mug_R = [np.eye(3), rotation_about(z, 0.01), rotation_about(z, -0.01), rotation_about(z, np.pi / 2), rotation_about(z, np.pi / 2 + 0.01)]
+    can_R = [rotation_about(z, k * 1.2) for k in range(5)]
+    rows, choices = [], []
+    for frame in range(4):
+        # the mug's best: mode A (hypothesis 0) in even frames, mode B (hypothesis 3) in odd ones
+        mug_err = [0.005, 0.006, 0.006, 0.08, 0.081] if frame % 2 == 0 else [0.08, 0.081, 0.081, 0.005, 0.006]
+        mug_w = [0.6, 0.1, 0.1, 0.1, 0.1] if frame < 2 else [0.1, 0.1, 0.1, 0.6, 0.1]  # top = best at frames 0 and 3
+        for obj, Rs, errs, ws in (("mug", mug_R, mug_err, mug_w), ("can", can_R, [0.004] * 5, [0.2] * 5)):
+            for j, R in enumerate(Rs):
+                q = matrix_to_quat(R)
+                rows.append({"frame": frame, "object": obj, "hypothesis": j, "qw": q[0], "qx": q[1], "qy": q[2], "qz": q[3], "tx": 0.0, "ty": 0.0,
+                             "tz": 0.6, "weight": ws[j], "adds_m": errs[j], "add_s_m": errs[j]})  # fmt: skip
+                choices.append({"backend": "max-mixture", "frame": frame, "object": obj, "hypothesis": j, "active_online": j == 0,
+                                "active_final": j == 0, "mahalanobis": 1.0})  # fmt: skip
+    pl.DataFrame(rows).write_parquet(folder / "hypotheses.parquet")
+    pl.DataFrame(choices).write_parquet(folder / "choices.parquet")
+    (folder / "summary.json").write_text(json.dumps({"backends": ["max-mixture"], "object_scale": 1.0}))
+    return folder
+
+
+def test_the_by_class_report_counts_modes_under_each_classs_metric(tmp_path):
+    from workbench.ambiguity import class_report
+
+    run = _ambiguity_run(tmp_path / "a")
+    r = class_report(run, find_failures(run))
+    c = {row["object"]: row for row in r.classes.iter_rows(named=True)}
+    assert c["mug"]["modes_mean"] == 2 and c["mug"]["multimodal"] == 1.0  # three near each other, two turned 90 deg
+    assert c["can"]["modes_mean"] == 1 and c["can"]["modes_max"] == 1  # turns about its axis: one shape under ADD-S
+    assert c["mug"]["best_changes"] == 1.0 and c["can"]["best_changes"] == 0.0  # the mug's best changes mode every frame
+    assert c["mug"]["top_is_best"] == 0.5 and c["mug"]["mean_top_weight"] == pytest.approx(0.6)
+    # kept: hypothesis 0, the best in even frames (excess 0), 0.075 m worse in odd ones: median of (0, 0.075, 0, 0.075)
+    assert c["mug"]["kept_excess_median_m"] == pytest.approx(0.0375) and c["can"]["kept_excess_median_m"] == pytest.approx(0.0)
+    assert c["mug"]["far"] == 2 and c["can"]["far"] == 0  # 0.075 m > 0.02 m, at frames 1 and 3
+    p = _cli(run, "--by-class")
+    assert p.returncode == 0, p.stderr
+    line = next(ln for ln in p.stdout.splitlines() if ln.startswith("mug "))
+    assert line.split()[1:5] == ["4", "2.000", "2", "1.000"], line
+    written = pl.read_parquet(run / "ambiguity.parquet")
+    assert written.sort("object")["modes_mean"].to_list() == [1.0, 2.0]
+    assert (run / "plots" / "ambiguity.png").stat().st_size > 10_000
+    # without the model points the modes are named absent, the rest stays
+    (run / "objects.parquet").unlink()
+    r = class_report(run, find_failures(run))
+    assert "modes" in r.absent and r.classes["modes_mean"].null_count() == 2 and r.classes["top_is_best"].null_count() == 0
+
+
+def test_the_by_class_report_of_the_default_job_agrees_with_the_failure_list(default_run):
+    p = _cli(default_run, "--by-class")
+    assert p.returncode == 0, p.stderr
+    table = pl.read_parquet(default_run / "ambiguity.parquet")
+    counts = find_failures(default_run).counts_by_class()
+    for row in counts.iter_rows(named=True):
+        mine = table.filter(pl.col("object") == row["object"]).row(0, named=True)
+        assert all(mine[k] == row[k] for k in counts.columns if k != "object"), (mine, row)
+    obs = backend_view(default_run, "max-mixture").select("frame", "object").unique()
+    assert table["observations"].sum() == obs.height
+    assert ((table["modes_mean"] >= 1) & (table["modes_max"] <= 5)).all() and (default_run / "plots" / "ambiguity.png").is_file()
+
+
+def _marks(rrd):
+    from rerun.chunk import RrdReader
+
+    from workbench import entities as E
+
+    store = RrdReader(str(rrd)).stream().collect()
+    series = pl.from_arrow(store.reader(index="frame", contents=E.query(E.FAILURES, subtree=True)).to_arrow_table())
+    logs = pl.from_arrow(store.reader(index="frame", contents=E.query(E.FAILURE_LOG, subtree=True)).to_arrow_table())
+    return series, logs
+
+
+def _world(rrd):
+    from rerun.chunk import RrdReader
+
+    return pl.from_arrow(RrdReader(str(rrd)).stream().collect().reader(index="frame", contents="/world/**").to_arrow_table())
+
+
+def _check_marks(rrd, f):
+    """The recording's failure series and log entries against the listing `f` (every kind)."""
+    from workbench import entities as E
+
+    series, logs = _marks(rrd)
+    table = f.table()
+    assert table.height and logs.height  # the default job has failures to mark
+    want = table.group_by("frame", "kind").len()
+    for frame, kind, n in want.iter_rows():
+        col = f"/failures/{kind}:Scalars:scalars"
+        assert series.filter(pl.col("frame") == frame)[col].to_list() == [[float(n)]], (frame, kind)
+    assert series.select(pl.sum_horizontal(pl.col("^/failures/.*:Scalars:scalars$").list.first())).sum().item() == table.height
+    for r in table.iter_rows(named=True):  # each failure's entry at its frame names its kind and object
+        col = f"{E.query(E.failure_log(r['kind'], r['object']))}:TextLog:text"
+        at = logs.filter(pl.col("frame") == r["frame"])[col].to_list()
+        assert at == [[at[0][0]]] and at[0][0].startswith(f"{r['kind']}: {r['object']}"), (r, at)
+
+
+def test_the_recording_marks_the_failures_at_the_frames_the_listing_gives(default_run):
+    _check_marks(default_run / "recording.rrd", find_failures(default_run))
+
+
+def _unmarked_copy(run, dest):
+    """The run folder as a run before the marks would have left it: its recording without them, its layout without their plot."""
+    import shutil
+
+    import rerun as rr
+    from rerun.chunk import RrdReader
+
+    from workbench.recording import blueprint
+    from workbench.recording.marks import MARKS_CONTENT
+
+    shutil.copytree(run, dest)
+    reader = RrdReader(str(run / "recording.rrd"))
+    e = reader.recordings()[0]
+    rec = rr.RecordingStream(e.application_id, recording_id=e.recording_id, send_properties=False)
+    rec.save(str(dest / "recording.rrd"))
+    rec.send_chunks(reader.stream().drop(content=MARKS_CONTENT))
+    rec.send_blueprint(blueprint(("max-mixture", "averaging"), "max-mixture"))
+    rec.flush()
+    rec.disconnect()
+    return dest
+
+
+def test_mark_rewrites_an_older_recording_with_the_marks_and_a_layout_that_shows_them(default_run, tmp_path):
+    old = _unmarked_copy(default_run, tmp_path / "old")
+    series, logs = _marks(old / "recording.rrd")
+    assert series.height == 0 and logs.height == 0
+    before = _world(old / "recording.rrd")
+    p = _cli(old, "--mark")
+    assert p.returncode == 0, p.stderr
+    assert (
+        subprocess.run([str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(old / "recording.rrd")], capture_output=True).returncode == 0
+    )
+    _check_marks(old / "recording.rrd", find_failures(old))
+    assert _world(old / "recording.rrd").shape == before.shape  # the rest of the recording as it was
+    assert _cli(old, "--mark").returncode == 0  # marking again replaces the marks, it does not add to them
+    _check_marks(old / "recording.rrd", find_failures(old))
+    if viewer.available() is None:  # the viewer shows both: the run's own views and the failures' plot, over the same frames
+        with viewer.headless_viewer() as (client, _):
+            client.open(str((old / "recording.rrd").resolve()))
+            state = viewer.wait_for(client, lambda s: viewer.shown_time(s) is not None and len(s.views) >= 7)
+            origins = {v.origin for v in state.views}
+            assert {"/failures", "/world", "/log", "/errors/camera_translation_m"} <= origins, origins
+            assert len(state.recordings) == 1, state.recordings

@@ -15,11 +15,11 @@ from workbench.cli import print_summary
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.datasets.tum import read_tum
 from workbench.frontends import FileOptions
+from workbench.layout import CAMERA_METRICS
 from workbench.metrics import running_average
 from workbench.options import SpecError
 from workbench.pipeline import run
 from workbench.spec import OutputSpec, RunSpec
-from workbench.summary import CAMERA_METRICS
 
 FRAMES = 40
 

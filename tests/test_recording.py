@@ -310,6 +310,10 @@ def test_notebook_runs_on_a_fresh_run(run_folder):
     assert "observations switched" in text and "frames to open" in text and "frames:" in text
     assert f"python -m workbench.failures {run_folder.folder} --open" in text  # each failure says how to open it
     assert (run_folder.folder / "plots" / "notebook_branches.png").stat().st_size > 5000
+    # the by-class section made the report the run had not yet, and shows its table
+    by_class = pl.read_parquet(run_folder.folder / "ambiguity.parquet")
+    assert by_class.height == 5 and all(o in text for o in by_class["object"]) and "modes_mean" in text
+    assert (run_folder.folder / "plots" / "ambiguity.png").stat().st_size > 10_000
 
 
 def test_recorded_arrow_types_are_the_sdk_types(run_folder):

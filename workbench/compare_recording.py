@@ -26,7 +26,7 @@ import numpy as np
 from workbench import entities as E
 from workbench.errors import InputError, OutputError, RunFolderError
 from workbench.layout import WRITTEN_BY, RunFolder, one_line, read_table
-from workbench.recording import ERROR_SERIES
+from workbench.recording import ERROR_SERIES, recording_eye
 from workbench.records import POSE_COLUMNS
 
 APP_ID = "workbench-compare"  # not the runs' "workbench": the viewer keeps one default blueprint per application
@@ -80,7 +80,7 @@ def write_comparison_recording(
     if open_frame is None:
         open_frame = differ_most_frame(sources)
     readers = {s.label: _reader(s.recording) for s in sources if s.recording is not None}  # opened once: ~8 ms each
-    eyes = {label: _source_eye(reader) for label, reader in readers.items()}
+    eyes = {label: recording_eye(reader) for label, reader in readers.items()}
     blueprint = comparison_blueprint(labels, {s.label: s.backends for s in sources}, open_frame, colors, eyes)
     path = _output_path(Path(out))
     tmp = path.with_name(f".{path.stem}.writing.rrd")
@@ -190,30 +190,6 @@ def _copy_recording(rec, src: RunSource, reader) -> None:
 
     with _reading(src.recording):
         rec.send_chunks(reader.stream().drop(content=PROPERTIES).map(moved))
-
-
-def _source_eye(reader):
-    """The 3D eye of the run's own blueprint (workbench.recording.blueprint aims it at the objects), or None."""
-    import rerun.blueprint as rrb
-
-    try:
-        stores = reader.blueprints()
-        if not stores:
-            return None
-        found = {}
-        for chunk in reader.store(store=stores[-1]).stream().filter(content="/view/**").to_chunks():
-            batch = chunk.to_record_batch()
-            for name in ("position", "look_target", "eye_up"):
-                col = f"EyeControls3D:{name}"
-                if col in batch.schema.names and batch.num_rows:
-                    found[name] = batch.column(col).to_pylist()[-1][0]
-        if "position" not in found or "look_target" not in found:
-            return None
-        return rrb.EyeControls3D(
-            kind=rrb.Eye3DKind.Orbital, position=found["position"], look_target=found["look_target"], eye_up=found.get("eye_up", [0.0, 0.0, 1.0])
-        )
-    except (OSError, ValueError, RuntimeError, KeyError, IndexError, TypeError):
-        return None  # only the view's starting eye: the viewer frames the scene itself
 
 
 def differ_most_frame(sources: Sequence[RunSource], key: str = OPEN_BY) -> int | None:

@@ -16,6 +16,8 @@ Entity tree:
   active/<backend>/<obj>                       active component (branch index) of each new observation, as points
   errors/{camera_translation_m,camera_rotation_deg,landmark_m}/<backend>   per-frame errors against ground truth
   log                                          text log: skipped frames, warnings, component switches
+  log/failures/<kind>/<obj>                    one entry per failure (workbench.failures), at its frame: kind, object, branches
+  failures/<kind>                              per-frame count of the focus back end's failures of each kind
 
 The comparison recording (compare.rrd, workbench.compare_recording) holds each run's tree under its own root:
   run/<label>/<any path above>                 that run's entities, on the shared `frame` timeline
@@ -89,6 +91,19 @@ def final_landmark(backend: str, obj: str) -> str:
 
 def active(backend: str, obj: str | None = None) -> str:
     return f"active/{backend}" if obj is None else f"active/{backend}/{obj}"
+
+
+FAILURES = "failures"
+FAILURE_LOG = f"{LOG}/failures"
+
+
+def failure_log(kind: str, obj: str) -> str:
+    return f"{FAILURE_LOG}/{kind}/{obj}"
+
+
+def failures(kind: str) -> str:
+    """kind: a failure kind or switch class (workbench.failures)."""
+    return f"{FAILURES}/{kind}"
 
 
 def errors(key: str, backend: str | None = None) -> str:

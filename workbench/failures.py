@@ -36,11 +36,23 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import polars as pl
 
 from workbench import runlock
 from workbench.errors import InputError, RunFolderError, WorkbenchError
-from workbench.layout import WRITTEN_BY, RunFolder, finished_run, object_scale, one_line, read_summary, table_columns
+from workbench.layout import (
+    CAMERA_METRICS,
+    LANDMARK_METRICS,
+    WRITTEN_BY,
+    RunFolder,
+    finished_run,
+    object_scale,
+    one_line,
+    read_summary,
+    read_table,
+    table_columns,
+)
 from workbench.tables import backend_view, null_choices
 
 ADDS_OK_YCB_M = 0.02  # "a hypothesis within 2 cm ADD-S" at YCB-Video size; scaled with the run's objects
@@ -60,7 +72,7 @@ class Failures:
     observations: int
     switched: pl.DataFrame  # frame, object, online, final, online_add_s_m, final_add_s_m, kind (SWITCH_KINDS; null without truth)
     missed: pl.DataFrame  # frame, object, best_adds_m, best_add_s_m
-    far: pl.DataFrame  # frame, object, hypothesis, chosen_add_s_m, best_add_s_m, excess_m
+    far: pl.DataFrame  # frame, object, hypothesis, chosen_add_s_m, best, best_add_s_m, excess_m
     null: pl.DataFrame  # frame, object, active_online, active_final
     off_map: pl.DataFrame  # frame, object, hypothesis, mahalanobis
     absent: dict[str, str]  # kind -> why it could not be listed (no ground truth)
@@ -99,6 +111,11 @@ class Failures:
 
 def find_failures(folder: Path, backend: str = "max-mixture", adds_ok_m: float | None = None) -> Failures:
     runlock.refuse_if_running(folder, "failures")  # the tables are written at the run's end
+    return read_failures(folder, backend, adds_ok_m)
+
+
+def read_failures(folder: Path, backend: str = "max-mixture", adds_ok_m: float | None = None) -> Failures:
+    """`find_failures` without the run-lock check: for the run itself, once its tables are written."""
     run = finished_run(folder, "failures", ("hypotheses", "choices", "summary"))
     summary = read_summary(run)
     ran = summary.get("backends") or {}
@@ -128,11 +145,15 @@ def _failures(folder: Path, backend: str, adds_ok_m: float) -> Failures:
     )
     switched = act.filter(pl.col("online").is_not_null() & pl.col("final").is_not_null() & (pl.col("online") != pl.col("final")))
     switched = classify_switches(switched, view, adds_ok_m)
-    best = view.group_by("frame", "object").agg(pl.col("adds_m").min().alias("best_adds_m"), pl.col("add_s_m").min().alias("best_add_s_m"))
-    missed = best.filter(pl.col("best_adds_m") > adds_ok_m).sort("frame", "object")
+    best = view.group_by("frame", "object").agg(
+        pl.col("adds_m").min().alias("best_adds_m"),
+        pl.col("add_s_m").min().alias("best_add_s_m"),
+        pl.col("hypothesis").sort_by("add_s_m").first().alias("best"),
+    )
+    missed = best.filter(pl.col("best_adds_m") > adds_ok_m).drop("best").sort("frame", "object")
     chosen = view.filter(pl.col("active_final")).select("frame", "object", "hypothesis", pl.col("add_s_m").alias("chosen_add_s_m"))
     far = (
-        chosen.join(best.select("frame", "object", "best_add_s_m"), on=["frame", "object"])
+        chosen.join(best.select("frame", "object", "best", "best_add_s_m"), on=["frame", "object"])
         .with_columns((pl.col("chosen_add_s_m") - pl.col("best_add_s_m")).alias("excess_m"))
         .filter(pl.col("excess_m") > adds_ok_m)
         .sort("excess_m", descending=True)
@@ -171,6 +192,91 @@ def classify_switches(switched: pl.DataFrame, view: pl.DataFrame, adds_ok_m: flo
         .otherwise(pl.lit("wandering"))
     )
     return out.with_columns(kind.alias("kind")).sort("frame", "object")
+
+
+def failure_marks(f: Failures, frames: list[int] | None = None):
+    """The failures as marks for the recording (workbench.recording.marks): a count per frame of
+    each kind there is (the switch classes, or every branch change without truth; missed, far,
+    null, off_map) over `frames` (default: the observations' frames), and a text-log entry per
+    failure: WARN for what needs a look (SHOWN), INFO for the other switches, DEBUG for equivalent."""
+    from workbench.recording.messages import FailureMarks
+
+    truth = not set(SWITCH_KINDS) & set(f.absent)
+    kinds = [k for k in ((*SWITCH_KINDS,) if truth else ("switched",)) + ("missed", "far", "null", "off_map") if k not in f.absent]
+    table = f.table()
+    frames = sorted(set(frames or []) | set(table["frame"].to_list() if table.height else []) | set(f.frames()))
+    at = {fr: i for i, fr in enumerate(frames)}
+    counts = np.zeros((len(frames), len(kinds)), dtype=np.int64)
+    entries = []
+    for r in table.iter_rows(named=True) if table.height else ():
+        if r["kind"] not in kinds:
+            continue
+        counts[at[r["frame"]], kinds.index(r["kind"])] += 1
+        level = "WARN" if r["kind"] in SHOWN else ("DEBUG" if r["kind"] == "equivalent" else "INFO")
+        entries.append((int(r["frame"]), r["kind"], r["object"], level, mark_text(r, f)))
+    if f.absent:
+        entries.append(
+            (
+                frames[0] if frames else 0,
+                "absent",
+                "all",
+                "INFO",
+                f"failure kinds absent: {', '.join(dict.fromkeys(f.absent))} ({next(iter(f.absent.values()))})",
+            )
+        )
+    return FailureMarks(f.backend, tuple(kinds), np.asarray(frames, dtype=np.int64), counts, tuple(entries))
+
+
+def mark_text(r: dict, f: Failures) -> str:
+    """One failure row as a log line: its kind, object and branches, and the values that put it there."""
+    kind, obj = r["kind"], r["object"]
+    m = lambda v: "?" if v is None else f"{v:.3f} m"  # noqa: E731
+    if kind in (*SWITCH_KINDS, "switched"):
+        values = f" (ADD(-S) {m(r.get('online_add_s_m'))} -> {m(r.get('final_add_s_m'))})" if r.get("online_add_s_m") is not None else ""
+        return f"{kind}: {obj} branch {r['online']} online -> {r['final']} final{values}"
+    if kind == "missed":
+        return f"missed: {obj}: no hypothesis within {f.adds_ok_m:g} m (best ADD-S {m(r['best_adds_m'])})"
+    if kind == "far":
+        return f"far: {obj}: {f.backend} kept branch {r['hypothesis']} ({m(r['chosen_add_s_m'])}), the best was {r['best']} ({m(r['best_add_s_m'])})"
+    if kind == "null":
+        return f"null: {obj}: the null component won (online {r['active_online']}, final {r['active_final']})"
+    return f"off_map: {obj}: kept branch {r['hypothesis']} is {r['mahalanobis']:.1f} (Mahalanobis) from {f.backend}'s final estimate"
+
+
+def mark_run(folder: Path, f: Failures) -> Path:
+    """`failures RUN --mark`: the run's recording rewritten with `f`'s marks and a layout that
+    shows them (the run's own back ends, 3D eye and absent plots). Returns the recording's path."""
+    from workbench.recording import blueprint, mark_recording, recording_eye
+
+    runlock.refuse_if_running(folder, "failures --mark")
+    run = RunFolder(folder)
+    if not run.recording.is_file():
+        raise RunFolderError(f"{run.recording}: no recording in this run folder (was it run with --no-record, or --save elsewhere?): nothing to mark")
+    from rerun.chunk import RrdReader
+
+    try:
+        reader = RrdReader(run.recording)
+        eye = recording_eye(reader)
+    except (OSError, ValueError, RuntimeError) as exc:
+        raise RunFolderError(f"{run.recording}: not a readable Rerun recording ({one_line(exc)}); run {WRITTEN_BY} again to write it") from None
+    summary = read_summary(run)
+    ran = list(summary.get("backends") or [])
+    gone = (summary.get("ground_truth") or {}).get("absent") or {}
+    absent = {}
+    if any(k in gone for k in CAMERA_METRICS):
+        why = next(gone[k] for k in CAMERA_METRICS if k in gone)
+        absent |= {"camera_translation_m": why, "camera_rotation_deg": why}
+    if any(k in gone for k in LANDMARK_METRICS):
+        absent["landmark_m"] = next(gone[k] for k in LANDMARK_METRICS if k in gone)
+    frames = read_table(run.frames, ("frame",))["frame"].unique().sort().to_list() if run.frames.is_file() else None
+    bp = blueprint(tuple(ran), f.backend, None, absent, failures=True, eye=eye)
+    try:
+        mark_recording(run.recording, failure_marks(f, frames), bp)
+    except OSError as exc:
+        from workbench.errors import OutputError
+
+        raise OutputError(f"cannot rewrite {run.recording} ({exc.strerror or exc}); it is left as it was") from None
+    return run.recording
 
 
 def open_command(folder: Path, frame: int) -> str:
@@ -276,6 +382,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--adds-ok", type=float, help="ADD(-S) within which a hypothesis counts as close, metres (default 0.02 x the run's object scale)")
     p.add_argument("--limit", type=int, default=20, help="rows shown per list (default 20)")
     p.add_argument("--all", action="store_true", help="list every kind of switch too (equivalent, recovered, wandering), not only what needs a look")
+    p.add_argument(
+        "--by-class",
+        action="store_true",
+        help="the ambiguity report per class (workbench.ambiguity): modes, best changes, calibration, kept excess, failure counts; "
+        "writes ambiguity.parquet and plots/ambiguity.png",
+    )
+    p.add_argument(
+        "--mark", action="store_true", help="rewrite the run's recording with the failure marks (for a run recorded before runs marked their own)"
+    )
     p.add_argument("--open", type=int, metavar="FRAME", help="open the recording at FRAME in a Rerun viewer instead of listing")
     p.add_argument("--url", help="with --open: the gRPC address of a running viewer (default: spawn one)")
     a = p.parse_args(argv)
@@ -285,9 +400,19 @@ def main(argv: list[str] | None = None) -> int:
             print(f"viewer at frame {a.open} of {RunFolder(a.run).recording}")
             return 0
         f = find_failures(a.run, a.backend, a.adds_ok)
-        print(report(f, a.run, a.limit, a.all))
+        if a.by_class:
+            from workbench import ambiguity
+
+            r = ambiguity.class_report(a.run, f)
+            print(ambiguity.report_text(r))
+            table, png = ambiguity.write_report(r, a.run)
+            print(f"wrote {table}" + (f" and {png}" if png else " (no figure: the run has no ground truth)"))
+        else:
+            print(report(f, a.run, a.limit, a.all))
         write_failures(f, RunFolder(a.run).failures)
         print(f"wrote {RunFolder(a.run).failures} (every row of every kind, its class in `kind`)")
+        if a.mark:
+            print(f"marked {mark_run(a.run, f)}: failures/<kind> per frame and log/failures entries; open it with rerun")
     except WorkbenchError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -11,9 +11,11 @@ OUT/NAME/
   annotations.parquet      every (frame, object) with ground truth and a detection
   bop_results.csv          every hypothesis in the BOP results format (scores = weights)
   evaluation.json          written by python -m workbench.evaluate
+  objects.parquet          the models' diameters, metrics and points (what the by-class report needs)
   failures.parquet         written by python -m workbench.failures: every failure row, its kind
+  ambiguity.parquet        written by python -m workbench.failures --by-class: one row per class
   trajectories/<name>.tum  ground truth and each back end's final trajectory
-  plots/*.png
+  plots/*.png              the run's figures (plots/ambiguity.png: written by failures --by-class)
   parts/                   per-frame table parts while the run goes on (superseded by the tables)
   parts/archive-<backend>/ a fixed-lag back end's retired observations until the final tables
 
@@ -60,6 +62,8 @@ class RunFolder:
     bop_results = property(lambda self: self.root / "bop_results.csv")
     evaluation = property(lambda self: self.root / "evaluation.json")
     failures = property(lambda self: self.root / "failures.parquet")
+    objects = property(lambda self: self.root / "objects.parquet")
+    ambiguity = property(lambda self: self.root / "ambiguity.parquet")
     trajectories = property(lambda self: self.root / "trajectories")
     plots = property(lambda self: self.root / "plots")
     parts = property(lambda self: self.root / "parts")
@@ -85,6 +89,8 @@ SUMMARY_LABELS = {
     "seconds_per_frame": "s/frame",
 }
 SUMMARY_KEYS = tuple(SUMMARY_LABELS)
+CAMERA_METRICS = tuple(k for k in SUMMARY_KEYS if k.startswith(("ape_", "rpe_")))  # need the ground-truth camera
+LANDMARK_METRICS = tuple(k for k in SUMMARY_KEYS if k.startswith("landmark_"))  # need the ground-truth objects in the world
 
 
 def finished_run(folder: Path, tool: str, tables: Iterable[str]) -> RunFolder:

@@ -174,6 +174,7 @@ def _recorder(
         trajectory_every=out.trajectory_every,
         absent=absent_series(dataset),
         absolute_time=dataset.absolute_stamps,
+        failures=out.tables,  # the failures are judged from the tables at the end
     )
     recorder = recording.Recorder(
         path, layout, out.connect_url, out.serve_bind if out.serve else None, in_process=out.record_in_process, hold=lock.inherit()
@@ -386,6 +387,8 @@ def _finish(state: RunState) -> RunResult:
     incomplete = None
     if rec is not None:
         rec.log_final({n: s.cameras()[:, :3, 3] for n, s in state.backends.items()}, {n: s.landmarks() for n, s in state.backends.items()})
+        if state.spec.output.tables and rec.layout.focus in state.backends:
+            _mark_failures(state, rec)
         incomplete = rec.close()
         if incomplete:  # the tables and summary are complete; the recording is not, and the summary says so
             summary["recording_incomplete"] = incomplete
@@ -395,6 +398,19 @@ def _finish(state: RunState) -> RunResult:
     return RunResult(
         state.folder, summary, state.backends, state.frames_done, state.skipped, state.interrupted, state.stopped, incomplete, state.recording_path
     )
+
+
+def _mark_failures(state: RunState, rec: recording.Recorder) -> None:
+    """The focus back end's failures (workbench.failures, from the tables just written) on the recording's `frame` timeline."""
+    from workbench import failures
+
+    try:
+        f = failures.read_failures(state.folder, rec.layout.focus)
+        rec.log_failures(failures.failure_marks(f, state.frames_done))
+    except Exception as exc:  # the marks must not cost the run its recording
+        log.error(
+            "the failure marks of %s could not be made (%s: %s); failures %s --mark adds them", state.folder, type(exc).__name__, exc, state.folder
+        )
 
 
 def _write_outputs(state: RunState, summary: dict) -> None:

@@ -71,6 +71,30 @@ def top_view(
     _save(fig, path)
 
 
+def ambiguity(path: Path, series, threshold: float, backend: str) -> None:
+    """The by-class report's figure: one row per class over the frames, the ADD(-S) of the best,
+    the kept (`backend`'s final branch) and the top-weight hypothesis (series: workbench.ambiguity)."""
+    classes = series["object"].unique(maintain_order=True).to_list()
+    fig, axes = plt.subplots(len(classes), 1, figsize=(9, 1.6 + 1.3 * len(classes)), sharex=True, squeeze=False)
+    lines = (
+        ("best_add_s_m", "best of N", (0.1, 0.6, 0.2)),
+        ("kept_add_s_m", f"kept ({backend})", color(backend)),
+        ("top_add_s_m", "top weight", (0.55, 0.55, 0.55)),
+    )
+    for ax, name in zip(axes[:, 0], classes):
+        part = series.filter(series["object"] == name)
+        for col, label, c in lines:
+            ax.plot(part["frame"], part[col], ".-" if part.height < 60 else "-", label=label, color=c, lw=1.0, ms=3)
+        ax.axhline(threshold, ls="--", lw=0.8, color="k")
+        ax.set_yscale("log")
+        ax.set_ylabel(name, rotation=0, ha="right", va="center", fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7, ncol=3, loc="upper right")
+    axes[0, 0].set_title(f"ADD(-S) (m, log) per class; dashed: close ({threshold:g} m)", fontsize=9)
+    axes[-1, 0].set_xlabel("frame")
+    _save(fig, path)
+
+
 def _save(fig, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)

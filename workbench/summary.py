@@ -8,7 +8,7 @@ import logging
 import numpy as np
 
 from workbench.frontends.mhpe.options import MhpeOptions
-from workbench.layout import SUMMARY_KEYS
+from workbench.layout import CAMERA_METRICS, LANDMARK_METRICS, SUMMARY_KEYS
 from workbench.metrics import landmark_summary, trajectory_metrics
 from workbench.runstate import RunState
 from workbench.spec import frontend_options, options_record
@@ -16,8 +16,6 @@ from workbench.spec import frontend_options, options_record
 log = logging.getLogger("workbench")
 
 
-CAMERA_METRICS = ("ape_translation_rmse_m", "ape_rotation_mean_deg", "rpe_translation_rmse_m")
-LANDMARK_METRICS = ("landmark_translation_mean_m", "landmark_chordal_mean", "landmark_chordal_sym_mean")
 HYPOTHESIS_ERRORS = "hypothesis errors"  # summary.json ground_truth.absent key of the tables' truth columns
 
 

@@ -15,6 +15,9 @@ choices.parquet: what each back end made of each observation: one row per back e
   estimate), mahalanobis (to the final estimate). A back end that picks no component (averaging)
   has null active_* columns; one without object factors (odometry) has no rows. `backend_view`
   joins it to the hypotheses.
+objects.parquet: one row per object model: object, diameter_m, adds (scored with ADD-S), points (up
+  to OBJECT_POINTS model points, x y z flattened, object frame): what the by-class report
+  (workbench.ambiguity) needs of the models, so a run's modes are counted from its folder.
 frames.parquet: one row per frame and back end: its camera errors camera_rotation_deg and
   camera_translation_m, its mean landmark error landmark_m (null without ground truth), the
   observations it used and the time it took.
@@ -78,6 +81,9 @@ FRAME_SCHEMA = {
     "observations": pl.Int64,
     "seconds": pl.Float64,
 }
+OBJECT_SCHEMA = {"object": pl.String, "diameter_m": pl.Float64, "adds": pl.Boolean, "points": pl.List(pl.Float64)}
+OBJECT_COLUMNS = tuple(OBJECT_SCHEMA)
+OBJECT_POINTS = 500
 GT_POSE_COLUMNS = tuple(f"gt_{c}" for c in POSE_COLUMNS)
 CAMERA_COLUMNS = ("fx", "fy", "cx", "cy", "width", "height")
 ANNOTATION_SCHEMA = {
@@ -311,9 +317,19 @@ def _merge(parts: list[Path], dest: Path, batch: int = 500) -> None:
             f.unlink(missing_ok=True)
 
 
+def object_table(models: dict[str, ObjectModel]) -> pl.DataFrame:
+    """objects.parquet: each model's diameter, metric and a subsample of its points."""
+    rows = []
+    for name, m in sorted(models.items()):
+        pts = np.asarray(m.points, dtype=np.float64)[:: max(1, len(m.points) // OBJECT_POINTS)]
+        rows.append({"object": name, "diameter_m": float(m.diameter), "adds": bool(m.symmetry.adds), "points": pts.ravel().tolist()})
+    return pl.DataFrame(rows, schema=OBJECT_SCHEMA)
+
+
 def write_tables(folder: Path, tables: RunTables, backends: dict[str, Backend]) -> None:
     run = RunFolder(folder)
     tables.annotations.frame().write_parquet(run.annotations)
+    object_table(tables.models).write_parquet(run.objects)
     parts = sorted(run.parts.glob("hypotheses-*.parquet"))  # frame order; each part sorted by object, hypothesis
     if parts:  # streamed: a long run's table never sits in memory whole
         _merge(parts, run.hypotheses)

@@ -1,5 +1,5 @@
 """The Rerun recording (.rrd): its blueprint (`blueprint`), the messages the run sends (`messages`),
-the run's side (`recorder`) and the writer process that logs them (`writer`).
+the run's side (`recorder`), the writer process that logs them (`writer`) and the failure marks (`marks`).
 
 The run hands each frame's `FrameResult` to `Recorder.log_frame`, which turns it into plain arrays
 and sends them to a writer process; all Rerun work (archetypes, encoding, JPEG/PNG) happens
@@ -13,9 +13,11 @@ Entity paths and the entity tree: `workbench.entities`.
 
 from __future__ import annotations
 
-from workbench.recording.blueprint import ACTIVE, APP_ID, BEFORE_ICP, ERROR_SERIES, INACTIVE, ErrorSeries, blueprint
+from workbench.recording.blueprint import ACTIVE, APP_ID, BEFORE_ICP, ERROR_SERIES, INACTIVE, ErrorSeries, blueprint, recording_eye
+from workbench.recording.marks import FAILURE_COLORS, log_failure_marks, mark_recording
 from workbench.recording.messages import (
     CloseMessage,
+    FailureMarks,
     FinalMessage,
     FrameMessage,
     ModelLayout,
@@ -32,9 +34,11 @@ __all__ = [
     "APP_ID",
     "BEFORE_ICP",
     "ERROR_SERIES",
+    "FAILURE_COLORS",
     "INACTIVE",
     "CloseMessage",
     "ErrorSeries",
+    "FailureMarks",
     "FinalMessage",
     "FrameMessage",
     "ModelLayout",
@@ -47,5 +51,8 @@ __all__ = [
     "blueprint",
     "check_serve_address",
     "layout_models",
+    "log_failure_marks",
+    "mark_recording",
     "optimize_recording",
+    "recording_eye",
 ]

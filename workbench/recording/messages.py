@@ -37,6 +37,7 @@ class RecordingLayout:
     columns_seconds: float | None = None  # ... or this long (set for a live viewer, so that it lags at most about this much)
     absent: dict[str, str] = field(default_factory=dict)  # error series without ground truth -> why (shown in place of its plot)
     absolute_time: bool = False  # the frames' times are wall-clock stamps: also on a `timestamp` timeline (shown as dates)
+    failures: bool = False  # the run will mark its failures (FailureMarks at the end): the layout shows their series
 
 
 def layout_models(models: dict[str, ObjectModel], points_3d: int = 100, points_2d: int = 40) -> dict[str, ModelLayout]:
@@ -95,8 +96,19 @@ class FinalMessage:
 
 
 @dataclass(frozen=True)
+class FailureMarks:
+    """The failures of the focus back end, for the `frame` timeline (workbench.failures.failure_marks)."""
+
+    backend: str
+    kinds: tuple[str, ...]  # one series each
+    frames: np.ndarray  # (F,) every frame with an observation
+    counts: np.ndarray  # (F, len(kinds)) failures of each kind at each frame
+    entries: tuple[tuple[int, str, str, str, str], ...]  # (frame, kind, object, level, text): one text-log entry per failure
+
+
+@dataclass(frozen=True)
 class CloseMessage:
     pass
 
 
-Message = TextMessage | FrameMessage | FinalMessage | CloseMessage
+Message = TextMessage | FrameMessage | FinalMessage | FailureMarks | CloseMessage

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from workbench.recording.messages import CloseMessage, FinalMessage, FrameMessage, Message, RecordingLayout, StepMessage, TextMessage
+from workbench.recording.messages import CloseMessage, FailureMarks, FinalMessage, FrameMessage, Message, RecordingLayout, StepMessage, TextMessage
 from workbench.recording.writer import _open_stream, _Writer, _writer_main, check_serve_address
 from workbench.records import FrameResult
 
@@ -98,6 +98,10 @@ class Recorder:
     def log_final(self, trajectories: dict[str, np.ndarray], landmarks: dict[str, dict[str, np.ndarray]]) -> None:
         """Each back end's final smoothed trajectory (positions) and landmarks."""
         self._send(FinalMessage(trajectories, landmarks))
+
+    def log_failures(self, marks: FailureMarks) -> None:
+        """The run's failures on the `frame` timeline (workbench.recording.marks)."""
+        self._send(marks)
 
     def close(self, timeout: float = 600) -> str | None:
         """Finish the recording; returns why it is incomplete (its writer process died or hung), or None."""

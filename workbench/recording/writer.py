@@ -10,7 +10,8 @@ import numpy as np
 
 from workbench import entities as E
 from workbench.recording.blueprint import ACTIVE, APP_ID, BEFORE_ICP, ERROR_SERIES, INACTIVE, blueprint
-from workbench.recording.messages import CloseMessage, FinalMessage, FrameMessage, Message, RecordingLayout, StepMessage, TextMessage
+from workbench.recording.marks import log_failure_marks
+from workbench.recording.messages import CloseMessage, FailureMarks, FinalMessage, FrameMessage, Message, RecordingLayout, StepMessage, TextMessage
 from workbench.records import IN_FRONT_M, CameraIntrinsics, Detection, PoseHypotheses
 
 log = logging.getLogger("workbench.recording")
@@ -125,7 +126,7 @@ class _Writer:
         self._last_send = time.monotonic()
         self.frame = 0
         self.time: float | None = None
-        rec.send_blueprint(blueprint(layout.backends, layout.focus, layout.objects, layout.absent))
+        rec.send_blueprint(blueprint(layout.backends, layout.focus, layout.objects, layout.absent, layout.failures))
         _emit(rec, E.WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         for name in layout.models:  # the ground truth's colour, as its trajectory: estimates wear their back end's
             self._static_points(E.points(E.gt_object(name)), name, self._c(E.GROUND_TRUTH), self._model_radius(name))
@@ -157,6 +158,12 @@ class _Writer:
             _emit(self.rec, E.LOG, self.rr.TextLog(msg.text, level=msg.level))
         elif isinstance(msg, FinalMessage):
             self._final(msg.trajectories, msg.landmarks)
+        elif isinstance(msg, FailureMarks):
+            self.cols.send(self.rec)  # the frames' columns first: the marks come after the last frame
+            try:
+                log_failure_marks(self.rec, msg)
+            except Exception as exc:  # the marks must not cost the recording its close
+                log.error("the failure marks could not be logged (%s: %s); python -m workbench.failures RUN --mark adds them", type(exc).__name__, exc)
 
     def close(self) -> None:
         self.cols.send(self.rec)
