@@ -4,12 +4,12 @@ ambiguity.parquet and plots/ambiguity.png; notebooks/ambiguity_failures.ipynb lo
 
 Per class (the tables' `object`), over its observations (frame x object with hypotheses):
   observations     how many
-  modes_mean       distinct modes of an observation's N hypotheses, on average: hypotheses clustered
-  modes_max        (complete linkage) so that any two in a mode are within the close threshold of
-  multimodal       each other by the class's own metric (ADD-S for the classes scored with it, ADD
-                   otherwise: a symmetric object's look-alike poses are one mode); multimodal: the
-                   share of observations with two or more modes. Needs objects.parquet (the run's
-                   model points, written by every run since it existed).
+  modes_mean       distinct modes of an observation's N hypotheses, on average: the fewest groups
+  modes_max        they split into with any two in a group within the close threshold of each other
+  multimodal       by the class's own metric (ADD-S for the classes scored with it, ADD otherwise: a
+                   symmetric object's look-alike poses are one mode); multimodal: the share of
+                   observations with two or more modes. Needs objects.parquet (the run's model
+                   points, written by every run since it existed).
   best_changes     the share of consecutive observations (of the same object) where the best
                    hypothesis changed to one more than the close threshold better than the one that
                    was best before: how often "which branch" really changes along the run
@@ -130,8 +130,6 @@ def _truth_stats(g: pl.DataFrame, adds_ok_m: float) -> dict:
 def observation_modes(folder: Path, view: pl.DataFrame, adds_ok_m: float) -> tuple[pl.DataFrame | None, str]:
     """(frame, object, modes) of every observation, or (None, why) where the run folder has no
     model points (objects.parquet, written by runs since the by-class report)."""
-    from scipy.cluster.hierarchy import fcluster, linkage
-
     run = RunFolder(folder)
     if not run.objects.is_file():
         return None, f"{run.objects} is missing (a run folder written before it was); run again to count the modes"
@@ -147,14 +145,48 @@ def observation_modes(folder: Path, view: pl.DataFrame, adds_ok_m: float) -> tup
         n = g.group_by("frame").len()
         for (count,), part in g.join(n, on="frame").group_by("len"):
             poses = _poses(part.sort("frame", "hypothesis")).reshape(-1, count, 4, 4)
-            d = pairwise_add(poses, points, bool(row["adds"][0]))
-            iu = np.triu_indices(count, 1)
-            if count == 1:
-                modes = np.ones(len(poses), dtype=np.int64)
-            else:
-                modes = np.array([fcluster(linkage(x[iu], "complete"), adds_ok_m, "distance").max() for x in d])
+            close = pairwise_add(poses, points, bool(row["adds"][0])) <= adds_ok_m
+            modes = fewest_groups(close)
             out.append(pl.DataFrame({"frame": part["frame"].unique(maintain_order=True), "object": obj, "modes": modes}))
     return (pl.concat(out) if out else pl.DataFrame(schema={"frame": pl.Int64, "object": pl.String, "modes": pl.Int64})), ""
+
+
+def fewest_groups(close: np.ndarray) -> np.ndarray:
+    """(S,) for (S, N, N) symmetric "close" matrices: the fewest groups each set's N items split
+    into with every two items of a group close (a minimum clique cover, found exactly: N is the
+    number of hypotheses, and each distinct pattern is solved once)."""
+    S, N = close.shape[:2]
+    iu = np.triu_indices(N, 1)
+    keys, inverse = np.unique(close[:, iu[0], iu[1]], axis=0, return_inverse=True)
+    counts = np.empty(len(keys), dtype=np.int64)
+    for k, key in enumerate(keys):
+        adj = np.eye(N, dtype=bool)
+        adj[iu], adj[iu[::-1]] = key, key
+        counts[k] = _clique_cover(adj)
+    return counts[inverse.ravel()]
+
+
+def _clique_cover(adj: np.ndarray) -> int:
+    best = len(adj)
+
+    def place(i: int, groups: list[list[int]]) -> None:
+        nonlocal best
+        if len(groups) >= best:
+            return
+        if i == len(adj):
+            best = len(groups)
+            return
+        for g in groups:
+            if all(adj[i, j] for j in g):
+                g.append(i)
+                place(i + 1, groups)
+                g.pop()
+        groups.append([i])
+        place(i + 1, groups)
+        groups.pop()
+
+    place(0, [])
+    return best
 
 
 def _poses(df: pl.DataFrame) -> np.ndarray:
@@ -167,18 +199,23 @@ def _poses(df: pl.DataFrame) -> np.ndarray:
 
 def pairwise_add(poses: np.ndarray, points: np.ndarray, symmetric: bool) -> np.ndarray:
     """(S, N, N) ADD (ADD-S where `symmetric`) between the N poses of each of S sets: entry (i, j)
-    scores pose i against pose j as the truth (metrics.hypothesis_errors' definitions)."""
+    scores pose i against pose j as the truth (metrics.hypothesis_errors' definitions), made
+    symmetric by the larger of the two directions (a distance to group by)."""
     S, N = poses.shape[:2]
-    moved = np.einsum("snij,pj->snpi", poses[..., :3, :3], points) + poses[..., None, :3, 3]  # (S, N, P, 3)
-    if not symmetric:
-        return np.linalg.norm(moved[:, :, None] - moved[:, None], axis=-1).mean(axis=-1)
-    tree = nearest_tree(points)
+    R, t = poses[..., :3, :3], poses[..., :3, 3]
+    moved = np.swapaxes(R @ points.T, -1, -2) + t[..., None, :]  # (S, N, P, 3)
     out = np.zeros((S, N, N))
-    for i in range(N):  # pose j's points (the "truth") in pose i's object frame: R_i^T (x_j - t_i)
-        local = np.einsum("sji,snpj->snpi", poses[:, i, :3, :3], moved - poses[:, i, None, None, :3, 3])
+    tree = nearest_tree(points) if symmetric else None
+    for i in range(N):
+        if tree is None:
+            for j in range(i + 1, N):
+                out[:, i, j] = out[:, j, i] = np.linalg.norm(moved[:, i] - moved[:, j], axis=-1).mean(axis=-1)
+            continue
+        # every pose's points (each the "truth") in pose i's object frame: R_i^T (x - t_i)
+        local = (moved - t[:, i, None, None, :]) @ R[:, i, None]  # (S, N, P, 3): row vectors times R_i = R_i^T x
         d, _ = tree.query(np.ascontiguousarray(local.reshape(-1, 3)), k=1)
         out[:, i, :] = d.reshape(S, N, -1).mean(axis=-1)
-    return np.maximum(out, out.transpose(0, 2, 1))  # a distance for the clustering: the larger of the two directions
+    return np.maximum(out, out.transpose(0, 2, 1))
 
 
 def write_report(r: AmbiguityReport, folder: Path) -> tuple[Path, Path | None]:
