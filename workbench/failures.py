@@ -25,6 +25,11 @@ with the command that opens the recording at that frame:
 opens (or reuses) a Rerun viewer, loads the run's recording and moves its time cursor to FRAME on
 the `frame` timeline, paused (rerun.experimental.ViewerClient, rerun-sdk 0.41). The web viewer's
 `#when=frame@N` URL fragment did not move the cursor for a served .rrd in 0.41, so no URL is offered.
+--by-class prints the ambiguity report per class instead (workbench.ambiguity: modes, best changes,
+the weights' calibration, the kept branch's excess, the failure counts) and writes ambiguity.parquet
+and plots/ambiguity.png. --mark rewrites the run's recording with the failure marks (failures/<kind>
+per frame, log/failures entries; workbench.recording.marks), for recordings made before a run marked
+its own at its end.
 A folder whose run is still going (its run.lock held, workbench.runlock) is refused, exit code 2:
 its tables and its recording are complete only when the run ends.
 """
