@@ -338,3 +338,20 @@ def test_mark_rewrites_an_older_recording_with_the_marks_and_a_layout_that_shows
             origins = {v.origin for v in state.views}
             assert {"/failures", "/world", "/log", "/errors/camera_translation_m"} <= origins, origins
             assert len(state.recordings) == 1, state.recordings
+
+
+def test_without_truth_the_report_keeps_the_modes_and_the_marks_the_branch_changes(tmp_path):
+    from workbench.ambiguity import TRUTH_COLUMNS, class_report
+    from workbench.failures import failure_marks
+
+    run = _ambiguity_run(tmp_path / "a")
+    hyp = pl.read_parquet(run / "hypotheses.parquet")
+    hyp.with_columns(pl.lit(None, pl.Float64).alias("adds_m"), pl.lit(None, pl.Float64).alias("add_s_m")).write_parquet(run / "hypotheses.parquet")
+    r = class_report(run, find_failures(run))
+    assert r.classes.sort("object")["modes_mean"].to_list() == [1.0, 2.0]  # the modes need no truth
+    assert all(r.classes[c].null_count() == 2 and c in r.absent for c in TRUTH_COLUMNS)
+    assert "far" in r.absent and "far" not in r.classes.columns and r.classes["off_map"].to_list() == [0, 0]
+    sw = _switch_run(tmp_path / "n", [(0.01, 0.3), (0.3, 0.01)], truth=False)
+    marks = failure_marks(find_failures(sw))
+    assert marks.kinds == ("switched", "null", "off_map") and marks.counts[:, 0].tolist() == [1, 1]
+    assert [e[1] for e in marks.entries] == ["switched", "switched", "absent"] and "missed" in marks.entries[-1][4]
