@@ -163,7 +163,9 @@ class _Writer:
             try:
                 log_failure_marks(self.rec, msg)
             except Exception as exc:  # the marks must not cost the recording its close
-                log.error("the failure marks could not be logged (%s: %s); python -m workbench.failures RUN --mark adds them", type(exc).__name__, exc)
+                log.error(
+                    "the failure marks could not be logged (%s: %s); python -m workbench.failures RUN --mark adds them", type(exc).__name__, exc
+                )
 
     def close(self) -> None:
         self.cols.send(self.rec)
