@@ -271,7 +271,7 @@ def test_each_backend_gets_its_own_parameters():
     )
     from workbench.cli import build_parser, spec_from_args
 
-    spec, _ = spec_from_args(build_parser().parse_args(["synthetic", "--backend", "hybrid", "--backend", "max-mixture"]))
+    spec = spec_from_args(build_parser().parse_args(["synthetic", "--backend", "hybrid", "--backend", "max-mixture"]))
     assert spec.isam2 == Isam2Params() and spec.backend_options == {"hybrid": HybridParams(), "max-mixture": MaxMixtureParams()}
     ds = SyntheticDataset(SyntheticConfig(frames=2, seed=0, render=False))
     p = BackendParams(NoiseParams(rotation_sigma=0.1), Isam2Params(switch_window=7), HybridParams(leaves=2, switch_window=4))

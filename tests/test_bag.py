@@ -138,12 +138,12 @@ def _run(dataset, frontend, **kw):
 
 
 def test_a_bag_runs_as_the_built_in_scene_runs(scene, bags):
-    from workbench.spec import DatasetSpec, RunSpec, choose_frontend
+    from workbench.spec import DatasetSpec, RunSpec, resolve
 
     ref, ref_frames = scene
     base = _run(ref, "simulated")
     bag = DatasetSpec(str(bags["mcap"]), format_options=BagOptions(models=bags["models"], groundtruth_frame="camera_gt", odometry_sigmas=SIGMAS))
-    assert choose_frontend(RunSpec(bag))[0].frontend == "bag-hypotheses"  # the bag's own hypotheses by default
+    assert resolve(RunSpec(bag)).frontend == "bag-hypotheses"  # the bag's own hypotheses by default
     for frontend in ("simulated", None):  # the simulator on the bag's ground truth; the bag's Detection3DArray (the simulator's, written)
         res = _run(bag, frontend)
         assert res.summary["frames"] == base.summary["frames"] == FRAMES

@@ -22,13 +22,13 @@ from workbench.options import SpecError, option
 from workbench.pipeline import run
 from workbench.records import CameraIntrinsics, ObjectModel, PoseHypotheses
 from workbench.screening import screen_hypotheses
-from workbench.spec import DatasetSpec, OutputSpec, RunSpec, choose_frontend, validate
+from workbench.spec import DatasetSpec, OutputSpec, RunSpec, resolve, validate
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
 def _spec(*argv: str) -> RunSpec:
-    return spec_from_args(build_parser().parse_args(["synthetic", *argv]))[0]
+    return spec_from_args(build_parser().parse_args(["synthetic", *argv]))
 
 
 def test_each_plugin_gets_its_own_options_from_one_command_line():
@@ -108,7 +108,7 @@ def test_options_of_plugins_that_do_not_run_are_refused(argv, message):
 )
 def test_validate_says_what_is_wrong_before_any_work(spec, message, tmp_path):
     with pytest.raises(WorkbenchError, match=message):  # SpecError; an unknown name: the registry's UnknownName
-        validate(spec)
+        validate(resolve(spec))
     out = RunSpec(
         spec.dataset, spec.frontend, spec.frontend_options, spec.backends, spec.backend_options, spec.isam2, output=OutputSpec(tmp_path, "r")
     )
@@ -118,18 +118,18 @@ def test_validate_says_what_is_wrong_before_any_work(spec, message, tmp_path):
 
 
 def test_the_default_front_end_is_mhpe_where_a_shipped_model_knows_the_objects():
-    assert _spec("-n", "4").frontend_options == MhpeOptions(n=4)  # the default front end gets its flags too
+    assert _spec("-n", "4").frontend_options == MhpeOptions(SHIPPED_WEIGHTS, n=4)  # the default front end gets its flags too
     with pytest.raises(SpecError, match="--inclusion-rate is for --frontend simulated, not --frontend mhpe"):
         _spec("--inclusion-rate", "0.5")
-    s, note = choose_frontend(RunSpec())
-    assert s.frontend == "mhpe" and s.frontend_options.weights == SHIPPED_WEIGHTS and note is None
-    s, note = choose_frontend(RunSpec(DatasetSpec(format_options=SyntheticOptions(models=SHARED / "ycbv" / "models"))))
-    assert s.frontend == "simulated" and "no shipped MHPE model knows the objects of the built-in scene with --models" in note
-    s, _ = choose_frontend(RunSpec(frontend="mhpe", frontend_options=MhpeOptions(equal_weights=True)))
+    s = resolve(RunSpec())
+    assert s.frontend == "mhpe" and s.frontend_options.weights == SHIPPED_WEIGHTS and s.note is None
+    s = resolve(RunSpec(DatasetSpec(format_options=SyntheticOptions(models=SHARED / "ycbv" / "models"))))
+    assert s.frontend == "simulated" and "no shipped MHPE model knows the objects of the built-in scene with --models" in s.note
+    s = resolve(RunSpec(frontend="mhpe", frontend_options=MhpeOptions(equal_weights=True)))
     assert s.frontend_options == MhpeOptions(SHIPPED_WEIGHTS, equal_weights=True)  # the shipped model, the user's other options kept
     if not (SHARED / "ycbv").is_dir():
         pytest.skip(f"{SHARED / 'ycbv'} is absent: the YCB-Video default is not checked")
-    s, _ = choose_frontend(RunSpec(DatasetSpec(str(SHARED / "ycbv"))))
+    s = resolve(RunSpec(DatasetSpec(str(SHARED / "ycbv"))))
     assert s.frontend == "mhpe" and s.frontend_options.weights == SHIPPED_YCBV_WEIGHTS
 
 
@@ -182,8 +182,8 @@ def test_each_dataset_format_gets_its_own_options(tmp_path):
     (root / "test" / "000001").mkdir(parents=True)
     (root / "models").mkdir()
     (root / "test" / "000001" / "scene_camera.json").write_text("{}")
-    s = spec_from_args(build_parser().parse_args([str(root), "--scene", "1", "--split", "test", "--odometry", "o.txt"]))[0]
-    assert s.dataset.format_name() == "bop" and s.dataset.format_options == BopOptions(odometry=Path("o.txt"), scene=1)
+    s = spec_from_args(build_parser().parse_args([str(root), "--scene", "1", "--split", "test", "--odometry", "o.txt"]))
+    assert s.dataset.format == "bop" and s.dataset.format_options == BopOptions(odometry=Path("o.txt"), scene=1)
     with pytest.raises(SpecError, match="--video is for --format ycbv, not this dataset, of format bop"):
         spec_from_args(build_parser().parse_args([str(root), "--video", "0001"]))
 
@@ -219,7 +219,7 @@ def test_icp_declares_its_flags_like_every_other_option_set():
     from workbench.refine import IcpParams
     from workbench.spec import validate
 
-    parse = lambda *a: spec_from_args(build_parser().parse_args(["synthetic", *a]))[0]  # noqa: E731
+    parse = lambda *a: spec_from_args(build_parser().parse_args(["synthetic", *a]))  # noqa: E731
     assert parse().icp is None and parse("--icp").icp == IcpParams()
     spec = parse("--icp", "--icp-iterations", "5", "--icp-max-distance", "0.05", "--icp-points", "500", "--icp-min-points", "20")
     assert spec.icp == IcpParams(max_distance_rel=0.05, max_iterations=5, max_points=500, min_points=20)
@@ -227,3 +227,32 @@ def test_icp_declares_its_flags_like_every_other_option_set():
         parse("--icp-iterations", "5")
     with pytest.raises(SpecError, match="--icp-max-distance 0"):
         validate(parse("--icp", "--icp-max-distance", "0"))
+
+
+@pytest.mark.parametrize("which", ["synthetic", "ycbv"])
+def test_a_run_recognises_its_dataset_once(which, monkeypatch, tmp_path):
+    """From the command line to the last output, the dataset's format is recognised once
+    (workbench.spec.resolve): every format's `detect` is counted."""
+    import dataclasses
+
+    from incli import call
+
+    from workbench import process
+    from workbench.datasets import DATASETS
+
+    if which == "ycbv" and not (SHARED / "ycbv").is_dir():
+        pytest.skip(f"{SHARED / 'ycbv'} is absent")
+    asked = []
+    for name, fmt in DATASETS.items():
+
+        def counted(source, _name=name, _detect=fmt.detect):
+            asked.append(_name)
+            return _detect(source)
+
+        monkeypatch.setitem(DATASETS._entries, name, dataclasses.replace(fmt, detect=counted))
+    source = "synthetic" if which == "synthetic" else str(SHARED / "ycbv")
+    where = [] if which == "synthetic" else ["--video", "0050"]
+    p = call(process.main, source, *where, "--frames", "3", "--frontend", "simulated", "--backend", "max-mixture", "--no-record", "--out", tmp_path)
+    assert p.returncode == 0, p.stderr
+    detections = asked.count(next(iter(asked)))  # detect is asked of each format in turn until one says yes: one round
+    assert asked[-1] == which and len(asked) == list(DATASETS.names()).index(which) + 1 and detections == 1, asked

@@ -372,8 +372,8 @@ def test_the_command_line_takes_the_formats_options(tmp_path):
 
     root = _seq(tmp_path)
     argv = [str(root), "--intrinsics", "517.3", "516.5", "318.6", "255.3", "--odometry", "o.txt", "--sync-tolerance", "0.01", "--models", "m"]
-    s = spec_from_args(build_parser().parse_args(argv))[0]
-    assert s.dataset.format_name() == "tum-rgbd"
+    s = spec_from_args(build_parser().parse_args(argv))
+    assert s.dataset.format == "tum-rgbd"
     assert s.dataset.format_options == TumRgbdOptions(
         models=Path("m"), intrinsics=(517.3, 516.5, 318.6, 255.3), odometry=Path("o.txt"), sync_tolerance=0.01
     )
@@ -382,4 +382,4 @@ def test_the_command_line_takes_the_formats_options(tmp_path):
     from workbench.spec import validate
 
     with pytest.raises(SpecError, match="--sync-tolerance 0.0: the stamp tolerance must be above 0"):
-        validate(spec_from_args(build_parser().parse_args([str(root), "--sync-tolerance", "0"]))[0])
+        validate(spec_from_args(build_parser().parse_args([str(root), "--sync-tolerance", "0"])))

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import typing
 from pathlib import Path
@@ -18,13 +19,7 @@ from workbench.layout import SUMMARY_LABELS
 from workbench.options import SpecError, declared
 from workbench.refine import IcpParams
 from workbench.registry import load_plugins
-from workbench.spec import (
-    DatasetSpec,
-    IcpOptions,
-    OutputSpec,
-    RunSpec,
-    default_frontend,
-)
+from workbench.spec import DatasetSpec, IcpOptions, OutputSpec, ResolvedSpec, RunSpec, resolve, resolve_dataset
 
 OWN = (DatasetSpec, DatasetOptions, OutputSpec, Isam2Params, NoiseParams, IcpOptions, IcpParams)  # the run's own options, not a plug-in's
 CHOOSER = {"dataset format": "--format", "front end": "--frontend", "back end": "--backend"}  # the flag that picks a plug-in of each kind
@@ -131,50 +126,50 @@ def given_flags(cls: type, args: argparse.Namespace) -> list[str]:
     return [flag.name for f, flag in declared(cls) if getattr(args, f.name, None) is not None]
 
 
-def spec_from_args(args: argparse.Namespace) -> tuple[RunSpec, str | None]:
-    """The run spec of a parsed command line, its front end named (the default one where the command
-    line names none, with the note saying why); flags of plug-ins that do not run are refused."""
+def spec_from_args(args: argparse.Namespace) -> ResolvedSpec:
+    """The resolved run spec of a parsed command line (workbench.spec.resolve: the dataset's format
+    recognised once, the default front end chosen where the command line names none, its `note`
+    saying why); flags of plug-ins that do not run are refused."""
     for dest, why in NOT_SUPPORTED.items():
         if getattr(args, dest, False):
             raise SpecError(why)
     dataset = options_from(DatasetSpec, args, source=args.dataset, options=options_from(DatasetOptions, args, seed=args.seed))
-    fmt = _format_of(dataset)
-    own = DATASETS.get(fmt).options if fmt is not None else None
-    dataset.format_options = options_from(own, args) if own is not None else None
-    frontend, note = args.frontend or _implied_frontend(args), None
-    if frontend is None:
-        frontend, note = default_frontend(dataset)
-    backends = tuple(args.backend) if args.backend else default_backends()
-    _refuse_unused(args, {"dataset format": (fmt,) if fmt is not None else None, "front end": (frontend,), "back end": backends})
-    fe_cls = FRONTENDS.get(frontend).options
-    output = options_from(OutputSpec, args, **_rerun_outputs(args))
-    spec = RunSpec(
-        dataset=dataset,
-        frontend=frontend,
-        frontend_options=options_from(fe_cls, args) if fe_cls is not None else None,
-        backends=tuple(args.backend) if args.backend else None,  # None: the defaults (the dataset may leave some out)
-        backend_options={n: options_from(BACKENDS.get(n).options, args) for n in backends if BACKENDS.get(n).options is not None},
-        isam2=options_from(Isam2Params, args),
-        noise=options_from(NoiseParams, args),
-        icp=_icp(args),
-        seed=args.seed,
-        output=output,
-    )
-    return spec, note
-
-
-def _format_of(dataset: DatasetSpec) -> str | None:
-    """The dataset's format; None where no format recognises it (opening it says why, after the
-    output folder's checks)."""
     try:
-        return dataset.format_name()
-    except WorkbenchError:
-        return None
+        dataset = resolve_dataset(dataset)
+        own = DATASETS.get(dataset.format).options
+        dataset.format_options = options_from(own, args) if own is not None else None
+    except WorkbenchError:  # no format recognises it: opening it says why, after the output folder's checks
+        pass
+    frontend = args.frontend or _implied_frontend(args)
+    fe_cls = FRONTENDS.get(frontend).options if frontend is not None else None
+    backends = tuple(args.backend) if args.backend else default_backends()
+    spec = resolve(
+        RunSpec(
+            dataset=dataset,
+            frontend=frontend,
+            frontend_options=options_from(fe_cls, args) if fe_cls is not None else None,
+            backends=tuple(args.backend) if args.backend else None,  # None: the defaults (the dataset may leave some out)
+            backend_options={n: options_from(BACKENDS.get(n).options, args) for n in backends if BACKENDS.get(n).options is not None},
+            isam2=options_from(Isam2Params, args),
+            noise=options_from(NoiseParams, args),
+            icp=_icp(args),
+            seed=args.seed,
+            output=options_from(OutputSpec, args, **_rerun_outputs(args)),
+        )
+    )
+    if frontend is None and isinstance(spec.frontend, str):  # the default front end gets its flags too
+        cls = FRONTENDS.get(spec.frontend).options
+        if cls is not None:
+            given = {f.name: getattr(args, f.name) for f, _ in declared(cls) if getattr(args, f.name, None) is not None}
+            spec = dataclasses.replace(spec, frontend_options=dataclasses.replace(spec.frontend_options, **given))
+    fmt = spec.dataset.format if spec.dataset_error is None else None
+    _refuse_unused(args, {"dataset format": (fmt,) if fmt is not None else None, "front end": (spec.frontend,), "back end": spec.backends})
+    return spec
 
 
 def _implied_frontend(args: argparse.Namespace) -> str | None:
     """--weights means MHPE, --hypotheses a table (a BOP CSV: the bop front end); else None: the
-    run's default (workbench.spec.default_frontend)."""
+    run's default (chosen by workbench.spec.resolve)."""
     if getattr(args, "weights", None) is not None:
         return "mhpe"
     if getattr(args, "hypotheses", None) is not None:

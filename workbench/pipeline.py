@@ -54,15 +54,7 @@ from workbench.records import (
 from workbench.refine import refine_frame
 from workbench.runstate import RunState
 from workbench.screening import screen_hypotheses
-from workbench.spec import (
-    DatasetSpec,
-    RunSpec,
-    backend_options,
-    backends_of,
-    choose_frontend,
-    frontend_options,
-    validate,
-)
+from workbench.spec import DatasetSpec, ResolvedSpec, RunSpec, resolve, validate
 from workbench.summary import camera_truth, run_summary
 from workbench.tables import RunTables, write_part, write_tables
 
@@ -107,7 +99,7 @@ class _Interrupt:
             signal.signal(signal.SIGINT, self._old)
 
 
-def make_frontend(dataset: Dataset, spec: RunSpec) -> Frontend:
+def make_frontend(dataset: Dataset, spec: ResolvedSpec) -> Frontend:
     """The spec's front end, built with its own options (or the spec's own front end object)."""
     if not isinstance(spec.frontend, str):
         return spec.frontend
@@ -117,28 +109,28 @@ def make_frontend(dataset: Dataset, spec: RunSpec) -> Frontend:
             f"--frontend {spec.frontend}: it builds hypotheses from the ground-truth object poses, and {dataset.name} has none: "
             "run a network (--weights CKPT, trained with python -m workbench.train MODELS) or give hypotheses (--hypotheses FILE)"
         )
-    return fe.make(dataset, frontend_options(spec), spec.seed)
+    return fe.make(dataset, spec.frontend_options, spec.seed)
 
 
-def runnable_backends(dataset: Dataset, spec: RunSpec) -> tuple[tuple[str, ...], dict[str, str]]:
+def runnable_backends(dataset: Dataset, spec: ResolvedSpec) -> tuple[tuple[str, ...], dict[str, str]]:
     """The spec's back ends that can run on the dataset: one that chooses by the ground truth (the
     oracle) is left out of the default ones, with a note, where the dataset has no object truth, and
     refused where it was asked for. (names, {left out: why})."""
-    names = backends_of(spec)
+    names = spec.backends
     blind = [] if dataset.has_object_truth else [n for n in names if BACKENDS.get(n).needs_truth]
-    if blind and spec.backends:
+    if blind and spec.backends_asked:
         raise SpecError(f"--backend {blind[0]}: it chooses hypotheses by the ground-truth object poses, and {dataset.name} has none; run the others")
     why = f"left out: it chooses by the ground-truth object poses, which {dataset.name} has none of"
     return tuple(n for n in names if n not in blind), {n: why for n in blind}
 
 
-def odometry_sigmas(dataset: Dataset, spec: RunSpec) -> np.ndarray:
+def odometry_sigmas(dataset: Dataset, spec: ResolvedSpec) -> np.ndarray:
     """The odometry's per-frame sigmas the back ends assume: --odometry-sigmas, else the dataset's own."""
     given = spec.noise.odometry_sigmas
     return (OdometryNoise(*given) if given is not None else dataset.odometry_noise).sigmas()
 
 
-def make_backends(dataset: Dataset, spec: RunSpec, folder: Path, names: tuple[str, ...]) -> dict[str, Backend]:
+def make_backends(dataset: Dataset, spec: ResolvedSpec, folder: Path, names: tuple[str, ...]) -> dict[str, Backend]:
     """Each of the back ends `names` with its own parameters; none where the dataset has no odometry."""
     if not dataset.has_odometry:
         if names:
@@ -151,12 +143,12 @@ def make_backends(dataset: Dataset, spec: RunSpec, folder: Path, names: tuple[st
     for name in names:
         archive = ObservationArchive(RunFolder(folder).archive(name), keep=spec.output.tables)  # fixed-lag: retired observations wait on disk
         params = BackendParams(noise=spec.noise, isam2=spec.isam2)
-        out[name] = make_backend(name, dataset.models, sigmas, params, spec.seed, options=backend_options(spec, name), archive=archive)
+        out[name] = make_backend(name, dataset.models, sigmas, params, spec.seed, options=spec.backend_options[name], archive=archive)
     return out
 
 
 def _recorder(
-    dataset: Dataset, spec: RunSpec, folder: Path, backends: dict, lock: runlock.FolderLock
+    dataset: Dataset, spec: ResolvedSpec, folder: Path, backends: dict, lock: runlock.FolderLock
 ) -> tuple[recording.Recorder | None, Path | None]:
     out = spec.output
     if not out.record:
@@ -193,7 +185,7 @@ def absent_series(dataset: Dataset) -> dict[str, str]:
     return out
 
 
-def _start(dataset: Dataset, spec: RunSpec, say: Callable[[str], None], folder: Path, lock: runlock.FolderLock) -> RunState:
+def _start(dataset: Dataset, spec: ResolvedSpec, say: Callable[[str], None], folder: Path, lock: runlock.FolderLock) -> RunState:
     stale = RunFolder(folder).parts
     if stale.is_dir():  # an earlier run into this folder that did not finish (the lock says it is gone): its parts would join this run's tables
         n = sum(f.is_file() for f in stale.rglob("*"))
@@ -261,24 +253,24 @@ def process_frame(state: RunState, frame: Frame) -> FrameResult:
     return FrameResult(frame, raw, hyps, icp, steps, odo)
 
 
-def run(spec: RunSpec, announce: Callable[[str], None] | None = None, command: str | None = None) -> RunResult:
+def run(spec: RunSpec | ResolvedSpec, announce: Callable[[str], None] | None = None, command: str | None = None) -> RunResult:
     """One run of `spec` (workbench.spec): the default front end chosen, the spec validated before
     any work, the dataset opened, every frame through the front end and back ends, the outputs
     written. `announce(line)` hears what runs (the CLI prints it; default: the log). Holds the run
     folder's lock (workbench.runlock) from before anything is read or removed until the last
     output is written: runlock.FolderInUse (an OutputError) if another run holds it."""
     say = announce or log.info
-    spec, note = choose_frontend(spec)
+    spec = resolve(spec)
     validate(spec)
     with contextlib.ExitStack() as held:
         if spec.output.out is None:  # no outputs: the run's files live in a folder removed at the end
             scratch = Path(held.enter_context(tempfile.TemporaryDirectory(prefix="workbench-run-")))
             spec = dataclasses.replace(spec, output=dataclasses.replace(spec.output, out=scratch, name="run", record=False, plots=False))
-            return dataclasses.replace(_run_spec(spec, say, note, command, held), folder=None)
-        return _run_spec(spec, say, note, command, held)
+            return dataclasses.replace(_run_spec(spec, say, command, held), folder=None)
+        return _run_spec(spec, say, command, held)
 
 
-def _run_spec(spec: RunSpec, say: Callable[[str], None], note: str | None, command: str | None, held: contextlib.ExitStack) -> RunResult:
+def _run_spec(spec: ResolvedSpec, say: Callable[[str], None], command: str | None, held: contextlib.ExitStack) -> RunResult:
     check_output_folder(spec.output.out, "")  # the parent: before the dataset is opened
     lock = None
     if spec.output.name:  # the folder is known: locked before the dataset is even opened
@@ -287,8 +279,8 @@ def _run_spec(spec: RunSpec, say: Callable[[str], None], note: str | None, comma
     name = spec.output.name or default_name(dataset, spec)
     if lock is None:  # named after the dataset: locked once that is open, before any frame is read
         lock = _lock(held, spec.output.out / name, command)
-    if note:
-        say(note)
+    if spec.note:
+        say(spec.note)
     return _run(dataset, spec, say, spec.output.out / name, lock)
 
 
@@ -297,10 +289,12 @@ def _lock(held: contextlib.ExitStack, folder: Path, command: str | None) -> runl
     return held.enter_context(runlock.hold_run(folder, command, advice="wait for it to finish, or choose another --name"))
 
 
-def open_run_dataset(spec: RunSpec, say: Callable[[str], None]) -> Dataset:
+def open_run_dataset(spec: ResolvedSpec, say: Callable[[str], None]) -> Dataset:
     """The spec's dataset, with RGB-D odometry where it has none of its own (and images to estimate it from)."""
     if not isinstance(spec.dataset, DatasetSpec):
         return spec.dataset
+    if spec.dataset_error is not None:  # resolve recognised no format: the reason, now that the output folder is checked
+        raise spec.dataset_error
     d = spec.dataset
     ds = open_dataset(d.source, dataclasses.replace(d.options, seed=spec.seed), format=d.format, format_options=d.format_options)
     if not ds.has_odometry and d.rgbd_odometry and d.options.images:
@@ -313,12 +307,12 @@ def open_run_dataset(spec: RunSpec, say: Callable[[str], None]) -> Dataset:
     return ds
 
 
-def default_name(dataset: Dataset, spec: RunSpec) -> str:
+def default_name(dataset: Dataset, spec: ResolvedSpec) -> str:
     builtin = isinstance(spec.dataset, DatasetSpec) and spec.dataset.is_builtin
     return dataset.name.replace("/", "-") + (f"-seed{spec.seed}" if builtin else "")
 
 
-def _run(dataset: Dataset, spec: RunSpec, say: Callable[[str], None], folder: Path, lock: runlock.FolderLock) -> RunResult:
+def _run(dataset: Dataset, spec: ResolvedSpec, say: Callable[[str], None], folder: Path, lock: runlock.FolderLock) -> RunResult:
     config = spec.output
     state = _start(dataset, spec, say, folder, lock)
     guard = OutputGuard(state.folder, state.recording_path)

@@ -23,15 +23,13 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         load_cli_plugins(argv)
-        spec, note = spec_from_args(build_parser().parse_args(argv))
+        spec = spec_from_args(build_parser().parse_args(argv))
         if isinstance(spec.dataset.format_options, BagOptions) and spec.dataset.format_options.list_topics:  # its listing, no run
             from workbench.datasets.bag import topic_listing
 
             print(topic_listing(spec.dataset.source))
             return 0
         _quiet_libraries()
-        if note:
-            print(note)
         from workbench.pipeline import run
 
         command = "python -m workbench.process " + shlex.join(argv if argv is not None else sys.argv[1:])

@@ -17,7 +17,7 @@ from workbench.datasets.base import Dataset
 from workbench.datasets.bop.results import BopResultsStream
 from workbench.frontends import Frontend
 from workbench.records import FrameErrors, SkippedFrame
-from workbench.spec import RunSpec
+from workbench.spec import ResolvedSpec
 from workbench.tables import RunTables
 
 
@@ -53,7 +53,7 @@ class RunState:
     """What a run carries from frame to frame."""
 
     dataset: Dataset
-    spec: RunSpec
+    spec: ResolvedSpec
     folder: Path
     frontend: Frontend
     backends: dict[str, Backend]

@@ -46,14 +46,6 @@ class DatasetSpec:
     def is_builtin(self) -> bool:
         return self.source == "synthetic" and self.format in (None, "synthetic")
 
-    def format_name(self) -> str:
-        """The named format, or the one that recognises the source (DatasetError where none does)."""
-        return self.format or detect_format(self.source)
-
-    def own_options(self) -> Any:
-        """The format's own options: those given, or its declared defaults."""
-        return format_options(self.format_name(), self.format_options)
-
 
 @dataclass
 class OutputSpec:
@@ -114,51 +106,98 @@ class RunSpec:
     output: OutputSpec = field(default_factory=OutputSpec)
 
 
-def frontend_options(spec: RunSpec) -> Any:
-    """The chosen front end's options (its declared defaults where the spec gives none)."""
-    if not isinstance(spec.frontend, str):
-        return spec.frontend_options  # a front end object: built already
-    cls = FRONTENDS.get(spec.frontend).options
-    if spec.frontend_options is None:
-        return cls() if cls is not None else None
-    if cls is not None and not isinstance(spec.frontend_options, cls):
-        raise SpecError(f"front end {spec.frontend}: options must be a {cls.__name__}, not {type(spec.frontend_options).__name__}")
-    return spec.frontend_options
+@dataclass
+class ResolvedSpec(RunSpec):
+    """A RunSpec with every choice made, once (`resolve`): the dataset's format named and its own
+    options filled in, the front end named with its options (MHPE's shipped model where it names no
+    weights), the back ends named, each with its options. Nothing after `resolve` detects a format
+    or chooses a model again; `validate` and `run`'s stages take this."""
+
+    note: str | None = None  # why the default front end was chosen, where it says something
+    backends_asked: bool = False  # the back ends were named (not the defaults): one that cannot run is refused, not left out
+    dataset_error: WorkbenchError | None = None  # the dataset was not recognised: opening it raises this (after the output folder's checks)
 
 
-def backend_options(spec: RunSpec, name: str) -> Any:
+def resolve(spec: RunSpec) -> ResolvedSpec:
+    """Every choice of the spec made (see ResolvedSpec); a spec resolved already is returned as it is."""
+    if isinstance(spec, ResolvedSpec):
+        return spec
+    dataset, error = spec.dataset, None
+    if isinstance(dataset, DatasetSpec):
+        try:
+            name = dataset.format or detect_format(dataset.source)
+        except WorkbenchError as exc:  # no such dataset, or of no known format: said when it is opened
+            error = exc
+        else:
+            dataset = resolve_dataset(dataset, name)
+    frontend, fe_options, note = spec.frontend, spec.frontend_options, None
+    if frontend is None:
+        frontend, fe_options, note = _default_frontend(dataset)
+    elif isinstance(frontend, str):
+        fe_options = _frontend_options(frontend, fe_options, dataset)
+    backends = tuple(spec.backends) if spec.backends else default_backends()
+    options = {n: _backend_options(n, spec.backend_options.get(n)) for n in backends}
+    options |= {n: o for n, o in spec.backend_options.items() if n not in options}  # refused by validate, naming them
+    fields = {f.name: getattr(spec, f.name) for f in dataclasses.fields(RunSpec)}
+    fields |= {"dataset": dataset, "frontend": frontend, "frontend_options": fe_options, "backends": backends, "backend_options": options}
+    return ResolvedSpec(**fields, note=note, dataset_error=error, backends_asked=bool(spec.backends))
+
+
+def resolve_dataset(ds: DatasetSpec, name: str | None = None) -> DatasetSpec:
+    """The dataset spec with its format named (`name`, or recognised from the source: the one
+    detection of a run) and that format's own options filled in (its declared defaults where none
+    are given; DatasetError where those given are another format's)."""
+    name = name or ds.format or detect_format(ds.source)
+    return dataclasses.replace(ds, format=name, format_options=format_options(name, ds.format_options))
+
+
+def default_backends() -> tuple[str, ...]:
+    from workbench.backend import default_backends
+
+    return default_backends()
+
+
+def _frontend_options(name: str, given: Any, dataset: DatasetSpec | Dataset) -> Any:
+    """The named front end's options: those given (checked to be its class) or its defaults, with
+    what it chooses itself for the dataset's objects (FrontendSpec.default_for)."""
+    fe = FRONTENDS.get(name)
+    cls = fe.options
+    if given is not None and cls is not None and not isinstance(given, cls):
+        raise SpecError(f"front end {name}: options must be a {cls.__name__}, not {type(given).__name__}")
+    if fe.default_for is None:
+        return given if given is not None or cls is None else cls()
+    filled = fe.default_for(class_names(dataset), given)
+    if filled is None:
+        raise SpecError(fe.no_default or f"front end {name} knows none of this dataset's objects")
+    return filled
+
+
+def _backend_options(name: str, given: Any) -> Any:
     from workbench.backend import BACKENDS
 
     cls = BACKENDS.get(name).options
-    given = spec.backend_options.get(name)
     return given if given is not None else (cls() if cls is not None else None)
 
 
-def default_frontend(dataset: DatasetSpec | Dataset) -> tuple[str, str | None]:
-    """MHPE where a shipped model knows the dataset's objects, else the simulator with a one-line note saying why."""
-    name, note, _ = _default_frontend(dataset)
-    return name, note
-
-
-def _default_frontend(dataset: DatasetSpec | Dataset) -> tuple[str, str | None, Path | None]:
-    """default_frontend's choice and the shipped model it found (None for the simulator)."""
-    from workbench.frontends.mhpe.options import shipped_model
-
+def _default_frontend(dataset: DatasetSpec | Dataset) -> tuple[str, Any, str | None]:
+    """The default front end, its options and the note saying why: the dataset's own hypotheses
+    where its format names a front end for them, else the first front end whose default_for knows
+    its objects (MHPE with a shipped model), else the simulator with a note."""
     own = _format_frontend(dataset)
     if own is not None:
-        return own, f"front end: {own}, the dataset's own hypotheses (--frontend NAME for another)", None
-    model = shipped_model(dataset)
-    if model is not None:
-        return "mhpe", None, model
+        return own, _frontend_options(own, None, dataset), f"front end: {own}, the dataset's own hypotheses (--frontend NAME for another)"
+    names = class_names(dataset)
+    for name, fe in FRONTENDS.items():
+        if fe.default_for is not None:
+            options = fe.default_for(names, None)
+            if options is not None:
+                return name, options, None
     what = "the built-in scene with --models" if isinstance(dataset, DatasetSpec) and dataset.is_builtin else "this dataset"
-    return (
-        "simulated",
-        (
-            f"front end: the ambiguity simulator, since no shipped MHPE model knows the objects of {what} "
-            "(train one with python -m workbench.train MODELS and pass --weights, or say --frontend simulated to silence this)"
-        ),
-        None,
+    note = (
+        f"front end: the ambiguity simulator, since no shipped MHPE model knows the objects of {what} "
+        "(train one with python -m workbench.train MODELS and pass --weights, or say --frontend simulated to silence this)"
     )
+    return "simulated", _frontend_options("simulated", None, dataset), note
 
 
 def _format_frontend(dataset: DatasetSpec | Dataset) -> str | None:
@@ -166,66 +205,49 @@ def _format_frontend(dataset: DatasetSpec | Dataset) -> str | None:
     dataset's `default_frontend`), e.g. a bag's Detection3DArray topic; None: none."""
     if not isinstance(dataset, DatasetSpec):
         return dataset.default_frontend
+    if dataset.format is None:  # not recognised: opening it says why
+        return None
+    hook = DATASETS.get(dataset.format).default_frontend
     try:
-        hook = DATASETS.get(dataset.format_name()).default_frontend
-        return hook(dataset.source, dataset.own_options()) if hook is not None else None
-    except WorkbenchError:  # not a dataset of a known format: opening it says so
+        return hook(dataset.source, dataset.format_options) if hook is not None else None
+    except WorkbenchError:  # an unreadable bag: opening it says so
         return None
 
 
-def choose_frontend(spec: RunSpec) -> tuple[RunSpec, str | None]:
-    """The spec with its front end named (`default_frontend` where it names none) and MHPE's shipped
-    model filled in where it gives no weights; the note of the default choice, if any."""
-    from workbench.frontends.mhpe.options import shipped_model
-
-    note = model = None
-    if spec.frontend is None:
-        name, note, model = _default_frontend(spec.dataset)
-        spec = dataclasses.replace(spec, frontend=name)
-    if spec.frontend == "mhpe" and (spec.frontend_options is None or spec.frontend_options.weights is None):
-        spec = _with_shipped(spec, model or shipped_model(spec.dataset))  # the default's own look, where it made one
-    return spec, note
-
-
-def _with_shipped(spec: RunSpec, model: Path | None) -> RunSpec:
-    from workbench.frontends.mhpe.options import MhpeOptions
-
-    if model is None:
-        raise SpecError(
-            "no shipped MHPE model knows this dataset's objects (the two ship for the built-in scene and YCB-Video's 21 objects): "
-            "pass --weights CKPT trained on its classes (python -m workbench.train MODELS), or --frontend simulated"
-        )
-    if not model.is_file():
-        raise SpecError(f"the shipped MHPE model {model} is missing (a broken install?): reinstall, or pass --weights / --frontend simulated")
-    opts = spec.frontend_options or MhpeOptions()
-    return dataclasses.replace(spec, frontend_options=dataclasses.replace(opts, weights=model))
+def class_names(dataset: DatasetSpec | Dataset) -> list[str] | None:
+    """The dataset's class names (None: the built-in scene's own shapes), read without opening it
+    (its format's `class_names`); [] where they cannot be told (a dataset of no known format)."""
+    if not isinstance(dataset, DatasetSpec):
+        return list(dataset.models)
+    if dataset.is_builtin:
+        return None if getattr(dataset.format_options, "models", None) is None else []
+    if dataset.format is None:
+        return []
+    fmt = DATASETS.get(dataset.format)
+    try:  # an unreadable class list is reported when the dataset is opened
+        return fmt.class_names(dataset.source, dataset.format_options) if fmt.class_names is not None else []
+    except WorkbenchError:
+        return []
 
 
-def validate(spec: RunSpec) -> None:
+def validate(spec: ResolvedSpec) -> None:
     """Every check that needs no data, before any work: names, each plug-in's options, combinations."""
-    from workbench.backend import BACKENDS
-
-    if spec.frontend is None:
-        raise SpecError("no front end chosen (workbench.spec.choose_frontend names the default one)")
-    if isinstance(spec.frontend, str):
-        FRONTENDS.get(spec.frontend)  # unknown names list the known ones
-    for name in spec.backends or ():
-        BACKENDS.get(name)
-    unknown = set(spec.backend_options) - set(backends_of(spec))
+    if not isinstance(spec, ResolvedSpec):
+        raise TypeError("validate takes a resolved spec: validate(resolve(spec))")
+    unknown = set(spec.backend_options) - set(spec.backends)
     if unknown:
         raise SpecError(f"options for back ends that do not run: {', '.join(sorted(unknown))}")
-    fe = frontend_options(spec)
-    if fe is not None:
-        check_options(fe)
-    for name in backends_of(spec):
-        opts = backend_options(spec, name)
+    if spec.frontend_options is not None and isinstance(spec.frontend, str):
+        check_options(spec.frontend_options)
+    for name in spec.backends:
+        opts = spec.backend_options[name]
         if opts is not None:
             check_options(opts)
     check_options(spec.isam2)
     check_options(spec.noise)
     if spec.icp is not None:
         check_options(spec.icp)
-    if spec.isam2.smoother == "fixed-lag" and "hybrid" in backends_of(spec):
+    if spec.isam2.smoother == "fixed-lag" and "hybrid" in spec.backends:
         raise SpecError("--smoother fixed-lag: the hybrid back end has its own smoother (GTSAM's HybridSmoother); run it without --smoother")
     if isinstance(spec.dataset, DatasetSpec):
         _check_dataset(spec.dataset)
@@ -240,17 +262,11 @@ def _check_dataset(ds: DatasetSpec) -> None:
             raise SpecError(f"--frames {frames}: the built-in scene runs at most {MAX_SYNTHETIC_FRAMES:,} frames")
     if ds.format is not None:
         DATASETS.get(ds.format)
-    if ds.format_options is not None:  # defaults need no check; a missing dataset is said after the output folder's checks
-        check_options(ds.own_options())
+    if ds.format_options is not None:  # a missing dataset is said after the output folder's checks
+        check_options(ds.format_options)
 
 
-def backends_of(spec: RunSpec) -> tuple[str, ...]:
-    from workbench.backend import default_backends
-
-    return tuple(spec.backends) if spec.backends else default_backends()
-
-
-def options_record(spec: RunSpec) -> dict:
+def options_record(spec: ResolvedSpec) -> dict:
     """What a run was asked to do, as plain JSON (summary.json `options`): its front end and back
     ends with their options, the smoother, ICP, the seed. `workbench.compare` labels runs by it."""
 
@@ -266,9 +282,9 @@ def options_record(spec: RunSpec) -> dict:
     name = spec.frontend if isinstance(spec.frontend, str) else getattr(spec.frontend, "name", type(spec.frontend).__name__)
     return {
         "frontend": name,
-        "frontend_options": plain(frontend_options(spec)),
-        "backends": list(backends_of(spec)),
-        "backend_options": {n: plain(backend_options(spec, n)) for n in backends_of(spec)},
+        "frontend_options": plain(spec.frontend_options),
+        "backends": list(spec.backends),
+        "backend_options": {n: plain(spec.backend_options[n]) for n in spec.backends},
         "isam2": plain(spec.isam2),
         "noise": plain(spec.noise),
         "icp": plain(spec.icp),

@@ -4,14 +4,14 @@ metric is absent), each back end's metrics."""
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
 import numpy as np
 
-from workbench.frontends.mhpe.options import MhpeOptions
 from workbench.layout import CAMERA_METRICS, LANDMARK_METRICS, SUMMARY_KEYS
 from workbench.metrics import landmark_summary, trajectory_metrics
 from workbench.runstate import RunState
-from workbench.spec import frontend_options, options_record
+from workbench.spec import options_record
 
 log = logging.getLogger("workbench")
 
@@ -73,7 +73,7 @@ def truth_summary(state: RunState, have: np.ndarray, why_camera: str | None) -> 
 def run_summary(state: RunState) -> dict:
     """summary.json's contents for a finished (or stopped) run."""
     ds, spec, backends = state.dataset, state.spec, state.backends
-    fe_options = frontend_options(spec)
+    weights = getattr(spec.frontend_options, "weights", None)  # a network's checkpoint (MHPE's --weights)
     have, why_camera = camera_truth(state)
     fe = state.frontend
     out: dict = {
@@ -88,7 +88,7 @@ def run_summary(state: RunState) -> dict:
             "lag_seconds": spec.isam2.lag if spec.isam2.smoother == "fixed-lag" else None,
             "keyframe_every": spec.isam2.keyframe_every,
         },
-        "weights": str(fe_options.weights) if isinstance(fe_options, MhpeOptions) and fe_options.weights is not None else None,
+        "weights": str(weights) if isinstance(weights, Path) else None,
         "frontend_model": (described := fe.describe()),
         # what a front end read from a file and dropped (its describe()'s "counts"): the one thing the summary reads of a front end beyond the protocol
         "hypotheses_file": described.get("counts") if isinstance(described, dict) else None,

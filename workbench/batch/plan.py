@@ -65,7 +65,7 @@ class Batch:
         ds = self.spec.dataset
         which = {"video": video} if self.format == "ycbv" else {"scene": int(video)}
         own = dataclasses.replace(
-            ds.own_options(),
+            ds.format_options,
             **which,
             trajectory=self.trajectories / f"{video}.txt" if self.trajectories is not None else None,
             odometry=self.odometry / f"{video}.txt" if self.odometry is not None else None,
@@ -117,7 +117,7 @@ def plan(argv: list[str] | None) -> Batch:
     from workbench.cli import build_parser as run_parser
     from workbench.cli import load_cli_plugins, spec_from_args
     from workbench.outputs import check_output_folder
-    from workbench.spec import choose_frontend, validate
+    from workbench.spec import validate
 
     args, rest = build_parser().parse_known_args(argv)
     if args.threads < 1:
@@ -147,11 +147,10 @@ def plan(argv: list[str] | None) -> Batch:
         if d is not None and not d.is_dir():
             raise BatchError(f"{flag} {d}: not a folder (it holds one <video>.txt per video, e.g. {d / videos[0]}.txt)")
     folder = check_output_folder(args.out.resolve(), args.name or dataset.name)
-    spec, note = spec_from_args(opts)
-    spec, _ = choose_frontend(spec)
+    spec = spec_from_args(opts)
     validate(spec)
-    if note:
-        print(note, file=sys.stderr)
+    if spec.note:
+        print(spec.note, file=sys.stderr)
     return Batch(
         dataset,
         fmt,

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Protocol
 
-from workbench.frontends.mhpe.options import MAX_HYPOTHESES, N_BOUNDS, MhpeOptions
+from workbench.frontends.mhpe.options import MAX_HYPOTHESES, N_BOUNDS, NO_SHIPPED_MODEL, MhpeOptions
 from workbench.frontends.simulated import SimulatorConfig
 from workbench.options import option
 from workbench.records import Frame, PoseHypotheses
@@ -34,6 +34,11 @@ class FrontendSpec:
     help: str = ""
     options: type | None = None  # its options dataclass (None: it takes none)
     needs_truth: bool = False  # builds its hypotheses from the ground-truth object poses (the simulator): refused where a dataset has none
+    # (class names, options or None) -> its options for a dataset of these classes, with what it
+    # chooses itself filled in (MHPE: the shipped model that knows them), or None where it knows
+    # none of them; front ends with one are the default where they know the objects (registration order)
+    default_for: Callable[[list[str] | None, Any], Any] | None = None
+    no_default: str = ""  # what to do where it was asked for and default_for found nothing
 
 
 HYPOTHESES_FILE = dict(
@@ -61,6 +66,8 @@ FRONTENDS.register(
         lazy("workbench.frontends.mhpe.frontend", "make_mhpe_frontend"),
         "the MHPE network (--weights, or the shipped model on the built-in scene)",
         MhpeOptions,
+        default_for=lazy("workbench.frontends.mhpe.options", "default_for"),
+        no_default=NO_SHIPPED_MODEL,
     ),
 )
 FRONTENDS.register(

@@ -3,12 +3,11 @@ no network code."""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
-from workbench.errors import WorkbenchError
-from workbench.options import option, switch
+from workbench.options import SpecError, option, switch
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 # The model that ships with the package: N = 5, the built-in scene's five shapes, RGB-D crops
@@ -38,35 +37,37 @@ class MhpeOptions:
     )
 
 
-def shipped_model(dataset: Any) -> Path | None:
-    """The shipped MHPE model whose classes hold the dataset's objects: the built-in shapes' (the
-    built-in scene, or a root written from it), YCB-Video's (a YCB-Video root, a BOP root of its
-    objects such as BOP's ycbv, whose models are registered onto the training meshes); else None.
-    `dataset`: a `workbench.spec.DatasetSpec`, or a Dataset already open."""
+def shipped_for(class_names: list[str] | None) -> Path | None:
+    """The shipped MHPE model whose classes hold these (None: the built-in scene's own shapes): the
+    built-in shapes' (the built-in scene, or a root written from it), YCB-Video's (a YCB-Video root,
+    a BOP root of its objects such as BOP's ycbv, whose models are registered onto the training
+    meshes); else None."""
     from workbench.objects import BUILTIN_NAMES, YCBV_CLASSES
 
-    names = _class_names(dataset)
-    if names is None:
+    if class_names is None:
         return SHIPPED_WEIGHTS
-    if names and set(names) <= set(YCBV_CLASSES):
+    if class_names and set(class_names) <= set(YCBV_CLASSES):
         return SHIPPED_YCBV_WEIGHTS
-    if names and set(names) <= set(BUILTIN_NAMES):
+    if class_names and set(class_names) <= set(BUILTIN_NAMES):
         return SHIPPED_WEIGHTS
     return None
 
 
-def _class_names(dataset: Any) -> list[str] | None:
-    """The dataset's class names (None: the built-in scene's own shapes), read without opening it
-    (its format's `class_names`)."""
-    from workbench.datasets import DATASETS
-    from workbench.spec import DatasetSpec
+def default_for(class_names: list[str] | None, options: MhpeOptions | None) -> MhpeOptions | None:
+    """MHPE's FrontendSpec.default_for: `options` (its defaults where None) with the shipped model
+    that knows these classes where they name no weights; None where no shipped model does."""
+    options = options or MhpeOptions()
+    if options.weights is not None:
+        return options
+    model = shipped_for(class_names)
+    if model is None:
+        return None
+    if not model.is_file():
+        raise SpecError(f"the shipped MHPE model {model} is missing (a broken install?): reinstall, or pass --weights / --frontend simulated")
+    return dataclasses.replace(options, weights=model)
 
-    if not isinstance(dataset, DatasetSpec):
-        return list(dataset.models)
-    if dataset.is_builtin:
-        return None if dataset.own_options().models is None else []
-    try:  # an unreadable class list, or no dataset at all, is reported when the dataset is opened
-        fmt = DATASETS.get(dataset.format_name())
-        return fmt.class_names(dataset.source, dataset.own_options()) if fmt.class_names is not None else []
-    except WorkbenchError:
-        return []
+
+NO_SHIPPED_MODEL = (
+    "no shipped MHPE model knows this dataset's objects (the two ship for the built-in scene and YCB-Video's 21 objects): "
+    "pass --weights CKPT trained on its classes (python -m workbench.train MODELS), or --frontend simulated"
+)
