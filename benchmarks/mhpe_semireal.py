@@ -88,7 +88,7 @@ def run_one(
         argv += ["--weights", str(weights)]
     if sigmas is not None:
         argv += ["--odometry-sigmas", f"{sigmas[0]},{sigmas[1]}"]
-    spec, _ = spec_from_args(build_parser().parse_args(argv))
+    spec = spec_from_args(build_parser().parse_args(argv))
     res = run(spec)
     ape = {b: m[KEY] for b, m in res.summary["backends"].items()}
     mm = ape["max-mixture"]
