@@ -26,9 +26,9 @@ sys.path.insert(0, str(ROOT))
 
 from workbench.backend import default_backends  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
-from workbench.layout import SUMMARY_KEYS  # noqa: E402
 from workbench.pipeline import run  # noqa: E402
 from workbench.spec import OutputSpec, RunSpec  # noqa: E402
+from workbench.summary import METRICS  # noqa: E402
 
 SHARED = Path(os.environ.get("WORKBENCH_SHARED", ROOT.parent / "shared")) / "data" / "ycbv"
 VIDEOS = ["0048", "0050", "0051", "0052", "0053", "0054", "0055", "0056", "0057", "0058", "0059"]
@@ -56,14 +56,14 @@ def cpu_flags() -> str:
 
 def run_all(ds, name: str, seed: int, backends=None) -> dict:
     res = run(RunSpec(ds, "simulated", backends=tuple(backends or default_backends()), seed=seed, output=OutputSpec.quiet(OUT / "runs", name)))
-    out = {b: dict(m) for b, m in res.summary["backends"].items()}
+    out = {b: m.values() for b, m in res.summary.backends.items()}
     for b, slam in res.backends.items():
         out[b]["median_seconds_per_frame"] = float(np.median(slam.seconds))
     return out
 
 
 def table(title: str, rows: dict[str, dict]) -> str:
-    keys = list(SUMMARY_KEYS)
+    keys = list(METRICS)
     lines = [f"\n{title}", f"{'back end':<12}" + "".join(f"{k[:22]:>24}" for k in keys)]
     for b, m in rows.items():
         lines.append(f"{b:<12}" + "".join(f"{m[k]:>24.4f}" if m.get(k) is not None else f"{'-':>24}" for k in keys))

@@ -63,8 +63,8 @@ def ape(seed: int, frames: int, sim: SimulatorConfig, backends, null: NullHypoth
             output=OutputSpec.quiet(OUT / "runs", f"degradation-s{seed}", tables=False),
         )
     )
-    out = {b: m["ape_translation_rmse_m"] for b, m in res.summary["backends"].items()}
-    out |= {f"{b} s/frame": m["seconds_per_frame"] for b, m in res.summary["backends"].items()}
+    out = {b: m.ape_translation_rmse_m for b, m in res.summary.backends.items()}
+    out |= {f"{b} s/frame": m.seconds_per_frame for b, m in res.summary.backends.items()}
     return out
 
 

@@ -86,8 +86,8 @@ def main() -> None:
     rows = {}
     for s in args.seeds:
         ds, res = one(s, args.frames, HybridParams.leaves)
-        b = res.summary["backends"]
-        row = {n: {"ape_m": b[n]["ape_translation_rmse_m"], "ms_per_frame": 1000 * float(np.mean(res.backends[n].seconds))} for n in b}
+        b = res.summary.backends
+        row = {n: {"ape_m": b[n].ape_translation_rmse_m, "ms_per_frame": 1000 * float(np.mean(res.backends[n].seconds))} for n in b}
         row["modes"] = disagreements(ds, res)
         rows[s] = row
         d = row["modes"]
@@ -110,9 +110,9 @@ def main() -> None:
     s0 = args.seeds[0]
     for k in args.leaves:
         _, res = one(s0, args.frames, k, ("max-mixture", "hybrid"))
-        b = res.summary["backends"]
+        b = res.summary.backends
         sweep[k] = {
-            "ape_m": b["hybrid"]["ape_translation_rmse_m"],
+            "ape_m": b["hybrid"].ape_translation_rmse_m,
             "ms_per_frame": 1000 * float(np.mean(res.backends["hybrid"].seconds)),
             "max_mixture_ms_per_frame": 1000 * float(np.mean(res.backends["max-mixture"].seconds)),
         }

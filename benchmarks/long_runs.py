@@ -47,7 +47,7 @@ def run_backend(frames: int, seed: int, params: Isam2Params) -> tuple[float, flo
     ds = SyntheticDataset(SyntheticConfig(frames=frames, seed=seed, render=False))
     res = run(RunSpec(ds, "simulated", SimulatorConfig(seed=0), backends=("max-mixture",), isam2=params, seed=0, output=OutputSpec.none()))
     slam = res.backends["max-mixture"]
-    ape = res.summary["backends"]["max-mixture"]["ape_translation_rmse_m"]
+    ape = res.summary.backends["max-mixture"].ape_translation_rmse_m
     return ape, 1000 * float(np.median(slam.seconds[-200:])), 1000 * float(np.mean(slam.seconds))
 
 

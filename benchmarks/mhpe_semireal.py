@@ -90,7 +90,7 @@ def run_one(
         argv += ["--odometry-sigmas", f"{sigmas[0]},{sigmas[1]}"]
     spec = spec_from_args(build_parser().parse_args(argv))
     res = run(spec)
-    ape = {b: m[KEY] for b, m in res.summary["backends"].items()}
+    ape = {b: getattr(m, KEY) for b, m in res.summary.backends.items()}
     mm = ape["max-mixture"]
     return {"ape_m": ape, "ratios": {k: mm / ape[k] for k in ("odometry", "averaging", "random", "oracle") if k in ape}}
 

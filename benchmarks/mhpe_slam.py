@@ -57,8 +57,8 @@ def main() -> None:
                     output=OutputSpec.quiet(OUT / "runs", f"mhpe-slam-s{seed}-{mode}"),
                 )
             )
-            for b, m in res.summary["backends"].items():
-                row[f"{b}" if mode == "learned" else f"{b} (equal weights)"] = m["ape_translation_rmse_m"]
+            for b, m in res.summary.backends.items():
+                row[f"{b}" if mode == "learned" else f"{b} (equal weights)"] = m.ape_translation_rmse_m
         report["runs"][seed] = row
         mm = row["max-mixture"]
         print(f"seed {seed}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items()))

@@ -74,7 +74,7 @@ def main() -> None:
             (rec_s if record else norec_s).append(dt / args.frames)
             if record:
                 sizes.append((res.folder / "recording.rrd").stat().st_size / args.frames / 1024)
-                stages.append(res.summary["stage_seconds"])
+                stages.append(res.summary.stage_seconds)
         print(f"repeat {i}: with recording {1000 * rec_s[-1]:.0f} ms/frame, without {1000 * norec_s[-1]:.0f} ms/frame, {sizes[-1]:.1f} KB/frame")
     print(
         f"default run ({args.frames} frames, 6 back ends): median {1000 * np.median(rec_s):.0f} ms per frame with the recording, "

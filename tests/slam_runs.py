@@ -31,5 +31,5 @@ def run_backends(frames, seed, names, sim=None, null=None, mutate=None):
     if null is not None:  # the built-in null component, on the back ends that have one
         own = {n: (MaxMixtureParams if n == "max-mixture" else HybridParams)(null_hypothesis=True) for n in names if n in ("max-mixture", "hybrid")}
     res = run(RunSpec(ds, fe, backends=tuple(names), backend_options=own, seed=seed, output=OutputSpec.none()))
-    metrics = {n: {k: v for k, v in m.items() if k != "seconds_per_frame"} for n, m in res.summary["backends"].items()}
+    metrics = {n: {k: v for k, v in m.values().items() if k != "seconds_per_frame"} for n, m in res.summary.backends.items()}
     return ds, res.backends, metrics

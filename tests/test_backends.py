@@ -28,10 +28,10 @@ from workbench.backend.strategies import make_backend
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.frontends.simulated import SimulatedFrontend
 from workbench.geometry import inv
-from workbench.layout import SUMMARY_KEYS
 from workbench.pipeline import run
 from workbench.records import BackendStep, FrameErrors
 from workbench.spec import OutputSpec, RunSpec
+from workbench.summary import METRICS
 
 
 def _run_all(frames, seed, names):
@@ -73,7 +73,7 @@ def test_run_folder_summary_matches_evo_on_tum_files(tmp_path):
     assert set(summary["backends"]) == set(default_backends())
     gt = file_interface.read_tum_trajectory_file(str(tmp_path / "r/trajectories/ground_truth.tum"))
     for name, vals in summary["backends"].items():
-        assert set(vals) == set(SUMMARY_KEYS)
+        assert set(vals) == set(METRICS)
         est = file_interface.read_tum_trajectory_file(str(tmp_path / f"r/trajectories/{name}.tum"))
         ape = metrics.APE(metrics.PoseRelation.translation_part)
         ape.process_data((gt, est))
@@ -84,7 +84,9 @@ def test_run_folder_summary_matches_evo_on_tum_files(tmp_path):
     for p in ("camera_error_running_mean.png", "landmark_error.png", "top_view.png"):
         assert (tmp_path / "r" / "plots" / p).stat().st_size > 10_000
     assert summary["backends"]["odometry"]["landmark_translation_mean_m"] is None
-    assert res.summary == summary
+    from workbench.summary import read_summary, summary_json
+
+    assert summary_json(res.summary) == summary and read_summary(tmp_path / "r" / "summary.json") == res.summary  # one typed record, both ways
 
 
 def test_evo_command_line_agrees(tmp_path):
@@ -175,10 +177,10 @@ def test_a_backend_from_scratch_runs_through_the_pipeline(tmp_path, dead_reckoni
     # odometry alone on iSAM2 is the composed odometry: the same trajectory and APE
     assert np.allclose(fake.cameras(), odo.cameras(), atol=1e-6)
     s = res.summary
-    m, mo = s["backends"]["dead-reckoning"], s["backends"]["odometry"]
-    assert m["ape_translation_rmse_m"] == pytest.approx(mo["ape_translation_rmse_m"], abs=1e-6) and m["ape_translation_rmse_m"] > 0.01
-    assert m["seconds_per_frame"] == pytest.approx(0.001 * 10.5)  # the mean of what it reported: 1..20 ms
-    assert s["numerical_faults"] == {"dead-reckoning": ["frame 3: made up"]}
+    m, mo = s.backends["dead-reckoning"], s.backends["odometry"]
+    assert m.ape_translation_rmse_m == pytest.approx(mo.ape_translation_rmse_m, abs=1e-6) and m.ape_translation_rmse_m > 0.01
+    assert m.seconds_per_frame == pytest.approx(0.001 * 10.5)  # the mean of what it reported: 1..20 ms
+    assert s.numerical_faults == {"dead-reckoning": ["frame 3: made up"]}
     ch = pl.read_parquet(tmp_path / "r" / "choices.parquet")
     assert set(ch["backend"]) == {"dead-reckoning"}  # odometry adds no observations
     n_obs = sum(1 for _ in fake.observations())

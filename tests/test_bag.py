@@ -146,15 +146,15 @@ def test_a_bag_runs_as_the_built_in_scene_runs(scene, bags):
     assert resolve(RunSpec(bag)).frontend == "bag-hypotheses"  # the bag's own hypotheses by default
     for frontend in ("simulated", None):  # the simulator on the bag's ground truth; the bag's Detection3DArray (the simulator's, written)
         res = _run(bag, frontend)
-        assert res.summary["frames"] == base.summary["frames"] == FRAMES
+        assert res.summary.frames == base.summary.frames == FRAMES
         assert sorted(res.backends["max-mixture"].landmarks()) == sorted(base.backends["max-mixture"].landmarks())
         ape, ape0 = (
-            res.summary["backends"]["max-mixture"]["ape_translation_rmse_m"],
-            base.summary["backends"]["max-mixture"]["ape_translation_rmse_m"],
+            res.summary.backends["max-mixture"].ape_translation_rmse_m,
+            base.summary.backends["max-mixture"].ape_translation_rmse_m,
         )
         assert 0 < ape <= 1.05 * ape0 and ape0 <= 1.05 * ape, (frontend, ape, ape0)
-    assert res.summary["frontend"] == "bag-hypotheses" and res.summary["hypotheses_file"]["rows"] > 0
-    assert {k: v for k, v in res.summary["hypotheses_file"].items() if k != "rows"} == dict.fromkeys(
+    assert res.summary.frontend == "bag-hypotheses" and res.summary.hypotheses_file["rows"] > 0
+    assert {k: v for k, v in res.summary.hypotheses_file.items() if k != "rows"} == dict.fromkeys(
         ("dropped_nan", "dropped_zero_norm", "dropped_unknown_object", "dropped_second_instance", "normalised", "weights_floored"), 0
     )
     # the same hypotheses, object by object: the simulator on the bag's frames, and the bag's own topic
@@ -181,10 +181,10 @@ def test_file_and_bop_front_ends_key_by_the_stamp(bags, tmp_path):
 
     ids = pl.read_parquet(first.folder / "hypotheses.parquet")["image_id"].unique().sort().to_list()
     assert ids[:3] == [0, 100_000_000, 200_000_000]  # the bag's stamps in ns
-    ape = first.summary["backends"]["max-mixture"]["ape_translation_rmse_m"]
+    ape = first.summary.backends["max-mixture"].ape_translation_rmse_m
     for fe, opts in (("file", FileOptions(first.folder / "hypotheses.parquet")), ("bop", BopResultsOptions(first.folder / "bop_results.csv"))):
         again = _run(bag, fe, frontend_options=opts)
-        assert again.summary["backends"]["max-mixture"]["ape_translation_rmse_m"] == pytest.approx(ape, rel=1e-6), fe
+        assert again.summary.backends["max-mixture"].ape_translation_rmse_m == pytest.approx(ape, rel=1e-6), fe
 
 
 def test_mhpe_runs_on_a_bag_with_boxes_and_models(bags):
@@ -197,10 +197,10 @@ def test_mhpe_runs_on_a_bag_with_boxes_and_models(bags):
         format_options=BagOptions(models=bags["models"], groundtruth_frame="camera_gt", odometry_sigmas=SIGMAS),
     )
     res = _run(bag, "mhpe", frontend_options=MhpeOptions(SHIPPED_WEIGHTS, engine="eager-fp32"))
-    assert res.summary["frames"] == 3 and res.summary["frontend"] == "mhpe"
+    assert res.summary.frames == 3 and res.summary.frontend == "mhpe"
     obs = list(res.backends["max-mixture"].observations())
     assert len(obs) >= 9 and {o.mixture.n_hypotheses for o in obs} == {5}  # every box of the three frames: five hypotheses
-    assert res.summary["backends"]["max-mixture"]["ape_translation_rmse_m"] < 0.1
+    assert res.summary.backends["max-mixture"].ape_translation_rmse_m < 0.1
 
 
 def test_the_command_line_lists_topics_and_runs(bags, tmp_path):

@@ -16,7 +16,7 @@ from workbench.batch.__main__ import main
 from workbench.batch.plan import BatchError, plan, select
 from workbench.errors import WorkbenchError
 from workbench.generate import generate_videos
-from workbench.layout import SUMMARY_KEYS
+from workbench.summary import METRICS
 
 FRAMES = 5
 QUICK = ["--frontend", "simulated", "--no-record", "--no-plots"]
@@ -99,11 +99,11 @@ def test_dataset_summary_equals_the_per_video_summaries(batch):
     table = pl.read_parquet(folder / "dataset_summary.parquet")
     for v, backends in per.items():
         for b, m in backends.items():
-            assert ds["per_video"][v][b] == {k: m[k] for k in SUMMARY_KEYS}
+            assert ds["per_video"][v][b] == {k: m[k] for k in METRICS}
             row = table.filter((pl.col("video") == v) & (pl.col("backend") == b)).row(0, named=True)
-            assert all(row[k] == m[k] for k in SUMMARY_KEYS)
+            assert all(row[k] == m[k] for k in METRICS)
     for b in per["0000"]:
-        for k in SUMMARY_KEYS:
+        for k in METRICS:
             vals = [per[v][b][k] for v in per if per[v][b][k] is not None]
             for how, f in (("median", np.median), ("mean", np.mean)):
                 want = float(f(vals)) if vals else None

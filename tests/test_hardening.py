@@ -184,7 +184,7 @@ def test_same_seed_same_numbers_and_tables(tmp_path):
     for name in ("a", "b"):
         ds = SyntheticDataset(SyntheticConfig(frames=30, seed=4, render=False))  # the simulator needs no images
         res.append(run(RunSpec(ds, "simulated", seed=4, output=OutputSpec.quiet(tmp_path, name))))
-    strip = lambda s: {b: {k: v for k, v in m.items() if k != "seconds_per_frame"} for b, m in s["backends"].items()}  # noqa: E731
+    strip = lambda s: {b: {k: v for k, v in m.values().items() if k != "seconds_per_frame"} for b, m in s.backends.items()}  # noqa: E731
     assert strip(res[0].summary) == strip(res[1].summary)
     for t in ("hypotheses.parquet", "choices.parquet", "frames.parquet", "annotations.parquet"):
         a = pl.read_parquet(tmp_path / "a" / t).drop("seconds", strict=False)

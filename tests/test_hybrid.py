@@ -10,10 +10,10 @@ from slam_runs import run_backends
 from workbench.backend.maxmix import NullHypothesis
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.frontends.simulated import SimulatorConfig
-from workbench.layout import SUMMARY_KEYS
 from workbench.pipeline import run
 from workbench.records import PoseHypotheses
 from workbench.spec import OutputSpec, RunSpec
+from workbench.summary import METRICS
 from workbench.tables import backend_view
 
 # Every wrong hypothesis spurious (no symmetric look-alikes) and the near-truth one always there:
@@ -84,7 +84,7 @@ def test_hybrid_in_a_run_writes_every_output(tmp_path):
     ds = SyntheticDataset(SyntheticConfig(frames=25, seed=1))
     res = run(RunSpec(ds, "simulated", backends=("max-mixture", "hybrid"), output=OutputSpec(tmp_path, "r", progress=False)))
     summary = json.loads((tmp_path / "r" / "summary.json").read_text())
-    assert set(summary["backends"]["hybrid"]) == set(SUMMARY_KEYS)
+    assert set(summary["backends"]["hybrid"]) == set(METRICS)
     assert summary["backends"]["hybrid"]["ape_translation_rmse_m"] < 0.2
     assert (tmp_path / "r" / "trajectories" / "hybrid.tum").read_text().count("\n") == 25
     hyp = backend_view(tmp_path / "r", "hybrid")

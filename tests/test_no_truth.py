@@ -15,11 +15,11 @@ from workbench.cli import print_summary
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.datasets.tum import read_tum
 from workbench.frontends import FileOptions
-from workbench.layout import CAMERA_METRICS
 from workbench.metrics import running_average
 from workbench.options import SpecError
 from workbench.pipeline import run
 from workbench.spec import OutputSpec, RunSpec
+from workbench.summary import CAMERA_METRICS
 
 FRAMES = 40
 
@@ -89,10 +89,10 @@ def test_a_run_without_truth_writes_what_needs_none_and_says_what_is_absent(runs
     for key in ("ape_translation_rmse_m", "rpe_translation_rmse_m", "landmark_chordal_mean"):
         assert "has no ground-truth" in absent[key] and all(m[key] is None for m in s["backends"].values())
     assert "oracle" not in s["backends"] and "chooses by the ground-truth object poses" in absent["back end oracle"]
-    assert "oracle" in truth.summary["backends"] and truth.summary["ground_truth"]["absent"] == {}
+    assert "oracle" in truth.summary.backends and truth.summary.ground_truth.absent == {}
     # the same hypotheses give the same estimates: the blind run's world is its first camera, the other's the truth's
     T0 = _scene().camera_poses[0]
-    for name in blind.summary["backends"]:
+    for name in blind.summary.backends:
         _, a = read_tum(out / "truth" / "trajectories" / f"{name}.tum")
         _, b = read_tum(out / "blind" / "trajectories" / f"{name}.tum")
         assert np.abs(np.linalg.inv(T0) @ a - b).max() < 1e-4, name
@@ -169,9 +169,9 @@ def test_partial_camera_truth_scores_the_frames_that_have_it(tmp_path):
     )
     assert (tmp_path / "half" / "plots" / "camera_error_running_mean.png").stat().st_size > 5000  # the running mean skips the gaps
     assert np.isfinite(running_average([0.1, np.nan, 0.3])).all() and running_average([np.nan, 0.2])[1] == 0.2
-    g = half.summary["ground_truth"]
+    g = half.summary.ground_truth
     assert g["camera_frames"] == FRAMES // 2 and "ape_translation_rmse_m" not in g["absent"]
-    a, b = (r.summary["backends"]["max-mixture"]["ape_translation_rmse_m"] for r in (full, half))
+    a, b = (r.summary.backends["max-mixture"].ape_translation_rmse_m for r in (full, half))
     assert b is not None and 0.5 * a < b < 2 * a, (a, b)  # the same estimates, scored on every other frame
     # a truth that starts late: the estimate (from the first camera) aligned to it, and said so
     late = run(
@@ -186,9 +186,9 @@ def test_partial_camera_truth_scores_the_frames_that_have_it(tmp_path):
     )
     assert pl.read_parquet(tmp_path / "late" / "frames.parquet")["camera_translation_m"].null_count() == FRAMES  # no frame shared with the truth
     assert not (tmp_path / "late" / "plots" / "camera_error_running_mean.png").exists() and (tmp_path / "late" / "plots" / "top_view.png").is_file()
-    g = late.summary["ground_truth"]
+    g = late.summary.ground_truth
     assert g["camera_frames"] == FRAMES - 5 and "SE(3) alignment" in g["aligned"] and not set(CAMERA_METRICS) & set(g["absent"])
-    c = late.summary["backends"]["max-mixture"]["ape_translation_rmse_m"]
+    c = late.summary.backends["max-mixture"].ape_translation_rmse_m
     assert c is not None and c < 1.05 * a + 1e-3, (a, c)  # the best rigid fit of the same estimate is no worse than the anchored one
 
 

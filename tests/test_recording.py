@@ -203,16 +203,16 @@ def test_external_hypotheses_reproduce_a_run(run_folder, tmp_path):
     hyp.select("frame", "object", "hypothesis", "qw", "qx", "qy", "qz", "tx", "ty", "tz", "weight").write_csv(f)
     ds = SyntheticDataset(SyntheticConfig(frames=N_FRAMES, seed=1, render=False))
     res = run(RunSpec(ds, "file", FileOptions(f), backends=("max-mixture",), output=OutputSpec.quiet(tmp_path, "f")))
-    assert res.summary["frontend"] == "file"
-    a = res.summary["backends"]["max-mixture"]["ape_translation_rmse_m"]
-    b = run_folder.summary["backends"]["max-mixture"]["ape_translation_rmse_m"]
+    assert res.summary.frontend == "file"
+    a = res.summary.backends["max-mixture"].ape_translation_rmse_m
+    b = run_folder.summary.backends["max-mixture"].ape_translation_rmse_m
     assert a == pytest.approx(b, rel=1e-3)
     # the run's own table, as it is (keyed on image_id): N stays 5, not 5 x the number of back ends
     res = run(
         RunSpec(ds, "file", FileOptions(run_folder.folder / "hypotheses.parquet"), backends=("max-mixture",), output=OutputSpec.quiet(tmp_path, "g"))
     )
     assert {r.mixture.n_hypotheses for r in res.backends["max-mixture"].observations()} == {5}
-    assert res.summary["backends"]["max-mixture"]["ape_translation_rmse_m"] == pytest.approx(b, rel=1e-3)
+    assert res.summary.backends["max-mixture"].ape_translation_rmse_m == pytest.approx(b, rel=1e-3)
 
 
 def test_bad_hypotheses_files(tmp_path):
@@ -290,7 +290,7 @@ def test_icp_run_records_fitness(tmp_path):
     ds = SyntheticDataset(SyntheticConfig(frames=6, seed=2))
     res = run(RunSpec(ds, "simulated", backends=("max-mixture",), icp=IcpParams(), output=OutputSpec(tmp_path, "i", plots=False, progress=False)))
     hyp = pl.read_parquet(res.folder / "hypotheses.parquet")
-    assert res.summary["icp"] and hyp["icp_fitness"].null_count() == 0 and (hyp["icp_fitness"] > 0.5).mean() > 0.5
+    assert res.summary.icp and hyp["icp_fitness"].null_count() == 0 and (hyp["icp_fitness"] > 0.5).mean() > 0.5
     store = _store(res.folder / "recording.rrd")
     assert any("hypotheses_frontend" in c for c in _table(store, E.query(E.FRONTEND_HYPOTHESES, subtree=True)).columns)
 

@@ -126,7 +126,7 @@ def test_a_sigkilled_run_leaves_no_stale_lock(tmp_path):
             output=OutputSpec.quiet(tmp_path, "k"),
         )
     )
-    assert res.summary["frames"] == 10 and not (folder / "parts").exists()  # the killed run's parts removed, not merged
+    assert res.summary.frames == 10 and not (folder / "parts").exists()  # the killed run's parts removed, not merged
     assert pl.read_parquet(folder / "hypotheses.parquet")["frame"].unique().sort().to_list() == list(range(10))
     assert runlock.running(folder) is None
 

@@ -159,8 +159,8 @@ def test_a_run_without_outputs_writes_no_folder(tmp_path, monkeypatch):
     ds = SyntheticDataset(SyntheticConfig(frames=15, seed=2, render=False))
     res = run(RunSpec(ds, "simulated", backends=("max-mixture", "odometry"), seed=2, output=OutputSpec.none()))
     assert res.folder is None and not any(tmp_path.iterdir())
-    m = res.summary["backends"]
-    assert res.summary["frames"] == 15 and m["max-mixture"]["ape_translation_rmse_m"] < m["odometry"]["ape_translation_rmse_m"]
+    m = res.summary.backends
+    assert res.summary.frames == 15 and m["max-mixture"].ape_translation_rmse_m < m["odometry"].ape_translation_rmse_m
     assert res.backends["max-mixture"].cameras().shape == (15, 4, 4)
 
 
@@ -171,8 +171,8 @@ def test_the_readmes_python_example_runs_as_written(tmp_path, monkeypatch):
     scope: dict = {}
     exec(compile(block, "README.md (From Python)", "exec"), scope)
     res = scope["result"]
-    assert res.folder is None and res.summary["frames"] == 100 and set(res.summary["backends"]) == {"max-mixture", "averaging"}
-    assert res.summary["backends"]["max-mixture"]["ape_translation_rmse_m"] < 0.2 and not any(tmp_path.iterdir())
+    assert res.folder is None and res.summary.frames == 100 and set(res.summary.backends) == {"max-mixture", "averaging"}
+    assert res.summary.backends["max-mixture"].ape_translation_rmse_m < 0.2 and not any(tmp_path.iterdir())
 
 
 def test_each_dataset_format_gets_its_own_options(tmp_path):

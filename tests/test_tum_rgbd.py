@@ -201,7 +201,7 @@ def test_process_with_models_and_boxes_scores_like_the_built_in_scene(generated,
     )
     tum.odometry_noise = scene.odometry_noise  # the same back end as the built-in run's, to compare the readers alone
     copy = run(RunSpec(tum, "mhpe", fe, backends=backends, output=OutputSpec.none()))
-    a, b = (x.summary["backends"]["max-mixture"]["ape_translation_rmse_m"] for x in (builtin, copy))
+    a, b = (x.summary.backends["max-mixture"].ape_translation_rmse_m for x in (builtin, copy))
     assert abs(a - b) < 0.002, (a, b)  # measured 0.0242 vs 0.0245
 
 
@@ -220,9 +220,9 @@ def test_a_sequence_without_objects_runs_rgbd_odometry_and_is_scored_against_its
         RunSpec(DatasetSpec(str(root), format_options=_options(root)), "simulated", backends=("max-mixture", "odometry"), output=OutputSpec.none())
     )
     s = res.summary
-    assert s["frames"] == 30 and s["odometry_source"] == "rgbd-open3d" and s["odometry"]["odometry_failed_steps"] == 0
-    ape = s["backends"]["odometry"]["ape_translation_rmse_m"]
-    assert 0.0 < ape < 0.08 and s["backends"]["max-mixture"]["ape_translation_rmse_m"] == pytest.approx(ape, abs=1e-6)  # nothing to correct it
+    assert s.frames == 30 and s.odometry_source == "rgbd-open3d" and s.odometry["odometry_failed_steps"] == 0
+    ape = s.backends["odometry"].ape_translation_rmse_m
+    assert 0.0 < ape < 0.08 and s.backends["max-mixture"].ape_translation_rmse_m == pytest.approx(ape, abs=1e-6)  # nothing to correct it
 
     # ... and with --odometry FILE (one pose per frame, matched by stamp): scored the same way
     res = run(
@@ -233,9 +233,9 @@ def test_a_sequence_without_objects_runs_rgbd_odometry_and_is_scored_against_its
             output=OutputSpec.none(),
         )
     )
-    assert res.summary["odometry_source"] == "file"
+    assert res.summary.odometry_source == "file"
     expected = _anchored_ape(scene.camera_poses[:30], scene.odometry_poses[:30])
-    assert res.summary["backends"]["odometry"]["ape_translation_rmse_m"] == pytest.approx(expected, abs=1e-6)  # 0.1026
+    assert res.summary.backends["odometry"].ape_translation_rmse_m == pytest.approx(expected, abs=1e-6)  # 0.1026
 
 
 # --- bad input ----------------------------------------------------------------------------

@@ -15,11 +15,11 @@ from workbench.backend.params import Isam2Params, NoiseParams
 from workbench.datasets import DATASETS, DatasetOptions
 from workbench.errors import WorkbenchError
 from workbench.frontends import FRONTENDS
-from workbench.layout import SUMMARY_LABELS
 from workbench.options import SpecError, declared
 from workbench.refine import IcpParams
 from workbench.registry import load_plugins
 from workbench.spec import DatasetSpec, IcpOptions, OutputSpec, ResolvedSpec, RunSpec, resolve, resolve_dataset
+from workbench.summary import METRIC_LABELS, METRICS, RunSummary
 
 OWN = (DatasetSpec, DatasetOptions, OutputSpec, Isam2Params, NoiseParams, IcpOptions, IcpParams)  # the run's own options, not a plug-in's
 CHOOSER = {"dataset format": "--format", "front end": "--frontend", "back end": "--backend"}  # the flag that picks a plug-in of each kind
@@ -215,11 +215,11 @@ def _rerun_outputs(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
-def absent_by_reason(summary: dict) -> dict[str, list[str]]:
-    """summary.json's absent metrics (ground_truth.absent) grouped by their reason, named as the console's table names them."""
+def absent_by_reason(summary: RunSummary) -> dict[str, list[str]]:
+    """The summary's absent metrics (ground_truth.absent) grouped by their reason, named as the console's table names them."""
     out: dict[str, list[str]] = {}
-    for key, why in (summary.get("ground_truth") or {}).get("absent", {}).items():
-        out.setdefault(why, []).append(SUMMARY_LABELS.get(key, key))
+    for key, why in summary.ground_truth.absent.items():
+        out.setdefault(why, []).append(METRIC_LABELS.get(key, key))
     return out
 
 
@@ -234,7 +234,7 @@ def report(result) -> int:
     print_summary(result.summary)
     recording = f" (open the recording with: rerun {result.recording})" if result.recording is not None else ""
     print(f"wrote {result.folder}/{recording}")
-    frames = result.summary["frames"]
+    frames = result.summary.frames
     if result.interrupted:
         print(f"interrupted after {frames} frames: the results of those frames are written")
     if result.stopped:
@@ -246,13 +246,13 @@ def report(result) -> int:
     return 0
 
 
-def print_summary(summary: dict) -> None:
-    rows = summary["backends"]
+def print_summary(summary: RunSummary) -> None:
+    rows = summary.backends
     if rows:
-        print(f"{'back end':<12}" + "".join(f"{s:>12}" for s in SUMMARY_LABELS.values()))
+        print(f"{'back end':<12}" + "".join(f"{METRIC_LABELS[k]:>12}" for k in METRICS))
     for name, m in rows.items():
-        print(f"{name:<12}" + "".join(f"{m[c]:>12.4f}" if m[c] is not None else f"{'-':>12}" for c in SUMMARY_LABELS))
+        print(f"{name:<12}" + "".join(f"{v:>12.4f}" if v is not None else f"{'-':>12}" for v in m.values().values()))
     for why, what in absent_by_reason(summary).items():
         print(f"absent: {', '.join(what)}: {why}")
-    if summary["skipped_frames"]["count"]:
-        print(f"skipped {summary['skipped_frames']['count']} frames (reasons in summary.json)")
+    if summary.skipped_frames.count:
+        print(f"skipped {summary.skipped_frames.count} frames (reasons in summary.json)")

@@ -29,11 +29,13 @@ from pathlib import Path
 import polars as pl
 
 from workbench import runlock
+from workbench.backend.builtins import MAX_MIXTURE
 from workbench.entities import bad_run_label
 from workbench.errors import InputError, WorkbenchError
 from workbench.failures import ADDS_OK_YCB_M, FAILURE_KINDS, Failures, find_failures
-from workbench.layout import SUMMARY_KEYS, SUMMARY_LABELS, RunFolder, finished_run, object_scale, read_summary, read_table
+from workbench.layout import finished_run, read_table
 from workbench.metrics import auc, scaled_threshold
+from workbench.summary import METRIC_LABELS, METRICS, RunSummary, read_summary
 
 KEY = ["frame", "object"]
 BATCH_SUMMARY = "dataset_summary.json"  # workbench.batch.merge.SUMMARY_JSON (batch imports Ray-free merge; so may we)
@@ -47,14 +49,14 @@ class CompareError(InputError):
 class Run:
     label: str
     folder: Path
-    summary: dict
+    summary: RunSummary
     hypotheses: pl.DataFrame  # frame, image_id, object, hypothesis, weight, add_s_m
     choices: pl.DataFrame  # backend, frame, object, hypothesis, active_final
     annotations: pl.DataFrame  # frame, object
 
     @property
     def scale(self) -> float:
-        return object_scale(RunFolder(self.folder), self.summary)
+        return float(self.summary.object_scale)
 
 
 @dataclass
@@ -84,7 +86,7 @@ def load_run(folder: Path, label: str | None = None) -> Run:
         "backend", "frame", "object", "hypothesis", "active_final"
     )
     ann = read_table(run.annotations, ("frame", "object")).select(KEY)
-    return Run(label or folder.name, folder, read_summary(run), hyp, ch, ann)
+    return Run(label or folder.name, folder, read_summary(run.summary), hyp, ch, ann)
 
 
 def check_comparable(runs: list[Run]) -> None:
@@ -92,8 +94,8 @@ def check_comparable(runs: list[Run]) -> None:
     a = runs[0]
     for b in runs[1:]:
         where = f"{b.folder} and {a.folder} cannot be compared"
-        if a.summary.get("dataset") != b.summary.get("dataset"):
-            raise CompareError(f"{where}: other datasets ({b.summary.get('dataset')} vs {a.summary.get('dataset')})")
+        if a.summary.dataset != b.summary.dataset:
+            raise CompareError(f"{where}: other datasets ({b.summary.dataset} vs {a.summary.dataset})")
         fa, fb = _image_ids(a), _image_ids(b)
         if fa != fb:
             only = sorted(fa ^ fb)
@@ -110,7 +112,7 @@ def _image_ids(run: Run) -> set[int]:
 def default_labels(runs: list[Run]) -> list[str]:
     """What differs between the runs' options: the front end where it differs (its model where two
     run MHPE), else the options that differ (at most two), else the folder names."""
-    opts = [r.summary.get("options") or {"frontend": r.summary.get("frontend")} for r in runs]
+    opts = [r.summary.options or {"frontend": r.summary.frontend} for r in runs]
     names = [str(o.get("frontend")) for o in opts]
     if len(set(names)) > 1:
         models = [Path(str((o.get("frontend_options") or {}).get("weights") or "")).stem for o in opts]
@@ -153,10 +155,10 @@ def _short(key: str, value) -> str:
 
 def metrics_table(runs: list[Run]) -> pl.DataFrame:
     rows = []
-    backends = list(dict.fromkeys(b for r in runs for b in r.summary.get("backends", {})))
+    backends = list(dict.fromkeys(b for r in runs for b in r.summary.backends))
     for b in backends:
-        for k in SUMMARY_KEYS:
-            vals = [(r.summary.get("backends", {}).get(b) or {}).get(k) for r in runs]
+        for k in METRICS:
+            vals = [getattr(r.summary.backends[b], k) if b in r.summary.backends else None for r in runs]
             row = {"backend": b, "metric": k} | {r.label: v for r, v in zip(runs, vals)}
             row |= {f"ratio {r.label}": (v / vals[0] if v is not None and vals[0] else None) for r, v in zip(runs[1:], vals[1:])}
             rows.append(row)
@@ -196,7 +198,7 @@ def failure_differences(runs: list[Run], backend: str) -> dict[str, pl.DataFrame
     ok = ADDS_OK_YCB_M * runs[0].scale  # one yardstick for every run
     found: list[Failures | None] = []
     for r in runs:
-        found.append(find_failures(r.folder, backend, ok) if backend in r.summary.get("backends", {}) else None)
+        found.append(find_failures(r.folder, backend, ok) if backend in r.summary.backends else None)
     out = {}
     for kind in FAILURE_KINDS:
         rows = []
@@ -241,7 +243,7 @@ def differ_most(runs: list[Run], observations: pl.DataFrame) -> int | None:
     return int(spread.filter(pl.col("d") == spread["d"].max())["frame"].min())
 
 
-def compare(folders: list[Path], labels: list[str] | None = None, backend: str = "max-mixture") -> Comparison:
+def compare(folders: list[Path], labels: list[str] | None = None, backend: str = MAX_MIXTURE) -> Comparison:
     if len(folders) < 2:
         raise InputError("compare needs two run folders or more")
     if labels and len(labels) != len(folders):
@@ -269,9 +271,10 @@ def compare_batches(folders: list[Path], labels: list[str] | None, backend: str)
     if not videos:
         raise CompareError(f"{', '.join(map(str, folders))}: no video finished in every batch")
     per = [compare([f / v for f in folders], labels, backend) for v in videos]
-    runs = [Run(label, f, {"backends": {}}, pl.DataFrame(), pl.DataFrame(), pl.DataFrame()) for label, f in zip(per[0].labels, folders)]
-    for r, first in zip(runs, per[0].runs):
-        r.summary["object_scale"] = first.summary.get("object_scale")
+    runs = [
+        Run(label, f, RunSummary(object_scale=first.summary.object_scale), pl.DataFrame(), pl.DataFrame(), pl.DataFrame())
+        for label, f, first in zip(per[0].labels, folders, per[0].runs)
+    ]
     metrics = pl.concat([c.metrics.with_columns(pl.lit(v).alias("video")) for v, c in zip(videos, per)]).select("video", pl.exclude("video"))
     obs = pl.concat([c.observations.with_columns(pl.lit(v).alias("video")) for v, c in zip(videos, per)]).select("video", pl.exclude("video"))
     fails = {
@@ -308,7 +311,7 @@ def report(c: Comparison, out: Path, limit: int = 10) -> str:
     for row in m.iter_rows(named=True):
         vals = [row[lab] for lab in labels] + [row[f"ratio {lab}"] for lab in labels[1:]]
         lines.append(
-            f"{row['backend']:<12} {SUMMARY_LABELS[row['metric']]:<12}" + "".join(f"{v:>15.4f}" if v is not None else f"{'-':>15}" for v in vals)
+            f"{row['backend']:<12} {METRIC_LABELS[row['metric']]:<12}" + "".join(f"{v:>15.4f}" if v is not None else f"{'-':>15}" for v in vals)
         )
     lines.append(
         f"\nper class ({c.backend}; auc: best-of-N ADD(-S) AUC; better / worse: how often its active hypothesis beat / lost to {labels[0]}'s)"
@@ -336,7 +339,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m workbench.compare", description=__doc__.split("\n")[0])
     p.add_argument("runs", type=Path, nargs="+", help="two or more finished run folders over the same frames (or workbench.batch folders)")
     p.add_argument("--label", action="append", help="a short name per run, in their order (default: what differs between their options)")
-    p.add_argument("--backend", default="max-mixture", help="the back end whose choices to compare (default max-mixture)")
+    p.add_argument("--backend", default=MAX_MIXTURE, help=f"the back end whose choices to compare (default {MAX_MIXTURE})")
     p.add_argument("--out", type=Path, help="where compare.json, compare.parquet (and compare.rrd) go (default: compare/ beside the first run)")
     p.add_argument("--recording", action="store_true", help="also write compare.rrd: every run under /run/<label>/ on one frame timeline")
     p.add_argument("--open", type=int, metavar="FRAME", help="open compare.rrd at FRAME in a Rerun viewer (with --recording: after writing it)")

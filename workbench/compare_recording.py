@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from workbench import entities as E
+from workbench.backend.builtins import MAX_MIXTURE
 from workbench.errors import InputError, OutputError, RunFolderError
 from workbench.layout import WRITTEN_BY, RunFolder, one_line, read_table
 from workbench.recording import ERROR_SERIES, recording_eye
@@ -31,7 +32,7 @@ from workbench.records import POSE_COLUMNS
 
 APP_ID = "workbench-compare"  # not the runs' "workbench": the viewer keeps one default blueprint per application
 FILE_NAME = "compare.rrd"
-FOCUS = "max-mixture"
+FOCUS = MAX_MIXTURE
 # apart from the back ends' colours, the ground truth's and the hypotheses' green / grey (workbench.recording)
 RUN_COLORS = ((255, 215, 0), (255, 40, 220), (150, 200, 255), (190, 255, 0))
 OPEN_BY = "camera_translation_m"  # the quantity whose spread across runs picks the opening frame

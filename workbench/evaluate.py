@@ -48,10 +48,11 @@ from workbench.bop_metrics import (
 from workbench.datasets import Dataset, open_dataset
 from workbench.errors import InputError, OutputError, RunFolderError, WorkbenchError
 from workbench.geometry import make_pose, pose_from_quat, quat_to_matrix
-from workbench.layout import RunFolder, finished_run, object_scale, one_line, read_summary, read_table, table_columns
+from workbench.layout import RunFolder, finished_run, one_line, read_table, table_columns
 from workbench.metrics import add_error, auc, scaled_threshold
 from workbench.objects import symmetry_for
 from workbench.records import POSE_COLUMNS, QUATERNION_COLUMNS, TRANSLATION_COLUMNS, CameraIntrinsics, ObjectModel, SkippedFrame
+from workbench.summary import read_summary
 from workbench.tables import CAMERA_COLUMNS, GT_POSE_COLUMNS
 
 HYPOTHESIS_COLUMNS = ("frame", "object", "hypothesis", "add_m", "adds_m")  # what every score needs
@@ -151,14 +152,10 @@ def run_ground_truth(
     summary_file = run.summary
     if not summary_file.is_file():
         raise RunFolderError(f"{summary_file} is missing: it names the dataset whose ground truth MSSD / MSPD need")
-    summary = read_summary(run)
-    try:
-        name, seed = str(summary["dataset"]), int(summary["seed"])
-        length = int(summary["frames"]) + int(summary["skipped_frames"]["count"])  # a skipped frame still has its index
-    except (ValueError, KeyError, TypeError) as exc:
-        raise RunFolderError(
-            f"{summary_file}: not a run summary ({type(exc).__name__}: {one_line(exc)}); run python -m workbench.process again to write it"
-        ) from None
+    summary = read_summary(summary_file)
+    name, seed, length = summary.dataset, summary.seed, summary.length
+    if not name:
+        raise RunFolderError(f"{summary_file}: not a run summary (it names no dataset); run python -m workbench.process again to write it")
     spec = dataset or ("synthetic" if name == "synthetic" else None)
     if spec is None:
         raise InputError(f"{summary_file}: the run's dataset is {name}: give its root with --dataset to score MSSD / MSPD")
@@ -219,7 +216,7 @@ def default_threshold(folder: Path) -> float:
     run = RunFolder(folder)
     if not run.summary.is_file():  # tables written by hand
         return scaled_threshold(1.0)
-    return scaled_threshold(object_scale(run, read_summary(run)))
+    return scaled_threshold(read_summary(run.summary).object_scale)
 
 
 def _error_tables(

@@ -45,19 +45,17 @@ import numpy as np
 import polars as pl
 
 from workbench import runlock
+from workbench.backend.builtins import MAX_MIXTURE
 from workbench.errors import InputError, RunFolderError, WorkbenchError
 from workbench.layout import (
-    CAMERA_METRICS,
-    LANDMARK_METRICS,
     WRITTEN_BY,
     RunFolder,
     finished_run,
-    object_scale,
     one_line,
-    read_summary,
     read_table,
     table_columns,
 )
+from workbench.summary import CAMERA_METRICS, LANDMARK_METRICS, read_summary
 from workbench.tables import backend_view, null_choices
 
 ADDS_OK_YCB_M = 0.02  # "a hypothesis within 2 cm ADD-S" at YCB-Video size; scaled with the run's objects
@@ -114,22 +112,20 @@ class Failures:
         return t.pivot(on="kind", index="object", values="frame", aggregate_function="len").fill_null(0).sort("object")
 
 
-def find_failures(folder: Path, backend: str = "max-mixture", adds_ok_m: float | None = None) -> Failures:
+def find_failures(folder: Path, backend: str = MAX_MIXTURE, adds_ok_m: float | None = None) -> Failures:
     runlock.refuse_if_running(folder, "failures")  # the tables are written at the run's end
     return read_failures(folder, backend, adds_ok_m)
 
 
-def read_failures(folder: Path, backend: str = "max-mixture", adds_ok_m: float | None = None) -> Failures:
+def read_failures(folder: Path, backend: str = MAX_MIXTURE, adds_ok_m: float | None = None) -> Failures:
     """`find_failures` without the run-lock check: for the run itself, once its tables are written."""
     run = finished_run(folder, "failures", ("hypotheses", "choices", "summary"))
-    summary = read_summary(run)
-    ran = summary.get("backends") or {}
-    if not isinstance(ran, (dict, list)):
-        raise RunFolderError(f"{run.summary}: its backends are not a list of names; run {WRITTEN_BY} again to write it")
+    summary = read_summary(run.summary)
+    ran = summary.backends
     if backend not in ran:
         raise InputError(f"{folder}: back end {backend!r} did not run; it ran {', '.join(ran) or 'none'}: pick one of those with --backend")
     if adds_ok_m is None:
-        adds_ok_m = ADDS_OK_YCB_M * object_scale(run, summary)
+        adds_ok_m = ADDS_OK_YCB_M * summary.object_scale
     table_columns(run.hypotheses, HYPOTHESIS_COLUMNS)
     table_columns(run.choices, CHOICE_COLUMNS)
     try:
@@ -264,9 +260,9 @@ def mark_run(folder: Path, f: Failures) -> Path:
         eye = recording_eye(reader)
     except (OSError, ValueError, RuntimeError) as exc:
         raise RunFolderError(f"{run.recording}: not a readable Rerun recording ({one_line(exc)}); run {WRITTEN_BY} again to write it") from None
-    summary = read_summary(run)
-    ran = list(summary.get("backends") or [])
-    gone = (summary.get("ground_truth") or {}).get("absent") or {}
+    summary = read_summary(run.summary)
+    ran = list(summary.backends)
+    gone = summary.ground_truth.absent
     absent = {}
     if any(k in gone for k in CAMERA_METRICS):
         why = next(gone[k] for k in CAMERA_METRICS if k in gone)
@@ -383,7 +379,7 @@ def write_failures(f: Failures, path: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m workbench.failures", description=__doc__.split("\n")[0])
     p.add_argument("run", type=Path, help="a finished run folder written by python -m workbench.process; one whose run is still going is refused")
-    p.add_argument("--backend", default="max-mixture", help="the back end whose choices to judge (default max-mixture)")
+    p.add_argument("--backend", default=MAX_MIXTURE, help=f"the back end whose choices to judge (default {MAX_MIXTURE})")
     p.add_argument("--adds-ok", type=float, help="ADD(-S) within which a hypothesis counts as close, metres (default 0.02 x the run's object scale)")
     p.add_argument("--limit", type=int, default=20, help="rows shown per list (default 20)")
     p.add_argument("--all", action="store_true", help="list every kind of switch too (equivalent, recovered, wandering), not only what needs a look")

@@ -19,8 +19,8 @@ OUT/NAME/
   parts/                   per-frame table parts while the run goes on (superseded by the tables)
   parts/archive-<backend>/ a fixed-lag back end's retired observations until the final tables
 
-Readers of finished runs (evaluate, failures) open them with `finished_run`, `read_summary`,
-`object_scale`, `table_columns` and `read_table`: a missing, unfinished or damaged folder is a RunFolderError
+Readers of finished runs (evaluate, failures) open them with `finished_run`, `table_columns` and
+`read_table` (summary.json: `workbench.summary.read_summary`): a missing, unfinished or damaged folder is a RunFolderError
 whose one line says what to do.
 """
 
@@ -78,21 +78,6 @@ class RunFolder:
         return self.parts / f"{'.' if tmp else ''}{table}-{frame:06d}.parquet"
 
 
-# summary.json's per-back-end metrics, in the order (and with the short labels) every printout uses
-SUMMARY_LABELS = {
-    "ape_translation_rmse_m": "APE t (m)",
-    "ape_rotation_mean_deg": "APE R (deg)",
-    "rpe_translation_rmse_m": "RPE t (m)",
-    "landmark_translation_mean_m": "lm t (m)",
-    "landmark_chordal_mean": "lm chordal",
-    "landmark_chordal_sym_mean": "lm sym",
-    "seconds_per_frame": "s/frame",
-}
-SUMMARY_KEYS = tuple(SUMMARY_LABELS)
-CAMERA_METRICS = tuple(k for k in SUMMARY_KEYS if k.startswith(("ape_", "rpe_")))  # need the ground-truth camera
-LANDMARK_METRICS = tuple(k for k in SUMMARY_KEYS if k.startswith("landmark_"))  # need the ground-truth objects in the world
-
-
 def finished_run(folder: Path, tool: str, tables: Iterable[str]) -> RunFolder:
     """The run folder, where it is a folder and holds `tables` (RunFolder attributes: written when
     a run ends); RunFolderError otherwise, saying what to give `tool` instead."""
@@ -107,27 +92,6 @@ def finished_run(folder: Path, tool: str, tables: Iterable[str]) -> RunFolder:
                 "that ran to its end, with tables"
             )
     return run
-
-
-def read_summary(run: RunFolder) -> dict:
-    """summary.json; RunFolderError where it cannot be read or is not a JSON object."""
-    import json
-
-    try:
-        summary = json.loads(run.summary.read_text())
-    except (OSError, ValueError) as exc:
-        raise RunFolderError(f"{run.summary}: not a readable run summary ({one_line(exc)}); run {WRITTEN_BY} again to write it") from None
-    if not isinstance(summary, dict):
-        raise RunFolderError(f"{run.summary}: not a run summary (a JSON {type(summary).__name__}, not an object); run {WRITTEN_BY} again to write it")
-    return summary
-
-
-def object_scale(run: RunFolder, summary: dict) -> float:
-    """summary.json's object_scale (1 where absent): the run's objects' size against YCB-Video's."""
-    scale = summary.get("object_scale") or 1.0
-    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not scale > 0:
-        raise RunFolderError(f"{run.summary}: object_scale {scale!r} is not a number > 0; run {WRITTEN_BY} again to write it")
-    return float(scale)
 
 
 def table_columns(path: Path, need: Iterable[str] = ()) -> list[str]:

@@ -89,11 +89,11 @@ def trajectory_metrics(stamps: np.ndarray, est: np.ndarray, gt: np.ndarray, alig
     ape_r.process_data((t_gt, t_est))
     rpe_t = metrics.RPE(metrics.PoseRelation.translation_part, delta=1, delta_unit=metrics.Unit.frames, all_pairs=False)
     rpe_t.process_data((t_gt, t_est))
-    return {
-        "ape_translation_rmse_m": float(ape_t.get_statistic(metrics.StatisticsType.rmse)),
-        "ape_rotation_mean_deg": float(ape_r.get_statistic(metrics.StatisticsType.mean)),
-        "rpe_translation_rmse_m": float(rpe_t.get_statistic(metrics.StatisticsType.rmse)),
-    }
+    return dict(  # workbench.summary.BackendMetrics' fields
+        ape_translation_rmse_m=float(ape_t.get_statistic(metrics.StatisticsType.rmse)),
+        ape_rotation_mean_deg=float(ape_r.get_statistic(metrics.StatisticsType.mean)),
+        rpe_translation_rmse_m=float(rpe_t.get_statistic(metrics.StatisticsType.rmse)),
+    )
 
 
 def landmark_errors(est: dict[str, np.ndarray], gt: dict[str, np.ndarray]) -> dict[str, tuple[float, float]]:
@@ -114,14 +114,13 @@ def landmark_summary(est: dict[str, np.ndarray], gt: dict[str, np.ndarray], mode
     """Mean landmark translation error, the paper's chordal distance, and (with models) the
     chordal distance up to each object's symmetries."""
     errs = landmark_errors(est, gt)
-    if not errs:
-        return {"landmark_translation_mean_m": None, "landmark_chordal_mean": None, "landmark_chordal_sym_mean": None}
+    if not errs:  # workbench.summary.BackendMetrics' fields
+        return dict(landmark_translation_mean_m=None, landmark_chordal_mean=None, landmark_chordal_sym_mean=None)
     v = np.array(list(errs.values()))
-    out = {"landmark_translation_mean_m": float(v[:, 0].mean()), "landmark_chordal_mean": float(v[:, 1].mean()), "landmark_chordal_sym_mean": None}
+    sym = None
     if models is not None:
-        sym = [symmetric_landmark_error(est[n], gt[n], models[n].symmetry if n in models else None) for n in errs]
-        out["landmark_chordal_sym_mean"] = float(np.mean(sym))
-    return out
+        sym = float(np.mean([symmetric_landmark_error(est[n], gt[n], models[n].symmetry if n in models else None) for n in errs]))
+    return dict(landmark_translation_mean_m=float(v[:, 0].mean()), landmark_chordal_mean=float(v[:, 1].mean()), landmark_chordal_sym_mean=sym)
 
 
 def per_frame_camera_errors(est: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import logging
 import shutil
 import signal
@@ -26,7 +25,7 @@ from workbench import entities as E
 from workbench import recording, runlock
 from workbench.backend import BACKENDS, TRAJECTORY_COLORS, Backend, BackendParams, color_of
 from workbench.backend.archive import ObservationArchive
-from workbench.backend.builtins import MAX_MIXTURE
+from workbench.backend.builtins import MAX_MIXTURE, ODOMETRY
 from workbench.backend.strategies import make_backend
 from workbench.datasets import open_dataset
 from workbench.datasets.base import Dataset, OdometryNoise
@@ -55,7 +54,8 @@ from workbench.refine import refine_frame
 from workbench.runstate import RunState
 from workbench.screening import screen_hypotheses
 from workbench.spec import DatasetSpec, ResolvedSpec, RunSpec, resolve, validate
-from workbench.summary import camera_truth, run_summary
+from workbench.summarize import camera_truth, run_summary
+from workbench.summary import RunSummary, write_summary
 from workbench.tables import RunTables, write_part, write_tables
 
 log = logging.getLogger("workbench")
@@ -64,7 +64,7 @@ log = logging.getLogger("workbench")
 @dataclass
 class RunResult:
     folder: Path | None  # None: a run without outputs (OutputSpec.none())
-    summary: dict
+    summary: RunSummary
     backends: dict[str, Backend]
     frames: list[int]
     skipped: list[SkippedFrame]
@@ -385,8 +385,8 @@ def _finish(state: RunState) -> RunResult:
             _mark_failures(state, rec)
         incomplete = rec.close()
         if incomplete:  # the tables and summary are complete; the recording is not, and the summary says so
-            summary["recording_incomplete"] = incomplete
-            RunFolder(state.folder).summary.write_text(json.dumps(summary, indent=2))
+            summary.recording_incomplete = incomplete
+            write_summary(RunFolder(state.folder).summary, summary)
         elif state.stopped is None and recording.optimize_recording(state.recording_path) is None:
             log.warning("could not optimise %s (kept as written, larger)", state.recording_path)
     return RunResult(
@@ -407,9 +407,9 @@ def _mark_failures(state: RunState, rec: recording.Recorder) -> None:
         )
 
 
-def _write_outputs(state: RunState, summary: dict) -> None:
+def _write_outputs(state: RunState, summary: RunSummary) -> None:
     run, backends, config = RunFolder(state.folder), state.backends, state.spec.output
-    run.summary.write_text(json.dumps(summary, indent=2))
+    write_summary(run.summary, summary)
     if not state.stamps:
         return
     st = np.array(state.stamps)
@@ -447,4 +447,4 @@ def _plots(state: RunState, why_camera: str | None) -> None:
         plots.landmark_errors(run.plots / "landmark_error.png", frames, lm_err)
     gt = {E.GROUND_TRUTH: np.stack([T[:3, 3] for T in state.gt_poses if T is not None])} if truth else {}
     trajs = gt | {n: s.cameras()[:, :3, 3] for n, s in backends.items()}
-    plots.top_view(run.plots / "top_view.png", trajs, state.dataset.gt_landmarks, {n: s.landmarks() for n, s in backends.items() if n != "odometry"})
+    plots.top_view(run.plots / "top_view.png", trajs, state.dataset.gt_landmarks, {n: s.landmarks() for n, s in backends.items() if n != ODOMETRY})

@@ -1,5 +1,5 @@
 """What one run carries from frame to frame (`RunState`) and where its time goes (`Stages`):
-shared by the run (workbench.pipeline) and its summary (workbench.summary)."""
+shared by the run (workbench.pipeline) and its summary (workbench.summarize)."""
 
 from __future__ import annotations
 

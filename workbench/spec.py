@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from workbench.backend.builtins import HYBRID
 from workbench.backend.params import Isam2Params, NoiseParams
 from workbench.datasets import DATASETS, Dataset, DatasetOptions, detect_format, format_options
 from workbench.errors import WorkbenchError
@@ -247,7 +248,7 @@ def validate(spec: ResolvedSpec) -> None:
     check_options(spec.noise)
     if spec.icp is not None:
         check_options(spec.icp)
-    if spec.isam2.smoother == "fixed-lag" and "hybrid" in spec.backends:
+    if spec.isam2.smoother == "fixed-lag" and HYBRID in spec.backends:
         raise SpecError("--smoother fixed-lag: the hybrid back end has its own smoother (GTSAM's HybridSmoother); run it without --smoother")
     if isinstance(spec.dataset, DatasetSpec):
         _check_dataset(spec.dataset)

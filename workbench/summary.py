@@ -1,122 +1,150 @@
-"""summary.json of a run: what ran, its counts and settings, the ground truth it had (and why a
-metric is absent), each back end's metrics."""
+"""summary.json, typed: `RunSummary` (what ran, its counts and settings, the ground truth it had and
+why a metric is absent) with one `BackendMetrics` per back end. The metric names are the fields of
+`BackendMetrics`, defined here only; `write_summary` / `read_summary` are the one pair that writes and
+reads the file (workbench.summarize makes a RunSummary from a finished run). Light: no numpy."""
 
 from __future__ import annotations
 
-import logging
+import dataclasses
+import json
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
-import numpy as np
-
-from workbench.layout import CAMERA_METRICS, LANDMARK_METRICS, SUMMARY_KEYS
-from workbench.metrics import landmark_summary, trajectory_metrics
-from workbench.runstate import RunState
-from workbench.spec import options_record
-
-log = logging.getLogger("workbench")
+from workbench.errors import RunFolderError
+from workbench.layout import WRITTEN_BY, one_line
 
 
-HYPOTHESIS_ERRORS = "hypothesis errors"  # summary.json ground_truth.absent key of the tables' truth columns
+def _metric(label: str, needs: str | None = None) -> Any:
+    return field(default=None, metadata={"label": label, "needs": needs})
 
 
-ALIGNED = (
-    "the first frame has no ground-truth camera pose, so the estimates (which start from it) share no frame with the truth: "
-    "APE and RPE are scored after an SE(3) alignment (Umeyama, evo) on the frames that have one; the per-frame errors "
-    "(frames.parquet, the recording) and the landmark errors are absent"
-)
-UNANCHORED = "the first frame has no ground-truth camera pose: the map shares no frame with the truth"
+@dataclass
+class BackendMetrics:
+    """One back end's metrics (None: absent; RunSummary.ground_truth.absent says why)."""
+
+    ape_translation_rmse_m: float | None = _metric("APE t (m)", "camera")
+    ape_rotation_mean_deg: float | None = _metric("APE R (deg)", "camera")
+    rpe_translation_rmse_m: float | None = _metric("RPE t (m)", "camera")
+    landmark_translation_mean_m: float | None = _metric("lm t (m)", "landmarks")
+    landmark_chordal_mean: float | None = _metric("lm chordal", "landmarks")
+    landmark_chordal_sym_mean: float | None = _metric("lm sym", "landmarks")
+    seconds_per_frame: float | None = _metric("s/frame")
+    error: str | None = None  # why its metrics could not be computed (the run's other outputs are written)
+
+    def values(self) -> dict[str, float | None]:
+        """The metrics by name (METRICS order)."""
+        return {k: getattr(self, k) for k in METRICS}
 
 
-def camera_truth(state: RunState) -> tuple[np.ndarray, str | None]:
-    """Which done frames have a ground-truth camera pose, and why the camera metrics are absent (None: they are not)."""
-    have = np.array([T is not None for T in state.gt_poses], dtype=bool)
-    name = state.dataset.name
-    if not have.any():
-        return (
-            have,
-            f"{name} has no ground-truth camera poses"
-            if not state.dataset.has_camera_truth
-            else f"no frame of {name} had a ground-truth camera pose",
-        )
-    if have.sum() < 2 + (not have[0]):  # an alignment needs three
-        return have, "too few frames have a ground-truth camera pose"
-    return have, None
+_FIELDS = [f for f in dataclasses.fields(BackendMetrics) if "label" in f.metadata]
+METRICS = tuple(f.name for f in _FIELDS)  # every printout's order
+METRIC_LABELS = {f.name: f.metadata["label"] for f in _FIELDS}
+CAMERA_METRICS = tuple(f.name for f in _FIELDS if f.metadata["needs"] == "camera")  # need the ground-truth camera
+LANDMARK_METRICS = tuple(f.name for f in _FIELDS if f.metadata["needs"] == "landmarks")  # need the true objects in the world
+HYPOTHESIS_ERRORS = "hypothesis errors"  # ground_truth.absent's key of the tables' truth columns
 
 
-def truth_summary(state: RunState, have: np.ndarray, why_camera: str | None) -> dict:
-    """summary.json `ground_truth` (`have`, `why_camera`: camera_truth's): how many frames had it, and each absent metric with the reason."""
-    ds = state.dataset
-    absent = dict.fromkeys(CAMERA_METRICS, why_camera) if why_camera else {}
-    aligned = bool(have.any() and not have[0] and why_camera is None)
-    if ds.gt_landmarks and not state.anchored:
-        absent |= dict.fromkeys(LANDMARK_METRICS, UNANCHORED)
-    if not ds.gt_landmarks:
-        why = (
-            f"{ds.name} has no ground-truth object poses"
-            if not ds.has_object_truth or not state.object_truth_frames
-            else f"{ds.name} has no ground-truth camera poses to put its true object poses in the world"
-        )
-        absent |= dict.fromkeys(LANDMARK_METRICS, why)
-    if not state.object_truth_frames:
-        absent[HYPOTHESIS_ERRORS] = (
-            f"{ds.name} has no ground-truth object poses (hypotheses.parquet's add_m, adds_m, add_s_m, rotation_error_deg "
-            "are null; annotations.parquet is empty)"
-        )
-    return {
-        "camera_frames": int(have.sum()),
-        "object_frames": state.object_truth_frames,
-        "aligned": ALIGNED if aligned else None,
-        "absent": absent | {f"back end {n}": why for n, why in state.left_out.items()},
-    }
+@dataclass
+class GroundTruth:
+    camera_frames: int = 0  # frames with a ground-truth camera pose
+    object_frames: int = 0  # frames with ground-truth object poses
+    aligned: str | None = None  # why the estimates were aligned to the truth before APE / RPE (None: they were not)
+    absent: dict[str, str] = field(default_factory=dict)  # metric (or "hypothesis errors", "back end NAME") -> why it is absent
 
 
-def run_summary(state: RunState) -> dict:
-    """summary.json's contents for a finished (or stopped) run."""
-    ds, spec, backends = state.dataset, state.spec, state.backends
-    weights = getattr(spec.frontend_options, "weights", None)  # a network's checkpoint (MHPE's --weights)
-    have, why_camera = camera_truth(state)
-    fe = state.frontend
-    out: dict = {
-        "dataset": ds.name,
-        "frames": len(state.frames_done),
-        "seed": spec.seed,
-        "object_scale": float(ds.object_scale),
-        "frontend": fe.name,
-        "icp": spec.icp is not None,
-        "smoother": {
-            "kind": spec.isam2.smoother,
-            "lag_seconds": spec.isam2.lag if spec.isam2.smoother == "fixed-lag" else None,
-            "keyframe_every": spec.isam2.keyframe_every,
-        },
-        "weights": str(weights) if isinstance(weights, Path) else None,
-        "frontend_model": (described := fe.describe()),
-        # what a front end read from a file and dropped (its describe()'s "counts"): the one thing the summary reads of a front end beyond the protocol
-        "hypotheses_file": described.get("counts") if isinstance(described, dict) else None,
-        "odometry_source": ds.odometry_source,
-        "odometry": ds.odometry_summary(),
-        "interrupted": state.interrupted,
-        "stopped": state.stopped,
-        "wall_seconds": state.wall,  # the frame loop's; stage_seconds splits it (other: the loop's own bookkeeping, the progress bar)
-        "stage_seconds": state.stages.seconds | {"other": max(0.0, state.wall - sum(state.stages.seconds.values()))},
-        "skipped_frames": {"count": len(state.skipped), "reasons": [str(s) for s in state.skipped]},
-        "warnings": state.warnings,
-        "hypotheses_dropped": state.dropped,
-        "numerical_faults": {n: s.faults for n, s in backends.items() if s.faults},
-        "options": options_record(spec),
-        "ground_truth": truth_summary(state, have, why_camera),
-        "backends": {},
-    }
-    for name, slam in backends.items():
-        m: dict = {k: None for k in SUMMARY_KEYS}
-        try:
-            if why_camera is None:  # on the frames with the truth
-                gt = np.stack([T for T in state.gt_poses if T is not None])
-                m.update(trajectory_metrics(np.array(state.stamps)[have], slam.cameras()[have], gt, align=not have[0]))
-            if state.anchored:
-                m.update(landmark_summary(slam.landmarks(), ds.gt_landmarks, ds.models))
-        except Exception as exc:  # a metric must not cost the run its other outputs
-            log.error("%s: metrics failed (%s: %s); the trajectories are still written", name, type(exc).__name__, exc)
-            m["error"] = f"{type(exc).__name__}: {exc}"
-        m["seconds_per_frame"] = float(np.mean(slam.seconds)) if slam.seconds else None
-        out["backends"][name] = m
+@dataclass
+class Smoother:
+    kind: str = "isam2"
+    lag_seconds: float | None = None
+    keyframe_every: int = 1
+
+
+@dataclass
+class SkippedFrames:
+    count: int = 0
+    reasons: list[str] = field(default_factory=list)
+
+
+@dataclass
+class RunSummary:
+    dataset: str = ""
+    frames: int = 0  # frames run
+    seed: int = 0
+    object_scale: float = 1.0
+    frontend: str | None = None
+    icp: bool = False
+    smoother: Smoother = field(default_factory=Smoother)
+    weights: str | None = None  # the network's checkpoint, where the front end has one
+    frontend_model: dict | None = None  # the front end's describe()
+    hypotheses_file: dict | None = None  # what a front end read from a file and dropped
+    odometry_source: str | None = None
+    odometry: dict | None = None
+    interrupted: bool = False
+    stopped: str | None = None
+    wall_seconds: float | None = None  # the frame loop's
+    stage_seconds: dict[str, float] = field(default_factory=dict)
+    skipped_frames: SkippedFrames = field(default_factory=SkippedFrames)
+    warnings: list = field(default_factory=list)
+    hypotheses_dropped: dict[str, int] = field(default_factory=dict)
+    numerical_faults: dict = field(default_factory=dict)
+    options: dict = field(default_factory=dict)  # what the run was asked to do (workbench.spec.options_record)
+    ground_truth: GroundTruth = field(default_factory=GroundTruth)
+    backends: dict[str, BackendMetrics] = field(default_factory=dict)
+    recording_incomplete: str | None = None  # why the recording is incomplete (None: it is whole)
+
+    @property
+    def length(self) -> int:
+        """The frames the dataset had up to where the run ended (a skipped frame keeps its index)."""
+        return self.frames + self.skipped_frames.count
+
+
+_NESTED = {"smoother": Smoother, "skipped_frames": SkippedFrames, "ground_truth": GroundTruth}
+
+
+def summary_json(s: RunSummary) -> dict:
+    """The summary as summary.json holds it (a JSON object; `recording_incomplete` only where set)."""
+    out = dataclasses.asdict(s)
+    if out["recording_incomplete"] is None:
+        del out["recording_incomplete"]
+    for m in out["backends"].values():
+        if m["error"] is None:
+            del m["error"]
     return out
+
+
+def write_summary(path: Path, s: RunSummary) -> None:
+    Path(path).write_text(json.dumps(summary_json(s), indent=2))
+
+
+def summary_from_json(d: dict) -> RunSummary:
+    """A RunSummary from summary.json's object (keys it does not know, from another version, are ignored)."""
+    known = {f.name for f in dataclasses.fields(RunSummary)}
+    kw = {k: v for k, v in d.items() if k in known}
+    for key, cls in _NESTED.items():
+        if isinstance(kw.get(key), dict):
+            names = {f.name for f in dataclasses.fields(cls)}
+            kw[key] = cls(**{k: v for k, v in kw[key].items() if k in names})
+    ran = kw.get("backends") or {}
+    if isinstance(ran, list):  # a back end list without metrics
+        ran = dict.fromkeys(ran, {})
+    names = {f.name for f in dataclasses.fields(BackendMetrics)}
+    kw["backends"] = {n: BackendMetrics(**{k: v for k, v in (m or {}).items() if k in names}) for n, m in ran.items()}
+    return RunSummary(**kw)
+
+
+def read_summary(path: Path) -> RunSummary:
+    """summary.json; RunFolderError where it cannot be read or is not a run summary."""
+    try:
+        d = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise RunFolderError(f"{path}: not a readable run summary ({one_line(exc)}); run {WRITTEN_BY} again to write it") from None
+    if not isinstance(d, dict):
+        raise RunFolderError(f"{path}: not a run summary (a JSON {type(d).__name__}, not an object); run {WRITTEN_BY} again to write it")
+    try:
+        s = summary_from_json(d)
+    except (TypeError, AttributeError, ValueError) as exc:
+        raise RunFolderError(f"{path}: not a run summary ({type(exc).__name__}: {one_line(exc)}); run {WRITTEN_BY} again to write it") from None
+    if isinstance(s.object_scale, bool) or not isinstance(s.object_scale, (int, float)) or not s.object_scale > 0:
+        raise RunFolderError(f"{path}: object_scale {s.object_scale!r} is not a number > 0; run {WRITTEN_BY} again to write it")
+    return s

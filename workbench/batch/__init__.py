@@ -11,7 +11,7 @@ runs again. Then the merged outputs:
   OUT/NAME/tables/<table>/video=<id>/part.parquet   hypotheses, choices, frames, annotations of every
                                                      video (hive-partitioned; the files carry `video` too)
   OUT/NAME/dataset_summary.json, .parquet            per video x back end the metrics of
-                                                     layout.SUMMARY_KEYS, and their median and mean
+                                                     summary.METRICS, and their median and mean
 
 `merge(OUT/NAME)` rebuilds them from the run folders there.
 

@@ -12,8 +12,9 @@ import numpy as np
 import polars as pl
 
 from workbench import runlock
-from workbench.errors import WorkbenchError
-from workbench.layout import SUMMARY_KEYS, SUMMARY_LABELS, RunFolder
+from workbench.errors import RunFolderError, WorkbenchError
+from workbench.layout import RunFolder
+from workbench.summary import METRIC_LABELS, METRICS, read_summary
 
 TABLES = ("hypotheses", "choices", "frames", "annotations")
 LOG = "batch.log"  # in each video's run folder: everything its run printed
@@ -39,13 +40,13 @@ def incomplete(folder: Path) -> str | None:
     if not run.summary.is_file():
         return "no summary.json"
     try:
-        summary = json.loads(run.summary.read_text())
-    except (OSError, ValueError) as exc:
+        summary = read_summary(run.summary)
+    except RunFolderError as exc:
         return f"summary.json unreadable ({exc})"
-    if summary.get("interrupted"):
+    if summary.interrupted:
         return "the run was interrupted"
-    if summary.get("stopped"):
-        return f"the run stopped early: {summary['stopped']}"
+    if summary.stopped:
+        return f"the run stopped early: {summary.stopped}"
     missing = [t for t in TABLES if not getattr(run, t).is_file()]
     return f"no {', '.join(f'{t}.parquet' for t in missing)}" if missing else None
 
@@ -74,17 +75,16 @@ def dataset_summary(runs: dict[str, Path]) -> dict:
     where it ran (a metric missing in some videos: over the others)."""
     per_video = {}
     for v, p in runs.items():
-        s = json.loads(RunFolder(p).summary.read_text())
-        per_video[v] = {b: {k: m.get(k) for k in SUMMARY_KEYS} for b, m in s["backends"].items()}
+        per_video[v] = {b: m.values() for b, m in read_summary(RunFolder(p).summary).backends.items()}
     backends = list(dict.fromkeys(b for rows in per_video.values() for b in rows))
     out: dict = {
-        "keys": list(SUMMARY_KEYS),
+        "keys": list(METRICS),
         "videos": list(per_video),
         "per_video": per_video,
         "videos_per_backend": {b: sum(b in rows for rows in per_video.values()) for b in backends},
     }
     for how in STATISTICS:
-        out[how] = {b: {k: _stat([rows[b][k] for rows in per_video.values() if b in rows], how) for k in SUMMARY_KEYS} for b in backends}
+        out[how] = {b: {k: _stat([rows[b][k] for rows in per_video.values() if b in rows], how) for k in METRICS} for b in backends}
     return out
 
 
@@ -93,7 +93,7 @@ def summary_frame(summary: dict) -> pl.DataFrame:
     (`video` is "median" / "mean" there; `videos` is how many videos each row covers)."""
     rows = [{"video": v, "backend": b, "videos": 1, **m} for v, bs in summary["per_video"].items() for b, m in bs.items()]
     rows += [{"video": how, "backend": b, "videos": summary["videos_per_backend"][b], **m} for how in STATISTICS for b, m in summary[how].items()]
-    schema = {"video": pl.String, "backend": pl.String, "videos": pl.Int64} | {k: pl.Float64 for k in SUMMARY_KEYS}
+    schema = {"video": pl.String, "backend": pl.String, "videos": pl.Int64} | {k: pl.Float64 for k in METRICS}
     return pl.DataFrame(rows, schema=schema)
 
 
@@ -166,11 +166,9 @@ def _merge_runs(folder: Path) -> dict | None:
 def format_summary(summary: dict) -> str:
     df = summary_frame(summary)
     width = max(8, *(len(v) for v in df["video"]))
-    lines = [f"{'video':<{width}}  {'back end':<12}" + "".join(f"{SUMMARY_LABELS.get(k, k):>12}" for k in SUMMARY_KEYS)]
+    lines = [f"{'video':<{width}}  {'back end':<12}" + "".join(f"{METRIC_LABELS[k]:>12}" for k in METRICS)]
     for r, before in zip(df.iter_rows(named=True), [None, *df["video"]]):
         if r["video"] in STATISTICS and before not in STATISTICS:
             lines.append("")  # the statistics apart from the videos
-        lines.append(
-            f"{r['video']:<{width}}  {r['backend']:<12}" + "".join(f"{r[k]:>12.4f}" if r[k] is not None else f"{'-':>12}" for k in SUMMARY_KEYS)
-        )
+        lines.append(f"{r['video']:<{width}}  {r['backend']:<12}" + "".join(f"{r[k]:>12.4f}" if r[k] is not None else f"{'-':>12}" for k in METRICS))
     return "\n".join(lines)
