@@ -21,14 +21,14 @@ def test_the_guard_stops_a_run_before_the_disk_is_too_full_to_finish(tmp_path, m
     part = tmp_path / "part.parquet"
     part.write_bytes(b"x" * 100_000)
     for _ in range(10):
-        assert guard.frame_done(part) is None  # room enough
+        assert guard.frame_done([part]) is None  # room enough
     assert guard.parts_bytes == 1_000_000 and guard.largest_part == 100_000
     # what finishing needs: the merge beside the parts (1.5 x their size), a few frames more, a margin
     need = FINISH_BYTES + 1.5 * guard.parts_bytes + 4 * 100_000
     free["bytes"] = int(need * 1.2)
-    assert guard.frame_done(part) is None
+    assert guard.frame_done([part]) is None
     free["bytes"] = int(need * 0.9)
-    why = guard.frame_done(part)
+    why = guard.frame_done([part])
     assert why is not None and why.startswith("the disk is nearly full") and str(tmp_path) in why
 
 
@@ -39,11 +39,11 @@ def test_the_guard_stops_before_the_per_file_size_limit(tmp_path, monkeypatch):
     limit = FINISH_BYTES + 2_000_000
     monkeypatch.setattr(outputs, "_file_limit", lambda: limit)
     guard = OutputGuard(tmp_path, rec)
-    assert guard.frame_done(None) is None
+    assert guard.frame_done([]) is None
     grow = 200_000
     for k in range(12):  # the recording grows 200 kB a frame: it stops at the first frame where four more would pass the limit
         rec.write_bytes(b"r" * (1000 + grow * (k + 1)))
-        why = guard.frame_done(None)
+        why = guard.frame_done([])
         if why:
             break
     assert why is not None and "per-file size limit" in why

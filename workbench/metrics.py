@@ -35,11 +35,12 @@ def hypothesis_errors(poses: np.ndarray, T_gt: np.ndarray, points: np.ndarray, t
     same definitions as `add_error` and `adds_error`, one KD-tree query for every hypothesis (the
     tree of `points`, built once per model)."""
     poses = np.asarray(poses, dtype=np.float64)
+    R, t = poses[:, :3, :3], poses[:, :3, 3]
     gt = points @ T_gt[:3, :3].T + T_gt[:3, 3]
-    est = np.einsum("hij,mj->hmi", poses[:, :3, :3], points) + poses[:, None, :3, 3]
+    est = points @ R.transpose(0, 2, 1) + t[:, None]  # batched matmul (BLAS), not einsum: 1.3x the whole call
     add = np.linalg.norm(est - gt[None], axis=2).mean(axis=1)
-    # the true points in each estimate's object frame: R_h^T (gt - t_h)
-    local = np.einsum("hji,hmj->hmi", poses[:, :3, :3], gt[None] - poses[:, None, :3, 3])
+    # the true points in each estimate's object frame: R_h^T (gt - t_h), as row vectors (gt - t_h) R_h
+    local = (gt[None] - t[:, None]) @ R
     d, _ = tree.query(np.ascontiguousarray(local.reshape(-1, 3)), k=1)
     return add, d.reshape(len(poses), -1).mean(axis=1)
 

@@ -71,12 +71,13 @@ class OutputGuard:
         self.largest_part = 0
         self.totals: list[float] = []
 
-    def frame_done(self, part: Path | None) -> str | None:
-        """Record the frame's table part; a reason to stop, or None."""
-        if part is not None and part.is_file():
-            size = part.stat().st_size
-            self.parts_bytes += size
-            self.largest_part = max(self.largest_part, size)
+    def frame_done(self, parts: list[Path]) -> str | None:
+        """Record a frame done and the table parts written since the last one; a reason to stop, or None."""
+        for part in parts:
+            if part.is_file():
+                size = part.stat().st_size
+                self.parts_bytes += size
+                self.largest_part = max(self.largest_part, size)
         rec = self.recording.stat().st_size if self.recording is not None and self.recording.is_file() else 0
         self.totals.append(self.parts_bytes + rec)
         # growth per frame over the last 20 frames; the first few frames carry one-off static

@@ -56,7 +56,7 @@ from workbench.screening import screen_hypotheses
 from workbench.spec import DatasetSpec, ResolvedSpec, RunSpec, resolve, validate
 from workbench.summarize import camera_truth, run_summary
 from workbench.summary import RunSummary, write_summary
-from workbench.tables import RunTables, write_part, write_tables
+from workbench.tables import RunTables, TableWorker, write_tables
 
 log = logging.getLogger("workbench")
 
@@ -204,6 +204,7 @@ def _start(dataset: Dataset, spec: ResolvedSpec, say: Callable[[str], None], fol
     if recorder is not None:
         recorder.log_text(f"{dataset.name}: front end {frontend}, back ends {', '.join(backends) or 'none'}")
     bop = BopResultsStream(RunFolder(folder).bop_results)
+    tables = RunTables(dataset.models, dataset.intrinsics)
     return RunState(
         dataset,
         spec,
@@ -212,7 +213,8 @@ def _start(dataset: Dataset, spec: ResolvedSpec, say: Callable[[str], None], fol
         backends,
         recorder,
         rec_path,
-        RunTables(dataset.models, dataset.intrinsics),
+        tables,
+        TableWorker(folder, tables) if spec.output.tables else None,
         bop,
         bop_obj_ids(dataset),
         errors={b: [] for b in backends},
@@ -329,22 +331,22 @@ def _run(dataset: Dataset, spec: ResolvedSpec, say: Callable[[str], None], folde
                 state.warnings.append(f"{item.source}: {w}")
                 state.note(f"{item.source}: {w}", f"warning: {item.source}: {w}")
             res = process_frame(state, item)
-            part = None
             try:
                 if state.recorder is not None:
                     with state.stages("recording"):
                         state.recorder.log_frame(res)  # on its way to the file before the next frame starts: a killed run keeps it
                 with state.stages("tables"):
-                    if config.tables:  # ADD-S of every hypothesis: costly
-                        part = write_part(state.folder, item.index, *state.tables.add(res))
+                    if state.table_worker is not None:  # ADD-S of every hypothesis: costly, so in the tables' thread
+                        state.table_worker.submit(res)
                     state.bop.add(
                         bop_result_rows(dataset.scene_id, item.image_id, [h for h in res.hypotheses if h.object in state.bop_ids], state.bop_ids)
                     )
             except OSError as exc:
+                at = state.table_worker.error[0] if state.table_worker is not None and state.table_worker.error else item.index
                 if not is_disk_full(exc):
-                    raise OutputError(f"writing the outputs of frame {item.index} under {state.folder} failed ({exc.strerror or exc})") from None
-                state.stopped = f"writing frame {item.index} failed: {exc.strerror or exc}"
-            state.stopped = state.stopped or guard.frame_done(part)
+                    raise OutputError(f"writing the outputs of frame {at} under {state.folder} failed ({exc.strerror or exc})") from None
+                state.stopped = f"writing frame {at} failed: {exc.strerror or exc}"
+            state.stopped = state.stopped or guard.frame_done(state.table_worker.written() if state.table_worker is not None else [])
             if state.stopped:
                 tqdm.write(f"stopping after frame {item.index}: {state.stopped}")
                 break
@@ -363,6 +365,9 @@ def _finish(state: RunState) -> RunResult:
     try:  # a back end's finish() or the summary that raises ends the run as a front end's error does: recording closed, the error raised
         for slam in state.backends.values():
             slam.finish()
+        if state.table_worker is not None:
+            with state.stages("tables"):  # the frames still in the tables' thread
+                _close_tables(state)
         summary = run_summary(state)
         _write_outputs(state, summary)
         if state.spec.output.tables:
@@ -392,6 +397,17 @@ def _finish(state: RunState) -> RunResult:
     return RunResult(
         state.folder, summary, state.backends, state.frames_done, state.skipped, state.interrupted, state.stopped, incomplete, state.recording_path
     )
+
+
+def _close_tables(state: RunState) -> None:
+    """Wait for the tables' thread; a full disk there stops the run as it would have in the loop."""
+    try:
+        state.table_worker.close()
+    except OSError as exc:
+        at = state.table_worker.error[0]
+        if not is_disk_full(exc):
+            raise OutputError(f"writing the outputs of frame {at} under {state.folder} failed ({exc.strerror or exc})") from None
+        state.stopped = state.stopped or f"writing frame {at} failed: {exc.strerror or exc}"  # the frames before it are in the tables
 
 
 def _mark_failures(state: RunState, rec: recording.Recorder) -> None:

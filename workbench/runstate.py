@@ -18,7 +18,7 @@ from workbench.datasets.bop.results import BopResultsStream
 from workbench.frontends import Frontend
 from workbench.records import FrameErrors, SkippedFrame
 from workbench.spec import ResolvedSpec
-from workbench.tables import RunTables
+from workbench.tables import RunTables, TableWorker
 
 
 class Stages:
@@ -60,6 +60,7 @@ class RunState:
     recorder: recording.Recorder | None
     recording_path: Path | None
     tables: RunTables
+    table_worker: TableWorker | None  # the tables' thread (None: a run without tables)
     bop: BopResultsStream  # bop_results.csv, frame by frame
     bop_ids: dict[str, int]
     dropped: dict[str, int] = field(default_factory=lambda: {"behind_camera": 0, "outside_image": 0, "too_far": 0})

@@ -97,7 +97,9 @@ def run_summary(state: RunState) -> RunSummary:
         interrupted=state.interrupted,
         stopped=state.stopped,
         wall_seconds=state.wall,  # the frame loop's; stage_seconds splits it (other: the loop's own bookkeeping, the progress bar)
-        stage_seconds=state.stages.seconds | {"other": max(0.0, state.wall - sum(state.stages.seconds.values()))},
+        stage_seconds=state.stages.seconds
+        | {"other": max(0.0, state.wall - sum(state.stages.seconds.values()))}
+        | ({"tables_thread": state.table_worker.seconds} if state.table_worker is not None else {}),  # beside the loop, not in wall_seconds' split
         skipped_frames=SkippedFrames(len(state.skipped), [str(s) for s in state.skipped]),
         warnings=state.warnings,
         hypotheses_dropped=state.dropped,

@@ -203,6 +203,7 @@ class RunTables:
             if scored:
                 add, adds, rot = self.quality(h.object, h.poses, gt)
                 add_s = adds if self.models[h.object].symmetry.adds else add
+            quats = matrix_to_quat(np.asarray(h.poses)[:, :3, :3])  # all at once: scipy's per-call cost is most of a row's
             for j, T in enumerate(h.poses):
                 new.append(
                     {
@@ -210,7 +211,7 @@ class RunTables:
                         "image_id": frame.image_id,
                         "object": h.object,
                         "hypothesis": j,
-                        **dict(zip(POSE_COLUMNS, pose_row(T))),
+                        **dict(zip(POSE_COLUMNS, (*map(float, quats[j]), *map(float, T[:3, 3])))),
                         "weight": float(w[j]),
                         **(
                             {"add_m": float(add[j]), "adds_m": float(adds[j]), "add_s_m": float(add_s[j]), "rotation_error_deg": float(rot[j])}
@@ -361,3 +362,63 @@ def null_choices(folder: Path, backend: str | None = None) -> pl.DataFrame:
     if backend is not None:
         q = q.filter(pl.col("backend") == backend)
     return q.filter(pl.col("active_online") | pl.col("active_final")).collect()
+
+
+class TableWorker:
+    """Each frame's table rows (ADD / ADD-S of every hypothesis: the costly part) computed and its
+    part written in a thread beside the frame loop, in frame order: the loop hands a FrameResult
+    over and goes on to the next frame. numpy's products and pykdtree's search release the GIL,
+    so the frame loop and the tables overlap. At most `depth` frames wait (a slow disk slows the
+    loop rather than filling memory); `close()` waits for the last one. An error in the thread
+    (a full disk) is raised to the loop at its next `submit` or at `close`, with the frame it
+    happened at."""
+
+    def __init__(self, folder: Path, tables: RunTables, depth: int = 4):
+        import queue
+        import threading
+
+        self.folder, self.tables = folder, tables
+        self.seconds = 0.0  # the thread's own time: beside the loop, not on its path
+        self.error: tuple[int, BaseException] | None = None
+        self._done: list[Path] = []
+        self._lock = threading.Lock()
+        self._queue: queue.Queue = queue.Queue(maxsize=depth)
+        self._thread = threading.Thread(target=self._work, name="workbench-tables", daemon=True)
+        self._thread.start()
+
+    def submit(self, res: FrameResult) -> None:
+        self.check()
+        self._queue.put(res)
+
+    def check(self) -> None:
+        """Raise the thread's error, if it had one (the frame it happened at in `self.error`)."""
+        if self.error is not None:
+            raise self.error[1]
+
+    def written(self) -> list[Path]:
+        """The hypothesis parts written since the last call."""
+        with self._lock:
+            out, self._done = self._done, []
+        return out
+
+    def close(self) -> None:
+        """Every submitted frame's part written (the thread's error raised, if any)."""
+        self._queue.put(None)
+        self._thread.join()
+        self.check()
+
+    def _work(self) -> None:
+        import time
+
+        while (res := self._queue.get()) is not None:
+            if self.error is not None:
+                continue  # after an error: drain, write nothing more
+            t0 = time.perf_counter()
+            try:
+                part = write_part(self.folder, res.frame.index, *self.tables.add(res))
+            except BaseException as exc:  # raised to the frame loop
+                self.error = (res.frame.index, exc)
+                continue
+            self.seconds += time.perf_counter() - t0
+            with self._lock:
+                self._done.append(part)
