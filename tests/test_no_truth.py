@@ -19,7 +19,7 @@ from workbench.metrics import running_average
 from workbench.options import SpecError
 from workbench.pipeline import run
 from workbench.spec import OutputSpec, RunSpec
-from workbench.summary import CAMERA_METRICS
+from workbench.summary import CAMERA_METRICS, read_summary
 
 FRAMES = 40
 
@@ -104,7 +104,7 @@ def test_a_run_without_truth_writes_what_needs_none_and_says_what_is_absent(runs
     assert ch.filter(pl.col("active_final"))["mahalanobis"].is_not_null().all() and ch.height > 0
     assert pl.read_parquet(out / "blind" / "annotations.parquet").height == 0
     assert (out / "blind" / "plots" / "top_view.png").is_file() and not (out / "blind" / "plots" / "camera_error_running_mean.png").exists()
-    print_summary(s)
+    print_summary(read_summary(out / "blind" / "summary.json"))
     console = capsys.readouterr().out
     assert "absent: APE t (m), APE R (deg), RPE t (m): synthetic has no ground-truth camera poses" in console
     assert "absent: back end oracle: left out" in console
@@ -170,7 +170,7 @@ def test_partial_camera_truth_scores_the_frames_that_have_it(tmp_path):
     assert (tmp_path / "half" / "plots" / "camera_error_running_mean.png").stat().st_size > 5000  # the running mean skips the gaps
     assert np.isfinite(running_average([0.1, np.nan, 0.3])).all() and running_average([np.nan, 0.2])[1] == 0.2
     g = half.summary.ground_truth
-    assert g["camera_frames"] == FRAMES // 2 and "ape_translation_rmse_m" not in g["absent"]
+    assert g.camera_frames == FRAMES // 2 and "ape_translation_rmse_m" not in g.absent
     a, b = (r.summary.backends["max-mixture"].ape_translation_rmse_m for r in (full, half))
     assert b is not None and 0.5 * a < b < 2 * a, (a, b)  # the same estimates, scored on every other frame
     # a truth that starts late: the estimate (from the first camera) aligned to it, and said so
@@ -187,7 +187,7 @@ def test_partial_camera_truth_scores_the_frames_that_have_it(tmp_path):
     assert pl.read_parquet(tmp_path / "late" / "frames.parquet")["camera_translation_m"].null_count() == FRAMES  # no frame shared with the truth
     assert not (tmp_path / "late" / "plots" / "camera_error_running_mean.png").exists() and (tmp_path / "late" / "plots" / "top_view.png").is_file()
     g = late.summary.ground_truth
-    assert g["camera_frames"] == FRAMES - 5 and "SE(3) alignment" in g["aligned"] and not set(CAMERA_METRICS) & set(g["absent"])
+    assert g.camera_frames == FRAMES - 5 and "SE(3) alignment" in g.aligned and not set(CAMERA_METRICS) & set(g.absent)
     c = late.summary.backends["max-mixture"].ape_translation_rmse_m
     assert c is not None and c < 1.05 * a + 1e-3, (a, c)  # the best rigid fit of the same estimate is no worse than the anchored one
 
