@@ -117,9 +117,13 @@ def _joined(a: str, b: str) -> str:
 
 def options_from(cls: type, args: argparse.Namespace, **fixed: Any) -> Any:
     """An options dataclass from parsed arguments: its declared defaults where a flag was not given."""
+    return cls(**(given_fields(cls, args) | fixed))
+
+
+def given_fields(cls: type, args: argparse.Namespace) -> dict[str, Any]:
+    """The fields of an options dataclass whose flags were given on the command line."""
     given = {f.name: getattr(args, f.name) for f, _ in declared(cls) if getattr(args, f.name, None) is not None}
-    given = {k: tuple(v) if isinstance(v, list) else v for k, v in given.items()}  # a flag of several values (Flag.nargs): a tuple field
-    return cls(**(given | fixed))
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in given.items()}  # a flag of several values (Flag.nargs): a tuple field
 
 
 def given_flags(cls: type, args: argparse.Namespace) -> list[str]:
@@ -160,8 +164,7 @@ def spec_from_args(args: argparse.Namespace) -> ResolvedSpec:
     if frontend is None and isinstance(spec.frontend, str):  # the default front end gets its flags too
         cls = FRONTENDS.get(spec.frontend).options
         if cls is not None:
-            given = {f.name: getattr(args, f.name) for f, _ in declared(cls) if getattr(args, f.name, None) is not None}
-            spec = dataclasses.replace(spec, frontend_options=dataclasses.replace(spec.frontend_options, **given))
+            spec = dataclasses.replace(spec, frontend_options=dataclasses.replace(spec.frontend_options, **given_fields(cls, args)))
     fmt = spec.dataset.format if spec.dataset_error is None else None
     _refuse_unused(args, {"dataset format": (fmt,) if fmt is not None else None, "front end": (spec.frontend,), "back end": spec.backends})
     return spec

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from workbench.backend import BACKENDS, default_backends
 from workbench.backend.builtins import HYBRID
 from workbench.backend.params import Isam2Params, NoiseParams
 from workbench.datasets import DATASETS, Dataset, DatasetOptions, detect_format, format_options
@@ -152,12 +153,6 @@ def resolve_dataset(ds: DatasetSpec, name: str | None = None) -> DatasetSpec:
     return dataclasses.replace(ds, format=name, format_options=format_options(name, ds.format_options))
 
 
-def default_backends() -> tuple[str, ...]:
-    from workbench.backend import default_backends
-
-    return default_backends()
-
-
 def _frontend_options(name: str, given: Any, dataset: DatasetSpec | Dataset) -> Any:
     """The named front end's options: those given (checked to be its class) or its defaults, with
     what it chooses itself for the dataset's objects (FrontendSpec.default_for)."""
@@ -174,8 +169,6 @@ def _frontend_options(name: str, given: Any, dataset: DatasetSpec | Dataset) -> 
 
 
 def _backend_options(name: str, given: Any) -> Any:
-    from workbench.backend import BACKENDS
-
     cls = BACKENDS.get(name).options
     return given if given is not None else (cls() if cls is not None else None)
 
