@@ -342,10 +342,7 @@ def _run(dataset: Dataset, spec: ResolvedSpec, say: Callable[[str], None], folde
                         bop_result_rows(dataset.scene_id, item.image_id, [h for h in res.hypotheses if h.object in state.bop_ids], state.bop_ids)
                     )
             except OSError as exc:
-                at = state.table_worker.error[0] if state.table_worker is not None and state.table_worker.error else item.index
-                if not is_disk_full(exc):
-                    raise OutputError(f"writing the outputs of frame {at} under {state.folder} failed ({exc.strerror or exc})") from None
-                state.stopped = f"writing frame {at} failed: {exc.strerror or exc}"
+                _stop_for(state, exc, item.index)
             state.stopped = state.stopped or guard.frame_done(state.table_worker.written() if state.table_worker is not None else [])
             if state.stopped:
                 tqdm.write(f"stopping after frame {item.index}: {state.stopped}")
@@ -404,10 +401,17 @@ def _close_tables(state: RunState) -> None:
     try:
         state.table_worker.close()
     except OSError as exc:
-        at = state.table_worker.error[0]
-        if not is_disk_full(exc):
-            raise OutputError(f"writing the outputs of frame {at} under {state.folder} failed ({exc.strerror or exc})") from None
-        state.stopped = state.stopped or f"writing frame {at} failed: {exc.strerror or exc}"  # the frames before it are in the tables
+        _stop_for(state, exc, None)  # the frames before it are in the tables
+
+
+def _stop_for(state: RunState, exc: OSError, frame: int | None) -> None:
+    """A frame's outputs could not be written (at `frame`, or where the tables' thread says): a
+    full disk stops the run, which then writes what it can; anything else is an OutputError."""
+    worker = state.table_worker
+    at = worker.error[0] if worker is not None and worker.error is not None else frame
+    if not is_disk_full(exc):
+        raise OutputError(f"writing the outputs of frame {at} under {state.folder} failed ({exc.strerror or exc})") from None
+    state.stopped = state.stopped or f"writing frame {at} failed: {exc.strerror or exc}"
 
 
 def _mark_failures(state: RunState, rec: recording.Recorder) -> None:
