@@ -34,7 +34,7 @@ import numpy as np
 import polars as pl
 
 from workbench.failures import FAILURE_KINDS, SWITCH_KINDS, Failures
-from workbench.geometry import quat_to_matrix
+from workbench.geometry import pose_from_quat
 from workbench.layout import RunFolder, read_table
 from workbench.metrics import nearest_tree
 from workbench.records import POSE_COLUMNS
@@ -74,14 +74,11 @@ def class_report(folder: Path, f: Failures) -> AmbiguityReport:
     for (obj,), g in obs.sort("frame").group_by("object", maintain_order=True):
         rows.append({"object": obj, **_mode_stats(g), **(_truth_stats(g, f.adds_ok_m) if truth else dict.fromkeys(TRUTH_COLUMNS))})
     classes = pl.DataFrame(rows, schema_overrides=dict.fromkeys(TRUTH_COLUMNS, pl.Float64)) if rows else pl.DataFrame({"object": []})
-    counts = f.counts_by_class()
-    kinds = (
-        pl.DataFrame({"object": classes["object"]}).join(counts, on="object", how="left")
-        if counts.height
-        else pl.DataFrame({"object": classes["object"]})
-    )
-    kinds = kinds.with_columns(*(pl.col(k).fill_null(0) if k in kinds.columns else pl.lit(0).alias(k) for k in KIND_COLUMNS if k not in f.absent))
-    classes = classes.join(kinds.select("object", *(k for k in KIND_COLUMNS if k in kinds.columns)), on="object", how="left").sort("object")
+    counts = f.counts_by_class()  # a column per kind with rows
+    n = {k: dict(zip(counts["object"], counts[k])) for k in counts.columns if k in KIND_COLUMNS}
+    classes = classes.with_columns(
+        pl.col("object").replace_strict(n.get(k, {}), default=0, return_dtype=pl.Int64).alias(k) for k in KIND_COLUMNS if k not in f.absent
+    ).sort("object")
     absent |= {k: why for k, why in f.absent.items() if k in KIND_COLUMNS}
     series = obs.select("frame", "object", "modes", "best_add_s_m", "kept_add_s_m", "top_add_s_m").sort("object", "frame")
     return AmbiguityReport(f.backend, f.adds_ok_m, classes, series, absent)
@@ -144,7 +141,8 @@ def observation_modes(folder: Path, view: pl.DataFrame, adds_ok_m: float) -> tup
         g = g.sort("frame", "hypothesis")
         n = g.group_by("frame").len()
         for (count,), part in g.join(n, on="frame").group_by("len"):
-            poses = _poses(part.sort("frame", "hypothesis")).reshape(-1, count, 4, 4)
+            q = part.sort("frame", "hypothesis").select(POSE_COLUMNS).to_numpy()
+            poses = pose_from_quat(q[:, :4], q[:, 4:]).reshape(-1, count, 4, 4)
             close = pairwise_add(poses, points, bool(row["adds"][0])) <= adds_ok_m
             modes = fewest_groups(close)
             out.append(pl.DataFrame({"frame": part["frame"].unique(maintain_order=True), "object": obj, "modes": modes}))
@@ -187,14 +185,6 @@ def _clique_cover(adj: np.ndarray) -> int:
 
     place(0, [])
     return best
-
-
-def _poses(df: pl.DataFrame) -> np.ndarray:
-    q = df.select(POSE_COLUMNS).to_numpy()
-    T = np.tile(np.eye(4), (len(q), 1, 1))
-    T[:, :3, :3] = quat_to_matrix(q[:, :4])
-    T[:, :3, 3] = q[:, 4:]
-    return T
 
 
 def pairwise_add(poses: np.ndarray, points: np.ndarray, symmetric: bool) -> np.ndarray:

@@ -205,7 +205,7 @@ def failure_marks(f: Failures, frames: list[int] | None = None):
     truth = not set(SWITCH_KINDS) & set(f.absent)
     kinds = [k for k in ((*SWITCH_KINDS,) if truth else ("switched",)) + ("missed", "far", "null", "off_map") if k not in f.absent]
     table = f.table()
-    frames = sorted(set(frames or []) | set(table["frame"].to_list() if table.height else []) | set(f.frames()))
+    frames = sorted(set(frames or []) | set(f.frames()))  # f.frames(): every row's frame
     at = {fr: i for i, fr in enumerate(frames)}
     counts = np.zeros((len(frames), len(kinds)), dtype=np.int64)
     entries = []

@@ -67,7 +67,13 @@ def make_pose(R: np.ndarray | None = None, t: np.ndarray | None = None) -> np.nd
 
 
 def pose_from_quat(q_wxyz: np.ndarray, t: np.ndarray) -> np.ndarray:
-    return make_pose(quat_to_matrix(q_wxyz), t)
+    """(w, x, y, z) and a translation -> 4x4 pose (also batched: (..., 4), (..., 3) -> (..., 4, 4))."""
+    R = quat_to_matrix(q_wxyz)
+    T = np.zeros(R.shape[:-2] + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = np.asarray(t, dtype=np.float64).reshape(R.shape[:-2] + (3,))
+    T[..., 3, 3] = 1.0
+    return T
 
 
 def inv(T: np.ndarray) -> np.ndarray:

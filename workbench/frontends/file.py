@@ -19,7 +19,7 @@ import numpy as np
 import polars as pl
 
 from workbench.errors import InputError
-from workbench.geometry import quat_to_matrix
+from workbench.geometry import pose_from_quat
 from workbench.records import POSE_COLUMNS, Frame, PoseHypotheses
 
 log = logging.getLogger("workbench.frontends.file")
@@ -196,10 +196,7 @@ def _grouped(
     ocode = np.array([codes[o] for o in obj_arr], dtype=np.int64)
     order = np.lexsort((hyp_idx[idx], ocode, frames[idx]))  # by frame, object, hypothesis
     idx, ocode = idx[order], ocode[order]
-    poses = np.tile(np.eye(4), (len(idx), 1, 1))
-    if len(idx):
-        poses[:, :3, :3] = quat_to_matrix(vals[idx, :4])
-        poses[:, :3, 3] = vals[idx, 4:]
+    poses = pose_from_quat(vals[idx, :4], vals[idx, 4:]) if len(idx) else np.zeros((0, 4, 4))
     key_f = frames[idx]
     starts = np.nonzero(np.r_[True, (key_f[1:] != key_f[:-1]) | (ocode[1:] != ocode[:-1])])[0] if len(idx) else np.array([], int)
     ends = np.r_[starts[1:], len(idx)]
