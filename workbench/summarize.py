@@ -106,22 +106,27 @@ def run_summary(state: RunState) -> RunSummary:
         numerical_faults={n: s.faults for n, s in state.backends.items() if s.faults},
         options=options_record(spec),
         ground_truth=truth_summary(state, have, why_camera),
-        backends={name: backend_metrics(state, name, have, why_camera) for name in state.backends},
+        backends=_backend_metrics(state, have, why_camera),
     )
 
 
-def backend_metrics(state: RunState, name: str, have: np.ndarray, why_camera: str | None) -> BackendMetrics:
-    """One back end's metrics on the frames with the truth (None where there is none)."""
-    slam, ds = state.backends[name], state.dataset
-    m = BackendMetrics()
-    try:
-        if why_camera is None:
-            gt = np.stack([T for T in state.gt_poses if T is not None])
-            m = dataclasses.replace(m, **trajectory_metrics(np.array(state.stamps)[have], slam.cameras()[have], gt, align=not have[0]))
-        if state.anchored:
-            m = dataclasses.replace(m, **landmark_summary(slam.landmarks(), ds.gt_landmarks, ds.models))
-    except Exception as exc:  # a metric must not cost the run its other outputs
-        log.error("%s: metrics failed (%s: %s); the trajectories are still written", name, type(exc).__name__, exc)
-        m.error = f"{type(exc).__name__}: {exc}"
-    m.seconds_per_frame = float(np.mean(slam.seconds)) if slam.seconds else None
-    return m
+def _backend_metrics(state: RunState, have: np.ndarray, why_camera: str | None) -> dict[str, BackendMetrics]:
+    """Each back end's metrics on the frames with the truth (None where there is none)."""
+    ds = state.dataset
+    camera = why_camera is None
+    if camera:  # the true cameras and their stamps, stacked once for every back end
+        gt, stamps = np.stack([T for T in state.gt_poses if T is not None]), np.array(state.stamps)[have]
+    out = {}
+    for name, slam in state.backends.items():
+        m = BackendMetrics()
+        try:
+            if camera:
+                m = dataclasses.replace(m, **trajectory_metrics(stamps, slam.cameras()[have], gt, align=not have[0]))
+            if state.anchored:
+                m = dataclasses.replace(m, **landmark_summary(slam.landmarks(), ds.gt_landmarks, ds.models))
+        except Exception as exc:  # a metric must not cost the run its other outputs
+            log.error("%s: metrics failed (%s: %s); the trajectories are still written", name, type(exc).__name__, exc)
+            m.error = f"{type(exc).__name__}: {exc}"
+        m.seconds_per_frame = float(np.mean(slam.seconds)) if slam.seconds else None
+        out[name] = m
+    return out
