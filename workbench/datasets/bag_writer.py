@@ -134,60 +134,33 @@ def _image_messages(out: _Out, stamp: int, frame: Frame, color: str, depth: str,
     hdr = out.header(stamp, CAMERA_FRAME)
     msgs = []
     if frame.rgb is not None:
-        h, w = frame.rgb.shape[:2]
         if color in ("rgb8", "bgr8"):
-            px = frame.rgb if color == "rgb8" else frame.rgb[:, :, ::-1]
-            msgs.append(
-                (
-                    topics["color"],
-                    "sensor_msgs/msg/Image",
-                    out.make(
-                        "sensor_msgs/msg/Image",
-                        header=hdr,
-                        height=h,
-                        width=w,
-                        encoding=color,
-                        is_bigendian=0,
-                        step=3 * w,
-                        data=np.ascontiguousarray(px).reshape(-1),
-                    ),
-                )
-            )
+            msgs.append(_raw_image(out, topics["color"], hdr, frame.rgb if color == "rgb8" else frame.rgb[:, :, ::-1], color))
         else:
             data = cv2.imencode(".jpg" if color == "jpeg" else ".png", frame.rgb[:, :, ::-1])[1].reshape(-1)
-            msgs.append(
-                (
-                    topics["color"],
-                    "sensor_msgs/msg/CompressedImage",
-                    out.make("sensor_msgs/msg/CompressedImage", header=hdr, format=f"rgb8; {color} compressed bgr8", data=data),
-                )
-            )
+            msgs.append(_compressed_image(out, topics["color"], hdr, f"rgb8; {color} compressed bgr8", data))
     if frame.depth is not None:
-        h, w = frame.depth.shape
         if "compressedDepth" in depth:
-            data = np.frombuffer(compressed_depth(frame.depth, depth), dtype=np.uint8)
-            msgs.append(
-                (topics["depth"], "sensor_msgs/msg/CompressedImage", out.make("sensor_msgs/msg/CompressedImage", header=hdr, format=depth, data=data))
-            )
+            msgs.append(_compressed_image(out, topics["depth"], hdr, depth, np.frombuffer(compressed_depth(frame.depth, depth), dtype=np.uint8)))
         else:
             px = frame.depth.astype("<f4") if depth == "32FC1" else np.clip(np.rint(frame.depth * 1000.0), 0, 65535).astype("<u2")
-            msgs.append(
-                (
-                    topics["depth"],
-                    "sensor_msgs/msg/Image",
-                    out.make(
-                        "sensor_msgs/msg/Image",
-                        header=hdr,
-                        height=h,
-                        width=w,
-                        encoding=depth,
-                        is_bigendian=0,
-                        step=px.itemsize * w,
-                        data=px.reshape(-1).view(np.uint8),
-                    ),
-                )
-            )
+            msgs.append(_raw_image(out, topics["depth"], hdr, px, depth))
     return msgs
+
+
+def _raw_image(out: _Out, topic: str, hdr: Any, px: np.ndarray, encoding: str) -> tuple[str, str, Any]:
+    """A sensor_msgs/Image of the pixels `px` (H x W or H x W x C), row-major, little-endian."""
+    px = np.ascontiguousarray(px)
+    h, w = px.shape[:2]
+    step = px.itemsize * (px.shape[2] if px.ndim == 3 else 1) * w
+    msg = out.make(
+        "sensor_msgs/msg/Image", header=hdr, height=h, width=w, encoding=encoding, is_bigendian=0, step=step, data=px.reshape(-1).view(np.uint8)
+    )
+    return topic, "sensor_msgs/msg/Image", msg
+
+
+def _compressed_image(out: _Out, topic: str, hdr: Any, fmt: str, data: np.ndarray) -> tuple[str, str, Any]:
+    return topic, "sensor_msgs/msg/CompressedImage", out.make("sensor_msgs/msg/CompressedImage", header=hdr, format=fmt, data=data)
 
 
 def _camera_info(out: _Out, stamp: int, K: CameraIntrinsics, distortion: tuple[str, np.ndarray] | None = None) -> Any:
