@@ -304,31 +304,9 @@ def test_train_from_a_folder_of_two_meshes_and_run_it_as_weights(tmp_path):
     meshes.mkdir()
     models["mug"].mesh.export(meshes / "mug.ply")
     models["box"].mesh.export(meshes / "box.obj")
-    p = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "workbench.train",
-            str(meshes),
-            "--out",
-            str(tmp_path / "ck"),
-            "--epochs",
-            "1",
-            "--samples-per-epoch",
-            "8",
-            "--batch",
-            "4",
-            "--trunk",
-            "resnet18",
-            "--depth",
-            "--cache-views",
-            "6",
-            "--eval-views",
-            "2",
-        ],
-        capture_output=True,
-        text=True,
-    )
+    train = [sys.executable, "-m", "workbench.train", str(meshes)]
+    tiny = ["--epochs", "1", "--samples-per-epoch", "8", "--batch", "4", "--trunk", "resnet18", "--depth", "--cache-views", "6", "--eval-views", "2"]
+    p = subprocess.run([*train, "--out", str(tmp_path / "ck"), *tiny], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr[-2000:]
     model, state = load_checkpoint(tmp_path / "ck/model.pt")
     assert sorted(model.config.classes) == ["box", "mug"] and model.config.depth
@@ -370,44 +348,15 @@ def test_train_from_a_folder_of_two_meshes_and_run_it_as_weights(tmp_path):
     assert hyp["add_m"].is_finite().all()
     assert "knows no" in run.stderr  # the other built-in shapes get no hypotheses, and the run says so
     # calibrating the weights alone (soft targets) leaves every pose output as it was
-    p = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "workbench.train",
-            str(meshes),
-            "--out",
-            str(tmp_path / "ck-w"),
-            "--epochs",
-            "1",
-            "--samples-per-epoch",
-            "8",
-            "--batch",
-            "4",
-            "--trunk",
-            "resnet18",
-            "--depth",
-            "--cache-views",
-            "6",
-            "--eval-views",
-            "2",
-            "--finetune-weights",
-            str(tmp_path / "ck/model.pt"),
-            "--weight-target",
-            "soft",
-            "--lr",
-            "1e-2",
-        ],
-        capture_output=True,
-        text=True,
-    )
+    soft = ["--finetune-weights", str(tmp_path / "ck/model.pt"), "--weight-target", "soft", "--lr", "1e-2"]
+    p = subprocess.run([*train, "--out", str(tmp_path / "ck-w"), *tiny, *soft], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr[-2000:]
     tuned, _ = load_checkpoint(tmp_path / "ck-w/model.pt")
     a, b = model.state_dict(), tuned.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a if not k.startswith("weight."))
     assert any(not torch.equal(a[k], b[k]) for k in a if k.startswith("weight."))
     # the uncertainty branch and the depth-checked weights: poses stay, the head's NLL falls
-    uncertainty = [sys.executable, "-m", "workbench.train", str(meshes), "--out", str(tmp_path / "ck-u"), "--epochs", "30", "--lr", "3e-3"]
+    uncertainty = [*train, "--out", str(tmp_path / "ck-u"), "--epochs", "30", "--lr", "3e-3"]
     uncertainty += ["--cache-views", "16", "--eval-views", "8", "--seed", "3", "--uncertainty", str(tmp_path / "ck/model.pt")]
     p = subprocess.run(uncertainty, capture_output=True, text=True)
     assert p.returncode == 0, p.stderr[-2000:]
