@@ -9,8 +9,9 @@ import polars as pl
 import pytest
 
 from workbench.bop_metrics import average_recall, mspd, mspd_recall, mssd, mssd_recall, symmetry_transformations
-from workbench.geometry import make_pose, matrix_to_quat, rotation_about
-from workbench.records import Symmetry
+from workbench.geometry import make_pose, rotation_about
+from workbench.records import POSE_COLUMNS, Symmetry
+from workbench.tables import pose_row
 
 Z = (0.0, 0.0, 1.0)
 FLIP_Z = ((-1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, 1.0))  # 180 deg about z
@@ -187,20 +188,13 @@ def _write_run(folder, scene, seed: int = 0) -> None:
     rows = []
     for obj, Ts in hyps.items():
         for j, T in enumerate(Ts):
-            q = matrix_to_quat(T[:3, :3])
             add = add_error(T, gt[obj], scene.models[obj].points)
             rows.append(
                 {
                     "frame": 0,
                     "object": obj,
                     "hypothesis": j,
-                    "qw": q[0],
-                    "qx": q[1],
-                    "qy": q[2],
-                    "qz": q[3],
-                    "tx": T[0, 3],
-                    "ty": T[1, 3],
-                    "tz": T[2, 3],
+                    **dict(zip(POSE_COLUMNS, pose_row(T))),
                     "add_m": add,
                     "adds_m": add,
                 }
@@ -290,20 +284,13 @@ def test_evaluate_on_real_ycbv_frames(tmp_path, ycbv_root, video, symmetries):
         for obj, T in frame.gt_object_poses.items():
             ann.append({"frame": frame.index, "object": obj, "has_hypotheses": True})
             for j, E in enumerate([T, make_pose(t=[0.3, 0.0, 0.0]) @ T]):  # the truth; 0.3 m aside: > 0.5 x any diameter, ~300 px at ~1 m
-                q = matrix_to_quat(E[:3, :3])
                 add = add_error(E, T, ds.models[obj].points)
                 rows.append(
                     {
                         "frame": frame.index,
                         "object": obj,
                         "hypothesis": j,
-                        "qw": q[0],
-                        "qx": q[1],
-                        "qy": q[2],
-                        "qz": q[3],
-                        "tx": E[0, 3],
-                        "ty": E[1, 3],
-                        "tz": E[2, 3],
+                        **dict(zip(POSE_COLUMNS, pose_row(E))),
                         "add_m": add,
                         "adds_m": add,
                     }
@@ -334,19 +321,12 @@ def test_evaluate_a_bop_run_finds_scene_and_split_in_the_name(tmp_path):
         for d in frame.detections:
             T = frame.gt_object_poses[d.object]
             ann.append({"frame": frame.index, "object": d.object, "has_hypotheses": True})
-            q = matrix_to_quat(T[:3, :3])
             rows.append(
                 {
                     "frame": frame.index,
                     "object": d.object,
                     "hypothesis": 0,
-                    "qw": q[0],
-                    "qx": q[1],
-                    "qy": q[2],
-                    "qz": q[3],
-                    "tx": T[0, 3],
-                    "ty": T[1, 3],
-                    "tz": T[2, 3],
+                    **dict(zip(POSE_COLUMNS, pose_row(T))),
                     "add_m": add_error(T, T, ds.models[d.object].points),
                     "adds_m": 0.0,
                 }

@@ -316,30 +316,13 @@ def test_train_from_a_folder_of_two_meshes_and_run_it_as_weights(tmp_path):
     cache = np.load(tmp_path / "ck/cache/train-seed0/shard-0000.npz")
     assert len(cache["cls"]) >= 6 and set(cache["cls"].tolist()) <= {0, 1}  # crops of the two meshes, rendered with depth
     assert (cache["depth_mm"] > 0).mean() > 0.3
-    run = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "workbench.process",
-            "synthetic",
-            "--frames",
-            "4",
-            "--weights",
-            str(tmp_path / "ck/model.pt"),
-            "--out",
-            str(tmp_path),
-            "--name",
-            "w",
-            "--backend",
-            "max-mixture",
-            "--no-record",
-            "--no-plots",
-            "--mhpe-engine",
-            "eager-fp32",
-        ],
-        capture_output=True,
-        text=True,
-    )
+
+    def process(weights, name):  # four frames of the built-in scene on a trained model, max-mixture only
+        cmd = [sys.executable, "-m", "workbench.process", "synthetic", "--frames", "4", "--weights", str(weights), "--out", str(tmp_path)]
+        cmd += ["--name", name, "--backend", "max-mixture", "--no-record", "--no-plots", "--mhpe-engine", "eager-fp32"]
+        return subprocess.run(cmd, capture_output=True, text=True)
+
+    run = process(tmp_path / "ck/model.pt", "w")
     assert run.returncode == 0, run.stderr[-2000:]
     import polars as pl
 
@@ -372,30 +355,7 @@ def test_train_from_a_folder_of_two_meshes_and_run_it_as_weights(tmp_path):
     assert p.returncode == 0, p.stderr[-2000:]
     again, _ = load_checkpoint(tmp_path / "ck-u/model.pt")
     assert all(torch.allclose(c[k].float(), again.state_dict()[k].float(), atol=1e-6) for k in c)
-    run = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "workbench.process",
-            "synthetic",
-            "--frames",
-            "4",
-            "--weights",
-            str(tmp_path / "ck-u/model.pt"),
-            "--out",
-            str(tmp_path),
-            "--name",
-            "u",
-            "--backend",
-            "max-mixture",
-            "--no-record",
-            "--no-plots",
-            "--mhpe-engine",
-            "eager-fp32",
-        ],
-        capture_output=True,
-        text=True,
-    )
+    run = process(tmp_path / "ck-u/model.pt", "u")
     assert run.returncode == 0, run.stderr[-2000:]
     from workbench.layout import DEPTH_COLUMNS, SIGMA_COLUMNS
 
