@@ -172,7 +172,7 @@ def test_a_bag_runs_as_the_built_in_scene_runs(scene, bags):
 
 
 def test_file_and_bop_front_ends_key_by_the_stamp(bags, tmp_path):
-    from workbench.frontends import BopResultsOptions, FileOptions
+    from workbench.frontends.builtins import BopResultsOptions, FileOptions
     from workbench.spec import DatasetSpec, OutputSpec
 
     bag = DatasetSpec(str(bags["rosbag1"]), format_options=BagOptions(models=bags["models"], groundtruth_frame="camera_gt", odometry_sigmas=SIGMAS))

@@ -11,7 +11,7 @@ from workbench.backend.params import MaxMixtureParams
 from workbench.compare import CompareError, compare, main, write
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.errors import InputError
-from workbench.frontends import FileOptions
+from workbench.frontends.builtins import FileOptions
 from workbench.frontends.simulated import SimulatorConfig
 from workbench.pipeline import run
 from workbench.spec import OutputSpec, RunSpec

@@ -14,7 +14,7 @@ from workbench import failures as failures_cli
 from workbench.cli import print_summary
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.datasets.tum import read_tum
-from workbench.frontends import FileOptions
+from workbench.frontends.builtins import FileOptions
 from workbench.metrics import running_average
 from workbench.options import SpecError
 from workbench.pipeline import run

@@ -12,7 +12,7 @@ import pytest
 from workbench import entities as E
 from workbench.backend.params import MaxMixtureParams
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
-from workbench.frontends import FileOptions
+from workbench.frontends.builtins import FileOptions
 from workbench.pipeline import run
 from workbench.refine import IcpParams
 from workbench.spec import OutputSpec, RunSpec

@@ -11,7 +11,7 @@ from workbench.backend.params import HybridParams, Isam2Params, MaxMixtureParams
 from workbench.cli import build_parser, spec_from_args
 from workbench.datasets import BopOptions, DatasetOptions, SyntheticOptions, YcbvOptions
 from workbench.errors import WorkbenchError
-from workbench.frontends import BopResultsOptions, FileOptions
+from workbench.frontends.builtins import BopResultsOptions, FileOptions
 from workbench.frontends.mhpe.options import (
     SHIPPED_WEIGHTS,
     SHIPPED_YCBV_WEIGHTS,
@@ -94,7 +94,7 @@ def test_options_of_plugins_that_do_not_run_are_refused(argv, message):
         (RunSpec(frontend="mhpe", frontend_options=MhpeOptions(engine="fast")), "--mhpe-engine fast: choose from auto, eager-fp32"),
         (RunSpec(frontend="simulated", isam2=Isam2Params(lag=0.0)), "--lag 0.0: the fixed-lag window must be > 0 seconds"),
         (RunSpec(frontend="simulated", isam2=Isam2Params(keyframe_every=0)), "--keyframe-every 0: 1 or more"),
-        (RunSpec(frontend="simulated", backends=("hybrid",), isam2=Isam2Params(smoother="fixed-lag")), "the hybrid back end has its own smoother"),
+        (RunSpec(frontend="simulated", backends=("hybrid",), isam2=Isam2Params(smoother="fixed-lag")), "back end hybrid has its own smoother"),
         (RunSpec(frontend="simulated", backends=("hybrid",), backend_options={"hybrid": HybridParams(leaves=0)}), "--hybrid-leaves 0: 1 to 1000"),
         (RunSpec(frontend="simulated", backend_options={"hybrid": HybridParams()}), "options for back ends that do not run: hybrid"),
         (RunSpec(DatasetSpec(options=DatasetOptions(frames=1)), frontend="simulated"), "--frames 1: a run needs at least 2 frames"),

@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Any
 
 from workbench.backend import BACKENDS, default_backends
-from workbench.backend.builtins import HYBRID
 from workbench.backend.params import Isam2Params, NoiseParams
 from workbench.datasets import DATASETS, Dataset, DatasetOptions, detect_format, format_options
 from workbench.errors import WorkbenchError
@@ -241,8 +240,9 @@ def validate(spec: ResolvedSpec) -> None:
     check_options(spec.noise)
     if spec.icp is not None:
         check_options(spec.icp)
-    if spec.isam2.smoother == "fixed-lag" and HYBRID in spec.backends:
-        raise SpecError("--smoother fixed-lag: the hybrid back end has its own smoother (GTSAM's HybridSmoother); run it without --smoother")
+    own = [b for b in spec.backends if not BACKENDS.get(b).on_isam2]
+    if spec.isam2.smoother == "fixed-lag" and own:
+        raise SpecError(f"--smoother fixed-lag: back end {', '.join(own)} has its own smoother; run it without --smoother")
     if isinstance(spec.dataset, DatasetSpec):
         _check_dataset(spec.dataset)
 

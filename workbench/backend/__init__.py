@@ -33,6 +33,7 @@ class BackendSpec:
     help: str = ""
     options: type | None = None  # its options dataclass (workbench.options), None: it takes none
     needs_truth: bool = False  # chooses by the ground-truth object poses (the oracle): left out where a dataset has none
+    on_isam2: bool = True  # solved by the run's iSAM2 (full or fixed-lag, --smoother); False: it has its own smoother
 
 
 BACKENDS: Registry[BackendSpec] = Registry("back end", "workbench.backends", builtins=("workbench.backend.builtins",))

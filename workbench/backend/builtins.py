@@ -16,7 +16,7 @@ ORACLE = "oracle"
 ODOMETRY = "odometry"
 HYBRID = "hybrid"
 
-_BUILTINS = (  # name, colour, help, options, needs truth, run by default
+_BUILTINS = (  # name, colour, help, options, needs truth, run by default (all but hybrid run on the run's iSAM2)
     (MAX_MIXTURE, (230, 60, 60), "One max-mixture factor over all N hypotheses (the paper's method).", MaxMixtureParams, False, True),
     (AVERAGING, (60, 130, 230), "A Gaussian factor on the mean hypothesis (chordal mean rotation, mean translation).", None, False, True),
     (RANDOM, (240, 170, 40), "A Gaussian factor on one hypothesis drawn uniformly (seeded).", None, False, True),
@@ -44,5 +44,6 @@ for _name, _color, _help, _options, _truth, _default in _BUILTINS:
             help=_help,
             options=_options,
             needs_truth=_truth,
+            on_isam2=_name != HYBRID,
         ),
     )

@@ -137,11 +137,19 @@ DATASETS.register(
         lambda s: s == "synthetic", lazy("workbench.datasets.synthetic", "open_synthetic"), "the built-in scene ('synthetic')", SyntheticOptions
     ),
 )
+
+
+def _open_ycbv(spec: str, opts, own) -> Dataset:
+    if own.render_objects:  # the semi-real sequence along the video's camera path
+        return lazy("workbench.datasets.semireal", "open_semireal")(spec, opts, own)
+    return lazy("workbench.datasets.ycbv", "open_ycbv")(spec, opts, own)
+
+
 DATASETS.register(
     "ycbv",
     DatasetFormat(
         _is_path("workbench.datasets.ycbv", "is_ycbv_root"),
-        lazy("workbench.datasets.ycbv", "open_ycbv"),
+        _open_ycbv,
         "a YCB-Video root with data/ and classes.txt (--video)",
         YcbvOptions,
         class_names=lambda s, own: lazy("workbench.datasets.ycbv", "root_classes")(Path(s)),

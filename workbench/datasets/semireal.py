@@ -146,3 +146,10 @@ class SemiRealDataset(DatasetDefaults):
                     if det is not None:
                         f.detections.append(det)
             yield f
+
+
+def open_semireal(spec: str, opts, own) -> SemiRealDataset:
+    """`ycbv --render-objects`: the root's object meshes rendered along a real camera path."""
+    if own.trajectory is None or own.odometry is None:
+        raise DatasetError("--render-objects renders the objects along a real camera path: give its --trajectory and its --odometry (TUM files)")
+    return SemiRealDataset(own.trajectory, own.odometry, Path(spec) / "models", seed=opts.seed, frames=opts.frames, render=opts.images)

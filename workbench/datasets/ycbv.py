@@ -307,12 +307,6 @@ class YcbvDataset(FramesFromFiles, DatasetDefaults):
 
 
 def open_ycbv(spec: str, opts, own):
-    """The `ycbv` dataset format (workbench.datasets.DATASETS); with --render-objects the semi-real
-    sequence along the video's camera path (workbench.datasets.semireal)."""
-    if own.render_objects:
-        from workbench.datasets.semireal import SemiRealDataset
-
-        if own.trajectory is None or own.odometry is None:
-            raise DatasetError("--render-objects renders the objects along a real camera path: give its --trajectory and its --odometry (TUM files)")
-        return SemiRealDataset(own.trajectory, own.odometry, Path(spec) / "models", seed=opts.seed, frames=opts.frames, render=opts.images)
+    """The `ycbv` dataset format's video (workbench.datasets.DATASETS); --render-objects opens
+    `workbench.datasets.semireal.open_semireal` instead."""
     return YcbvDataset(Path(spec), own.video, trajectory=own.trajectory, odometry=own.odometry, frames=opts.frames, load_images=opts.images)

@@ -7,28 +7,16 @@ annotated frames of a root.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
+from workbench.frontends.mhpe.sample import Sample
 from workbench.geometry import look_at
 from workbench.objects import BUILTIN_NAMES
 from workbench.records import CameraIntrinsics, Detection, Frame, ObjectModel
-
-
-@dataclass
-class Sample:
-    image: np.ndarray  # (H, W, 3) uint8
-    boxes: np.ndarray  # (R, 4)
-    classes: np.ndarray  # (R,) index into the class list
-    R: np.ndarray  # (R, 3, 3) ground-truth rotations (camera frame)
-    t: np.ndarray  # (R, 3)
-    K: np.ndarray  # (4,) fx fy cx cy
-    names: list[str]
-    depth: np.ndarray | None = None  # (H, W) float32 metres, 0 = no reading
 
 
 def frame_of_sample(s: Sample, index: int = 0) -> Frame:

@@ -25,6 +25,7 @@ import trimesh
 
 from workbench.datasets.base import whole_box
 from workbench.datasets.render import face_corners, pattern_colors, sensor_depth, smooth_texture
+from workbench.frontends.mhpe.sample import Sample
 from workbench.geometry import look_at, make_pose
 from workbench.objects import ModelError
 from workbench.records import CameraIntrinsics, ObjectModel
@@ -178,8 +179,6 @@ class MeshScenes:
 
     def _view(self, r, rng: np.random.Generator, layout: list):
         """One random view of the staged scene as a Sample, or None where no object is seen well enough."""
-        from workbench.frontends.mhpe.data import Sample
-
         cfg, K = self.cfg, self.intrinsics
         dist = rng.uniform(*cfg.distance) * self.scale
         el = np.deg2rad(rng.uniform(*cfg.elevation_deg))
