@@ -23,9 +23,9 @@ from benchmarks.backends import machine  # noqa: E402
 
 
 def main() -> int:
-    from workbench.geometry import make_pose
-    from workbench.metrics import adds_error, hypothesis_errors, nearest_tree
-    from workbench.objects import builtin_model, load_model_folder
+    from workbench.core.geometry import make_pose
+    from workbench.core.metrics import adds_error, hypothesis_errors, nearest_tree
+    from workbench.core.objects import builtin_model, load_model_folder
 
     mug = ROOT.parent / "shared/data/ycbv/models/025_mug"
     pts = load_model_folder(mug, load_mesh=False).points if mug.is_dir() else builtin_model("mug").points

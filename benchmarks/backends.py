@@ -25,10 +25,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from workbench.backend import default_backends  # noqa: E402
+from workbench.core.summary import METRICS  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
-from workbench.pipeline import run  # noqa: E402
-from workbench.spec import OutputSpec, RunSpec  # noqa: E402
-from workbench.summary import METRICS  # noqa: E402
+from workbench.run.pipeline import run  # noqa: E402
+from workbench.run.spec import OutputSpec, RunSpec  # noqa: E402
 
 SHARED = Path(os.environ.get("WORKBENCH_SHARED", ROOT.parent / "shared")) / "data" / "ycbv"
 VIDEOS = ["0048", "0050", "0051", "0052", "0053", "0054", "0055", "0056", "0057", "0058", "0059"]

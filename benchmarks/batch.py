@@ -31,11 +31,12 @@ from benchmarks.backends import machine  # noqa: E402
 from workbench.batch.execute import ray_session, run_videos  # noqa: E402
 from workbench.batch.merge import merge  # noqa: E402
 from workbench.batch.plan import plan  # noqa: E402
+from workbench.core.summary import TIMING_FIELDS  # noqa: E402
 from workbench.generate import generate_videos  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "out"
 OPTIONS = ["--frontend", "simulated", "--no-record"]
-TIMING = {"wall_seconds", "seconds_per_frame"}  # differ run to run; every other summary number must not
+TIMING = set(TIMING_FIELDS)  # differ run to run; every other summary number must not
 
 
 def without_timing(summary: dict) -> dict:

@@ -27,11 +27,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.backends import machine  # noqa: E402
-from workbench.compare_recording import write_comparison_recording  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
 from workbench.frontends.simulated import SimulatorConfig  # noqa: E402
-from workbench.pipeline import run  # noqa: E402
-from workbench.spec import OutputSpec, RunSpec  # noqa: E402
+from workbench.recording.comparison import write_comparison_recording  # noqa: E402
+from workbench.run.pipeline import run  # noqa: E402
+from workbench.run.spec import OutputSpec, RunSpec  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "out" / "compare_recording"
 RUNS = {"rate0.9": 0.9, "rate0.5": 0.5}

@@ -42,7 +42,7 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=5)
     a = p.parse_args()
     runs = a.runs or default_runs()
-    from workbench.compare import compare, report, write
+    from workbench.analysis.compare import compare, report, write
 
     times = []
     for _ in range(a.repeats):

@@ -35,8 +35,8 @@ from workbench.backend.maxmix import NullHypothesis  # noqa: E402
 from workbench.backend.params import MaxMixtureParams  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
 from workbench.frontends.simulated import SimulatorConfig  # noqa: E402
-from workbench.pipeline import run  # noqa: E402
-from workbench.spec import OutputSpec, RunSpec  # noqa: E402
+from workbench.run.pipeline import run  # noqa: E402
+from workbench.run.spec import OutputSpec, RunSpec  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "out"
 INCLUSION = (1.0, 0.9, 0.7, 0.5, 0.3, 0.1)
@@ -119,7 +119,7 @@ def plot(path: Path, sweeps: dict) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from workbench.plots import color
+    from workbench.analysis.plots import color
 
     fig, axes = plt.subplots(1, len(sweeps), figsize=(6 * len(sweeps), 4.5), sharey=True, squeeze=False)
     axes = axes[0]

@@ -24,10 +24,10 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.backends import machine  # noqa: E402
 from workbench.backend.params import HybridParams  # noqa: E402
+from workbench.core.metrics import add_error, adds_error  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
-from workbench.metrics import add_error, adds_error  # noqa: E402
-from workbench.pipeline import run  # noqa: E402
-from workbench.spec import OutputSpec, RunSpec  # noqa: E402
+from workbench.run.pipeline import run  # noqa: E402
+from workbench.run.spec import OutputSpec, RunSpec  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "out"
 

@@ -20,11 +20,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.backends import machine  # noqa: E402
+from workbench.core.metrics import add_error, adds_error, auc  # noqa: E402
+from workbench.core.records import Frame  # noqa: E402
 from workbench.datasets.ycbv import YcbvDataset  # noqa: E402
 from workbench.frontends.simulated import SimulatedFrontend  # noqa: E402
-from workbench.metrics import add_error, adds_error, auc  # noqa: E402
-from workbench.records import Frame  # noqa: E402
-from workbench.refine import refine_hypotheses  # noqa: E402
+from workbench.run.refine import refine_hypotheses  # noqa: E402
 
 SHARED = Path(os.environ.get("WORKBENCH_SHARED", ROOT.parent / "shared")) / "data" / "ycbv"
 

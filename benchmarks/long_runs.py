@@ -30,8 +30,8 @@ from benchmarks.backends import machine  # noqa: E402
 from workbench.backend.params import Isam2Params  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
 from workbench.frontends.simulated import SimulatorConfig  # noqa: E402
-from workbench.pipeline import run  # noqa: E402
-from workbench.spec import OutputSpec, RunSpec  # noqa: E402
+from workbench.run.pipeline import run  # noqa: E402
+from workbench.run.spec import OutputSpec, RunSpec  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "out"
 

@@ -31,10 +31,10 @@ EVAL_STREAM = 1001  # not the training stream (7) nor the per-epoch held-out str
 
 def held_out(weights: Path, views: int) -> dict:
     """Best-of-N ADD / ADD-S per object of a model on `views` held-out renders, through the front end."""
+    from workbench.core.geometry import make_pose
+    from workbench.core.metrics import add_error, adds_error, auc
     from workbench.frontends.mhpe.data import RandomScenes, frame_of_sample
     from workbench.frontends.mhpe.frontend import MHPEFrontend
-    from workbench.geometry import make_pose
-    from workbench.metrics import add_error, adds_error, auc
 
     src = RandomScenes(EVAL_STREAM)
     fe = MHPEFrontend(weights, src.intrinsics)

@@ -5,9 +5,9 @@ how well the learned weights are calibrated, and the front end's speed on a real
 
 Each video runs through `python -m workbench.process ROOT --video V --weights W` (boxes from
 `-box.txt`, real depth; max-mixture on the video's ORB-SLAM3 odometry, no recording); the runs'
-tables are pooled and scored by `workbench.evaluate` at PoseCNN's 0.1 m. ADD is scored for every
+tables are pooled and scored by `workbench.analysis.evaluate` at PoseCNN's 0.1 m. ADD is scored for every
 class, ADD-S for every class, and ADD(-S) with ADD-S for the classes the PoseCNN protocol treats
-as symmetric (workbench.objects.POSECNN_SYMMETRIC: 024_bowl, 036_wood_block, 051_large_clamp,
+as symmetric (workbench.core.objects.POSECNN_SYMMETRIC: 024_bowl, 036_wood_block, 051_large_clamp,
 052_extra_large_clamp, 061_foam_brick). Outputs go to benchmarks/out/mhpe_real/ (not in git).
 """
 
@@ -106,8 +106,9 @@ def frontend_speed(weights: Path | None, video: str = "0050", frame: int = 0, re
 
 
 def main() -> int:
+    from workbench.analysis.evaluate import calibration, evaluate
     from workbench.datasets.user_objects import load_model_set
-    from workbench.evaluate import calibration, evaluate, print_calibration
+    from workbench.evaluate import print_calibration
 
     _, models = load_model_set(DATA)
 

@@ -33,7 +33,7 @@ KEY = "ape_translation_rmse_m"
 
 def increment_error(gt: np.ndarray, odo: np.ndarray) -> tuple[float, float]:
     """The odometry's per-frame error against the truth: RMS per axis, rotation (rad) and translation (m)."""
-    from workbench.geometry import inv, log_so3
+    from workbench.core.geometry import inv, log_so3
 
     E = [inv(inv(gt[i]) @ gt[i + 1]) @ (inv(odo[i]) @ odo[i + 1]) for i in range(min(len(gt), len(odo)) - 1)]
     r = np.array([log_so3(e[:3, :3]) for e in E])
@@ -43,7 +43,7 @@ def increment_error(gt: np.ndarray, odo: np.ndarray) -> tuple[float, float]:
 
 def degraded(odo: np.ndarray, sigmas: tuple[float, float], seed: int) -> np.ndarray:
     """The odometry with Gaussian noise of `sigmas` (rad, m per axis) added to every increment."""
-    from workbench.geometry import exp_so3, inv, make_pose
+    from workbench.core.geometry import exp_so3, inv, make_pose
 
     rng = np.random.default_rng(seed)
     out = [odo[0]]
@@ -57,8 +57,8 @@ def degraded(odo: np.ndarray, sigmas: tuple[float, float], seed: int) -> np.ndar
 def run_one(
     video: str, odometry: Path, frames: int, weights: Path | None, noise: str, sigmas: tuple[float, float] | None, name: str, view_change: float
 ) -> dict:
-    from workbench.cli import build_parser, spec_from_args
-    from workbench.pipeline import run
+    from workbench.run.cli import build_parser, spec_from_args
+    from workbench.run.pipeline import run
 
     argv = [
         str(DATA),

@@ -33,8 +33,8 @@ def main() -> None:
     from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
     from workbench.frontends.mhpe.frontend import SHIPPED_WEIGHTS
     from workbench.frontends.mhpe.options import MhpeOptions
-    from workbench.pipeline import run
-    from workbench.spec import OutputSpec, RunSpec
+    from workbench.run.pipeline import run
+    from workbench.run.spec import OutputSpec, RunSpec
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=800)

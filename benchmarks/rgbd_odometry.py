@@ -1,4 +1,4 @@
-"""RGB-D odometry (open3d, workbench.odometry) against ORB-SLAM3's on the real YCB-Video frames.
+"""RGB-D odometry (open3d, workbench.datasets.odometry) against ORB-SLAM3's on the real YCB-Video frames.
 
     .venv/bin/python benchmarks/rgbd_odometry.py [--runs 3]
 
@@ -25,12 +25,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.backends import machine  # noqa: E402
+from workbench.core.geometry import inv  # noqa: E402
+from workbench.core.metrics import per_frame_camera_errors, trajectory_metrics  # noqa: E402
+from workbench.core.records import Frame  # noqa: E402
+from workbench.datasets.odometry import RgbdOdometryParams, with_rgbd_odometry  # noqa: E402
 from workbench.datasets.tum import read_tum  # noqa: E402
 from workbench.datasets.ycbv import YcbvDataset  # noqa: E402
-from workbench.geometry import inv  # noqa: E402
-from workbench.metrics import per_frame_camera_errors, trajectory_metrics  # noqa: E402
-from workbench.odometry import RgbdOdometryParams, with_rgbd_odometry  # noqa: E402
-from workbench.records import Frame  # noqa: E402
 
 SHARED = Path(os.environ.get("WORKBENCH_SHARED", ROOT.parent / "shared")) / "data" / "ycbv"
 VIDEOS = ("0000", "0002", "0050")

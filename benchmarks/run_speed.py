@@ -27,8 +27,8 @@ from benchmarks.backends import machine  # noqa: E402
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
 from workbench.frontends.mhpe.frontend import SHIPPED_WEIGHTS  # noqa: E402
 from workbench.frontends.mhpe.options import MhpeOptions  # noqa: E402
-from workbench.pipeline import run  # noqa: E402
-from workbench.spec import OutputSpec, RunSpec  # noqa: E402
+from workbench.run.pipeline import run  # noqa: E402
+from workbench.run.spec import OutputSpec, RunSpec  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "out"
 
@@ -88,21 +88,38 @@ def main() -> None:
         + ", ".join(f"{k} {1000 * v / args.frames:.1f} ms ({100 * v / whole:.0f} %)" for k, v in total.items())
     )
     if args.frames == 300 and args.frontend == "mhpe":
-        import subprocess
+        cli_start_to_exit(args.repeats)
 
-        wall = []
-        for i in range(args.repeats):
-            t0 = time.perf_counter()
-            subprocess.run(
-                [sys.executable, "-m", "workbench.process", "synthetic", "--out", str(OUT / "runs"), "--name", "cli"],
-                check=True,
-                capture_output=True,
-                cwd=ROOT,
-            )
-            wall.append(time.perf_counter() - t0)
-        print(
-            f"`python -m workbench.process synthetic` (the default job), start to exit: median {np.median(wall):.1f} s ({', '.join(f'{w:.1f}' for w in wall)})"
+
+def cli_start_to_exit(repeats: int) -> None:
+    """The README's first command, start to exit, split into start-up (to the first frame), the
+    frame loop and the finish (last frame to exit: final estimates, tables, plots, closing and
+    optimising the recording), with every stage of its summary.json."""
+    import subprocess
+
+    from workbench.core.summary import read_summary
+
+    parts: list[tuple[float, float, float, float]] = []
+    stages: list[dict[str, float]] = []
+    for _ in range(repeats):
+        t0 = time.time()
+        subprocess.run(
+            [sys.executable, "-m", "workbench.process", "synthetic", "--out", str(OUT / "runs"), "--name", "cli"],
+            check=True,
+            capture_output=True,
+            cwd=ROOT,
         )
+        t1 = time.time()
+        s = read_summary(OUT / "runs" / "cli" / "summary.json")
+        assert s.loop_started is not None and s.loop_ended is not None
+        parts.append((t1 - t0, s.loop_started - t0, s.loop_ended - s.loop_started, t1 - s.loop_ended))
+        stages.append(s.stage_seconds)
+    med = np.median(np.array(parts), axis=0)
+    print(
+        f"`python -m workbench.process synthetic` (the default job), start to exit: median {med[0]:.1f} s "
+        f"({', '.join(f'{p[0]:.1f}' for p in parts)}): start-up {med[1]:.1f} s, frame loop {med[2]:.1f} s, last frame to exit {med[3]:.1f} s"
+    )
+    print("its stages (summary.json stage_seconds, medians): " + ", ".join(f"{k} {np.median([st[k] for st in stages]):.1f} s" for k in stages[0]))
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@ The recording is served over HTTP (with CORS) to the web viewer that `rerun --se
 Chromium draws WebGL2 through SwiftShader, as fast as the CPU allows, so `watch()` screenshots until
 what is checked is drawn. `drawn()` counts pixels of the colours the recording uses, per view of the
 default layout (`workbench.recording.blueprint`); `drawn_compare()` per run of the comparison layout
-(`workbench.compare_recording`).
+(`workbench.recording.comparison`).
 Needs Debian's `chromium` and the `playwright` package (the `test` extra); never downloads a browser.
 """
 
@@ -54,7 +54,7 @@ MIN_PIXELS = {"3d_active": 200, "image_active": 100, "image_inactive": 100, "tra
 
 
 def compare_regions(n: int) -> dict[str, tuple[float, float, float, float]]:
-    """Where the comparison layout (workbench.compare_recording.comparison_blueprint) puts its views
+    """Where the comparison layout (workbench.recording.comparison.comparison_blueprint) puts its views
     for n runs side by side: each run's image (image_<i>) and 3D view (3d_<i>), and the first plot."""
     regions = {"translation_error": (0.01, 0.80, 0.33, 0.95)}
     for i in range(n):

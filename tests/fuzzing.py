@@ -1,7 +1,7 @@
 """Property-based fuzzing of every reader of user files (hypothesis library).
 
 Property, for every reader: an input either loads to valid records or raises the workbench's own
-error type (workbench.errors.WorkbenchError) with a message naming the file. Any other exception
+error type (workbench.core.errors.WorkbenchError) with a message naming the file. Any other exception
 is a crash. Used by tests/test_fuzz.py (a bounded number of examples per reader) and by
 benchmarks/fuzz.py (a larger run, with counts).
 """
@@ -19,7 +19,7 @@ from typing import Callable
 import numpy as np
 from hypothesis import strategies as st
 
-from workbench.errors import WorkbenchError
+from workbench.core.errors import WorkbenchError
 
 W, H = 64, 48  # small images: the readers' checks do not depend on the size
 CLASSES = ["mug", "can", "box"]
@@ -301,7 +301,7 @@ def _xyz_lines() -> list[str]:
 
 
 def _xyz_load(p: Path):
-    from workbench.objects import load_model_folder
+    from workbench.core.objects import load_model_folder
 
     folder = p.parent / "obj"
     folder.mkdir(exist_ok=True)
@@ -380,8 +380,8 @@ def _ckpt_check(cfg) -> None:
 @functools.lru_cache(maxsize=2)
 def _bag_bytes(fmt: str) -> bytes:
     """A small bag (3 frames of W x H) with every topic the bag reader reads, as the writer writes it."""
+    from workbench.core.records import CameraIntrinsics, Detection, Frame, PoseHypotheses
     from workbench.datasets.bag_writer import write_bag
-    from workbench.records import CameraIntrinsics, Detection, Frame, PoseHypotheses
 
     rng = np.random.default_rng(0)
     K = CameraIntrinsics(50.0, 50.0, W / 2, H / 2, W, H)
@@ -414,7 +414,7 @@ def _bag_load(p: Path):
 
 
 def _bag_check(items) -> None:
-    from workbench.records import Frame, SkippedFrame
+    from workbench.core.records import Frame, SkippedFrame
 
     stamps = []
     for it in items:

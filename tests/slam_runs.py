@@ -3,8 +3,8 @@
 from workbench.backend.params import HybridParams, MaxMixtureParams
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.frontends.simulated import SimulatedFrontend, SimulatorConfig
-from workbench.pipeline import run
-from workbench.spec import OutputSpec, RunSpec
+from workbench.run.pipeline import run
+from workbench.run.spec import OutputSpec, RunSpec
 
 
 class Mutated:

@@ -25,13 +25,13 @@ from workbench.backend.params import (
 )
 from workbench.backend.slam import FixedLagSolver, Isam2Solver, X, make_solver
 from workbench.backend.strategies import make_backend
+from workbench.core.geometry import inv
+from workbench.core.records import BackendStep, FrameErrors
+from workbench.core.summary import METRICS
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.frontends.simulated import SimulatedFrontend
-from workbench.geometry import inv
-from workbench.pipeline import run
-from workbench.records import BackendStep, FrameErrors
-from workbench.spec import OutputSpec, RunSpec
-from workbench.summary import METRICS
+from workbench.run.pipeline import run
+from workbench.run.spec import OutputSpec, RunSpec
 
 
 def _run_all(frames, seed, names):
@@ -84,7 +84,7 @@ def test_run_folder_summary_matches_evo_on_tum_files(tmp_path):
     for p in ("camera_error_running_mean.png", "landmark_error.png", "top_view.png"):
         assert (tmp_path / "r" / "plots" / p).stat().st_size > 10_000
     assert summary["backends"]["odometry"]["landmark_translation_mean_m"] is None
-    from workbench.summary import read_summary, summary_json
+    from workbench.core.summary import read_summary, summary_json
 
     assert summary_json(res.summary) == summary and read_summary(tmp_path / "r" / "summary.json") == res.summary  # one typed record, both ways
 
@@ -232,8 +232,8 @@ def test_solvers_say_what_they_can_do():
         for s in slams.values():
             s.step(f, h, ds.camera_poses[0])
     full, lag = slams["full"], slams["lag"]
-    assert len(full.online_cameras) == 60 and len(full.archive) == 0 and full._all.size() > 60
-    assert len(lag.online_cameras) == 1 and len(lag.archive) > 50 and lag._all.size() == 0
+    assert len(full.online_cameras) == 60 and len(full.archive) == 0 and len(full._all) > 60
+    assert len(lag.online_cameras) == 1 and len(lag.archive) > 50 and len(lag._all) == 0
     assert lag.solver.is_marginalised(X(0)) and not lag.solver.is_marginalised(X(59)) and not full.solver.is_marginalised(X(0))
 
 
@@ -245,11 +245,11 @@ def test_a_solver_that_cannot_rebuild_recovers_without_history():
         can_rebuild = False
         calls = 0
 
-        def update(self, graph, values, stamp, landmarks):
+        def update(self, graph, values, stamp, landmarks, remove):
             self.calls += 1
             if self.calls == 11:  # frame 10's update
                 raise RuntimeError("Indeterminant linear system detected (made up)")
-            super().update(graph, values, stamp, landmarks)
+            return super().update(graph, values, stamp, landmarks, remove)
 
         def rebuild(self, graph, values):
             raise AssertionError("rebuilt a solver that cannot")
@@ -260,18 +260,19 @@ def test_a_solver_that_cannot_rebuild_recovers_without_history():
     fe = SimulatedFrontend(ds.models)
     for f in ds:
         slam.step(f, fe(f), ds.camera_poses[0])
+    assert slam.solver.calls == 21  # 20 frames and the failed one's camera alone
     slam.finish()
-    assert len(slam.faults) == 1 and "frame 10" in slam.faults[0] and slam.solver.calls == 21
-    assert slam._all.size() == 0 and 10 not in {r.frame for r in slam.observations()}
+    assert len(slam.faults) == 1 and "frame 10" in slam.faults[0]
+    assert len(slam._all) == 0 and 10 not in {r.frame for r in slam.observations()}
     assert np.linalg.norm(slam.cameras()[-1][:3, 3] - ds.camera_poses[19][:3, 3]) < 0.3
 
 
 def test_each_backend_gets_its_own_parameters():
     # the old SlamParams defaults, and the CLI's
     assert BackendParams() == BackendParams(
-        NoiseParams(0.2, 0.03, 1e-4), Isam2Params(0.05, 1, 3, 30, "isam2", 10.0, 1), HybridParams(5, 5, 0.99, 10, 3, 30)
+        NoiseParams(0.2, 0.03, 1e-4), Isam2Params(0.05, 1, 3, 30, "auto", 10.0, 1), HybridParams(5, 5, 0.99, 10, 3, 30)
     )
-    from workbench.cli import build_parser, spec_from_args
+    from workbench.run.cli import build_parser, spec_from_args
 
     spec = spec_from_args(build_parser().parse_args(["synthetic", "--backend", "hybrid", "--backend", "max-mixture"]))
     assert spec.isam2 == Isam2Params() and spec.backend_options == {"hybrid": HybridParams(), "max-mixture": MaxMixtureParams()}
@@ -282,3 +283,51 @@ def test_each_backend_gets_its_own_parameters():
     d = ds.models["mug"].diameter
     for b in (mm, hy):
         assert np.allclose(np.diag(b.strategy.covariance("mug")), [0.01] * 3 + [(0.03 * d) ** 2] * 3)
+
+
+def test_swapped_components_are_the_factors_in_the_solver_and_fit_the_final_estimate():
+    """Max-mixture's swap: each observation's factor in iSAM2 is its installed component as a
+    between-factor (the replaced ones removed), and after the final re-checks the installed
+    component is the one ahead at the final estimate."""
+    ds = SyntheticDataset(SyntheticConfig(frames=80, seed=2, render=False))
+    slam = make_backend("max-mixture", ds.models, ds.odometry_noise.sigmas(), options=MaxMixtureParams(factor="swap"))
+    fe = SimulatedFrontend(ds.models)
+    swapped = 0
+    for f in ds:
+        before = {id(r): r.component for r in slam.records}
+        slam.step(f, fe(f), ds.camera_poses[0])
+        swapped += sum(before.get(id(r), r.component) != r.component for r in slam.records)
+    slam.finish()
+    graph = slam.solver.isam.getFactorsUnsafe()
+    live = [graph.at(i) for i in range(graph.size()) if graph.exists(i)]
+    recs = list(slam.observations())
+    assert swapped > 0 and len(live) == len(recs) + 80  # one factor per observation and one per camera (prior, odometry)
+    for r in recs:
+        f = graph.at(r.factor_index)
+        assert isinstance(f, gtsam.BetweenFactorPose3) and f.keys() == [X(r.camera), slam.landmark_keys[r.object]]
+        assert np.allclose(f.measured().matrix(), r.mixture.measurements[r.component].matrix())
+    agree = np.mean([r.component == a for r, a in zip(recs, slam.final_active())])
+    assert agree > 0.99, agree
+
+
+def test_auto_smoother_is_full_isam2_for_a_short_run_and_fixed_lag_for_a_long_one(monkeypatch):
+    from workbench.backend import params
+
+    assert Isam2Params().for_length(params.LONG_RUN_FRAMES) == (
+        Isam2Params(smoother="isam2"),
+        f"auto: {params.LONG_RUN_FRAMES:,} frames <= {params.LONG_RUN_FRAMES:,}",
+    )
+    assert Isam2Params(smoother="isam2").for_length(10**6) == (Isam2Params(smoother="isam2"), None)  # asked for: kept
+    monkeypatch.setattr(params, "LONG_RUN_FRAMES", 25)
+    said: list[str] = []
+    for frames, kind in ((25, "isam2"), (40, "fixed-lag")):
+        ds = SyntheticDataset(SyntheticConfig(frames=frames, seed=0, render=False))
+        res = run(RunSpec(ds, "simulated", backends=("max-mixture",), output=OutputSpec.none()), said.append)
+        assert res.summary.smoother.kind == kind and res.summary.smoother.chosen.startswith(f"auto: {frames} frames")
+        slam = res.backends["max-mixture"]
+        assert slam.solver.marginalises == (kind == "fixed-lag")
+        assert slam._installs == (kind == "fixed-lag")  # --max-mixture-factor auto: swap on the fixed-lag smoother, custom on full iSAM2
+        assert res.summary.options["isam2"]["smoother"] == "auto"  # what was asked stays on record
+    assert [line for line in said if line.startswith("smoother:")] == [
+        "smoother: fixed-lag over the last 10 s (auto: 40 frames > 25; --smoother isam2 for full smoothing, the paper's, slower per frame)"
+    ]

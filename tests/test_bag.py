@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from incli import call
 
+from workbench.core.records import Frame, SkippedFrame
 from workbench.datasets import BagOptions, DatasetError, DatasetOptions, open_dataset
 from workbench.datasets.bag_writer import CAMERA_FRAME, TOPICS, _image_messages, _Out, write_bag, write_models
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.frontends.simulated import SimulatedFrontend, SimulatorConfig
-from workbench.records import Frame, SkippedFrame
 
 FRAMES = 12
 SIGMAS = (0.0025, 0.01)  # the built-in scene's odometry noise: hypot(0.002, 0.0015) rad, 0.01 m
@@ -131,14 +131,14 @@ def test_distortion_is_undistorted_images_and_boxes_alike(scene, tmp_path):
 
 
 def _run(dataset, frontend, **kw):
-    from workbench.pipeline import run
-    from workbench.spec import OutputSpec, RunSpec
+    from workbench.run.pipeline import run
+    from workbench.run.spec import OutputSpec, RunSpec
 
     return run(RunSpec(dataset, frontend, backends=kw.pop("backends", ("max-mixture",)), seed=0, output=kw.pop("output", OutputSpec.none()), **kw))
 
 
 def test_a_bag_runs_as_the_built_in_scene_runs(scene, bags):
-    from workbench.spec import DatasetSpec, RunSpec, resolve
+    from workbench.run.spec import DatasetSpec, RunSpec, resolve
 
     ref, ref_frames = scene
     base = _run(ref, "simulated")
@@ -173,7 +173,7 @@ def test_a_bag_runs_as_the_built_in_scene_runs(scene, bags):
 
 def test_file_and_bop_front_ends_key_by_the_stamp(bags, tmp_path):
     from workbench.frontends.builtins import BopResultsOptions, FileOptions
-    from workbench.spec import DatasetSpec, OutputSpec
+    from workbench.run.spec import DatasetSpec, OutputSpec
 
     bag = DatasetSpec(str(bags["rosbag1"]), format_options=BagOptions(models=bags["models"], groundtruth_frame="camera_gt", odometry_sigmas=SIGMAS))
     first = _run(bag, "bag-hypotheses", output=OutputSpec.quiet(tmp_path, "own"))
@@ -189,7 +189,7 @@ def test_file_and_bop_front_ends_key_by_the_stamp(bags, tmp_path):
 
 def test_mhpe_runs_on_a_bag_with_boxes_and_models(bags):
     from workbench.frontends.mhpe.options import SHIPPED_WEIGHTS, MhpeOptions
-    from workbench.spec import DatasetSpec
+    from workbench.run.spec import DatasetSpec
 
     bag = DatasetSpec(
         str(bags["mcap"]),
@@ -403,9 +403,9 @@ def test_a_bags_frames_are_on_a_timestamp_timeline_of_their_stamps(scene, bags, 
     import polars as pl
     from rerun.chunk import RrdReader
 
-    from workbench import entities as E
-    from workbench.pipeline import run
-    from workbench.spec import DatasetSpec, OutputSpec, RunSpec
+    from workbench.core import entities as E
+    from workbench.run.pipeline import run
+    from workbench.run.spec import DatasetSpec, OutputSpec, RunSpec
 
     ref, frames = scene
     epoch = [dataclasses.replace(f, timestamp=1_766_000_000.0 + f.timestamp) for f in frames]  # a robot's clock: seconds since 1970

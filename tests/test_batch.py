@@ -14,13 +14,13 @@ import pytest
 from workbench import process
 from workbench.batch.__main__ import main
 from workbench.batch.plan import BatchError, plan, select
-from workbench.errors import WorkbenchError
+from workbench.core.errors import WorkbenchError
+from workbench.core.summary import METRICS, TIMING_FIELDS
 from workbench.generate import generate_videos
-from workbench.summary import METRICS
 
 FRAMES = 5
 QUICK = ["--frontend", "simulated", "--no-record", "--no-plots"]
-TIMING = {"wall_seconds", "stage_seconds", "seconds_per_frame"}
+TIMING = set(TIMING_FIELDS)
 
 
 @pytest.fixture(scope="module")

@@ -12,6 +12,8 @@ import pytest
 import trimesh
 from incli import call
 
+from workbench.core.geometry import make_pose, rotation_about
+from workbench.core.records import CameraIntrinsics, Frame, PoseHypotheses, SkippedFrame
 from workbench.datasets.base import DatasetError
 from workbench.datasets.bop.dataset import BopDataset, is_bop_root, symmetry_from_info
 from workbench.datasets.bop.export import write_bop_dataset
@@ -50,8 +52,6 @@ from workbench.datasets.bop.results import (
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.datasets.ycbv import YcbvDataset
 from workbench.frontends.bop import BopResultsFrontend
-from workbench.geometry import make_pose, rotation_about
-from workbench.records import CameraIntrinsics, Frame, PoseHypotheses, SkippedFrame
 
 ROOT = Path(__file__).resolve().parents[1]
 POSE_TOL = 1e-9  # poses go through JSON as full-precision floats: only mm <-> m rounding
@@ -308,8 +308,8 @@ def test_add_s_is_decided_once_from_the_models_symmetry_for_bop_named_objects(ge
 
     import polars as pl
 
-    from workbench.evaluate import evaluate
-    from workbench.metrics import auc
+    from workbench.analysis.evaluate import evaluate
+    from workbench.core.metrics import auc
 
     root = tmp_path / "bop"
     shutil.copytree(generated_bop, root)
@@ -349,7 +349,7 @@ def test_add_s_is_decided_once_from_the_models_symmetry_for_bop_named_objects(ge
         assert r["add_s_auc"][name] == pytest.approx(auc(b["add_s_m"].to_numpy(), 0.5))
     assert any(r["add_s_auc"][n] != pytest.approx(r["add_auc"][n]) for n in want)  # ADD-S is not ADD for them
     # failures: adds_ok_m below 0 lists every kept branch in `far`, with the error it is scored by
-    from workbench.failures import find_failures
+    from workbench.analysis.failures import find_failures
 
     far = find_failures(run, "max-mixture", adds_ok_m=-1.0).far
     hyp = pl.read_parquet(run / "hypotheses.parquet").select("frame", "object", "hypothesis", "adds_m", "add_m")

@@ -1,4 +1,4 @@
-"""BOP 2019 MSSD / MSPD and their average recall (workbench.bop_metrics), and their place in evaluate."""
+"""BOP 2019 MSSD / MSPD and their average recall (workbench.core.bop_metrics), and their place in evaluate."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ import numpy as np
 import polars as pl
 import pytest
 
-from workbench.bop_metrics import average_recall, mspd, mspd_recall, mssd, mssd_recall, symmetry_transformations
-from workbench.geometry import make_pose, rotation_about
-from workbench.records import POSE_COLUMNS, Symmetry
-from workbench.tables import pose_row
+from workbench.analysis.tables import pose_row
+from workbench.core.bop_metrics import average_recall, mspd, mspd_recall, mssd, mssd_recall, symmetry_transformations
+from workbench.core.geometry import make_pose, rotation_about
+from workbench.core.records import POSE_COLUMNS, Symmetry
 
 Z = (0.0, 0.0, 1.0)
 FLIP_Z = ((-1.0, 0.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, 1.0))  # 180 deg about z
@@ -175,7 +175,7 @@ def _write_run(folder, scene, seed: int = 0) -> None:
              mug #0 turned 180 deg about its axis (the handle: fails), #1 the truth;
              can #0 turned 90 deg about its axis (~0 error), #1 3 m to the side;
     frame 1: box annotated but missed."""
-    from workbench.metrics import add_error
+    from workbench.core.metrics import add_error
 
     f0 = scene.frame(0)
     side = make_pose(t=[3.0, 0.0, 0.0])  # in the camera: 3 m along x, ~100+ px at these depths
@@ -208,7 +208,7 @@ def _write_run(folder, scene, seed: int = 0) -> None:
 
 
 def test_evaluate_reports_mssd_and_mspd_recall(tmp_path, scene):
-    from workbench.evaluate import evaluate
+    from workbench.analysis.evaluate import evaluate
 
     _write_run(tmp_path, scene)
     r = evaluate(tmp_path)
@@ -231,7 +231,7 @@ def test_evaluate_reports_mssd_and_mspd_recall(tmp_path, scene):
 
 
 def test_mug_first_branch_mspd_against_brute_force(tmp_path, scene):
-    from workbench.evaluate import evaluate
+    from workbench.analysis.evaluate import evaluate
 
     _write_run(tmp_path, scene)
     r = evaluate(tmp_path)
@@ -243,7 +243,8 @@ def test_mug_first_branch_mspd_against_brute_force(tmp_path, scene):
 
 
 def test_evaluate_without_the_runs_ground_truth(tmp_path, scene, capsys):
-    from workbench.evaluate import evaluate, main
+    from workbench.analysis.evaluate import evaluate
+    from workbench.evaluate import main
 
     _write_run(tmp_path, scene, seed=1)  # summary says seed 1: another layout than the poses' (seed 0)
     r = evaluate(tmp_path)
@@ -274,9 +275,9 @@ def test_evaluate_command_line_writes_the_recall(tmp_path, scene, capsys):
     "video, symmetries", [("0000", {"025_mug": 1, "009_gelatin_box": 4}), ("0050", {"005_tomato_soup_can": 315, "003_cracker_box": 4})]
 )
 def test_evaluate_on_real_ycbv_frames(tmp_path, ycbv_root, video, symmetries):
+    from workbench.analysis.evaluate import evaluate
+    from workbench.core.metrics import add_error
     from workbench.datasets.ycbv import YcbvDataset
-    from workbench.evaluate import evaluate
-    from workbench.metrics import add_error
 
     ds = YcbvDataset(ycbv_root, video, frames=2, load_images=False)
     rows, ann = [], []
@@ -307,11 +308,11 @@ def test_evaluate_on_real_ycbv_frames(tmp_path, ycbv_root, video, symmetries):
 
 
 def test_evaluate_a_bop_run_finds_scene_and_split_in_the_name(tmp_path):
+    from workbench.analysis.evaluate import evaluate
+    from workbench.core.metrics import add_error
     from workbench.datasets import open_dataset
     from workbench.datasets.bop.export import write_bop_dataset
     from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
-    from workbench.evaluate import evaluate
-    from workbench.metrics import add_error
 
     root = tmp_path / "scene"
     write_bop_dataset(SyntheticDataset(SyntheticConfig(frames=2)), root, scene=3, split="val")

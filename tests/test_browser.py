@@ -13,9 +13,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import browser  # noqa: E402
 
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
-from workbench.pipeline import run  # noqa: E402
 from workbench.recording import writer as recording_writer  # noqa: E402
-from workbench.spec import OutputSpec, RunSpec  # noqa: E402
+from workbench.run.pipeline import run  # noqa: E402
+from workbench.run.spec import OutputSpec, RunSpec  # noqa: E402
 
 pytestmark = pytest.mark.skipif(browser.available() is not None, reason=f"no browser check: {browser.available()}")
 

@@ -7,14 +7,15 @@ import numpy as np
 import polars as pl
 import pytest
 
+from workbench.analysis.compare import CompareError, compare, write
 from workbench.backend.params import MaxMixtureParams
-from workbench.compare import CompareError, compare, main, write
+from workbench.compare import main
+from workbench.core.errors import InputError
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
-from workbench.errors import InputError
 from workbench.frontends.builtins import FileOptions
 from workbench.frontends.simulated import SimulatorConfig
-from workbench.pipeline import run
-from workbench.spec import OutputSpec, RunSpec
+from workbench.run.pipeline import run
+from workbench.run.spec import OutputSpec, RunSpec
 
 FRAMES = 20
 BACKENDS = ("max-mixture", "averaging", "odometry")

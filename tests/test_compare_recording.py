@@ -1,4 +1,4 @@
-"""The comparison recording (workbench.compare_recording): two runs over the same frames in one
+"""The comparison recording (workbench.recording.comparison): two runs over the same frames in one
 recording, each under run/<label>/, every entity and frame of its own recording kept; a run without
 a recording shown from its tables; the layout drawn in a real browser; the viewer opening at the
 frame where the runs differ most."""
@@ -14,20 +14,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import browser  # noqa: E402
 
-from workbench import entities as E  # noqa: E402
-from workbench.compare_recording import (  # noqa: E402
+from workbench.core import entities as E  # noqa: E402
+from workbench.core.errors import InputError, RunFolderError, WorkbenchError  # noqa: E402
+from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
+from workbench.frontends.simulated import SimulatorConfig  # noqa: E402
+from workbench.recording import ERROR_SERIES  # noqa: E402
+from workbench.recording.comparison import (  # noqa: E402
     APP_ID,
     differ_most_frame,
     open_run,
     run_colors,
     write_comparison_recording,
 )
-from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset  # noqa: E402
-from workbench.errors import InputError, RunFolderError, WorkbenchError  # noqa: E402
-from workbench.frontends.simulated import SimulatorConfig  # noqa: E402
-from workbench.pipeline import run  # noqa: E402
-from workbench.recording import ERROR_SERIES  # noqa: E402
-from workbench.spec import OutputSpec, RunSpec  # noqa: E402
+from workbench.run.pipeline import run  # noqa: E402
+from workbench.run.spec import OutputSpec, RunSpec  # noqa: E402
 
 FRAMES = 15
 

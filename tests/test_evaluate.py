@@ -58,11 +58,11 @@ def test_a_threshold_that_is_not_positive_is_one_line(tmp_path, capsys):
 def test_a_run_is_scored_from_its_folder_the_same_as_from_its_rebuilt_dataset(tmp_path, monkeypatch):
     """annotations.parquet holds the true poses and cameras: MSSD / MSPD need no frame of the
     dataset read again, and give what reading it again gives."""
-    import workbench.evaluate as ev
+    import workbench.analysis.evaluate as ev
+    from workbench.analysis.tables import CAMERA_COLUMNS, GT_POSE_COLUMNS
     from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
-    from workbench.pipeline import run
-    from workbench.spec import OutputSpec, RunSpec
-    from workbench.tables import CAMERA_COLUMNS, GT_POSE_COLUMNS
+    from workbench.run.pipeline import run
+    from workbench.run.spec import OutputSpec, RunSpec
 
     res = run(
         RunSpec(

@@ -11,8 +11,8 @@ import polars as pl
 import pytest
 
 from workbench.backend.strategies import make_backend
+from workbench.core.errors import WorkbenchError
 from workbench.datasets import open_dataset
-from workbench.errors import WorkbenchError
 
 PLUGINS = Path(__file__).resolve().parent / "plugins"
 
@@ -96,10 +96,10 @@ def test_a_front_end_written_to_the_protocol_and_nothing_more_runs_to_the_end(tm
 
     import numpy as np
 
+    from workbench.core.records import PoseHypotheses
     from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
-    from workbench.pipeline import run
-    from workbench.records import PoseHypotheses
-    from workbench.spec import OutputSpec, RunSpec
+    from workbench.run.pipeline import run
+    from workbench.run.spec import OutputSpec, RunSpec
 
     class Minimal:
         name = "minimal"
@@ -126,10 +126,10 @@ def test_a_back_end_that_raises_at_its_finish_ends_the_run_with_a_valid_recordin
     import sys
     from pathlib import Path
 
-    from workbench import pipeline
     from workbench.backend.slam import Isam2Slam
     from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
-    from workbench.spec import OutputSpec, RunSpec
+    from workbench.run import pipeline
+    from workbench.run.spec import OutputSpec, RunSpec
 
     class Boom(RuntimeError):
         pass

@@ -13,8 +13,8 @@ import pytest
 import viewer
 from incli import call
 
-from workbench.failures import find_failures, open_in_viewer
-from workbench.tables import backend_view
+from workbench.analysis.failures import find_failures, open_in_viewer
+from workbench.analysis.tables import backend_view
 
 
 @pytest.fixture(scope="module")
@@ -183,8 +183,8 @@ def _ambiguity_run(folder):
     the best in two of four frames, max-mixture keeps hypothesis 0."""
     import json
 
-    from workbench.geometry import matrix_to_quat, rotation_about
-    from workbench.tables import OBJECT_SCHEMA
+    from workbench.analysis.tables import OBJECT_SCHEMA
+    from workbench.core.geometry import matrix_to_quat, rotation_about
 
     folder.mkdir()
     rng = np.random.default_rng(0)
@@ -218,7 +218,7 @@ def _ambiguity_run(folder):
 
 
 def test_the_by_class_report_counts_modes_under_each_classs_metric(tmp_path):
-    from workbench.ambiguity import class_report
+    from workbench.analysis.ambiguity import class_report
 
     run = _ambiguity_run(tmp_path / "a")
     r = class_report(run, find_failures(run))
@@ -259,7 +259,7 @@ def test_the_by_class_report_of_the_default_job_agrees_with_the_failure_list(def
 def _marks(rrd):
     from rerun.chunk import RrdReader
 
-    from workbench import entities as E
+    from workbench.core import entities as E
 
     store = RrdReader(str(rrd)).stream().collect()
     series = pl.from_arrow(store.reader(index="frame", contents=E.query(E.FAILURES, subtree=True)).to_arrow_table())
@@ -275,7 +275,7 @@ def _world(rrd):
 
 def _check_marks(rrd, f):
     """The recording's failure series and log entries against the listing `f` (every kind)."""
-    from workbench import entities as E
+    from workbench.core import entities as E
 
     series, logs = _marks(rrd)
     table = f.table()
@@ -341,8 +341,8 @@ def test_mark_rewrites_an_older_recording_with_the_marks_and_a_layout_that_shows
 
 
 def test_without_truth_the_report_keeps_the_modes_and_the_marks_the_branch_changes(tmp_path):
-    from workbench.ambiguity import TRUTH_COLUMNS, class_report
-    from workbench.failures import failure_marks
+    from workbench.analysis.ambiguity import TRUTH_COLUMNS, class_report
+    from workbench.analysis.failures import failure_marks
 
     run = _ambiguity_run(tmp_path / "a")
     hyp = pl.read_parquet(run / "hypotheses.parquet")

@@ -5,14 +5,14 @@ import numpy as np
 import polars as pl
 import pytest
 
+from workbench.analysis.tables import final_choices
 from workbench.backend.archive import ObservationArchive
 from workbench.backend.params import BackendParams, Isam2Params
 from workbench.backend.slam import FixedLagSolver, X
 from workbench.backend.strategies import make_backend
+from workbench.core.metrics import trajectory_metrics
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.frontends.simulated import SimulatedFrontend
-from workbench.metrics import trajectory_metrics
-from workbench.tables import final_choices
 
 FRAMES = 240
 LAG = 1.0  # seconds: 10 frames of the built-in scene (10 fps)
@@ -87,8 +87,8 @@ def test_retired_observations_give_the_same_final_choices_from_disk(tmp_path):
 def test_a_fixed_lag_run_writes_every_observation_to_choices(tmp_path):
     """Through the pipeline: archived observations reach choices.parquet (same rows as a full
     iSAM2 run has, values at its own final estimate) and the archive leaves nothing behind."""
-    from workbench.pipeline import run
-    from workbench.spec import OutputSpec, RunSpec
+    from workbench.run.pipeline import run
+    from workbench.run.spec import OutputSpec, RunSpec
 
     # what a killed earlier run into the same folder left: its parts must not join this run's tables
     stale = tmp_path / "fixed-lag" / "parts"

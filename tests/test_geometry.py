@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from workbench.geometry import (
+from workbench.core.geometry import (
     QuaternionError,
     average_poses,
     canonical_quat,

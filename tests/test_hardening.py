@@ -16,8 +16,8 @@ from corpus import CASES, make_base, run_case
 from workbench.backend.strategies import make_backend
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.frontends.simulated import SimulatedFrontend
-from workbench.pipeline import run
-from workbench.spec import OutputSpec, RunSpec
+from workbench.run.pipeline import run
+from workbench.run.spec import OutputSpec, RunSpec
 
 RERUN = str(Path(sys.executable).parent / "rerun")
 
@@ -106,7 +106,7 @@ def _wait_parts(folder: Path, n: int, proc, timeout=300):
 
 def _wait_unlocked(folder: Path, timeout: float = 300) -> None:
     """Wait until nothing holds the run folder: the recording's writer outlives a killed run to close the file."""
-    from workbench import runlock
+    from workbench.core import runlock
 
     t0 = time.monotonic()
     while runlock.running(folder) is not None:
@@ -135,7 +135,7 @@ def test_sigkill_keeps_a_valid_recording_and_the_tables_so_far(tmp_path):
     assert v.returncode == 0, v.stderr
     rec = _recorded_frames(folder / "recording.rrd")
     assert set(done) <= rec, f"frames finished but not in the recording: {sorted(set(done) - rec)}"
-    from workbench.tables import read_parts
+    from workbench.analysis.tables import read_parts
 
     parts, choices = read_parts(folder), read_parts(folder, "choices")
     assert parts["frame"].n_unique() == len(done) and choices.filter(pl.col("active_online"))["frame"].n_unique() == len(done)

@@ -7,14 +7,14 @@ import polars as pl
 import pytest
 from slam_runs import run_backends
 
+from workbench.analysis.tables import backend_view
 from workbench.backend.maxmix import NullHypothesis
+from workbench.core.records import PoseHypotheses
+from workbench.core.summary import METRICS
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.frontends.simulated import SimulatorConfig
-from workbench.pipeline import run
-from workbench.records import PoseHypotheses
-from workbench.spec import OutputSpec, RunSpec
-from workbench.summary import METRICS
-from workbench.tables import backend_view
+from workbench.run.pipeline import run
+from workbench.run.spec import OutputSpec, RunSpec
 
 # Every wrong hypothesis spurious (no symmetric look-alikes) and the near-truth one always there:
 # each observation has exactly one right mode, the oracle's.

@@ -2,8 +2,8 @@ import gtsam
 import numpy as np
 import pytest
 
-from workbench.backend.maxmix import MaxMixture, NullHypothesis, max_mixture_factor
-from workbench.geometry import exp_so3, make_pose
+from workbench.backend.maxmix import MaxMixture, NullHypothesis, component_factor, max_mixture_factor, se3_log, select_many
+from workbench.core.geometry import exp_so3, make_pose
 
 X = gtsam.symbol_shorthand.X
 L = gtsam.symbol_shorthand.L
@@ -130,3 +130,92 @@ def test_isam2_switches_component_and_the_estimate_follows():
     assert np.linalg.norm(est[:3, 3] - B[:3, 3]) < 0.02
     _, _, est_plain = run(False)
     assert np.linalg.norm(est_plain[:3, 3] - B[:3, 3]) > 0.1  # the switch changed the estimate
+
+
+def _random_pose(rng, angle: float) -> np.ndarray:
+    axis = rng.normal(size=3)
+    return make_pose(exp_so3(angle * axis / np.linalg.norm(axis)), rng.normal(size=3))
+
+
+def test_batched_logmap_is_gtsams_and_gives_its_local_coordinates():
+    """The switch re-checks use se3_log for Pose3.localCoordinates: angles from 0 to pi, the tiny
+    ones and those next to pi (where the rotation's skew part loses its axis) included."""
+    rng = np.random.default_rng(3)
+    angles = np.concatenate([rng.uniform(0, np.pi, 2000), [0.0, 1e-13, 1e-7, np.pi - 1e-3, np.pi - 1e-6, np.pi - 0.011, np.pi - 0.009]])
+    T = np.stack([_random_pose(rng, a) for a in angles])
+    ref = np.array([gtsam.Pose3.Logmap(gtsam.Pose3(t)) for t in T])
+    err = np.abs(se3_log(T) - ref).max(axis=1)
+    assert err[angles < np.pi - 1e-2].max() < 1e-9  # beside pi the two formulas round differently (gtsam's uses the diagonal)
+    assert err.max() < 1e-6
+    Z, h = gtsam.Pose3(T[0]), gtsam.Pose3(T[1])
+    assert np.allclose(Z.localCoordinates(h), se3_log(np.linalg.inv(T[0]) @ T[1]), atol=1e-9)
+
+
+def test_batched_selection_is_each_mixtures_own():
+    rng = np.random.default_rng(4)
+    mixtures, rel = [], []
+    for i in range(300):
+        base = _random_pose(rng, rng.uniform(0, 3))
+        Z = np.stack([base @ _random_pose(rng, 0.3) for _ in range(5)])
+        Z[:, :3, 3] = base[:3, 3] + 0.05 * rng.normal(size=(5, 3))
+        covs = np.stack([np.diag(rng.uniform(1e-4, 0.05, 6)) for _ in range(5)]) if i % 2 else COV
+        null = NullHypothesis() if i % 3 == 0 else None  # six components: another batch
+        mixtures.append(MaxMixture(Z, covs, rng.uniform(0.05, 1, 5), null=null))
+        rel.append(base @ make_pose(exp_so3(0.2 * rng.normal(size=3)), 0.05 * rng.normal(size=3)))
+    rel = np.stack(rel)
+    want = [m.select(gtsam.Pose3(h)) for m, h in zip(mixtures, rel)]
+    assert select_many(mixtures, rel).tolist() == want
+    assert len(set(want)) > 3  # the poses spread over the components, not all one answer
+
+
+def test_a_component_factor_is_the_max_mixture_factor_with_that_component_active():
+    T_wc, T_wo = _poses()
+    h = np.linalg.inv(T_wc) @ T_wo
+    rng = np.random.default_rng(5)
+    Z = np.stack([h @ make_pose(exp_so3(0.1 * rng.normal(size=3)), 0.03 * rng.normal(size=3)) for _ in range(4)])
+    mix = MaxMixture(Z, np.stack([COV * s for s in (1, 2, 0.5, 3)]), weights=np.array([0.4, 0.3, 0.2, 0.1]))
+    v = _values(T_wc, T_wo)
+    j = mix.select(gtsam.Pose3(h))
+    mm = max_mixture_factor(X(0), L(0), mix)
+    one = component_factor(X(0), L(0), mix, j)
+    assert np.allclose(one.whitenedError(v), mm.unwhitenedError(v)[:6], atol=1e-12)
+    A1, _ = one.linearize(v).jacobian()
+    A2, _ = mm.linearize(v).jacobian()
+    assert np.allclose(A1, A2[:6], atol=1e-9)
+    other = component_factor(X(0), L(0), mix, (j + 1) % 4)
+    assert not np.allclose(other.whitenedError(v), mm.unwhitenedError(v)[:6])
+
+
+def test_swapped_factors_make_the_custom_factors_choices_on_a_short_built_in_run():
+    """The C++ between-factor swapped at each re-check against the Python factor that re-selects
+    whenever iSAM2 relinearises it: the same run, the same choices (a difference only between
+    equivalent poses of a symmetric object, whose turn about its axis nothing fixes), the same
+    trajectory within 2 %. Longer runs: benchmarks/backend_growth.py."""
+    from workbench.backend.params import MaxMixtureParams
+    from workbench.core.metrics import adds_error
+    from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
+    from workbench.frontends.simulated import SimulatorConfig
+    from workbench.run.pipeline import run
+    from workbench.run.spec import OutputSpec, RunSpec
+
+    out = {}
+    for factor in ("custom", "swap"):
+        ds = SyntheticDataset(SyntheticConfig(frames=60, seed=1, render=False))
+        spec = RunSpec(ds, "simulated", SimulatorConfig(seed=0), backends=("max-mixture",), seed=0, output=OutputSpec.none())
+        spec.backend_options = {"max-mixture": MaxMixtureParams(factor=factor)}
+        res = run(spec)
+        b = res.backends["max-mixture"]
+        out[factor] = (
+            res.summary.backends["max-mixture"].ape_translation_rmse_m,
+            list(b.observations()),
+            [c.active_online for c in b.final_choices()],
+            b.final_active(),
+        )
+    (ape_c, recs, online_c, final_c), (ape_s, _, online_s, final_s) = out["custom"], out["swap"]
+    pairs = list(zip(recs, online_c, online_s)) + list(zip(recs, final_c, final_s))
+    differ = [(r, a, b) for r, a, b in pairs if a != b]
+    assert len(recs) > 200 and len(differ) <= 0.01 * len(pairs), len(differ)
+    for r, a, b in differ:
+        m = ds.models[r.object]
+        assert adds_error(r.mixture.measurements[a].matrix(), r.mixture.measurements[b].matrix(), m.points) < 0.05 * m.diameter
+    assert ape_s == pytest.approx(ape_c, rel=0.02)

@@ -6,9 +6,9 @@ import pytest
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from workbench.geometry import make_pose
-from workbench.metrics import add_error, adds_error, hypothesis_errors, nearest_tree
-from workbench.objects import builtin_model
+from workbench.core.geometry import make_pose
+from workbench.core.metrics import add_error, adds_error, hypothesis_errors, nearest_tree
+from workbench.core.objects import builtin_model
 
 
 def _brute_force(T_est, T_gt, points):

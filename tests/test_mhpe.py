@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 import torch
 
+from workbench.core.geometry import quat_to_matrix
+from workbench.core.metrics import auc
 from workbench.frontends.mhpe.loss import hypothesis_errors, wta_loss
 from workbench.frontends.mhpe.model import (
     CheckpointError,
@@ -18,8 +20,6 @@ from workbench.frontends.mhpe.model import (
     quat_to_rotmat,
     save_checkpoint,
 )
-from workbench.geometry import quat_to_matrix
-from workbench.metrics import auc
 
 CLASSES = ["mug", "can", "box", "bowl", "clamp"]
 
@@ -196,8 +196,8 @@ def test_train_resume_and_process_with_mhpe(tmp_path, capsys, monkeypatch):
 
 
 def test_mhpe_on_real_ycbv_frames(tmp_path, ycbv_root):
+    from workbench.core.objects import load_models
     from workbench.datasets.ycbv import read_classes
-    from workbench.objects import load_models
 
     classes = read_classes(ycbv_root / "classes.txt")
     models = load_models(ycbv_root / "models", classes, load_mesh=False)
@@ -240,7 +240,7 @@ def test_mhpe_on_real_ycbv_frames(tmp_path, ycbv_root):
 def test_auc_on_a_run_matches_hand_computation(tmp_path):
     import polars as pl
 
-    from workbench.evaluate import evaluate
+    from workbench.analysis.evaluate import evaluate
 
     rows = []
     # frame 0: mug branches at 0.0 / 0.05 (best 0.0); frame 1: mug best 0.2 (fails); frame 2: mug missed
@@ -357,7 +357,7 @@ def test_train_from_a_folder_of_two_meshes_and_run_it_as_weights(tmp_path):
     assert all(torch.allclose(c[k].float(), again.state_dict()[k].float(), atol=1e-6) for k in c)
     run = process(tmp_path / "ck-u/model.pt", "u")
     assert run.returncode == 0, run.stderr[-2000:]
-    from workbench.layout import DEPTH_COLUMNS, SIGMA_COLUMNS
+    from workbench.core.layout import DEPTH_COLUMNS, SIGMA_COLUMNS
 
     hyp = pl.read_parquet(tmp_path / "u/hypotheses.parquet")
     assert all(hyp[col].is_finite().all() and (hyp[col] > 0).all() for col in SIGMA_COLUMNS)
@@ -370,8 +370,8 @@ def test_train_declares_every_option_with_help_and_bounds(capsys):
     bounds is refused in one line naming the flag, before any rendering."""
     import argparse
 
-    from workbench.cli import add_options
-    from workbench.options import declared
+    from workbench.core.options import declared
+    from workbench.run.cli import add_options
     from workbench.train import TrainConfig, main
 
     p = argparse.ArgumentParser()

@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from workbench.core.geometry import make_pose
+from workbench.core.records import PoseHypotheses
 from workbench.frontends.mhpe import engine as eng
 from workbench.frontends.mhpe.engine import MAX_ROTATION_DEG, MAX_TRANSLATION_REL, agrees, cpu_has_bf16, hypothesis_difference
 from workbench.frontends.mhpe.frontend import SHIPPED_WEIGHTS, MHPEFrontend
-from workbench.geometry import make_pose
-from workbench.records import PoseHypotheses
 
 
 @pytest.fixture(autouse=True)

@@ -136,8 +136,8 @@ def test_exported_weights_are_small_fp16_and_load_weights_only(tmp_path):
 
 
 def test_hypothesis_weight_of_zero_is_an_error_at_the_input(tmp_path, capsys):
+    from workbench.core.records import PoseHypotheses
     from workbench.frontends.file import HypothesisFileError, read_hypotheses
-    from workbench.records import PoseHypotheses
 
     with pytest.raises(ValueError, match="mug: hypothesis weights must be 2 finite values > 0"):
         PoseHypotheses("mug", np.stack([np.eye(4)] * 2), np.array([1.0, 0.0]))
@@ -273,10 +273,10 @@ def test_a_dataset_no_shipped_model_knows_defaults_to_the_simulator_and_says_why
 
 def test_shipped_weights_are_accurate_on_held_out_renders():
     """20 renders of scenes the model never saw: a real accuracy check of the shipped file."""
+    from workbench.core.geometry import make_pose
+    from workbench.core.metrics import add_error
     from workbench.frontends.mhpe.data import RandomScenes, frame_of_sample
     from workbench.frontends.mhpe.frontend import MHPEFrontend
-    from workbench.geometry import make_pose
-    from workbench.metrics import add_error
 
     assert SHIPPED_WEIGHTS.stat().st_size <= 50 * 1024 * 1024
     state = read_model_file(SHIPPED_WEIGHTS)  # weights-only

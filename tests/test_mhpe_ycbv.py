@@ -67,11 +67,11 @@ def test_bop_copy_with_models_in_other_frames_gives_the_same_poses(tmp_path, ycb
     default too, with hypotheses registered into the BOP models' frames: best-of-5 errors equal
     those on the same copy with the models left in YCB-Video's frames, within the registration's
     millimetres (the two copies share BOP's visible boxes, which differ from -box.txt's)."""
+    from workbench.core.geometry import inv, make_pose, rotation_about
+    from workbench.core.objects import load_mesh_file, symmetry_for
     from workbench.datasets.bop.export import write_bop_dataset
     from workbench.datasets.bop.inout import read_model_ply, read_scene_gt, write_model_ply, write_scene_gt
     from workbench.datasets.ycbv import YcbvDataset
-    from workbench.geometry import inv, make_pose, rotation_about
-    from workbench.objects import load_mesh_file, symmetry_for
 
     frames = 4
     same, root = tmp_path / "same", tmp_path / "bop"

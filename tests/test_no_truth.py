@@ -11,15 +11,16 @@ import pytest
 
 from workbench import evaluate as evaluate_cli
 from workbench import failures as failures_cli
-from workbench.cli import print_summary
+from workbench.analysis.failures import MAHALANOBIS_OK, SWITCH_KINDS, find_failures
+from workbench.core.metrics import running_average
+from workbench.core.options import SpecError
+from workbench.core.summary import CAMERA_METRICS, read_summary
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.datasets.tum import read_tum
 from workbench.frontends.builtins import FileOptions
-from workbench.metrics import running_average
-from workbench.options import SpecError
-from workbench.pipeline import run
-from workbench.spec import OutputSpec, RunSpec
-from workbench.summary import CAMERA_METRICS, read_summary
+from workbench.run.cli import print_summary
+from workbench.run.pipeline import run
+from workbench.run.spec import OutputSpec, RunSpec
 
 FRAMES = 40
 
@@ -133,16 +134,16 @@ def test_the_recording_says_where_its_error_plots_have_no_truth(runs):
 
 def test_failures_and_evaluate_give_what_needs_no_truth(runs, capsys):
     _, _, out = runs
-    f = failures_cli.find_failures(out / "blind")
-    assert set(f.absent) == {"missed", "far", *failures_cli.SWITCH_KINDS} and f.missed.height == 0 and f.far.height == 0
+    f = find_failures(out / "blind")
+    assert set(f.absent) == {"missed", "far", *SWITCH_KINDS} and f.missed.height == 0 and f.far.height == 0
     assert f.switched["kind"].null_count() == f.switched.height  # a branch change, unclassified without truth
-    g = failures_cli.find_failures(out / "truth")  # the same hypotheses and choices: the lists that need no truth agree
+    g = find_failures(out / "truth")  # the same hypotheses and choices: the lists that need no truth agree
     branches = ["frame", "object", "online", "final"]
     assert g.absent == {} and f.switched.select(branches).equals(g.switched.select(branches)) and f.off_map.height == g.off_map.height > 0
     key = ["frame", "object", "hypothesis"]
     assert f.off_map.select(key).sort(key).equals(g.off_map.select(key).sort(key))
     assert np.allclose(f.off_map.sort(key)["mahalanobis"], g.off_map.sort(key)["mahalanobis"], rtol=1e-3)
-    assert (f.off_map["mahalanobis"] > failures_cli.MAHALANOBIS_OK).all()
+    assert (f.off_map["mahalanobis"] > MAHALANOBIS_OK).all()
     assert failures_cli.main([str(out / "blind")]) == 0
     assert "missed: absent: the run has no ground-truth object poses" in capsys.readouterr().out
     assert evaluate_cli.main([str(out / "blind")]) == 0

@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from workbench.geometry import make_pose, rotation_about
-from workbench.metrics import add_error, adds_error
-from workbench.objects import BUILTIN_NAMES, ModelError, builtin_model, load_model_folder, load_models
+from workbench.core.geometry import make_pose, rotation_about
+from workbench.core.metrics import add_error, adds_error
+from workbench.core.objects import BUILTIN_NAMES, ModelError, builtin_model, load_model_folder, load_models
 
 
 def test_builtin_models_are_scaled_and_have_points():
@@ -67,7 +67,7 @@ def test_missing_model_folder_is_a_clear_error(tmp_path):
 def test_models_load_from_ply_obj_or_points(tmp_path):
     import trimesh
 
-    from workbench.objects import load_model_folder, load_models
+    from workbench.core.objects import load_model_folder, load_models
 
     mesh = trimesh.creation.box(extents=[0.1, 0.2, 0.3])
     for name, fname in (("a", "model.ply"), ("b", "textured_simple.obj")):
@@ -99,7 +99,7 @@ def test_model_offset_registers_a_recentred_rotated_copy_and_rejects_another_obj
     identity; another object gives None."""
     from scipy.spatial import cKDTree
 
-    from workbench.objects import model_offset, sample_points
+    from workbench.core.objects import model_offset, sample_points
 
     m = builtin_model(name)
     trained = sample_points(m.mesh, 512, seed=1)

@@ -5,11 +5,11 @@ from collections import namedtuple
 
 import pytest
 
-from workbench import outputs
 from workbench.batch.merge import TABLES, incomplete
 from workbench.batch.plan import OPTIONS, other_options
-from workbench.layout import RunFolder
-from workbench.outputs import FINISH_BYTES, OutputGuard
+from workbench.core.layout import RunFolder
+from workbench.run import outputs
+from workbench.run.outputs import FINISH_BYTES, OutputGuard
 
 Usage = namedtuple("Usage", "total used free")
 
@@ -111,7 +111,7 @@ def test_serve_listens_on_the_loopback_unless_told_and_a_busy_port_is_one_line(t
     import socket
 
     from workbench import recording
-    from workbench.errors import OutputError
+    from workbench.core.errors import OutputError
 
     if _listening(recording.SERVE_PORT):
         pytest.skip(f"port {recording.SERVE_PORT} is in use on this machine")

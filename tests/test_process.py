@@ -9,10 +9,10 @@ import numpy as np
 import polars as pl
 import pytest
 
+from workbench.core.records import SkippedFrame
 from workbench.datasets.synthetic import SyntheticConfig
 from workbench.datasets.ycbv import YcbvDataset
 from workbench.generate import generate
-from workbench.records import SkippedFrame
 
 
 def _process(*args, cwd=None):

@@ -9,14 +9,14 @@ import numpy as np
 import polars as pl
 import pytest
 
-from workbench import entities as E
+from workbench.analysis.tables import backend_view
 from workbench.backend.params import MaxMixtureParams
+from workbench.core import entities as E
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.frontends.builtins import FileOptions
-from workbench.pipeline import run
-from workbench.refine import IcpParams
-from workbench.spec import OutputSpec, RunSpec
-from workbench.tables import backend_view
+from workbench.run.pipeline import run
+from workbench.run.refine import IcpParams
+from workbench.run.spec import OutputSpec, RunSpec
 
 N_FRAMES = 25
 
@@ -74,7 +74,7 @@ def test_error_series_read_frame_errors_by_name_and_messages_pickle():
     from dataclasses import fields
 
     from workbench import recording
-    from workbench.records import FrameErrors, PoseHypotheses, SwitchEvent
+    from workbench.core.records import FrameErrors, PoseHypotheses, SwitchEvent
 
     assert {s.key for s in recording.ERROR_SERIES} == {f.name for f in fields(FrameErrors)}
     e = FrameErrors(camera_rotation_deg=2.0, camera_translation_m=0.1, landmark_m=None)
@@ -109,7 +109,7 @@ def test_logged_active_index_equals_parquet(run_folder):
 
 def test_hypotheses_and_frames_tables(run_folder):
     hyp = pl.read_parquet(run_folder.folder / "hypotheses.parquet")
-    from workbench.layout import COVARIANCE_COLUMN, DEPTH_COLUMNS, NETWORK_WEIGHT_COLUMN, SIGMA_COLUMNS
+    from workbench.core.layout import COVARIANCE_COLUMN, DEPTH_COLUMNS, NETWORK_WEIGHT_COLUMN, SIGMA_COLUMNS
 
     need = [
         "frame",
@@ -170,8 +170,8 @@ def test_hypotheses_and_frames_tables(run_folder):
 
 
 def test_null_component_shows_in_the_tables(tmp_path):
+    from workbench.analysis.tables import NULL_COMPONENT, null_choices
     from workbench.frontends.simulated import SimulatorConfig
-    from workbench.tables import NULL_COMPONENT, null_choices
 
     ds = SyntheticDataset(SyntheticConfig(frames=20, seed=3, render=False))
     # every hypothesis wrong: the null component must win often
@@ -250,9 +250,9 @@ def test_bad_hypotheses_files(tmp_path):
 
 
 def test_icp_refines_on_rendered_depth():
+    from workbench.core.metrics import add_error
     from workbench.frontends.simulated import SimulatedFrontend, SimulatorConfig
-    from workbench.metrics import add_error
-    from workbench.refine import refine_hypotheses
+    from workbench.run.refine import refine_hypotheses
 
     ds = SyntheticDataset(SyntheticConfig(frames=10, seed=0))
     fe = SimulatedFrontend(ds.models, SimulatorConfig(inclusion_rate=1.0, rotation_noise_deg=4, translation_noise_rel=0.04))
@@ -268,10 +268,10 @@ def test_icp_refines_on_rendered_depth():
 
 
 def test_icp_improves_best_hypothesis_on_real_frames(ycbv_root):
+    from workbench.core.metrics import add_error
     from workbench.datasets.ycbv import YcbvDataset
     from workbench.frontends.simulated import SimulatedFrontend
-    from workbench.metrics import add_error
-    from workbench.refine import refine_hypotheses
+    from workbench.run.refine import refine_hypotheses
 
     before, after = [], []
     for video in ("0002", "0050"):

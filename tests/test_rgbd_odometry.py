@@ -1,4 +1,4 @@
-"""RGB-D odometry (workbench.odometry): drift on the real frames, Open3D's conventions on the
+"""RGB-D odometry (workbench.datasets.odometry): drift on the real frames, Open3D's conventions on the
 built-in scene, failures counted and bridged, the covariance's layout."""
 
 from __future__ import annotations
@@ -8,10 +8,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from workbench.geometry import inv
-from workbench.metrics import per_frame_camera_errors
-from workbench.odometry import RgbdOdometry, RgbdOdometryParams, with_rgbd_odometry
-from workbench.records import Frame, SkippedFrame
+from workbench.core.geometry import inv
+from workbench.core.metrics import per_frame_camera_errors
+from workbench.core.records import Frame, SkippedFrame
+from workbench.datasets.odometry import RgbdOdometry, RgbdOdometryParams, with_rgbd_odometry
 
 # Drift bounds on YCB-Video frames 1-20, anchored at the first frame (benchmarks/rgbd_odometry.py,
 # default params, 2026-12-15): measured APE translation RMSE 2.8 / 4.7 / 2.2 mm and mean rotation

@@ -13,16 +13,17 @@ from pathlib import Path
 import polars as pl
 import pytest
 
-from workbench import evaluate, failures, process, runlock
+from workbench import evaluate, failures, process
 from workbench.batch.__main__ import main as batch_main
 from workbench.batch.execute import run_video
 from workbench.batch.merge import MergeRefused, merge
 from workbench.batch.plan import plan
+from workbench.core import runlock
+from workbench.core.layout import RunFolder
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.generate import generate_videos
-from workbench.layout import RunFolder
-from workbench.pipeline import run
-from workbench.spec import OutputSpec, RunSpec
+from workbench.run.pipeline import run
+from workbench.run.spec import OutputSpec, RunSpec
 
 RERUN = str(Path(sys.executable).parent / "rerun")
 QUICK = ["--frontend", "simulated", "--no-plots"]
@@ -64,7 +65,7 @@ def _assert_same_tables(a: Path, b: Path) -> None:
 def _held_elsewhere(folder: Path):
     """The run folder's lock, held by another process (as a run there would), until the block ends."""
     code = (
-        "import sys; from workbench import runlock; from workbench.layout import RunFolder; "
+        "import sys; from workbench.core import runlock; from workbench.core.layout import RunFolder; "
         "lock = runlock.acquire(RunFolder(sys.argv[1]).lock, 'a test holding the folder', lambda h: 'busy'); print('held', flush=True); sys.stdin.read()"
     )
     p = subprocess.Popen([sys.executable, "-c", code, str(folder)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)

@@ -1,9 +1,9 @@
 import numpy as np
 
+from workbench.core.geometry import inv, look_at, make_pose, rotation_about
+from workbench.core.metrics import add_error, adds_error
+from workbench.core.objects import builtin_models
 from workbench.frontends.simulated import SimulatedFrontend, SimulatorConfig, feature_hidden
-from workbench.geometry import inv, look_at, make_pose, rotation_about
-from workbench.metrics import add_error, adds_error
-from workbench.objects import builtin_models
 
 MODELS = builtin_models(scale=5.0)
 

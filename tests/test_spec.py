@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from workbench.backend.params import HybridParams, Isam2Params, MaxMixtureParams
-from workbench.cli import build_parser, spec_from_args
+from workbench.core.errors import WorkbenchError
+from workbench.core.options import SpecError, option
+from workbench.core.records import CameraIntrinsics, ObjectModel, PoseHypotheses
 from workbench.datasets import BopOptions, DatasetOptions, SyntheticOptions, YcbvOptions
-from workbench.errors import WorkbenchError
 from workbench.frontends.builtins import BopResultsOptions, FileOptions
 from workbench.frontends.mhpe.options import (
     SHIPPED_WEIGHTS,
@@ -18,11 +19,10 @@ from workbench.frontends.mhpe.options import (
     MhpeOptions,
 )
 from workbench.frontends.simulated import SimulatorConfig
-from workbench.options import SpecError, option
-from workbench.pipeline import run
-from workbench.records import CameraIntrinsics, ObjectModel, PoseHypotheses
-from workbench.screening import screen_hypotheses
-from workbench.spec import DatasetSpec, OutputSpec, RunSpec, resolve, validate
+from workbench.run.cli import build_parser, spec_from_args
+from workbench.run.pipeline import run
+from workbench.run.screening import screen_hypotheses
+from workbench.run.spec import DatasetSpec, OutputSpec, RunSpec, resolve, validate
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -197,7 +197,7 @@ class _SeveralValues:
 def test_a_flag_of_several_values_fills_one_tuple_field(capsys):
     import argparse
 
-    from workbench.cli import _add_fields, options_from
+    from workbench.run.cli import _add_fields, options_from
 
     p = argparse.ArgumentParser()
     _add_fields(p, _SeveralValues, {})
@@ -214,10 +214,10 @@ def test_a_flag_of_several_values_fills_one_tuple_field(capsys):
 def test_icp_declares_its_flags_like_every_other_option_set():
     """ICP's four settings are flags of their own (they could not be set from the command line),
     checked like the rest, and refused without --icp."""
-    from workbench.cli import build_parser, spec_from_args
-    from workbench.options import SpecError
-    from workbench.refine import IcpParams
-    from workbench.spec import validate
+    from workbench.core.options import SpecError
+    from workbench.run.cli import build_parser, spec_from_args
+    from workbench.run.refine import IcpParams
+    from workbench.run.spec import validate
 
     parse = lambda *a: spec_from_args(build_parser().parse_args(["synthetic", *a]))  # noqa: E731
     assert parse().icp is None and parse("--icp").icp == IcpParams()
@@ -232,7 +232,7 @@ def test_icp_declares_its_flags_like_every_other_option_set():
 @pytest.mark.parametrize("which", ["synthetic", "ycbv"])
 def test_a_run_recognises_its_dataset_once(which, monkeypatch, tmp_path):
     """From the command line to the last output, the dataset's format is recognised once
-    (workbench.spec.resolve): every format's `detect` is counted."""
+    (workbench.run.spec.resolve): every format's `detect` is counted."""
     import dataclasses
 
     from incli import call

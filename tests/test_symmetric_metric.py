@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from workbench.geometry import chordal_distance, exp_so3, make_pose, rotation_about, symmetric_chordal_distance
-from workbench.metrics import landmark_summary, symmetric_landmark_error
-from workbench.objects import BUILTIN_SYMMETRIES, builtin_model
+from workbench.core.geometry import chordal_distance, exp_so3, make_pose, rotation_about, symmetric_chordal_distance
+from workbench.core.metrics import landmark_summary, symmetric_landmark_error
+from workbench.core.objects import BUILTIN_SYMMETRIES, builtin_model
 
 R0 = exp_so3([0.3, -0.5, 0.9])
 

@@ -1,10 +1,10 @@
 import numpy as np
 from scipy.spatial import cKDTree
 
+from workbench.core.geometry import inv, transform_points
+from workbench.core.metrics import per_frame_camera_errors
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.datasets.tum import relative_motions
-from workbench.geometry import inv, transform_points
-from workbench.metrics import per_frame_camera_errors
 
 
 def test_same_seed_same_sequence():

@@ -1,4 +1,4 @@
-"""The tables off the frame loop (workbench.tables.TableWorker): the same values as the metrics'
+"""The tables off the frame loop (workbench.analysis.tables.TableWorker): the same values as the metrics'
 definitions, every frame's part written, and an error in the tables' thread stops the run cleanly."""
 
 import errno
@@ -8,12 +8,12 @@ import numpy as np
 import polars as pl
 from scipy.spatial import cKDTree
 
+from workbench.analysis.tables import GT_POSE_COLUMNS
+from workbench.core.geometry import inv, pose_from_quat, transform_points
+from workbench.core.records import QUATERNION_COLUMNS, TRANSLATION_COLUMNS
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
-from workbench.geometry import inv, pose_from_quat, transform_points
-from workbench.pipeline import run
-from workbench.records import QUATERNION_COLUMNS, TRANSLATION_COLUMNS
-from workbench.spec import OutputSpec, RunSpec
-from workbench.tables import GT_POSE_COLUMNS
+from workbench.run.pipeline import run
+from workbench.run.spec import OutputSpec, RunSpec
 
 
 def _poses(df: pl.DataFrame, q=QUATERNION_COLUMNS, t=TRANSLATION_COLUMNS) -> list[np.ndarray]:
@@ -42,7 +42,7 @@ def test_the_tables_thread_writes_the_metrics_own_values_for_every_frame(tmp_pat
 
 
 def test_an_error_in_the_tables_thread_stops_the_run_with_what_it_wrote(tmp_path, monkeypatch):
-    from workbench import tables
+    from workbench.analysis import tables
 
     real = tables.write_part
 

@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 from incli import call
 
+from workbench.core.geometry import make_pose, rotation_about
+from workbench.core.records import SkippedFrame
 from workbench.datasets import DatasetError, detect_format
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.datasets.tum import write_tum
@@ -23,8 +25,6 @@ from workbench.datasets.tum_rgbd import (
     interpolate_poses,
     write_tum_rgbd,
 )
-from workbench.geometry import make_pose, rotation_about
-from workbench.records import SkippedFrame
 
 BUILTIN_K = (525.0, 525.0, 319.5, 239.5)  # the built-in scene's camera (TUM's "ROS default")
 
@@ -161,9 +161,9 @@ def test_process_with_models_and_boxes_scores_like_the_built_in_scene(generated,
     13.1 m), 0.0178 m with the TUM reader's ORB-SLAM3 sigmas; odometry alone 0.221 m."""
     from workbench.datasets import DatasetOptions
     from workbench.frontends.mhpe.options import MhpeOptions
-    from workbench.pipeline import run
     from workbench.process import main
-    from workbench.spec import DatasetSpec, OutputSpec, RunSpec
+    from workbench.run.pipeline import run
+    from workbench.run.spec import DatasetSpec, OutputSpec, RunSpec
 
     args = [
         "--intrinsics",
@@ -210,8 +210,8 @@ def test_a_sequence_without_objects_runs_rgbd_odometry_and_is_scored_against_its
     --odometry: the run estimates RGB-D odometry from the read-back frames. Measured APE 0.052 m
     (the same odometry on the scene's own float depth: 0.055 m; the scene's drifting odometry
     file: 0.103 m); the bound leaves room for open3d's version-to-version differences."""
-    from workbench.pipeline import run
-    from workbench.spec import DatasetSpec, OutputSpec, RunSpec
+    from workbench.run.pipeline import run
+    from workbench.run.spec import DatasetSpec, OutputSpec, RunSpec
 
     root = tmp_path / "rgbd_dataset_built_in"
     scene = SyntheticDataset(SyntheticConfig(frames=1200))
@@ -367,8 +367,8 @@ def test_odometry_and_objects_options_are_checked(tmp_path):
 
 
 def test_the_command_line_takes_the_formats_options(tmp_path):
-    from workbench.cli import build_parser, spec_from_args
-    from workbench.options import SpecError
+    from workbench.core.options import SpecError
+    from workbench.run.cli import build_parser, spec_from_args
 
     root = _seq(tmp_path)
     argv = [str(root), "--intrinsics", "517.3", "516.5", "318.6", "255.3", "--odometry", "o.txt", "--sync-tolerance", "0.01", "--models", "m"]
@@ -379,7 +379,7 @@ def test_the_command_line_takes_the_formats_options(tmp_path):
     )
     with pytest.raises(SpecError, match="--intrinsics is for --format tum-rgbd, not this dataset, of format synthetic"):
         spec_from_args(build_parser().parse_args(["synthetic", "--intrinsics", "1", "2", "3", "4"]))
-    from workbench.spec import validate
+    from workbench.run.spec import validate
 
     with pytest.raises(SpecError, match="--sync-tolerance 0.0: the stamp tolerance must be above 0"):
         validate(spec_from_args(build_parser().parse_args([str(root), "--sync-tolerance", "0"])))

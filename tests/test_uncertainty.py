@@ -1,4 +1,4 @@
-"""What a hypothesis knows of its own uncertainty (workbench.uncertainty): its error vector, the
+"""What a hypothesis knows of its own uncertainty (workbench.core.uncertainty): its error vector, the
 depth check, the weight fit, the calibration figures, and back ends that trust a covariance as
 far as it says."""
 
@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from tests.slam_runs import run_backends
-from workbench.geometry import exp_so3, log_so3, make_pose, rotation_about
-from workbench.records import PoseHypotheses, Symmetry
-from workbench.uncertainty import (
+from workbench.core.geometry import exp_so3, log_so3, make_pose, rotation_about
+from workbench.core.records import PoseHypotheses, Symmetry
+from workbench.core.uncertainty import (
     combine_weights,
     coverage,
     depth_consistency,
@@ -208,12 +208,12 @@ def test_the_recording_draws_each_hypothesis_uncertainty_as_the_table_says(tmp_p
     import polars as pl
     from rerun.chunk import RrdReader
 
-    from workbench import entities as E
+    from workbench.core import entities as E
+    from workbench.core.layout import COVARIANCE_COLUMN
     from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
     from workbench.frontends.mhpe.options import MhpeOptions
-    from workbench.layout import COVARIANCE_COLUMN
-    from workbench.pipeline import run
-    from workbench.spec import OutputSpec, RunSpec
+    from workbench.run.pipeline import run
+    from workbench.run.spec import OutputSpec, RunSpec
 
     ds = SyntheticDataset(SyntheticConfig(frames=4, seed=1))
     res = run(

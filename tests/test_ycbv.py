@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
+from workbench.core.geometry import inv, transform_points
+from workbench.core.records import Frame
 from workbench.datasets.tum import read_tum
 from workbench.datasets.ycbv import YcbvDataset
-from workbench.geometry import inv, transform_points
-from workbench.records import Frame
 
 
 def test_intrinsics_depth_and_poses_on_real_frames(ycbv_root):

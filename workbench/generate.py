@@ -29,10 +29,10 @@ import numpy as np
 import scipy.io
 from tqdm import tqdm
 
+from workbench.core.errors import WorkbenchError
+from workbench.core.geometry import inv
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.datasets.tum import write_tum
-from workbench.errors import WorkbenchError
-from workbench.geometry import inv
 
 VIDEO = "0000"
 BOP_SCENE = 0

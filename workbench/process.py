@@ -2,8 +2,8 @@
 
 DATASET is `synthetic` (the built-in scene), a YCB-Video root (with --video), a BOP dataset root
 (with --scene) or a robot recording (a ROS 1 .bag, an .mcap, a ROS 2 bag folder; --list-topics); formats, front ends and back ends come from their registries (`--plugin MODULE`
-adds more). Writes the run folder OUT/NAME/ (see `workbench.layout`). The command line only parses,
-calls `workbench.pipeline.run(spec)` and prints: a library user builds the `RunSpec` directly.
+adds more). Writes the run folder OUT/NAME/ (see `workbench.core.layout`). The command line only parses,
+calls `workbench.run.pipeline.run(spec)` and prints: a library user builds the `RunSpec` directly.
 """
 
 from __future__ import annotations
@@ -12,14 +12,14 @@ import logging
 import shlex
 import sys
 
+from workbench.core.errors import WorkbenchError
 from workbench.datasets import BagOptions
-from workbench.errors import WorkbenchError
 
-EXIT_BAD_INPUT = 2  # nothing run; 3: stopped early (disk full), 4: recording incomplete (workbench.cli.report)
+EXIT_BAD_INPUT = 2  # nothing run; 3: stopped early (disk full), 4: recording incomplete (workbench.run.cli.report)
 
 
 def main(argv: list[str] | None = None) -> int:
-    from workbench.cli import build_parser, load_cli_plugins, report, spec_from_args
+    from workbench.run.cli import build_parser, load_cli_plugins, report, spec_from_args
 
     try:
         load_cli_plugins(argv)
@@ -30,7 +30,7 @@ def main(argv: list[str] | None = None) -> int:
             print(topic_listing(spec.dataset.source))
             return 0
         _quiet_libraries()
-        from workbench.pipeline import run
+        from workbench.run.pipeline import run
 
         command = "python -m workbench.process " + shlex.join(argv if argv is not None else sys.argv[1:])
         result = run(spec, announce=print, command=command)

@@ -29,13 +29,13 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.core.options import option, switch
 from workbench.frontends.mhpe.data import crop_batch
-from workbench.options import option, switch
 
 
 @dataclass
 class TrainConfig:
-    """A training run's settings; each field names its flag, help and bounds (workbench.options), as
+    """A training run's settings; each field names its flag, help and bounds (workbench.core.options), as
     the run's plug-ins do, and `main` builds the command line from them."""
 
     dataset: str = "synthetic"  # the positional MODELS
@@ -124,7 +124,7 @@ def mesh_points(models, classes, seed: int, count: int = 512):
     other frames are registered onto them); None where a class has neither a mesh nor that many points."""
     import torch
 
-    from workbench.objects import sample_points
+    from workbench.core.objects import sample_points
 
     if not all(models[c].mesh is not None or len(models[c].points) >= count for c in classes):
         return None
@@ -139,8 +139,8 @@ def mesh_points(models, classes, seed: int, count: int = 512):
 
 def threshold_for(dataset: str) -> float:
     """PoseCNN's 0.1 m AUC threshold, scaled to the dataset's objects (built-in scene: x5)."""
+    from workbench.core.metrics import scaled_threshold
     from workbench.datasets.synthetic import SyntheticConfig
-    from workbench.metrics import scaled_threshold
 
     return scaled_threshold(SyntheticConfig().scale if dataset == "synthetic" else 1.0)
 
@@ -149,8 +149,8 @@ def held_out_scores(model, cache, points, sym_all, threshold, device, fast) -> d
     """Best-of-N ADD / ADD-S of the model on held-out crops: median, AUC at `threshold`, per class."""
     import torch
 
+    from workbench.core.metrics import auc
     from workbench.frontends.mhpe.loss import hypothesis_errors
-    from workbench.metrics import auc
 
     was = model.training
     model.eval()
@@ -250,7 +250,7 @@ def training_data(cfg: TrainConfig, progress: bool) -> TrainingData:
         data = TrainingData(classes, models)
         data.cache, data.held = caches(Path(cfg.dataset))
         return data
-    from workbench.objects import load_models
+    from workbench.core.objects import load_models
 
     fixed, classes, models = ycbv_samples(Path(cfg.dataset))
     models = {**load_models(Path(cfg.dataset) / "models", classes, load_mesh=False), **models}
@@ -463,8 +463,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, export:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from workbench.cli import add_options, options_from
-    from workbench.options import SpecError, check_options
+    from workbench.core.options import SpecError, check_options
+    from workbench.run.cli import add_options, options_from
 
     p = argparse.ArgumentParser(prog="python -m workbench.train", description=__doc__.split("\n")[0])
     p.add_argument("dataset", metavar="MODELS", help="'synthetic', or object meshes: a YCB-Video root, a BOP root or a folder of PLY / OBJ files")

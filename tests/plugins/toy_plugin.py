@@ -9,10 +9,10 @@ import numpy as np
 
 from workbench.backend import BACKENDS, BackendSpec
 from workbench.backend.strategies import GaussianStrategy, strategy_backend
+from workbench.core.options import option
+from workbench.core.records import Frame, PoseHypotheses
 from workbench.datasets import DATASETS, DatasetFormat
 from workbench.frontends import FRONTENDS, FrontendSpec
-from workbench.options import option
-from workbench.records import Frame, PoseHypotheses
 
 
 class HeaviestStrategy(GaussianStrategy):

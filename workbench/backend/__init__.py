@@ -5,24 +5,31 @@ from a `BackendContext`: a strategy on iSAM2 (`strategies.strategy_backend`), or
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Callable
 
-from workbench import entities as E
+import numpy as np
+
 from workbench.backend.base import Backend, FinalChoice
 from workbench.backend.params import BackendParams
-from workbench.registry import Registry
+from workbench.core import entities as E
+from workbench.core.options import Options
+from workbench.core.records import ObjectModel
+from workbench.core.registry import Registry
+
+if TYPE_CHECKING:
+    from workbench.backend.archive import ObservationArchive
 
 
 @dataclass
 class BackendContext:
     """What every back end is built from."""
 
-    models: dict  # name -> ObjectModel
-    odometry_sigmas: Any  # (6,) per-frame odometry sigmas: rotation (rad) x3, translation (m) x3
+    models: dict[str, ObjectModel]
+    odometry_sigmas: np.ndarray  # (6,) per-frame odometry sigmas: rotation (rad) x3, translation (m) x3
     params: BackendParams  # each back end reads its own part
     seed: int = 0
-    options: Any = None  # the back end's own options dataclass (BackendSpec.options: e.g. its null component), None: its defaults
-    archive: Any = None  # workbench.backend.archive.ObservationArchive where a back end retires observations (a run's folder), None: in memory
+    options: Options | None = None  # the back end's own options dataclass (BackendSpec.options: e.g. its null component), None: its defaults
+    archive: ObservationArchive | None = None  # where a back end retires observations (a run's folder), None: in memory
 
 
 @dataclass(frozen=True)
@@ -31,7 +38,7 @@ class BackendSpec:
     color: tuple[int, int, int]  # its colour in the recording and the plots
     default: bool = True  # run unless --backend says otherwise
     help: str = ""
-    options: type | None = None  # its options dataclass (workbench.options), None: it takes none
+    options: type | None = None  # its options dataclass (workbench.core.options), None: it takes none
     needs_truth: bool = False  # chooses by the ground-truth object poses (the oracle): left out where a dataset has none
     on_isam2: bool = True  # solved by the run's iSAM2 (full or fixed-lag, --smoother); False: it has its own smoother
 

@@ -20,14 +20,14 @@ if TYPE_CHECKING:
 
     from workbench.backend.archive import ObservationArchive
     from workbench.backend.maxmix import MaxMixture
-    from workbench.records import BackendStep, Frame, PoseHypotheses
+    from workbench.core.records import BackendStep, Frame, PoseHypotheses
 
 
 @dataclass
 class Observation:
     """What a strategy made of one object's hypotheses in one frame."""
 
-    factor: gtsam.NonlinearFactor
+    factor: gtsam.NonlinearFactor | None  # None: the back end installs one component at a time (max-mixture's swap)
     mixture: MaxMixture  # the hypotheses as components (the factor itself for max-mixture)
     chosen: int | None = None  # the branch a single-hypothesis baseline used; None: all / a mean
 
@@ -42,6 +42,8 @@ class ObservationRecord:
     active_online: int | None = None  # active component right after this frame's update
     active_now: int | None = None  # at the latest re-check (switch detection)
     mode_key: int | None = None  # hybrid back end only: the observation's discrete key
+    component: int | None = None  # swap: the component its factor holds now (None: the factor chooses its own)
+    factor_index: int | None = None  # swap: that factor's index in the solver
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from workbench.backend import BACKENDS, BackendSpec
 from workbench.backend.params import HybridParams, MaxMixtureParams
-from workbench.registry import lazy
+from workbench.core.registry import lazy
 
 MAX_MIXTURE = "max-mixture"
 AVERAGING = "averaging"

@@ -14,8 +14,8 @@ import numpy as np
 from workbench.backend.archive import ObservationArchive
 from workbench.backend.base import FinalChoice, ObservationRecord, Strategy
 from workbench.backend.params import NoiseParams
-from workbench.geometry import inv, rotation_angle_deg
-from workbench.records import BackendStep, Frame, FrameErrors, PoseHypotheses, SwitchEvent
+from workbench.core.geometry import inv, rotation_angle_deg
+from workbench.core.records import BackendStep, Frame, FrameErrors, PoseHypotheses, SwitchEvent
 
 X = gtsam.symbol_shorthand.X  # cameras
 L = gtsam.symbol_shorthand.L  # object landmarks
@@ -147,13 +147,23 @@ class SlamBase:
 
     def _recheck(self, frame_index: int, objects: set[str], lms: dict[str, np.ndarray]) -> None:
         """Re-evaluate recent observations of the objects seen now: a changed active component
-        is a switch (recorded in switch_events). Analysis only; not part of the timed update."""
-        for obj in objects:
-            for rec in self._by_object.get(obj, [])[-self.switch_window :]:
-                now = self._active_now(rec, lms[obj])
-                if now != rec.active_now:
-                    self.switch_events.append(SwitchEvent(frame_index, rec.object, rec.frame, rec.active_now, now))
-                    rec.active_now = now
+        is a switch (recorded in switch_events); a back end that installs components swaps on it
+        (`_rechecked`), and times it as part of its update then."""
+        recs = [r for obj in objects for r in self._by_object.get(obj, [])[-self.switch_window :]]
+        if not recs:
+            return
+        for rec, now in zip(recs, self._active_many(recs, np.stack([lms[r.object] for r in recs]))):
+            if now != rec.active_now:
+                self.switch_events.append(SwitchEvent(frame_index, rec.object, rec.frame, rec.active_now, now))
+                rec.active_now = now
+            self._rechecked(rec, now)
+
+    def _active_many(self, recs: list[ObservationRecord], T_wo: np.ndarray) -> list[int | None]:
+        """`_active_now` of several observations, (R, 4, 4) their objects' poses (a subclass may batch it)."""
+        return [self._active_now(r, T) for r, T in zip(recs, T_wo)]
+
+    def _rechecked(self, rec: ObservationRecord, now: int | None) -> None:
+        """A re-check found `now` ahead for `rec` (a subclass that installs components acts on it)."""
 
     def records_of_frame(self, frame_index: int) -> list[ObservationRecord]:
         """This frame's observations (records are in frame order: walk back from the end)."""

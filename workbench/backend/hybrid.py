@@ -39,8 +39,8 @@ from workbench.backend.base import ObservationRecord, Strategy
 from workbench.backend.common import L, SlamBase, X
 from workbench.backend.maxmix import MaxMixture
 from workbench.backend.params import HybridParams, NoiseParams
-from workbench.geometry import medoid_index
-from workbench.records import Frame, PoseHypotheses
+from workbench.core.geometry import medoid_index
+from workbench.core.records import Frame, PoseHypotheses
 
 log = logging.getLogger("workbench.backend")
 

@@ -10,6 +10,12 @@ The factor returns that component's whitened residual L_j e_j and its Jacobians,
 row sqrt(2 (c_j - min_k c_k)) so that its error 0.5|r|^2 is comparable across components (the
 problem stays a nonlinear least-squares one). Local is gtsam's Pose3::localCoordinates, the same
 error a BetweenFactorPose3 uses, so with one component this factor equals a BetweenFactor.
+
+Two ways to put it in iSAM2 (MaxMixtureParams.factor): `max_mixture_factor`, a Python
+`CustomFactor` that re-selects each time iSAM2 linearises it (every factor of a landmark, each time
+the landmark is relinearised: its cost grows with the map); or `component_factor`, the active
+component as a plain C++ `BetweenFactorPose3`, swapped by the back end (iSAM2's
+removeFactorIndices) when a re-check at the current estimate finds another component ahead.
 """
 
 from __future__ import annotations
@@ -18,6 +24,9 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
+from scipy.spatial.transform import Rotation
+
+from workbench.core.geometry import inv
 
 _SQRT_INFO: dict[bytes, np.ndarray] = {}
 
@@ -111,6 +120,92 @@ class MaxMixture:
     def mahalanobis(self, h: gtsam.Pose3) -> np.ndarray:
         """Mahalanobis distance of h to each component."""
         return np.array([np.linalg.norm(r) for r in self.whitened(h)])
+
+    def stacked(self) -> tuple[np.ndarray, np.ndarray]:
+        """(K, 4, 4) inverse measurements and (K, 6, 6) square-root informations, for `select_many`;
+        the second shared by every mixture of the same covariances."""
+        inv_z = getattr(self, "_inv_z", None)
+        if inv_z is None:
+            inv_z = self._inv_z = inv(np.stack([z.matrix() for z in self.measurements]))
+        key = tuple(id(L) for L in self.sqrt_info)
+        hit = _STACKED.get(key)
+        if hit is None:
+            if len(_STACKED) > 10_000:
+                _STACKED.clear()
+            hit = _STACKED[key] = (tuple(self.sqrt_info), np.stack(self.sqrt_info))
+        return inv_z, hit[1]
+
+
+# keyed by the shared arrays' ids; each entry holds the arrays too, so no id is reused while it stands
+_STACKED: dict[tuple[int, ...], tuple[tuple[np.ndarray, ...], np.ndarray]] = {}
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """(..., 3) rotation vectors of (..., 3, 3) rotations: atan2 of the skew part's norm and the
+    trace (accurate near 0); within 0.01 rad of pi, where the skew part loses the axis, scipy's."""
+    w = 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1)
+    s = np.linalg.norm(w, axis=-1)
+    theta = np.arctan2(s, 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0))
+    tiny = s < 1e-12
+    w = w * np.where(tiny, 1.0 + theta**2 / 6.0, theta / np.where(tiny, 1.0, s))[..., None]
+    far = theta > np.pi - 1e-2
+    if far.any():
+        w[far] = Rotation.from_matrix(R[far]).as_rotvec()
+    return w
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """(..., 6) gtsam's Pose3.Logmap of (..., 4, 4) poses (rotation first), batched: with gtsam's
+    Expmap chart, Z.localCoordinates(h) = se3_log(Z^-1 h)."""
+    R, t = T[..., :3, :3], T[..., :3, 3]
+    w = so3_log(R)
+    theta = np.linalg.norm(w, axis=-1, keepdims=True)
+    small = theta < 1e-10
+    safe = np.where(small, 1.0, theta)
+    W = w / safe
+    WT = _cross(W, t)
+    u = t - 0.5 * safe * WT + (1.0 - safe / (2.0 * np.tan(0.5 * safe))) * _cross(W, WT)
+    return np.concatenate([w, np.where(small, t, u)], axis=-1)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:  # np.cross's checks cost more than the products here
+    return np.stack(
+        [a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2], a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]],
+        axis=-1,
+    )
+
+
+def select_many(mixtures: list[MaxMixture], relative: np.ndarray) -> np.ndarray:
+    """`select` of each mixture at its (4, 4) relative pose camera->object, in one batch per
+    number of components: the switch re-checks' cost in numpy rather than per component."""
+    out = np.empty(len(mixtures), dtype=np.int64)
+    sizes = np.array([len(m.measurements) for m in mixtures])
+    for k in np.unique(sizes):
+        idx = np.flatnonzero(sizes == k)
+        parts = [mixtures[i].stacked() for i in idx]
+        inv_z = np.stack([p[0] for p in parts])  # (R, K, 4, 4)
+        Ls = np.stack([p[1] for p in parts])  # (R, K, 6, 6)
+        e = se3_log(inv_z @ relative[idx][:, None])  # (R, K, 6)
+        r = np.einsum("rkij,rkj->rki", Ls, e)
+        scores = 0.5 * np.einsum("rki,rki->rk", r, r) + np.stack([mixtures[i].log_norm for i in idx])
+        out[idx] = np.argmin(scores, axis=1)
+    return out
+
+
+_NOISE: dict[bytes, gtsam.noiseModel.Gaussian] = {}
+
+
+def component_factor(key_camera: int, key_object: int, mixture: MaxMixture, j: int) -> gtsam.BetweenFactorPose3:
+    """Component j alone, as a C++ factor: the max-mixture factor's residual with j active (its
+    constant normalisation row aside, which moves no estimate)."""
+    L = mixture.sqrt_info[j]
+    key = L.tobytes()
+    noise = _NOISE.get(key)
+    if noise is None:
+        if len(_NOISE) > 10_000:
+            _NOISE.clear()
+        noise = _NOISE[key] = gtsam.noiseModel.Gaussian.SqrtInformation(np.ascontiguousarray(L))
+    return gtsam.BetweenFactorPose3(key_camera, key_object, mixture.measurements[j], noise)
 
 
 def max_mixture_factor(key_camera: int, key_object: int, mixture: MaxMixture) -> gtsam.CustomFactor:

@@ -6,9 +6,10 @@ shared by every strategy, the rest belongs to one kind of back end.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
-from workbench.options import option, sigma_pair, switch
+from workbench.core.options import option, sigma_pair, switch
 
 MAX_HYBRID_LEAVES = 1000
 OBSERVATION_NOISE = ("learned", "fixed")
@@ -69,6 +70,11 @@ class NoiseParams:
         return (self.rotation_sigma,) * 3 + (self.translation_sigma_rel * max(diameter, 1e-3),) * 3
 
 
+# Past this many frames "auto" uses the fixed-lag smoother: full iSAM2 per frame at 3,000 frames
+# costs 3-7x what it does at 300 here (benchmarks/long_runs.py), fixed-lag stays flat.
+LONG_RUN_FRAMES = 1000
+
+
 @dataclass
 class Isam2Params:
     """The iSAM2 back end (`workbench.backend.slam`): every strategy but hybrid."""
@@ -79,16 +85,22 @@ class Isam2Params:
     relinearize_skip: int = 1
     final_iterations: int = 3  # extra iSAM2 updates at the end for the final smoothed estimate
     switch_window: int = 30  # re-check this many earlier observations of each object seen, per frame
-    # bounded cost for long sequences: "isam2" (full smoothing, the paper's) or "fixed-lag"
-    # (gtsam.IncrementalFixedLagSmoother over the last `lag` seconds; landmarks are kept)
+    # "isam2" (full smoothing, the paper's), "fixed-lag" (gtsam.IncrementalFixedLagSmoother over
+    # the last `lag` seconds; landmarks are kept: bounded cost per frame) or "auto": a run picks by
+    # its length (`for_length`); a back end built alone smooths fully
     smoother: str = option(
-        "isam2",
+        "auto",
         "--smoother",
-        choices=("isam2", "fixed-lag"),
-        help="isam2: full smoothing (default, the paper's); fixed-lag: bounded cost per frame for long sequences",
+        choices=("auto", "isam2", "fixed-lag"),
+        help=f"auto (default): isam2 for runs of up to {LONG_RUN_FRAMES:,} frames, fixed-lag beyond (full iSAM2's cost per frame grows "
+        "with the map: every camera sees the same objects); isam2: full smoothing (the paper's); fixed-lag: bounded cost per frame",
     )
     lag: float = option(
-        10.0, "--lag", low=1e-9, bounds_text="the fixed-lag window must be > 0 seconds", help="--smoother fixed-lag: the window, seconds (default 10)"
+        10.0,
+        "--lag",
+        low=1e-9,
+        bounds_text="the fixed-lag window must be > 0 seconds",
+        help="the fixed-lag window (--smoother fixed-lag, or auto on a long run), seconds (default 10)",
     )
     keyframe_every: int = option(
         1,
@@ -98,6 +110,14 @@ class Isam2Params:
         metavar="K",
         help="object observations from every K-th frame only (default 1: every frame)",
     )
+
+    def for_length(self, frames: int) -> tuple[Isam2Params, str | None]:
+        """The settings a run of this many frames uses: "auto" made isam2 or fixed-lag; and why, where auto chose."""
+        if self.smoother != "auto":
+            return self, None
+        long = frames > LONG_RUN_FRAMES
+        why = f"auto: {frames:,} frames {'>' if long else '<='} {LONG_RUN_FRAMES:,}"
+        return dataclasses.replace(self, smoother="fixed-lag" if long else "isam2"), why
 
 
 @dataclass
@@ -129,6 +149,21 @@ class MaxMixtureParams:
     null_hypothesis: bool = switch("--null-hypothesis", help=NULL_HELP)
     null_weight: float = 0.005  # the null component's weight and width (workbench.backend.maxmix.NullHypothesis)
     null_sigma_scale: float = 30.0
+    # How the choice reaches iSAM2 (workbench.backend.maxmix): "auto" is custom on full iSAM2 (the
+    # reference, cheaper there per frame on short runs) and swap on the fixed-lag smoother, where the
+    # Python factor is relinearised every few frames (45 against 12.6 ms a frame: benchmarks/README.md)
+    factor: str = option(
+        "auto",
+        "--max-mixture-factor",
+        choices=("auto", "swap", "custom"),
+        help="swap: the active component as a C++ between-factor, swapped when a re-check at the estimate finds another ahead; "
+        "custom: a Python factor that re-selects whenever iSAM2 relinearises it (the reference); auto (default): custom on full iSAM2, "
+        "swap on the fixed-lag smoother",
+    )
+
+    def factor_for(self, smoother: str) -> str:
+        """The factor used on this smoother ("auto" resolved)."""
+        return self.factor if self.factor != "auto" else ("swap" if smoother == "fixed-lag" else "custom")
 
 
 @dataclass

@@ -4,6 +4,15 @@ Each frame adds its camera (initialised by odometry), an odometry between-factor
 per object observation chosen by a `Strategy` (`workbench.backend.strategies`); then one solver
 update, so per-frame (online) estimates exist beside the final smoothed one. The solver says what
 it can do (`can_rebuild`, `marginalises`); the back end asks it rather than its type.
+
+Max-mixture in swap mode (the default, `MaxMixtureParams.factor`): each observation's factor is its
+active component as a C++ between-factor (`maxmix.component_factor`). After each update the
+observations of the objects just seen (their last `switch_window` views) are re-checked at the
+estimate; one whose best component changed has its factor replaced in the next update
+(removeFactorIndices). At the end every observation is re-checked before each final iteration. The
+Python factor that re-selects at every linearisation (`custom`) is linearised again for every
+observation of a landmark whenever the landmark is relinearised; this costs a re-check of a
+bounded window instead.
 """
 
 from __future__ import annotations
@@ -18,9 +27,10 @@ import numpy as np
 
 from workbench.backend.base import ObservationRecord, Strategy
 from workbench.backend.common import L, SlamBase, X
+from workbench.backend.maxmix import component_factor, select_many
 from workbench.backend.params import Isam2Params, NoiseParams
-from workbench.geometry import inv
-from workbench.records import Frame, PoseHypotheses
+from workbench.core.geometry import inv
+from workbench.core.records import Frame, PoseHypotheses
 
 log = logging.getLogger("workbench.backend")
 
@@ -42,7 +52,9 @@ class Solver(Protocol):
     can_rebuild: bool  # rebuild() from every factor so far works (nothing was marginalised)
     marginalises: bool  # old cameras leave the system (their last estimate stays readable by pose())
 
-    def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamp: float, landmarks: list[int]) -> None: ...
+    def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamp: float, landmarks: list[int], remove: list[int]) -> list[int]:
+        """Add `graph` (removing the factors at `remove`); the new factors' indices, in graph order."""
+        ...
 
     def pose(self, key: int) -> np.ndarray: ...
 
@@ -50,7 +62,7 @@ class Solver(Protocol):
 
     def estimate(self) -> gtsam.Values: ...
 
-    def rebuild(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None: ...
+    def rebuild(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> list[int]: ...
 
     def is_marginalised(self, key: int) -> bool: ...
 
@@ -65,8 +77,8 @@ class Isam2Solver:
         self.params = params
         self.isam = gtsam.ISAM2(isam2_params(params))
 
-    def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamp: float, landmarks: list[int]) -> None:
-        self.isam.update(graph, values)
+    def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamp: float, landmarks: list[int], remove: list[int]) -> list[int]:
+        return list(self.isam.update(graph, values, remove).getNewFactorsIndices())
 
     def pose(self, key: int) -> np.ndarray:
         return self.isam.calculateEstimatePose3(key).matrix()
@@ -77,9 +89,9 @@ class Isam2Solver:
     def estimate(self) -> gtsam.Values:
         return self.isam.calculateEstimate()
 
-    def rebuild(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
+    def rebuild(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> list[int]:
         self.isam = gtsam.ISAM2(isam2_params(self.params))
-        self.isam.update(graph, values)  # raises if even this fails: then the input itself is broken
+        return list(self.isam.update(graph, values).getNewFactorsIndices())  # raises if even this fails: then the input itself is broken
 
     def is_marginalised(self, key: int) -> bool:
         return False
@@ -102,15 +114,16 @@ class FixedLagSolver:
         self.gone: dict[int, np.ndarray] = {}  # marginalised key -> its estimate when it left the window
         self._stamps: deque[tuple[float, int]] = deque()  # (stamp, key) of the keys that will leave, oldest first
 
-    def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamp: float, landmarks: list[int]) -> None:
+    def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamp: float, landmarks: list[int], remove: list[int]) -> list[int]:
         # keys this update will marginalise: keep their estimate first (it is gone afterwards)
         while self._stamps and self._stamps[0][0] < stamp - self.params.lag:
             _, k = self._stamps.popleft()
             self.gone[k] = self.smoother.calculateEstimatePose3(k).matrix()
         fresh = [k for k in values.keys() if k not in landmarks]
         stamps = {k: stamp for k in values.keys()} | {k: stamp for k in landmarks}
-        self.smoother.update(graph, values, stamps)
+        self.smoother.update(graph, values, stamps, remove)
         self._stamps.extend((stamp, k) for k in fresh)
+        return list(self.smoother.getISAM2Result().getNewFactorsIndices())
 
     def pose(self, key: int) -> np.ndarray:
         g = self.gone.get(key)
@@ -125,7 +138,7 @@ class FixedLagSolver:
             v.insert(k, gtsam.Pose3(T))
         return v
 
-    def rebuild(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
+    def rebuild(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> list[int]:
         raise RuntimeError("the fixed-lag smoother cannot be rebuilt from marginalised factors")
 
     def is_marginalised(self, key: int) -> bool:
@@ -133,10 +146,11 @@ class FixedLagSolver:
 
 
 def make_solver(params: Isam2Params) -> Solver:
+    """The smoother `params` name; "auto" (a run chooses by its length, Isam2Params.for_length) is full iSAM2 here."""
     if params.smoother == "fixed-lag":
         return FixedLagSolver(params)
-    if params.smoother != "isam2":
-        raise ValueError(f"unknown smoother {params.smoother!r}; known: isam2, fixed-lag")
+    if params.smoother not in ("isam2", "auto"):
+        raise ValueError(f"unknown smoother {params.smoother!r}; known: auto, isam2, fixed-lag")
     return Isam2Solver(params)
 
 
@@ -165,7 +179,11 @@ class Isam2Slam(SlamBase):
         super().__init__(strategy, odometry_sigmas, noise or NoiseParams(), p.switch_window, online_history=not self.solver.marginalises)
         self._leaving: list[ObservationRecord] = []  # out of the switch window, camera still in the lag
         self._estimate: gtsam.Values | None = None
-        self._all = gtsam.NonlinearFactorGraph()  # every factor in the system, to rebuild after a fault
+        self._all: dict[int, gtsam.NonlinearFactor] = {}  # every factor in the solver by its index, to rebuild after a fault
+        self._swaps: list[tuple[ObservationRecord, int]] = []  # (observation, component) to install with the next update
+        self._placed: list[ObservationRecord] = []  # swap factors in the graph being built: numbered after the update
+        self._undo: list[tuple[ObservationRecord, int | None, int | None]] = []  # swaps in that graph: undone if it fails
+        self._installs = False  # the strategy leaves the factor to the back end (Observation.factor None: max-mixture's swap)
 
     def _update_frame(self, frame: Frame, hypotheses: list[PoseHypotheses], first_pose: np.ndarray | None) -> None:
         t0 = time.perf_counter()
@@ -179,15 +197,15 @@ class Isam2Slam(SlamBase):
         if i % self.params.keyframe_every:
             hypotheses = []  # not a keyframe: odometry only
         new_records, new_landmarks = self._add_observations(frame, i, T_wc, hypotheses, graph, values)
+        remove = self._install_swaps(graph)
         stamp = frame.stamp
         try:
-            self.solver.update(graph, values, stamp, list(self.landmark_keys.values()))
+            indices = self.solver.update(graph, values, stamp, list(self.landmark_keys.values()), remove)
         except RuntimeError as exc:  # e.g. gtsam's IndeterminantLinearSystemException
-            graph = self._recover(frame, graph, values, new_landmarks, exc, stamp)
-            new_records, new_landmarks = [], []
-        if self.solver.can_rebuild:  # else keep nothing: it could not be used (bounded memory)
-            for f in range(graph.size()):
-                self._all.add(graph.at(f))
+            self._recover(frame, graph, values, new_landmarks, exc, stamp)
+            new_records = []
+        else:
+            self._note_factors(graph, indices, remove)
         self.records.extend(new_records)
         n_obs = len(new_records)
         cam = self.solver.pose(xi)
@@ -196,7 +214,10 @@ class Isam2Slam(SlamBase):
         lms = self.online_landmarks[-1]
         new = self.records[len(self.records) - n_obs :]
         if self.strategy.switches:
+            t1 = time.perf_counter()
             self._recheck(frame.index, {r.object for r in new}, lms)
+            if self._installs:  # the re-check decides the next swaps: part of the method's time
+                self.seconds[-1] += time.perf_counter() - t1
         for rec in new:
             rec.active_online = rec.active_now = self.active(rec, cam, lms[rec.object])
             self._by_object.setdefault(rec.object, []).append(rec)
@@ -205,7 +226,8 @@ class Isam2Slam(SlamBase):
         self, frame: Frame, i: int, T_wc: np.ndarray, hypotheses: list[PoseHypotheses], graph: gtsam.NonlinearFactorGraph, values: gtsam.Values
     ) -> tuple[list[ObservationRecord], list[str]]:
         """Each observation's factor into `graph` (a new landmark's start into `values`): its
-        records and the landmarks it starts."""
+        records (a swap's with its graph position as factor_index until the update numbers it)
+        and the landmarks it starts."""
         xi = X(i)
         new_landmarks: list[str] = []
         new_records: list[ObservationRecord] = []
@@ -220,9 +242,14 @@ class Isam2Slam(SlamBase):
             obs = self.strategy.observation(xi, key, hyps, frame)
             if obs is None:
                 continue
+            T_wo = T_wc @ init if is_new else self.online_landmarks[-1][hyps.object]
+            factor, component = obs.factor, None
+            if factor is None:  # swap: the component ahead at the predicted camera and the landmark's estimate
+                self._installs = True
+                component = obs.mixture.select(gtsam.Pose3(inv(T_wc) @ T_wo))
+                factor = component_factor(xi, key, obs.mixture, component)
             if is_new:
-                T_wo = T_wc @ init
-                if not _constrains_landmark(obs.factor, xi, T_wc, key, T_wo):
+                if not _constrains_landmark(factor, xi, T_wc, key, T_wo):
                     # A first view that fixes the landmark in fewer than 6 directions would make
                     # the system indeterminate: wait for a better first observation.
                     self.faults.append(f"frame {frame.index}: {hyps.object}: first observation does not constrain the landmark; delayed")
@@ -231,12 +258,53 @@ class Isam2Slam(SlamBase):
                 self.landmark_keys[hyps.object] = key
                 values.insert(key, gtsam.Pose3(T_wo))
                 new_landmarks.append(hyps.object)
-            new_records.append(ObservationRecord(frame.index, i, hyps.object, obs.mixture, obs.chosen))
-            graph.add(obs.factor)
+            rec = ObservationRecord(frame.index, i, hyps.object, obs.mixture, obs.chosen, component=component)
+            if component is not None:
+                rec.factor_index = -1 - int(graph.size())  # its graph position, numbered by _note_factors
+                self._placed.append(rec)
+            new_records.append(rec)
+            graph.add(factor)
         return new_records, new_landmarks
+
+    def _rechecked(self, rec: ObservationRecord, now: int | None) -> None:
+        if rec.component is not None and now is not None and now != rec.component and not self.solver.is_marginalised(X(rec.camera)):
+            self._swaps.append((rec, now))
+
+    def _install_swaps(self, graph: gtsam.NonlinearFactorGraph) -> list[int]:
+        """The queued swaps' new factors into `graph`; the indices of the factors they replace."""
+        remove = []
+        for rec, j in self._swaps:
+            if rec.factor_index is None or rec.factor_index < 0 or self.solver.is_marginalised(X(rec.camera)):
+                continue
+            remove.append(rec.factor_index)
+            self._undo.append((rec, rec.component, rec.factor_index))
+            rec.component, rec.factor_index = j, -1 - int(graph.size())
+            self._placed.append(rec)
+            graph.add(component_factor(X(rec.camera), self.landmark_keys[rec.object], rec.mixture, j))
+        self._swaps = []
+        return remove
+
+    def _note_factors(self, graph: gtsam.NonlinearFactorGraph, indices: list[int], remove: list[int]) -> None:
+        """After an update: the solver's index of each factor just placed, and the factors kept for a rebuild."""
+        for rec in self._placed:
+            rec.factor_index = indices[-1 - rec.factor_index]
+        self._placed, self._undo = [], []
+        if self.solver.can_rebuild:  # else keep nothing: it could not be used (bounded memory)
+            for k in remove:
+                del self._all[k]
+            for pos, k in enumerate(indices):
+                self._all[k] = graph.at(pos)
 
     def _active_now(self, rec: ObservationRecord, T_wo: np.ndarray) -> int | None:
         return self.active(rec, self.solver.pose(X(rec.camera)), T_wo)
+
+    def _active_many(self, recs: list[ObservationRecord], T_wo: np.ndarray) -> list[int | None]:
+        """Batched: one select_many over every observation re-checked."""
+        if not self.strategy.switches:
+            return [r.chosen for r in recs]
+        poses: dict[int, np.ndarray] = {}  # the objects seen now share most of their recent cameras
+        cams = np.stack([poses[r.camera] if r.camera in poses else poses.setdefault(r.camera, self.solver.pose(X(r.camera))) for r in recs])
+        return select_many([r.mixture for r in recs], inv(cams) @ T_wo).tolist()
 
     def _retire(self) -> None:
         """Marginalising solvers: move the observations nothing will re-check any more (camera
@@ -262,12 +330,16 @@ class Isam2Slam(SlamBase):
             return rec.chosen
         return rec.mixture.select(gtsam.Pose3(inv(T_wc) @ T_wo))
 
-    def _recover(self, frame, graph, values, new_landmarks, exc, stamp) -> gtsam.NonlinearFactorGraph:
+    def _recover(self, frame, graph, values, new_landmarks, exc, stamp) -> None:
         """The update threw: rebuild iSAM2 from every earlier factor plus this frame's camera and
-        odometry only (its object observations are dropped; new landmarks wait for a later view)."""
+        odometry only (its object observations and queued swaps are dropped; new landmarks wait for a
+        later view, a swap is found again by the next re-check)."""
         msg = f"frame {frame.index}: iSAM2 update failed ({type(exc).__name__}: {str(exc).strip().splitlines()[0][:120]}); rebuilt without this frame's object observations"
         self.faults.append(msg)
         log.warning("%s: %s", self.name, msg)
+        for rec, component, index in self._undo:  # a swap that did not happen: the old factor stands
+            rec.component, rec.factor_index = component, index
+        self._placed, self._undo = [], []
         for name in new_landmarks:
             del self.landmark_keys[name]
         i = len(self.frame_indices)
@@ -276,8 +348,8 @@ class Isam2Slam(SlamBase):
         if not self.solver.can_rebuild:  # no history to rebuild from: add the camera alone
             only = gtsam.Values()
             only.insert(X(i), values.atPose3(X(i)))
-            self.solver.update(keep, only, stamp, list(self.landmark_keys.values()))
-            return keep
+            self.solver.update(keep, only, stamp, list(self.landmark_keys.values()), [])
+            return
         init = gtsam.Values()
         for k, T in enumerate(self.online_cameras):
             init.insert(X(k), gtsam.Pose3(T))
@@ -285,15 +357,41 @@ class Isam2Slam(SlamBase):
         last = self.online_landmarks[-1] if self.online_landmarks else {}
         for name, key in self.landmark_keys.items():
             init.insert(key, gtsam.Pose3(last[name]))
-        full = gtsam.NonlinearFactorGraph(self._all)
-        full.push_back(keep)
-        self.solver.rebuild(full, init)
-        return keep
+        full = gtsam.NonlinearFactorGraph()
+        for f in [*self._all.values(), keep.at(0)]:
+            full.add(f)
+        indices = self.solver.rebuild(full, init)
+        renumber = dict(zip(self._all, indices))
+        self._all = {k: full.at(pos) for pos, k in enumerate(indices)}
+        for rec in self.records:
+            if rec.factor_index is not None:
+                rec.factor_index = renumber[rec.factor_index]
 
     def finish(self) -> None:
         for _ in range(self.params.final_iterations):
-            self.solver.iterate()
+            if self._installs:  # every observation re-checked at the estimate, its swap in this iteration
+                self._final_swaps()
+            else:
+                self.solver.iterate()
         self._estimate = self.solver.estimate()
+
+    def _final_swaps(self) -> None:
+        by_object: dict[str, list[ObservationRecord]] = {}
+        for rec in self.records:
+            if rec.component is not None and not self.solver.is_marginalised(X(rec.camera)):
+                by_object.setdefault(rec.object, []).append(rec)
+        lms = {n: self.solver.pose(k) for n, k in self.landmark_keys.items()}
+        recs = [r for group in by_object.values() for r in group]
+        if recs:
+            for rec, now in zip(recs, self._active_many(recs, np.stack([lms[r.object] for r in recs]))):
+                self._rechecked(rec, now)
+        graph = gtsam.NonlinearFactorGraph()
+        remove = self._install_swaps(graph)
+        if not remove:
+            self.solver.iterate()
+            return
+        stamp = self.timestamps[-1] if self.timestamps else 0.0
+        self._note_factors(graph, self.solver.update(graph, gtsam.Values(), stamp, list(self.landmark_keys.values()), remove), remove)
 
     def estimate(self) -> gtsam.Values:
         if self._estimate is None:

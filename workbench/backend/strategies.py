@@ -27,12 +27,13 @@ from workbench.backend.hybrid import HybridSlam
 from workbench.backend.maxmix import MaxMixture, NullHypothesis, max_mixture_factor
 from workbench.backend.params import (
     BackendParams,
+    MaxMixtureParams,
     NoiseParams,
 )
 from workbench.backend.slam import Isam2Slam
-from workbench.geometry import average_poses, medoid_index
-from workbench.metrics import add_error
-from workbench.records import Frame, ObjectModel, PoseHypotheses
+from workbench.core.geometry import average_poses, medoid_index
+from workbench.core.metrics import add_error
+from workbench.core.records import Frame, ObjectModel, PoseHypotheses
 
 
 class GaussianStrategy:
@@ -153,9 +154,12 @@ class MaxMixtureStrategy(GaussianStrategy):
     name = MAX_MIXTURE
     switches = True
 
-    def __init__(self, models, params, seed=0, null: NullHypothesis | None = None):
+    def __init__(self, models, params, seed=0, null: NullHypothesis | None = None, factor: str = "custom"):
         super().__init__(models, params, seed)
         self.null = null
+        if factor not in ("swap", "custom"):
+            raise ValueError(f"max-mixture factor {factor!r}: swap or custom")
+        self.swaps = factor == "swap"  # the back end installs the active component and swaps it (maxmix.component_factor)
 
     def mixture(self, hyps):
         return MaxMixture(
@@ -168,7 +172,7 @@ class MaxMixtureStrategy(GaussianStrategy):
 
     def observation(self, kc, ko, hyps, frame):
         mix = self.mixture(hyps)
-        return Observation(max_mixture_factor(kc, ko, mix), mix)
+        return Observation(None if self.swaps else max_mixture_factor(kc, ko, mix), mix)
 
     def initial_relative_pose(self, hyps, frame):
         # A new landmark starts at one hypothesis of its first observation: the most likely one
@@ -205,7 +209,11 @@ def strategy_backend(cls: type[GaussianStrategy]):
 
     def make(ctx: BackendContext) -> Isam2Slam:
         noise = ctx.params.noise
-        strategy = cls(ctx.models, noise, ctx.seed, null_of(ctx.options)) if issubclass(cls, MaxMixtureStrategy) else cls(ctx.models, noise, ctx.seed)
+        if issubclass(cls, MaxMixtureStrategy):
+            own = ctx.options if isinstance(ctx.options, MaxMixtureParams) else MaxMixtureParams()
+            strategy = cls(ctx.models, noise, ctx.seed, null_of(ctx.options), own.factor_for(ctx.params.isam2.smoother))
+        else:
+            strategy = cls(ctx.models, noise, ctx.seed)
         return _with_archive(Isam2Slam(strategy, ctx.odometry_sigmas, noise, ctx.params.isam2), ctx)
 
     return make

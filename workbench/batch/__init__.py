@@ -16,7 +16,7 @@ runs again. Then the merged outputs:
 `merge(OUT/NAME)` rebuilds them from the run folders there.
 
 One run per video folder, even across batches: each video's run holds its folder's lock
-(workbench.runlock) from before it looks at the folder until its last output, so a video that
+(workbench.core.runlock) from before it looks at the folder until its last output, so a video that
 another batch (or a `process`) is running is reported as in use, and not run twice; one that
 another batch finished meanwhile is not run again. The merge holds OUT/NAME/merge.lock and every
 video's lock while it reads, and refuses while any video of the folder is running: of two batches

@@ -5,7 +5,6 @@ from __future__ import annotations
 import sys
 import time
 
-from workbench import runlock
 from workbench.batch.execute import (
     VideoOutcome,
     _duration,
@@ -24,7 +23,8 @@ from workbench.batch.merge import (
     merge,
 )
 from workbench.batch.plan import BatchError, cores, other_options, plan
-from workbench.errors import WorkbenchError
+from workbench.core import runlock
+from workbench.core.errors import WorkbenchError
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,4 +1,4 @@
-"""Running a batch's videos: one `workbench.pipeline.run(spec)` per video in a Ray task, its output
+"""Running a batch's videos: one `workbench.run.pipeline.run(spec)` per video in a Ray task, its output
 in the video folder's batch.log, its result or typed error back to the batch."""
 
 from __future__ import annotations
@@ -17,12 +17,12 @@ from typing import Iterator
 
 import numpy as np
 
-from workbench import runlock
 from workbench.batch.merge import LOG, MERGE_LOCK, MERGE_WAIT_S, incomplete
 from workbench.batch.plan import OPTIONS, Batch, BatchError, other_options
-from workbench.errors import WorkbenchError
-from workbench.layout import RunFolder
-from workbench.spec import RunSpec
+from workbench.core import runlock
+from workbench.core.errors import WorkbenchError
+from workbench.core.layout import RunFolder
+from workbench.run.spec import RunSpec
 
 OBJECT_STORE_BYTES = 256 * 1024 * 1024  # only small results travel; Ray's default takes 30 % of the RAM
 
@@ -79,8 +79,8 @@ def run_video(
 
 def _run_logged(video: str, spec: RunSpec, run: Path, command: str, t0: float) -> VideoOutcome:
     """run(spec) with everything it says (print, log, progress bar) in RUN/batch.log; its error, typed."""
-    from workbench.cli import report
-    from workbench.pipeline import run as run_spec
+    from workbench.run.cli import report
+    from workbench.run.pipeline import run as run_spec
 
     log_path = run / LOG
     with open(log_path, "w", encoding="utf8") as log, redirect_stdout(log), redirect_stderr(log), _logging_to(log):

@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from workbench import runlock
-from workbench.errors import RunFolderError, WorkbenchError
-from workbench.layout import RunFolder
-from workbench.summary import METRIC_LABELS, METRICS, read_summary
+from workbench.core import runlock
+from workbench.core.errors import RunFolderError, WorkbenchError
+from workbench.core.layout import RunFolder
+from workbench.core.summary import METRIC_LABELS, METRICS, read_summary
 
 TABLES = ("hypotheses", "choices", "frames", "annotations")
 LOG = "batch.log"  # in each video's run folder: everything its run printed

@@ -11,8 +11,8 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from workbench.errors import WorkbenchError
-from workbench.spec import RunSpec
+from workbench.core.errors import WorkbenchError
+from workbench.run.spec import RunSpec
 
 OPTIONS = "batch.json"  # in each video's run folder: the process options the batch ran it with
 # process options the batch sets per video (an abbreviation of the batch's own, e.g. --odo, lands here too)
@@ -114,10 +114,10 @@ def cores() -> int:
 
 def plan(argv: list[str] | None) -> Batch:
     """The batch's videos and each run's options, all checked before any work."""
-    from workbench.cli import build_parser as run_parser
-    from workbench.cli import load_cli_plugins, spec_from_args
-    from workbench.outputs import check_output_folder
-    from workbench.spec import validate
+    from workbench.run.cli import build_parser as run_parser
+    from workbench.run.cli import load_cli_plugins, spec_from_args
+    from workbench.run.outputs import check_output_folder
+    from workbench.run.spec import validate
 
     args, rest = build_parser().parse_known_args(argv)
     if args.threads < 1:

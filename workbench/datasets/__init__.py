@@ -3,7 +3,7 @@
 `DATASETS` maps a format name to how it is recognised and opened; `open_dataset` picks the first
 format that recognises the spec (or the one named). A new format: a module with a Dataset class
 (see `workbench.datasets.base.Dataset`), a dataclass of its own options (fields made with
-`workbench.options.option`, so they appear on the command line), and one `DATASETS.register(...)` line.
+`workbench.core.options.option`, so they appear on the command line), and one `DATASETS.register(...)` line.
 """
 
 from __future__ import annotations
@@ -13,11 +13,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
+from workbench.core.options import option, switch
+from workbench.core.registry import Registry, lazy
 from workbench.datasets.bag import BagOptions  # light: rosbags is imported when a bag is opened
 from workbench.datasets.base import Dataset, DatasetError, OdometryNoise
 from workbench.datasets.tum_rgbd import TumRgbdOptions  # light: its reader's heavy imports wait for a sequence
-from workbench.options import option, switch
-from workbench.registry import Registry, lazy
 
 
 @dataclass
@@ -66,7 +66,7 @@ class DatasetFormat:
     help: str = ""
     options: type | None = None  # the format's own options dataclass (its fields declare their flags)
     # (spec, its own options) -> the front end this dataset brings its own hypotheses for (a bag's
-    # Detection3DArray topic: "bag-hypotheses"), or None: the run's usual default (workbench.spec)
+    # Detection3DArray topic: "bag-hypotheses"), or None: the run's usual default (workbench.run.spec)
     default_frontend: Callable[[str, Any], str | None] | None = None
     # (spec, its own options) -> its class names, read without opening it (which shipped MHPE model
     # knows them); None: unknown (the simulator's default)

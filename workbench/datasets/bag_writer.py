@@ -29,9 +29,9 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 
+from workbench.core.geometry import matrix_to_quat
+from workbench.core.records import CameraIntrinsics, Frame, ObjectModel, PoseHypotheses
 from workbench.datasets.base import DatasetError
-from workbench.geometry import matrix_to_quat
-from workbench.records import CameraIntrinsics, Frame, ObjectModel, PoseHypotheses
 
 TOPICS = {
     "color": "/camera/color/image_raw",
@@ -262,21 +262,9 @@ def write_bag(
     try:
         for frame in frames:
             t = stamp_ns(frame)
-            if first and groundtruth and landmarks:
-                out.write(
-                    topics["tf_static"],
-                    "tf2_msgs/msg/TFMessage",
-                    t,
-                    out.T["tf2_msgs/msg/TFMessage"](transforms=[out.transform(t, WORLD_FRAME, name, T) for name, T in landmarks.items()]),
-                )
+            if groundtruth:
+                _write_truth(out, topics, t, frame, landmarks if first else None)
             first = False
-            if groundtruth and frame.gt_camera_pose is not None:
-                out.write(
-                    topics["tf"],
-                    "tf2_msgs/msg/TFMessage",
-                    t,
-                    out.T["tf2_msgs/msg/TFMessage"](transforms=[out.transform(t, WORLD_FRAME, GROUNDTRUTH_FRAME, frame.gt_camera_pose)]),
-                )
             out.write(topics["camera_info"], "sensor_msgs/msg/CameraInfo", t, _camera_info(out, t, frame.intrinsics or intrinsics, distortion))
             for topic, msgtype, msg in _image_messages(out, t, frame, color, depth, topics):
                 out.write(topic, msgtype, t, msg)
@@ -289,6 +277,15 @@ def write_bag(
     finally:
         out.close()
     return path
+
+
+def _write_truth(out: _Out, topics: dict[str, str], t: int, frame: Frame, landmarks: dict[str, np.ndarray] | None) -> None:
+    """The objects' true poses (tf_static, with the first frame) and the true camera (tf)."""
+    tf = "tf2_msgs/msg/TFMessage"
+    if landmarks:
+        out.write(topics["tf_static"], tf, t, out.T[tf](transforms=[out.transform(t, WORLD_FRAME, name, T) for name, T in landmarks.items()]))
+    if frame.gt_camera_pose is not None:
+        out.write(topics["tf"], tf, t, out.T[tf](transforms=[out.transform(t, WORLD_FRAME, GROUNDTRUTH_FRAME, frame.gt_camera_pose)]))
 
 
 def write_models(models: dict[str, ObjectModel], folder: Path) -> None:

@@ -7,9 +7,9 @@ from typing import Iterator, Protocol
 
 import numpy as np
 
-from workbench.errors import InputError, WorkbenchError
-from workbench.geometry import transform_points
-from workbench.records import IN_FRONT_M, CameraIntrinsics, Detection, Frame, ObjectModel, SkippedFrame
+from workbench.core.errors import InputError, WorkbenchError
+from workbench.core.geometry import transform_points
+from workbench.core.records import IN_FRONT_M, CameraIntrinsics, Detection, Frame, ObjectModel, SkippedFrame
 
 
 class DatasetError(WorkbenchError, RuntimeError):

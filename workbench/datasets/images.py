@@ -11,8 +11,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from workbench.core.errors import OutputError
 from workbench.datasets.base import FrameError
-from workbench.errors import OutputError
 
 DEPTH_PLAUSIBLE_M = (0.05, 20.0)  # an RGB-D camera's range; a median outside it is a scale problem
 

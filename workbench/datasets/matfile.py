@@ -13,7 +13,7 @@ import multiprocessing as mp
 import threading
 from pathlib import Path
 
-from workbench.errors import InputError
+from workbench.core.errors import InputError
 
 TIMEOUT_S = 60.0
 

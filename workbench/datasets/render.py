@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from workbench.records import CameraIntrinsics
+from workbench.core.records import CameraIntrinsics
 
 _VS = """
 #version 330

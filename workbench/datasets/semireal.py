@@ -21,13 +21,13 @@ from typing import Iterator
 
 import numpy as np
 
+from workbench.core.geometry import inv, make_pose, rotation_about
+from workbench.core.objects import load_models
+from workbench.core.records import Detection, Frame, SkippedFrame
 from workbench.datasets.base import DatasetDefaults, DatasetError, in_view_detection, whole_box
 from workbench.datasets.synthetic import YCB_STAND_INS
 from workbench.datasets.tum import read_tum
 from workbench.datasets.ycbv import ORBSLAM3_NOISE, YCB_INTRINSICS
-from workbench.geometry import inv, make_pose, rotation_about
-from workbench.objects import load_models
-from workbench.records import Detection, Frame, SkippedFrame
 
 
 def scene_centre(poses: np.ndarray) -> np.ndarray:

@@ -15,10 +15,10 @@ from typing import Iterator
 import numpy as np
 import trimesh
 
+from workbench.core.geometry import exp_so3, inv, look_at, make_pose, rotation_about, transform_points
+from workbench.core.objects import BUILTIN_NAMES, builtin_model, load_models, scaled
+from workbench.core.records import CameraIntrinsics, Detection, Frame, ObjectModel, SkippedFrame
 from workbench.datasets.base import DatasetDefaults, DatasetError, OdometryNoise
-from workbench.geometry import exp_so3, inv, look_at, make_pose, rotation_about, transform_points
-from workbench.objects import BUILTIN_NAMES, builtin_model, load_models, scaled
-from workbench.records import CameraIntrinsics, Detection, Frame, ObjectModel, SkippedFrame
 
 # Real YCB-Video models that play the built-in shapes' roles (for --models).
 YCB_STAND_INS = {

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.core.geometry import QuaternionError, inv, pose_from_quat
 from workbench.datasets.base import DatasetError
-from workbench.geometry import QuaternionError, inv, pose_from_quat
 
 
 def read_tum(path: Path) -> tuple[np.ndarray, np.ndarray]:

@@ -33,12 +33,12 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.core.geometry import interpolate_pose
+from workbench.core.options import option
+from workbench.core.records import CameraIntrinsics, Detection, Frame, SkippedFrame
 from workbench.datasets.base import DatasetDefaults, DatasetError, FrameError
 from workbench.datasets.tum import read_tum
 from workbench.datasets.user_objects import BoxTable, ObjectOptions
-from workbench.geometry import interpolate_pose
-from workbench.options import option
-from workbench.records import CameraIntrinsics, Detection, Frame, SkippedFrame
 
 log = logging.getLogger("workbench.tum_rgbd")
 
@@ -325,8 +325,8 @@ class TumRgbdDataset(DatasetDefaults):
             log.warning("%s: no pose within %g s of %d of the %d frames: those frames are skipped", path, self.tolerance, missing, len(self.ids))
 
     def _objects(self, opts: TumRgbdOptions) -> None:
+        from workbench.core.objects import ModelError
         from workbench.datasets.user_objects import load_model_set
-        from workbench.objects import ModelError
 
         self.boxes: BoxTable | None = None
         if opts.models is None:

@@ -9,9 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.core.options import option
+from workbench.core.records import Detection, ObjectModel
 from workbench.datasets.base import DatasetError
-from workbench.options import option
-from workbench.records import Detection, ObjectModel
 
 BOXES_HEADER = ("stamp", "class", "x1", "y1", "x2", "y2")  # then an optional score
 
@@ -38,8 +38,8 @@ def load_model_set(path: Path) -> tuple[list[str], dict[str, ObjectModel]]:
     """The models of a YCB-Video root (models/<class>/, classes.txt), a BOP root (models/obj_*.ply +
     models_info.json), a folder of model folders, or a folder of PLY / OBJ files (names = stems):
     (class names in order, name -> model)."""
+    from workbench.core.objects import ModelError, load_mesh_file, load_models, model_of, model_points
     from workbench.datasets.bop.dataset import is_bop_root, load_bop_models
-    from workbench.objects import ModelError, load_mesh_file, load_models, model_of, model_points
 
     path = Path(path)
     if is_bop_root(path):
@@ -66,8 +66,8 @@ def load_model_set(path: Path) -> tuple[list[str], dict[str, ObjectModel]]:
 def model_set_names(path: Path) -> list[str]:
     """The class names `load_model_set` gives the folder, read without loading a mesh (for choosing a
     front end before the dataset opens); [] where it is no model set."""
+    from workbench.core.objects import model_folder_names
     from workbench.datasets.bop.dataset import bop_class_names, is_bop_root
-    from workbench.objects import model_folder_names
 
     path = Path(path)
     if is_bop_root(path):

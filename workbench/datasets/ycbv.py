@@ -17,13 +17,13 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.core.geometry import inv, make_pose, project_to_so3
+from workbench.core.objects import ModelError, load_models
+from workbench.core.records import CameraIntrinsics, Detection, Frame
 from workbench.datasets.base import DatasetDefaults, DatasetError, FrameError, FramesFromFiles, OdometryNoise, in_view_detection
 from workbench.datasets.images import image_size, read_color, read_depth, read_label
 from workbench.datasets.matfile import MatFileError, loadmat
 from workbench.datasets.tum import read_tum
-from workbench.geometry import inv, make_pose, project_to_so3
-from workbench.objects import ModelError, load_models
-from workbench.records import CameraIntrinsics, Detection, Frame
 
 log = logging.getLogger("workbench.ycbv")
 

@@ -5,7 +5,7 @@ summary.json `hypotheses_file`)."""
 
 from __future__ import annotations
 
-from workbench.records import Frame, PoseHypotheses
+from workbench.core.records import Frame, PoseHypotheses
 
 
 class BagHypothesesFrontend:

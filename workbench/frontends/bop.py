@@ -2,7 +2,7 @@
 as a front end: the rows of one object in one image are its hypotheses, the top n by score.
 
 Weights are the scores normalised over the kept rows. A max-mixture needs every weight > 0 (its
--log w), and BOP scores are only a ranking: a score below MIN_WEIGHT (workbench.records) x the
+-log w), and BOP scores are only a ranking: a score below MIN_WEIGHT (workbench.core.records) x the
 best one (0 or negative among positive ones) is raised to that (counted), and a group with no
 positive score gets equal weights.
 Bad rows (see workbench.datasets.bop.results.read_bop_results), rows of objects outside `obj_names` and
@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.core.errors import InputError
+from workbench.core.records import MIN_WEIGHT, Frame, PoseHypotheses
 from workbench.datasets.bop.results import BopResult, BopResultsError, bop_obj_ids, bop_scene_id, read_bop_results
-from workbench.errors import InputError
-from workbench.records import MIN_WEIGHT, Frame, PoseHypotheses
 
 log = logging.getLogger("workbench.frontends.bop")
 

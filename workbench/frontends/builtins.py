@@ -6,11 +6,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from workbench.core.options import option
+from workbench.core.registry import lazy
 from workbench.frontends import FRONTENDS, FrontendSpec
 from workbench.frontends.mhpe.options import MAX_HYPOTHESES, N_BOUNDS, NO_SHIPPED_MODEL, MhpeOptions
 from workbench.frontends.simulated import SimulatorConfig
-from workbench.options import option
-from workbench.registry import lazy
 
 HYPOTHESES_FILE = dict(
     type=Path,

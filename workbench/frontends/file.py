@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from workbench.errors import InputError
-from workbench.geometry import pose_from_quat
-from workbench.records import POSE_COLUMNS, Frame, PoseHypotheses
+from workbench.core.errors import InputError
+from workbench.core.geometry import pose_from_quat
+from workbench.core.records import POSE_COLUMNS, Frame, PoseHypotheses
 
 log = logging.getLogger("workbench.frontends.file")
 
@@ -171,7 +171,7 @@ def _refuse_nonpositive_weights(path: Path, w: np.ndarray, keep: np.ndarray, fra
 def _covariances(df: pl.DataFrame, counts: dict[str, int]) -> np.ndarray | None:
     """(rows, 6, 6) from a `covariance` column (36 values a row, gtsam's Pose3 local coordinates, as a
     run's hypotheses.parquet writes it), NaN rows where a row has none or a bad one; None without the column."""
-    from workbench.layout import COVARIANCE_COLUMN
+    from workbench.core.layout import COVARIANCE_COLUMN
 
     if COVARIANCE_COLUMN not in df.columns or not isinstance(df.schema[COVARIANCE_COLUMN], pl.List):
         return None

@@ -15,10 +15,10 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from workbench.core.geometry import exp_so3, make_pose, rotation_about
+from workbench.core.options import option
+from workbench.core.records import Frame, ObjectModel, PoseHypotheses, Symmetry
 from workbench.frontends.mhpe.options import MAX_HYPOTHESES, N_BOUNDS
-from workbench.geometry import exp_so3, make_pose, rotation_about
-from workbench.options import option
-from workbench.records import Frame, ObjectModel, PoseHypotheses, Symmetry
 
 
 @dataclass

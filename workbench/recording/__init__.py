@@ -8,7 +8,7 @@ as columns (`send_columns`, one call per entity for many frames); what does not 
 frames (a static object's pose, a hypothesis's colour) is logged when it changes only.
 
 Timelines: `frame` (sequence) and `time` (the dataset's timestamps, where it has them).
-Entity paths and the entity tree: `workbench.entities`.
+Entity paths and the entity tree: `workbench.core.entities`.
 """
 
 from __future__ import annotations

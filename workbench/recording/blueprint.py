@@ -7,8 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from workbench import entities as E
-from workbench.records import FrameErrors
+from workbench.core import entities as E
+from workbench.core.records import FrameErrors
 
 APP_ID = "workbench"
 ACTIVE = (40, 220, 60)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from workbench import entities as E
+from workbench.core import entities as E
 from workbench.recording.messages import FailureMarks
 
 FAILURE_COLORS = {  # none of them the active branch's green or the inactive grey: the browser test counts those

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from workbench.records import CameraIntrinsics, Detection, FrameErrors, ObjectModel, PoseHypotheses, SwitchEvent
+from workbench.core.records import CameraIntrinsics, Detection, FrameErrors, ObjectModel, PoseHypotheses, SwitchEvent
 
 
 @dataclass(frozen=True)
@@ -97,7 +97,7 @@ class FinalMessage:
 
 @dataclass(frozen=True)
 class FailureMarks:
-    """The failures of the focus back end, for the `frame` timeline (workbench.failures.failure_marks)."""
+    """The failures of the focus back end, for the `frame` timeline (workbench.analysis.failures.failure_marks)."""
 
     backend: str
     kinds: tuple[str, ...]  # one series each

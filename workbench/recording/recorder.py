@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.core.records import FrameResult
 from workbench.recording.messages import CloseMessage, FailureMarks, FinalMessage, FrameMessage, Message, RecordingLayout, StepMessage, TextMessage
 from workbench.recording.writer import _open_stream, _Writer, _writer_main, check_serve_address
-from workbench.records import FrameResult
 
 log = logging.getLogger("workbench.recording")
 
@@ -22,7 +22,7 @@ class Recorder:
     sent, logs what it buffered, closes the file properly and exits: the recording keeps every
     frame sent before the kill. The writer ignores SIGINT so that Ctrl-C reaches only the run.
     in_process=True logs in this process instead (no kill safety; tests, debugging).
-    hold: the run folder's lock (`workbench.runlock.FolderLock.inherit()`), kept by the writer until
+    hold: the run folder's lock (`workbench.core.runlock.FolderLock.inherit()`), kept by the writer until
     it exits: a killed run's folder stays locked while its recording is still being closed.
     """
 

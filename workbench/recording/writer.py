@@ -8,11 +8,11 @@ from pathlib import Path
 
 import numpy as np
 
-from workbench import entities as E
+from workbench.core import entities as E
+from workbench.core.records import IN_FRONT_M, CameraIntrinsics, Detection, PoseHypotheses
 from workbench.recording.blueprint import ACTIVE, APP_ID, BEFORE_ICP, ERROR_SERIES, INACTIVE, blueprint
 from workbench.recording.marks import log_failure_marks
 from workbench.recording.messages import CloseMessage, FailureMarks, FinalMessage, FrameMessage, Message, RecordingLayout, StepMessage, TextMessage
-from workbench.records import IN_FRONT_M, CameraIntrinsics, Detection, PoseHypotheses
 
 log = logging.getLogger("workbench.recording")
 
@@ -23,7 +23,7 @@ def check_serve_address(addr: str, port: int = SERVE_PORT) -> None:
     """OutputError in one line where --serve could not listen on addr:port (in use, or not this machine's)."""
     import socket
 
-    from workbench.errors import OutputError
+    from workbench.core.errors import OutputError
 
     family = socket.AF_INET6 if ":" in addr else socket.AF_INET
     with socket.socket(family, socket.SOCK_STREAM) as s:
@@ -351,7 +351,7 @@ class _Writer:
         vals, vecs = np.linalg.eigh(np.asarray(cov)[3:, 3:])
         if np.linalg.det(vecs) < 0:
             vecs[:, 0] = -vecs[:, 0]
-        from workbench.geometry import matrix_to_quat
+        from workbench.core.geometry import matrix_to_quat
 
         q = matrix_to_quat(vecs)  # w, x, y, z
         _emit(

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.core.records import CameraIntrinsics
 from workbench.datasets.bag.topics import Topic
 from workbench.datasets.base import DatasetError
-from workbench.records import CameraIntrinsics
 
 log = logging.getLogger("workbench.bag")
 

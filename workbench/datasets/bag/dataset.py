@@ -10,6 +10,8 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from workbench.core.geometry import inv
+from workbench.core.records import Detection, Frame, ObjectModel, PoseHypotheses, SkippedFrame
 from workbench.datasets.bag.camera import camera_of
 from workbench.datasets.bag.decoding import decode_color, decode_depth
 from workbench.datasets.bag.messages import HYPOTHESIS_COUNTS, boxes_of, hypotheses_of
@@ -19,8 +21,6 @@ from workbench.datasets.bag.reader import ODOMETRY, ODOMETRY_MAX_GAP_S, POSE_STA
 from workbench.datasets.bag.topics import scan, select
 from workbench.datasets.base import DatasetDefaults, DatasetError, FrameError, OdometryNoise
 from workbench.datasets.user_objects import BoxTable, load_model_set, nearest_index
-from workbench.geometry import inv
-from workbench.records import Detection, Frame, ObjectModel, PoseHypotheses, SkippedFrame
 
 log = logging.getLogger("workbench.bag")
 

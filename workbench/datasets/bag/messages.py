@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from workbench.records import Detection, PoseHypotheses
+from workbench.core.records import Detection, PoseHypotheses
 
 log = logging.getLogger("workbench.bag")
 
@@ -66,8 +66,8 @@ HYPOTHESIS_COUNTS = ("rows", "dropped_nan", "dropped_zero_norm", "dropped_unknow
 def hypotheses_of(msg: Any, classes: set[str], counts: dict[str, int]) -> list[PoseHypotheses]:
     """A Detection3DArray's hypotheses: every result of one detection is one (pose T_co, score =
     weight, grouped by class_id); unusable results are dropped and counted in `counts`."""
-    from workbench.geometry import quat_to_matrix
-    from workbench.records import MIN_WEIGHT
+    from workbench.core.geometry import quat_to_matrix
+    from workbench.core.records import MIN_WEIGHT
 
     out: dict[str, tuple[list, list]] = {}
     seen: set[str] = set()

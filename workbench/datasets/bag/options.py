@@ -6,9 +6,9 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
+from workbench.core.options import option, switch
 from workbench.datasets.bag.reader import BAG_SUFFIXES, DEFAULT_SYNC_TOLERANCE
 from workbench.datasets.user_objects import ObjectOptions
-from workbench.options import option, switch
 
 log = logging.getLogger("workbench.bag")
 

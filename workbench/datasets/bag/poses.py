@@ -7,10 +7,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from workbench.core.geometry import interpolate_pose
 from workbench.datasets.bag.reader import ODOMETRY_MAX_GAP_S, _stamp_of, pose_matrix
 from workbench.datasets.bag.topics import Topic
 from workbench.datasets.user_objects import nearest_index
-from workbench.geometry import interpolate_pose
 
 log = logging.getLogger("workbench.bag")
 

@@ -146,7 +146,7 @@ def pose_matrix(p: Any) -> np.ndarray:
     n = np.linalg.norm(quat) if np.all(np.isfinite(quat)) and np.abs(quat).max() < 1e6 else 0.0
     if not (n > 1e-8 and np.all(np.isfinite(trans))):
         raise ValueError("NaN, infinite or zero-norm pose")
-    from workbench.geometry import quat_to_matrix
+    from workbench.core.geometry import quat_to_matrix
 
     T = np.eye(4)
     T[:3, :3] = quat_to_matrix(quat / n)

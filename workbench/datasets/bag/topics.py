@@ -222,25 +222,7 @@ def select(path: Path, topics: dict[str, Topic], own: BagOptions) -> Selection:
             f"{path}: no colour image topic it can read: {'; '.join(t.describe() for t in unreadable)}: "
             f"colour images must be rgb8, bgr8, rgba8, bgra8, mono8 or a CompressedImage"
         )
-    if own.depth_topic is not None and own.depth_topic in topics and topics[own.depth_topic].role in ("unreadable", "color"):
-        raise DatasetError(
-            f"{path}: --depth-topic {own.depth_topic}: a depth encoding it cannot read ({topics[own.depth_topic].encoding}): "
-            "depth must be 16UC1 / mono16 (mm), 32FC1 (m) or a compressedDepth PNG"
-        )
-    depth = _choose(
-        path,
-        topics,
-        own.depth_topic,
-        "--depth-topic",
-        "depth image (Image 16UC1 / mono16 / 32FC1, or compressedDepth)",
-        lambda t: t.role == "depth",
-        required=False,
-        prefer=lambda t: t.size == color.size,
-    )  # only one the colour's size can be registered to it
-    if depth is not None and depth.msgtype == COMPRESSED and "rvl" in (depth.encoding or "").lower():
-        raise DatasetError(
-            f"{path}: {depth.describe()}: a depth encoding it cannot read (compressedDepth rvl): record it as compressedDepth png or raw"
-        )
+    depth = _select_depth(path, topics, own, color)
     ns = color.name.rsplit("/", 1)[0]
     info = _choose(
         path,
@@ -272,6 +254,29 @@ def select(path: Path, topics: dict[str, Topic], own: BagOptions) -> Selection:
         path, topics, own.hypotheses_topic, "--hypotheses-topic", "vision_msgs/Detection3DArray", lambda t: t.msgtype == DETECTIONS_3D, required=False
     )
     return Selection(color, depth, info, odometry, detections, hypotheses)
+
+
+def _select_depth(path: Path, topics: dict[str, Topic], own: BagOptions, color: Topic) -> Topic | None:
+    if own.depth_topic is not None and own.depth_topic in topics and topics[own.depth_topic].role in ("unreadable", "color"):
+        raise DatasetError(
+            f"{path}: --depth-topic {own.depth_topic}: a depth encoding it cannot read ({topics[own.depth_topic].encoding}): "
+            "depth must be 16UC1 / mono16 (mm), 32FC1 (m) or a compressedDepth PNG"
+        )
+    depth = _choose(
+        path,
+        topics,
+        own.depth_topic,
+        "--depth-topic",
+        "depth image (Image 16UC1 / mono16 / 32FC1, or compressedDepth)",
+        lambda t: t.role == "depth",
+        required=False,
+        prefer=lambda t: t.size == color.size,
+    )  # only one the colour's size can be registered to it
+    if depth is not None and depth.msgtype == COMPRESSED and "rvl" in (depth.encoding or "").lower():
+        raise DatasetError(
+            f"{path}: {depth.describe()}: a depth encoding it cannot read (compressedDepth rvl): record it as compressedDepth png or raw"
+        )
+    return depth
 
 
 def topic_listing(source: str) -> str:

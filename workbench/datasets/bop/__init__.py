@@ -17,6 +17,6 @@ workbench's pixel-edge box (x1, y1, x2, y2) is (x, y, x + w + 1, y + h + 1).
 
 A dataset's own models go with its own poses: BOP's ycbv models sit in other frames than the original
 YCB-Video models (a per-object offset, cosypose's make_ycbv_compat_models.py), so nothing here mixes
-them; the by-name symmetries of workbench.objects are used only where models_info.json carries no
+them; the by-name symmetries of workbench.core.objects are used only where models_info.json carries no
 symmetries at all.
 """

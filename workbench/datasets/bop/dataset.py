@@ -9,6 +9,20 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.core.geometry import inv
+from workbench.core.objects import (
+    BUILTIN_COLORS,
+    BUILTIN_SYMMETRIES,
+    POSECNN_SYMMETRIC,
+    YCB_SYMMETRIES,
+    YCBV_CLASSES,
+    color_for,
+    diameter_of,
+    feature_direction,
+    sample_points,
+    symmetry_for,
+)
+from workbench.core.records import CameraIntrinsics, Detection, Frame, ObjectModel, Symmetry
 from workbench.datasets.base import DatasetDefaults, DatasetError, FrameError, FramesFromFiles, OdometryNoise
 from workbench.datasets.bop.inout import (
     MM,
@@ -24,20 +38,6 @@ from workbench.datasets.bop.inout import (
 from workbench.datasets.images import image_size, read_color, read_depth, read_mask
 from workbench.datasets.tum import read_tum
 from workbench.datasets.ycbv import read_classes
-from workbench.geometry import inv
-from workbench.objects import (
-    BUILTIN_COLORS,
-    BUILTIN_SYMMETRIES,
-    POSECNN_SYMMETRIC,
-    YCB_SYMMETRIES,
-    YCBV_CLASSES,
-    color_for,
-    diameter_of,
-    feature_direction,
-    sample_points,
-    symmetry_for,
-)
-from workbench.records import CameraIntrinsics, Detection, Frame, ObjectModel, Symmetry
 
 log = logging.getLogger("workbench.bop")
 
@@ -147,8 +147,6 @@ class BopDataset(FramesFromFiles, DatasetDefaults):
     (BOP's ycbv with YCB-Video's full-video trajectories: 1).
     """
 
-    obj_ids: dict[str, int] = {}  # its own, from models_info.json (set in __init__)
-
     @property
     def scene_id(self) -> int:
         return self.scene
@@ -201,23 +199,24 @@ class BopDataset(FramesFromFiles, DatasetDefaults):
         ids = present or sorted(self.models_info)
         if not ids:
             raise DatasetError(f"{self.dir}: no objects: scene_gt.json annotates none and {infos_path} lists none")
-        names = bop_class_names(root)
-        n = max(len(names), max(ids), max(self.models_info, default=0))
-        self.classes = [names[i - 1] if i <= len(names) else f"obj_{i:06d}" for i in range(1, n + 1)]
-        if len(set(self.classes)) != len(self.classes):
-            raise DatasetError(f"{root / 'classes.txt'}: names must be unique (line i names obj_id i)")
-        if len(names) and max(ids) > len(names):
-            log.warning("%s: obj_id %d has no name (the class list has %d): named obj_XXXXXX", root, max(ids), len(names))
-        self.obj_names = {i: self.classes[i - 1] for i in range(1, n + 1)}
-        self.obj_ids = {name: i for i, name in self.obj_names.items()}
+        self.classes, self.obj_names = _class_names(root, ids, self.models_info)
+        self._obj_ids = {name: i for i, name in self.obj_names.items()}
         self.models = {self.obj_names[i]: self._model(i) for i in ids}
         K = self.cameras[self.all_ids[0]].K
         self.intrinsics = CameraIntrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), *self.camera_size)
-        self.gt_landmarks: dict[str, np.ndarray] = {}
+        self.gt_landmarks = self._landmarks()
+
+    @property
+    def obj_ids(self) -> dict[str, int]:
+        return self._obj_ids  # its own, from models_info.json (the base class's is class index + 1)
+
+    def _landmarks(self) -> dict[str, np.ndarray]:
+        out: dict[str, np.ndarray] = {}
         for im_id in self.all_ids:
             T_wc = self._camera_pose(im_id)
             for g in self.gt.get(im_id, []) if T_wc is not None else []:
-                self.gt_landmarks.setdefault(self.obj_names[g.obj_id], T_wc @ g.T_co)  # BOP scenes are static
+                out.setdefault(self.obj_names[g.obj_id], T_wc @ g.T_co)  # BOP scenes are static
+        return out
 
     @property
     def has_object_truth(self) -> bool:
@@ -342,6 +341,19 @@ class BopDataset(FramesFromFiles, DatasetDefaults):
             x1, y1, x2, y2 = min(box[0], W), min(box[1], H), min(box[2], W), min(box[3], H)
             frame.detections.append(Detection(name, (x1, y1, x2, y2), visibility=info.visib_fract))
         return frame
+
+
+def _class_names(root: Path, ids: list[int], models_info: dict) -> tuple[list[str], dict[int, str]]:
+    """The class list (obj_id i is classes[i - 1]: classes.txt's names, else obj_XXXXXX) and obj_id -> name."""
+    names = bop_class_names(root)
+    n = max(len(names), max(ids), max(models_info, default=0))
+    classes = [names[i - 1] if i <= len(names) else f"obj_{i:06d}" for i in range(1, n + 1)]
+    if len(set(classes)) != len(classes):
+        raise DatasetError(f"{root / 'classes.txt'}: names must be unique (line i names obj_id i)")
+    if len(names) and max(ids) > len(names):
+        log.warning("%s: obj_id %d has no name (the class list has %d): named obj_XXXXXX", root, max(ids), len(names))
+    obj_names = {i: classes[i - 1] for i in range(1, n + 1)}
+    return classes, obj_names
 
 
 def open_bop(spec: str, opts, own) -> BopDataset:

@@ -11,6 +11,15 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from workbench.core.geometry import inv, transform_points
+from workbench.core.objects import diameter_of
+from workbench.core.records import (
+    IN_FRONT_M,
+    CameraIntrinsics,
+    Frame,
+    ObjectModel,
+    SkippedFrame,
+)
 from workbench.datasets.base import Dataset, DatasetError
 from workbench.datasets.bop.inout import (
     MM,
@@ -30,15 +39,6 @@ from workbench.datasets.bop.inout import (
 )
 from workbench.datasets.images import write_image
 from workbench.datasets.tum import write_tum
-from workbench.geometry import inv, transform_points
-from workbench.objects import diameter_of
-from workbench.records import (
-    IN_FRONT_M,
-    CameraIntrinsics,
-    Frame,
-    ObjectModel,
-    SkippedFrame,
-)
 
 log = logging.getLogger("workbench.bop")
 

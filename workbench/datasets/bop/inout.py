@@ -13,10 +13,10 @@ from typing import Any, Callable
 import numpy as np
 import trimesh
 
+from workbench.core.errors import OutputError
+from workbench.core.geometry import make_pose, project_to_so3
+from workbench.core.records import CameraIntrinsics
 from workbench.datasets.base import DatasetError
-from workbench.errors import OutputError
-from workbench.geometry import make_pose, project_to_so3
-from workbench.records import CameraIntrinsics
 
 MM = 1000.0  # BOP millimetres per metre
 ROTATION_TOL = 1e-3  # files store rotations with few digits: closer than this is projected onto SO(3), farther refused

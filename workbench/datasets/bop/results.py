@@ -11,11 +11,11 @@ from typing import Iterable
 
 import numpy as np
 
+from workbench.core.errors import InputError
+from workbench.core.geometry import make_pose
+from workbench.core.records import PoseHypotheses
 from workbench.datasets.base import Dataset
 from workbench.datasets.bop.inout import MM, as_rotation, write_text
-from workbench.errors import InputError
-from workbench.geometry import make_pose
-from workbench.records import PoseHypotheses
 
 log = logging.getLogger("workbench.bop")
 

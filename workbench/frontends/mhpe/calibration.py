@@ -2,7 +2,7 @@
 
 The pose branches, the trunk and the weight branch stay exactly as they are (frozen); what is
 added, all fitted on renders the pose network never saw (a crop cache of another seed):
-1. the uncertainty branch (six sigmas per hypothesis, `workbench.uncertainty`'s frame), trained
+1. the uncertainty branch (six sigmas per hypothesis, `workbench.core.uncertainty`'s frame), trained
    by the Gaussian negative log-likelihood of the winner's error (the hypothesis nearest the
    truth by ADD, ADD-S for the symmetric classes; its error to the nearest symmetric equivalent);
 2. the weight combination: the network's weight and the depth image's agreement / free-space
@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from workbench.geometry import make_pose, pose_from_quat
-from workbench.uncertainty import DepthCheck, depth_consistency, error_vector, fit_weight_combination, masked_axes, surface_samples
+from workbench.core.geometry import make_pose, pose_from_quat
+from workbench.core.uncertainty import DepthCheck, depth_consistency, error_vector, fit_weight_combination, masked_axes, surface_samples
 
 DEPTH_CHECK_VERSION = 2  # features files scored by another version of the depth check are re-scored (the network's pass is kept)
 
@@ -61,8 +61,8 @@ def run_frozen(model, cache: dict, models: dict, classes: list[str], progress: b
     import torch
     from tqdm import tqdm
 
+    from workbench.core.metrics import hypothesis_errors, nearest_tree
     from workbench.frontends.mhpe.data import crop_batch
-    from workbench.metrics import hypothesis_errors, nearest_tree
 
     model.eval()
     n = model.config.n_hypotheses
@@ -151,6 +151,24 @@ class UncertaintyConfig:
     seed: int = 0
 
 
+def _head_epoch(model, opt, tensors: list, order: np.ndarray, batch: int) -> float:
+    """One pass over the training crops in `order`; the mean NLL."""
+    import torch
+
+    losses = []
+    model.uncertainty.train()
+    for i in range(0, len(order), batch):
+        b = torch.from_numpy(order[i : i + batch])
+        h, c, best, e, m = (x[b] for x in tensors)
+        loss = nll(head_sigmas(model, h, c, best), e, m)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    model.uncertainty.eval()
+    return float(np.mean(losses))
+
+
 def train_head(model, train: CropSet, held: CropSet, cfg: UncertaintyConfig, out: Path, resume: bool, progress: bool) -> list[dict]:
     """The uncertainty branch by the NLL of the best hypothesis's error; OUT/last.ckpt every epoch.
     The last tenth of the training crops (whole shards of views: no view on both sides) stops it
@@ -177,25 +195,14 @@ def train_head(model, train: CropSet, held: CropSet, cfg: UncertaintyConfig, out
     rng = np.random.default_rng([cfg.seed, 31])
     for epoch in range(start, cfg.epochs):
         t0 = time.perf_counter()
-        order = rng.permutation(split)
-        losses = []
-        model.uncertainty.train()
-        for i in range(0, len(order), cfg.batch):
-            b = torch.from_numpy(order[i : i + cfg.batch])
-            h, c, best, e, m = (x[b] for x in tensors)
-            loss = nll(head_sigmas(model, h, c, best), e, m)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            losses.append(loss.item())
-        model.uncertainty.eval()
+        train_loss = _head_epoch(model, opt, tensors, rng.permutation(split), cfg.batch)
         with torch.no_grad():
             val_loss = nll(head_sigmas(model, *val_t[:2], val_t[2]), *val_t[3:]).item()
             held_loss = nll(head_sigmas(model, *held_t[:2], held_t[2]), *held_t[3:]).item()
         history.append(
             {
                 "epoch": epoch + 1,
-                "nll": float(np.mean(losses)),
+                "nll": train_loss,
                 "validation_nll": val_loss,
                 "held_out_nll": held_loss,
                 "seconds": time.perf_counter() - t0,
@@ -225,7 +232,7 @@ def predicted_sigmas(model, s: CropSet) -> np.ndarray:
 def calibration_report(model, held: CropSet, coef: dict, coef_rgb: dict, fixed_sigmas: np.ndarray) -> dict:
     """Held-out renders: the weights as a forecast of the best and the sigmas' coverage, beside
     the network's raw weights and the fixed covariance."""
-    from workbench.uncertainty import combine_weights, coverage, reliability
+    from workbench.core.uncertainty import combine_weights, coverage, reliability
 
     sig = predicted_sigmas(model, held)[np.arange(len(held.best)), held.best]
     sig = np.where(held.masked, 1.0, sig)
@@ -265,6 +272,23 @@ def _crop_sets(
     return sets
 
 
+def _with_uncertainty_branch(base: Path):
+    """The model of `base` with a new uncertainty branch, everything else frozen; and base's checkpoint state."""
+    from workbench.frontends.mhpe.model import MHPENet, load_checkpoint
+
+    frozen, state = load_checkpoint(base)
+    model = MHPENet(frozen.config.__class__(**{**frozen.config.to_dict(), "uncertainty": True}))
+    missing = model.load_state_dict(frozen.state_dict(), strict=False)
+    if any(not k.startswith("uncertainty.") for k in missing.missing_keys):
+        raise ValueError(f"{base}: weights do not fit the model with an uncertainty branch ({missing.missing_keys[:3]})")
+    model.eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    for p in model.uncertainty.parameters():
+        p.requires_grad_(True)
+    return model, state
+
+
 def train_uncertainty(
     base: Path,
     dataset: str,
@@ -283,22 +307,12 @@ def train_uncertainty(
     import torch
 
     from workbench.backend.params import NoiseParams
-    from workbench.frontends.mhpe.model import MHPENet, export_weights, load_checkpoint, read_model_file
+    from workbench.frontends.mhpe.model import export_weights, read_model_file
 
     out.mkdir(parents=True, exist_ok=True)
-    frozen, state = load_checkpoint(base)
-    classes = frozen.config.classes
+    model, state = _with_uncertainty_branch(base)
+    config, classes = model.config, model.config.classes
     models = _class_models(dataset, classes)
-    config = frozen.config.__class__(**{**frozen.config.to_dict(), "uncertainty": True})
-    model = MHPENet(config)
-    missing = model.load_state_dict(frozen.state_dict(), strict=False)
-    if any(not k.startswith("uncertainty.") for k in missing.missing_keys):
-        raise ValueError(f"{base}: weights do not fit the model with an uncertainty branch ({missing.missing_keys[:3]})")
-    model.eval()
-    for p in model.parameters():
-        p.requires_grad_(False)
-    for p in model.uncertainty.parameters():
-        p.requires_grad_(True)
     sets = _crop_sets(
         model, dataset, out, (("train", seed, views, 0.05), ("heldout", eval_seed, eval_views, 0.0)), models, classes, render_workers, progress
     )

@@ -12,11 +12,11 @@ from typing import Iterator
 
 import numpy as np
 
+from workbench.core.geometry import look_at
+from workbench.core.objects import BUILTIN_NAMES
+from workbench.core.records import CameraIntrinsics, Detection, Frame, ObjectModel
 from workbench.datasets.synthetic import SyntheticConfig, SyntheticDataset
 from workbench.frontends.mhpe.sample import Sample
-from workbench.geometry import look_at
-from workbench.objects import BUILTIN_NAMES
-from workbench.records import CameraIntrinsics, Detection, Frame, ObjectModel
 
 
 def frame_of_sample(s: Sample, index: int = 0) -> Frame:

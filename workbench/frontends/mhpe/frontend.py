@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.core.geometry import make_pose, quat_to_matrix
+from workbench.core.records import MIN_WEIGHT, CameraIntrinsics, Frame, PoseHypotheses
 from workbench.frontends.mhpe.engine import (
     ENGINES,
     OrtNetwork,
@@ -19,8 +21,6 @@ from workbench.frontends.mhpe.engine import (
     tolerance,
 )
 from workbench.frontends.mhpe.options import SHIPPED_WEIGHTS, SHIPPED_YCBV_WEIGHTS, MhpeOptions
-from workbench.geometry import make_pose, quat_to_matrix
-from workbench.records import MIN_WEIGHT, CameraIntrinsics, Frame, PoseHypotheses
 
 log = logging.getLogger("workbench.mhpe")
 
@@ -337,7 +337,7 @@ class MHPEFrontend:
         return img, boxes, bidx, cls, K, depth
 
     def _hypotheses(self, frame: Frame, dets: list, q, t, logits, sigmas=None) -> list[PoseHypotheses]:
-        from workbench.uncertainty import combine_weights, depth_consistency, pose_covariance, with_unobservable_axis
+        from workbench.core.uncertainty import combine_weights, depth_consistency, pose_covariance, with_unobservable_axis
 
         torch = self.torch
         q, t = q.double().cpu().numpy(), t.double().cpu().numpy()
@@ -398,8 +398,8 @@ def register_models(fe: MHPEFrontend, models: dict) -> None:
     """Where the weights carry their training meshes' points: each dataset model of a known class
     registered onto them, so hypotheses come out in the dataset's model frame (BOP's ycbv models
     are YCB-Video's, re-centred); a model that fits none is another object, and is skipped."""
-    from workbench.objects import model_offset, sample_points
-    from workbench.uncertainty import surface_samples
+    from workbench.core.objects import model_offset, sample_points
+    from workbench.core.uncertainty import surface_samples
 
     fe.dataset_models = dict(models)
     if fe.calibration is not None:

@@ -23,7 +23,7 @@ Beyond the paper, as options:
   cross-entropy loss sends no gradient into the pose branches or the trunk.
 - `uncertainty=True`: a fourth branch, also on the detached features, gives six sigmas per
   hypothesis (rotation in its object frame, rad; translation in the camera frame, in object
-  diameters; see `workbench.uncertainty`), trained by the Gaussian NLL of the winner's error
+  diameters; see `workbench.core.uncertainty`), trained by the Gaussian NLL of the winner's error
   (`python -m workbench.train --uncertainty`).
 
 Translation decoding is scale-free: the projected centre as an offset from the box centre in
@@ -45,7 +45,7 @@ import torch.nn.functional as F
 import torchvision
 from torchvision.ops import roi_align
 
-from workbench.errors import InputError
+from workbench.core.errors import InputError
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -72,7 +72,7 @@ class MHPEConfig:
     depth: bool = False
     allocentric: bool = False
     weight_branch: bool = False
-    uncertainty: bool = False  # a fourth branch: six sigmas per hypothesis (workbench.uncertainty's frame)
+    uncertainty: bool = False  # a fourth branch: six sigmas per hypothesis (workbench.core.uncertainty's frame)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -415,7 +415,7 @@ def export_weights(
 ) -> None:
     """The model alone (no optimiser state), floating tensors in `dtype`: what ships. `class_points`
     (K, P, 3) metres: points of each class's training mesh, so a dataset whose models sit in
-    another frame can be registered onto them (workbench.objects.model_offset). `calibration`:
+    another frame can be registered onto them (workbench.core.objects.model_offset). `calibration`:
     how its weights combine with the depth image (workbench.frontends.mhpe.calibration)."""
     state = {k: (v.to(dtype) if v.is_floating_point() and k not in ("diameters",) else v) for k, v in model.state_dict().items()}
     out = {"format": WEIGHTS_FORMAT, "model_config": model.config.to_dict(), "model": state, "provenance": provenance}

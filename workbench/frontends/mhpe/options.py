@@ -7,7 +7,7 @@ import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
-from workbench.options import SpecError, option, switch
+from workbench.core.options import SpecError, option, switch
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 # The model that ships with the package: N = 5, the built-in scene's five shapes, RGB-D crops
@@ -42,7 +42,7 @@ def shipped_for(class_names: list[str] | None) -> Path | None:
     built-in shapes' (the built-in scene, or a root written from it), YCB-Video's (a YCB-Video root,
     a BOP root of its objects such as BOP's ycbv, whose models are registered onto the training
     meshes); else None."""
-    from workbench.objects import BUILTIN_NAMES, YCBV_CLASSES
+    from workbench.core.objects import BUILTIN_NAMES, YCBV_CLASSES
 
     if class_names is None:
         return SHIPPED_WEIGHTS

@@ -23,12 +23,12 @@ from typing import Iterator
 import numpy as np
 import trimesh
 
+from workbench.core.geometry import look_at, make_pose
+from workbench.core.objects import ModelError
+from workbench.core.records import CameraIntrinsics, ObjectModel
 from workbench.datasets.base import whole_box
 from workbench.datasets.render import face_corners, pattern_colors, sensor_depth, smooth_texture
 from workbench.frontends.mhpe.sample import Sample
-from workbench.geometry import look_at, make_pose
-from workbench.objects import ModelError
-from workbench.records import CameraIntrinsics, ObjectModel
 
 # YCB-Video's camera: what the shipped YCB-Video model is trained for.
 YCB_CAMERA = CameraIntrinsics(1066.778, 1067.487, 312.9869, 241.3109, 640, 480)

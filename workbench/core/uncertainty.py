@@ -21,8 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from workbench.geometry import exp_so3, log_so3, skew
-from workbench.records import Symmetry
+from workbench.core.geometry import exp_so3, log_so3, skew
+from workbench.core.records import Symmetry
 
 AXIS_SIGMA = np.pi  # rad: rotation about a continuous symmetry axis, which no image can fix
 
@@ -160,45 +160,50 @@ def depth_consistency(
         step = -(-len(pts) // check.max_points)
         pts = pts[::step]
         nrm = None if nrm is None else nrm[::step]
-    fx, fy, cx, cy = K
-    H, W = depth.shape
     out = np.zeros((len(poses), 3))
     for j, T in enumerate(np.asarray(poses, dtype=np.float64)):
-        p = pts @ T[:3, :3].T + T[:3, 3]
-        z = p[:, 2]
-        ok = z > 1e-3
-        if nrm is not None:
-            ok &= np.einsum("ij,ij->i", nrm @ T[:3, :3].T, p) < 0  # facing the camera
-        if not ok.any():
-            continue
-        u = fx * p[ok, 0] / z[ok] + cx
-        v = fy * p[ok, 1] / z[ok] + cy
-        zz = z[ok]
-        if pixel_map is not None:
-            x0, y0, s = pixel_map
-            u, v = (u - x0) * s, (v - y0) * s
-        ui, vi = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
-        inside = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
-        if not inside.any():
-            continue
-        ui, vi, zz = ui[inside], vi[inside], zz[inside]
-        cell_px = max(1, int(round(check.cell_px * (pixel_map[2] if pixel_map is not None else 1.0))))
-        cell = (vi // cell_px) * (W // cell_px + 1) + ui // cell_px
-        front = np.full(cell.max() + 1, np.inf)
-        np.minimum.at(front, cell, zz)
-        tol = check.tol_m + check.tol_rel * zz + check.tol_diameter * diameter
-        surface = zz <= front[cell] + tol  # the model's own back faces are hidden by its front
-        d = depth[vi[surface], ui[surface]]
-        zs, ts = zz[surface], tol[surface]
-        valid = d > 0
-        n = int(valid.sum())
-        if n == 0:
-            continue
-        d, zs, ts = d[valid], zs[valid], ts[valid]
-        agree = np.abs(d - zs) <= ts
-        hidden = d < zs - ts
-        out[j] = (agree.sum() / n, hidden.sum() / n, (~agree & ~hidden).sum() / n)
+        out[j] = _depth_fractions(pts, nrm, T, depth, K, diameter, check, pixel_map)
     return out
+
+
+def _depth_fractions(pts, nrm, T, depth, K, diameter: float, check: DepthCheck, pixel_map) -> tuple[float, float, float]:
+    """One pose's (agree, hidden, free-space) fractions; zeros where no point lands on a valid depth pixel."""
+    fx, fy, cx, cy = K
+    H, W = depth.shape
+    p = pts @ T[:3, :3].T + T[:3, 3]
+    z = p[:, 2]
+    ok = z > 1e-3
+    if nrm is not None:
+        ok &= np.einsum("ij,ij->i", nrm @ T[:3, :3].T, p) < 0  # facing the camera
+    if not ok.any():
+        return (0.0, 0.0, 0.0)
+    u = fx * p[ok, 0] / z[ok] + cx
+    v = fy * p[ok, 1] / z[ok] + cy
+    zz = z[ok]
+    if pixel_map is not None:
+        x0, y0, s = pixel_map
+        u, v = (u - x0) * s, (v - y0) * s
+    ui, vi = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+    inside = (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
+    if not inside.any():
+        return (0.0, 0.0, 0.0)
+    ui, vi, zz = ui[inside], vi[inside], zz[inside]
+    cell_px = max(1, int(round(check.cell_px * (pixel_map[2] if pixel_map is not None else 1.0))))
+    cell = (vi // cell_px) * (W // cell_px + 1) + ui // cell_px
+    front = np.full(cell.max() + 1, np.inf)
+    np.minimum.at(front, cell, zz)
+    tol = check.tol_m + check.tol_rel * zz + check.tol_diameter * diameter
+    surface = zz <= front[cell] + tol  # the model's own back faces are hidden by its front
+    d = depth[vi[surface], ui[surface]]
+    zs, ts = zz[surface], tol[surface]
+    valid = d > 0
+    n = int(valid.sum())
+    if n == 0:
+        return (0.0, 0.0, 0.0)
+    d, zs, ts = d[valid], zs[valid], ts[valid]
+    agree = np.abs(d - zs) <= ts
+    hidden = d < zs - ts
+    return (agree.sum() / n, hidden.sum() / n, (~agree & ~hidden).sum() / n)
 
 
 # --- calibration --------------------------------------------------------------------------

@@ -13,9 +13,9 @@ import trimesh
 from scipy.spatial import ConvexHull
 from scipy.spatial.distance import pdist
 
-from workbench.errors import InputError
-from workbench.geometry import rotation_about
-from workbench.records import ObjectModel, Symmetry
+from workbench.core.errors import InputError
+from workbench.core.geometry import rotation_about
+from workbench.core.records import ObjectModel, Symmetry
 
 # YCB-Video's 21 classes in its own order (classes.txt of the YCB_Video_toolbox); BOP's ycbv numbers
 # its objects obj_000001 ... obj_000021 in this order.
@@ -83,7 +83,7 @@ logging.getLogger("trimesh.sample").addFilter(_EvenSamplingShortfall())
 def sample_points(mesh: trimesh.Trimesh, count: int = N_MODEL_POINTS, seed: int = 0) -> np.ndarray:
     pts, _ = trimesh.sample.sample_surface_even(mesh, count, seed=seed)
     if len(pts) < count:  # even sampling may return fewer; top up with plain sampling
-        logging.getLogger("workbench.objects").debug("even sampling gave %d of %d surface points; the rest sampled at random", len(pts), count)
+        logging.getLogger("workbench.core.objects").debug("even sampling gave %d of %d surface points; the rest sampled at random", len(pts), count)
         extra, _ = trimesh.sample.sample_surface(mesh, count - len(pts), seed=seed + 1)
         pts = np.vstack([pts, extra])
     return np.asarray(pts, dtype=np.float64)

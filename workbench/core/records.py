@@ -1,15 +1,18 @@
 """Plain data records passed between the stages. No gtsam, torch or rerun here.
 
-Poses are 4x4 float64 matrices; see `workbench.geometry` for the conventions
+Poses are 4x4 float64 matrices; see `workbench.core.geometry` for the conventions
 (quaternions (w, x, y, z) with w >= 0, T_wc camera-in-world, T_co object-in-camera).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import trimesh
 
 # A point counts as in front of the camera beyond this depth: nearer, its projection is far off
 # the image and unstable, and it is no visible object's (boxes, detections, drawn hypotheses).
@@ -89,7 +92,7 @@ class Symmetry:
 class ObjectModel:
     name: str
     points: np.ndarray  # (M, 3) model points in the object frame, metres
-    mesh: Any = None  # trimesh.Trimesh in the same frame, or None
+    mesh: trimesh.Trimesh | None = None  # in the same frame
     diameter: float = 0.0
     symmetry: Symmetry = field(default_factory=Symmetry)
     color: tuple[int, int, int] = (200, 200, 200)
@@ -142,7 +145,7 @@ class PoseHypotheses:
 
     Beside the poses, what a front end knows of them (each None where it does not):
     weights: what the back ends use (a learned front end's: its network weight combined with the
-        depth check, `workbench.uncertainty.combine_weights`);
+        depth check, `workbench.core.uncertainty.combine_weights`);
     covariances (N, 6, 6): each hypothesis's covariance in gtsam's Pose3 local coordinates at that
         pose (rotation rad, then translation metres, both in the object frame);
     network_weights: the network's own weights, before the depth check;

@@ -27,8 +27,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable, Iterator
 
-from workbench.errors import OutputError
-from workbench.layout import RunFolder
+from workbench.core.errors import OutputError
+from workbench.core.layout import RunFolder
 
 LOCK_GRACE_S = 1.0  # a reader's shared probe lasts microseconds: not worth a refusal
 WRITER_WAIT_S = 120.0  # a killed run's writer only closes its file: seconds, rarely more
@@ -175,29 +175,8 @@ def acquire(
                 mine.depth += 1
                 return mine
     fd = _open(path)
-    t0 = time.monotonic()
-    noted = False
     try:
-        while True:
-            try:
-                fcntl.flock(fd, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
-                break
-            except BlockingIOError:
-                pass
-            except OSError as exc:
-                raise OutputError(
-                    f"cannot lock {path} ({exc.strerror or exc}): the file system must support file locks (flock); put the outputs on a local disk"
-                ) from None
-            holder = Holder.read(path)
-            limit = max(LOCK_GRACE_S, wait_s)
-            if wait_for_writer and holder.ended():
-                limit = max(limit, WRITER_WAIT_S)
-                if not noted and say is not None:
-                    say(f"note: {path.parent}: waiting (up to {WRITER_WAIT_S:.0f} s) for {holder.describe()}")
-                    noted = True
-            if time.monotonic() - t0 >= limit:
-                raise FolderInUse(in_use(holder), holder)
-            time.sleep(POLL_S)
+        _wait_for_flock(fd, path, in_use, shared, wait_s, wait_for_writer, say)
     except BaseException:
         os.close(fd)
         raise
@@ -213,6 +192,32 @@ def acquire(
     with _held_guard:
         _held[key] = lock
     return lock
+
+
+def _wait_for_flock(fd: int, path: Path, in_use: Callable[[Holder], str], shared: bool, wait_s: float, wait_for_writer: bool, say) -> None:
+    """flock without blocking, retried as `acquire` says; FolderInUse once its time is up."""
+    t0 = time.monotonic()
+    noted = False
+    while True:
+        try:
+            fcntl.flock(fd, (fcntl.LOCK_SH if shared else fcntl.LOCK_EX) | fcntl.LOCK_NB)
+            return
+        except BlockingIOError:
+            pass
+        except OSError as exc:
+            raise OutputError(
+                f"cannot lock {path} ({exc.strerror or exc}): the file system must support file locks (flock); put the outputs on a local disk"
+            ) from None
+        holder = Holder.read(path)
+        limit = max(LOCK_GRACE_S, wait_s)
+        if wait_for_writer and holder.ended():
+            limit = max(limit, WRITER_WAIT_S)
+            if not noted and say is not None:
+                say(f"note: {path.parent}: waiting (up to {WRITER_WAIT_S:.0f} s) for {holder.describe()}")
+                noted = True
+        if time.monotonic() - t0 >= limit:
+            raise FolderInUse(in_use(holder), holder)
+        time.sleep(POLL_S)
 
 
 def release(lock: FolderLock) -> None:

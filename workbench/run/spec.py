@@ -1,7 +1,7 @@
 """The typed run spec: everything one run needs, checked in one place before any work.
 
-    from workbench.spec import RunSpec, DatasetSpec, OutputSpec
-    from workbench.pipeline import run
+    from workbench.run.spec import RunSpec, DatasetSpec, OutputSpec
+    from workbench.run.pipeline import run
     result = run(RunSpec(DatasetSpec("synthetic"), frontend="simulated", output=OutputSpec.none()))
 
 A spec holds the dataset spec, the chosen front end with its own options dataclass (declared by
@@ -19,11 +19,11 @@ from typing import Any
 
 from workbench.backend import BACKENDS, default_backends
 from workbench.backend.params import Isam2Params, NoiseParams
+from workbench.core.errors import WorkbenchError
+from workbench.core.options import Options, SpecError, check_options, option, switch
 from workbench.datasets import DATASETS, Dataset, DatasetOptions, detect_format, format_options
-from workbench.errors import WorkbenchError
-from workbench.frontends import FRONTENDS
-from workbench.options import SpecError, check_options, option, switch
-from workbench.refine import IcpParams
+from workbench.frontends import FRONTENDS, Frontend
+from workbench.run.refine import IcpParams
 
 MAX_SYNTHETIC_FRAMES = 1_000_000  # the built-in scene keeps its whole trajectory in memory (~130 MB at this length)
 
@@ -35,7 +35,7 @@ class DatasetSpec:
     source: str = "synthetic"
     format: str | None = option(None, "--format", help="dataset format (default: recognised from DATASET)")
     options: DatasetOptions = field(default_factory=DatasetOptions)
-    format_options: Any = None  # the format's own options dataclass (DatasetFormat.options); None: its defaults
+    format_options: Options | None = None  # the format's own options dataclass (DatasetFormat.options); None: its defaults
     rgbd_odometry: bool = option(
         True,
         "--no-rgbd-odometry",
@@ -96,10 +96,10 @@ class RunSpec:
     dataset: DatasetSpec | Dataset = field(default_factory=DatasetSpec)  # or a Dataset already open (tests: degraded readers)
     # a name in FRONTENDS, or a front end object (your own, in a notebook); None: MHPE where a shipped
     # model knows the objects, else the simulator
-    frontend: Any = None
-    frontend_options: Any = None  # that front end's options dataclass; None: its defaults
+    frontend: str | Frontend | None = None
+    frontend_options: Options | None = None  # that front end's options dataclass; None: its defaults
     backends: tuple[str, ...] | None = None  # names in BACKENDS; None: the default ones
-    backend_options: dict[str, Any] = field(default_factory=dict)  # back end -> its options dataclass (missing: defaults)
+    backend_options: dict[str, Options | None] = field(default_factory=dict)  # back end -> its options dataclass (missing: defaults)
     isam2: Isam2Params = field(default_factory=Isam2Params)  # how every iSAM2-based back end smooths (the hybrid one has its own)
     noise: NoiseParams = field(default_factory=NoiseParams)  # the observations' and the odometry's noise, every back end's
     icp: IcpParams | None = None  # ICP's settings, or None: no ICP
@@ -114,6 +114,8 @@ class ResolvedSpec(RunSpec):
     weights), the back ends named, each with its options. Nothing after `resolve` detects a format
     or chooses a model again; `validate` and `run`'s stages take this."""
 
+    frontend: str | Frontend = "simulated"
+    backends: tuple[str, ...] = ()
     note: str | None = None  # why the default front end was chosen, where it says something
     backends_asked: bool = False  # the back ends were named (not the defaults): one that cannot run is refused, not left out
     dataset_error: WorkbenchError | None = None  # the dataset was not recognised: opening it raises this (after the output folder's checks)
@@ -152,7 +154,7 @@ def resolve_dataset(ds: DatasetSpec, name: str | None = None) -> DatasetSpec:
     return dataclasses.replace(ds, format=name, format_options=format_options(name, ds.format_options))
 
 
-def _frontend_options(name: str, given: Any, dataset: DatasetSpec | Dataset) -> Any:
+def _frontend_options(name: str, given: Options | None, dataset: DatasetSpec | Dataset) -> Options | None:
     """The named front end's options: those given (checked to be its class) or its defaults, with
     what it chooses itself for the dataset's objects (FrontendSpec.default_for)."""
     fe = FRONTENDS.get(name)
@@ -167,12 +169,12 @@ def _frontend_options(name: str, given: Any, dataset: DatasetSpec | Dataset) -> 
     return filled
 
 
-def _backend_options(name: str, given: Any) -> Any:
+def _backend_options(name: str, given: Options | None) -> Options | None:
     cls = BACKENDS.get(name).options
     return given if given is not None else (cls() if cls is not None else None)
 
 
-def _default_frontend(dataset: DatasetSpec | Dataset) -> tuple[str, Any, str | None]:
+def _default_frontend(dataset: DatasetSpec | Dataset) -> tuple[str, Options | None, str | None]:
     """The default front end, its options and the note saying why: the dataset's own hypotheses
     where its format names a front end for them, else the first front end whose default_for knows
     its objects (MHPE with a shipped model), else the simulator with a note."""
@@ -262,7 +264,7 @@ def _check_dataset(ds: DatasetSpec) -> None:
 
 def options_record(spec: ResolvedSpec) -> dict:
     """What a run was asked to do, as plain JSON (summary.json `options`): its front end and back
-    ends with their options, the smoother, ICP, the seed. `workbench.compare` labels runs by it."""
+    ends with their options, the smoother, ICP, the seed. `workbench.analysis.compare` labels runs by it."""
 
     def plain(obj: Any) -> Any:
         if dataclasses.is_dataclass(obj) and not isinstance(obj, type):

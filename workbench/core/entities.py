@@ -16,10 +16,10 @@ Entity tree:
   active/<backend>/<obj>                       active component (branch index) of each new observation, as points
   errors/{camera_translation_m,camera_rotation_deg,landmark_m}/<backend>   per-frame errors against ground truth
   log                                          text log: skipped frames, warnings, component switches
-  log/failures/<kind>/<obj>                    one entry per failure (workbench.failures), at its frame: kind, object, branches
+  log/failures/<kind>/<obj>                    one entry per failure (workbench.analysis.failures), at its frame: kind, object, branches
   failures/<kind>                              per-frame count of the focus back end's failures of each kind
 
-The comparison recording (compare.rrd, workbench.compare_recording) holds each run's tree under its own root:
+The comparison recording (compare.rrd, workbench.recording.comparison) holds each run's tree under its own root:
   run/<label>/<any path above>                 that run's entities, on the shared `frame` timeline
 
 A `<name>` under world/ is a back end or one of the trajectories GROUND_TRUTH and ODOMETRY_INPUT.
@@ -102,7 +102,7 @@ def failure_log(kind: str, obj: str) -> str:
 
 
 def failures(kind: str) -> str:
-    """kind: a failure kind or switch class (workbench.failures)."""
+    """kind: a failure kind or switch class (workbench.analysis.failures)."""
     return f"{FAILURES}/{kind}"
 
 

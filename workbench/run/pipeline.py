@@ -1,6 +1,6 @@
 """One run: dataset -> front end -> back ends (side by side) -> metrics, run folder, recording.
 
-The run folder's files are named in `workbench.layout`. `process` (the CLI), the tests and the
+The run folder's files are named in `workbench.core.layout`. `process` (the CLI), the tests and the
 benchmarks all call `run()`; a frame's results travel as one `FrameResult` that the tables and the
 recorder read.
 """
@@ -21,12 +21,29 @@ from typing import Callable
 import numpy as np
 from tqdm import tqdm
 
-from workbench import entities as E
-from workbench import recording, runlock
+from workbench import recording
+from workbench.analysis.tables import RunTables, TableWorker, write_tables
 from workbench.backend import BACKENDS, TRAJECTORY_COLORS, Backend, BackendParams, color_of
 from workbench.backend.archive import ObservationArchive
 from workbench.backend.builtins import MAX_MIXTURE, ODOMETRY
+from workbench.backend.params import Isam2Params
 from workbench.backend.strategies import make_backend
+from workbench.core import entities as E
+from workbench.core import runlock
+from workbench.core.errors import OutputError
+from workbench.core.layout import RunFolder
+from workbench.core.metrics import (
+    frame_errors,
+    running_average,
+)
+from workbench.core.options import SpecError
+from workbench.core.records import (
+    Frame,
+    FrameErrors,
+    FrameResult,
+    SkippedFrame,
+)
+from workbench.core.summary import RunSummary, write_summary
 from workbench.datasets import open_dataset
 from workbench.datasets.base import Dataset, OdometryNoise
 from workbench.datasets.bop.results import (
@@ -35,28 +52,13 @@ from workbench.datasets.bop.results import (
     bop_result_rows,
 )
 from workbench.datasets.tum import write_tum
-from workbench.errors import OutputError
 from workbench.frontends import FRONTENDS, Frontend
-from workbench.layout import RunFolder
-from workbench.metrics import (
-    frame_errors,
-    running_average,
-)
-from workbench.options import SpecError
-from workbench.outputs import OutputGuard, check_output_folder, is_disk_full
-from workbench.records import (
-    Frame,
-    FrameErrors,
-    FrameResult,
-    SkippedFrame,
-)
-from workbench.refine import refine_frame
-from workbench.runstate import RunState
-from workbench.screening import screen_hypotheses
-from workbench.spec import DatasetSpec, ResolvedSpec, RunSpec, resolve, validate
-from workbench.summarize import camera_truth, run_summary
-from workbench.summary import RunSummary, write_summary
-from workbench.tables import RunTables, TableWorker, write_tables
+from workbench.run.outputs import OutputGuard, check_output_folder, is_disk_full
+from workbench.run.refine import refine_frame
+from workbench.run.runstate import RunState
+from workbench.run.screening import screen_hypotheses
+from workbench.run.spec import DatasetSpec, ResolvedSpec, RunSpec, resolve, validate
+from workbench.run.summarize import camera_truth, run_summary
 
 log = logging.getLogger("workbench")
 
@@ -130,8 +132,9 @@ def odometry_sigmas(dataset: Dataset, spec: ResolvedSpec) -> np.ndarray:
     return (OdometryNoise(*given) if given is not None else dataset.odometry_noise).sigmas()
 
 
-def make_backends(dataset: Dataset, spec: ResolvedSpec, folder: Path, names: tuple[str, ...]) -> dict[str, Backend]:
-    """Each of the back ends `names` with its own parameters; none where the dataset has no odometry."""
+def make_backends(dataset: Dataset, spec: ResolvedSpec, folder: Path, names: tuple[str, ...], isam2: Isam2Params) -> dict[str, Backend]:
+    """Each of the back ends `names` with its own parameters (`isam2`: the spec's, its smoother chosen
+    for the dataset's length); none where the dataset has no odometry."""
     if not dataset.has_odometry:
         if names:
             log.warning(
@@ -142,7 +145,7 @@ def make_backends(dataset: Dataset, spec: ResolvedSpec, folder: Path, names: tup
     sigmas = odometry_sigmas(dataset, spec)
     for name in names:
         archive = ObservationArchive(RunFolder(folder).archive(name), keep=spec.output.tables)  # fixed-lag: retired observations wait on disk
-        params = BackendParams(noise=spec.noise, isam2=spec.isam2)
+        params = BackendParams(noise=spec.noise, isam2=isam2)
         out[name] = make_backend(name, dataset.models, sigmas, params, spec.seed, options=spec.backend_options[name], archive=archive)
     return out
 
@@ -177,7 +180,7 @@ def _recorder(
 
 def absent_series(dataset: Dataset) -> dict[str, str]:
     """The recording's error plots that the dataset has no ground truth for, and why."""
-    out = {}
+    out: dict[str, str] = {}
     if not dataset.has_camera_truth:
         out |= dict.fromkeys(("camera_translation_m", "camera_rotation_deg"), f"{dataset.name} has no ground-truth camera poses")
     if not dataset.gt_landmarks:
@@ -194,8 +197,11 @@ def _start(dataset: Dataset, spec: ResolvedSpec, say: Callable[[str], None], fol
     names, left_out = runnable_backends(dataset, spec)
     for n, why in left_out.items():
         say(f"back end {n}: {why}")
+    isam2, smoother_why = spec.isam2.for_length(len(dataset))
+    if isam2.smoother == "fixed-lag" and smoother_why:
+        say(f"smoother: fixed-lag over the last {isam2.lag:g} s ({smoother_why}; --smoother isam2 for full smoothing, the paper's, slower per frame)")
     frontend = make_frontend(dataset, spec)
-    backends = make_backends(dataset, spec, folder, names)
+    backends = make_backends(dataset, spec, folder, names, isam2)
     say(
         f"{dataset.name}: {len(dataset)} frames, front end: {frontend}{' + ICP' if spec.icp is not None else ''}, "
         f"back ends: {', '.join(names)} -> {folder}"
@@ -219,6 +225,8 @@ def _start(dataset: Dataset, spec: ResolvedSpec, say: Callable[[str], None], fol
         bop_obj_ids(dataset),
         errors={b: [] for b in backends},
         left_out=left_out,
+        isam2=isam2,
+        smoother_why=smoother_why,
     )
 
 
@@ -256,10 +264,10 @@ def process_frame(state: RunState, frame: Frame) -> FrameResult:
 
 
 def run(spec: RunSpec | ResolvedSpec, announce: Callable[[str], None] | None = None, command: str | None = None) -> RunResult:
-    """One run of `spec` (workbench.spec): the default front end chosen, the spec validated before
+    """One run of `spec` (workbench.run.spec): the default front end chosen, the spec validated before
     any work, the dataset opened, every frame through the front end and back ends, the outputs
     written. `announce(line)` hears what runs (the CLI prints it; default: the log). Holds the run
-    folder's lock (workbench.runlock) from before anything is read or removed until the last
+    folder's lock (workbench.core.runlock) from before anything is read or removed until the last
     output is written: runlock.FolderInUse (an OutputError) if another run holds it."""
     say = announce or log.info
     spec = resolve(spec)
@@ -273,17 +281,19 @@ def run(spec: RunSpec | ResolvedSpec, announce: Callable[[str], None] | None = N
 
 
 def _run_spec(spec: ResolvedSpec, say: Callable[[str], None], command: str | None, held: contextlib.ExitStack) -> RunResult:
-    check_output_folder(spec.output.out, "")  # the parent: before the dataset is opened
+    out = spec.output.out
+    assert out is not None  # `run` gives a run without one a scratch folder
+    check_output_folder(out, "")  # the parent: before the dataset is opened
     lock = None
     if spec.output.name:  # the folder is known: locked before the dataset is even opened
-        lock = _lock(held, spec.output.out / spec.output.name, command)
+        lock = _lock(held, out / spec.output.name, command)
     dataset = open_run_dataset(spec, say)
     name = spec.output.name or default_name(dataset, spec)
     if lock is None:  # named after the dataset: locked once that is open, before any frame is read
-        lock = _lock(held, spec.output.out / name, command)
+        lock = _lock(held, out / name, command)
     if spec.note:
         say(spec.note)
-    return _run(dataset, spec, say, spec.output.out / name, lock)
+    return _run(dataset, spec, say, out / name, lock)
 
 
 def _lock(held: contextlib.ExitStack, folder: Path, command: str | None) -> runlock.FolderLock:
@@ -300,7 +310,7 @@ def open_run_dataset(spec: ResolvedSpec, say: Callable[[str], None]) -> Dataset:
     d = spec.dataset
     ds = open_dataset(d.source, dataclasses.replace(d.options, seed=spec.seed), format=d.format, format_options=d.format_options)
     if not ds.has_odometry and d.rgbd_odometry and d.options.images:
-        from workbench.odometry import with_rgbd_odometry
+        from workbench.datasets.odometry import with_rgbd_odometry
 
         ds = with_rgbd_odometry(ds)
         say(f"odometry: none given for {ds.name}: frame-to-frame RGB-D odometry (open3d) from its frames; --odometry FILE to give one")
@@ -319,6 +329,7 @@ def _run(dataset: Dataset, spec: ResolvedSpec, say: Callable[[str], None], folde
     state = _start(dataset, spec, say, folder, lock)
     guard = OutputGuard(state.folder, state.recording_path)
     t_start = time.perf_counter()
+    state.loop_started = time.time()
     bar = tqdm(total=len(dataset), desc=dataset.name, unit="frame", disable=not config.progress, dynamic_ncols=True)
     with _Interrupt() as intr:
         for item in state.stages.items(dataset):
@@ -352,6 +363,7 @@ def _run(dataset: Dataset, spec: ResolvedSpec, say: Callable[[str], None], folde
                 break
     bar.close()
     state.wall = time.perf_counter() - t_start
+    state.loop_ended = time.time()
     return _finish(state)
 
 
@@ -364,7 +376,7 @@ def _finish(state: RunState) -> RunResult:
             slam.finish()
         if state.table_worker is not None:
             with state.stages("tables"):  # the frames still in the tables' thread
-                _close_tables(state)
+                _close_tables(state, state.table_worker)
         summary = run_summary(state)
         _write_outputs(state, summary)
         if state.spec.output.tables:
@@ -384,22 +396,22 @@ def _finish(state: RunState) -> RunResult:
     if rec is not None:
         rec.log_final({n: s.cameras()[:, :3, 3] for n, s in state.backends.items()}, {n: s.landmarks() for n, s in state.backends.items()})
         if state.spec.output.tables and rec.layout.focus in state.backends:
-            _mark_failures(state, rec)
+            _mark_failures(state, rec, rec.layout.focus)
         incomplete = rec.close()
         if incomplete:  # the tables and summary are complete; the recording is not, and the summary says so
             summary.recording_incomplete = incomplete
             write_summary(RunFolder(state.folder).summary, summary)
-        elif state.stopped is None and recording.optimize_recording(state.recording_path) is None:
+        elif state.stopped is None and state.recording_path is not None and recording.optimize_recording(state.recording_path) is None:
             log.warning("could not optimise %s (kept as written, larger)", state.recording_path)
     return RunResult(
         state.folder, summary, state.backends, state.frames_done, state.skipped, state.interrupted, state.stopped, incomplete, state.recording_path
     )
 
 
-def _close_tables(state: RunState) -> None:
+def _close_tables(state: RunState, worker: TableWorker) -> None:
     """Wait for the tables' thread; a full disk there stops the run as it would have in the loop."""
     try:
-        state.table_worker.close()
+        worker.close()
     except OSError as exc:
         _stop_for(state, exc, None)  # the frames before it are in the tables
 
@@ -414,12 +426,12 @@ def _stop_for(state: RunState, exc: OSError, frame: int | None) -> None:
     state.stopped = state.stopped or f"writing frame {at} failed: {exc.strerror or exc}"
 
 
-def _mark_failures(state: RunState, rec: recording.Recorder) -> None:
-    """The focus back end's failures (workbench.failures, from the tables just written) on the recording's `frame` timeline."""
-    from workbench import failures
+def _mark_failures(state: RunState, rec: recording.Recorder, focus: str) -> None:
+    """The focus back end's failures (workbench.analysis.failures, from the tables just written) on the recording's `frame` timeline."""
+    from workbench.analysis import failures
 
     try:
-        f = failures.read_failures(state.folder, rec.layout.focus)
+        f = failures.read_failures(state.folder, focus)
         rec.log_failures(failures.failure_marks(f, state.frames_done))
     except Exception as exc:  # the marks must not cost the run its recording
         log.error(
@@ -448,13 +460,16 @@ def _write_outputs(state: RunState, summary: RunSummary) -> None:
 
 def _plots(state: RunState, why_camera: str | None) -> None:
     run, backends = RunFolder(state.folder), state.backends
-    from workbench import plots  # matplotlib only for runs that plot
+    from workbench.analysis import plots  # matplotlib only for runs that plot
 
     run.plots.mkdir(exist_ok=True)
     frames = np.array(state.frames_done)
     nan = lambda v: np.nan if v is None else v  # noqa: E731
     run_err = {
-        n: (running_average([nan(e.camera_rotation_deg) for e in es]), running_average([nan(e.camera_translation_m) for e in es]))
+        n: (
+            running_average(np.array([nan(e.camera_rotation_deg) for e in es], dtype=float)),
+            running_average(np.array([nan(e.camera_translation_m) for e in es], dtype=float)),
+        )
         for n, es in state.errors.items()
     }
     lm_err = {n: np.array([nan(e.landmark_m) for e in es]) for n, es in state.errors.items()}

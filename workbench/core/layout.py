@@ -2,10 +2,10 @@
 
 OUT/NAME/
   run.lock                 locked (flock) by the run writing the folder and its recording writer: one run
-                           per folder (workbench.runlock); it names the last holder and stays after the run
+                           per folder (workbench.core.runlock); it names the last holder and stays after the run
   recording.rrd            the Rerun recording (python -m workbench.process --save PATH puts it elsewhere)
   summary.json             metrics per back end, the run's settings and counts
-  hypotheses.parquet       one row per front-end hypothesis (workbench.tables)
+  hypotheses.parquet       one row per front-end hypothesis (workbench.analysis.tables)
   choices.parquet          one row per back end x hypothesis (and null component) of each observation
   frames.parquet           one row per back end x frame: errors and time
   annotations.parquet      every (frame, object) with ground truth and a detection
@@ -20,7 +20,7 @@ OUT/NAME/
   parts/archive-<backend>/ a fixed-lag back end's retired observations until the final tables
 
 Readers of finished runs (evaluate, failures) open them with `finished_run`, `table_columns` and
-`read_table` (summary.json: `workbench.summary.read_summary`): a missing, unfinished or damaged folder is a RunFolderError
+`read_table` (summary.json: `workbench.core.summary.read_summary`): a missing, unfinished or damaged folder is a RunFolderError
 whose one line says what to do.
 """
 
@@ -30,11 +30,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
-from workbench.errors import RunFolderError
+from workbench.core.errors import RunFolderError
 
 WRITTEN_BY = "python -m workbench.process"
 
-# hypotheses.parquet's uncertainty columns (workbench.uncertainty says the frames; null where the
+# hypotheses.parquet's uncertainty columns (workbench.core.uncertainty says the frames; null where the
 # front end gives none): each hypothesis's six sigmas (rotation rad about its object axes,
 # translation m along the camera axes), its whole 6x6 covariance (gtsam's Pose3 local coordinates,
 # row-major, 36 values), the network's own weight before the depth check, and the depth check's

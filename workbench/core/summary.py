@@ -1,7 +1,7 @@
 """summary.json, typed: `RunSummary` (what ran, its counts and settings, the ground truth it had and
 why a metric is absent) with one `BackendMetrics` per back end. The metric names are the fields of
 `BackendMetrics`, defined here only; `write_summary` / `read_summary` are the one pair that writes and
-reads the file (workbench.summarize makes a RunSummary from a finished run). Light: no numpy."""
+reads the file (workbench.run.summarize makes a RunSummary from a finished run). Light: no numpy."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
-from workbench.errors import RunFolderError
-from workbench.layout import WRITTEN_BY, one_line
+from workbench.core.errors import RunFolderError
+from workbench.core.layout import WRITTEN_BY, one_line
 
 
 def _metric(label: str, needs: str | None = None) -> Any:
@@ -36,12 +36,21 @@ class BackendMetrics:
         """The metrics by name (METRICS order)."""
         return {k: getattr(self, k) for k in METRICS}
 
+    def update(self, values: Mapping[str, float | None]) -> None:
+        """Set metrics by name (a metric function's dict); a name that is not a metric is a KeyError."""
+        for k, v in values.items():
+            if k not in METRICS:
+                raise KeyError(f"{k!r} is not a metric of BackendMetrics ({', '.join(METRICS)})")
+            setattr(self, k, v)
+
 
 _FIELDS = [f for f in dataclasses.fields(BackendMetrics) if "label" in f.metadata]
 METRICS = tuple(f.name for f in _FIELDS)  # every printout's order
 METRIC_LABELS = {f.name: f.metadata["label"] for f in _FIELDS}
 CAMERA_METRICS = tuple(f.name for f in _FIELDS if f.metadata["needs"] == "camera")  # need the ground-truth camera
 LANDMARK_METRICS = tuple(f.name for f in _FIELDS if f.metadata["needs"] == "landmarks")  # need the true objects in the world
+# what differs between two runs of the same spec (the clock): RunSummary's fields and BackendMetrics'
+TIMING_FIELDS = ("wall_seconds", "loop_started", "loop_ended", "stage_seconds", "seconds_per_frame")
 HYPOTHESIS_ERRORS = "hypothesis errors"  # ground_truth.absent's key of the tables' truth columns
 
 
@@ -55,9 +64,10 @@ class GroundTruth:
 
 @dataclass
 class Smoother:
-    kind: str = "isam2"
+    kind: str = "isam2"  # the smoother the iSAM2 back ends used
     lag_seconds: float | None = None
     keyframe_every: int = 1
+    chosen: str | None = None  # why that one, where --smoother auto chose it (e.g. "auto: 3,100 frames > 1,000")
 
 
 @dataclass
@@ -83,12 +93,14 @@ class RunSummary:
     interrupted: bool = False
     stopped: str | None = None
     wall_seconds: float | None = None  # the frame loop's
+    loop_started: float | None = None  # when the frame loop began and ended, Unix seconds: a launcher's
+    loop_ended: float | None = None  # start-up (to loop_started) and finish (from loop_ended to exit)
     stage_seconds: dict[str, float] = field(default_factory=dict)
     skipped_frames: SkippedFrames = field(default_factory=SkippedFrames)
     warnings: list = field(default_factory=list)
     hypotheses_dropped: dict[str, int] = field(default_factory=dict)
     numerical_faults: dict = field(default_factory=dict)
-    options: dict = field(default_factory=dict)  # what the run was asked to do (workbench.spec.options_record)
+    options: dict = field(default_factory=dict)  # what the run was asked to do (workbench.run.spec.options_record)
     ground_truth: GroundTruth = field(default_factory=GroundTruth)
     backends: dict[str, BackendMetrics] = field(default_factory=dict)
     recording_incomplete: str | None = None  # why the recording is incomplete (None: it is whole)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from workbench.records import IN_FRONT_M, PoseHypotheses
+from workbench.core.records import IN_FRONT_M, PoseHypotheses
 
 FAR_DIAMETERS = 1000.0  # a hypothesis this many object diameters away is not an estimate of a visible object
 

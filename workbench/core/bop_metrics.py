@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from workbench.geometry import rotation_about
-from workbench.records import Symmetry
+from workbench.core.geometry import rotation_about
+from workbench.core.records import Symmetry
 
 # BOP 2019 challenge thresholds: MSSD at 0.05..0.50 x the object diameter, MSPD at 5..50 px x r
 # with r = image width / 640.

@@ -1,4 +1,4 @@
-"""Per-hypothesis and per-frame tables (polars -> parquet) for notebooks; file names in `workbench.layout`.
+"""Per-hypothesis and per-frame tables (polars -> parquet) for notebooks; file names in `workbench.core.layout`.
 
 annotations.parquet: every (frame, object) with ground truth and a detection, whether the front end
   gave it hypotheses (a miss counts as a failure in evaluation), whether it is scored with ADD-S,
@@ -17,7 +17,7 @@ choices.parquet: what each back end made of each observation: one row per back e
   joins it to the hypotheses.
 objects.parquet: one row per object model: object, diameter_m, adds (scored with ADD-S), points (up
   to OBJECT_POINTS model points, x y z flattened, object frame): what the by-class report
-  (workbench.ambiguity) needs of the models, so a run's modes are counted from its folder.
+  (workbench.analysis.ambiguity) needs of the models, so a run's modes are counted from its folder.
 frames.parquet: one row per frame and back end: its camera errors camera_rotation_deg and
   camera_translation_m, its mean landmark error landmark_m (null without ground truth), the
   observations it used and the time it took.
@@ -33,11 +33,11 @@ import numpy as np
 import polars as pl
 
 from workbench.backend.base import Backend
-from workbench.geometry import matrix_to_quat, rotation_angle_deg
-from workbench.layout import COVARIANCE_COLUMN, DEPTH_COLUMNS, NETWORK_WEIGHT_COLUMN, SIGMA_COLUMNS, RunFolder
-from workbench.metrics import hypothesis_errors, nearest_tree
-from workbench.records import POSE_COLUMNS, CameraIntrinsics, FrameErrors, FrameResult, ObjectModel
-from workbench.uncertainty import camera_translation_sigmas
+from workbench.core.geometry import matrix_to_quat, rotation_angle_deg
+from workbench.core.layout import COVARIANCE_COLUMN, DEPTH_COLUMNS, NETWORK_WEIGHT_COLUMN, SIGMA_COLUMNS, RunFolder
+from workbench.core.metrics import hypothesis_errors, nearest_tree
+from workbench.core.records import POSE_COLUMNS, CameraIntrinsics, FrameErrors, FrameResult, ObjectModel
+from workbench.core.uncertainty import camera_translation_sigmas
 
 NULL_COMPONENT = -1  # the `hypothesis` of the null component's row in choices.parquet
 KEY = ["frame", "object", "hypothesis"]
@@ -176,6 +176,25 @@ class RunTables:
 
     def add(self, res: FrameResult) -> tuple[list[dict], list[dict]]:
         """One frame's rows; returns its hypothesis and choice rows (for the per-frame part)."""
+        self._add_annotations(res)
+        new = [row for h in res.hypotheses for row in self._hypothesis_rows(res, h)]
+        choices = _online_choices(res)  # for the per-frame part; the full table is built from the back ends at the end
+        for name, step in res.steps.items():
+            e: FrameErrors = step.errors
+            self.frames.append(
+                {
+                    "frame": res.frame.index,
+                    "image_id": res.frame.image_id,
+                    "backend": name,
+                    "timestamp": res.frame.stamp,
+                    **dataclasses.asdict(e),
+                    "observations": len(step.active),
+                    "seconds": step.seconds,
+                }
+            )
+        return new, choices
+
+    def _add_annotations(self, res: FrameResult) -> None:
         frame = res.frame
         seen = {h.object for h in res.hypotheses}
         K = frame.intrinsics or self.intrinsics
@@ -194,50 +213,36 @@ class RunTables:
                         **camera,
                     }
                 )
-        new = []
-        for h in res.hypotheses:
-            gt = frame.gt_object_poses.get(h.object)
-            w = h.weights_or_equal()
-            icp = (res.icp or {}).get(h.object)
-            scored = gt is not None and h.object in self.models
-            if scored:
-                add, adds, rot = self.quality(h.object, h.poses, gt)
-                add_s = adds if self.models[h.object].symmetry.adds else add
-            quats = matrix_to_quat(np.asarray(h.poses)[:, :3, :3])  # all at once: scipy's per-call cost is most of a row's
-            for j, T in enumerate(h.poses):
-                new.append(
-                    {
-                        "frame": frame.index,
-                        "image_id": frame.image_id,
-                        "object": h.object,
-                        "hypothesis": j,
-                        **dict(zip(POSE_COLUMNS, (*map(float, quats[j]), *map(float, T[:3, 3])))),
-                        "weight": float(w[j]),
-                        **(
-                            {"add_m": float(add[j]), "adds_m": float(adds[j]), "add_s_m": float(add_s[j]), "rotation_error_deg": float(rot[j])}
-                            if scored
-                            else {"add_m": None, "adds_m": None, "add_s_m": None, "rotation_error_deg": None}
-                        ),
-                        "icp_fitness": icp[j].fitness if icp else None,
-                        "icp_rmse_m": icp[j].inlier_rmse if icp else None,
-                        **uncertainty_row(h, j),
-                    }
-                )
-        choices = _online_choices(res)  # for the per-frame part; the full table is built from the back ends at the end
-        for name, step in res.steps.items():
-            e: FrameErrors = step.errors
-            self.frames.append(
-                {
-                    "frame": frame.index,
-                    "image_id": frame.image_id,
-                    "backend": name,
-                    "timestamp": frame.stamp,
-                    **dataclasses.asdict(e),
-                    "observations": len(step.active),
-                    "seconds": step.seconds,
-                }
-            )
-        return new, choices
+
+    def _hypothesis_rows(self, res: FrameResult, h) -> list[dict]:
+        frame = res.frame
+        gt = frame.gt_object_poses.get(h.object)
+        w = h.weights_or_equal()
+        icp = (res.icp or {}).get(h.object)
+        scored = gt is not None and h.object in self.models
+        if scored:
+            add, adds, rot = self.quality(h.object, h.poses, gt)
+            add_s = adds if self.models[h.object].symmetry.adds else add
+        quats = matrix_to_quat(np.asarray(h.poses)[:, :3, :3])  # all at once: scipy's per-call cost is most of a row's
+        return [
+            {
+                "frame": frame.index,
+                "image_id": frame.image_id,
+                "object": h.object,
+                "hypothesis": j,
+                **dict(zip(POSE_COLUMNS, (*map(float, quats[j]), *map(float, T[:3, 3])))),
+                "weight": float(w[j]),
+                **(
+                    {"add_m": float(add[j]), "adds_m": float(adds[j]), "add_s_m": float(add_s[j]), "rotation_error_deg": float(rot[j])}
+                    if scored
+                    else {"add_m": None, "adds_m": None, "add_s_m": None, "rotation_error_deg": None}
+                ),
+                "icp_fitness": icp[j].fitness if icp else None,
+                "icp_rmse_m": icp[j].inlier_rmse if icp else None,
+                **uncertainty_row(h, j),
+            }
+            for j, T in enumerate(h.poses)
+        ]
 
 
 def uncertainty_row(h, j: int) -> dict:

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 from pykdtree.kdtree import KDTree
 
-from workbench.geometry import chordal_distance, inv, symmetric_chordal_distance, transform_points
-from workbench.records import FrameErrors
+from workbench.core.geometry import chordal_distance, inv, symmetric_chordal_distance, transform_points
+from workbench.core.records import FrameErrors
 
 
 def add_error(T_est: np.ndarray, T_gt: np.ndarray, points: np.ndarray) -> float:
@@ -90,7 +90,7 @@ def trajectory_metrics(stamps: np.ndarray, est: np.ndarray, gt: np.ndarray, alig
     ape_r.process_data((t_gt, t_est))
     rpe_t = metrics.RPE(metrics.PoseRelation.translation_part, delta=1, delta_unit=metrics.Unit.frames, all_pairs=False)
     rpe_t.process_data((t_gt, t_est))
-    return dict(  # workbench.summary.BackendMetrics' fields
+    return dict(  # workbench.core.summary.BackendMetrics' fields
         ape_translation_rmse_m=float(ape_t.get_statistic(metrics.StatisticsType.rmse)),
         ape_rotation_mean_deg=float(ape_r.get_statistic(metrics.StatisticsType.mean)),
         rpe_translation_rmse_m=float(rpe_t.get_statistic(metrics.StatisticsType.rmse)),
@@ -115,7 +115,7 @@ def landmark_summary(est: dict[str, np.ndarray], gt: dict[str, np.ndarray], mode
     """Mean landmark translation error, the paper's chordal distance, and (with models) the
     chordal distance up to each object's symmetries."""
     errs = landmark_errors(est, gt)
-    if not errs:  # workbench.summary.BackendMetrics' fields
+    if not errs:  # workbench.core.summary.BackendMetrics' fields
         return dict(landmark_translation_mean_m=None, landmark_chordal_mean=None, landmark_chordal_sym_mean=None)
     v = np.array(list(errs.values()))
     sym = None

@@ -15,7 +15,7 @@ import resource
 import shutil
 from pathlib import Path
 
-from workbench.errors import OutputError
+from workbench.core.errors import OutputError
 
 MIN_START_BYTES = 4 * 1024 * 1024  # below this not even a short run fits
 FINISH_BYTES = 2 * 1024 * 1024  # summary, trajectories, plots, the merged tables' overhead

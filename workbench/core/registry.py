@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 from importlib.metadata import entry_points
 from typing import Any, Callable, Generic, Iterator, TypeVar
 
-from workbench.errors import WorkbenchError
+from workbench.core.errors import WorkbenchError
 
-log = logging.getLogger("workbench.registry")
+log = logging.getLogger("workbench.core.registry")
 
 E = TypeVar("E")
 

@@ -1,6 +1,6 @@
 """The comparison recording, compare.rrd: several runs over the same frames in one Rerun recording.
 
-Each run's entities sit under its own root, run/<label>/… (`workbench.entities.run_root`), on the
+Each run's entities sit under its own root, run/<label>/… (`workbench.core.entities.run_root`), on the
 shared `frame` (and `time`) timeline: one viewer shows every run at the same frame. A run's chunks are
 copied from its recording.rrd as they are (every component, timeline and static datum; only the
 entity path changes) through Rerun's native chunk pipeline, never decoded in Python; the copied
@@ -23,12 +23,12 @@ from pathlib import Path
 
 import numpy as np
 
-from workbench import entities as E
 from workbench.backend.builtins import MAX_MIXTURE
-from workbench.errors import InputError, OutputError, RunFolderError
-from workbench.layout import WRITTEN_BY, RunFolder, one_line, read_table
+from workbench.core import entities as E
+from workbench.core.errors import InputError, OutputError, RunFolderError
+from workbench.core.layout import WRITTEN_BY, RunFolder, one_line, read_table
+from workbench.core.records import POSE_COLUMNS
 from workbench.recording import ERROR_SERIES, recording_eye
-from workbench.records import POSE_COLUMNS
 
 APP_ID = "workbench-compare"  # not the runs' "workbench": the viewer keeps one default blueprint per application
 FILE_NAME = "compare.rrd"

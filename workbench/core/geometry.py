@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from workbench.errors import InputError
+from workbench.core.errors import InputError
 
 
 class QuaternionError(InputError):

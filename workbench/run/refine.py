@@ -14,14 +14,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from workbench.geometry import inv, transform_points
-from workbench.options import option
-from workbench.records import CameraIntrinsics, Frame, ObjectModel, PoseHypotheses
+from workbench.core.geometry import inv, transform_points
+from workbench.core.options import option
+from workbench.core.records import CameraIntrinsics, Frame, ObjectModel, PoseHypotheses
 
 
 @dataclass
 class IcpParams:
-    """ICP's settings (--icp turns it on); each names its flag (workbench.options)."""
+    """ICP's settings (--icp turns it on); each names its flag (workbench.core.options)."""
 
     max_distance_rel: float = option(
         0.1,

@@ -23,11 +23,11 @@ from typing import Iterator, Literal
 
 import numpy as np
 
+from workbench.core.geometry import inv, make_pose, project_to_so3
+from workbench.core.records import CameraIntrinsics, Frame, SkippedFrame
 from workbench.datasets.base import Dataset, OdometryNoise
-from workbench.geometry import inv, make_pose, project_to_so3
-from workbench.records import CameraIntrinsics, Frame, SkippedFrame
 
-log = logging.getLogger("workbench.odometry")
+log = logging.getLogger("workbench.datasets.odometry")
 
 ODOMETRY_SOURCE = "rgbd-open3d"
 
@@ -195,7 +195,7 @@ class RgbdOdometryDataset:
     pass through unchanged and are not a step. Counters restart with each iteration.
     """
 
-    odometry_source = ODOMETRY_SOURCE
+    odometry_source: str | None = ODOMETRY_SOURCE
     has_odometry = True
 
     def __init__(self, dataset: Dataset, params: RgbdOdometryParams | None = None):

@@ -1,4 +1,4 @@
-"""The command line of a run, built from what the plug-ins declare (`workbench.options`), and the
+"""The command line of a run, built from what the plug-ins declare (`workbench.core.options`), and the
 `RunSpec` made from it. `process` and `batch` share it; nothing here runs anything."""
 
 from __future__ import annotations
@@ -12,14 +12,14 @@ from typing import Any
 
 from workbench.backend import BACKENDS, default_backends
 from workbench.backend.params import Isam2Params, NoiseParams
+from workbench.core.errors import WorkbenchError
+from workbench.core.options import SpecError, declared
+from workbench.core.registry import load_plugins
+from workbench.core.summary import METRIC_LABELS, METRICS, RunSummary
 from workbench.datasets import DATASETS, DatasetOptions
-from workbench.errors import WorkbenchError
 from workbench.frontends import FRONTENDS
-from workbench.options import SpecError, declared
-from workbench.refine import IcpParams
-from workbench.registry import load_plugins
-from workbench.spec import DatasetSpec, IcpOptions, OutputSpec, ResolvedSpec, RunSpec, resolve, resolve_dataset
-from workbench.summary import METRIC_LABELS, METRICS, RunSummary
+from workbench.run.refine import IcpParams
+from workbench.run.spec import DatasetSpec, IcpOptions, OutputSpec, ResolvedSpec, RunSpec, resolve, resolve_dataset
 
 OWN = (DatasetSpec, DatasetOptions, OutputSpec, Isam2Params, NoiseParams, IcpOptions, IcpParams)  # the run's own options, not a plug-in's
 CHOOSER = {"dataset format": "--format", "front end": "--frontend", "back end": "--backend"}  # the flag that picks a plug-in of each kind
@@ -73,8 +73,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     seen: dict[str, tuple] = {}  # flag -> (field name, declaring class, its argparse action)
     for cls in OWN:
         _add_fields(p, cls, seen)
-    for _kind, _name, cls in plugin_options():
-        _add_fields(p, cls, seen)
+    for _kind, _name, plugin_cls in plugin_options():
+        _add_fields(p, plugin_cls, seen)
 
 
 def add_options(p: argparse.ArgumentParser, cls: type) -> None:
@@ -131,7 +131,7 @@ def given_flags(cls: type, args: argparse.Namespace) -> list[str]:
 
 
 def spec_from_args(args: argparse.Namespace) -> ResolvedSpec:
-    """The resolved run spec of a parsed command line (workbench.spec.resolve: the dataset's format
+    """The resolved run spec of a parsed command line (workbench.run.spec.resolve: the dataset's format
     recognised once, the default front end chosen where the command line names none, its `note`
     saying why); flags of plug-ins that do not run are refused."""
     for dest, why in NOT_SUPPORTED.items():
@@ -140,6 +140,7 @@ def spec_from_args(args: argparse.Namespace) -> ResolvedSpec:
     dataset = options_from(DatasetSpec, args, source=args.dataset, options=options_from(DatasetOptions, args, seed=args.seed))
     try:
         dataset = resolve_dataset(dataset)
+        assert dataset.format is not None  # resolve_dataset names it
         own = DATASETS.get(dataset.format).options
         dataset.format_options = options_from(own, args) if own is not None else None
     except WorkbenchError:  # no format recognises it: opening it says why, after the output folder's checks
@@ -153,7 +154,7 @@ def spec_from_args(args: argparse.Namespace) -> ResolvedSpec:
             frontend=frontend,
             frontend_options=options_from(fe_cls, args) if fe_cls is not None else None,
             backends=tuple(args.backend) if args.backend else None,  # None: the defaults (the dataset may leave some out)
-            backend_options={n: options_from(BACKENDS.get(n).options, args) for n in backends if BACKENDS.get(n).options is not None},
+            backend_options={n: options_from(cls, args) for n in backends if (cls := BACKENDS.get(n).options) is not None},
             isam2=options_from(Isam2Params, args),
             noise=options_from(NoiseParams, args),
             icp=_icp(args),
@@ -163,16 +164,17 @@ def spec_from_args(args: argparse.Namespace) -> ResolvedSpec:
     )
     if frontend is None and isinstance(spec.frontend, str):  # the default front end gets its flags too
         cls = FRONTENDS.get(spec.frontend).options
-        if cls is not None:
+        if cls is not None and spec.frontend_options is not None:
             spec = dataclasses.replace(spec, frontend_options=dataclasses.replace(spec.frontend_options, **given_fields(cls, args)))
-    fmt = spec.dataset.format if spec.dataset_error is None else None
-    _refuse_unused(args, {"dataset format": (fmt,) if fmt is not None else None, "front end": (spec.frontend,), "back end": spec.backends})
+    fmt = spec.dataset.format if isinstance(spec.dataset, DatasetSpec) and spec.dataset_error is None else None
+    fe = (spec.frontend,) if isinstance(spec.frontend, str) else ()
+    _refuse_unused(args, {"dataset format": (fmt,) if fmt is not None else None, "front end": fe, "back end": spec.backends})
     return spec
 
 
 def _implied_frontend(args: argparse.Namespace) -> str | None:
     """--weights means MHPE, --hypotheses a table (a BOP CSV: the bop front end); else None: the
-    run's default (chosen by workbench.spec.resolve)."""
+    run's default (chosen by workbench.run.spec.resolve)."""
     if getattr(args, "weights", None) is not None:
         return "mhpe"
     if getattr(args, "hypotheses", None) is not None:
@@ -185,16 +187,17 @@ def _refuse_unused(args: argparse.Namespace, chosen: dict[str, tuple[str, ...] |
     `chosen`: kind -> the names of that kind that run."""
     owners: dict[str, tuple[bool, str, list[str]]] = {}  # flag -> (a declarer runs, its kind, the declarers)
     for kind, name, cls in plugin_options():
-        if chosen[kind] is None:  # not known yet (a missing dataset: opening it says so)
+        running = chosen[kind]
+        if running is None:  # not known yet (a missing dataset: opening it says so)
             continue
         for flag in given_flags(cls, args):
             runs, _, who = owners.get(flag, (False, kind, []))
-            owners[flag] = (runs or name in chosen[kind], kind, [*who, name])
+            owners[flag] = (runs or name in running, kind, [*who, name])
     for flag, (runs, kind, who) in owners.items():
         if not runs:
             named = " or ".join(f"{CHOOSER[kind]} {n}" for n in who)
             now = {"front end": "--frontend ", "back end": "the back ends: ", "dataset format": "this dataset, of format "}[kind] + ", ".join(
-                chosen[kind]
+                chosen[kind] or ()
             )
             raise SpecError(f"{flag} is for {named}, not {now}")
 

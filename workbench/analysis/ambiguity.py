@@ -14,11 +14,11 @@ Per class (the tables' `object`), over its observations (frame x object with hyp
                    hypothesis changed to one more than the close threshold better than the one that
                    was best before: how often "which branch" really changes along the run
   top_is_best, mean_top_weight, ece, log_loss
-                   the weights as a forecast of the best (workbench.uncertainty.reliability), over the
+                   the weights as a forecast of the best (workbench.core.uncertainty.reliability), over the
                    observations with all N hypotheses
   kept_excess_median_m
                    median ADD(-S) of the back end's kept (final) branch minus the best one's
-  <kind>           observations of each failure kind (workbench.failures: broken, missed, far, null,
+  <kind>           observations of each failure kind (workbench.analysis.failures: broken, missed, far, null,
                    off_map, and the other switch classes)
 Without ground truth only the modes and null/off_map are there; the others are null and `absent`
 says why. The figure: one row per class over the frames, the ADD(-S) of the best, the kept and the
@@ -33,13 +33,13 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 
-from workbench.failures import FAILURE_KINDS, SWITCH_KINDS, Failures
-from workbench.geometry import pose_from_quat
-from workbench.layout import RunFolder, read_table
-from workbench.metrics import nearest_tree
-from workbench.records import POSE_COLUMNS
-from workbench.tables import OBJECT_COLUMNS, backend_view
-from workbench.uncertainty import reliability
+from workbench.analysis.failures import FAILURE_KINDS, SWITCH_KINDS, Failures
+from workbench.analysis.tables import OBJECT_COLUMNS, backend_view
+from workbench.core.geometry import pose_from_quat
+from workbench.core.layout import RunFolder, read_table
+from workbench.core.metrics import nearest_tree
+from workbench.core.records import POSE_COLUMNS
+from workbench.core.uncertainty import reliability
 
 MODE_POINTS = 200  # model points per class for the modes (a subsample: modes need centimetres, not the metric's last digit)
 KIND_COLUMNS = (*SWITCH_KINDS, *(k for k in FAILURE_KINDS if k != "switched"))
@@ -57,7 +57,7 @@ class AmbiguityReport:
 
 def class_report(folder: Path, f: Failures) -> AmbiguityReport:
     """The by-class report of a finished run folder, for the back end and threshold of `f`
-    (`workbench.failures.find_failures`, which checks the folder)."""
+    (`workbench.analysis.failures.find_failures`, which checks the folder)."""
     view = backend_view(folder, f.backend).sort("frame", "object", "hypothesis")
     absent: dict[str, str] = {}
     obs = _observations(view)
@@ -210,14 +210,14 @@ def pairwise_add(poses: np.ndarray, points: np.ndarray, symmetric: bool) -> np.n
 
 def write_report(r: AmbiguityReport, folder: Path) -> tuple[Path, Path | None]:
     """ambiguity.parquet (the per-class table) and plots/ambiguity.png (None where there is nothing to draw)."""
-    from workbench.errors import OutputError
+    from workbench.core.errors import OutputError
 
     run = RunFolder(folder)
     try:
         r.classes.write_parquet(run.ambiguity)
         png = None
         if r.series.height and r.series["best_add_s_m"].null_count() < r.series.height:
-            from workbench import plots
+            from workbench.analysis import plots
 
             run.plots.mkdir(exist_ok=True)
             png = run.plots / "ambiguity.png"

@@ -73,7 +73,7 @@ def top_view(
 
 def ambiguity(path: Path, series, threshold: float, backend: str) -> None:
     """The by-class report's figure: one row per class over the frames, the ADD(-S) of the best,
-    the kept (`backend`'s final branch) and the top-weight hypothesis (series: workbench.ambiguity)."""
+    the kept (`backend`'s final branch) and the top-weight hypothesis (series: workbench.analysis.ambiguity)."""
     classes = series["object"].unique(maintain_order=True).to_list()
     fig, axes = plt.subplots(len(classes), 1, figsize=(9, 1.6 + 1.3 * len(classes)), sharex=True, squeeze=False)
     lines = (

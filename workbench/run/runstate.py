@@ -1,5 +1,5 @@
 """What one run carries from frame to frame (`RunState`) and where its time goes (`Stages`):
-shared by the run (workbench.pipeline) and its summary (workbench.summarize)."""
+shared by the run (workbench.run.pipeline) and its summary (workbench.run.summarize)."""
 
 from __future__ import annotations
 
@@ -12,13 +12,14 @@ import numpy as np
 from tqdm import tqdm
 
 from workbench import recording
+from workbench.analysis.tables import RunTables, TableWorker
 from workbench.backend import Backend
+from workbench.backend.params import Isam2Params
+from workbench.core.records import FrameErrors, SkippedFrame
 from workbench.datasets.base import Dataset
 from workbench.datasets.bop.results import BopResultsStream
 from workbench.frontends import Frontend
-from workbench.records import FrameErrors, SkippedFrame
-from workbench.spec import ResolvedSpec
-from workbench.tables import RunTables, TableWorker
+from workbench.run.spec import ResolvedSpec
 
 
 class Stages:
@@ -72,12 +73,16 @@ class RunState:
     object_truth_frames: int = 0  # frames with at least one ground-truth object pose
     anchored: bool = True  # the estimates start at the first frame's true camera pose (else at the identity: the truth's frame unknown)
     left_out: dict[str, str] = field(default_factory=dict)  # back end -> why it did not run
+    isam2: Isam2Params = field(default_factory=Isam2Params)  # the spec's, its smoother chosen for the dataset's length
+    smoother_why: str | None = None  # why that smoother, where "auto" chose it
     errors: dict[str, list[FrameErrors]] = field(default_factory=dict)  # back end -> per frame
     skipped: list[SkippedFrame] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     interrupted: bool = False
     stopped: str | None = None
     wall: float = 0.0
+    loop_started: float | None = None  # Unix seconds (RunSummary's)
+    loop_ended: float | None = None
     stages: Stages = field(default_factory=Stages)
 
     def note(self, text: str, console: str) -> None:

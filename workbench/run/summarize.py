@@ -1,18 +1,15 @@
-"""A finished run's RunSummary (workbench.summary, summary.json): what ran, its counts and
+"""A finished run's RunSummary (workbench.core.summary, summary.json): what ran, its counts and
 settings, the ground truth it had (and why a metric is absent), each back end's metrics."""
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from pathlib import Path
 
 import numpy as np
 
-from workbench.metrics import landmark_summary, trajectory_metrics
-from workbench.runstate import RunState
-from workbench.spec import options_record
-from workbench.summary import (
+from workbench.core.metrics import landmark_summary, trajectory_metrics
+from workbench.core.summary import (
     CAMERA_METRICS,
     HYPOTHESIS_ERRORS,
     LANDMARK_METRICS,
@@ -22,6 +19,8 @@ from workbench.summary import (
     SkippedFrames,
     Smoother,
 )
+from workbench.run.runstate import RunState
+from workbench.run.spec import options_record
 
 log = logging.getLogger("workbench")
 
@@ -87,7 +86,9 @@ def run_summary(state: RunState) -> RunSummary:
         object_scale=float(ds.object_scale),
         frontend=fe.name,
         icp=spec.icp is not None,
-        smoother=Smoother(spec.isam2.smoother, spec.isam2.lag if spec.isam2.smoother == "fixed-lag" else None, spec.isam2.keyframe_every),
+        smoother=Smoother(
+            state.isam2.smoother, state.isam2.lag if state.isam2.smoother == "fixed-lag" else None, state.isam2.keyframe_every, state.smoother_why
+        ),
         weights=str(weights) if isinstance(weights, Path) else None,
         frontend_model=described,
         # what a front end read from a file and dropped (its describe()'s "counts"): the one thing the summary reads of a front end beyond the protocol
@@ -96,6 +97,8 @@ def run_summary(state: RunState) -> RunSummary:
         odometry=ds.odometry_summary(),
         interrupted=state.interrupted,
         stopped=state.stopped,
+        loop_started=state.loop_started,
+        loop_ended=state.loop_ended,
         wall_seconds=state.wall,  # the frame loop's; stage_seconds splits it (other: the loop's own bookkeeping, the progress bar)
         stage_seconds=state.stages.seconds
         | {"other": max(0.0, state.wall - sum(state.stages.seconds.values()))}
@@ -121,9 +124,9 @@ def _backend_metrics(state: RunState, have: np.ndarray, why_camera: str | None) 
         m = BackendMetrics()
         try:
             if camera:
-                m = dataclasses.replace(m, **trajectory_metrics(stamps, slam.cameras()[have], gt, align=not have[0]))
+                m.update(trajectory_metrics(stamps, slam.cameras()[have], gt, align=not have[0]))
             if state.anchored:
-                m = dataclasses.replace(m, **landmark_summary(slam.landmarks(), ds.gt_landmarks, ds.models))
+                m.update(landmark_summary(slam.landmarks(), ds.gt_landmarks, ds.models))
         except Exception as exc:  # a metric must not cost the run its other outputs
             log.error("%s: metrics failed (%s: %s); the trajectories are still written", name, type(exc).__name__, exc)
             m.error = f"{type(exc).__name__}: {exc}"

@@ -5,7 +5,7 @@ on the command line and which values it takes.
     class MyOptions:
         width: float = option(1.0, "--my-width", help="...", low=0.0)
 
-`workbench.cli` turns the fields into arguments (a flag several plug-ins declare with the same
+`workbench.run.cli` turns the fields into arguments (a flag several plug-ins declare with the same
 field name, such as `-n`, becomes one argument), and `check_options` validates an instance before
 any work, naming the flag in its message. No argparse here: a library user builds the dataclass
 directly and gets the same checks.
@@ -15,9 +15,15 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, ClassVar, Iterator, Protocol
 
-from workbench.errors import InputError
+from workbench.core.errors import InputError
+
+
+class Options(Protocol):
+    """A plug-in's options: an instance of a dataclass whose fields are made with `option` / `switch`."""
+
+    __dataclass_fields__: ClassVar[dict[str, dataclasses.Field[Any]]]
 
 
 class SpecError(InputError):
@@ -43,7 +49,8 @@ class Flag:
 
 
 def option(default: Any, *flags: str, help: str = "", **kw: Any) -> Any:
-    """A dataclass field with its command-line flag (see `Flag`)."""
+    """A dataclass field with its command-line flag (see `Flag`). Typed Any as `dataclasses.field`
+    is: the field's annotation gives its type."""
     return dataclasses.field(default=default, metadata={"flag": Flag(tuple(flags), help, **kw)})
 
 
