@@ -135,8 +135,17 @@ def _switch_run(folder, online_final_errors, truth=True):
     for frame, (e_on, e_fi) in enumerate(online_final_errors):
         for j, e in enumerate((e_on, e_fi)):
             rows.append({"frame": frame, "object": "can", "hypothesis": j, "adds_m": e if truth else None, "add_s_m": e if truth else None})
-            choices.append({"backend": "max-mixture", "frame": frame, "object": "can", "hypothesis": j, "active_online": j == 0, "active_final": j == 1,
-                            "mahalanobis": 1.0})  # fmt: skip
+            choices.append(
+                {
+                    "backend": "max-mixture",
+                    "frame": frame,
+                    "object": "can",
+                    "hypothesis": j,
+                    "active_online": j == 0,
+                    "active_final": j == 1,
+                    "mahalanobis": 1.0,
+                }
+            )
     schema = {"frame": pl.Int64, "object": pl.String, "hypothesis": pl.Int64, "adds_m": pl.Float64, "add_s_m": pl.Float64}
     pl.DataFrame(rows, schema=schema).write_parquet(folder / "hypotheses.parquet")
     pl.DataFrame(choices).write_parquet(folder / "choices.parquet")
@@ -207,10 +216,34 @@ def _ambiguity_run(folder):
         for obj, Rs, errs, ws in (("mug", mug_R, mug_err, mug_w), ("can", can_R, [0.004] * 5, [0.2] * 5)):
             for j, R in enumerate(Rs):
                 q = matrix_to_quat(R)
-                rows.append({"frame": frame, "object": obj, "hypothesis": j, "qw": q[0], "qx": q[1], "qy": q[2], "qz": q[3], "tx": 0.0, "ty": 0.0,
-                             "tz": 0.6, "weight": ws[j], "adds_m": errs[j], "add_s_m": errs[j]})  # fmt: skip
-                choices.append({"backend": "max-mixture", "frame": frame, "object": obj, "hypothesis": j, "active_online": j == 0,
-                                "active_final": j == 0, "mahalanobis": 1.0})  # fmt: skip
+                rows.append(
+                    {
+                        "frame": frame,
+                        "object": obj,
+                        "hypothesis": j,
+                        "qw": q[0],
+                        "qx": q[1],
+                        "qy": q[2],
+                        "qz": q[3],
+                        "tx": 0.0,
+                        "ty": 0.0,
+                        "tz": 0.6,
+                        "weight": ws[j],
+                        "adds_m": errs[j],
+                        "add_s_m": errs[j],
+                    }
+                )
+                choices.append(
+                    {
+                        "backend": "max-mixture",
+                        "frame": frame,
+                        "object": obj,
+                        "hypothesis": j,
+                        "active_online": j == 0,
+                        "active_final": j == 0,
+                        "mahalanobis": 1.0,
+                    }
+                )
     pl.DataFrame(rows).write_parquet(folder / "hypotheses.parquet")
     pl.DataFrame(choices).write_parquet(folder / "choices.parquet")
     (folder / "summary.json").write_text(json.dumps({"backends": ["max-mixture"], "object_scale": 1.0}))

@@ -266,7 +266,7 @@ def options_record(spec: ResolvedSpec) -> dict:
     """What a run was asked to do, as plain JSON (summary.json `options`): its front end and back
     ends with their options, the smoother, ICP, the seed. `workbench.analysis.compare` labels runs by it."""
 
-    def plain(obj: Any) -> Any:
+    def plain(obj: object) -> object:
         if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
             return {f.name: plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
         if isinstance(obj, Path):
