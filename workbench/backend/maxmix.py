@@ -84,6 +84,7 @@ class MaxMixture:
         if np.any(w <= 0):
             raise ValueError("max-mixture weights must be > 0")
         self.measurements = [gtsam.Pose3(z) for z in Z]
+        self._inv_z: np.ndarray | None = None  # `stacked`'s, made when first re-checked
         # one shared (6, 6) array per distinct covariance: every observation of an object has the
         # same, and a long run holds millions of components (a copy each was 1.3 KB per record)
         self.sqrt_info = [_shared_sqrt_information(c) for c in covs]
@@ -97,6 +98,7 @@ class MaxMixture:
         m = cls.__new__(cls)
         m.n_hypotheses = n_hypotheses
         m.measurements = [gtsam.Pose3(z) for z in measurements]
+        m._inv_z = None
         m.sqrt_info = list(sqrt_info)
         m.log_norm = np.asarray(log_norm, dtype=np.float64)
         m.norm_rows = np.sqrt(2.0 * (m.log_norm - m.log_norm.min()))
@@ -124,7 +126,7 @@ class MaxMixture:
     def stacked(self) -> tuple[np.ndarray, np.ndarray]:
         """(K, 4, 4) inverse measurements and (K, 6, 6) square-root informations, for `select_many`;
         the second shared by every mixture of the same covariances."""
-        inv_z = getattr(self, "_inv_z", None)
+        inv_z = self._inv_z
         if inv_z is None:
             inv_z = self._inv_z = inv(np.stack([z.matrix() for z in self.measurements]))
         key = tuple(id(L) for L in self.sqrt_info)

@@ -5,7 +5,7 @@ per object observation chosen by a `Strategy` (`workbench.backend.strategies`); 
 update, so per-frame (online) estimates exist beside the final smoothed one. The solver says what
 it can do (`can_rebuild`, `marginalises`); the back end asks it rather than its type.
 
-Max-mixture in swap mode (the default, `MaxMixtureParams.factor`): each observation's factor is its
+Max-mixture in swap mode (`MaxMixtureParams.factor`; "auto" uses it on the fixed-lag smoother): each observation's factor is its
 active component as a C++ between-factor (`maxmix.component_factor`). After each update the
 observations of the objects just seen (their last `switch_window` views) are re-checked at the
 estimate; one whose best component changed has its factor replaced in the next update
@@ -181,7 +181,7 @@ class Isam2Slam(SlamBase):
         self._estimate: gtsam.Values | None = None
         self._all: dict[int, gtsam.NonlinearFactor] = {}  # every factor in the solver by its index, to rebuild after a fault
         self._swaps: list[tuple[ObservationRecord, int]] = []  # (observation, component) to install with the next update
-        self._placed: list[ObservationRecord] = []  # swap factors in the graph being built: numbered after the update
+        self._placed: list[tuple[ObservationRecord, int]] = []  # swap factors in the graph being built and their positions there
         self._undo: list[tuple[ObservationRecord, int | None, int | None]] = []  # swaps in that graph: undone if it fails
         self._installs = False  # the strategy leaves the factor to the back end (Observation.factor None: max-mixture's swap)
 
@@ -226,8 +226,7 @@ class Isam2Slam(SlamBase):
         self, frame: Frame, i: int, T_wc: np.ndarray, hypotheses: list[PoseHypotheses], graph: gtsam.NonlinearFactorGraph, values: gtsam.Values
     ) -> tuple[list[ObservationRecord], list[str]]:
         """Each observation's factor into `graph` (a new landmark's start into `values`): its
-        records (a swap's with its graph position as factor_index until the update numbers it)
-        and the landmarks it starts."""
+        records (a swap's factor_index is set once the update numbers its factor) and the landmarks it starts."""
         xi = X(i)
         new_landmarks: list[str] = []
         new_records: list[ObservationRecord] = []
@@ -260,8 +259,7 @@ class Isam2Slam(SlamBase):
                 new_landmarks.append(hyps.object)
             rec = ObservationRecord(frame.index, i, hyps.object, obs.mixture, obs.chosen, component=component)
             if component is not None:
-                rec.factor_index = -1 - int(graph.size())  # its graph position, numbered by _note_factors
-                self._placed.append(rec)
+                self._placed.append((rec, int(graph.size())))
             new_records.append(rec)
             graph.add(factor)
         return new_records, new_landmarks
@@ -274,20 +272,21 @@ class Isam2Slam(SlamBase):
         """The queued swaps' new factors into `graph`; the indices of the factors they replace."""
         remove = []
         for rec, j in self._swaps:
-            if rec.factor_index is None or rec.factor_index < 0 or self.solver.is_marginalised(X(rec.camera)):
+            # queued twice (the last frame's re-check, then the final one: the first stands), or its camera has left
+            if rec.factor_index is None or self.solver.is_marginalised(X(rec.camera)):
                 continue
             remove.append(rec.factor_index)
             self._undo.append((rec, rec.component, rec.factor_index))
-            rec.component, rec.factor_index = j, -1 - int(graph.size())
-            self._placed.append(rec)
+            rec.component, rec.factor_index = j, None
+            self._placed.append((rec, int(graph.size())))
             graph.add(component_factor(X(rec.camera), self.landmark_keys[rec.object], rec.mixture, j))
         self._swaps = []
         return remove
 
     def _note_factors(self, graph: gtsam.NonlinearFactorGraph, indices: list[int], remove: list[int]) -> None:
         """After an update: the solver's index of each factor just placed, and the factors kept for a rebuild."""
-        for rec in self._placed:
-            rec.factor_index = indices[-1 - rec.factor_index]
+        for rec, pos in self._placed:
+            rec.factor_index = indices[pos]
         self._placed, self._undo = [], []
         if self.solver.can_rebuild:  # else keep nothing: it could not be used (bounded memory)
             for k in remove:
@@ -302,9 +301,8 @@ class Isam2Slam(SlamBase):
         """Batched: one select_many over every observation re-checked."""
         if not self.strategy.switches:
             return [r.chosen for r in recs]
-        poses: dict[int, np.ndarray] = {}  # the objects seen now share most of their recent cameras
-        cams = np.stack([poses[r.camera] if r.camera in poses else poses.setdefault(r.camera, self.solver.pose(X(r.camera))) for r in recs])
-        return select_many([r.mixture for r in recs], inv(cams) @ T_wo).tolist()
+        poses = {c: self.solver.pose(X(c)) for c in {r.camera for r in recs}}  # the objects seen now share most of their recent cameras
+        return select_many([r.mixture for r in recs], inv(np.stack([poses[r.camera] for r in recs])) @ T_wo).tolist()
 
     def _retire(self) -> None:
         """Marginalising solvers: move the observations nothing will re-check any more (camera
@@ -376,12 +374,8 @@ class Isam2Slam(SlamBase):
         self._estimate = self.solver.estimate()
 
     def _final_swaps(self) -> None:
-        by_object: dict[str, list[ObservationRecord]] = {}
-        for rec in self.records:
-            if rec.component is not None and not self.solver.is_marginalised(X(rec.camera)):
-                by_object.setdefault(rec.object, []).append(rec)
+        recs = [r for r in self.records if r.component is not None and not self.solver.is_marginalised(X(r.camera))]
         lms = {n: self.solver.pose(k) for n, k in self.landmark_keys.items()}
-        recs = [r for group in by_object.values() for r in group]
         if recs:
             for rec, now in zip(recs, self._active_many(recs, np.stack([lms[r.object] for r in recs]))):
                 self._rechecked(rec, now)
