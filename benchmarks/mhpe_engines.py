@@ -1,19 +1,18 @@
 """The MHPE front end's modes side by side on the same frames: speed and agreement with fp32.
 
-    .venv/bin/python benchmarks/mhpe_engines.py [--repeats 15] [--frames 20] [--threads N] [--openvino]
+    .venv/bin/python benchmarks/mhpe_engines.py [--repeats 15] [--frames 20] [--threads N] [--int8]
 
-Modes (workbench/frontends/mhpe/engine.py): eager fp32, eager bf16 (where the CPU has it) and
-ONNX Runtime. On the built-in scene's frame with the most objects, and on a real YCB-Video frame
+Modes (workbench/frontends/mhpe/engine.py): eager fp32, eager bf16 (where the CPU has it), ONNX
+Runtime, OpenVINO f32 and OpenVINO bf16 (where the CPU has it). On the built-in scene's frame with the most objects, and on a real YCB-Video frame
 (0050/000001) when the shipped YCB-Video model and ../shared's data are there: the whole front end
 per frame (crops, network, decoding), median of interleaved repeats, frames per second, and each
 mode's largest differences from fp32 over `--frames` frames of the built-in scene. "Without bf16"
 is the fp32 rows: eager vs ONNX Runtime. Ends with what "auto" picks on the first frame.
 
---openvino (needs `pip install openvino==2026.4.1 nncf==3.4.0`, not dependencies of the workbench):
-also the same exported file compiled by OpenVINO in f32 and bf16, and quantised to int8 by NNCF
-(the convolutions only, the MLPs kept in float: quantising them too cost 5 deg), calibrated on
-built-in frames other than those compared (built-in scene only); each in the front end's ONNX Runtime slot, so the
-rows time the same whole frame.
+--int8 (needs `pip install nncf==3.4.0`, not a dependency of the workbench): also the exported
+file quantised to int8 by NNCF (the convolutions only, the MLPs kept in float: quantising them too
+cost 5 deg), calibrated on built-in frames other than those compared (built-in scene only), in
+the front end's OpenVINO slot, so the row times the same whole frame.
 """
 
 from __future__ import annotations
@@ -44,39 +43,24 @@ def timed(frontends: dict, frame, repeats: int) -> dict[str, float]:
     return {m: float(np.median(v)) for m, v in times.items()}
 
 
-class OpenVinoNetwork:
-    """The front end's exported ONNX file compiled by OpenVINO (this benchmark only), in the
-    place of its ONNX Runtime session: same inputs, same raw outputs."""
+def int8_network(path: Path, threads: int, calibration: list):
+    """The exported file quantised by NNCF, compiled by OpenVINO (this benchmark only)."""
+    import logging
 
-    def __init__(self, path: Path, precision: str, threads: int, calibration: list | None = None):
-        import openvino as ov
+    import nncf
+    import openvino as ov
 
-        core = ov.Core()
-        model = core.read_model(str(path))
-        if calibration is not None:
-            import logging
+    from workbench.frontends.mhpe.engine import OpenVinoNetwork
 
-            import nncf
-
-            nncf.set_log_level(logging.ERROR)  # its per-node notes
-            model = nncf.quantize(
-                model,
-                nncf.Dataset(calibration),
-                subset_size=len(calibration),
-                preset=nncf.QuantizationPreset.MIXED,
-                ignored_scope=nncf.IgnoredScope(types=["MatMul"]),
-            )
-        self.compiled = core.compile_model(
-            model, "CPU", {"INFERENCE_PRECISION_HINT": precision, "INFERENCE_NUM_THREADS": threads, "PERFORMANCE_HINT": "LATENCY"}
-        )
-        self.request = self.compiled.create_infer_request()
-
-    def __call__(self, x, geo):
-        import torch
-
-        r = self.request.infer({"x": x.float().contiguous().numpy(), "geo": geo.float().contiguous().numpy()})
-        outs = [torch.from_numpy(np.array(r[o])) for o in self.compiled.outputs]
-        return outs[0], outs[1], outs[2] if len(outs) > 2 else None
+    nncf.set_log_level(logging.ERROR)  # its per-node notes
+    model = nncf.quantize(
+        ov.Core().read_model(str(path)),
+        nncf.Dataset(calibration),
+        subset_size=len(calibration),
+        preset=nncf.QuantizationPreset.MIXED,
+        ignored_scope=nncf.IgnoredScope(types=["MatMul"]),
+    )
+    return OpenVinoNetwork(model, threads)
 
 
 def network_inputs(fe, frames: list) -> list[dict]:
@@ -92,34 +76,28 @@ def network_inputs(fe, frames: list) -> list[dict]:
     return out
 
 
-def openvino_frontends(weights: Path, intrinsics, frame, calibration: list) -> dict:
+def int8_frontend(weights: Path, intrinsics, frame, calibration: list):
     import torch
 
-    from workbench.frontends.mhpe.engine import cpu_has_bf16
     from workbench.frontends.mhpe.frontend import MHPEFrontend
 
-    out = {}
-    for name, precision, calib in (("openvino-f32", "f32", False), ("openvino-bf16", "bf16", False), ("openvino-int8", "f32", True)):
-        if precision == "bf16" and not cpu_has_bf16():
-            continue
-        fe = MHPEFrontend(weights, intrinsics, engine="onnxruntime")
-        fe(frame)  # exports (or finds) the ONNX file
-        fe._ort = OpenVinoNetwork(Path(fe._onnx["file"]), precision, torch.get_num_threads(), network_inputs(fe, calibration) if calib else None)
-        out[name] = fe
-    return out
+    fe = MHPEFrontend(weights, intrinsics, engine="openvino")
+    fe(frame)  # exports (or finds) the ONNX file
+    fe._graph["openvino"] = int8_network(Path(fe._onnx["file"]), torch.get_num_threads(), network_inputs(fe, calibration))
+    return fe
 
 
 def compare(weights: Path, intrinsics, frames: list, repeats: int, label: str, calibration: list | None = None) -> None:
     from workbench.frontends.mhpe.engine import agrees, cpu_has_bf16, hypothesis_difference
     from workbench.frontends.mhpe.frontend import MHPEFrontend
 
-    modes = ["eager-fp32"] + (["eager-bf16"] if cpu_has_bf16() else []) + ["onnxruntime"]
+    bf16 = cpu_has_bf16()
+    modes = ["eager-fp32"] + (["eager-bf16"] if bf16 else []) + ["onnxruntime", "openvino"] + (["openvino-bf16"] if bf16 else [])
     fes = {m: MHPEFrontend(weights, intrinsics, engine=m) for m in modes}
     frame = max(frames, key=lambda f: len(f.detections))
     if calibration is not None:
-        extra = openvino_frontends(weights, intrinsics, frame, calibration)
-        fes.update(extra)
-        modes += list(extra)
+        fes["openvino-int8"] = int8_frontend(weights, intrinsics, frame, calibration)
+        modes.append("openvino-int8")
     t = timed(fes, frame, repeats)
     worst = {m: {} for m in modes[1:]}
     for f in frames:
@@ -130,7 +108,7 @@ def compare(weights: Path, intrinsics, frames: list, repeats: int, label: str, c
     print(f"\n{label}: timed on {frame.source} ({len(frame.detections)} objects); differences over {len(frames)} frames")
     print(f"{'mode':<13} {'ms/frame':>9} {'fps':>7} {'max rot (deg)':>14} {'max t (mm)':>11} {'max t / dist':>13} {'max weight':>11}  same as fp32")
     for m in modes:
-        if fes[m].engine != m and not m.startswith("openvino"):
+        if fes[m].engine != m and m != "openvino-int8":
             print(f"{m:<13} fell back: {fes[m].fallback}")
             continue
         d = worst.get(m)
@@ -157,17 +135,16 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--frames", type=int, default=20, help="built-in frames the differences are taken over")
     ap.add_argument("--threads", type=int, default=None, help="torch's (and so ONNX Runtime's) thread count")
-    ap.add_argument("--openvino", action="store_true", help="also OpenVINO f32 / bf16 and NNCF int8 (pip install openvino==2026.4.1 nncf==3.4.0)")
+    ap.add_argument("--int8", action="store_true", help="also NNCF's int8 in OpenVINO (pip install nncf==3.4.0)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    if args.openvino:
+    if args.int8:
         try:
             import nncf  # noqa: F401
-            import openvino  # noqa: F401
-        except ImportError as exc:
-            print(f"--openvino: {exc.name} is not installed (pip install openvino==2026.4.1 nncf==3.4.0); without it")
-            args.openvino = False
+        except ImportError:
+            print("--int8: nncf is not installed (pip install nncf==3.4.0); without it")
+            args.int8 = False
     import onnxruntime
 
     cpu = cpu_description()
@@ -177,7 +154,7 @@ def main() -> None:
 
     ds = SyntheticDataset(SyntheticConfig(frames=300))
     step = max(1, 300 // args.frames)
-    calibration = [ds.frame(k) for k in range(step // 2, 300, step)][:40] if args.openvino else None  # not the compared frames
+    calibration = [ds.frame(k) for k in range(step // 2, 300, step)][:40] if args.int8 else None  # not the compared frames
     compare(
         SHIPPED_WEIGHTS,
         ds.intrinsics,

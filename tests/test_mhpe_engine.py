@@ -83,6 +83,24 @@ def test_onnxruntime_gives_fp32s_hypotheses_and_exports_once(scene, tmp_path):
     assert sorted(tmp_path.iterdir()) == [path]  # no temporary file left beside it
 
 
+def test_openvino_gives_fp32s_hypotheses_and_a_missing_one_says_its_pin(scene, tmp_path, monkeypatch, caplog):
+    ds, frames = scene
+    ref = MHPEFrontend(SHIPPED_WEIGHTS, ds.intrinsics, engine="eager-fp32", cache=tmp_path)
+    ov = MHPEFrontend(SHIPPED_WEIGHTS, ds.intrinsics, engine="openvino", cache=tmp_path)
+    for f in frames:
+        d = hypothesis_difference(ref(f), ov(f))
+        assert d["rotation_deg"] < 0.01 and d["translation_rel"] < 1e-5 and d["weight"] < 1e-4, d  # f32: rounding only
+    e = ov.describe()["engine"]
+    assert e["mode"] == "openvino" and e["fallback"] is None and e["onnx"]["openvino"] and Path(e["onnx"]["file"]).parent == tmp_path
+
+    monkeypatch.setitem(sys.modules, "openvino", None)
+    with caplog.at_level(logging.WARNING, logger="workbench.mhpe"):
+        fe = MHPEFrontend(SHIPPED_WEIGHTS, ds.intrinsics, engine="openvino", cache=tmp_path)
+        fe(frames[0])
+    assert len(caplog.records) == 1 and f"pip install {eng.OPENVINO_PIN}" in caplog.records[0].getMessage()
+    assert fe.engine in ("eager-fp32", "eager-bf16") and "openvino is not installed" in fe.describe()["engine"]["fallback"]
+
+
 def test_a_missing_engine_falls_back_with_one_line(scene, tmp_path, monkeypatch, caplog):
     import onnxruntime
 
@@ -98,16 +116,18 @@ def test_a_missing_engine_falls_back_with_one_line(scene, tmp_path, monkeypatch,
         assert len(warnings) == 1 and "\n" not in warnings[0], warnings
         assert "onnxruntime is not installed" in warnings[0] and f"pip install {eng.ONNXRUNTIME_PIN}" in warnings[0]
         e = fe.describe()["engine"]
-        assert e["requested"] == requested and e["mode"] in ("eager-fp32", "eager-bf16")
-        assert "onnxruntime is not installed" in e["fallback"] and e["onnx"] is None
-        assert len(out) >= 3 and not list(tmp_path.glob("*.onnx"))  # nothing exported (choices.json may keep the torch mode measured)
+        assert e["requested"] == requested and "onnxruntime is not installed" in e["fallback"] and len(out) >= 3
+        if requested == "onnxruntime":  # forced: the torch modes, nothing exported
+            assert e["mode"] in ("eager-fp32", "eager-bf16") and e["onnx"] is None and not list(tmp_path.glob("*.onnx"))
+        else:  # auto: the other modes, OpenVINO's among them, measured without it
+            assert e["mode"] != "onnxruntime" and "onnxruntime" not in e["ms_per_frame"] and "openvino" in e["ms_per_frame"]
 
     # onnxruntime there, and no `onnx` to export with (nothing cached yet): the same, naming onnx
     monkeypatch.setitem(sys.modules, "onnxruntime", onnxruntime)
     monkeypatch.setitem(sys.modules, "onnx", None)
     caplog.clear()
     with caplog.at_level(logging.WARNING, logger="workbench.mhpe"):
-        fe = MHPEFrontend(SHIPPED_WEIGHTS, ds.intrinsics, engine="onnxruntime", cache=tmp_path)
+        fe = MHPEFrontend(SHIPPED_WEIGHTS, ds.intrinsics, engine="onnxruntime", cache=tmp_path / "empty")
         fe(frames[0])
     assert len(caplog.records) == 1 and f"pip install {eng.ONNX_PIN}" in caplog.records[0].getMessage()
     assert fe.engine != "onnxruntime" and "onnx package" in fe.describe()["engine"]["fallback"]
@@ -119,12 +139,13 @@ def test_auto_picks_the_fastest_mode_that_agrees_with_fp32(scene, tmp_path, monk
     assert fe.engine is None  # chosen on the first frame with detections
     fe(frames[0])
     e = fe.describe()["engine"]
-    measured = {"eager-fp32", "onnxruntime"} | ({"eager-bf16"} if cpu_has_bf16() else set())
+    measured = {"eager-fp32", "onnxruntime", "openvino"} | ({"eager-bf16", "openvino-bf16"} if cpu_has_bf16() else set())
     assert set(e["ms_per_frame"]) == measured and all(t > 0 for t in e["ms_per_frame"].values())
     assert set(e["max_difference_from_fp32"]) == measured - {"eager-fp32"}
     ok = ["eager-fp32"] + [m for m, d in e["max_difference_from_fp32"].items() if agrees(d)]
     assert e["mode"] == min(ok, key=e["ms_per_frame"].get) and e["fallback"] is None
     assert e["max_difference_from_fp32"]["onnxruntime"]["rotation_deg"] < 0.01
+    assert e["max_difference_from_fp32"]["openvino"]["rotation_deg"] < 0.01  # f32: float rounding only
     assert e["chosen_on"].startswith("frame 0") and e["tolerance"] == {"rotation_deg": MAX_ROTATION_DEG, "translation_rel": MAX_TRANSLATION_REL}
     ref = MHPEFrontend(SHIPPED_WEIGHTS, ds.intrinsics, engine="eager-fp32", cache=tmp_path)
     for f in frames:  # the chosen mode, on frames it was not chosen on

@@ -413,8 +413,13 @@ class TableWorker:
         self.check()
 
     def _work(self) -> None:
+        import os
         import time
 
+        from threadpoolctl import threadpool_limits
+
+        if os.environ.get("WB_TABLE_OMP") == "1":
+            threadpool_limits(limits=1, user_api="openmp")  # this thread's OpenMP regions only
         while (res := self._queue.get()) is not None:
             if self.error is not None:
                 continue  # after an error: drain, write nothing more

@@ -92,6 +92,17 @@ class FramesFromFiles:
                 yield SkippedFrame(k, f"{self.dir}/{fid:06d}", str(exc))
 
 
+def label_box(label: np.ndarray, value: int) -> tuple[float, float, float, float] | None:
+    """The pixel box (x1, y1, x2, y2; x2, y2 exclusive) of `label == value`, None where no pixel has it.
+    Rows first, then columns within those rows: 20x np.nonzero's index arrays on a 640x480 frame."""
+    mask = label == value
+    rows = np.flatnonzero(mask.any(axis=1))
+    if len(rows) == 0:
+        return None
+    cols = np.flatnonzero(mask[rows[0] : rows[-1] + 1].any(axis=0))
+    return (float(cols[0]), float(rows[0]), float(cols[-1] + 1), float(rows[-1] + 1))
+
+
 def whole_box(K: CameraIntrinsics, points: np.ndarray, T_co: np.ndarray) -> tuple[float, float, float, float]:
     """The whole object's projected box, clipped to the image (amodal, as YCB-Video's -box.txt and
     BOP's bbox_obj: an occluded object keeps its full box)."""

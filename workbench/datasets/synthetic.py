@@ -18,7 +18,7 @@ import trimesh
 from workbench.core.geometry import exp_so3, inv, look_at, make_pose, rotation_about, transform_points
 from workbench.core.objects import BUILTIN_NAMES, builtin_model, load_models, scaled
 from workbench.core.records import CameraIntrinsics, Detection, Frame, ObjectModel, SkippedFrame
-from workbench.datasets.base import DatasetDefaults, DatasetError, OdometryNoise
+from workbench.datasets.base import DatasetDefaults, DatasetError, OdometryNoise, label_box
 
 # Real YCB-Video models that play the built-in shapes' roles (for --models).
 YCB_STAND_INS = {
@@ -203,10 +203,9 @@ class SyntheticDataset(DatasetDefaults):
             if vis < self.cfg.min_visibility:
                 continue
             if label is not None:
-                ys, xs = np.nonzero(label == i + 1)
-                if len(xs) == 0:
+                box = label_box(label, i + 1)
+                if box is None:
                     continue
-                box = (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1))
             else:
                 pc = transform_points(T_co, self._vis_points[name])
                 pc = pc[pc[:, 2] > 0.1]

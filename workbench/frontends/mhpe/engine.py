@@ -7,6 +7,11 @@ Modes (`ENGINES`):
 - "onnxruntime": the trunk and MLPs (`CropNetwork`) exported to ONNX once per weights file and
   run by ONNX Runtime's CPU provider; crop extraction (RoI Align) and decoding stay in torch.
   Crop models only (the paper's whole-image layout keeps RoI Align between trunk and head).
+- "openvino" / "openvino-bf16": the same exported file compiled by OpenVINO's CPU plugin, in f32 /
+  in bf16 (offered where the CPU has AMX or AVX-512 bf16, as eager-bf16). OpenVINO's bf16 ran at
+  2x ONNX Runtime's fp32 on an AMX CPU; without bf16, its f32 is ONNX Runtime's speed within noise
+  (benchmarks/README.md "The front end's engines"). int8 (NNCF) is not offered: it sits at the
+  tolerance's edge (benchmarks/README.md).
 
 "auto" (once per machine: the choice is kept in the cache folder's choices.json, keyed by the
 weights, the candidates, the thread count, the host, the CPU's flags and the versions, so every
@@ -41,7 +46,8 @@ import numpy as np
 
 log = logging.getLogger("workbench.mhpe")
 
-ENGINES = ("auto", "eager-fp32", "eager-bf16", "onnxruntime")
+GRAPH_ENGINES = ("onnxruntime", "openvino", "openvino-bf16")  # run the exported ONNX file
+ENGINES = ("auto", "eager-fp32", "eager-bf16", *GRAPH_ENGINES)
 MAX_ROTATION_DEG = 1.0
 MAX_TRANSLATION_REL = 0.002  # of the fp32 hypothesis's distance from the camera
 TIMING_REPEATS = 5
@@ -51,6 +57,7 @@ MAX_CACHED_FILES = 6  # one exported file per weights file; checkpoints of a tra
 # The versions tested (pyproject.toml): what the fallback note tells a person to install.
 ONNXRUNTIME_PIN = "onnxruntime==1.31.1"
 ONNX_PIN = "onnx==1.23.2"
+OPENVINO_PIN = "openvino==2026.5.1"
 
 
 def choice_key(sha256: str, modes: list[str], threads: int) -> str:
@@ -60,13 +67,20 @@ def choice_key(sha256: str, modes: list[str], threads: int) -> str:
     import torch
 
     flags = ",".join(sorted(cpu_flags() & {"amx_bf16", "amx_int8", "avx512_bf16", "avx512_vnni", "avx512f", "avx2"}))
-    try:
-        import onnxruntime
+    versions = [f"torch {torch.__version__}"]
+    for package in ("onnxruntime", "openvino"):
+        if any(m.startswith(package) for m in modes):
+            versions.append(f"{package} {_version(package)}")
+    return "|".join([sha256, "+".join(modes), str(threads), platform.node(), flags, *versions])
 
-        ort = onnxruntime.__version__
-    except ImportError:
-        ort = "-"
-    return f"{sha256}|{'+'.join(modes)}|{threads}|{platform.node()}|{flags}|torch {torch.__version__}|ort {ort}"
+
+def _version(package: str) -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(package)
+    except PackageNotFoundError:
+        return "-"
 
 
 def read_choice(cache: Path, key: str) -> dict | None:
@@ -229,6 +243,40 @@ class OrtNetwork:
         outs = self.session.run(None, {"x": x.float().contiguous().numpy(), "geo": geo.float().contiguous().numpy()})
         outs = [torch.from_numpy(o) for o in outs]
         return outs[0], outs[1], outs[2] if len(outs) > 2 else None
+
+
+class OpenVinoNetwork:
+    """CropNetwork compiled by OpenVINO's CPU plugin in f32 or bf16, torch tensors in and out.
+    `path`: the exported file, or an openvino.Model made of it (benchmarks/mhpe_engines.py's int8)."""
+
+    def __init__(self, path, threads: int, bf16: bool = False):
+        import openvino as ov
+
+        config = {
+            # explicit: on a bf16 CPU OpenVINO would pick bf16 by itself
+            "INFERENCE_PRECISION_HINT": "bf16" if bf16 else "f32",
+            "INFERENCE_NUM_THREADS": max(1, threads),
+            "PERFORMANCE_HINT": "LATENCY",
+            # not pinned to cores: the back ends and the tables' thread share them
+            "ENABLE_CPU_PINNING": False,
+        }
+        self.compiled = ov.Core().compile_model(str(path) if isinstance(path, (str, Path)) else path, "CPU", config)
+        self.request = self.compiled.create_infer_request()
+        self.version = ov.get_version()
+
+    def __call__(self, x, geo):
+        import torch
+
+        r = self.request.infer({"x": x.float().contiguous().numpy(), "geo": geo.float().contiguous().numpy()})
+        outs = [torch.from_numpy(np.array(r[o])) for o in self.compiled.outputs]
+        return outs[0], outs[1], outs[2] if len(outs) > 2 else None
+
+
+def graph_network(mode: str, path: Path, threads: int):
+    """The network of a GRAPH_ENGINES mode over the exported file `path`."""
+    if mode == "onnxruntime":
+        return OrtNetwork(path, threads)
+    return OpenVinoNetwork(path, threads, bf16=mode == "openvino-bf16")
 
 
 # --- comparing modes ----------------------------------------------------------------------

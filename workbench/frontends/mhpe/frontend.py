@@ -13,7 +13,7 @@ from workbench.core.geometry import make_pose, quat_to_matrix
 from workbench.core.records import MIN_WEIGHT, CameraIntrinsics, Frame, PoseHypotheses
 from workbench.frontends.mhpe.engine import (
     ENGINES,
-    OrtNetwork,
+    GRAPH_ENGINES,
     agrees,
     cpu_description,
     cpu_has_bf16,
@@ -34,11 +34,11 @@ def file_digest(path: Path, full: bool = False) -> str:
 
 
 class MHPEFrontend:
-    """`engine`: "auto" (default), "eager-fp32", "eager-bf16" or "onnxruntime"
-    (workbench.frontends.mhpe.engine says what each is and how "auto" picks one; `fast=False` is
-    "eager-fp32"). A mode that cannot run here (onnxruntime not installed, the export failed, an
-    image-input model) falls back to the fastest agreeing torch mode, with one warning, and
-    describe() says so. `cache`: where exported engine files go (default engine.cache_dir())."""
+    """`engine`: "auto" (default), "eager-fp32", "eager-bf16", "onnxruntime", "openvino" or
+    "openvino-bf16" (workbench.frontends.mhpe.engine says what each is and how "auto" picks one;
+    `fast=False` is "eager-fp32"). A mode that cannot run here (its package not installed, the
+    export failed, an image-input model) is left out with one warning (a forced one falls back to
+    the fastest agreeing torch mode), and describe() says so. `cache`: where exported engine files go (default engine.cache_dir())."""
 
     name = "mhpe"
 
@@ -85,12 +85,12 @@ class MHPEFrontend:
         self.differences: dict[str, dict] = {}
         self.chosen_on: str | None = None
         self._models = {"eager-fp32": self.model}
-        self._ort: OrtNetwork | None = None
+        self._graph: dict = {}  # GRAPH_ENGINES mode -> its network over the exported file
         self._onnx: dict | None = None
         if self.device != "cpu":
-            self.engine = "eager-fp32" if self.requested in ("auto", "onnxruntime") else self.requested
-            if self.requested == "onnxruntime":
-                self._fall_back(f"onnxruntime runs on the CPU only, and this front end is on {self.device}")
+            self.engine = "eager-fp32" if self.requested == "auto" or self.requested in GRAPH_ENGINES else self.requested
+            if self.requested in GRAPH_ENGINES:
+                self._fall_back(f"{self.requested} runs on the CPU only, and this front end is on {self.device}")
 
     @property
     def bf16(self) -> bool:
@@ -143,58 +143,91 @@ class MHPEFrontend:
             log.warning(msg, *args)
 
     def _fall_back(self, why: str) -> None:
-        self.fallback = why
-        log.warning("%s: MHPE engine: %s; using the torch modes instead", self.weights, why)
+        self.fallback = why if self.fallback is None else f"{self.fallback}; {why}"
+        instead = "using the torch modes instead" if self.requested in GRAPH_ENGINES else "measuring the other modes"
+        log.warning("%s: MHPE engine: %s; %s", self.weights, why, instead)
 
     # --- modes ------------------------------------------------------------------------------
 
     def _candidates(self) -> list[str]:
-        """The modes to measure (auto), or the forced one; sets up onnxruntime where it is wanted."""
+        """The modes to measure (auto), or the forced one; exports the ONNX file where a graph
+        engine is wanted. Graph engines whose package is missing are left out, said once."""
         want = self.requested
-        if want in ("auto", "onnxruntime") and self._ort is None and self.fallback is None:
-            self._start_onnxruntime()
-        if want == "onnxruntime" and self._ort is not None:
-            return ["onnxruntime"]
         if want in ("eager-fp32", "eager-bf16"):
             return [want]
-        modes = ["eager-fp32"] + (["eager-bf16"] if cpu_has_bf16() else [])
-        return modes + (["onnxruntime"] if self._ort is not None else [])
-
-    def _start_onnxruntime(self) -> None:
-        from workbench.frontends.mhpe.engine import ONNX_PIN, ONNXRUNTIME_PIN, cache_dir, export_onnx
-
+        graph = [want] if want in GRAPH_ENGINES else [m for m in GRAPH_ENGINES if m != "openvino-bf16" or cpu_has_bf16()]
         if self.model.config.input != "crop":
-            self._fall_back("onnxruntime runs crop models only, and this is a whole-image model")
-            return
+            self._fall_back(f"{' and '.join(graph)} run crop models only, and this is a whole-image model")
+            graph = []
+        graph = [m for m in graph if self._installed(m)]
+        if graph and self._export() is None:
+            graph = []
+        if want in GRAPH_ENGINES:
+            return graph or self._torch_modes()
+        return self._torch_modes() + graph
+
+    @staticmethod
+    def _torch_modes() -> list[str]:
+        return ["eager-fp32"] + (["eager-bf16"] if cpu_has_bf16() else [])
+
+    def _installed(self, mode: str) -> bool:
+        from workbench.frontends.mhpe.engine import ONNXRUNTIME_PIN, OPENVINO_PIN
+
+        package, pin = ("onnxruntime", ONNXRUNTIME_PIN) if mode == "onnxruntime" else ("openvino", OPENVINO_PIN)
         try:
-            import onnxruntime  # noqa: F401
+            __import__(package)
         except ImportError:
-            self._fall_back(f"onnxruntime is not installed (pip install {ONNXRUNTIME_PIN})")
-            return
+            if f"{package} is not installed" not in (self.fallback or ""):
+                self._fall_back(f"{package} is not installed (pip install {pin})")
+            return False
+        return True
+
+    def _export(self) -> Path | None:
+        """The exported ONNX file (exported now or found in the cache); None, said once, if it fails."""
+        from workbench.frontends.mhpe.engine import ONNX_PIN, cache_dir, export_onnx
+
+        if self._onnx is not None:
+            return Path(self._onnx["file"])
         cache = self.cache or cache_dir()
         try:
             path, exported = export_onnx(self.model, self.sha256, cache)
         except ImportError as exc:
             self._fall_back(f"exporting to ONNX needs the {exc.name or 'onnx'} package (pip install {ONNX_PIN})")
-            return
+            return None
         except Exception as exc:  # noqa: BLE001  (any exporter failure: torch mode, said once)
             self._fall_back(f"the ONNX export into {cache} failed ({type(exc).__name__}: {str(exc).splitlines()[0][:160] if str(exc) else ''})")
-            return
-        try:
-            self._ort = OrtNetwork(path, self.torch.get_num_threads())
-        except Exception as exc:  # noqa: BLE001  (a damaged cache file: export it again, once)
-            if exported:
-                self._fall_back(f"onnxruntime could not load {path} ({type(exc).__name__})")
-                return
-            path.unlink(missing_ok=True)
-            try:
-                path, exported = export_onnx(self.model, self.sha256, cache)
-                self._ort = OrtNetwork(path, self.torch.get_num_threads())
-            except Exception as exc2:  # noqa: BLE001
-                self._fall_back(f"onnxruntime could not load {path} ({type(exc2).__name__})")
-                return
-        self._onnx = {"file": str(path), "exported_now": exported, "onnxruntime": self._ort.version}
+            return None
+        self._onnx = {"file": str(path), "exported_now": exported}
         log.info("%s: MHPE engine: %s %s", self.weights, "exported" if exported else "reusing", path)
+        return path
+
+    def _start(self, mode: str) -> bool:
+        """`mode`'s network loaded (a damaged cached file exported again, once); False, said, if it cannot be."""
+        from workbench.frontends.mhpe.engine import graph_network
+
+        if mode not in GRAPH_ENGINES or mode in self._graph:
+            return True
+        path = self._export()
+        if path is None:
+            return False
+        threads = self.torch.get_num_threads()
+        try:
+            self._graph[mode] = graph_network(mode, path, threads)
+        except Exception as exc:  # noqa: BLE001  (a damaged cache file: export it again, once)
+            if self._onnx is None or self._onnx["exported_now"]:
+                self._fall_back(f"{mode} could not load {path} ({type(exc).__name__})")
+                return False
+            path.unlink(missing_ok=True)
+            self._onnx, self._graph = None, {}
+            try:
+                path = self._export()
+                self._graph[mode] = graph_network(mode, path, threads)
+            except Exception as exc2:  # noqa: BLE001
+                self._fall_back(f"{mode} could not load {path} ({type(exc2).__name__})")
+                return False
+        net = self._graph[mode]
+        self._onnx = {**(self._onnx or {}), mode: net.version}
+        return True
 
     def _model_for(self, mode: str):
         if mode == "eager-bf16" and mode not in self._models:
@@ -211,17 +244,18 @@ class MHPEFrontend:
         # each parallel region waits out a time slice (2 threads beside a nice'd job: 210 ms of
         # glue a frame, one thread: 8 ms)
         threads = torch.get_num_threads()
-        if mode == "onnxruntime":
+        graph = self._graph.get(mode)
+        if graph is not None:
             torch.set_num_threads(1)
         try:
             with torch.inference_mode():
                 img, boxes, bidx, cls, K, depth = self._tensors(frame, dets)
-                if mode == "onnxruntime":
+                if graph is not None:
                     m = self.model
                     size = torch.tensor(img.shape[-1:-3:-1], dtype=boxes.dtype)
                     rgb, d = m.crop(img, boxes, bidx, depth if m.config.depth else None)
                     x, z_box = m.crop_input(rgb, d, cls)
-                    rot, trans, weight = self._ort(x, m.geometry(boxes, size, cls, K))
+                    rot, trans, weight = graph(x, m.geometry(boxes, size, cls, K))
                     out = m.decode(rot, trans, weight, boxes, cls, K, z_box)
                 else:
                     m = self._model_for(mode)
@@ -241,15 +275,16 @@ class MHPEFrontend:
 
         modes = self._candidates()
         self.chosen_on = f"frame {frame.index}" + (f" ({frame.source})" if frame.source else "") + f", {len(dets)} detections"
-        if len(modes) == 1:
-            self.engine = modes[0]
-            return
         key = engine.choice_key(self.sha256, modes, self.torch.get_num_threads())
-        known = engine.read_choice(self.cache or engine.cache_dir(), key)
-        if known is not None and known["engine"] in modes:  # measured before on this machine: the same mode, so the same hypotheses run to run
+        known = engine.read_choice(self.cache or engine.cache_dir(), key) if len(modes) > 1 else None
+        if known is not None and known["engine"] in modes and self._start(known["engine"]):
+            # measured before on this machine: the same mode, so the same hypotheses run to run
             self.engine, self.timings_ms, self.differences = known["engine"], known["ms_per_frame"], known["max_difference_from_fp32"]
             self.chosen_on = f"{known['chosen_on']} (measured {known['when']}, kept for this machine)"
-            self._keep_only(modes)
+            return
+        modes = [m for m in modes if self._start(m)] or self._torch_modes()
+        if len(modes) == 1:
+            self.engine = modes[0]
             return
         ref = None
         for mode in modes:  # warm-up, and each mode's hypotheses
@@ -288,8 +323,7 @@ class MHPEFrontend:
         for m in modes:
             if m != self.engine and m in self._models and m != "eager-fp32":
                 del self._models[m]
-        if self.engine != "onnxruntime":
-            self._ort = None
+        self._graph = {m: net for m, net in self._graph.items() if m == self.engine}
 
     # --- frames -----------------------------------------------------------------------------
 

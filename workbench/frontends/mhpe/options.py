@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from workbench.core.options import SpecError, option, switch
+from workbench.frontends.mhpe.engine import ENGINES  # numpy only: no torch
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 # The model that ships with the package: N = 5, the built-in scene's five shapes, RGB-D crops
@@ -15,7 +16,6 @@ WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 SHIPPED_WEIGHTS = WEIGHTS_DIR / "mhpe-builtin.pt"
 # The 21 YCB-Video objects, trained on renders of their meshes only (README, "The shipped models").
 SHIPPED_YCBV_WEIGHTS = WEIGHTS_DIR / "mhpe-ycbv.pt"
-ENGINE_CHOICES = ("auto", "eager-fp32", "eager-bf16", "onnxruntime")
 MAX_HYPOTHESES = 64  # a max-mixture of more components per observation costs more than it can tell
 N_BOUNDS = f"the number of hypotheses per object must be 1 to {MAX_HYPOTHESES}"
 
@@ -29,8 +29,8 @@ class MhpeOptions:
     engine: str = option(
         "auto",
         "--mhpe-engine",
-        choices=ENGINE_CHOICES,
-        help="mhpe: how to run the network (auto: the fastest that agrees with fp32, measured once per machine on the first frame)",
+        choices=ENGINES,
+        help="mhpe: how to run the network (auto: the fastest that agrees with fp32, measured once per machine on the first frame; workbench/frontends/mhpe/engine.py)",
     )
     n: int | None = option(
         None, "-n", "--num-hypotheses", low=1, high=MAX_HYPOTHESES, bounds_text=N_BOUNDS, help="mhpe: the N the checkpoint must have"
