@@ -413,13 +413,14 @@ class TableWorker:
         self.check()
 
     def _work(self) -> None:
-        import os
         import time
 
         from threadpoolctl import threadpool_limits
 
-        if os.environ.get("WB_TABLE_OMP") == "1":
-            threadpool_limits(limits=1, user_api="openmp")  # this thread's OpenMP regions only
+        # pykdtree's OpenMP team, one thread here: the other core is the network's, and two teams
+        # on two cores make each wait out the other's time slices (an OpenMP limit set in a thread
+        # holds for that thread's parallel regions only)
+        threadpool_limits(limits=1, user_api="openmp")
         while (res := self._queue.get()) is not None:
             if self.error is not None:
                 continue  # after an error: drain, write nothing more

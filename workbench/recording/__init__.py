@@ -27,7 +27,7 @@ from workbench.recording.messages import (
     layout_models,
 )
 from workbench.recording.recorder import Recorder
-from workbench.recording.writer import SERVE_PORT, _open_stream, check_serve_address, optimize_recording
+from workbench.recording.writer import SERVE_PORT, Optimizing, _open_stream, check_serve_address, optimize_recording
 
 __all__ = [
     "ACTIVE",
@@ -54,5 +54,6 @@ __all__ = [
     "log_failure_marks",
     "mark_recording",
     "optimize_recording",
+    "Optimizing",
     "recording_eye",
 ]

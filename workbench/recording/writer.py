@@ -417,23 +417,54 @@ def optimize_recording(path: Path) -> tuple[int, int] | None:
     """Compact a finished recording in place with `rerun rrd optimize` (merges the many small
     per-frame chunks: ~4x smaller). The original stays where optimisation fails. Returns the
     sizes before and after, or None."""
-    import shutil
-    import subprocess
-    import sys
+    job = Optimizing.start(path)
+    return None if job is None else job.wait()
 
-    exe = Path(sys.executable).parent / "rerun"
-    exe = str(exe) if exe.exists() else shutil.which("rerun")
-    if exe is None:
-        return None
-    tmp = path.with_suffix(".optimizing.rrd")
-    try:
-        p = subprocess.run([exe, "rrd", "optimize", str(path), "-o", str(tmp)], capture_output=True, text=True, timeout=3600)
-        if p.returncode != 0 or not tmp.is_file() or tmp.stat().st_size == 0:
-            tmp.unlink(missing_ok=True)
+
+class Optimizing:
+    """`rerun rrd optimize` of a finished recording, running while the caller does other work
+    (the run's plots); `wait()` puts the result in place."""
+
+    def __init__(self, path: Path, tmp: Path, proc):
+        self.path, self.tmp, self.proc = path, tmp, proc
+
+    @classmethod
+    def start(cls, path: Path) -> Optimizing | None:
+        """None where the `rerun` executable is missing or does not start."""
+        import shutil
+        import subprocess
+        import sys
+
+        exe = Path(sys.executable).parent / "rerun"
+        exe_name = str(exe) if exe.exists() else shutil.which("rerun")
+        if exe_name is None:
             return None
-        before, after = path.stat().st_size, tmp.stat().st_size
-        tmp.replace(path)  # atomic: a reader sees the old or the new file, never half of one
-        return before, after
-    except (OSError, subprocess.SubprocessError):
-        tmp.unlink(missing_ok=True)
-        return None
+        tmp = path.with_suffix(".optimizing.rrd")
+        try:
+            proc = subprocess.Popen([exe_name, "rrd", "optimize", str(path), "-o", str(tmp)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        except OSError:
+            return None
+        return cls(path, tmp, proc)
+
+    def wait(self, timeout: float = 3600) -> tuple[int, int] | None:
+        """The sizes before and after, the optimised file in place; None (the original kept) if it failed."""
+        import subprocess
+
+        try:
+            code = self.proc.wait(timeout=timeout)
+            if code != 0 or not self.tmp.is_file() or self.tmp.stat().st_size == 0:
+                self.tmp.unlink(missing_ok=True)
+                return None
+            before, after = self.path.stat().st_size, self.tmp.stat().st_size
+            self.tmp.replace(self.path)  # atomic: a reader sees the old or the new file, never half of one
+            return before, after
+        except (OSError, subprocess.SubprocessError):
+            self.cancel()
+            return None
+
+    def cancel(self) -> None:
+        """Stop it (the run is ending another way); the original stays."""
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+        self.tmp.unlink(missing_ok=True)

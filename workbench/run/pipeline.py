@@ -392,7 +392,7 @@ def _finish(state: RunState) -> RunResult:
         if rec is not None:
             rec.close()
         raise
-    incomplete = None
+    incomplete, optimizing, unoptimized = None, None, False
     if rec is not None:
         rec.log_final({n: s.cameras()[:, :3, 3] for n, s in state.backends.items()}, {n: s.landmarks() for n, s in state.backends.items()})
         if state.spec.output.tables and rec.layout.focus in state.backends:
@@ -401,8 +401,17 @@ def _finish(state: RunState) -> RunResult:
         if incomplete:  # the tables and summary are complete; the recording is not, and the summary says so
             summary.recording_incomplete = incomplete
             write_summary(RunFolder(state.folder).summary, summary)
-        elif state.stopped is None and state.recording_path is not None and recording.optimize_recording(state.recording_path) is None:
-            log.warning("could not optimise %s (kept as written, larger)", state.recording_path)
+        elif state.stopped is None and state.recording_path is not None:
+            optimizing = recording.Optimizing.start(state.recording_path)
+            unoptimized = optimizing is None  # no `rerun` to run
+    try:
+        _write_plots(state)  # while `rrd optimize` runs: the plots do not read the recording
+    except BaseException:
+        if optimizing is not None:
+            optimizing.cancel()
+        raise
+    if unoptimized or optimizing is not None and optimizing.wait() is None:
+        log.warning("could not optimise %s (kept as written, larger)", state.recording_path)
     return RunResult(
         state.folder, summary, state.backends, state.frames_done, state.skipped, state.interrupted, state.stopped, incomplete, state.recording_path
     )
@@ -440,7 +449,7 @@ def _mark_failures(state: RunState, rec: recording.Recorder, focus: str) -> None
 
 
 def _write_outputs(state: RunState, summary: RunSummary) -> None:
-    run, backends, config = RunFolder(state.folder), state.backends, state.spec.output
+    run, backends = RunFolder(state.folder), state.backends
     write_summary(run.summary, summary)
     if not state.stamps:
         return
@@ -450,12 +459,16 @@ def _write_outputs(state: RunState, summary: RunSummary) -> None:
         write_tum(run.trajectory(E.GROUND_TRUTH), st[have], np.stack([T for T in state.gt_poses if T is not None]))
     for name, slam in backends.items():
         write_tum(run.trajectory(name), st, slam.cameras())
-    if not (config.plots and backends and len(st) >= 2):
+
+
+def _write_plots(state: RunState) -> None:
+    if not (state.spec.output.plots and state.backends and len(state.stamps) >= 2):
         return
     try:
-        _plots(state, why_camera)
+        _plots(state, camera_truth(state)[1])
     except Exception as exc:  # a figure must not cost the run its tables and recording
-        log.error("the plots under %s failed (%s: %s); the tables, trajectories and recording are still written", run.plots, type(exc).__name__, exc)
+        plots = RunFolder(state.folder).plots
+        log.error("the plots under %s failed (%s: %s); the tables, trajectories and recording are still written", plots, type(exc).__name__, exc)
 
 
 def _plots(state: RunState, why_camera: str | None) -> None:
