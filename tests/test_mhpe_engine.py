@@ -101,6 +101,18 @@ def test_openvino_gives_fp32s_hypotheses_and_a_missing_one_says_its_pin(scene, t
     assert fe.engine in ("eager-fp32", "eager-bf16") and "openvino is not installed" in fe.describe()["engine"]["fallback"]
 
 
+def test_a_damaged_cached_export_is_exported_again_for_every_engine(scene, tmp_path):
+    ds, frames = scene
+    fe = MHPEFrontend(SHIPPED_WEIGHTS, ds.intrinsics, cache=tmp_path)
+    path = eng.onnx_file(fe.sha256, tmp_path)
+    path.write_bytes(b"not an onnx file")  # a cut-off copy, a full disk at the last export
+    fe(frames[0])
+    e = fe.describe()["engine"]
+    assert e["fallback"] is None and e["onnx"]["exported_now"] is True and path.stat().st_size > 1e6
+    assert {"onnxruntime", "openvino"} <= set(e["ms_per_frame"])  # both measured on the new file
+    assert e["max_difference_from_fp32"]["onnxruntime"]["rotation_deg"] < 0.01 and e["max_difference_from_fp32"]["openvino"]["rotation_deg"] < 0.01
+
+
 def test_a_missing_engine_falls_back_with_one_line(scene, tmp_path, monkeypatch, caplog):
     import onnxruntime
 

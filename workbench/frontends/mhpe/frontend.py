@@ -217,16 +217,15 @@ class MHPEFrontend:
             if self._onnx is None or self._onnx["exported_now"]:
                 self._fall_back(f"{mode} could not load {path} ({type(exc).__name__})")
                 return False
-            path.unlink(missing_ok=True)
-            self._onnx, self._graph = None, {}
+            path.unlink(missing_ok=True)  # the modes loaded from it keep their copy in memory
+            self._onnx = None
             try:
                 path = self._export()
                 self._graph[mode] = graph_network(mode, path, threads)
             except Exception as exc2:  # noqa: BLE001
                 self._fall_back(f"{mode} could not load {path} ({type(exc2).__name__})")
                 return False
-        net = self._graph[mode]
-        self._onnx = {**(self._onnx or {}), mode: net.version}
+        self._onnx = {**(self._onnx or {}), **{m: net.version for m, net in self._graph.items()}}
         return True
 
     def _model_for(self, mode: str):
@@ -245,6 +244,8 @@ class MHPEFrontend:
         # glue a frame, one thread: 8 ms)
         threads = torch.get_num_threads()
         graph = self._graph.get(mode)
+        if mode in GRAPH_ENGINES and graph is None:
+            raise RuntimeError(f"MHPE engine {mode} was not started")  # never the torch model under its name
         if graph is not None:
             torch.set_num_threads(1)
         try:
