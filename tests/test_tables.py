@@ -57,3 +57,30 @@ def test_an_error_in_the_tables_thread_stops_the_run_with_what_it_wrote(tmp_path
     assert res.stopped == "writing frame 7 failed: No space left on device"
     assert 7 <= res.summary.frames < 40  # the loop ran at most the thread's few frames ahead
     assert pl.read_parquet(tmp_path / "r" / "hypotheses.parquet")["frame"].unique().sort().to_list() == list(range(7))
+
+
+def test_beside_a_threaded_front_end_the_tables_search_on_one_openmp_thread(tmp_path):
+    from threadpoolctl import threadpool_info
+
+    from workbench.analysis.tables import TableWorker
+
+    def pykdtree_threads() -> int:
+        return next(i["num_threads"] for i in threadpool_info() if i["user_api"] == "openmp" and "pykdtree" in i["filepath"])
+
+    class Probe:  # in the tables' place: what the thread's OpenMP allows, then stop
+        def add(self, res):
+            raise RuntimeError(pykdtree_threads())
+
+    class Res:
+        class frame:
+            index = 0
+
+    seen = {}
+    for one in (True, False):
+        worker = TableWorker(tmp_path, Probe(), one_thread=one)  # type: ignore[arg-type]
+        worker.submit(Res())  # type: ignore[arg-type]
+        try:
+            worker.close()
+        except RuntimeError as exc:
+            seen[one] = exc.args[0]
+    assert seen[True] == 1 and seen[False] == pykdtree_threads()  # the limit held in that thread only

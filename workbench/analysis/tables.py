@@ -376,13 +376,14 @@ class TableWorker:
     so the frame loop and the tables overlap. At most `depth` frames wait (a slow disk slows the
     loop rather than filling memory); `close()` waits for the last one. An error in the thread
     (a full disk) is raised to the loop at its next `submit` or at `close`, with the frame it
-    happened at."""
+    happened at. `one_thread`: the nearest-neighbour search on one OpenMP thread (beside a front
+    end with threads of its own)."""
 
-    def __init__(self, folder: Path, tables: RunTables, depth: int = 4):
+    def __init__(self, folder: Path, tables: RunTables, depth: int = 4, one_thread: bool = False):
         import queue
         import threading
 
-        self.folder, self.tables = folder, tables
+        self.folder, self.tables, self.one_thread = folder, tables, one_thread
         self.seconds = 0.0  # the thread's own time: beside the loop, not on its path
         self.error: tuple[int, BaseException] | None = None
         self._done: list[Path] = []
@@ -417,10 +418,12 @@ class TableWorker:
 
         from threadpoolctl import threadpool_limits
 
-        # pykdtree's OpenMP team, one thread here: the other core is the network's, and two teams
-        # on two cores make each wait out the other's time slices (an OpenMP limit set in a thread
-        # holds for that thread's parallel regions only)
-        threadpool_limits(limits=1, user_api="openmp")
+        if self.one_thread:
+            # pykdtree's OpenMP team, one thread here, beside a front end with a team of its own
+            # (the network): two teams on two cores make each wait out the other's time slices
+            # (an OpenMP limit set in a thread holds for that thread's parallel regions only).
+            # Beside a single-threaded loop the tables are the long pole, and keep their team.
+            threadpool_limits(limits=1, user_api="openmp")
         while (res := self._queue.get()) is not None:
             if self.error is not None:
                 continue  # after an error: drain, write nothing more

@@ -35,6 +35,7 @@ class FrontendSpec:
     help: str = ""
     options: type | None = None  # its options dataclass (None: it takes none)
     needs_truth: bool = False  # builds its hypotheses from the ground-truth object poses (the simulator): refused where a dataset has none
+    threaded: bool = False  # runs a team of threads of its own (a network): the tables' thread then keeps to one
     # (class names, options or None) -> its options for a dataset of these classes, with what it
     # chooses itself filled in (MHPE: the shipped model that knows them), or None where it knows
     # none of them; front ends with one are the default where they know the objects (registration order)

@@ -38,6 +38,7 @@ FRONTENDS.register(
         MhpeOptions,
         default_for=lazy("workbench.frontends.mhpe.options", "default_for"),
         no_default=NO_SHIPPED_MODEL,
+        threaded=True,
     ),
 )
 FRONTENDS.register(

@@ -220,7 +220,9 @@ def _start(dataset: Dataset, spec: ResolvedSpec, say: Callable[[str], None], fol
         recorder,
         rec_path,
         tables,
-        TableWorker(folder, tables) if spec.output.tables else None,
+        TableWorker(folder, tables, one_thread=isinstance(spec.frontend, str) and FRONTENDS.get(spec.frontend).threaded)
+        if spec.output.tables
+        else None,
         bop,
         bop_obj_ids(dataset),
         errors={b: [] for b in backends},
