@@ -335,3 +335,31 @@ def test_recorded_arrow_types_are_the_sdk_types(run_folder):
     want_p = rr.Points2D(np.zeros((2, 2), np.float32)).as_component_batches()[0].as_arrow_array().type
     assert str(want_p) in str(pts.schema.field(pcol).type), (pts.schema.field(pcol).type, want_p)
     assert "not null" in str(want_p)
+
+
+def test_the_recording_is_optimised_beside_the_plots_and_kept_where_it_cannot_be(run_folder, tmp_path, monkeypatch, caplog):
+    import logging
+    import shutil
+
+    from workbench import recording
+
+    optimised = run_folder.folder / "recording.rrd"
+    assert (run_folder.folder / "plots" / "top_view.png").is_file() and not list(run_folder.folder.glob("*.optimizing.rrd"))
+    monkeypatch.setattr(recording.Optimizing, "start", classmethod(lambda cls, path: None))  # no `rerun` to run
+    with caplog.at_level(logging.WARNING, logger="workbench"):
+        res = run(RunSpec(SyntheticDataset(SyntheticConfig(frames=N_FRAMES, seed=1)), "simulated", output=OutputSpec(tmp_path, "r", progress=False)))
+    assert "could not optimise" in caplog.text
+    raw = res.folder / "recording.rrd"
+    assert optimised.stat().st_size < 0.95 * raw.stat().st_size  # the many per-frame chunks merged (25 frames: 17 % smaller)
+    frames = [_table(_store(p), E.query(E.IMAGE, subtree=True))["frame"].n_unique() for p in (raw, optimised)]
+    assert frames == [N_FRAMES, N_FRAMES]
+    monkeypatch.undo()
+
+    copy = tmp_path / "copy.rrd"
+    shutil.copy(raw, copy)
+    job = recording.Optimizing.start(copy)
+    assert job is not None
+    job.cancel()  # the run ended another way: the original stays, nothing half-written beside it
+    assert copy.read_bytes() == raw.read_bytes() and not list(tmp_path.glob("*.optimizing.rrd"))
+    job = recording.Optimizing.start(copy)
+    assert job is not None and job.wait() == (raw.stat().st_size, copy.stat().st_size) and copy.stat().st_size < 0.95 * raw.stat().st_size

@@ -19,6 +19,21 @@ def test_same_seed_same_sequence():
     assert not np.allclose(a.gt_landmarks["mug"], c.gt_landmarks["mug"])
 
 
+def test_a_labels_box_is_the_box_of_its_pixels():
+    from workbench.datasets.base import label_box
+
+    rng = np.random.default_rng(0)
+    label = np.zeros((48, 64), dtype=np.uint16)
+    for v, (y, x, h, w) in enumerate([(3, 5, 10, 7), (20, 0, 28, 9), (0, 50, 1, 14)], start=1):
+        label[y : y + h, x : x + w] = v
+    label[rng.integers(0, 48, 30), rng.integers(0, 64, 30)] = 4  # scattered pixels
+    for v in range(1, 6):
+        ys, xs = np.nonzero(label == v)
+        want = (float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)) if len(xs) else None
+        assert label_box(label, v) == want, v
+    assert label_box(label, 5) is None
+
+
 def test_scene_layout_two_loops_and_occluder(small_scene):
     ds = small_scene
     assert len(ds.models) == 5 and set(ds.models) == {"mug", "can", "box", "bowl", "clamp"}

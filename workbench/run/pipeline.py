@@ -456,7 +456,7 @@ def _write_outputs(state: RunState, summary: RunSummary) -> None:
     if not state.stamps:
         return
     st = np.array(state.stamps)
-    have, why_camera = camera_truth(state)
+    have, _ = camera_truth(state)
     if have.any():
         write_tum(run.trajectory(E.GROUND_TRUTH), st[have], np.stack([T for T in state.gt_poses if T is not None]))
     for name, slam in backends.items():

@@ -10,8 +10,8 @@ Modes (`ENGINES`):
 - "openvino" / "openvino-bf16": the same exported file compiled by OpenVINO's CPU plugin, in f32 /
   in bf16 (offered where the CPU has AMX or AVX-512 bf16, as eager-bf16). OpenVINO's bf16 ran at
   2x ONNX Runtime's fp32 on an AMX CPU; without bf16, its f32 is ONNX Runtime's speed within noise
-  (benchmarks/README.md "The front end's engines"). int8 (NNCF) is not offered: it sits at the
-  tolerance's edge (benchmarks/README.md).
+  (benchmarks/README.md "The front end's engines"). int8 (NNCF) is not offered: on 30 built-in
+  frames it was 1.2-1.6 deg from fp32, outside the tolerance.
 
 "auto" (once per machine: the choice is kept in the cache folder's choices.json, keyed by the
 weights, the candidates, the thread count, the host, the CPU's flags and the versions, so every
@@ -238,11 +238,19 @@ class OrtNetwork:
         self.path = Path(path)
 
     def __call__(self, x, geo):
-        import torch
+        return _outputs(self.session.run(None, _inputs(x, geo)))
 
-        outs = self.session.run(None, {"x": x.float().contiguous().numpy(), "geo": geo.float().contiguous().numpy()})
-        outs = [torch.from_numpy(o) for o in outs]
-        return outs[0], outs[1], outs[2] if len(outs) > 2 else None
+
+def _inputs(x, geo) -> dict:
+    return {"x": x.float().contiguous().numpy(), "geo": geo.float().contiguous().numpy()}
+
+
+def _outputs(arrays: list) -> tuple:
+    """rotation, translation and the extras (weight, uncertainty; None where the model has none) as torch tensors."""
+    import torch
+
+    outs = [torch.from_numpy(np.asarray(a)) for a in arrays]
+    return outs[0], outs[1], outs[2] if len(outs) > 2 else None
 
 
 class OpenVinoNetwork:
@@ -265,11 +273,8 @@ class OpenVinoNetwork:
         self.version = ov.get_version()
 
     def __call__(self, x, geo):
-        import torch
-
-        r = self.request.infer({"x": x.float().contiguous().numpy(), "geo": geo.float().contiguous().numpy()})
-        outs = [torch.from_numpy(np.array(r[o])) for o in self.compiled.outputs]
-        return outs[0], outs[1], outs[2] if len(outs) > 2 else None
+        r = self.request.infer(_inputs(x, geo))
+        return _outputs([r[o] for o in self.compiled.outputs])
 
 
 def graph_network(mode: str, path: Path, threads: int):
