@@ -5,7 +5,8 @@ each run's summary.json stages: how a change moved the job's time on this machin
 
 Each checkout runs with this venv (PYTHONPATH=CHECKOUT), `python -m workbench.process synthetic`,
 into benchmarks/out/ab/. Prints per run the start-to-exit seconds, the frame loop's seconds
-(wall_seconds) and its stages, then the medians and the new/old ratios, and the CPU's flags.
+(wall_seconds), the start-up (to the first frame) and the finish (last frame to exit), and its
+stages, then the medians and the new/old ratios, and the CPU's flags.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ OUT = ROOT / "benchmarks" / "out" / "ab"
 
 def one(checkout: Path, name: str, frames: int) -> dict:
     env = dict(os.environ, PYTHONPATH=str(checkout))
-    t0 = time.perf_counter()
+    t0, started = time.perf_counter(), time.time()
     subprocess.run(
         [sys.executable, "-m", "workbench.process", "synthetic", "--frames", str(frames), "--out", str(OUT), "--name", name],
         check=True,
@@ -38,9 +39,12 @@ def one(checkout: Path, name: str, frames: int) -> dict:
         cwd=checkout,
         env=env,
     )
-    wall = time.perf_counter() - t0
+    wall, ended = time.perf_counter() - t0, time.time()
     s = json.loads((OUT / name / "summary.json").read_text())
-    return {"exit_s": wall, "loop_s": s["wall_seconds"], **{f"stage {k}": v for k, v in s["stage_seconds"].items()}}
+    split = {}
+    if s.get("loop_started") and s.get("loop_ended"):  # summaries since 2026-12-20
+        split = {"start-up_s": s["loop_started"] - started, "finish_s": ended - s["loop_ended"]}
+    return {"exit_s": wall, "loop_s": s["wall_seconds"], **split, **{f"stage {k}": v for k, v in s["stage_seconds"].items()}}
 
 
 def main() -> None:
