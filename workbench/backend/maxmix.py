@@ -24,9 +24,8 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from workbench.core.geometry import inv
+from workbench.core.geometry import inv, log_so3
 
 _SQRT_INFO: dict[bytes, np.ndarray] = {}
 
@@ -142,25 +141,11 @@ class MaxMixture:
 _STACKED: dict[tuple[int, ...], tuple[tuple[np.ndarray, ...], np.ndarray]] = {}
 
 
-def so3_log(R: np.ndarray) -> np.ndarray:
-    """(..., 3) rotation vectors of (..., 3, 3) rotations: atan2 of the skew part's norm and the
-    trace (accurate near 0); within 0.01 rad of pi, where the skew part loses the axis, scipy's."""
-    w = 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1)
-    s = np.linalg.norm(w, axis=-1)
-    theta = np.arctan2(s, 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0))
-    tiny = s < 1e-12
-    w = w * np.where(tiny, 1.0 + theta**2 / 6.0, theta / np.where(tiny, 1.0, s))[..., None]
-    far = theta > np.pi - 1e-2
-    if far.any():
-        w[far] = Rotation.from_matrix(R[far]).as_rotvec()
-    return w
-
-
 def se3_log(T: np.ndarray) -> np.ndarray:
     """(..., 6) gtsam's Pose3.Logmap of (..., 4, 4) poses (rotation first), batched: with gtsam's
     Expmap chart, Z.localCoordinates(h) = se3_log(Z^-1 h)."""
     R, t = T[..., :3, :3], T[..., :3, 3]
-    w = so3_log(R)
+    w = log_so3(R)
     theta = np.linalg.norm(w, axis=-1, keepdims=True)
     small = theta < 1e-10
     safe = np.where(small, 1.0, theta)
