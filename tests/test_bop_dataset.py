@@ -403,7 +403,7 @@ def test_inout_save_then_load_gives_the_records_back(tmp_path):
     assert np.allclose(v, verts, atol=1e-9) and np.array_equal(mesh.faces, box.faces)
     points = rng.normal(0, 0.05, (20, 3))
     write_model_ply(tmp_path / "obj_000002.ply", points)
-    v, mesh = read_model_ply(tmp_path / "obj_000002.ply")
+    v, mesh, *_ = read_model_ply(tmp_path / "obj_000002.ply")
     assert mesh is None and np.allclose(v, points, atol=1e-9)
 
     save_json(tmp_path / "any.json", {10: {"b": 1, "a": [1.5]}, 2: {}})

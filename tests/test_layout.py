@@ -17,7 +17,7 @@ ENTRY_POINTS = {
 }
 # bottom to top; a module imports its own layer or those below (frontends read datasets' records and
 # the back ends' noise parameters; analysis reads run folders; the run core writes them)
-LAYERS = ("core", "datasets backend", "frontends", "recording", "analysis", "run", "batch", "commands")
+LAYERS = ("core", "datasets backend", "frontends verify", "recording", "analysis", "run", "batch", "commands")
 MAX_FUNCTION_LINES = 60
 MAX_FILE_LINES = 600
 

@@ -86,9 +86,9 @@ def test_bop_copy_with_models_in_other_frames_gives_the_same_poses(tmp_path, ycb
         obj = int(ply.stem[4:])
         T = make_pose(rotation_about(np.array([0.0, 0.0, 1.0]), np.pi / 2 * (k % 4)), np.array([0.02, -0.01, 0.03]))  # x_bop = T x_ycb
         offsets[obj] = T
-        points, _ = read_model_ply(root / "models_eval" / ply.name)
+        points = read_model_ply(root / "models_eval" / ply.name)[0]
         write_model_ply(root / "models_eval" / ply.name, points @ T[:3, :3].T + T[:3, 3])
-        _, mesh = read_model_ply(ply)
+        mesh = read_model_ply(ply)[1]
         moved = np.asarray(mesh.vertices) @ T[:3, :3].T + T[:3, 3]
         write_model_ply(ply, moved, trimesh.Trimesh(vertices=moved, faces=mesh.faces, process=False))
     gt_file = root / "test/000050/scene_gt.json"

@@ -52,7 +52,12 @@ class TrainConfig:
         help="step: x0.1 at half the epochs (the paper's); cosine: smoothly to lr/100 after a warm-up",
     )
     seed: int = option(0, "--seed", low=0, help="the render stream and initialisation (--uncertainty: its new views' stream)")
-    trunk: str = option("resnet34", "--trunk", choices=("resnet34", "resnet18"), help="resnet34: the paper's; resnet18 trains 1.6x faster")
+    trunk: str = option(
+        "resnet34",
+        "--trunk",
+        choices=("resnet34", "resnet18", "efficientnet-lite0"),
+        help="resnet34: the paper's; resnet18 trains 1.6x faster; efficientnet-lite0: with --pretrained, ImageNet weights from a package's wheel",
+    )
     input: str = option("crop", "--input", choices=("crop", "image"), help="object-centred crops (default) or the paper's whole-image trunk")
     crop_size: int = option(96, "--crop-size", low=32, high=512, help="crop input: side of the object crop in pixels")
     image_scale: float = option(0.5, "--image-scale", low=0.05, high=2.0, help="image input: resize factor before the trunk")
@@ -64,7 +69,10 @@ class TrainConfig:
     eval_views: int = option(120, "--eval-views", low=0, help="held-out views scored after every epoch (0: none)")
     eval_seed: int = option(1000, "--eval-seed", low=0, help="the held-out views' stream")
     render_workers: int = option(1, "--render-workers", low=1, high=64, help="processes rendering the crop cache")
-    pretrained: bool = switch("--pretrained", help="start the trunk from torchvision's ImageNet weights (must be in the local torch cache)")
+    pretrained: bool = switch(
+        "--pretrained",
+        help="start the trunk from ImageNet weights: efficientnet-lite0's ship in a package; the ResNets' must be in the local torch cache",
+    )
     relax: float = option(0.0, "--relax", low=0.0, high=1.0, help="relaxed WTA: the losers' share of the gradient (0: the paper's pure WTA)")
     adds_symmetric: bool = switch("--adds-symmetric", help="ADD-S loss for the classes treated as symmetric")
     loss_scale: str = option("none", "--loss-scale", choices=("none", "diameter"), help="diameter: errors in object diameters (classes weigh alike)")

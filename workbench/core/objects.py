@@ -15,7 +15,7 @@ from scipy.spatial.distance import pdist
 
 from workbench.core.errors import InputError
 from workbench.core.geometry import rotation_about
-from workbench.core.records import ObjectModel, Symmetry
+from workbench.core.records import MAX_TEXTURE_SIDE, Appearance, ObjectModel, Symmetry
 
 # YCB-Video's 21 classes in its own order (classes.txt of the YCB_Video_toolbox); BOP's ycbv numbers
 # its objects obj_000001 ... obj_000021 in this order.
@@ -219,7 +219,7 @@ def color_for(name: str) -> tuple[int, int, int]:
     return tuple(int(v) for v in rng.integers(60, 230, 3))
 
 
-MESH_FILES = ("textured_simple.obj", "textured.obj", "*.ply", "*.obj")  # a model folder's mesh, first match
+MESH_FILES = ("textured_simple.obj", "textured.obj", "*.ply", "*.obj", "*.glb", "*.gltf")  # a model folder's mesh, first match
 
 
 def _mesh_file(folder: Path) -> Path | None:
@@ -231,9 +231,20 @@ def _mesh_file(folder: Path) -> Path | None:
 
 
 def load_mesh_file(path: Path) -> trimesh.Trimesh:
-    """A PLY or OBJ mesh (metres), read with trimesh; a ModelError naming the file otherwise."""
+    """A PLY, OBJ or glTF / GLB mesh (metres), read with trimesh; a ModelError naming the file otherwise."""
+    return load_mesh_and_appearance(path)[0]
+
+
+def load_mesh_and_appearance(path: Path, on_problem: str = "warn") -> tuple[trimesh.Trimesh, Appearance | None, str | None]:
+    """A mesh file with what it looks like: (mesh, appearance or None, problem or None). An OBJ's
+    MTL `map_Kd`, a glTF / GLB's base colour texture or a PLY's vertex colours give the appearance;
+    a texture the file names but that is missing, unreadable or absurd is the problem (the mesh is
+    then untextured), or a ModelError naming the file with `on_problem="error"`."""
+    path = Path(path)
     try:
-        loaded = trimesh.load(path, force="mesh", process=False, skip_materials=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # trimesh warns of a missing map; texture_problem says it, naming the file
+            loaded = trimesh.load(path, force="mesh", process=False)
     except Exception as exc:
         raise ModelError(f"{path}: cannot read mesh ({str(exc)[:120]})") from None
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.vertices) == 0:
@@ -242,7 +253,109 @@ def load_mesh_file(path: Path) -> trimesh.Trimesh:
         raise ModelError(
             f"{path}: vertices must be finite coordinates in metres (a model in millimetres? BOP models are read by workbench.datasets.bop.dataset)"
         )
-    return loaded
+    appearance, problem = appearance_of(loaded, path)
+    if problem is not None and on_problem == "error":
+        raise ModelError(problem)
+    return loaded, appearance, problem
+
+
+def _texture_files(path: Path) -> list[Path]:
+    """The texture maps an OBJ's MTL files name (map_Kd), resolved beside the MTL, or a PLY's
+    header names (`comment TextureFile`, BOP's models), resolved beside it."""
+    if path.suffix.lower() == ".ply":
+        try:
+            with open(path, "rb") as f:
+                head = f.read(4096).split(b"end_header")[0].decode("utf-8", "replace")
+        except OSError:
+            return []
+        return [path.parent / ln.split("TextureFile", 1)[1].strip() for ln in head.splitlines() if "TextureFile" in ln]
+    if path.suffix.lower() != ".obj":
+        return []
+    out = []
+    try:
+        with open(path, encoding="utf-8", errors="replace") as f:
+            mtls = [line.split(None, 1)[1].strip() for line in f if line.startswith("mtllib ") and len(line.split(None, 1)) > 1]
+    except OSError:
+        return []
+    for name in mtls:
+        mtl = path.parent / name
+        if not mtl.is_file():
+            continue
+        for line in mtl.read_text(encoding="utf-8", errors="replace").splitlines():
+            parts = line.strip().split()
+            if parts and parts[0] == "map_Kd" and len(parts) > 1:
+                out.append(mtl.parent / parts[-1])  # options (-s, -o ...) come before the file name
+    return out
+
+
+def texture_array(image, where: str) -> tuple[np.ndarray, bool]:
+    """A texture map (PIL image or array) as (H, W, 3) uint8 at most MAX_TEXTURE_SIDE a side, and
+    whether it was downsampled; ModelError naming `where` for an absurd one."""
+    from PIL import Image
+
+    if not isinstance(image, Image.Image):
+        image = Image.fromarray(np.asarray(image))
+    w, h = image.size
+    if w < 2 or h < 2 or w > 32768 or h > 32768:
+        raise ModelError(f"{where}: texture map of {w}x{h} pixels (absurd: expected 2-32768 a side)")
+    factor = 1
+    while max(w, h) // factor > MAX_TEXTURE_SIDE:
+        factor *= 2
+    try:
+        if factor > 1:
+            image = image.reduce(factor)  # box filter: what a mipmap level would hold
+        arr = np.asarray(image.convert("RGB"), dtype=np.uint8)
+    except Exception as exc:  # a truncated or damaged file fails when its pixels are decoded
+        raise ModelError(f"{where}: cannot read texture map ({type(exc).__name__}: {str(exc)[:100]})") from None
+    return np.ascontiguousarray(arr), factor > 1
+
+
+_downsampled_said: set[str] = set()
+
+
+def appearance_of(mesh: trimesh.Trimesh, path: Path) -> tuple[Appearance | None, str | None]:
+    """A loaded mesh's appearance (texture with UVs, or vertex colours), and the problem with a
+    texture its file names (None where there is none)."""
+    visual = mesh.visual
+    named = _texture_files(path)
+    missing = [f for f in named if not f.is_file()]
+    if isinstance(visual, trimesh.visual.texture.TextureVisuals):
+        material = visual.material
+        image = getattr(material, "image", None)
+        if image is None:
+            image = getattr(material, "baseColorTexture", None)  # glTF's PBR material
+        if missing:
+            return None, f"{missing[0]}: texture map missing (named by {path.name}'s material); the model is rendered untextured"
+        if image is None:
+            if named:
+                return None, f"{named[0]}: cannot read texture map (named by {path.name}'s material); the model is rendered untextured"
+            return None, None
+        uv = None if visual.uv is None else np.asarray(visual.uv, dtype=np.float32)
+        if uv is None or uv.shape != (len(mesh.vertices), 2) or not np.all(np.isfinite(uv)):
+            return None, f"{path}: texture coordinates missing or not one finite pair per vertex; the model is rendered untextured"
+        where = str(named[0]) if named else str(path)
+        try:
+            tex, reduced = texture_array(image, where)
+        except ModelError as exc:
+            return None, f"{exc}; the model is rendered untextured"
+        if reduced and not _downsampled_said:  # said once a process: every YCB-Video map is 4096²
+            _downsampled_said.add(where)
+            logging.getLogger("workbench").info(
+                "texture maps larger than %d² are downsampled on load (%s: %dx%d -> %dx%d)",
+                MAX_TEXTURE_SIDE,
+                where,
+                *image.size,
+                tex.shape[1],
+                tex.shape[0],
+            )
+        return Appearance(texture=tex, uv=uv, source=where), None
+    if missing:
+        return None, f"{missing[0]}: texture map missing (named by {path.name}'s material); the model is rendered untextured"
+    if isinstance(visual, trimesh.visual.color.ColorVisuals) and visual.kind == "vertex":
+        vc = np.asarray(visual.vertex_colors)[:, :3].astype(np.uint8)
+        if len(vc) == len(mesh.vertices):
+            return Appearance(vertex_colors=np.ascontiguousarray(vc), source=str(path)), None
+    return None, None
 
 
 def model_points(mesh: trimesh.Trimesh, count: int = N_MODEL_POINTS) -> np.ndarray:
@@ -262,9 +375,9 @@ def load_model_folder(folder: Path, name: str | None = None, load_mesh: bool = T
     mesh_file = _mesh_file(folder)
     if not pts_file.is_file() and mesh_file is None:
         raise ModelError(f"{folder}: no model: neither points.xyz nor a mesh ({', '.join(MESH_FILES)})")
-    mesh = None
+    mesh, appearance, problem = None, None, None
     if mesh_file is not None and (load_mesh or not pts_file.is_file()):
-        mesh = load_mesh_file(mesh_file)
+        mesh, appearance, problem = load_mesh_and_appearance(mesh_file)
     if pts_file.is_file():
         try:
             with warnings.catch_warnings():
@@ -281,15 +394,21 @@ def load_model_folder(folder: Path, name: str | None = None, load_mesh: bool = T
         pts = model_points(mesh)
     if mesh is not None and len(mesh.faces) == 0:
         mesh = None  # a point cloud: no surface to render
-    return model_of(name, pts, mesh if load_mesh else None)
+    if not load_mesh or mesh is None:
+        return model_of(name, pts)
+    return model_of(name, pts, mesh, appearance, problem)
 
 
-def model_of(name: str, points: np.ndarray, mesh: trimesh.Trimesh | None = None) -> ObjectModel:
-    """An object model with its symmetry (from its name) and colour; `mesh` None: points only."""
+def model_of(
+    name: str, points: np.ndarray, mesh: trimesh.Trimesh | None = None, appearance: Appearance | None = None, problem: str | None = None
+) -> ObjectModel:
+    """An object model with its symmetry (from its name) and colour; `mesh` None: points only.
+    `appearance`: its print (with the mesh); `problem`: why a texture it names is not used."""
     sym = symmetry_for(name)
     if sym.feature is not None and sym.axis is not None:
         sym = dataclasses.replace(sym, feature=feature_direction(points, np.asarray(sym.axis)))
-    return ObjectModel(name, points, mesh, diameter_of(points), sym, BUILTIN_COLORS.get(name) or color_for(name))
+    color = BUILTIN_COLORS.get(name) or color_for(name)
+    return ObjectModel(name, points, mesh, diameter_of(points), sym, color, appearance if mesh is not None else None, problem)
 
 
 def model_folder_names(models_dir: Path) -> list[str]:

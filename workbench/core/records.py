@@ -88,6 +88,33 @@ class Symmetry:
         return out
 
 
+# Textures are held at most this many pixels a side (larger maps are downsampled on load): a
+# 4096² map is 48 MB in memory and a render of a 640x480 frame samples it at far less than that.
+MAX_TEXTURE_SIDE = 2048
+
+
+@dataclass(frozen=True, eq=False)
+class Appearance:
+    """What an object looks like, per vertex of its mesh (`ObjectModel.mesh`): a texture map with
+    UVs (an OBJ's `map_Kd`, a glTF's base colour texture) or colours (a BOP PLY's vertex colours).
+
+    texture: (H, W, 3) uint8, row 0 the image's top row (as image files store it), or None.
+    uv: (V, 2) float32 texture coordinates per mesh vertex, OpenGL's convention (v = 0 at the
+        texture's bottom row; OBJ and trimesh use it), with `texture`.
+    vertex_colors: (V, 3) uint8 per mesh vertex, where there is no texture.
+    source: the file the appearance came from (for messages).
+    """
+
+    texture: np.ndarray | None = None
+    uv: np.ndarray | None = None
+    vertex_colors: np.ndarray | None = None
+    source: str = ""
+
+    @property
+    def kind(self) -> str:
+        return "texture" if self.texture is not None else "vertex colours"
+
+
 @dataclass
 class ObjectModel:
     name: str
@@ -96,6 +123,8 @@ class ObjectModel:
     diameter: float = 0.0
     symmetry: Symmetry = field(default_factory=Symmetry)
     color: tuple[int, int, int] = (200, 200, 200)
+    appearance: Appearance | None = None  # its print, where the model file has one (None: rendered with a pattern)
+    appearance_problem: str | None = None  # why a texture the model names was not used (missing, unreadable, absurd)
 
 
 @dataclass

@@ -6,9 +6,11 @@ Needs the Mesa EGL libraries (Debian: libegl1 libegl-mesa0 libgl1-mesa-dri).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from workbench.core.records import CameraIntrinsics
+from workbench.core.records import Appearance, CameraIntrinsics
 
 _VS = """
 #version 330
@@ -17,14 +19,19 @@ uniform mat4 model_view;
 in vec3 in_pos;
 in vec3 in_normal;
 in vec3 in_color;
+in vec2 in_uv;
 out vec3 v_normal;
 out vec3 v_color;
+out vec2 v_uv;
+out vec3 v_pos;
 out float v_depth;
 void main() {
     vec4 pc = model_view * vec4(in_pos, 1.0);
     v_normal = mat3(model_view) * in_normal;
     v_depth = pc.z;
+    v_pos = pc.xyz;
     v_color = in_color;
+    v_uv = in_uv;
     gl_Position = mvp * vec4(in_pos, 1.0);
 }
 """
@@ -34,16 +41,27 @@ uniform vec3 color;
 uniform float label;
 uniform vec3 light_dir;
 uniform float ambient;
+uniform float specular;  // strength of a Blinn-Phong highlight (0: matte)
+uniform float shininess;
+uniform bool textured;
+uniform sampler2D tex;
 in vec3 v_normal;
 in vec3 v_color;
+in vec2 v_uv;
+in vec3 v_pos;
 in float v_depth;
 layout(location = 0) out vec4 out_color;
 layout(location = 1) out float out_depth;
 layout(location = 2) out float out_label;
 void main() {
     vec3 n = normalize(v_normal);
-    float lambert = abs(dot(n, light_dir));  // two-sided: open meshes still shade
-    out_color = vec4(color * v_color * (ambient + (1.0 - ambient) * lambert), 1.0);
+    vec3 view = normalize(-v_pos);
+    if (dot(n, view) < 0.0) n = -n;  // two-sided: open meshes still shade
+    float lambert = abs(dot(n, light_dir));
+    vec3 albedo = textured ? texture(tex, v_uv).rgb : v_color;
+    vec3 lit = color * albedo * (ambient + (1.0 - ambient) * lambert);
+    float spec = specular * pow(max(dot(n, normalize(light_dir + view)), 0.0), shininess);
+    out_color = vec4(min(lit + vec3(spec), vec3(1.0)), 1.0);
     out_depth = v_depth;
     out_label = label;
 }
@@ -112,24 +130,63 @@ class Renderer:
             depth_attachment=self.ctx.depth_renderbuffer(size),
         )
         self.P = _projection(intrinsics, near, far)
-        self._meshes: list[tuple[object, np.ndarray, tuple, int, object]] = []
+        self._meshes: list[_Drawn] = []
+        self._textures: dict[int, tuple[object, np.ndarray]] = {}  # id(texture array) -> (GL texture, the array, kept alive)
+        self._buffers: dict[tuple, tuple] = {}  # (id(mesh), id(appearance)) -> (vertex buffer, mesh, appearance), kept across clear()
 
-    def add_mesh(self, mesh, pose_w: np.ndarray, color: tuple[int, int, int], label: int, vertex_colors: np.ndarray | None = None) -> None:
+    def add_mesh(
+        self,
+        mesh,
+        pose_w: np.ndarray,
+        color: tuple[int, int, int],
+        label: int,
+        vertex_colors: np.ndarray | None = None,
+        appearance: Appearance | None = None,
+    ) -> None:
         """Add a static mesh (trimesh) at world pose `pose_w` (T_wo); label 0 is background.
-        `vertex_colors` (3 per face, in face order, [0, 1]) multiply `color`: a pattern on the mesh."""
-        tri = face_corners(mesh).astype(np.float32)
-        nrm = np.repeat(np.asarray(mesh.face_normals, dtype=np.float32), 3, axis=0)
-        col = np.ones_like(tri) if vertex_colors is None else np.asarray(vertex_colors, dtype=np.float32).reshape(-1, 3)
-        data = np.hstack([tri, nrm, col]).astype("f4")
-        vbo = self.ctx.buffer(data.tobytes())
-        vao = self.ctx.vertex_array(self.prog, [(vbo, "3f 3f 3f", "in_pos", "in_normal", "in_color")])
-        self._meshes.append((vao, np.asarray(pose_w, dtype=np.float64), tuple(c / 255.0 for c in color), int(label), vbo))
+        `appearance` (the model's print: a texture sampled per pixel, mipmapped, or vertex colours)
+        wins over `vertex_colors` (3 per face, in face order, [0, 1]: a pattern on the mesh); both
+        multiply `color`. A textured mesh's vertex buffer and texture are uploaded once and kept
+        across `clear()` (training scenes stage the same models again and again)."""
+        texture = None
+        key = (id(mesh), id(appearance)) if appearance is not None and vertex_colors is None else None
+        hit = self._buffers.get(key) if key is not None else None
+        if hit is not None and hit[1] is mesh and hit[2] is appearance:
+            vbo = hit[0]
+        else:
+            vbo = self.ctx.buffer(mesh_vertex_data(mesh, vertex_colors, appearance).tobytes())
+            if key is not None:
+                self._buffers[key] = (vbo, mesh, appearance)  # the objects kept alive, so their ids stay theirs
+        if appearance is not None and appearance.texture is not None:
+            texture = self._texture(appearance.texture)
+        vao = self.ctx.vertex_array(self.prog, [(vbo, "3f 3f 3f 2f", "in_pos", "in_normal", "in_color", "in_uv")])
+        self._meshes.append(
+            _Drawn(vao, np.asarray(pose_w, dtype=np.float64), tuple(c / 255.0 for c in color), int(label), vbo, texture, key is not None)
+        )
+
+    def _texture(self, image: np.ndarray):
+        """The GL texture of an (H, W, 3) uint8 map (row 0 its top), mipmapped; uploaded once."""
+        hit = self._textures.get(id(image))
+        if hit is not None and hit[1] is image:
+            return hit[0]
+        import moderngl
+
+        h, w = image.shape[:2]
+        # GL's first row is v = 0, the map's bottom row (OBJ's and trimesh's UV convention)
+        tex = self.ctx.texture((w, h), 3, np.ascontiguousarray(image[::-1]).tobytes(), alignment=1)
+        tex.build_mipmaps()
+        tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+        tex.repeat_x = tex.repeat_y = True
+        self._textures[id(image)] = (tex, image)
+        return tex
 
     def clear(self) -> None:
-        """Drop every mesh (the context and framebuffer stay: cheaper than a new Renderer per scene)."""
-        for vao, *_, vbo in self._meshes:
-            vao.release()
-            vbo.release()
+        """Drop every mesh (the context, framebuffer, textures and textured models' buffers stay:
+        cheaper than a new Renderer per scene)."""
+        for d in self._meshes:
+            d.vao.release()
+            if not d.kept:
+                d.vbo.release()
         self._meshes.clear()
 
     def render(
@@ -138,8 +195,11 @@ class Renderer:
         background: tuple[int, int, int] = (235, 235, 235),
         light_dir_c: np.ndarray = np.array([0.3, 0.5, 1.0]),
         ambient: float = 0.35,
+        specular: float = 0.0,
+        shininess: float = 32.0,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """RGB (H, W, 3) uint8, depth (H, W) float32 metres (0 = none), label (H, W) uint16."""
+        """RGB (H, W, 3) uint8, depth (H, W) float32 metres (0 = none), label (H, W) uint16.
+        `specular` > 0 adds a highlight of that strength (`shininess`: how tight) on every mesh."""
         T_cw = np.linalg.inv(T_wc)
         self.fbo.use()
         self.ctx.enable(self.ctx.DEPTH_TEST)
@@ -149,13 +209,19 @@ class Renderer:
         ld = np.asarray(light_dir_c, dtype=np.float64)
         self.prog["light_dir"].value = tuple(-(ld / np.linalg.norm(ld)))
         self.prog["ambient"].value = float(ambient)
-        for vao, T_wo, color, label, _ in self._meshes:
-            mv = T_cw @ T_wo
+        self.prog["specular"].value = float(specular)
+        self.prog["shininess"].value = float(shininess)
+        self.prog["tex"].value = 0
+        for d in self._meshes:
+            mv = T_cw @ d.pose
             self.prog["model_view"].write(mv.T.astype("f4").tobytes())
             self.prog["mvp"].write((self.P @ mv).T.astype("f4").tobytes())
-            self.prog["color"].value = color
-            self.prog["label"].value = float(label)
-            vao.render()
+            self.prog["color"].value = d.color
+            self.prog["label"].value = float(d.label)
+            self.prog["textured"].value = d.texture is not None
+            if d.texture is not None:
+                d.texture.use(location=0)
+            d.vao.render()
         w, h = self.K.width, self.K.height
         rgb = np.frombuffer(self.fbo.read(components=3, attachment=0), dtype=np.uint8).reshape(h, w, 3)
         depth = np.frombuffer(self.fbo.read(components=1, attachment=1, dtype="f4"), dtype=np.float32).reshape(h, w)
@@ -168,6 +234,39 @@ class Renderer:
 
     def release(self) -> None:
         self.ctx.release()
+
+
+@dataclass
+class _Drawn:
+    """A mesh in the renderer: its vertex array and buffer, pose, colour, label and texture."""
+
+    vao: object
+    pose: np.ndarray
+    color: tuple
+    label: int
+    vbo: object
+    texture: object | None
+    kept: bool  # its buffer is cached across clear()
+
+
+def mesh_vertex_data(mesh, vertex_colors: np.ndarray | None = None, appearance: Appearance | None = None) -> np.ndarray:
+    """The renderer's vertex buffer of a mesh: per face corner position, face normal, colour and UV
+    (N*3, 11) float32. `appearance` gives the UVs (texture) or the colours (vertex colours); else
+    `vertex_colors` (per corner, [0, 1]) or white."""
+    faces = np.asarray(mesh.faces)
+    tri = face_corners(mesh).astype(np.float32)
+    nrm = np.repeat(np.asarray(mesh.face_normals, dtype=np.float32), 3, axis=0)
+    uv = np.zeros((len(tri), 2), np.float32)
+    if appearance is not None and appearance.texture is not None and appearance.uv is not None:
+        uv = np.asarray(appearance.uv, np.float32)[faces].reshape(-1, 2)
+        col = np.ones_like(tri)
+    elif appearance is not None and appearance.vertex_colors is not None:
+        col = (np.asarray(appearance.vertex_colors, np.float32)[faces].reshape(-1, 3)) / 255.0
+    elif vertex_colors is not None:
+        col = np.asarray(vertex_colors, dtype=np.float32).reshape(-1, 3)
+    else:
+        col = np.ones_like(tri)
+    return np.hstack([tri, nrm, col, uv]).astype("f4")
 
 
 # --- what a real camera and real objects add to a perfect render (training scenes, semi-real sequences) ---

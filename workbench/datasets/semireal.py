@@ -8,7 +8,7 @@ and the objects stand on that plane around the centre. Objects are detected wher
 half their model points project into the image (no images: back-end runs only).
 
 With `render=True` every frame is rendered from the meshes (RGB-D at YCB-Video's camera, a table
-plane, each object with a fixed random colour pattern, the depth as a structured-light camera
+plane, each object with its print (a textured model) or a fixed random colour pattern, the depth as a structured-light camera
 sees it) and an object is detected where at least `min_pixels` of it are visible, with its whole
 projected box (as YCB-Video's -box.txt): an image front end such as MHPE then feeds the back ends
 along the real camera path.
@@ -98,7 +98,7 @@ class SemiRealDataset(DatasetDefaults):
         return out
 
     def _scene(self):
-        """The renderer holding the table and the objects, built once (fixed colours per object)."""
+        """The renderer holding the table and the objects, built once (each object's print, or a fixed pattern)."""
         if self._renderer is None:
             import trimesh
 
@@ -112,10 +112,10 @@ class SemiRealDataset(DatasetDefaults):
                 table, make_pose(R_up, centre - R_up @ np.array([0, 0, 0.0101])), (255, 255, 255), 0, pattern_colors(rng, face_corners(table), 0.5)
             )
             for label, (name, T_wo) in enumerate(self.gt_landmarks.items(), start=1):
-                mesh = self.models[name].mesh
-                r.add_mesh(
-                    mesh, T_wo, (255, 255, 255), self.classes.index(name) + 1, pattern_colors(rng, face_corners(mesh), self.models[name].diameter)
-                )
+                m = self.models[name]
+                pattern = pattern_colors(rng, face_corners(m.mesh), m.diameter)  # drawn for every object: the others' patterns stay as they were
+                # its print where the model has one, else a fixed random pattern
+                r.add_mesh(m.mesh, T_wo, (255, 255, 255), self.classes.index(name) + 1, None if m.appearance else pattern, appearance=m.appearance)
             self._renderer = r
         return self._renderer
 

@@ -17,7 +17,7 @@ import trimesh
 
 from workbench.core.geometry import exp_so3, inv, look_at, make_pose, rotation_about, transform_points
 from workbench.core.objects import BUILTIN_NAMES, builtin_model, load_models, scaled
-from workbench.core.records import CameraIntrinsics, Detection, Frame, ObjectModel, SkippedFrame
+from workbench.core.records import Appearance, CameraIntrinsics, Detection, Frame, ObjectModel, SkippedFrame
 from workbench.datasets.base import DatasetDefaults, DatasetError, OdometryNoise, label_box
 
 # Real YCB-Video models that play the built-in shapes' roles (for --models).
@@ -150,17 +150,19 @@ class SyntheticDataset(DatasetDefaults):
             odo[k] = odo[k - 1] @ rel @ noise
         return odo
 
-    def scene_meshes(self) -> list[tuple[trimesh.Trimesh, np.ndarray, tuple[int, int, int], int]]:
-        """(mesh, T_wo, colour, label) for everything rendered; label = class index (1-based) or 0."""
+    def scene_meshes(self) -> list[tuple[trimesh.Trimesh, np.ndarray, tuple[int, int, int], int, Appearance | None]]:
+        """(mesh, T_wo, colour, label, appearance) for everything rendered; label = class index
+        (1-based) or 0; a model with a print (appearance) is drawn with it, in white light."""
         occ = trimesh.creation.box(extents=self.occluder_hi - self.occluder_lo)
         ground = trimesh.creation.box(extents=[40.0, 40.0, 0.02])
-        items = [
-            (occ, make_pose(t=(self.occluder_lo + self.occluder_hi) / 2), (150, 150, 160), 0),
-            (ground, make_pose(t=[0, 0, -0.011]), (120, 130, 110), 0),
+        items: list[tuple[trimesh.Trimesh, np.ndarray, tuple[int, int, int], int, Appearance | None]] = [
+            (occ, make_pose(t=(self.occluder_lo + self.occluder_hi) / 2), (150, 150, 160), 0, None),
+            (ground, make_pose(t=[0, 0, -0.011]), (120, 130, 110), 0, None),
         ]
         for i, (name, model) in enumerate(self.models.items()):
             mesh = model.mesh if model.mesh is not None else trimesh.PointCloud(model.points).convex_hull
-            items.append((mesh, self.gt_landmarks[name], model.color, i + 1))
+            look = model.appearance if model.mesh is not None else None
+            items.append((mesh, self.gt_landmarks[name], (255, 255, 255) if look is not None else model.color, i + 1, look))
         return items
 
     # --- frames -------------------------------------------------------------------------
@@ -181,8 +183,8 @@ class SyntheticDataset(DatasetDefaults):
             from workbench.datasets.render import Renderer
 
             self._renderer = Renderer(self.intrinsics)
-            for mesh, pose, color, label in self.scene_meshes():
-                self._renderer.add_mesh(mesh, pose, color, label)
+            for mesh, pose, color, label, look in self.scene_meshes():
+                self._renderer.add_mesh(mesh, pose, color, label, appearance=look)
         return self._renderer
 
     def frame(self, k: int) -> Frame:

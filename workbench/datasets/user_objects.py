@@ -24,7 +24,7 @@ class ObjectOptions:
         None,
         "--models",
         type=Path,
-        help="the objects' models: a folder of PLY / OBJ files (names = classes), a folder of model folders, a YCB-Video or BOP root",
+        help="the objects' models: a folder of PLY / OBJ / GLB files (names = classes), a folder of model folders, a YCB-Video or BOP root",
     )
     boxes: Path | None = option(
         None,
@@ -38,7 +38,7 @@ def load_model_set(path: Path) -> tuple[list[str], dict[str, ObjectModel]]:
     """The models of a YCB-Video root (models/<class>/, classes.txt), a BOP root (models/obj_*.ply +
     models_info.json), a folder of model folders, or a folder of PLY / OBJ files (names = stems):
     (class names in order, name -> model)."""
-    from workbench.core.objects import ModelError, load_mesh_file, load_models, model_of, model_points
+    from workbench.core.objects import ModelError, load_mesh_and_appearance, load_models, model_of, model_points
     from workbench.datasets.bop.dataset import is_bop_root, load_bop_models
 
     path = Path(path)
@@ -56,8 +56,8 @@ def load_model_set(path: Path) -> tuple[list[str], dict[str, ObjectModel]]:
     if files:
         models = {}
         for f in files:
-            mesh = load_mesh_file(f)
-            models[f.stem] = model_of(f.stem, model_points(mesh), mesh if len(mesh.faces) else None)
+            mesh, appearance, problem = load_mesh_and_appearance(f)
+            models[f.stem] = model_of(f.stem, model_points(mesh), mesh if len(mesh.faces) else None, appearance, problem)
         return list(models), models
     models = load_models(path)
     return list(models), models
@@ -83,7 +83,7 @@ def model_set_names(path: Path) -> list[str]:
 
 def _mesh_files(folder: Path) -> list[Path]:
     """The PLY / OBJ files directly in `folder` (a model set named by its files' stems)."""
-    return sorted(p for p in folder.iterdir() if p.suffix.lower() in (".ply", ".obj") and p.is_file())
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() in (".ply", ".obj", ".glb", ".gltf") and p.is_file())
 
 
 def nearest_index(sorted_vals: np.ndarray, queries: np.ndarray) -> np.ndarray:

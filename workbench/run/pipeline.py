@@ -209,6 +209,9 @@ def _start(dataset: Dataset, spec: ResolvedSpec, say: Callable[[str], None], fol
     recorder, rec_path = _recorder(dataset, spec, folder, backends, lock)
     if recorder is not None:
         recorder.log_text(f"{dataset.name}: front end {frontend}, back ends {', '.join(backends) or 'none'}")
+    warnings = appearance_warnings(dataset.models)
+    for w in warnings:
+        say(f"warning: {w}")
     bop = BopResultsStream(RunFolder(folder).bop_results)
     tables = RunTables(dataset.models, dataset.intrinsics)
     return RunState(
@@ -229,7 +232,19 @@ def _start(dataset: Dataset, spec: ResolvedSpec, say: Callable[[str], None], fol
         left_out=left_out,
         isam2=isam2,
         smoother_why=smoother_why,
+        warnings=warnings,
     )
+
+
+def appearance_warnings(models: dict) -> list[str]:
+    """One warning for the models whose texture could not be used (they render untextured; summary.json counts them)."""
+    problems = {n: m.appearance_problem for n, m in models.items() if m.appearance_problem}
+    if not problems:
+        return []
+    first = next(iter(problems.values()))
+    return [
+        f"{len(problems)} model(s) without their texture ({', '.join(list(problems)[:6])}{' ...' if len(problems) > 6 else ''}), rendered untextured: {first}"
+    ]
 
 
 def process_frame(state: RunState, frame: Frame) -> FrameResult:

@@ -72,6 +72,17 @@ def truth_summary(state: RunState, have: np.ndarray, why_camera: str | None) -> 
     return GroundTruth(int(have.sum()), state.object_truth_frames, ALIGNED if aligned else None, absent)
 
 
+def model_appearance(models: dict) -> dict:
+    """How many of the run's models carry their print, and why a texture that one names was not used."""
+    kinds = [m.appearance.kind if m.appearance is not None else None for m in models.values()]
+    return {
+        "textured": kinds.count("texture"),
+        "vertex_colours": kinds.count("vertex colours"),
+        "untextured": kinds.count(None),
+        "texture_problems": {n: m.appearance_problem for n, m in models.items() if m.appearance_problem},
+    }
+
+
 def run_summary(state: RunState) -> RunSummary:
     """The summary of a finished (or stopped) run."""
     ds, spec = state.dataset, state.spec
@@ -107,6 +118,7 @@ def run_summary(state: RunState) -> RunSummary:
         warnings=state.warnings,
         hypotheses_dropped=state.dropped,
         numerical_faults={n: s.faults for n, s in state.backends.items() if s.faults},
+        models=model_appearance(ds.models),
         options=options_record(spec),
         ground_truth=truth_summary(state, have, why_camera),
         backends=_backend_metrics(state, have, why_camera),

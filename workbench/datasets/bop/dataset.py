@@ -73,7 +73,7 @@ def load_bop_model(root: Path, obj_id: int, name: str, models_info: dict[int, Bo
     """One model of a BOP root (metres): its PLY, the eval points where models_eval/ has them, and
     the symmetries of models_info.json (by name where the file states none at all)."""
     where = f"{root / 'models' / 'models_info.json'}: object {obj_id} ({name})"
-    verts, mesh = read_model_ply(root / "models" / f"obj_{obj_id:06d}.ply")
+    verts, mesh, appearance, problem = read_model_ply(root / "models" / f"obj_{obj_id:06d}.ply")
     eval_ply = root / "models_eval" / f"obj_{obj_id:06d}.ply"
     if eval_ply.is_file():  # the toolkit's error computation uses these ("uniformly" resampled)
         points = read_model_ply(eval_ply)[0]
@@ -93,7 +93,7 @@ def load_bop_model(root: Path, obj_id: int, name: str, models_info: dict[int, Bo
     if sym.feature is not None and sym.axis is not None:
         sym = dataclasses.replace(sym, feature=feature_direction(points, np.asarray(sym.axis)))
     diameter = info.diameter if info is not None else diameter_of(points)
-    return ObjectModel(name, points, mesh, diameter, sym, BUILTIN_COLORS.get(name) or color_for(name))
+    return ObjectModel(name, points, mesh, diameter, sym, BUILTIN_COLORS.get(name) or color_for(name), appearance, problem)
 
 
 def bop_class_names(root: Path) -> list[str]:

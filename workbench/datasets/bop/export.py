@@ -174,7 +174,7 @@ def _write_models(dataset: Dataset, root: Path, obj_ids: dict[str, int]) -> None
         if name not in obj_ids:
             raise DatasetError(f"{dataset.name}: model {name!r} is not among the dataset's classes, so it has no BOP obj_id")
         fname = f"obj_{obj_ids[name]:06d}.ply"
-        verts = write_model_ply(root / "models" / fname, model.points, model.mesh)
+        verts = write_model_ply(root / "models" / fname, model.points, model.mesh, model.appearance)
         write_model_ply(root / "models_eval" / fname, model.points)
         infos[obj_ids[name]] = model_info_for(model, verts)
     write_models_info(root / "models" / "models_info.json", infos)

@@ -6,6 +6,7 @@ metres; millimetres exist only in the files. A malformed file is a DatasetError 
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -15,7 +16,7 @@ import trimesh
 
 from workbench.core.errors import OutputError
 from workbench.core.geometry import make_pose, project_to_so3
-from workbench.core.records import CameraIntrinsics
+from workbench.core.records import Appearance, CameraIntrinsics
 from workbench.datasets.base import DatasetError
 
 MM = 1000.0  # BOP millimetres per metre
@@ -356,13 +357,19 @@ def write_models_info(path: Path, infos: dict[int, BopModelInfo]) -> None:
     save_json(Path(path), content)
 
 
-def read_model_ply(path: Path) -> tuple[np.ndarray, trimesh.Trimesh | None]:
-    """Vertices (M, 3) and the mesh (None for a point cloud) of a model PLY, in metres."""
+def read_model_ply(path: Path) -> tuple[np.ndarray, trimesh.Trimesh | None, Appearance | None, str | None]:
+    """Vertices (M, 3) and the mesh (None for a point cloud) of a model PLY, in metres, with its
+    appearance (a `TextureFile` with per-vertex UVs, as BOP's own models, or vertex colours) and
+    the problem with a texture it names (missing, unreadable, absurd: the model is then untextured)."""
+    from workbench.core.objects import appearance_of
+
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"{path}: model file is missing")
     try:
-        loaded = trimesh.load(path, file_type="ply", process=False, skip_materials=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # a missing TextureFile: appearance_of names it
+            loaded = trimesh.load(path, file_type="ply", process=False)
         if isinstance(loaded, trimesh.Scene):
             loaded = loaded.to_mesh() if loaded.geometry else None
     except Exception as exc:  # trimesh raises anything on damaged files
@@ -371,23 +378,42 @@ def read_model_ply(path: Path) -> tuple[np.ndarray, trimesh.Trimesh | None]:
     if verts.ndim != 2 or len(verts) == 0 or verts.shape[1] != 3 or not np.all(np.isfinite(verts)) or np.abs(verts).max() > 1e7:
         raise DatasetError(f"{path}: the model has no vertices, or NaN / absurd ones (BOP models are in mm)")
     verts = verts / MM
-    mesh = None
+    mesh, appearance, problem = None, None, None
     if isinstance(loaded, trimesh.Trimesh) and len(loaded.faces):
         mesh = trimesh.Trimesh(vertices=verts, faces=np.asarray(loaded.faces), process=False)
-    return verts, mesh
+        appearance, problem = appearance_of(loaded, path)
+    return verts, mesh, appearance, problem
 
 
-def write_model_ply(path: Path, points: np.ndarray, mesh: trimesh.Trimesh | None = None) -> np.ndarray:
+def write_model_ply(path: Path, points: np.ndarray, mesh: trimesh.Trimesh | None = None, appearance: Appearance | None = None) -> np.ndarray:
     """The mesh (with vertex normals, as BOP models have), else the points as a point cloud, in mm
-    (ASCII PLY, as BOP ships them). Returns the vertices written, in metres."""
+    (ASCII PLY, as BOP ships them), with its appearance: a texture map written beside it (PNG,
+    named in a `TextureFile` comment, UVs per vertex, as BOP's own models) or vertex colours.
+    Returns the vertices written, in metres."""
     path = Path(path)
+    texture = None
     if mesh is not None:
-        out = trimesh.Trimesh(vertices=np.asarray(mesh.vertices) * MM, faces=np.asarray(mesh.faces), process=False)
+        visual = None
+        if appearance is not None and appearance.texture is not None and appearance.uv is not None:
+            visual = trimesh.visual.texture.TextureVisuals(uv=np.asarray(appearance.uv, np.float64))
+            texture = path.with_suffix(".png")
+        elif appearance is not None and appearance.vertex_colors is not None:
+            visual = trimesh.visual.color.ColorVisuals(vertex_colors=np.asarray(appearance.vertex_colors))
+        out = trimesh.Trimesh(vertices=np.asarray(mesh.vertices) * MM, faces=np.asarray(mesh.faces), visual=visual, process=False)
         data = out.export(file_type="ply", encoding="ascii", vertex_normal=True)
+        if texture is not None:  # BOP's way of naming a model's texture map
+            magic, fmt, rest = (data if isinstance(data, str) else data.decode()).split("\n", 2)  # "ply", "format ascii 1.0", the rest
+            data = "\n".join([magic, fmt, f"comment TextureFile {texture.name}", rest])
         verts = np.asarray(mesh.vertices, dtype=np.float64)
     else:
         data = trimesh.PointCloud(np.asarray(points) * MM).export(file_type="ply", encoding="ascii")
         verts = np.asarray(points, dtype=np.float64)
+    if texture is not None:
+        import cv2
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(texture), cv2.cvtColor(np.asarray(appearance.texture), cv2.COLOR_RGB2BGR)):
+            raise OutputError(f"{texture}: cannot write the texture map")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(data if isinstance(data, bytes) else data.encode())

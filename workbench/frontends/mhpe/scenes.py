@@ -6,10 +6,13 @@ so every real frame stays a measurement. What a render randomises, and why:
   view sphere), a few untextured distractor boxes and cylinders: clutter and occlusion;
 - the camera on a hemisphere around the table, 0.4-1.5 m away (YCB-Video's range), looking at a
   jittered point;
-- colours: the YCB-Video meshes carry none (19 of 21 have no texture map), so each object gets a
-  random base colour and a random procedural pattern (smooth patches in its own frame, like print
-  on a box) — the network must read shape and depth, not one colour;
-- lighting (direction, ambient), background (a random smooth texture), sensor noise and blur;
+- colours: a model with a texture map or vertex colours is rendered with its print (sampled per
+  pixel, mipmapped), so the network can learn which side of a box it sees; a model without one
+  gets a random procedural pattern per scene (smooth patches in its own frame), so it reads shape
+  and depth, not one colour it could not know;
+- lighting (direction, ambient, a specular highlight of random strength), background (a random
+  smooth texture), and what a camera does to colour: brightness, contrast, gamma, saturation,
+  hue, white balance, blur and noise, so the print is learned, not one lighting of it;
 - depth like a structured-light camera (YCB-Video's Asus Xtion): axial noise growing with z^2,
   disparity quantisation, a shadow band beside depth edges (projector baseline), invalid pixels on
   edges, random holes and dropouts.
@@ -96,6 +99,7 @@ class MeshScenes:
         self._renderer = None
         self._points = {c: np.unique(np.asarray(models[c].mesh.vertices, np.float64), axis=0) for c in self.classes}
         self._corners = {c: face_corners(models[c].mesh) for c in self.classes}
+        self.textured = any(models[c].appearance is not None for c in self.classes)
 
     def renderer(self):
         if self._renderer is None:
@@ -175,7 +179,11 @@ class MeshScenes:
             )
         for label, (name, T_wo) in enumerate(layout, start=1):
             m = self.models[name]
-            r.add_mesh(m.mesh, T_wo, (255, 255, 255), label, vertex_colors=pattern_colors(rng, self._corners[name], m.diameter))
+            if m.appearance is not None:  # its print; the same draws of the stream as a pattern's, so untextured sets render as before
+                pattern_colors(rng, self._corners[name][:1], m.diameter)
+                r.add_mesh(m.mesh, T_wo, (255, 255, 255), label, appearance=m.appearance)
+            else:
+                r.add_mesh(m.mesh, T_wo, (255, 255, 255), label, vertex_colors=pattern_colors(rng, self._corners[name], m.diameter))
 
     def _view(self, r, rng: np.random.Generator, layout: list):
         """One random view of the staged scene as a Sample, or None where no object is seen well enough."""
@@ -188,8 +196,14 @@ class MeshScenes:
         T_wc = look_at(eye, target)
         T_wc = T_wc @ make_pose(_rot_z(rng.normal(0, 0.15)), np.zeros(3))  # camera roll
         light = rng.normal(size=3) + np.array([0, 0, 1.5])
-        rgb, depth, lab = r.render(T_wc, background=(0, 0, 0), light_dir_c=light, ambient=float(rng.uniform(0.2, 0.7)))
-        rgb = _photometric(rgb, lab, depth, rng)
+        ambient = float(rng.uniform(0.2, 0.7))
+        if self.textured:  # highlights and a camera's colour: only where there is print to learn (untextured sets render as before)
+            spec = float(rng.uniform(0.0, 0.4)) if rng.uniform() < 0.5 else 0.0
+            rgb, depth, lab = r.render(T_wc, (0, 0, 0), light, ambient, specular=spec, shininess=float(rng.uniform(8, 64)))
+            rgb = camera_colour(_photometric(rgb, lab, depth, rng), rng)
+        else:
+            rgb, depth, lab = r.render(T_wc, background=(0, 0, 0), light_dir_c=light, ambient=ambient)
+            rgb = _photometric(rgb, lab, depth, rng)
         T_cw = np.linalg.inv(T_wc)
         boxes, cls, Rs, ts, names = [], [], [], [], []
         for label, (name, T_wo) in enumerate(layout, start=1):
@@ -242,3 +256,22 @@ def _photometric(rgb: np.ndarray, label: np.ndarray, depth: np.ndarray, rng: np.
         img = cv2.GaussianBlur(img, (0, 0), s)
     img += rng.normal(0, rng.uniform(1, 8), img.shape).astype(np.float32)
     return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def camera_colour(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """What a camera's exposure and colour processing do to a render: brightness, contrast about
+    the mean, gamma, saturation, a small hue turn and a white balance off neutral (each drawn per
+    view, in ranges a real RGB-D camera's auto exposure and white balance span)."""
+    import cv2
+
+    img = rgb.astype(np.float32) / 255.0
+    img = img * rng.uniform(0.7, 1.3)  # brightness
+    mean = img.mean()
+    img = (img - mean) * rng.uniform(0.7, 1.3) + mean  # contrast
+    img = np.clip(img, 0, 1) ** rng.uniform(0.75, 1.35)  # gamma
+    hsv = cv2.cvtColor(img.astype(np.float32), cv2.COLOR_RGB2HSV)  # H in degrees, S and V in [0, 1]
+    hsv[..., 0] = (hsv[..., 0] + rng.uniform(-8, 8)) % 360.0  # hue: small, the print's colours are part of what is learned
+    hsv[..., 1] = np.clip(hsv[..., 1] * rng.uniform(0.6, 1.3), 0, 1)  # saturation
+    img = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+    img = img * rng.uniform(0.85, 1.15, 3)[None, None]  # white balance
+    return (np.clip(img, 0, 1) * 255.0 + 0.5).astype(np.uint8)
