@@ -331,3 +331,60 @@ def test_auto_smoother_is_full_isam2_for_a_short_run_and_fixed_lag_for_a_long_on
     assert [line for line in said if line.startswith("smoother:")] == [
         "smoother: fixed-lag over the last 10 s (auto: 40 frames > 25; --smoother isam2 for full smoothing, the paper's, slower per frame)"
     ]
+
+
+def test_a_swap_found_again_at_the_end_installs_the_newer_finding():
+    """Max-mixture's swap: a finding the last frame's re-check queued for an observation, then
+    found otherwise by the final re-check, is replaced by the final one (before issue 41 the first,
+    stale finding was installed: one final iteration kept it)."""
+    ds = SyntheticDataset(SyntheticConfig(frames=40, seed=2, render=False))
+    params = BackendParams(isam2=Isam2Params(final_iterations=1))
+    slam = make_backend("max-mixture", ds.models, ds.odometry_noise.sigmas(), params, options=MaxMixtureParams(factor="swap"))
+    fe = SimulatedFrontend(ds.models)
+    for f in ds:
+        slam.step(f, fe(f), ds.camera_poses[0])
+    # an observation whose queued finding (standing in for the last frame's re-check's) the final estimate will not keep
+    rec = next(
+        r
+        for r in slam.records
+        if r.mixture.n_hypotheses >= 3
+        and r.component == slam.active(r, slam.solver.pose(X(r.camera)), slam.solver.pose(slam.landmark_keys[r.object]))
+    )
+    stale = next(j for j in range(rec.mixture.n_hypotheses) if j != rec.component)
+    slam._rechecked(rec, stale)
+    slam.finish()
+    cams, lms = slam.cameras(), slam.landmarks()
+    assert rec.component != stale and rec.component == slam.active(rec, cams[rec.camera], lms[rec.object])
+
+
+def test_the_final_switches_are_in_the_tables_the_failures_and_the_recording(tmp_path):
+    """The box's early views favour a flipped look-alike; the truth alone arrives later, once the
+    early views have left max-mixture's re-check window (5 observations): the final re-check
+    switches them, and switches.parquet, `failures` and the recording's log say so, at the end."""
+    from rerun.chunk import RrdReader
+    from slam_runs import Mutated, late_evidence
+
+    from workbench.analysis.failures import find_failures
+    from workbench.core import entities as E
+
+    mutate, seen = late_evidence()
+    ds = SyntheticDataset(SyntheticConfig(frames=60, seed=3, render=False))
+    fe = Mutated(SimulatedFrontend(ds.models), mutate)
+    out = OutputSpec(out=tmp_path, name="r", plots=False, progress=False)
+    res = run(RunSpec(ds, fe, backends=("max-mixture",), seed=3, isam2=Isam2Params(switch_window=5), output=out))
+    folder = res.folder
+    sw = pl.read_parquet(folder / "switches.parquet")
+    final = sw.filter(pl.col("final") & (pl.col("object") == "box"))
+    early = set(seen[:10])
+    assert final.height >= 5 and set(final["observed_at"]) <= early, final
+    assert (final["new"] == 1).all() and (final["frame"] == len(ds) - 1).all()
+    f = find_failures(folder)
+    at_end = f.switched.filter(pl.col("at_end").fill_null(False) & (pl.col("object") == "box"))
+    assert set(at_end["frame"]) == set(final["observed_at"]) and (at_end["final"] == 1).all()
+    texts = []  # every log row (a query by frame would show one row per frame)
+    for chunk in RrdReader(str(folder / "recording.rrd")).stream():
+        if str(chunk.entity_path) == f"/{E.LOG}":
+            b = pl.from_arrow(chunk.to_record_batch())
+            texts += [t for c in b.columns if c.endswith("TextLog:text") for v in b[c].drop_nulls().to_list() for t in v]
+    said = [t for t in texts if t.startswith(f"at the end (frame {len(ds) - 1}): max-mixture: box (observed at frame")]
+    assert len(said) == final.height, said

@@ -102,3 +102,30 @@ def test_hybrid_in_a_run_writes_every_output(tmp_path):
     assert t.height == 25
     h3 = pl.from_arrow(store.reader(index="frame", contents="/world/hybrid/camera/hypotheses/**").to_arrow_table())
     assert any(c.endswith(":Transform3D:translation") for c in h3.columns)
+
+
+def _early_modes(bes, name, seen, early=10):
+    """The final modes of the box's first `early` observations (frame order)."""
+    slam = bes[name]
+    first = set(seen[:early])
+    return [m for r, m in zip(slam.records, slam.final_active()) if r.object == "box" and r.frame in first]
+
+
+def test_the_hybrid_revisits_an_early_mode_that_later_views_contradict():
+    """60 frames; the box's first 10 views favour a flipped look-alike (0.7 against the truth's
+    0.3), every later view holds the truth alone: the hybrid re-opens the early committed modes
+    that the estimate puts beyond the gate and ends with the true one. Committing each frame's
+    modes for good (window 0, no gate: the hybrid before issue 41) keeps the wrong ones."""
+    from slam_runs import late_evidence
+
+    from workbench.backend.params import HybridParams
+
+    mutate, seen = late_evidence()
+    _, bes, ape = run_backends(60, 3, ["hybrid", "max-mixture"], UNAMBIGUOUS, mutate=mutate)
+    late = _early_modes(bes, "hybrid", seen)
+    assert len(late) == 10 and late == [1] * 10, late
+    assert _early_modes(bes, "max-mixture", seen) == [1] * 10
+    assert bes["hybrid"].reopened >= 1
+    mutate, seen = late_evidence()
+    _, old, _ = run_backends(60, 3, ["hybrid"], UNAMBIGUOUS, mutate=mutate, options={"hybrid": HybridParams(window=0, reopen_gate=0.0)})
+    assert _early_modes(old, "hybrid", seen).count(0) >= 8, _early_modes(old, "hybrid", seen)

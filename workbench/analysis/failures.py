@@ -144,7 +144,7 @@ def _failures(folder: Path, backend: str, adds_ok_m: float) -> Failures:
         .sort("frame", "object")
     )
     switched = act.filter(pl.col("online").is_not_null() & pl.col("final").is_not_null() & (pl.col("online") != pl.col("final")))
-    switched = classify_switches(switched, view, adds_ok_m)
+    switched = classify_switches(switched, view, adds_ok_m).join(last_switches(folder, backend), on=["frame", "object"], how="left")
     best = view.group_by("frame", "object").agg(
         pl.col("adds_m").min().alias("best_adds_m"),
         pl.col("add_s_m").min().alias("best_add_s_m"),
@@ -171,6 +171,25 @@ def _failures(folder: Path, backend: str, adds_ok_m: float) -> Failures:
     return Failures(backend, adds_ok_m, act.height, switched, missed, far, null, off_map, absent)
 
 
+def last_switches(folder: Path, backend: str) -> pl.DataFrame:
+    """Per observation (its frame, object), the frame of the back end's last switch of it
+    (`switched_at`) and whether the final re-check made it (`at_end`), from switches.parquet
+    (empty for a run written before it)."""
+    path = RunFolder(folder).switches
+    empty = pl.DataFrame(schema={"frame": pl.Int64, "object": pl.String, "switched_at": pl.Int64, "at_end": pl.Boolean})
+    if not path.is_file():
+        return empty
+    ev = read_table(path, ("backend", "frame", "object", "observed_at", "final")).filter(pl.col("backend") == backend)
+    if not ev.height:
+        return empty
+    return (
+        ev.group_by("observed_at", "object")
+        .agg(pl.col("frame").last().alias("switched_at"), pl.col("final").last().alias("at_end"))
+        .rename({"observed_at": "frame"})
+        .select(empty.columns)
+    )
+
+
 def classify_switches(switched: pl.DataFrame, view: pl.DataFrame, adds_ok_m: float) -> pl.DataFrame:
     """Each switch (frame, object, online, final) with its branches' ADD(-S) and its kind (SWITCH_KINDS;
     null where the tables have no truth). See the module docstring for the rule."""
@@ -192,6 +211,14 @@ def classify_switches(switched: pl.DataFrame, view: pl.DataFrame, adds_ok_m: flo
         .otherwise(pl.lit("wandering"))
     )
     return out.with_columns(kind.alias("kind")).sort("frame", "object")
+
+
+def _value(column: str, row: dict) -> str:
+    """One value of a listed row: a float to the millimetre, the last switch's frame with "end" for the final re-check's."""
+    v = row.get(column)
+    if column == "switched_at":
+        return "switched at the end" if row.get("at_end") else ("" if v is None else f"switched at frame {v}")
+    return f"{column} {v:.3f}" if isinstance(v, float) else f"{column} {v}"
 
 
 def failure_marks(f: Failures, frames: list[int] | None = None):
@@ -233,7 +260,10 @@ def mark_text(r: dict, f: Failures) -> str:
     m = lambda v: "?" if v is None else f"{v:.3f} m"  # noqa: E731
     if kind in (*SWITCH_KINDS, "switched"):
         values = f" (ADD(-S) {m(r.get('online_add_s_m'))} -> {m(r.get('final_add_s_m'))})" if r.get("online_add_s_m") is not None else ""
-        return f"{kind}: {obj} branch {r['online']} online -> {r['final']} final{values}"
+        when = (
+            " (switched at the end)" if r.get("at_end") else (f" (switched at frame {r['switched_at']})" if r.get("switched_at") is not None else "")
+        )
+        return f"{kind}: {obj} branch {r['online']} online -> {r['final']} final{values}{when}"
     if kind == "missed":
         return f"missed: {obj}: no hypothesis within {f.adds_ok_m:g} m (best ADD-S {m(r['best_adds_m'])})"
     if kind == "far":
@@ -323,11 +353,17 @@ def report(f: Failures, folder: Path, limit: int = 20, every: bool = False) -> s
         )
     t = f.adds_ok_m
     what = {
-        "switched": ("observations whose active branch changed between their own frame and the end", ("online", "final")),
-        "equivalent": (f"switches between look-alike branches (ADD(-S) moved <= {t:g} m): nothing changed", ("online", "final", "final_add_s_m")),
-        "recovered": ("switches from a far branch to a close one", ("online", "final", "online_add_s_m", "final_add_s_m")),
-        "broken": (f"switches from a close branch to one more than {t:g} m off", ("online", "final", "online_add_s_m", "final_add_s_m")),
-        "wandering": ("switches between far branches", ("online", "final", "online_add_s_m", "final_add_s_m")),
+        "switched": ("observations whose active branch changed between their own frame and the end", ("online", "final", "switched_at")),
+        "equivalent": (
+            f"switches between look-alike branches (ADD(-S) moved <= {t:g} m): nothing changed",
+            ("online", "final", "final_add_s_m", "switched_at"),
+        ),
+        "recovered": ("switches from a far branch to a close one", ("online", "final", "online_add_s_m", "final_add_s_m", "switched_at")),
+        "broken": (
+            f"switches from a close branch to one more than {t:g} m off",
+            ("online", "final", "online_add_s_m", "final_add_s_m", "switched_at"),
+        ),
+        "wandering": ("switches between far branches", ("online", "final", "online_add_s_m", "final_add_s_m", "switched_at")),
         "missed": (f"observations with no hypothesis within {t:g} m ADD-S (the front end failed)", ("best_adds_m",)),
         "far": (f"observations where {f.backend} kept a branch more than {t:g} m ADD(-S) worse than the best", ("hypothesis", "excess_m")),
         "null": ("observations where the null component won", ("active_online", "active_final")),
@@ -353,7 +389,7 @@ def report(f: Failures, folder: Path, limit: int = 20, every: bool = False) -> s
         shown.append(name)
         lines.append(f"\n{name}: {df.height} {text}")
         for r in df.head(limit).iter_rows(named=True):
-            vals = "  ".join(f"{c} {r[c]:.3f}" if isinstance(r[c], float) else f"{c} {r[c]}" for c in cols)
+            vals = "  ".join(_value(c, r) for c in cols)
             lines.append(f"  frame {r['frame']:>5}  {r['object']:<24} {vals:<36} open: {open_command(folder, r['frame'])}")
         if df.height > limit:
             lines.append(f"  ... {df.height - limit} more (--limit)")

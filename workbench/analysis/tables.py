@@ -81,6 +81,15 @@ FRAME_SCHEMA = {
     "observations": pl.Int64,
     "seconds": pl.Float64,
 }
+SWITCH_SCHEMA = {  # every switch a back end made (workbench.core.records.SwitchEvent): at a frame's re-check, or at the end
+    "backend": pl.String,
+    "frame": pl.Int64,  # the frame whose re-check switched it (the last frame for the final re-check)
+    "object": pl.String,
+    "observed_at": pl.Int64,  # the observation's own frame
+    "old": pl.Int64,
+    "new": pl.Int64,
+    "final": pl.Boolean,  # made by the re-check at the final estimate
+}
 OBJECT_SCHEMA = {"object": pl.String, "diameter_m": pl.Float64, "adds": pl.Boolean, "points": pl.List(pl.Float64)}
 OBJECT_COLUMNS = tuple(OBJECT_SCHEMA)
 OBJECT_POINTS = 500
@@ -170,6 +179,7 @@ class RunTables:
     intrinsics: CameraIntrinsics  # the dataset's, where a frame carries none of its own
     annotations: Rows = field(default_factory=lambda: Rows(ANNOTATION_SCHEMA))  # (frame, object) with ground truth: misses count
     frames: Rows = field(default_factory=lambda: Rows(FRAME_SCHEMA))
+    switches: Rows = field(default_factory=lambda: Rows(SWITCH_SCHEMA))
 
     def __post_init__(self) -> None:
         self.quality = PoseQuality(self.models)
@@ -192,7 +202,13 @@ class RunTables:
                     "seconds": step.seconds,
                 }
             )
+            self.add_switches(name, step.switches)
         return new, choices
+
+    def add_switches(self, backend: str, events) -> None:
+        """A back end's switch events (a frame's, or its final re-check's) as rows of switches.parquet."""
+        for e in events:
+            self.switches.append({"backend": backend, **dataclasses.asdict(e)})
 
     def _add_annotations(self, res: FrameResult) -> None:
         frame = res.frame
@@ -344,6 +360,7 @@ def write_tables(folder: Path, tables: RunTables, backends: dict[str, Backend]) 
     choices = [final_choices(s) for s in backends.values()]
     (pl.concat(choices) if choices else pl.DataFrame(schema=CHOICE_SCHEMA)).sort(["backend", *KEY]).write_parquet(run.choices)
     tables.frames.frame().write_parquet(run.frames)
+    tables.switches.frame().write_parquet(run.switches)
     for s in backends.values():
         s.archive.remove_files()
     for f in run.parts.glob("*.parquet"):  # the full tables supersede the parts

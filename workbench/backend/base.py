@@ -20,7 +20,7 @@ if TYPE_CHECKING:
 
     from workbench.backend.archive import ObservationArchive
     from workbench.backend.maxmix import MaxMixture
-    from workbench.core.records import BackendStep, Frame, PoseHypotheses
+    from workbench.core.records import BackendStep, Frame, PoseHypotheses, SwitchEvent
 
 
 @dataclass
@@ -99,8 +99,9 @@ class Backend(Protocol):
         """Add one frame and update; its online estimates and choices (errors are the caller's)."""
         ...
 
-    def finish(self) -> None:
-        """The final (smoothed) estimate, once, after the last step."""
+    def finish(self) -> list[SwitchEvent] | None:
+        """The final (smoothed) estimate, once, after the last step; the switches its final
+        re-check made, where it revisits its choices at the end (None or []: none)."""
         ...
 
     def cameras(self) -> np.ndarray:

@@ -21,6 +21,22 @@ X = gtsam.symbol_shorthand.X  # cameras
 L = gtsam.symbol_shorthand.L  # object landmarks
 
 
+def merge_switches(events: list[SwitchEvent]) -> list[SwitchEvent]:
+    """Several final iterations' switches as one per observation: from its first old component to
+    its last new one (none where it came back), in the order the observations first switched."""
+    first: dict[tuple[int, str], SwitchEvent] = {}
+    last: dict[tuple[int, str], SwitchEvent] = {}
+    for e in events:
+        first.setdefault((e.observed_at, e.object), e)
+        last[(e.observed_at, e.object)] = e
+    out = []
+    for key, e in first.items():
+        new = last[key].new
+        if new != e.old:
+            out.append(SwitchEvent(e.frame, e.object, e.observed_at, e.old, new, e.final))
+    return out
+
+
 class SlamBase:
     """The `Backend` book-keeping over a subclass's solver."""
 
@@ -67,7 +83,8 @@ class SlamBase:
     def estimate(self) -> gtsam.Values:
         raise NotImplementedError
 
-    def finish(self) -> None:
+    def finish(self) -> list[SwitchEvent]:
+        """The final estimate; the switches its final re-check made (`final_recheck`)."""
         raise NotImplementedError
 
     def _retire(self) -> None:
@@ -145,18 +162,32 @@ class SlamBase:
             self.online_landmarks[-1:] = [landmarks]
         self.seconds.append(time.perf_counter() - t0)
 
-    def _recheck(self, frame_index: int, objects: set[str], lms: dict[str, np.ndarray]) -> None:
-        """Re-evaluate recent observations of the objects seen now: a changed active component
-        is a switch (recorded in switch_events); a back end that installs components swaps on it
-        (`_rechecked`), and times it as part of its update then."""
-        recs = [r for obj in objects for r in self._by_object.get(obj, [])[-self.switch_window :]]
+    def recheck(self, recs: list[ObservationRecord], lms: dict[str, np.ndarray], frame_index: int, final: bool = False) -> list[SwitchEvent]:
+        """The one re-check, every frame's and the final one: each observation's component at the
+        estimate (`lms`: the objects' poses; the cameras the subclass's own); a changed one is a
+        switch, returned. A back end that installs components queues each finding (`_rechecked`:
+        the newest finding for an observation is the one installed)."""
         if not recs:
-            return
+            return []
+        events = []
         for rec, now in zip(recs, self._active_many(recs, np.stack([lms[r.object] for r in recs]))):
             if now != rec.active_now:
-                self.switch_events.append(SwitchEvent(frame_index, rec.object, rec.frame, rec.active_now, now))
+                events.append(SwitchEvent(frame_index, rec.object, rec.frame, rec.active_now, now, final))
                 rec.active_now = now
             self._rechecked(rec, now)
+        return events
+
+    def _recheck(self, frame_index: int, objects: set[str], lms: dict[str, np.ndarray]) -> None:
+        """After a frame: the recent observations of the objects seen now (switch_window of each) re-checked."""
+        recs = [r for obj in objects for r in self._by_object.get(obj, [])[-self.switch_window :]]
+        self.switch_events += self.recheck(recs, lms, frame_index)
+
+    def final_recheck(self, recs: list[ObservationRecord] | None = None) -> list[SwitchEvent]:
+        """At the final estimate: every live observation (or `recs`) re-checked; its switches, marked final."""
+        if not self.strategy.switches or not self.frame_indices:
+            return []
+        recs = self.records if recs is None else recs
+        return self.recheck(recs, self.landmarks(), self.frame_indices[-1], final=True)
 
     def _active_many(self, recs: list[ObservationRecord], T_wo: np.ndarray) -> list[int | None]:
         """`_active_now` of several observations, (R, 4, 4) their objects' poses (a subclass may batch it)."""

@@ -179,6 +179,18 @@ def select_many(mixtures: list[MaxMixture], relative: np.ndarray) -> np.ndarray:
     return out
 
 
+def component_distances(mixtures: list[MaxMixture], relative: np.ndarray, components: list[int]) -> np.ndarray:
+    """Squared Mahalanobis distance of each mixture's component `components[i]` at its (4, 4)
+    relative pose camera->object, in one batch (the hybrid back end's re-open gate)."""
+    if not mixtures:
+        return np.zeros(0)
+    parts = [m.stacked() for m in mixtures]
+    inv_z = np.stack([p[0][j] for p, j in zip(parts, components)])  # (R, 4, 4)
+    Ls = np.stack([p[1][j] for p, j in zip(parts, components)])  # (R, 6, 6)
+    r = np.einsum("rij,rj->ri", Ls, se3_log(inv_z @ relative))
+    return np.einsum("ri,ri->r", r, r)
+
+
 _NOISE: dict[bytes, gtsam.noiseModel.Gaussian] = {}
 
 

@@ -132,9 +132,27 @@ class HybridParams:
         bounds_text=f"1 to {MAX_HYBRID_LEAVES} (each update's cost grows with it)",
         help="hybrid: joint mode assignments kept after each update (default 5)",
     )
+    window: int = option(
+        10,
+        "--hybrid-window",
+        low=0,
+        high=1000,
+        metavar="K",
+        bounds_text="0 (commit every frame's modes at once) to 1000",
+        help="hybrid: an observation's mode stays open (revisited at every rebuild) until it is K frames old (default 10)",
+    )
+    reopen_gate: float = option(
+        22.46,
+        "--hybrid-reopen-gate",
+        low=0.0,
+        metavar="D2",
+        bounds_text="a squared Mahalanobis distance >= 0 (0: never re-open)",
+        help="hybrid: a committed mode whose squared Mahalanobis distance to the estimate exceeds D2 is re-opened "
+        "(default 22.46: chi-square, 6 dof, 0.999)",
+    )
     init_views: int = 5  # views of a new landmark added together; 5 vs 3 vs 8 tuned on seeds 10-11 (benchmarks/README.md)
     fix_threshold: float = 0.99  # marginal above which a mode is fixed
-    relinearize_every: int = 10  # frames between rebuilds at the current estimate
+    relinearize_every: int = 5  # frames between rebuilds at the current estimate (each revisits the open modes)
     final_iterations: int = 3  # rebuilds at the end for the final estimate
     switch_window: int = 30  # re-check this many earlier observations of each object seen, per frame
     null_hypothesis: bool = switch("--null-hypothesis", help=NULL_HELP)

@@ -26,11 +26,11 @@ import gtsam
 import numpy as np
 
 from workbench.backend.base import ObservationRecord, Strategy
-from workbench.backend.common import L, SlamBase, X
+from workbench.backend.common import L, SlamBase, X, merge_switches
 from workbench.backend.maxmix import component_factor, select_many
 from workbench.backend.params import Isam2Params, NoiseParams
 from workbench.core.geometry import inv
-from workbench.core.records import Frame, PoseHypotheses
+from workbench.core.records import Frame, PoseHypotheses, SwitchEvent
 
 log = logging.getLogger("workbench.backend")
 
@@ -180,7 +180,9 @@ class Isam2Slam(SlamBase):
         self._leaving: list[ObservationRecord] = []  # out of the switch window, camera still in the lag
         self._estimate: gtsam.Values | None = None
         self._all: dict[int, gtsam.NonlinearFactor] = {}  # every factor in the solver by its index, to rebuild after a fault
-        self._swaps: list[tuple[ObservationRecord, int]] = []  # (observation, component) to install with the next update
+        self._swaps: dict[
+            int, tuple[ObservationRecord, int]
+        ] = {}  # id(observation) -> (it, component) to install with the next update: the newest finding
         self._placed: list[tuple[ObservationRecord, int]] = []  # swap factors in the graph being built and their positions there
         self._undo: list[tuple[ObservationRecord, int | None, int | None]] = []  # swaps in that graph: undone if it fails
         self._installs = False  # the strategy leaves the factor to the back end (Observation.factor None: max-mixture's swap)
@@ -265,22 +267,27 @@ class Isam2Slam(SlamBase):
         return new_records, new_landmarks
 
     def _rechecked(self, rec: ObservationRecord, now: int | None) -> None:
-        if rec.component is not None and now is not None and now != rec.component and not self.solver.is_marginalised(X(rec.camera)):
-            self._swaps.append((rec, now))
+        """A re-check's finding for a swapped observation: queued, replacing an earlier finding not yet
+        installed (a re-check that finds the installed component again cancels it)."""
+        if rec.component is None or now is None or self.solver.is_marginalised(X(rec.camera)):
+            return
+        if now == rec.component:
+            self._swaps.pop(id(rec), None)
+        else:
+            self._swaps[id(rec)] = (rec, now)
 
     def _install_swaps(self, graph: gtsam.NonlinearFactorGraph) -> list[int]:
         """The queued swaps' new factors into `graph`; the indices of the factors they replace."""
         remove = []
-        for rec, j in self._swaps:
-            # queued twice (the last frame's re-check, then the final one: the first stands), or its camera has left
-            if rec.factor_index is None or self.solver.is_marginalised(X(rec.camera)):
+        for rec, j in self._swaps.values():
+            if rec.factor_index is None or self.solver.is_marginalised(X(rec.camera)):  # its camera has left
                 continue
             remove.append(rec.factor_index)
             self._undo.append((rec, rec.component, rec.factor_index))
             rec.component, rec.factor_index = j, None
             self._placed.append((rec, int(graph.size())))
             graph.add(component_factor(X(rec.camera), self.landmark_keys[rec.object], rec.mixture, j))
-        self._swaps = []
+        self._swaps = {}
         return remove
 
     def _note_factors(self, graph: gtsam.NonlinearFactorGraph, indices: list[int], remove: list[int]) -> None:
@@ -365,27 +372,35 @@ class Isam2Slam(SlamBase):
             if rec.factor_index is not None:
                 rec.factor_index = renumber[rec.factor_index]
 
-    def finish(self) -> None:
+    def finish(self) -> list[SwitchEvent]:
+        """The final estimate: `final_iterations` more iterations (with swaps: each after a re-check
+        of every live observation at the estimate, its swaps installed); then the final re-check,
+        whose switches are returned (and marked final)."""
+        events: list[SwitchEvent] = []
         for _ in range(self.params.final_iterations):
-            if self._installs:  # every observation re-checked at the estimate, its swap in this iteration
-                self._final_swaps()
+            if self._installs:
+                events += self._final_swaps()
             else:
                 self.solver.iterate()
         self._estimate = self.solver.estimate()
+        events += self.final_recheck([r for r in self.records if not self.solver.is_marginalised(X(r.camera))])
+        self._swaps = {}  # found at the final estimate: nothing comes after it to install them
+        return merge_switches(events)
 
-    def _final_swaps(self) -> None:
-        recs = [r for r in self.records if r.component is not None and not self.solver.is_marginalised(X(r.camera))]
-        lms = {n: self.solver.pose(k) for n, k in self.landmark_keys.items()}
-        if recs:
-            for rec, now in zip(recs, self._active_many(recs, np.stack([lms[r.object] for r in recs]))):
-                self._rechecked(rec, now)
+    def _final_swaps(self) -> list[SwitchEvent]:
+        """One final iteration with swaps: every live swapped observation re-checked at the estimate,
+        its swap installed; the switches."""
+        self._estimate = None
+        events = self.final_recheck([r for r in self.records if r.component is not None and not self.solver.is_marginalised(X(r.camera))])
         graph = gtsam.NonlinearFactorGraph()
         remove = self._install_swaps(graph)
         if not remove:
             self.solver.iterate()
-            return
+            return events
         stamp = self.timestamps[-1] if self.timestamps else 0.0
         self._note_factors(graph, self.solver.update(graph, gtsam.Values(), stamp, list(self.landmark_keys.values()), remove), remove)
+        self._estimate = None
+        return events
 
     def estimate(self) -> gtsam.Values:
         if self._estimate is None:

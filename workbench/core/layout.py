@@ -8,6 +8,7 @@ OUT/NAME/
   hypotheses.parquet       one row per front-end hypothesis (workbench.analysis.tables)
   choices.parquet          one row per back end x hypothesis (and null component) of each observation
   frames.parquet           one row per back end x frame: errors and time
+  switches.parquet         one row per switch a back end made (a frame's re-check or the final one)
   annotations.parquet      every (frame, object) with ground truth and a detection
   bop_results.csv          every hypothesis in the BOP results format (scores = weights)
   evaluation.json          written by python -m workbench.evaluate
@@ -58,6 +59,7 @@ class RunFolder:
     hypotheses = property(lambda self: self.root / "hypotheses.parquet")
     choices = property(lambda self: self.root / "choices.parquet")
     frames = property(lambda self: self.root / "frames.parquet")
+    switches = property(lambda self: self.root / "switches.parquet")
     annotations = property(lambda self: self.root / "annotations.parquet")
     bop_results = property(lambda self: self.root / "bop_results.csv")
     evaluation = property(lambda self: self.root / "evaluation.json")

@@ -245,11 +245,12 @@ class FrameErrors:
 class SwitchEvent:
     """An earlier observation whose active component changed at frame `frame`."""
 
-    frame: int
+    frame: int  # the frame whose re-check made it (the last frame for the final re-check's)
     object: str
     observed_at: int  # the frame of the observation
     old: int | None
     new: int | None
+    final: bool = False  # made by the re-check at the final estimate (Backend.finish)
 
 
 @dataclass

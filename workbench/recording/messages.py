@@ -93,6 +93,7 @@ class FrameMessage:
 class FinalMessage:
     trajectories: dict[str, np.ndarray]  # name -> (N, 3) positions
     landmarks: dict[str, dict[str, np.ndarray]]  # back end -> object -> T_wo
+    switches: dict[str, tuple[SwitchEvent, ...]] = field(default_factory=dict)  # back end -> its final re-check's switches
 
 
 @dataclass(frozen=True)

@@ -95,9 +95,12 @@ class Recorder:
             )
         )
 
-    def log_final(self, trajectories: dict[str, np.ndarray], landmarks: dict[str, dict[str, np.ndarray]]) -> None:
-        """Each back end's final smoothed trajectory (positions) and landmarks."""
-        self._send(FinalMessage(trajectories, landmarks))
+    def log_final(
+        self, trajectories: dict[str, np.ndarray], landmarks: dict[str, dict[str, np.ndarray]], switches: dict[str, list] | None = None
+    ) -> None:
+        """Each back end's final smoothed trajectory (positions) and landmarks, and the switches its
+        final re-check made (in the log, at the last frame)."""
+        self._send(FinalMessage(trajectories, landmarks, {n: tuple(v) for n, v in (switches or {}).items()}))
 
     def log_failures(self, marks: FailureMarks) -> None:
         """The run's failures on the `frame` timeline (workbench.recording.marks)."""

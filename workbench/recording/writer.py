@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from workbench.core import entities as E
-from workbench.core.records import IN_FRONT_M, CameraIntrinsics, Detection, PoseHypotheses
+from workbench.core.records import IN_FRONT_M, CameraIntrinsics, Detection, PoseHypotheses, SwitchEvent
 from workbench.recording.blueprint import ACTIVE, APP_ID, BEFORE_ICP, ERROR_SERIES, INACTIVE, blueprint
 from workbench.recording.marks import log_failure_marks
 from workbench.recording.messages import CloseMessage, FailureMarks, FinalMessage, FrameMessage, Message, RecordingLayout, StepMessage, TextMessage
@@ -70,6 +70,12 @@ def _writer_main(conn, path: str, connect_url: str | None, serve: str | None, la
 def _emit(rec, entity: str, archetype, static: bool = False) -> None:
     """Every `log` of the writer goes through here (the browser test breaks it on purpose)."""
     rec.log(entity, archetype, static=static)
+
+
+def switch_text(backend: str, e: SwitchEvent) -> str:
+    """A switch as the recording's log says it."""
+    when = f"at the end (frame {e.frame})" if e.final else f"frame {e.frame}"
+    return f"{when}: {backend}: {e.object} (observed at frame {e.observed_at}) switched from branch {e.old} to {e.new}"
 
 
 class _Columns:
@@ -158,6 +164,7 @@ class _Writer:
             _emit(self.rec, E.LOG, self.rr.TextLog(msg.text, level=msg.level))
         elif isinstance(msg, FinalMessage):
             self._final(msg.trajectories, msg.landmarks)
+            self._final_switches(msg.switches)
         elif isinstance(msg, FailureMarks):
             self.cols.send(self.rec)  # the frames' columns first: the marks come after the last frame
             try:
@@ -219,8 +226,7 @@ class _Writer:
             self._pose_on_change(E.landmark(name, obj), T)
             self._static_points(E.points(E.landmark(name, obj)), obj, self._c(name), self._model_radius(obj))
         for e in s.switches:
-            text = f"frame {e.frame}: {name}: {e.object} (observed at frame {e.observed_at}) switched from branch {e.old} to {e.new}"
-            _emit(self.rec, E.LOG, self.rr.TextLog(text, level="INFO"))
+            _emit(self.rec, E.LOG, self.rr.TextLog(switch_text(name, e), level="INFO"))
         for series in ERROR_SERIES:
             v = series.value(s.errors)
             if v is not None and np.isfinite(v):
@@ -233,6 +239,12 @@ class _Writer:
             for obj, T in lms.items():
                 self._pose(E.final_landmark(name, obj), T)
                 self._static_points(E.points(E.final_landmark(name, obj)), obj, self._c(name), self._model_radius(obj))
+
+    def _final_switches(self, switches: dict[str, tuple[SwitchEvent, ...]]) -> None:
+        """The final re-check's switches, in the log at the last frame."""
+        for name, events in switches.items():
+            for e in events:
+                _emit(self.rec, E.LOG, self.rr.TextLog(switch_text(name, e), level="INFO"))
 
     # -- entities -------------------------------------------------------------------------
     def _pose(self, entity: str, T: np.ndarray) -> None:

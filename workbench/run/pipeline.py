@@ -389,11 +389,13 @@ def _finish(state: RunState) -> RunResult:
     state.bop.close()
     rec = state.recorder
     try:  # a back end's finish() or the summary that raises ends the run as a front end's error does: recording closed, the error raised
-        for slam in state.backends.values():
-            slam.finish()
+        for name, slam in state.backends.items():
+            state.final_switches[name] = list(slam.finish() or [])
         if state.table_worker is not None:
             with state.stages("tables"):  # the frames still in the tables' thread
                 _close_tables(state, state.table_worker)
+        for name, events in state.final_switches.items():  # after the frames' switches: the tables' thread is done
+            state.tables.add_switches(name, events)
         summary = run_summary(state)
         _write_outputs(state, summary)
         if state.spec.output.tables:
@@ -411,7 +413,9 @@ def _finish(state: RunState) -> RunResult:
         raise
     incomplete, optimizing, unoptimized = None, None, False
     if rec is not None:
-        rec.log_final({n: s.cameras()[:, :3, 3] for n, s in state.backends.items()}, {n: s.landmarks() for n, s in state.backends.items()})
+        rec.log_final(
+            {n: s.cameras()[:, :3, 3] for n, s in state.backends.items()}, {n: s.landmarks() for n, s in state.backends.items()}, state.final_switches
+        )
         if state.spec.output.tables and rec.layout.focus in state.backends:
             _mark_failures(state, rec, rec.layout.focus)
         incomplete = rec.close()

@@ -15,7 +15,7 @@ from workbench import recording
 from workbench.analysis.tables import RunTables, TableWorker
 from workbench.backend import Backend
 from workbench.backend.params import Isam2Params
-from workbench.core.records import FrameErrors, SkippedFrame
+from workbench.core.records import FrameErrors, SkippedFrame, SwitchEvent
 from workbench.datasets.base import Dataset
 from workbench.datasets.bop.results import BopResultsStream
 from workbench.frontends import Frontend
@@ -78,6 +78,7 @@ class RunState:
     errors: dict[str, list[FrameErrors]] = field(default_factory=dict)  # back end -> per frame
     skipped: list[SkippedFrame] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    final_switches: dict[str, list[SwitchEvent]] = field(default_factory=dict)  # back end -> what its final re-check switched
     interrupted: bool = False
     stopped: str | None = None
     wall: float = 0.0

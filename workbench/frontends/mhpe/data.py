@@ -171,20 +171,37 @@ def crops_of_samples(samples, crop_size: int, jitter: float, rng: np.random.Gene
     return {k: np.concatenate(v) for k, v in parts.items()}
 
 
+_SCENES: dict[tuple[str, int], object] = {}  # this process's MeshScenes per (models, seed): models, textures and renderer loaded once
+
+
+def _mesh_scenes(models: Path, seed: int):
+    """The worker's scenes of a mesh set: loaded once a process (a textured set's maps take seconds to
+    read, and each renderer holds them on its own: one per shard ran a worker out of memory)."""
+    key = (str(models), seed)
+    if key not in _SCENES:
+        from workbench.datasets.user_objects import load_model_set
+        from workbench.frontends.mhpe.scenes import MeshScenes
+
+        for old in _SCENES.values():
+            old.release()
+        _SCENES.clear()
+        classes, loaded = load_model_set(models)
+        _SCENES[key] = MeshScenes(loaded, classes, seed)
+    return _SCENES[key]
+
+
 def _render_shard(args) -> str:
     folder, seed, shard, views, crop_size, jitter, models = args
     path = Path(folder) / f"shard-{shard:04d}.npz"
     if path.is_file():
         return str(path)
     if models is None:
-        src = RandomScenes(seed)
-    else:  # random scenes of a set of meshes (workbench.frontends.mhpe.scenes)
-        from workbench.datasets.user_objects import load_model_set
-        from workbench.frontends.mhpe.scenes import MeshScenes
-
-        classes, loaded = load_model_set(Path(models))
-        src = MeshScenes(loaded, classes, seed)
-    arrays = crops_of_samples(src.samples(views, offset=shard * VIEWS_PER_SHARD), crop_size, jitter, np.random.default_rng([seed, shard, 7]))
+        arrays = crops_of_samples(
+            RandomScenes(seed).samples(views, offset=shard * VIEWS_PER_SHARD), crop_size, jitter, np.random.default_rng([seed, shard, 7])
+        )
+    else:  # random scenes of a set of meshes (workbench.frontends.mhpe.scenes), one renderer per worker
+        src = _mesh_scenes(Path(models), seed)
+        arrays = crops_of_samples(src.samples(views, offset=shard * VIEWS_PER_SHARD), crop_size, jitter, np.random.default_rng([seed, shard, 7]))
     tmp = path.with_name(path.stem + ".tmp.npz")
     np.savez(tmp, **arrays)
     tmp.replace(path)  # a killed build leaves no half shard: rerunning continues
@@ -230,9 +247,14 @@ def build_crop_cache(
                 for _ in pool.imap_unordered(_render_shard, todo):
                     bar.update(1)
         else:
-            for j in todo:
-                _render_shard(j)
-                bar.update(1)
+            try:
+                for j in todo:
+                    _render_shard(j)
+                    bar.update(1)
+            finally:  # rendered here, in the training process: its renderer and textures are not needed once the cache is
+                for scenes in _SCENES.values():
+                    scenes.release()
+                _SCENES.clear()
         bar.close()
     arrays: dict[str, list] = {k: [] for k in CROP_FIELDS}
     for j in jobs:
