@@ -1,12 +1,15 @@
 """Hybrid inference vs max-mixture on the built-in scene (ambiguity simulator, same hypotheses).
 
-    .venv/bin/python benchmarks/hybrid.py [--frames 300] [--seeds 0 1 2] [--leaves 1 5 20]
+    .venv/bin/python benchmarks/hybrid.py [--frames 300] [--seeds 0 1 2 5] [--more 20 21 ...]
+        [--window K] [--gate D2] [--before] [--leaves 1 5 20] [--windows 0 3 5 10] [--gates 0 12.6 22.46]
 
 Per seed, one run with max-mixture, hybrid and oracle side by side: translation APE, mean time
 per frame, and where the two chose different modes, split into look-alikes (the two chosen
 hypotheses within 0.1 object diameters ADD-S of each other: a symmetric object's equivalent
-poses) and real disagreements, with which of the two was nearer the truth (ADD). Then, on the
-first seed, hybrid with other leaf counts (pruning). Writes benchmarks/out/hybrid.json.
+poses) and real disagreements, with which of the two was nearer the truth (ADD). `--before` adds,
+per seed, the hybrid as it was before issue 41 (window 0, no re-open gate: every frame's modes
+committed for good). `--more` seeds are scored the same way (the APE ratio only). Then, on the
+first seed, hybrid with other leaf counts, windows and gates. Writes benchmarks/out/hybrid.json.
 """
 
 from __future__ import annotations
@@ -32,14 +35,14 @@ from workbench.run.spec import OutputSpec, RunSpec  # noqa: E402
 OUT = ROOT / "benchmarks" / "out"
 
 
-def one(seed: int, frames: int, leaves: int, backends=("max-mixture", "hybrid", "oracle")):
-    ds = SyntheticDataset(SyntheticConfig(frames=frames, seed=seed, render=False))
+def one(seed: int, frames: int, leaves: int, backends=("max-mixture", "hybrid", "oracle"), frontend: str = "simulated", **hybrid):
+    ds = SyntheticDataset(SyntheticConfig(frames=frames, seed=seed, render=frontend != "simulated"))
     return ds, run(
         RunSpec(
             ds,
-            "simulated",
+            frontend,
             backends=backends,
-            backend_options={"hybrid": HybridParams(leaves=leaves)},
+            backend_options={"hybrid": HybridParams(leaves=leaves, **hybrid)},
             seed=seed,
             output=OutputSpec.quiet(OUT / "runs", f"hybrid-s{seed}", tables=False),
         )
@@ -75,63 +78,106 @@ def disagreements(ds, res) -> dict:
     return out
 
 
+def _ms(res, name: str) -> float:
+    return 1000 * float(np.mean(res.backends[name].seconds))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=300)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    ap.add_argument("--leaves", type=int, nargs="+", default=[1, 5, 20], help="pruning sweep on the first seed")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 5])
+    ap.add_argument("--more", type=int, nargs="*", default=[], help="more seeds: the APE ratio only")
+    ap.add_argument("--window", type=int, default=HybridParams.window)
+    ap.add_argument("--gate", type=float, default=HybridParams.reopen_gate)
+    ap.add_argument("--before", action="store_true", help="also the hybrid before issue 41 (window 0, no gate), per seed")
+    ap.add_argument("--leaves", type=int, nargs="*", default=[], help="pruning sweep on the first seed")
+    ap.add_argument("--windows", type=int, nargs="*", default=[], help="window sweep on the first seed")
+    ap.add_argument("--gates", type=float, nargs="*", default=[], help="gate sweep on the first seed")
+    ap.add_argument("--mhpe-seeds", type=int, nargs="*", default=[], help="also these seeds with the shipped MHPE as front end (held-out seed 17)")
+    ap.add_argument("--mhpe-frames", type=int, default=400)
     args = ap.parse_args()
     logging.getLogger("evo").setLevel(logging.WARNING)
-    print(f"machine: {machine()}; {args.frames} frames, ambiguity simulator (default settings), leaves {HybridParams.leaves}")
+    own = {"window": args.window, "reopen_gate": args.gate}
+    print(f"machine: {machine()}; {args.frames} frames, ambiguity simulator (default settings), leaves {HybridParams.leaves}, {own}")
     rows = {}
     for s in args.seeds:
-        ds, res = one(s, args.frames, HybridParams.leaves)
+        ds, res = one(s, args.frames, HybridParams.leaves, **own)
         b = res.summary.backends
-        row = {n: {"ape_m": b[n].ape_translation_rmse_m, "ms_per_frame": 1000 * float(np.mean(res.backends[n].seconds))} for n in b}
+        row = {n: {"ape_m": b[n].ape_translation_rmse_m, "ms_per_frame": _ms(res, n)} for n in b}
         row["modes"] = disagreements(ds, res)
+        row["reopened"] = res.backends["hybrid"].reopened
+        if args.before:
+            _, old = one(s, args.frames, HybridParams.leaves, ("max-mixture", "hybrid"), window=0, reopen_gate=0.0, relinearize_every=10)
+            row["hybrid_before"] = {"ape_m": old.summary.backends["hybrid"].ape_translation_rmse_m, "ms_per_frame": _ms(old, "hybrid")}
         rows[s] = row
         d = row["modes"]
+        before = f", before {row['hybrid_before']['ape_m'] / row['max-mixture']['ape_m']:.2f}x" if args.before else ""
         print(
-            f"seed {s}: APE max-mixture {row['max-mixture']['ape_m']:.4f}, hybrid {row['hybrid']['ape_m']:.4f}, oracle {row['oracle']['ape_m']:.4f} m; "
+            f"seed {s}: APE max-mixture {row['max-mixture']['ape_m']:.4f}, hybrid {row['hybrid']['ape_m']:.4f} "
+            f"({row['hybrid']['ape_m'] / row['max-mixture']['ape_m']:.2f}x{before}), oracle {row['oracle']['ape_m']:.4f} m; "
             f"ms/frame max-mixture {row['max-mixture']['ms_per_frame']:.1f}, hybrid {row['hybrid']['ms_per_frame']:.1f} "
-            f"({row['hybrid']['ms_per_frame'] / row['max-mixture']['ms_per_frame']:.1f}x); modes differ on {d['differ']}/{d['observations']}: "
+            f"({row['hybrid']['ms_per_frame'] / row['max-mixture']['ms_per_frame']:.1f}x); re-opened {row['reopened']}; modes differ on {d['differ']}/{d['observations']}: "
             f"{d['look_alike']} look-alikes, {d['real']} real (hybrid nearer the truth {d['hybrid_nearer']}, max-mixture {d['max_mixture_nearer']})",
             flush=True,
         )
     ratio = [r["hybrid"]["ape_m"] / r["max-mixture"]["ape_m"] for r in rows.values()]
     tratio = [r["hybrid"]["ms_per_frame"] / r["max-mixture"]["ms_per_frame"] for r in rows.values()]
-    med_h = float(np.median([r["hybrid"]["ape_m"] for r in rows.values()]))
-    med_m = float(np.median([r["max-mixture"]["ape_m"] for r in rows.values()]))
+    head = [rows[s]["hybrid"]["ape_m"] / rows[s]["max-mixture"]["ape_m"] for s in args.seeds[:3]]
     print(
-        f"median APE hybrid {med_h:.4f} vs max-mixture {med_m:.4f} m (target: hybrid <= max-mixture); "
-        f"hybrid/max-mixture APE per seed {', '.join(f'{x:.2f}' for x in ratio)}; time ratio median {np.median(tratio):.1f}x (target <= 10x)"
+        f"hybrid/max-mixture APE per seed {', '.join(f'{x:.2f}' for x in ratio)}; median of the first three {np.median(head):.2f} "
+        f"(target <= 1.0; every seed <= 1.05); time ratio median {np.median(tratio):.1f}x (target <= 10x)"
     )
+    more = {}
+    for s in args.more:
+        _, res = one(s, args.frames, HybridParams.leaves, ("max-mixture", "hybrid"), **own)
+        b = res.summary.backends
+        more[s] = {n: {"ape_m": b[n].ape_translation_rmse_m, "ms_per_frame": _ms(res, n)} for n in b}
+        before = ""
+        if args.before:
+            _, old = one(s, args.frames, HybridParams.leaves, ("hybrid",), window=0, reopen_gate=0.0, relinearize_every=10)
+            more[s]["hybrid_before"] = {"ape_m": old.summary.backends["hybrid"].ape_translation_rmse_m}
+            before = f", before {more[s]['hybrid_before']['ape_m'] / b['max-mixture'].ape_translation_rmse_m:.2f}"
+        print(
+            f"seed {s}: hybrid / max-mixture APE {b['hybrid'].ape_translation_rmse_m / b['max-mixture'].ape_translation_rmse_m:.2f}{before}",
+            flush=True,
+        )
+    mhpe = {}
+    for s in args.mhpe_seeds:
+        ds, res = one(s, args.mhpe_frames, HybridParams.leaves, frontend="mhpe", **own)
+        b = res.summary.backends
+        mhpe[s] = {n: {"ape_m": b[n].ape_translation_rmse_m, "ms_per_frame": _ms(res, n)} for n in b} | {"modes": disagreements(ds, res)}
+        d, a = mhpe[s]["modes"], {n: b[n].ape_translation_rmse_m for n in b}
+        print(
+            f"MHPE seed {s} ({args.mhpe_frames} frames): APE max-mixture {a['max-mixture']:.4f}, hybrid {a['hybrid']:.4f}, oracle {a['oracle']:.4f} m; "
+            f"max-mixture / oracle {a['max-mixture'] / a['oracle']:.2f} (target <= 1.05), hybrid / max-mixture {a['hybrid'] / a['max-mixture']:.2f}; "
+            f"modes differ on {d['differ']}/{d['observations']}: {d['look_alike']} look-alikes, {d['real']} real "
+            f"(hybrid nearer {d['hybrid_nearer']}, max-mixture {d['max_mixture_nearer']})",
+            flush=True,
+        )
     sweep = {}
     s0 = args.seeds[0]
-    for k in args.leaves:
-        _, res = one(s0, args.frames, k, ("max-mixture", "hybrid"))
+    variants = [("leaves", k, {"leaves": k}) for k in args.leaves]
+    variants += [("window", k, {"window": k}) for k in args.windows] + [("gate", g, {"reopen_gate": g}) for g in args.gates]
+    for what, k, change in variants:
+        kw = own | {k2: v for k2, v in change.items() if k2 != "leaves"}
+        _, res = one(s0, args.frames, change.get("leaves", HybridParams.leaves), ("max-mixture", "hybrid"), **kw)
         b = res.summary.backends
-        sweep[k] = {
+        sweep[f"{what}={k}"] = {
             "ape_m": b["hybrid"].ape_translation_rmse_m,
-            "ms_per_frame": 1000 * float(np.mean(res.backends["hybrid"].seconds)),
-            "max_mixture_ms_per_frame": 1000 * float(np.mean(res.backends["max-mixture"].seconds)),
+            "ms_per_frame": _ms(res, "hybrid"),
+            "max_mixture_ms_per_frame": _ms(res, "max-mixture"),
+            "ratio": b["hybrid"].ape_translation_rmse_m / b["max-mixture"].ape_translation_rmse_m,
         }
+        v = sweep[f"{what}={k}"]
         print(
-            f"seed {s0}, leaves {k}: hybrid APE {sweep[k]['ape_m']:.4f} m, {sweep[k]['ms_per_frame']:.1f} ms/frame "
-            f"(max-mixture {sweep[k]['max_mixture_ms_per_frame']:.1f} in the same run)",
+            f"seed {s0}, {what} {k}: hybrid APE {v['ape_m']:.4f} m ({v['ratio']:.2f}x max-mixture), {v['ms_per_frame']:.1f} ms/frame "
+            f"(max-mixture {v['max_mixture_ms_per_frame']:.1f} in the same run)",
             flush=True,
         )
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / "hybrid.json").write_text(
         json.dumps(
-            {
-                "machine": machine(),
-                "frames": args.frames,
-                "per_seed": rows,
-                "leaves_sweep": sweep,
-                "median_ape": {"hybrid": med_h, "max-mixture": med_m},
-                "time_ratio": tratio,
-            },
+            {"machine": machine(), "frames": args.frames, "hybrid": own, "per_seed": rows, "more_seeds": more, "sweep": sweep, "time_ratio": tratio},
             indent=2,
         )
     )

@@ -133,13 +133,13 @@ class HybridParams:
         help="hybrid: joint mode assignments kept after each update (default 5)",
     )
     window: int = option(
-        10,
+        3,
         "--hybrid-window",
         low=0,
         high=1000,
         metavar="K",
         bounds_text="0 (commit every frame's modes at once) to 1000",
-        help="hybrid: an observation's mode stays open (revisited at every rebuild) until it is K frames old (default 10)",
+        help="hybrid: an observation's mode stays open (revisited at every rebuild) until it is K frames old (default 3)",
     )
     reopen_gate: float = option(
         22.46,
