@@ -217,3 +217,58 @@ def test_a_model_folder_keeps_its_appearance_and_a_points_only_load_drops_it(ycb
     assert bare.appearance is None and "texture_map.png" in (bare.appearance_problem or "")
     pts_only = load_model_folder(ycbv_root / "models" / "003_cracker_box", load_mesh=False)
     assert pts_only.mesh is None and pts_only.appearance is None
+
+
+# --- the appearance score (issue 40 item 4) ---------------------------------------------------
+
+
+def _flips(T: np.ndarray) -> list[np.ndarray]:
+    return [T @ make_pose(rotation_about(axis, np.pi), np.zeros(3)) for axis in np.eye(3)]
+
+
+def test_the_appearance_score_prefers_the_true_pose_to_its_turns_on_renders(ycbv_root):
+    """Training-scene renders of the textured YCB-Video models (their lighting, camera colour and
+    sensor noise): the projected print at the true pose correlates with the render better than the
+    same model turned 180° about each of its axes, in nearly every view."""
+    from workbench.datasets.user_objects import load_model_set
+    from workbench.frontends.mhpe.scenes import YCB_CAMERA, MeshScenes
+    from workbench.verify.appearance import appearance_scores, coloured_surface
+
+    classes, models = load_model_set(ycbv_root)
+    textured = [c for c in classes if models[c].appearance is not None]
+    scenes = MeshScenes(models, textured, seed=5)
+    surfaces = {c: coloured_surface(models[c]) for c in textured}
+    wins, total = 0, 0
+    try:
+        for s in scenes.samples(12):
+            for k, name in enumerate(s.names):
+                T = make_pose(s.R[k], s.t[k])
+                sc, counts = appearance_scores(surfaces[name], np.stack([T, *_flips(T)]), s.image, s.depth, YCB_CAMERA)
+                if counts[0] < 200 or not np.all(np.isfinite(sc)):
+                    continue
+                total += 3
+                wins += int((sc[0] > sc[1:]).sum())
+    finally:
+        scenes.release()
+    assert total >= 60 and wins / total > 0.9, (wins, total)
+
+
+def test_the_appearance_score_prefers_the_true_pose_to_its_turns_on_real_frames(ycbv_root):
+    """The shared real frames (every 4th of each video): per textured class present, the median
+    score at the ground-truth pose is above the median at each 180° turn."""
+    from workbench.datasets.ycbv import YcbvDataset
+    from workbench.verify.appearance import appearance_scores, coloured_surface
+
+    models = load_models(ycbv_root / "models")
+    surfaces = {n: coloured_surface(m) for n, m in models.items() if m.appearance is not None}
+    scores: dict[str, list] = {}
+    for video in ("0000", "0002", "0050"):
+        ds = YcbvDataset(ycbv_root, video)
+        for f in list(ds)[::4]:
+            for name, T in f.gt_object_poses.items():
+                if name in surfaces:
+                    scores.setdefault(name, []).append(appearance_scores(surfaces[name], np.stack([T, *_flips(T)]), f.rgb, f.depth, ds.intrinsics)[0])
+    assert {"003_cracker_box", "005_tomato_soup_can", "008_pudding_box", "009_gelatin_box", "035_power_drill"} <= set(scores)
+    for name, s in scores.items():
+        med = np.nanmedian(np.array(s), axis=0)
+        assert med[0] > med[1:].max(), f"{name}: {np.round(med, 3).tolist()}"

@@ -256,6 +256,8 @@ def load_mesh_and_appearance(path: Path, on_problem: str = "warn") -> tuple[trim
     appearance, problem = appearance_of(loaded, path)
     if problem is not None and on_problem == "error":
         raise ModelError(problem)
+    if isinstance(loaded.visual, trimesh.visual.texture.TextureVisuals):
+        loaded.visual = trimesh.visual.ColorVisuals(loaded)  # the file's full-size map: the appearance holds its own, at most 2048²
     return loaded, appearance, problem
 
 
