@@ -270,7 +270,9 @@ def test_a_solver_that_cannot_rebuild_recovers_without_history():
 def test_each_backend_gets_its_own_parameters():
     # the old SlamParams defaults, and the CLI's
     assert BackendParams() == BackendParams(
-        NoiseParams(0.2, 0.03, 1e-4), Isam2Params(0.05, 1, 3, 30, "auto", 10.0, 1), HybridParams(5, 5, 0.99, 10, 3, 30)
+        NoiseParams(0.2, 0.03, 1e-4),
+        Isam2Params(0.05, 1, 3, 30, "auto", 10.0, 1),
+        HybridParams(5, window=3, reopen_gate=22.46, init_views=5, fix_threshold=0.99, relinearize_every=5, final_iterations=3, switch_window=30),
     )
     from workbench.run.cli import build_parser, spec_from_args
 

@@ -399,7 +399,7 @@ def test_inout_save_then_load_gives_the_records_back(tmp_path):
 
     box = trimesh.creation.box((0.1, 0.2, 0.3))
     verts = write_model_ply(tmp_path / "obj_000001.ply", np.asarray(box.vertices), box)
-    v, mesh = read_model_ply(tmp_path / "obj_000001.ply")
+    v, mesh, *_ = read_model_ply(tmp_path / "obj_000001.ply")
     assert np.allclose(v, verts, atol=1e-9) and np.array_equal(mesh.faces, box.faces)
     points = rng.normal(0, 0.05, (20, 3))
     write_model_ply(tmp_path / "obj_000002.ply", points)
