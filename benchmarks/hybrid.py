@@ -95,6 +95,9 @@ def main() -> None:
     ap.add_argument("--gates", type=float, nargs="*", default=[], help="gate sweep on the first seed")
     ap.add_argument("--mhpe-seeds", type=int, nargs="*", default=[], help="also these seeds with the shipped MHPE as front end (held-out seed 17)")
     ap.add_argument("--mhpe-frames", type=int, default=400)
+    ap.add_argument(
+        "--growth", type=int, default=0, metavar="FRAMES", help="also the hybrid alone over FRAMES frames: ms a frame at 300 and at 3,000"
+    )
     args = ap.parse_args()
     logging.getLogger("evo").setLevel(logging.WARNING)
     own = {"window": args.window, "reopen_gate": args.gate}
@@ -154,6 +157,17 @@ def main() -> None:
             f"(hybrid nearer {d['hybrid_nearer']}, max-mixture {d['max_mixture_nearer']})",
             flush=True,
         )
+    growth = {}
+    if args.growth:
+        _, res = one(args.seeds[0], args.growth, HybridParams.leaves, ("hybrid",), **own)
+        sec = np.asarray(res.backends["hybrid"].seconds) * 1000
+        at300, at3000 = float(np.median(sec[250:350])), float(np.median(sec[2950:3050]))
+        growth = {"ms_at_300": at300, "ms_at_3000": at3000, "ratio": at3000 / at300, "mean_ms": float(sec.mean())}
+        print(
+            f"hybrid alone, seed {args.seeds[0]}, {args.growth} frames: {at300:.1f} ms a frame at frame 300, {at3000:.1f} at 3,000 "
+            f"({at3000 / at300:.2f}x; target <= 1.5x), mean {sec.mean():.1f} ms",
+            flush=True,
+        )
     sweep = {}
     s0 = args.seeds[0]
     variants = [("leaves", k, {"leaves": k}) for k in args.leaves]
@@ -177,7 +191,17 @@ def main() -> None:
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / "hybrid.json").write_text(
         json.dumps(
-            {"machine": machine(), "frames": args.frames, "hybrid": own, "per_seed": rows, "more_seeds": more, "sweep": sweep, "time_ratio": tratio},
+            {
+                "machine": machine(),
+                "frames": args.frames,
+                "hybrid": own,
+                "per_seed": rows,
+                "more_seeds": more,
+                "mhpe": mhpe,
+                "growth": growth,
+                "sweep": sweep,
+                "time_ratio": tratio,
+            },
             indent=2,
         )
     )
