@@ -272,3 +272,23 @@ def test_the_appearance_score_prefers_the_true_pose_to_its_turns_on_real_frames(
     for name, s in scores.items():
         med = np.nanmedian(np.array(s), axis=0)
         assert med[0] > med[1:].max(), f"{name}: {np.round(med, 3).tolist()}"
+
+
+def test_written_model_folders_keep_the_print_and_read_back_with_it(tmp_path):
+    """generate's and the bag writer's model folders (write_model_folders) and the TUM writer's PLY
+    (vertex colours) carry a textured model's print: what is read back renders it."""
+    import trimesh as tm
+
+    from workbench.core.objects import mesh_with_appearance, model_of, write_model_folders
+
+    mesh, look, _ = load_mesh_and_appearance(_write_textured_obj(tmp_path / "src", _quadrant_image()))
+    model = model_of("quad", np.asarray(mesh.vertices), mesh, look)
+    write_model_folders({"quad": model}, tmp_path / "models")
+    back = load_model_folder(tmp_path / "models" / "quad")
+    assert back.appearance is not None and back.appearance.kind == "texture"
+    _assert_quadrants(_render(back.mesh, back.appearance)[0])
+    coloured = mesh_with_appearance(model)
+    coloured.visual = coloured.visual.to_color()
+    (tmp_path / "quad.ply").write_bytes(coloured.export(file_type="ply"))
+    m2, look2, _ = load_mesh_and_appearance(tmp_path / "quad.ply")
+    assert look2 is not None and look2.kind == "vertex colours" and isinstance(m2, tm.Trimesh)

@@ -40,12 +40,9 @@ DEPTH_FACTOR = 1000.0  # millimetres: the scene is metres across, beyond uint16 
 
 
 def write_models(ds: SyntheticDataset, root: Path) -> None:
-    for name, model in ds.models.items():
-        d = root / "models" / name
-        d.mkdir(parents=True, exist_ok=True)
-        np.savetxt(d / "points.xyz", model.points, fmt="%.6f")
-        if model.mesh is not None:
-            model.mesh.export(d / "textured_simple.obj")
+    from workbench.core.objects import write_model_folders
+
+    write_model_folders(ds.models, root / "models")  # with their print, where they have one
     (root / "classes.txt").write_text("\n".join(ds.classes) + "\n")
 
 

@@ -360,6 +360,33 @@ def appearance_of(mesh: trimesh.Trimesh, path: Path) -> tuple[Appearance | None,
     return None, None
 
 
+def mesh_with_appearance(model: ObjectModel) -> trimesh.Trimesh:
+    """The model's mesh (a point cloud's hull where it has none) carrying its print as trimesh
+    visuals, for writing: a texture map with its UVs, or vertex colours."""
+    if model.mesh is None:
+        return trimesh.PointCloud(model.points).convex_hull
+    mesh = model.mesh.copy()
+    look = model.appearance
+    if look is not None and look.texture is not None and look.uv is not None:
+        from PIL import Image
+
+        mesh.visual = trimesh.visual.TextureVisuals(uv=np.asarray(look.uv, np.float64), image=Image.fromarray(look.texture))
+    elif look is not None and look.vertex_colors is not None:
+        mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.asarray(look.vertex_colors))
+    return mesh
+
+
+def write_model_folders(models: dict[str, ObjectModel], folder: Path) -> None:
+    """Each model as folder/<name>/points.xyz and, where it has a mesh, textured_simple.obj with its
+    print (the MTL and the map beside it, as trimesh writes them): what `load_models` reads back."""
+    for name, model in models.items():
+        d = Path(folder) / name
+        d.mkdir(parents=True, exist_ok=True)
+        np.savetxt(d / "points.xyz", model.points, fmt="%.6f")
+        if model.mesh is not None:
+            mesh_with_appearance(model).export(d / "textured_simple.obj")
+
+
 def model_points(mesh: trimesh.Trimesh, count: int = N_MODEL_POINTS) -> np.ndarray:
     """The metric point set of a mesh: points sampled evenly on its surface (a point cloud's own vertices)."""
     if len(mesh.faces) == 0:

@@ -289,13 +289,10 @@ def _write_truth(out: _Out, topics: dict[str, str], t: int, frame: Frame, landma
 
 
 def write_models(models: dict[str, ObjectModel], folder: Path) -> None:
-    """Each model as folder/<class>/points.xyz (and textured_simple.obj where it has a mesh): what --models reads."""
-    for name, model in models.items():
-        d = Path(folder) / name
-        d.mkdir(parents=True, exist_ok=True)
-        np.savetxt(d / "points.xyz", model.points, fmt="%.6f")
-        if model.mesh is not None:
-            model.mesh.export(d / "textured_simple.obj")
+    """Each model as folder/<class>/points.xyz (and textured_simple.obj with its print where it has a mesh): what --models reads."""
+    from workbench.core.objects import write_model_folders
+
+    write_model_folders(models, folder)
 
 
 def generate_bag(config, root: Path, fmt: str, progress: bool = True, **kw: Any) -> tuple[Path, str]:

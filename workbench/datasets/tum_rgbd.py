@@ -442,13 +442,18 @@ def write_tum_rgbd(
     root = Path(root)
     for sub in ("rgb", "depth", "models"):
         (root / sub).mkdir(parents=True, exist_ok=True)
-    for name, model in ds.models.items():
-        mesh = model.mesh
-        if mesh is None:
-            import trimesh
+    import trimesh
 
-            mesh = trimesh.PointCloud(model.points)
-        mesh.export(root / "models" / f"{name}.ply")
+    for name, model in ds.models.items():
+        if model.mesh is None:
+            trimesh.PointCloud(model.points).export(root / "models" / f"{name}.ply")
+        else:  # its print as vertex colours (a texture sampled at the vertices): one flat folder holds no MTLs
+            from workbench.core.objects import mesh_with_appearance
+
+            mesh = mesh_with_appearance(model)
+            if isinstance(mesh.visual, trimesh.visual.TextureVisuals):
+                mesh.visual = mesh.visual.to_color()
+            mesh.export(root / "models" / f"{name}.ply")
     n = len(ds) if frames is None else min(len(ds), int(frames))
     stamps, depth_stamps, gt = [], [], []
     beyond = total = 0
