@@ -109,7 +109,7 @@ def test_logged_active_index_equals_parquet(run_folder):
 
 def test_hypotheses_and_frames_tables(run_folder):
     hyp = pl.read_parquet(run_folder.folder / "hypotheses.parquet")
-    from workbench.core.layout import COVARIANCE_COLUMN, DEPTH_COLUMNS, NETWORK_WEIGHT_COLUMN, SIGMA_COLUMNS
+    from workbench.core.layout import APPEARANCE_COLUMN, COVARIANCE_COLUMN, DEPTH_COLUMNS, NETWORK_WEIGHT_COLUMN, SIGMA_COLUMNS
 
     need = [
         "frame",
@@ -134,10 +134,13 @@ def test_hypotheses_and_frames_tables(run_folder):
         COVARIANCE_COLUMN,
         NETWORK_WEIGHT_COLUMN,
         *DEPTH_COLUMNS,
+        APPEARANCE_COLUMN,
     ]
     assert hyp.columns == need
     # the simulator knows no uncertainty: those columns are null, not made up
-    assert all(hyp[c].null_count() == hyp.height for c in (*SIGMA_COLUMNS, COVARIANCE_COLUMN, NETWORK_WEIGHT_COLUMN, *DEPTH_COLUMNS))
+    assert all(
+        hyp[c].null_count() == hyp.height for c in (*SIGMA_COLUMNS, COVARIANCE_COLUMN, NETWORK_WEIGHT_COLUMN, *DEPTH_COLUMNS, APPEARANCE_COLUMN)
+    )
     # one row per hypothesis (not one per back end): keys are unique
     n_obs = sum(r.mixture.n_hypotheses for r in run_folder.backends["max-mixture"].observations())
     assert hyp.height == n_obs and not hyp.select("frame", "object", "hypothesis").is_duplicated().any()

@@ -34,7 +34,7 @@ import polars as pl
 
 from workbench.backend.base import Backend
 from workbench.core.geometry import matrix_to_quat, rotation_angle_deg
-from workbench.core.layout import COVARIANCE_COLUMN, DEPTH_COLUMNS, NETWORK_WEIGHT_COLUMN, SIGMA_COLUMNS, RunFolder
+from workbench.core.layout import APPEARANCE_COLUMN, COVARIANCE_COLUMN, DEPTH_COLUMNS, NETWORK_WEIGHT_COLUMN, SIGMA_COLUMNS, RunFolder
 from workbench.core.metrics import hypothesis_errors, nearest_tree
 from workbench.core.records import POSE_COLUMNS, CameraIntrinsics, FrameErrors, FrameResult, ObjectModel
 from workbench.core.uncertainty import camera_translation_sigmas
@@ -59,6 +59,7 @@ HYPOTHESIS_SCHEMA = {
     COVARIANCE_COLUMN: pl.List(pl.Float64),
     NETWORK_WEIGHT_COLUMN: pl.Float64,
     **{c: pl.Float64 for c in DEPTH_COLUMNS},
+    APPEARANCE_COLUMN: pl.Float64,
 }
 CHOICE_SCHEMA = {
     "backend": pl.String,
@@ -265,6 +266,8 @@ def uncertainty_row(h, j: int) -> dict:
     """Hypothesis j's uncertainty columns (null where the front end gave none)."""
     row: dict = {NETWORK_WEIGHT_COLUMN: None if h.network_weights is None else float(h.network_weights[j])}
     row |= dict(zip(DEPTH_COLUMNS, [None] * 3 if h.depth_scores is None else map(float, h.depth_scores[j])))
+    a = None if h.appearance_scores is None else float(h.appearance_scores[j])
+    row[APPEARANCE_COLUMN] = a if a is not None and np.isfinite(a) else None
     if h.covariances is None:
         return row | dict.fromkeys(SIGMA_COLUMNS) | {COVARIANCE_COLUMN: None}
     c = h.covariances[j]

@@ -44,6 +44,9 @@ SIGMA_COLUMNS = ("sigma_rx", "sigma_ry", "sigma_rz", "sigma_tx", "sigma_ty", "si
 COVARIANCE_COLUMN = "covariance"
 NETWORK_WEIGHT_COLUMN = "network_weight"
 DEPTH_COLUMNS = ("depth_agree", "depth_hidden", "depth_violate")
+# the appearance check's score of each hypothesis: the correlation of its visible print with the
+# image (workbench.verify.appearance; null where the model has no print or the frame no colour)
+APPEARANCE_COLUMN = "appearance_score"
 
 
 @dataclass(frozen=True)

@@ -179,7 +179,9 @@ class PoseHypotheses:
         pose (rotation rad, then translation metres, both in the object frame);
     network_weights: the network's own weights, before the depth check;
     depth_scores (N, 3): fractions of each hypothesis's visible model points that agree with the
-        measured depth, are hidden behind something nearer, or violate free space.
+        measured depth, are hidden behind something nearer, or violate free space;
+    appearance_scores (N,): how well each hypothesis's visible print correlates with the image
+        (`workbench.verify.appearance`; NaN where too little of it is visible).
     """
 
     object: str
@@ -188,6 +190,7 @@ class PoseHypotheses:
     covariances: np.ndarray | None = None
     network_weights: np.ndarray | None = None
     depth_scores: np.ndarray | None = None
+    appearance_scores: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.poses = np.asarray(self.poses, dtype=np.float64).reshape(-1, 4, 4)
@@ -213,7 +216,13 @@ class PoseHypotheses:
         """The hypotheses where `keep` (bool (N,) or indices), with everything known of them."""
         pick = lambda a: None if a is None else np.asarray(a)[keep]  # noqa: E731
         return PoseHypotheses(
-            self.object, self.poses[keep], pick(self.weights), pick(self.covariances), pick(self.network_weights), pick(self.depth_scores)
+            self.object,
+            self.poses[keep],
+            pick(self.weights),
+            pick(self.covariances),
+            pick(self.network_weights),
+            pick(self.depth_scores),
+            pick(self.appearance_scores),
         )
 
     def weights_or_equal(self) -> np.ndarray:

@@ -100,7 +100,8 @@ class RunSummary:
     warnings: list = field(default_factory=list)
     hypotheses_dropped: dict[str, int] = field(default_factory=dict)
     numerical_faults: dict = field(default_factory=dict)
-    models: dict = field(default_factory=dict)  # appearance: {"textured", "vertex_colours", "untextured": counts, "texture_problems": {model: why}}
+    # appearance: {"textured", "vertex_colours", "untextured": counts, "texture_problems": {model: why}, "appearance_check": what it scored}
+    models: dict = field(default_factory=dict)
     options: dict = field(default_factory=dict)  # what the run was asked to do (workbench.run.spec.options_record)
     ground_truth: GroundTruth = field(default_factory=GroundTruth)
     backends: dict[str, BackendMetrics] = field(default_factory=dict)

@@ -59,6 +59,7 @@ from workbench.run.runstate import RunState
 from workbench.run.screening import screen_hypotheses
 from workbench.run.spec import DatasetSpec, ResolvedSpec, RunSpec, resolve, validate
 from workbench.run.summarize import camera_truth, run_summary
+from workbench.verify.stage import AppearanceStage
 
 log = logging.getLogger("workbench")
 
@@ -233,6 +234,7 @@ def _start(dataset: Dataset, spec: ResolvedSpec, say: Callable[[str], None], fol
         isam2=isam2,
         smoother_why=smoother_why,
         warnings=warnings,
+        appearance=AppearanceStage.for_models(dataset.models),
     )
 
 
@@ -256,6 +258,9 @@ def process_frame(state: RunState, frame: Frame) -> FrameResult:
     K = frame.intrinsics or ds.intrinsics
     with state.stages("frontend"):
         raw = screen_hypotheses(state.frontend(frame), K, ds.models, state.dropped)
+    if state.appearance is not None:
+        with state.stages("verify"):
+            state.appearance(frame, raw, K)
     hyps, icp = raw, None
     if spec.icp is not None:
         with state.stages("icp"):

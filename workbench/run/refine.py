@@ -99,7 +99,9 @@ def refine_hypotheses(
         info = np.asarray(reg.get_information_matrix_from_point_clouds(src, tgt, max_d, M))
         prior = None if hyps.covariances is None else hyps.covariances[j]
         covs.append(registration_covariance(info, M, refined, float(r.inlier_rmse), max_d, prior))
-    return PoseHypotheses(hyps.object, np.stack(out), hyps.weights, np.stack(covs), hyps.network_weights, hyps.depth_scores), results
+    return PoseHypotheses(
+        hyps.object, np.stack(out), hyps.weights, np.stack(covs), hyps.network_weights, hyps.depth_scores, hyps.appearance_scores
+    ), results
 
 
 ICP_SIGMA_SCALE = 2.0  # see registration_covariance

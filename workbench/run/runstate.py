@@ -20,12 +20,13 @@ from workbench.datasets.base import Dataset
 from workbench.datasets.bop.results import BopResultsStream
 from workbench.frontends import Frontend
 from workbench.run.spec import ResolvedSpec
+from workbench.verify.stage import AppearanceStage
 
 
 class Stages:
     """Seconds spent per stage (summary.json `stage_seconds`): where a run's time goes."""
 
-    NAMES = ("dataset", "frontend", "icp", "backends", "recording", "tables")
+    NAMES = ("dataset", "frontend", "verify", "icp", "backends", "recording", "tables")
 
     def __init__(self) -> None:
         self.seconds = dict.fromkeys(self.NAMES, 0.0)
@@ -78,7 +79,8 @@ class RunState:
     errors: dict[str, list[FrameErrors]] = field(default_factory=dict)  # back end -> per frame
     skipped: list[SkippedFrame] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
-    final_switches: dict[str, list[SwitchEvent]] = field(default_factory=dict)  # back end -> what its final re-check switched
+    final_switches: dict[str, list[SwitchEvent]] = field(default_factory=dict)
+    appearance: AppearanceStage | None = None  # the appearance check (None: no model has a print)  # back end -> what its final re-check switched
     interrupted: bool = False
     stopped: str | None = None
     wall: float = 0.0

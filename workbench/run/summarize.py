@@ -118,7 +118,7 @@ def run_summary(state: RunState) -> RunSummary:
         warnings=state.warnings,
         hypotheses_dropped=state.dropped,
         numerical_faults={n: s.faults for n, s in state.backends.items() if s.faults},
-        models=model_appearance(ds.models),
+        models=model_appearance(ds.models) | ({"appearance_check": state.appearance.describe()} if state.appearance is not None else {}),
         options=options_record(spec),
         ground_truth=truth_summary(state, have, why_camera),
         backends=_backend_metrics(state, have, why_camera),
