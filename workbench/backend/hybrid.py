@@ -167,9 +167,14 @@ class HybridSlam(SlamBase):
             if r.mode_key not in self._mpe:
                 continue
             # open: younger than the window, or re-opened at this rebuild or within the window since
-            is_open = r.camera > now - w or self._reopened.get(r.mode_key, -(1 << 30)) > now - max(w, 1)
+            is_open = r.camera > now - w or self._reopened_recently(r, now)
             (open_recs if is_open else final_recs).append(r)
         return open_recs, final_recs
+
+    def _reopened_recently(self, r: ObservationRecord, now: int) -> bool:
+        """Whether the gate re-opened `r`'s mode at this rebuild or within the window before camera `now`."""
+        at = self._reopened.get(r.mode_key)
+        return at is not None and at > now - max(self.params.window, 1)
 
     def _gate(self, now: int) -> None:
         """Re-open the final modes that the current estimate puts beyond the gate (the objects seen
@@ -179,9 +184,7 @@ class HybridSlam(SlamBase):
             return
         seen = {r.object for r in self.records[-200:] if r.camera > now - max(1, self.params.relinearize_every)}
         recs = [
-            r
-            for r in self.records
-            if r.object in seen and r.mode_key in self._mpe and r.camera <= now - w and self._reopened.get(r.mode_key, -(1 << 30)) <= now - max(w, 1)
+            r for r in self.records if r.object in seen and r.mode_key in self._mpe and r.camera <= now - w and not self._reopened_recently(r, now)
         ]
         if not recs:
             return

@@ -58,7 +58,7 @@ from workbench.run.refine import refine_frame
 from workbench.run.runstate import RunState
 from workbench.run.screening import screen_hypotheses
 from workbench.run.spec import DatasetSpec, ResolvedSpec, RunSpec, resolve, validate
-from workbench.run.summarize import camera_truth, run_summary
+from workbench.run.summarize import camera_truth, model_appearance, run_summary
 from workbench.verify.stage import AppearanceStage
 
 log = logging.getLogger("workbench")
@@ -240,7 +240,7 @@ def _start(dataset: Dataset, spec: ResolvedSpec, say: Callable[[str], None], fol
 
 def appearance_warnings(models: dict) -> list[str]:
     """One warning for the models whose texture could not be used (they render untextured; summary.json counts them)."""
-    problems = {n: m.appearance_problem for n, m in models.items() if m.appearance_problem}
+    problems = model_appearance(models)["texture_problems"]
     if not problems:
         return []
     first = next(iter(problems.values()))
