@@ -72,6 +72,8 @@ def pooled(folders: list[Path], dest: Path) -> Path:
         ann.append(pl.read_parquet(f / "annotations.parquet").with_columns((pl.col("frame").cast(pl.Int64) + off).alias("frame")))
     pl.concat(hyp, how="diagonal_relaxed").write_parquet(dest / "hypotheses.parquet")
     pl.concat(ann, how="diagonal_relaxed").write_parquet(dest / "annotations.parquet")
+    first = json.loads((folders[0] / "summary.json").read_text())  # the weights file's fitted combinations: the same for every video
+    (dest / "summary.json").write_text(json.dumps({"frontend_model": first.get("frontend_model", {})}))
     return dest
 
 
@@ -107,6 +109,7 @@ def frontend_speed(weights: Path | None, video: str = "0050", frame: int = 0, re
 
 def main() -> int:
     from workbench.analysis.evaluate import calibration, evaluate
+    from workbench.analysis.scores import print_by_score
     from workbench.datasets.user_objects import load_model_set
     from workbench.evaluate import print_calibration
 
@@ -135,6 +138,8 @@ def main() -> int:
             "symmetric_classes_for_add_s": r["symmetric_classes_for_add_s"],
             "per_video": {v: evaluate(f, threshold=0.1)["add_auc"]["All"] for v, f in zip(a.videos, runs)},
         }
+        per_video = {v: evaluate(f, threshold=0.1)["calibration"].get("by_score", {}) for v, f in zip(a.videos, runs)}
+        report[key]["by_score_per_video"] = per_video
         pool = a.out / f"pooled-{key}"
         r["calibration"] = calibration(pl.read_parquet(pool / "hypotheses.parquet"), pl.read_parquet(pool / "annotations.parquet"), 0.1, models)
         report[key]["calibration"] = r["calibration"]
@@ -142,7 +147,12 @@ def main() -> int:
         print(f"{'class':<24}{'ADD':>8}{'ADD-S':>8}{'ADD(-S)':>9}")
         for c in r["add_auc"]:
             print(f"{c:<24}{r['add_auc'][c]:>8.1f}{r['adds_auc'][c]:>8.1f}{r['add_s_auc'][c]:>9.1f}")
+        r["calibration"]["by_score"] = evaluate(pool, threshold=0.1)["calibration"].get("by_score", {})
+        report[key]["calibration"] = r["calibration"]
         print_calibration(r["calibration"])
+        for v, table in per_video.items():
+            print(f"video {v}:")
+            print_by_score(table)
         print("reliability of the weights (bin: hypotheses, mean weight, how often the best):")
         for row in r["calibration"]["weights"]["table"]:
             print(f"  {row['bin']}: {row['count']:>5}  {row['mean_weight']:.3f}  {100 * row['best_rate']:.1f} %")

@@ -89,6 +89,20 @@ def main() -> None:
         print(
             f"appearance score, {count} samples a model: {len(names)} objects x 5 hypotheses {plain:.1f} ms; with their twins ({k} poses) {with_twins:.1f} ms"
         )
+    # the run's stage as it runs: twins chosen, covariances carried over (5 objects' hypotheses a frame)
+    from workbench.core.records import PoseHypotheses
+    from workbench.verify.stage import AppearanceStage
+
+    stage = AppearanceStage(models)
+    base = {n: frame.gt_object_poses[n] @ np.stack([np.eye(4)] * 5) for n in names}
+    cov = np.stack([np.diag([0.01, 0.01, 0.01, 1e-4, 1e-4, 1e-4])] * 5)
+
+    def one_frame() -> None:
+        stage(frame, [PoseHypotheses(n, base[n].copy(), np.full(5, 0.2), cov.copy(), np.full(5, 0.2)) for n in names], ds.intrinsics)
+
+    print(
+        f"the verify stage, {len(names)} objects x 5 hypotheses with their twins (1,000 samples): {_median_ms(one_frame, args.repeats):.1f} ms a frame"
+    )
 
 
 if __name__ == "__main__":

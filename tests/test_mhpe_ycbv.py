@@ -17,10 +17,14 @@ from workbench.frontends.mhpe.frontend import SHIPPED_YCBV_WEIGHTS
 from workbench.frontends.mhpe.model import read_model_file
 
 # Measured on video 0050's 20 real frames (100 objects; benchmarks/mhpe_real.py, benchmarks/README.md
-# "MHPE on real frames"): best-of-5 ADD-S AUC 85.9, median best ADD(-S) 3.9 cm (ADD: 0050's five
-# objects are not in PoseCNN's symmetric list).
-MEASURED_ADDS_AUC_0050 = 85.9
-MEASURED_MEDIAN_BEST_ADDS_0050 = 0.039
+# "The appearance check"): the model trained on textured renders, its twins chosen by the print:
+# best-of-5 ADD-S AUC 88.5, median best ADD(-S) 3.1 cm (ADD: 0050's five objects are not in
+# PoseCNN's symmetric list); the combined weight's top is the best for 59 % of the objects (the
+# network's own 34 %), log loss of the best 1.29.
+MEASURED_ADDS_AUC_0050 = 88.5
+MEASURED_MEDIAN_BEST_ADDS_0050 = 0.031
+MEASURED_COMBINED_TOP_IS_BEST_0050 = 0.59
+MEASURED_COMBINED_LOG_LOSS_0050 = 1.287
 
 
 def _process(root, tmp_path, name, *extra):
@@ -59,6 +63,15 @@ def test_ycbv_root_runs_the_shipped_ycbv_model_on_real_frames(tmp_path, ycbv_roo
     assert ev["threshold_m"] == pytest.approx(0.1)
     assert ev["adds_auc"]["All"] >= MEASURED_ADDS_AUC_0050 - 3.0, ev["adds_auc"]
     assert np.median(best) <= MEASURED_MEDIAN_BEST_ADDS_0050 * 1.15 + 0.002, np.median(best)
+    # the weights re-combined with the appearance score (the weights file's fit on renders): every object
+    check = summary["models"]["appearance_check"]
+    assert check["objects_reweighted"] == 100 and check["twin_margin"] == pytest.approx(0.15)
+    scores = ev["calibration"]["by_score"]
+    assert set(scores) == {"network", "depth", "appearance", "combined"}
+    combined, network = scores["combined"]["all"], scores["network"]["all"]
+    assert combined["top_is_best"] >= MEASURED_COMBINED_TOP_IS_BEST_0050 - 0.08, combined
+    assert combined["top_is_best"] > network["top_is_best"], (combined, network)
+    assert combined["log_loss"] <= MEASURED_COMBINED_LOG_LOSS_0050 + 0.1, combined
 
 
 def test_bop_copy_with_models_in_other_frames_gives_the_same_poses(tmp_path, ycbv_root):

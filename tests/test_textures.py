@@ -294,32 +294,35 @@ def test_written_model_folders_keep_the_print_and_read_back_with_it(tmp_path):
     assert look2 is not None and look2.kind == "vertex colours" and isinstance(m2, tm.Trimesh)
 
 
-def test_a_run_scores_each_hypothesis_by_its_print_and_keeps_it_apart(ycbv_root, tmp_path):
+def test_a_run_scores_each_hypothesis_by_its_print_and_chooses_among_its_twins(ycbv_root, tmp_path):
     """The built-in scene with YCB-Video's models (two of the five stand-ins have their print),
-    simulated hypotheses: hypotheses.parquet's appearance_score is there for the textured classes
-    only, the hypothesis nearest the truth scores highest in most observations (measured 80 % on
-    these 12 frames), and the summary says what was scored. The weights are not changed by it."""
+    simulated hypotheses (which turn the truth to its look-alike twins): hypotheses.parquet's
+    appearance_score is there for the textured classes only; where the print prefers a twin, the
+    twin takes the hypothesis's place, and the best of five lands nearer the truth than with the
+    twins kept as given (--twin-margin inf): measured 0.032 against 0.070 m mean ADD on these 12
+    frames. The summary says what was scored and chosen."""
     import polars as pl
 
     from workbench import process
 
-    p = call(
-        process.main, "synthetic", "--models", ycbv_root / "models", "--frames", 12, "--frontend", "simulated", "--backend", "max-mixture",
-        "--no-record", "--no-plots", "--out", tmp_path, "--name", "r",
-    )  # fmt: skip
-    assert p.returncode == 0, p.stderr
-    h = pl.read_parquet(tmp_path / "r" / "hypotheses.parquet")
-    scored = h.group_by("object").agg(pl.col("appearance_score").is_not_null().mean().alias("scored"))
-    frac = dict(scored.iter_rows())
+    def best_add(name: str, *extra) -> tuple[float, pl.DataFrame]:
+        p = call(
+            process.main, "synthetic", "--models", ycbv_root / "models", "--frames", 12, "--frontend", "simulated", "--backend", "max-mixture",
+            "--no-record", "--no-plots", "--out", tmp_path, "--name", name, *extra,
+        )  # fmt: skip
+        assert p.returncode == 0, p.stderr
+        h = pl.read_parquet(tmp_path / name / "hypotheses.parquet")
+        printed = h.filter(pl.col("object").is_in(["003_cracker_box", "005_tomato_soup_can"]))
+        return float(printed.group_by("frame", "object").agg(pl.col("add_m").min())["add_m"].mean()), h
+
+    chosen, h = best_add("twins")
+    kept, h_kept = best_add("kept", "--twin-margin", "inf")
+    frac = dict(h.group_by("object").agg(pl.col("appearance_score").is_not_null().mean()).iter_rows())
     assert frac["003_cracker_box"] > 0.8 and frac["005_tomato_soup_can"] > 0.8 and frac["025_mug"] == 0.0, frac
-    best = (
-        h.filter(pl.col("appearance_score").is_not_null())
-        .sort("add_m")
-        .group_by("frame", "object")
-        .agg(pl.col("appearance_score").first().alias("nearest"), pl.col("appearance_score").max().alias("top"))
-    )
-    assert best.height >= 15 and (best["nearest"] == best["top"]).mean() >= 0.6, best
-    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert chosen < 0.7 * kept, (chosen, kept)
+    assert (h["appearance_twin"].fill_null(0) > 0).sum() > 10 and (h_kept["appearance_twin"].fill_null(0) == 0).all()
+    summary = json.loads((tmp_path / "twins" / "summary.json").read_text())
     check = summary["models"]["appearance_check"]
     assert check["models_with_print"] == ["003_cracker_box", "005_tomato_soup_can"] and check["frames_scored"] == 12
+    assert check["twin_chosen"] == (h["appearance_twin"].fill_null(0) > 0).sum() and check["objects_reweighted"] == 0
     assert summary["stage_seconds"]["verify"] > 0

@@ -57,6 +57,11 @@ def print_calibration(c: dict) -> None:
         f"  top-weight hypothesis: ADD AUC {t['add']['All']:.1f}, ADD-S {t['adds']['All']:.1f}, ADD(-S) {t['add_s']['All']:.1f} "
         f"(best of N: {t['best_of_n_add']['All']:.1f} / {t['best_of_n_adds']['All']:.1f} / {t['best_of_n_add_s']['All']:.1f})"
     )
+    if c.get("by_score"):
+        from workbench.analysis.scores import print_by_score
+
+        print("  each score alone and combined:")
+        print_by_score(c["by_score"], by_class=True)
     for name, r in c["coverage"].items():
         print(
             f"  {name} covariance: best hypothesis within 1 sigma per axis {100 * r['within_1sigma']:.1f} %, inside chi2(6) 95 % {100 * r['inside_chi2_95']:.1f} %"

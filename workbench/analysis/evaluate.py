@@ -298,16 +298,32 @@ def evaluate(
     result["first_branch"] = result["per_branch"]["0"]
     winners = errs.drop_nulls("add_m").sort("add_m").group_by("frame", "object").first()["hypothesis"].value_counts().sort("hypothesis")
     result["branch_wins"] = {str(int(h)): int(c) for h, c in winners.iter_rows()}
-    result["calibration"] = calibration(hyp, ann, threshold, gt.models if gt is not None else None)
+    result["calibration"] = calibration(hyp, ann, threshold, gt.models if gt is not None else None, weight_fit_of(folder))
     return result
 
 
-def calibration(hyp: pl.DataFrame, ann: pl.DataFrame, threshold: float, models: dict[str, ObjectModel] | None = None) -> dict:
+def weight_fit_of(folder: Path) -> dict | None:
+    """The run's weights file's fitted weight combinations (summary.json's frontend_model), or None."""
+    import json
+
+    try:
+        got = json.loads((Path(folder) / "summary.json").read_text()).get("frontend_model", {}).get("weight_calibration")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return got if isinstance(got, dict) else None
+
+
+def calibration(
+    hyp: pl.DataFrame, ann: pl.DataFrame, threshold: float, models: dict[str, ObjectModel] | None = None, weight_fit: dict | None = None
+) -> dict:
     """How far to trust the weights and the covariances (workbench.core.uncertainty): over the sets with
     all N hypotheses and a true pose, which hypothesis is best (by add_s_m: ADD, ADD-S for the
     symmetric classes), the weights as a forecast of it (the back ends' `weight`, and the
     network's own where the table has it), the top-weight hypothesis's AUC beside the best of N,
-    and how often the best one's error lies inside its predicted sigmas, beside the fixed covariance's."""
+    and how often the best one's error lies inside its predicted sigmas, beside the fixed covariance's;
+    `by_score`: each score alone and combined (`workbench.analysis.scores`; weight_fit: the weights
+    file's fitted combinations, as the run's summary.json keeps them)."""
+    from workbench.analysis.scores import by_score
     from workbench.core.layout import NETWORK_WEIGHT_COLUMN
     from workbench.core.uncertainty import reliability
 
@@ -339,6 +355,7 @@ def calibration(hyp: pl.DataFrame, ann: pl.DataFrame, threshold: float, models: 
         "best_of_n_add_s": err.min(axis=1),
     }
     out["top_weight_auc"] = {k: _auc_by_class(pl.DataFrame({"object": obj, "e": v}), "e", threshold) for k, v in per.items()}
+    out["by_score"] = by_score(full, S, n, obj, best, add, err, threshold, weight_fit)
     out["coverage"], out["best_error_abs_median"] = _coverage(full, ann, obj, best, n, models)
     return out
 

@@ -34,7 +34,16 @@ import polars as pl
 
 from workbench.backend.base import Backend
 from workbench.core.geometry import matrix_to_quat, rotation_angle_deg
-from workbench.core.layout import APPEARANCE_COLUMN, COVARIANCE_COLUMN, DEPTH_COLUMNS, NETWORK_WEIGHT_COLUMN, SIGMA_COLUMNS, RunFolder
+from workbench.core.layout import (
+    APPEARANCE_COLUMN,
+    COVARIANCE_COLUMN,
+    DEPTH_COLUMNS,
+    NETWORK_WEIGHT_COLUMN,
+    SIGMA_COLUMNS,
+    TWIN_COLUMN,
+    TWIN_MARGIN_COLUMN,
+    RunFolder,
+)
 from workbench.core.metrics import hypothesis_errors, nearest_tree
 from workbench.core.records import POSE_COLUMNS, CameraIntrinsics, FrameErrors, FrameResult, ObjectModel
 from workbench.core.uncertainty import camera_translation_sigmas
@@ -60,6 +69,8 @@ HYPOTHESIS_SCHEMA = {
     NETWORK_WEIGHT_COLUMN: pl.Float64,
     **{c: pl.Float64 for c in DEPTH_COLUMNS},
     APPEARANCE_COLUMN: pl.Float64,
+    TWIN_COLUMN: pl.Int64,
+    TWIN_MARGIN_COLUMN: pl.Float64,
 }
 CHOICE_SCHEMA = {
     "backend": pl.String,
@@ -268,6 +279,9 @@ def uncertainty_row(h, j: int) -> dict:
     row |= dict(zip(DEPTH_COLUMNS, [None] * 3 if h.depth_scores is None else map(float, h.depth_scores[j])))
     a = None if h.appearance_scores is None else float(h.appearance_scores[j])
     row[APPEARANCE_COLUMN] = a if a is not None and np.isfinite(a) else None
+    row[TWIN_COLUMN] = None if h.twins is None else int(h.twins[j])
+    g = None if h.twin_margins is None else float(h.twin_margins[j])
+    row[TWIN_MARGIN_COLUMN] = g if g is not None and np.isfinite(g) else None
     if h.covariances is None:
         return row | dict.fromkeys(SIGMA_COLUMNS) | {COVARIANCE_COLUMN: None}
     c = h.covariances[j]

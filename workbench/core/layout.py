@@ -47,6 +47,11 @@ DEPTH_COLUMNS = ("depth_agree", "depth_hidden", "depth_violate")
 # the appearance check's score of each hypothesis: the correlation of its visible print with the
 # image (workbench.verify.appearance; null where the model has no print or the frame no colour)
 APPEARANCE_COLUMN = "appearance_score"
+# which look-alike twin the appearance check put in the hypothesis's place (0: none, the pose as the
+# front end gave it; k: workbench.verify.appearance.twin_transforms' k-th), and by how much the best
+# twin's score beat the runner-up's (below the run's twin margin: ambiguous, the pose kept)
+TWIN_COLUMN = "appearance_twin"
+TWIN_MARGIN_COLUMN = "appearance_margin"
 
 
 @dataclass(frozen=True)

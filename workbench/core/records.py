@@ -181,7 +181,9 @@ class PoseHypotheses:
     depth_scores (N, 3): fractions of each hypothesis's visible model points that agree with the
         measured depth, are hidden behind something nearer, or violate free space;
     appearance_scores (N,): how well each hypothesis's visible print correlates with the image
-        (`workbench.verify.appearance`; NaN where too little of it is visible).
+        (`workbench.verify.appearance`; NaN where too little of it is visible);
+    twins (N,): the look-alike twin the appearance check put in each pose's place (0: none), and
+        twin_margins (N,): by how much the best twin's score beat the runner-up's.
     """
 
     object: str
@@ -191,6 +193,8 @@ class PoseHypotheses:
     network_weights: np.ndarray | None = None
     depth_scores: np.ndarray | None = None
     appearance_scores: np.ndarray | None = None
+    twins: np.ndarray | None = None
+    twin_margins: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.poses = np.asarray(self.poses, dtype=np.float64).reshape(-1, 4, 4)

@@ -209,23 +209,41 @@ def _depth_fractions(pts, nrm, T, depth, K, diameter: float, check: DepthCheck, 
 # --- calibration --------------------------------------------------------------------------
 
 
-def combine_weights(network: np.ndarray, depth: np.ndarray | None, coef: dict[str, float]) -> np.ndarray:
+def combine_weights(network: np.ndarray, depth: np.ndarray | None, coef: dict[str, float], appearance: np.ndarray | None = None) -> np.ndarray:
     """The weights the back ends use: softmax over a set's hypotheses of
-    a * log(network weight) + b * agree - c * violate (the coefficients fitted on renders; without
-    depth, a * log(network weight) alone, which is the network's weight sharpened or softened)."""
+    a * log(network weight) + b * agree - c * violate [+ d * appearance score] (the coefficients
+    fitted on renders; without depth, a * log(network weight) alone, which is the network's weight
+    sharpened or softened). An appearance score NaN (too little of the print visible) counts as the
+    set's mean, so it moves no weight; with `coef` lacking "appearance" it is not used."""
     s = coef["network"] * np.log(np.clip(network, 1e-12, None))
     if depth is not None:
         s = s + coef["agree"] * depth[..., 0] - coef["violate"] * depth[..., 2]
+    if appearance is not None and "appearance" in coef:
+        s = s + coef["appearance"] * appearance_feature(appearance)
     s = s - s.max(axis=-1, keepdims=True)
     w = np.exp(s)
     return w / w.sum(axis=-1, keepdims=True)
 
 
-def fit_weight_combination(network: np.ndarray, depth: np.ndarray | None, best: np.ndarray, iterations: int = 300) -> dict[str, float]:
+def appearance_feature(scores: np.ndarray) -> np.ndarray:
+    """Appearance scores (..., N) with each NaN replaced by its set's mean (0 where none is finite)."""
+    a = np.asarray(scores, dtype=np.float64)
+    fin = np.isfinite(a)
+    n = fin.sum(axis=-1, keepdims=True)
+    mean = np.where(n > 0, np.where(fin, a, 0.0).sum(axis=-1, keepdims=True) / np.maximum(n, 1), 0.0)
+    return np.where(fin, a, mean)
+
+
+def fit_weight_combination(
+    network: np.ndarray, depth: np.ndarray | None, best: np.ndarray, iterations: int = 300, appearance: np.ndarray | None = None
+) -> dict[str, float]:
     """Coefficients of `combine_weights` minimising the log loss of the best hypothesis
-    (network (S, N), depth (S, N, 3) or None, best (S,)): a conditional-logit fit by Newton steps."""
+    (network (S, N), depth (S, N, 3) or None, appearance (S, N) or None, best (S,)): a
+    conditional-logit fit by Newton steps."""
     logw = np.log(np.clip(network, 1e-12, None))
     feats = [logw] + ([depth[..., 0], -depth[..., 2]] if depth is not None else [])
+    if appearance is not None:
+        feats.append(appearance_feature(appearance))
     X = np.stack(feats, axis=-1)  # (S, N, F)
     beta = np.zeros(X.shape[-1])
     beta[0] = 1.0
@@ -246,6 +264,8 @@ def fit_weight_combination(network: np.ndarray, depth: np.ndarray | None, best: 
     out = {"network": float(beta[0])}
     if depth is not None:
         out.update(agree=float(beta[1]), violate=float(beta[2]))
+    if appearance is not None:
+        out["appearance"] = float(beta[-1])
     return out
 
 

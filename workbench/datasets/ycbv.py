@@ -254,7 +254,7 @@ class YcbvDataset(FramesFromFiles, DatasetDefaults):
         if not present:
             raise DatasetError(f"{self.dir}: no readable -meta.mat, so no objects are known for video {self.video}")
         try:
-            self.models = load_models(self.root / "models", present, load_mesh=False)
+            self.models = load_models(self.root / "models", present)  # meshes and their print: the appearance check reads them
         except ModelError as exc:
             raise DatasetError(str(exc)) from None
 

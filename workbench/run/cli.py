@@ -20,8 +20,18 @@ from workbench.datasets import DATASETS, DatasetOptions
 from workbench.frontends import FRONTENDS
 from workbench.run.refine import IcpParams
 from workbench.run.spec import DatasetSpec, IcpOptions, OutputSpec, ResolvedSpec, RunSpec, resolve, resolve_dataset
+from workbench.verify.stage import VerifyParams
 
-OWN = (DatasetSpec, DatasetOptions, OutputSpec, Isam2Params, NoiseParams, IcpOptions, IcpParams)  # the run's own options, not a plug-in's
+OWN = (
+    DatasetSpec,
+    DatasetOptions,
+    OutputSpec,
+    Isam2Params,
+    NoiseParams,
+    IcpOptions,
+    IcpParams,
+    VerifyParams,
+)  # the run's own options, not a plug-in's
 CHOOSER = {"dataset format": "--format", "front end": "--frontend", "back end": "--backend"}  # the flag that picks a plug-in of each kind
 NOT_SUPPORTED = {"stdout": "--stdout is not supported: the recording goes to the run folder (or to --save PATH)"}
 
@@ -158,6 +168,7 @@ def spec_from_args(args: argparse.Namespace) -> ResolvedSpec:
             isam2=options_from(Isam2Params, args),
             noise=options_from(NoiseParams, args),
             icp=_icp(args),
+            verify=options_from(VerifyParams, args),
             seed=args.seed,
             output=options_from(OutputSpec, args, **_rerun_outputs(args)),
         )

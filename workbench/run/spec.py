@@ -24,6 +24,7 @@ from workbench.core.options import Options, SpecError, check_options, option, sw
 from workbench.datasets import DATASETS, Dataset, DatasetOptions, detect_format, format_options
 from workbench.frontends import FRONTENDS, Frontend
 from workbench.run.refine import IcpParams
+from workbench.verify.stage import VerifyParams
 
 MAX_SYNTHETIC_FRAMES = 1_000_000  # the built-in scene keeps its whole trajectory in memory (~130 MB at this length)
 
@@ -103,6 +104,7 @@ class RunSpec:
     isam2: Isam2Params = field(default_factory=Isam2Params)  # how every iSAM2-based back end smooths (the hybrid one has its own)
     noise: NoiseParams = field(default_factory=NoiseParams)  # the observations' and the odometry's noise, every back end's
     icp: IcpParams | None = None  # ICP's settings, or None: no ICP
+    verify: VerifyParams = field(default_factory=VerifyParams)  # the appearance check's (workbench.verify.stage)
     seed: int = 0
     output: OutputSpec = field(default_factory=OutputSpec)
 
@@ -284,5 +286,6 @@ def options_record(spec: ResolvedSpec) -> dict:
         "isam2": plain(spec.isam2),
         "noise": plain(spec.noise),
         "icp": plain(spec.icp),
+        "verify": plain(spec.verify),
         "seed": spec.seed,
     }

@@ -83,6 +83,10 @@ class AppearanceCheck:
     cell_px: int = 2  # z-buffer cells: a sample is on the model's front surface if nearest in its cell
     tol_m: float = 0.01  # a real depth nearer than the model by more than tol_m + tol_rel * z hides the sample
     tol_rel: float = 0.02
+    # a pose a few centimetres off puts its print a few pixels off: the image is also read shifted
+    # by up to shift_steps x shift x the projected size in u and v, and the best agreement counts
+    shift: float = 0.0
+    shift_steps: int = 1
 
 
 def appearance_scores(
@@ -99,33 +103,65 @@ def appearance_scores(
     P = np.asarray(poses, np.float64).reshape(-1, 4, 4)
     N = len(P)
     H, W = rgb.shape[:2]
-    p = np.einsum("nij,mj->nmi", P[:, :3, :3], surface.points) + P[:, None, :3, 3]  # (N, M, 3)
-    n = np.einsum("nij,mj->nmi", P[:, :3, :3], surface.normals)
+    R, t = P[:, :3, :3], P[:, :3, 3]
+    p = np.matmul(surface.points[None], R.transpose(0, 2, 1)) + t[:, None]  # (N, M, 3); matmul, not einsum: 10x here
+    # facing the camera: n . p < 0, in the object frame n . x + n . (R^T t)
+    facing = (surface.normals * surface.points).sum(axis=1)[None] + np.einsum("nji,nj->ni", R, t) @ surface.normals.T
     z = p[..., 2]
-    ok = (z > 1e-3) & (np.einsum("nmi,nmi->nm", n, p) < 0)  # in front, facing the camera
+    ok = (z > 1e-3) & (facing < 0)
     zs = np.where(ok, z, 1.0)
     u = K.fx * p[..., 0] / zs + K.cx
     v = K.fy * p[..., 1] / zs + K.cy
     ui, vi = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
     ok &= (ui >= 0) & (ui < W) & (vi >= 0) & (vi < H)
-    # the model's own front surface: nearest in its cell, per pose (cells offset by pose)
+    ui, vi = np.where(ok, ui, 0), np.where(ok, vi, 0)
+    # the model's own front surface: nearest in its cell, per pose (only the cells in use are kept)
     cw = W // check.cell_px + 1
     cells = cw * (H // check.cell_px + 1)
-    cell = np.where(ok, (vi // check.cell_px) * cw + ui // check.cell_px, 0) + np.arange(N)[:, None] * cells
-    front = np.full(N * cells, np.inf)
-    np.minimum.at(front, cell[ok], z[ok])
+    key = (vi // check.cell_px) * cw + ui // check.cell_px + np.arange(N)[:, None] * cells
+    used, inv = np.unique(key[ok], return_inverse=True)
+    front = np.full(len(used), np.inf)
+    np.minimum.at(front, inv, z[ok])
     tol = check.tol_m + check.tol_rel * z
-    ok &= z <= front[cell] + tol
+    near = np.full(z.shape, np.inf)
+    near[ok] = front[inv]
+    ok &= z <= near + tol
     if depth is not None:  # hidden behind something nearer in the real depth: not this object's pixel
-        d = depth[np.clip(vi, 0, H - 1), np.clip(ui, 0, W - 1)]
+        d = depth[vi, ui]
         ok &= ~((d > 0) & (d < z - tol))
-    scores = np.full(N, np.nan)
     counts = ok.sum(axis=1)
-    img = np.asarray(rgb, np.float64)
-    for j in np.flatnonzero(counts >= MIN_POINTS):
-        m = ok[j]
-        scores[j] = ncc(surface.colours[m], img[vi[j, m], ui[j, m]])
-    return scores, counts
+    img = np.asarray(rgb)
+    if check.shift <= 0:
+        return _masked_ncc_rows(surface.colours, img[vi, ui].astype(np.float64), ok, counts), counts
+    w = ok.astype(np.float64)
+    span = np.sqrt(np.maximum(((u - (w * u).sum(1, keepdims=True) / np.maximum(counts, 1)[:, None]) ** 2 * w).sum(1), 0) / np.maximum(counts, 1))
+    step = np.maximum(1.0, check.shift * 4 * span)[:, None]  # 4 sigma of u ~ the projected width
+    best = np.full(N, -np.inf)
+    k = check.shift_steps
+    for a in range(-k, k + 1):
+        for b in range(-k, k + 1):
+            us = np.clip(ui + np.rint(a * step).astype(np.int64), 0, W - 1)
+            vs = np.clip(vi + np.rint(b * step).astype(np.int64), 0, H - 1)
+            best = np.fmax(best, _masked_ncc_rows(surface.colours, img[vs, us].astype(np.float64), ok, counts))
+    return np.where(np.isfinite(best), best, np.nan), counts
+
+
+def _masked_ncc_rows(a: np.ndarray, b: np.ndarray, ok: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """`ncc` of a (M, C) against each row of b (N, M, C) over each row's mask ok (N, M), at once;
+    NaN where fewer than MIN_POINTS samples are in the mask or no channel varies."""
+    w = ok.astype(np.float64)[..., None]
+    c = np.maximum(counts, 1)[:, None]
+    ma = (w * a[None]).sum(axis=1) / c  # (N, C)
+    mb = (w * b).sum(axis=1) / c
+    da = (a[None] - ma[:, None]) * w
+    db = (b - mb[:, None]) * w
+    num = (da * db).sum(axis=1)
+    den = np.sqrt((da * da).sum(axis=1) * (db * db).sum(axis=1))
+    good = den > 1e-9
+    per = np.where(good, num / np.where(good, den, 1.0), 0.0)
+    n_good = good.sum(axis=1)
+    out = np.where(n_good > 0, per.sum(axis=1) / np.maximum(n_good, 1), np.nan)
+    return np.where(counts >= MIN_POINTS, out, np.nan)
 
 
 def twin_transforms(model: ObjectModel, about_axis: int = 8) -> np.ndarray:
@@ -138,3 +174,50 @@ def twin_transforms(model: ObjectModel, about_axis: int = 8) -> np.ndarray:
     if sym.axis is not None:
         out += [make_pose(rotation_about(np.asarray(sym.axis, float), 2 * np.pi * k / about_axis), np.zeros(3)) for k in range(1, about_axis)]
     return np.stack(out)
+
+
+TWIN_MARGIN = 0.05  # NCC by which a twin must beat the hypothesis to replace it; below: ambiguous (fitted on renders, benchmarks/README)
+
+
+@dataclass(frozen=True)
+class TwinChoice:
+    """Each hypothesis's look-alike twin that its print agrees with best.
+
+    twin (N,): the index into the twins chosen (0: the hypothesis as given); poses (N, 4, 4) the
+    chosen poses; scores (N,) their appearance scores; margins (N,) the best twin's score less the
+    runner-up's (NaN where fewer than two are scored): below the margin the print does not tell
+    the twins apart, and the hypothesis is kept as given."""
+
+    twin: np.ndarray
+    poses: np.ndarray
+    scores: np.ndarray
+    margins: np.ndarray
+
+
+def choose_twins(
+    surface: ColouredSurface,
+    poses: np.ndarray,
+    twins: np.ndarray,
+    rgb: np.ndarray,
+    depth: np.ndarray | None,
+    K: CameraIntrinsics,
+    margin: float = TWIN_MARGIN,
+    check: AppearanceCheck = AppearanceCheck(),
+) -> TwinChoice:
+    """Every hypothesis (poses (N, 4, 4)) and its twins (twins (T, 4, 4) object-frame transforms,
+    identity first: `twin_transforms`) scored at once; a twin replaces its hypothesis where it
+    scores more than `margin` above it."""
+    P = np.asarray(poses, np.float64).reshape(-1, 4, 4)
+    N, T = len(P), len(twins)
+    s = appearance_scores(surface, (P[:, None] @ np.asarray(twins)[None]).reshape(-1, 4, 4), rgb, depth, K, check)[0].reshape(N, T)
+    filled = np.where(np.isfinite(s), s, -np.inf)
+    k = filled.argmax(axis=1)
+    rows = np.arange(N)
+    top = filled[rows, k]
+    second = np.sort(filled, axis=1)[:, -2] if T > 1 else np.full(N, -np.inf)
+    margins = np.full(N, np.nan)
+    two = np.isfinite(second)
+    margins[two] = top[two] - second[two]
+    swap = (k != 0) & np.isfinite(s[:, 0]) & (top - s[:, 0] > margin)
+    chosen = np.where(swap, k, 0)
+    return TwinChoice(chosen, P @ np.asarray(twins)[chosen], s[rows, chosen], margins)

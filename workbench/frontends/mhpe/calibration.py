@@ -8,7 +8,10 @@ added, all fitted on renders the pose network never saw (a crop cache of another
 2. the weight combination: the network's weight and the depth image's agreement / free-space
    violation (`depth_consistency`, scored on the crop's depth) combined by a conditional-logit
    fit of which hypothesis is best (`fit_weight_combination`), and the network's weight alone
-   re-tempered for frames without depth.
+   re-tempered for frames without depth;
+3. where the models have a print, the same combinations with the appearance score
+   (`workbench.verify.appearance`, scored on the crop's colours), and the margin by which a
+   look-alike twin's score must beat its hypothesis's to replace it (`fit_twin_margin`).
 Everything is frozen before the head, so the network runs once over the crops: its shared
 features, hypotheses and depth scores are kept in OUT/features-*.npz (a --resume reads them back),
 and the head then trains in seconds an epoch. OUT/last.ckpt after every epoch, as `train` does.
@@ -27,6 +30,8 @@ from workbench.core.geometry import make_pose, pose_from_quat
 from workbench.core.uncertainty import DepthCheck, depth_consistency, error_vector, fit_weight_combination, masked_axes, surface_samples
 
 DEPTH_CHECK_VERSION = 2  # features files scored by another version of the depth check are re-scored (the network's pass is kept)
+APPEARANCE_CHECK_VERSION = 1  # the same for the appearance check
+MAX_TWINS = 8  # a can's turns (`twin_transforms`' default); a box has 4
 
 
 @dataclass
@@ -43,10 +48,15 @@ class CropSet:
     masked: np.ndarray  # (S, 6) bool: components not learned (rotation about a continuous axis)
     best_error_m: np.ndarray  # (S,) its ADD(-S)
     depth_version: np.ndarray = field(default_factory=lambda: np.array(DEPTH_CHECK_VERSION))  # the depth check that scored `depth`
+    # the appearance check on the crop's colours (`score_appearance`): each hypothesis's twins
+    # (`twin_transforms`, padded to MAX_TWINS, identity first) scored, and their ADD(-S) to the truth
+    twin_scores: np.ndarray | None = None  # (S, N, MAX_TWINS) NCC, NaN where not scored / no such twin
+    twin_errors: np.ndarray | None = None  # (S, N, MAX_TWINS) metres
+    appearance_version: np.ndarray = field(default_factory=lambda: np.array(0))
 
     def save(self, path: Path) -> None:
         tmp = path.with_name(path.stem + ".tmp.npz")
-        np.savez(tmp, **self.__dict__)
+        np.savez(tmp, **{k: v for k, v in self.__dict__.items() if v is not None})
         tmp.replace(path)
 
     @classmethod
@@ -123,6 +133,44 @@ def score_depth(crops: CropSet, cache: dict, models: dict, classes: list[str]) -
             pts, crops.poses[r], d, tuple(cache["K"][r].tolist()), models[name].diameter, check, (x0, y0, size / max(x1 - x0, 1e-6)), normals_o=nrm
         )
     crops.depth_version = np.array(DEPTH_CHECK_VERSION)
+
+
+def score_appearance(crops: CropSet, cache: dict, models: dict, classes: list[str], progress: bool = False) -> None:
+    """Every hypothesis and its look-alike twins against its crop's colours (the appearance check
+    of `workbench.verify`, through the crop's pixel map), with each twin's ADD(-S) to the truth:
+    what the weight combination and the twins' margin are fitted on."""
+    import torch
+    from tqdm import tqdm
+
+    from workbench.core.metrics import hypothesis_errors, nearest_tree
+    from workbench.core.records import CameraIntrinsics
+    from workbench.frontends.mhpe.model import crop_boxes
+    from workbench.verify.appearance import appearance_scores, coloured_surface, twin_transforms
+
+    S, N = crops.weights.shape
+    crops.twin_scores = np.full((S, N, MAX_TWINS), np.nan)
+    crops.twin_errors = np.full((S, N, MAX_TWINS), np.nan)
+    surfaces = {c: coloured_surface(models[c], 1000) for c in classes}
+    twins = {c: twin_transforms(models[c])[:MAX_TWINS] for c in classes}
+    trees = {c: nearest_tree(models[c].points) for c in classes}
+    boxes = crop_boxes(torch.from_numpy(np.asarray(cache["box"], dtype=np.float32))).numpy()
+    size = cache["rgb"].shape[1]
+    for r in tqdm(range(S), desc="appearance check over the crops", unit="crop", disable=not progress, dynamic_ncols=True, mininterval=5):
+        name = classes[int(crops.cls[r])]
+        surf, tw, m = surfaces[name], twins[name], models[name]
+        T = len(tw)
+        poses = (crops.poses[r][:, None] @ tw[None]).reshape(-1, 4, 4)
+        x0, y0, x1, _ = boxes[r].tolist()
+        sc = size / max(x1 - x0, 1e-6)
+        fx, fy, cx, cy = cache["K"][r].tolist()
+        K = CameraIntrinsics(fx * sc, fy * sc, (cx - x0) * sc, (cy - y0) * sc, size, size)
+        if surf is not None:
+            d = cache["depth_mm"][r].astype(np.float64) / 1000.0
+            crops.twin_scores[r, :, :T] = appearance_scores(surf, poses, cache["rgb"][r], d, K)[0].reshape(N, T)
+        T_gt = make_pose(np.asarray(cache["R"][r], np.float64), np.asarray(cache["t"][r], np.float64))
+        add, adds = hypothesis_errors(poses, T_gt, m.points, trees[name])
+        crops.twin_errors[r, :, :T] = (adds if m.symmetry.adds else add).reshape(N, T)
+    crops.appearance_version = np.array(APPEARANCE_CHECK_VERSION)
 
 
 def nll(sig, errors, masked):
@@ -229,21 +277,28 @@ def predicted_sigmas(model, s: CropSet) -> np.ndarray:
         return model.sigmas(model.uncertainty(torch.from_numpy(s.h)), torch.from_numpy(s.cls)).double().numpy()
 
 
-def calibration_report(model, held: CropSet, coef: dict, coef_rgb: dict, fixed_sigmas: np.ndarray) -> dict:
+def calibration_report(model, held: CropSet, cal: dict, fixed_sigmas: np.ndarray) -> dict:
     """Held-out renders: the weights as a forecast of the best and the sigmas' coverage, beside
     the network's raw weights and the fixed covariance."""
     from workbench.core.uncertainty import combine_weights, coverage, reliability
 
     sig = predicted_sigmas(model, held)[np.arange(len(held.best)), held.best]
     sig = np.where(held.masked, 1.0, sig)
-    return {
+    report = {
         "crops": int(len(held.best)),
         "weights_network": reliability(held.weights, held.best),
-        "weights_combined": reliability(combine_weights(held.weights, held.depth, coef), held.best),
-        "weights_without_depth": reliability(combine_weights(held.weights, None, coef_rgb), held.best),
+        "weights_combined": reliability(combine_weights(held.weights, held.depth, cal["weights"]), held.best),
+        "weights_without_depth": reliability(combine_weights(held.weights, None, cal["weights_without_depth"]), held.best),
         "coverage_learned": coverage(held.errors, sig, held.masked),
         "coverage_fixed": coverage(held.errors, fixed_sigmas[held.cls], held.masked),
     }
+    if "twin_margin" in cal:  # against the best after the twins' choice
+        app, _, best = with_twins(held, cal["twin_margin"])
+        report["weights_with_appearance"] = reliability(combine_weights(held.weights, held.depth, cal["weights_with_appearance"], app), best)
+        report["weights_appearance_without_depth"] = reliability(
+            combine_weights(held.weights, None, cal["weights_appearance_without_depth"], app), best
+        )
+    return report
 
 
 def _crop_sets(
@@ -259,17 +314,61 @@ def _crop_sets(
     for name, s, v, jitter in which:
         path = out / f"features-{name}-seed{s}.npz"
         loaded = CropSet.load(path) if path.is_file() else None
-        if loaded is not None and int(loaded.depth_version) == DEPTH_CHECK_VERSION:
+        fresh = loaded is not None and int(loaded.depth_version) == DEPTH_CHECK_VERSION
+        if fresh and int(loaded.appearance_version) == APPEARANCE_CHECK_VERSION:
             sets[name] = loaded
             continue
         cache = build_crop_cache(out / "cache" / f"{name}-seed{s}", s, v, crop, jitter, render_workers, progress, meshes)
-        if loaded is not None:  # the network's pass is still right: only the depth check changed
+        if loaded is None:
+            loaded = run_frozen(model, cache, models, classes, progress)
+        elif not fresh:  # the network's pass is still right: only a check changed
             score_depth(loaded, cache, models, classes)
-            sets[name] = loaded
-        else:
-            sets[name] = run_frozen(model, cache, models, classes, progress)
-        sets[name].save(path)
+        if int(loaded.appearance_version) != APPEARANCE_CHECK_VERSION:
+            score_appearance(loaded, cache, models, classes, progress)
+        loaded.save(path)
+        sets[name] = loaded
     return sets
+
+
+MARGINS = (0.0, 0.05, 0.1, 0.15, 0.2, 0.3)
+
+
+def with_twins(crops: CropSet, margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each crop's hypotheses with the twin its print prefers where it does by more than `margin`
+    (`workbench.verify.appearance.choose_twins`' rule): their appearance scores (S, N), ADD(-S)
+    (S, N) and the best one (S,)."""
+    sc, err = crops.twin_scores, crops.twin_errors
+    filled = np.where(np.isfinite(sc), sc, -np.inf)
+    k = filled.argmax(axis=2)
+    top = np.take_along_axis(filled, k[..., None], 2)[..., 0]
+    swap = (k != 0) & np.isfinite(sc[..., 0]) & (top - sc[..., 0] > margin)
+    chosen = np.where(swap, k, 0)[..., None]
+    e = np.take_along_axis(err, chosen, 2)[..., 0]
+    return np.take_along_axis(sc, chosen, 2)[..., 0], e, np.nanargmin(e, axis=1)
+
+
+def fit_twin_margin(crops: CropSet) -> float:
+    """The margin (of MARGINS) whose twin choices leave the best hypothesis nearest the truth on average."""
+    return min(MARGINS, key=lambda m: float(np.nanmin(with_twins(crops, m)[1], axis=1).mean()))
+
+
+def fit_combinations(tr: CropSet) -> dict:
+    """Every weight combination of a weights file, fitted on the training crops: the network's
+    weight with the depth check and without, each with and without the appearance score, and the
+    twins' margin (the best hypothesis after the twins' choice is what the appearance ones fit)."""
+    out: dict = {
+        "weights": fit_weight_combination(tr.weights, tr.depth, tr.best),
+        "weights_without_depth": fit_weight_combination(tr.weights, None, tr.best),
+    }
+    if tr.twin_scores is None or not np.isfinite(tr.twin_scores).any():  # no model with a print: nothing to fit
+        return out
+    margin = fit_twin_margin(tr)
+    app, _, best = with_twins(tr, margin)
+    return out | {
+        "weights_with_appearance": fit_weight_combination(tr.weights, tr.depth, best, appearance=app),
+        "weights_appearance_without_depth": fit_weight_combination(tr.weights, None, best, appearance=app),
+        "twin_margin": float(margin),
+    }
 
 
 def _with_uncertainty_branch(base: Path):
@@ -318,13 +417,11 @@ def train_uncertainty(
     )
     history = train_head(model, sets["train"], sets["heldout"], cfg, out, resume, progress)
     # weights: fitted on the training crops, reported on the held-out ones
-    tr = sets["train"]
-    coef = fit_weight_combination(tr.weights, tr.depth, tr.best)
-    coef_rgb = fit_weight_combination(tr.weights, None, tr.best)
+    cal = fit_combinations(sets["train"])
     noise = NoiseParams()
     fixed = np.array([noise.fixed_sigmas(d) for d in config.diameters])
-    report = calibration_report(model, sets["heldout"], coef, coef_rgb, fixed)
-    (out / "calibration.json").write_text(json.dumps({"coefficients": coef, "coefficients_without_depth": coef_rgb, "held_out": report}, indent=2))
+    report = calibration_report(model, sets["heldout"], cal, fixed)
+    (out / "calibration.json").write_text(json.dumps({"coefficients": cal, "held_out": report}, indent=2))
     provenance = dict(read_model_file(base).get("provenance", {}))
     provenance["uncertainty"] = {
         "base": base.name,
@@ -343,7 +440,7 @@ def train_uncertainty(
         model,
         provenance,
         class_points=pts if isinstance(pts, torch.Tensor) else None,
-        calibration={"weights": coef, "weights_without_depth": coef_rgb},
+        calibration=cal,
     )
     return target
 

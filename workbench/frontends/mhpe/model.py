@@ -474,18 +474,38 @@ def export_weights(
     _atomic_save(out, path)
 
 
-def calibration_of(state: dict) -> dict[str, dict[str, float]] | None:
-    """A weights file's weight combination ({"weights": {...}, "weights_without_depth": {...}},
-    each coefficient a finite number), or None (older files, or one that fails the check)."""
+CALIBRATION_KEYS = {
+    "weights": ("network", "agree", "violate"),
+    "weights_without_depth": ("network",),
+    "weights_with_appearance": ("network", "agree", "violate", "appearance"),  # these two and the margin: files since issue 40
+    "weights_appearance_without_depth": ("network", "appearance"),
+}
+
+
+def calibration_of(state: dict) -> dict | None:
+    """A weights file's weight combinations (CALIBRATION_KEYS, each coefficient a finite number;
+    the appearance ones and "twin_margin" only where the file has them), or None (older files, or
+    one that fails the check)."""
     cal = state.get("calibration")
     if not isinstance(cal, dict):
         return None
-    out = {}
-    for key, need in (("weights", ("network", "agree", "violate")), ("weights_without_depth", ("network",))):
+
+    def ok(v) -> bool:
+        return isinstance(v, float) and math.isfinite(v) and abs(v) < 1e3
+
+    out: dict = {}
+    for key, need in CALIBRATION_KEYS.items():
         c = cal.get(key)
-        if not isinstance(c, dict) or not all(isinstance(c.get(k), float) and math.isfinite(c[k]) and abs(c[k]) < 1e3 for k in need):
+        if c is None and key not in ("weights", "weights_without_depth"):
+            continue
+        if not isinstance(c, dict) or not all(ok(c.get(k)) for k in need):
             return None
         out[key] = {k: float(c[k]) for k in need}
+    appearance = "weights_with_appearance" in out and "weights_appearance_without_depth" in out
+    if appearance != ok(cal.get("twin_margin")):
+        return None
+    if appearance:
+        out["twin_margin"] = float(cal["twin_margin"])
     return out
 
 
