@@ -119,12 +119,13 @@ def test_real_ycbv_frames_round_trip_through_bop(ycbv_root, tmp_path):
     name = ds.obj_names[first["obj_id"]]
     assert np.allclose(first["cam_t_m2c"], src[0].gt_object_poses[name][:3, 3] * 1000)
     assert np.allclose(first["cam_R_m2c"], src[0].gt_object_poses[name][:3, :3].reshape(-1))
-    for name, m in ds.models.items():  # the dataset's own models (points: YcbvDataset loads no meshes)
+    for name, m in ds.models.items():  # the dataset's own models: YCB-Video's meshes, written with their print
         sm = src_ds.models[name]
         raw = trimesh.load(tmp_path / "models" / f"obj_{ds.obj_ids[name]:06d}.ply", process=False)
-        assert np.allclose(raw.vertices, sm.points * 1000, atol=1e-3)
-        assert np.allclose(m.points, sm.points, atol=1e-6) and m.mesh is None
-        assert m.diameter == pytest.approx(sm.diameter) and m.symmetry == sm.symmetry
+        assert sm.mesh is not None and m.mesh is not None
+        assert np.allclose(np.asarray(raw.vertices), np.asarray(sm.mesh.vertices) * 1000, atol=1e-3)
+        assert (m.appearance is not None) == (sm.appearance is not None), name
+        assert m.diameter == pytest.approx(sm.diameter, rel=0.02) and m.symmetry == sm.symmetry
     assert set(ds.gt_landmarks) == set(src_ds.gt_landmarks)
     for name, T in src_ds.gt_landmarks.items():
         assert np.allclose(ds.gt_landmarks[name], T, atol=1e-6)

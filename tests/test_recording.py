@@ -109,7 +109,15 @@ def test_logged_active_index_equals_parquet(run_folder):
 
 def test_hypotheses_and_frames_tables(run_folder):
     hyp = pl.read_parquet(run_folder.folder / "hypotheses.parquet")
-    from workbench.core.layout import APPEARANCE_COLUMN, COVARIANCE_COLUMN, DEPTH_COLUMNS, NETWORK_WEIGHT_COLUMN, SIGMA_COLUMNS
+    from workbench.core.layout import (
+        APPEARANCE_COLUMN,
+        COVARIANCE_COLUMN,
+        DEPTH_COLUMNS,
+        NETWORK_WEIGHT_COLUMN,
+        SIGMA_COLUMNS,
+        TWIN_COLUMN,
+        TWIN_MARGIN_COLUMN,
+    )
 
     need = [
         "frame",
@@ -135,11 +143,14 @@ def test_hypotheses_and_frames_tables(run_folder):
         NETWORK_WEIGHT_COLUMN,
         *DEPTH_COLUMNS,
         APPEARANCE_COLUMN,
+        TWIN_COLUMN,
+        TWIN_MARGIN_COLUMN,
     ]
     assert hyp.columns == need
     # the simulator knows no uncertainty: those columns are null, not made up
     assert all(
-        hyp[c].null_count() == hyp.height for c in (*SIGMA_COLUMNS, COVARIANCE_COLUMN, NETWORK_WEIGHT_COLUMN, *DEPTH_COLUMNS, APPEARANCE_COLUMN)
+        hyp[c].null_count() == hyp.height
+        for c in (*SIGMA_COLUMNS, COVARIANCE_COLUMN, NETWORK_WEIGHT_COLUMN, *DEPTH_COLUMNS, APPEARANCE_COLUMN, TWIN_COLUMN, TWIN_MARGIN_COLUMN)
     )
     # one row per hypothesis (not one per back end): keys are unique
     n_obs = sum(r.mixture.n_hypotheses for r in run_folder.backends["max-mixture"].observations())

@@ -234,7 +234,7 @@ def _start(dataset: Dataset, spec: ResolvedSpec, say: Callable[[str], None], fol
         isam2=isam2,
         smoother_why=smoother_why,
         warnings=warnings,
-        appearance=AppearanceStage.for_models(dataset.models, getattr(frontend, "calibration", None), spec.verify),
+        appearance=AppearanceStage.for_models(dataset.models, (frontend.describe() or {}).get("weight_calibration"), spec.verify),
     )
 
 
