@@ -39,6 +39,12 @@ def print_table(r: dict) -> None:
     print("per-branch ADD AUC (All):", ", ".join(f"#{j} {v['add_auc']['All']:.1f}" for j, v in r["per_branch"].items()))
     print("branch closest to the truth:", r["branch_wins"])
     print_calibration(r.get("calibration") or {})
+    d = r.get("detection")
+    if d and "absent" not in d:
+        print(
+            f"detection (the run's detector against the dataset's boxes): AP {d['ap']:.1f}, AP50 {d['ap50']:.1f}, AP75 {d['ap75']:.1f}; "
+            f"{d['annotated_without_hypotheses']} annotated objects without hypotheses (misses)"
+        )
 
 
 def print_calibration(c: dict) -> None:

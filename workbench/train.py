@@ -484,6 +484,18 @@ def main(argv: list[str] | None = None) -> int:
         help="add the uncertainty branch and the depth-checked weights to MODEL (its poses stay exactly as they are); "
         "renders --cache-views new views of seed --seed (not MODEL's) and --eval-views held-out ones",
     )
+    p.add_argument(
+        "--detector",
+        action="store_true",
+        help="train a box detector for MODELS instead (SSDlite; --epochs, --samples-per-epoch images, --batch, --lr, --seed, "
+        "--eval-views, --threads apply; OUT/detector.pt is what process --detector reads)",
+    )
+    p.add_argument(
+        "--detector-backbone",
+        choices=("efficientnet-lite0", "mobilenet-v3"),
+        default="efficientnet-lite0",
+        help="--detector: EfficientNet-Lite0 from its wheel's ImageNet weights (default) or MobileNetV3 from scratch",
+    )
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.ckpt")
     p.add_argument("--export", type=Path, help="write the final weights-only fp16 model here (default OUT/model.pt)")
     a = p.parse_args(argv)
@@ -497,6 +509,8 @@ def main(argv: list[str] | None = None) -> int:
 
     if a.uncertainty:
         return _uncertainty_main(a, cfg)
+    if a.detector:
+        return _detector_main(a, cfg)
 
     try:
         ckpt = train(cfg, resume=a.resume, export=a.export)
@@ -505,6 +519,31 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     model_file = a.export or Path(cfg.out) / "model.pt"
     print(f"wrote {ckpt} and {model_file} (use it with: python -m workbench.process DATASET --weights {model_file})")
+    return 0
+
+
+def _detector_main(a, cfg: TrainConfig) -> int:
+    from workbench.core.errors import WorkbenchError
+    from workbench.frontends.detector.training import DetectorTrainConfig, train_detector
+
+    if cfg.dataset == "synthetic":  # the built-in scene's shapes, written as model folders the renders read
+        from workbench.core.objects import write_model_folders
+        from workbench.datasets.synthetic import SyntheticDataset
+
+        models = Path(cfg.out) / "models"
+        write_model_folders(SyntheticDataset().models, models)
+    else:
+        models = Path(cfg.dataset)
+    dcfg = DetectorTrainConfig(
+        str(models), cfg.out, a.detector_backbone, a.detector_backbone == "efficientnet-lite0", cfg.epochs, cfg.samples_per_epoch,
+        cfg.batch, cfg.lr, cfg.seed, cfg.eval_views, cfg.eval_seed, cfg.threads,
+    )  # fmt: skip
+    try:
+        path = train_detector(dcfg, resume=a.resume)
+    except (WorkbenchError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {path} (use it with: python -m workbench.process DATASET --boxes detector --detector {path})")
     return 0
 
 

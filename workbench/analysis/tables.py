@@ -36,8 +36,10 @@ from workbench.backend.base import Backend
 from workbench.core.geometry import matrix_to_quat, rotation_angle_deg
 from workbench.core.layout import (
     APPEARANCE_COLUMN,
+    BOX_COLUMNS,
     COVARIANCE_COLUMN,
     DEPTH_COLUMNS,
+    DETECTION_BOX_COLUMNS,
     NETWORK_WEIGHT_COLUMN,
     SIGMA_COLUMNS,
     TWIN_COLUMN,
@@ -114,6 +116,15 @@ ANNOTATION_SCHEMA = {
     "adds": pl.Boolean,
 }  # adds: scored with ADD-S (its model's symmetry)
 ANNOTATION_SCHEMA |= {c: pl.Float64 for c in GT_POSE_COLUMNS} | {c: (pl.Int64 if c in ("width", "height") else pl.Float64) for c in CAMERA_COLUMNS}
+ANNOTATION_SCHEMA |= {c: pl.Float64 for c in BOX_COLUMNS}  # the dataset's own box of the object (what detections are scored against)
+DETECTION_SCHEMA = {
+    "frame": pl.Int64,
+    "image_id": pl.Int64,
+    "object": pl.String,
+    **{c: pl.Float64 for c in DETECTION_BOX_COLUMNS},
+    "score": pl.Float64,
+    "kept": pl.Boolean,
+}
 
 
 def pose_row(T) -> tuple[float, ...]:
@@ -192,6 +203,7 @@ class RunTables:
     annotations: Rows = field(default_factory=lambda: Rows(ANNOTATION_SCHEMA))  # (frame, object) with ground truth: misses count
     frames: Rows = field(default_factory=lambda: Rows(FRAME_SCHEMA))
     switches: Rows = field(default_factory=lambda: Rows(SWITCH_SCHEMA))
+    detections: Rows | None = None  # a detector's, every one (kept or not); None: the run had no detector
 
     def __post_init__(self) -> None:
         self.quality = PoseQuality(self.models)
@@ -227,7 +239,7 @@ class RunTables:
         seen = {h.object for h in res.hypotheses}
         K = frame.intrinsics or self.intrinsics
         camera = dict(zip(CAMERA_COLUMNS, (float(K.fx), float(K.fy), float(K.cx), float(K.cy), int(K.width), int(K.height))))
-        for d in frame.detections:
+        for d in frame.annotated if frame.annotated is not None else frame.detections:  # a detector's boxes: the dataset's are the truth
             T = frame.gt_object_poses.get(d.object)
             if T is not None:
                 m = self.models.get(d.object)
@@ -239,6 +251,7 @@ class RunTables:
                         "adds": None if m is None else m.symmetry.adds,
                         **dict(zip(GT_POSE_COLUMNS, pose_row(T))),
                         **camera,
+                        **dict(zip(BOX_COLUMNS, map(float, d.box))),
                     }
                 )
 
@@ -378,6 +391,8 @@ def write_tables(folder: Path, tables: RunTables, backends: dict[str, Backend]) 
     (pl.concat(choices) if choices else pl.DataFrame(schema=CHOICE_SCHEMA)).sort(["backend", *KEY]).write_parquet(run.choices)
     tables.frames.frame().write_parquet(run.frames)
     tables.switches.frame().write_parquet(run.switches)
+    if tables.detections is not None:
+        tables.detections.frame().write_parquet(run.detections)
     for s in backends.values():
         s.archive.remove_files()
     for f in run.parts.glob("*.parquet"):  # the full tables supersede the parts

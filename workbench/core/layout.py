@@ -9,6 +9,7 @@ OUT/NAME/
   choices.parquet          one row per back end x hypothesis (and null component) of each observation
   frames.parquet           one row per back end x frame: errors and time
   switches.parquet         one row per switch a back end made (a frame's re-check or the final one)
+  detections.parquet       a detector's boxes, every one (kept or not): where the run's boxes came from one
   annotations.parquet      every (frame, object) with ground truth and a detection
   bop_results.csv          every hypothesis in the BOP results format (scores = weights)
   evaluation.json          written by python -m workbench.evaluate
@@ -51,6 +52,9 @@ APPEARANCE_COLUMN = "appearance_score"
 # front end gave it; k: workbench.verify.appearance.twin_transforms' k-th), and by how much the best
 # twin's score beat the runner-up's (below the run's twin margin: ambiguous, the pose kept)
 TWIN_COLUMN = "appearance_twin"
+# annotations.parquet: the dataset's own box of each annotated object; detections.parquet: a detector's
+BOX_COLUMNS = ("box_x1", "box_y1", "box_x2", "box_y2")
+DETECTION_BOX_COLUMNS = ("x1", "y1", "x2", "y2")
 TWIN_MARGIN_COLUMN = "appearance_margin"
 
 
@@ -68,6 +72,7 @@ class RunFolder:
     choices = property(lambda self: self.root / "choices.parquet")
     frames = property(lambda self: self.root / "frames.parquet")
     switches = property(lambda self: self.root / "switches.parquet")
+    detections = property(lambda self: self.root / "detections.parquet")
     annotations = property(lambda self: self.root / "annotations.parquet")
     bop_results = property(lambda self: self.root / "bop_results.csv")
     evaluation = property(lambda self: self.root / "evaluation.json")

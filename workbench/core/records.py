@@ -151,6 +151,7 @@ class Frame:
         None  # 6x6 covariance (rotation, translation) of the motion from the previous frame; None: the dataset's fixed noise
     )
     source: str = ""  # file or frame id, for messages
+    annotated: list[Detection] | None = None  # the dataset's own boxes, where a detector's replaced them in `detections`
     warnings: list[str] = field(default_factory=list)  # problems the reader worked around
     intrinsics: CameraIntrinsics | None = None  # this frame's camera (BOP: per image); None = the dataset's
     mask_visible: dict[str, np.ndarray] | None = None  # object -> (H, W) bool visible mask, where the dataset has them

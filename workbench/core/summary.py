@@ -102,6 +102,7 @@ class RunSummary:
     numerical_faults: dict = field(default_factory=dict)
     # appearance: {"textured", "vertex_colours", "untextured": counts, "texture_problems": {model: why}, "appearance_check": what it scored}
     models: dict = field(default_factory=dict)
+    detector: dict | None = None  # where a detector gave the boxes: its file, threshold, classes, frames, boxes kept
     options: dict = field(default_factory=dict)  # what the run was asked to do (workbench.run.spec.options_record)
     ground_truth: GroundTruth = field(default_factory=GroundTruth)
     backends: dict[str, BackendMetrics] = field(default_factory=dict)

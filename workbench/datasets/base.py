@@ -47,6 +47,7 @@ class Dataset(Protocol):
     has_object_truth: bool  # frames may carry gt_object_poses
     default_frontend: str | None  # a front end the dataset brings its own hypotheses for (a bag's Detection3DArray); None: none
     absolute_stamps: bool  # frame stamps are wall-clock times (epoch seconds: a bag, a TUM sequence), not seconds from the start
+    has_boxes: bool  # its frames bring the objects' boxes (False: a detector gives them, where one knows the objects)
 
     def __len__(self) -> int: ...
 
@@ -67,6 +68,7 @@ class DatasetDefaults:
     has_object_truth = True
     default_frontend = None
     absolute_stamps = False
+    has_boxes = True
 
     @property
     def odometry_source(self) -> str | None:

@@ -220,6 +220,7 @@ class RgbdOdometryDataset:
     has_object_truth = property(lambda self: self._inner.has_object_truth)
     default_frontend = property(lambda self: self._inner.default_frontend)
     absolute_stamps = property(lambda self: self._inner.absolute_stamps)
+    has_boxes = property(lambda self: self._inner.has_boxes)
 
     @property
     def inner(self) -> Dataset:

@@ -191,6 +191,10 @@ class TumRgbdDataset(DatasetDefaults):
 
     has_object_truth = False  # TUM has objects only where --models / --boxes give them, never their true poses
 
+    @property
+    def has_boxes(self) -> bool:
+        return self.boxes is not None
+
     def __init__(self, root: Path, options: TumRgbdOptions | None = None, frames: int | None = None, load_images: bool = True):
         self.root = root = Path(root)
         opts = options or TumRgbdOptions()

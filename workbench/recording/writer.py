@@ -315,7 +315,7 @@ class _Writer:
             rr.Boxes2D(
                 array=np.array([d.box for d in detections], dtype=np.float32),
                 array_format=rr.Box2DFormat.XYXY,
-                labels=[d.object for d in detections],
+                labels=[d.object if d.score is None else f"{d.object} {d.score:.2f}" for d in detections],
                 colors=colors,
                 radii=rr.Radius.ui_points(1.5),
             ),

@@ -18,6 +18,7 @@ from workbench.core.registry import load_plugins
 from workbench.core.summary import METRIC_LABELS, METRICS, RunSummary
 from workbench.datasets import DATASETS, DatasetOptions
 from workbench.frontends import FRONTENDS
+from workbench.frontends.detector.stage import DETECTOR_BOXES, DetectorParams
 from workbench.run.refine import IcpParams
 from workbench.run.spec import DatasetSpec, IcpOptions, OutputSpec, ResolvedSpec, RunSpec, resolve, resolve_dataset
 from workbench.verify.stage import VerifyParams
@@ -31,6 +32,7 @@ OWN = (
     IcpOptions,
     IcpParams,
     VerifyParams,
+    DetectorParams,
 )  # the run's own options, not a plug-in's
 CHOOSER = {"dataset format": "--format", "front end": "--frontend", "back end": "--backend"}  # the flag that picks a plug-in of each kind
 NOT_SUPPORTED = {"stdout": "--stdout is not supported: the recording goes to the run folder (or to --save PATH)"}
@@ -152,7 +154,7 @@ def spec_from_args(args: argparse.Namespace) -> ResolvedSpec:
         dataset = resolve_dataset(dataset)
         assert dataset.format is not None  # resolve_dataset names it
         own = DATASETS.get(dataset.format).options
-        dataset.format_options = options_from(own, args) if own is not None else None
+        dataset.format_options = _box_file(options_from(own, args)) if own is not None else None
     except WorkbenchError:  # no format recognises it: opening it says why, after the output folder's checks
         pass
     frontend = args.frontend or _implied_frontend(args)
@@ -169,6 +171,7 @@ def spec_from_args(args: argparse.Namespace) -> ResolvedSpec:
             noise=options_from(NoiseParams, args),
             icp=_icp(args),
             verify=options_from(VerifyParams, args),
+            detection=options_from(DetectorParams, args),
             seed=args.seed,
             output=options_from(OutputSpec, args, **_rerun_outputs(args)),
         )
@@ -180,7 +183,19 @@ def spec_from_args(args: argparse.Namespace) -> ResolvedSpec:
     fmt = spec.dataset.format if isinstance(spec.dataset, DatasetSpec) and spec.dataset_error is None else None
     fe = (spec.frontend,) if isinstance(spec.frontend, str) else ()
     _refuse_unused(args, {"dataset format": (fmt,) if fmt is not None else None, "front end": fe, "back end": spec.backends})
+    if args.boxes not in (None, DETECTOR_BOXES) and fmt is not None and not hasattr(spec.dataset.format_options, "boxes"):
+        takes = " or ".join(f"--format {n}" for n, f in DATASETS.items() if f.options is not None and hasattr(f.options, "boxes"))
+        raise SpecError(
+            f"--boxes {args.boxes}: a boxes file is for {takes}, not this dataset, of format {fmt}; --boxes detector works with any format"
+        )
     return spec
+
+
+def _box_file(opts):
+    """A format's --boxes as its CSV's path; `--boxes detector` is the run's (workbench.frontends.detector), not a file."""
+    if opts is None or not hasattr(opts, "boxes") or opts.boxes is None:
+        return opts
+    return dataclasses.replace(opts, boxes=None if str(opts.boxes) == DETECTOR_BOXES else Path(opts.boxes))
 
 
 def _implied_frontend(args: argparse.Namespace) -> str | None:
@@ -197,11 +212,14 @@ def _refuse_unused(args: argparse.Namespace, chosen: dict[str, tuple[str, ...] |
     """A flag that only plug-ins which do not run declare is a mistake, not something to ignore.
     `chosen`: kind -> the names of that kind that run."""
     owners: dict[str, tuple[bool, str, list[str]]] = {}  # flag -> (a declarer runs, its kind, the declarers)
+    own = {flag.name for cls in OWN for _, flag in declared(cls)}  # the run's own: always used (--boxes detector, any format)
     for kind, name, cls in plugin_options():
         running = chosen[kind]
         if running is None:  # not known yet (a missing dataset: opening it says so)
             continue
         for flag in given_flags(cls, args):
+            if flag in own:
+                continue
             runs, _, who = owners.get(flag, (False, kind, []))
             owners[flag] = (runs or name in running, kind, [*who, name])
     for flag, (runs, kind, who) in owners.items():

@@ -22,7 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from workbench import recording
-from workbench.analysis.tables import RunTables, TableWorker, write_tables
+from workbench.analysis.tables import DETECTION_SCHEMA, Rows, RunTables, TableWorker, write_tables
 from workbench.backend import BACKENDS, TRAJECTORY_COLORS, Backend, BackendParams, color_of
 from workbench.backend.archive import ObservationArchive
 from workbench.backend.builtins import MAX_MIXTURE, ODOMETRY
@@ -53,6 +53,7 @@ from workbench.datasets.bop.results import (
 )
 from workbench.datasets.tum import write_tum
 from workbench.frontends import FRONTENDS, Frontend
+from workbench.frontends.detector.stage import detector_for
 from workbench.run.outputs import OutputGuard, check_output_folder, is_disk_full
 from workbench.run.refine import refine_frame
 from workbench.run.runstate import RunState
@@ -210,11 +211,17 @@ def _start(dataset: Dataset, spec: ResolvedSpec, say: Callable[[str], None], fol
     recorder, rec_path = _recorder(dataset, spec, folder, backends, lock)
     if recorder is not None:
         recorder.log_text(f"{dataset.name}: front end {frontend}, back ends {', '.join(backends) or 'none'}")
+    detector, why = detector_for(spec.detection, dataset.models, dataset.has_boxes)
+    if detector is not None:
+        say(f"boxes: the detector {detector.path} (score >= {detector.threshold:g}; {why})")
     warnings = appearance_warnings(dataset.models)
     for w in warnings:
         say(f"warning: {w}")
     bop = BopResultsStream(RunFolder(folder).bop_results)
     tables = RunTables(dataset.models, dataset.intrinsics)
+    if detector is not None:  # every detection, kept or not, into detections.parquet
+        tables.detections = Rows(DETECTION_SCHEMA)
+        detector.rows = tables.detections
     return RunState(
         dataset,
         spec,
@@ -234,6 +241,7 @@ def _start(dataset: Dataset, spec: ResolvedSpec, say: Callable[[str], None], fol
         isam2=isam2,
         smoother_why=smoother_why,
         warnings=warnings,
+        detector=detector,
         appearance=AppearanceStage.for_models(dataset.models, (frontend.describe() or {}).get("weight_calibration"), spec.verify),
     )
 
@@ -256,6 +264,9 @@ def process_frame(state: RunState, frame: Frame) -> FrameResult:
         state.first_pose = frame.gt_camera_pose if frame.gt_camera_pose is not None else np.eye(4)
         state.anchored = frame.gt_camera_pose is not None
     K = frame.intrinsics or ds.intrinsics
+    if state.detector is not None:
+        with state.stages("detector"):
+            frame.annotated, frame.detections = frame.detections, state.detector(frame)
     with state.stages("frontend"):
         raw = screen_hypotheses(state.frontend(frame), K, ds.models, state.dropped)
     if state.appearance is not None:

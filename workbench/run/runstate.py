@@ -19,6 +19,7 @@ from workbench.core.records import FrameErrors, SkippedFrame, SwitchEvent
 from workbench.datasets.base import Dataset
 from workbench.datasets.bop.results import BopResultsStream
 from workbench.frontends import Frontend
+from workbench.frontends.detector.stage import DetectorStage
 from workbench.run.spec import ResolvedSpec
 from workbench.verify.stage import AppearanceStage
 
@@ -26,7 +27,7 @@ from workbench.verify.stage import AppearanceStage
 class Stages:
     """Seconds spent per stage (summary.json `stage_seconds`): where a run's time goes."""
 
-    NAMES = ("dataset", "frontend", "verify", "icp", "backends", "recording", "tables")
+    NAMES = ("dataset", "detector", "frontend", "verify", "icp", "backends", "recording", "tables")
 
     def __init__(self) -> None:
         self.seconds = dict.fromkeys(self.NAMES, 0.0)
@@ -80,7 +81,8 @@ class RunState:
     skipped: list[SkippedFrame] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
     final_switches: dict[str, list[SwitchEvent]] = field(default_factory=dict)
-    appearance: AppearanceStage | None = None  # the appearance check (None: no model has a print)  # back end -> what its final re-check switched
+    appearance: AppearanceStage | None = None  # the appearance check (None: no model has a print)
+    detector: DetectorStage | None = None  # boxes from the image (None: the dataset's own)
     interrupted: bool = False
     stopped: str | None = None
     wall: float = 0.0

@@ -23,6 +23,7 @@ from workbench.core.errors import WorkbenchError
 from workbench.core.options import Options, SpecError, check_options, option, switch
 from workbench.datasets import DATASETS, Dataset, DatasetOptions, detect_format, format_options
 from workbench.frontends import FRONTENDS, Frontend
+from workbench.frontends.detector.stage import DetectorParams
 from workbench.run.refine import IcpParams
 from workbench.verify.stage import VerifyParams
 
@@ -105,6 +106,7 @@ class RunSpec:
     noise: NoiseParams = field(default_factory=NoiseParams)  # the observations' and the odometry's noise, every back end's
     icp: IcpParams | None = None  # ICP's settings, or None: no ICP
     verify: VerifyParams = field(default_factory=VerifyParams)  # the appearance check's (workbench.verify.stage)
+    detection: DetectorParams = field(default_factory=DetectorParams)  # boxes from a detector (workbench.frontends.detector.stage)
     seed: int = 0
     output: OutputSpec = field(default_factory=OutputSpec)
 
@@ -287,5 +289,6 @@ def options_record(spec: ResolvedSpec) -> dict:
         "noise": plain(spec.noise),
         "icp": plain(spec.icp),
         "verify": plain(spec.verify),
+        "detection": plain(spec.detection),
         "seed": spec.seed,
     }

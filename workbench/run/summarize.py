@@ -119,6 +119,7 @@ def run_summary(state: RunState) -> RunSummary:
         hypotheses_dropped=state.dropped,
         numerical_faults={n: s.faults for n, s in state.backends.items() if s.faults},
         models=model_appearance(ds.models) | ({"appearance_check": state.appearance.describe()} if state.appearance is not None else {}),
+        detector=state.detector.describe() if state.detector is not None else None,
         options=options_record(spec),
         ground_truth=truth_summary(state, have, why_camera),
         backends=_backend_metrics(state, have, why_camera),

@@ -95,6 +95,10 @@ class BagDataset(DatasetDefaults):
         return self._odometry_source
 
     @property
+    def has_boxes(self) -> bool:
+        return self.own.boxes is not None or self.sel.detections is not None
+
+    @property
     def default_frontend(self) -> str | None:
         return "bag-hypotheses" if self.sel.hypotheses is not None else None
 

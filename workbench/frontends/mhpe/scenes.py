@@ -48,6 +48,7 @@ class SceneConfig:
     distractors: tuple[int, int] = (0, 4)
     min_pixels: int = 250  # visible pixels for an object to get a box
     views_per_scene: int = 8
+    visible_box_rate: float = 0.3  # boxes of the visible part (BOP's bbox_visib) instead of the whole object's
 
 
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:
@@ -214,7 +215,7 @@ class MeshScenes:
             x1, y1, x2, y2 = whole_box(K, self._points[name], T_co)
             if x2 - x1 < 8 or y2 - y1 < 8:
                 continue
-            if rng.uniform() < 0.3:  # BOP readers give the visible box (bbox_visib): learn both
+            if rng.uniform() < cfg.visible_box_rate:  # BOP readers give the visible box (bbox_visib): learn both
                 x1, y1, x2, y2 = xs.min(), ys.min(), xs.max() + 1, ys.max() + 1
             boxes.append([x1, y1, x2, y2])
             cls.append(self.classes.index(name))

@@ -1,0 +1,59 @@
+"""Detection AP as the BOP toolkit scores it (`eval_bop22_coco.py`): pycocotools' COCOeval on
+boxes, AP over IoU 0.50:0.95, AP50, AP75 (0-100), the mean over the classes with ground truth."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+
+
+def coco_ap(gts: list[tuple], dets: list[tuple]) -> dict:
+    """gts: (image, class, (x1, y1, x2, y2)); dets: (image, class, box, score); images and classes
+    any hashable. Returns ap, ap50, ap75 and per_class AP (classes with ground truth only); NaN
+    where there is no ground truth at all."""
+    from pycocotools.coco import COCO
+    from pycocotools.cocoeval import COCOeval
+
+    if not gts:
+        return {"ap": float("nan"), "ap50": float("nan"), "ap75": float("nan"), "per_class": {}, "ground_truth": 0, "detections": len(dets)}
+    images = {im: k + 1 for k, im in enumerate(sorted({g[0] for g in gts} | {d[0] for d in dets}, key=str))}
+    cats = {c: k + 1 for k, c in enumerate(sorted({g[1] for g in gts} | {d[1] for d in dets}, key=str))}
+
+    def xywh(b) -> list[float]:
+        x1, y1, x2, y2 = map(float, b)
+        return [x1, y1, max(0.0, x2 - x1), max(0.0, y2 - y1)]
+
+    anns = [
+        {"id": k + 1, "image_id": images[im], "category_id": cats[c], "bbox": xywh(b), "area": xywh(b)[2] * xywh(b)[3], "iscrowd": 0}
+        for k, (im, c, b) in enumerate(gts)
+    ]
+    gt = COCO()
+    gt.dataset = {"images": [{"id": v} for v in images.values()], "annotations": anns, "categories": [{"id": v} for v in cats.values()]}
+    with contextlib.redirect_stdout(io.StringIO()):
+        gt.createIndex()
+        res = [{"image_id": images[im], "category_id": cats[c], "bbox": xywh(b), "score": float(s)} for im, c, b, s in dets]
+        dt = gt.loadRes(res) if res else COCO()
+        if not res:
+            dt.dataset = {"images": gt.dataset["images"], "annotations": [], "categories": gt.dataset["categories"]}
+            dt.createIndex()
+        ev = COCOeval(gt, dt, "bbox")
+        ev.evaluate()
+        ev.accumulate()
+        ev.summarize()
+    prec = ev.eval["precision"][:, :, :, 0, -1]  # IoU x recall x class, all areas, 100 detections
+    per = {}
+    for c, k in cats.items():
+        p = prec[:, :, k - 1]
+        if (p > -1).any():
+            per[c] = float(100 * p[p > -1].mean())
+    stats = [float(100 * max(0.0, s)) for s in ev.stats[:3]]
+    return {"ap": stats[0], "ap50": stats[1], "ap75": stats[2], "per_class": per, "ground_truth": len(gts), "detections": len(dets)}
+
+
+def best_per_class(dets: list[tuple[str, tuple, float]], threshold: float) -> list[tuple[str, tuple, float]]:
+    """One box per class: the highest-scoring of each class at or above `threshold`."""
+    best: dict[str, tuple[str, tuple, float]] = {}
+    for c, b, s in dets:
+        if s >= threshold and (c not in best or s > best[c][2]):
+            best[c] = (c, b, s)
+    return sorted(best.values(), key=lambda d: -d[2])

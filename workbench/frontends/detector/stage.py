@@ -1,0 +1,123 @@
+"""Boxes from the image in a run: `--boxes detector` (any format), or by default where a dataset
+brings no boxes of its own (a TUM sequence without `--boxes`, a bag without a detections topic)
+and a detector knows its models. The detector replaces the frame's boxes before the front end;
+every detection, kept or not, goes to detections.parquet and the kept ones to the recording."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from workbench.core.detection import best_per_class
+from workbench.core.options import option
+from workbench.core.records import Detection, Frame
+
+DETECTOR_BOXES = "detector"  # --boxes detector
+SHIPPED_DETECTOR = Path(__file__).resolve().parent / "weights" / "detector-ycbv.pt"
+
+
+@dataclass
+class DetectorParams:
+    boxes: str | None = option(
+        None,
+        "--boxes",
+        metavar="CSV|detector",
+        help="'detector': each frame's boxes from the detector (any format; the default where a dataset has no boxes and "
+        "a detector knows its objects)",
+    )
+    detector: Path | None = option(
+        None,
+        "--detector",
+        type=Path,
+        metavar="FILE",
+        help="the detector (python -m workbench.train MODELS --detector; default: the shipped YCB-Video one)",
+    )
+    detector_threshold: float = option(
+        0.3, "--detector-threshold", low=0.0, high=1.0, help="a class's best detection is kept where its score is at least this (default 0.3)"
+    )
+
+
+class DetectorStage:
+    """A detector file run on each frame: one box per class (its best above the threshold)."""
+
+    def __init__(self, path: Path, threshold: float = 0.3, classes: set[str] | None = None):
+        import torch
+
+        from workbench.frontends.detector.model import load_detector
+
+        self.torch = torch
+        self.path = Path(path)
+        self.model, self.config, _ = load_detector(self.path)
+        self.threshold = float(threshold)
+        self.known = set(self.config.classes) if classes is None else set(self.config.classes) & set(classes)
+        self.rows: list[dict] = []
+        self.frames = 0
+        self.kept = 0
+
+    def detect(self, rgb: np.ndarray) -> list[tuple[str, tuple[float, float, float, float], float]]:
+        """Every detection of an image (H, W, 3) uint8: (class, (x1, y1, x2, y2) in pixels, score)."""
+        import cv2
+
+        from workbench.frontends.detector.training import TRAIN_WIDTH
+
+        h, w = rgb.shape[:2]
+        s = TRAIN_WIDTH / w
+        small = cv2.resize(rgb, (TRAIN_WIDTH, int(round(h * s))), interpolation=cv2.INTER_AREA)
+        with self.torch.inference_mode():
+            x = self.torch.from_numpy(np.ascontiguousarray(small)).permute(2, 0, 1).float().div(255.0)
+            out = self.model([x])[0]
+        names = self.config.classes
+        return [
+            (names[int(c) - 1], tuple(float(v) / s for v in b), float(p))
+            for b, c, p in zip(out["boxes"].numpy(), out["labels"].numpy(), out["scores"].numpy())
+        ]
+
+    def __call__(self, frame: Frame) -> list[Detection]:
+        if frame.rgb is None:
+            return []
+        self.frames += 1
+        found = [d for d in self.detect(frame.rgb) if d[0] in self.known]
+        kept = best_per_class(found, self.threshold)
+        chosen = {(c, b) for c, b, _ in kept}
+        for c, b, s in found:
+            self.rows.append(
+                {
+                    "frame": frame.index,
+                    "image_id": frame.image_id,
+                    "object": c,
+                    **dict(zip(("x1", "y1", "x2", "y2"), b)),
+                    "score": s,
+                    "kept": (c, b) in chosen,
+                }
+            )
+        self.kept += len(kept)
+        return [Detection(c, b, None, s) for c, b, s in kept]
+
+    def describe(self) -> dict:
+        return {"file": str(self.path), "threshold": self.threshold, "classes": sorted(self.known), "frames": self.frames, "boxes_kept": self.kept}
+
+
+def detector_for(params: DetectorParams, models: dict, has_boxes: bool) -> tuple[DetectorStage | None, str | None]:
+    """The run's detector and why it runs ("asked", or the default's reason), or (None, None)."""
+    from workbench.datasets.base import DatasetError
+    from workbench.frontends.detector.model import DetectorFileError, read_detector_file
+
+    asked = params.boxes == DETECTOR_BOXES or params.detector is not None
+    if not asked and (has_boxes or not models):
+        return None, None
+    path = params.detector or SHIPPED_DETECTOR
+    if not asked:  # the default: only where the shipped detector knows the dataset's objects
+        if not path.is_file():
+            return None, None
+        classes = (read_detector_file(path).get("config") or {}).get("classes") or []
+        if not set(models) & set(classes):
+            return None, None
+    try:
+        stage = DetectorStage(path, params.detector_threshold, set(models) or None)
+    except DetectorFileError as exc:
+        raise DatasetError(str(exc)) from None
+    if not stage.known:
+        raise DatasetError(f"--detector {path}: it knows none of the dataset's objects ({', '.join(sorted(models)[:5])})")
+    return stage, "asked" if asked else "the dataset has no boxes of its own"

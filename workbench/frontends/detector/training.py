@@ -1,0 +1,216 @@
+"""`python -m workbench.train MODELS --detector`: a detector for any set of meshes, trained on the
+render scenes MHPE trains on (textured where the models have a print; the same clutter, lighting,
+colour and sensor randomisation), with what detection needs beside: the whole object's box clipped
+to the image (objects cut by the border), more objects and distractors a view (heavier
+occlusion) and a wider range of distances (several scales).
+
+The views are rendered as training goes (a worker process, one scene stream per seed: a step's
+images follow from its index, so `--resume` continues the same stream), downscaled to the
+network's resolution. After every epoch: OUT/last.ckpt (weights, optimiser and history; weights
+only, no pickled objects), the held-out renders' AP / AP50 / AP75 (pycocotools) in
+OUT/history.json, and OUT/detector.pt, the weights-only fp16 file `--detector FILE` reads.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from workbench.frontends.mhpe.scenes import SceneConfig
+
+# what detection needs beyond MHPE's scenes: more objects, clutter and scales, whole boxes
+DETECTION_SCENES = SceneConfig(objects=(3, 8), distance=(0.35, 2.0), distractors=(1, 6), min_pixels=120, visible_box_rate=0.0)
+TRAIN_WIDTH = 320  # frames are downscaled to this width before the network (its input is 320 x 320)
+
+
+@dataclass
+class DetectorTrainConfig:
+    models: str
+    out: str
+    backbone: str = "efficientnet-lite0"
+    pretrained: bool = True
+    epochs: int = 8
+    images_per_epoch: int = 2000
+    batch: int = 8
+    lr: float = 1e-3
+    seed: int = 0
+    eval_views: int = 100
+    eval_seed: int = 1000
+    threads: int = 0
+
+
+def _scaled(sample, width: int = TRAIN_WIDTH):
+    """A Sample's image downscaled to `width` and its boxes clipped to the image and scaled: (HWC
+    uint8, (R, 4) float32, (R,) int64 labels 1..C)."""
+    import cv2
+
+    h, w = sample.image.shape[:2]
+    s = width / w
+    img = cv2.resize(sample.image, (width, int(round(h * s))), interpolation=cv2.INTER_AREA)
+    b = np.asarray(sample.boxes, np.float32).copy()
+    b[:, [0, 2]] = b[:, [0, 2]].clip(0, w)
+    b[:, [1, 3]] = b[:, [1, 3]].clip(0, h)
+    keep = ((b[:, 2] - b[:, 0]) >= 4) & ((b[:, 3] - b[:, 1]) >= 4)
+    return img, b[keep] * s, np.asarray(sample.classes)[keep].astype(np.int64) + 1
+
+
+def render_views(models: dict, classes: list[str], seed: int, count: int, offset: int = 0):
+    """`count` detection views of seed `seed` from view `offset` on: (image, boxes, labels) each."""
+    from workbench.frontends.mhpe.scenes import MeshScenes
+
+    scenes = MeshScenes(models, classes, seed=seed, config=DETECTION_SCENES)
+    try:
+        for sample in scenes.samples(count, offset):
+            yield _scaled(sample)
+    finally:
+        scenes.release()
+
+
+def _worker(models_path: str, classes: list[str], seed: int, count: int, offset: int, queue) -> None:
+    from workbench.datasets.user_objects import load_model_set
+
+    _, models = load_model_set(Path(models_path))
+    for item in render_views(models, classes, seed, count, offset):
+        queue.put(item)
+    queue.put(None)
+
+
+def _batches(cfg: DetectorTrainConfig, classes: list[str], epoch: int):
+    """The epoch's images in batches, rendered by a worker process ahead of the training."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue(maxsize=4 * cfg.batch)
+    p = ctx.Process(target=_worker, args=(cfg.models, classes, cfg.seed, cfg.images_per_epoch, epoch * cfg.images_per_epoch, q), daemon=True)
+    p.start()
+    batch: list = []
+    try:
+        while (item := q.get()) is not None:
+            batch.append(item)
+            if len(batch) == cfg.batch:
+                yield batch
+                batch = []
+        if batch:
+            yield batch
+    finally:
+        p.join(timeout=5)
+        if p.is_alive():
+            p.terminate()
+
+
+def _tensors(batch):
+    import torch
+
+    imgs = [torch.from_numpy(np.ascontiguousarray(im)).permute(2, 0, 1).float().div(255.0) for im, _, _ in batch]
+    targets = [{"boxes": torch.from_numpy(b).reshape(-1, 4), "labels": torch.from_numpy(lab)} for _, b, lab in batch]
+    return imgs, targets
+
+
+def _frozen_stem(model) -> None:
+    """The pretrained backbone's first layers stay as ImageNet left them (and every backbone batch
+    norm in eval mode): small batches would only add noise there, and the backward pass is shorter."""
+    from torch import nn
+
+    from workbench.frontends.detector.model import _Lite0Features
+
+    bb = model.backbone
+    if isinstance(bb, _Lite0Features):
+        for m in (bb.stem, *bb.c4[:3]):
+            for p in m.parameters():
+                p.requires_grad_(False)
+        for m in (bb.stem, bb.c4, bb.c5):
+            for sub in m.modules():
+                if isinstance(sub, nn.BatchNorm2d):
+                    sub.eval()
+
+
+def held_out_ap(model, views: list, classes: list[str]) -> dict:
+    """AP, AP50, AP75 (pycocotools, the mean over the classes present) of the model on held-out views."""
+    import torch
+
+    from workbench.core.detection import coco_ap
+
+    model.eval()
+    gts, dets = [], []
+    with torch.inference_mode():
+        for i, (img, boxes, labels) in enumerate(views):
+            out = model([torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float().div(255.0)])[0]
+            gts += [(i, classes[int(c) - 1], tuple(map(float, b))) for b, c in zip(boxes, labels)]
+            dets += [(i, classes[int(c) - 1], tuple(map(float, b)), float(s)) for b, c, s in zip(out["boxes"], out["labels"], out["scores"])]
+    return coco_ap(gts, dets)
+
+
+def train_detector(cfg: DetectorTrainConfig, resume: bool = False, progress: bool = True) -> Path:
+    """The whole run; returns OUT/detector.pt."""
+    import torch
+
+    from workbench.datasets.user_objects import load_model_set
+    from workbench.frontends.detector.model import DetectorConfig, build_detector, save_detector
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    classes, models = load_model_set(Path(cfg.models))
+    dcfg = DetectorConfig(tuple(classes), cfg.backbone)
+    torch.manual_seed(cfg.seed)
+    model = build_detector(dcfg, pretrained=cfg.pretrained and not resume)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=1e-4)
+    steps_per_epoch = math.ceil(cfg.images_per_epoch / cfg.batch)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda k: min(1.0, (k + 1) / 200) * 0.5 * (1 + math.cos(math.pi * min(1.0, k / max(1, cfg.epochs * steps_per_epoch))))
+    )
+    history: list[dict] = []
+    start = 0
+    ckpt = out / "last.ckpt"
+    if resume and ckpt.is_file():
+        state = torch.load(ckpt, map_location="cpu", weights_only=True)
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        start, history = int(state["epoch"]), json.loads(state["history"])
+    held = list(render_views(models, classes, cfg.eval_seed, cfg.eval_views)) if cfg.eval_views else []
+    for epoch in range(start, cfg.epochs):
+        t0, losses = time.perf_counter(), []
+        model.train()
+        _frozen_stem(model)
+        for k, batch in enumerate(_batches(cfg, classes, epoch)):
+            imgs, targets = _tensors(batch)
+            loss = sum(model(imgs, targets).values())
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            losses.append(float(loss.detach()))
+            if progress and (k + 1) % 50 == 0:
+                print(f"detector epoch {epoch + 1}/{cfg.epochs}: step {k + 1}/{steps_per_epoch}, loss {np.mean(losses[-50:]):.3f}", flush=True)
+        entry = {"epoch": epoch + 1, "loss": float(np.mean(losses)), "seconds": time.perf_counter() - t0, "images": cfg.images_per_epoch}
+        if held:
+            entry |= {f"held_out_{k}": v for k, v in held_out_ap(model, held, classes).items() if k in ("ap", "ap50", "ap75")}
+        history.append(entry)
+        torch.save(
+            {
+                "model": model.state_dict(),
+                "optimizer": opt.state_dict(),
+                "scheduler": sched.state_dict(),
+                "epoch": epoch + 1,
+                "history": json.dumps(history),
+            },
+            out / "last.tmp",
+        )
+        (out / "last.tmp").replace(ckpt)
+        (out / "history.json").write_text(json.dumps(history, indent=2))
+        save_detector(out / "detector.pt", model, dcfg, {"train_config": asdict(cfg), "history": history})
+        if progress:
+            print(
+                f"detector epoch {epoch + 1}/{cfg.epochs}: loss {entry['loss']:.3f}, {entry['seconds']:.0f} s"
+                + (f", held-out AP {entry['held_out_ap']:.1f} / AP50 {entry['held_out_ap50']:.1f}" if held else ""),
+                flush=True,
+            )
+    return out / "detector.pt"
