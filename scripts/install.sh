@@ -32,5 +32,5 @@ PY=${PYTHON:-python3}
 "$PY" -c 'import sys; assert sys.version_info >= (3, 11), "Python >= 3.11 is needed, found " + sys.version.split()[0]'
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -e ".[notebooks,test]"
+.venv/bin/python -m pip install -q -e ".[notebooks,test,docs]"
 echo "installed: $(.venv/bin/python -c 'import workbench, torch, gtsam, rerun; print("torch", torch.__version__, "| gtsam", gtsam.__version__ if hasattr(gtsam, "__version__") else "4.3.0", "| rerun-sdk", rerun.__version__)')"

@@ -128,16 +128,16 @@ def generate_videos(root: Path, seeds: list[int], frames: int) -> list[str]:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m workbench.generate", description=__doc__.split("\n")[0])
-    p.add_argument("scene", choices=["synthetic"])
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("scene", choices=["synthetic"], help="what to write: the built-in scene")
+    p.add_argument("--out", type=Path, required=True, help="the folder to write the dataset into")
     p.add_argument(
         "--format",
         choices=["ycbv", "bop", "tum", "mcap", "rosbag1"],
         default="ycbv",
         help="YCB-Video's layout (default), a BOP dataset, a TUM RGB-D sequence, or a robot recording (workbench.datasets.bag_writer)",
     )
-    p.add_argument("--frames", type=int, default=SyntheticConfig.frames)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--frames", type=int, default=SyntheticConfig.frames, help=f"frames to write (default {SyntheticConfig.frames})")
+    p.add_argument("--seed", type=int, default=0, help="the built-in scene's seed (default 0)")
     p.add_argument("--models", type=Path, help="real YCB-Video models instead of the built-in shapes")
     args = p.parse_args(argv)
     import logging

@@ -42,12 +42,25 @@ NOT_SUPPORTED = {"stdout": "--stdout is not supported: the recording goes to the
 EXIT_STOPPED, EXIT_RECORDING = 3, 4
 
 
+EPILOG = """examples:
+  python -m workbench.process synthetic                                   the main job: the built-in scene, shipped MHPE, every back end
+  python -m workbench.process ../shared/data/ycbv --video 0050 --odometry ../shared/data/ycbv/trajectories/orbslam3_odometry/0050.txt
+  python -m workbench.process RUN.mcap --models MODELS_DIR --boxes detector --backend max-mixture --no-record
+"""
+
+
 def build_parser() -> argparse.ArgumentParser:
     import rerun as rr
 
-    p = argparse.ArgumentParser(prog="python -m workbench.process", description="run front end + back ends over a dataset, write a run folder")
+    p = argparse.ArgumentParser(
+        prog="python -m workbench.process",
+        description="run front end + back ends over a dataset, write a run folder",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     add_run_arguments(p)
-    rr.script_add_args(p)  # --connect/--serve/--save as in Rerun's examples
+    viewer = p.add_argument_group("viewer (Rerun's own flags)")
+    rr.script_add_args(viewer)  # --connect/--serve/--save as in Rerun's examples
     return p
 
 
@@ -66,27 +79,34 @@ def plugin_options() -> list[tuple[str, str, type]]:
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
-    """Every option of a run: the run's own, then each plug-in's (a flag several declare, once)."""
-    p.add_argument("dataset", help="'synthetic', or the path of a dataset root (" + "; ".join(f"{n}: {f.help}" for n, f in DATASETS.items()) + ")")
-    p.add_argument(
+    """Every option of a run, in groups (the dataset, the front end, the back ends, the outputs, each
+    format's own): the run's own, then each plug-in's (a flag several declare, once)."""
+    data = p.add_argument_group("dataset")
+    front = p.add_argument_group("front end and its checks")
+    back = p.add_argument_group("back ends")
+    out = p.add_argument_group("outputs")
+    formats = p.add_argument_group("format-specific (each dataset format's own)")
+    data.add_argument("dataset", help="'synthetic', or the path of a dataset root (" + "; ".join(f"{n}: {f.help}" for n, f in DATASETS.items()) + ")")
+    data.add_argument(
         "--plugin", action="append", default=[], metavar="MODULE", help="import MODULE first (it registers a dataset format, front end or back end)"
     )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument(
+    data.add_argument("--seed", type=int, default=0, help="the run's seed: the built-in scene, the simulator's and random's draws (default 0)")
+    front.add_argument(
         "--frontend",
         choices=FRONTENDS.names(),
         default=None,
         help="hypothesis source (default: mhpe where a shipped model knows the objects: the built-in scene, YCB-Video; the ambiguity simulator elsewhere): "
         + "; ".join(f"{n}: {s.help}" for n, s in FRONTENDS.items()),
     )
-    p.add_argument(
+    back.add_argument(
         "--backend", action="append", choices=BACKENDS.names(), help="back end to run (repeatable; default: " + ", ".join(default_backends()) + ")"
     )
+    group = {DatasetSpec: data, DatasetOptions: data, OutputSpec: out, Isam2Params: back, NoiseParams: back}
     seen: dict[str, tuple] = {}  # flag -> (field name, declaring class, its argparse action)
     for cls in OWN:
-        _add_fields(p, cls, seen)
-    for _kind, _name, plugin_cls in plugin_options():
-        _add_fields(p, plugin_cls, seen)
+        _add_fields(group.get(cls, front), cls, seen)
+    for kind, _name, plugin_cls in plugin_options():
+        _add_fields({"dataset format": formats, "front end": front, "back end": back}[kind], plugin_cls, seen)
 
 
 def add_options(p: argparse.ArgumentParser, cls: type) -> None:
@@ -101,7 +121,7 @@ def _value_type(hint: Any) -> Any:
     return typing.get_args(hint)[0] if typing.get_origin(hint) is tuple else hint
 
 
-def _add_fields(p: argparse.ArgumentParser, cls: type, seen: dict[str, Any]) -> None:
+def _add_fields(p: Any, cls: type, seen: dict[str, Any]) -> None:
     hints = typing.get_type_hints(cls)
     for f, flag in declared(cls):
         if flag.name in seen:
