@@ -32,7 +32,7 @@ DATA = ROOT.parent / "shared" / "data" / "ycbv"
 OUT = ROOT / "benchmarks" / "out" / "mhpe_real"
 
 
-def run_video(video: str, weights: Path | None, icp: bool, out: Path) -> Path:
+def run_video(video: str, weights: Path | None, icp: bool, out: Path, extra: tuple[str, ...] = ()) -> Path:
     name = f"{video}{'-icp' if icp else ''}"
     cmd = [
         sys.executable,
@@ -56,6 +56,7 @@ def run_video(video: str, weights: Path | None, icp: bool, out: Path) -> Path:
         cmd += ["--weights", str(weights)]
     if icp:
         cmd.append("--icp")
+    cmd += list(extra)
     p = subprocess.run(cmd, capture_output=True, text=True)
     if p.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed:\n{p.stderr[-2000:]}")

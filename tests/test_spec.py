@@ -164,12 +164,12 @@ def test_a_run_without_outputs_writes_no_folder(tmp_path, monkeypatch):
     assert res.backends["max-mixture"].cameras().shape == (15, 4, 4)
 
 
-def test_the_readmes_python_example_runs_as_written(tmp_path, monkeypatch):
-    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    block = text.split("### From Python", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
+def test_the_docs_python_example_runs_as_written(tmp_path, monkeypatch):
+    text = (Path(__file__).resolve().parents[1] / "docs" / "python.md").read_text()
+    block = text.split("```python\n", 1)[1].split("```", 1)[0]
     monkeypatch.chdir(tmp_path)
     scope: dict = {}
-    exec(compile(block, "README.md (From Python)", "exec"), scope)
+    exec(compile(block, "docs/python.md", "exec"), scope)
     res = scope["result"]
     assert res.folder is None and res.summary.frames == 100 and set(res.summary.backends) == {"max-mixture", "averaging"}
     assert res.summary.backends["max-mixture"].ape_translation_rmse_m < 0.2 and not any(tmp_path.iterdir())

@@ -111,10 +111,21 @@ def build_detector(cfg: DetectorConfig, pretrained: bool = False) -> nn.Module:
     )
 
 
-def save_detector(path: Path, model: nn.Module, cfg: DetectorConfig, provenance: dict, half: bool = True) -> None:
-    """A weights-only detector file (fp16 floats), written atomically."""
+def save_detector(
+    path: Path,
+    model: nn.Module,
+    cfg: DetectorConfig,
+    provenance: dict,
+    threshold: float | None = None,
+    thresholds: list | None = None,
+    half: bool = True,
+) -> None:
+    """A weights-only detector file (fp16 floats), written atomically; `threshold`: the score its
+    boxes are kept at (fitted on held-out renders; `thresholds`: the table it was chosen from)."""
     state = {k: (v.half() if half and v.is_floating_point() else v) for k, v in model.state_dict().items()}
-    out = {"format": DETECTOR_FORMAT, "config": asdict(cfg), "model": state, "provenance": provenance}
+    out = {"format": DETECTOR_FORMAT, "config": asdict(cfg), "model": state, "provenance": provenance | {"thresholds": thresholds or []}}
+    if threshold is not None:
+        out["threshold"] = float(threshold)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")

@@ -15,6 +15,7 @@ from workbench.core.options import option
 from workbench.core.records import Detection, Frame
 
 DETECTOR_BOXES = "detector"  # --boxes detector
+DEFAULT_THRESHOLD = 0.3  # for a file without a fitted threshold
 SHIPPED_DETECTOR = Path(__file__).resolve().parent / "weights" / "detector-ycbv.pt"
 
 
@@ -34,23 +35,28 @@ class DetectorParams:
         metavar="FILE",
         help="the detector (python -m workbench.train MODELS --detector; default: the shipped YCB-Video one)",
     )
-    detector_threshold: float = option(
-        0.3, "--detector-threshold", low=0.0, high=1.0, help="a class's best detection is kept where its score is at least this (default 0.3)"
+    detector_threshold: float | None = option(
+        None,
+        "--detector-threshold",
+        low=0.0,
+        high=1.0,
+        help=f"a class's best detection is kept where its score is at least this (default: the detector file's, fitted on renders; else {DEFAULT_THRESHOLD})",
     )
 
 
 class DetectorStage:
     """A detector file run on each frame: one box per class (its best above the threshold)."""
 
-    def __init__(self, path: Path, threshold: float = 0.3, classes: set[str] | None = None):
+    def __init__(self, path: Path, threshold: float | None = None, classes: set[str] | None = None):
         import torch
 
         from workbench.frontends.detector.model import load_detector
 
         self.torch = torch
         self.path = Path(path)
-        self.model, self.config, _ = load_detector(self.path)
-        self.threshold = float(threshold)
+        self.model, self.config, state = load_detector(self.path)
+        fitted = state.get("threshold")
+        self.threshold = float(threshold if threshold is not None else fitted if isinstance(fitted, float) else DEFAULT_THRESHOLD)
         self.known = set(self.config.classes) if classes is None else set(self.config.classes) & set(classes)
         self.rows: list[dict] = []
         self.frames = 0

@@ -145,6 +145,38 @@ def held_out_ap(model, views: list, classes: list[str]) -> dict:
     return coco_ap(gts, dets)
 
 
+THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5)
+
+
+def fit_threshold(model, views: list, classes: list[str]) -> tuple[float, list[dict]]:
+    """The score threshold whose one-box-per-class choice (`best_per_class`) has the best F1 on the
+    held-out renders (a kept box is right where its class is in the view and IoU >= 0.5 with it),
+    and the table of every threshold tried."""
+    import torch
+    from torchvision.ops import box_iou
+
+    from workbench.core.detection import best_per_class
+
+    model.eval()
+    outs = []
+    with torch.inference_mode():
+        for img, boxes, labels in views:
+            o = model([torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float().div(255.0)])[0]
+            found = [(classes[int(c) - 1], tuple(map(float, b)), float(s)) for b, c, s in zip(o["boxes"], o["labels"], o["scores"])]
+            outs.append((found, {classes[int(c) - 1]: b for b, c in zip(boxes, labels)}))
+    table = []
+    for t in THRESHOLDS:
+        tp = fp = 0
+        truth = sum(len(g) for _, g in outs)
+        for found, gt in outs:
+            for c, b, _ in best_per_class(found, t):
+                hit = c in gt and float(box_iou(torch.tensor([b]), torch.as_tensor(np.asarray([gt[c]], np.float32)))[0, 0]) >= 0.5
+                tp, fp = tp + hit, fp + (not hit)
+        precision, recall = tp / max(1, tp + fp), tp / max(1, truth)
+        table.append({"threshold": t, "precision": precision, "recall": recall, "f1": 2 * precision * recall / max(1e-9, precision + recall)})
+    return max(table, key=lambda r: r["f1"])["threshold"], table
+
+
 def train_detector(cfg: DetectorTrainConfig, resume: bool = False, progress: bool = True) -> Path:
     """The whole run; returns OUT/detector.pt."""
     import torch
@@ -176,6 +208,7 @@ def train_detector(cfg: DetectorTrainConfig, resume: bool = False, progress: boo
         sched.load_state_dict(state["scheduler"])
         start, history = int(state["epoch"]), json.loads(state["history"])
     held = list(render_views(models, classes, cfg.eval_seed, cfg.eval_views)) if cfg.eval_views else []
+    threshold, table = fit_threshold(model, held, classes) if held and start >= cfg.epochs else (None, [])
     for epoch in range(start, cfg.epochs):
         t0, losses = time.perf_counter(), []
         model.train()
@@ -206,11 +239,17 @@ def train_detector(cfg: DetectorTrainConfig, resume: bool = False, progress: boo
         )
         (out / "last.tmp").replace(ckpt)
         (out / "history.json").write_text(json.dumps(history, indent=2))
-        save_detector(out / "detector.pt", model, dcfg, {"train_config": asdict(cfg), "history": history})
+        if epoch + 1 == cfg.epochs and held:  # the last epoch: the threshold its boxes are kept at
+            threshold, table = fit_threshold(model, held, classes)
+        save_detector(out / "detector.pt", model, dcfg, {"train_config": asdict(cfg), "history": history}, threshold, table)
         if progress:
             print(
                 f"detector epoch {epoch + 1}/{cfg.epochs}: loss {entry['loss']:.3f}, {entry['seconds']:.0f} s"
                 + (f", held-out AP {entry['held_out_ap']:.1f} / AP50 {entry['held_out_ap50']:.1f}" if held else ""),
                 flush=True,
             )
+    if start >= cfg.epochs and threshold is not None:  # a finished run resumed: its file written again with its threshold
+        save_detector(out / "detector.pt", model, dcfg, {"train_config": asdict(cfg), "history": history}, threshold, table)
+    if progress and threshold is not None:
+        print(f"detector: boxes kept at score >= {threshold:g} (the best F1 on the held-out renders)", flush=True)
     return out / "detector.pt"
