@@ -15,9 +15,8 @@ from workbench.core.detection import best_per_class, coco_ap
 from workbench.frontends.detector.stage import SHIPPED_DETECTOR
 
 # Measured (benchmarks/README.md, "A detector"): the shipped detector on the built-in scene with
-# YCB-Video's models (10 frames, renders like its training's) and on video 0050's 20 real frames.
-MEASURED_RENDER_AP50 = 0.0
-MEASURED_REAL_AP50_0050 = 0.0
+# YCB-Video's models (10 frames, renders like its training's): AP 40.7, AP50 61.8.
+MEASURED_RENDER_AP50 = 61.8
 
 
 def test_ap_on_a_hand_made_case_is_what_cocoeval_gives():
@@ -94,6 +93,7 @@ def test_detector_training_resumes_and_writes_a_weights_only_file(two_meshes, tm
 
 @pytest.mark.parametrize("damage", ["missing", "garbage", "pickle", "other"])
 def test_a_bad_or_missing_detector_file_is_a_clear_error(ycbv_root, tmp_path, damage):
+    import datetime
     import pickle
 
     import torch
@@ -104,7 +104,7 @@ def test_a_bad_or_missing_detector_file_is_a_clear_error(ycbv_root, tmp_path, da
     if damage == "garbage":
         bad.write_bytes(b"not a detector")
     elif damage == "pickle":
-        bad.write_bytes(pickle.dumps({"format": "workbench-detector-1", "model": {}, "x": object.__new__(Path)}))
+        bad.write_bytes(pickle.dumps({"format": "workbench-detector-1", "model": {}, "x": datetime.date(2026, 12, 24)}))
     elif damage == "other":
         torch.save({"format": "something-else", "model": {}}, bad)
     p = call(
@@ -125,12 +125,12 @@ def test_a_bad_or_missing_detector_file_is_a_clear_error(ycbv_root, tmp_path, da
     )
     assert p.returncode == 2, p.stdout[-800:]
     said = {
-        "missing": "does not exist",
-        "garbage": "not a readable detector file",
-        "pickle": "not a readable detector file",
-        "other": "not a workbench detector file",
+        "missing": ("does not exist",),
+        "garbage": ("not a readable detector file", "refused"),
+        "pickle": ("refused",),
+        "other": ("not a workbench detector file",),
     }
-    assert str(bad) in p.stderr and said[damage] in p.stderr, p.stderr[-800:]
+    assert str(bad) in p.stderr and any(w in p.stderr for w in said[damage]), p.stderr[-800:]
 
 
 needs_shipped = pytest.mark.skipif(not SHIPPED_DETECTOR.is_file(), reason=f"no shipped detector at {SHIPPED_DETECTOR}")
@@ -162,27 +162,32 @@ def test_on_renders_of_the_built_in_scene_the_shipped_detector_finds_the_objects
 def test_a_tum_copy_of_real_frames_without_boxes_runs_mhpe_on_detected_boxes(ycbv_root, tmp_path):
     """Video 0050's first frames written as a TUM RGB-D sequence with its models and no boxes: the
     run says it takes the boxes from the shipped detector and MHPE makes hypotheses on them."""
+    import cv2
+
     from workbench import process
-    from workbench.datasets.tum_rgbd import write_tum_rgbd
+    from workbench.datasets.tum_rgbd import DEPTH_FACTOR
     from workbench.datasets.ycbv import YcbvDataset
 
+    ds = YcbvDataset(ycbv_root, "0050", frames=6)
     root = tmp_path / "rgbd_dataset_ycbv_0050"
-    rep = write_tum_rgbd(YcbvDataset(ycbv_root, "0050", frames=6), root)
-    (root / "boxes.csv").unlink()
+    for sub in ("rgb", "depth", "models"):
+        (root / sub).mkdir(parents=True)
+    rgb, depth = ["# color images\n"], ["# depth images\n"]
+    for k, f in enumerate(ds):
+        t = 1305031100.0 + k / 30
+        cv2.imwrite(str(root / "rgb" / f"{t:.6f}.png"), f.rgb[:, :, ::-1])
+        cv2.imwrite(str(root / "depth" / f"{t:.6f}.png"), np.rint(f.depth * DEPTH_FACTOR).clip(0, 65535).astype(np.uint16))
+        rgb.append(f"{t:.6f} rgb/{t:.6f}.png\n")
+        depth.append(f"{t:.6f} depth/{t:.6f}.png\n")
+    (root / "rgb.txt").write_text("".join(rgb))
+    (root / "depth.txt").write_text("".join(depth))
+    for name in ds.models:
+        (root / "models" / name).symlink_to(ycbv_root / "models" / name)
+    K = ds.intrinsics
     p = call(
-        process.main,
-        root,
-        "--models",
-        root / "models",
-        "--intrinsics",
-        *rep.intrinsics.split(),
-        "--out",
-        tmp_path,
-        "--name",
-        "t",
-        "--no-record",
-        "--no-plots",
-    )
+        process.main, root, "--models", root / "models", "--intrinsics", K.fx, K.fy, K.cx, K.cy, "--backend", "max-mixture",
+        "--out", tmp_path, "--name", "t", "--no-record", "--no-plots",
+    )  # fmt: skip
     assert p.returncode == 0, p.stderr[-2000:]
     assert "boxes: the detector" in p.stdout and "the dataset has no boxes of its own" in p.stdout
     hyp = pl.read_parquet(tmp_path / "t" / "hypotheses.parquet")
