@@ -43,6 +43,7 @@ class WithoutTruth:
             "scene_id",
             "obj_ids",
             "absolute_stamps",
+            "has_boxes",
         ):
             setattr(self, k, getattr(inner, k))
         self.has_camera_truth = keep_camera is not None

@@ -298,9 +298,13 @@ def evaluate(
     result["first_branch"] = result["per_branch"]["0"]
     winners = errs.drop_nulls("add_m").sort("add_m").group_by("frame", "object").first()["hypothesis"].value_counts().sort("hypothesis")
     result["branch_wins"] = {str(int(h)): int(c) for h, c in winners.iter_rows()}
-    result["calibration"] = calibration(hyp, ann, threshold, gt.models if gt is not None else None, weight_fit_of(folder))
-    result["detection"] = detection_scores(run, ann)
-    return result
+    return result | _weights_and_boxes(run, hyp, ann, threshold, gt)
+
+
+def _weights_and_boxes(run: RunFolder, hyp: pl.DataFrame, ann: pl.DataFrame, threshold: float, gt) -> dict:
+    """The weights' and covariances' calibration, and the detections' AP where a detector gave the boxes."""
+    models = gt.models if gt is not None else None
+    return {"calibration": calibration(hyp, ann, threshold, models, weight_fit_of(run.root)), "detection": detection_scores(run, ann)}
 
 
 def detection_scores(run: RunFolder, ann: pl.DataFrame) -> dict | None:

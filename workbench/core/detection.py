@@ -5,6 +5,38 @@ from __future__ import annotations
 
 import contextlib
 import io
+from dataclasses import dataclass
+from pathlib import Path
+
+from workbench.core.options import option
+
+DETECTOR_BOXES = "detector"  # --boxes detector
+DEFAULT_THRESHOLD = 0.3  # for a detector file without a fitted threshold
+
+
+@dataclass
+class DetectorParams:
+    boxes: str | None = option(
+        None,
+        "--boxes",
+        metavar="CSV|detector",
+        help="'detector': each frame's boxes from the detector (any format; the default where a dataset has no boxes and "
+        "a detector knows its objects)",
+    )
+    detector: Path | None = option(
+        None,
+        "--detector",
+        type=Path,
+        metavar="FILE",
+        help="the detector (python -m workbench.train MODELS --detector; default: the shipped YCB-Video one)",
+    )
+    detector_threshold: float | None = option(
+        None,
+        "--detector-threshold",
+        low=0.0,
+        high=1.0,
+        help=f"a class's best detection is kept where its score is at least this (default: the detector file's, fitted on renders; else {DEFAULT_THRESHOLD})",
+    )
 
 
 def coco_ap(gts: list[tuple], dets: list[tuple]) -> dict:

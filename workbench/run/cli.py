@@ -12,13 +12,13 @@ from typing import Any
 
 from workbench.backend import BACKENDS, default_backends
 from workbench.backend.params import Isam2Params, NoiseParams
+from workbench.core.detection import DETECTOR_BOXES, DetectorParams
 from workbench.core.errors import WorkbenchError
 from workbench.core.options import SpecError, declared
 from workbench.core.registry import load_plugins
 from workbench.core.summary import METRIC_LABELS, METRICS, RunSummary
 from workbench.datasets import DATASETS, DatasetOptions
 from workbench.frontends import FRONTENDS
-from workbench.frontends.detector.stage import DETECTOR_BOXES, DetectorParams
 from workbench.run.refine import IcpParams
 from workbench.run.spec import DatasetSpec, IcpOptions, OutputSpec, ResolvedSpec, RunSpec, resolve, resolve_dataset
 from workbench.verify.stage import VerifyParams
@@ -60,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_run_arguments(p)
     viewer = p.add_argument_group("viewer (Rerun's own flags)")
-    rr.script_add_args(viewer)  # --connect/--serve/--save as in Rerun's examples
+    rr.script_add_args(viewer)  # type: ignore[arg-type]  # --connect/--serve/--save as in Rerun's examples: a group adds arguments as a parser does
     return p
 
 
@@ -203,7 +203,12 @@ def spec_from_args(args: argparse.Namespace) -> ResolvedSpec:
     fmt = spec.dataset.format if isinstance(spec.dataset, DatasetSpec) and spec.dataset_error is None else None
     fe = (spec.frontend,) if isinstance(spec.frontend, str) else ()
     _refuse_unused(args, {"dataset format": (fmt,) if fmt is not None else None, "front end": fe, "back end": spec.backends})
-    if args.boxes not in (None, DETECTOR_BOXES) and fmt is not None and not hasattr(spec.dataset.format_options, "boxes"):
+    if (
+        args.boxes not in (None, DETECTOR_BOXES)
+        and isinstance(spec.dataset, DatasetSpec)
+        and fmt is not None
+        and not hasattr(spec.dataset.format_options, "boxes")
+    ):
         takes = " or ".join(f"--format {n}" for n, f in DATASETS.items() if f.options is not None and hasattr(f.options, "boxes"))
         raise SpecError(
             f"--boxes {args.boxes}: a boxes file is for {takes}, not this dataset, of format {fmt}; --boxes detector works with any format"

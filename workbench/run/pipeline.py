@@ -211,9 +211,9 @@ def _start(dataset: Dataset, spec: ResolvedSpec, say: Callable[[str], None], fol
     recorder, rec_path = _recorder(dataset, spec, folder, backends, lock)
     if recorder is not None:
         recorder.log_text(f"{dataset.name}: front end {frontend}, back ends {', '.join(backends) or 'none'}")
-    detector, why = detector_for(spec.detection, dataset.models, dataset.has_boxes)
+    detector, detector_why = detector_for(spec.detection, dataset.models, dataset.has_boxes)
     if detector is not None:
-        say(f"boxes: the detector {detector.path} (score >= {detector.threshold:g}; {why})")
+        say(f"boxes: the detector {detector.path} (score >= {detector.threshold:g}; {detector_why})")
     warnings = appearance_warnings(dataset.models)
     for w in warnings:
         say(f"warning: {w}")
@@ -221,7 +221,7 @@ def _start(dataset: Dataset, spec: ResolvedSpec, say: Callable[[str], None], fol
     tables = RunTables(dataset.models, dataset.intrinsics)
     if detector is not None:  # every detection, kept or not, into detections.parquet
         tables.detections = Rows(DETECTION_SCHEMA)
-        detector.rows = tables.detections
+        detector.sink = tables.detections.append
     return RunState(
         dataset,
         spec,

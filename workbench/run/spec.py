@@ -19,11 +19,11 @@ from typing import Any
 
 from workbench.backend import BACKENDS, default_backends
 from workbench.backend.params import Isam2Params, NoiseParams
+from workbench.core.detection import DetectorParams
 from workbench.core.errors import WorkbenchError
 from workbench.core.options import Options, SpecError, check_options, option, switch
 from workbench.datasets import DATASETS, Dataset, DatasetOptions, detect_format, format_options
 from workbench.frontends import FRONTENDS, Frontend
-from workbench.frontends.detector.stage import DetectorParams
 from workbench.run.refine import IcpParams
 from workbench.verify.stage import VerifyParams
 

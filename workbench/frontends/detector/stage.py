@@ -5,43 +5,15 @@ every detection, kept or not, goes to detections.parquet and the kept ones to th
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from workbench.core.detection import best_per_class
-from workbench.core.options import option
+from workbench.core.detection import DEFAULT_THRESHOLD, DETECTOR_BOXES, DetectorParams, best_per_class
 from workbench.core.records import Detection, Frame
 
-DETECTOR_BOXES = "detector"  # --boxes detector
-DEFAULT_THRESHOLD = 0.3  # for a file without a fitted threshold
 SHIPPED_DETECTOR = Path(__file__).resolve().parent / "weights" / "detector-ycbv.pt"
-
-
-@dataclass
-class DetectorParams:
-    boxes: str | None = option(
-        None,
-        "--boxes",
-        metavar="CSV|detector",
-        help="'detector': each frame's boxes from the detector (any format; the default where a dataset has no boxes and "
-        "a detector knows its objects)",
-    )
-    detector: Path | None = option(
-        None,
-        "--detector",
-        type=Path,
-        metavar="FILE",
-        help="the detector (python -m workbench.train MODELS --detector; default: the shipped YCB-Video one)",
-    )
-    detector_threshold: float | None = option(
-        None,
-        "--detector-threshold",
-        low=0.0,
-        high=1.0,
-        help=f"a class's best detection is kept where its score is at least this (default: the detector file's, fitted on renders; else {DEFAULT_THRESHOLD})",
-    )
 
 
 class DetectorStage:
@@ -59,6 +31,7 @@ class DetectorStage:
         self.threshold = float(threshold if threshold is not None else fitted if isinstance(fitted, float) else DEFAULT_THRESHOLD)
         self.known = set(self.config.classes) if classes is None else set(self.config.classes) & set(classes)
         self.rows: list[dict] = []
+        self.sink: Callable[[dict], None] = self.rows.append  # where each detection's row goes (a run: its detections table)
         self.frames = 0
         self.kept = 0
 
@@ -88,7 +61,7 @@ class DetectorStage:
         kept = best_per_class(found, self.threshold)
         chosen = {(c, b) for c, b, _ in kept}
         for c, b, s in found:
-            self.rows.append(
+            self.sink(
                 {
                     "frame": frame.index,
                     "image_id": frame.image_id,

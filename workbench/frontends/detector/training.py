@@ -177,6 +177,33 @@ def fit_threshold(model, views: list, classes: list[str]) -> tuple[float, list[d
     return max(table, key=lambda r: r["f1"])["threshold"], table
 
 
+def _epoch(model, opt, sched, cfg: DetectorTrainConfig, classes: list[str], epoch: int, steps: int, progress: bool) -> list[float]:
+    """One epoch of freshly rendered views; its losses."""
+    losses: list[float] = []
+    model.train()
+    _frozen_stem(model)
+    for k, batch in enumerate(_batches(cfg, classes, epoch)):
+        imgs, targets = _tensors(batch)
+        loss = sum(model(imgs, targets).values())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        losses.append(float(loss.detach()))
+        if progress and (k + 1) % 50 == 0:
+            print(f"detector epoch {epoch + 1}/{cfg.epochs}: step {k + 1}/{steps}, loss {np.mean(losses[-50:]):.3f}", flush=True)
+    return losses
+
+
+def _checkpoint(out: Path, state: dict, history: list[dict]) -> None:
+    """OUT/last.ckpt (tensors and plain values only) and OUT/history.json, each written whole."""
+    import torch
+
+    torch.save(state | {"history": json.dumps(history)}, out / "last.tmp")
+    (out / "last.tmp").replace(out / "last.ckpt")
+    (out / "history.json").write_text(json.dumps(history, indent=2))
+
+
 def train_detector(cfg: DetectorTrainConfig, resume: bool = False, progress: bool = True) -> Path:
     """The whole run; returns OUT/detector.pt."""
     import torch
@@ -210,35 +237,13 @@ def train_detector(cfg: DetectorTrainConfig, resume: bool = False, progress: boo
     held = list(render_views(models, classes, cfg.eval_seed, cfg.eval_views)) if cfg.eval_views else []
     threshold, table = fit_threshold(model, held, classes) if held and start >= cfg.epochs else (None, [])
     for epoch in range(start, cfg.epochs):
-        t0, losses = time.perf_counter(), []
-        model.train()
-        _frozen_stem(model)
-        for k, batch in enumerate(_batches(cfg, classes, epoch)):
-            imgs, targets = _tensors(batch)
-            loss = sum(model(imgs, targets).values())
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            sched.step()
-            losses.append(float(loss.detach()))
-            if progress and (k + 1) % 50 == 0:
-                print(f"detector epoch {epoch + 1}/{cfg.epochs}: step {k + 1}/{steps_per_epoch}, loss {np.mean(losses[-50:]):.3f}", flush=True)
+        t0 = time.perf_counter()
+        losses = _epoch(model, opt, sched, cfg, classes, epoch, steps_per_epoch, progress)
         entry = {"epoch": epoch + 1, "loss": float(np.mean(losses)), "seconds": time.perf_counter() - t0, "images": cfg.images_per_epoch}
         if held:
             entry |= {f"held_out_{k}": v for k, v in held_out_ap(model, held, classes).items() if k in ("ap", "ap50", "ap75")}
         history.append(entry)
-        torch.save(
-            {
-                "model": model.state_dict(),
-                "optimizer": opt.state_dict(),
-                "scheduler": sched.state_dict(),
-                "epoch": epoch + 1,
-                "history": json.dumps(history),
-            },
-            out / "last.tmp",
-        )
-        (out / "last.tmp").replace(ckpt)
-        (out / "history.json").write_text(json.dumps(history, indent=2))
+        _checkpoint(out, {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "epoch": epoch + 1}, history)
         if epoch + 1 == cfg.epochs and held:  # the last epoch: the threshold its boxes are kept at
             threshold, table = fit_threshold(model, held, classes)
         save_detector(out / "detector.pt", model, dcfg, {"train_config": asdict(cfg), "history": history}, threshold, table)
