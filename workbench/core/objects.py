@@ -244,7 +244,7 @@ def load_mesh_and_appearance(path: Path, on_problem: str = "warn") -> tuple[trim
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # trimesh warns of a missing map; texture_problem says it, naming the file
-            loaded = trimesh.load(path, force="mesh", process=False)
+            loaded = _single_mesh(trimesh.load(path, process=False))
     except Exception as exc:
         raise ModelError(f"{path}: cannot read mesh ({str(exc)[:120]})") from None
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.vertices) == 0:
@@ -259,6 +259,19 @@ def load_mesh_and_appearance(path: Path, on_problem: str = "warn") -> tuple[trim
     if isinstance(loaded.visual, trimesh.visual.texture.TextureVisuals):
         loaded.visual = trimesh.visual.ColorVisuals(loaded)  # the file's full-size map: the appearance holds its own, at most 2048²
     return loaded, appearance, problem
+
+
+def _single_mesh(loaded):
+    """A loaded file as one mesh: a scene of one untransformed geometry as that geometry itself
+    (trimesh's to_mesh would deep-copy its texture twice: 1.2 of the 1.7 s of YCB-Video's five
+    models), any other scene concatenated as trimesh does it."""
+    if not isinstance(loaded, trimesh.Scene):
+        return loaded
+    if len(loaded.geometry) == 1 and len(loaded.graph.nodes_geometry) == 1:
+        T, name = loaded.graph.get(loaded.graph.nodes_geometry[0])
+        if np.allclose(T, np.eye(4)):
+            return loaded.geometry[name]
+    return loaded.to_mesh()
 
 
 def _texture_files(path: Path) -> list[Path]:
