@@ -5,6 +5,7 @@ in the same folder after them. The docs site itself is built strict by .ci/run."
 
 from __future__ import annotations
 
+import os
 import re
 import subprocess
 import sys
@@ -39,7 +40,7 @@ def adapted(cmd: str) -> str:
 
 def run_snippet(lang: str, code: str, cwd: Path) -> subprocess.CompletedProcess:
     """Runs one snippet; the first failing command's result (or the last one's)."""
-    env = {"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin", "HOME": str(cwd)}
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}  # the suite's engine cache (WORKBENCH_CACHE) too: an export per snippet would double its time
     if lang == "python":
         code = code.replace("DatasetOptions(frames=50)", f"DatasetOptions(frames={FRAMES})").replace("../shared/", f"{SHARED}/")
         return subprocess.run([sys.executable, "-c", code], cwd=cwd, capture_output=True, text=True, env=env)
