@@ -210,14 +210,21 @@ def choose_twins(
     P = np.asarray(poses, np.float64).reshape(-1, 4, 4)
     N, T = len(P), len(twins)
     s = appearance_scores(surface, (P[:, None] @ np.asarray(twins)[None]).reshape(-1, 4, 4), rgb, depth, K, check)[0].reshape(N, T)
+    chosen = twin_rule(s, margin)
     filled = np.where(np.isfinite(s), s, -np.inf)
-    k = filled.argmax(axis=1)
-    rows = np.arange(N)
-    top = filled[rows, k]
-    second = np.sort(filled, axis=1)[:, -2] if T > 1 else np.full(N, -np.inf)
+    top2 = np.sort(filled, axis=1)[:, -2:] if T > 1 else np.full((N, 2), -np.inf)
     margins = np.full(N, np.nan)
-    two = np.isfinite(second)
-    margins[two] = top[two] - second[two]
-    swap = (k != 0) & np.isfinite(s[:, 0]) & (top - s[:, 0] > margin)
-    chosen = np.where(swap, k, 0)
-    return TwinChoice(chosen, P @ np.asarray(twins)[chosen], s[rows, chosen], margins)
+    two = np.isfinite(top2[:, 0])
+    margins[two] = top2[two, 1] - top2[two, 0]
+    return TwinChoice(chosen, P @ np.asarray(twins)[chosen], s[np.arange(N), chosen], margins)
+
+
+def twin_rule(scores: np.ndarray, margin: float) -> np.ndarray:
+    """Which twin each hypothesis becomes, from its twins' scores (..., T), identity first: the
+    best-scoring one where it beats the hypothesis's own (finite) score by more than `margin`,
+    else 0. The run's stage (`choose_twins`) and the calibration's fit share it."""
+    filled = np.where(np.isfinite(scores), scores, -np.inf)
+    k = filled.argmax(axis=-1)
+    top = np.take_along_axis(filled, k[..., None], -1)[..., 0]
+    own = scores[..., 0]
+    return np.where((k != 0) & np.isfinite(own) & (top - own > margin), k, 0)

@@ -335,14 +335,12 @@ MARGINS = (0.0, 0.05, 0.1, 0.15, 0.2, 0.3)
 
 def with_twins(crops: CropSet, margin: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Each crop's hypotheses with the twin its print prefers where it does by more than `margin`
-    (`workbench.verify.appearance.choose_twins`' rule): their appearance scores (S, N), ADD(-S)
+    (`workbench.verify.appearance.twin_rule`, as a run chooses): their appearance scores (S, N), ADD(-S)
     (S, N) and the best one (S,)."""
+    from workbench.verify.appearance import twin_rule
+
     sc, err = crops.twin_scores, crops.twin_errors
-    filled = np.where(np.isfinite(sc), sc, -np.inf)
-    k = filled.argmax(axis=2)
-    top = np.take_along_axis(filled, k[..., None], 2)[..., 0]
-    swap = (k != 0) & np.isfinite(sc[..., 0]) & (top - sc[..., 0] > margin)
-    chosen = np.where(swap, k, 0)[..., None]
+    chosen = twin_rule(sc, margin)[..., None]
     e = np.take_along_axis(err, chosen, 2)[..., 0]
     return np.take_along_axis(sc, chosen, 2)[..., 0], e, np.nanargmin(e, axis=1)
 
