@@ -20,6 +20,7 @@ from torch import nn
 from workbench.core.errors import WorkbenchError
 
 DETECTOR_FORMAT = "workbench-detector-1"
+INPUT_WIDTH = 320  # frames are downscaled to this width before the network (its input is 320 x 320), in training and in a run
 BACKBONES = ("efficientnet-lite0", "mobilenet-v3")
 
 
@@ -75,6 +76,22 @@ class _Lite0Features(nn.Module):
             x = e(x)
             out.append(x)
         return OrderedDict((str(i), v) for i, v in enumerate(out))
+
+
+def downscaled(rgb, width: int = INPUT_WIDTH):
+    """An image (H, W, 3) uint8 at the network's width, and the scale it was resized by."""
+    import cv2
+
+    h, w = rgb.shape[:2]
+    s = width / w
+    return cv2.resize(rgb, (width, int(round(h * s))), interpolation=cv2.INTER_AREA), s
+
+
+def image_tensor(img) -> torch.Tensor:
+    """An image (H, W, 3) uint8 as the network takes it: (3, H, W) float in [0, 1]."""
+    import numpy as np
+
+    return torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float().div(255.0)
 
 
 def build_detector(cfg: DetectorConfig, pretrained: bool = False) -> nn.Module:

@@ -37,16 +37,11 @@ class DetectorStage:
 
     def detect(self, rgb: np.ndarray) -> list[tuple[str, tuple[float, float, float, float], float]]:
         """Every detection of an image (H, W, 3) uint8: (class, (x1, y1, x2, y2) in pixels, score)."""
-        import cv2
+        from workbench.frontends.detector.model import downscaled, image_tensor
 
-        from workbench.frontends.detector.training import TRAIN_WIDTH
-
-        h, w = rgb.shape[:2]
-        s = TRAIN_WIDTH / w
-        small = cv2.resize(rgb, (TRAIN_WIDTH, int(round(h * s))), interpolation=cv2.INTER_AREA)
+        small, s = downscaled(rgb)
         with self.torch.inference_mode():
-            x = self.torch.from_numpy(np.ascontiguousarray(small)).permute(2, 0, 1).float().div(255.0)
-            out = self.model([x])[0]
+            out = self.model([image_tensor(small)])[0]
         names = self.config.classes
         return [
             (names[int(c) - 1], tuple(float(v) / s for v in b), float(p))
@@ -81,22 +76,20 @@ class DetectorStage:
 def detector_for(params: DetectorParams, models: dict, has_boxes: bool) -> tuple[DetectorStage | None, str | None]:
     """The run's detector and why it runs ("asked", or the default's reason), or (None, None)."""
     from workbench.datasets.base import DatasetError
-    from workbench.frontends.detector.model import DetectorFileError, read_detector_file
+    from workbench.frontends.detector.model import DetectorFileError
 
     asked = params.boxes == DETECTOR_BOXES or params.detector is not None
     if not asked and (has_boxes or not models):
         return None, None
     path = params.detector or SHIPPED_DETECTOR
-    if not asked:  # the default: only where the shipped detector knows the dataset's objects
-        if not path.is_file():
-            return None, None
-        classes = (read_detector_file(path).get("config") or {}).get("classes") or []
-        if not set(models) & set(classes):
-            return None, None
+    if not asked and not path.is_file():
+        return None, None
     try:
-        stage = DetectorStage(path, params.detector_threshold, set(models) or None)
+        stage = DetectorStage(path, params.detector_threshold, set(models) or None)  # the file read once, here
     except DetectorFileError as exc:
         raise DatasetError(str(exc)) from None
-    if not stage.known:
+    if not stage.known:  # the default runs only where the detector knows the dataset's objects; asked for, that is an error
+        if not asked:
+            return None, None
         raise DatasetError(f"--detector {path}: it knows none of the dataset's objects ({', '.join(sorted(models)[:5])})")
     return stage, "asked" if asked else "the dataset has no boxes of its own"

@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.frontends.detector.model import downscaled, image_tensor
 from workbench.frontends.mhpe.scenes import SceneConfig
 
 # what detection needs beyond MHPE's scenes: more objects, clutter and scales, whole boxes
 DETECTION_SCENES = SceneConfig(objects=(3, 8), distance=(0.35, 2.0), distractors=(1, 6), min_pixels=120, visible_box_rate=0.0)
-TRAIN_WIDTH = 320  # frames are downscaled to this width before the network (its input is 320 x 320)
 
 
 @dataclass
@@ -44,14 +44,11 @@ class DetectorTrainConfig:
     threads: int = 0
 
 
-def _scaled(sample, width: int = TRAIN_WIDTH):
-    """A Sample's image downscaled to `width` and its boxes clipped to the image and scaled: (HWC
-    uint8, (R, 4) float32, (R,) int64 labels 1..C)."""
-    import cv2
-
+def _scaled(sample):
+    """A Sample's image downscaled to the network's width and its boxes clipped to the image and
+    scaled: (HWC uint8, (R, 4) float32, (R,) int64 labels 1..C)."""
     h, w = sample.image.shape[:2]
-    s = width / w
-    img = cv2.resize(sample.image, (width, int(round(h * s))), interpolation=cv2.INTER_AREA)
+    img, s = downscaled(sample.image)
     b = np.asarray(sample.boxes, np.float32).copy()
     b[:, [0, 2]] = b[:, [0, 2]].clip(0, w)
     b[:, [1, 3]] = b[:, [1, 3]].clip(0, h)
@@ -106,7 +103,7 @@ def _batches(cfg: DetectorTrainConfig, classes: list[str], epoch: int):
 def _tensors(batch):
     import torch
 
-    imgs = [torch.from_numpy(np.ascontiguousarray(im)).permute(2, 0, 1).float().div(255.0) for im, _, _ in batch]
+    imgs = [image_tensor(im) for im, _, _ in batch]
     targets = [{"boxes": torch.from_numpy(b).reshape(-1, 4), "labels": torch.from_numpy(lab)} for _, b, lab in batch]
     return imgs, targets
 
@@ -129,51 +126,52 @@ def _frozen_stem(model) -> None:
                     sub.eval()
 
 
-def held_out_ap(model, views: list, classes: list[str]) -> dict:
-    """AP, AP50, AP75 (pycocotools, the mean over the classes present) of the model on held-out views."""
+def predict_views(model, views: list, classes: list[str]) -> list[tuple[list, list]]:
+    """The model over held-out views, once: per view its detections (class, box, score) and its
+    truth (class, box), what both the AP and the threshold's fit read."""
     import torch
 
+    model.eval()
+    out = []
+    with torch.inference_mode():
+        for img, boxes, labels in views:
+            o = model([image_tensor(img)])[0]
+            found = [(classes[int(c) - 1], tuple(map(float, b)), float(s)) for b, c, s in zip(o["boxes"], o["labels"], o["scores"])]
+            out.append((found, [(classes[int(c) - 1], tuple(map(float, b))) for b, c in zip(boxes, labels)]))
+    return out
+
+
+def held_out_ap(predictions: list[tuple[list, list]]) -> dict:
+    """AP, AP50, AP75 (pycocotools, the mean over the classes present) of `predict_views`' output."""
     from workbench.core.detection import coco_ap
 
-    model.eval()
-    gts, dets = [], []
-    with torch.inference_mode():
-        for i, (img, boxes, labels) in enumerate(views):
-            out = model([torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float().div(255.0)])[0]
-            gts += [(i, classes[int(c) - 1], tuple(map(float, b))) for b, c in zip(boxes, labels)]
-            dets += [(i, classes[int(c) - 1], tuple(map(float, b)), float(s)) for b, c, s in zip(out["boxes"], out["labels"], out["scores"])]
-    return coco_ap(gts, dets)
+    gts = [(i, c, b) for i, (_, truth) in enumerate(predictions) for c, b in truth]
+    return coco_ap(gts, [(i, c, b, s) for i, (found, _) in enumerate(predictions) for c, b, s in found])
 
 
 THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5)
 
 
-def fit_threshold(model, views: list, classes: list[str]) -> tuple[float, list[dict]]:
+def fit_threshold(predictions: list[tuple[list, list]]) -> tuple[float, list[dict]]:
     """The score threshold whose one-box-per-class choice (`best_per_class`) has the best F1 on the
-    held-out renders (a kept box is right where its class is in the view and IoU >= 0.5 with it),
-    and the table of every threshold tried."""
+    held-out renders (`predict_views`' output; a kept box is right where its class is in the view
+    and IoU >= 0.5 with it), and the table of every threshold tried."""
     import torch
     from torchvision.ops import box_iou
 
     from workbench.core.detection import best_per_class
 
-    model.eval()
-    outs = []
-    with torch.inference_mode():
-        for img, boxes, labels in views:
-            o = model([torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float().div(255.0)])[0]
-            found = [(classes[int(c) - 1], tuple(map(float, b)), float(s)) for b, c, s in zip(o["boxes"], o["labels"], o["scores"])]
-            outs.append((found, {classes[int(c) - 1]: b for b, c in zip(boxes, labels)}))
+    truth = sum(len(t) for _, t in predictions)
     table = []
-    for t in THRESHOLDS:
+    for th in THRESHOLDS:
         tp = fp = 0
-        truth = sum(len(g) for _, g in outs)
-        for found, gt in outs:
-            for c, b, _ in best_per_class(found, t):
-                hit = c in gt and float(box_iou(torch.tensor([b]), torch.as_tensor(np.asarray([gt[c]], np.float32)))[0, 0]) >= 0.5
+        for found, t in predictions:
+            gt = dict(t)
+            for c, b, _ in best_per_class(found, th):
+                hit = c in gt and float(box_iou(torch.tensor([b]), torch.tensor([gt[c]]))[0, 0]) >= 0.5
                 tp, fp = tp + hit, fp + (not hit)
         precision, recall = tp / max(1, tp + fp), tp / max(1, truth)
-        table.append({"threshold": t, "precision": precision, "recall": recall, "f1": 2 * precision * recall / max(1e-9, precision + recall)})
+        table.append({"threshold": th, "precision": precision, "recall": recall, "f1": 2 * precision * recall / max(1e-9, precision + recall)})
     return max(table, key=lambda r: r["f1"])["threshold"], table
 
 
@@ -235,17 +233,18 @@ def train_detector(cfg: DetectorTrainConfig, resume: bool = False, progress: boo
         sched.load_state_dict(state["scheduler"])
         start, history = int(state["epoch"]), json.loads(state["history"])
     held = list(render_views(models, classes, cfg.eval_seed, cfg.eval_views)) if cfg.eval_views else []
-    threshold, table = fit_threshold(model, held, classes) if held and start >= cfg.epochs else (None, [])
+    threshold, table = fit_threshold(predict_views(model, held, classes)) if held and start >= cfg.epochs else (None, [])
     for epoch in range(start, cfg.epochs):
         t0 = time.perf_counter()
         losses = _epoch(model, opt, sched, cfg, classes, epoch, steps_per_epoch, progress)
         entry = {"epoch": epoch + 1, "loss": float(np.mean(losses)), "seconds": time.perf_counter() - t0, "images": cfg.images_per_epoch}
+        predictions = predict_views(model, held, classes) if held else []
         if held:
-            entry |= {f"held_out_{k}": v for k, v in held_out_ap(model, held, classes).items() if k in ("ap", "ap50", "ap75")}
+            entry |= {f"held_out_{k}": v for k, v in held_out_ap(predictions).items() if k in ("ap", "ap50", "ap75")}
         history.append(entry)
         _checkpoint(out, {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "epoch": epoch + 1}, history)
         if epoch + 1 == cfg.epochs and held:  # the last epoch: the threshold its boxes are kept at
-            threshold, table = fit_threshold(model, held, classes)
+            threshold, table = fit_threshold(predictions)
         save_detector(out / "detector.pt", model, dcfg, {"train_config": asdict(cfg), "history": history}, threshold, table)
         if progress:
             print(
