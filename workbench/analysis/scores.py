@@ -17,15 +17,9 @@ import polars as pl
 
 from workbench.core.layout import APPEARANCE_COLUMN, DEPTH_COLUMNS, NETWORK_WEIGHT_COLUMN
 from workbench.core.metrics import auc
-from workbench.core.uncertainty import appearance_feature, reliability
+from workbench.core.uncertainty import appearance_feature, reliability, softmax
 
 SCORES = ("network", "depth", "appearance", "combined")
-
-
-def _softmax(s: np.ndarray) -> np.ndarray:
-    s = s - s.max(axis=1, keepdims=True)
-    w = np.exp(s)
-    return w / w.sum(axis=1, keepdims=True)
 
 
 def _column(full: pl.DataFrame, col: str, S: int, n: int) -> np.ndarray | None:
@@ -45,12 +39,12 @@ def score_weights(full: pl.DataFrame, S: int, n: int, calibration: dict | None) 
     if agree is not None and violate is not None and np.isfinite(agree).all() and np.isfinite(violate).all():
         c = cal.get("weights")
         a, v = (c["agree"], c["violate"]) if c else (1.0, 1.0)
-        out["depth"] = (_softmax(a * agree - v * violate), "fitted on renders" if c else "none fitted")
+        out["depth"] = (softmax(a * agree - v * violate), "fitted on renders" if c else "none fitted")
     app = _column(full, APPEARANCE_COLUMN, S, n)
     if app is not None:
         c = cal.get("weights_with_appearance")
         k = c["appearance"] if c else 1.0
-        out["appearance"] = (_softmax(k * appearance_feature(app)), "fitted on renders" if c else "none fitted")
+        out["appearance"] = (softmax(k * appearance_feature(app)), "fitted on renders" if c else "none fitted")
     out["combined"] = (full["weight"].to_numpy().reshape(S, n), "the back ends' weight")
     return out
 

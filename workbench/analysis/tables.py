@@ -290,16 +290,20 @@ def uncertainty_row(h, j: int) -> dict:
     """Hypothesis j's uncertainty columns (null where the front end gave none)."""
     row: dict = {NETWORK_WEIGHT_COLUMN: None if h.network_weights is None else float(h.network_weights[j])}
     row |= dict(zip(DEPTH_COLUMNS, [None] * 3 if h.depth_scores is None else map(float, h.depth_scores[j])))
-    a = None if h.appearance_scores is None else float(h.appearance_scores[j])
-    row[APPEARANCE_COLUMN] = a if a is not None and np.isfinite(a) else None
+    row[APPEARANCE_COLUMN] = _finite(h.appearance_scores, j)
     row[TWIN_COLUMN] = None if h.twins is None else int(h.twins[j])
-    g = None if h.twin_margins is None else float(h.twin_margins[j])
-    row[TWIN_MARGIN_COLUMN] = g if g is not None and np.isfinite(g) else None
+    row[TWIN_MARGIN_COLUMN] = _finite(h.twin_margins, j)
     if h.covariances is None:
         return row | dict.fromkeys(SIGMA_COLUMNS) | {COVARIANCE_COLUMN: None}
     c = h.covariances[j]
     sig = [*np.sqrt(np.diag(c)[:3]), *camera_translation_sigmas(h.poses[j], c)]
     return row | dict(zip(SIGMA_COLUMNS, map(float, sig))) | {COVARIANCE_COLUMN: c.ravel().tolist()}
+
+
+def _finite(values: np.ndarray | None, j: int) -> float | None:
+    """values[j] as a table cell: null where there are none or it is NaN."""
+    v = None if values is None else float(values[j])
+    return v if v is not None and np.isfinite(v) else None
 
 
 def final_choices(slam: Backend, chunk: int = 20_000) -> pl.DataFrame:

@@ -220,8 +220,12 @@ def combine_weights(network: np.ndarray, depth: np.ndarray | None, coef: dict[st
         s = s + coef["agree"] * depth[..., 0] - coef["violate"] * depth[..., 2]
     if appearance is not None and "appearance" in coef:
         s = s + coef["appearance"] * appearance_feature(appearance)
-    s = s - s.max(axis=-1, keepdims=True)
-    w = np.exp(s)
+    return softmax(s)
+
+
+def softmax(s: np.ndarray) -> np.ndarray:
+    """Softmax over the last axis (a set's hypotheses), shifted by the max so no exp overflows."""
+    w = np.exp(s - s.max(axis=-1, keepdims=True))
     return w / w.sum(axis=-1, keepdims=True)
 
 
@@ -249,10 +253,7 @@ def fit_weight_combination(
     beta[0] = 1.0
     rows = np.arange(len(best))
     for _ in range(iterations):
-        s = X @ beta
-        s -= s.max(axis=1, keepdims=True)
-        p = np.exp(s)
-        p /= p.sum(axis=1, keepdims=True)
+        p = softmax(X @ beta)
         mean = np.einsum("sn,snf->sf", p, X)
         grad = (mean - X[rows, best]).mean(axis=0)
         dev = X - mean[:, None, :]
