@@ -113,24 +113,28 @@ def run_frozen(model, cache: dict, models: dict, classes: list[str], progress: b
     return crops
 
 
-def score_depth(crops: CropSet, cache: dict, models: dict, classes: list[str]) -> None:
-    """Every hypothesis of a crop set against its crop's depth (`depth_consistency` through the
-    crop's pixel map), with the depth check of this version."""
+def pixel_maps(cache: dict) -> list[tuple[float, float, float]]:
+    """Each cached crop's map from its frame's pixels: (x0, y0, scale), crop pixel = (frame pixel - x0) x scale."""
     import torch
 
     from workbench.frontends.mhpe.model import crop_boxes
 
-    check = DepthCheck()
-    surface = {c: surface_samples(models[c]) for c in classes}
     boxes = crop_boxes(torch.from_numpy(np.asarray(cache["box"], dtype=np.float32))).numpy()
     size = cache["depth_mm"].shape[-1]
-    for r in range(len(crops.cls)):
+    return [(x0, y0, size / max(x1 - x0, 1e-6)) for x0, y0, x1, _ in boxes.tolist()]
+
+
+def score_depth(crops: CropSet, cache: dict, models: dict, classes: list[str]) -> None:
+    """Every hypothesis of a crop set against its crop's depth (`depth_consistency` through the
+    crop's pixel map), with the depth check of this version."""
+    check = DepthCheck()
+    surface = {c: surface_samples(models[c]) for c in classes}
+    for r, pixel_map in enumerate(pixel_maps(cache)):
         name = classes[int(crops.cls[r])]
-        x0, y0, x1, _ = boxes[r].tolist()
         pts, nrm = surface[name]
         d = cache["depth_mm"][r].astype(np.float64) / 1000.0
         crops.depth[r] = depth_consistency(
-            pts, crops.poses[r], d, tuple(cache["K"][r].tolist()), models[name].diameter, check, (x0, y0, size / max(x1 - x0, 1e-6)), normals_o=nrm
+            pts, crops.poses[r], d, tuple(cache["K"][r].tolist()), models[name].diameter, check, pixel_map, normals_o=nrm
         )
     crops.depth_version = np.array(DEPTH_CHECK_VERSION)
 
@@ -139,12 +143,10 @@ def score_appearance(crops: CropSet, cache: dict, models: dict, classes: list[st
     """Every hypothesis and its look-alike twins against its crop's colours (the appearance check
     of `workbench.verify`, through the crop's pixel map), with each twin's ADD(-S) to the truth:
     what the weight combination and the twins' margin are fitted on."""
-    import torch
     from tqdm import tqdm
 
     from workbench.core.metrics import hypothesis_errors, nearest_tree
     from workbench.core.records import CameraIntrinsics
-    from workbench.frontends.mhpe.model import crop_boxes
     from workbench.verify.appearance import appearance_scores, coloured_surface, twin_transforms
 
     S, N = crops.weights.shape
@@ -153,15 +155,14 @@ def score_appearance(crops: CropSet, cache: dict, models: dict, classes: list[st
     surfaces = {c: coloured_surface(models[c], 1000) for c in classes}
     twins = {c: twin_transforms(models[c])[:MAX_TWINS] for c in classes}
     trees = {c: nearest_tree(models[c].points) for c in classes}
-    boxes = crop_boxes(torch.from_numpy(np.asarray(cache["box"], dtype=np.float32))).numpy()
+    maps = pixel_maps(cache)
     size = cache["rgb"].shape[1]
     for r in tqdm(range(S), desc="appearance check over the crops", unit="crop", disable=not progress, dynamic_ncols=True, mininterval=5):
         name = classes[int(crops.cls[r])]
         surf, tw, m = surfaces[name], twins[name], models[name]
         T = len(tw)
         poses = (crops.poses[r][:, None] @ tw[None]).reshape(-1, 4, 4)
-        x0, y0, x1, _ = boxes[r].tolist()
-        sc = size / max(x1 - x0, 1e-6)
+        x0, y0, sc = maps[r]
         fx, fy, cx, cy = cache["K"][r].tolist()
         K = CameraIntrinsics(fx * sc, fy * sc, (cx - x0) * sc, (cy - y0) * sc, size, size)
         if surf is not None:
