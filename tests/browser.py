@@ -44,13 +44,18 @@ FLAGS = [
 VIEWPORT = (1600, 1000)
 # Where the default layout puts its views, as fractions of the page (x0, y0, x1, y1).
 REGIONS = {
-    "3d": (0.0, 0.06, 0.59, 0.80),
-    "failures": (0.0, 0.84, 0.59, 0.97),  # the failures per frame, under the 3D view
+    "3d": (0.0, 0.06, 0.59, 0.59),
+    "translation_error": (0.005, 0.63, 0.198, 0.965),  # the error plots side by side under the 3D view
+    "rotation_error": (0.205, 0.63, 0.397, 0.965),
+    "landmark_error": (0.405, 0.63, 0.597, 0.965),
     "image": (0.61, 0.06, 1.0, 0.30),
-    "translation_error": (0.61, 0.32, 1.0, 0.43),
+    "active": (0.61, 0.335, 1.0, 0.525),  # the active branch per object
+    "failures": (0.61, 0.565, 1.0, 0.825),  # the failures per frame
 }
-# What a correct recording draws at frame 0 (measured: ~800, ~340, ~260, ~1,600, ~2,700 pixels).
-MIN_PIXELS = {"3d_active": 200, "image_active": 100, "image_inactive": 100, "translation_error_series": 500, "failures_series": 300}
+PLOTS = ("translation_error", "rotation_error", "landmark_error", "active", "failures")
+# What a correct recording draws at frame 0 (measured: ~800, ~340, ~260, ~1,600, ~2,700 pixels);
+# the series' minimums are more than their legends' dots alone (~40 pixels each).
+MIN_PIXELS = {"3d_active": 200, "image_active": 100, "image_inactive": 100, "translation_error_series": 500, "failures_series": 600}
 
 
 def compare_regions(n: int) -> dict[str, tuple[float, float, float, float]]:
@@ -214,6 +219,76 @@ def drawn(png: Path) -> dict[str, int]:
     }
 
 
+def legend_names(img: np.ndarray, region, colors: dict[str, tuple[int, int, int]], tol: int = 40) -> set[str]:
+    """The series of `colors` (name -> rgb) whose dot a plot's legend shows: a filled disc (5-12 px,
+    what an opening with a 5 px disc leaves of it, which erases the 1.5-2 px lines) of its colour
+    in the column of dots, one above the other, that names the most of them (data points of the
+    same size elsewhere in the plot are in no such column)."""
+    import cv2
+
+    h, w = img.shape[:2]
+    x0, y0, x1, y1 = REGIONS[region] if isinstance(region, str) else region
+    crop = img[int(y0 * h) : int(y1 * h), int(x0 * w) : int(x1 * w), :3].astype(int)
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+    dots = []  # (name, x, y) of each disc
+    for name, rgb in colors.items():
+        mask = (np.abs(crop - np.asarray(rgb)).sum(axis=2) < tol).astype(np.uint8)
+        n, _, stats, centres = cv2.connectedComponentsWithStats(cv2.morphologyEx(mask, cv2.MORPH_OPEN, disc))
+        dots += [(name, *centres[i]) for i in range(1, n) if 5 <= stats[i][2] <= 12 and 5 <= stats[i][3] <= 12 and stats[i][4] >= 20]
+    best: set[str] = set()
+    for _, cx, _ in dots:
+        run: list[tuple[float, str]] = []  # dots one legend row apart (~20-25 px) down this column
+        for y, name in sorted((y, name) for name, x, y in dots if abs(x - cx) <= 2):
+            run = [*run, (y, name)] if run and y - run[-1][0] <= 40 else [(y, name)]
+            best = max(best, {n for _, n in run}, key=len)
+    return best
+
+
+def legend_colors(folder: Path) -> dict[str, dict[str, tuple[int, int, int]]]:
+    """What each plot of a run's default layout draws, from its tables: plot (PLOTS) -> series name ->
+    its colour: the back ends with a value of each error, the objects observed (their active
+    branch), the failure kinds marked (workbench.analysis.failures.failure_marks)."""
+    import polars as pl
+
+    from workbench.analysis.failures import failure_marks, find_failures
+    from workbench.backend import color_of
+    from workbench.core.objects import BUILTIN_COLORS, color_for
+    from workbench.recording import FAILURE_COLORS
+
+    frames = pl.read_parquet(folder / "frames.parquet")
+    out = {
+        plot: {b: color_of(b) for b in sorted(frames.filter(pl.col(col).is_not_null())["backend"].unique())}
+        for plot, col in (("translation_error", "camera_translation_m"), ("rotation_error", "camera_rotation_deg"), ("landmark_error", "landmark_m"))
+    }
+    objects = sorted(set(pl.read_parquet(folder / "hypotheses.parquet")["object"]))
+    out["active"] = {o: BUILTIN_COLORS.get(o) or color_for(o) for o in objects}
+    out["failures"] = {k: FAILURE_COLORS[k] for k in failure_marks(find_failures(folder)).kinds}
+    return out
+
+
+def legends_missing(png: Path, colors: dict[str, dict[str, tuple[int, int, int]]]) -> dict[str, list[str]]:
+    """Per plot, the series of `colors` (legend_colors) its legend does not show in the screenshot."""
+    import cv2
+
+    img = cv2.imread(str(png), cv2.IMREAD_COLOR)[:, :, ::-1]
+    missing = {plot: sorted(set(names) - legend_names(img, plot, names)) for plot, names in colors.items()}
+    return {plot: names for plot, names in missing.items() if names}
+
+
+def watch_default(folder: Path, out: Path, log: Path | None = None, limit_s: float = 180.0) -> tuple[Shot, dict[str, dict]]:
+    """A run's recording in the default layout, screenshotted until every view has drawn and every
+    plot's legend names all its series (the legends draw a moment after the lines); the shot and
+    legend_colors(folder). The shot's counts carry legend_missing: the entries still missing."""
+    colors = legend_colors(folder)
+
+    def measure(png: Path) -> dict[str, int]:
+        return drawn(png) | {"legend_missing": sum(map(len, legends_missing(png, colors).values()))}
+
+    least = at_least(MIN_PIXELS)
+    shot = watch(folder / "recording.rrd", out, lambda c: least(c) and c["legend_missing"] == 0, limit_s=limit_s, log=log, measure=measure)
+    return shot, colors
+
+
 def drawn_compare(png: Path, run_colors: list) -> dict[str, int]:
     """Pixels the comparison layout should show, per run i (in layout order): the active branch
     (green) in its 3D and image views, the inactive ones (grey) in its image view, its error series
@@ -240,8 +315,6 @@ if __name__ == "__main__":
         sys.exit(f"cannot take a screenshot: {why}")
     import tempfile
 
-    shot = watch(
-        folder / "recording.rrd", out, at_least(MIN_PIXELS), log=Path(tempfile.gettempdir()) / f"{out.stem}.console.txt"
-    )  # not beside the README's image
+    shot, _ = watch_default(folder, out, log=Path(tempfile.gettempdir()) / f"{out.stem}.console.txt")  # not beside the README's image
     print(f"wrote {out}: {shot}")
     sys.exit(0 if shot.met else 1)

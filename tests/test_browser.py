@@ -30,16 +30,39 @@ def _record(out, name, in_process=False):
 
 
 @pytest.fixture(scope="module")
-def good(tmp_path_factory):
-    """A correct recording, watched until everything it should draw is drawn."""
-    out = tmp_path_factory.mktemp("browser")
-    return browser.watch(_record(out, "ok"), out / "ok.png", browser.at_least(MIN_PIXELS))
+def good_run(tmp_path_factory):
+    """A correct run (25 frames, every default back end); its folder."""
+    return _record(tmp_path_factory.mktemp("browser"), "ok").parent
+
+
+@pytest.fixture(scope="module")
+def watched(good_run):
+    """A correct recording, watched until everything it should draw is drawn, legends included;
+    (the shot, what each plot's legend should name)."""
+    return browser.watch_default(good_run, good_run.parent / "ok.png")
+
+
+@pytest.fixture(scope="module")
+def good(watched):
+    return watched[0]
 
 
 def test_viewer_draws_hypotheses_and_errors(good):
     print(good)
     short = {k: f"{good.counts[k]} < {least}" for k, least in MIN_PIXELS.items() if good.counts[k] < least}
     assert not short and not good.crashed, f"pixels below the minimum: {short}; {good}"
+
+
+def test_every_plot_legend_names_every_series_it_draws(watched):
+    """At the browser's 1600x1000, each plot of the default layout has a legend entry (its dot) for
+    every series the run logged to it: the six default back ends in the camera plots, five in the
+    landmark plot (odometry has no landmarks), each object in the active-branch plot, each failure
+    kind in the failures plot (stacked in the right column, the error plots showed three of six)."""
+    shot, colors = watched
+    sizes = {plot: len(names) for plot, names in colors.items()}
+    assert sizes == {"translation_error": 6, "rotation_error": 6, "landmark_error": 5, "active": 5, "failures": 8}, sizes
+    missing = browser.legends_missing(shot.png, colors)
+    assert not missing and shot.met, f"series drawn but not in their plot's legend: {missing}; {shot}"
 
 
 def test_check_fails_when_arrays_lose_their_nested_non_null_flags(good, tmp_path, monkeypatch):

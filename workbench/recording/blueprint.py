@@ -51,7 +51,7 @@ def blueprint(
     log, on the `frame` timeline, paused. objects: world positions of the objects (ground-truth
     landmarks), where the 3D eye looks. absent: error series (ERROR_SERIES keys) without ground
     truth -> why: a text panel in place of the plot says it. failures: a plot of the failures per
-    frame of each kind (workbench.recording.marks) under the 3D view. eye: the 3D view's eye
+    frame of each kind (workbench.recording.marks) under the active branch. eye: the 3D view's eye
     (rrb.EyeControls3D) in place of the one aimed at `objects`."""
     import rerun.blueprint as rrb
 
@@ -70,19 +70,25 @@ def blueprint(
         else rrb.TimeSeriesView(name=series.title, origin=E.errors(series.key))
         for series in ERROR_SERIES
     ]
-    right = [rrb.Spatial2DView(name="Image + hypotheses", origin=E.IMAGE), *plots]
-    if focus is not None:
+    # The error plots side by side under the 3D view, tall enough that each legend names all of
+    # its series (six back ends by default; stacked in the right column they had room for three).
+    left = rrb.Vertical(
+        rrb.Spatial3DView(name=f"3D: objects, hypotheses, {focus or 'estimates'}", origin=E.WORLD, overrides=hidden, eye_controls=eye),
+        rrb.Horizontal(*plots),
+        row_shares=[3, 2],
+    )
+    right = [rrb.Spatial2DView(name="Image + hypotheses", origin=E.IMAGE)]
+    shares = [2.7]
+    if focus is not None:  # room for a YCB-Video scene's objects in its legend
         right.append(rrb.TimeSeriesView(name=f"Active branch per object ({focus})", origin=E.active(focus)))
+        shares.append(2.3)
+    if failures:  # room for the eight kinds in its legend
+        right.append(rrb.TimeSeriesView(name=f"Failures per frame ({focus})", origin=E.FAILURES))
+        shares.append(3.0)
     right.append(rrb.TextLogView(name="Log", origin=E.LOG))
-    left = rrb.Spatial3DView(name=f"3D: objects, hypotheses, {focus or 'estimates'}", origin=E.WORLD, overrides=hidden, eye_controls=eye)
-    if failures:
-        left = rrb.Vertical(left, rrb.TimeSeriesView(name=f"Failures per frame ({focus})", origin=E.FAILURES), row_shares=[5, 1])
+    shares.append(1.3)
     return rrb.Blueprint(
-        rrb.Horizontal(
-            left,
-            rrb.Vertical(*right, row_shares=[4] + [2] * (len(right) - 2) + [2]),
-            column_shares=[3, 2],
-        ),
+        rrb.Horizontal(left, rrb.Vertical(*right, row_shares=shares), column_shares=[3, 2]),
         rrb.TimePanel(timeline="frame", play_state="paused", state="collapsed"),
         collapse_panels=True,
     )

@@ -1,5 +1,5 @@
 """Failure marks in a recording: per kind a count per frame (failures/<kind>, a time series the
-default layout shows under the 3D view) and one text-log entry per failure (log/failures, in the
+default layout shows under the active branch) and one text-log entry per failure (log/failures, in the
 Log view), both on the `frame` timeline. A run logs them at its end (the writer process gets a
 `FailureMarks`); `python -m workbench.failures RUN --mark` rewrites a recording made before
 that with them (`mark_recording`)."""
