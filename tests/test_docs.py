@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import re
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -81,8 +82,9 @@ class _Parsed(Exception):
 
 
 @pytest.mark.parametrize("command", ["process", "train", "evaluate", "failures", "compare", "generate", "batch"])
-def test_every_option_of_every_command_has_a_help_text(command, monkeypatch):
-    """Each command's parser, caught as it parses: every option it has says what it does."""
+def test_every_command_groups_its_options_with_help_texts_and_examples_that_parse(command, monkeypatch):
+    """Each command's parser, caught as it parses: every option it has says what it does and sits in a
+    group, and its --help ends with examples it accepts."""
     import argparse
     import importlib
 
@@ -99,6 +101,21 @@ def test_every_option_of_every_command_has_a_help_text(command, monkeypatch):
     mod = importlib.import_module(f"workbench.{command}" if command != "batch" else "workbench.batch.__main__")
     with pytest.raises(_Parsed):
         mod.main(["x"])
-    missing = [a.option_strings[0] for a in caught[-1]._actions if a.option_strings and not a.help and not isinstance(a, argparse._HelpAction)]
-    missing += [a.dest for a in caught[-1]._actions if not a.option_strings and not a.help]
+    parser = caught[-1]
+    missing = [a.option_strings[0] for a in parser._actions if a.option_strings and not a.help and not isinstance(a, argparse._HelpAction)]
+    missing += [a.dest for a in parser._actions if not a.option_strings and not a.help]
     assert not missing, f"{command}: options without a help text: {missing}"
+    # grouped: no option left in argparse's catch-all "options" group
+    loose = [a.option_strings[0] for a in parser._optionals._group_actions if not isinstance(a, argparse._HelpAction)]
+    assert not loose, f"{command}: options in no group of their own: {loose}"
+    # an epilog of examples, each of which this parser accepts as written
+    examples = [ln.split("   ")[0].strip() for ln in (parser.epilog or "").splitlines() if f"-m workbench.{command} " in ln]
+    assert len(examples) >= 2, f"{command}: fewer than two examples in its --help epilog: {parser.epilog!r}"
+    for line in examples:
+        argv = shlex.split(line.split(f"-m workbench.{command} ", 1)[1])
+        _, rest = parse(parser, argv)  # argparse exits (SystemExit) on an example it refuses
+        if command == "batch":  # what batch does not know it passes to each video's run
+            from workbench.run.cli import build_parser
+
+            _, rest = parse(build_parser(), ["x", *rest])
+        assert not rest, f"{command}: its example {line!r} has options it does not know: {rest}"

@@ -74,16 +74,30 @@ def print_calibration(c: dict) -> None:
         )
 
 
+EPILOG = """examples:
+  python -m workbench.evaluate recordings/synthetic-seed0                 ADD / ADD-S AUC, APE / RPE, landmarks, scores, writes evaluation.json
+  python -m workbench.evaluate recordings/synthetic-seed0 --threshold 0.2
+  python -m workbench.evaluate recordings/my-models-run --models MODELS_DIR   MSSD / MSPD of a built-in-scene run with your meshes
+"""
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m workbench.evaluate", description=lib.__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m workbench.evaluate",
+        description=lib.__doc__.split("\n")[0],
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("run", type=Path, help="a finished run folder (recordings/NAME); one whose run is still going is refused")
-    p.add_argument("--threshold", type=float, help="AUC threshold in metres (default: 0.1 m x the run's object scale: 0.5 m on the built-in scene)")
-    p.add_argument(
+    auc = p.add_argument_group("ADD / ADD-S AUC")
+    bop = p.add_argument_group("MSSD / MSPD (BOP's errors): where the run's meshes and truth come from")
+    auc.add_argument("--threshold", type=float, help="AUC threshold in metres (default: 0.1 m x the run's object scale: 0.5 m on the built-in scene)")
+    bop.add_argument(
         "--dataset",
         help="MSSD / MSPD: the run's dataset, 'synthetic' or a YCB-Video or BOP root (default: summary.json's, where it is the built-in scene)",
     )
-    p.add_argument("--models", type=Path, help="MSSD / MSPD: the models the built-in scene ran with (process --models)")
-    p.add_argument("--trajectory", type=Path, help="MSSD / MSPD: the ground-truth trajectory a YCB-Video run used (process --trajectory)")
+    bop.add_argument("--models", type=Path, help="MSSD / MSPD: the models the built-in scene ran with (process --models)")
+    bop.add_argument("--trajectory", type=Path, help="MSSD / MSPD: the ground-truth trajectory a YCB-Video run used (process --trajectory)")
     a = p.parse_args(argv)
     out = RunFolder(a.run).evaluation
     try:

@@ -12,25 +12,43 @@ from workbench.backend.builtins import MAX_MIXTURE
 from workbench.core.errors import WorkbenchError
 from workbench.core.layout import RunFolder
 
+EPILOG = """examples:
+  python -m workbench.failures recordings/synthetic-seed0                 where max-mixture kept a worse branch, lost one, or switched
+  python -m workbench.failures recordings/synthetic-seed0 --by-class      the ambiguity report per class (ambiguity.parquet, plots/ambiguity.png)
+  python -m workbench.failures recordings/synthetic-seed0 --open 153      the recording at frame 153 in a Rerun viewer
+"""
+
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m workbench.failures", description=lib.__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(
+        prog="python -m workbench.failures",
+        description=lib.__doc__.split("\n")[0],
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("run", type=Path, help="a finished run folder written by python -m workbench.process; one whose run is still going is refused")
-    p.add_argument("--backend", default=MAX_MIXTURE, help=f"the back end whose choices to judge (default {MAX_MIXTURE})")
-    p.add_argument("--adds-ok", type=float, help="ADD(-S) within which a hypothesis counts as close, metres (default 0.02 x the run's object scale)")
-    p.add_argument("--limit", type=int, default=20, help="rows shown per list (default 20)")
-    p.add_argument("--all", action="store_true", help="list every kind of switch too (equivalent, recovered, wandering), not only what needs a look")
-    p.add_argument(
+    judge = p.add_argument_group("what counts as a failure")
+    shown = p.add_argument_group("the report")
+    viewer = p.add_argument_group("the recording and the viewer")
+    judge.add_argument("--backend", default=MAX_MIXTURE, help=f"the back end whose choices to judge (default {MAX_MIXTURE})")
+    judge.add_argument(
+        "--adds-ok", type=float, help="ADD(-S) within which a hypothesis counts as close, metres (default 0.02 x the run's object scale)"
+    )
+    shown.add_argument("--limit", type=int, default=20, help="rows shown per list (default 20)")
+    judge.add_argument(
+        "--all", action="store_true", help="list every kind of switch too (equivalent, recovered, wandering), not only what needs a look"
+    )
+    shown.add_argument(
         "--by-class",
         action="store_true",
         help="the ambiguity report per class (workbench.analysis.ambiguity): modes, best changes, calibration, kept excess, failure counts; "
         "writes ambiguity.parquet and plots/ambiguity.png",
     )
-    p.add_argument(
+    viewer.add_argument(
         "--mark", action="store_true", help="rewrite the run's recording with the failure marks (for a run recorded before runs marked their own)"
     )
-    p.add_argument("--open", type=int, metavar="FRAME", help="open the recording at FRAME in a Rerun viewer instead of listing")
-    p.add_argument("--url", help="with --open: the gRPC address of a running viewer (default: spawn one)")
+    viewer.add_argument("--open", type=int, metavar="FRAME", help="open the recording at FRAME in a Rerun viewer instead of listing")
+    viewer.add_argument("--url", help="with --open: the gRPC address of a running viewer (default: spawn one)")
     a = p.parse_args(argv)
     try:
         if a.open is not None:

@@ -126,19 +126,30 @@ def generate_videos(root: Path, seeds: list[int], frames: int) -> list[str]:
     return videos
 
 
+EPILOG = """examples:
+  python -m workbench.generate synthetic --out /tmp/synthetic-ycbv                YCB-Video's layout (read back with process /tmp/synthetic-ycbv)
+  python -m workbench.generate synthetic --format mcap --frames 100 --out /tmp/bag   a ROS 2 bag with images, depth, odometry and boxes
+  python -m workbench.generate synthetic --format bop --models ../shared/data/ycbv/models --out /tmp/bop
+"""
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m workbench.generate", description=__doc__.split("\n")[0])
-    p.add_argument("scene", choices=["synthetic"], help="what to write: the built-in scene")
-    p.add_argument("--out", type=Path, required=True, help="the folder to write the dataset into")
-    p.add_argument(
+    p = argparse.ArgumentParser(
+        prog="python -m workbench.generate", description=__doc__.split("\n")[0], epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    what = p.add_argument_group("what to write and where")
+    scene = p.add_argument_group("the scene")
+    what.add_argument("scene", choices=["synthetic"], help="what to write: the built-in scene")
+    what.add_argument("--out", type=Path, required=True, help="the folder to write the dataset into")
+    what.add_argument(
         "--format",
         choices=["ycbv", "bop", "tum", "mcap", "rosbag1"],
         default="ycbv",
         help="YCB-Video's layout (default), a BOP dataset, a TUM RGB-D sequence, or a robot recording (workbench.datasets.bag_writer)",
     )
-    p.add_argument("--frames", type=int, default=SyntheticConfig.frames, help=f"frames to write (default {SyntheticConfig.frames})")
-    p.add_argument("--seed", type=int, default=0, help="the built-in scene's seed (default 0)")
-    p.add_argument("--models", type=Path, help="real YCB-Video models instead of the built-in shapes")
+    scene.add_argument("--frames", type=int, default=SyntheticConfig.frames, help=f"frames to write (default {SyntheticConfig.frames})")
+    scene.add_argument("--seed", type=int, default=0, help="the built-in scene's seed (default 0)")
+    scene.add_argument("--models", type=Path, help="real YCB-Video models instead of the built-in shapes")
     args = p.parse_args(argv)
     import logging
 

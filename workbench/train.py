@@ -470,34 +470,60 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, export:
     return ckpt
 
 
+EPILOG = """examples:
+  python -m workbench.train synthetic --out checkpoints/mhpe                       the built-in scene's MHPE (resumable: --resume)
+  nice -n 19 python -m workbench.train ../shared/data/ycbv --trunk resnet18 --render-workers 2 --out checkpoints/ycbv
+  python -m workbench.train ../shared/data/ycbv --uncertainty checkpoints/ycbv/model.pt --out checkpoints/ycbv-unc
+  python -m workbench.train ../shared/data/ycbv --detector --out checkpoints/detector   a box detector for process --boxes detector
+"""
+
+
 def main(argv: list[str] | None = None) -> int:
     from workbench.core.options import SpecError, check_options
     from workbench.run.cli import add_options, options_from
 
-    p = argparse.ArgumentParser(prog="python -m workbench.train", description=__doc__.split("\n")[0])
-    p.add_argument("dataset", metavar="MODELS", help="'synthetic', or object meshes: a YCB-Video root, a BOP root or a folder of PLY / OBJ files")
-    add_options(p, TrainConfig)
-    p.add_argument(
+    p = argparse.ArgumentParser(
+        prog="python -m workbench.train", description=__doc__.split("\n")[0], epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    what = p.add_argument_group("what to train")
+    net = p.add_argument_group("the network")
+    loss = p.add_argument_group("the loss and the weights' target")
+    data = p.add_argument_group("training data and schedule")
+    held = p.add_argument_group("held-out evaluation")
+    machine = p.add_argument_group("machine")
+    out = p.add_argument_group("outputs and resuming")
+    what.add_argument("dataset", metavar="MODELS", help="'synthetic', or object meshes: a YCB-Video root, a BOP root or a folder of PLY / OBJ files")
+    fields = {
+        what: ("real_frames", "finetune_weights"),
+        net: ("n_hypotheses", "trunk", "input", "crop_size", "image_scale", "depth", "allocentric", "weight_branch", "pretrained"),
+        loss: ("relax", "adds_symmetric", "loss_scale", "points", "weight_target", "weight_temperature"),
+        data: ("epochs", "samples_per_epoch", "batch", "lr", "schedule", "seed", "cache_views", "jitter"),
+        held: ("eval_views", "eval_seed"),
+        machine: ("threads", "render_workers", "fast"),
+        out: ("out",),
+    }
+    add_options(p, TrainConfig, {name: group for group, names in fields.items() for name in names})
+    what.add_argument(
         "--uncertainty",
         default="",
         metavar="MODEL",
         help="add the uncertainty branch and the depth-checked weights to MODEL (its poses stay exactly as they are); "
         "renders --cache-views new views of seed --seed (not MODEL's) and --eval-views held-out ones",
     )
-    p.add_argument(
+    what.add_argument(
         "--detector",
         action="store_true",
         help="train a box detector for MODELS instead (SSDlite; --epochs, --samples-per-epoch images, --batch, --lr, --seed, "
         "--eval-views, --threads apply; OUT/detector.pt is what process --detector reads)",
     )
-    p.add_argument(
+    what.add_argument(
         "--detector-backbone",
         choices=("efficientnet-lite0", "mobilenet-v3"),
         default="efficientnet-lite0",
         help="--detector: EfficientNet-Lite0 from its wheel's ImageNet weights (default) or MobileNetV3 from scratch",
     )
-    p.add_argument("--resume", action="store_true", help="continue from OUT/last.ckpt")
-    p.add_argument("--export", type=Path, help="write the final weights-only fp16 model here (default OUT/model.pt)")
+    out.add_argument("--resume", action="store_true", help="continue from OUT/last.ckpt")
+    out.add_argument("--export", type=Path, help="write the final weights-only fp16 model here (default OUT/model.pt)")
     a = p.parse_args(argv)
     cfg = options_from(TrainConfig, a, dataset=a.dataset)
     try:

@@ -78,30 +78,44 @@ class Batch:
         return (video, self.spec_for(video), str(self.folder / video), self.threads, self.torch, self.options, str(self.folder), self.command(video))
 
 
+EPILOG = """Every other option is passed to each video's run: see python -m workbench.process --help
+(--video, --scene, --trajectory, --odometry FILE, --out, --name are set per video; --save, --connect,
+--serve, --stdout cannot be shared by many runs). A video another run is writing is not run (reported
+in use); the merge refuses while a video of the folder runs: exit code 3 when such videos are not in
+the merged outputs (1: a video failed).
+
+examples:
+  python -m workbench.batch ../shared/data/ycbv --videos all --odometry ../shared/data/ycbv/trajectories/orbslam3_odometry
+  python -m workbench.batch BOP_ROOT --scenes 48-59 --backend max-mixture --no-record
+  python -m workbench.batch ../shared/data/ycbv --videos 0048-0059 --address auto --threads 2   on a Ray cluster
+"""
+
+
 def build_parser() -> argparse.ArgumentParser:
     # allow_abbrev=False: `--trajectory FILE` (process's) must not be taken for `--trajectories`
     p = argparse.ArgumentParser(
         prog="python -m workbench.batch",
         description=__doc__.split("\n")[0],
         allow_abbrev=False,
-        epilog="Every other option is passed to each video's run: see python -m workbench.process --help "
-        "(--video, --scene, --trajectory, --odometry FILE, --out, --name are set per video; "
-        "--save, --connect, --serve, --stdout cannot be shared by many runs). A video another run is writing is not run (reported in use); "
-        "the merge refuses while a video of the folder runs: exit code 3 when such videos are not in the merged outputs (1: a video failed).",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("dataset", type=Path, help="a YCB-Video root (with --videos) or a BOP dataset root (with --scenes)")
-    which = p.add_mutually_exclusive_group(required=True)
+    data = p.add_argument_group("the dataset and its videos")
+    out = p.add_argument_group("outputs")
+    workers = p.add_argument_group("workers (local or a Ray cluster)")
+    data.add_argument("dataset", type=Path, help="a YCB-Video root (with --videos) or a BOP dataset root (with --scenes)")
+    which = data.add_mutually_exclusive_group(required=True)
     which.add_argument("--videos", help="YCB-Video videos: 0048-0059, 0048,0050, 0048-0050,0055 or all")
     which.add_argument("--scenes", help="BOP scenes: 48-59, 48,50 or all")
-    p.add_argument("--trajectories", type=Path, metavar="DIR", help="ground-truth trajectories, DIR/<video>.txt (each run's --trajectory)")
-    p.add_argument("--odometry", type=Path, metavar="DIR", help="odometry, DIR/<video>.txt (each run's --odometry)")
-    p.add_argument("--out", type=Path, default=Path("recordings"), help="parent folder of the batch folder (default recordings/)")
-    p.add_argument("--name", help="batch folder name (default: the dataset folder's name)")
-    p.add_argument(
+    data.add_argument("--trajectories", type=Path, metavar="DIR", help="ground-truth trajectories, DIR/<video>.txt (each run's --trajectory)")
+    data.add_argument("--odometry", type=Path, metavar="DIR", help="odometry, DIR/<video>.txt (each run's --odometry)")
+    out.add_argument("--out", type=Path, default=Path("recordings"), help="parent folder of the batch folder (default recordings/)")
+    out.add_argument("--name", help="batch folder name (default: the dataset folder's name)")
+    workers.add_argument(
         "--workers", type=int, help="videos at once (default: the cores over --threads; with --address: the cluster's CPUs over --threads)"
     )
-    p.add_argument("--threads", type=int, default=1, help="CPUs per video: torch, OpenMP and BLAS threads (default 1)")
-    p.add_argument(
+    workers.add_argument("--threads", type=int, default=1, help="CPUs per video: torch, OpenMP and BLAS threads (default 1)")
+    workers.add_argument(
         "--address",
         help="an existing Ray cluster (e.g. auto, or 10.0.0.1:6379) instead of a local Ray instance; paths must be the same on every node",
     )

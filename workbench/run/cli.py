@@ -109,9 +109,10 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
         _add_fields({"dataset format": formats, "front end": front, "back end": back}[kind], plugin_cls, seen)
 
 
-def add_options(p: argparse.ArgumentParser, cls: type) -> None:
-    """The declared options of one dataclass as arguments of `p` (another command's own, e.g. train's)."""
-    _add_fields(p, cls, {})
+def add_options(p: argparse.ArgumentParser, cls: type, groups: dict[str, Any] | None = None) -> None:
+    """The declared options of one dataclass as arguments of `p` (another command's own, e.g. train's);
+    groups: field name -> the argument group its flag goes in (default: `p` itself)."""
+    _add_fields(p, cls, {}, groups)
 
 
 def _value_type(hint: Any) -> Any:
@@ -121,9 +122,10 @@ def _value_type(hint: Any) -> Any:
     return typing.get_args(hint)[0] if typing.get_origin(hint) is tuple else hint
 
 
-def _add_fields(p: Any, cls: type, seen: dict[str, Any]) -> None:
+def _add_fields(p: Any, cls: type, seen: dict[str, Any], groups: dict[str, Any] | None = None) -> None:
     hints = typing.get_type_hints(cls)
     for f, flag in declared(cls):
+        where = (groups or {}).get(f.name, p)
         if flag.name in seen:
             if seen[flag.name][0] != f.name:
                 raise SpecError(f"{cls.__name__}.{f.name} declares {flag.name}, which {seen[flag.name][1]} declares for another field")
@@ -140,7 +142,7 @@ def _add_fields(p: Any, cls: type, seen: dict[str, Any]) -> None:
                 kw["metavar"] = flag.metavar
             if flag.nargs is not None:
                 kw["nargs"] = flag.nargs
-        seen[flag.name] = (f.name, cls.__name__, p.add_argument(*flag.flags, **kw))
+        seen[flag.name] = (f.name, cls.__name__, where.add_argument(*flag.flags, **kw))
 
 
 def _joined(a: str, b: str) -> str:
