@@ -19,7 +19,7 @@ EPILOG = """examples:
 """
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m workbench.failures",
         description=lib.__doc__.split("\n")[0],
@@ -49,7 +49,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     viewer.add_argument("--open", type=int, metavar="FRAME", help="open the recording at FRAME in a Rerun viewer instead of listing")
     viewer.add_argument("--url", help="with --open: the gRPC address of a running viewer (default: spawn one)")
-    a = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
     try:
         if a.open is not None:
             open_in_viewer(a.run, a.open, a.url)

@@ -478,20 +478,14 @@ EPILOG = """examples:
 """
 
 
-def main(argv: list[str] | None = None) -> int:
-    from workbench.core.options import SpecError, check_options
-    from workbench.run.cli import add_options, options_from
+def build_parser() -> argparse.ArgumentParser:
+    from workbench.run.cli import add_options
 
     p = argparse.ArgumentParser(
         prog="python -m workbench.train", description=__doc__.split("\n")[0], epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    what = p.add_argument_group("what to train")
-    net = p.add_argument_group("the network")
-    loss = p.add_argument_group("the loss and the weights' target")
-    data = p.add_argument_group("training data and schedule")
-    held = p.add_argument_group("held-out evaluation")
-    machine = p.add_argument_group("machine")
-    out = p.add_argument_group("outputs and resuming")
+    titles = ("what to train", "the network", "the loss and the weights' target", "training data and schedule", "held-out evaluation")
+    what, net, loss, data, held, machine, out = (p.add_argument_group(t) for t in (*titles, "machine", "outputs and resuming"))
     what.add_argument("dataset", metavar="MODELS", help="'synthetic', or object meshes: a YCB-Video root, a BOP root or a folder of PLY / OBJ files")
     fields = {
         what: ("real_frames", "finetune_weights"),
@@ -524,7 +518,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     out.add_argument("--resume", action="store_true", help="continue from OUT/last.ckpt")
     out.add_argument("--export", type=Path, help="write the final weights-only fp16 model here (default OUT/model.pt)")
-    a = p.parse_args(argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from workbench.core.options import SpecError, check_options
+    from workbench.run.cli import options_from
+
+    a = build_parser().parse_args(argv)
     cfg = options_from(TrainConfig, a, dataset=a.dataset)
     try:
         check_options(cfg)
@@ -583,19 +584,9 @@ def _uncertainty_main(a, cfg: TrainConfig) -> int:
         torch.set_num_threads(cfg.threads)
     try:
         target = train_uncertainty(
-            Path(a.uncertainty),
-            cfg.dataset,
-            Path(cfg.out),
-            cfg.cache_views,
-            cfg.eval_views,
-            cfg.seed,
-            cfg.eval_seed,
-            UncertaintyConfig(epochs=cfg.epochs, lr=cfg.lr, seed=cfg.seed),
-            a.resume,
-            True,
-            a.export,
-            cfg.render_workers,
-        )
+            Path(a.uncertainty), cfg.dataset, Path(cfg.out), cfg.cache_views, cfg.eval_views, cfg.seed, cfg.eval_seed,
+            UncertaintyConfig(epochs=cfg.epochs, lr=cfg.lr, seed=cfg.seed), a.resume, True, a.export, cfg.render_workers,
+        )  # fmt: skip
     except (CheckpointError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
