@@ -97,7 +97,8 @@ def test_check_fails_when_arrays_lose_their_nested_non_null_flags(good, tmp_path
     # least 5 screenshots' worth) on this machine; stops if hypotheses show.
     series_at: list[float] = []
     good_series_s = next(t for t, c in good.history if c["translation_error_series"] >= MIN_PIXELS["translation_error_series"])
-    grace_s = max(3 * (good.waited_s - good_series_s), 10.0)
+    good_drawn_s = next(t for t, c in good.history if browser.at_least(MIN_PIXELS)(c))  # its legends are not judged here
+    grace_s = max(3 * (good_drawn_s - good_series_s), 10.0)
 
     def judged(c):
         now = time.monotonic()
