@@ -1,6 +1,6 @@
 """The detector (issue 42) on the 60 shared real frames and its speed.
 
-    .venv/bin/python benchmarks/detector.py [--detector FILE] [--videos 0000 0002 0050] [--repeats 15]
+    .venv/bin/python benchmarks/detector.py [--detector FILE] [--videos 0000 0002 0050] [--repeats 15] [--threshold T]
 
 Runs each video twice through `process` (the shipped YCB-Video MHPE, max-mixture on ORB-SLAM3
 odometry): with the dataset's annotated boxes and with `--boxes detector`; pools the runs as
@@ -57,10 +57,13 @@ def main() -> int:
     ap.add_argument("--videos", nargs="+", default=["0000", "0002", "0050"])
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--threshold", type=float, help="process --detector-threshold (default: the detector file's own)")
     a = ap.parse_args()
     print(machine())
     report: dict = {"machine": machine(), "detector": str(a.detector), "videos": a.videos}
-    for key, extra in (("annotated", ()), ("detected", ("--boxes", "detector", "--detector", str(a.detector)))):
+    detected = ("--boxes", "detector", "--detector", str(a.detector))
+    detected += ("--detector-threshold", str(a.threshold)) if a.threshold is not None else ()
+    for key, extra in (("annotated", ()), ("detected", detected)):
         runs = [run_video(v, None, False, a.out / key, extra) for v in a.videos]
         r = evaluate(pooled(runs, a.out / f"pooled-{key}"), threshold=0.1)
         cal = r["calibration"]["top_weight_auc"]

@@ -38,6 +38,45 @@ def test_one_box_per_class_is_its_best_above_the_threshold():
     assert best_per_class(dets, 0.3) == [("a", (1, 1, 2, 2), 0.8), ("c", (0, 0, 3, 3), 0.5)]
 
 
+def test_the_threshold_fit_weighs_misses_by_beta_and_reads_a_run_folders_tables(tmp_path):
+    """Eight frames, one object each: four found at 0.6, one only at 0.04, three with only a
+    wrong-place box at 0.04. At 0.5: 4 right, 0 false (F1 0.667, F2 0.556); at 0.03: 5 right, 3
+    false (0.625 both): F1 keeps the higher threshold, F2 (a miss weighs as four false boxes) the
+    lower; a tie goes to the higher one."""
+    import polars as pl
+
+    from workbench.frontends.detector.training import fit_threshold, run_predictions
+
+    right, off = (10.0, 10.0, 50.0, 50.0), (200.0, 200.0, 240.0, 240.0)  # off: IoU 0 with the truth
+    truth = [("a", right)]
+    views = [([("a", right, 0.6)], truth)] * 4 + [([("a", right, 0.04)], truth)] + [([("a", off, 0.04)], truth)] * 3
+    th1, t1 = fit_threshold(views, beta=1.0, thresholds=(0.03, 0.5))
+    th2, _ = fit_threshold(views, beta=2.0, thresholds=(0.03, 0.5))
+    assert {r["threshold"]: (r["tp"], r["fp"], r["truth"]) for r in t1} == {0.03: (5, 3, 8), 0.5: (4, 0, 8)}
+    assert t1[0]["f1"] == pytest.approx(0.625) and t1[1]["f1"] == pytest.approx(2 / 3)
+    assert (th1, th2) == (0.5, 0.03)
+    assert fit_threshold([([("a", right, 0.6)], truth)], thresholds=(0.03, 0.5))[0] == 0.5
+    # a run folder's tables as the fit reads them: every detection of a frame, the dataset's boxes
+    folder = tmp_path / "run"
+    folder.mkdir()
+    pl.DataFrame(
+        {"frame": [0, 0, 1], "image_id": ["0", "0", "1"], "object": ["a", "a", "b"], "x1": [10.0, 200.0, 0.0], "y1": [10.0, 200.0, 0.0],
+         "x2": [50.0, 240.0, 5.0], "y2": [50.0, 240.0, 5.0], "score": [0.6, 0.3, 0.1], "kept": [True, False, True]}
+    ).write_parquet(folder / "detections.parquet")  # fmt: skip
+    pl.DataFrame(
+        {"frame": [0, 1, 2], "object": ["a", "a", "b"], "box_x1": [10.0, 10.0, 1.0], "box_y1": [10.0, 10.0, 1.0],
+         "box_x2": [50.0, 50.0, 9.0], "box_y2": [50.0, 50.0, 9.0]}
+    ).write_parquet(folder / "annotations.parquet")  # fmt: skip
+    got = run_predictions(folder)
+    assert got == [
+        ([("a", (10.0, 10.0, 50.0, 50.0), 0.6), ("a", (200.0, 200.0, 240.0, 240.0), 0.3)], [("a", (10.0, 10.0, 50.0, 50.0))]),
+        ([("b", (0.0, 0.0, 5.0, 5.0), 0.1)], [("a", (10.0, 10.0, 50.0, 50.0))]),
+        ([], [("b", (1.0, 1.0, 9.0, 9.0))]),
+    ]
+    with pytest.raises(ValueError, match="no detections.parquet"):
+        run_predictions(tmp_path)
+
+
 @pytest.fixture(scope="module")
 def two_meshes(ycbv_root, tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("two")

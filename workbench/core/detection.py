@@ -35,7 +35,8 @@ class DetectorParams:
         "--detector-threshold",
         low=0.0,
         high=1.0,
-        help=f"a class's best detection is kept where its score is at least this (default: the detector file's, fitted on renders; else {DEFAULT_THRESHOLD})",
+        help="a class's best detection is kept where its score is at least this (default: the detector file's own: fitted on held-out "
+        f"renders, the shipped one's on annotated real frames; else {DEFAULT_THRESHOLD})",
     )
 
 

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from workbench.core.errors import InputError
 from workbench.frontends.detector.model import downscaled, image_tensor
 from workbench.frontends.mhpe.scenes import SceneConfig
 
@@ -149,13 +150,14 @@ def held_out_ap(predictions: list[tuple[list, list]]) -> dict:
     return coco_ap(gts, [(i, c, b, s) for i, (found, _) in enumerate(predictions) for c, b, s in found])
 
 
-THRESHOLDS = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5)
+THRESHOLDS = (0.01, 0.02, 0.03, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5)  # 0.01: the detector's own floor (model.score_thresh)
 
 
-def fit_threshold(predictions: list[tuple[list, list]]) -> tuple[float, list[dict]]:
-    """The score threshold whose one-box-per-class choice (`best_per_class`) has the best F1 on the
-    held-out renders (`predict_views`' output; a kept box is right where its class is in the view
-    and IoU >= 0.5 with it), and the table of every threshold tried."""
+def fit_threshold(predictions: list[tuple[list, list]], beta: float = 1.0, thresholds: tuple[float, ...] = THRESHOLDS) -> tuple[float, list[dict]]:
+    """The score threshold whose one-box-per-class choice (`best_per_class`) has the best F-beta
+    (beta 1: F1; 2: a miss weighs as four false boxes) on views with truth (`predict_views`'
+    output; a kept box is right where its class is in the view and IoU >= 0.5 with it), ties to
+    the higher threshold, and the table of every threshold tried."""
     import torch
     from torchvision.ops import box_iou
 
@@ -163,7 +165,7 @@ def fit_threshold(predictions: list[tuple[list, list]]) -> tuple[float, list[dic
 
     truth = sum(len(t) for _, t in predictions)
     table = []
-    for th in THRESHOLDS:
+    for th in thresholds:
         tp = fp = 0
         for found, t in predictions:
             gt = dict(t)
@@ -171,8 +173,31 @@ def fit_threshold(predictions: list[tuple[list, list]]) -> tuple[float, list[dic
                 hit = c in gt and float(box_iou(torch.tensor([b]), torch.tensor([gt[c]]))[0, 0]) >= 0.5
                 tp, fp = tp + hit, fp + (not hit)
         precision, recall = tp / max(1, tp + fp), tp / max(1, truth)
-        table.append({"threshold": th, "precision": precision, "recall": recall, "f1": 2 * precision * recall / max(1e-9, precision + recall)})
-    return max(table, key=lambda r: r["f1"])["threshold"], table
+        f = (1 + beta**2) * precision * recall / max(1e-9, beta**2 * precision + recall)
+        table.append({"threshold": th, "precision": precision, "recall": recall, f"f{beta:g}": f, "tp": tp, "fp": fp, "truth": truth})
+    best = max(table, key=lambda r: (round(r[f"f{beta:g}"], 9), r["threshold"]))
+    return best["threshold"], table
+
+
+def run_predictions(folder: Path) -> list[tuple[list, list]]:
+    """A finished run with detected boxes as `fit_threshold` reads views: per annotated frame its
+    detections (class, box, score; detections.parquet, every one) and the dataset's boxes
+    (annotations.parquet)."""
+    import polars as pl
+
+    from workbench.core.layout import BOX_COLUMNS, DETECTION_BOX_COLUMNS, RunFolder
+
+    run = RunFolder(folder)
+    if not run.detections.is_file() or not run.annotations.is_file():
+        raise InputError(f"{folder}: no detections.parquet and annotations.parquet (a run with --boxes detector on annotated frames)")
+    det, ann = pl.read_parquet(run.detections), pl.read_parquet(run.annotations)
+    found: dict[int, list] = {}
+    for f, o, *b in det.select("frame", "object", *DETECTION_BOX_COLUMNS, "score").iter_rows():
+        found.setdefault(f, []).append((o, tuple(b[:4]), b[4]))
+    truth: dict[int, list] = {}
+    for f, o, *b in ann.select("frame", "object", *BOX_COLUMNS).drop_nulls().iter_rows():
+        truth.setdefault(f, []).append((o, tuple(b)))
+    return [(found.get(f, []), truth[f]) for f in sorted(truth)]
 
 
 def _epoch(model, opt, sched, cfg: DetectorTrainConfig, classes: list[str], epoch: int, steps: int, progress: bool) -> list[float]:
