@@ -326,3 +326,43 @@ def test_a_run_scores_each_hypothesis_by_its_print_and_chooses_among_its_twins(y
     assert check["models_with_print"] == ["003_cracker_box", "005_tomato_soup_can"] and check["frames_scored"] == 12
     assert check["twin_chosen"] == (h["appearance_twin"].fill_null(0) > 0).sum() and check["objects_reweighted"] == 0
     assert summary["stage_seconds"]["verify"] > 0
+
+
+def test_with_icp_the_print_is_scored_at_the_refined_poses(ycbv_root, tmp_path):
+    """With --icp the appearance check runs after ICP: each hypothesis's appearance_score in
+    hypotheses.parquet is its print's score at the pose the table holds (refined, the twin chosen
+    there), and its twin is recorded. Scored before ICP (the order until now), the scores were of
+    the front end's poses and the refined hypotheses lost their twin columns."""
+    import polars as pl
+
+    from workbench import process
+    from workbench.core.geometry import pose_from_quat
+    from workbench.datasets.ycbv import YcbvDataset
+    from workbench.verify.appearance import appearance_scores
+    from workbench.verify.stage import AppearanceStage
+
+    p = call(
+        process.main, ycbv_root, "--video", "0050", "--frames", 3, "--icp", "--backend", "max-mixture",
+        "--no-record", "--no-plots", "--out", tmp_path, "--name", "icp",
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    h = pl.read_parquet(tmp_path / "icp" / "hypotheses.parquet")
+    ds = YcbvDataset(ycbv_root, "0050", frames=3)
+    stage = AppearanceStage.for_models(ds.models)
+    assert stage is not None
+    compared = agree = 0
+    for frame in ds:
+        rows = h.filter(pl.col("frame") == frame.index)
+        for (obj,), g in rows.group_by("object"):
+            surf = stage.surface(obj)
+            if surf is None:
+                assert g["appearance_score"].null_count() == g.height  # an object without a print: no score
+                continue
+            g = g.sort("hypothesis")
+            assert g["appearance_twin"].null_count() == 0, obj
+            poses = np.stack([pose_from_quat(np.array(r[:4]), np.array(r[4:])) for r in g.select("qw", "qx", "qy", "qz", "tx", "ty", "tz").rows()])
+            now = appearance_scores(surf, poses, frame.rgb, frame.depth, frame.intrinsics or ds.intrinsics)[0]
+            table = g["appearance_score"].fill_null(np.nan).to_numpy()
+            compared += len(now)
+            agree += int(np.sum(np.isclose(now, table, atol=1e-4) | (np.isnan(now) & np.isnan(table))))
+    assert compared >= 40 and agree >= 0.9 * compared, (agree, compared)

@@ -1,4 +1,5 @@
-"""The verification stage of a run: between the front end and ICP, each hypothesis of a model with
+"""The verification stage of a run: after the front end (and after ICP, with --icp: the refined poses
+are where a print is told apart), each hypothesis of a model with
 a print scored against its frame (`workbench.verify.appearance`), with its look-alike twins:
 
 - where a twin's print agrees with the image by more than the twin margin better than the
