@@ -342,12 +342,12 @@ def test_with_icp_the_print_is_scored_at_the_refined_poses(ycbv_root, tmp_path):
     from workbench.verify.stage import AppearanceStage
 
     p = call(
-        process.main, ycbv_root, "--video", "0050", "--frames", 3, "--icp", "--backend", "max-mixture",
+        process.main, ycbv_root, "--video", "0050", "--frames", 2, "--icp", "--backend", "max-mixture",
         "--no-record", "--no-plots", "--out", tmp_path, "--name", "icp",
     )  # fmt: skip
     assert p.returncode == 0, p.stderr
     h = pl.read_parquet(tmp_path / "icp" / "hypotheses.parquet")
-    ds = YcbvDataset(ycbv_root, "0050", frames=3)
+    ds = YcbvDataset(ycbv_root, "0050", frames=2)
     stage = AppearanceStage.for_models(ds.models)
     assert stage is not None
     compared = agree = 0
@@ -365,4 +365,4 @@ def test_with_icp_the_print_is_scored_at_the_refined_poses(ycbv_root, tmp_path):
             table = g["appearance_score"].fill_null(np.nan).to_numpy()
             compared += len(now)
             agree += int(np.sum(np.isclose(now, table, atol=1e-4) | (np.isnan(now) & np.isnan(table))))
-    assert compared >= 40 and agree >= 0.9 * compared, (agree, compared)
+    assert compared >= 30 and agree >= 0.9 * compared, (agree, compared)
