@@ -19,31 +19,36 @@ def _share_the_cores() -> None:
 
 _share_the_cores()  # before any test module imports torch
 
-# the files by their summed test time (--durations=0, 2026-12-16), longest first: xdist's loadfile
-# hands them out in this order, so the last file a worker starts is a short one
+# the files by their summed test time (--durations=0, 2026-12-24), longest first: xdist's loadfile
+# hands them out in this order, so the last file a worker starts is a short one (a file left out
+# goes last: add it here by its measured time)
 SLOW_FIRST = (
-    "test_hardening.py",
-    "test_browser.py",
-    "test_run_lock.py",
     "test_mhpe.py",
+    "test_browser.py",
+    "test_hardening.py",
+    "test_run_lock.py",
+    "test_detector.py",
     "test_compare_recording.py",
     "test_process.py",
     "test_rgbd_odometry.py",
+    "test_docs.py",
     "test_batch.py",
-    "test_fixed_lag.py",
-    "test_backends.py",
-    "test_recording.py",
-    "test_compare.py",
-    "test_tum_rgbd.py",
-    "test_mhpe_ycbv.py",
-    "test_bag.py",
+    "test_textures.py",
     "test_failures.py",
+    "test_recording.py",
+    "test_mhpe_ycbv.py",
+    "test_backends.py",
+    "test_fixed_lag.py",
     "test_extending.py",
-    "test_fuzz.py",
-    "test_no_truth.py",
-    "test_mhpe_shipped.py",
-    "test_degradation.py",
     "test_ycbv.py",
+    "test_tum_rgbd.py",
+    "test_bag.py",
+    "test_degradation.py",
+    "test_mhpe_engine.py",
+    "test_layout.py",
+    "test_mhpe_shipped.py",
+    "test_fuzz.py",
+    "test_spec.py",
 )
 
 
