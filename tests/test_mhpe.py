@@ -1,8 +1,6 @@
 """MHPE network, winner-takes-all loss, training, inference in process, AUC (issue: MHPE)."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -206,30 +204,13 @@ def test_mhpe_on_real_ycbv_frames(tmp_path, ycbv_root):
         MHPENet(MHPEConfig(5, classes, [models[c].diameter for c in classes], trunk="resnet18", input="crop", depth=True, weight_branch=True)),
     )
     tr = ycbv_root / "trajectories"
-    p = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "workbench.process",
-            str(ycbv_root),
-            "--video",
-            "0050",
-            "--frames",
-            "4",
-            "--weights",
-            str(tmp_path / "y.ckpt"),
-            "--odometry",
-            str(tr / "orbslam3_odometry/0050.txt"),
-            "--out",
-            str(tmp_path),
-            "--name",
-            "y",
-            "--backend",
-            "max-mixture",
-        ],
-        capture_output=True,
-        text=True,
-    )
+    from tests.incli import call
+    from workbench import process
+
+    p = call(
+        process.main, ycbv_root, "--video", "0050", "--frames", 4, "--weights", tmp_path / "y.ckpt",
+        "--odometry", tr / "orbslam3_odometry/0050.txt", "--out", tmp_path, "--name", "y", "--backend", "max-mixture", "--no-record", "--no-plots",
+    )  # fmt: skip
     assert p.returncode == 0, p.stderr
     import polars as pl
 
@@ -304,9 +285,13 @@ def test_train_from_a_folder_of_two_meshes_and_run_it_as_weights(tmp_path):
     meshes.mkdir()
     models["mug"].mesh.export(meshes / "mug.ply")
     models["box"].mesh.export(meshes / "box.obj")
-    train = [sys.executable, "-m", "workbench.train", str(meshes)]
+    from tests.incli import call
+    from workbench import process as process_cmd
+    from workbench import train as train_cmd
+
+    train = [str(meshes)]  # the commands' main() in this process: their imports are paid once
     tiny = ["--epochs", "1", "--samples-per-epoch", "8", "--batch", "4", "--trunk", "resnet18", "--depth", "--cache-views", "6", "--eval-views", "2"]
-    p = subprocess.run([*train, "--out", str(tmp_path / "ck"), *tiny], capture_output=True, text=True)
+    p = call(train_cmd.main, *train, "--out", str(tmp_path / "ck"), *tiny)
     assert p.returncode == 0, p.stderr[-2000:]
     model, state = load_checkpoint(tmp_path / "ck/model.pt")
     assert sorted(model.config.classes) == ["box", "mug"] and model.config.depth
@@ -318,9 +303,9 @@ def test_train_from_a_folder_of_two_meshes_and_run_it_as_weights(tmp_path):
     assert (cache["depth_mm"] > 0).mean() > 0.3
 
     def process(weights, name):  # four frames of the built-in scene on a trained model, max-mixture only
-        cmd = [sys.executable, "-m", "workbench.process", "synthetic", "--frames", "4", "--weights", str(weights), "--out", str(tmp_path)]
+        cmd = ["synthetic", "--frames", "4", "--weights", str(weights), "--out", str(tmp_path)]
         cmd += ["--name", name, "--backend", "max-mixture", "--no-record", "--no-plots", "--mhpe-engine", "eager-fp32"]
-        return subprocess.run(cmd, capture_output=True, text=True)
+        return call(process_cmd.main, *cmd)
 
     run = process(tmp_path / "ck/model.pt", "w")
     assert run.returncode == 0, run.stderr[-2000:]
@@ -332,7 +317,7 @@ def test_train_from_a_folder_of_two_meshes_and_run_it_as_weights(tmp_path):
     assert "knows no" in run.stderr  # the other built-in shapes get no hypotheses, and the run says so
     # calibrating the weights alone (soft targets) leaves every pose output as it was
     soft = ["--finetune-weights", str(tmp_path / "ck/model.pt"), "--weight-target", "soft", "--lr", "1e-2"]
-    p = subprocess.run([*train, "--out", str(tmp_path / "ck-w"), *tiny, *soft], capture_output=True, text=True)
+    p = call(train_cmd.main, *train, "--out", str(tmp_path / "ck-w"), *tiny, *soft)
     assert p.returncode == 0, p.stderr[-2000:]
     tuned, _ = load_checkpoint(tmp_path / "ck-w/model.pt")
     a, b = model.state_dict(), tuned.state_dict()
@@ -341,7 +326,7 @@ def test_train_from_a_folder_of_two_meshes_and_run_it_as_weights(tmp_path):
     # the uncertainty branch and the depth-checked weights: poses stay, the head's NLL falls
     uncertainty = [*train, "--out", str(tmp_path / "ck-u"), "--epochs", "30", "--lr", "3e-3"]
     uncertainty += ["--cache-views", "16", "--eval-views", "8", "--seed", "3", "--uncertainty", str(tmp_path / "ck/model.pt")]
-    p = subprocess.run(uncertainty, capture_output=True, text=True)
+    p = call(train_cmd.main, *uncertainty)
     assert p.returncode == 0, p.stderr[-2000:]
     unc, ustate = load_checkpoint(tmp_path / "ck-u/model.pt")
     assert unc.config.uncertainty and not model.config.uncertainty
@@ -351,7 +336,7 @@ def test_train_from_a_folder_of_two_meshes_and_run_it_as_weights(tmp_path):
     assert len(hist) == 30 and hist[-1]["nll"] < hist[0]["nll"] - 0.5, [h["nll"] for h in hist[::5]]
     assert set(ustate["calibration"]["weights"]) == {"network", "agree", "violate"}
     # resumable like the rest: the finished run resumed trains nothing more and writes the same head
-    p = subprocess.run([*uncertainty, "--resume"], capture_output=True, text=True)
+    p = call(train_cmd.main, *uncertainty, "--resume")
     assert p.returncode == 0, p.stderr[-2000:]
     again, _ = load_checkpoint(tmp_path / "ck-u/model.pt")
     assert all(torch.allclose(c[k].float(), again.state_dict()[k].float(), atol=1e-6) for k in c)
