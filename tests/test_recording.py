@@ -294,7 +294,9 @@ def test_icp_improves_best_hypothesis_on_real_frames(ycbv_root):
         for f in ds:
             for h in fe(f):
                 gt, pts = f.gt_object_poses[h.object], ds.models[h.object].points
+                h.twins, h.twin_margins = np.arange(h.n), np.full(h.n, 0.5)  # what a check before ICP would have left
                 r, _ = refine_hypotheses(f, h, ds.models[h.object], ds.intrinsics, ds.classes.index(h.object) + 1)
+                assert r.twins is h.twins and r.twin_margins is h.twin_margins and r.weights is h.weights  # every other field carried
                 before.append(min(add_error(T, gt, pts) for T in h.poses))
                 after.append(min(add_error(T, gt, pts) for T in r.poses))
     assert len(before) >= 20 and np.mean(after) < 0.8 * np.mean(before), (np.mean(before), np.mean(after))

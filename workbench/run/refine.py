@@ -10,7 +10,7 @@ another basin: it cannot undo an ambiguity, only sharpen each branch.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -99,9 +99,7 @@ def refine_hypotheses(
         info = np.asarray(reg.get_information_matrix_from_point_clouds(src, tgt, max_d, M))
         prior = None if hyps.covariances is None else hyps.covariances[j]
         covs.append(registration_covariance(info, M, refined, float(r.inlier_rmse), max_d, prior))
-    return PoseHypotheses(
-        hyps.object, np.stack(out), hyps.weights, np.stack(covs), hyps.network_weights, hyps.depth_scores, hyps.appearance_scores
-    ), results
+    return replace(hyps, poses=np.stack(out), covariances=np.stack(covs)), results  # every other field carried
 
 
 ICP_SIGMA_SCALE = 2.0  # see registration_covariance
