@@ -252,7 +252,7 @@ def legend_colors(folder: Path) -> dict[str, dict[str, tuple[int, int, int]]]:
 
     from workbench.analysis.failures import failure_marks, find_failures
     from workbench.backend import color_of
-    from workbench.core.objects import BUILTIN_COLORS, color_for
+    from workbench.core.objects import object_color
     from workbench.recording import FAILURE_COLORS
 
     frames = pl.read_parquet(folder / "frames.parquet")
@@ -261,7 +261,7 @@ def legend_colors(folder: Path) -> dict[str, dict[str, tuple[int, int, int]]]:
         for plot, col in (("translation_error", "camera_translation_m"), ("rotation_error", "camera_rotation_deg"), ("landmark_error", "landmark_m"))
     }
     objects = sorted(set(pl.read_parquet(folder / "hypotheses.parquet")["object"]))
-    out["active"] = {o: BUILTIN_COLORS.get(o) or color_for(o) for o in objects}
+    out["active"] = {o: object_color(o) for o in objects}
     out["failures"] = {k: FAILURE_COLORS[k] for k in failure_marks(find_failures(folder)).kinds}
     return out
 

@@ -311,16 +311,14 @@ def detection_scores(run: RunFolder, ann: pl.DataFrame) -> dict | None:
     """Where a detector gave the run's boxes (detections.parquet): AP, AP50, AP75 (pycocotools, as the
     BOP toolkit calls it) of every detection against the dataset's own boxes (annotations.parquet);
     None for a run on the dataset's boxes."""
-    from workbench.core.detection import coco_ap
-    from workbench.core.layout import BOX_COLUMNS, DETECTION_BOX_COLUMNS
+    from workbench.core.detection import box_rows, coco_ap
+    from workbench.core.layout import BOX_COLUMNS
 
     if not run.detections.is_file():
         return None
     if not set(BOX_COLUMNS) <= set(ann.columns) or ann.height == 0:
         return {"absent": "annotations.parquet has no boxes of the dataset's own to score the detections against"}
-    det = pl.read_parquet(run.detections)
-    gts = [(f, o, b) for f, o, *b in ann.select("frame", "object", *BOX_COLUMNS).drop_nulls().iter_rows()]
-    dets = [(f, o, tuple(b[:4]), b[4]) for f, o, *b in det.select("frame", "object", *DETECTION_BOX_COLUMNS, "score").iter_rows()]
+    gts, dets = box_rows(pl.read_parquet(run.detections), ann)
     missed = int((~ann["has_hypotheses"]).sum()) if "has_hypotheses" in ann.columns else None
     return coco_ap(gts, dets) | {"annotated_without_hypotheses": missed}
 

@@ -40,6 +40,17 @@ class DetectorParams:
     )
 
 
+def box_rows(det, ann) -> tuple[list[tuple], list[tuple]]:
+    """A run's boxes as `coco_ap` takes them, from its detections.parquet (`det`, every detection)
+    and annotations.parquet (`ann`, the dataset's own boxes; rows without one dropped), both polars
+    frames: gts (frame, object, box) and dets (frame, object, box, score)."""
+    from workbench.core.layout import BOX_COLUMNS, DETECTION_BOX_COLUMNS
+
+    gts = [(f, o, tuple(b)) for f, o, *b in ann.select("frame", "object", *BOX_COLUMNS).drop_nulls().iter_rows()]
+    dets = [(f, o, tuple(b[:4]), b[4]) for f, o, *b in det.select("frame", "object", *DETECTION_BOX_COLUMNS, "score").iter_rows()]
+    return gts, dets
+
+
 def coco_ap(gts: list[tuple], dets: list[tuple]) -> dict:
     """gts: (image, class, (x1, y1, x2, y2)); dets: (image, class, box, score); images and classes
     any hashable. Returns ap, ap50, ap75 and per_class AP (classes with ground truth only); NaN

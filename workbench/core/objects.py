@@ -219,6 +219,11 @@ def color_for(name: str) -> tuple[int, int, int]:
     return tuple(int(v) for v in rng.integers(60, 230, 3))
 
 
+def object_color(name: str) -> tuple[int, int, int]:
+    """An object's colour in the recording and plots: a built-in shape's own, else one from its name."""
+    return BUILTIN_COLORS.get(name) or color_for(name)
+
+
 MESH_FILES = ("textured_simple.obj", "textured.obj", "*.ply", "*.obj", "*.glb", "*.gltf")  # a model folder's mesh, first match
 
 
@@ -449,7 +454,7 @@ def model_of(
     sym = symmetry_for(name)
     if sym.feature is not None and sym.axis is not None:
         sym = dataclasses.replace(sym, feature=feature_direction(points, np.asarray(sym.axis)))
-    color = BUILTIN_COLORS.get(name) or color_for(name)
+    color = object_color(name)
     return ObjectModel(name, points, mesh, diameter_of(points), sym, color, appearance if mesh is not None else None, problem)
 
 

@@ -11,14 +11,13 @@ import numpy as np
 
 from workbench.core.geometry import inv
 from workbench.core.objects import (
-    BUILTIN_COLORS,
     BUILTIN_SYMMETRIES,
     POSECNN_SYMMETRIC,
     YCB_SYMMETRIES,
     YCBV_CLASSES,
-    color_for,
     diameter_of,
     feature_direction,
+    object_color,
     sample_points,
     symmetry_for,
 )
@@ -93,7 +92,7 @@ def load_bop_model(root: Path, obj_id: int, name: str, models_info: dict[int, Bo
     if sym.feature is not None and sym.axis is not None:
         sym = dataclasses.replace(sym, feature=feature_direction(points, np.asarray(sym.axis)))
     diameter = info.diameter if info is not None else diameter_of(points)
-    return ObjectModel(name, points, mesh, diameter, sym, BUILTIN_COLORS.get(name) or color_for(name), appearance, problem)
+    return ObjectModel(name, points, mesh, diameter, sym, object_color(name), appearance, problem)
 
 
 def bop_class_names(root: Path) -> list[str]:

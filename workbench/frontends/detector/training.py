@@ -185,18 +185,19 @@ def run_predictions(folder: Path) -> list[tuple[list, list]]:
     (annotations.parquet)."""
     import polars as pl
 
-    from workbench.core.layout import BOX_COLUMNS, DETECTION_BOX_COLUMNS, RunFolder
+    from workbench.core.detection import box_rows
+    from workbench.core.layout import RunFolder
 
     run = RunFolder(folder)
     if not run.detections.is_file() or not run.annotations.is_file():
         raise InputError(f"{folder}: no detections.parquet and annotations.parquet (a run with --boxes detector on annotated frames)")
-    det, ann = pl.read_parquet(run.detections), pl.read_parquet(run.annotations)
+    gts, dets = box_rows(pl.read_parquet(run.detections), pl.read_parquet(run.annotations))
     found: dict[int, list] = {}
-    for f, o, *b in det.select("frame", "object", *DETECTION_BOX_COLUMNS, "score").iter_rows():
-        found.setdefault(f, []).append((o, tuple(b[:4]), b[4]))
+    for f, o, b, score in dets:
+        found.setdefault(f, []).append((o, b, score))
     truth: dict[int, list] = {}
-    for f, o, *b in ann.select("frame", "object", *BOX_COLUMNS).drop_nulls().iter_rows():
-        truth.setdefault(f, []).append((o, tuple(b)))
+    for f, o, b in gts:
+        truth.setdefault(f, []).append((o, b))
     return [(found.get(f, []), truth[f]) for f in sorted(truth)]
 
 
